@@ -1,0 +1,40 @@
+"""diffrad: differentiable radiosity on Dr.Jit and Mitsuba 3.
+
+Pipeline: ``load_scene`` -> ``make_patches`` -> ``compute_form_factors`` -> ``solve`` ->
+``render``. No Mitsuba variant is selected on import: call ``set_variant`` first.
+"""
+
+from ._compare import REL_EPSILON, ImageError, compare_images, error_image
+from ._errors import DiffradError
+from ._formfactors import DEFAULT_RAYS, FormFactors, compute_form_factors
+from ._llvm import find_libllvm
+from ._patches import Patches, make_patches
+from ._render import render, render_reference
+from ._scene import Scene, Shape, load_scene
+from ._solve import METHODS, Solution, solve
+from ._variant import set_variant
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DEFAULT_RAYS",
+    "METHODS",
+    "REL_EPSILON",
+    "DiffradError",
+    "FormFactors",
+    "ImageError",
+    "Patches",
+    "Scene",
+    "Shape",
+    "Solution",
+    "compare_images",
+    "compute_form_factors",
+    "error_image",
+    "find_libllvm",
+    "load_scene",
+    "make_patches",
+    "render",
+    "render_reference",
+    "set_variant",
+    "solve",
+]

@@ -1,0 +1,178 @@
+"""Stage 5: images of a radiosity solution and path-traced references, through Mitsuba.
+
+Both use the scene's own sensor, film (resolution, reconstruction filter) and sample count,
+so a radiosity image compares pixel for pixel with Mitsuba's path tracer on the same file.
+Patches are Lambertian emitters of radiance B / pi that reflect nothing: the radiosity
+integrator returns, for each camera ray, the radiance of the patch side it hits first,
+flat (per patch) or Gouraud-interpolated from area-weighted vertex values.
+"""
+
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ._errors import DiffradError
+from ._patches import Patches
+from ._progress import progress
+
+PASS_SPP = 64  # samples per pixel per render pass: bounds memory, drives the progress bar
+
+
+def vertex_radiosity(patches: Patches, radiosity: np.ndarray) -> np.ndarray:
+    """(2V, 3): area-weighted mean B of the patches around each vertex, front then back side."""
+    nv = len(patches.vertices)
+    corners = patches.faces[patches.patch_tri]  # (n, 3)
+    slot = (corners + nv * (patches.patch_side < 0)[:, None]).ravel()
+    w = np.repeat(patches.area, 3)
+    total = np.bincount(slot, weights=w, minlength=2 * nv)
+    out = np.stack(
+        [
+            np.bincount(slot, weights=w * np.repeat(radiosity[:, c], 3), minlength=2 * nv)
+            for c in range(3)
+        ],
+        axis=1,
+    )
+    return out / np.maximum(total, np.finfo(float).tiny)[:, None]
+
+
+_INTEGRATORS: dict[str, type] = {}
+
+
+def radiosity_integrator(patches: Patches, radiosity: np.ndarray, *, smooth: bool = True):
+    """A Mitsuba integrator showing the solution. Its class is made per variant, because
+    Mitsuba's integrator base class exists only once a variant is set."""
+    variant = mi.variant()
+    if variant not in _INTEGRATORS:
+        _INTEGRATORS[variant] = _define_integrator()
+    return _INTEGRATORS[variant](patches, radiosity, smooth=smooth)
+
+
+def _define_integrator() -> type:
+    class RadiosityIntegrator(mi.SamplingIntegrator):
+        """Primary rays only: the radiance B / pi of the first patch side hit."""
+
+        def __init__(self, patches: Patches, radiosity: np.ndarray, *, smooth: bool = True):
+            super().__init__(mi.Properties())
+            self.smooth = smooth
+            tri = patches.vertices[patches.faces]
+            cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            self.tri_normal = mi.Vector3f(*cross.T.astype(np.float32))
+            self.tri_front = mi.Int32(patches.tri_front.astype(np.int32))
+            self.tri_back = mi.Int32(patches.tri_back.astype(np.int32))
+            self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
+            self.nv = len(patches.vertices)
+            radiance = radiosity / math.pi
+            self.patch_radiance = mi.Color3f(*radiance.T.astype(np.float32))
+            self.vertex_radiance = mi.Color3f(
+                *(vertex_radiosity(patches, radiosity) / math.pi).T.astype(np.float32)
+            )
+
+        def sample(self, scene, sampler, ray, medium=None, active=True):
+            hit = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
+            valid = hit.is_valid()
+            tri = dr.select(valid, hit.prim_index, 0)
+            front = dr.dot(ray.d, dr.gather(mi.Vector3f, self.tri_normal, tri)) < 0
+            patch = dr.select(
+                front,
+                dr.gather(mi.Int32, self.tri_front, tri),
+                dr.gather(mi.Int32, self.tri_back, tri),
+            )
+            shown = valid & (patch >= 0)
+            if self.smooth:
+                side = dr.select(front, 0, self.nv)
+                b1, b2 = hit.prim_uv.x, hit.prim_uv.y
+                L = mi.Color3f(0.0)
+                for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
+                    v = dr.gather(mi.UInt32, self.faces, tri * 3 + k) + side
+                    L += w * dr.gather(mi.Color3f, self.vertex_radiance, v, shown)
+            else:
+                L = dr.gather(
+                    mi.Color3f, self.patch_radiance, mi.UInt32(dr.maximum(patch, 0)), shown
+                )
+            return dr.select(shown, L, 0.0), valid, []
+
+    return RadiosityIntegrator
+
+
+def _sensor(scene, index: int):
+    sensors = scene.sensors()
+    if not sensors:
+        raise DiffradError("the scene has no sensor to render from (use --no-render)")
+    if not (0 <= index < len(sensors)):
+        raise DiffradError(f"--sensor {index}: the scene has {len(sensors)} sensor(s)")
+    return sensors[index]
+
+
+def render_passes(
+    scene, integrator, sensor, spp: int, *, seed: int = 0, desc: str, show_progress=True
+):
+    """Render ``spp`` samples per pixel in passes of at most ``PASS_SPP``; mean of the passes."""
+    if not (isinstance(spp, int) and spp > 0):
+        raise DiffradError(f"--spp {spp}: must be a positive integer")
+    passes = [PASS_SPP] * (spp // PASS_SPP) + ([spp % PASS_SPP] if spp % PASS_SPP else [])
+    acc = None
+    bar = progress(passes, desc=desc, unit="pass", disable=not show_progress or len(passes) < 2)
+    for k, count in enumerate(bar):
+        img = mi.render(scene, sensor=sensor, integrator=integrator, spp=count, seed=seed + k)
+        img = np.array(img, dtype=np.float64) * count
+        acc = img if acc is None else acc + img
+    return (acc / spp)[..., :3].astype(np.float32)
+
+
+def _trace_scene(patches: Patches, sensor):
+    mesh = mi.Mesh("diffrad_render", len(patches.vertices), len(patches.faces))
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(patches.vertices.astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(patches.faces.astype(np.uint32).ravel())
+    params.update()
+    return mi.load_dict({"type": "scene", "sensor": sensor, "patches": mesh})
+
+
+def render(
+    patches: Patches,
+    radiosity: np.ndarray,
+    mi_scene,
+    *,
+    sensor: int = 0,
+    spp: int | None = None,
+    smooth: bool = True,
+    seed: int = 0,
+    show_progress: bool = True,
+) -> np.ndarray:
+    """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``."""
+    cam = _sensor(mi_scene, sensor)
+    spp = spp or cam.sampler().sample_count()
+    scene = _trace_scene(patches, cam)
+    integrator = radiosity_integrator(patches, radiosity, smooth=smooth)
+    return render_passes(
+        scene,
+        integrator,
+        scene.sensors()[0],
+        spp,
+        seed=seed,
+        desc="render",
+        show_progress=show_progress,
+    )
+
+
+def render_reference(
+    mi_scene,
+    *,
+    spp: int,
+    max_depth: int = -1,
+    sensor: int = 0,
+    seed: int = 1 << 20,
+    show_progress=True,
+) -> np.ndarray:
+    """Mitsuba's path tracer on the same scene (unbounded depth by default)."""
+    if max_depth < -1 or max_depth == 0:
+        raise DiffradError(f"--max-depth {max_depth}: use -1 (unbounded) or a positive depth")
+    cam = _sensor(mi_scene, sensor)
+    integrator = mi.load_dict({"type": "path", "max_depth": max_depth})
+    return render_passes(
+        mi_scene, integrator, cam, spp, seed=seed, desc="path tracing", show_progress=show_progress
+    )

@@ -1,0 +1,206 @@
+"""Stage 4: solve B = E + diag(rho) F B for the three colour channels together.
+
+Iterative solvers run in Dr.Jit on the sparse F; the direct solver is a dense float64 LU in
+numpy, a reference for small scenes. The stopping quantity is the relative max-norm of the
+update, max|B_new - B| / max|E|. For Jacobi this is exactly the residual of B, and it
+decreases monotonically because ||diag(rho) F||_inf <= max(rho) < 1 when rows sum to <= 1.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ._errors import DiffradError
+from ._formfactors import FormFactors
+from ._patches import Patches
+
+METHODS = ("jacobi", "gauss-seidel", "direct")
+DIRECT_MAX_PATCHES = 6000  # dense n x n float64 LU: 288 MB and ~1e11 flops per channel here
+DEFAULT_TOL = 1e-6
+DEFAULT_MAX_ITER = 1000
+DEFAULT_BLOCKS = 64
+
+
+@dataclass(frozen=True, eq=False)
+class Solution:
+    """Radiosity per patch plus how the solver got there."""
+
+    radiosity: np.ndarray  # (n, 3) W/m^2
+    method: str
+    iterations: int
+    residual: float  # true relative residual max|E - (I - rho F) B| / max|E| of the result
+    history: tuple[float, ...]  # stopping quantity per iteration
+    status: str  # "converged", "max_iter" or "no_emission"
+    seconds: float
+
+    @property
+    def converged(self) -> bool:
+        return self.status in ("converged", "no_emission")
+
+
+def _types(dtype: str):
+    """Dr.Jit array types of the current Mitsuba variant's backend, in the requested precision."""
+    backend = dr.cuda.ad if mi.variant().startswith("cuda") else dr.llvm.ad
+    if dtype == "float32":
+        return backend.Float, backend.Array3f, backend.UInt32
+    if dtype == "float64":
+        return backend.Float64, backend.Array3f64, backend.UInt32
+    raise DiffradError(f"--precision {dtype!r}: choose float32 or float64")
+
+
+class SparseSystem:
+    """diag(rho) F and E as Dr.Jit arrays, built once per (patches, form factors)."""
+
+    def __init__(self, patches: Patches, ff: FormFactors, dtype: str = "float32"):
+        self.Float, self.Array3, self.UInt32 = _types(dtype)
+        self.n = ff.n
+        self.indptr = ff.indptr
+        self.rows = self.UInt32(ff.rows.astype(np.uint32))
+        self.cols = self.UInt32(ff.indices.astype(np.uint32))
+        self.vals = self.Float(ff.values)
+        self.rho = self.Array3(*patches.reflectance.T)
+        self.E = self.Array3(*patches.emission.T)
+
+    def gather_sum(self, B, rows, cols, vals, size):
+        """y_i = sum_j F_ij B_j over the given CSR entries (scatter-add into ``size`` rows)."""
+        y = dr.zeros(self.Array3, size)
+        dr.scatter_reduce(dr.ReduceOp.Add, y, vals * dr.gather(self.Array3, B, cols), rows)
+        return y
+
+    def apply(self, B):
+        """E + diag(rho) F B."""
+        return self.E + self.rho * self.gather_sum(B, self.rows, self.cols, self.vals, self.n)
+
+    def to_numpy(self, B) -> np.ndarray:
+        return np.array(B, dtype=np.float64).reshape(3, -1).T
+
+
+def _max_abs(x) -> float:
+    return float(np.max(np.abs(np.asarray(x)))) if dr.width(x) else 0.0
+
+
+def relative_residual(patches: Patches, ff: FormFactors, radiosity: np.ndarray) -> float:
+    """max|E - (I - diag(rho) F) B| / max|E|, evaluated in float64 with numpy."""
+    rows, vals = ff.rows, ff.values
+    fb = np.stack(
+        [np.bincount(rows, vals * radiosity[ff.indices, c], ff.n) for c in range(3)], axis=1
+    )
+    r = patches.emission + patches.reflectance * fb - radiosity
+    scale = np.abs(patches.emission).max()
+    return float(np.abs(r).max() / scale) if scale > 0 else float(np.abs(r).max())
+
+
+def _blocks(indptr: np.ndarray, n: int, count: int):
+    """Contiguous row ranges of about equal non-zero count (patches of a shape stay together)."""
+    targets = np.linspace(0, indptr[-1], count + 1)
+    cuts = np.unique(np.clip(np.searchsorted(indptr, targets), 0, n))
+    cuts[0], cuts[-1] = 0, n
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
+
+
+def _iterate(system: SparseSystem, step, tol: float, max_iter: int):
+    scale = _max_abs(system.E)
+    B = system.Array3(system.E)
+    history = []
+    status = "max_iter"
+    for _ in range(max_iter):
+        B_new = step(B)
+        dr.eval(B_new)
+        delta = _max_abs(B_new - B) / scale
+        B = B_new
+        history.append(delta)
+        if delta <= tol:
+            status = "converged"
+            break
+    return B, history, status
+
+
+def _gauss_seidel_step(system: SparseSystem, blocks: int):
+    """Block Gauss-Seidel: blocks are updated in turn, each from the latest values of all
+    blocks before it (Jacobi within a block). With one block it is Jacobi; with n blocks, GS."""
+    Float, Array3, UInt32 = system.Float, system.Array3, system.UInt32
+    rows_np = np.repeat(np.arange(system.n), np.diff(system.indptr))
+    plan = []
+    for a, b in _blocks(system.indptr, system.n, blocks):
+        lo, hi = system.indptr[a], system.indptr[b]
+        idx = UInt32(np.arange(a, b, dtype=np.uint32))
+        plan.append(
+            (
+                idx,
+                UInt32((rows_np[lo:hi] - a).astype(np.uint32)),
+                dr.gather(UInt32, system.cols, UInt32(np.arange(lo, hi, dtype=np.uint32))),
+                dr.gather(Float, system.vals, UInt32(np.arange(lo, hi, dtype=np.uint32))),
+                dr.gather(Array3, system.E, idx),
+                dr.gather(Array3, system.rho, idx),
+                b - a,
+            )
+        )
+    dr.eval([p[:6] for p in plan])
+
+    def step(B):
+        B = Array3(B)  # a copy: the caller compares against the old iterate
+        for idx, rows, cols, vals, E, rho, size in plan:
+            dr.scatter(B, E + rho * system.gather_sum(B, rows, cols, vals, size), idx)
+            dr.eval(B)
+        return B
+
+    return step
+
+
+def _direct(patches: Patches, ff: FormFactors) -> np.ndarray:
+    if ff.n > DIRECT_MAX_PATCHES:
+        raise DiffradError(
+            f"--solver direct: {ff.n} patches exceed the dense limit of {DIRECT_MAX_PATCHES}; "
+            "use jacobi or gauss-seidel, or a larger --max-edge"
+        )
+    F = ff.to_dense()
+    eye = np.eye(ff.n)
+    out = np.empty((ff.n, 3))
+    for c in range(3):  # one LU per colour channel: rho differs per channel
+        out[:, c] = np.linalg.solve(
+            eye - patches.reflectance[:, c, None] * F, patches.emission[:, c]
+        )
+    return out
+
+
+def solve(
+    patches: Patches,
+    ff: FormFactors,
+    *,
+    method: str = "jacobi",
+    tol: float = DEFAULT_TOL,
+    max_iter: int = DEFAULT_MAX_ITER,
+    precision: str = "float32",
+    blocks: int = DEFAULT_BLOCKS,
+) -> Solution:
+    """Solve the radiosity system. Options are keyword-only; see ``METHODS``."""
+    if method not in METHODS:
+        raise DiffradError(f"--solver {method!r}: choose one of {', '.join(METHODS)}")
+    if not (tol > 0):
+        raise DiffradError(f"--tol {tol}: must be positive")
+    if not (isinstance(max_iter, int) and max_iter > 0):
+        raise DiffradError(f"--max-iter {max_iter}: must be a positive integer")
+    if ff.n != patches.n:
+        raise DiffradError(f"form factors are for {ff.n} patches, the scene has {patches.n}")
+    t0 = time.perf_counter()
+    if not np.any(patches.emission > 0):
+        zero = np.zeros((patches.n, 3))
+        return Solution(zero, method, 0, 0.0, (), "no_emission", time.perf_counter() - t0)
+    if method == "direct":
+        B = _direct(patches, ff)
+        history, status, iterations = [], "converged", 1
+    else:
+        system = SparseSystem(patches, ff, precision)
+        step = system.apply if method == "jacobi" else _gauss_seidel_step(system, blocks)
+        Bd, history, status = _iterate(system, step, tol, max_iter)
+        B = system.to_numpy(Bd)
+        iterations = len(history)
+    residual = relative_residual(patches, ff, B)
+    return Solution(
+        B, method, iterations, residual, tuple(history), status, time.perf_counter() - t0
+    )

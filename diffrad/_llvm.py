@@ -9,8 +9,7 @@ from __future__ import annotations
 import glob
 import os
 import re
-
-from ._errors import DiffradError
+import sys
 
 MIN_VERSION = 16
 _PATTERNS = (
@@ -40,7 +39,7 @@ def find_libllvm() -> str | None:
     best: tuple[int, str] | None = None
     for pattern in _PATTERNS:
         for path in glob.glob(pattern):
-            version = _version(os.path.basename(path)) or _version(path)
+            version = _version(path)
             if version is None or version < MIN_VERSION or not os.path.isfile(path):
                 continue
             if best is None or version > best[0]:
@@ -50,6 +49,8 @@ def find_libllvm() -> str | None:
 
 def ensure_libllvm() -> str:
     """Set ``DRJIT_LIBLLVM_PATH`` (unless set) and return it; raise if none is usable."""
+    from ._errors import DiffradError
+
     path = os.environ.get("DRJIT_LIBLLVM_PATH")
     if path:
         if not os.path.isfile(path):
@@ -60,3 +61,9 @@ def ensure_libllvm() -> str:
         raise DiffradError(INSTALL_HINT)
     os.environ["DRJIT_LIBLLVM_PATH"] = path
     return path
+
+
+if __name__ == "__main__":  # used by scripts/setup.sh before anything is installed
+    found = os.environ.get("DRJIT_LIBLLVM_PATH") or find_libllvm()
+    print(found or INSTALL_HINT)
+    sys.exit(0 if found else 1)

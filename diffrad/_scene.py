@@ -155,17 +155,22 @@ def _classify_bsdf(sid: str, bsdf, approximate: bool) -> tuple[bool, bool]:
     return twosided, True
 
 
+def load_mitsuba(path: str):
+    """``mi.load_file(path, optimize=False)`` with a one-line error for a bad file."""
+    if not os.path.isfile(path):
+        raise DiffradError(f"{path}: no such scene file")
+    try:
+        return mi.load_file(path, optimize=False)
+    except Exception as exc:  # Mitsuba raises RuntimeError with a multi-line message
+        lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+        raise DiffradError(f"{path}: cannot load scene: {lines[0] if lines else exc!r}") from None
+
+
 def load_scene(
     path: str, *, max_edge: float | None = None, approximate_bsdf: bool = False
 ) -> Scene:
     """Load a Mitsuba 3 XML scene as triangle shapes. ``max_edge`` only guides tessellation."""
-    if not os.path.isfile(path):
-        raise DiffradError(f"{path}: no such scene file")
-    try:
-        mi_scene = mi.load_file(path, optimize=False)
-    except Exception as exc:  # Mitsuba raises RuntimeError with a multi-line message
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise DiffradError(f"{path}: cannot load scene: {first}") from None
+    mi_scene = load_mitsuba(path)
 
     for emitter in mi_scene.emitters():
         if emitter.class_name() != "AreaLight":

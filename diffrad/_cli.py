@@ -1,0 +1,427 @@
+"""The ``diffrad`` command line. Bad input ends in one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+import warnings
+
+from ._errors import DiffradError
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, not argparse's usage block
+        raise DiffradError(f"{self.prog}: {message}")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{value} must be a positive integer")
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 0")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"{value} must be a positive finite number")
+    return value
+
+
+def _depth(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < -1 or value == 0:
+        raise argparse.ArgumentTypeError(f"{value}: use -1 (unbounded) or a positive depth")
+    return value
+
+
+def _add_common(p, *, geometry: bool = True, variant: bool = True):
+    if geometry:
+        p.add_argument(
+            "--max-edge",
+            type=_positive_float,
+            metavar="H",
+            help="longest patch edge in scene units (default: scene diagonal / 16)",
+        )
+        p.add_argument(
+            "--rays",
+            type=_positive_int,
+            metavar="N",
+            help="form-factor rays per patch (default: %(default)s)",
+            default=1024,
+        )
+        p.add_argument(
+            "--seed", type=_nonneg_int, default=0, metavar="S", help="random seed (default: 0)"
+        )
+        p.add_argument(
+            "--approximate-bsdf",
+            action="store_true",
+            help="use a non-diffuse BSDF's diffuse albedo (with a warning) instead of refusing",
+        )
+    if variant:
+        p.add_argument(
+            "--variant",
+            default="llvm_ad_rgb",
+            metavar="V",
+            help="Mitsuba variant: llvm_ad_rgb (CPU, default) or cuda_ad_rgb (GPU)",
+        )
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="diffrad",
+        description="Differentiable radiosity for Mitsuba 3 scenes of diffuse surfaces and "
+        "area lights: form factors, solve, render, and comparison with Mitsuba's path tracer.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    s = sub.add_parser(
+        "solve",
+        help="solve a scene and render it from its own sensor",
+        description="Solve B = E + rho F B and write DIR/report.json, DIR/radiosity.exr, "
+        "DIR/radiosity.png and DIR/patches.ply.",
+    )
+    s.add_argument("scene", help="Mitsuba 3 XML scene file")
+    s.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    _add_common(s)
+    s.add_argument(
+        "--solver",
+        default="jacobi",
+        choices=("jacobi", "gauss-seidel", "direct"),
+        help="jacobi (default), block gauss-seidel, or direct (dense float64, small scenes)",
+    )
+    s.add_argument(
+        "--tol",
+        type=_positive_float,
+        default=1e-6,
+        metavar="T",
+        help="stop at relative residual max|B_new - B| / max|E| <= T (default: 1e-6)",
+    )
+    s.add_argument(
+        "--max-iter",
+        type=_positive_int,
+        default=1000,
+        metavar="K",
+        help="iteration cap (default: 1000)",
+    )
+    s.add_argument(
+        "--precision",
+        default="float32",
+        choices=("float32", "float64"),
+        help="iterative solver precision (default: float32)",
+    )
+    s.add_argument(
+        "--spp", type=_positive_int, metavar="N", help="samples per pixel (default: the film's)"
+    )
+    s.add_argument(
+        "--sensor", type=_nonneg_int, default=0, metavar="I", help="sensor index (default: 0)"
+    )
+    s.add_argument(
+        "--flat", action="store_true", help="flat-shaded patches instead of Gouraud (smooth)"
+    )
+    s.add_argument("--no-render", action="store_true", help="solve only; write no image")
+    s.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
+    s.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
+
+    f = sub.add_parser(
+        "form-factors",
+        help="shape-level form-factor matrix",
+        description="Print F_GH = (1/A_G) sum_{i in G} A_i sum_{j in H} F_ij for all shapes "
+        "G, H. Works on scenes without emitters or sensors.",
+    )
+    f.add_argument("scene", help="Mitsuba 3 XML scene file")
+    _add_common(f)
+    f.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    r = sub.add_parser(
+        "reference",
+        help="path-traced reference of a scene (Mitsuba's path integrator)",
+        description="Render the scene with Mitsuba's path tracer from its own sensor and film. "
+        "Writes FILE.exr and a PNG preview beside it.",
+    )
+    r.add_argument("scene", help="Mitsuba 3 XML scene file")
+    r.add_argument("--spp", type=_positive_int, required=True, metavar="N", help="samples/pixel")
+    r.add_argument("--out", required=True, metavar="FILE.exr", help="output EXR")
+    r.add_argument(
+        "--max-depth", type=_depth, default=-1, metavar="D", help="path depth (-1: unbounded)"
+    )
+    r.add_argument("--sensor", type=_nonneg_int, default=0, metavar="I", help="sensor index")
+    r.add_argument("--seed", type=_nonneg_int, default=1 << 20, metavar="S", help="random seed")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing FILE.exr")
+    _add_common(r, geometry=False)
+
+    c = sub.add_parser(
+        "compare",
+        help="error of an image against a reference",
+        description="Relative MSE mean((a-b)^2/(b^2+eps)) with eps=1e-2, RMSE and mean "
+        "relative error mean(|a-b|/(|b|+eps)) of A against the reference B.",
+    )
+    c.add_argument("a", metavar="A.exr", help="test image")
+    c.add_argument("b", metavar="B.exr", help="reference image")
+    c.add_argument("--json", action="store_true", help="print JSON")
+    c.add_argument("--error-image", metavar="FILE.png", help="write a false-colour error image")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing error image")
+    return parser
+
+
+def _confirm_overwrite(paths: list[str], overwrite: bool) -> None:
+    """Nothing a user wrote is replaced without --overwrite or a 'y' at an interactive prompt."""
+    existing = [p for p in paths if os.path.exists(p)]
+    if not existing or overwrite:
+        return
+    if sys.stdin.isatty() and sys.stderr.isatty():
+        answer = input(f"diffrad: overwrite {', '.join(existing)}? [y/N] ").strip().lower()
+        if answer in ("y", "yes"):
+            return
+    raise DiffradError(f"{existing[0]} exists; pass --overwrite to replace it")
+
+
+class _Timer:
+    def __init__(self):
+        self.times: dict[str, float] = {}
+        self._t0 = time.perf_counter()
+
+    def stage(self, name: str, fn, *args, **kwargs):
+        import drjit as dr
+
+        t = time.perf_counter()
+        out = fn(*args, **kwargs)
+        dr.sync_thread()  # Dr.Jit is asynchronous: finish the work before reading the clock
+        self.times[name] = time.perf_counter() - t
+        return out
+
+    def total(self) -> dict:
+        return {**self.times, "total": time.perf_counter() - self._t0}
+
+
+def _cmd_solve(args) -> int:
+    from . import _imageio as io
+    from ._formfactors import compute_form_factors
+    from ._patches import make_patches
+    from ._render import render
+    from ._report import solve_report
+    from ._scene import load_scene
+    from ._solve import solve
+    from ._variant import set_variant
+
+    out = args.out
+    files = {
+        "report": os.path.join(out, "report.json"),
+        "patches": os.path.join(out, "patches.ply"),
+    }
+    if not args.no_render:
+        files["exr"] = os.path.join(out, "radiosity.exr")
+        files["png"] = os.path.join(out, "radiosity.png")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise DiffradError(f"--out {out}: exists and is not a directory")
+    _confirm_overwrite(list(files.values()), args.overwrite)
+    timer = _Timer()
+    variant = set_variant(args.variant)
+    show = not args.quiet
+    scene = timer.stage("load", load_scene, args.scene, max_edge=args.max_edge,
+                        approximate_bsdf=args.approximate_bsdf)  # fmt: skip
+    if not args.no_render and not scene.sensors:
+        raise DiffradError(f"{args.scene}: the scene has no sensor (pass --no-render)")
+    patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
+    ff = timer.stage(
+        "form_factors", compute_form_factors, patches, rays=args.rays, seed=args.seed,
+        show_progress=show,
+    )  # fmt: skip
+    solution = timer.stage(
+        "solve", solve, patches, ff, method=args.solver, tol=args.tol, max_iter=args.max_iter,
+        precision=args.precision,
+    )  # fmt: skip
+    if solution.status == "no_emission":
+        warnings.warn("the scene emits nothing: the radiosity is zero everywhere", stacklevel=1)
+    elif solution.status != "converged":
+        warnings.warn(
+            f"{args.solver} stopped at --max-iter {args.max_iter} with relative residual "
+            f"{solution.residual:.3g} > --tol {args.tol}",
+            stacklevel=1,
+        )
+    os.makedirs(out, exist_ok=True)
+    if not args.no_render:
+        image = timer.stage(
+            "render", render, patches, solution.radiosity, scene.mi_scene, sensor=args.sensor,
+            spp=args.spp, smooth=not args.flat, seed=args.seed, show_progress=show,
+        )  # fmt: skip
+        io.write_exr(files["exr"], image)
+        io.write_png(files["png"], image)
+    io.write_ply(files["patches"], patches, solution.radiosity)
+    report = solve_report(
+        scene_path=args.scene,
+        variant=variant,
+        patches=patches,
+        ff=ff,
+        solution=solution,
+        options={"tol": args.tol, "max_iter": args.max_iter, "precision": args.precision},
+        timings=timer.total(),
+        outputs=files,
+    )
+    with open(files["report"], "w") as fh:
+        json.dump(report, fh, indent=2)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        s = report["solver"]
+        print(
+            f"{patches.n} patches, {args.rays} rays/patch; {s['method']}: {s['iterations']} "
+            f"iterations, residual {s['residual']:.2e}; {report['timings_s']['total']:.2f} s"
+        )
+        for key, path in files.items():
+            print(f"  {key:8s} {path}")
+    return 0
+
+
+def _cmd_form_factors(args) -> int:
+    from ._formfactors import compute_form_factors
+    from ._patches import make_patches
+    from ._scene import load_scene
+    from ._variant import set_variant
+
+    set_variant(args.variant)
+    scene = load_scene(args.scene, max_edge=args.max_edge, approximate_bsdf=args.approximate_bsdf)
+    patches = make_patches(scene, max_edge=args.max_edge)
+    ff = compute_form_factors(patches, rays=args.rays, seed=args.seed, show_progress=not args.quiet)
+    matrix = ff.grouped(patches)
+    ids = list(patches.shape_ids)
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "groups": ids,
+                    "matrix": matrix.tolist(),
+                    "row_sums": matrix.sum(axis=1).tolist(),
+                    "patches": patches.n,
+                    "rays_per_patch": ff.rays,
+                    "seed": ff.seed,
+                }
+            )
+        )
+        return 0
+    width = max(8, *(len(i) for i in ids))
+    print(" " * width + "".join(f"{i[:10]:>11s}" for i in ids))
+    for i, row in zip(ids, matrix, strict=True):
+        print(f"{i:<{width}s}" + "".join(f"{v:11.5f}" for v in row))
+    return 0
+
+
+def _cmd_reference(args) -> int:
+    from . import _imageio as io
+    from ._render import render_reference
+    from ._scene import load_mitsuba
+    from ._variant import set_variant
+
+    if not args.out.lower().endswith(".exr"):
+        raise DiffradError(f"--out {args.out}: must end in .exr")
+    png = args.out[:-4] + ".png"
+    _confirm_overwrite([args.out, png], args.overwrite)
+    set_variant(args.variant)
+    # The path tracer handles more than radiosity does: load the file as Mitsuba would.
+    mi_scene = load_mitsuba(args.scene)
+    t = time.perf_counter()
+    image = render_reference(
+        mi_scene, spp=args.spp, max_depth=args.max_depth, sensor=args.sensor, seed=args.seed,
+        show_progress=not args.quiet,
+    )  # fmt: skip
+    seconds = time.perf_counter() - t
+    parent = os.path.dirname(args.out)
+    if parent:
+        os.makedirs(parent, exist_ok=True)
+    io.write_exr(args.out, image)
+    io.write_png(png, image)
+    print(f"{args.spp} spp in {seconds:.2f} s: {args.out}, {png}")
+    return 0
+
+
+def _cmd_compare(args) -> int:
+    from ._compare import compare_images, error_image, write_error_png
+    from ._imageio import read_exr
+
+    if args.error_image:
+        _confirm_overwrite([args.error_image], args.overwrite)
+    a, b = read_exr(args.a), read_exr(args.b)
+    if a.shape != b.shape:
+        raise DiffradError(
+            f"{args.a} is {a.shape[1]}x{a.shape[0]}, {args.b} is {b.shape[1]}x{b.shape[0]}"
+        )
+    err = compare_images(a, b)
+    if args.error_image:
+        write_error_png(args.error_image, error_image(a, b))
+    if args.json:
+        print(json.dumps(err.as_dict()))
+    else:
+        print(
+            f"relative MSE {err.relative_mse:.4e} (eps {err.epsilon:g}), RMSE {err.rmse:.4e}, "
+            f"mean relative error {err.mean_relative_error:.4e}"
+        )
+    return 0
+
+
+_COMMANDS = {
+    "solve": _cmd_solve,
+    "form-factors": _cmd_form_factors,
+    "reference": _cmd_reference,
+    "compare": _cmd_compare,
+}
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"diffrad: warning: {message}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    warnings.showwarning = _show_warning
+    try:
+        args = build_parser().parse_args(argv)
+        return _COMMANDS[args.command](args)
+    except DiffradError as exc:
+        msg = str(exc)
+        print(msg if msg.startswith("diffrad") else f"diffrad: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("diffrad: interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:
+        print("diffrad: out of memory (try a larger --max-edge or fewer --rays)", file=sys.stderr)
+        return 1
+    except Exception as exc:  # a bug, not bad input: still one line unless asked for more
+        if os.environ.get("DIFFRAD_DEBUG"):
+            raise
+        first = (str(exc).strip().splitlines() or [""])[0]
+        print(
+            f"diffrad: internal error: {type(exc).__name__}: {first} "
+            "(set DIFFRAD_DEBUG=1 for a traceback)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

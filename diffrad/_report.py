@@ -1,0 +1,85 @@
+"""Per-shape summaries of a solution and the ``report.json`` written by ``diffrad solve``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._formfactors import FormFactors
+from ._patches import Patches
+from ._solve import Solution
+
+
+def _weighted(values: np.ndarray, shape: np.ndarray, weight: np.ndarray, groups: int) -> np.ndarray:
+    total = np.bincount(shape, weights=weight, minlength=groups)
+    sums = np.stack(
+        [np.bincount(shape, weights=weight * values[:, c], minlength=groups) for c in range(3)],
+        axis=1,
+    )
+    return sums / np.maximum(total, np.finfo(float).tiny)[:, None]
+
+
+def group_summary(patches: Patches, radiosity: np.ndarray | None = None) -> dict:
+    """For each shape id: geometric area, area-weighted mean E, rho and B (RGB, W/m^2)."""
+    g = len(patches.shape_ids)
+    shape = patches.shape
+    front = patches.patch_side > 0
+    area = np.bincount(shape[front], weights=patches.area[front], minlength=g)
+    count = np.bincount(shape, minlength=g)
+    emission = _weighted(patches.emission, shape, patches.area, g)
+    reflectance = _weighted(patches.reflectance, shape, patches.area, g)
+    b = None if radiosity is None else _weighted(radiosity, shape, patches.area, g)
+    out = {}
+    for k, sid in enumerate(patches.shape_ids):
+        entry = {
+            "area": float(area[k]),
+            "patches": int(count[k]),
+            "emission": emission[k].tolist(),
+            "reflectance": reflectance[k].tolist(),
+        }
+        if b is not None:
+            entry["radiosity"] = b[k].tolist()
+        out[sid] = entry
+    return out
+
+
+def solve_report(
+    *,
+    scene_path: str,
+    variant: str,
+    patches: Patches,
+    ff: FormFactors,
+    solution: Solution,
+    options: dict,
+    timings: dict,
+    outputs: dict,
+) -> dict:
+    row_sums = ff.row_sums()
+    return {
+        "scene": scene_path,
+        "variant": variant,
+        "patches": int(patches.n),
+        "triangles": int(len(patches.faces)),
+        "max_edge": patches.max_edge,
+        "form_factors": {
+            "method": "raytrace",
+            "rays_per_patch": ff.rays,
+            "seed": ff.seed,
+            "nonzeros": int(ff.nnz),
+            "row_sum_min": float(row_sums.min()),
+            "row_sum_mean": float(row_sums.mean()),
+        },
+        "solver": {
+            "method": solution.method,
+            "iterations": solution.iterations,
+            "residual": solution.residual,
+            "status": solution.status,
+            "tol": options.get("tol"),
+            "max_iter": options.get("max_iter"),
+            "precision": options.get("precision"),
+            "history": list(solution.history),
+        },
+        "timings_s": timings,
+        "skipped": {"degenerate_triangles": patches.dropped_degenerate},
+        "groups": group_summary(patches, solution.radiosity),
+        "outputs": outputs,
+    }

@@ -1,0 +1,24 @@
+"""Test fixtures. The variant is chosen here, never on import: DIFFRAD_TEST_VARIANT picks it
+(default llvm_ad_rgb; cuda_ad_rgb on a GPU machine runs the same tests)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+import diffrad
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENES = ROOT / "scenes"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def variant() -> str:
+    return diffrad.set_variant(os.environ.get("DIFFRAD_TEST_VARIANT", "llvm_ad_rgb"))
+
+
+@pytest.fixture(scope="session")
+def cornell_path() -> str:
+    return str(SCENES / "cornell_box.xml")

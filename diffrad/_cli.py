@@ -246,8 +246,13 @@ def _cmd_solve(args) -> int:
     show = not args.quiet
     scene = timer.stage("load", load_scene, args.scene, max_edge=args.max_edge,
                         approximate_bsdf=args.approximate_bsdf)  # fmt: skip
-    if not args.no_render and not scene.sensors:
-        raise DiffradError(f"{args.scene}: the scene has no sensor (pass --no-render)")
+    if not args.no_render:  # check the sensor before the expensive stages
+        if not scene.sensors:
+            raise DiffradError(f"{args.scene}: the scene has no sensor (pass --no-render)")
+        if args.sensor >= len(scene.sensors):
+            raise DiffradError(
+                f"--sensor {args.sensor}: the scene has {len(scene.sensors)} sensor(s)"
+            )
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
     ff = timer.stage(
         "form_factors", compute_form_factors, patches, rays=args.rays, seed=args.seed,

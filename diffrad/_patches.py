@@ -89,6 +89,7 @@ def _triangle_points(count: int) -> np.ndarray:
     k = np.arange(count)
     u = (k + 0.5) / count
     v = np.array([int(f"{i:032b}"[::-1], 2) for i in range(count)], dtype=np.float64) / 2**32
+    v = np.mod(v + 0.5 / count, 1.0)  # centred in its stratum: no point on a triangle edge
     t = np.sqrt(1.0 - u)
     b1, b2 = 1.0 - t, t * v
     return np.stack([1.0 - b1 - b2, b1, b2], axis=1)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import warnings
 from dataclasses import dataclass
 
@@ -162,8 +163,9 @@ def load_mitsuba(path: str):
     try:
         return mi.load_file(path, optimize=False)
     except Exception as exc:  # Mitsuba raises RuntimeError with a multi-line message
-        lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
-        raise DiffradError(f"{path}: cannot load scene: {lines[0] if lines else exc!r}") from None
+        text = " ".join(ln.strip() for ln in str(exc).strip(" '\"\n").splitlines())
+        text = re.sub(r"\[[\w.]+:\d+\]\s*", "", text)  # Mitsuba's [file.cpp:line] tags
+        raise DiffradError(f"{path}: cannot load scene: {text or type(exc).__name__}") from None
 
 
 def load_scene(

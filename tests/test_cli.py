@@ -1,0 +1,198 @@
+"""The command line: outputs, report contents, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from diffrad._cli import main
+from diffrad._imageio import read_exr, write_exr
+
+# Coarse settings: these tests check plumbing, not accuracy.
+FAST = ["--max-edge", "0.5", "--rays", "64", "--quiet"]
+
+
+def _run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _one_line_error(code, err):
+    assert code == 2
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("diffrad")
+    assert "Traceback" not in err
+
+
+def test_solve_writes_outputs_and_report(tmp_path, capsys, cornell_path):
+    out = tmp_path / "run"
+    code, stdout, _ = _run(
+        capsys, "solve", cornell_path, "--out", str(out), *FAST, "--spp", "4", "--json"
+    )
+    assert code == 0
+    for name in ("report.json", "radiosity.exr", "radiosity.png", "patches.ply"):
+        assert (out / name).is_file(), name
+    report = json.loads((out / "report.json").read_text())
+    assert json.loads(stdout) == report
+    assert isinstance(report["patches"], int) and report["patches"] > 0
+    assert {"load", "patches", "form_factors", "solve", "render", "total"} <= set(
+        report["timings_s"]
+    )
+    assert report["solver"]["method"] == "jacobi"
+    assert report["solver"]["status"] == "converged"
+    assert report["solver"]["residual"] <= 1e-6
+    light = report["groups"]["light"]
+    np.testing.assert_allclose(
+        light["emission"], math.pi * np.array([18.387, 13.9873, 6.75357]), rtol=1e-6
+    )
+    assert light["area"] == pytest.approx(0.46 * 0.38, rel=1e-5)
+    # B = E + rho * irradiance >= E componentwise, with equality nowhere lit.
+    assert all(b >= e for b, e in zip(light["radiosity"], light["emission"], strict=True))
+    assert set(report["groups"]) == {
+        "light", "floor", "ceiling", "back", "green-wall", "red-wall", "small-box", "large-box",
+    }  # fmt: skip
+    image = read_exr(str(out / "radiosity.exr"))
+    assert image.shape == (256, 256, 3) and np.all(np.isfinite(image))
+
+
+def test_outputs_are_not_overwritten_without_asking(tmp_path, capsys, cornell_path):
+    out = tmp_path / "run"
+    args = ["solve", cornell_path, "--out", str(out), *FAST, "--no-render"]
+    assert _run(capsys, *args)[0] == 0
+    before = (out / "report.json").read_bytes()
+    code, _, err = _run(capsys, *args)
+    _one_line_error(code, err)
+    assert "--overwrite" in err
+    assert (out / "report.json").read_bytes() == before
+    assert _run(capsys, *args, "--overwrite")[0] == 0
+
+
+def test_form_factors_json_without_emitter_or_sensor(tmp_path, capsys):
+    scene = tmp_path / "plates.xml"
+    scene.write_text(
+        '<scene version="3.0.0">'
+        '<shape type="rectangle" id="bottom"><bsdf type="diffuse"/></shape>'
+        '<shape type="rectangle" id="top"><transform name="to_world"><rotate x="1" angle="180"/>'
+        '<translate z="1"/></transform><bsdf type="diffuse"/></shape></scene>'
+    )
+    code, out, _ = _run(
+        capsys, "form-factors", str(scene), "--rays", "4096", "--max-edge", "1", "--json"
+    )
+    assert code == 0
+    data = json.loads(out)
+    assert data["groups"] == ["bottom", "top"]
+    matrix = np.array(data["matrix"])
+    assert matrix.shape == (2, 2)
+    # Howell C-11 for 2 x 2 plates 1 apart (X = Y = 2): F = 0.41525. Each plate's 8 patches
+    # x 4096 stratified rays: binomial std <= sqrt(F(1-F)/32768) = 2.7e-3; 5 sigma.
+    assert matrix[0, 1] == pytest.approx(0.41525, abs=5 * 2.7e-3)
+    assert matrix[0, 0] == 0.0  # a flat plate cannot see itself
+
+
+def test_reference_and_compare(tmp_path, capsys, cornell_path):
+    ref = tmp_path / "ref.exr"
+    code, _, _ = _run(capsys, "reference", cornell_path, "--spp", "2", "--out", str(ref), "--quiet")
+    assert code == 0 and ref.is_file() and (tmp_path / "ref.png").is_file()
+    code, out, _ = _run(
+        capsys, "compare", str(ref), str(ref), "--json", "--error-image", str(tmp_path / "e.png")
+    )
+    assert code == 0
+    assert json.loads(out)["relative_mse"] == 0.0
+    assert (tmp_path / "e.png").is_file()
+
+
+def _bad_scene(tmp_path, body):
+    path = tmp_path / "bad.xml"
+    path.write_text(f'<scene version="3.0.0">{body}</scene>')
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["solve", "missing.xml", "--out", "OUT"],
+        ["solve", "SCENE", "--out", "OUT", "--rays", "0"],
+        ["solve", "SCENE", "--out", "OUT", "--rays", "many"],
+        ["solve", "SCENE", "--out", "OUT", "--max-edge", "-1"],
+        ["solve", "SCENE", "--out", "OUT", "--max-edge", "nan"],
+        ["solve", "SCENE", "--out", "OUT", "--tol", "0"],
+        ["solve", "SCENE", "--out", "OUT", "--solver", "magic"],
+        ["solve", "SCENE", "--out", "OUT", "--variant", "scalar_spectral"],
+        ["solve", "SCENE", "--out", "OUT", "--sensor", "3", "--rays", "16", "--max-edge", "1"],
+        ["solve", "SCENE"],
+        ["reference", "SCENE", "--spp", "0", "--out", "x.exr"],
+        ["reference", "SCENE", "--spp", "4", "--out", "x.png"],
+        ["compare", "missing_a.exr", "missing_b.exr"],
+        ["frobnicate"],
+    ],
+)
+def test_bad_arguments(tmp_path, capsys, cornell_path, argv):
+    argv = [a.replace("SCENE", cornell_path).replace("OUT", str(tmp_path / "o")) for a in argv]
+    _one_line_error(*_run(capsys, *argv)[::2])
+
+
+@pytest.mark.parametrize(
+    ("body", "needle"),
+    [
+        ("<shape type='rectangle'>", "cannot load scene"),
+        ('<shape type="rectangle" id="mirror"><bsdf type="conductor"/></shape>', "'mirror'"),
+        (
+            '<shape type="rectangle" id="hot"><bsdf type="diffuse"><rgb name="reflectance" '
+            'value="1.2"/></bsdf></shape>',
+            "reflectance",
+        ),  # fmt: skip
+        (
+            '<shape type="rectangle" id="hot"><bsdf type="diffuse"><rgb name="reflectance" '
+            'value="1.0"/></bsdf></shape>',
+            "'hot'",
+        ),  # fmt: skip
+        (
+            '<shape type="rectangle"/><emitter type="envmap" id="sky"><string name="filename" '
+            'value="missing.exr"/></emitter>',
+            "bad.xml",
+        ),  # fmt: skip
+        ('<shape type="rectangle"/><emitter type="point" id="bulb"/>', "'bulb'"),
+    ],
+)
+def test_bad_scenes(tmp_path, capsys, body, needle):
+    out = str(tmp_path / "o")
+    code, _, err = _run(
+        capsys, "solve", _bad_scene(tmp_path, body), "--out", out, *FAST, "--no-render"
+    )
+    _one_line_error(code, err)
+    assert needle in err
+
+
+def test_compare_rejects_mismatched_and_nonfinite_images(tmp_path, capsys):
+    a, b, c = (str(tmp_path / n) for n in ("a.exr", "b.exr", "c.exr"))
+    write_exr(a, np.ones((4, 5, 3), np.float32))
+    write_exr(b, np.ones((5, 4, 3), np.float32))
+    nan = np.ones((4, 5, 3), np.float32)
+    nan[0, 0, 0] = np.nan
+    write_exr(c, nan)
+    _one_line_error(*_run(capsys, "compare", a, b)[::2])
+    _one_line_error(*_run(capsys, "compare", c, a)[::2])
+    not_exr = tmp_path / "x.exr"
+    not_exr.write_text("not an image")
+    _one_line_error(*_run(capsys, "compare", str(not_exr), a)[::2])
+
+
+def test_console_script_exit_code(tmp_path):
+    """The installed entry point, as a user runs it: exit 2 and a single stderr line."""
+    exe = os.path.join(os.path.dirname(sys.executable), "diffrad")
+    proc = subprocess.run([exe, "solve", str(tmp_path / "nope.xml"), "--out", str(tmp_path)],
+                          capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "no such scene file" in proc.stderr
+    help_text = subprocess.run([exe, "solve", "--help"], capture_output=True, text=True, check=True)
+    for option in ("--max-edge", "--rays", "--solver", "--tol", "--max-iter", "--seed", "--spp",
+                   "--variant", "--no-render", "--json"):  # fmt: skip
+        assert option in help_text.stdout

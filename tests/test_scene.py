@@ -1,0 +1,178 @@
+"""Scene loading and patch construction: shapes, ids, materials, refusals."""
+
+from __future__ import annotations
+
+import math
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import diffrad
+from diffrad import DiffradError
+
+
+def _write(tmp_path, body: str, name: str = "scene.xml") -> str:
+    path = tmp_path / name
+    path.write_text(f'<scene version="3.0.0">{body}</scene>')
+    return str(path)
+
+
+def test_cornell_ids_and_materials(cornell_path):
+    scene = diffrad.load_scene(cornell_path)
+    ids = [s.id for s in scene.shapes]
+    # optimize=False keeps all nine shapes apart even though seven share the white BSDF.
+    assert ids == [
+        "light", "floor", "ceiling", "back", "green-wall", "red-wall", "small-box", "large-box",
+    ]  # fmt: skip
+    patches = diffrad.make_patches(scene)
+    assert 1000 <= patches.n <= 10000  # "a few thousand" at the default max edge
+    white = np.array([0.885809, 0.698859, 0.666422])
+    floor = patches.shape == ids.index("floor")
+    # Constant textures are averaged over 16 points: exact up to float32 conversion.
+    np.testing.assert_allclose(
+        patches.reflectance[floor], np.broadcast_to(white, (floor.sum(), 3)), rtol=1e-6
+    )
+    light = patches.shape == ids.index("light")
+    np.testing.assert_allclose(
+        patches.emission[light][0], math.pi * np.array([18.387, 13.9873, 6.75357]), rtol=1e-6
+    )
+    assert np.all(patches.emission[~light] == 0)
+    # Patch areas add up to the shapes' areas (float64 sums of float32 vertices: 1e-6).
+    area = np.bincount(patches.shape, weights=patches.area)
+    assert area[ids.index("floor")] == pytest.approx(4.0, rel=1e-6)
+    assert area[ids.index("small-box")] == pytest.approx(6 * 0.6**2, rel=1e-5)
+    edges = patches.vertices[patches.faces] - np.roll(patches.vertices[patches.faces], 1, axis=1)
+    assert np.linalg.norm(edges, axis=2).max() <= patches.max_edge * (1 + 1e-9)
+
+
+def test_max_edge_controls_patch_count(cornell_path):
+    scene = diffrad.load_scene(cornell_path)
+    coarse = diffrad.make_patches(scene, max_edge=0.5)
+    fine = diffrad.make_patches(scene, max_edge=0.25)
+    # Halving the edge quadruples the patches of the walls (each split 1 -> 4).
+    assert 3.0 <= fine.n / coarse.n <= 4.0
+
+
+def test_tessellated_shapes_and_generated_ids(tmp_path):
+    path = _write(
+        tmp_path,
+        '<shape type="sphere"><float name="radius" value="0.5"/>'
+        '<point name="center" x="1" y="2" z="3"/></shape>'
+        '<shape type="disk" id="d"><transform name="to_world"><scale value="2"/></transform></shape>'
+        '<shape type="cylinder"><float name="radius" value="0.3"/></shape>',
+    )
+    scene = diffrad.load_scene(path, max_edge=0.05)
+    assert [s.id for s in scene.shapes] == ["sphere_0", "d", "cylinder_2"]
+    patches = diffrad.make_patches(scene, max_edge=0.05)
+    area = np.bincount(patches.shape, weights=patches.area)
+    # Inscribed tessellations underestimate curved areas by O((h/r)^2): a few percent at most.
+    assert area[0] == pytest.approx(4 * math.pi * 0.25, rel=0.03)
+    assert area[1] == pytest.approx(math.pi * 4, rel=0.01)
+    assert area[2] == pytest.approx(2 * math.pi * 0.3 * 1.0, rel=0.01)
+    # Normals face outward (Mitsuba's convention for spheres and cylinders) and +z for the disk.
+    sphere = patches.shape == 0
+    outward = patches.centroid[sphere] - np.array([1, 2, 3])
+    assert np.all(np.einsum("ij,ij->i", outward, patches.normal[sphere]) > 0)
+    assert np.all(patches.normal[patches.shape == 1][:, 2] > 0.999)
+
+
+def test_twosided_has_a_patch_per_side(tmp_path):
+    path = _write(
+        tmp_path,
+        '<shape type="rectangle" id="a"><bsdf type="twosided"><bsdf type="diffuse"/></bsdf></shape>'
+        '<shape type="rectangle" id="b"><bsdf type="diffuse"/></shape>',
+    )
+    patches = diffrad.make_patches(diffrad.load_scene(path), max_edge=0.5)
+    a, b = patches.shape == 0, patches.shape == 1
+    assert a.sum() == 2 * b.sum()
+    assert np.all(patches.tri_back[patches.tri_shape == 1] == -1)
+    assert np.allclose(patches.normal[a & (patches.patch_side < 0)], [0, 0, -1])
+
+
+def test_textured_reflectance_is_averaged_per_patch(tmp_path):
+    # Mitsuba's checkerboard has 2 x 2 checks over the rectangle's uv square. One midpoint
+    # subdivision (max edge 1.5 on the 2 x 2 rectangle) puts every patch inside one check, so
+    # each patch's average is exactly one colour and the shape's area mean is exactly 0.4.
+    path = _write(
+        tmp_path,
+        '<shape type="rectangle" id="r"><bsdf type="diffuse"><texture type="checkerboard" '
+        'name="reflectance"><rgb name="color0" value="0.2"/><rgb name="color1" value="0.6"/>'
+        "</texture></bsdf></shape>",
+    )
+    patches = diffrad.make_patches(diffrad.load_scene(path), max_edge=1.5)
+    assert patches.n == 8
+    rho = patches.reflectance[:, 0]
+    is_dark = np.isclose(rho, 0.2, rtol=1e-6)  # float32 texture values
+    assert np.all(is_dark | np.isclose(rho, 0.6, rtol=1e-6))
+    assert np.average(rho, weights=patches.area) == pytest.approx(0.4, rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("body", "message"),
+    [
+        ('<shape type="rectangle" id="m"><bsdf type="conductor"/></shape>', "'m': BSDF"),
+        (
+            '<shape type="rectangle" id="w"><bsdf type="diffuse"><rgb name="reflectance" '
+            'value="1.0"/></bsdf></shape>',
+            "'w': reflectance",
+        ),  # fmt: skip
+        ('<shape type="rectangle"/><emitter type="point"/>', "PointLight"),
+        ('<shape type="rectangle"/><emitter type="constant"/>', "Constant"),
+    ],
+)
+def test_unsupported_content_is_refused(tmp_path, body, message):
+    with pytest.raises(DiffradError, match=message):
+        diffrad.make_patches(diffrad.load_scene(_write(tmp_path, body)))
+
+
+def test_approximate_bsdf_uses_diffuse_albedo(tmp_path):
+    path = _write(
+        tmp_path,
+        '<shape type="rectangle" id="p"><bsdf type="roughplastic"><rgb name="diffuse_reflectance"'
+        ' value="0.3"/></bsdf></shape>',
+    )
+    with pytest.warns(UserWarning, match="approximated"):
+        scene = diffrad.load_scene(path, approximate_bsdf=True)
+    patches = diffrad.make_patches(scene)
+    # Mitsuba's eval_diffuse_reflectance for roughplastic returns its diffuse_reflectance.
+    np.testing.assert_allclose(patches.reflectance, 0.3, rtol=1e-6)
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(DiffradError, match="no such scene file"):
+        diffrad.load_scene(str(tmp_path / "missing.xml"))
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<scene version='3.0.0'><shape type='rectangle'>")
+    with pytest.raises(DiffradError, match="cannot load scene"):
+        diffrad.load_scene(str(bad))
+    with pytest.raises(DiffradError, match="max-edge"):
+        diffrad.make_patches(
+            diffrad.load_scene(_write(tmp_path, '<shape type="rectangle"/>')), max_edge=-1.0
+        )
+
+
+def test_degenerate_triangles_are_dropped_and_counted(tmp_path):
+    mesh = tmp_path / "m.ply"
+    # Two triangles, one of zero area (collinear points).
+    mesh.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\n"
+        "property float z\nelement face 2\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 0 0\n1 0 0\n0 1 0\n2 0 0\n3 0 0\n3 0 1 2\n3 1 3 4\n"
+    )
+    path = _write(
+        tmp_path, f'<shape type="ply" id="m"><string name="filename" value="{mesh}"/></shape>'
+    )
+    patches = diffrad.make_patches(diffrad.load_scene(path), max_edge=10.0)
+    assert patches.dropped_degenerate == 1
+    assert patches.n == 1
+
+
+def test_no_variant_is_selected_on_import():
+    import subprocess
+    import sys
+
+    code = "import diffrad, mitsuba as mi; print(mi.variant())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "None"
+    assert mi.variant() is not None  # the fixture, not the import, chose this process's variant

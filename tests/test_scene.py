@@ -59,7 +59,8 @@ def test_tessellated_shapes_and_generated_ids(tmp_path):
         tmp_path,
         '<shape type="sphere"><float name="radius" value="0.5"/>'
         '<point name="center" x="1" y="2" z="3"/></shape>'
-        '<shape type="disk" id="d"><transform name="to_world"><scale value="2"/></transform></shape>'
+        '<shape type="disk" id="d"><transform name="to_world"><scale value="2"/>'
+        "</transform></shape>"
         '<shape type="cylinder"><float name="radius" value="0.3"/></shape>',
     )
     scene = diffrad.load_scene(path, max_edge=0.05)

@@ -89,7 +89,9 @@ def main() -> None:
     # Form factors: the whole stage, best of 3 (first call also compiles the kernel).
     reset_peak_rss()
     rss0 = peak_rss_mb()
-    ff, t_ff = timed(diffrad.compute_form_factors, patches, rays=rays, show_progress=False, repeat=3)
+    ff, t_ff = timed(
+        diffrad.compute_form_factors, patches, rays=rays, show_progress=False, repeat=3
+    )
     rss_ff = peak_rss_mb() - rss0
     # Raw Mitsuba tracing of the same rays (materialised first; only the trace is timed).
     tracer = _Tracer(patches)
@@ -130,7 +132,6 @@ def main() -> None:
                 f"{t:.3f} s, residual {sol.residual:.1e}, +{peak_rss_mb() - rss0:.0f} MB",
             )
         )
-    solution = diffrad.solve(patches, ff)
 
     # Accuracy at defaults against a high-spp reference (cached).
     ref_path = Path(args.out) / f"reference_{args.ref_spp}spp.exr"

@@ -260,7 +260,7 @@ def _cmd_solve(args) -> int:
     )  # fmt: skip
     solution = timer.stage(
         "solve", solve, patches, ff, method=args.solver, tol=args.tol, max_iter=args.max_iter,
-        precision=args.precision,
+        precision=args.precision, show_progress=show,
     )  # fmt: skip
     if solution.status == "no_emission":
         warnings.warn("the scene emits nothing: the radiosity is zero everywhere", stacklevel=1)

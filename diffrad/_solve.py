@@ -18,12 +18,13 @@ import numpy as np
 from ._errors import DiffradError
 from ._formfactors import FormFactors
 from ._patches import Patches
+from ._progress import progress
 
 METHODS = ("jacobi", "gauss-seidel", "direct")
 DIRECT_MAX_PATCHES = 6000  # dense n x n float64 LU: 288 MB and ~1e11 flops per channel here
 DEFAULT_TOL = 1e-6
 DEFAULT_MAX_ITER = 1000
-DEFAULT_BLOCKS = 64
+DEFAULT_BLOCKS = 8  # measured on the Cornell box: 14 sweeps at 8 blocks and at 64, 15 at 4
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,12 +45,11 @@ class Solution:
 
 
 def _types(dtype: str):
-    """Dr.Jit array types of the current Mitsuba variant's backend, in the requested precision."""
-    backend = dr.cuda.ad if mi.variant().startswith("cuda") else dr.llvm.ad
+    """Array types of the current Mitsuba variant (LLVM or CUDA), in the requested precision."""
     if dtype == "float32":
-        return backend.Float, backend.Array3f, backend.UInt32
+        return mi.Float, mi.Array3f, mi.UInt32
     if dtype == "float64":
-        return backend.Float64, backend.Array3f64, backend.UInt32
+        return mi.Float64, mi.Array3f64, mi.UInt32
     raise DiffradError(f"--precision {dtype!r}: choose float32 or float64")
 
 
@@ -103,20 +103,23 @@ def _blocks(indptr: np.ndarray, n: int, count: int):
     return [(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
 
 
-def _iterate(system: SparseSystem, step, tol: float, max_iter: int):
+def _iterate(system: SparseSystem, step, tol: float, max_iter: int, show_progress: bool):
     scale = _max_abs(system.E)
     B = system.Array3(system.E)
     history = []
     status = "max_iter"
-    for _ in range(max_iter):
+    bar = progress(range(max_iter), desc="solve", unit="it", disable=not show_progress)
+    for _ in bar:
         B_new = step(B)
         dr.eval(B_new)
         delta = _max_abs(B_new - B) / scale
         B = B_new
         history.append(delta)
+        bar.set_postfix_str(f"residual {delta:.1e}", refresh=False)
         if delta <= tol:
             status = "converged"
             break
+    bar.close()
     return B, history, status
 
 
@@ -177,6 +180,7 @@ def solve(
     max_iter: int = DEFAULT_MAX_ITER,
     precision: str = "float32",
     blocks: int = DEFAULT_BLOCKS,
+    show_progress: bool = False,
 ) -> Solution:
     """Solve the radiosity system. Options are keyword-only; see ``METHODS``."""
     if method not in METHODS:
@@ -197,7 +201,7 @@ def solve(
     else:
         system = SparseSystem(patches, ff, precision)
         step = system.apply if method == "jacobi" else _gauss_seidel_step(system, blocks)
-        Bd, history, status = _iterate(system, step, tol, max_iter)
+        Bd, history, status = _iterate(system, step, tol, max_iter, show_progress)
         B = system.to_numpy(Bd)
         iterations = len(history)
     residual = relative_residual(patches, ff, B)

@@ -6,7 +6,8 @@ Pipeline: ``load_scene`` -> ``make_patches`` -> ``compute_form_factors`` -> ``so
 
 from ._compare import REL_EPSILON, ImageError, compare_images, error_image
 from ._errors import DiffradError
-from ._formfactors import DEFAULT_RAYS, FormFactors, compute_form_factors
+from ._ff_raytrace import DEFAULT_RAYS
+from ._formfactors import FORM_FACTOR_METHODS, FormFactors, compute_form_factors
 from ._llvm import find_libllvm
 from ._patches import Patches, make_patches
 from ._render import render, render_reference
@@ -18,6 +19,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "DEFAULT_RAYS",
+    "FORM_FACTOR_METHODS",
     "METHODS",
     "REL_EPSILON",
     "DiffradError",

@@ -61,9 +61,8 @@ def solve_report(
         "triangles": int(len(patches.faces)),
         "max_edge": patches.max_edge,
         "form_factors": {
-            "method": "raytrace",
-            "rays_per_patch": ff.rays,
-            "seed": ff.seed,
+            "method": ff.method,
+            **ff.options,
             "nonzeros": int(ff.nnz),
             "row_sum_min": float(row_sums.min()),
             "row_sum_mean": float(row_sums.mean()),

@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import diffrad  # noqa: E402
-from diffrad._formfactors import _Tracer  # noqa: E402
 from diffrad._imageio import read_exr  # noqa: E402
+from diffrad._tracing import Tracer  # noqa: E402
 
 
 def peak_rss_mb() -> float:
@@ -94,7 +94,7 @@ def main() -> None:
     )
     rss_ff = peak_rss_mb() - rss0
     # Raw Mitsuba tracing of the same rays (materialised first; only the trace is timed).
-    tracer = _Tracer(patches)
+    tracer = Tracer(patches)
     ray = tracer.rays(0, patches.n, rays, 0)
     dr.eval(ray)
 
@@ -109,8 +109,11 @@ def main() -> None:
         ("patches / rays per patch", f"{patches.n} / {rays}", ""),
         ("form factors, whole stage", f"{n_rays / t_ff / 1e6:.2f} Mrays/s", f"{t_ff:.3f} s"),
         ("raw ray_intersect, same rays", f"{n_rays / t_full / 1e6:.2f} Mrays/s", f"{t_full:.3f} s"),
-        ("raw ray_intersect_preliminary", f"{n_rays / t_prelim / 1e6:.2f} Mrays/s",
-         f"{t_prelim:.3f} s"),  # fmt: skip
+        (
+            "raw ray_intersect_preliminary",
+            f"{n_rays / t_prelim / 1e6:.2f} Mrays/s",
+            f"{t_prelim:.3f} s",
+        ),  # fmt: skip
         ("throughput ratio vs ray_intersect", f"{t_full / t_ff:.2f}", "target >= 0.7"),
         ("throughput ratio vs preliminary", f"{t_prelim / t_ff:.2f}", ""),
         ("form-factor nonzeros", f"{ff.nnz}", f"{ff.nnz / patches.n:.0f} per row"),
@@ -143,8 +146,9 @@ def main() -> None:
     # The whole diffrad solve process (imports, JIT compilation, all stages, files), best of 2.
     solve_dir = Path(args.out) / "solve"
     t_solve = min(
-        process_seconds([exe, "solve", args.scene, "--out", str(solve_dir), "--overwrite",
-                         "--quiet"])  # fmt: skip
+        process_seconds(
+            [exe, "solve", args.scene, "--out", str(solve_dir), "--overwrite", "--quiet"]
+        )  # fmt: skip
         for _ in range(2)
     )
     image = read_exr(str(solve_dir / "radiosity.exr"))

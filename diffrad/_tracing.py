@@ -1,0 +1,92 @@
+"""Shared ray tracing through Mitsuba for form-factor methods and rendering.
+
+One Mitsuba mesh holds every patch triangle, so a hit's ``prim_index`` is the triangle id and
+the side it was hit from (the ray against the geometric normal) picks the patch.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ._patches import Patches
+
+
+def _frac(x):
+    """x mod 1 in [0, 1); float32 rounding must not give exactly 1."""
+    return dr.minimum(x - dr.floor(x), 0.99999994)
+
+
+def _radical_inverse(index):
+    return mi.radical_inverse_2(index, mi.UInt32(0))
+
+
+def trace_mesh(patches: Patches, origin: np.ndarray):
+    """One Mitsuba mesh holding every triangle, so a hit's prim_index is the triangle id."""
+    v = (patches.vertices - origin).astype(np.float32)
+    mesh = mi.Mesh("diffrad_patches", len(v), len(patches.faces))
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(v.ravel())
+    params["faces"] = mi.UInt32(patches.faces.astype(np.uint32).ravel())
+    params.update()
+    return mi.load_dict({"type": "scene", "patches": mesh})
+
+
+class Tracer:
+    """Dr.Jit state for tracing rays from patches (built once per geometry)."""
+
+    def __init__(self, patches: Patches):
+        # Trace in a frame centred on the scene: float32 keeps its precision far from the origin.
+        self.origin = 0.5 * (patches.vertices.min(axis=0) + patches.vertices.max(axis=0))
+        self.scene = trace_mesh(patches, self.origin)
+        tri = patches.vertices[patches.faces] - self.origin
+        corners = tri[patches.patch_tri]
+        self.p0 = mi.Point3f(*corners[:, 0].T.astype(np.float32))
+        self.e1 = mi.Vector3f(*(corners[:, 1] - corners[:, 0]).T.astype(np.float32))
+        self.e2 = mi.Vector3f(*(corners[:, 2] - corners[:, 0]).T.astype(np.float32))
+        self.normal = mi.Normal3f(*patches.normal.T.astype(np.float32))
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        tri_n = cross / np.linalg.norm(cross, axis=1)[:, None]
+        self.tri_normal = mi.Vector3f(*tri_n.T.astype(np.float32))
+        self.tri_front = mi.Int32(patches.tri_front.astype(np.int32))
+        self.tri_back = mi.Int32(patches.tri_back.astype(np.int32))
+
+    def rays(self, first: int, count: int, rays: int, seed: int):
+        """Rays of patches [first, first + count): stratified points and cosine directions."""
+        idx = dr.arange(mi.UInt32, count * rays)
+        patch = mi.UInt32(first) + idx // rays
+        k = idx % rays
+        key = patch * 4
+        r = [mi.sample_tea_float32(key + c, mi.UInt32(seed), 4) for c in range(4)]
+        perm_seed = mi.sample_tea_32(patch, mi.UInt32(seed ^ 0x9E3779B9), 4)[0]
+        inv = 1.0 / rays
+        # Position: rotated Hammersley point, warped onto the triangle (uniform in area).
+        x1 = _frac((mi.Float(k) + 0.5) * inv + r[0])
+        y1 = _frac(_radical_inverse(k) + r[1])
+        t = dr.sqrt(1.0 - x1)
+        b1, b2 = 1.0 - t, t * y1
+        p0 = dr.gather(mi.Point3f, self.p0, patch)
+        e1 = dr.gather(mi.Vector3f, self.e1, patch)
+        e2 = dr.gather(mi.Vector3f, self.e2, patch)
+        n = dr.gather(mi.Normal3f, self.normal, patch)
+        # Direction: a second rotated Hammersley set, paired by a per-patch permutation.
+        k2 = mi.permute_kensler(k, rays, perm_seed)
+        x2 = _frac((mi.Float(k2) + 0.5) * inv + r[2])
+        y2 = _frac(_radical_inverse(k2) + r[3])
+        local = mi.warp.square_to_cosine_hemisphere(mi.Point2f(x2, y2))
+        d = mi.Frame3f(n).to_world(local)
+        si = dr.zeros(mi.SurfaceInteraction3f, count * rays)
+        si.p = p0 + b1 * e1 + b2 * e2
+        si.n = n
+        return si.spawn_ray(d)
+
+    def first_hit(self, ray) -> mi.Int32:
+        """Patch whose front the ray hits first; -1 for a miss or the back of a one-sided shape."""
+        hit = self.scene.ray_intersect_preliminary(ray, coherent=False)
+        tri = dr.select(hit.is_valid(), hit.prim_index, 0)
+        front = dr.dot(ray.d, dr.gather(mi.Vector3f, self.tri_normal, tri)) < 0
+        j = dr.select(
+            front, dr.gather(mi.Int32, self.tri_front, tri), dr.gather(mi.Int32, self.tri_back, tri)
+        )
+        return dr.select(hit.is_valid(), j, -1)

@@ -59,7 +59,10 @@ _DIFFUSE = '<bsdf type="diffuse"/>'
 
 
 def _rect(sid: str, transform: str) -> str:
-    return f'<shape type="rectangle" id="{sid}">{_DIFFUSE}<transform name="to_world">{transform}</transform></shape>'
+    return (
+        f'<shape type="rectangle" id="{sid}">{_DIFFUSE}'
+        f'<transform name="to_world">{transform}</transform></shape>'
+    )
 
 
 def parallel_rectangles_xml(a: float, b: float, c: float) -> str:
@@ -82,7 +85,10 @@ def perpendicular_rectangles_xml(w: float, h: float, length: float) -> str:
 
 def coaxial_disks_xml(r1: float, r2: float, h: float) -> str:
     """Disk 1 of radius r1 in z=0 facing +z; disk 2 of radius r2 in z=h facing -z."""
-    d1 = f'<shape type="disk" id="1">{_DIFFUSE}<transform name="to_world"><scale value="{r1}"/></transform></shape>'
+    d1 = (
+        f'<shape type="disk" id="1">{_DIFFUSE}<transform name="to_world">'
+        f'<scale value="{r1}"/></transform></shape>'
+    )
     d2 = (
         f'<shape type="disk" id="2">{_DIFFUSE}<transform name="to_world"><scale value="{r2}"/>'
         f'<rotate x="1" angle="180"/><translate z="{h}"/></transform></shape>'

@@ -146,6 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--flat", action="store_true", help="flat-shaded patches instead of Gouraud (smooth)"
     )
     s.add_argument("--no-render", action="store_true", help="solve only; write no image")
+    s.add_argument(
+        "--cache",
+        metavar="DIR",
+        help="form-factor cache, keyed by geometry and form-factor settings "
+        "(default: $XDG_CACHE_HOME/diffrad/form-factors)",
+    )
+    s.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     s.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     s.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
 
@@ -175,6 +182,31 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=_nonneg_int, default=1 << 20, metavar="S", help="random seed")
     r.add_argument("--overwrite", action="store_true", help="replace an existing FILE.exr")
     _add_common(r, geometry=False)
+
+    v = sub.add_parser(
+        "render",
+        help="re-render a saved solution from a new viewpoint (no solve)",
+        description="Render DIR/solution.npz of a previous 'diffrad solve' from the original "
+        "scene's sensor, from another scene file's sensor, or from a look-at camera.",
+    )
+    v.add_argument("solution", metavar="SOLUTION_DIR", help="output directory of diffrad solve")
+    v.add_argument("--out", required=True, metavar="FILE.exr", help="output EXR (PNG beside it)")
+    v.add_argument("--sensor-from", metavar="SCENE.xml", help="take the sensor from this file")
+    v.add_argument("--sensor", type=_nonneg_int, default=0, metavar="I", help="sensor index")
+    v.add_argument(
+        "--lookat", nargs=3, metavar=("ORIGIN", "TARGET", "UP"),
+        help="perspective camera; each argument is x,y,z",
+    )  # fmt: skip
+    v.add_argument("--fov", type=_positive_float, default=39.3077, help="field of view, degrees")
+    v.add_argument(
+        "--resolution", nargs=2, type=_positive_int, metavar=("W", "H"),
+        help="film size for --lookat (default: the original film's, else 256 256)",
+    )  # fmt: skip
+    v.add_argument("--spp", type=_positive_int, metavar="N", help="samples per pixel")
+    v.add_argument("--flat", action="store_true", help="flat-shaded patches")
+    v.add_argument("--seed", type=_nonneg_int, default=0, metavar="S", help="random seed")
+    v.add_argument("--overwrite", action="store_true", help="replace an existing FILE.exr")
+    _add_common(v, geometry=False)
 
     c = sub.add_parser(
         "compare",
@@ -228,12 +260,21 @@ def _cmd_solve(args) -> int:
     from ._report import solve_report
     from ._scene import load_scene
     from ._solve import solve
+    from ._store import (
+        SOLUTION_FILE,
+        default_cache_dir,
+        geometry_key,
+        load_cached,
+        save_solution,
+        store_cached,
+    )
     from ._variant import set_variant
 
     out = args.out
     files = {
         "report": os.path.join(out, "report.json"),
         "patches": os.path.join(out, "patches.ply"),
+        "solution": os.path.join(out, SOLUTION_FILE),
     }
     if not args.no_render:
         files["exr"] = os.path.join(out, "radiosity.exr")
@@ -254,10 +295,19 @@ def _cmd_solve(args) -> int:
                 f"--sensor {args.sensor}: the scene has {len(scene.sensors)} sensor(s)"
             )
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
-    ff = timer.stage(
-        "form_factors", compute_form_factors, patches, rays=args.rays, seed=args.seed,
-        show_progress=show,
-    )  # fmt: skip
+    ff_options = {"rays": args.rays, "seed": args.seed}
+    cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
+    key = geometry_key(patches, "raytrace", ff_options)
+    ff = load_cached(cache_dir, key) if cache_dir else None
+    cached = ff is not None
+    if ff is None:
+        ff = timer.stage(
+            "form_factors", compute_form_factors, patches, show_progress=show, **ff_options
+        )
+        if cache_dir:
+            store_cached(cache_dir, key, ff)
+    else:
+        timer.times["form_factors"] = 0.0
     solution = timer.stage(
         "solve", solve, patches, ff, method=args.solver, tol=args.tol, max_iter=args.max_iter,
         precision=args.precision, show_progress=show,
@@ -279,6 +329,7 @@ def _cmd_solve(args) -> int:
         io.write_exr(files["exr"], image)
         io.write_png(files["png"], image)
     io.write_ply(files["patches"], patches, solution.radiosity)
+    save_solution(files["solution"], patches, solution.radiosity, scene_path=args.scene)
     report = solve_report(
         scene_path=args.scene,
         variant=variant,
@@ -289,6 +340,7 @@ def _cmd_solve(args) -> int:
         timings=timer.total(),
         outputs=files,
     )
+    report["form_factors"]["cached"] = cached
     with open(files["report"], "w") as fh:
         json.dump(report, fh, indent=2)
     if args.json:
@@ -365,6 +417,79 @@ def _cmd_reference(args) -> int:
     return 0
 
 
+def _vector(text: str, name: str) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise DiffradError(f"--lookat {name} {text!r}: expected x,y,z")
+    return values
+
+
+def _cmd_render(args) -> int:
+    from . import _imageio as io
+    from ._render import render
+    from ._scene import load_mitsuba
+    from ._store import load_solution
+    from ._variant import set_variant
+
+    if not args.out.lower().endswith(".exr"):
+        raise DiffradError(f"--out {args.out}: must end in .exr")
+    if args.lookat and args.sensor_from:
+        raise DiffradError("--lookat and --sensor-from exclude each other")
+    png = args.out[:-4] + ".png"
+    _confirm_overwrite([args.out, png], args.overwrite)
+    set_variant(args.variant)
+    import mitsuba as mi
+
+    patches, radiosity, scene_path = load_solution(args.solution)
+    original = load_mitsuba(scene_path) if os.path.isfile(scene_path) else None
+    if args.lookat:
+        origin, target, up = (
+            _vector(t, n) for t, n in zip(args.lookat, ("ORIGIN", "TARGET", "UP"), strict=True)
+        )
+        if args.resolution:
+            width, height = args.resolution
+        elif original is not None and original.sensors():
+            width, height = (int(x) for x in original.sensors()[0].film().size())
+        else:
+            width, height = 256, 256
+        source = mi.load_dict(
+            {
+                "type": "perspective",
+                "fov": args.fov,
+                "to_world": mi.ScalarTransform4f().look_at(origin=origin, target=target, up=up),
+                "film": {
+                    "type": "hdrfilm",
+                    "width": width,
+                    "height": height,
+                    "rfilter": {"type": "gaussian"},
+                },  # fmt: skip
+                "sampler": {"type": "independent", "sample_count": args.spp or 64},
+            }
+        )
+    elif args.sensor_from:
+        source = load_mitsuba(args.sensor_from)
+    elif original is not None:
+        source = original
+    else:
+        raise DiffradError(
+            f"{scene_path} (the solved scene) is gone: pass --sensor-from SCENE.xml or --lookat"
+        )
+    t = time.perf_counter()
+    image = render(patches, radiosity, source, sensor=args.sensor, spp=args.spp,
+                   smooth=not args.flat, seed=args.seed, show_progress=not args.quiet)  # fmt: skip
+    seconds = time.perf_counter() - t
+    parent = os.path.dirname(args.out)
+    if parent:
+        os.makedirs(parent, exist_ok=True)
+    io.write_exr(args.out, image)
+    io.write_png(png, image)
+    print(f"rendered in {seconds:.2f} s: {args.out}, {png}")
+    return 0
+
+
 def _cmd_compare(args) -> int:
     from ._compare import compare_images, error_image, write_error_png
     from ._imageio import read_exr
@@ -393,6 +518,7 @@ _COMMANDS = {
     "solve": _cmd_solve,
     "form-factors": _cmd_form_factors,
     "reference": _cmd_reference,
+    "render": _cmd_render,
     "compare": _cmd_compare,
 }
 

@@ -99,6 +99,9 @@ def _define_integrator() -> type:
 
 
 def _sensor(scene, index: int):
+    """Sensor ``index`` of a Mitsuba scene; a sensor object is returned as it is."""
+    if isinstance(scene, mi.Sensor):
+        return scene
     sensors = scene.sensors()
     if not sensors:
         raise DiffradError("the scene has no sensor to render from (use --no-render)")

@@ -15,6 +15,12 @@ SCENES = ROOT / "scenes"
 
 
 @pytest.fixture(scope="session", autouse=True)
+def _private_cache(tmp_path_factory):
+    """Keep the form-factor cache of test runs out of the user's cache directory."""
+    os.environ["XDG_CACHE_HOME"] = str(tmp_path_factory.mktemp("cache"))
+
+
+@pytest.fixture(scope="session", autouse=True)
 def variant() -> str:
     return diffrad.set_variant(os.environ.get("DIFFRAD_TEST_VARIANT", "llvm_ad_rgb"))
 

@@ -7,6 +7,7 @@ import math
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -196,3 +197,59 @@ def test_console_script_exit_code(tmp_path):
     for option in ("--max-edge", "--rays", "--solver", "--tol", "--max-iter", "--seed", "--spp",
                    "--variant", "--no-render", "--json"):  # fmt: skip
         assert option in help_text.stdout
+
+
+def test_relighting_reuses_cached_form_factors(tmp_path, capsys, cornell_path):
+    """Form factors depend on geometry alone: a change of emission re-solves from the cache."""
+    brighter = tmp_path / "brighter.xml"
+    text = open(cornell_path).read()
+    assert "18.387, 13.9873, 6.75357" in text
+    brighter.write_text(text.replace("18.387, 13.9873, 6.75357", "36.774, 27.9746, 13.50714"))
+    cache = str(tmp_path / "cache")
+    common = [*FAST, "--no-render", "--cache", cache, "--json"]
+    reports = []
+    for scene in (cornell_path, str(brighter)):
+        code, out, _ = _run(
+            capsys, "solve", scene, "--out", str(tmp_path / Path(scene).stem), *common
+        )
+        assert code == 0
+        reports.append(json.loads(out))
+    assert reports[0]["form_factors"]["cached"] is False
+    assert reports[1]["form_factors"]["cached"] is True
+    # B is linear in E: doubling every emission doubles B (float32 solve to tol 1e-6).
+    for sid, group in reports[0]["groups"].items():
+        np.testing.assert_allclose(reports[1]["groups"][sid]["radiosity"],
+                                   2 * np.array(group["radiosity"]), rtol=1e-5)  # fmt: skip
+    # New geometry (another max edge) must not hit the cache.
+    code, out, _ = _run(capsys, "solve", cornell_path, "--out", str(tmp_path / "g"),
+                        *common[:-1], "--max-edge", "0.4", "--json")  # fmt: skip
+    assert code == 0 and json.loads(out)["form_factors"]["cached"] is False
+
+
+def test_render_saved_solution_from_new_views(tmp_path, capsys, cornell_path):
+    out = tmp_path / "run"
+    assert _run(capsys, "solve", cornell_path, "--out", str(out), *FAST, "--spp", "4")[0] == 0
+    same = tmp_path / "same.exr"
+    assert _run(capsys, "render", str(out), "--out", str(same), "--spp", "4", "--quiet")[0] == 0
+    # Same sensor, spp and seed: the re-render reproduces the solve's image (EXR is float32).
+    np.testing.assert_allclose(read_exr(str(same)), read_exr(str(out / "radiosity.exr")), atol=1e-6)
+    view = tmp_path / "view.exr"
+    look = ["--lookat", "0.5,0.2,3", "0,0,0", "0,1,0", "--resolution", "64", "48"]
+    code, _, _ = _run(
+        capsys, "render", str(out), "--out", str(view), *look, "--spp", "4", "--quiet"
+    )
+    assert code == 0
+    image = read_exr(str(view))
+    assert image.shape == (48, 64, 3) and image.mean() > 0
+    bad = [
+        "render",
+        str(out),
+        "--out",
+        str(tmp_path / "b.exr"),
+        "--lookat",
+        "1,2",
+        "0,0,0",
+        "0,1,0",
+    ]
+    _one_line_error(*_run(capsys, *bad)[::2])
+    _one_line_error(*_run(capsys, "render", str(tmp_path), "--out", str(tmp_path / "c.exr"))[::2])

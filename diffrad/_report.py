@@ -42,6 +42,21 @@ def group_summary(patches: Patches, radiosity: np.ndarray | None = None) -> dict
     return out
 
 
+def modelled(patches: Patches, ff: FormFactors, solution: Solution) -> dict:
+    """What the run modelled, so a user can see no work was done that the scene did not need."""
+    g = len(patches.shape_ids)
+    lit = np.bincount(patches.shape, weights=solution.radiosity.sum(axis=1), minlength=g) > 0
+    two_sided = np.bincount(patches.shape, weights=patches.patch_side < 0, minlength=g) > 0
+    return {
+        "colour_channels_solved": solution.channels,
+        "patch_pairs_with_transport": int(ff.nnz),
+        "patch_pairs_possible": int(patches.n) ** 2,
+        "two_sided_shapes": [s for s, t in zip(patches.shape_ids, two_sided, strict=True) if t],
+        # Shapes that no light reaches, directly or by reflection: B = 0 on every patch.
+        "unlit_shapes": [s for s, x in zip(patches.shape_ids, lit, strict=True) if not x],
+    }
+
+
 def solve_report(
     *,
     scene_path: str,
@@ -78,6 +93,7 @@ def solve_report(
             "history": list(solution.history),
         },
         "timings_s": timings,
+        "modelled": modelled(patches, ff, solution),
         "skipped": {"degenerate_triangles": patches.dropped_degenerate},
         "groups": group_summary(patches, solution.radiosity),
         "outputs": outputs,

@@ -38,38 +38,48 @@ class Solution:
     history: tuple[float, ...]  # stopping quantity per iteration
     status: str  # "converged", "max_iter" or "no_emission"
     seconds: float
+    channels: int = 3  # 1 when the scene is grey (rho and E equal in R, G and B)
 
     @property
     def converged(self) -> bool:
         return self.status in ("converged", "no_emission")
 
 
-def _types(dtype: str):
-    """Array types of the current Mitsuba variant (LLVM or CUDA), in the requested precision."""
+def _types(dtype: str, channels: int):
+    """(scalar, per-patch value, index) array types of the current Mitsuba variant (LLVM or
+    CUDA) in the requested precision; a grey scene carries one channel instead of three."""
     if dtype == "float32":
-        return mi.Float, mi.Array3f, mi.UInt32
+        return mi.Float, mi.Array3f if channels == 3 else mi.Float, mi.UInt32
     if dtype == "float64":
-        return mi.Float64, mi.Array3f64, mi.UInt32
+        return mi.Float64, mi.Array3f64 if channels == 3 else mi.Float64, mi.UInt32
     raise DiffradError(f"--precision {dtype!r}: choose float32 or float64")
+
+
+def is_grey(patches: Patches) -> bool:
+    """True when rho and E are the same in all three channels: one channel is solved."""
+    rho, e = patches.reflectance, patches.emission
+    return bool(np.all(rho == rho[:, :1]) and np.all(e == e[:, :1]))
 
 
 class SparseSystem:
     """diag(rho) F and E as Dr.Jit arrays, built once per (patches, form factors)."""
 
     def __init__(self, patches: Patches, ff: FormFactors, dtype: str = "float32"):
-        self.Float, self.Array3, self.UInt32 = _types(dtype)
+        self.channels = 1 if is_grey(patches) else 3
+        self.Float, self.Value, self.UInt32 = _types(dtype, self.channels)
         self.n = ff.n
         self.indptr = ff.indptr
         self.rows = self.UInt32(ff.rows.astype(np.uint32))
         self.cols = self.UInt32(ff.indices.astype(np.uint32))
         self.vals = self.Float(ff.values)
-        self.rho = self.Array3(*patches.reflectance.T)
-        self.E = self.Array3(*patches.emission.T)
+        pick = slice(0, self.channels)
+        self.rho = self.Value(*patches.reflectance[:, pick].T)
+        self.E = self.Value(*patches.emission[:, pick].T)
 
     def gather_sum(self, B, rows, cols, vals, size):
         """y_i = sum_j F_ij B_j over the given CSR entries (scatter-add into ``size`` rows)."""
-        y = dr.zeros(self.Array3, size)
-        dr.scatter_reduce(dr.ReduceOp.Add, y, vals * dr.gather(self.Array3, B, cols), rows)
+        y = dr.zeros(self.Value, size)
+        dr.scatter_reduce(dr.ReduceOp.Add, y, vals * dr.gather(self.Value, B, cols), rows)
         return y
 
     def apply(self, B):
@@ -77,7 +87,8 @@ class SparseSystem:
         return self.E + self.rho * self.gather_sum(B, self.rows, self.cols, self.vals, self.n)
 
     def to_numpy(self, B) -> np.ndarray:
-        return np.array(B, dtype=np.float64).reshape(3, -1).T
+        values = np.array(B, dtype=np.float64).reshape(self.channels, -1).T
+        return np.repeat(values, 3 // self.channels, axis=1)
 
 
 def _max_abs(x) -> float:
@@ -105,7 +116,7 @@ def _blocks(indptr: np.ndarray, n: int, count: int):
 
 def _iterate(system: SparseSystem, step, tol: float, max_iter: int, show_progress: bool):
     scale = _max_abs(system.E)
-    B = system.Array3(system.E)
+    B = system.Value(system.E)
     history = []
     status = "max_iter"
     bar = progress(range(max_iter), desc="solve", unit="it", disable=not show_progress)
@@ -126,7 +137,7 @@ def _iterate(system: SparseSystem, step, tol: float, max_iter: int, show_progres
 def _gauss_seidel_step(system: SparseSystem, blocks: int):
     """Block Gauss-Seidel: blocks are updated in turn, each from the latest values of all
     blocks before it (Jacobi within a block). With one block it is Jacobi; with n blocks, GS."""
-    Float, Array3, UInt32 = system.Float, system.Array3, system.UInt32
+    Float, Value, UInt32 = system.Float, system.Value, system.UInt32
     rows_np = np.repeat(np.arange(system.n), np.diff(system.indptr))
     plan = []
     for a, b in _blocks(system.indptr, system.n, blocks):
@@ -138,15 +149,15 @@ def _gauss_seidel_step(system: SparseSystem, blocks: int):
                 UInt32((rows_np[lo:hi] - a).astype(np.uint32)),
                 dr.gather(UInt32, system.cols, UInt32(np.arange(lo, hi, dtype=np.uint32))),
                 dr.gather(Float, system.vals, UInt32(np.arange(lo, hi, dtype=np.uint32))),
-                dr.gather(Array3, system.E, idx),
-                dr.gather(Array3, system.rho, idx),
+                dr.gather(Value, system.E, idx),
+                dr.gather(Value, system.rho, idx),
                 b - a,
             )
         )
     dr.eval([p[:6] for p in plan])
 
     def step(B):
-        B = Array3(B)  # a copy: the caller compares against the old iterate
+        B = Value(B)  # a copy: the caller compares against the old iterate
         for idx, rows, cols, vals, E, rho, size in plan:
             dr.scatter(B, E + rho * system.gather_sum(B, rows, cols, vals, size), idx)
             dr.eval(B)
@@ -206,5 +217,12 @@ def solve(
         iterations = len(history)
     residual = relative_residual(patches, ff, B)
     return Solution(
-        B, method, iterations, residual, tuple(history), status, time.perf_counter() - t0
+        B,
+        method,
+        iterations,
+        residual,
+        tuple(history),
+        status,
+        time.perf_counter() - t0,
+        1 if is_grey(patches) else 3,
     )

@@ -12,6 +12,8 @@ import numpy as np
 
 from ._patches import Patches
 
+OFFSET_ULPS = 32.0
+
 
 def _frac(x):
     """x mod 1 in [0, 1); float32 rounding must not give exactly 1."""
@@ -46,6 +48,12 @@ class Tracer:
         self.e1 = mi.Vector3f(*(corners[:, 1] - corners[:, 0]).T.astype(np.float32))
         self.e2 = mi.Vector3f(*(corners[:, 2] - corners[:, 0]).T.astype(np.float32))
         self.normal = mi.Normal3f(*patches.normal.T.astype(np.float32))
+        # Ray origins leave the patch along its normal by OFFSET_ULPS float32 ulps of the
+        # patch's largest coordinate: enough to clear Embree's intersection rounding, small
+        # enough for surfaces 1e-5 of their size apart. (Mitsuba's spawn_ray offsets by
+        # (1 + max|p|) * 8.9e-5, which passes through such gaps.)
+        extent = np.abs(corners).max(axis=(1, 2)).astype(np.float32)
+        self.offset = mi.Float(OFFSET_ULPS * np.spacing(np.maximum(extent, 1e-30)))
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         tri_n = cross / np.linalg.norm(cross, axis=1)[:, None]
         self.tri_normal = mi.Vector3f(*tri_n.T.astype(np.float32))
@@ -76,10 +84,8 @@ class Tracer:
         y2 = _frac(_radical_inverse(k2) + r[3])
         local = mi.warp.square_to_cosine_hemisphere(mi.Point2f(x2, y2))
         d = mi.Frame3f(n).to_world(local)
-        si = dr.zeros(mi.SurfaceInteraction3f, count * rays)
-        si.p = p0 + b1 * e1 + b2 * e2
-        si.n = n
-        return si.spawn_ray(d)
+        offset = dr.gather(mi.Float, self.offset, patch)
+        return mi.Ray3f(p0 + b1 * e1 + b2 * e2 + offset * n, d)
 
     def first_hit(self, ray) -> mi.Int32:
         """Patch whose front the ray hits first; -1 for a miss or the back of a one-sided shape."""

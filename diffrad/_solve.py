@@ -8,7 +8,9 @@ decreases monotonically because ||diag(rho) F||_inf <= max(rho) < 1 when rows su
 
 from __future__ import annotations
 
+import math
 import time
+import warnings
 from dataclasses import dataclass
 
 import drjit as dr
@@ -24,6 +26,7 @@ METHODS = ("jacobi", "gauss-seidel", "direct")
 DIRECT_MAX_PATCHES = 6000  # dense n x n float64 LU: 288 MB and ~1e11 flops per channel here
 DEFAULT_TOL = 1e-6
 DEFAULT_MAX_ITER = 1000
+SLOW_REFLECTANCE = 0.999  # above this, iterative solvers get a warning about their cost
 DEFAULT_BLOCKS = 8  # measured on the Cornell box: 14 sweeps at 8 blocks and at 64, 15 at 4
 
 
@@ -206,6 +209,15 @@ def solve(
     if not np.any(patches.emission > 0):
         zero = np.zeros((patches.n, 3))
         return Solution(zero, method, 0, 0.0, (), "no_emission", time.perf_counter() - t0)
+    rho_max = float(patches.reflectance.max())
+    if method != "direct" and rho_max > SLOW_REFLECTANCE:
+        # The error of an iterate shrinks like rho_max^k: ln(tol) / ln(rho_max) iterations.
+        need = math.ceil(math.log(tol) / math.log(rho_max))
+        warnings.warn(
+            f"max reflectance {rho_max:.6g} > {SLOW_REFLECTANCE}: {method} needs about {need} "
+            f"iterations to --tol {tol:g} (--max-iter is {max_iter})",
+            stacklevel=2,
+        )
     if method == "direct":
         B = _direct(patches, ff)
         history, status, iterations = [], "converged", 1

@@ -196,7 +196,7 @@ def progressive(
     amb_factor = 1.0 / ((1.0 - rho_avg) * area.sum())  # R / sum A
 
     def ambient_term() -> np.ndarray:
-        return amb_factor * (area[:, None] * dB).sum(axis=0)
+        return amb_factor * (area[:, None] * E).sum(axis=0)
 
     def solution(status: str, shots: int, batches: int, hist) -> ProgressiveSolution:
         amb = ambient_term()

@@ -168,7 +168,13 @@ def test_far_from_origin_gives_the_same_answer(tmp_path, cornell_path):
     np.testing.assert_array_equal(f_far.indices, f_here.indices)
     np.testing.assert_array_equal(f_far.values, f_here.values)
     b_far = diffrad.solve(far, f_far).radiosity
-    np.testing.assert_array_equal(b_far, diffrad.solve(here, f_here).radiosity)
+    b_here = diffrad.solve(here, f_here).radiosity
+    # The solve adds each row with atomic scatter-adds on two threads, in varying order:
+    # each row sum may round differently, by at most (row length) * eps32 relative, and the
+    # differences propagate through the iteration with gain <= 1 / (1 - rho_max).
+    m = np.diff(f_far.indptr).max()
+    bound = m * float(np.finfo(np.float32).eps) / (1 - far.reflectance.max())
+    np.testing.assert_allclose(b_far, b_here, rtol=bound, atol=bound * b_here.max())
 
 
 def test_float32_and_float64_solutions_agree(cornell_path):

@@ -193,10 +193,10 @@ def progressive(
     H = np.zeros((n, 3))
     shot_power, escaped = np.zeros(3), np.zeros(3)
     rho_avg = (area[:, None] * rho).sum(axis=0) / area.sum()
-    amb_factor = 1.0 / ((1.0 - rho_avg) * area.sum())  # R / sum A
+    amb_factor = 1.0 / area.sum()  # R / sum A
 
     def ambient_term() -> np.ndarray:
-        return amb_factor * (area[:, None] * E).sum(axis=0)
+        return amb_factor * (area[:, None] * dB).sum(axis=0)
 
     def solution(status: str, shots: int, batches: int, hist) -> ProgressiveSolution:
         amb = ambient_term()

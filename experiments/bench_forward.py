@@ -143,7 +143,8 @@ def main() -> None:
                          "--out", str(ref_path), "--overwrite", "--quiet"])  # fmt: skip
     reference = read_exr(str(ref_path))
 
-    # The whole diffrad solve process (imports, JIT compilation, all stages, files), best of 2.
+    # The whole diffrad solve process (imports, JIT compilation, all stages, files), best of 2,
+    # without the form-factor cache: the second run must not reuse the first one's work.
     solve_dir = Path(args.out) / "solve"
     t_solve = min(
         process_seconds(

@@ -201,7 +201,9 @@ def solve(
         raise DiffradError(f"--solver {method!r}: choose one of {', '.join(METHODS)}")
     if not (tol > 0):
         raise DiffradError(f"--tol {tol}: must be positive")
-    if not (isinstance(max_iter, int) and max_iter > 0):
+    if precision not in ("float32", "float64"):
+        raise DiffradError(f"--precision {precision!r}: choose float32 or float64")
+    if not (isinstance(max_iter, int) and not isinstance(max_iter, bool) and max_iter > 0):
         raise DiffradError(f"--max-iter {max_iter}: must be a positive integer")
     if ff.n != patches.n:
         raise DiffradError(f"form factors are for {ff.n} patches, the scene has {patches.n}")

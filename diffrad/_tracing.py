@@ -85,7 +85,13 @@ class Tracer:
         local = mi.warp.square_to_cosine_hemisphere(mi.Point2f(x2, y2))
         d = mi.Frame3f(n).to_world(local)
         offset = dr.gather(mi.Float, self.offset, patch)
-        return mi.Ray3f(p0 + b1 * e1 + b2 * e2 + offset * n, d)
+        p = p0 + b1 * e1 + b2 * e2
+        # A point on a triangle edge (float32 rounding or a stratum boundary) would stay in
+        # the plane of a perpendicular neighbour and slip past it: nudge it inwards too.
+        inward = p0 + (e1 + e2) * (1.0 / 3.0) - p
+        dist = dr.norm(inward)
+        p += inward * (dr.minimum(offset, 0.5 * dist) / dr.maximum(dist, 1e-30))
+        return mi.Ray3f(p + offset * n, d)
 
     def first_hit(self, ray) -> mi.Int32:
         """Patch whose front the ray hits first; -1 for a miss or the back of a one-sided shape."""

@@ -193,7 +193,7 @@ def progressive(
     H = np.zeros((n, 3))
     shot_power, escaped = np.zeros(3), np.zeros(3)
     rho_avg = (area[:, None] * rho).sum(axis=0) / area.sum()
-    amb_factor = 1.0 / area.sum()  # R / sum A
+    amb_factor = 1.0 / ((1.0 - rho_avg) * area.sum())  # R / sum A
 
     def ambient_term() -> np.ndarray:
         return amb_factor * (area[:, None] * dB).sum(axis=0)
@@ -219,7 +219,9 @@ def progressive(
     scale = float(E.max())
     shots = batches = 0
     status = "max_shots"
-    bar = progress(None, desc="progressive", unit="shot", total=max_shots, disable=not show_progress)
+    bar = progress(
+        None, desc="progressive", unit="shot", total=max_shots, disable=not show_progress
+    )
     while True:
         power = area * np.abs(dB).sum(axis=1)
         unshot = float(power.sum()) / total
@@ -268,8 +270,14 @@ def progressive(
             amb = ambient_term()
             callback(
                 Frame(
-                    shots, batches, B.copy(), B + rho * amb, amb,
-                    float((area * np.abs(dB).sum(axis=1)).sum()) / total, escaped.copy(), ambient,
+                    shots,
+                    batches,
+                    B.copy(),
+                    B + rho * amb,
+                    amb,
+                    float((area * np.abs(dB).sum(axis=1)).sum()) / total,
+                    escaped.copy(),
+                    ambient,
                 )  # fmt: skip
             )
     bar.close()

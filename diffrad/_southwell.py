@@ -189,7 +189,9 @@ def southwell(
             lengths = row_len[chosen]
             starts = indptr[chosen]
             owner = np.repeat(np.arange(k), lengths)
-            pos = np.arange(int(lengths.sum())) + np.repeat(starts - (np.cumsum(lengths) - lengths), lengths)
+            pos = np.arange(int(lengths.sum())) + np.repeat(
+                starts - (np.cumsum(lengths) - lengths), lengths
+            )
             c = cols[pos]
             inc = coef[pos] * d[owner]
             for ch in range(3):

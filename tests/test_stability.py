@@ -111,7 +111,19 @@ def test_patch_areas_from_1e8_to_1e4_in_one_scene(tmp_path):
     assert patches.area.min() == pytest.approx(1e-8, rel=0.03)
     assert patches.area.max() == pytest.approx(1e4, rel=1e-3)
     rows = ff.row_sums()
-    assert np.all(rows == 1.0), rows.min()
+    speck = patches.shape == 1
+    # No ray from the speck may leak: its rays start 32 ulps off faces 1.4e-4 wide.
+    assert np.all(rows[speck] == 1.0), rows[speck].min()
+    # The room's rays may only get lost through Embree's ulp-wide cracks at shared edges
+    # (Mitsuba builds a non-watertight Embree scene): expected count <= 2 * ray-end density
+    # (rays / min room patch area) * ulp * edge length, Poisson; see test_formfactors.
+    room = ~speck
+    tri = patches.vertices[patches.faces]
+    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).sum() / 2
+    ulp = float(np.spacing(np.float32(np.abs(patches.vertices).max())))
+    mu = 2 * 4096 / patches.area[room].min() * ulp * edges
+    lost = room.sum() * 4096 - rows[room].sum() * 4096
+    assert lost <= mu + 5 * math.sqrt(mu), (lost, mu)
     sol = diffrad.solve(patches, ff, precision="float64")
     # Jacobi's tail after stopping at tol 1e-6 is <= 1e-6 * B (see the test above).
     exact = patches.emission / (1 - patches.reflectance)

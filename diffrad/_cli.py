@@ -66,14 +66,21 @@ def _add_common(p, *, geometry: bool = True, variant: bool = True):
             "--max-edge",
             type=_positive_float,
             metavar="H",
-            help="longest patch edge in scene units (default: scene diagonal / 16)",
+            help="longest patch edge in scene units (default: scene diagonal / 16, or the "
+            "--quality preset's)",
         )
         p.add_argument(
             "--rays",
             type=_positive_int,
             metavar="N",
-            help="form-factor rays per patch (default: %(default)s)",
-            default=1024,
+            help="form-factor rays per patch (default: 1024, or the --quality preset's)",
+        )
+        p.add_argument(
+            "--quality",
+            choices=("draft", "medium", "high"),
+            default="medium",
+            help="preset for --max-edge and --rays (draft: diag/8, 256 rays; medium: diag/16, "
+            "1024 rays, the default; high: diag/32, 2048 rays); explicit options win",
         )
         p.add_argument(
             "--seed", type=_nonneg_int, default=0, metavar="S", help="random seed (default: 0)"
@@ -252,10 +259,22 @@ class _Timer:
         return {**self.times, "total": time.perf_counter() - self._t0}
 
 
+def _apply_quality(args, scene) -> None:
+    """Fill --max-edge and --rays from the --quality preset unless given explicitly."""
+    from ._presets import quality
+
+    preset = quality(args.quality)
+    if args.max_edge is None:
+        args.max_edge = scene.extent / preset.edge_fraction
+    if args.rays is None:
+        args.rays = preset.rays
+
+
 def _cmd_solve(args) -> int:
     from . import _imageio as io
     from ._formfactors import compute_form_factors
     from ._patches import make_patches
+    from ._presets import quality
     from ._render import render
     from ._report import solve_report
     from ._scene import load_scene
@@ -286,7 +305,9 @@ def _cmd_solve(args) -> int:
     variant = set_variant(args.variant)
     show = not args.quiet
     scene = timer.stage("load", load_scene, args.scene, max_edge=args.max_edge,
+                        edge_fraction=quality(args.quality).edge_fraction,
                         approximate_bsdf=args.approximate_bsdf)  # fmt: skip
+    _apply_quality(args, scene)
     if not args.no_render:  # check the sensor before the expensive stages
         if not scene.sensors:
             raise DiffradError(f"{args.scene}: the scene has no sensor (pass --no-render)")
@@ -359,11 +380,15 @@ def _cmd_solve(args) -> int:
 def _cmd_form_factors(args) -> int:
     from ._formfactors import compute_form_factors
     from ._patches import make_patches
+    from ._presets import quality
     from ._scene import load_scene
     from ._variant import set_variant
 
     set_variant(args.variant)
-    scene = load_scene(args.scene, max_edge=args.max_edge, approximate_bsdf=args.approximate_bsdf)
+    scene = load_scene(args.scene, max_edge=args.max_edge,
+                       edge_fraction=quality(args.quality).edge_fraction,
+                       approximate_bsdf=args.approximate_bsdf)  # fmt: skip
+    _apply_quality(args, scene)
     patches = make_patches(scene, max_edge=args.max_edge)
     ff = compute_form_factors(patches, rays=args.rays, seed=args.seed, show_progress=not args.quiet)
     matrix = ff.grouped(patches)
@@ -536,6 +561,9 @@ def main(argv: list[str] | None = None) -> int:
         msg = str(exc)
         print(msg if msg.startswith("diffrad") else f"diffrad: {msg}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:  # output piped into e.g. head, which stopped reading
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print("diffrad: interrupted", file=sys.stderr)
         return 130

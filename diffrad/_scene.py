@@ -169,9 +169,14 @@ def load_mitsuba(path: str):
 
 
 def load_scene(
-    path: str, *, max_edge: float | None = None, approximate_bsdf: bool = False
+    path: str,
+    *,
+    max_edge: float | None = None,
+    edge_fraction: float = DEFAULT_EDGE_FRACTION,
+    approximate_bsdf: bool = False,
 ) -> Scene:
-    """Load a Mitsuba 3 XML scene as triangle shapes. ``max_edge`` only guides tessellation."""
+    """Load a Mitsuba 3 XML scene as triangle shapes. ``max_edge`` (default: scene diagonal /
+    ``edge_fraction``) only guides the tessellation of spheres, disks and cylinders."""
     mi_scene = load_mitsuba(path)
 
     for emitter in mi_scene.emitters():
@@ -189,7 +194,7 @@ def load_scene(
     extent = float(np.linalg.norm(np.array(bb.max) - np.array(bb.min)))
     if not np.isfinite(extent) or extent <= 0:
         raise DiffradError(f"{path}: the scene's bounding box is empty or not finite")
-    tess_edge = max_edge if max_edge is not None else extent / DEFAULT_EDGE_FRACTION
+    tess_edge = max_edge if max_edge is not None else extent / edge_fraction
     shapes = []
     used: set[str] = set()
     for index, sh in enumerate(mi_shapes):

@@ -25,3 +25,10 @@ echo "report:          $out/report.json"
 echo "error image:     $out/error.png"
 echo -n "error against the ${spp}-spp path-traced reference: "
 $dr compare "$out/radiosity.exr" "$ref" --error-image "$out/error.png" --overwrite
+if [ "${DIFFRAD_UPDATE_DOCS:-0}" = 1 ] && [ "$name" = cornell_box ]; then
+  mkdir -p docs
+  cp "$out/radiosity.png" docs/cornell_radiosity.png
+  cp "${ref%.exr}.png" docs/cornell_reference.png
+  cp "$out/error.png" docs/cornell_error.png
+  echo "updated the README images in docs/"
+fi

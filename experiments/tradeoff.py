@@ -16,7 +16,6 @@ import argparse
 import csv
 import itertools
 import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -25,27 +24,19 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from _bench import run_peak  # noqa: E402
 
 from diffrad._compare import compare_images  # noqa: E402
 from diffrad._imageio import read_exr  # noqa: E402
 
 EXE = str(Path(sys.executable).with_name("diffrad"))
-# A parent that only waits for one child: its RUSAGE_CHILDREN maximum is that child's peak.
-_PEAK = (
-    "import resource, subprocess, sys, time; t = time.perf_counter(); "
-    "r = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL); "
-    "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, "
-    "r.returncode)"
-)
 
 
 def run(argv: list[str]) -> tuple[float, float]:
     """(wall seconds, peak RSS in MB) of one command run as its own process."""
-    out = subprocess.run([sys.executable, "-c", _PEAK, *argv], capture_output=True, text=True)
-    seconds, kb, code = out.stdout.split()
-    if int(code) != 0:
-        raise RuntimeError(f"{' '.join(argv)} failed with exit code {code}")
-    return float(seconds), int(kb) / 1024
+    return run_peak(argv)
 
 
 def scene_extent(scene: str) -> float:

@@ -60,6 +60,31 @@ def _depth(text: str) -> int:
     return value
 
 
+def _ff_methods() -> list[str]:
+    from ._formfactors import FORM_FACTOR_METHODS
+
+    return list(FORM_FACTOR_METHODS)
+
+
+def _ff_options(args) -> tuple[str, dict]:
+    """The chosen form-factor method and the options it takes, from the command line."""
+    import inspect
+
+    from ._formfactors import FORM_FACTOR_METHODS
+
+    method = args.ff_method
+    if method not in FORM_FACTOR_METHODS:
+        raise DiffradError(f"--form-factors {method!r}: choose one of {', '.join(_ff_methods())}")
+    accepted = inspect.signature(FORM_FACTOR_METHODS[method]).parameters
+    given = {"rays": args.rays, "seed": args.seed, "resolution": args.resolution,
+             "samples": args.samples, "shadow_rays": args.shadow_rays}  # fmt: skip
+    for name, value in given.items():
+        if value is not None and name not in accepted and name not in ("rays", "seed"):
+            flag = "--" + name.replace("_", "-")
+            raise DiffradError(f"{flag} does not apply to --form-factors {method}")
+    return method, {k: v for k, v in given.items() if k in accepted and v is not None}
+
+
 def _add_common(p, *, geometry: bool = True, variant: bool = True):
     if geometry:
         p.add_argument(
@@ -74,6 +99,31 @@ def _add_common(p, *, geometry: bool = True, variant: bool = True):
             type=_positive_int,
             metavar="N",
             help="form-factor rays per patch (default: 1024, or the --quality preset's)",
+        )
+        p.add_argument(
+            "--form-factors",
+            dest="ff_method",
+            default="raytrace",
+            metavar="METHOD",
+            help="form-factor method: " + ", ".join(_ff_methods()) + " (default: raytrace)",
+        )
+        p.add_argument(
+            "--resolution",
+            type=_positive_int,
+            metavar="R",
+            help="grid resolution of the hemicube, hemisphere and single-plane methods",
+        )
+        p.add_argument(
+            "--samples",
+            type=_positive_int,
+            metavar="N",
+            help="source sample points per patch pair of the disk method",
+        )
+        p.add_argument(
+            "--shadow-rays",
+            type=_positive_int,
+            metavar="N",
+            help="shadow rays per patch pair of the analytic method",
         )
         p.add_argument(
             "--quality",
@@ -316,14 +366,19 @@ def _cmd_solve(args) -> int:
                 f"--sensor {args.sensor}: the scene has {len(scene.sensors)} sensor(s)"
             )
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
-    ff_options = {"rays": args.rays, "seed": args.seed}
+    method, ff_options = _ff_options(args)
     cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
-    key = geometry_key(patches, "raytrace", ff_options)
+    key = geometry_key(patches, method, ff_options)
     ff = load_cached(cache_dir, key) if cache_dir else None
     cached = ff is not None
     if ff is None:
         ff = timer.stage(
-            "form_factors", compute_form_factors, patches, show_progress=show, **ff_options
+            "form_factors",
+            compute_form_factors,
+            patches,
+            method=method,
+            show_progress=show,
+            **ff_options,
         )
         if cache_dir:
             store_cached(cache_dir, key, ff)
@@ -369,7 +424,7 @@ def _cmd_solve(args) -> int:
     else:
         s = report["solver"]
         print(
-            f"{patches.n} patches, {args.rays} rays/patch; {s['method']}: {s['iterations']} "
+            f"{patches.n} patches, {ff.method} {ff.options}; {s['method']}: {s['iterations']} "
             f"iterations, residual {s['residual']:.2e}; {report['timings_s']['total']:.2f} s"
         )
         for key, path in files.items():
@@ -390,7 +445,8 @@ def _cmd_form_factors(args) -> int:
                        approximate_bsdf=args.approximate_bsdf)  # fmt: skip
     _apply_quality(args, scene)
     patches = make_patches(scene, max_edge=args.max_edge)
-    ff = compute_form_factors(patches, rays=args.rays, seed=args.seed, show_progress=not args.quiet)
+    method, ff_options = _ff_options(args)
+    ff = compute_form_factors(patches, method=method, show_progress=not args.quiet, **ff_options)
     matrix = ff.grouped(patches)
     ids = list(patches.shape_ids)
     if args.json:
@@ -401,8 +457,8 @@ def _cmd_form_factors(args) -> int:
                     "matrix": matrix.tolist(),
                     "row_sums": matrix.sum(axis=1).tolist(),
                     "patches": patches.n,
-                    "rays_per_patch": ff.rays,
-                    "seed": ff.seed,
+                    "method": ff.method,
+                    **ff.options,
                 }
             )
         )

@@ -123,7 +123,8 @@ def _evaluate(shape: Shape, v, f, uv, tri, side, normal) -> tuple[np.ndarray, np
     emission = np.zeros((n, 3))
     if shape.emitter is not None:
         radiance = _per_patch(shape.emitter.eval(si), n)
-        emission = math.pi * radiance * (side > 0)[:, None]  # area lights emit from the front
+        # Area lights emit from the front; scaled to the true area of tessellated shapes.
+        emission = shape.emission_scale * math.pi * radiance * (side > 0)[:, None]
     return rho, emission
 
 

@@ -38,6 +38,9 @@ class Shape:
     bsdf: object  # mi.BSDF, evaluated per patch for (textured) reflectance
     emitter: object | None  # mi.Emitter (area) or None
     approximated: bool = False  # a non-diffuse BSDF replaced by its diffuse albedo
+    # True area / tessellated area: an inscribed tessellation of a sphere, disk or cylinder
+    # is smaller than the surface Mitsuba renders, so its emission is scaled to keep power.
+    emission_scale: float = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,21 +104,34 @@ def _tessellate(kind: str, m: np.ndarray, max_edge: float):
         phi = np.mod(np.arctan2(v[:, 1], v[:, 0]), 2 * np.pi)
         uv = np.stack([phi / (2 * np.pi), np.arccos(np.clip(v[:, 2], -1, 1)) / np.pi], axis=1)
         return v, f, uv
-    n_phi = _segments(2 * np.pi * scale, max_edge, 32)
+    radius = float(max(np.linalg.norm(m[:3, 0]), np.linalg.norm(m[:3, 1])))
+    n_phi = _segments(2 * np.pi * radius, max_edge, 32)
     phi = np.linspace(0.0, 2 * np.pi, n_phi, endpoint=False)
     ring = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], axis=1)
     i = np.arange(n_phi)
     j = (i + 1) % n_phi
+    # Rings are spaced like the segments along them, so no triangle becomes a sliver.
+    step = min(max_edge, 2 * (2 * np.pi * radius / n_phi))  # aspect ratio <= 2
     if kind == "Disk":
-        v = np.concatenate([np.zeros((1, 3)), ring])
-        f = np.stack([np.zeros_like(i), 1 + i, 1 + j], axis=1)
-        uv = np.concatenate([[[0.0, 0.0]], np.stack([np.ones(n_phi), phi / (2 * np.pi)], 1)])
-        return v, f, uv
+        n_r = max(1, math.ceil(radius / step))
+        r = np.arange(1, n_r + 1) / n_r
+        v = np.concatenate([np.zeros((1, 3)), (r[:, None, None] * ring).reshape(-1, 3)])
+        uv = np.concatenate([[[0.0, 0.0]], np.stack(np.broadcast_arrays(
+            np.repeat(r, n_phi), np.tile(phi / (2 * np.pi), n_r)), axis=1)])  # fmt: skip
+        fan = np.stack([np.zeros_like(i), 1 + i, 1 + j], axis=1)
+        k = np.arange(n_r - 1)[:, None] * n_phi + 1  # first vertex of each inner ring
+        a, b = (k + i).ravel(), (k + j).ravel()
+        quads = [np.stack([a, a + n_phi, b + n_phi], 1), np.stack([a, b + n_phi, b], 1)]
+        return v, np.concatenate([fan, *quads]), uv
     # Open cylinder of radius 1 from z=0 to z=1, normals outward.
-    v = np.concatenate([ring, ring + [0.0, 0.0, 1.0]])
-    f = np.concatenate([np.stack([i, j, n_phi + j], 1), np.stack([i, n_phi + j, n_phi + i], 1)])
-    uv = np.concatenate([np.stack([phi / (2 * np.pi), np.zeros(n_phi)], 1)] * 2)
-    uv[n_phi:, 1] = 1.0
+    height = float(np.linalg.norm(m[:3, 2]))
+    n_z = max(1, math.ceil(height / step))
+    z = np.arange(n_z + 1) / n_z
+    v = np.concatenate([ring + [0.0, 0.0, zk] for zk in z])
+    k = np.arange(n_z)[:, None] * n_phi
+    a, b = (k + i).ravel(), (k + j).ravel()
+    f = np.concatenate([np.stack([a, b, b + n_phi], 1), np.stack([a, b + n_phi, a + n_phi], 1)])
+    uv = np.stack([np.tile(phi / (2 * np.pi), n_z + 1), np.repeat(z, n_phi)], axis=1)
     return v, f, uv
 
 
@@ -208,6 +224,7 @@ def load_scene(
                 f"shape {sid!r}: shape groups and instances are not supported; "
                 "write the instanced shapes out as plain shapes"
             )
+        emission_scale = 1.0
         if sh.is_mesh():
             v, f, uv = _mesh_arrays(sh)
             if sh.has_flipped_normals():
@@ -216,6 +233,14 @@ def load_scene(
             m = _matrix(mi.traverse(sh)["to_world"])
             v, f, uv = _tessellate(kind, m, tess_edge)
             v = _apply(m, v)
+            tri = v[f]
+            tess_area = (
+                0.5
+                * np.linalg.norm(
+                    np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1
+                ).sum()
+            )
+            emission_scale = float(np.asarray(sh.surface_area()).ravel()[0]) / tess_area
             if sh.has_flipped_normals():
                 f = f[:, ::-1]
         else:
@@ -226,5 +251,7 @@ def load_scene(
             raise DiffradError(f"shape {sid!r}: vertex positions contain NaN or inf")
         twosided, approximated = _classify_bsdf(sid, sh.bsdf(), approximate_bsdf)
         emitter = sh.emitter() if sh.is_emitter() else None
-        shapes.append(Shape(sid, kind, v, f, uv, twosided, sh.bsdf(), emitter, approximated))
+        shapes.append(
+            Shape(sid, kind, v, f, uv, twosided, sh.bsdf(), emitter, approximated, emission_scale)
+        )
     return Scene(path=path, shapes=tuple(shapes), mi_scene=mi_scene)

@@ -177,3 +177,26 @@ def test_no_variant_is_selected_on_import():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "None"
     assert mi.variant() is not None  # the fixture, not the import, chose this process's variant
+
+
+def test_tessellated_emitters_keep_their_power_and_shape(tmp_path):
+    path = _write(
+        tmp_path,
+        '<shape type="sphere" id="lamp"><float name="radius" value="0.3"/><bsdf type="diffuse"/>'
+        '<emitter type="area"><rgb name="radiance" value="2.0"/></emitter></shape>'
+        '<shape type="cylinder" id="pole"><float name="radius" value="0.15"/>'
+        '<point name="p0" x="2" y="0" z="0"/><point name="p1" x="2" y="0" z="1.6"/>'
+        '<bsdf type="diffuse"/></shape>',
+    )
+    patches = diffrad.make_patches(diffrad.load_scene(path))
+    lamp = patches.shape == 0
+    # The inscribed polyhedron is smaller than the sphere Mitsuba renders; its emission is
+    # scaled so that the emitted power pi L * 4 pi r^2 is kept (float32 vertices: 1e-6).
+    power = (patches.emission[lamp, 0] * patches.area[lamp]).sum()
+    assert power == pytest.approx(math.pi * 2.0 * 4 * math.pi * 0.3**2, rel=1e-6)
+    # Cylinder rings are spaced like their segments: no slivers (aspect <= 2 by construction,
+    # sqrt(5) for the diagonal split of a 2:1 cell).
+    pole = patches.patch_tri[patches.shape == 1]
+    tri = patches.vertices[patches.faces[pole]]
+    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)
+    assert (edges.max(axis=1) / edges.min(axis=1)).max() <= math.sqrt(5) + 1e-6

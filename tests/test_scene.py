@@ -200,3 +200,15 @@ def test_tessellated_emitters_keep_their_power_and_shape(tmp_path):
     tri = patches.vertices[patches.faces[pole]]
     edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)
     assert (edges.max(axis=1) / edges.min(axis=1)).max() <= math.sqrt(5) + 1e-6
+
+
+@pytest.mark.parametrize("name", ["cornell_box", "occlusion", "colour_bleeding", "curved_emitters"])
+def test_shipped_scenes_load_with_ids(name):
+    from conftest import SCENES
+
+    scene = diffrad.load_scene(str(SCENES / f"{name}.xml"))
+    assert all(not s.id.startswith(s.kind.lower() + "_") for s in scene.shapes)  # all named
+    patches = diffrad.make_patches(scene)
+    assert 1000 <= patches.n <= 10000  # a few thousand patches at the default max edge
+    assert patches.emission.max() > 0 and patches.reflectance.max() < 1
+    assert len(scene.sensors) == 1

@@ -12,10 +12,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._errors import DiffradError
+from ._ff_analytic import analytic
+from ._ff_disk import disk
 from ._ff_raytrace import DEFAULT_RAYS, raytrace
 from ._patches import Patches
 
-FORM_FACTOR_METHODS = {"raytrace": raytrace}
+# Every method: fn(patches, *, show_progress, **options) -> (rows, cols, values of F_ij).
+FORM_FACTOR_METHODS = {
+    "raytrace": raytrace,  # Monte-Carlo, cosine-weighted rays (Nusselt's analogue)
+    "analytic": analytic,  # Stokes/Lambert contour integral + shadow-ray visibility
+    "disk": disk,  # Wallace et al. 1989: source samples as disks, one shadow ray each
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -46,7 +53,7 @@ class FormFactors:
         return np.repeat(np.arange(self.n), np.diff(self.indptr))
 
     def row_sums(self) -> np.ndarray:
-        return np.bincount(self.rows, weights=self.values, minlength=self.n)
+        return np.bincount(self.rows, weights=self.values, minlength=self.n).astype(np.float64)
 
     def to_dense(self) -> np.ndarray:
         """Dense n x n matrix (tests and the direct solver only)."""

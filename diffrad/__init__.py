@@ -10,9 +10,11 @@ from ._ff_raytrace import DEFAULT_RAYS
 from ._formfactors import FORM_FACTOR_METHODS, FormFactors, compute_form_factors
 from ._llvm import find_libllvm
 from ._patches import Patches, make_patches
+from ._progressive import progressive
 from ._render import render, render_reference
 from ._scene import Scene, Shape, load_scene
-from ._solve import METHODS, Solution, solve
+from ._solve import METHODS, SOLVERS, Solution, solve
+from ._southwell import southwell
 from ._variant import set_variant
 
 __version__ = "0.1.0"
@@ -21,6 +23,7 @@ __all__ = [
     "DEFAULT_RAYS",
     "FORM_FACTOR_METHODS",
     "METHODS",
+    "SOLVERS",
     "REL_EPSILON",
     "DiffradError",
     "FormFactors",
@@ -37,6 +40,8 @@ __all__ = [
     "make_patches",
     "render",
     "render_reference",
+    "progressive",
     "set_variant",
     "solve",
+    "southwell",
 ]

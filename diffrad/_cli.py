@@ -170,8 +170,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--solver",
         default="jacobi",
-        choices=("jacobi", "gauss-seidel", "direct"),
-        help="jacobi (default), block gauss-seidel, or direct (dense float64, small scenes)",
+        choices=("jacobi", "gauss-seidel", "direct", "southwell", "progressive"),
+        help="jacobi (default), block gauss-seidel, direct (dense float64, small scenes), "
+        "southwell (relax the largest residual), or progressive (shooting, form factors "
+        "traced on the fly: O(n) memory)",
+    )
+    s.add_argument(
+        "--frames",
+        type=_positive_int,
+        metavar="K",
+        help="write DIR/frames/ images every K iterations (progressive: every K shots, with "
+        "and without the ambient term)",
+    )
+    s.add_argument(
+        "--ambient",
+        choices=("cohen", "open", "none"),
+        default="cohen",
+        help="progressive: ambient term for display (Cohen et al. 1988; 'open' corrects for "
+        "light escaping an open scene)",
+    )
+    s.add_argument(
+        "--overshoot",
+        choices=("none", "gather", "ambient"),
+        default="none",
+        help="progressive: over-relaxation of each shot",
     )
     s.add_argument(
         "--tol",
@@ -320,9 +342,27 @@ def _apply_quality(args, scene) -> None:
         args.rays = preset.rays
 
 
+def _form_factors(args, patches, method, options, timer, show):
+    """Form factors from the cache (keyed by geometry and settings) or computed; (ff, cached)."""
+    from ._formfactors import compute_form_factors
+    from ._store import default_cache_dir, geometry_key, load_cached, store_cached
+
+    cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
+    key = geometry_key(patches, method, options)
+    ff = load_cached(cache_dir, key) if cache_dir else None
+    if ff is not None:
+        timer.times["form_factors"] = 0.0
+        return ff, True
+    ff = timer.stage(
+        "form_factors", compute_form_factors, patches, method=method, show_progress=show, **options
+    )
+    if cache_dir:
+        store_cached(cache_dir, key, ff)
+    return ff, False
+
+
 def _cmd_solve(args) -> int:
     from . import _imageio as io
-    from ._formfactors import compute_form_factors
     from ._patches import make_patches
     from ._presets import quality
     from ._render import render
@@ -331,11 +371,7 @@ def _cmd_solve(args) -> int:
     from ._solve import solve
     from ._store import (
         SOLUTION_FILE,
-        default_cache_dir,
-        geometry_key,
-        load_cached,
         save_solution,
-        store_cached,
     )
     from ._variant import set_variant
 
@@ -367,27 +403,45 @@ def _cmd_solve(args) -> int:
             )
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
     method, ff_options = _ff_options(args)
-    cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
-    key = geometry_key(patches, method, ff_options)
-    ff = load_cached(cache_dir, key) if cache_dir else None
-    cached = ff is not None
-    if ff is None:
-        ff = timer.stage(
-            "form_factors",
-            compute_form_factors,
-            patches,
-            method=method,
-            show_progress=show,
-            **ff_options,
-        )
-        if cache_dir:
-            store_cached(cache_dir, key, ff)
+    if args.frames and args.no_render:
+        raise DiffradError("--frames needs images: drop --no-render")
+    frame_dir = os.path.join(out, "frames")
+
+    def write_frame(name: str, radiosity) -> None:
+        os.makedirs(frame_dir, exist_ok=True)
+        img = render(patches, radiosity, scene.mi_scene, sensor=args.sensor, spp=args.spp,
+                     smooth=not args.flat, seed=args.seed, show_progress=False)  # fmt: skip
+        io.write_exr(os.path.join(frame_dir, name + ".exr"), img)
+        io.write_png(os.path.join(frame_dir, name + ".png"), img)
+
+    cached = False
+    if args.solver == "progressive":
+        if method != "raytrace":
+            raise DiffradError(
+                "--solver progressive traces its own rays: use --form-factors raytrace"
+            )
+        from ._progressive import progressive
+
+        def shot_frame(frame):
+            write_frame(f"shot_{frame.shots:06d}", frame.radiosity)
+            write_frame(f"shot_{frame.shots:06d}_ambient", frame.with_ambient)
+
+        ambient = {"cohen": True, "open": "open", "none": False}[args.ambient]
+        overshoot = {"none": False, "gather": "gather", "ambient": "ambient"}[args.overshoot]
+        ff = None
+        solution = timer.stage(
+            "solve", progressive, patches, tol=args.tol, max_shots=args.max_iter * patches.n,
+            rays=args.rays, seed=args.seed, overshoot=overshoot, ambient=ambient,
+            frames=args.frames, callback=shot_frame if args.frames else None, show_progress=show,
+        )  # fmt: skip
     else:
-        timer.times["form_factors"] = 0.0
-    solution = timer.stage(
-        "solve", solve, patches, ff, method=args.solver, tol=args.tol, max_iter=args.max_iter,
-        precision=args.precision, show_progress=show,
-    )  # fmt: skip
+        ff, cached = _form_factors(args, patches, method, ff_options, timer, show)
+        solution = timer.stage(
+            "solve", solve, patches, ff, method=args.solver, tol=args.tol,
+            max_iter=args.max_iter, precision=args.precision, show_progress=show,
+            frames=args.frames,
+            callback=(lambda k, b: write_frame(f"iteration_{k:05d}", b)) if args.frames else None,
+        )  # fmt: skip
     if solution.status == "no_emission":
         warnings.warn("the scene emits nothing: the radiosity is zero everywhere", stacklevel=1)
     elif solution.status != "converged":
@@ -424,7 +478,8 @@ def _cmd_solve(args) -> int:
     else:
         s = report["solver"]
         print(
-            f"{patches.n} patches, {ff.method} {ff.options}; {s['method']}: {s['iterations']} "
+            f"{patches.n} patches, {report['form_factors']['method']} {ff_options}; "
+            f"{s['method']}: {s['iterations']} "
             f"iterations, residual {s['residual']:.2e}; {report['timings_s']['total']:.2f} s"
         )
         for key, path in files.items():

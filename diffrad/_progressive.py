@@ -32,13 +32,23 @@ E_i + rho_i R sum_j A_j E_j / sum_j A_j: in a closed box with uniform rho and E 
 E / (1 - rho), the furnace answer. It vanishes with the unshot power:
 |ambient_c| <= R_c sum_i A_i |dB_ic| / sum_i A_i.
 
+Cohen's R assumes a closed scene: all reflected power is reflected again. Where rays escape
+(the Cornell box is open at the front) it over-brightens the early images. ``ambient="open"``
+lets a fraction e of the power escape at every bounce: ambient = (1 - e) sum_i dB_i A_i /
+sum_i A_i / (1 - (1 - e) rho_avg), with e the area-weighted mean escape fraction (rays that
+hit nothing / rays) of the patches that have shot so far, known from their own rays. Before
+the first shot e = 0, and in a closed scene e = 0 up to rays lost in float32 cracks, so it is
+then Cohen's term; it is never larger than Cohen's (same sign and (1 - e) / (1 - (1 - e)
+rho) <= 1 / (1 - rho)).
+
 Overshooting (over-relaxation): the shooter sends more than its unshot radiosity, by an
 estimate of what it will receive later, so that dB_i becomes negative (negative power is
 then shot like positive; patches are chosen by |power|). ``overshoot="gather"`` (or True)
 uses rho_i sum_j F_ij dB_j, the radiosity i would gather from the current unshot radiosity
 through its own rays (Gortler, Cohen & Slusallek 1993's overshooting; free here: the
 shooter's rays are traced anyway); ``overshoot="ambient"`` uses rho_i * ambient (Feda &
-Purgathofer 1992). Both converge to the same solution; the gain in shots is measured in
+Purgathofer 1992), with the term ``ambient`` selects (Cohen's where ``ambient`` is False).
+Both converge to the same solution; the gain in shots is measured in
 ``experiments/convergence.py``.
 
 Stopping: unshot power / emitted power = sum_i A_i sum_c |dB_ic| / sum_i A_i sum_c E_ic < tol.
@@ -68,6 +78,7 @@ from ._tracing import Tracer
 
 DEFAULT_BATCH = 16  # shooters per kernel (16 x 1024 rays)
 OVERSHOOT = (False, True, "gather", "ambient")
+AMBIENT = (False, True, "cohen", "open")
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,10 +89,11 @@ class Frame:
     batches: int
     radiosity: np.ndarray  # (n, 3) B without the ambient term
     with_ambient: np.ndarray  # (n, 3) B + rho * ambient
-    ambient: np.ndarray  # (3,) the ambient radiosity
+    ambient: np.ndarray  # (3,) the ambient radiosity (Cohen's, or "open" if chosen)
     unshot: float  # unshot power / emitted power
     escaped_power: np.ndarray  # (3,) W shot so far by rays that hit nothing
-    show_ambient: bool  # the ``ambient`` option
+    show_ambient: bool  # the ``ambient`` option is not False
+    escape: float  # area-weighted mean escape fraction of the patches that have shot
 
     @property
     def displayed(self) -> np.ndarray:
@@ -100,6 +112,7 @@ class ProgressiveSolution(Solution):
     unshot_radiosity: np.ndarray | None = None  # (n, 3) dB
     incident_power: np.ndarray | None = None  # (n, 3) H: power received before reflectance
     ambient: np.ndarray | None = None  # (3,)
+    escape: float = 0.0  # area-weighted mean escape fraction of the patches that have shot
     unshot: float = math.nan  # final unshot power / emitted power
     shots: int = 0
     batches: int = 0
@@ -136,7 +149,7 @@ def shooter_rays(tracer: Tracer, ids: np.ndarray, rays: int, seed: int):
     return tracer.rays(first, count, rays, seed)
 
 
-def _check(patches, tol, max_shots, rays, seed, batch, overshoot, frames, callback):
+def _check(patches, tol, max_shots, rays, seed, batch, overshoot, ambient, frames, callback):
     if not (tol > 0):
         raise DiffradError(f"--tol {tol}: must be positive")
     if max_shots is not None:
@@ -147,6 +160,8 @@ def _check(patches, tol, max_shots, rays, seed, batch, overshoot, frames, callba
     _positive_int(batch, "--batch")
     if not any(overshoot is o or (isinstance(o, str) and overshoot == o) for o in OVERSHOOT):
         raise DiffradError(f"--overshoot {overshoot!r}: choose False, True, 'gather' or 'ambient'")
+    if not any(ambient is a or (isinstance(a, str) and ambient == a) for a in AMBIENT):
+        raise DiffradError(f"--ambient {ambient!r}: choose False, True, 'cohen' or 'open'")
     if frames is not None:
         _positive_int(frames, "--frames")
         if callback is None:
@@ -166,7 +181,7 @@ def progressive(
     seed: int = 0,
     batch: int = DEFAULT_BATCH,
     overshoot: bool | str = False,
-    ambient: bool = True,
+    ambient: bool | str = True,
     frames: int | None = None,
     callback: Callable[[Frame], None] | None = None,
     show_progress: bool = False,
@@ -176,10 +191,12 @@ def progressive(
     ``max_shots`` defaults to ``DEFAULT_MAX_ITER`` sweeps (n shots each); 0 returns the
     initial state. With ``frames=K`` the ``callback`` gets a ``Frame`` after every K shots
     (batches are cut so that K divides the shot count exactly); without ``frames`` it is
-    called after every batch. ``ambient`` picks what ``Frame.displayed`` and
-    ``Solution.displayed`` show; ``radiosity`` never includes the ambient term."""
-    _check(patches, tol, max_shots, rays, seed, batch, overshoot, frames, callback)
+    called after every batch. ``ambient`` (True or "cohen": Cohen et al.'s term, "open": with
+    the measured escape, False: none) picks what ``Frame.displayed`` and ``Solution.displayed``
+    show; ``radiosity`` never includes an ambient term."""
+    _check(patches, tol, max_shots, rays, seed, batch, overshoot, ambient, frames, callback)
     mode = "gather" if overshoot is True else overshoot
+    open_ambient = ambient == "open"
     t0 = time.perf_counter()
     n = patches.n
     if max_shots is None:
@@ -193,23 +210,49 @@ def progressive(
     H = np.zeros((n, 3))
     shot_power, escaped = np.zeros(3), np.zeros(3)
     rho_avg = (area[:, None] * rho).sum(axis=0) / area.sum()
-    amb_factor = 1.0 / ((1.0 - rho_avg) * area.sum())  # R / sum A
+    escape = np.zeros(n)  # escape fraction of each patch's rays, known once it has shot
+    has_shot = np.zeros(n, dtype=bool)
+
+    def escape_estimate() -> float:
+        shot_area = area[has_shot].sum()
+        return float((area * escape)[has_shot].sum() / shot_area) if shot_area > 0 else 0.0
 
     def ambient_term() -> np.ndarray:
-        return amb_factor * (area[:, None] * dB).sum(axis=0)
+        """Cohen et al.'s R sum dB A / sum A, or with escape e: (1 - e) / (1 - (1 - e) rho)."""
+        keep = 1.0 - escape_estimate() if open_ambient else 1.0
+        return keep * (area[:, None] * dB).sum(axis=0) / ((1.0 - keep * rho_avg) * area.sum())
 
     def solution(status: str, shots: int, batches: int, hist) -> ProgressiveSolution:
         amb = ambient_term()
-        shown = B + rho * amb if ambient else B.copy()
+        shown = B + rho * amb if ambient is not False else B.copy()
         scale = float(E.max()) if total > 0 else 1.0
         return ProgressiveSolution(
-            B, "progressive", shots, float(np.abs(dB).max()) / scale, tuple(hist[0]), status,
-            time.perf_counter() - t0, displayed=shown, unshot_radiosity=dB, incident_power=H,
-            ambient=amb, unshot=hist[0][-1] if hist[0] else 0.0, shots=shots, batches=batches,
-            shot_power=shot_power, escaped_power=escaped, emitted_power=emitted, rays=rays,
-            seed=seed, batch=batch, overshoot=mode, history_shots=tuple(hist[1]),
-            history_residual=tuple(hist[2]), history_seconds=tuple(hist[3]),
-        )  # fmt: skip
+            B,
+            "progressive",
+            shots,
+            float(np.abs(dB).max()) / scale,
+            tuple(hist[0]),
+            status,
+            time.perf_counter() - t0,
+            displayed=shown,
+            unshot_radiosity=dB,
+            incident_power=H,
+            ambient=amb,
+            escape=escape_estimate(),
+            unshot=hist[0][-1] if hist[0] else 0.0,
+            shots=shots,
+            batches=batches,
+            shot_power=shot_power,
+            escaped_power=escaped,
+            emitted_power=emitted,
+            rays=rays,
+            seed=seed,
+            batch=batch,
+            overshoot=mode,
+            history_shots=tuple(hist[1]),
+            history_residual=tuple(hist[2]),
+            history_seconds=tuple(hist[3]),
+        )
 
     hist = ([], [], [], [])
     if total <= 0:
@@ -222,12 +265,14 @@ def progressive(
     bar = progress(
         None, desc="progressive", unit="shot", total=max_shots, disable=not show_progress
     )
+    # Per patch, kept up to date where dB changes: unshot power A sum_c |dB| and max_c |dB|.
+    power = area * np.abs(dB).sum(axis=1)
+    peak = np.abs(dB).max(axis=1)
     while True:
-        power = area * np.abs(dB).sum(axis=1)
         unshot = float(power.sum()) / total
         hist[0].append(unshot)
         hist[1].append(shots)
-        hist[2].append(float(np.abs(dB).max()) / scale)
+        hist[2].append(float(peak.max()) / scale)
         hist[3].append(time.perf_counter() - t0)
         if unshot < tol:
             status = "converged"
@@ -252,17 +297,26 @@ def progressive(
         dB[ids] -= amount
         per_ray = area[ids, None] * amount / rays  # (k, 3) power carried by each ray
         hits_per_shooter = valid.sum(axis=1)
+        escape[ids] = 1.0 - hits_per_shooter / rays
+        has_shot[ids] = True
+        # Incident power per receiver: rays of the batch summed per distinct receiver u, so
+        # that only the rows that change are touched (O(k rays) plus O(n) integer passes).
         receivers = hit[valid]
         owner = np.nonzero(valid)[0]
+        u = np.flatnonzero(np.bincount(receivers, minlength=n))
+        slot = np.searchsorted(u, receivers)
         incident = np.stack(
-            [np.bincount(receivers, per_ray[owner, c], minlength=n) for c in range(3)], axis=1
+            [np.bincount(slot, per_ray[owner, c], minlength=len(u)) for c in range(3)], axis=1
         )
-        H += incident
+        H[u] += incident
         shot_power += per_ray.sum(axis=0) * rays
         escaped += ((rays - hits_per_shooter)[:, None] * per_ray).sum(axis=0)
-        gain = rho * incident / area[:, None]
-        B += gain
-        dB += gain
+        gain = rho[u] * incident / area[u, None]
+        B[u] += gain
+        dB[u] += gain
+        for rows in (ids, u):
+            power[rows] = area[rows] * np.abs(dB[rows]).sum(axis=1)
+            peak[rows] = np.abs(dB[rows]).max(axis=1)
         shots += k
         batches += 1
         bar.update(k)
@@ -275,10 +329,11 @@ def progressive(
                     B.copy(),
                     B + rho * amb,
                     amb,
-                    float((area * np.abs(dB).sum(axis=1)).sum()) / total,
+                    float(power.sum()) / total,
                     escaped.copy(),
-                    ambient,
-                )  # fmt: skip
+                    ambient is not False,
+                    escape_estimate(),
+                )
             )
     bar.close()
     return solution(status, shots, batches, hist)

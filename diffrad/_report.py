@@ -42,14 +42,14 @@ def group_summary(patches: Patches, radiosity: np.ndarray | None = None) -> dict
     return out
 
 
-def modelled(patches: Patches, ff: FormFactors, solution: Solution) -> dict:
+def modelled(patches: Patches, ff: FormFactors | None, solution: Solution) -> dict:
     """What the run modelled, so a user can see no work was done that the scene did not need."""
     g = len(patches.shape_ids)
     lit = np.bincount(patches.shape, weights=solution.radiosity.sum(axis=1), minlength=g) > 0
     two_sided = np.bincount(patches.shape, weights=patches.patch_side < 0, minlength=g) > 0
     return {
         "colour_channels_solved": solution.channels,
-        "patch_pairs_with_transport": int(ff.nnz),
+        "patch_pairs_with_transport": None if ff is None else int(ff.nnz),
         "patch_pairs_possible": int(patches.n) ** 2,
         "two_sided_shapes": [s for s, t in zip(patches.shape_ids, two_sided, strict=True) if t],
         # Shapes that no light reaches, directly or by reflection: B = 0 on every patch.
@@ -62,26 +62,30 @@ def solve_report(
     scene_path: str,
     variant: str,
     patches: Patches,
-    ff: FormFactors,
+    ff: FormFactors | None,
     solution: Solution,
     options: dict,
     timings: dict,
     outputs: dict,
 ) -> dict:
-    row_sums = ff.row_sums()
+    if ff is None:  # progressive refinement: form factors traced per shot, never stored
+        ff_summary = {"method": "raytrace, on the fly (progressive)", "stored": False}
+    else:
+        row_sums = ff.row_sums()
+        ff_summary = {
+            "method": ff.method,
+            **ff.options,
+            "nonzeros": int(ff.nnz),
+            "row_sum_min": float(row_sums.min()),
+            "row_sum_mean": float(row_sums.mean()),
+        }
     return {
         "scene": scene_path,
         "variant": variant,
         "patches": int(patches.n),
         "triangles": int(len(patches.faces)),
         "max_edge": patches.max_edge,
-        "form_factors": {
-            "method": ff.method,
-            **ff.options,
-            "nonzeros": int(ff.nnz),
-            "row_sum_min": float(row_sums.min()),
-            "row_sum_mean": float(row_sums.mean()),
-        },
+        "form_factors": ff_summary,
         "solver": {
             "method": solution.method,
             "iterations": solution.iterations,

@@ -22,7 +22,10 @@ from ._formfactors import FormFactors
 from ._patches import Patches
 from ._progress import progress
 
-METHODS = ("jacobi", "gauss-seidel", "direct")
+METHODS = ("jacobi", "gauss-seidel", "direct")  # solve exactly the stored system F
+# Southwell (reciprocity columns) and progressive refinement (rays traced per shot) solve
+# F' = A^-1 F^T A, which equals F up to Monte-Carlo noise: see their modules.
+SOLVERS = (*METHODS, "southwell", "progressive")
 DIRECT_MAX_PATCHES = 6000  # dense n x n float64 LU: 288 MB and ~1e11 flops per channel here
 DEFAULT_TOL = 1e-6
 DEFAULT_MAX_ITER = 1000
@@ -117,7 +120,7 @@ def _blocks(indptr: np.ndarray, n: int, count: int):
     return [(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
 
 
-def _iterate(system: SparseSystem, step, tol: float, max_iter: int, show_progress: bool):
+def _iterate(system, step, tol: float, max_iter: int, show_progress: bool, frames, callback):
     scale = _max_abs(system.E)
     B = system.Value(system.E)
     history = []
@@ -130,6 +133,8 @@ def _iterate(system: SparseSystem, step, tol: float, max_iter: int, show_progres
         B = B_new
         history.append(delta)
         bar.set_postfix_str(f"residual {delta:.1e}", refresh=False)
+        if frames and callback is not None and len(history) % frames == 0:
+            callback(len(history), system.to_numpy(B))
         if delta <= tol:
             status = "converged"
             break
@@ -194,11 +199,21 @@ def solve(
     max_iter: int = DEFAULT_MAX_ITER,
     precision: str = "float32",
     blocks: int = DEFAULT_BLOCKS,
+    frames: int | None = None,
+    callback=None,
     show_progress: bool = False,
 ) -> Solution:
-    """Solve the radiosity system. Options are keyword-only; see ``METHODS``."""
-    if method not in METHODS:
-        raise DiffradError(f"--solver {method!r}: choose one of {', '.join(METHODS)}")
+    """Solve the radiosity system by ``method`` (one of ``SOLVERS``); options keyword-only.
+
+    ``frames=K`` calls ``callback(iteration, B)`` every K iterations (jacobi, gauss-seidel),
+    or ``callback(Frame)`` every K shots (progressive, with and without its ambient term).
+    Progressive refinement traces its own rays, the same ones as ``ff`` (rays and seed)."""
+    if method not in SOLVERS:
+        raise DiffradError(f"--solver {method!r}: choose one of {', '.join(SOLVERS)}")
+    if frames is not None and method in ("direct", "southwell"):
+        raise DiffradError(
+            f"--frames: applies to jacobi, gauss-seidel and progressive, not {method}"
+        )
     if not (tol > 0):
         raise DiffradError(f"--tol {tol}: must be positive")
     if precision not in ("float32", "float64"):
@@ -207,6 +222,16 @@ def solve(
         raise DiffradError(f"--max-iter {max_iter}: must be a positive integer")
     if ff.n != patches.n:
         raise DiffradError(f"form factors are for {ff.n} patches, the scene has {patches.n}")
+    if method == "southwell":
+        from ._southwell import southwell
+
+        return southwell(patches, ff, tol=tol, max_iter=max_iter, show_progress=show_progress)
+    if method == "progressive":
+        from ._progressive import progressive
+
+        return progressive(patches, tol=tol, max_shots=max_iter * patches.n, rays=ff.rays,
+                           seed=ff.seed, frames=frames, callback=callback,
+                           show_progress=show_progress)  # fmt: skip
     t0 = time.perf_counter()
     if not np.any(patches.emission > 0):
         zero = np.zeros((patches.n, 3))
@@ -226,7 +251,7 @@ def solve(
     else:
         system = SparseSystem(patches, ff, precision)
         step = system.apply if method == "jacobi" else _gauss_seidel_step(system, blocks)
-        Bd, history, status = _iterate(system, step, tol, max_iter, show_progress)
+        Bd, history, status = _iterate(system, step, tol, max_iter, show_progress, frames, callback)
         B = system.to_numpy(Bd)
         iterations = len(history)
     residual = relative_residual(patches, ff, B)

@@ -23,7 +23,9 @@ Convergence. In power P = A r the reciprocity update is P <- P - P_i e_i + diag(
 P_i, and every column of diag(rho) F^T sums to at most rho_max (rows of F sum to <= 1). Hence
 each step lowers the total unshot power sum_jc P_jc by at least (1 - rho_max) P_i, and since i
 carries the largest power, P_{k+1} <= (1 - (1 - rho_max) / n) P_k: a geometric decrease of at
-least a factor rho_max per n steps. Residuals stay >= 0 (all terms are non-negative).
+least a factor rho_max per n steps. Residuals stay >= 0 (all terms are non-negative). For
+``transpose`` the same holds only up to the Monte-Carlo non-reciprocity of F (column sums of
+diag(rho) F weighted by area need not be <= rho_max); it converges as fast in practice.
 
 Cost and comparison with the sweep-based solvers. A step is the O(row length) update above
 plus the choice of the next patch, an O(n) ``argmax`` in numpy (a C loop, no Python loop

@@ -63,11 +63,16 @@ class Tracer:
     def rays(self, first: int, count: int, rays: int, seed: int):
         """Rays of patches [first, first + count): stratified points and cosine directions."""
         idx = dr.arange(mi.UInt32, count * rays)
-        patch = mi.UInt32(first) + idx // rays
+        # Opaque scalars: one compiled kernel serves every chunk and seed (a literal would be
+        # baked into the kernel source and force a recompilation per chunk).
+        if not isinstance(first, mi.UInt32):
+            first = dr.opaque(mi.UInt32, first)
+        patch = first + idx // rays
         k = idx % rays
         key = patch * 4
-        r = [mi.sample_tea_float32(key + c, mi.UInt32(seed), 4) for c in range(4)]
-        perm_seed = mi.sample_tea_32(patch, mi.UInt32(seed ^ 0x9E3779B9), 4)[0]
+        seed_v = dr.opaque(mi.UInt32, seed)
+        r = [mi.sample_tea_float32(key + c, seed_v, 4) for c in range(4)]
+        perm_seed = mi.sample_tea_32(patch, seed_v ^ 0x9E3779B9, 4)[0]
         inv = 1.0 / rays
         # Position: rotated Hammersley point, warped onto the triangle (uniform in area).
         x1 = _frac((mi.Float(k) + 0.5) * inv + r[0])

@@ -253,3 +253,22 @@ def test_render_saved_solution_from_new_views(tmp_path, capsys, cornell_path):
     ]
     _one_line_error(*_run(capsys, *bad)[::2])
     _one_line_error(*_run(capsys, "render", str(tmp_path), "--out", str(tmp_path / "c.exr"))[::2])
+
+
+@pytest.mark.parametrize("solver", ["southwell", "progressive"])
+def test_southwell_and_progressive_from_the_cli(tmp_path, capsys, cornell_path, solver):
+    out = tmp_path / solver
+    frames = ["--frames", "400"] if solver == "progressive" else []
+    code, stdout, _ = _run(capsys, "solve", cornell_path, "--out", str(out), *FAST, "--spp", "2",
+                           "--solver", solver, *frames, "--json")  # fmt: skip
+    assert code == 0
+    report = json.loads(stdout)
+    assert report["solver"]["method"] == solver and report["solver"]["status"] == "converged"
+    if solver == "progressive":
+        assert report["form_factors"]["stored"] is False
+        # Every 400 shots, one image without and one with the ambient term.
+        assert (out / "frames" / "shot_000400.png").is_file()
+        assert (out / "frames" / "shot_000400_ambient.png").is_file()
+    code, _, err = _run(capsys, "solve", cornell_path, "--out", str(tmp_path / "x"), *FAST,
+                        "--solver", "southwell", "--frames", "2")  # fmt: skip
+    _one_line_error(code, err)

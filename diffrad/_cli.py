@@ -185,9 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--ambient",
         choices=("cohen", "open", "none"),
-        default="cohen",
-        help="progressive: ambient term for display (Cohen et al. 1988; 'open' corrects for "
-        "light escaping an open scene)",
+        default="open",
+        help="progressive: ambient term for display: 'open' (default) is Cohen et al.'s 1988 "
+        "term corrected for the light that escapes an open scene (equal in closed scenes); "
+        "'cohen' is the original",
     )
     s.add_argument(
         "--overshoot",

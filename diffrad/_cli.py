@@ -345,11 +345,12 @@ def _apply_quality(args, scene) -> None:
 
 def _form_factors(args, patches, method, options, timer, show):
     """Form factors from the cache (keyed by geometry and settings) or computed; (ff, cached)."""
-    from ._formfactors import compute_form_factors
+    from ._formfactors import compute_form_factors, effective_options
     from ._store import default_cache_dir, geometry_key, load_cached, store_cached
 
     cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
-    key = geometry_key(patches, method, options)
+    # The key includes the method's defaults: a changed default must not reuse old results.
+    key = geometry_key(patches, method, effective_options(method, options))
     ff = load_cached(cache_dir, key) if cache_dir else None
     if ff is not None:
         timer.times["form_factors"] = 0.0

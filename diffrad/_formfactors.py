@@ -14,7 +14,10 @@ import numpy as np
 from ._errors import DiffradError
 from ._ff_analytic import analytic
 from ._ff_disk import disk
-from ._ff_raytrace import DEFAULT_RAYS, raytrace
+from ._ff_hemicube import hemicube
+from ._ff_hemisphere import hemisphere
+from ._ff_raytrace import raytrace
+from ._ff_single_plane import single_plane
 from ._patches import Patches
 
 # Every method: fn(patches, *, show_progress, **options) -> (rows, cols, values of F_ij).
@@ -22,7 +25,26 @@ FORM_FACTOR_METHODS = {
     "raytrace": raytrace,  # Monte-Carlo, cosine-weighted rays (Nusselt's analogue)
     "analytic": analytic,  # Stokes/Lambert contour integral + shadow-ray visibility
     "disk": disk,  # Wallace et al. 1989: source samples as disks, one shadow ray each
+    "hemisphere": hemisphere,  # Nusselt's analogue on a deterministic stratified grid
+    "hemicube": hemicube,  # Cohen & Greenberg 1985: delta form factors, ray-cast item buffer
+    "single-plane": single_plane,  # Sillion & Puech 1989: one plane above the patch
 }
+
+
+def effective_options(method: str, options: dict) -> dict:
+    """The method's settings with its defaults filled in (what the result depends on)."""
+    import inspect
+
+    params = inspect.signature(FORM_FACTOR_METHODS[method]).parameters
+    full = {
+        k: p.default
+        for k, p in params.items()
+        if p.kind is p.KEYWORD_ONLY and k != "show_progress" and p.default is not p.empty
+    }
+    unknown = set(options) - set(full)
+    if unknown:
+        raise DiffradError(f"form-factor method {method!r} takes no option {sorted(unknown)}")
+    return {**full, **options}
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,9 +120,7 @@ def compute_form_factors(
     if method not in FORM_FACTOR_METHODS:
         names = ", ".join(FORM_FACTOR_METHODS)
         raise DiffradError(f"--form-factors {method!r}: choose one of {names}")
-    if method == "raytrace":
-        options.setdefault("rays", DEFAULT_RAYS)
-        options.setdefault("seed", 0)
+    options = effective_options(method, options)
     rows, cols, values = FORM_FACTOR_METHODS[method](
         patches, show_progress=show_progress, **options
     )

@@ -129,8 +129,8 @@ def _add_common(p, *, geometry: bool = True, variant: bool = True):
             "--quality",
             choices=("draft", "medium", "high"),
             default="medium",
-            help="preset for --max-edge and --rays (draft: diag/8, 256 rays; medium: diag/16, "
-            "1024 rays, the default; high: diag/32, 2048 rays); explicit options win",
+            help="preset for --max-edge and --rays (draft: diag/16, 128 rays; medium: diag/16, "
+            "1024 rays, the default; high: diag/32, 1024 rays); explicit options win",
         )
         p.add_argument(
             "--seed", type=_nonneg_int, default=0, metavar="S", help="random seed (default: 0)"

@@ -42,6 +42,12 @@ SETTINGS = {
     "analytic": [{"shadow_rays": 4}, {"shadow_rays": 16}, {"shadow_rays": 64}],
     "disk": [{"samples": 4}, {"samples": 16}, {"samples": 64}],
 }
+# On the Cornell box (3360 patches, ~5e6 candidate pairs) the pairwise methods cost
+# samples^2 or shadow_rays rays per pair: fewer settings there.
+CORNELL_SETTINGS = {
+    "analytic": [{"shadow_rays": 4}, {"shadow_rays": 16}],
+    "disk": [{"samples": 1}, {"samples": 4}],
+}
 CASES = {
     "C-11": (howell.parallel_rectangles_xml(1, 1, 1), howell.parallel_rectangles(1, 1, 1), 0.25),
     "C-14": (
@@ -127,7 +133,10 @@ def main() -> None:
                 scene = tmp / f"{case}.xml"
                 scene.write_text(howell.scene_xml(xml))
             for method in methods:
-                for options in SETTINGS[method]:
+                settings = SETTINGS[method]
+                if case == "cornell":
+                    settings = CORNELL_SETTINGS.get(method, settings)
+                for options in settings:
                     try:
                         wall, peak, matrix, data = run(scene, max_edge, method, options)
                     except RuntimeError as exc:

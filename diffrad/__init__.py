@@ -11,6 +11,7 @@ from ._formfactors import FORM_FACTOR_METHODS, FormFactors, compute_form_factors
 from ._llvm import find_libllvm
 from ._patches import Patches, make_patches
 from ._progressive import progressive
+from ._relight import LightBasis, light_basis
 from ._render import render, render_reference
 from ._scene import Scene, Shape, load_scene
 from ._solve import METHODS, SOLVERS, Solution, solve
@@ -28,6 +29,7 @@ __all__ = [
     "DiffradError",
     "FormFactors",
     "ImageError",
+    "LightBasis",
     "Patches",
     "Scene",
     "Shape",
@@ -36,6 +38,7 @@ __all__ = [
     "compute_form_factors",
     "error_image",
     "find_libllvm",
+    "light_basis",
     "load_scene",
     "make_patches",
     "render",

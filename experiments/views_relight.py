@@ -118,6 +118,15 @@ def main() -> None:
 
     t_full_in = min(_seconds(full)[1] for _ in range(2))
     t_relight_in = min(_seconds(relight)[1] for _ in range(2))
+    # With a light basis (one unit solution and image per emitter, made once), relighting
+    # new emitter strengths is a weighted sum of images: no solve, no render.
+    basis, t_basis = _seconds(
+        diffrad.light_basis, patches, ff,
+        render=lambda b: diffrad.render(patches, b, scene.mi_scene, show_progress=False),
+    )  # fmt: skip
+    (b_new, img_new), t_basis_relight = _seconds(basis.combine, {"light": (0.5, 1.0, 3.0)})
+    check = relight()
+    basis_err = diffrad.compare_images(img_new, check).relative_mse
 
     # Relighting as processes: a re-solve with cached form factors vs a full process.
     with tempfile.TemporaryDirectory() as tmp:
@@ -146,6 +155,10 @@ def main() -> None:
     print(f"| full pipeline in process (load to image) | {t_full_in:.2f} s |")
     print(f"| relit in process (solve + render, same F) | {t_relight_in:.2f} s |")
     print(f"| relighting speed-up in process | {t_full_in / t_relight_in:.1f}x (target >= 10) |")
+    print(f"| light basis, made once (1 solve + 1 render per emitter) | {t_basis:.2f} s |")
+    print(f"| relit from the light basis | {t_basis_relight * 1e3:.2f} ms |")
+    print(f"| relighting speed-up with the basis | {t_full_in / t_basis_relight:.0f}x |")
+    print(f"| basis image vs re-solved image, relative MSE | {basis_err:.1e} |")
     print(f"| full diffrad solve process | {t_full:.2f} s |")
     print(f"| relit solve process (cached form factors) | {t_relight:.2f} s |")
     print(f"| relighting speed-up as processes | {t_full / t_relight:.1f}x |")

@@ -57,11 +57,14 @@ def reference(scene: str, spp: int, out: Path) -> np.ndarray:
 def sweep(scene: str, ref: np.ndarray, out: Path, configs) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for edge_fraction, rays, tol, solver in configs:
+        for edge_fraction, rays, tol, solver, method in configs:
             h = scene_extent(scene) / edge_fraction
             argv = [EXE, "solve", scene, "--out", tmp, "--overwrite", "--quiet", "--no-cache",
-                    "--max-edge", f"{h:.6g}", "--rays", str(rays), "--tol", str(tol),
-                    "--solver", solver]  # fmt: skip
+                    "--max-edge", f"{h:.6g}", "--tol", str(tol), "--solver", solver]  # fmt: skip
+            if method == "raytrace":
+                argv += ["--rays", str(rays)]
+            else:  # rays stands for the method's resolution setting here
+                argv += ["--form-factors", method, "--resolution", str(rays)]
             seconds, peak = run(argv)
             report = json.loads((Path(tmp) / "report.json").read_text())
             err = compare_images(read_exr(str(Path(tmp) / "radiosity.exr")), ref).relative_mse
@@ -73,6 +76,7 @@ def sweep(scene: str, ref: np.ndarray, out: Path, configs) -> list[dict]:
                 "rays": rays,
                 "tol": tol,
                 "solver": solver,
+                "method": method,
                 "iterations": report["solver"]["iterations"],
                 "seconds": seconds,
                 "peak_mb": peak,
@@ -80,7 +84,7 @@ def sweep(scene: str, ref: np.ndarray, out: Path, configs) -> list[dict]:
                 **{f"t_{k}": v for k, v in report["timings_s"].items()},
             }
             rows.append(row)
-            print(f"  h=diag/{edge_fraction:<3g} n={row['patches']:<6d} rays={rays:<5d} "
+            print(f"  {method} h=diag/{edge_fraction:<3g} n={row['patches']:<6d} rays={rays:<5d} "
                   f"tol={tol:g} {solver}: {seconds:6.2f} s {peak:6.0f} MB relMSE {err:.2e}",
                   flush=True)  # fmt: skip
     return rows
@@ -125,9 +129,13 @@ def plot_tradeoff(path: Path, rad: list[dict], pt: list[dict], title: str) -> No
 
     fig, ax = plt.subplots(figsize=(6.4, 4.6), dpi=110)
     for frac in sorted({r["edge_fraction"] for r in rad}):
-        sel = [r for r in rad if r["edge_fraction"] == frac]
+        sel = [r for r in rad if r["edge_fraction"] == frac and r["method"] == "raytrace"]
         ax.scatter([r["seconds"] for r in sel], [r["rel_mse"] for r in sel],
                    label=f"radiosity, max edge = diag/{frac:g}")  # fmt: skip
+    for method in sorted({r["method"] for r in rad} - {"raytrace"}):
+        sel = [r for r in rad if r["method"] == method]
+        ax.scatter([r["seconds"] for r in sel], [r["rel_mse"] for r in sel], marker="x",
+                   label=f"{method}, diag/16")  # fmt: skip
     front = sorted(pareto(rad), key=lambda r: r["seconds"])
     ax.plot([r["seconds"] for r in front], [r["rel_mse"] for r in front], "k--", lw=0.8,
             label="radiosity Pareto front")  # fmt: skip
@@ -190,6 +198,11 @@ def main() -> None:
     ap.add_argument("--edge-fractions", default="8,16,32")
     ap.add_argument("--rays", default="128,512,2048")
     ap.add_argument("--tols", default="1e-3,1e-6")
+    ap.add_argument(
+        "--methods",
+        default="hemicube:32/64,hemisphere:16/32",
+        help="other form-factor methods as METHOD:RES/RES,...",
+    )
     ap.add_argument("--pt-spp", default="8,16,32,64,128,256,512")
     ap.add_argument("--scaling", action="store_true", help="also time n = 1e3 .. 5e4 patches")
     ap.add_argument("--scaling-fractions", default="8,16,32,64,128")
@@ -207,8 +220,13 @@ def main() -> None:
             [int(x) for x in args.rays.split(",")],
             [float(x) for x in args.tols.split(",")],
             ["jacobi"],
+            ["raytrace"],
         )
     )
+    # Other form-factor methods at their resolutions, at the default patch size and tol.
+    for spec in filter(None, args.methods.split(",")):
+        method, _, res = spec.partition(":")
+        configs += [(16.0, int(r), 1e-6, "jacobi", method) for r in res.split("/")]
     print("radiosity configurations:", flush=True)
     rad = sweep(args.scene, ref, out, configs)
     print("path tracer:", flush=True)
@@ -221,7 +239,8 @@ def main() -> None:
     for r in sorted(pareto(rad), key=lambda r: r["seconds"]):
         match = next((p for p in pt if p["rel_mse"] <= r["rel_mse"]), None)
         pt_s = f"{match['seconds']:.2f} ({match['spp']} spp)" if match else "not reached"
-        print(f"| diag/{r['edge_fraction']:g}, {r['rays']} rays, tol {r['tol']:g} | "
+        setting = "rays" if r["method"] == "raytrace" else f"{r['method']} resolution"
+        print(f"| diag/{r['edge_fraction']:g}, {r['rays']} {setting}, tol {r['tol']:g} | "
               f"{r['patches']} | {r['seconds']:.2f} | {r['peak_mb']:.0f} | {r['rel_mse']:.2e} | "
               f"{pt_s} |")  # fmt: skip
     print(f"\nwrote {out / 'tradeoff.csv'} and {out / 'tradeoff.png'}")

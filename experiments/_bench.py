@@ -21,3 +21,29 @@ def run_peak(argv: list[str]) -> tuple[float, float]:
     if int(code) != 0:
         raise RuntimeError(f"{' '.join(argv)} failed with exit code {code}")
     return float(seconds), int(kb) / 1024
+
+
+def _status_mb(key: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def peak_rss_mb() -> float:
+    """This process's resident-set high-water mark (Linux VmHWM)."""
+    return _status_mb("VmHWM")
+
+
+def rss_mb() -> float:
+    """This process's resident set now (Linux VmRSS)."""
+    return _status_mb("VmRSS")
+
+
+def reset_peak_rss() -> None:
+    try:  # Linux: "5" resets the resident-set high-water mark to the current resident set
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass

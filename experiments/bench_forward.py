@@ -25,26 +25,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from _bench import peak_rss_mb, reset_peak_rss  # noqa: E402
 
 import diffrad  # noqa: E402
 from diffrad._imageio import read_exr  # noqa: E402
 from diffrad._tracing import Tracer  # noqa: E402
-
-
-def peak_rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmHWM"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
-
-
-def reset_peak_rss() -> None:
-    try:  # Linux: "5" resets the resident-set high-water mark of this process
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-    except OSError:
-        pass
 
 
 def timed(fn, *args, repeat=1, **kwargs):

@@ -41,6 +41,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from _bench import peak_rss_mb, reset_peak_rss, rss_mb  # noqa: E402
 
 import diffrad  # noqa: E402
 from diffrad._progressive import progressive  # noqa: E402
@@ -55,27 +58,6 @@ FRONT_WALL = (
 
 # ---------------------------------------------------------------------------------------------
 # Helpers
-
-
-def peak_rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmHWM"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
-
-
-def reset_peak_rss() -> None:
-    with open("/proc/self/clear_refs", "w") as f:  # Linux: "5" resets VmHWM to VmRSS
-        f.write("5")
 
 
 def closed_cornell(out: Path) -> str:

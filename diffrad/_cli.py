@@ -288,6 +288,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--overwrite", action="store_true", help="replace an existing FILE.exr")
     _add_common(v, geometry=False)
 
+    from ._cli_fit import add_fit_parser  # imports this module's helpers: import late
+
+    add_fit_parser(sub)
+
     c = sub.add_parser(
         "compare",
         help="error of an image against a reference",
@@ -652,7 +656,14 @@ def _cmd_compare(args) -> int:
     return 0
 
 
+def _cmd_fit(args) -> int:
+    from ._cli_fit import cmd_fit
+
+    return cmd_fit(args)
+
+
 _COMMANDS = {
+    "fit": _cmd_fit,
     "solve": _cmd_solve,
     "form-factors": _cmd_form_factors,
     "reference": _cmd_reference,

@@ -83,6 +83,9 @@ def mitsuba_baseline(scene_path, target, truth_L, *, spp, lr, max_iters, max_sec
         values.append(value.tolist())
         if times[-1] > max_seconds:
             break
+        reached = [k for k, e in enumerate(errors) if e <= 0.01]
+        if reached and len(errors) - reached[0] > 20:  # 20 more: does it stay there?
+            break
     return times, errors, values
 
 
@@ -108,6 +111,7 @@ def main() -> None:
     ap.add_argument("--mitsuba-iters", type=int, default=400)
     ap.add_argument("--mitsuba-seconds", type=float, default=900.0)
     ap.add_argument("--skip-mitsuba", action="store_true")
+    ap.add_argument("--reuse-targets", action="store_true", help="read cached targets")
     ap.add_argument("--out", default=str(ROOT / "out" / "inverse_emission"))
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
@@ -122,17 +126,26 @@ def main() -> None:
     scene = diffrad.load_scene(scene_path)
     results: dict = {"config": vars(args), "device": "CPU (llvm_ad_rgb)"}
 
-    # -- targets
+    # -- targets (cached in --out: rendering 1024 spp is the slowest step here)
+    from diffrad._imageio import read_exr, write_exr
+
     targets, target_times = {}, {}
     for k, spp in enumerate(spps):
+        seed = (1 << 20) + 7919 * k
+        cached = os.path.join(args.out, f"target_{args.size}px_{spp}spp_seed{seed}.exr")
         t = time.perf_counter()
-        targets[spp] = diffrad.render_reference(
-            scene.mi_scene, spp=spp, seed=(1 << 20) + 7919 * k, show_progress=False
-        )
+        if args.reuse_targets and os.path.isfile(cached):
+            targets[spp] = read_exr(cached)
+        else:
+            targets[spp] = diffrad.render_reference(
+                scene.mi_scene, spp=spp, seed=seed, show_progress=False
+            )
+            write_exr(cached, targets[spp])
         target_times[spp] = time.perf_counter() - t
         print(f"target {spp:5d} spp: {target_times[spp]:.1f} s", flush=True)
+    results["target_seconds"] = target_times
 
-    # -- diffrad: setup once
+    # -- diffrad: setup once (patches, form factors, camera weights: smooth and flat)
     timings = {}
     t = time.perf_counter()
     patches = diffrad.make_patches(scene, max_edge=args.max_edge)
@@ -141,9 +154,17 @@ def main() -> None:
     ff = diffrad.compute_form_factors(patches, rays=args.rays, show_progress=False)
     dr.sync_thread()
     timings["form_factors"] = time.perf_counter() - t
-    t = time.perf_counter()
-    problem = fit_problem(scene, patches=patches, form_factors=ff, spp=args.camera_spp)
-    timings["camera_weights"] = time.perf_counter() - t
+    problems = {}
+    for shading in ("smooth", "flat"):
+        t = time.perf_counter()
+        problems[shading] = fit_problem(
+            scene,
+            patches=patches,
+            form_factors=ff,
+            spp=args.camera_spp,
+            smooth=shading == "smooth",
+        )
+        timings[f"camera_weights_{shading}"] = time.perf_counter() - t
     light = patches.shape == patches.shape_ids.index(LIGHT)
     wall = patches.shape == patches.shape_ids.index(WALL)
     E_true = patches.emission[light & (patches.patch_side > 0)][0]
@@ -151,71 +172,91 @@ def main() -> None:
     results["truth"] = {"emission": E_true.tolist(), "reflectance": rho_true.tolist()}
     results["setup_s"] = timings
     results["patches"] = patches.n
+    results["form_factor_nnz"] = ff.nnz
     print(f"{patches.n} patches, {ff.nnz} form factors; setup {timings}", flush=True)
-    start = dict(
+    tol = dict(rtol=args.rtol, atol=args.rtol, solver=args.solver)
+    joint = dict(
+        fit_emission=[LIGHT],
+        fit_reflectance=[WALL],
         initial_emission={LIGHT: [E0] * 3},
         initial_reflectance={WALL: [RHO0] * 3},
-        rtol=args.rtol,
-        atol=args.rtol,
+        **tol,
     )
-    joint = dict(fit_emission=[LIGHT], fit_reflectance=[WALL], solver=args.solver)
+    emission = dict(fit_emission=[LIGHT], initial_emission={LIGHT: [E0] * 3}, **tol)
+    reflectance = dict(fit_reflectance=[WALL], initial_reflectance={WALL: [RHO0] * 3}, **tol)
 
-    # Warm-up: JAX compiles the optimiser once per problem structure and options (reported
-    # apart): the same call on the first target.
+    def staged(problem, target):
+        """E from all pixels; then rho from the wall's own pixels with that E."""
+        r1 = fit(problem, target, **emission)
+        mask = problem.shape_pixels(WALL)
+        r2 = fit(problem.with_values(r1), target, mask=mask, **reflectance)
+        return r1, r2
+
+    # Warm-up: JAX compiles the optimiser once per problem structure and options; the
+    # compile time is reported apart, the fits below reuse it.
     t = time.perf_counter()
-    fit(problem, targets[spps[0]], **joint, **start)
+    for problem in problems.values():
+        fit(problem, targets[spps[0]], **joint)
+        staged(problem, targets[spps[0]])
     results["compile_s"] = time.perf_counter() - t
 
     rows = []
     for spp in spps:
-        res = fit(problem, targets[spp], **joint, **start)
+        res = fit(problems["smooth"], targets[spp], **joint)
         row = {
             "spp": spp,
-            "status": res.status,
-            "iterations": res.iterations,
-            "seconds": res.seconds,
-            "solves": res.solves,
-            "emission": res.emission(LIGHT).tolist(),
-            "reflectance": res.reflectance(WALL).tolist(),
-            "emission_error": rel_err(res.emission(LIGHT), E_true),
-            "reflectance_error": rel_err(res.reflectance(WALL), rho_true),
-            "emission_sigma": list(res.parameters[0].uncertainty),
-            "reflectance_sigma": list(res.parameters[1].uncertainty),
-            "residual_rms": res.residual_rms,
+            "joint": {
+                "status": res.status,
+                "iterations": res.iterations,
+                "seconds": res.seconds,
+                "emission": res.emission(LIGHT).tolist(),
+                "reflectance": res.reflectance(WALL).tolist(),
+                "emission_error": rel_err(res.emission(LIGHT), E_true),
+                "reflectance_error": rel_err(res.reflectance(WALL), rho_true),
+                "emission_sigma": list(res.parameters[0].uncertainty),
+                "reflectance_sigma": list(res.parameters[1].uncertainty),
+            },
         }
+        for shading, problem in problems.items():
+            r1, r2 = staged(problem, targets[spp])
+            row[f"staged_{shading}"] = {
+                "status": [r1.status, r2.status],
+                "iterations": r1.iterations + r2.iterations,
+                "seconds": r1.seconds + r2.seconds,
+                "emission_seconds": r1.seconds,
+                "emission_iterations": r1.iterations,
+                "emission": r1.emission(LIGHT).tolist(),
+                "reflectance": r2.reflectance(WALL).tolist(),
+                "emission_error": rel_err(r1.emission(LIGHT), E_true),
+                "reflectance_error": rel_err(r2.reflectance(WALL), rho_true),
+                "emission_sigma": list(r1.parameters[0].uncertainty),
+                "reflectance_sigma": list(r2.parameters[0].uncertainty),
+            }
         rows.append(row)
         print(
-            f"diffrad {spp:5d} spp: E err {row['emission_error']:.4f}, rho err "
-            f"{row['reflectance_error']:.4f}, {res.iterations} it, {res.seconds:.1f} s",
+            f"diffrad {spp:5d} spp: "
+            + ", ".join(
+                f"{k} E {v['emission_error']:.4f} rho {v['reflectance_error']:.4f} "
+                f"({v['iterations']} it, {v['seconds']:.1f} s)"
+                for k, v in row.items()
+                if k != "spp"
+            ),
             flush=True,
         )
     results["diffrad"] = rows
 
-    # Emission only (the baseline's unknowns), on the 256-spp target (or the largest below).
+    # Emission only (the baseline's unknowns) on the 256-spp target: stage 1 above.
     ref_spp = 256 if 256 in targets else max(targets)
-    only = dict(
-        fit_emission=[LIGHT],
-        solver=args.solver,
-        initial_emission={LIGHT: [E0] * 3},
-        rtol=args.rtol,
-        atol=args.rtol,
-    )
-    t = time.perf_counter()
-    fit(problem, targets[spps[0]], **only)  # warm-up (compile) on another target
-    compile_e = time.perf_counter() - t
-    res_e = fit(problem, targets[ref_spp], **only)
-    setup = timings["patches"] + timings["form_factors"] + timings["camera_weights"]
+    row = next(r for r in rows if r["spp"] == ref_spp)["staged_smooth"]
+    setup = timings["patches"] + timings["form_factors"] + timings["camera_weights_smooth"]
     results["diffrad_emission_only"] = {
         "spp": ref_spp,
-        "status": res_e.status,
-        "iterations": res_e.iterations,
-        "fit_seconds": res_e.seconds,
-        "compile_seconds": compile_e,
+        "iterations": row["emission_iterations"],
+        "fit_seconds": row["emission_seconds"],
         "setup_seconds": setup,
-        "emission": res_e.emission(LIGHT).tolist(),
-        "emission_error": rel_err(res_e.emission(LIGHT), E_true),
+        "emission": row["emission"],
+        "emission_error": row["emission_error"],
     }
-    print(f"diffrad emission-only: {results['diffrad_emission_only']}", flush=True)
 
     # -- Mitsuba's own inverse rendering on the same target
     if not args.skip_mitsuba:
@@ -257,47 +298,55 @@ def main() -> None:
 
 
 def write_table(r: dict, path: str) -> None:
+    c = r["config"]
     lines = [
-        f"Cornell box, {r['config']['size']}x{r['config']['size']} film, {r['patches']} "
-        f"patches, {r['config']['rays']} rays; {r['device']}.",
-        f"Setup once: {r['setup_s']}; JAX compile (first fit): {r['compile_s']:.1f} s.",
+        f"Cornell box, {c['size']}x{c['size']} film, {r['patches']} patches, {c['rays']} "
+        f"rays, {c['solver']}; {r['device']}. Errors: max over RGB of |fit / truth - 1|.",
+        f"Setup once (s): {json.dumps({k: round(v, 2) for k, v in r['setup_s'].items()})}; "
+        f"JAX compile of the fits (once): {r['compile_s']:.1f} s.",
         "",
-        "| target spp | E error (max RGB) | rho error (max RGB) | iterations | fit time (s) |"
-        " status |",
-        "|---:|---:|---:|---:|---:|---|",
+        "| target spp | joint: E | joint: rho | staged: E | staged: rho | staged flat: E |"
+        " staged flat: rho | iterations (joint / staged) | fit s (joint / staged) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in r["diffrad"]:
+        j, s, f = row["joint"], row["staged_smooth"], row["staged_flat"]
         lines.append(
-            f"| {row['spp']} | {100 * row['emission_error']:.2f} % | "
-            f"{100 * row['reflectance_error']:.2f} % | {row['iterations']} | "
-            f"{row['seconds']:.1f} | {row['status']} |"
+            f"| {row['spp']} | {100 * j['emission_error']:.2f} % | "
+            f"{100 * j['reflectance_error']:.2f} % | {100 * s['emission_error']:.2f} % | "
+            f"{100 * s['reflectance_error']:.2f} % | {100 * f['emission_error']:.2f} % | "
+            f"{100 * f['reflectance_error']:.2f} % | {j['iterations']} / {s['iterations']} | "
+            f"{j['seconds']:.1f} / {s['seconds']:.1f} |"
         )
     e = r["diffrad_emission_only"]
     lines += [
         "",
+        "joint: light E and red-wall rho together, all pixels. staged: E from all pixels, "
+        "then rho from the red wall's own pixels (``FitProblem.shape_pixels``) with that E. "
+        "smooth/flat: the model image's shading (Gouraud is diffrad.render's default).",
+        "",
         f"Emission only, {e['spp']}-spp target: error {100 * e['emission_error']:.2f} %, "
         f"{e['iterations']} iterations, fit {e['fit_seconds']:.1f} s (+ setup "
-        f"{e['setup_seconds']:.1f} s, + compile {e['compile_seconds']:.1f} s).",
+        f"{e['setup_seconds']:.1f} s, JAX compile apart).",
     ]
     if "mitsuba" in r:
         m = r["mitsuba"]
         t1 = m["time_to_1pct"]
+        reached = (
+            f"1 % after {m['iterations_to_1pct']} iterations, {t1:.1f} s; "
+            if t1
+            else "never within 1 %; "
+        )
         lines.append(
-            f"Mitsuba prb + Adam (lr {m['lr']}, {m['spp_per_iteration']} spp/iteration): "
-            + (
-                f"1 % after {m['iterations_to_1pct']} iterations, {t1:.1f} s; "
-                if t1
-                else "never within 1 %; "
-            )
-            + f"{m['iterations']} iterations in {m['seconds']:.1f} s, final error "
-            f"{100 * m['final_error']:.2f} %."
+            f"Mitsuba prb + Adam (lr {m['lr']}, {m['spp_per_iteration']} spp/iteration), same "
+            f"target and start: {reached}{m['iterations']} iterations in {m['seconds']:.1f} s, "
+            f"final error {100 * m['final_error']:.2f} %."
         )
         if t1:
             total = e["fit_seconds"] + e["setup_seconds"]
             lines.append(
-                f"Speed-up to 1 %: {t1 / e['fit_seconds']:.1f}x (fit only), "
-                f"{t1 / total:.1f}x (fit + setup), "
-                f"{t1 / (total + e['compile_seconds']):.1f}x (fit + setup + compile)."
+                f"Speed-up to 1 %: {t1 / e['fit_seconds']:.1f}x (diffrad fit only), "
+                f"{t1 / total:.1f}x (fit + setup)."
             )
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -312,21 +361,24 @@ def plot(r: dict, path: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
     spp = [row["spp"] for row in r["diffrad"]]
     ax = axes[0]
-    ax.loglog(
-        spp, [100 * row["emission_error"] for row in r["diffrad"]], "o-", label="light emission"
-    )
-    ax.loglog(
-        spp,
-        [100 * row["reflectance_error"] for row in r["diffrad"]],
-        "s-",
-        label="red-wall reflectance",
-    )
+    for key, style in (("joint", "-"), ("staged_smooth", "--"), ("staged_flat", ":")):
+        for q, marker, color, name in (
+            ("emission_error", "o", "C0", "light E"),
+            ("reflectance_error", "s", "C1", "red-wall rho"),
+        ):
+            ax.loglog(
+                spp,
+                [100 * row[key][q] for row in r["diffrad"]],
+                marker + style,
+                color=color,
+                label=f"{name}, {key}",
+            )
     ax.axhline(1, color="grey", lw=0.8, ls="--")
     ax.axhline(2, color="grey", lw=0.8, ls=":")
     ax.set_xlabel("target samples per pixel")
     ax.set_ylabel("max RGB relative error (%)")
     ax.set_title("diffrad fit vs target noise")
-    ax.legend()
+    ax.legend(fontsize=7)
     ax = axes[1]
     if "mitsuba" in r:
         m = r["mitsuba"]

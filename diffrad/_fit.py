@@ -80,8 +80,9 @@ class FitProblem:
         return FitProblem(result.apply(self.patches), self.form_factors, self.cameras, self._cache)
 
     def shape_pixels(self, shape_id: str, *, sensor: int = 0, fraction: float = 0.99):
-        """(H, W) bool: pixels of sensor ``sensor`` whose value comes at least ``fraction``
-        from the patches of shape ``shape_id`` (a mask for fitting that shape alone)."""
+        """(H, W) bool: pixels of sensor ``sensor`` whose weights (P's row: filter footprint
+        and shading) lie at least ``fraction`` on the patches of shape ``shape_id``: a mask
+        for fitting that shape's reflectance on its own pixels."""
         from ._adjoint import shape_map
 
         indicator = np.zeros((self.patches.n, 3))

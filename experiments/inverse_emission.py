@@ -83,8 +83,7 @@ def mitsuba_baseline(scene_path, target, truth_L, *, spp, lr, max_iters, max_sec
         values.append(value.tolist())
         if times[-1] > max_seconds:
             break
-        reached = [k for k, e in enumerate(errors) if e <= 0.01]
-        if reached and len(errors) - reached[0] > 20:  # 20 more: does it stay there?
+        if len(errors) >= 20 and max(errors[-20:]) <= 0.01:  # within 1 % for 20 in a row
             break
     return times, errors, values
 
@@ -193,12 +192,16 @@ def main() -> None:
         return r1, r2
 
     # Warm-up: JAX compiles the optimiser once per problem structure and options; the
-    # compile time is reported apart, the fits below reuse it.
+    # compile time is reported apart, the fits below reuse it. The emission-only structure
+    # (the baseline's unknowns) is timed on its own.
+    t = time.perf_counter()
+    fit(problems["smooth"], targets[spps[0]], **emission)
+    results["compile_emission_s"] = time.perf_counter() - t
     t = time.perf_counter()
     for problem in problems.values():
         fit(problem, targets[spps[0]], **joint)
         staged(problem, targets[spps[0]])
-    results["compile_s"] = time.perf_counter() - t
+    results["compile_s"] = time.perf_counter() - t + results["compile_emission_s"]
 
     rows = []
     for spp in spps:
@@ -254,6 +257,7 @@ def main() -> None:
         "iterations": row["emission_iterations"],
         "fit_seconds": row["emission_seconds"],
         "setup_seconds": setup,
+        "compile_seconds": results["compile_emission_s"],
         "emission": row["emission"],
         "emission_error": row["emission_error"],
     }
@@ -271,6 +275,9 @@ def main() -> None:
             max_seconds=args.mitsuba_seconds,
         )
         t1 = first_below(times, errors, 0.01)
+        above = [k for k, e in enumerate(errors) if e > 0.01]
+        settled = None if not above else above[-1] + 1  # index from which it stays <= 1 %
+        t_stay = times[settled] if settled is not None and settled < len(times) else None
         results["mitsuba"] = {
             "spp_per_iteration": args.mitsuba_spp,
             "lr": args.mitsuba_lr,
@@ -278,6 +285,8 @@ def main() -> None:
             "seconds": times[-1],
             "time_to_1pct": t1,
             "iterations_to_1pct": None if t1 is None else times.index(t1) + 1,
+            "time_to_stay_1pct": t_stay,
+            "iterations_to_stay_1pct": None if t_stay is None else settled + 1,
             "final_error": errors[-1],
             "best_error": min(errors),
             "times": times,
@@ -327,27 +336,34 @@ def write_table(r: dict, path: str) -> None:
         "",
         f"Emission only, {e['spp']}-spp target: error {100 * e['emission_error']:.2f} %, "
         f"{e['iterations']} iterations, fit {e['fit_seconds']:.1f} s (+ setup "
-        f"{e['setup_seconds']:.1f} s, JAX compile apart).",
+        f"{e['setup_seconds']:.1f} s; + JAX compile of this fit {e['compile_seconds']:.1f} s "
+        "on a first run).",
     ]
     if "mitsuba" in r:
         m = r["mitsuba"]
-        t1 = m["time_to_1pct"]
+        t1, ts = m["time_to_1pct"], m["time_to_stay_1pct"]
         reached = (
-            f"1 % after {m['iterations_to_1pct']} iterations, {t1:.1f} s; "
+            f"first within 1 % after {m['iterations_to_1pct']} iterations, {t1:.1f} s; "
             if t1
             else "never within 1 %; "
+        ) + (
+            f"within 1 % from then on after {m['iterations_to_stay_1pct']} iterations, {ts:.1f} s; "
+            if ts
+            else "does not stay within 1 %; "
         )
         lines.append(
             f"Mitsuba prb + Adam (lr {m['lr']}, {m['spp_per_iteration']} spp/iteration), same "
             f"target and start: {reached}{m['iterations']} iterations in {m['seconds']:.1f} s, "
             f"final error {100 * m['final_error']:.2f} %."
         )
-        if t1:
-            total = e["fit_seconds"] + e["setup_seconds"]
-            lines.append(
-                f"Speed-up to 1 %: {t1 / e['fit_seconds']:.1f}x (diffrad fit only), "
-                f"{t1 / total:.1f}x (fit + setup)."
-            )
+        for name, tm in (("first within 1 %", t1), ("staying within 1 %", ts)):
+            if tm:
+                total = e["fit_seconds"] + e["setup_seconds"]
+                lines.append(
+                    f"Speed-up, Mitsuba {name} over diffrad: {tm / e['fit_seconds']:.1f}x (fit "
+                    f"only), {tm / total:.1f}x (fit + setup), "
+                    f"{tm / (total + e['compile_seconds']):.1f}x (fit + setup + compile)."
+                )
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
 

@@ -38,8 +38,14 @@ def _gamma(k: int, u: float = U32) -> float:
     return k * u / (1 - k * u)
 
 
-def _small_xml(src: str, *, size: int = 64, spp: int = 16, rfilter: str = "gaussian",
-               second_sensor: bool = False) -> str:  # fmt: skip
+def _small_xml(
+    src: str,
+    *,
+    size: int = 64,
+    spp: int = 16,
+    rfilter: str = "gaussian",
+    second_sensor: bool = False,
+) -> str:
     xml = open(src).read()
     xml = xml.replace('name="width" value="256"', f'name="width" value="{size}"')
     xml = xml.replace('name="height" value="256"', f'name="height" value="{size}"')
@@ -207,11 +213,13 @@ def test_recovery_from_the_float32_render_is_first_order_exact(problem, small, t
     from diffrad._jax import JaxModel
 
     model = JaxModel(
-        problem.radiosity_fn(), problem.jax_cameras(),
+        problem.radiosity_fn(),
+        problem.jax_cameras(),
         shape_map(problem.patches, ["light"], front_only=True),
         shape_map(problem.patches, ["red-wall"]),
-        problem.patches.emission, problem.patches.reflectance,
-    )  # fmt: skip
+        problem.patches.emission,
+        problem.patches.reflectance,
+    )
     r0, J = (np.asarray(a) for a in _residual_jacobian(jax.numpy.asarray(theta), model, data, 3))
     predicted = -np.linalg.lstsq(J, r0, rcond=None)[0]
     # Second order: |Delta|^2 relative, Delta ~ 1e-6 here, plus the optimiser's stopping
@@ -250,11 +258,13 @@ def test_recovery_from_a_path_traced_target(problem, small, truth):
         ),
     )
     model = JaxModel(
-        problem.radiosity_fn(), problem.jax_cameras(),
+        problem.radiosity_fn(),
+        problem.jax_cameras(),
         shape_map(problem.patches, ["light"], front_only=True),
         shape_map(problem.patches, ["red-wall"]),
-        problem.patches.emission, problem.patches.reflectance,
-    )  # fmt: skip
+        problem.patches.emission,
+        problem.patches.reflectance,
+    )
     r0, J = (np.asarray(a) for a in _residual_jacobian(jax.numpy.asarray(theta), model, data, 3))
     pinv = np.linalg.pinv(J)
     d = -r0  # target - model at theta*
@@ -359,13 +369,31 @@ def test_cli_fit_writes_outputs_and_fitted_scene(cli, tiny, tmp_path):
     scene_path, target_path, target = tiny
     out = tmp_path / "fit"
     code, stdout, err = cli(
-        "fit", scene_path, "--target", target_path, "--fit", "emission:light",
-        "--fit", "reflectance:red-wall,floor", "--solver", "gauss-newton", "--out", out,
-        *FAST, "--json",
-    )  # fmt: skip
+        "fit",
+        scene_path,
+        "--target",
+        target_path,
+        "--fit",
+        "emission:light",
+        "--fit",
+        "reflectance:red-wall,floor",
+        "--solver",
+        "gauss-newton",
+        "--out",
+        out,
+        *FAST,
+        "--json",
+    )
     assert code == 0, err
-    for name in ("fit.json", "fitted.xml", "fitted.exr", "fitted.png", "residual.exr",
-                 "residual.png", "convergence.csv"):  # fmt: skip
+    for name in (
+        "fit.json",
+        "fitted.xml",
+        "fitted.exr",
+        "fitted.png",
+        "residual.exr",
+        "residual.png",
+        "convergence.csv",
+    ):
         assert (out / name).is_file(), name
     report = json.loads((out / "fit.json").read_text())
     assert json.loads(stdout) == report
@@ -374,9 +402,10 @@ def test_cli_fit_writes_outputs_and_fitted_scene(cli, tiny, tmp_path):
     light_e = params[("light", "emission")]
     np.testing.assert_allclose(light_e["radiance"], [18.387, 13.9873, 6.75357], rtol=1e-5)
     np.testing.assert_allclose(
-        params[("red-wall", "reflectance")]["value"], [0.570068, 0.0430135, 0.0443706],
+        params[("red-wall", "reflectance")]["value"],
+        [0.570068, 0.0430135, 0.0443706],
         rtol=1e-5,
-    )  # fmt: skip
+    )
     np.testing.assert_allclose(read_exr(str(out / "fitted.exr")), target, rtol=1e-5, atol=1e-7)
     lines = (out / "convergence.csv").read_text().splitlines()
     assert lines[0] == "step,loss,loss_accepted,solves" and len(lines) >= 2
@@ -389,9 +418,10 @@ def test_cli_fit_writes_outputs_and_fitted_scene(cli, tiny, tmp_path):
     for sid in ("light", "red-wall", "floor", "ceiling"):
         k = patches.shape_ids.index(sid)
         np.testing.assert_allclose(
-            patches.reflectance[patches.shape == k], orig.reflectance[orig.shape == k],
+            patches.reflectance[patches.shape == k],
+            orig.reflectance[orig.shape == k],
             rtol=1e-5,
-        )  # fmt: skip
+        )
         np.testing.assert_allclose(
             patches.emission[patches.shape == k], orig.emission[orig.shape == k], rtol=1e-5
         )
@@ -449,9 +479,12 @@ def test_cli_fit_errors(cli, tiny, tmp_path, argv, needle):
 
     Image.fromarray(np.zeros((5, 7), dtype=np.uint8)).save(tmp_path / "mask.png")
     files = {
-        "SMALL": tmp_path / "small.exr", "NAN": tmp_path / "nan.exr", "TARGET": target_path,
-        "MISSING": tmp_path / "missing.exr", "MASK": tmp_path / "mask.png",
-    }  # fmt: skip
+        "SMALL": tmp_path / "small.exr",
+        "NAN": tmp_path / "nan.exr",
+        "TARGET": target_path,
+        "MISSING": tmp_path / "missing.exr",
+        "MASK": tmp_path / "mask.png",
+    }
     argv = [str(files.get(a, a)) for a in argv]
     if "--fit" not in argv:
         argv += ["--fit", "emission:light"]
@@ -459,3 +492,38 @@ def test_cli_fit_errors(cli, tiny, tmp_path, argv, needle):
     _one_line_error(code, err)
     assert needle in err, err
     assert not (tmp_path / "o").exists()  # nothing written, nothing expensive done
+
+
+def test_staged_fit_helpers(problem, truth):
+    """``shape_pixels``: pixels whose value comes (>= 99 %) from one shape; ``with_values``:
+    the problem with a fit's values substituted, sharing form factors and cameras."""
+    target = problem.cameras[0].image(_exact_radiosity(problem))
+    mask = problem.shape_pixels("red-wall")
+    assert 0 < mask.sum() < mask.size
+    # At most 1 % of those pixels' weights lie on other shapes (image of an indicator).
+    p = problem.patches
+    red = (p.shape == p.shape_ids.index("red-wall"))[:, None]
+    cam = problem.cameras[0]
+    share_other = cam.image(np.where(red, 0.0, 1.0) * np.ones((p.n, 3)))[mask]
+    total = cam.image(np.ones((p.n, 3)))[mask]
+    assert np.all(share_other <= (0.01 + 1e-12) * total)
+    res = fit(
+        problem, [target], fit_emission=["light"], **{"initial_emission": START["initial_emission"]}
+    )
+    staged = problem.with_values(res)
+    assert staged.form_factors is problem.form_factors and staged.cameras is problem.cameras
+    np.testing.assert_allclose(
+        staged.patches.emission[(p.shape == p.shape_ids.index("light")) & (p.patch_side > 0)],
+        np.broadcast_to(
+            res.emission("light"),
+            (int(((p.shape == p.shape_ids.index("light")) & (p.patch_side > 0)).sum()), 3),
+        ),
+    )
+    res2 = fit(
+        staged,
+        [target],
+        fit_reflectance=["red-wall"],
+        mask=mask,
+        initial_reflectance=START["initial_reflectance"],
+    )
+    np.testing.assert_allclose(res2.reflectance("red-wall"), truth[1], rtol=1e-6)

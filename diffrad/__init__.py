@@ -7,6 +7,7 @@ Pipeline: ``load_scene`` -> ``make_patches`` -> ``compute_form_factors`` -> ``so
 from ._compare import REL_EPSILON, ImageError, compare_images, error_image
 from ._errors import DiffradError
 from ._ff_raytrace import DEFAULT_RAYS
+from ._fit import FitResult, fit, fit_problem
 from ._formfactors import FORM_FACTOR_METHODS, FormFactors, compute_form_factors
 from ._llvm import find_libllvm
 from ._patches import Patches, make_patches
@@ -27,6 +28,7 @@ __all__ = [
     "SOLVERS",
     "REL_EPSILON",
     "DiffradError",
+    "FitResult",
     "FormFactors",
     "ImageError",
     "LightBasis",
@@ -38,6 +40,8 @@ __all__ = [
     "compute_form_factors",
     "error_image",
     "find_libllvm",
+    "fit",
+    "fit_problem",
     "light_basis",
     "load_scene",
     "make_patches",

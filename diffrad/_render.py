@@ -119,10 +119,18 @@ def render_passes(
     passes = [PASS_SPP] * (spp // PASS_SPP) + ([spp % PASS_SPP] if spp % PASS_SPP else [])
     acc = None
     bar = progress(passes, desc=desc, unit="pass", disable=not show_progress or len(passes) < 2)
-    for k, count in enumerate(bar):
-        img = mi.render(scene, sensor=sensor, integrator=integrator, spp=count, seed=seed + k)
-        img = np.array(img, dtype=np.float64) * count
-        acc = img if acc is None else acc + img
+    # mi.render(spp=...) sets the sensor's sample count: restore it for the next caller.
+    sampler = (
+        sensor.sampler() if isinstance(sensor, mi.Sensor) else scene.sensors()[sensor].sampler()
+    )
+    original = sampler.sample_count()
+    try:
+        for k, count in enumerate(bar):
+            img = mi.render(scene, sensor=sensor, integrator=integrator, spp=count, seed=seed + k)
+            img = np.array(img, dtype=np.float64) * count
+            acc = img if acc is None else acc + img
+    finally:
+        sampler.set_sample_count(original)
     return (acc / spp)[..., :3].astype(np.float32)
 
 

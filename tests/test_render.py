@@ -64,3 +64,11 @@ def test_light_source_pixels_show_its_radiance(cornell):
     brightest = flat.reshape(-1, 3)[np.argmax(flat.sum(axis=-1))]
     assert np.all(brightest <= b_light.max(axis=0) * (1 + 1e-5))  # float32 image
     assert np.all(brightest >= b_light.min(axis=0) * (1 - 1e-5))
+
+
+def test_render_leaves_the_sensor_sample_count_alone(cornell):
+    scene, patches, solution, _ = cornell
+    sensor = scene.sensors[0]
+    before = sensor.sampler().sample_count()
+    diffrad.render(patches, solution.radiosity, scene.mi_scene, spp=100, show_progress=False)
+    assert sensor.sampler().sample_count() == before  # mi.render(spp=...) had changed it

@@ -36,16 +36,11 @@ import diffrad
 from diffrad._ff_analytic import (
     PolygonSampler,
     _lambert_jit,
-    analytic,
     clip_triangles,
     point_polygon,
     triangle_rule,
 )
-from diffrad._ff_disk import disk, grid_points
-from diffrad._formfactors import FORM_FACTOR_METHODS
-
-FORM_FACTOR_METHODS.setdefault("analytic", analytic)
-FORM_FACTOR_METHODS.setdefault("disk", disk)
+from diffrad._ff_disk import grid_points
 
 RTOL = 1e-4  # the target for ``analytic`` on unoccluded closed forms (see above)
 

@@ -39,8 +39,8 @@ import numpy as np
 import pytest
 
 import diffrad
-from diffrad._ff_hemicube import _weighted_rows, delta_form_factors, hemicube, tangent_frames
-from diffrad._ff_hemisphere import cosine_directions, hemisphere, triangle_grid
+from diffrad._ff_hemicube import _weighted_rows, delta_form_factors, tangent_frames
+from diffrad._ff_hemisphere import cosine_directions, triangle_grid
 from diffrad._ff_single_plane import (
     DEFAULT_EXTENT,
     covered_fraction,
@@ -49,8 +49,6 @@ from diffrad._ff_single_plane import (
 )
 from diffrad._formfactors import FORM_FACTOR_METHODS
 
-FORM_FACTOR_METHODS.setdefault("hemicube", hemicube)
-FORM_FACTOR_METHODS.setdefault("hemisphere", hemisphere)
 FORM_FACTOR_METHODS.setdefault("single_plane", single_plane)  # the tests' own name
 
 # Bounds on |grad f| of the delta-form-factor density f (per unit face area), used to bound

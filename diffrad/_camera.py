@@ -41,7 +41,8 @@ import numpy as np
 from ._errors import DiffradError
 from ._patches import Patches
 from ._progress import progress
-from ._render import PASS_SPP, _sensor, _trace_scene
+from ._render import PASS_SPP, _sensor
+from ._tracing import PatchSides, trace_mesh
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,7 +190,7 @@ def _replay_pass(
     scene, sensor, count: int, seed: int, smooth: bool, acc: _PixelAccumulator, tables
 ):
     """Replay one ``mi.render`` pass of ``count`` spp; add its samples to ``acc``."""
-    tri_normal, tri_front, tri_back, faces, nv = tables
+    sides, faces, nv = tables
     film = sensor.film()
     rfilter = film.rfilter()
     crop = np.array(film.crop_size(), dtype=np.int64)
@@ -233,10 +234,7 @@ def _replay_pass(
     hit = scene.ray_intersect_preliminary(ray, coherent=True)
     valid = hit.is_valid()
     tri = dr.select(valid, hit.prim_index, 0)
-    front = dr.dot(ray.d, dr.gather(mi.Vector3f, tri_normal, tri)) < 0
-    patch = dr.select(
-        front, dr.gather(mi.Int32, tri_front, tri), dr.gather(mi.Int32, tri_back, tri)
-    )
+    front, patch = sides.patch(ray.d, tri)
     shown = valid & (patch >= 0)
     slots, bary = [], []
     if smooth:
@@ -342,18 +340,14 @@ def camera_weights(
     spp = spp or cam.sampler().sample_count()
     if not (isinstance(spp, int) and spp > 0):
         raise DiffradError(f"--spp {spp}: must be a positive integer")
-    scene = _trace_scene(patches, cam)
+    scene = trace_mesh(patches, np.zeros(3), sensor=cam)  # as diffrad.render does
     trace_sensor = scene.sensors()[0]
     film = trace_sensor.film()
     width, height = (int(c) for c in film.crop_size())
     nslots, s_idx, s_patch, s_w = _slot_matrix(patches, smooth)
 
-    tri = patches.vertices[patches.faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     tables = (
-        mi.Vector3f(*cross.T.astype(np.float32)),
-        mi.Int32(patches.tri_front.astype(np.int32)),
-        mi.Int32(patches.tri_back.astype(np.int32)),
+        PatchSides(patches),
         mi.UInt32(patches.faces.astype(np.uint32).ravel()),
         len(patches.vertices),
     )

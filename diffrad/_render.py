@@ -18,6 +18,7 @@ import numpy as np
 from ._errors import DiffradError
 from ._patches import Patches
 from ._progress import progress
+from ._tracing import PatchSides, trace_mesh
 
 PASS_SPP = 64  # samples per pixel per render pass: bounds memory, drives the progress bar
 
@@ -58,11 +59,7 @@ def _define_integrator() -> type:
         def __init__(self, patches: Patches, radiosity: np.ndarray, *, smooth: bool = True):
             super().__init__(mi.Properties())
             self.smooth = smooth
-            tri = patches.vertices[patches.faces]
-            cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            self.tri_normal = mi.Vector3f(*cross.T.astype(np.float32))
-            self.tri_front = mi.Int32(patches.tri_front.astype(np.int32))
-            self.tri_back = mi.Int32(patches.tri_back.astype(np.int32))
+            self.sides = PatchSides(patches)
             self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
             self.nv = len(patches.vertices)
             radiance = radiosity / math.pi
@@ -75,12 +72,7 @@ def _define_integrator() -> type:
             hit = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
             valid = hit.is_valid()
             tri = dr.select(valid, hit.prim_index, 0)
-            front = dr.dot(ray.d, dr.gather(mi.Vector3f, self.tri_normal, tri)) < 0
-            patch = dr.select(
-                front,
-                dr.gather(mi.Int32, self.tri_front, tri),
-                dr.gather(mi.Int32, self.tri_back, tri),
-            )
+            front, patch = self.sides.patch(ray.d, tri)
             shown = valid & (patch >= 0)
             if self.smooth:
                 side = dr.select(front, 0, self.nv)
@@ -134,15 +126,6 @@ def render_passes(
     return (acc / spp)[..., :3].astype(np.float32)
 
 
-def _trace_scene(patches: Patches, sensor):
-    mesh = mi.Mesh("diffrad_render", len(patches.vertices), len(patches.faces))
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(patches.vertices.astype(np.float32).ravel())
-    params["faces"] = mi.UInt32(patches.faces.astype(np.uint32).ravel())
-    params.update()
-    return mi.load_dict({"type": "scene", "sensor": sensor, "patches": mesh})
-
-
 def render(
     patches: Patches,
     radiosity: np.ndarray,
@@ -157,7 +140,7 @@ def render(
     """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``."""
     cam = _sensor(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
-    scene = _trace_scene(patches, cam)
+    scene = trace_mesh(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
     integrator = radiosity_integrator(patches, radiosity, smooth=smooth)
     return render_passes(
         scene,

@@ -30,14 +30,13 @@ def default_cache_dir() -> str:
 
 def save_solution(path: str, patches: Patches, radiosity: np.ndarray, *, scene_path: str) -> None:
     arrays = {f.name: getattr(patches, f.name) for f in dataclasses.fields(Patches)}
-    arrays["shape_ids"] = np.array(patches.shape_ids, dtype=object)
+    arrays["shape_ids"] = np.array(json.dumps(list(patches.shape_ids)))  # no pickled objects
     np.savez_compressed(
         path,
         radiosity=radiosity,
         scene_path=np.array(os.path.abspath(scene_path)),
         format=np.array(_FORMAT),
-        **{k: v for k, v in arrays.items() if k != "shape_ids"},
-        shape_ids=np.array(json.dumps(list(patches.shape_ids))),
+        **arrays,
     )
 
 

@@ -24,15 +24,36 @@ def _radical_inverse(index):
     return mi.radical_inverse_2(index, mi.UInt32(0))
 
 
-def trace_mesh(patches: Patches, origin: np.ndarray):
-    """One Mitsuba mesh holding every triangle, so a hit's prim_index is the triangle id."""
+def trace_mesh(patches: Patches, origin: np.ndarray, **entries):
+    """A Mitsuba scene of one mesh holding every triangle (shifted by -origin), so a hit's
+    prim_index is the triangle id; ``entries`` adds scene objects (e.g. a sensor)."""
     v = (patches.vertices - origin).astype(np.float32)
     mesh = mi.Mesh("diffrad_patches", len(v), len(patches.faces))
     params = mi.traverse(mesh)
     params["vertex_positions"] = mi.Float(v.ravel())
     params["faces"] = mi.UInt32(patches.faces.astype(np.uint32).ravel())
     params.update()
-    return mi.load_dict({"type": "scene", "patches": mesh})
+    return mi.load_dict({"type": "scene", "patches": mesh, **entries})
+
+
+class PatchSides:
+    """Which patch a ray hitting triangle ``tri`` sees: the front one when it comes against
+    the geometric normal, else the back one (-1 for the back of a one-sided shape)."""
+
+    def __init__(self, patches: Patches):
+        tri = patches.vertices[patches.faces]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # only its sign matters
+        self.tri_normal = mi.Vector3f(*cross.T.astype(np.float32))
+        self.tri_front = mi.Int32(patches.tri_front.astype(np.int32))
+        self.tri_back = mi.Int32(patches.tri_back.astype(np.int32))
+
+    def patch(self, d, tri):
+        """(front, patch id) for rays of direction ``d`` hitting triangles ``tri``."""
+        front = dr.dot(d, dr.gather(mi.Vector3f, self.tri_normal, tri)) < 0
+        j = dr.select(
+            front, dr.gather(mi.Int32, self.tri_front, tri), dr.gather(mi.Int32, self.tri_back, tri)
+        )
+        return front, j
 
 
 class Tracer:
@@ -54,11 +75,7 @@ class Tracer:
         # (1 + max|p|) * 8.9e-5, which passes through such gaps.)
         extent = np.abs(corners).max(axis=(1, 2)).astype(np.float32)
         self.offset = mi.Float(OFFSET_ULPS * np.spacing(np.maximum(extent, 1e-30)))
-        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        tri_n = cross / np.linalg.norm(cross, axis=1)[:, None]
-        self.tri_normal = mi.Vector3f(*tri_n.T.astype(np.float32))
-        self.tri_front = mi.Int32(patches.tri_front.astype(np.int32))
-        self.tri_back = mi.Int32(patches.tri_back.astype(np.int32))
+        self.sides = PatchSides(patches)
 
     def rays(self, first: int, count: int, rays: int, seed: int):
         """Rays of patches [first, first + count): stratified points and cosine directions."""
@@ -101,9 +118,5 @@ class Tracer:
     def first_hit(self, ray) -> mi.Int32:
         """Patch whose front the ray hits first; -1 for a miss or the back of a one-sided shape."""
         hit = self.scene.ray_intersect_preliminary(ray, coherent=False)
-        tri = dr.select(hit.is_valid(), hit.prim_index, 0)
-        front = dr.dot(ray.d, dr.gather(mi.Vector3f, self.tri_normal, tri)) < 0
-        j = dr.select(
-            front, dr.gather(mi.Int32, self.tri_front, tri), dr.gather(mi.Int32, self.tri_back, tri)
-        )
+        _, j = self.sides.patch(ray.d, dr.select(hit.is_valid(), hit.prim_index, 0))
         return dr.select(hit.is_valid(), j, -1)

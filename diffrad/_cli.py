@@ -316,6 +316,17 @@ def _confirm_overwrite(paths: list[str], overwrite: bool) -> None:
     raise DiffradError(f"{existing[0]} exists; pass --overwrite to replace it")
 
 
+def _write_image(exr: str, png: str, image) -> None:
+    """The linear EXR and its sRGB PNG preview, creating the folder if needed."""
+    from . import _imageio as io
+
+    parent = os.path.dirname(exr)
+    if parent:
+        os.makedirs(parent, exist_ok=True)
+    io.write_exr(exr, image)
+    io.write_png(png, image)
+
+
 class _Timer:
     def __init__(self):
         self.times: dict[str, float] = {}
@@ -530,7 +541,6 @@ def _cmd_form_factors(args) -> int:
 
 
 def _cmd_reference(args) -> int:
-    from . import _imageio as io
     from ._render import render_reference
     from ._scene import load_mitsuba
     from ._variant import set_variant
@@ -548,11 +558,7 @@ def _cmd_reference(args) -> int:
         show_progress=not args.quiet,
     )  # fmt: skip
     seconds = time.perf_counter() - t
-    parent = os.path.dirname(args.out)
-    if parent:
-        os.makedirs(parent, exist_ok=True)
-    io.write_exr(args.out, image)
-    io.write_png(png, image)
+    _write_image(args.out, png, image)
     print(f"{args.spp} spp in {seconds:.2f} s: {args.out}, {png}")
     return 0
 
@@ -568,7 +574,6 @@ def _vector(text: str, name: str) -> list[float]:
 
 
 def _cmd_render(args) -> int:
-    from . import _imageio as io
     from ._render import render
     from ._scene import load_mitsuba
     from ._store import load_solution
@@ -621,11 +626,7 @@ def _cmd_render(args) -> int:
     image = render(patches, radiosity, source, sensor=args.sensor, spp=args.spp,
                    smooth=not args.flat, seed=args.seed, show_progress=not args.quiet)  # fmt: skip
     seconds = time.perf_counter() - t
-    parent = os.path.dirname(args.out)
-    if parent:
-        os.makedirs(parent, exist_ok=True)
-    io.write_exr(args.out, image)
-    io.write_png(png, image)
+    _write_image(args.out, png, image)
     print(f"rendered in {seconds:.2f} s: {args.out}, {png}")
     return 0
 

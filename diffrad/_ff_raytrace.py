@@ -6,41 +6,71 @@ solid angle of j over pi), so F_ij = (rays of i whose first hit is the front of 
 blocking is exact up to sampling. Points and directions are two Hammersley sets, each
 Cranley-Patterson rotated per patch, paired by a per-patch Kensler permutation so that
 position and direction strata are decorrelated. Every ray on its own is unbiased.
+
+With ``mirror_world`` (the default), a ray that hits a specular object continues through it
+(``_specular.transport``) and adds its throughput to the patch it finally reaches; without
+it, specular objects only block.
 """
 
 from __future__ import annotations
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
 from ._errors import DiffradError
 from ._patches import Patches
 from ._progress import progress
+from ._specular import DEFAULT_MAX_BOUNCES, check_grey, ray_rng, transport
 from ._tracing import Tracer
 
 DEFAULT_RAYS = 1024
 CHUNK_RAYS = 1 << 22  # rays traced per kernel: bounds memory at O(chunk), not O(n * rays)
 
 
-def _csr_rows(hits: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Run-length encode sorted rows of hit patch ids: (row, col, count) of each non-zero."""
+def _csr_rows(hits: np.ndarray, weights: np.ndarray | None = None):
+    """Run-length encode sorted rows of hit patch ids: (row, col, count or summed weight)
+    of each non-zero."""
     rows, rays = hits.shape
-    s = np.sort(hits, axis=1).ravel()
+    if weights is None:
+        s = np.sort(hits, axis=1).ravel()
+    else:
+        order = np.argsort(hits, axis=1, kind="stable")
+        s = np.take_along_axis(hits, order, axis=1).ravel()
+        weights = np.take_along_axis(weights, order, axis=1).ravel()
     row = np.repeat(np.arange(rows), rays)
     start = np.ones(len(s), dtype=bool)
     start[1:] = (s[1:] != s[:-1]) | (row[1:] != row[:-1])
     pos = np.flatnonzero(start)
-    counts = np.diff(np.append(pos, len(s)))
-    keep = s[pos] >= 0
+    if weights is None:
+        counts = np.diff(np.append(pos, len(s)))
+    else:
+        counts = np.add.reduceat(weights.astype(np.float64), pos)
+    keep = (s[pos] >= 0) & (counts > 0)
     return row[pos][keep], s[pos][keep], counts[keep]
 
 
-def raytrace(patches: Patches, *, rays: int = DEFAULT_RAYS, seed: int = 0, show_progress=True):
-    """(rows, cols, values) of F from ``rays`` rays per patch."""
+def raytrace(
+    patches: Patches,
+    *,
+    rays: int = DEFAULT_RAYS,
+    seed: int = 0,
+    mirror_world: bool = True,
+    max_bounces: int = DEFAULT_MAX_BOUNCES,
+    show_progress=True,
+):
+    """(rows, cols, values) of F from ``rays`` rays per patch; with ``mirror_world``, rays
+    continue through specular objects for up to ``max_bounces`` bounces."""
     if not (isinstance(rays, int) and not isinstance(rays, bool) and rays > 0):
         raise DiffradError(f"--rays {rays}: must be a positive integer")
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
         raise DiffradError(f"--seed {seed}: must be an integer in [0, 2^32)")
+    if not isinstance(mirror_world, bool):
+        raise DiffradError(f"mirror_world {mirror_world!r}: must be True or False")
+    if not (isinstance(max_bounces, int) and not isinstance(max_bounces, bool)) or max_bounces < 0:
+        raise DiffradError(f"--max-bounces {max_bounces}: must be a non-negative integer")
     tracer = Tracer(patches)
+    mirror = mirror_world and bool(patches.specular)
     n = patches.n
     per_chunk = max(1, CHUNK_RAYS // rays)
     rows, cols, counts = [], [], []
@@ -48,8 +78,19 @@ def raytrace(patches: Patches, *, rays: int = DEFAULT_RAYS, seed: int = 0, show_
     for first in progress(starts, desc="form factors", unit="chunk", disable=not show_progress):
         count = min(per_chunk, n - first)
         # Generation and tracing fuse into one kernel; only the hit ids reach the host.
-        hit = tracer.first_hit(tracer.rays(first, count, rays, seed))
-        r, c, k = _csr_rows(np.array(hit, dtype=np.int32).reshape(count, rays))
+        ray = tracer.rays(first, count, rays, seed)
+        if mirror:
+            # Each ray's random stream is its global index: independent of the chunking.
+            stream = dr.arange(mi.UInt32, count * rays) + dr.opaque(
+                mi.UInt32, (first * rays) % 2**32
+            )
+            out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
+            check_grey(tracer, out.bad)
+            hit = out.patch
+            weight = np.array(out.weight.x, dtype=np.float64).reshape(count, rays)
+        else:
+            hit, weight = tracer.first_hit(ray), None
+        r, c, k = _csr_rows(np.array(hit, dtype=np.int32).reshape(count, rays), weight)
         rows.append(r + first)
         cols.append(c)
         counts.append(k)

@@ -41,6 +41,8 @@ class Patches:
     emission: np.ndarray  # (n, 3) RGB radiant exitance E = pi L, W/m^2
     max_edge: float
     dropped_degenerate: int  # zero-area input triangles removed
+    # Specular objects of the scene (no patches): occluders, or mirror-world transport.
+    specular: tuple[Shape, ...] = ()
 
     @property
     def n(self) -> int:
@@ -198,4 +200,5 @@ def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         emission=np.concatenate(emissions),
         max_edge=float(max_edge),
         dropped_degenerate=dropped,
+        specular=scene.specular,
     )

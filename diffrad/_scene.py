@@ -2,6 +2,11 @@
 
 The scene is loaded with ``optimize=False``: otherwise Mitsuba merges shapes that share a BSDF
 and the shape ids, which every report and fit refers to, are lost.
+
+Shapes with a diffuse BSDF become patches. Shapes with any other BSDF (conductor, dielectric,
+plastic, their rough variants, ...) are *specular objects*: they get no patches and no
+radiosity; form factors treat them as occluders or, with mirror-world transport, continue
+through them, and the eye pass path-traces them with their own BSDF.
 """
 
 from __future__ import annotations
@@ -41,15 +46,23 @@ class Shape:
     # True area / tessellated area: an inscribed tessellation of a sphere, disk or cylinder
     # is smaller than the surface Mitsuba renders, so its emission is scaled to keep power.
     emission_scale: float = 1.0
+    specular: bool = False  # a non-diffuse BSDF kept as it is: a specular object, no patches
+    # Specular objects are re-created exactly for tracing: analytic shapes from their
+    # transform, meshes with their shading normals (front winding, so never flipped).
+    to_world: np.ndarray | None = None  # (4, 4) of a sphere, disk or cylinder
+    flip_normals: bool = False  # of that analytic shape
+    normals: np.ndarray | None = None  # (V, 3) vertex normals of a mesh, if it has them
 
 
 @dataclass(frozen=True, eq=False)
 class Scene:
-    """A loaded scene: its shapes plus the Mitsuba scene (for sensors and reference renders)."""
+    """A loaded scene: its diffuse shapes, its specular objects and the Mitsuba scene (for
+    sensors and reference renders)."""
 
     path: str
     shapes: tuple[Shape, ...]
     mi_scene: object
+    specular: tuple[Shape, ...] = ()
 
     @property
     def sensors(self) -> list:
@@ -144,8 +157,9 @@ def _mesh_arrays(shape) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     return v, f, uv
 
 
-def _classify_bsdf(sid: str, bsdf, approximate: bool) -> tuple[bool, bool]:
-    """Return (twosided, approximated) or raise for a BSDF we cannot model."""
+def _classify_bsdf(sid: str, bsdf, approximate: bool) -> tuple[bool, bool, bool]:
+    """(twosided, approximated, specular): a non-diffuse BSDF makes a specular object unless
+    ``approximate`` replaces it by its diffuse albedo."""
     if bsdf is None:
         raise DiffradError(f"shape {sid!r}: has no BSDF")
     flags = int(bsdf.flags())
@@ -159,17 +173,14 @@ def _classify_bsdf(sid: str, bsdf, approximate: bool) -> tuple[bool, bool]:
         and flags & int(mi.BSDFFlags.DiffuseReflection)
     )
     if is_diffuse:
-        return twosided, False
+        return twosided, False, False
     if not approximate:
-        raise DiffradError(
-            f"shape {sid!r}: BSDF {bsdf.class_name()} is not diffuse "
-            "(pass --approximate-bsdf to use its diffuse albedo)"
-        )
+        return twosided, False, True
     warnings.warn(
         f"shape {sid!r}: BSDF {bsdf.class_name()} approximated by its diffuse albedo",
         stacklevel=3,
     )
-    return twosided, True
+    return twosided, True, False
 
 
 def load_mitsuba(path: str):
@@ -211,7 +222,7 @@ def load_scene(
     if not np.isfinite(extent) or extent <= 0:
         raise DiffradError(f"{path}: the scene's bounding box is empty or not finite")
     tess_edge = max_edge if max_edge is not None else extent / edge_fraction
-    shapes = []
+    shapes, specular = [], []
     used: set[str] = set()
     for index, sh in enumerate(mi_shapes):
         kind = sh.class_name()
@@ -225,10 +236,14 @@ def load_scene(
                 "write the instanced shapes out as plain shapes"
             )
         emission_scale = 1.0
+        m = normals = None
         if sh.is_mesh():
             v, f, uv = _mesh_arrays(sh)
+            if sh.has_vertex_normals():
+                normals = np.array(sh.vertex_normals_buffer(), dtype=np.float64).reshape(-1, 3)
             if sh.has_flipped_normals():
                 f = f[:, ::-1]
+                normals = None if normals is None else -normals
         elif kind in _TESSELLATED:
             m = _matrix(mi.traverse(sh)["to_world"])
             v, f, uv = _tessellate(kind, m, tess_edge)
@@ -249,9 +264,19 @@ def load_scene(
             raise DiffradError(f"shape {sid!r}: has no triangles")
         if not np.all(np.isfinite(v)):
             raise DiffradError(f"shape {sid!r}: vertex positions contain NaN or inf")
-        twosided, approximated = _classify_bsdf(sid, sh.bsdf(), approximate_bsdf)
+        twosided, approximated, is_specular = _classify_bsdf(sid, sh.bsdf(), approximate_bsdf)
         emitter = sh.emitter() if sh.is_emitter() else None
-        shapes.append(
-            Shape(sid, kind, v, f, uv, twosided, sh.bsdf(), emitter, approximated, emission_scale)
-        )
-    return Scene(path=path, shapes=tuple(shapes), mi_scene=mi_scene)
+        if is_specular and emitter is not None:
+            raise DiffradError(
+                f"shape {sid!r}: an emitter with a non-diffuse BSDF ({sh.bsdf().class_name()})"
+                " is not supported; radiosity needs emitters to be diffuse patches"
+            )
+        shape = Shape(sid, kind, v, f, uv, twosided, sh.bsdf(), emitter, approximated,
+                      emission_scale, specular=is_specular,
+                      to_world=m if is_specular else None,
+                      flip_normals=bool(sh.has_flipped_normals()),
+                      normals=normals if is_specular else None)  # fmt: skip
+        (specular if is_specular else shapes).append(shape)
+    if not shapes:
+        raise DiffradError(f"{path}: the scene has no diffuse shape to solve radiosity on")
+    return Scene(path=path, shapes=tuple(shapes), mi_scene=mi_scene, specular=tuple(specular))

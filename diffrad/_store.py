@@ -28,8 +28,14 @@ def default_cache_dir() -> str:
     return os.path.join(base, "diffrad", "form-factors")
 
 
+def _saved_fields():
+    """Patches fields stored in a solution: all but the specular objects, which hold Mitsuba
+    BSDFs and are re-read from the scene file (``diffrad render`` loads it anyway)."""
+    return [f for f in dataclasses.fields(Patches) if f.name != "specular"]
+
+
 def save_solution(path: str, patches: Patches, radiosity: np.ndarray, *, scene_path: str) -> None:
-    arrays = {f.name: getattr(patches, f.name) for f in dataclasses.fields(Patches)}
+    arrays = {f.name: getattr(patches, f.name) for f in _saved_fields()}
     arrays["shape_ids"] = np.array(json.dumps(list(patches.shape_ids)))  # no pickled objects
     np.savez_compressed(
         path,
@@ -50,7 +56,7 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
             if int(data["format"]) != _FORMAT:
                 raise DiffradError(f"{path}: solution format {int(data['format'])} unsupported")
             fields = {}
-            for f in dataclasses.fields(Patches):
+            for f in _saved_fields():
                 value = data[f.name]
                 fields[f.name] = value.item() if value.ndim == 0 else value
             fields["shape_ids"] = tuple(json.loads(str(data["shape_ids"])))
@@ -70,6 +76,11 @@ def geometry_key(patches: Patches, method: str, options: dict) -> str:
                   patches.patch_tri, patches.patch_side):  # fmt: skip
         h.update(np.ascontiguousarray(array).tobytes())
         h.update(str(array.shape).encode())
+    for shape in patches.specular:  # specular objects occlude or redirect rays
+        for array in (shape.vertices, shape.faces, shape.to_world, shape.normals):
+            if array is not None:
+                h.update(np.ascontiguousarray(array).tobytes())
+        h.update(f"{shape.kind} {shape.flip_normals} {shape.bsdf}".encode())  # BSDF parameters
     h.update(json.dumps({"method": method, **options, "format": _FORMAT}, sort_keys=True).encode())
     return h.hexdigest()[:32]
 

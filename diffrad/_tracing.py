@@ -1,7 +1,8 @@
 """Shared ray tracing through Mitsuba for form-factor methods and rendering.
 
 One Mitsuba mesh holds every patch triangle, so a hit's ``prim_index`` is the triangle id and
-the side it was hit from (the ray against the geometric normal) picks the patch.
+the side it was hit from (the ray against the geometric normal) picks the patch. Specular
+objects are further shapes of the same scene: a hit on one is no patch.
 """
 
 from __future__ import annotations
@@ -11,6 +12,9 @@ import mitsuba as mi
 import numpy as np
 
 from ._patches import Patches
+from ._specular import specular_shapes
+
+PATCH_MESH = "patches"  # scene key, and so the Mitsuba id, of the patch mesh
 
 OFFSET_ULPS = 32.0
 
@@ -26,14 +30,22 @@ def _radical_inverse(index):
 
 def trace_mesh(patches: Patches, origin: np.ndarray, **entries):
     """A Mitsuba scene of one mesh holding every triangle (shifted by -origin), so a hit's
-    prim_index is the triangle id; ``entries`` adds scene objects (e.g. a sensor)."""
+    prim_index is the triangle id, plus the specular objects; ``entries`` adds scene objects
+    (e.g. a sensor)."""
     v = (patches.vertices - origin).astype(np.float32)
     mesh = mi.Mesh("diffrad_patches", len(v), len(patches.faces))
     params = mi.traverse(mesh)
     params["vertex_positions"] = mi.Float(v.ravel())
     params["faces"] = mi.UInt32(patches.faces.astype(np.uint32).ravel())
     params.update()
-    return mi.load_dict({"type": "scene", "patches": mesh, **entries})
+    specular = specular_shapes(patches.specular, origin)
+    return mi.load_dict({"type": "scene", PATCH_MESH: mesh, **specular, **entries})
+
+
+def patch_shape(scene):
+    """The patch mesh of a ``trace_mesh`` scene, as a pointer to compare hits' shapes with."""
+    (mesh,) = [s for s in scene.shapes() if s.id() == PATCH_MESH]
+    return mi.ShapePtr(mesh)
 
 
 class PatchSides:
@@ -56,13 +68,30 @@ class PatchSides:
         return front, j
 
 
-class Tracer:
+class TraceScene:
+    """A ``trace_mesh`` scene with what a hit needs: is it a patch, and which side of it."""
+
+    def __init__(self, patches: Patches, origin: np.ndarray, **entries):
+        self.origin = np.asarray(origin, dtype=np.float64)
+        self.scene = trace_mesh(patches, self.origin, **entries)
+        self.patch_shape = patch_shape(self.scene)
+        self.sides = PatchSides(patches)
+        # Scene shape index -> specular object index (-1 for the patch mesh).
+        ids = [s.id() for s in self.scene.shapes()]
+        self.specular_index = np.array(
+            [int(i.split("_")[1]) if i.startswith("specular_") else -1 for i in ids]
+        )
+        self.specular = patches.specular
+
+
+class Tracer(TraceScene):
     """Dr.Jit state for tracing rays from patches (built once per geometry)."""
 
     def __init__(self, patches: Patches):
         # Trace in a frame centred on the scene: float32 keeps its precision far from the origin.
-        self.origin = 0.5 * (patches.vertices.min(axis=0) + patches.vertices.max(axis=0))
-        self.scene = trace_mesh(patches, self.origin)
+        super().__init__(
+            patches, 0.5 * (patches.vertices.min(axis=0) + patches.vertices.max(axis=0))
+        )
         tri = patches.vertices[patches.faces] - self.origin
         corners = tri[patches.patch_tri]
         self.p0 = mi.Point3f(*corners[:, 0].T.astype(np.float32))
@@ -75,7 +104,6 @@ class Tracer:
         # (1 + max|p|) * 8.9e-5, which passes through such gaps.)
         extent = np.abs(corners).max(axis=(1, 2)).astype(np.float32)
         self.offset = mi.Float(OFFSET_ULPS * np.spacing(np.maximum(extent, 1e-30)))
-        self.sides = PatchSides(patches)
 
     def rays(self, first: int, count: int, rays: int, seed: int):
         """Rays of patches [first, first + count): stratified points and cosine directions."""
@@ -118,5 +146,6 @@ class Tracer:
     def first_hit(self, ray) -> mi.Int32:
         """Patch whose front the ray hits first; -1 for a miss or the back of a one-sided shape."""
         hit = self.scene.ray_intersect_preliminary(ray, coherent=False)
-        _, j = self.sides.patch(ray.d, dr.select(hit.is_valid(), hit.prim_index, 0))
-        return dr.select(hit.is_valid(), j, -1)
+        on_patch = hit.is_valid() & (hit.shape == self.patch_shape)
+        _, j = self.sides.patch(ray.d, dr.select(on_patch, hit.prim_index, 0))
+        return dr.select(on_patch, j, -1)

@@ -112,7 +112,11 @@ def test_textured_reflectance_is_averaged_per_patch(tmp_path):
 @pytest.mark.parametrize(
     ("body", "message"),
     [
-        ('<shape type="rectangle" id="m"><bsdf type="conductor"/></shape>', "'m': BSDF"),
+        (
+            '<shape type="rectangle" id="m"><bsdf type="conductor"/><emitter type="area"/></shape>',
+            "'m': an emitter with a non-diffuse BSDF",
+        ),
+        ('<shape type="rectangle" id="m"><bsdf type="conductor"/></shape>', "no diffuse shape"),
         (
             '<shape type="rectangle" id="w"><bsdf type="diffuse"><rgb name="reflectance" '
             'value="1.0"/></bsdf></shape>',
@@ -125,6 +129,25 @@ def test_textured_reflectance_is_averaged_per_patch(tmp_path):
 def test_unsupported_content_is_refused(tmp_path, body, message):
     with pytest.raises(DiffradError, match=message):
         diffrad.make_patches(diffrad.load_scene(_write(tmp_path, body)))
+
+
+def test_non_diffuse_shapes_become_specular_objects(tmp_path):
+    path = _write(
+        tmp_path,
+        '<shape type="rectangle" id="floor"/>'
+        '<shape type="sphere" id="glass"><bsdf type="dielectric"/></shape>'
+        '<shape type="cube" id="metal"><bsdf type="roughconductor"/></shape>',
+    )
+    scene = diffrad.load_scene(path)
+    assert [s.id for s in scene.shapes] == ["floor"]
+    assert [s.id for s in scene.specular] == ["glass", "metal"]
+    glass, metal = scene.specular
+    # The sphere is re-created exactly from its transform; the cube keeps its shading normals.
+    assert glass.to_world is not None and metal.to_world is None
+    assert metal.normals.shape == metal.vertices.shape
+    patches = diffrad.make_patches(scene)
+    assert patches.shape_ids == ("floor",)
+    assert patches.specular == scene.specular
 
 
 def test_approximate_bsdf_uses_diffuse_albedo(tmp_path):

@@ -135,13 +135,33 @@ def render(
     spp: int | None = None,
     smooth: bool = True,
     seed: int = 0,
+    final_gather: int = 0,
+    max_bounces: int | None = None,
     show_progress: bool = True,
 ) -> np.ndarray:
-    """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``."""
+    """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``.
+
+    A scene of diffuse patches only is shown directly (B / pi of the first patch hit). With
+    specular objects or ``final_gather`` > 0 the eye pass (``_eyepass``) ray-traces through
+    mirrors and glass and, with ``final_gather`` = N, gathers N rays at the first diffuse hit.
+    """
+    from ._eyepass import eye_pass_integrator
+    from ._specular import DEFAULT_MAX_BOUNCES
+    from ._tracing import TraceScene
+
     cam = _sensor(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
-    scene = trace_mesh(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
-    integrator = radiosity_integrator(patches, radiosity, smooth=smooth)
+    if patches.specular or final_gather:
+        trace = TraceScene(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
+        scene = trace.scene
+        bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
+        integrator = eye_pass_integrator(
+            trace, patches, radiosity, smooth=smooth, final_gather=final_gather,
+            max_bounces=bounces,
+        )  # fmt: skip
+    else:
+        scene = trace_mesh(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
+        integrator = radiosity_integrator(patches, radiosity, smooth=smooth)
     return render_passes(
         scene,
         integrator,

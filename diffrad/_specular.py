@@ -87,6 +87,9 @@ class Transported(NamedTuple):
     bounces: object  # UInt32 specular bounces taken
     ray: object  # the last ray (its origin leaves the last specular object)
     t: object  # distance along it to the patch
+    tri: object  # UInt32 triangle hit on the patch mesh
+    uv: object  # Point2f barycentrics (b1, b2) of the hit in that triangle
+    front: object  # Bool: the hit side is the triangle's front
     bad: object  # Int32 scene index of a specular object with a coloured weight, or -1
     rng: object  # the random generator, advanced
 
@@ -110,14 +113,17 @@ def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=Tr
     limit = dr.opaque(mi.UInt32, max_bounces)
     patch_ptr = scene.patch_shape
 
-    def body(o, d, t, weight, patch, depth, active, rng, bad):
+    def body(o, d, t, tri, uv, front, weight, patch, depth, active, rng, bad):
         ray = mi.Ray3f(o, d)
         hit = scene.scene.ray_intersect_preliminary(ray, coherent=False, active=active)
         valid = active & hit.is_valid()
         on_patch = valid & (hit.shape == patch_ptr)
-        _, j = scene.sides.patch(d, dr.select(on_patch, hit.prim_index, 0))
+        tri = dr.select(on_patch, hit.prim_index, tri)
+        hit_front, j = scene.sides.patch(d, tri)
         patch = dr.select(on_patch, j, patch)
         t = dr.select(on_patch, hit.t, t)
+        uv = dr.select(on_patch, hit.prim_uv, uv)
+        front = dr.select(on_patch, hit_front, front)
         spec = valid & ~on_patch & (depth < limit)
         si = hit.compute_surface_interaction(ray, mi.RayFlags.All, spec)
         bsdf = si.bsdf(ray)
@@ -133,12 +139,15 @@ def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=Tr
         d = dr.select(spec, nxt.d, d)
         depth = dr.select(spec, depth + 1, depth)
         active = spec & (w_max > 0)
-        return o, d, t, weight, patch, depth, active, rng, bad
+        return o, d, t, tri, uv, front, weight, patch, depth, active, rng, bad
 
     state = (
         mi.Point3f(ray.o),
         mi.Vector3f(ray.d),
         dr.zeros(mi.Float, n),
+        dr.zeros(mi.UInt32, n),
+        dr.zeros(mi.Point2f, n),
+        dr.zeros(mi.Bool, n),
         dr.full(mi.Color3f, 1.0, n),
         dr.full(mi.Int32, -1, n),
         dr.zeros(mi.UInt32, n),
@@ -146,8 +155,8 @@ def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=Tr
         rng,
         dr.full(mi.Int32, -1, n),
     )
-    o, d, t, weight, patch, depth, _, rng, bad = dr.while_loop(
-        state, lambda *s: s[6], body, label="diffrad_mirror_world"
+    o, d, t, tri, uv, front, weight, patch, depth, _, rng, bad = dr.while_loop(
+        state, lambda *s: s[9], body, label="diffrad_mirror_world"
     )
     weight = dr.select(patch >= 0, weight, 0.0)
-    return Transported(patch, weight, depth, mi.Ray3f(o, d), t, bad, rng)
+    return Transported(patch, weight, depth, mi.Ray3f(o, d), t, tri, uv, front, bad, rng)

@@ -144,7 +144,7 @@ def test_bad_arguments(tmp_path, capsys, cornell_path, argv):
     ("body", "needle"),
     [
         ("<shape type='rectangle'>", "cannot load scene"),
-        ('<shape type="rectangle" id="mirror"><bsdf type="conductor"/></shape>', "'mirror'"),
+        ('<shape type="rectangle" id="mirror"><bsdf type="conductor"/></shape>', "no diffuse"),
         (
             '<shape type="rectangle" id="hot"><bsdf type="diffuse"><rgb name="reflectance" '
             'value="1.2"/></bsdf></shape>',

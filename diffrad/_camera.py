@@ -335,6 +335,12 @@ def camera_weights(
 ) -> CameraWeights:
     """P of sensor ``sensor`` such that ``P.image(B)`` equals ``diffrad.render(patches, B,
     mi_scene, sensor=..., spp=..., smooth=..., seed=...)`` (same passes, seeds and filter)."""
+    if patches.specular:
+        ids = ", ".join(repr(sh.id) for sh in patches.specular)
+        raise DiffradError(
+            f"specular objects ({ids}): fitting sees pixels through the diffuse patches only; "
+            "give them a diffuse BSDF or pass --approximate-bsdf"
+        )
     t0 = time.perf_counter()
     cam = _sensor(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()

@@ -75,10 +75,12 @@ def _ff_options(args) -> tuple[str, dict]:
         raise DiffradError(f"--form-factors {method!r}: choose one of {', '.join(_ff_methods())}")
     accepted = inspect.signature(FORM_FACTOR_METHODS[method]).parameters
     given = {"rays": args.rays, "seed": args.seed, "resolution": args.resolution,
-             "samples": args.samples, "shadow_rays": args.shadow_rays}  # fmt: skip
+             "samples": args.samples, "shadow_rays": args.shadow_rays,
+             "mirror_world": False if args.no_mirror_world else None,
+             "max_bounces": args.max_bounces}  # fmt: skip
     for name, value in given.items():
         if value is not None and name not in accepted and name not in ("rays", "seed"):
-            flag = "--" + name.replace("_", "-")
+            flag = "--no-mirror-world" if name == "mirror_world" else "--" + name.replace("_", "-")
             raise DiffradError(f"{flag} does not apply to --form-factors {method}")
     return method, {k: v for k, v in given.items() if k in accepted and v is not None}
 
@@ -136,7 +138,20 @@ def _add_common(p, *, geometry: bool = True, variant: bool = True):
         p.add_argument(
             "--approximate-bsdf",
             action="store_true",
-            help="use a non-diffuse BSDF's diffuse albedo (with a warning) instead of refusing",
+            help="use a non-diffuse BSDF's diffuse albedo (with a warning) instead of keeping "
+            "the shape as a specular object",
+        )
+        p.add_argument(
+            "--no-mirror-world",
+            action="store_true",
+            help="specular objects only block form-factor rays (default: rays continue "
+            "through mirrors and glass to the diffuse patch they reach; raytrace only)",
+        )
+        p.add_argument(
+            "--max-bounces",
+            type=_nonneg_int,
+            metavar="N",
+            help="specular bounces a form-factor or eye ray may take (default: 32)",
         )
     if variant:
         p.add_argument(
@@ -146,6 +161,17 @@ def _add_common(p, *, geometry: bool = True, variant: bool = True):
             help="Mitsuba variant: llvm_ad_rgb (CPU, default) or cuda_ad_rgb (GPU)",
         )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _add_final_gather(p) -> None:
+    p.add_argument(
+        "--final-gather",
+        type=_nonneg_int,
+        default=0,
+        metavar="N",
+        help="at each eye ray's first diffuse hit, gather the solution with N cosine rays "
+        "(and N shadow rays to the emitters) instead of showing the patch (default: 0, off)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -223,6 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--flat", action="store_true", help="flat-shaded patches instead of Gouraud (smooth)"
     )
+    _add_final_gather(s)
     s.add_argument("--no-render", action="store_true", help="solve only; write no image")
     s.add_argument(
         "--cache",
@@ -282,6 +309,13 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     v.add_argument("--spp", type=_positive_int, metavar="N", help="samples per pixel")
     v.add_argument("--flat", action="store_true", help="flat-shaded patches")
+    _add_final_gather(v)
+    v.add_argument(
+        "--max-bounces",
+        type=_nonneg_int,
+        metavar="N",
+        help="specular bounces an eye ray may take (default: 32)",
+    )
     v.add_argument("--seed", type=_nonneg_int, default=0, metavar="S", help="random seed")
     v.add_argument("--overwrite", action="store_true", help="replace an existing FILE.exr")
     _add_common(v, geometry=False)
@@ -425,7 +459,8 @@ def _cmd_solve(args) -> int:
     def write_frame(name: str, radiosity) -> None:
         os.makedirs(frame_dir, exist_ok=True)
         img = render(patches, radiosity, scene.mi_scene, sensor=args.sensor, spp=args.spp,
-                     smooth=not args.flat, seed=args.seed, show_progress=False)  # fmt: skip
+                     smooth=not args.flat, seed=args.seed, final_gather=args.final_gather,
+                     max_bounces=args.max_bounces, show_progress=False)  # fmt: skip
         io.write_exr(os.path.join(frame_dir, name + ".exr"), img)
         io.write_png(os.path.join(frame_dir, name + ".png"), img)
 
@@ -469,7 +504,8 @@ def _cmd_solve(args) -> int:
     if not args.no_render:
         image = timer.stage(
             "render", render, patches, solution.radiosity, scene.mi_scene, sensor=args.sensor,
-            spp=args.spp, smooth=not args.flat, seed=args.seed, show_progress=show,
+            spp=args.spp, smooth=not args.flat, seed=args.seed,
+            final_gather=args.final_gather, max_bounces=args.max_bounces, show_progress=show,
         )  # fmt: skip
         io.write_exr(files["exr"], image)
         io.write_png(files["png"], image)
@@ -624,7 +660,8 @@ def _cmd_render(args) -> int:
         )
     t = time.perf_counter()
     image = render(patches, radiosity, source, sensor=args.sensor, spp=args.spp,
-                   smooth=not args.flat, seed=args.seed, show_progress=not args.quiet)  # fmt: skip
+                   smooth=not args.flat, seed=args.seed, final_gather=args.final_gather,
+                   max_bounces=args.max_bounces, show_progress=not args.quiet)  # fmt: skip
     seconds = time.perf_counter() - t
     _write_image(args.out, png, image)
     print(f"rendered in {seconds:.2f} s: {args.out}, {png}")

@@ -7,6 +7,7 @@ return the same CSR structure, so solvers, rendering and the CLI do not care whi
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -121,6 +122,12 @@ def compute_form_factors(
         names = ", ".join(FORM_FACTOR_METHODS)
         raise DiffradError(f"--form-factors {method!r}: choose one of {names}")
     options = effective_options(method, options)
+    if patches.specular and "mirror_world" not in options:
+        warnings.warn(
+            f"--form-factors {method}: specular objects only block light "
+            "(mirror-world transport needs --form-factors raytrace)",
+            stacklevel=2,
+        )
     rows, cols, values = FORM_FACTOR_METHODS[method](
         patches, show_progress=show_progress, **options
     )

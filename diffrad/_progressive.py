@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -257,6 +258,12 @@ def progressive(
     hist = ([], [], [], [])
     if total <= 0:
         return solution("no_emission", 0, 0, hist)
+    if patches.specular:
+        warnings.warn(
+            "progressive: specular objects only block light (mirror-world transport needs "
+            "the stored form factors of --form-factors raytrace)",
+            stacklevel=2,
+        )
     tracer = Tracer(patches)
     batch = min(batch, max(1, CHUNK_RAYS // rays), n)
     scale = float(E.max())

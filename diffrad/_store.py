@@ -20,7 +20,7 @@ from ._formfactors import FormFactors
 from ._patches import Patches
 
 SOLUTION_FILE = "solution.npz"
-_FORMAT = 1
+_FORMAT = 2  # 2: specular object ids
 
 
 def default_cache_dir() -> str:
@@ -37,6 +37,7 @@ def _saved_fields():
 def save_solution(path: str, patches: Patches, radiosity: np.ndarray, *, scene_path: str) -> None:
     arrays = {f.name: getattr(patches, f.name) for f in _saved_fields()}
     arrays["shape_ids"] = np.array(json.dumps(list(patches.shape_ids)))  # no pickled objects
+    arrays["specular_ids"] = np.array(json.dumps([s.id for s in patches.specular]))
     np.savez_compressed(
         path,
         radiosity=radiosity,
@@ -60,12 +61,24 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
                 value = data[f.name]
                 fields[f.name] = value.item() if value.ndim == 0 else value
             fields["shape_ids"] = tuple(json.loads(str(data["shape_ids"])))
+            specular_ids = json.loads(str(data["specular_ids"]))
             radiosity = data["radiosity"]
             scene_path = str(data["scene_path"])
     except (KeyError, ValueError, OSError) as exc:
         raise DiffradError(f"{path}: not a diffrad solution ({exc})") from None
     fields["dropped_degenerate"] = int(fields["dropped_degenerate"])
     fields["max_edge"] = float(fields["max_edge"])
+    if specular_ids:  # Mitsuba BSDFs are not stored: take them from the scene file again
+        from ._scene import load_scene
+
+        if not os.path.isfile(scene_path):
+            raise DiffradError(
+                f"{path}: its specular objects come from {scene_path}, which is gone"
+            )
+        specular = load_scene(scene_path).specular
+        if [s.id for s in specular] != specular_ids:
+            raise DiffradError(f"{scene_path}: its specular objects changed since the solve")
+        fields["specular"] = specular
     return Patches(**fields), radiosity, scene_path
 
 

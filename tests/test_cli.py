@@ -231,8 +231,11 @@ def test_render_saved_solution_from_new_views(tmp_path, capsys, cornell_path):
     assert _run(capsys, "solve", cornell_path, "--out", str(out), *FAST, "--spp", "4")[0] == 0
     same = tmp_path / "same.exr"
     assert _run(capsys, "render", str(out), "--out", str(same), "--spp", "4", "--quiet")[0] == 0
-    # Same sensor, spp and seed: the re-render reproduces the solve's image (EXR is float32).
-    np.testing.assert_allclose(read_exr(str(same)), read_exr(str(out / "radiosity.exr")), atol=1e-6)
+    # Same sensor, spp and seed: the re-render reproduces the solve's image (EXR is float32;
+    # the film's threads may add splats in another order: a few float32 ulps, 8 * 2^-24).
+    np.testing.assert_allclose(
+        read_exr(str(same)), read_exr(str(out / "radiosity.exr")), rtol=5e-7, atol=1e-6
+    )
     view = tmp_path / "view.exr"
     look = ["--lookat", "0.5,0.2,3", "0,0,0", "0,1,0", "--resolution", "64", "48"]
     code, _, _ = _run(

@@ -1,0 +1,250 @@
+"""Specular objects: mirror-world form factors, the eye pass and final gather."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import howell  # tests/howell.py
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import diffrad
+from diffrad import DiffradError
+from diffrad._eyepass import eye_pass_integrator
+from diffrad._render import radiosity_integrator, render_passes
+from diffrad._tracing import TraceScene
+
+Z = 5.0  # standard errors allowed for Monte-Carlo estimates (two-sided p ~ 6e-7)
+
+
+def _write(tmp_path: Path, body: str, name: str = "scene.xml") -> str:
+    path = tmp_path / name
+    path.write_text(howell.scene_xml(body))
+    return str(path)
+
+
+def _mirror(reflectance: str) -> str:
+    """A 40 x 40 mirror in z = 0.5 facing down (-z)."""
+    return (
+        '<shape type="rectangle" id="mirror"><transform name="to_world"><scale value="20"/>'
+        '<rotate x="1" angle="180"/><translate z="0.5"/></transform><bsdf type="conductor">'
+        '<string name="material" value="none"/>'
+        f'<rgb name="specular_reflectance" value="{reflectance}"/></bsdf></shape>'
+    )
+
+
+def _plates() -> str:
+    """Receiver x in [0, 1] and emitter x in [1.5, 2.5] (y in [0, 1]), both in z = 0 facing
+    up: coplanar, so they cannot see each other except through a mirror."""
+    black = '<bsdf type="diffuse"><rgb name="reflectance" value="0"/></bsdf>'
+    return (
+        f'<shape type="rectangle" id="receiver">{black}<transform name="to_world">'
+        '<scale x="0.5" y="0.5"/><translate x="0.5" y="0.5"/></transform></shape>'
+        f'<shape type="rectangle" id="emitter">{black}<transform name="to_world">'
+        '<scale x="0.5" y="0.5"/><translate x="2.0" y="0.5"/></transform>'
+        '<emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>'
+    )
+
+
+def _offset_parallel(a: float, gap: float, w: float, b: float, c: float) -> float:
+    """F from plate [0, a] x [0, b] to the parallel plate [a + gap, a + gap + w] x [0, b] at
+    distance c, from Howell C-11 by form-factor algebra: the kernel depends on x - x' only,
+    so with H(L) = L b F_C11(L, b, c), A_1 F_12 = (H(a+g+w) - H(a+g) - H(g+w) + H(g)) / 2."""
+
+    def h(length):
+        return length * b * howell.parallel_rectangles(length, b, c) if length > 0 else 0.0
+
+    return (h(a + gap + w) - h(a + gap) - h(gap + w) + h(gap)) / (2 * a * b)
+
+
+def test_mirror_world_gives_r_times_the_mirrored_form_factor(tmp_path):
+    r = 0.7
+    patches = diffrad.make_patches(diffrad.load_scene(_write(tmp_path, _plates() + _mirror(r))))
+    assert [s.id for s in patches.specular] == ["mirror"]
+    rays = 4096
+    ff = diffrad.compute_form_factors(patches, rays=rays, show_progress=False)
+    g = ff.grouped(patches)
+    # The receiver sees the emitter's image at height 2 * 0.5 = 1, offset by the gap 0.5.
+    exact = r * _offset_parallel(1.0, 0.5, 1.0, 1.0, 1.0)
+    n_rays = rays * int(np.sum(patches.shape == 0))
+    # Each ray adds R or 0: a binomial mean, its standard error bounds the stratified one.
+    p = exact / r
+    se = r * math.sqrt(p * (1 - p) / n_rays)
+    assert abs(g[0, 1] - exact) <= Z * se, (g[0, 1], exact, se)
+    # The receiver also sees itself in the mirror: R times C-11 for a unit square at c = 1.
+    self_exact = r * howell.parallel_rectangles(1.0, 1.0, 1.0)
+    p = self_exact / r
+    assert abs(g[0, 0] - self_exact) <= Z * r * math.sqrt(p * (1 - p) / n_rays)
+
+    # Switched off, the mirror only blocks: the coplanar plates exchange nothing.
+    off = diffrad.compute_form_factors(patches, rays=rays, mirror_world=False, show_progress=False)
+    assert off.nnz == 0
+
+
+def test_coloured_mirror_is_refused_by_name(tmp_path):
+    patches = diffrad.make_patches(
+        diffrad.load_scene(_write(tmp_path, _plates() + _mirror("0.9, 0.5, 0.2")))
+    )
+    with pytest.raises(DiffradError, match="'mirror': its specular reflectance .* coloured"):
+        diffrad.compute_form_factors(patches, rays=64, show_progress=False)
+    # Without mirror-world transport a coloured mirror is just an occluder.
+    ff = diffrad.compute_form_factors(patches, rays=64, mirror_world=False, show_progress=False)
+    assert ff.nnz == 0
+
+
+FURNACE_RHO, FURNACE_E = 0.5, 1.0
+
+
+def _furnace(tmp_path: Path, camera: bool = False) -> str:
+    """A closed box of uniform rho and E holding a glass sphere and a lossless mirror sphere."""
+    sensor = (
+        '<sensor type="perspective"><float name="fov" value="60"/><transform name="to_world">'
+        '<lookat origin="0, 0, 0.9" target="0, 0, 0" up="0, 1, 0"/></transform>'
+        '<sampler type="independent"><integer name="sample_count" value="4"/></sampler>'
+        '<film type="hdrfilm"><integer name="width" value="32"/>'
+        '<integer name="height" value="32"/><rfilter type="box"/></film></sensor>'
+        if camera
+        else ""
+    )
+    return _write(
+        tmp_path,
+        sensor + '<shape type="cube" id="box"><boolean name="flip_normals" value="true"/>'
+        f'<bsdf type="diffuse"><rgb name="reflectance" value="{FURNACE_RHO}"/></bsdf>'
+        f'<emitter type="area"><rgb name="radiance" value="{FURNACE_E / math.pi}"/></emitter>'
+        '</shape><shape type="sphere" id="glass"><point name="center" x="0.3" y="0.2" z="-0.1"/>'
+        '<float name="radius" value="0.4"/><bsdf type="dielectric"/></shape>'
+        '<shape type="sphere" id="metal"><point name="center" x="-0.4" y="-0.4" z="0.3"/>'
+        '<float name="radius" value="0.3"/><bsdf type="conductor">'
+        '<string name="material" value="none"/></bsdf></shape>',
+    )
+
+
+def test_furnace_with_glass_and_mirror_spheres(tmp_path):
+    patches = diffrad.make_patches(diffrad.load_scene(_furnace(tmp_path)), max_edge=0.3)
+    rays = 1024
+    ff = diffrad.compute_form_factors(patches, rays=rays, show_progress=False)
+    rows = ff.row_sums()
+    # A smooth dielectric passes all light (reflected with probability F, refracted with
+    # 1 - F, Mitsuba's weight 1 either way, times 1/eta^2 going in and eta^2 coming out) and
+    # the mirror reflects all of it, so every ray ends on a wall with weight 1 up to float32
+    # rounding of those factors (a few ulps).
+    assert rows.max() <= 1.0 + 1e-6
+    # Rays are lost only through Embree's edge cracks (see test_closed_box_rows_sum_to_one;
+    # the density of ray ends on the walls is still uniform by reciprocity) or by an
+    # internal-reflection chain longer than 32 bounces (probability < 0.1^16 per ray).
+    tri = patches.vertices[patches.faces]
+    edge_length = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).sum() / 2
+    ulp = float(np.spacing(np.float32(np.abs(patches.vertices).max())))
+    mu = 2 * rays / patches.area.min() * ulp * edge_length
+    lost = float(np.sum(1.0 - rows)) * rays  # in rays
+    assert lost <= mu + Z * math.sqrt(mu) + 1e-6 * rays * ff.n, (lost, mu)
+
+    sol = diffrad.solve(patches, ff, tol=1e-8, precision="float64")
+    exact = FURNACE_E / (1 - FURNACE_RHO)
+    # |B - exact| <= rho / (1 - rho) * max row loss * exact, plus the solver tolerance.
+    bound = FURNACE_RHO / (1 - FURNACE_RHO) * (1 - rows.min()) * exact + 1e-6 * exact
+    np.testing.assert_allclose(sol.radiosity, exact, rtol=0, atol=bound + 1e-6)
+
+    # Without mirror-world transport the spheres absorb: every patch that sees one is darker.
+    off = diffrad.compute_form_factors(patches, rays=rays, mirror_world=False, show_progress=False)
+    dark = diffrad.solve(patches, off, tol=1e-8, precision="float64").radiosity
+    assert dark.max() < exact and off.row_sums().mean() < 0.95
+
+
+def test_final_gather_in_the_furnace_is_unbiased(tmp_path):
+    scene = diffrad.load_scene(_furnace(tmp_path, camera=True))
+    patches = diffrad.make_patches(scene, max_edge=0.3)
+    ff = diffrad.compute_form_factors(patches, rays=1024, show_progress=False)
+    sol = diffrad.solve(patches, ff, tol=1e-8, precision="float64")
+    img = diffrad.render(
+        patches, sol.radiosity, scene.mi_scene, spp=4, final_gather=8, show_progress=False
+    )
+    # Every pixel shows a wall, directly or through glass or the mirror, whose true radiance
+    # is E / (1 - rho) / pi. Final gather re-estimates it from N shadow rays (E) and N
+    # gather rays (B - E): unbiased, so the image mean is within Z standard errors of it
+    # (pixels are independent samples; their spread gives the error), plus the solution's
+    # own error bound (row losses and the solver tolerance, < 1e-4 here).
+    expected = FURNACE_E / (1 - FURNACE_RHO) / math.pi
+    values = img[..., 0].ravel().astype(np.float64)
+    se = values.std(ddof=1) / math.sqrt(len(values))
+    assert abs(values.mean() - expected) <= Z * se + 1e-4 * expected, (values.mean(), se)
+    # And it is not trivially flat: the estimator really samples.
+    assert se > 0
+
+
+def test_eye_pass_equals_the_direct_view_without_specular_objects(cornell_path):
+    scene = diffrad.load_scene(cornell_path)
+    patches = diffrad.make_patches(scene)
+    b = np.random.default_rng(0).uniform(0.1, 1.0, size=(patches.n, 3))
+    cam = scene.sensors[0]
+    trace = TraceScene(patches, np.zeros(3), sensor=cam)
+    sensor = trace.scene.sensors()[0]
+    for smooth in (True, False):
+        eye = eye_pass_integrator(trace, patches, b, smooth=smooth)
+        direct = radiosity_integrator(patches, b, smooth=smooth)
+        a = render_passes(trace.scene, eye, sensor, 4, desc="", show_progress=False)
+        c = render_passes(trace.scene, direct, sensor, 4, desc="", show_progress=False)
+        # Same camera samples, same first hits, same interpolation: equal to float32 rounding.
+        np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-7)
+
+
+def test_eye_pass_sees_the_mirrored_scene(tmp_path):
+    """A camera looking straight down at a mirror of reflectance R sees the emitter's
+    radiance times R where the mirror reflects the emitter."""
+    r = 0.6
+    body = (
+        '<sensor type="orthographic"><transform name="to_world"><scale x="0.2" y="0.2"/>'
+        '<lookat origin="0, 0, 1" target="0, 0, 0" up="0, 1, 0"/></transform>'
+        '<sampler type="independent"><integer name="sample_count" value="1"/></sampler>'
+        '<film type="hdrfilm"><integer name="width" value="4"/><integer name="height" value="4"/>'
+        '<rfilter type="box"/></film></sensor>'
+        # A mirror at z = 0 facing up, the camera above it; an emitter above the camera, facing
+        # down, that the camera (orthographic, looking down) cannot see directly.
+        '<shape type="rectangle" id="mirror"><bsdf type="conductor">'
+        '<string name="material" value="none"/>'
+        f'<rgb name="specular_reflectance" value="{r}"/></bsdf></shape>'
+        '<shape type="rectangle" id="light"><transform name="to_world"><rotate x="1" angle="180"/>'
+        '<translate z="2"/></transform><bsdf type="diffuse"/>'
+        '<emitter type="area"><rgb name="radiance" value="3"/></emitter></shape>'
+    )
+    scene = diffrad.load_scene(_write(tmp_path, body))
+    patches = diffrad.make_patches(scene)
+    b = patches.emission.copy()  # the light's radiosity is its emission (nothing reflects)
+    img = diffrad.render(patches, b, scene.mi_scene, show_progress=False)
+    # Radiance 3 reflected once with R (float32 BSDF weight): exact to rounding.
+    np.testing.assert_allclose(img, 3.0 * r, rtol=1e-5)
+
+
+def test_fitting_a_scene_with_specular_objects_is_refused(tmp_path):
+    from diffrad._camera import camera_weights
+
+    scene = diffrad.load_scene(_furnace(tmp_path, camera=True))
+    patches = diffrad.make_patches(scene, max_edge=0.5)
+    with pytest.raises(DiffradError, match="specular objects \\('glass', 'metal'\\)"):
+        camera_weights(patches, scene.mi_scene)
+
+
+def test_other_methods_warn_that_specular_objects_only_block(tmp_path):
+    patches = diffrad.make_patches(diffrad.load_scene(_write(tmp_path, _plates() + _mirror(1))))
+    with pytest.warns(UserWarning, match="specular objects only block"):
+        ff = diffrad.compute_form_factors(
+            patches, method="hemisphere", resolution=8, show_progress=False
+        )
+    assert ff.nnz == 0
+
+
+def test_specular_shapes_keep_mitsubas_geometry(tmp_path):
+    """The re-created specular shapes (translated into the tracing frame) are hit where
+    Mitsuba's own shapes are."""
+    scene = diffrad.load_scene(_furnace(tmp_path))
+    patches = diffrad.make_patches(scene, max_edge=0.5)
+    trace = TraceScene(patches, np.array([0.25, -0.5, 1.0]))
+    o = np.array([[0.3, 0.2, 0.95], [-0.4, -0.4, 0.95]])  # above each sphere's centre
+    d = mi.Vector3f(0.0, 0.0, -1.0)
+    ours = trace.scene.ray_intersect(mi.Ray3f(mi.Point3f(*(o - trace.origin).T), d))
+    theirs = scene.mi_scene.ray_intersect(mi.Ray3f(mi.Point3f(*o.T), d))
+    np.testing.assert_allclose(np.array(ours.t), np.array(theirs.t), rtol=1e-5)
+    # The hits are on the spheres (glass top at 0.95 - (-0.1 + 0.4) = 0.65 away).
+    np.testing.assert_allclose(np.array(ours.t), [0.65, 0.35], rtol=1e-5)

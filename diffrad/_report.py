@@ -86,6 +86,7 @@ def solve_report(
         "triangles": int(len(patches.faces)),
         "max_edge": patches.max_edge,
         "form_factors": ff_summary,
+        "specular_objects": [s.id for s in patches.specular],
         "solver": {
             "method": solution.method,
             "iterations": solution.iterations,

@@ -221,8 +221,8 @@ def main() -> None:
     rho = shape_mean(wall_patches, wall_patches.reflectance, "back")
     b_pt = rho * h
     b_se = rho * h_se
-    md.append(f"| path tracer | {np.array2string(b_pt, precision=4)} +- "
-              f"{np.array2string(b_se, precision=1)} | |")  # fmt: skip
+    se_text = ", ".join(f"{x:.1e}" for x in b_se)
+    md.append(f"| path tracer | {np.array2string(b_pt, precision=4)} +- ({se_text}) | |")
     wall_rows = []
     for label, mw in (("no mirror world", False), ("mirror world", True)):
         _, _, patches, b = pipeline(wall, spp=1, mirror_world=mw)

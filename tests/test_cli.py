@@ -15,6 +15,8 @@ import pytest
 from diffrad._cli import main
 from diffrad._imageio import read_exr, write_exr
 
+ROOT = Path(__file__).resolve().parent.parent
+
 # Coarse settings: these tests check plumbing, not accuracy.
 FAST = ["--max-edge", "0.5", "--rays", "64", "--quiet"]
 
@@ -129,6 +131,9 @@ def _bad_scene(tmp_path, body):
         ["solve", "SCENE", "--out", "OUT", "--variant", "scalar_spectral"],
         ["solve", "SCENE", "--out", "OUT", "--sensor", "3", "--rays", "16", "--max-edge", "1"],
         ["solve", "SCENE"],
+        ["solve", "SCENE", "--out", "OUT", "--final-gather", "-1"],
+        ["solve", "SCENE", "--out", "OUT", "--max-bounces", "x"],
+        ["solve", "SCENE", "--out", "OUT", "--form-factors", "hemisphere", "--no-mirror-world"],
         ["reference", "SCENE", "--spp", "0", "--out", "x.exr"],
         ["reference", "SCENE", "--spp", "4", "--out", "x.png"],
         ["compare", "missing_a.exr", "missing_b.exr"],
@@ -275,3 +280,26 @@ def test_southwell_and_progressive_from_the_cli(tmp_path, capsys, cornell_path, 
     code, _, err = _run(capsys, "solve", cornell_path, "--out", str(tmp_path / "x"), *FAST,
                         "--solver", "southwell", "--frames", "2")  # fmt: skip
     _one_line_error(code, err)
+
+
+def test_specular_scene_solve_final_gather_and_render(tmp_path, capsys):
+    scene = tmp_path / "specular.xml"
+    scene.write_text((ROOT / "scenes" / "cornell_specular.xml").read_text())
+    out = tmp_path / "run"
+    code = _run(capsys, "solve", str(scene), "--out", str(out), *FAST, "--spp", "2",
+                "--final-gather", "2")[0]  # fmt: skip
+    assert code == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["form_factors"]["mirror_world"] is True
+    assert report["specular_objects"] == ["mirror-sphere", "glass-sphere"]
+    # A new view re-reads the specular objects from the scene file.
+    again = tmp_path / "again.exr"
+    assert _run(capsys, "render", str(out), "--out", str(again), "--spp", "2", "--quiet")[0] == 0
+    img = read_exr(str(again))
+    assert np.isfinite(img).all() and img.max() > 0
+    # The solution's specular objects come from the scene file: gone, the render says so.
+    scene.unlink()
+    code, _, err = _run(capsys, "render", str(out), "--out", str(tmp_path / "x.exr"),
+                        "--sensor-from", str(ROOT / "scenes" / "cornell_box.xml"))  # fmt: skip
+    _one_line_error(code, err)
+    assert "specular objects" in err

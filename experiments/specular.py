@@ -85,9 +85,13 @@ def pt_time_to(error: float, pt: list[tuple[int, float, float]]) -> float:
     """Path-tracer seconds to reach ``error``, interpolated in log-log between the measured
     (spp, seconds, relMSE) points (relMSE ~ 1/spp, seconds ~ spp); inf if never reached."""
     spp, sec, err = (np.array(c, dtype=float) for c in zip(*pt, strict=True))
+    if error <= 0:
+        return math.inf
+    # Outside the measured range, extrapolate from the nearest end with relMSE * time const.
     if error < err.min():
-        # Extrapolate from the last point with relMSE ~ 1/spp and time ~ spp.
-        return float(sec[-1] * err[-1] / error) if error > 0 else math.inf
+        return float(sec[np.argmin(err)] * err.min() / error)
+    if error > err.max():
+        return float(sec[np.argmax(err)] * err.max() / error)
     order = np.argsort(err)
     return float(np.exp(np.interp(np.log(error), np.log(err[order]), np.log(sec[order]))))
 

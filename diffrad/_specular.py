@@ -69,10 +69,9 @@ def specular_shapes(shapes: tuple[Shape, ...], origin: np.ndarray) -> dict:
 def check_grey(tracer, bad) -> None:
     """Raise naming the first specular object whose BSDF weight was not grey (``bad``: scene
     shape indices from ``transport``)."""
-    bad = np.array(bad, dtype=np.int64)
-    bad = bad[bad >= 0]
-    if len(bad):
-        sid = tracer.specular[tracer.specular_index[bad[0]]].id
+    worst = int(dr.max(bad)[0])  # reduced on the device: one number comes back
+    if worst >= 0:
+        sid = tracer.specular[tracer.specular_index[worst]].id
         raise DiffradError(
             f"shape {sid!r}: its specular reflectance or transmittance is coloured; "
             "mirror-world transport carries grey weights only (use --no-mirror-world)"

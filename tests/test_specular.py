@@ -248,3 +248,55 @@ def test_specular_shapes_keep_mitsubas_geometry(tmp_path):
     np.testing.assert_allclose(np.array(ours.t), np.array(theirs.t), rtol=1e-5)
     # The hits are on the spheres (glass top at 0.95 - (-0.1 + 0.4) = 0.65 away).
     np.testing.assert_allclose(np.array(ours.t), [0.65, 0.35], rtol=1e-5)
+
+
+def _thin_slab_transmittance(eta: float) -> float:
+    """Hemispherical (cosine-weighted) transmittance of a thin smooth slab, from the textbook
+    unpolarised Fresnel reflectance R(theta) and the slab's internal reflections
+    R' = R + (1 - R)^2 R / (1 - R^2) = 2R / (1 + R): 2 int (1 - R') cos sin dtheta."""
+    from scipy.integrate import quad
+
+    def fresnel(c):
+        s2 = (1 - c * c) / eta**2
+        ct = math.sqrt(1 - s2)
+        rs = (c - eta * ct) / (c + eta * ct)
+        rp = (eta * c - ct) / (eta * c + ct)
+        return 0.5 * (rs * rs + rp * rp)
+
+    def integrand(theta):
+        r = fresnel(math.cos(theta))
+        return 2 * (1 - 2 * r / (1 + r)) * math.cos(theta) * math.sin(theta)
+
+    return quad(integrand, 0, math.pi / 2, epsabs=1e-12)[0]
+
+
+def test_mirror_world_through_glass_weights_by_fresnel_transmittance(tmp_path):
+    """A small receiver under a thin glass sheet sees a huge emitter beyond it: F is the
+    sheet's hemispherical Fresnel transmittance."""
+    eta, half = 1.5, 200.0
+    body = (
+        '<shape type="rectangle" id="receiver"><transform name="to_world"><scale value="0.1"/>'
+        '</transform><bsdf type="diffuse"><rgb name="reflectance" value="0"/></bsdf></shape>'
+        f'<shape type="rectangle" id="glass"><transform name="to_world"><scale value="{half}"/>'
+        '<translate z="1"/></transform><bsdf type="thindielectric">'
+        f'<float name="int_ior" value="{eta}"/><float name="ext_ior" value="1"/></bsdf></shape>'
+        f'<shape type="rectangle" id="emitter"><transform name="to_world"><scale value="{half}"/>'
+        '<rotate x="1" angle="180"/><translate z="2"/></transform><bsdf type="diffuse">'
+        '<rgb name="reflectance" value="0"/></bsdf></shape>'
+    )
+    # No subdivision: two patches each; every patch shoots, and only the receiver's row counts.
+    patches = diffrad.make_patches(diffrad.load_scene(_write(tmp_path, body)), max_edge=1e3)
+    rays = 1 << 19
+    ff = diffrad.compute_form_factors(patches, rays=rays, show_progress=False)
+    f = ff.grouped(patches)[0, 1]
+    exact = _thin_slab_transmittance(eta)
+    assert 0.8 < exact < 0.9  # ~0.85 for eta = 1.5: the reference itself is sane
+    # Each ray is transmitted (weight 1) or reflected away (0): a binomial mean over all the
+    # receiver's rays. The emitter, 200 times wider than far, misses a projected solid angle
+    # h^2 / (a^2 + h^2) = 1e-4 at grazing angles, where the slab transmits little anyway.
+    n = rays * int(np.sum(patches.shape == 0))
+    se = math.sqrt(exact * (1 - exact) / n)
+    assert abs(f - exact) <= Z * se + 1e-4, (f, exact, se)
+    # The same sheet as an occluder passes nothing.
+    off = diffrad.compute_form_factors(patches, rays=64, mirror_world=False, show_progress=False)
+    assert off.grouped(patches)[0, 1] == 0.0

@@ -482,7 +482,9 @@ def _cmd_solve(args) -> int:
         solution = timer.stage(
             "solve", progressive, patches, tol=args.tol, max_shots=args.max_iter * patches.n,
             rays=args.rays, seed=args.seed, overshoot=overshoot, ambient=ambient,
-            frames=args.frames, callback=shot_frame if args.frames else None, show_progress=show,
+            frames=args.frames, callback=shot_frame if args.frames else None,
+            mirror_world=not args.no_mirror_world, show_progress=show,
+            **({} if args.max_bounces is None else {"max_bounces": args.max_bounces}),
         )  # fmt: skip
     else:
         ff, cached = _form_factors(args, patches, method, ff_options, timer, show)

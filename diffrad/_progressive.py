@@ -62,7 +62,6 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -75,6 +74,7 @@ from ._ff_raytrace import CHUNK_RAYS, DEFAULT_RAYS
 from ._patches import Patches
 from ._progress import progress
 from ._solve import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution
+from ._specular import DEFAULT_MAX_BOUNCES, check_grey, ray_rng, transport
 from ._tracing import Tracer
 
 DEFAULT_BATCH = 16  # shooters per kernel (16 x 1024 rays)
@@ -185,6 +185,8 @@ def progressive(
     ambient: bool | str = True,
     frames: int | None = None,
     callback: Callable[[Frame], None] | None = None,
+    mirror_world: bool = True,
+    max_bounces: int = DEFAULT_MAX_BOUNCES,
     show_progress: bool = False,
 ) -> ProgressiveSolution:
     """Progressive refinement with form factors traced on the fly (module docstring).
@@ -194,7 +196,8 @@ def progressive(
     (batches are cut so that K divides the shot count exactly); without ``frames`` it is
     called after every batch. ``ambient`` (True or "cohen": Cohen et al.'s term, "open": with
     the measured escape, False: none) picks what ``Frame.displayed`` and ``Solution.displayed``
-    show; ``radiosity`` never includes an ambient term."""
+    show; ``radiosity`` never includes an ambient term. With ``mirror_world`` the shot rays
+    continue through specular objects (``_specular.transport``), as ``raytrace`` does."""
     _check(patches, tol, max_shots, rays, seed, batch, overshoot, ambient, frames, callback)
     mode = "gather" if overshoot is True else overshoot
     open_ambient = ambient == "open"
@@ -258,12 +261,7 @@ def progressive(
     hist = ([], [], [], [])
     if total <= 0:
         return solution("no_emission", 0, 0, hist)
-    if patches.specular:
-        warnings.warn(
-            "progressive: specular objects only block light (mirror-world transport needs "
-            "the stored form factors of --form-factors raytrace)",
-            stacklevel=2,
-        )
+    mirror = mirror_world and bool(patches.specular)
     tracer = Tracer(patches)
     batch = min(batch, max(1, CHUNK_RAYS // rays), n)
     scale = float(E.max())
@@ -291,29 +289,40 @@ def progressive(
             k = min(k, frames - shots % frames)
         ids = np.argpartition(power, n - k)[n - k :] if k < n else np.arange(n)
 
-        hit = np.array(tracer.first_hit(shooter_rays(tracer, ids, rays, seed)), dtype=np.int64)
-        hit = hit.reshape(k, rays)
+        ray = shooter_rays(tracer, ids, rays, seed)
+        if mirror:  # each ray's stream is its raytrace index: the same F, shot or stored
+            r = dr.arange(mi.UInt32, k * rays)
+            stream = dr.gather(mi.UInt32, mi.UInt32(ids.astype(np.uint32)), r // rays)
+            out = transport(tracer, ray, ray_rng(stream * rays + r % rays, seed), max_bounces)
+            check_grey(tracer, out.bad)
+            hit = np.array(out.patch, dtype=np.int64).reshape(k, rays)
+            weight = np.array(out.weight.x, dtype=np.float64).reshape(k, rays)
+        else:
+            hit = np.array(tracer.first_hit(ray), dtype=np.int64).reshape(k, rays)
+            weight = (hit >= 0).astype(np.float64)
         valid = hit >= 0
         target = np.where(valid, hit, 0)
         amount = dB[ids].copy()
         if mode == "gather":  # rho_i sum_j F_ij dB_j from the shooter's own rays
-            gathered = (dB[target] * valid[..., None]).sum(axis=1) / rays
+            gathered = (dB[target] * weight[..., None]).sum(axis=1) / rays
             amount += rho[ids] * gathered
         elif mode == "ambient":
             amount += rho[ids] * ambient_term()
         dB[ids] -= amount
         per_ray = area[ids, None] * amount / rays  # (k, 3) power carried by each ray
-        hits_per_shooter = valid.sum(axis=1)
+        hits_per_shooter = weight.sum(axis=1)
         escape[ids] = 1.0 - hits_per_shooter / rays
         has_shot[ids] = True
         # Incident power per receiver: rays of the batch summed per distinct receiver u, so
         # that only the rows that change are touched (O(k rays) plus O(n) integer passes).
         receivers = hit[valid]
         owner = np.nonzero(valid)[0]
+        w = weight[valid]
         u = np.flatnonzero(np.bincount(receivers, minlength=n))
         slot = np.searchsorted(u, receivers)
         incident = np.stack(
-            [np.bincount(slot, per_ray[owner, c], minlength=len(u)) for c in range(3)], axis=1
+            [np.bincount(slot, per_ray[owner, c] * w, minlength=len(u)) for c in range(3)],
+            axis=1,
         )
         H[u] += incident
         shot_power += per_ray.sum(axis=0) * rays

@@ -300,3 +300,27 @@ def test_mirror_world_through_glass_weights_by_fresnel_transmittance(tmp_path):
     # The same sheet as an occluder passes nothing.
     off = diffrad.compute_form_factors(patches, rays=64, mirror_world=False, show_progress=False)
     assert off.grouped(patches)[0, 1] == 0.0
+
+
+def test_progressive_shoots_through_the_mirror_like_raytrace(tmp_path):
+    """Progressive refinement traces the same rays as ``raytrace`` (same streams through the
+    mirror), so it converges to the same radiosity as solving with the stored F'
+    = A^-1 F^T A; here: the receiver's radiosity through the mirror, against Jacobi on F."""
+    body = _plates().replace('value="0"/></bsdf>', 'value="0.5"/></bsdf>', 1) + _mirror(0.7)
+    patches = diffrad.make_patches(diffrad.load_scene(_write(tmp_path, body)), max_edge=0.25)
+    rays = 4096
+    ff = diffrad.compute_form_factors(patches, rays=rays, show_progress=False)
+    ref = diffrad.solve(patches, ff, tol=1e-10, precision="float64").radiosity
+    sol = diffrad.progressive(patches, tol=1e-10, rays=rays, ambient=False)
+    receiver = patches.shape == 0
+    lit = np.average(ref[receiver, 0], weights=patches.area[receiver])
+    shot = np.average(sol.radiosity[receiver, 0], weights=patches.area[receiver])
+    assert lit > 0.01  # the receiver is lit only through the mirror
+    # F' and F differ only by reciprocity noise; at shape level that is the binomial error of
+    # the receiver's rays (in F) and of the emitter's (in F'), relative, times Z.
+    p = ff.grouped(patches)[0, 1] / 0.7
+    n_rec, n_em = int(receiver.sum()), int(np.sum(patches.shape == 1))
+    se = math.sqrt(p * (1 - p) / rays * (1 / n_rec + 1 / n_em)) / p
+    assert abs(shot / lit - 1) <= Z * se, (shot, lit, se)
+    off = diffrad.progressive(patches, tol=1e-10, rays=rays, ambient=False, mirror_world=False)
+    assert off.radiosity[receiver].max() == 0.0

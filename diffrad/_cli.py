@@ -172,6 +172,14 @@ def _add_final_gather(p) -> None:
         help="at each eye ray's first diffuse hit, gather the solution with N cosine rays "
         "(and N shadow rays to the emitters) instead of showing the patch (default: 0, off)",
     )
+    p.add_argument(
+        "--eye-pass",
+        choices=("diffrad", "mitsuba"),
+        default="diffrad",
+        help="who traces eye rays through specular objects: diffrad's BSDF-sampled chains "
+        "(default) or Mitsuba's path tracer on the derived scene (next-event estimation at "
+        "rough objects; no --final-gather)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -443,6 +451,8 @@ def _cmd_solve(args) -> int:
                         edge_fraction=quality(args.quality).edge_fraction,
                         approximate_bsdf=args.approximate_bsdf)  # fmt: skip
     _apply_quality(args, scene)
+    if args.eye_pass == "mitsuba" and args.final_gather:
+        raise DiffradError("--final-gather is diffrad's own eye pass: drop --eye-pass mitsuba")
     if not args.no_render:  # check the sensor before the expensive stages
         if not scene.sensors:
             raise DiffradError(f"{args.scene}: the scene has no sensor (pass --no-render)")
@@ -460,7 +470,8 @@ def _cmd_solve(args) -> int:
         os.makedirs(frame_dir, exist_ok=True)
         img = render(patches, radiosity, scene.mi_scene, sensor=args.sensor, spp=args.spp,
                      smooth=not args.flat, seed=args.seed, final_gather=args.final_gather,
-                     max_bounces=args.max_bounces, show_progress=False)  # fmt: skip
+                     max_bounces=args.max_bounces, eye_pass=args.eye_pass,
+                     show_progress=False)  # fmt: skip
         io.write_exr(os.path.join(frame_dir, name + ".exr"), img)
         io.write_png(os.path.join(frame_dir, name + ".png"), img)
 
@@ -507,7 +518,8 @@ def _cmd_solve(args) -> int:
         image = timer.stage(
             "render", render, patches, solution.radiosity, scene.mi_scene, sensor=args.sensor,
             spp=args.spp, smooth=not args.flat, seed=args.seed,
-            final_gather=args.final_gather, max_bounces=args.max_bounces, show_progress=show,
+            final_gather=args.final_gather, max_bounces=args.max_bounces,
+            eye_pass=args.eye_pass, show_progress=show,
         )  # fmt: skip
         io.write_exr(files["exr"], image)
         io.write_png(files["png"], image)
@@ -663,7 +675,8 @@ def _cmd_render(args) -> int:
     t = time.perf_counter()
     image = render(patches, radiosity, source, sensor=args.sensor, spp=args.spp,
                    smooth=not args.flat, seed=args.seed, final_gather=args.final_gather,
-                   max_bounces=args.max_bounces, show_progress=not args.quiet)  # fmt: skip
+                   max_bounces=args.max_bounces, eye_pass=args.eye_pass,
+                   show_progress=not args.quiet)  # fmt: skip
     seconds = time.perf_counter() - t
     _write_image(args.out, png, image)
     print(f"rendered in {seconds:.2f} s: {args.out}, {png}")

@@ -5,13 +5,16 @@ radiosity (B / pi) and reflect nothing, while specular objects keep their own BS
 ray is followed through mirrors and glass by sampling their BSDFs (``_specular.transport``)
 until it reaches a diffuse patch, so paths through glass and mirrors end on radiosity.
 
-Mitsuba's own ``path`` integrator is not used on that scene: Mitsuba 3.9's area emitters
-evaluate a per-vertex or per-face radiance (``mesh_attribute``) at the wrong place when they
-are sampled for next-event estimation (measured: 2-7x off against BSDF sampling alone on a
-two-quad probe), and patches as thousands of separate emitters would be flat and slow. At
-smooth specular surfaces Mitsuba's path tracer does no next-event estimation anyway, so the
-BSDF-sampled chain here is the same estimator there; only rough or glossy objects are
-noisier.
+Two integrators trace it. ``eye_pass_integrator`` (the default) follows the chain by BSDF
+sampling alone: at smooth mirrors and glass that is what Mitsuba's path tracer does too, and
+the derived scene never has to be built. ``derived_scene`` builds it for Mitsuba's own
+``path`` integrator (``eye_pass="mitsuba"``), which adds next-event estimation and MIS at
+rough and glossy objects. Its patches emit through a ``bitmap`` radiance texture: each
+triangle owns a 2 x 2 texel block whose bilinear interpolation is exactly the barycentric
+(Gouraud) one (the fourth texel is v10 + v01 - v00), or one constant block (flat). A
+per-vertex ``mesh_attribute`` radiance would be simpler, but Mitsuba 3.9 evaluates it at the
+wrong place when the emitter is sampled (measured 2-7x off against BSDF sampling alone on a
+two-quad probe), while a texture is looked up by uv, which emitter sampling does get right.
 
 **Final gather** (``final_gather=N``): at the first diffuse hit x of an eye path, instead of
 showing the patch's value, B(x) = E_i + rho_i H(x) is computed at x from N cosine-weighted
@@ -37,6 +40,90 @@ from ._specular import DEFAULT_MAX_BOUNCES, transport
 from ._tracing import OFFSET_ULPS, TraceScene, _frac, _radical_inverse
 
 _INTEGRATORS: dict[str, type] = {}
+# The back sides of two-sided patches are a second emitter mesh (area lights emit from the
+# front only), moved off the front one by this many float32 ulps of the scene's extent so
+# that a ray from either side meets its own side first.
+BACK_OFFSET_ULPS = 256.0
+
+
+def _emitter_mesh(name, v, f, texels_v):
+    """A black diffuse mesh emitting the per-vertex radiance ``texels_v`` (T, 3, 3) of its
+    triangles through a bitmap texture of 2 x 2 texel blocks (module docstring)."""
+    t = len(f)
+    cols = max(1, math.ceil(math.sqrt(t)))
+    rows = math.ceil(t / cols)
+    width, height = 2 * cols, 2 * rows
+    img = np.zeros((height, width, 3), dtype=np.float32)
+    k = np.arange(t)
+    bx, by = 2 * (k % cols), 2 * (k // cols)
+    v00, v10, v01 = texels_v[:, 0], texels_v[:, 1], texels_v[:, 2]
+    img[by, bx] = v00
+    img[by, bx + 1] = v10
+    img[by + 1, bx] = v01
+    img[by + 1, bx + 1] = v10 + v01 - v00  # makes the bilinear patch the linear one
+    corners = np.array([[0, 0], [1, 0], [0, 1]], dtype=np.float64)
+    uv = np.empty((t, 3, 2))
+    uv[..., 0] = (bx[:, None] + corners[None, :, 0] + 0.5) / width
+    uv[..., 1] = (by[:, None] + corners[None, :, 1] + 0.5) / height
+    # Mitsuba's bitmap puts row 0 at v = 0 (no flip for a raw TensorXf).
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": 0.0})
+    props["emitter"] = mi.load_dict(
+        {
+            "type": "area",
+            "radiance": {
+                "type": "bitmap",
+                "data": mi.TensorXf(img),
+                "raw": True,
+                "filter_type": "bilinear",
+                "wrap_mode": "clamp",
+            },
+        }
+    )
+    mesh = mi.Mesh(name, 3 * t, t, props, has_vertex_texcoords=True)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(v[f].reshape(-1, 3).astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(np.arange(3 * t, dtype=np.uint32))
+    params["vertex_texcoords"] = mi.Float(uv.reshape(-1, 2).astype(np.float32).ravel())
+    params.update()
+    return mesh
+
+
+def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bool = True):
+    """The derived scene as a Mitsuba scene (world frame): every diffuse patch side emits its
+    radiosity B / pi and reflects nothing; specular objects keep their BSDFs."""
+    from ._specular import specular_shapes
+
+    radiosity = np.asarray(radiosity, dtype=np.float64)
+    faces = patches.faces
+    nv = len(patches.vertices)
+    if smooth:
+        vert = vertex_radiosity(patches, radiosity) / math.pi  # (2V, 3): front, then back
+        front_vals = vert[faces]
+        back_vals = vert[faces + nv]
+    else:
+        flat = radiosity / math.pi
+        front_vals = np.repeat(flat[patches.tri_front][:, None], 3, axis=1)
+        back_vals = np.repeat(flat[np.maximum(patches.tri_back, 0)][:, None], 3, axis=1)
+    entries = {"patches": _emitter_mesh("patches", patches.vertices, faces, front_vals)}
+    two = patches.tri_back >= 0
+    if two.any():
+        tri = patches.vertices[faces]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        normal_v = np.zeros_like(patches.vertices)
+        for c in range(3):  # vertex normals of the two-sided triangles
+            np.add.at(normal_v, faces[two, c], n[two])
+        normal_v /= np.maximum(np.linalg.norm(normal_v, axis=1, keepdims=True), 1e-300)
+        extent = float(np.abs(patches.vertices).max())
+        shift = BACK_OFFSET_ULPS * float(np.spacing(np.float32(extent)))
+        back_v = patches.vertices - shift * normal_v
+        # Reversed winding: the back side's front, so the area light emits from it.
+        back_f = faces[two][:, ::-1]
+        vals = back_vals[two][:, ::-1]
+        entries["patches_back"] = _emitter_mesh("patches_back", back_v, back_f, vals)
+    entries.update(specular_shapes(patches.specular, np.zeros(3)))
+    return mi.load_dict({"type": "scene", **entries, "sensor": sensor})
 
 
 def eye_pass_integrator(

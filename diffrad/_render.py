@@ -137,6 +137,7 @@ def render(
     seed: int = 0,
     final_gather: int = 0,
     max_bounces: int | None = None,
+    eye_pass: str = "diffrad",
     show_progress: bool = True,
 ) -> np.ndarray:
     """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``.
@@ -144,6 +145,8 @@ def render(
     A scene of diffuse patches only is shown directly (B / pi of the first patch hit). With
     specular objects or ``final_gather`` > 0 the eye pass (``_eyepass``) ray-traces through
     mirrors and glass and, with ``final_gather`` = N, gathers N rays at the first diffuse hit.
+    ``eye_pass="mitsuba"`` path-traces the derived scene with Mitsuba's ``path`` instead
+    (no final gather).
     """
     from ._eyepass import eye_pass_integrator
     from ._specular import DEFAULT_MAX_BOUNCES
@@ -151,7 +154,20 @@ def render(
 
     cam = _sensor(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
-    if patches.specular or final_gather:
+    if eye_pass not in ("diffrad", "mitsuba"):
+        raise DiffradError(f"--eye-pass {eye_pass!r}: choose diffrad or mitsuba")
+    if eye_pass == "mitsuba":
+        from ._eyepass import derived_scene
+
+        if final_gather:
+            raise DiffradError("--final-gather is diffrad's own eye pass: drop --eye-pass mitsuba")
+        scene = derived_scene(patches, radiosity, cam, smooth=smooth)
+        # Paths end at the first (black) diffuse hit, so their length is the specular chain's:
+        # bound it like diffrad's eye pass and skip Russian roulette (its 1/q weights would
+        # add noise where every weight is exactly known).
+        depth = (DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces) + 1
+        integrator = mi.load_dict({"type": "path", "max_depth": depth, "rr_depth": depth + 1})
+    elif patches.specular or final_gather:
         trace = TraceScene(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
         scene = trace.scene
         bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces

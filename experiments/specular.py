@@ -45,7 +45,7 @@ def sync_time() -> float:
     return time.perf_counter()
 
 
-def pipeline(path, *, final_gather=0, spp=None, mirror_world=True, rays=None):
+def pipeline(path, *, final_gather=0, spp=None, mirror_world=True, rays=None, eye_pass="diffrad"):
     """(image, seconds, patches, radiosity) of load -> patches -> F -> solve -> render."""
     t = sync_time()
     scene = diffrad.load_scene(str(path))
@@ -57,7 +57,7 @@ def pipeline(path, *, final_gather=0, spp=None, mirror_world=True, rays=None):
     sol = diffrad.solve(patches, ff)
     img = diffrad.render(
         patches, sol.radiosity, scene.mi_scene, spp=spp, final_gather=final_gather,
-        show_progress=False,
+        eye_pass=eye_pass, show_progress=False,
     )  # fmt: skip
     return img, sync_time() - t, patches, sol.radiosity
 
@@ -195,13 +195,14 @@ def main() -> None:
         img, sec = path_traced(spec, spp, seed=1 << 21)
         spt.append((spp, sec, compare_images(img, sref).relative_mse))
     srows, simgs = [], {}
-    for label, mw, n, spp in (
-        ("no mirror world", False, 0, None),
-        ("mirror world", True, 0, None),
-        ("mirror world + final gather 16 at 16 spp", True, 16, 16),
-        ("mirror world + final gather 32 at 32 spp", True, 32, 32),
+    for label, mw, n, spp, eye in (
+        ("no mirror world", False, 0, None, "diffrad"),
+        ("mirror world", True, 0, None, "diffrad"),
+        ("mirror world, eye pass by Mitsuba's path tracer", True, 0, None, "mitsuba"),
+        ("mirror world + final gather 16 at 16 spp", True, 16, 16, "diffrad"),
+        ("mirror world + final gather 32 at 32 spp", True, 32, 32, "diffrad"),
     ):
-        img, sec, _, _ = pipeline(spec, final_gather=n, spp=spp, mirror_world=mw)
+        img, sec, _, _ = pipeline(spec, final_gather=n, spp=spp, mirror_world=mw, eye_pass=eye)
         simgs[label] = img
         srows.append((label, sec, compare_images(img, sref).relative_mse))
     md += ["", "## 2. Cornell box with a mirror sphere and a glass sphere", ""]
@@ -258,7 +259,7 @@ def _figure(path, ref, plain, fg, pt, rows, sref, simgs):
         (to_srgb8(plain), "radiosity view"),
         (to_srgb8(fg), "final gather 16, 16 spp"),
         (to_srgb8(sref), "mirror + glass: path tracer"),
-    ] + [(to_srgb8(img), label) for label, img in simgs.items()][:3]
+    ] + [(to_srgb8(img), label) for label, img in simgs.items() if "Mitsuba" not in label][:3]
     for a, (img, title) in zip(ax.ravel(), panels, strict=False):
         a.imshow(img)
         a.set_title(title, fontsize=9)

@@ -133,6 +133,7 @@ def _bad_scene(tmp_path, body):
         ["solve", "SCENE"],
         ["solve", "SCENE", "--out", "OUT", "--final-gather", "-1"],
         ["solve", "SCENE", "--out", "OUT", "--max-bounces", "x"],
+        ["solve", "SCENE", "--out", "OUT", "--eye-pass", "mitsuba", "--final-gather", "4"],
         ["solve", "SCENE", "--out", "OUT", "--form-factors", "hemisphere", "--no-mirror-world"],
         ["reference", "SCENE", "--spp", "0", "--out", "x.exr"],
         ["reference", "SCENE", "--spp", "4", "--out", "x.png"],
@@ -297,6 +298,10 @@ def test_specular_scene_solve_final_gather_and_render(tmp_path, capsys):
     assert _run(capsys, "render", str(out), "--out", str(again), "--spp", "2", "--quiet")[0] == 0
     img = read_exr(str(again))
     assert np.isfinite(img).all() and img.max() > 0
+    mitsuba = tmp_path / "mitsuba.exr"
+    argv = ["render", str(out), "--out", str(mitsuba), "--spp", "2", "--eye-pass", "mitsuba"]
+    assert _run(capsys, *argv, "--quiet")[0] == 0
+    assert np.isfinite(read_exr(str(mitsuba))).all()
     # The solution's specular objects come from the scene file: gone, the render says so.
     scene.unlink()
     code, _, err = _run(capsys, "render", str(out), "--out", str(tmp_path / "x.exr"),

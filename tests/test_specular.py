@@ -212,9 +212,37 @@ def test_eye_pass_sees_the_mirrored_scene(tmp_path):
     scene = diffrad.load_scene(_write(tmp_path, body))
     patches = diffrad.make_patches(scene)
     b = patches.emission.copy()  # the light's radiosity is its emission (nothing reflects)
-    img = diffrad.render(patches, b, scene.mi_scene, show_progress=False)
-    # Radiance 3 reflected once with R (float32 BSDF weight): exact to rounding.
-    np.testing.assert_allclose(img, 3.0 * r, rtol=1e-5)
+    for eye_pass in ("diffrad", "mitsuba"):
+        img = diffrad.render(patches, b, scene.mi_scene, eye_pass=eye_pass, show_progress=False)
+        # Radiance 3 reflected once with R (float32 BSDF weight): exact to rounding.
+        np.testing.assert_allclose(img, 3.0 * r, rtol=1e-5)
+
+
+def test_mitsuba_path_tracer_on_the_derived_scene_shows_the_radiosity(cornell_path):
+    """Mitsuba's ``path`` on the derived scene (patches emitting B / pi through 2 x 2 texel
+    blocks, two-sided shapes as a second, offset mesh) gives the radiosity view itself."""
+    for path in (cornell_path, str(Path(cornell_path).with_name("colour_bleeding.xml"))):
+        scene = diffrad.load_scene(path)
+        patches = diffrad.make_patches(scene)
+        b = np.random.default_rng(1).uniform(0.1, 1.0, size=(patches.n, 3))
+        for smooth in (True, False):
+            kw = {"spp": 4, "smooth": smooth, "show_progress": False}
+            ours = diffrad.render(patches, b, scene.mi_scene, **kw)
+            theirs = diffrad.render(patches, b, scene.mi_scene, eye_pass="mitsuba", **kw)
+            # Same camera samples; the texture's bilinear weights equal the barycentric ones
+            # up to float32 rounding of uv (texel spacing ~1e-2, so ~1e-5 relative).
+            np.testing.assert_allclose(theirs, ours, rtol=1e-4, atol=1e-6)
+
+
+def test_both_eye_passes_see_the_furnace_through_glass_and_mirror(tmp_path):
+    scene = diffrad.load_scene(_furnace(tmp_path, camera=True))
+    patches = diffrad.make_patches(scene, max_edge=0.3)
+    # Exact radiosity, so every path, direct or through lossless glass and mirror (weight 1
+    # each, up to float32), must show B / pi: no Monte-Carlo noise at all.
+    b = np.full((patches.n, 3), FURNACE_E / (1 - FURNACE_RHO))
+    for eye_pass in ("diffrad", "mitsuba"):
+        img = diffrad.render(patches, b, scene.mi_scene, eye_pass=eye_pass, show_progress=False)
+        np.testing.assert_allclose(img, b[0, 0] / math.pi, rtol=1e-5)
 
 
 def test_fitting_a_scene_with_specular_objects_is_refused(tmp_path):

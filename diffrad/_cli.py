@@ -536,6 +536,10 @@ def _cmd_solve(args) -> int:
         outputs=files,
     )
     report["form_factors"]["cached"] = cached
+    if not args.no_render:
+        report["render"] = {"spp": args.spp, "smooth": not args.flat,
+                            "final_gather": args.final_gather, "eye_pass": args.eye_pass,
+                            "max_bounces": args.max_bounces}  # fmt: skip
     with open(files["report"], "w") as fh:
         json.dump(report, fh, indent=2)
     if args.json:

@@ -174,11 +174,12 @@ def _add_final_gather(p) -> None:
     )
     p.add_argument(
         "--eye-pass",
-        choices=("diffrad", "mitsuba"),
-        default="diffrad",
+        choices=("auto", "diffrad", "mitsuba"),
+        default="auto",
         help="who traces eye rays through specular objects: diffrad's BSDF-sampled chains "
-        "(default) or Mitsuba's path tracer on the derived scene (next-event estimation at "
-        "rough objects; no --final-gather)",
+        "or Mitsuba's path tracer on the derived scene (next-event estimation at rough "
+        "objects; no --final-gather); auto (default): Mitsuba's when an object is rough or "
+        "glossy and there is no final gather",
     )
 
 

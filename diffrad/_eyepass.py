@@ -126,6 +126,18 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
     return mi.load_dict({"type": "scene", **entries, "sensor": sensor})
 
 
+def choose_eye_pass(patches: Patches, eye_pass: str, final_gather: int) -> str:
+    """``auto``: Mitsuba's path tracer when a specular object has a rough or glossy lobe
+    (where next-event estimation pays) and no final gather is asked for, else diffrad's."""
+    if eye_pass not in ("auto", "diffrad", "mitsuba"):
+        raise DiffradError(f"--eye-pass {eye_pass!r}: choose auto, diffrad or mitsuba")
+    if eye_pass != "auto":
+        return eye_pass
+    lobes = int(mi.BSDFFlags.Glossy | mi.BSDFFlags.Diffuse)
+    rough = any(int(s.bsdf.flags()) & lobes for s in patches.specular)
+    return "mitsuba" if rough and not final_gather else "diffrad"
+
+
 def eye_pass_integrator(
     trace: TraceScene,
     patches: Patches,

@@ -137,7 +137,7 @@ def render(
     seed: int = 0,
     final_gather: int = 0,
     max_bounces: int | None = None,
-    eye_pass: str = "diffrad",
+    eye_pass: str = "auto",
     show_progress: bool = True,
 ) -> np.ndarray:
     """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``.
@@ -146,7 +146,7 @@ def render(
     specular objects or ``final_gather`` > 0 the eye pass (``_eyepass``) ray-traces through
     mirrors and glass and, with ``final_gather`` = N, gathers N rays at the first diffuse hit.
     ``eye_pass="mitsuba"`` path-traces the derived scene with Mitsuba's ``path`` instead
-    (no final gather).
+    (no final gather); ``"auto"`` does so when a specular object is rough or glossy.
     """
     from ._eyepass import eye_pass_integrator
     from ._specular import DEFAULT_MAX_BOUNCES
@@ -154,11 +154,10 @@ def render(
 
     cam = _sensor(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
-    if eye_pass not in ("diffrad", "mitsuba"):
-        raise DiffradError(f"--eye-pass {eye_pass!r}: choose diffrad or mitsuba")
-    if eye_pass == "mitsuba":
-        from ._eyepass import derived_scene
+    from ._eyepass import choose_eye_pass, derived_scene
 
+    eye_pass = choose_eye_pass(patches, eye_pass, final_gather)
+    if eye_pass == "mitsuba":
         if final_gather:
             raise DiffradError("--final-gather is diffrad's own eye pass: drop --eye-pass mitsuba")
         scene = derived_scene(patches, radiosity, cam, smooth=smooth)

@@ -237,6 +237,16 @@ def main() -> None:
         md.append(f"| diffrad, {label} | {np.array2string(mean, precision=4)} | "
                   f"{np.array2string(100 * rel, precision=2)} % |")  # fmt: skip
 
+    # ---- 4. Rough and glossy objects: the two eye passes
+    rough = SCENES / "rough_objects.xml"
+    rref = reference(rough, args.spec_ref_spp, out / f"rough_objects_ref{args.spec_ref_spp}.exr")
+    md += ["", "## 4. Rough and glossy objects: the two eye passes (16 spp)", ""]
+    md.append(f"Reference: path tracer at {args.spec_ref_spp} spp.")
+    md += ["", "| eye pass | seconds | relative MSE |", "|---|---|---|"]
+    for eye in ("diffrad", "mitsuba"):
+        img, sec, _, _ = pipeline(rough, eye_pass=eye)
+        md.append(f"| {eye} | {sec:.2f} | {compare_images(img, rref).relative_mse:.2e} |")
+
     text = "\n".join(md) + "\n"
     (out / "specular.md").write_text(text)
     print(text)

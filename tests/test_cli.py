@@ -293,7 +293,7 @@ def test_specular_scene_solve_final_gather_and_render(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["form_factors"]["mirror_world"] is True
     assert report["specular_objects"] == ["mirror-sphere", "glass-sphere"]
-    assert report["render"]["final_gather"] == 2 and report["render"]["eye_pass"] == "diffrad"
+    assert report["render"]["final_gather"] == 2 and report["render"]["eye_pass"] == "auto"
     # A new view re-reads the specular objects from the scene file.
     again = tmp_path / "again.exr"
     assert _run(capsys, "render", str(out), "--out", str(again), "--spp", "2", "--quiet")[0] == 0

@@ -352,3 +352,20 @@ def test_progressive_shoots_through_the_mirror_like_raytrace(tmp_path):
     assert abs(shot / lit - 1) <= Z * se, (shot, lit, se)
     off = diffrad.progressive(patches, tol=1e-10, rays=rays, ambient=False, mirror_world=False)
     assert off.radiosity[receiver].max() == 0.0
+
+
+def test_auto_eye_pass_uses_mitsuba_for_rough_objects(tmp_path):
+    from diffrad._eyepass import choose_eye_pass
+
+    rough = _write(tmp_path, _plates() + '<shape type="sphere" id="s"><transform '
+                   'name="to_world"><translate z="3"/></transform><bsdf type="roughplastic"/>'
+                   "</shape>", "rough.xml")  # fmt: skip
+    smooth = _write(tmp_path, _plates() + _mirror(1), "smooth.xml")
+    rough_p = diffrad.make_patches(diffrad.load_scene(rough))
+    smooth_p = diffrad.make_patches(diffrad.load_scene(smooth))
+    assert choose_eye_pass(rough_p, "auto", 0) == "mitsuba"
+    assert choose_eye_pass(rough_p, "auto", 8) == "diffrad"  # final gather is diffrad's
+    assert choose_eye_pass(smooth_p, "auto", 0) == "diffrad"  # delta lobes: same estimator
+    assert choose_eye_pass(smooth_p, "mitsuba", 0) == "mitsuba"
+    with pytest.raises(DiffradError, match="--eye-pass 'x'"):
+        choose_eye_pass(smooth_p, "x", 0)

@@ -45,19 +45,24 @@ def sync_time() -> float:
     return time.perf_counter()
 
 
-def pipeline(path, *, final_gather=0, spp=None, mirror_world=True, rays=None, eye_pass="diffrad"):
+def pipeline(
+    path, *, final_gather=0, spp=None, mirror_world=True, rays=None, eye_pass="diffrad",
+    max_bounces=None,
+):  # fmt: skip
     """(image, seconds, patches, radiosity) of load -> patches -> F -> solve -> render."""
     t = sync_time()
     scene = diffrad.load_scene(str(path))
     patches = diffrad.make_patches(scene)
     opts = {"mirror_world": mirror_world} if patches.specular else {}
+    if max_bounces is not None:
+        opts["max_bounces"] = max_bounces
     if rays:
         opts["rays"] = rays
     ff = diffrad.compute_form_factors(patches, show_progress=False, **opts)
     sol = diffrad.solve(patches, ff)
     img = diffrad.render(
         patches, sol.radiosity, scene.mi_scene, spp=spp, final_gather=final_gather,
-        eye_pass=eye_pass, show_progress=False,
+        eye_pass=eye_pass, max_bounces=max_bounces, show_progress=False,
     )  # fmt: skip
     return img, sync_time() - t, patches, sol.radiosity
 
@@ -214,6 +219,13 @@ def main() -> None:
         md.append(f"| {name} | {sec:.2f} | {err:.2e} | {pt_time_to(err, spt):.2f} s |")
     md += ["", "| path tracer spp | seconds | relative MSE |", "|---|---|---|"]
     md += [f"| {s} | {t:.2f} | {e:.2e} |" for s, t, e in spt]
+
+    md += ["", "Specular bounces (`--max-bounces`, form factors and eye pass; final gather 16 "
+           "at 16 spp):", ""]  # fmt: skip
+    md += ["| max bounces | seconds | relative MSE |", "|---|---|---|"]
+    for bounces in (0, 1, 2, 4, 8, 32):
+        img, sec, _, _ = pipeline(spec, final_gather=16, spp=16, max_bounces=bounces)
+        md.append(f"| {bounces} | {sec:.2f} | {compare_images(img, sref).relative_mse:.2e} |")
 
     # ---- 3. Mirror and wall
     wall = SCENES / "mirror_wall.xml"

@@ -187,7 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="diffrad",
         description="Differentiable radiosity for Mitsuba 3 scenes of diffuse surfaces and "
-        "area lights: form factors, solve, render, and comparison with Mitsuba's path tracer.",
+        "area lights, with mirrors and glass by ray tracing: form factors, solve, render, and "
+        "comparison with Mitsuba's path tracer.",
     )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 

@@ -42,7 +42,8 @@ from ._errors import DiffradError
 from ._patches import Patches
 from ._progress import progress
 from ._render import PASS_SPP, _sensor
-from ._tracing import PatchSides, trace_mesh
+from ._specular import DEFAULT_MAX_BOUNCES, check_grey, transport
+from ._tracing import TraceScene
 
 
 @dataclass(frozen=True, eq=False)
@@ -190,7 +191,8 @@ def _replay_pass(
     scene, sensor, count: int, seed: int, smooth: bool, acc: _PixelAccumulator, tables
 ):
     """Replay one ``mi.render`` pass of ``count`` spp; add its samples to ``acc``."""
-    sides, faces, nv = tables
+    trace, faces, nv = tables
+    sides = trace.sides
     film = sensor.film()
     rfilter = film.rfilter()
     crop = np.array(film.crop_size(), dtype=np.int64)
@@ -230,22 +232,34 @@ def _replay_pass(
         wavelength = sampler.next_1d()
     ray, _ = sensor.sample_ray_differential(shutter, wavelength, adjusted, aperture)
 
-    # -- what RadiosityIntegrator.sample sees
-    hit = scene.ray_intersect_preliminary(ray, coherent=True)
-    valid = hit.is_valid()
-    tri = dr.select(valid, hit.prim_index, 0)
-    front, patch = sides.patch(ray.d, tri)
-    shown = valid & (patch >= 0)
+    if trace.specular:
+        # -- what EyePassIntegrator.sample sees: its random stream, then the specular chain
+        u = mi.UInt64(mi.UInt32(sampler.next_1d() * 4294967296.0))
+        rng = mi.PCG32(wavefront, initstate=u, initseq=u ^ 0x5851F42D4C957F2D)
+        eye = transport(trace, ray, rng, DEFAULT_MAX_BOUNCES)
+        check_grey(trace, eye.bad)
+        tri, front, patch, uv = eye.tri, eye.front, eye.patch, eye.uv
+        shown = patch >= 0
+        throughput = eye.weight.x
+    else:
+        # -- what RadiosityIntegrator.sample sees
+        hit = scene.ray_intersect_preliminary(ray, coherent=True)
+        valid = hit.is_valid()
+        tri = dr.select(valid, hit.prim_index, 0)
+        front, patch = sides.patch(ray.d, tri)
+        shown = valid & (patch >= 0)
+        uv = hit.prim_uv
+        throughput = dr.full(mi.Float, 1.0, wavefront)
     slots, bary = [], []
     if smooth:
         side = dr.select(front, 0, nv)
-        b1, b2 = hit.prim_uv.x, hit.prim_uv.y
+        b1, b2 = uv.x, uv.y
         for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
             slots.append(mi.Int32(dr.gather(mi.UInt32, faces, tri * 3 + k) + side))
-            bary.append(mi.Float(w))
+            bary.append(mi.Float(w) * throughput)
     else:
         slots.append(patch)
-        bary.append(dr.full(mi.Float, 1.0, wavefront))
+        bary.append(throughput)
     slots = [dr.select(shown, s, -1) for s in slots]
 
     # -- the footprint ImageBlock.put splats to
@@ -334,26 +348,23 @@ def camera_weights(
     show_progress: bool = False,
 ) -> CameraWeights:
     """P of sensor ``sensor`` such that ``P.image(B)`` equals ``diffrad.render(patches, B,
-    mi_scene, sensor=..., spp=..., smooth=..., seed=...)`` (same passes, seeds and filter)."""
-    if patches.specular:
-        ids = ", ".join(repr(sh.id) for sh in patches.specular)
-        raise DiffradError(
-            f"specular objects ({ids}): fitting sees pixels through the diffuse patches only; "
-            "give them a diffuse BSDF or pass --approximate-bsdf"
-        )
+    mi_scene, sensor=..., spp=..., smooth=..., seed=...)`` (same passes, seeds and filter).
+    With specular objects it follows diffrad's eye pass (``eye_pass="diffrad"``): the image
+    is still linear in B, each sample weighted by its specular chain's throughput."""
     t0 = time.perf_counter()
     cam = _sensor(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
     if not (isinstance(spp, int) and spp > 0):
         raise DiffradError(f"--spp {spp}: must be a positive integer")
-    scene = trace_mesh(patches, np.zeros(3), sensor=cam)  # as diffrad.render does
+    trace = TraceScene(patches, np.zeros(3), sensor=cam)  # as diffrad.render does
+    scene = trace.scene
     trace_sensor = scene.sensors()[0]
     film = trace_sensor.film()
     width, height = (int(c) for c in film.crop_size())
     nslots, s_idx, s_patch, s_w = _slot_matrix(patches, smooth)
 
     tables = (
-        PatchSides(patches),
+        trace,
         mi.UInt32(patches.faces.astype(np.uint32).ravel()),
         len(patches.vertices),
     )

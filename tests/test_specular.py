@@ -245,13 +245,37 @@ def test_both_eye_passes_see_the_furnace_through_glass_and_mirror(tmp_path):
         np.testing.assert_allclose(img, b[0, 0] / math.pi, rtol=1e-5)
 
 
-def test_fitting_a_scene_with_specular_objects_is_refused(tmp_path):
+def test_camera_weights_follow_the_eye_pass_through_glass_and_mirror(tmp_path):
+    """Fitting needs image = P B: with specular objects P replays diffrad's eye pass (same
+    samples, same random streams through glass), each sample weighted by its throughput."""
     from diffrad._camera import camera_weights
 
-    scene = diffrad.load_scene(_furnace(tmp_path, camera=True))
+    xml = (Path(__file__).resolve().parent.parent / "scenes" / "cornell_specular.xml").read_text()
+    xml = xml.replace('name="width" value="256"', 'name="width" value="48"')
+    xml = xml.replace('name="height" value="256"', 'name="height" value="48"')
+    scene = diffrad.load_scene(_raw(tmp_path, xml))
     patches = diffrad.make_patches(scene, max_edge=0.5)
-    with pytest.raises(DiffradError, match="specular objects \\('glass', 'metal'\\)"):
-        camera_weights(patches, scene.mi_scene)
+    b = np.random.default_rng(2).uniform(0.1, 1.0, size=(patches.n, 3))
+    for smooth in (True, False):
+        P = camera_weights(patches, scene.mi_scene, spp=8, smooth=smooth, seed=5)
+        img = diffrad.render(patches, b, scene.mi_scene, spp=8, smooth=smooth, seed=5,
+                             eye_pass="diffrad", show_progress=False)  # fmt: skip
+        # As in test_fit.test_camera_weights_reproduce_render: the render's float32 sums of
+        # at most 8 * 25 filtered samples per pixel, plus one float32 product by the
+        # chain's throughput; a relative 1e-4 covers gamma_200 (1.2e-5) with margin.
+        np.testing.assert_allclose(P.image(b), img, rtol=1e-4, atol=1e-7)
+    # ... a real constraint: another seed's glass (random reflect-or-refract) and pixel
+    # samples give another image.
+    other = diffrad.render(patches, b, scene.mi_scene, spp=8, smooth=False, seed=6,
+                           eye_pass="diffrad", show_progress=False)  # fmt: skip
+    lit = img > 1e-3
+    assert np.max(np.abs(other - img)[lit] / img[lit]) > 100 * 1e-4
+
+
+def _raw(tmp_path: Path, xml: str) -> str:
+    path = tmp_path / "raw.xml"
+    path.write_text(xml)
+    return str(path)
 
 
 def test_other_methods_warn_that_specular_objects_only_block(tmp_path):
@@ -369,3 +393,26 @@ def test_auto_eye_pass_uses_mitsuba_for_rough_objects(tmp_path):
     assert choose_eye_pass(smooth_p, "mitsuba", 0) == "mitsuba"
     with pytest.raises(DiffradError, match="--eye-pass 'x'"):
         choose_eye_pass(smooth_p, "x", 0)
+
+
+def test_fit_recovers_the_light_seen_through_glass_and_mirror(tmp_path, cornell_path):
+    """Inverse lighting with specular objects: the target P B(E*) is in the model's range
+    (mirror-world F, eye pass through the spheres), so the fit must return E* to the
+    optimiser's and the solves' tolerance (see test_fit's exact-recovery test)."""
+    from diffrad import fit, fit_problem
+
+    xml = Path(cornell_path).with_name("cornell_specular.xml").read_text()
+    xml = xml.replace('name="width" value="256"', 'name="width" value="48"')
+    xml = xml.replace('name="height" value="256"', 'name="height" value="48"')
+    xml = xml.replace('name="sample_count" value="64"', 'name="sample_count" value="4"')
+    scene = diffrad.load_scene(_raw(tmp_path, xml))
+    problem = fit_problem(scene, max_edge=0.5, rays=256)
+    p = problem.patches
+    light = (p.shape == p.shape_ids.index("light")) & (p.patch_side > 0)
+    truth = p.emission[light][0]
+    b = diffrad.solve(p, problem.form_factors, method="direct").radiosity
+    target = problem.cameras[0].image(b)
+    res = fit(problem, [target], fit_emission=["light"],
+              initial_emission={"light": 0.5 * truth})  # fmt: skip
+    assert res.status == "converged"
+    np.testing.assert_allclose(res.emission("light"), truth, rtol=1e-6)

@@ -163,7 +163,7 @@ def _add_common(p, *, geometry: bool = True, variant: bool = True):
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def _add_final_gather(p) -> None:
+def _add_eye_pass_options(p) -> None:
     p.add_argument(
         "--final-gather",
         type=_nonneg_int,
@@ -259,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--flat", action="store_true", help="flat-shaded patches instead of Gouraud (smooth)"
     )
-    _add_final_gather(s)
+    _add_eye_pass_options(s)
     s.add_argument("--no-render", action="store_true", help="solve only; write no image")
     s.add_argument(
         "--cache",
@@ -319,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     v.add_argument("--spp", type=_positive_int, metavar="N", help="samples per pixel")
     v.add_argument("--flat", action="store_true", help="flat-shaded patches")
-    _add_final_gather(v)
+    _add_eye_pass_options(v)
     v.add_argument(
         "--max-bounces",
         type=_nonneg_int,

@@ -35,7 +35,7 @@ import numpy as np
 
 from ._errors import DiffradError
 from ._patches import Patches
-from ._render import vertex_radiosity
+from ._render import PatchShading, vertex_radiosity
 from ._specular import DEFAULT_MAX_BOUNCES, transport
 from ._tracing import OFFSET_ULPS, TraceScene, _frac, _radical_inverse
 
@@ -170,14 +170,11 @@ def _define_integrator() -> type:
         def __init__(self, trace, patches, radiosity, *, smooth, final_gather, max_bounces):
             super().__init__(mi.Properties())
             self.trace = trace
-            self.smooth = smooth
             self.gather = final_gather
             self.max_bounces = max_bounces
-            self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
-            self.nv = len(patches.vertices)
+            self.shading = PatchShading(patches, radiosity, smooth=smooth)
+            self.faces = self.shading.faces
             radiosity = np.asarray(radiosity, dtype=np.float64)
-            self.patch_radiance = _color(radiosity / math.pi)
-            self.vertex_radiance = _color(vertex_radiosity(patches, radiosity) / math.pi)
             if final_gather:
                 self._setup_gather(patches, radiosity)
 
@@ -206,19 +203,6 @@ def _define_integrator() -> type:
                 self.l1 = mi.Vector3f(*(corners[:, 1] - corners[:, 0]).T.astype(np.float32))
                 self.l2 = mi.Vector3f(*(corners[:, 2] - corners[:, 0]).T.astype(np.float32))
                 self.light_normal = mi.Vector3f(*patches.normal[lights].T.astype(np.float32))
-
-        def _shade(self, hit, shown):
-            """B / pi of the patch side hit: flat, or Gouraud from the vertex values."""
-            if not self.smooth:
-                j = mi.UInt32(dr.maximum(hit.patch, 0))
-                return dr.gather(mi.Color3f, self.patch_radiance, j, shown)
-            side = dr.select(hit.front, 0, self.nv)
-            b1, b2 = hit.uv.x, hit.uv.y
-            L = mi.Color3f(0.0)
-            for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
-                v = dr.gather(mi.UInt32, self.faces, hit.tri * 3 + k) + side
-                L += w * dr.gather(mi.Color3f, self.vertex_radiance, v, shown)
-            return L
 
         def _final_gather(self, hit, shown, rng):
             """L = (E_i + rho_i H(x)) / pi at the hit point x of patch i."""
@@ -303,7 +287,7 @@ def _define_integrator() -> type:
             if self.gather:
                 L = self._final_gather(hit, shown, hit.rng)
             else:
-                L = self._shade(hit, shown)
+                L = self.shading.radiance(hit.tri, hit.uv, hit.front, hit.patch, shown)
             return dr.select(shown, hit.weight * L, 0.0), shown | ~active, []
 
     return EyePassIntegrator

@@ -40,6 +40,34 @@ def vertex_radiosity(patches: Patches, radiosity: np.ndarray) -> np.ndarray:
     return out / np.maximum(total, np.finfo(float).tiny)[:, None]
 
 
+class PatchShading:
+    """The radiance B / pi a camera ray sees where it hits a patch side: flat (per patch) or
+    Gouraud-interpolated from the area-weighted vertex values of that side."""
+
+    def __init__(self, patches: Patches, radiosity: np.ndarray, *, smooth: bool = True):
+        self.smooth = smooth
+        self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
+        self.nv = len(patches.vertices)
+        radiance = np.asarray(radiosity, dtype=np.float64) / math.pi
+        self.patch_radiance = mi.Color3f(*radiance.T.astype(np.float32))
+        self.vertex_radiance = mi.Color3f(
+            *(vertex_radiosity(patches, radiosity) / math.pi).T.astype(np.float32)
+        )
+
+    def radiance(self, tri, uv, front, patch, shown):
+        """At barycentrics ``uv`` of triangle ``tri``, side ``front``, patch ``patch``."""
+        if not self.smooth:
+            j = mi.UInt32(dr.maximum(patch, 0))
+            return dr.gather(mi.Color3f, self.patch_radiance, j, shown)
+        side = dr.select(front, 0, self.nv)
+        b1, b2 = uv.x, uv.y
+        L = mi.Color3f(0.0)
+        for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
+            v = dr.gather(mi.UInt32, self.faces, tri * 3 + k) + side
+            L += w * dr.gather(mi.Color3f, self.vertex_radiance, v, shown)
+        return L
+
+
 _INTEGRATORS: dict[str, type] = {}
 
 
@@ -58,15 +86,8 @@ def _define_integrator() -> type:
 
         def __init__(self, patches: Patches, radiosity: np.ndarray, *, smooth: bool = True):
             super().__init__(mi.Properties())
-            self.smooth = smooth
             self.sides = PatchSides(patches)
-            self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
-            self.nv = len(patches.vertices)
-            radiance = radiosity / math.pi
-            self.patch_radiance = mi.Color3f(*radiance.T.astype(np.float32))
-            self.vertex_radiance = mi.Color3f(
-                *(vertex_radiosity(patches, radiosity) / math.pi).T.astype(np.float32)
-            )
+            self.shading = PatchShading(patches, radiosity, smooth=smooth)
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
             hit = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
@@ -74,17 +95,7 @@ def _define_integrator() -> type:
             tri = dr.select(valid, hit.prim_index, 0)
             front, patch = self.sides.patch(ray.d, tri)
             shown = valid & (patch >= 0)
-            if self.smooth:
-                side = dr.select(front, 0, self.nv)
-                b1, b2 = hit.prim_uv.x, hit.prim_uv.y
-                L = mi.Color3f(0.0)
-                for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
-                    v = dr.gather(mi.UInt32, self.faces, tri * 3 + k) + side
-                    L += w * dr.gather(mi.Color3f, self.vertex_radiance, v, shown)
-            else:
-                L = dr.gather(
-                    mi.Color3f, self.patch_radiance, mi.UInt32(dr.maximum(patch, 0)), shown
-                )
+            L = self.shading.radiance(tri, hit.prim_uv, front, patch, shown)
             return dr.select(shown, L, 0.0), valid, []
 
     return RadiosityIntegrator

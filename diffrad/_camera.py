@@ -39,6 +39,7 @@ import mitsuba as mi
 import numpy as np
 
 from ._errors import DiffradError
+from ._eyepass import eye_rng
 from ._patches import Patches
 from ._progress import progress
 from ._render import PASS_SPP, _sensor
@@ -234,9 +235,7 @@ def _replay_pass(
 
     if trace.specular:
         # -- what EyePassIntegrator.sample sees: its random stream, then the specular chain
-        u = mi.UInt64(mi.UInt32(sampler.next_1d() * 4294967296.0))
-        rng = mi.PCG32(wavefront, initstate=u, initseq=u ^ 0x5851F42D4C957F2D)
-        eye = transport(trace, ray, rng, DEFAULT_MAX_BOUNCES)
+        eye = transport(trace, ray, eye_rng(sampler, wavefront), DEFAULT_MAX_BOUNCES)
         check_grey(trace, eye.bad)
         tri, front, patch, uv = eye.tri, eye.front, eye.patch, eye.uv
         shown = patch >= 0

@@ -161,6 +161,13 @@ def eye_pass_integrator(
     )  # fmt: skip
 
 
+def eye_rng(sampler, width: int, active=True):
+    """The eye pass's random stream per camera sample: one draw of the camera's sampler
+    seeds it (``_camera`` replays this exactly to build P)."""
+    seed = mi.UInt64(mi.UInt32(sampler.next_1d(active) * 4294967296.0))
+    return mi.PCG32(width, initstate=seed, initseq=seed ^ 0x5851F42D4C957F2D)
+
+
 def _color(a: np.ndarray):
     return mi.Color3f(*np.asarray(a, dtype=np.float64).T.astype(np.float32))
 
@@ -279,9 +286,7 @@ def _define_integrator() -> type:
             return dr.select(ok, e * g, 0.0)
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
-            width = dr.width(ray.d)
-            seed = mi.UInt64(mi.UInt32(sampler.next_1d(active) * 4294967296.0))
-            rng = mi.PCG32(width, initstate=seed, initseq=seed ^ 0x5851F42D4C957F2D)
+            rng = eye_rng(sampler, dr.width(ray.d), active)
             hit = transport(self.trace, ray, rng, self.max_bounces, active)
             shown = active & (hit.patch >= 0)
             if self.gather:

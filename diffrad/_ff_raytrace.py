@@ -21,7 +21,7 @@ import numpy as np
 from ._errors import DiffradError
 from ._patches import Patches
 from ._progress import progress
-from ._specular import DEFAULT_MAX_BOUNCES, check_grey, ray_rng, transport
+from ._specular import DEFAULT_MAX_BOUNCES, check_max_bounces, mirror_world_hits
 from ._tracing import Tracer
 
 DEFAULT_RAYS = 1024
@@ -67,8 +67,7 @@ def raytrace(
         raise DiffradError(f"--seed {seed}: must be an integer in [0, 2^32)")
     if not isinstance(mirror_world, bool):
         raise DiffradError(f"mirror_world {mirror_world!r}: must be True or False")
-    if not (isinstance(max_bounces, int) and not isinstance(max_bounces, bool)) or max_bounces < 0:
-        raise DiffradError(f"--max-bounces {max_bounces}: must be a non-negative integer")
+    check_max_bounces(max_bounces)
     tracer = Tracer(patches)
     mirror = mirror_world and bool(patches.specular)
     n = patches.n
@@ -84,13 +83,11 @@ def raytrace(
             stream = dr.arange(mi.UInt32, count * rays) + dr.opaque(
                 mi.UInt32, (first * rays) % 2**32
             )
-            out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
-            check_grey(tracer, out.bad)
-            hit = out.patch
-            weight = np.array(out.weight.x, dtype=np.float64).reshape(count, rays)
+            hit, weight = mirror_world_hits(tracer, ray, stream, seed, max_bounces, (count, rays))
         else:
-            hit, weight = tracer.first_hit(ray), None
-        r, c, k = _csr_rows(np.array(hit, dtype=np.int32).reshape(count, rays), weight)
+            hit = np.array(tracer.first_hit(ray), dtype=np.int32).reshape(count, rays)
+            weight = None
+        r, c, k = _csr_rows(hit, weight)
         rows.append(r + first)
         cols.append(c)
         counts.append(k)

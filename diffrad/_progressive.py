@@ -74,7 +74,7 @@ from ._ff_raytrace import CHUNK_RAYS, DEFAULT_RAYS
 from ._patches import Patches
 from ._progress import progress
 from ._solve import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution
-from ._specular import DEFAULT_MAX_BOUNCES, check_grey, ray_rng, transport
+from ._specular import DEFAULT_MAX_BOUNCES, mirror_world_hits
 from ._tracing import Tracer
 
 DEFAULT_BATCH = 16  # shooters per kernel (16 x 1024 rays)
@@ -292,11 +292,9 @@ def progressive(
         ray = shooter_rays(tracer, ids, rays, seed)
         if mirror:  # each ray's stream is its raytrace index: the same F, shot or stored
             r = dr.arange(mi.UInt32, k * rays)
-            stream = dr.gather(mi.UInt32, mi.UInt32(ids.astype(np.uint32)), r // rays)
-            out = transport(tracer, ray, ray_rng(stream * rays + r % rays, seed), max_bounces)
-            check_grey(tracer, out.bad)
-            hit = np.array(out.patch, dtype=np.int64).reshape(k, rays)
-            weight = np.array(out.weight.x, dtype=np.float64).reshape(k, rays)
+            shooter = dr.gather(mi.UInt32, mi.UInt32(ids.astype(np.uint32)), r // rays)
+            stream = shooter * rays + r % rays
+            hit, weight = mirror_world_hits(tracer, ray, stream, seed, max_bounces, (k, rays))
         else:
             hit = np.array(tracer.first_hit(ray), dtype=np.int64).reshape(k, rays)
             weight = (hit >= 0).astype(np.float64)

@@ -102,11 +102,25 @@ def ray_rng(stream, seed: int):
     )
 
 
+def check_max_bounces(max_bounces) -> None:
+    if not (isinstance(max_bounces, int) and not isinstance(max_bounces, bool)) or max_bounces < 0:
+        raise DiffradError(f"--max-bounces {max_bounces}: must be a non-negative integer")
+
+
+def mirror_world_hits(tracer, ray, stream, seed: int, max_bounces: int, shape):
+    """Form-factor rays through the mirror world, on the host: (patch ids, grey weights),
+    each reshaped to ``shape``. ``stream`` is each ray's global raytrace index, so that
+    stored (``raytrace``) and shot (``progressive``) form factors use the same rays."""
+    out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
+    check_grey(tracer, out.bad)
+    hit = np.array(out.patch, dtype=np.int64).reshape(shape)
+    return hit, np.array(out.weight.x, dtype=np.float64).reshape(shape)
+
+
 def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=True):
     """Follow rays through the specular objects of ``scene`` (a ``TraceScene``) to the first
     diffuse patch side, sampling each object's BSDF with ``rng``."""
-    if not (isinstance(max_bounces, int) and not isinstance(max_bounces, bool)) or max_bounces < 0:
-        raise DiffradError(f"--max-bounces {max_bounces}: must be a non-negative integer")
+    check_max_bounces(max_bounces)
     n = dr.width(ray.d)
     ctx = mi.BSDFContext()  # radiance transport: form factors and eye rays both gather
     limit = dr.opaque(mi.UInt32, max_bounces)

@@ -422,6 +422,7 @@ def _form_factors(args, patches, method, options, timer, show):
 
 def _cmd_solve(args) -> int:
     from . import _imageio as io
+    from ._eyepass import check_eye_pass
     from ._patches import make_patches
     from ._presets import quality
     from ._render import render
@@ -453,8 +454,7 @@ def _cmd_solve(args) -> int:
                         edge_fraction=quality(args.quality).edge_fraction,
                         approximate_bsdf=args.approximate_bsdf)  # fmt: skip
     _apply_quality(args, scene)
-    if args.eye_pass == "mitsuba" and args.final_gather:
-        raise DiffradError("--final-gather is diffrad's own eye pass: drop --eye-pass mitsuba")
+    check_eye_pass(args.eye_pass, args.final_gather)  # before the expensive stages
     if not args.no_render:  # check the sensor before the expensive stages
         if not scene.sensors:
             raise DiffradError(f"{args.scene}: the scene has no sensor (pass --no-render)")

@@ -36,7 +36,7 @@ import numpy as np
 from ._errors import DiffradError
 from ._patches import Patches
 from ._render import PatchShading, vertex_radiosity
-from ._specular import DEFAULT_MAX_BOUNCES, transport
+from ._specular import DEFAULT_MAX_BOUNCES, specular_shapes, transport
 from ._tracing import OFFSET_ULPS, TraceScene, _frac, _radical_inverse
 
 _INTEGRATORS: dict[str, type] = {}
@@ -92,8 +92,6 @@ def _emitter_mesh(name, v, f, texels_v):
 def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bool = True):
     """The derived scene as a Mitsuba scene (world frame): every diffuse patch side emits its
     radiosity B / pi and reflects nothing; specular objects keep their BSDFs."""
-    from ._specular import specular_shapes
-
     radiosity = np.asarray(radiosity, dtype=np.float64)
     faces = patches.faces
     nv = len(patches.vertices)
@@ -126,11 +124,17 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
     return mi.load_dict({"type": "scene", **entries, "sensor": sensor})
 
 
+def check_eye_pass(eye_pass: str, final_gather: int) -> None:
+    if eye_pass not in ("auto", "diffrad", "mitsuba"):
+        raise DiffradError(f"--eye-pass {eye_pass!r}: choose auto, diffrad or mitsuba")
+    if eye_pass == "mitsuba" and final_gather:
+        raise DiffradError("--final-gather is diffrad's own eye pass: drop --eye-pass mitsuba")
+
+
 def choose_eye_pass(patches: Patches, eye_pass: str, final_gather: int) -> str:
     """``auto``: Mitsuba's path tracer when a specular object has a rough or glossy lobe
     (where next-event estimation pays) and no final gather is asked for, else diffrad's."""
-    if eye_pass not in ("auto", "diffrad", "mitsuba"):
-        raise DiffradError(f"--eye-pass {eye_pass!r}: choose auto, diffrad or mitsuba")
+    check_eye_pass(eye_pass, final_gather)
     if eye_pass != "auto":
         return eye_pass
     lobes = int(mi.BSDFFlags.Glossy | mi.BSDFFlags.Diffuse)

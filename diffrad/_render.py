@@ -159,28 +159,25 @@ def render(
     ``eye_pass="mitsuba"`` path-traces the derived scene with Mitsuba's ``path`` instead
     (no final gather); ``"auto"`` does so when a specular object is rough or glossy.
     """
-    from ._eyepass import eye_pass_integrator
+    # _eyepass builds on this module: imported here, not at the top.
+    from ._eyepass import choose_eye_pass, derived_scene, eye_pass_integrator
     from ._specular import DEFAULT_MAX_BOUNCES
     from ._tracing import TraceScene
 
     cam = _sensor(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
-    from ._eyepass import choose_eye_pass, derived_scene
-
+    bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
     eye_pass = choose_eye_pass(patches, eye_pass, final_gather)
     if eye_pass == "mitsuba":
-        if final_gather:
-            raise DiffradError("--final-gather is diffrad's own eye pass: drop --eye-pass mitsuba")
         scene = derived_scene(patches, radiosity, cam, smooth=smooth)
         # Paths end at the first (black) diffuse hit, so their length is the specular chain's:
         # bound it like diffrad's eye pass and skip Russian roulette (its 1/q weights would
         # add noise where every weight is exactly known).
-        depth = (DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces) + 1
+        depth = bounces + 1
         integrator = mi.load_dict({"type": "path", "max_depth": depth, "rr_depth": depth + 1})
     elif patches.specular or final_gather:
         trace = TraceScene(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
         scene = trace.scene
-        bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
         integrator = eye_pass_integrator(
             trace, patches, radiosity, smooth=smooth, final_gather=final_gather,
             max_bounces=bounces,

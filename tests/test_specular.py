@@ -250,10 +250,7 @@ def test_camera_weights_follow_the_eye_pass_through_glass_and_mirror(tmp_path):
     samples, same random streams through glass), each sample weighted by its throughput."""
     from diffrad._camera import camera_weights
 
-    xml = (Path(__file__).resolve().parent.parent / "scenes" / "cornell_specular.xml").read_text()
-    xml = xml.replace('name="width" value="256"', 'name="width" value="48"')
-    xml = xml.replace('name="height" value="256"', 'name="height" value="48"')
-    scene = diffrad.load_scene(_raw(tmp_path, xml))
+    scene = _small_cornell_specular(tmp_path)
     patches = diffrad.make_patches(scene, max_edge=0.5)
     b = np.random.default_rng(2).uniform(0.1, 1.0, size=(patches.n, 3))
     for smooth in (True, False):
@@ -272,10 +269,15 @@ def test_camera_weights_follow_the_eye_pass_through_glass_and_mirror(tmp_path):
     assert np.max(np.abs(other - img)[lit] / img[lit]) > 100 * 1e-4
 
 
-def _raw(tmp_path: Path, xml: str) -> str:
-    path = tmp_path / "raw.xml"
+def _small_cornell_specular(tmp_path: Path, spp: int = 64):
+    """scenes/cornell_specular.xml at 48 x 48 pixels and ``spp`` samples per pixel."""
+    xml = (Path(__file__).resolve().parent.parent / "scenes" / "cornell_specular.xml").read_text()
+    xml = xml.replace('name="width" value="256"', 'name="width" value="48"')
+    xml = xml.replace('name="height" value="256"', 'name="height" value="48"')
+    xml = xml.replace('name="sample_count" value="64"', f'name="sample_count" value="{spp}"')
+    path = tmp_path / "cornell_specular_48.xml"
     path.write_text(xml)
-    return str(path)
+    return diffrad.load_scene(str(path))
 
 
 def test_other_methods_warn_that_specular_objects_only_block(tmp_path):
@@ -395,17 +397,13 @@ def test_auto_eye_pass_uses_mitsuba_for_rough_objects(tmp_path):
         choose_eye_pass(smooth_p, "x", 0)
 
 
-def test_fit_recovers_the_light_seen_through_glass_and_mirror(tmp_path, cornell_path):
+def test_fit_recovers_the_light_seen_through_glass_and_mirror(tmp_path):
     """Inverse lighting with specular objects: the target P B(E*) is in the model's range
     (mirror-world F, eye pass through the spheres), so the fit must return E* to the
     optimiser's and the solves' tolerance (see test_fit's exact-recovery test)."""
     from diffrad import fit, fit_problem
 
-    xml = Path(cornell_path).with_name("cornell_specular.xml").read_text()
-    xml = xml.replace('name="width" value="256"', 'name="width" value="48"')
-    xml = xml.replace('name="height" value="256"', 'name="height" value="48"')
-    xml = xml.replace('name="sample_count" value="64"', 'name="sample_count" value="4"')
-    scene = diffrad.load_scene(_raw(tmp_path, xml))
+    scene = _small_cornell_specular(tmp_path, spp=4)
     problem = fit_problem(scene, max_edge=0.5, rays=256)
     p = problem.patches
     light = (p.shape == p.shape_ids.index("light")) & (p.patch_side > 0)

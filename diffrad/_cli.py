@@ -468,12 +468,14 @@ def _cmd_solve(args) -> int:
         raise DiffradError("--frames needs images: drop --no-render")
     frame_dir = os.path.join(out, "frames")
 
+    # How every image of this run is rendered (frames and the final one alike).
+    view = {"sensor": args.sensor, "spp": args.spp, "smooth": not args.flat, "seed": args.seed,
+            "final_gather": args.final_gather, "max_bounces": args.max_bounces,
+            "eye_pass": args.eye_pass}  # fmt: skip
+
     def write_frame(name: str, radiosity) -> None:
         os.makedirs(frame_dir, exist_ok=True)
-        img = render(patches, radiosity, scene.mi_scene, sensor=args.sensor, spp=args.spp,
-                     smooth=not args.flat, seed=args.seed, final_gather=args.final_gather,
-                     max_bounces=args.max_bounces, eye_pass=args.eye_pass,
-                     show_progress=False)  # fmt: skip
+        img = render(patches, radiosity, scene.mi_scene, **view, show_progress=False)
         io.write_exr(os.path.join(frame_dir, name + ".exr"), img)
         io.write_png(os.path.join(frame_dir, name + ".png"), img)
 
@@ -518,10 +520,8 @@ def _cmd_solve(args) -> int:
     os.makedirs(out, exist_ok=True)
     if not args.no_render:
         image = timer.stage(
-            "render", render, patches, solution.radiosity, scene.mi_scene, sensor=args.sensor,
-            spp=args.spp, smooth=not args.flat, seed=args.seed,
-            final_gather=args.final_gather, max_bounces=args.max_bounces,
-            eye_pass=args.eye_pass, show_progress=show,
+            "render", render, patches, solution.radiosity, scene.mi_scene, **view,
+            show_progress=show,
         )  # fmt: skip
         io.write_exr(files["exr"], image)
         io.write_png(files["png"], image)
@@ -539,9 +539,8 @@ def _cmd_solve(args) -> int:
     )
     report["form_factors"]["cached"] = cached
     if not args.no_render:
-        report["render"] = {"spp": args.spp, "smooth": not args.flat,
-                            "final_gather": args.final_gather, "eye_pass": args.eye_pass,
-                            "max_bounces": args.max_bounces}  # fmt: skip
+        report["render"] = {k: view[k] for k in ("spp", "smooth", "final_gather", "eye_pass",
+                                                 "max_bounces")}  # fmt: skip
     with open(files["report"], "w") as fh:
         json.dump(report, fh, indent=2)
     if args.json:

@@ -269,11 +269,10 @@ def _define_integrator() -> type:
             idx = self.light_dist.sample(u, active)
             light = dr.gather(mi.UInt32, self.lights, idx, active)
             s = mi.Point2f(rng.next_float32(active), rng.next_float32(active))
-            t = dr.sqrt(1.0 - s.x)
-            b1, b2 = 1.0 - t, t * s.y
+            b = mi.warp.square_to_uniform_triangle(s)  # barycentrics (b1, b2), uniform in area
             y = (dr.gather(mi.Point3f, self.l0, idx, active)
-                 + b1 * dr.gather(mi.Vector3f, self.l1, idx, active)
-                 + b2 * dr.gather(mi.Vector3f, self.l2, idx, active))  # fmt: skip
+                 + b.x * dr.gather(mi.Vector3f, self.l1, idx, active)
+                 + b.y * dr.gather(mi.Vector3f, self.l2, idx, active))  # fmt: skip
             ny = dr.gather(mi.Vector3f, self.light_normal, idx, active)
             to = y - origin
             dist2 = dr.squared_norm(to)

@@ -219,15 +219,16 @@ def main() -> None:
         md.append(f"| {name} | {sec:.2f} | {err:.2e} | {pt_time_to(err, spt):.2f} s |")
     md += ["", "| path tracer spp | seconds | relative MSE |", "|---|---|---|"]
     md += [f"| {s} | {t:.2f} | {e:.2e} |" for s, t, e in spt]
-    # Where the plain eye pass's error sits: the worst 1% of pixels and their bounding box.
+    # Where the plain eye pass's error sits: the worst 1% of pixels, and the box of pixels
+    # under the glass sphere where its caustic falls (rows 200-239, columns 150-229 of 256).
     err = ((simgs["mirror world"] - sref) ** 2 / (sref**2 + 1e-2)).mean(axis=2)
-    worst = np.argsort(err.ravel())[::-1][: err.size // 100]
-    ys, xs = np.unravel_index(worst, err.shape)
+    worst = np.sort(err.ravel())[::-1][: err.size // 100]
+    caustic = err[200:240, 150:230].sum() / err.sum()
     md.append("")
-    md.append(f"The worst 1% of pixels of the plain mirror-world eye pass carry "
-              f"{100 * err.ravel()[worst].sum() / err.sum():.0f}% of its squared error; they "
-              f"lie in rows {ys.min()}-{ys.max()}, columns {xs.min()}-{xs.max()} (the caustic "
-              "under the glass sphere).")  # fmt: skip
+    md.append(f"Plain mirror-world eye pass: the worst 1% of pixels carry "
+              f"{100 * worst.sum() / err.sum():.0f}% of its squared error, and the "
+              f"{40 * 80}-pixel box under the glass sphere where the caustic falls carries "
+              f"{100 * caustic:.0f}%.")  # fmt: skip
 
     md += ["", "Specular bounces (`--max-bounces`, form factors and eye pass; final gather 16 "
            "at 16 spp):", ""]  # fmt: skip

@@ -4,20 +4,20 @@ Pipeline: ``load_scene`` -> ``make_patches`` -> ``compute_form_factors`` -> ``so
 ``render``. No Mitsuba variant is selected on import: call ``set_variant`` first.
 """
 
-from ._compare import REL_EPSILON, ImageError, compare_images, error_image
-from ._errors import DiffradError
-from ._ff_raytrace import DEFAULT_RAYS
-from ._fit import FitResult, fit, fit_problem
-from ._formfactors import FORM_FACTOR_METHODS, FormFactors, compute_form_factors
-from ._llvm import find_libllvm
-from ._patches import Patches, make_patches
-from ._progressive import progressive
-from ._relight import LightBasis, light_basis
-from ._render import render, render_reference
-from ._scene import Scene, Shape, load_scene
-from ._solve import METHODS, SOLVERS, Solution, solve
-from ._southwell import southwell
-from ._variant import set_variant
+from ._core._compare import REL_EPSILON, ImageError, compare_images, error_image
+from ._core._errors import DiffradError
+from ._core._llvm import find_libllvm
+from ._core._variant import set_variant
+from ._formfactors._compute import FORM_FACTOR_METHODS, FormFactors, compute_form_factors
+from ._formfactors._raytrace import DEFAULT_RAYS
+from ._inverse._fit import FitResult, fit, fit_problem
+from ._patches._mesh import Patches, make_patches
+from ._render._view import render, render_reference
+from ._scene._load import Scene, Shape, load_scene
+from ._solvers._progressive import progressive
+from ._solvers._relight import LightBasis, light_basis
+from ._solvers._solve import METHODS, SOLVERS, Solution, solve
+from ._solvers._southwell import southwell
 
 __version__ = "0.1.0"
 

@@ -30,7 +30,7 @@ import diffrad  # noqa: E402
 def gradients(op, w, E, rho, **kw):
     import drjit as dr
 
-    from diffrad._adjoint import radiosity
+    from diffrad._inverse._adjoint import radiosity
 
     def a3(a):
         return op.Array3(*np.asarray(a, dtype=np.float64).T)
@@ -57,7 +57,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "out" / "adjoint_vs_unrolled"))
     args = ap.parse_args()
     diffrad.set_variant("llvm_ad_rgb")
-    from diffrad._adjoint import RadiosityOperator
+    from diffrad._inverse._adjoint import RadiosityOperator
 
     scene = diffrad.load_scene(str(ROOT / "scenes" / "cornell_box.xml"))
     patches = diffrad.make_patches(scene, max_edge=args.max_edge)

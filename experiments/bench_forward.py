@@ -30,8 +30,8 @@ sys.path.insert(0, str(ROOT / "experiments"))
 from _bench import peak_rss_mb, reset_peak_rss  # noqa: E402
 
 import diffrad  # noqa: E402
-from diffrad._imageio import read_exr  # noqa: E402
-from diffrad._tracing import Tracer  # noqa: E402
+from diffrad._core._imageio import read_exr  # noqa: E402
+from diffrad._formfactors._tracing import Tracer  # noqa: E402
 
 
 def timed(fn, *args, repeat=1, **kwargs):

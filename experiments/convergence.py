@@ -46,8 +46,8 @@ sys.path.insert(0, str(ROOT / "experiments"))
 from _bench import peak_rss_mb, reset_peak_rss, rss_mb  # noqa: E402
 
 import diffrad  # noqa: E402
-from diffrad._progressive import progressive  # noqa: E402
-from diffrad._southwell import southwell  # noqa: E402
+from diffrad._solvers._progressive import progressive  # noqa: E402
+from diffrad._solvers._southwell import southwell  # noqa: E402
 
 TOL = 1e-6
 FRONT_WALL = (

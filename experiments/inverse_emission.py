@@ -119,14 +119,14 @@ def main() -> None:
     diffrad.set_variant("llvm_ad_rgb")
     import drjit as dr
 
-    from diffrad._fit import fit, fit_problem
+    from diffrad._inverse._fit import fit, fit_problem
 
     scene_path = resized_scene(args.scene, args.size, os.path.join(args.out, "scene.xml"))
     scene = diffrad.load_scene(scene_path)
     results: dict = {"config": vars(args), "device": "CPU (llvm_ad_rgb)"}
 
     # -- targets (cached in --out: rendering 1024 spp is the slowest step here)
-    from diffrad._imageio import read_exr, write_exr
+    from diffrad._core._imageio import read_exr, write_exr
 
     targets, target_times = {}, {}
     for k, spp in enumerate(spps):

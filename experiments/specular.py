@@ -31,9 +31,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import diffrad  # noqa: E402
-from diffrad._compare import compare_images  # noqa: E402
-from diffrad._imageio import read_exr, to_srgb8, write_exr  # noqa: E402
-from diffrad._render import render_passes, render_reference  # noqa: E402
+from diffrad._core._compare import compare_images  # noqa: E402
+from diffrad._core._imageio import read_exr, to_srgb8, write_exr  # noqa: E402
+from diffrad._render._view import render_passes, render_reference  # noqa: E402
 
 SCENES = ROOT / "scenes"
 

@@ -28,8 +28,8 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 from _bench import run_peak  # noqa: E402
 
-from diffrad._compare import compare_images  # noqa: E402
-from diffrad._imageio import read_exr  # noqa: E402
+from diffrad._core._compare import compare_images  # noqa: E402
+from diffrad._core._imageio import read_exr  # noqa: E402
 
 EXE = str(Path(sys.executable).with_name("diffrad"))
 

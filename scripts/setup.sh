@@ -20,10 +20,10 @@ PYTHON=${PYTHON:-python3}
 if ! command -v "$PYTHON" >/dev/null 2>&1; then apt_install python3 python3-venv; fi
 
 # Dr.Jit's LLVM backend needs libLLVM >= 16; Debian 12's default LLVM 15 aborts.
-if ! "$PYTHON" diffrad/_llvm.py >/dev/null; then
+if ! "$PYTHON" diffrad/_core/_llvm.py >/dev/null; then
   echo "setup: installing libllvm19 (Dr.Jit needs libLLVM >= 16)" >&2
   apt_install libllvm19
-  "$PYTHON" diffrad/_llvm.py >/dev/null || { "$PYTHON" diffrad/_llvm.py >&2; exit 1; }
+  "$PYTHON" diffrad/_core/_llvm.py >/dev/null || { "$PYTHON" diffrad/_core/_llvm.py >&2; exit 1; }
 fi
 
 if [ ! -x .venv/bin/python ]; then

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from diffrad._cli import main
-from diffrad._imageio import read_exr, write_exr
+from diffrad._core._imageio import read_exr, write_exr
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -33,14 +33,14 @@ import numpy as np
 import pytest
 
 import diffrad
-from diffrad._ff_analytic import (
+from diffrad._formfactors._analytic import (
     PolygonSampler,
     _lambert_jit,
     clip_triangles,
     point_polygon,
     triangle_rule,
 )
-from diffrad._ff_disk import grid_points
+from diffrad._formfactors._disk import grid_points
 
 RTOL = 1e-4  # the target for ``analytic`` on unoccluded closed forms (see above)
 

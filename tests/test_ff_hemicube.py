@@ -39,15 +39,15 @@ import numpy as np
 import pytest
 
 import diffrad
-from diffrad._ff_hemicube import _weighted_rows, delta_form_factors, tangent_frames
-from diffrad._ff_hemisphere import cosine_directions, triangle_grid
-from diffrad._ff_single_plane import (
+from diffrad._formfactors._compute import FORM_FACTOR_METHODS
+from diffrad._formfactors._hemicube import _weighted_rows, delta_form_factors, tangent_frames
+from diffrad._formfactors._hemisphere import cosine_directions, triangle_grid
+from diffrad._formfactors._single_plane import (
     DEFAULT_EXTENT,
     covered_fraction,
     plane_cells,
     single_plane,
 )
-from diffrad._formfactors import FORM_FACTOR_METHODS
 
 FORM_FACTOR_METHODS.setdefault("single_plane", single_plane)  # the tests' own name
 

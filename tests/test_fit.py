@@ -18,11 +18,13 @@ import numpy as np
 import pytest
 
 import diffrad
-import diffrad._fit
-from diffrad import _camera, _cli, _cli_fit
-from diffrad._camera import camera_weights
-from diffrad._fit import FitProblem, fit, fit_problem, model_images
-from diffrad._imageio import read_exr, write_exr
+import diffrad._inverse._fit
+from diffrad import _cli
+from diffrad._cli import _fit as _cli_fit
+from diffrad._core._imageio import read_exr, write_exr
+from diffrad._inverse._fit import FitProblem, fit, fit_problem, model_images
+from diffrad._render import _camera
+from diffrad._render._camera import camera_weights
 
 U32 = 2.0**-24  # float32 unit roundoff
 FIT = dict(fit_emission=["light"], fit_reflectance=["red-wall"])
@@ -154,7 +156,7 @@ def test_exact_recovery_from_a_radiosity_target(problem, truth, monkeypatch):
     target = problem.cameras[0].image(_exact_radiosity(problem))
     # Repeated fits never trace the camera again.
     monkeypatch.setattr(_camera, "_replay_pass", _no_camera)
-    monkeypatch.setattr(diffrad._fit, "camera_weights", _no_camera)
+    monkeypatch.setattr(diffrad._inverse._fit, "camera_weights", _no_camera)
     res = fit(problem, [target], **FIT, **START)
     E, rho = truth
     assert res.status == "converged"
@@ -191,7 +193,7 @@ def test_recovery_from_the_float32_render_is_first_order_exact(problem, small, t
     J^+ delta (J: weighted Jacobian in theta at theta*), up to second order in |J^+ delta|."""
     import jax
 
-    from diffrad._fit import _residual_jacobian
+    from diffrad._inverse._fit import _residual_jacobian
 
     scene = diffrad.load_scene(small)
     B = _exact_radiosity(problem)
@@ -209,8 +211,8 @@ def test_recovery_from_the_float32_render_is_first_order_exact(problem, small, t
             jax.numpy.asarray(target.reshape(-1, 3), dtype=jax.numpy.float64),
         ),
     )
-    from diffrad._adjoint import shape_map
-    from diffrad._jax import JaxModel
+    from diffrad._inverse._adjoint import shape_map
+    from diffrad._inverse._jax import JaxModel
 
     model = JaxModel(
         problem.radiosity_fn(),
@@ -238,9 +240,9 @@ def test_recovery_from_a_path_traced_target(problem, small, truth):
     the relative parameter change being a few per cent."""
     import jax
 
-    from diffrad._adjoint import shape_map
-    from diffrad._fit import _residual_jacobian
-    from diffrad._jax import JaxModel
+    from diffrad._inverse._adjoint import shape_map
+    from diffrad._inverse._fit import _residual_jacobian
+    from diffrad._inverse._jax import JaxModel
 
     scene = diffrad.load_scene(small)
     target = diffrad.render_reference(scene.mi_scene, spp=1024, show_progress=False)

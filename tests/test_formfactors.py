@@ -31,7 +31,7 @@ import numpy as np
 import pytest
 
 import diffrad
-from diffrad._tracing import OFFSET_ULPS
+from diffrad._formfactors._tracing import OFFSET_ULPS
 
 Z = 5.0  # standard errors allowed per Monte-Carlo comparison (two-sided p < 6e-7)
 

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 import diffrad
-from diffrad._adjoint import RadiosityOperator, expand, radiosity, shape_map
+from diffrad._inverse._adjoint import RadiosityOperator, expand, radiosity, shape_map
 
 U64 = 2.0**-53
 TOL64 = 1e-13  # Jacobi tolerance of the float64 solves in these tests
@@ -270,7 +270,7 @@ def test_per_shape_gradient_scatters_onto_shapes(box, setup):
 
 @pytest.fixture(scope="module")
 def bridge(box):
-    from diffrad._jax import JaxRadiosity
+    from diffrad._inverse._jax import JaxRadiosity
 
     _, patches, ff = box
     return JaxRadiosity(ff, tol=TOL64)

@@ -34,9 +34,9 @@ import numpy as np
 import pytest
 
 import diffrad
-from diffrad._progressive import Frame, progressive, shooter_rays
-from diffrad._southwell import reciprocal_form_factors, southwell
-from diffrad._tracing import Tracer
+from diffrad._formfactors._tracing import Tracer
+from diffrad._solvers._progressive import Frame, progressive, shooter_rays
+from diffrad._solvers._southwell import reciprocal_form_factors, southwell
 
 U64 = 2.0**-53
 TOL = 1e-6
@@ -170,7 +170,7 @@ def test_southwell_reciprocity_solves_fprime_not_f(cornell):
 def test_southwell_power_residual_decreases(cornell, block):
     """Relaxing the k patches of largest unshot power P_i = A_i sum_c r_ic lowers the total
     by at least (1 - rho_max) sum of their P_i >= (1 - rho_max) k / n of the total (module
-    docstring of diffrad._southwell), so every step contracts the total unshot power by
+    docstring of diffrad._solvers._southwell), so every step contracts the total unshot power by
     1 - (1 - rho_max) k / n, up to float64 rounding of the sums (4 U64 n relative)."""
     patches = cornell["patches"]
     sol = southwell(patches, cornell["ff"], tol=TOL, block=block, record_every=1)

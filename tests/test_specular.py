@@ -12,9 +12,9 @@ import pytest
 
 import diffrad
 from diffrad import DiffradError
-from diffrad._eyepass import eye_pass_integrator
-from diffrad._render import radiosity_integrator, render_passes
-from diffrad._tracing import TraceScene
+from diffrad._formfactors._tracing import TraceScene
+from diffrad._render._eyepass import eye_pass_integrator
+from diffrad._render._view import radiosity_integrator, render_passes
 
 Z = 5.0  # standard errors allowed for Monte-Carlo estimates (two-sided p ~ 6e-7)
 
@@ -248,7 +248,7 @@ def test_both_eye_passes_see_the_furnace_through_glass_and_mirror(tmp_path):
 def test_camera_weights_follow_the_eye_pass_through_glass_and_mirror(tmp_path):
     """Fitting needs image = P B: with specular objects P replays diffrad's eye pass (same
     samples, same random streams through glass), each sample weighted by its throughput."""
-    from diffrad._camera import camera_weights
+    from diffrad._render._camera import camera_weights
 
     scene = _small_cornell_specular(tmp_path)
     patches = diffrad.make_patches(scene, max_edge=0.5)
@@ -381,7 +381,7 @@ def test_progressive_shoots_through_the_mirror_like_raytrace(tmp_path):
 
 
 def test_auto_eye_pass_uses_mitsuba_for_rough_objects(tmp_path):
-    from diffrad._eyepass import choose_eye_pass
+    from diffrad._render._eyepass import choose_eye_pass
 
     rough = _write(tmp_path, _plates() + '<shape type="sphere" id="s"><transform '
                    'name="to_world"><translate z="3"/></transform><bsdf type="roughplastic"/>'

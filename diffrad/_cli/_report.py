@@ -1,0 +1,105 @@
+"""Per-shape summaries of a solution and the ``report.json`` written by ``diffrad solve``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._formfactors._compute import FormFactors
+from .._patches._mesh import Patches
+from .._solvers._solve import Solution
+
+
+def _weighted(values: np.ndarray, shape: np.ndarray, weight: np.ndarray, groups: int) -> np.ndarray:
+    total = np.bincount(shape, weights=weight, minlength=groups)
+    sums = np.stack(
+        [np.bincount(shape, weights=weight * values[:, c], minlength=groups) for c in range(3)],
+        axis=1,
+    )
+    return sums / np.maximum(total, np.finfo(float).tiny)[:, None]
+
+
+def group_summary(patches: Patches, radiosity: np.ndarray | None = None) -> dict:
+    """For each shape id: geometric area, area-weighted mean E, rho and B (RGB, W/m^2)."""
+    g = len(patches.shape_ids)
+    shape = patches.shape
+    front = patches.patch_side > 0
+    area = np.bincount(shape[front], weights=patches.area[front], minlength=g)
+    count = np.bincount(shape, minlength=g)
+    emission = _weighted(patches.emission, shape, patches.area, g)
+    reflectance = _weighted(patches.reflectance, shape, patches.area, g)
+    b = None if radiosity is None else _weighted(radiosity, shape, patches.area, g)
+    out = {}
+    for k, sid in enumerate(patches.shape_ids):
+        entry = {
+            "area": float(area[k]),
+            "patches": int(count[k]),
+            "emission": emission[k].tolist(),
+            "reflectance": reflectance[k].tolist(),
+        }
+        if b is not None:
+            entry["radiosity"] = b[k].tolist()
+        out[sid] = entry
+    return out
+
+
+def modelled(patches: Patches, ff: FormFactors | None, solution: Solution) -> dict:
+    """What the run modelled, so a user can see no work was done that the scene did not need."""
+    g = len(patches.shape_ids)
+    lit = np.bincount(patches.shape, weights=solution.radiosity.sum(axis=1), minlength=g) > 0
+    two_sided = np.bincount(patches.shape, weights=patches.patch_side < 0, minlength=g) > 0
+    return {
+        "colour_channels_solved": solution.channels,
+        "patch_pairs_with_transport": None if ff is None else int(ff.nnz),
+        "patch_pairs_possible": int(patches.n) ** 2,
+        "two_sided_shapes": [s for s, t in zip(patches.shape_ids, two_sided, strict=True) if t],
+        # Shapes that no light reaches, directly or by reflection: B = 0 on every patch.
+        "unlit_shapes": [s for s, x in zip(patches.shape_ids, lit, strict=True) if not x],
+    }
+
+
+def solve_report(
+    *,
+    scene_path: str,
+    variant: str,
+    patches: Patches,
+    ff: FormFactors | None,
+    solution: Solution,
+    options: dict,
+    timings: dict,
+    outputs: dict,
+) -> dict:
+    if ff is None:  # progressive refinement: form factors traced per shot, never stored
+        ff_summary = {"method": "raytrace, on the fly (progressive)", "stored": False}
+    else:
+        row_sums = ff.row_sums()
+        ff_summary = {
+            "method": ff.method,
+            **ff.options,
+            "nonzeros": int(ff.nnz),
+            "row_sum_min": float(row_sums.min()),
+            "row_sum_mean": float(row_sums.mean()),
+        }
+    return {
+        "scene": scene_path,
+        "variant": variant,
+        "patches": int(patches.n),
+        "triangles": int(len(patches.faces)),
+        "max_edge": patches.max_edge,
+        "form_factors": ff_summary,
+        "specular_objects": [s.id for s in patches.specular],
+        "solver": {
+            "method": solution.method,
+            "iterations": solution.iterations,
+            "residual": solution.residual,
+            "status": solution.status,
+            "tol": options.get("tol"),
+            "max_iter": options.get("max_iter"),
+            "precision": options.get("precision"),
+            "history": list(solution.history),
+        },
+        "timings_s": timings,
+        "modelled": modelled(patches, ff, solution),
+        "skipped": {"degenerate_triangles": patches.dropped_degenerate},
+        "groups": group_summary(patches, solution.radiosity),
+        "outputs": outputs,
+    }

@@ -1,0 +1,94 @@
+"""Form factors by Monte-Carlo ray tracing (Nusselt's analogue): method ``raytrace``.
+
+Each patch shoots ``rays`` rays from stratified points with cosine-weighted, stratified
+directions. A cosine-weighted direction hits patch j with probability F_ij (the projected
+solid angle of j over pi), so F_ij = (rays of i whose first hit is the front of j) / rays:
+blocking is exact up to sampling. Points and directions are two Hammersley sets, each
+Cranley-Patterson rotated per patch, paired by a per-patch Kensler permutation so that
+position and direction strata are decorrelated. Every ray on its own is unbiased.
+
+With ``mirror_world`` (the default), a ray that hits a specular object continues through it
+(``_specular.transport``) and adds its throughput to the patch it finally reaches; without
+it, specular objects only block.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .._core._errors import DiffradError
+from .._core._progress import progress
+from .._patches._mesh import Patches
+from ._specular import DEFAULT_MAX_BOUNCES, check_max_bounces, mirror_world_hits
+from ._tracing import Tracer
+
+DEFAULT_RAYS = 1024
+CHUNK_RAYS = 1 << 22  # rays traced per kernel: bounds memory at O(chunk), not O(n * rays)
+
+
+def _csr_rows(hits: np.ndarray, weights: np.ndarray | None = None):
+    """Run-length encode sorted rows of hit patch ids: (row, col, count or summed weight)
+    of each non-zero."""
+    rows, rays = hits.shape
+    if weights is None:
+        s = np.sort(hits, axis=1).ravel()
+    else:
+        order = np.argsort(hits, axis=1, kind="stable")
+        s = np.take_along_axis(hits, order, axis=1).ravel()
+        weights = np.take_along_axis(weights, order, axis=1).ravel()
+    row = np.repeat(np.arange(rows), rays)
+    start = np.ones(len(s), dtype=bool)
+    start[1:] = (s[1:] != s[:-1]) | (row[1:] != row[:-1])
+    pos = np.flatnonzero(start)
+    if weights is None:
+        counts = np.diff(np.append(pos, len(s)))
+    else:
+        counts = np.add.reduceat(weights.astype(np.float64), pos)
+    keep = (s[pos] >= 0) & (counts > 0)
+    return row[pos][keep], s[pos][keep], counts[keep]
+
+
+def raytrace(
+    patches: Patches,
+    *,
+    rays: int = DEFAULT_RAYS,
+    seed: int = 0,
+    mirror_world: bool = True,
+    max_bounces: int = DEFAULT_MAX_BOUNCES,
+    show_progress=True,
+):
+    """(rows, cols, values) of F from ``rays`` rays per patch; with ``mirror_world``, rays
+    continue through specular objects for up to ``max_bounces`` bounces."""
+    if not (isinstance(rays, int) and not isinstance(rays, bool) and rays > 0):
+        raise DiffradError(f"--rays {rays}: must be a positive integer")
+    if not (isinstance(seed, int) and 0 <= seed < 2**32):
+        raise DiffradError(f"--seed {seed}: must be an integer in [0, 2^32)")
+    if not isinstance(mirror_world, bool):
+        raise DiffradError(f"mirror_world {mirror_world!r}: must be True or False")
+    check_max_bounces(max_bounces)
+    tracer = Tracer(patches)
+    mirror = mirror_world and bool(patches.specular)
+    n = patches.n
+    per_chunk = max(1, CHUNK_RAYS // rays)
+    rows, cols, counts = [], [], []
+    starts = range(0, n, per_chunk)
+    for first in progress(starts, desc="form factors", unit="chunk", disable=not show_progress):
+        count = min(per_chunk, n - first)
+        # Generation and tracing fuse into one kernel; only the hit ids reach the host.
+        ray = tracer.rays(first, count, rays, seed)
+        if mirror:
+            # Each ray's random stream is its global index: independent of the chunking.
+            stream = dr.arange(mi.UInt32, count * rays) + dr.opaque(
+                mi.UInt32, (first * rays) % 2**32
+            )
+            hit, weight = mirror_world_hits(tracer, ray, stream, seed, max_bounces, (count, rays))
+        else:
+            hit = np.array(tracer.first_hit(ray), dtype=np.int32).reshape(count, rays)
+            weight = None
+        r, c, k = _csr_rows(hit, weight)
+        rows.append(r + first)
+        cols.append(c)
+        counts.append(k)
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(counts) / rays

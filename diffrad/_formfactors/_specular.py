@@ -1,0 +1,175 @@
+"""Specular objects in the tracing scenes, and mirror-world transport through them.
+
+The lecture's four transport mechanisms are diffuse-to-diffuse (form factors), and
+diffuse-to-specular, specular-to-diffuse and specular-to-specular, which radiosity alone
+cannot carry. A form-factor ray of patch i that hits a mirror or glass is continued by
+sampling that object's BSDF (Mitsuba's own ``bsdf.sample``: a smooth conductor reflects with
+its Fresnel reflectance, a smooth dielectric reflects or refracts with probability F or 1 - F),
+until it reaches a diffuse patch j. Its throughput is then added to F_ij: the *extended form
+factor* of the mirror world, in which patch i sees the mirrored image of j. Radiance is
+conserved along the specular chain up to the BSDF weights, so the weights are exactly what
+multiplies B_j on its way to i.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .._core._errors import DiffradError
+from .._scene._load import Shape
+
+DEFAULT_MAX_BOUNCES = 32  # specular bounces a ray may take before it is dropped
+# A BSDF weight whose channels differ by more than this (relative) is coloured: F is one
+# scalar per patch pair, so a coloured mirror cannot be carried by it.
+_GREY_TOLERANCE = 1e-5
+
+
+def specular_shapes(shapes: tuple[Shape, ...], origin: np.ndarray) -> dict:
+    """Mitsuba shapes of the specular objects, translated by -origin, with their BSDFs."""
+    out = {}
+    for k, s in enumerate(shapes):
+        if s.to_world is not None:  # analytic: the exact surface, not its tessellation
+            m = np.array(s.to_world, dtype=np.float64)
+            m[:3, 3] -= origin
+            out[f"specular_{k}"] = mi.load_dict(
+                {
+                    "type": s.kind.lower(),
+                    "to_world": mi.ScalarTransform4f(m.tolist()),
+                    "flip_normals": s.flip_normals,
+                    "bsdf": s.bsdf,
+                }
+            )
+            continue
+        props = mi.Properties()
+        props["bsdf"] = s.bsdf
+        mesh = mi.Mesh(
+            f"diffrad_specular_{k}",
+            len(s.vertices),
+            len(s.faces),
+            props,
+            has_vertex_normals=s.normals is not None,
+            has_vertex_texcoords=s.uv is not None,
+        )
+        params = mi.traverse(mesh)
+        params["vertex_positions"] = mi.Float((s.vertices - origin).astype(np.float32).ravel())
+        params["faces"] = mi.UInt32(s.faces.astype(np.uint32).ravel())
+        if s.normals is not None:
+            params["vertex_normals"] = mi.Float(s.normals.astype(np.float32).ravel())
+        if s.uv is not None:
+            params["vertex_texcoords"] = mi.Float(s.uv.astype(np.float32).ravel())
+        params.update()
+        out[f"specular_{k}"] = mesh
+    return out
+
+
+def check_grey(tracer, bad) -> None:
+    """Raise naming the first specular object whose BSDF weight was not grey (``bad``: scene
+    shape indices from ``transport``)."""
+    worst = int(dr.max(bad)[0])  # reduced on the device: one number comes back
+    if worst >= 0:
+        sid = tracer.specular[tracer.specular_index[worst]].id
+        raise DiffradError(
+            f"shape {sid!r}: its specular reflectance or transmittance is coloured; "
+            "mirror-world transport carries grey weights only (use --no-mirror-world)"
+        )
+
+
+class Transported(NamedTuple):
+    """Where rays ended after their specular bounces."""
+
+    patch: object  # Int32 patch id, -1 for none (missed, absorbed or out of bounces)
+    weight: object  # Color3f throughput of the specular chain (0 where no patch)
+    bounces: object  # UInt32 specular bounces taken
+    ray: object  # the last ray (its origin leaves the last specular object)
+    t: object  # distance along it to the patch
+    tri: object  # UInt32 triangle hit on the patch mesh
+    uv: object  # Point2f barycentrics (b1, b2) of the hit in that triangle
+    front: object  # Bool: the hit side is the triangle's front
+    bad: object  # Int32 scene index of a specular object with a coloured weight, or -1
+    rng: object  # the random generator, advanced
+
+
+def ray_rng(stream, seed: int):
+    """One PCG32 sequence per ray, seeded by its global index ``stream`` and ``seed``."""
+    return mi.PCG32(
+        dr.width(stream),
+        initstate=mi.UInt64(stream) + (mi.UInt64(dr.opaque(mi.UInt32, seed)) << 32),
+        initseq=mi.UInt64(0x9E3779B97F4A7C15),
+    )
+
+
+def check_max_bounces(max_bounces) -> None:
+    if not (isinstance(max_bounces, int) and not isinstance(max_bounces, bool)) or max_bounces < 0:
+        raise DiffradError(f"--max-bounces {max_bounces}: must be a non-negative integer")
+
+
+def mirror_world_hits(tracer, ray, stream, seed: int, max_bounces: int, shape):
+    """Form-factor rays through the mirror world, on the host: (patch ids, grey weights),
+    each reshaped to ``shape``. ``stream`` is each ray's global raytrace index, so that
+    stored (``raytrace``) and shot (``progressive``) form factors use the same rays."""
+    out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
+    check_grey(tracer, out.bad)
+    hit = np.array(out.patch, dtype=np.int64).reshape(shape)
+    return hit, np.array(out.weight.x, dtype=np.float64).reshape(shape)
+
+
+def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=True):
+    """Follow rays through the specular objects of ``scene`` (a ``TraceScene``) to the first
+    diffuse patch side, sampling each object's BSDF with ``rng``."""
+    check_max_bounces(max_bounces)
+    n = dr.width(ray.d)
+    ctx = mi.BSDFContext()  # radiance transport: form factors and eye rays both gather
+    limit = dr.opaque(mi.UInt32, max_bounces)
+    patch_ptr = scene.patch_shape
+
+    def body(o, d, t, tri, uv, front, weight, patch, depth, active, rng, bad):
+        ray = mi.Ray3f(o, d)
+        hit = scene.scene.ray_intersect_preliminary(ray, coherent=False, active=active)
+        valid = active & hit.is_valid()
+        on_patch = valid & (hit.shape == patch_ptr)
+        tri = dr.select(on_patch, hit.prim_index, tri)
+        hit_front, j = scene.sides.patch(d, tri)
+        patch = dr.select(on_patch, j, patch)
+        t = dr.select(on_patch, hit.t, t)
+        uv = dr.select(on_patch, hit.prim_uv, uv)
+        front = dr.select(on_patch, hit_front, front)
+        spec = valid & ~on_patch & (depth < limit)
+        si = hit.compute_surface_interaction(ray, mi.RayFlags.All, spec)
+        bsdf = si.bsdf(ray)
+        u1 = rng.next_float32(spec)
+        u2 = mi.Point2f(rng.next_float32(spec), rng.next_float32(spec))
+        bs, w = bsdf.sample(ctx, si, u1, u2, spec)
+        w_max = dr.max(w)
+        coloured = spec & (w_max - dr.min(w) > _GREY_TOLERANCE * w_max)
+        bad = dr.select(coloured & (bad < 0), mi.Int32(hit.shape_index), bad)
+        weight = dr.select(spec, weight * w, weight)
+        nxt = si.spawn_ray(si.to_world(bs.wo))
+        o = dr.select(spec, nxt.o, o)
+        d = dr.select(spec, nxt.d, d)
+        depth = dr.select(spec, depth + 1, depth)
+        active = spec & (w_max > 0)
+        return o, d, t, tri, uv, front, weight, patch, depth, active, rng, bad
+
+    state = (
+        mi.Point3f(ray.o),
+        mi.Vector3f(ray.d),
+        dr.zeros(mi.Float, n),
+        dr.zeros(mi.UInt32, n),
+        dr.zeros(mi.Point2f, n),
+        dr.zeros(mi.Bool, n),
+        dr.full(mi.Color3f, 1.0, n),
+        dr.full(mi.Int32, -1, n),
+        dr.zeros(mi.UInt32, n),
+        mi.Bool(active) | dr.zeros(mi.Bool, n),
+        rng,
+        dr.full(mi.Int32, -1, n),
+    )
+    o, d, t, tri, uv, front, weight, patch, depth, _, rng, bad = dr.while_loop(
+        state, lambda *s: s[9], body, label="diffrad_mirror_world"
+    )
+    weight = dr.select(patch >= 0, weight, 0.0)
+    return Transported(patch, weight, depth, mi.Ray3f(o, d), t, tri, uv, front, bad, rng)

@@ -1,0 +1,151 @@
+"""Shared ray tracing through Mitsuba for form-factor methods and rendering.
+
+One Mitsuba mesh holds every patch triangle, so a hit's ``prim_index`` is the triangle id and
+the side it was hit from (the ray against the geometric normal) picks the patch. Specular
+objects are further shapes of the same scene: a hit on one is no patch.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .._patches._mesh import Patches
+from ._specular import specular_shapes
+
+PATCH_MESH = "patches"  # scene key, and so the Mitsuba id, of the patch mesh
+
+OFFSET_ULPS = 32.0
+
+
+def _frac(x):
+    """x mod 1 in [0, 1); float32 rounding must not give exactly 1."""
+    return dr.minimum(x - dr.floor(x), 0.99999994)
+
+
+def _radical_inverse(index):
+    return mi.radical_inverse_2(index, mi.UInt32(0))
+
+
+def trace_mesh(patches: Patches, origin: np.ndarray, **entries):
+    """A Mitsuba scene of one mesh holding every triangle (shifted by -origin), so a hit's
+    prim_index is the triangle id, plus the specular objects; ``entries`` adds scene objects
+    (e.g. a sensor)."""
+    v = (patches.vertices - origin).astype(np.float32)
+    mesh = mi.Mesh("diffrad_patches", len(v), len(patches.faces))
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(v.ravel())
+    params["faces"] = mi.UInt32(patches.faces.astype(np.uint32).ravel())
+    params.update()
+    specular = specular_shapes(patches.specular, origin)
+    return mi.load_dict({"type": "scene", PATCH_MESH: mesh, **specular, **entries})
+
+
+def patch_shape(scene):
+    """The patch mesh of a ``trace_mesh`` scene, as a pointer to compare hits' shapes with."""
+    (mesh,) = [s for s in scene.shapes() if s.id() == PATCH_MESH]
+    return mi.ShapePtr(mesh)
+
+
+class PatchSides:
+    """Which patch a ray hitting triangle ``tri`` sees: the front one when it comes against
+    the geometric normal, else the back one (-1 for the back of a one-sided shape)."""
+
+    def __init__(self, patches: Patches):
+        tri = patches.vertices[patches.faces]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # only its sign matters
+        self.tri_normal = mi.Vector3f(*cross.T.astype(np.float32))
+        self.tri_front = mi.Int32(patches.tri_front.astype(np.int32))
+        self.tri_back = mi.Int32(patches.tri_back.astype(np.int32))
+
+    def patch(self, d, tri):
+        """(front, patch id) for rays of direction ``d`` hitting triangles ``tri``."""
+        front = dr.dot(d, dr.gather(mi.Vector3f, self.tri_normal, tri)) < 0
+        j = dr.select(
+            front, dr.gather(mi.Int32, self.tri_front, tri), dr.gather(mi.Int32, self.tri_back, tri)
+        )
+        return front, j
+
+
+class TraceScene:
+    """A ``trace_mesh`` scene with what a hit needs: is it a patch, and which side of it."""
+
+    def __init__(self, patches: Patches, origin: np.ndarray, **entries):
+        self.origin = np.asarray(origin, dtype=np.float64)
+        self.scene = trace_mesh(patches, self.origin, **entries)
+        self.patch_shape = patch_shape(self.scene)
+        self.sides = PatchSides(patches)
+        # Scene shape index -> specular object index (-1 for the patch mesh).
+        ids = [s.id() for s in self.scene.shapes()]
+        self.specular_index = np.array(
+            [int(i.split("_")[1]) if i.startswith("specular_") else -1 for i in ids]
+        )
+        self.specular = patches.specular
+
+
+class Tracer(TraceScene):
+    """Dr.Jit state for tracing rays from patches (built once per geometry)."""
+
+    def __init__(self, patches: Patches):
+        # Trace in a frame centred on the scene: float32 keeps its precision far from the origin.
+        super().__init__(
+            patches, 0.5 * (patches.vertices.min(axis=0) + patches.vertices.max(axis=0))
+        )
+        tri = patches.vertices[patches.faces] - self.origin
+        corners = tri[patches.patch_tri]
+        self.p0 = mi.Point3f(*corners[:, 0].T.astype(np.float32))
+        self.e1 = mi.Vector3f(*(corners[:, 1] - corners[:, 0]).T.astype(np.float32))
+        self.e2 = mi.Vector3f(*(corners[:, 2] - corners[:, 0]).T.astype(np.float32))
+        self.normal = mi.Normal3f(*patches.normal.T.astype(np.float32))
+        # Ray origins leave the patch along its normal by OFFSET_ULPS float32 ulps of the
+        # patch's largest coordinate: enough to clear Embree's intersection rounding, small
+        # enough for surfaces 1e-5 of their size apart. (Mitsuba's spawn_ray offsets by
+        # (1 + max|p|) * 8.9e-5, which passes through such gaps.)
+        extent = np.abs(corners).max(axis=(1, 2)).astype(np.float32)
+        self.offset = mi.Float(OFFSET_ULPS * np.spacing(np.maximum(extent, 1e-30)))
+
+    def rays(self, first: int, count: int, rays: int, seed: int):
+        """Rays of patches [first, first + count): stratified points and cosine directions."""
+        idx = dr.arange(mi.UInt32, count * rays)
+        # Opaque scalars: one compiled kernel serves every chunk and seed (a literal would be
+        # baked into the kernel source and force a recompilation per chunk).
+        if not isinstance(first, mi.UInt32):
+            first = dr.opaque(mi.UInt32, first)
+        patch = first + idx // rays
+        k = idx % rays
+        key = patch * 4
+        seed_v = dr.opaque(mi.UInt32, seed)
+        r = [mi.sample_tea_float32(key + c, seed_v, 4) for c in range(4)]
+        perm_seed = mi.sample_tea_32(patch, seed_v ^ 0x9E3779B9, 4)[0]
+        inv = 1.0 / rays
+        # Position: rotated Hammersley point, warped onto the triangle (uniform in area).
+        x1 = _frac((mi.Float(k) + 0.5) * inv + r[0])
+        y1 = _frac(_radical_inverse(k) + r[1])
+        t = dr.sqrt(1.0 - x1)
+        b1, b2 = 1.0 - t, t * y1
+        p0 = dr.gather(mi.Point3f, self.p0, patch)
+        e1 = dr.gather(mi.Vector3f, self.e1, patch)
+        e2 = dr.gather(mi.Vector3f, self.e2, patch)
+        n = dr.gather(mi.Normal3f, self.normal, patch)
+        # Direction: a second rotated Hammersley set, paired by a per-patch permutation.
+        k2 = mi.permute_kensler(k, rays, perm_seed)
+        x2 = _frac((mi.Float(k2) + 0.5) * inv + r[2])
+        y2 = _frac(_radical_inverse(k2) + r[3])
+        local = mi.warp.square_to_cosine_hemisphere(mi.Point2f(x2, y2))
+        d = mi.Frame3f(n).to_world(local)
+        offset = dr.gather(mi.Float, self.offset, patch)
+        p = p0 + b1 * e1 + b2 * e2
+        # A point on a triangle edge (float32 rounding or a stratum boundary) would stay in
+        # the plane of a perpendicular neighbour and slip past it: nudge it inwards too.
+        inward = p0 + (e1 + e2) * (1.0 / 3.0) - p
+        dist = dr.norm(inward)
+        p += inward * (dr.minimum(offset, 0.5 * dist) / dr.maximum(dist, 1e-30))
+        return mi.Ray3f(p + offset * n, d)
+
+    def first_hit(self, ray) -> mi.Int32:
+        """Patch whose front the ray hits first; -1 for a miss or the back of a one-sided shape."""
+        hit = self.scene.ray_intersect_preliminary(ray, coherent=False)
+        on_patch = hit.is_valid() & (hit.shape == self.patch_shape)
+        _, j = self.sides.patch(ray.d, dr.select(on_patch, hit.prim_index, 0))
+        return dr.select(on_patch, j, -1)

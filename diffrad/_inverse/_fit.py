@@ -1,0 +1,600 @@
+"""Inverse radiosity: per-shape emission and reflectance from images of the scene's sensors.
+
+The model image of sensor k is P_k B(E, rho) (``diffrad._camera``: the exact linear map of
+``diffrad.render``), B the radiosity solution (``diffrad._jax``: the Dr.Jit solver as a JAX
+function with implicit forward and reverse derivatives). ``fit`` minimises
+
+    0.5 * sum_k sum_pixels w_k (P_k B - target_k)^2      (w_k: the mask, 1 by default)
+
+over the emission E (radiant exitance, W/m^2, front side) and/or the reflectance rho of the
+chosen shapes, with optimistix's Levenberg-Marquardt, Gauss-Newton (forward-mode Jacobians)
+or BFGS (reverse-mode gradients). Constraints by reparameterisation: E = exp(u) > 0 and
+rho = (1 + v / sqrt(1 + v^2)) / 2 in (0, 1), an algebraic sigmoid: its slope decays like
+|v|^-3, not exponentially as the logistic's, so a step that overshoots cannot strand rho on
+a flat plateau (measured: from rho = 0.9 towards 0.043 the logistic map stuck at 1e-82).
+
+Uncertainty: the Gauss-Newton covariance of the physical parameters theta at the optimum,
+Cov = s^2 (J^T J)^-1, J = d residual / d theta, s^2 = sum r^2 / (m - p) (m weighted residual
+entries, p parameters): the 1-sigma error if the residuals were independent noise of equal
+variance. Model error (radiosity vs the renderer that made the target) is not noise, so it
+is a lower bound there.
+
+Everything slow is built once in a ``FitProblem`` (patches, form factors, camera weights,
+the JAX bridge), so repeated fits trace no rays; repeated fits of the same problem with the
+same shapes also reuse the compiled optimiser.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .._core._errors import DiffradError
+from .._formfactors._compute import FormFactors, compute_form_factors
+from .._formfactors._raytrace import DEFAULT_RAYS
+from .._patches._mesh import Patches, make_patches
+from .._render._camera import CameraWeights, camera_weights
+from .._scene._load import Scene
+
+SOLVERS = ("levenberg-marquardt", "gauss-newton", "bfgs")
+DEFAULT_RTOL = 1e-9
+DEFAULT_ATOL = 1e-9
+DEFAULT_MAX_STEPS = 100
+DEFAULT_SOLVE_TOL = 1e-10  # relative tolerance of every Dr.Jit solve (float64)
+RHO_CLIP = 1e-6  # an initial rho is clipped to [RHO_CLIP, 1 - RHO_CLIP]
+# Diagonal of the Gauss-Newton Hessian in the optimiser's scaled variables at the start.
+# Levenberg-Marquardt starts with damping lambda = 1 (optimistix's trust region, step size
+# 1) and lowers it only after steps whose actual reduction is >= 99 % of the predicted one,
+# which a problem with non-zero residuals rarely gives: at h = 1 every step is halved and
+# convergence is linear with rate ~1/2. At h = 1e4 it starts as Gauss-Newton and damps
+# itself when steps fail. BFGS starts from the identity as inverse Hessian: h = 1 makes its
+# first step (minus the gradient) a Newton step.
+START_CURVATURE = {"levenberg-marquardt": 1e4, "gauss-newton": 1e4, "bfgs": 1.0}
+
+
+@dataclass(frozen=True, eq=False)
+class FitProblem:
+    """What a fit needs and never recomputes: patches, form factors and the pixel weights
+    of each sensor (``cameras[k]`` belongs to sensor k)."""
+
+    patches: Patches
+    form_factors: FormFactors
+    cameras: tuple[CameraWeights, ...]
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def radiosity_fn(self, *, tol: float = DEFAULT_SOLVE_TOL):
+        """The JAX radiosity function of this problem (cached per tol)."""
+        key = ("radiosity", tol)
+        if key not in self._cache:
+            from ._jax import JaxRadiosity
+
+            self._cache[key] = JaxRadiosity(self.form_factors, tol=tol)
+        return self._cache[key]
+
+    def with_values(self, result: FitResult) -> FitProblem:
+        """The same problem (form factors, cameras, compiled bridge shared) with a fit's
+        values substituted into the patches: the start of a staged fit."""
+        return FitProblem(result.apply(self.patches), self.form_factors, self.cameras, self._cache)
+
+    def shape_pixels(self, shape_id: str, *, sensor: int = 0, fraction: float = 0.99):
+        """(H, W) bool: pixels of sensor ``sensor`` whose weights (P's row: filter footprint
+        and shading) lie at least ``fraction`` on the patches of shape ``shape_id``: a mask
+        for fitting that shape's reflectance on its own pixels."""
+        from ._adjoint import shape_map
+
+        indicator = np.zeros((self.patches.n, 3))
+        indicator[shape_map(self.patches, [shape_id]).mask] = 1.0
+        cam = self.cameras[sensor]
+        share = cam.image(indicator)[..., 0] * math.pi  # P includes the 1 / pi of radiance
+        total = cam.image(np.ones((self.patches.n, 3)))[..., 0] * math.pi
+        return share >= fraction * np.maximum(total, np.finfo(float).tiny)
+
+    def jax_cameras(self):
+        if "cameras" not in self._cache:
+            from ._jax import JaxCamera
+
+            self._cache["cameras"] = tuple(JaxCamera(c) for c in self.cameras)
+        return self._cache["cameras"]
+
+
+def fit_problem(
+    scene: Scene,
+    *,
+    max_edge: float | None = None,
+    rays: int = DEFAULT_RAYS,
+    seed: int = 0,
+    spp: int | None = None,
+    smooth: bool = True,
+    patches: Patches | None = None,
+    form_factors: FormFactors | None = None,
+    show_progress: bool = False,
+) -> FitProblem:
+    """Patches, form factors and camera weights of every sensor of ``scene``."""
+    sensors = scene.sensors
+    if not sensors:
+        raise DiffradError(f"{scene.path}: the scene has no sensor to fit images of")
+    if patches is None:
+        patches = make_patches(scene, max_edge=max_edge)
+    if form_factors is None:
+        form_factors = compute_form_factors(
+            patches, rays=rays, seed=seed, show_progress=show_progress
+        )
+    if form_factors.n != patches.n:
+        raise DiffradError(
+            f"form factors are for {form_factors.n} patches, the scene has {patches.n}"
+        )
+    cams = tuple(
+        camera_weights(patches, scene.mi_scene, sensor=k, spp=spp, smooth=smooth, seed=seed)
+        for k in range(len(sensors))
+    )
+    return FitProblem(patches, form_factors, cams)
+
+
+@dataclass(frozen=True)
+class FittedValue:
+    """One fitted RGB quantity of one shape: emission E (W/m^2, radiant exitance of the front
+    side; the XML radiance is E / pi) or reflectance rho."""
+
+    shape_id: str
+    quantity: str  # "emission" or "reflectance"
+    value: tuple[float, float, float]
+    uncertainty: tuple[float, float, float]  # 1 sigma, Gauss-Newton approximation
+    initial: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class FitStep:
+    """One optimiser step: the loss 0.5 sum r^2 at the trial point and at the last accepted
+    point, and the number of Dr.Jit solves so far."""
+
+    step: int
+    loss: float
+    loss_accepted: float
+    solves: int
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """Fitted parameters (value), how the optimiser ended (status) and its statistics."""
+
+    parameters: tuple[FittedValue, ...]
+    status: str  # "converged", "max_steps" or optimistix's failure name
+    solver: str
+    iterations: int
+    loss: float  # 0.5 * sum of squared weighted residuals
+    residual_rms: float  # sqrt(sum r^2 / m)
+    residual_variance: float  # s^2 = sum r^2 / (m - p)
+    residuals: int  # m
+    seconds: float
+    solves: int  # Dr.Jit solves (each batched over a Jacobian's columns)
+    solve_iterations: int  # Jacobi iterations over all those solves
+    history: tuple[FitStep, ...]
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+    def _get(self, quantity: str, shape_id: str) -> np.ndarray:
+        for p in self.parameters:
+            if p.quantity == quantity and p.shape_id == shape_id:
+                return np.array(p.value)
+        raise DiffradError(f"shape {shape_id!r}: its {quantity} was not fitted")
+
+    def emission(self, shape_id: str) -> np.ndarray:
+        return self._get("emission", shape_id)
+
+    def reflectance(self, shape_id: str) -> np.ndarray:
+        return self._get("reflectance", shape_id)
+
+    def apply(self, patches: Patches) -> Patches:
+        """``patches`` with the fitted values substituted (emission on front sides only)."""
+        from dataclasses import replace
+
+        from ._adjoint import shape_map
+
+        E, rho = patches.emission.copy(), patches.reflectance.copy()
+        for p in self.parameters:
+            if p.quantity == "emission":
+                m = shape_map(patches, [p.shape_id], front_only=True).mask
+                E[m] = p.value
+            else:
+                m = shape_map(patches, [p.shape_id]).mask
+                rho[m] = p.value
+        return replace(patches, emission=E, reflectance=rho)
+
+    def as_dict(self) -> dict:
+        return {
+            "status": self.status,
+            "solver": self.solver,
+            "iterations": self.iterations,
+            "loss": self.loss,
+            "residual_rms": self.residual_rms,
+            "residual_variance": self.residual_variance,
+            "residuals": self.residuals,
+            "seconds": self.seconds,
+            "solves": self.solves,
+            "solve_iterations": self.solve_iterations,
+            "parameters": [
+                {
+                    "shape": p.shape_id,
+                    "quantity": p.quantity,
+                    "value": list(p.value),
+                    "uncertainty": list(p.uncertainty),
+                    "initial": list(p.initial),
+                }
+                for p in self.parameters
+            ],
+            "history": [
+                {
+                    "step": h.step,
+                    "loss": h.loss,
+                    "loss_accepted": h.loss_accepted,
+                    "solves": h.solves,
+                }
+                for h in self.history
+            ],
+        }
+
+
+# ---------------------------------------------------------------------------------------------
+# Input checks
+
+
+def _check_targets(problem: FitProblem, targets) -> list[np.ndarray]:
+    if isinstance(targets, np.ndarray) and targets.ndim == 3:
+        targets = [targets]
+    targets = list(targets)
+    k = len(problem.cameras)
+    if len(targets) != k:
+        raise DiffradError(
+            f"{len(targets)} target image(s) for {k} sensor(s): give one target per sensor, "
+            "in the scene's sensor order"
+        )
+    out = []
+    for i, (t, cam) in enumerate(zip(targets, problem.cameras, strict=True)):
+        t = np.asarray(t, dtype=np.float64)
+        if t.ndim != 3 or t.shape[2] != 3:
+            raise DiffradError(f"target {i}: shape {t.shape}, expected (height, width, 3)")
+        if t.shape[:2] != cam.shape:
+            raise DiffradError(
+                f"target {i} is {t.shape[1]}x{t.shape[0]}, sensor {i} renders "
+                f"{cam.width}x{cam.height}"
+            )
+        bad = int(np.count_nonzero(~np.isfinite(t)))
+        if bad:
+            raise DiffradError(f"target {i}: {bad} NaN or inf pixel value(s)")
+        out.append(t)
+    return out
+
+
+def _check_masks(problem: FitProblem, mask) -> list[np.ndarray]:
+    cams = problem.cameras
+    if mask is None:
+        return [np.ones(c.shape) for c in cams]
+    if (
+        isinstance(mask, np.ndarray)
+        and mask.ndim in (2, 3)
+        and len(cams) > 1
+        and (mask.ndim == 2 or mask.shape[2] != 3)
+    ):
+        mask = [mask] * len(cams)  # one mask for all sensors
+    masks = [mask] if isinstance(mask, np.ndarray) else list(mask)
+    if len(masks) == 1 and len(cams) > 1:
+        masks = masks * len(cams)
+    if len(masks) != len(cams):
+        raise DiffradError(f"{len(masks)} masks for {len(cams)} sensor(s)")
+    out = []
+    for i, (m, cam) in enumerate(zip(masks, cams, strict=True)):
+        m = np.asarray(m, dtype=np.float64)
+        if m.ndim == 3:
+            m = m.mean(axis=2)
+        if m.shape != cam.shape:
+            raise DiffradError(
+                f"mask {i} is {m.shape[1] if m.ndim == 2 else '?'}x{m.shape[0]}, sensor {i} "
+                f"renders {cam.width}x{cam.height}"
+            )
+        if not np.all(np.isfinite(m)) or m.min() < 0:
+            raise DiffradError(f"mask {i}: weights must be finite and >= 0")
+        out.append(m)
+    if not any(np.any(m > 0) for m in out):
+        raise DiffradError("the mask excludes every pixel")
+    return out
+
+
+def _initial(problem, smap, quantity, given: dict | None) -> np.ndarray:
+    patches = problem.patches
+    values = patches.emission if quantity == "emission" else patches.reflectance
+    init = smap.mean(values, patches.area)
+    given = dict(given or {})
+    unknown = set(given) - set(smap.shape_ids)
+    if unknown:
+        raise DiffradError(
+            f"initial {quantity} given for shape(s) not fitted: {', '.join(sorted(unknown))}"
+        )
+    for k, sid in enumerate(smap.shape_ids):
+        if sid in given:
+            v = np.broadcast_to(np.asarray(given[sid], dtype=np.float64), (3,))
+            init[k] = v
+    if quantity == "emission":
+        if np.any(init < 0) or not np.all(np.isfinite(init)):
+            raise DiffradError("initial emission must be finite and >= 0")
+        top = float(patches.emission.max())
+        floor = 1e-3 * top if top > 0 else 1.0  # exp(u) cannot start at 0
+        init = np.maximum(init, floor)
+    else:
+        if np.any(init < 0) or np.any(init >= 1) or not np.all(np.isfinite(init)):
+            raise DiffradError("initial reflectance must lie in [0, 1)")
+        init = np.clip(init, RHO_CLIP, 1 - RHO_CLIP)
+    return init
+
+
+# ---------------------------------------------------------------------------------------------
+# The residual (module-level functions, so that repeated fits reuse the compiled optimiser)
+
+
+def _physical(z, scale):
+    """(E, rho) from the optimiser's variables z = (u, v) / scale: E = exp(u) and
+    rho = (1 + v / sqrt(1 + v^2)) / 2."""
+    import jax
+
+    v = z["v"] * scale["v"]
+    return jax.numpy.exp(z["u"] * scale["u"]), 0.5 + 0.5 * v / jax.numpy.sqrt(1.0 + v * v)
+
+
+def _weighted_residual(model, data, emission, reflectance):
+    import jax.numpy as jnp
+
+    images = model.images(emission, reflectance)
+    parts = []
+    for img, (sel, sqrt_w, target) in zip(images, data, strict=True):
+        parts.append((sqrt_w[:, None] * (img.reshape(-1, 3)[sel] - target)).ravel())
+    return jnp.concatenate(parts)
+
+
+def _residual(z, args):
+    model, data, scale = args
+    return _weighted_residual(model, data, *_physical(z, scale))
+
+
+def _loss(z, args):
+    import jax.numpy as jnp
+
+    r = _residual(z, args)
+    return 0.5 * jnp.sum(r * r)
+
+
+def _residual_jacobian(theta, model, data, ne: int):
+    """Weighted residual and its Jacobian with respect to the physical parameters."""
+    import jax
+
+    def residual_phys(th):
+        return _weighted_residual(model, data, th[:ne].reshape(-1, 3), th[ne:].reshape(-1, 3))
+
+    return residual_phys(theta), jax.jacfwd(residual_phys)(theta)
+
+
+_JITTED: dict = {}
+
+
+def _jitted(name: str, fn):
+    """``eqx.filter_jit(fn)``, made once (equinox imports JAX: not at diffrad import)."""
+    if name not in _JITTED:
+        import equinox as eqx
+
+        _JITTED[name] = eqx.filter_jit(fn)
+    return _JITTED[name]
+
+
+def _make_solver(name: str, rtol: float, atol: float, verbose):
+    import optimistix as optx
+
+    if name == "levenberg-marquardt":
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
+    if name == "gauss-newton":
+        return optx.GaussNewton(rtol=rtol, atol=atol, verbose=verbose)
+    return optx.BFGS(rtol=rtol, atol=atol, verbose=verbose)
+
+
+def _status(result) -> str:
+    import optimistix as optx
+
+    for name, item in optx.RESULTS._name_to_item.items():
+        if bool(result == item):
+            return {"successful": "converged", "nonlinear_max_steps_reached": "max_steps"}.get(
+                name, name
+            )
+    return "unknown"
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def fit(
+    problem: FitProblem | Scene,
+    targets,
+    *,
+    fit_emission=(),
+    fit_reflectance=(),
+    solver: str = "levenberg-marquardt",
+    mask=None,
+    initial_emission: dict | None = None,
+    initial_reflectance: dict | None = None,
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    solve_tol: float = DEFAULT_SOLVE_TOL,
+) -> FitResult:
+    """Fit per-shape emission (``fit_emission``: shape ids) and reflectance
+    (``fit_reflectance``) so that the radiosity images match ``targets`` (one (H, W, 3)
+    linear image per sensor, in sensor order).
+
+    ``problem``: a ``FitProblem`` (see ``fit_problem``) or a ``Scene`` (then built with the
+    defaults). ``mask``: None, an (H, W) weight image for all sensors, or one per sensor
+    (0 excludes a pixel). Initial values default to the scene's (per-shape area means);
+    ``initial_emission`` / ``initial_reflectance`` map shape ids to RGB values.
+    """
+    if solver not in SOLVERS:
+        raise DiffradError(f"--solver {solver!r}: choose one of {', '.join(SOLVERS)}")
+    if isinstance(problem, Scene):
+        problem = fit_problem(problem)
+    if not isinstance(problem, FitProblem):
+        raise DiffradError("fit: the first argument must be a FitProblem or a Scene")
+    fit_emission, fit_reflectance = tuple(fit_emission), tuple(fit_reflectance)
+    if not fit_emission and not fit_reflectance:
+        raise DiffradError("nothing to fit: give fit_emission and/or fit_reflectance shape ids")
+    for name, v in (("rtol", rtol), ("atol", atol), ("solve_tol", solve_tol)):
+        if not (v > 0 and math.isfinite(v)):
+            raise DiffradError(f"{name} {v}: must be a positive number")
+    if not (isinstance(max_steps, int) and max_steps > 0):
+        raise DiffradError(f"max_steps {max_steps}: must be a positive integer")
+
+    from ._adjoint import shape_map
+
+    patches = problem.patches
+    e_map = shape_map(patches, fit_emission, front_only=True)
+    r_map = shape_map(patches, fit_reflectance)
+    if len(fit_emission) and not np.any(e_map.mask):
+        raise DiffradError(f"shapes {', '.join(fit_emission)} have no front-side patches")
+    e0 = _initial(problem, e_map, "emission", initial_emission)
+    r0 = _initial(problem, r_map, "reflectance", initial_reflectance)
+    targets = _check_targets(problem, targets)
+    masks = _check_masks(problem, mask)
+
+    import jax
+    import jax.numpy as jnp
+    import optimistix as optx
+
+    from ._jax import JaxModel, setup
+
+    setup()
+    radiosity = problem.radiosity_fn(tol=solve_tol)
+    model = JaxModel(
+        radiosity, problem.jax_cameras(), e_map, r_map, patches.emission, patches.reflectance
+    )
+    data = []
+    for t, m in zip(targets, masks, strict=True):
+        sel = np.flatnonzero(m.ravel() > 0)
+        data.append(
+            (
+                jnp.asarray(sel, dtype=jnp.int32),
+                jnp.asarray(np.sqrt(m.ravel()[sel])),
+                jnp.asarray(t.reshape(-1, 3)[sel]),
+            )
+        )
+    data = tuple(data)
+    m_res = 3 * sum(int(d[0].shape[0]) for d in data)
+    p = 3 * (len(fit_emission) + len(fit_reflectance))
+
+    history: list[FitStep] = []
+    solves_before = len(radiosity.solves)
+
+    def record(loss, loss_accepted):
+        history.append(
+            FitStep(
+                len(history) + 1,
+                float(loss),
+                float(loss_accepted),
+                len(radiosity.solves) - solves_before,
+            )
+        )
+
+    def verbose(**kw):  # optimistix's per-step hook; logs through a host callback
+        jax.debug.callback(record, kw["loss_this_step"][1], kw["loss_last_accepted_step"][1])
+
+    t0 = time.perf_counter()
+    # Variables scaled by the Gauss-Newton curvature at the start: z = (u, v) / s with
+    # s_i = sqrt(h) / ||J_i|| (J_i: the residual's derivative along u_i or v_i) makes the
+    # Hessian's diagonal h (START_CURVATURE).
+    x = 2.0 * r0 - 1.0
+    u0, v0 = np.log(e0), x / np.sqrt(1.0 - x * x)
+    _, J0 = _jitted("residual_jacobian", _residual_jacobian)(
+        jnp.asarray(np.concatenate([e0.ravel(), r0.ravel()])), model, data, e0.size
+    )
+    chain = np.concatenate([e0.ravel(), (0.5 / (1 + v0 * v0) ** 1.5).ravel()])  # dtheta/d(u,v)
+    norm = np.linalg.norm(np.asarray(J0) * chain, axis=0)
+    root_h = math.sqrt(START_CURVATURE[solver])
+    s_all = np.where(norm > 0, root_h / np.where(norm > 0, norm, 1.0), 1.0)
+    scale = {
+        "u": jnp.asarray(s_all[: e0.size].reshape(-1, 3)),
+        "v": jnp.asarray(s_all[e0.size :].reshape(-1, 3)),
+    }
+    z0 = {"u": jnp.asarray(u0) / scale["u"], "v": jnp.asarray(v0) / scale["v"]}
+    args = (model, data, scale)
+    opt = _make_solver(solver, rtol, atol, verbose)
+    if solver == "bfgs":
+        sol = optx.minimise(_loss, opt, z0, args, max_steps=max_steps, throw=False)
+    else:
+        sol = optx.least_squares(_residual, opt, z0, args, max_steps=max_steps, throw=False)
+    z = jax.block_until_ready(sol.value)
+    status = _status(sol.result)
+    iterations = int(sol.stats["num_steps"])
+
+    # Gauss-Newton covariance in the physical parameters.
+    e_hat, r_hat = (np.asarray(a, dtype=np.float64) for a in _physical(z, scale))
+    theta = jnp.concatenate([jnp.asarray(e_hat).ravel(), jnp.asarray(r_hat).ravel()])
+    ne = e_hat.size
+    r, J = _jitted("residual_jacobian", _residual_jacobian)(theta, model, data, ne)
+    r, J = np.asarray(r), np.asarray(J)
+    seconds = time.perf_counter() - t0
+    rss = float(r @ r)
+    dof = max(m_res - p, 1)
+    s2 = rss / dof
+    JtJ = J.T @ J
+    sigma = np.full(p, np.inf)
+    visible = np.diag(JtJ) > 0
+    if np.any(visible):
+        cov = s2 * np.linalg.pinv(JtJ[np.ix_(visible, visible)])
+        sigma[visible] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+
+    params = []
+    for k, sid in enumerate(fit_emission):
+        params.append(
+            FittedValue(
+                sid,
+                "emission",
+                tuple(map(float, e_hat[k])),
+                tuple(map(float, sigma[3 * k : 3 * k + 3])),
+                tuple(map(float, e0[k])),
+            )
+        )
+    for k, sid in enumerate(fit_reflectance):
+        j = ne + 3 * k
+        params.append(
+            FittedValue(
+                sid,
+                "reflectance",
+                tuple(map(float, r_hat[k])),
+                tuple(map(float, sigma[j : j + 3])),
+                tuple(map(float, r0[k])),
+            )
+        )
+    solves = radiosity.solves[solves_before:]
+    return FitResult(
+        parameters=tuple(params),
+        status=status,
+        solver=solver,
+        iterations=iterations,
+        loss=0.5 * rss,
+        residual_rms=math.sqrt(rss / max(m_res, 1)),
+        residual_variance=s2,
+        residuals=m_res,
+        seconds=seconds,
+        solves=len(solves),
+        solve_iterations=int(sum(s.iterations for s in solves)),
+        history=tuple(history),
+    )
+
+
+def model_images(problem: FitProblem, result: FitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
+    """(radiosity (n, 3), [image per sensor]) of the fitted parameters, in float64."""
+    from ._adjoint import RadiosityOperator
+
+    fitted = result.apply(problem.patches)
+    op = RadiosityOperator(problem.form_factors, precision="float64")
+    A3 = op.Array3
+    B, stats = op.solve(A3(*fitted.emission.T), A3(*fitted.reflectance.T), tol=solve_tol)
+    radiosity = np.asarray(B.numpy(), dtype=np.float64).T
+    return radiosity, [cam.image(radiosity) for cam in problem.cameras]

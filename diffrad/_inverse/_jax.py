@@ -1,0 +1,277 @@
+"""The JAX bridge: the only module that moves data between Dr.Jit and JAX.
+
+``JaxRadiosity`` makes B(E, rho), the solution of (I - diag(rho) F) B = E, a JAX function:
+
+* ``jax.lax.custom_linear_solve`` with ``matvec(B) = B - rho * (F B)`` written in JAX (a
+  segment sum over the CSR entries of F), so JAX differentiates the matrix with respect to
+  rho itself (tangent right-hand side dE + drho * (F B)); and
+* ``solve`` / ``transpose_solve`` calling the Dr.Jit Jacobi solver of
+  ``diffrad._adjoint.RadiosityOperator`` (primal and transposed CSR) through
+  ``jax.pure_callback``, batched: under ``vmap`` (a Jacobian's columns) all right-hand sides
+  go to Dr.Jit as one stacked solve.
+
+Forward mode (``jvp``, ``linearize``, ``jacfwd``) and reverse mode (``vjp``, ``grad``)
+both work, so optimistix's Gauss-Newton and Levenberg-Marquardt (forward-mode Jacobians)
+and BFGS (reverse-mode gradients) run unchanged. ``setup()`` turns on float64 in JAX; it is
+called when a bridge is built, never when diffrad is imported.
+
+``JaxCamera`` is the pixel map ``image = P B`` of ``diffrad._camera.CameraWeights`` in JAX,
+and ``JaxModel`` the whole forward model from per-shape emission / reflectance to images.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._core._errors import DiffradError
+from .._formfactors._compute import FormFactors
+from .._render._camera import CameraWeights
+from ._adjoint import DEFAULT_MAX_ITER, RadiosityOperator, ShapeMap, SolveStats
+
+
+def setup() -> None:
+    """Float64 on the JAX side (the Dr.Jit solves run in float64 too)."""
+    jax.config.update("jax_enable_x64", True)
+
+
+class HostSolver:
+    """The Dr.Jit side of the bridge: numpy in, batched Jacobi in Dr.Jit, numpy out.
+
+    Hashed by identity (a static field of ``JaxRadiosity``); records every solve."""
+
+    def __init__(self, ff: FormFactors, *, tol: float, max_iter: int, precision: str):
+        self.n = ff.n
+        self.tol, self.max_iter = tol, max_iter
+        self.operator = RadiosityOperator(ff, precision=precision)
+        self.lock = threading.Lock()  # XLA may run host callbacks on its own threads
+        self.solves: list[SolveStats] = []
+
+    def __call__(self, rho: np.ndarray, b: np.ndarray, *, transpose: bool) -> np.ndarray:
+        rho, b = np.asarray(rho, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        shape = np.broadcast_shapes(rho.shape, b.shape)
+        n = self.n
+        if shape[-2:] != (n, 3):
+            raise DiffradError(f"radiosity solve: arrays of shape {shape}, expected (..., {n}, 3)")
+        if not (np.all(np.isfinite(rho)) and np.all(np.isfinite(b))):
+            # An optimiser's trial point overflowed: answer NaN (raising inside a JAX
+            # callback is undefined behaviour); line searches and trust regions back off.
+            return np.full(shape, np.nan)
+        batch = int(np.prod(shape[:-2], dtype=np.int64))
+        b = np.broadcast_to(b, shape).reshape(batch, n, 3)
+        shared = int(np.prod(rho.shape[:-2], dtype=np.int64)) == 1
+        if shared:
+            # The three channels are independent systems with one F: right-hand sides
+            # that use disjoint channels (a Jacobian's columns per RGB parameter) share
+            # one vector of the solve.
+            slot, packed = _pack_channels(np.any(b != 0, axis=1))
+            rhs = np.zeros((packed, n, 3))
+            v, c = np.nonzero(slot >= 0)
+            rhs[slot[v, c], :, c] = b[v, :, c]
+            rho_flat = rho.reshape(n, 3)
+        else:
+            packed, rhs = batch, b
+            rho_flat = np.broadcast_to(rho, shape).reshape(batch * n, 3)
+        A3 = self.operator.Array3
+        rhs = rhs.reshape(packed * n, 3)
+        with self.lock:
+            x, stats = self.operator.solve(
+                A3(*rhs.T),
+                A3(*rho_flat.T),
+                transpose=transpose,
+                tol=self.tol,
+                max_iter=self.max_iter,
+                batch=packed,
+            )
+            x = np.asarray(x.numpy(), dtype=np.float64).T.reshape(packed, n, 3)
+            self.solves.append(stats)
+        if shared:
+            out = np.zeros((batch, n, 3))
+            out[v, :, c] = x[slot[v, c], :, c]
+        else:
+            out = x
+        return out.reshape(shape)
+
+
+def _pack_channels(used: np.ndarray) -> tuple[np.ndarray, int]:
+    """Greedy packing of vectors by the channels they use. ``used``: (batch, 3) bool.
+    Returns slot (batch, 3), the packed vector of each used channel (-1: unused), and the
+    number of packed vectors. The loop is over the batch (a Jacobian's columns)."""
+    slot = np.full(used.shape, -1, dtype=np.int64)
+    taken: list[np.ndarray] = []
+    for v in range(used.shape[0]):
+        need = used[v]
+        if not need.any():
+            continue
+        for s, t in enumerate(taken):  # noqa: B007 (s is used after the loop)
+            if not np.any(t & need):
+                break
+        else:
+            s = len(taken)
+            taken.append(np.zeros(3, dtype=bool))
+        taken[s] |= need
+        slot[v, need] = s
+    return slot, max(len(taken), 1)
+
+
+class JaxRadiosity(eqx.Module):
+    """B(E, rho) for (n, 3) float64 JAX arrays; built once per form factors. An equinox
+    module: its CSR arrays are pytree leaves, the Dr.Jit solver a static field."""
+
+    rows: jax.Array
+    cols: jax.Array
+    vals: jax.Array
+    host: HostSolver = eqx.field(static=True)
+
+    def __init__(
+        self,
+        ff: FormFactors,
+        *,
+        tol: float = 1e-12,
+        max_iter: int = DEFAULT_MAX_ITER,
+        precision: str = "float64",
+    ):
+        setup()
+        self.rows = jnp.asarray(ff.rows, dtype=jnp.int32)
+        self.cols = jnp.asarray(ff.indices, dtype=jnp.int32)
+        self.vals = jnp.asarray(ff.values, dtype=jnp.float64)
+        self.host = HostSolver(ff, tol=tol, max_iter=max_iter, precision=precision)
+
+    @property
+    def n(self) -> int:
+        return self.host.n
+
+    @property
+    def solves(self) -> list[SolveStats]:
+        return self.host.solves
+
+    def F(self, x):
+        """F x in JAX, x of shape (n, 3)."""
+        return jax.ops.segment_sum(
+            self.vals[:, None] * x[self.cols],
+            self.rows,
+            num_segments=self.host.n,
+            indices_are_sorted=True,
+        )
+
+    def _solve(self, rho, b, transpose: bool):
+        host = self.host
+
+        def callback(rho_, b_):
+            return host(rho_, b_, transpose=transpose)
+
+        out = jax.ShapeDtypeStruct(jnp.shape(b), jnp.float64)
+        return jax.pure_callback(callback, out, rho, b, vmap_method="expand_dims")
+
+    def __call__(self, E, rho):
+        E = jnp.asarray(E, dtype=jnp.float64)
+        rho = jnp.asarray(rho, dtype=jnp.float64)
+
+        def matvec(B):
+            return B - rho * self.F(B)
+
+        def solve(_matvec, b):
+            return self._solve(rho, b, False)
+
+        def transpose_solve(_vecmat, b):
+            return self._solve(rho, b, True)
+
+        return jax.lax.custom_linear_solve(matvec, E, solve, transpose_solve)
+
+
+class JaxCamera(eqx.Module):
+    """image (H, W, 3) = P B in JAX, from ``CameraWeights`` (P = P_slot W, both sparse)."""
+
+    pixel_rows: jax.Array
+    pixel_slot: jax.Array
+    pixel_weight: jax.Array
+    slot_index: jax.Array
+    slot_patch: jax.Array
+    slot_weight: jax.Array
+    shape: tuple[int, int, int] = eqx.field(static=True)
+    n_slots: int = eqx.field(static=True)
+
+    def __init__(self, weights: CameraWeights):
+        setup()
+        self.shape = (weights.height, weights.width, 3)
+        self.n_slots = weights.n_slots
+        self.pixel_rows = jnp.asarray(weights.pixel_rows, dtype=jnp.int32)
+        self.pixel_slot = jnp.asarray(weights.pixel_slot, dtype=jnp.int32)
+        self.pixel_weight = jnp.asarray(weights.pixel_weight, dtype=jnp.float64)
+        self.slot_index = jnp.asarray(weights.slot_index, dtype=jnp.int32)
+        self.slot_patch = jnp.asarray(weights.slot_patch, dtype=jnp.int32)
+        self.slot_weight = jnp.asarray(weights.slot_weight, dtype=jnp.float64)
+
+    def __call__(self, B):
+        s = jax.ops.segment_sum(
+            self.slot_weight[:, None] * B[self.slot_patch],
+            self.slot_index,
+            num_segments=self.n_slots,
+        )
+        img = jax.ops.segment_sum(
+            self.pixel_weight[:, None] * s[self.pixel_slot],
+            self.pixel_rows,
+            num_segments=self.shape[0] * self.shape[1],
+            indices_are_sorted=True,
+        )
+        return img.reshape(self.shape)
+
+
+class JaxModel(eqx.Module):
+    """Per-shape emission and reflectance (G_e, 3), (G_r, 3) -> images, one per camera.
+
+    Patches of a fitted shape take its value (emission: front sides only, as an area light
+    emits); all other patches keep ``base_emission`` / ``base_reflectance``."""
+
+    radiosity: JaxRadiosity
+    cameras: tuple[JaxCamera, ...]
+    e_idx: jax.Array
+    e_mask: jax.Array
+    r_idx: jax.Array
+    r_mask: jax.Array
+    base_emission: jax.Array
+    base_reflectance: jax.Array
+
+    def __init__(
+        self,
+        radiosity: JaxRadiosity,
+        cameras,
+        emission_map: ShapeMap,
+        reflectance_map: ShapeMap,
+        base_emission: np.ndarray,
+        base_reflectance: np.ndarray,
+    ):
+        setup()
+        self.radiosity = radiosity
+        self.cameras = tuple(c if isinstance(c, JaxCamera) else JaxCamera(c) for c in cameras)
+        self.e_idx = jnp.asarray(np.maximum(emission_map.patch_param, 0))
+        self.e_mask = jnp.asarray(emission_map.mask)[:, None]
+        self.r_idx = jnp.asarray(np.maximum(reflectance_map.patch_param, 0))
+        self.r_mask = jnp.asarray(reflectance_map.mask)[:, None]
+        self.base_emission = jnp.asarray(base_emission, dtype=jnp.float64)
+        self.base_reflectance = jnp.asarray(base_reflectance, dtype=jnp.float64)
+
+    def patch_values(self, emission, reflectance):
+        E = self.base_emission
+        if emission.shape[0]:
+            E = jnp.where(self.e_mask, emission[self.e_idx], E)
+        rho = self.base_reflectance
+        if reflectance.shape[0]:
+            rho = jnp.where(self.r_mask, reflectance[self.r_idx], rho)
+        return E, rho
+
+    def solution(self, emission, reflectance):
+        return self.radiosity(*self.patch_values(emission, reflectance))
+
+    def images(self, emission, reflectance):
+        B = self.solution(emission, reflectance)
+        return [cam(B) for cam in self.cameras]
+
+
+def to_numpy(x) -> np.ndarray:
+    """A JAX array on the host as float64 numpy."""
+    return np.asarray(jax.device_get(x), dtype=np.float64)

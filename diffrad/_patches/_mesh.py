@@ -1,0 +1,204 @@
+"""Stage 2: shapes become patches (triangles no longer than ``max_edge``) with rho and E.
+
+A one-sided shape has one patch per triangle (its front); a two-sided shape has two, one per
+side, sharing the triangle. Light reaching the back of a one-sided shape is absorbed, as in
+Mitsuba's path tracer.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import trimesh.remesh
+
+from .._core._errors import DiffradError
+from .._scene._load import Scene, Shape
+
+# Points per patch at which textured reflectance and emission are averaged.
+TEXTURE_SAMPLES = 16
+_MAX_SUBDIVISIONS = 24
+
+
+@dataclass(frozen=True, eq=False)
+class Patches:
+    """All patches of a scene. Triangles index ``vertices``; vertices are shared within a shape."""
+
+    shape_ids: tuple[str, ...]
+    vertices: np.ndarray  # (V, 3) float64
+    faces: np.ndarray  # (T, 3) int64, front winding
+    tri_shape: np.ndarray  # (T,) shape index of each triangle
+    tri_front: np.ndarray  # (T,) patch on the front side
+    tri_back: np.ndarray  # (T,) patch on the back side, -1 where the shape is one-sided
+    patch_tri: np.ndarray  # (n,) triangle of each patch
+    patch_side: np.ndarray  # (n,) +1 front, -1 back
+    area: np.ndarray  # (n,)
+    normal: np.ndarray  # (n, 3) unit normal of the side the patch faces
+    reflectance: np.ndarray  # (n, 3) RGB rho in [0, 1)
+    emission: np.ndarray  # (n, 3) RGB radiant exitance E = pi L, W/m^2
+    max_edge: float
+    dropped_degenerate: int  # zero-area input triangles removed
+    # Specular objects of the scene (no patches): occluders, or mirror-world transport.
+    specular: tuple[Shape, ...] = ()
+
+    @property
+    def n(self) -> int:
+        return len(self.patch_tri)
+
+    @property
+    def shape(self) -> np.ndarray:
+        """(n,) shape index of each patch."""
+        return self.tri_shape[self.patch_tri]
+
+    @property
+    def centroid(self) -> np.ndarray:
+        return self.vertices[self.faces[self.patch_tri]].mean(axis=1)
+
+
+def _subdivide(v: np.ndarray, f: np.ndarray, uv: np.ndarray | None, max_edge: float):
+    """Midpoint-subdivide triangles with an edge longer than ``max_edge`` (trimesh)."""
+    attrs = {"uv": uv} if uv is not None else None
+    for _ in range(_MAX_SUBDIVISIONS):
+        tri = v[f]
+        longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+        too_long = np.nonzero(longest > max_edge)[0]
+        if len(too_long) == 0:
+            break
+        if attrs is None:
+            v, f = trimesh.remesh.subdivide(v, f, face_index=too_long)
+        else:
+            v, f, attrs = trimesh.remesh.subdivide(
+                v, f, face_index=too_long, vertex_attributes=attrs
+            )
+    return v, f, (attrs or {}).get("uv")
+
+
+def _drop_degenerate(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, int]:
+    """Remove triangles whose area is zero up to float precision of their edges."""
+    tri = v[f]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    edge2 = (np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2) ** 2).max(axis=1)
+    keep = np.linalg.norm(cross, axis=1) > 1e-12 * edge2
+    keep &= edge2 > 0
+    return f[keep], int((~keep).sum())
+
+
+def _triangle_points(count: int) -> np.ndarray:
+    """Barycentrics (b0, b1, b2) of ``count`` Hammersley points warped onto a triangle."""
+    k = np.arange(count)
+    u = (k + 0.5) / count
+    v = np.array([int(f"{i:032b}"[::-1], 2) for i in range(count)], dtype=np.float64) / 2**32
+    v = np.mod(v + 0.5 / count, 1.0)  # centred in its stratum: no point on a triangle edge
+    t = np.sqrt(1.0 - u)
+    b1, b2 = 1.0 - t, t * v
+    return np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+
+
+def _per_patch(color, n: int) -> np.ndarray:
+    """Mean over each patch's samples of a Color3f (constant textures come back width 1)."""
+    color = mi.Color3f(color) + dr.zeros(mi.Color3f, n * TEXTURE_SAMPLES)
+    values = np.array(color, dtype=np.float64).reshape(3, n, TEXTURE_SAMPLES)
+    return values.mean(axis=2).T
+
+
+def _evaluate(shape: Shape, v, f, uv, tri, side, normal) -> tuple[np.ndarray, np.ndarray]:
+    """Average the shape's reflectance and emission over ``TEXTURE_SAMPLES`` points per patch."""
+    bary = _triangle_points(TEXTURE_SAMPLES)  # (S, 3)
+    n = len(tri)
+    corners = v[f[tri]]  # (n, 3, 3)
+    p = np.einsum("sk,nkd->nsd", bary, corners).reshape(-1, 3)
+    nrm = np.repeat(normal, TEXTURE_SAMPLES, axis=0)
+    si = dr.zeros(mi.SurfaceInteraction3f, n * TEXTURE_SAMPLES)
+    si.p = mi.Point3f(*p.T.astype(np.float32))
+    si.n = mi.Normal3f(*nrm.T.astype(np.float32))
+    si.sh_frame = mi.Frame3f(si.n)
+    if uv is not None:
+        uvs = np.einsum("sk,nkd->nsd", bary, uv[f[tri]]).reshape(-1, 2)
+        si.uv = mi.Point2f(*uvs.T.astype(np.float32))
+    # The BSDF's local frame follows the geometric front: a back patch sees wi along -z.
+    wz = np.repeat(side, TEXTURE_SAMPLES).astype(np.float32)
+    si.wi = mi.Vector3f(0.0, 0.0, mi.Float(wz))
+    rho = _per_patch(shape.bsdf.eval_diffuse_reflectance(si), n)
+    emission = np.zeros((n, 3))
+    if shape.emitter is not None:
+        radiance = _per_patch(shape.emitter.eval(si), n)
+        # Area lights emit from the front; scaled to the true area of tessellated shapes.
+        emission = shape.emission_scale * math.pi * radiance * (side > 0)[:, None]
+    return rho, emission
+
+
+def _check_values(sid: str, rho: np.ndarray, emission: np.ndarray) -> None:
+    if not np.all(np.isfinite(rho)) or not np.all(np.isfinite(emission)):
+        raise DiffradError(f"shape {sid!r}: reflectance or emission is NaN or inf")
+    if rho.size and (rho.min() < 0.0 or rho.max() >= 1.0):
+        raise DiffradError(
+            f"shape {sid!r}: reflectance in [{rho.min():.4g}, {rho.max():.4g}] "
+            "is outside [0, 1); radiosity needs rho < 1 to converge"
+        )
+    if emission.size and emission.min() < 0.0:
+        raise DiffradError(f"shape {sid!r}: negative emission {emission.min():.4g}")
+
+
+def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
+    """Subdivide every shape to ``max_edge`` and evaluate rho and E per patch."""
+    if max_edge is None:
+        max_edge = scene.default_max_edge
+    if not (max_edge > 0 and math.isfinite(max_edge)):
+        raise DiffradError(f"--max-edge {max_edge}: must be a positive number")
+    verts, faces, tri_shape, fronts, backs = [], [], [], [], []
+    rhos, emissions, tris, sides, normals, areas = [], [], [], [], [], []
+    dropped = 0
+    v_off = t_off = p_off = 0
+    for index, shape in enumerate(scene.shapes):
+        f, bad = _drop_degenerate(shape.vertices, shape.faces)
+        dropped += bad
+        if len(f) == 0:
+            raise DiffradError(f"shape {shape.id!r}: all triangles are degenerate")
+        v, f, uv = _subdivide(shape.vertices, f, shape.uv, max_edge)
+        tri = v[f]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        length = np.linalg.norm(cross, axis=1)
+        t = len(f)
+        local_tri = np.arange(t)
+        front = p_off + local_tri
+        back = p_off + t + local_tri if shape.twosided else np.full(t, -1)
+        p_tri = np.concatenate([local_tri, local_tri]) if shape.twosided else local_tri
+        p_side = np.concatenate([np.ones(t), -np.ones(t)]) if shape.twosided else np.ones(t)
+        unit = cross / length[:, None]
+        p_normal = unit[p_tri] * p_side[:, None]
+        rho, emission = _evaluate(shape, v, f, uv, p_tri, p_side, p_normal)
+        _check_values(shape.id, rho, emission)
+        verts.append(v)
+        faces.append(f + v_off)
+        tri_shape.append(np.full(t, index))
+        fronts.append(front)
+        backs.append(back)
+        tris.append(p_tri + t_off)
+        sides.append(p_side)
+        normals.append(p_normal)
+        areas.append(0.5 * length[p_tri])
+        rhos.append(rho)
+        emissions.append(emission)
+        v_off += len(v)
+        t_off += t
+        p_off += len(p_tri)
+    return Patches(
+        shape_ids=tuple(s.id for s in scene.shapes),
+        vertices=np.concatenate(verts),
+        faces=np.concatenate(faces).astype(np.int64),
+        tri_shape=np.concatenate(tri_shape),
+        tri_front=np.concatenate(fronts).astype(np.int64),
+        tri_back=np.concatenate(backs).astype(np.int64),
+        patch_tri=np.concatenate(tris).astype(np.int64),
+        patch_side=np.concatenate(sides).astype(np.int8),
+        area=np.concatenate(areas),
+        normal=np.concatenate(normals),
+        reflectance=np.concatenate(rhos),
+        emission=np.concatenate(emissions),
+        max_edge=float(max_edge),
+        dropped_degenerate=dropped,
+        specular=scene.specular,
+    )

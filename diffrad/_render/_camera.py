@@ -1,0 +1,400 @@
+"""Pixel-to-patch weights P of a sensor: ``image = P B``, linear in the radiosity B.
+
+``diffrad.render`` shows a solution through ``mi.render`` with the scene's own sensor, film,
+reconstruction filter and sample count. Every step of that image is linear in B: a camera
+sample returns the radiance B/pi of the patch it hits (flat) or a barycentric mix of
+area-weighted vertex means (smooth), the film splats it with the filter weights
+w(p, s), and develops pixel p as sum_s w(p, s) L_s / sum_s w(p, s). ``camera_weights``
+builds that linear map once per geometry and sensor, so a fit never traces a camera ray.
+
+How the weights are obtained (method "replay"): the camera samples of ``mi.render`` are
+*replayed* rather than re-drawn. For each render pass this module clones the sensor's
+sampler, gives it the pass's sample count and seeds it exactly as Mitsuba's
+``SamplingIntegrator::render`` does for the JIT variants (one wavefront, ``seed(seed,
+width * height * spp)``), takes the sub-pixel offsets from ``next_2d()``, generates the rays
+with ``sensor.sample_ray_differential`` on the same film-space positions, and intersects them
+with the same patch mesh as ``diffrad.render``. The filter weights are the film's own
+``rfilter.eval`` on the footprint Mitsuba's ``ImageBlock.put`` splats to (the box filter's
+special case included: the sample lands on its own pixel with weight 1). Rays, hits and
+weights are therefore those of the render itself, and ``P B`` equals ``render`` up to float32
+rounding of the render's own accumulation (``tests/test_fit.py`` checks this pixel by pixel).
+The replay depends on Mitsuba's JIT render loop (sample order, seeding, sampler dimensions);
+should a Mitsuba release change it, that test fails rather than the fit drifting silently.
+Tracing the film's sample positions ourselves was the alternative; it would match the render
+only statistically, not to float precision.
+
+P is stored factored as P = P_slot W: P_slot maps pixels to "slots" (patches for flat
+shading; vertex sides for smooth shading) and W maps slots to patches (identity for flat,
+the area-weighted vertex means of ``diffrad._render.vertex_radiosity`` for smooth).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .._core._errors import DiffradError
+from .._core._progress import progress
+from .._formfactors._specular import DEFAULT_MAX_BOUNCES, check_grey, transport
+from .._formfactors._tracing import TraceScene
+from .._patches._mesh import Patches
+from ._eyepass import eye_rng
+from ._view import PASS_SPP, _sensor
+
+
+@dataclass(frozen=True, eq=False)
+class CameraWeights:
+    """image (H, W, 3) = P B with P = P_slot @ W; all entries float64.
+
+    ``pixel_indptr`` / ``pixel_slot`` / ``pixel_weight``: P_slot in CSR form over pixels
+    (row-major, H * W rows). ``slot_patch`` / ``slot_weight`` / ``slot_index``: W as a list
+    of (slot, patch, weight) entries.
+    """
+
+    height: int
+    width: int
+    n_patches: int
+    n_slots: int
+    pixel_indptr: np.ndarray  # (H*W + 1,) int64
+    pixel_slot: np.ndarray  # (nnz,) int64
+    pixel_weight: np.ndarray  # (nnz,) float64
+    slot_index: np.ndarray  # (m,) int64 row of W
+    slot_patch: np.ndarray  # (m,) int64 column of W
+    slot_weight: np.ndarray  # (m,) float64
+    sensor: int
+    spp: int
+    seed: int
+    smooth: bool
+    seconds: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.height, self.width)
+
+    @property
+    def nnz(self) -> int:
+        return len(self.pixel_slot)
+
+    @property
+    def pixel_rows(self) -> np.ndarray:
+        return np.repeat(np.arange(self.height * self.width), np.diff(self.pixel_indptr))
+
+    def slots(self, radiosity: np.ndarray) -> np.ndarray:
+        """(n_slots, 3): W B."""
+        radiosity = np.asarray(radiosity, dtype=np.float64)
+        return np.stack(
+            [
+                np.bincount(
+                    self.slot_index,
+                    self.slot_weight * radiosity[self.slot_patch, c],
+                    minlength=self.n_slots,
+                )
+                for c in range(3)
+            ],
+            axis=1,
+        )
+
+    def image(self, radiosity: np.ndarray) -> np.ndarray:
+        """(H, W, 3) float64 image of a radiosity solution (n, 3), as ``diffrad.render``."""
+        radiosity = np.asarray(radiosity, dtype=np.float64)
+        if radiosity.shape != (self.n_patches, 3):
+            raise DiffradError(
+                f"radiosity of shape {radiosity.shape}: expected ({self.n_patches}, 3)"
+            )
+        s = self.slots(radiosity)
+        rows = self.pixel_rows
+        npix = self.height * self.width
+        img = np.stack(
+            [np.bincount(rows, self.pixel_weight * s[self.pixel_slot, c], npix) for c in range(3)],
+            axis=1,
+        )
+        return img.reshape(self.height, self.width, 3)
+
+    def matrix_entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(pixel, patch, weight) of the composed P = P_slot W, duplicates summed."""
+        order = np.argsort(self.slot_index, kind="stable")
+        si, sp, sw = self.slot_index[order], self.slot_patch[order], self.slot_weight[order]
+        start = np.searchsorted(si, np.arange(self.n_slots))
+        count = np.bincount(si, minlength=self.n_slots)
+        rows = self.pixel_rows
+        reps = count[self.pixel_slot]
+        pix = np.repeat(rows, reps)
+        wgt = np.repeat(self.pixel_weight, reps)
+        offs = np.arange(len(pix)) - np.repeat(np.cumsum(reps) - reps, reps)
+        k = np.repeat(start[self.pixel_slot], reps) + offs
+        n = self.n_patches
+        key = pix * n + sp[k]
+        uniq, inverse = np.unique(key, return_inverse=True)
+        return uniq // n, uniq % n, np.bincount(inverse, wgt * sw[k], len(uniq))
+
+
+def _slot_matrix(patches: Patches, smooth: bool):
+    """W as (slot, patch, weight): identity (flat) or the vertex means (smooth)."""
+    n = patches.n
+    if not smooth:
+        idx = np.arange(n, dtype=np.int64)  # a slot per patch
+        return n, idx, idx.copy(), np.ones(n)
+    nv = len(patches.vertices)
+    corners = patches.faces[patches.patch_tri]  # (n, 3)
+    slot = (corners + nv * (patches.patch_side < 0)[:, None]).ravel()
+    w = np.repeat(patches.area, 3)
+    total = np.bincount(slot, weights=w, minlength=2 * nv)
+    patch = np.repeat(np.arange(n, dtype=np.int64), 3)
+    return 2 * nv, slot.astype(np.int64), patch, w / total[slot]
+
+
+# Patches are Lambertian: the radiance a camera sample sees is B / pi.
+RADIANCE_PER_RADIOSITY = 1.0 / math.pi
+
+
+class _PixelAccumulator:
+    """Collects (pixel * nslots + slot, weight) contributions and the filter weight per pixel.
+
+    Each ``add`` is sorted by key (a shifted copy of a sorted list), so the final merge is a
+    stable sort of few sorted runs."""
+
+    def __init__(self, npix: int, nslots: int):
+        self.npix, self.nslots = npix, nslots
+        self.keys: list[np.ndarray] = []
+        self.vals: list[np.ndarray] = []
+        self.weight = np.zeros(npix)
+
+    def add(self, key: np.ndarray, value: np.ndarray) -> None:
+        self.keys.append(key)
+        self.vals.append(value)
+
+    def finish(self, scale: float):
+        """Entries of this pass, divided by the pass's weight per pixel and scaled."""
+        key, val = _reduce_sorted_runs(self.keys, self.vals)
+        w = self.weight[key // self.nslots]
+        keep = w > 0  # a pixel no sample reached develops to 0, as in the film
+        return key[keep], (scale * RADIANCE_PER_RADIOSITY) * val[keep] / w[keep]
+
+
+def _reduce_sorted_runs(keys: list[np.ndarray], vals: list[np.ndarray]):
+    """Sum values of equal keys over lists that are each sorted (timsort merges the runs)."""
+    if not keys:
+        return np.zeros(0, np.int64), np.zeros(0)
+    key = np.concatenate(keys)
+    val = np.concatenate(vals)
+    order = np.argsort(key, kind="stable")
+    key, val = key[order], val[order]
+    start = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+    return key[start], np.add.reduceat(val, start) if len(val) else val
+
+
+def _replay_pass(
+    scene, sensor, count: int, seed: int, smooth: bool, acc: _PixelAccumulator, tables
+):
+    """Replay one ``mi.render`` pass of ``count`` spp; add its samples to ``acc``."""
+    trace, faces, nv = tables
+    sides = trace.sides
+    film = sensor.film()
+    rfilter = film.rfilter()
+    crop = np.array(film.crop_size(), dtype=np.int64)
+    crop_off = np.array(film.crop_offset(), dtype=np.int64)
+    size = crop.copy()
+    border = int(rfilter.border_size()) if film.sample_border() else 0
+    size += 2 * border
+    wavefront = int(size[0] * size[1] * count)
+    if wavefront > 0xFFFFFFFF:
+        raise DiffradError(
+            f"{count} spp at {size[0]}x{size[1]} exceed Mitsuba's 2^32 samples per pass"
+        )
+
+    # -- the sampler, exactly as SamplingIntegrator::render seeds it (JIT variants)
+    sampler = sensor.sampler().clone()
+    sampler.set_sample_count(count)
+    sampler.set_samples_per_wavefront(count)
+    sampler.seed(seed, wavefront)
+    idx = dr.arange(mi.UInt32, wavefront) // count
+    pos = mi.Vector2i()
+    pos.y = mi.Int32(idx // int(size[0]))
+    pos.x = mi.Int32(idx) - pos.y * int(size[0])
+    pos -= border
+    pos += mi.Vector2i(*(int(c) for c in crop_off))
+    sample_pos = mi.Vector2f(pos) + sampler.next_2d()
+    scale = mi.ScalarVector2f(1.0 / crop[0], 1.0 / crop[1])
+    offset = -mi.ScalarVector2f(float(crop_off[0]), float(crop_off[1])) * scale
+    adjusted = dr.fma(sample_pos, scale, offset)
+    aperture = mi.Point2f(0.5)
+    if sensor.needs_aperture_sample():
+        aperture = sampler.next_2d()
+    shutter = mi.Float(sensor.shutter_open())
+    if sensor.shutter_open_time() > 0:
+        shutter += sampler.next_1d() * sensor.shutter_open_time()
+    wavelength = mi.Float(0.0)
+    if mi.is_spectral:
+        wavelength = sampler.next_1d()
+    ray, _ = sensor.sample_ray_differential(shutter, wavelength, adjusted, aperture)
+
+    if trace.specular:
+        # -- what EyePassIntegrator.sample sees: its random stream, then the specular chain
+        eye = transport(trace, ray, eye_rng(sampler, wavefront), DEFAULT_MAX_BOUNCES)
+        check_grey(trace, eye.bad)
+        tri, front, patch, uv = eye.tri, eye.front, eye.patch, eye.uv
+        shown = patch >= 0
+        throughput = eye.weight.x
+    else:
+        # -- what RadiosityIntegrator.sample sees
+        hit = scene.ray_intersect_preliminary(ray, coherent=True)
+        valid = hit.is_valid()
+        tri = dr.select(valid, hit.prim_index, 0)
+        front, patch = sides.patch(ray.d, tri)
+        shown = valid & (patch >= 0)
+        uv = hit.prim_uv
+        throughput = dr.full(mi.Float, 1.0, wavefront)
+    slots, bary = [], []
+    if smooth:
+        side = dr.select(front, 0, nv)
+        b1, b2 = uv.x, uv.y
+        for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
+            slots.append(mi.Int32(dr.gather(mi.UInt32, faces, tri * 3 + k) + side))
+            bary.append(mi.Float(w) * throughput)
+    else:
+        slots.append(patch)
+        bary.append(throughput)
+    slots = [dr.select(shown, s, -1) for s in slots]
+
+    # -- the footprint ImageBlock.put splats to
+    box = rfilter.is_box_filter()
+    if box:
+        base = mi.Vector2i(pos)  # box filter: Mitsuba puts the sample at its pixel corner
+        taps_x = taps_y = [dr.full(mi.Float, 1.0, wavefront)]
+    else:
+        n = math.ceil(rfilter.radius() - 0.5)
+        base = mi.Vector2i(dr.floor(sample_pos)) - n
+        rel = mi.Vector2f(base) + 0.5 - sample_pos
+        taps_x = [rfilter.eval(rel.x + t) for t in range(2 * n + 1)]
+        taps_y = [rfilter.eval(rel.y + t) for t in range(2 * n + 1)]
+    # The film's weight channel: every sample adds its filter weights, hit or miss.
+    width, height = int(crop[0]), int(crop[1])
+    T = len(taps_x)
+    local = base - mi.Vector2i(*(int(c) for c in crop_off))
+    wsum = dr.zeros(mi.Float64, width * height)
+    for dy in range(T):
+        for dx in range(T):
+            px, py = local.x + dx, local.y + dy
+            inside = (px >= 0) & (px < width) & (py >= 0) & (py < height)
+            index = mi.UInt32(dr.select(inside, py * width + px, 0))
+            w = mi.Float64(taps_x[dx] * taps_y[dy])
+            dr.scatter_reduce(dr.ReduceOp.Add, wsum, w, index, inside)
+    dr.eval(local, taps_x, taps_y, slots, bary, wsum)
+    acc.weight += wsum.numpy()
+
+    # Stage 1 (numpy): group the (sample, corner) rows by footprint origin and slot; rows
+    # of a group land on the same pixel for every filter tap. Footprint origins lie in
+    # [-T, size + T), hence the padded stride.
+    stride = width + 2 * T
+    origin = (local.y.numpy().astype(np.int64) + T) * stride + (local.x.numpy() + T)
+    slot = np.concatenate([v.numpy() for v in slots]).astype(np.int64)
+    keep = np.flatnonzero(slot >= 0)
+    key = origin[keep % wavefront] * acc.nslots + slot[keep]
+    del origin, slot
+    order = np.argsort(key)
+    sorted_key = key[order]
+    first = np.concatenate([[True], sorted_key[1:] != sorted_key[:-1]]) if len(key) else []
+    group_sorted = np.cumsum(first) - 1
+    group = np.empty_like(group_sorted)
+    group[order] = group_sorted
+    uniq = sorted_key[np.flatnonzero(first)]
+    del key, order, sorted_key, first, group_sorted
+    if len(uniq) == 0:
+        return
+
+    # Stage 2 (Dr.Jit): per group and tap, the sum of filter weight x barycentric weight.
+    taps2 = T * T
+    src = mi.UInt32((keep % wavefront).astype(np.uint32))
+    corner = keep // wavefront
+    bw = mi.Float64(np.concatenate([v.numpy() for v in bary])[keep])
+    target = mi.UInt32((group * taps2).astype(np.uint32))
+    del keep, corner, group
+    buf = dr.zeros(mi.Float64, len(uniq) * taps2)
+    for dy in range(T):
+        wy = mi.Float64(dr.gather(mi.Float, taps_y[dy], src)) * bw
+        for dx in range(T):
+            w = mi.Float64(dr.gather(mi.Float, taps_x[dx], src)) * wy
+            dr.scatter_reduce(dr.ReduceOp.Add, buf, w, target + (dy * T + dx))
+    buf = buf.numpy().reshape(-1, taps2)
+
+    # Stage 3 (numpy): each group's taps go to pixel origin + (dx, dy); each tap's list stays
+    # sorted by (pixel, slot), and the accumulator merges the sorted runs.
+    u_origin, u_slot = uniq // acc.nslots, uniq % acc.nslots
+    u_y = u_origin // stride - T
+    u_x = u_origin % stride - T
+    for dy in range(T):
+        py = u_y + dy
+        for dx in range(T):
+            px = u_x + dx
+            vals = buf[:, dy * T + dx]
+            ok = (px >= 0) & (px < width) & (py >= 0) & (py < height) & (vals != 0)
+            acc.add((py * width + px)[ok] * acc.nslots + u_slot[ok], vals[ok])
+
+
+def camera_weights(
+    patches: Patches,
+    mi_scene,
+    *,
+    sensor: int = 0,
+    spp: int | None = None,
+    smooth: bool = True,
+    seed: int = 0,
+    show_progress: bool = False,
+) -> CameraWeights:
+    """P of sensor ``sensor`` such that ``P.image(B)`` equals ``diffrad.render(patches, B,
+    mi_scene, sensor=..., spp=..., smooth=..., seed=...)`` (same passes, seeds and filter).
+    With specular objects it follows diffrad's eye pass (``eye_pass="diffrad"``): the image
+    is still linear in B, each sample weighted by its specular chain's throughput."""
+    t0 = time.perf_counter()
+    cam = _sensor(mi_scene, sensor)
+    spp = spp or cam.sampler().sample_count()
+    if not (isinstance(spp, int) and spp > 0):
+        raise DiffradError(f"--spp {spp}: must be a positive integer")
+    trace = TraceScene(patches, np.zeros(3), sensor=cam)  # as diffrad.render does
+    scene = trace.scene
+    trace_sensor = scene.sensors()[0]
+    film = trace_sensor.film()
+    width, height = (int(c) for c in film.crop_size())
+    nslots, s_idx, s_patch, s_w = _slot_matrix(patches, smooth)
+
+    tables = (
+        trace,
+        mi.UInt32(patches.faces.astype(np.uint32).ravel()),
+        len(patches.vertices),
+    )
+    passes = [PASS_SPP] * (spp // PASS_SPP) + ([spp % PASS_SPP] if spp % PASS_SPP else [])
+    keys, vals = [], []
+    npix = width * height
+    bar = progress(passes, desc="camera", unit="pass", disable=not show_progress)
+    for k, count in enumerate(bar):
+        acc = _PixelAccumulator(npix, nslots)
+        _replay_pass(scene, trace_sensor, count, seed + k, smooth, acc, tables)
+        key, val = acc.finish(count / spp)
+        keys.append(key)
+        vals.append(val)
+    uniq, val = _reduce_sorted_runs(keys, vals)
+    pix, slot = uniq // nslots, uniq % nslots
+    indptr = np.zeros(npix + 1, dtype=np.int64)
+    np.cumsum(np.bincount(pix, minlength=npix), out=indptr[1:])
+    return CameraWeights(
+        height=height,
+        width=width,
+        n_patches=patches.n,
+        n_slots=nslots,
+        pixel_indptr=indptr,
+        pixel_slot=slot,
+        pixel_weight=val,
+        slot_index=s_idx,
+        slot_patch=s_patch,
+        slot_weight=s_w,
+        sensor=sensor,
+        spp=spp,
+        seed=seed,
+        smooth=smooth,
+        seconds=time.perf_counter() - t0,
+    )

@@ -1,0 +1,301 @@
+"""The eye pass of two-pass rendering: ray tracing on top of the radiosity solution.
+
+The pass traces a *derived scene*: every diffuse surface is its patches, which emit their
+radiosity (B / pi) and reflect nothing, while specular objects keep their own BSDFs. An eye
+ray is followed through mirrors and glass by sampling their BSDFs (``_specular.transport``)
+until it reaches a diffuse patch, so paths through glass and mirrors end on radiosity.
+
+Two integrators trace it. ``eye_pass_integrator`` (the default) follows the chain by BSDF
+sampling alone: at smooth mirrors and glass that is what Mitsuba's path tracer does too, and
+the derived scene never has to be built. ``derived_scene`` builds it for Mitsuba's own
+``path`` integrator (``eye_pass="mitsuba"``), which adds next-event estimation and MIS at
+rough and glossy objects. Its patches emit through a ``bitmap`` radiance texture: each
+triangle owns a 2 x 2 texel block whose bilinear interpolation is exactly the barycentric
+(Gouraud) one (the fourth texel is v10 + v01 - v00), or one constant block (flat). A
+per-vertex ``mesh_attribute`` radiance would be simpler, but Mitsuba 3.9 evaluates it at the
+wrong place when the emitter is sampled (measured 2-7x off against BSDF sampling alone on a
+two-quad probe), while a texture is looked up by uv, which emitter sampling does get right.
+
+**Final gather** (``final_gather=N``): at the first diffuse hit x of an eye path, instead of
+showing the patch's value, B(x) = E_i + rho_i H(x) is computed at x from N cosine-weighted
+rays that gather the radiosity solution. The emitted part of radiosity is taken by
+next-event estimation (N shadow rays to points on emissive patches, chosen by power) and the
+reflected part B - E by the gather rays; a gather ray that reaches an emitter through a
+mirror or glass adds its full B, which the shadow rays cannot reach. Each part is counted
+once, so H(x) is unbiased given B, and the blotches of noisy form factors average out.
+"""
+
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .._core._errors import DiffradError
+from .._formfactors._specular import DEFAULT_MAX_BOUNCES, specular_shapes, transport
+from .._formfactors._tracing import OFFSET_ULPS, TraceScene, _frac, _radical_inverse
+from .._patches._mesh import Patches
+from ._view import PatchShading, vertex_radiosity
+
+_INTEGRATORS: dict[str, type] = {}
+# The back sides of two-sided patches are a second emitter mesh (area lights emit from the
+# front only), moved off the front one by this many float32 ulps of the scene's extent so
+# that a ray from either side meets its own side first.
+BACK_OFFSET_ULPS = 256.0
+
+
+def _emitter_mesh(name, v, f, texels_v):
+    """A black diffuse mesh emitting the per-vertex radiance ``texels_v`` (T, 3, 3) of its
+    triangles through a bitmap texture of 2 x 2 texel blocks (module docstring)."""
+    t = len(f)
+    cols = max(1, math.ceil(math.sqrt(t)))
+    rows = math.ceil(t / cols)
+    width, height = 2 * cols, 2 * rows
+    img = np.zeros((height, width, 3), dtype=np.float32)
+    k = np.arange(t)
+    bx, by = 2 * (k % cols), 2 * (k // cols)
+    v00, v10, v01 = texels_v[:, 0], texels_v[:, 1], texels_v[:, 2]
+    img[by, bx] = v00
+    img[by, bx + 1] = v10
+    img[by + 1, bx] = v01
+    img[by + 1, bx + 1] = v10 + v01 - v00  # makes the bilinear patch the linear one
+    corners = np.array([[0, 0], [1, 0], [0, 1]], dtype=np.float64)
+    uv = np.empty((t, 3, 2))
+    uv[..., 0] = (bx[:, None] + corners[None, :, 0] + 0.5) / width
+    uv[..., 1] = (by[:, None] + corners[None, :, 1] + 0.5) / height
+    # Mitsuba's bitmap puts row 0 at v = 0 (no flip for a raw TensorXf).
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": 0.0})
+    props["emitter"] = mi.load_dict(
+        {
+            "type": "area",
+            "radiance": {
+                "type": "bitmap",
+                "data": mi.TensorXf(img),
+                "raw": True,
+                "filter_type": "bilinear",
+                "wrap_mode": "clamp",
+            },
+        }
+    )
+    mesh = mi.Mesh(name, 3 * t, t, props, has_vertex_texcoords=True)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(v[f].reshape(-1, 3).astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(np.arange(3 * t, dtype=np.uint32))
+    params["vertex_texcoords"] = mi.Float(uv.reshape(-1, 2).astype(np.float32).ravel())
+    params.update()
+    return mesh
+
+
+def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bool = True):
+    """The derived scene as a Mitsuba scene (world frame): every diffuse patch side emits its
+    radiosity B / pi and reflects nothing; specular objects keep their BSDFs."""
+    radiosity = np.asarray(radiosity, dtype=np.float64)
+    faces = patches.faces
+    nv = len(patches.vertices)
+    if smooth:
+        vert = vertex_radiosity(patches, radiosity) / math.pi  # (2V, 3): front, then back
+        front_vals = vert[faces]
+        back_vals = vert[faces + nv]
+    else:
+        flat = radiosity / math.pi
+        front_vals = np.repeat(flat[patches.tri_front][:, None], 3, axis=1)
+        back_vals = np.repeat(flat[np.maximum(patches.tri_back, 0)][:, None], 3, axis=1)
+    entries = {"patches": _emitter_mesh("patches", patches.vertices, faces, front_vals)}
+    two = patches.tri_back >= 0
+    if two.any():
+        tri = patches.vertices[faces]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        normal_v = np.zeros_like(patches.vertices)
+        for c in range(3):  # vertex normals of the two-sided triangles
+            np.add.at(normal_v, faces[two, c], n[two])
+        normal_v /= np.maximum(np.linalg.norm(normal_v, axis=1, keepdims=True), 1e-300)
+        extent = float(np.abs(patches.vertices).max())
+        shift = BACK_OFFSET_ULPS * float(np.spacing(np.float32(extent)))
+        back_v = patches.vertices - shift * normal_v
+        # Reversed winding: the back side's front, so the area light emits from it.
+        back_f = faces[two][:, ::-1]
+        vals = back_vals[two][:, ::-1]
+        entries["patches_back"] = _emitter_mesh("patches_back", back_v, back_f, vals)
+    entries.update(specular_shapes(patches.specular, np.zeros(3)))
+    return mi.load_dict({"type": "scene", **entries, "sensor": sensor})
+
+
+def check_eye_pass(eye_pass: str, final_gather: int) -> None:
+    if eye_pass not in ("auto", "diffrad", "mitsuba"):
+        raise DiffradError(f"--eye-pass {eye_pass!r}: choose auto, diffrad or mitsuba")
+    if eye_pass == "mitsuba" and final_gather:
+        raise DiffradError("--final-gather is diffrad's own eye pass: drop --eye-pass mitsuba")
+
+
+def choose_eye_pass(patches: Patches, eye_pass: str, final_gather: int) -> str:
+    """``auto``: Mitsuba's path tracer when a specular object has a rough or glossy lobe
+    (where next-event estimation pays) and no final gather is asked for, else diffrad's."""
+    check_eye_pass(eye_pass, final_gather)
+    if eye_pass != "auto":
+        return eye_pass
+    lobes = int(mi.BSDFFlags.Glossy | mi.BSDFFlags.Diffuse)
+    rough = any(int(s.bsdf.flags()) & lobes for s in patches.specular)
+    return "mitsuba" if rough and not final_gather else "diffrad"
+
+
+def eye_pass_integrator(
+    trace: TraceScene,
+    patches: Patches,
+    radiosity: np.ndarray,
+    *,
+    smooth: bool = True,
+    final_gather: int = 0,
+    max_bounces: int = DEFAULT_MAX_BOUNCES,
+):
+    """A Mitsuba integrator for the eye pass over ``trace`` (built in the sensor's frame)."""
+    if not (isinstance(final_gather, int) and not isinstance(final_gather, bool)):
+        raise DiffradError(f"--final-gather {final_gather}: must be a non-negative integer")
+    if final_gather < 0:
+        raise DiffradError(f"--final-gather {final_gather}: must be a non-negative integer")
+    variant = mi.variant()
+    if variant not in _INTEGRATORS:
+        _INTEGRATORS[variant] = _define_integrator()
+    return _INTEGRATORS[variant](
+        trace, patches, radiosity, smooth=smooth, final_gather=final_gather,
+        max_bounces=max_bounces,
+    )  # fmt: skip
+
+
+def eye_rng(sampler, width: int, active=True):
+    """The eye pass's random stream per camera sample: one draw of the camera's sampler
+    seeds it (``_camera`` replays this exactly to build P)."""
+    seed = mi.UInt64(mi.UInt32(sampler.next_1d(active) * 4294967296.0))
+    return mi.PCG32(width, initstate=seed, initseq=seed ^ 0x5851F42D4C957F2D)
+
+
+def _color(a: np.ndarray):
+    return mi.Color3f(*np.asarray(a, dtype=np.float64).T.astype(np.float32))
+
+
+def _define_integrator() -> type:
+    class EyePassIntegrator(mi.SamplingIntegrator):
+        def __init__(self, trace, patches, radiosity, *, smooth, final_gather, max_bounces):
+            super().__init__(mi.Properties())
+            self.trace = trace
+            self.gather = final_gather
+            self.max_bounces = max_bounces
+            self.shading = PatchShading(patches, radiosity, smooth=smooth)
+            self.faces = self.shading.faces
+            radiosity = np.asarray(radiosity, dtype=np.float64)
+            if final_gather:
+                self._setup_gather(patches, radiosity)
+
+        def _setup_gather(self, patches, radiosity):
+            e = patches.emission
+            self.emission = _color(e)
+            self.reflected = _color(radiosity - e)  # what gather rays take; NEE takes E
+            self.rho = _color(patches.reflectance)
+            self.normal = mi.Vector3f(*patches.normal.T.astype(np.float32))
+            self.vertices = mi.Point3f(*(patches.vertices - self.trace.origin).T.astype(np.float32))
+            power = patches.area * e.mean(axis=1)
+            self.has_lights = bool(power.sum() > 0)
+            if self.has_lights:
+                lights = np.flatnonzero(power > 0)
+                self.lights = mi.UInt32(lights.astype(np.uint32))
+                self.light_dist = mi.DiscreteDistribution(
+                    mi.Float((power[lights] / power.sum()).astype(np.float32))
+                )
+                # Area / probability of each light: turns a point sample into irradiance.
+                self.light_scale = mi.Float(
+                    (patches.area[lights] * power.sum() / power[lights]).astype(np.float32)
+                )
+                corners = patches.vertices[patches.faces[patches.patch_tri[lights]]]
+                corners -= self.trace.origin
+                self.l0 = mi.Point3f(*corners[:, 0].T.astype(np.float32))
+                self.l1 = mi.Vector3f(*(corners[:, 1] - corners[:, 0]).T.astype(np.float32))
+                self.l2 = mi.Vector3f(*(corners[:, 2] - corners[:, 0]).T.astype(np.float32))
+                self.light_normal = mi.Vector3f(*patches.normal[lights].T.astype(np.float32))
+
+        def _final_gather(self, hit, shown, rng):
+            """L = (E_i + rho_i H(x)) / pi at the hit point x of patch i."""
+            i = mi.UInt32(dr.maximum(hit.patch, 0))
+            n = dr.gather(mi.Vector3f, self.normal, i, shown)
+            # x from the barycentrics and the triangle's corners, not o + t d: a camera ray's
+            # t carries float32 error of the camera distance, which is far more than the
+            # offset below, and gathers would hit their own patch.
+            b1, b2 = hit.uv.x, hit.uv.y
+            x = mi.Point3f(0.0)
+            for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
+                v = dr.gather(mi.UInt32, self.faces, hit.tri * 3 + k)
+                x += w * dr.gather(mi.Point3f, self.vertices, v, shown)
+            # Leave the surface by OFFSET_ULPS ulps of x (as the form-factor rays do).
+            off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(x)), 1e-30) * 1.1920929e-07
+            origin = x + off * n
+            frame = mi.Frame3f(n)
+            count = self.gather
+            inv = 1.0 / count
+            r = [rng.next_float32(shown) for _ in range(3)]
+
+            def body(k, acc, rng):
+                # Directions: a Hammersley set rotated per eye sample (stratified gathers).
+                u = mi.Point2f(_frac((mi.Float(k) + 0.5) * inv + r[0]),
+                               _frac(_radical_inverse(k) + r[1]))  # fmt: skip
+                d = frame.to_world(mi.warp.square_to_cosine_hemisphere(u))
+                g = transport(self.trace, mi.Ray3f(origin, d), rng, self.max_bounces, shown)
+                rng = g.rng
+                j = mi.UInt32(dr.maximum(g.patch, 0))
+                reached = shown & (g.patch >= 0)
+                value = dr.gather(mi.Color3f, self.reflected, j, reached)
+                value += dr.select(
+                    g.bounces > 0, dr.gather(mi.Color3f, self.emission, j, reached), 0.0
+                )
+                acc += g.weight * value
+                if self.has_lights:
+                    acc += self._direct(origin, n, k, r[2], inv, rng, shown)
+                return k + 1, acc, rng
+
+            _, acc, _ = dr.while_loop(
+                (mi.UInt32(0), dr.zeros(mi.Color3f, dr.width(x)), rng),
+                lambda k, acc, rng: k < count,
+                body,
+                label="diffrad_final_gather",
+            )
+            e = dr.gather(mi.Color3f, self.emission, i, shown)
+            rho = dr.gather(mi.Color3f, self.rho, i, shown)
+            return (e + rho * acc * inv) * (1.0 / math.pi)
+
+        def _direct(self, origin, n, k, r, inv, rng, active):
+            """Irradiance at ``origin`` from one point on an emissive patch (one shadow ray)."""
+            u = _frac((mi.Float(k) + 0.5) * inv + r)  # stratified choice of the light
+            idx = self.light_dist.sample(u, active)
+            light = dr.gather(mi.UInt32, self.lights, idx, active)
+            s = mi.Point2f(rng.next_float32(active), rng.next_float32(active))
+            b = mi.warp.square_to_uniform_triangle(s)  # barycentrics (b1, b2), uniform in area
+            y = (dr.gather(mi.Point3f, self.l0, idx, active)
+                 + b.x * dr.gather(mi.Vector3f, self.l1, idx, active)
+                 + b.y * dr.gather(mi.Vector3f, self.l2, idx, active))  # fmt: skip
+            ny = dr.gather(mi.Vector3f, self.light_normal, idx, active)
+            to = y - origin
+            dist2 = dr.squared_norm(to)
+            dist = dr.sqrt(dist2)
+            d = to / dist
+            cos_x = dr.dot(n, d)
+            cos_y = -dr.dot(ny, d)
+            ok = active & (cos_x > 0) & (cos_y > 0)
+            shadow = mi.Ray3f(mi.Ray3f(origin, d), dist * (1.0 - 1e-4))  # (o, d, maxt)
+            ok &= ~self.trace.scene.ray_test(shadow, ok)
+            e = dr.gather(mi.Color3f, self.emission, light, ok)
+            scale = dr.gather(mi.Float, self.light_scale, idx, ok)
+            g = cos_x * cos_y / dr.maximum(dist2, 1e-30) * scale * (1.0 / math.pi)
+            return dr.select(ok, e * g, 0.0)
+
+        def sample(self, scene, sampler, ray, medium=None, active=True):
+            rng = eye_rng(sampler, dr.width(ray.d), active)
+            hit = transport(self.trace, ray, rng, self.max_bounces, active)
+            shown = active & (hit.patch >= 0)
+            if self.gather:
+                L = self._final_gather(hit, shown, hit.rng)
+            else:
+                L = self.shading.radiance(hit.tri, hit.uv, hit.front, hit.patch, shown)
+            return dr.select(shown, hit.weight * L, 0.0), shown | ~active, []
+
+    return EyePassIntegrator

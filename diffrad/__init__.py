@@ -8,7 +8,8 @@ from ._core._compare import REL_EPSILON, ImageError, compare_images, error_image
 from ._core._errors import DiffradError
 from ._core._llvm import find_libllvm
 from ._core._variant import set_variant
-from ._formfactors._compute import FORM_FACTOR_METHODS, FormFactors, compute_form_factors
+from ._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors
+from ._formfactors._matrix import FormFactors
 from ._formfactors._raytrace import DEFAULT_RAYS
 from ._inverse._fit import FitResult, fit, fit_problem
 from ._patches._mesh import Patches, make_patches

@@ -57,7 +57,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "out" / "adjoint_vs_unrolled"))
     args = ap.parse_args()
     diffrad.set_variant("llvm_ad_rgb")
-    from diffrad._inverse._adjoint import RadiosityOperator
+    from diffrad._solvers._operator import RadiosityOperator
 
     scene = diffrad.load_scene(str(ROOT / "scenes" / "cornell_box.xml"))
     patches = diffrad.make_patches(scene, max_edge=args.max_edge)

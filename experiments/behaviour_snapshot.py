@@ -38,6 +38,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 CLI = "import sys, diffrad; from diffrad._cli import main; sys.exit(main())"
+# --drjit-threads N: Dr.Jit's thread pool set before the CLI runs (it reads no environment)
+THREADS = "import drjit; drjit.set_thread_count({n}); "
 WHERE = "import diffrad, os; print(os.path.dirname(os.path.abspath(diffrad.__file__)))"
 SNAPSHOT_FORMAT = 1
 
@@ -73,8 +75,17 @@ def _cases() -> list[dict]:
         solve("solve_progressive", "--solver", "progressive", "--json"),
         solve("solve_hemicube", "--form-factors", "hemicube", "--resolution", "16", "--json"),
         solve("solve_final_gather", "--final-gather", "4", "--spp", "4", "--json"),
+        solve("solve_direct_coarse", "--solver", "direct", "--max-edge", "0.5", "--rays", "256",
+              "--json"),
+        solve("solve_frames_draft", "--quality", "draft", "--spp", "4", "--frames", "8",
+              "--json"),
         solve("solve_specular_draft", "--quality", "draft", "--spp", "4", "--json",
               scene=SPECULAR),
+        # warnings on stderr: --max-iter reached; specular objects only occlude for hemicube
+        solve("solve_max_iter_warning", "--quality", "draft", "--max-iter", "3", "--no-render",
+              "--json"),
+        solve("solve_specular_hemicube_warning", "--form-factors", "hemicube", "--resolution",
+              "8", "--quality", "draft", "--no-render", "--json", scene=SPECULAR),
         # the form-factor cache of solve_default, on purpose: a cache hit, text output
         solve("solve_default_cache_hit", cache="solve_default"),
         # form factors
@@ -90,17 +101,21 @@ def _cases() -> list[dict]:
          "args": ["render", "{T}/solve_specular_draft",
                   "--out", "{T}/render_specular_final_gather/v.exr",
                   "--final-gather", "2", "--spp", "2"]},
-        {"name": "reference", "args": ["reference", CORNELL, "--spp", "4",
+        {"name": "reference", "args": ["reference", CORNELL, "--spp", "16",
                                        "--out", "{T}/reference/ref.exr"]},
         # comparisons
         {"name": "compare_json", "args": ["compare", "{T}/solve_final_gather/radiosity.exr",
                                           "{T}/solve_default/radiosity.exr", "--json"]},
-        {"name": "compare_text_error_image",
+        {"name": "compare_text_error_image", "mkdir": ["compare_text_error_image"],
          "args": ["compare", "{T}/solve_default/radiosity.exr", "{T}/reference/ref.exr",
                   "--error-image", "{T}/compare_text_error_image/error.png"]},
-        # inverse: the light's emission from the default solve's image
+        # the error image's folder does not exist (the baseline: internal error, exit 1)
+        {"name": "compare_error_image_no_folder",
+         "args": ["compare", "{T}/solve_default/radiosity.exr", "{T}/reference/ref.exr",
+                  "--error-image", "{T}/compare_error_image_no_folder/error.png"]},
+        # inverse: the light's emission from the path-traced reference
         {"name": "fit_emission",
-         "args": ["fit", CORNELL, "--target", "{T}/solve_default/radiosity.exr",
+         "args": ["fit", CORNELL, "--target", "{T}/reference/ref.exr",
                   "--fit", "emission:light", "--rays", "128", "--spp", "4",
                   "--out", "{T}/fit_emission", "--json"]},
         # bad input: exit code and the one line on stderr
@@ -145,13 +160,14 @@ class Normaliser:
             text = text.replace(old, new)
         return text
 
-    def text(self, text: str) -> str:
-        """Paths and timings replaced, tqdm progress output (\\r-separated) dropped."""
+    def text(self, text: str, *, blank_lines: bool = True) -> str:
+        """Paths and timings replaced, tqdm progress output (\\r-separated) dropped; on stderr
+        (``blank_lines=False``) also the empty lines that tqdm's clearing leaves."""
         text = _ANSI.sub("", self.paths(text))
         lines = []
         for line in text.split("\n"):
             kept = [p for p in line.split("\r") if p.strip() and not _TQDM.search(p)]
-            if kept or not line.strip():
+            if kept or (blank_lines and not line.strip()):
                 lines.append(_SECONDS.sub("<T> s", "".join(kept)))
         while lines and not lines[-1]:
             lines.pop()
@@ -192,9 +208,9 @@ def _sha256_file(path: Path) -> str:
 def _array_record(a) -> dict:
     import numpy as np
 
-    a = np.ascontiguousarray(a)
+    a = np.asarray(a)
     rec = {"dtype": str(a.dtype), "shape": list(a.shape),
-           "sha256": hashlib.sha256(a.tobytes()).hexdigest()}  # fmt: skip
+           "sha256": hashlib.sha256(a.tobytes(order="C")).hexdigest()}  # fmt: skip
     if a.dtype.kind in "fiub" and a.size:
         x = a.astype(np.float64)
         finite = np.isfinite(x)
@@ -202,8 +218,8 @@ def _array_record(a) -> dict:
         if finite.any():
             rec.update(mean=float(x[finite].mean()), min=float(x[finite].min()),
                        max=float(x[finite].max()))  # fmt: skip
-    elif a.dtype.kind == "U" and a.ndim == 0:
-        rec["value"] = str(a)
+    if a.ndim == 0:
+        rec["value"] = a.item()
     return rec
 
 
@@ -211,15 +227,10 @@ def _exr_record(path: Path) -> dict:
     import numpy as np
     import OpenEXR
 
-    with OpenEXR.File(str(path)) as f:
-        header = f.header()
-        channels = {k: np.array(v.pixels) for k, v in f.channels().items()}
-    rec = {
-        "data_window": [list(map(int, w)) for w in header.get("dataWindow", ())],
-        "compression": str(header.get("compression")),
-        "channels": {k: _array_record(v) for k, v in sorted(channels.items())},
-    }
-    return rec
+    with OpenEXR.File(str(path)) as f:  # read everything before the file closes
+        header = {k: " ".join(str(v).split()) for k, v in sorted(f.header().items())}
+        channels = {k: np.array(v.pixels) for k, v in sorted(f.channels().items())}
+    return {"header": header, "channels": {k: _array_record(v) for k, v in channels.items()}}
 
 
 def _file_record(path: Path, norm: Normaliser) -> dict:
@@ -235,7 +246,7 @@ def _file_record(path: Path, norm: Normaliser) -> dict:
             with np.load(path, allow_pickle=False) as data:
                 rec["arrays"] = {k: _array_record(data[k]) for k in sorted(data.files)}
                 rec["arrays"] = norm.json(rec["arrays"])
-            rec["sha256"] = "<zip: see arrays>"
+            rec["sha256"] = rec["bytes"] = "<zip: see arrays>"
         elif suffix == ".png":
             import numpy as np
             from PIL import Image
@@ -244,7 +255,7 @@ def _file_record(path: Path, norm: Normaliser) -> dict:
                 rec["png"] = {"mode": im.mode, **_array_record(np.asarray(im))}
         elif suffix == ".json":
             rec["json"] = norm.json(json.loads(path.read_text()))
-            rec["sha256"] = "<see json>"
+            rec["sha256"] = rec["bytes"] = "<see json>"  # it holds timings
         elif suffix in (".csv", ".xml", ".txt"):
             rec["text"] = norm.text(path.read_text())
     except Exception as exc:  # record the failure, do not hide the file
@@ -273,6 +284,7 @@ def _env(python_path: str | None, tmp: Path, name: str) -> dict:
         env["PYTHONPATH"] = os.pathsep.join([os.path.abspath(python_path)] + ([old] if old else []))
     env["PYTHONSAFEPATH"] = "1"  # no cwd on sys.path: PYTHONPATH decides which diffrad
     env["XDG_CACHE_HOME"] = str(tmp / "xdg" / name)
+    env["MPLCONFIGDIR"] = str(tmp / "matplotlib")  # its font cache is no diffrad output
     env["COLUMNS"] = "100"  # argparse help layout
     env.pop("DIFFRAD_DEBUG", None)
     env.pop("DIFFRAD_REFERENCE_SPP", None)
@@ -280,13 +292,16 @@ def _env(python_path: str | None, tmp: Path, name: str) -> dict:
 
 
 def _run_case(case: dict, python: str, python_path: str | None, tmp: Path, norm: Normaliser,
-              timeout: float) -> dict:  # fmt: skip
+              timeout: float, threads: int | None) -> dict:  # fmt: skip
     name = case["name"]
     args = [a.replace("{T}", str(tmp)) for a in case["args"]]
     env = _env(python_path, tmp, name)
+    for folder in case.get("mkdir", ()):
+        (tmp / folder).mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     try:
-        proc = subprocess.run([python, "-c", CLI, *args], cwd=REPO, env=env, capture_output=True,
+        code = CLI if threads is None else THREADS.format(n=threads) + CLI
+        proc = subprocess.run([python, "-c", code, *args], cwd=REPO, env=env, capture_output=True,
                               text=True, timeout=timeout, stdin=subprocess.DEVNULL)  # fmt: skip
         rc, out, err = proc.returncode, proc.stdout, proc.stderr
     except subprocess.TimeoutExpired as exc:
@@ -299,7 +314,7 @@ def _run_case(case: dict, python: str, python_path: str | None, tmp: Path, norm:
         entry["stdout_json"] = norm.json(json.loads(out))
     except ValueError:
         entry["stdout"] = norm.text(out)
-    entry["stderr"] = norm.text(err)
+    entry["stderr"] = norm.text(err, blank_lines=False)
     entry["files"] = _tree(tmp / name, norm)
     entry["cache_files"] = _tree(tmp / "cache" / name, norm)
     entry["xdg_cache_files"] = _tree(tmp / "xdg" / name, norm)
@@ -313,7 +328,7 @@ def _which_diffrad(python: str, python_path: str | None, tmp: Path) -> str:
 
 
 def snapshot(out_dir: Path, python: str, python_path: str | None, only: list[str] | None,
-             timeout: float, keep: bool) -> Path:  # fmt: skip
+             timeout: float, keep: bool, threads: int | None) -> Path:  # fmt: skip
     tmp = Path(tempfile.mkdtemp(prefix="diffrad_snapshot_"))
     norm = Normaliser(str(tmp))
     (tmp / "malformed.xml").write_text(MALFORMED_XML)
@@ -325,7 +340,7 @@ def snapshot(out_dir: Path, python: str, python_path: str | None, only: list[str
         for case in _cases():
             if only and case["name"] not in only:
                 continue
-            result = _run_case(case, python, python_path, tmp, norm, timeout)
+            result = _run_case(case, python, python_path, tmp, norm, timeout, threads)
             entries[case["name"]] = result["entry"]
             walls[case["name"]] = round(result["wall_s"], 3)
             print(f"  {case['name']:32s} exit {result['entry']['exit_code']!s:>3s} "
@@ -341,6 +356,7 @@ def snapshot(out_dir: Path, python: str, python_path: str | None, only: list[str
         "python": python,
         "python_path": python_path,
         "diffrad_package": where,
+        "drjit_threads": threads,
         "wall_s": walls,
         "total_wall_s": round(total, 3),
     }
@@ -425,6 +441,8 @@ def diff(path_a: Path, path_b: Path, max_lines: int) -> int:
     ma, mb = a["meta"], b["meta"]
     print(f"A: {path_a} (diffrad from {ma.get('diffrad_package')}, {ma.get('total_wall_s')} s)")
     print(f"B: {path_b} (diffrad from {mb.get('diffrad_package')}, {mb.get('total_wall_s')} s)")
+    if ma.get("drjit_threads") != mb.get("drjit_threads"):
+        print(f"note: --drjit-threads {ma.get('drjit_threads')} vs {mb.get('drjit_threads')}")
     ea, eb = a["entries"], b["entries"]
     differing = 0
     for name in list(ea) + [n for n in eb if n not in ea]:
@@ -453,6 +471,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--python", default=sys.executable, help="interpreter of the children")
     p.add_argument("--only", nargs="+", metavar="NAME", help="run only these invocations")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds per invocation")
+    p.add_argument("--drjit-threads", type=int, metavar="N",
+                   help="drjit.set_thread_count(N) in each child (default: Dr.Jit's own; 1 makes "
+                   "parallel float sums run in one order)")  # fmt: skip
     p.add_argument("--keep", action="store_true", help="keep the temporary directory")
     p.add_argument("--diff", nargs=2, metavar=("A.json", "B.json"), help="compare snapshots")
     p.add_argument("--max-lines", type=int, default=30, help="--diff: lines per entry")
@@ -466,7 +487,15 @@ def main(argv: list[str] | None = None) -> int:
         return diff(Path(args.diff[0]), Path(args.diff[1]), args.max_lines)
     if not args.out:
         p.error("--out DIR or --diff A.json B.json is required")
-    snapshot(Path(args.out), args.python, args.python_path, args.only, args.timeout, args.keep)
+    snapshot(
+        Path(args.out),
+        args.python,
+        args.python_path,
+        args.only,
+        args.timeout,
+        args.keep,
+        args.drjit_threads,
+    )
     return 0
 
 

@@ -33,7 +33,8 @@ sys.path.insert(0, str(ROOT))
 import diffrad  # noqa: E402
 from diffrad._core._compare import compare_images  # noqa: E402
 from diffrad._core._imageio import read_exr, to_srgb8, write_exr  # noqa: E402
-from diffrad._render._view import render_passes, render_reference  # noqa: E402
+from diffrad._render._passes import render_passes  # noqa: E402
+from diffrad._render._view import render_reference  # noqa: E402
 
 SCENES = ROOT / "scenes"
 

@@ -8,7 +8,6 @@ inverse problem, not the forward model's accuracy.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -19,8 +18,8 @@ import pytest
 
 import diffrad
 import diffrad._inverse._fit
-from diffrad import _cli
-from diffrad._cli import _fit as _cli_fit
+from diffrad._cli import main
+from diffrad._cli._fitted_xml import FittedScene
 from diffrad._core._imageio import read_exr, write_exr
 from diffrad._inverse._fit import FitProblem, fit, fit_problem, model_images
 from diffrad._render import _camera
@@ -211,8 +210,8 @@ def test_recovery_from_the_float32_render_is_first_order_exact(problem, small, t
             jax.numpy.asarray(target.reshape(-1, 3), dtype=jax.numpy.float64),
         ),
     )
-    from diffrad._inverse._adjoint import shape_map
     from diffrad._inverse._jax import JaxModel
+    from diffrad._inverse._shapes import shape_map
 
     model = JaxModel(
         problem.radiosity_fn(),
@@ -240,9 +239,9 @@ def test_recovery_from_a_path_traced_target(problem, small, truth):
     the relative parameter change being a few per cent."""
     import jax
 
-    from diffrad._inverse._adjoint import shape_map
     from diffrad._inverse._fit import _residual_jacobian
     from diffrad._inverse._jax import JaxModel
+    from diffrad._inverse._shapes import shape_map
 
     scene = diffrad.load_scene(small)
     target = diffrad.render_reference(scene.mi_scene, spp=1024, show_progress=False)
@@ -319,25 +318,13 @@ def test_mask_excludes_pixels(problem, truth):
 
 
 # ---------------------------------------------------------------------------------------------
-# The command line (``diffrad fit``), wired into diffrad's main here if the lead has not yet
+# The command line (``diffrad fit``)
 
 
 @pytest.fixture
-def cli(monkeypatch, capsys):
-    if "fit" not in _cli._COMMANDS:
-        build = _cli.build_parser
-
-        def build_with_fit():
-            parser = build()
-            sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-            _cli_fit.add_fit_parser(sub)
-            return parser
-
-        monkeypatch.setattr(_cli, "build_parser", build_with_fit)
-        monkeypatch.setitem(_cli._COMMANDS, "fit", _cli_fit.cmd_fit)
-
+def cli(capsys):
     def run(*argv):
-        code = _cli.main([str(a) for a in argv])
+        code = main([str(a) for a in argv])
         out, err = capsys.readouterr()
         return code, out, err
 
@@ -434,7 +421,7 @@ def test_cli_fit_writes_outputs_and_fitted_scene(cli, tiny, tmp_path):
 def test_cli_fitted_scene_edits(tmp_path, cornell_path):
     """Emission is written as radiance L = E / pi; a shape without an emitter gets one; a
     textured / spectral property is replaced by an rgb."""
-    fs = _cli_fit.FittedScene(cornell_path)
+    fs = FittedScene(cornell_path)
     fs.set_emission("back", (1.0, 2.0, 3.0))
     fs.set_emission("light", (4.0, 5.0, 6.0))
     fs.set_reflectance("red-wall", (0.1, 0.2, 0.3))

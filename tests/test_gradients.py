@@ -24,7 +24,9 @@ import numpy as np
 import pytest
 
 import diffrad
-from diffrad._inverse._adjoint import RadiosityOperator, expand, radiosity, shape_map
+from diffrad._inverse._adjoint import radiosity
+from diffrad._inverse._shapes import expand, shape_map
+from diffrad._solvers._operator import RadiosityOperator
 
 U64 = 2.0**-53
 TOL64 = 1e-13  # Jacobi tolerance of the float64 solves in these tests

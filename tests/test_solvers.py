@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import diffrad
-import diffrad._solvers._solve
+import diffrad._solvers._direct
 
 U32 = 2.0**-24  # unit roundoff of float32
 U64 = 2.0**-53
@@ -299,9 +299,9 @@ def test_form_factors_of_another_scene_raise(small_box, furnace):
 
 def test_direct_size_limit(small_box, monkeypatch):
     patches, ff = small_box
-    monkeypatch.setattr(diffrad._solvers._solve, "DIRECT_MAX_PATCHES", patches.n)
+    monkeypatch.setattr(diffrad._solvers._direct, "DIRECT_MAX_PATCHES", patches.n)
     assert diffrad.solve(patches, ff, method="direct").status == "converged"  # at the limit
-    monkeypatch.setattr(diffrad._solvers._solve, "DIRECT_MAX_PATCHES", patches.n - 1)
+    monkeypatch.setattr(diffrad._solvers._direct, "DIRECT_MAX_PATCHES", patches.n - 1)
     with pytest.raises(diffrad.DiffradError, match="direct"):
         diffrad.solve(patches, ff, method="direct")
     # The iterative solvers have no such limit.

@@ -14,7 +14,8 @@ import diffrad
 from diffrad import DiffradError
 from diffrad._formfactors._tracing import TraceScene
 from diffrad._render._eyepass import eye_pass_integrator
-from diffrad._render._view import radiosity_integrator, render_passes
+from diffrad._render._passes import render_passes
+from diffrad._render._view import radiosity_integrator
 
 Z = 5.0  # standard errors allowed for Monte-Carlo estimates (two-sided p ~ 6e-7)
 

@@ -13,23 +13,36 @@ Bad input ends in one line on stderr and exit code 2 (``diffrad.DiffradError``).
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import math
 import os
-import xml.etree.ElementTree as ET
 
-from .._cli import (
-    _confirm_overwrite,
-    _nonneg_int,
-    _positive_float,
-    _positive_int,
-    _Timer,
-)
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from .._core import _imageio as io
+from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
+from .._core._variant import set_variant
+from .._inverse._fit import SOLVERS, fit, fit_problem, model_images
+from .._patches._mesh import make_patches
+from .._scene._load import load_scene
+from ._common import (
+    Timer,
+    add_cache_options,
+    add_run_options,
+    add_scene_options,
+    apply_quality,
+    confirm_overwrite,
+    form_factor_options,
+    form_factors,
+    positive_float,
+    positive_int,
+)
+from ._fitted_xml import FittedScene
+from ._presets import quality
 
 QUANTITIES = ("emission", "reflectance")
-SOLVERS = ("levenberg-marquardt", "gauss-newton", "bfgs")  # = diffrad._fit.SOLVERS
 
 
 def _fit_spec(text: str) -> tuple[str, tuple[str, ...]]:
@@ -44,7 +57,7 @@ def _fit_spec(text: str) -> tuple[str, tuple[str, ...]]:
     return quantity, names
 
 
-def add_fit_parser(subparsers) -> argparse.ArgumentParser:
+def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``fit`` subcommand to ``diffrad``'s subparsers."""
     p = subparsers.add_parser(
         "fit",
@@ -84,193 +97,43 @@ def add_fit_parser(subparsers) -> argparse.ArgumentParser:
         metavar="MASK.png",
         help="pixel weights (grey, 0 = ignore): once for all sensors or once per sensor",
     )
-    p.add_argument(
-        "--max-edge",
-        type=_positive_float,
-        metavar="H",
-        help="longest patch edge in scene units (default: scene diagonal / 16)",
-    )
-    p.add_argument(
-        "--rays",
-        type=_positive_int,
-        default=1024,
-        metavar="N",
-        help="form-factor rays per patch (default: 1024)",
-    )
-    p.add_argument(
-        "--seed",
-        type=_nonneg_int,
-        default=0,
-        metavar="S",
-        help="random seed of form factors and camera samples (default: 0)",
-    )
+    add_scene_options(p)
+    add_cache_options(p)
     p.add_argument(
         "--spp",
-        type=_positive_int,
+        type=positive_int,
         metavar="N",
         help="camera samples per pixel of the model image (default: the film's)",
     )
     p.add_argument("--flat", action="store_true", help="flat-shaded model images")
     p.add_argument(
         "--max-steps",
-        type=_positive_int,
+        type=positive_int,
         default=100,
         metavar="K",
         help="optimiser step limit (default: 100)",
     )
     p.add_argument(
         "--rtol",
-        type=_positive_float,
+        type=positive_float,
         default=1e-9,
         metavar="T",
         help="optimiser relative tolerance (default: 1e-9)",
     )
     p.add_argument(
         "--atol",
-        type=_positive_float,
+        type=positive_float,
         default=1e-9,
         metavar="T",
         help="optimiser absolute tolerance (default: 1e-9)",
     )
-    p.add_argument(
-        "--approximate-bsdf",
-        action="store_true",
-        help="use a non-diffuse BSDF's diffuse albedo (with a warning)",
-    )
-    p.add_argument(
-        "--variant",
-        default="llvm_ad_rgb",
-        metavar="V",
-        help="Mitsuba variant: llvm_ad_rgb (CPU, default) or cuda_ad_rgb (GPU)",
-    )
     p.add_argument("--json", action="store_true", help="print fit.json on stdout")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_run_options(p)
     return p
 
 
-# ---------------------------------------------------------------------------------------------
-# fitted.xml
-
-
-def _fmt(values) -> str:
-    return ", ".join(f"{float(v):.9g}" for v in values)
-
-
-def _set_property(parent: ET.Element, name: str, values) -> None:
-    """Replace the child property ``name`` (rgb, spectrum, texture, float...) by an rgb."""
-    index = len(parent)
-    for k, child in enumerate(list(parent)):
-        if child.get("name") == name:
-            index = min(index, k)
-            parent.remove(child)
-    parent.insert(index, ET.Element("rgb", {"name": name, "value": _fmt(values)}))
-
-
-def _diffuse_of(bsdf: ET.Element, sid: str, by_id: dict) -> ET.Element:
-    """The diffuse BSDF element inside ``bsdf`` (itself, or a twosided's nested one)."""
-    kind = bsdf.get("type")
-    if kind == "diffuse":
-        return bsdf
-    if kind == "twosided":
-        inner = [c for c in bsdf if c.tag in ("bsdf", "ref")]
-        if len(inner) == 1:
-            child = inner[0]
-            if child.tag == "ref":
-                raise DiffradError(
-                    f"shape {sid!r}: its twosided BSDF refers to BSDF {child.get('id')!r}; "
-                    "write it inline to fit the reflectance"
-                )
-            return _diffuse_of(child, sid, by_id)
-    raise DiffradError(
-        f"shape {sid!r}: BSDF type {kind!r} is not diffuse; its reflectance cannot be written "
-        "to fitted.xml"
-    )
-
-
-class FittedScene:
-    """The scene's XML with values substituted: the emitter radiance of a shape (added if it
-    had none) and the reflectance of its diffuse BSDF. A BSDF shared through ``<ref>`` with
-    other shapes is copied, so that only the fitted shape changes."""
-
-    def __init__(self, path: str):
-        try:
-            parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
-            self.tree = ET.parse(path, parser=parser)
-        except (ET.ParseError, OSError) as exc:
-            raise DiffradError(
-                f"{path}: cannot parse the XML to write fitted.xml ({exc})"
-            ) from None
-        self.path = path
-        self.root = self.tree.getroot()
-
-    def _shape(self, sid: str) -> ET.Element:
-        found = [e for e in self.root.iter("shape") if e.get("id") == sid]
-        if not found:
-            raise DiffradError(
-                f'shape {sid!r} is not in {self.path} as <shape id="{sid}"> (an '
-                "included file, or a shape without an id?); give it an id in the XML"
-            )
-        return found[0]
-
-    def set_emission(self, sid: str, radiance) -> None:
-        shape = self._shape(sid)
-        emitters = [c for c in shape if c.tag == "emitter"]
-        if emitters:
-            emitter = emitters[0]
-            if emitter.get("type") != "area":
-                raise DiffradError(f"shape {sid!r}: emitter type {emitter.get('type')!r}")
-        else:
-            emitter = ET.SubElement(shape, "emitter", {"type": "area"})
-        _set_property(emitter, "radiance", radiance)
-
-    def set_reflectance(self, sid: str, rho) -> None:
-        shape = self._shape(sid)
-        by_id = {e.get("id"): e for e in self.root if e.tag == "bsdf" and e.get("id")}
-        inline = [c for c in shape if c.tag == "bsdf"]
-        refs = [c for c in shape if c.tag == "ref" and c.get("name") in (None, "bsdf")]
-        if inline:
-            bsdf = inline[0]
-        elif refs:
-            ref = refs[0]
-            bid = ref.get("id")
-            if bid not in by_id:
-                raise DiffradError(f"shape {sid!r}: BSDF {bid!r} is not a top-level <bsdf>")
-            users = [r for r in self.root.iter("ref") if r.get("id") == bid]
-            bsdf = by_id[bid]
-            if len(users) > 1:  # shared: this shape gets its own copy
-                new_id, k = f"{bid}__{sid}", 1
-                while new_id in by_id:
-                    new_id, k = f"{bid}__{sid}_{k}", k + 1
-                bsdf = copy.deepcopy(bsdf)
-                bsdf.set("id", new_id)
-                pos = list(self.root).index(by_id[bid])
-                self.root.insert(pos + 1, bsdf)
-                ref.set("id", new_id)
-        else:
-            raise DiffradError(f"shape {sid!r} has no BSDF in {self.path}")
-        _set_property(_diffuse_of(bsdf, sid, by_id), "reflectance", rho)
-
-    def write(self, out_path: str) -> None:
-        """Write, with relative file names re-expressed relative to the new location."""
-        src = os.path.dirname(os.path.abspath(self.path))
-        dst = os.path.dirname(os.path.abspath(out_path))
-        for e in self.root.iter("string"):
-            if e.get("name") == "filename":
-                value = e.get("value", "")
-                if value and not os.path.isabs(value) and "$" not in value:
-                    e.set("value", os.path.relpath(os.path.join(src, value), dst))
-        ET.indent(self.tree, space="    ")
-        self.tree.write(out_path, encoding="utf-8", xml_declaration=True)
-
-
-# ---------------------------------------------------------------------------------------------
-
-
 def _read_mask(path: str):
-    import numpy as np
-    from PIL import Image, UnidentifiedImageError
-
     if not os.path.isfile(path):
         raise DiffradError(f"{path}: no such mask image")
     try:
@@ -291,17 +154,8 @@ def _image_names(out: str, k: int, count: int) -> dict:
     }
 
 
-def cmd_fit(args) -> int:
-    """Run ``diffrad fit`` (parsed by ``add_fit_parser``); returns the exit code."""
-    import numpy as np
-
-    from .._core import _imageio as io
-    from .._core._compare import compare_images, error_image, write_error_png
-    from .._core._variant import set_variant
-    from .._formfactors._compute import compute_form_factors
-    from .._inverse._fit import fit, fit_problem, model_images
-    from .._patches._mesh import make_patches
-    from .._scene._load import load_scene
+def run(args) -> int:
+    """Run ``diffrad fit`` (parsed by ``add_parser``); returns the exit code."""
 
     out = args.out
     if os.path.exists(out) and not os.path.isdir(out):
@@ -319,15 +173,12 @@ def cmd_fit(args) -> int:
             raise DiffradError(f"{path}: {bad} NaN or inf pixel value(s)")
     masks = [_read_mask(p) for p in (args.mask or [])]
 
-    timer = _Timer()
+    timer = Timer()
     variant = set_variant(args.variant)
-    scene = timer.stage(
-        "load",
-        load_scene,
-        args.scene,
-        max_edge=args.max_edge,
-        approximate_bsdf=args.approximate_bsdf,
-    )
+    scene = timer.stage("load", load_scene, args.scene, max_edge=args.max_edge,
+                        edge_fraction=quality(args.quality).edge_fraction,
+                        approximate_bsdf=args.approximate_bsdf)  # fmt: skip
+    apply_quality(args, scene)
     sensors = scene.sensors
     if not sensors:
         raise DiffradError(f"{args.scene}: the scene has no sensor to compare targets with")
@@ -367,18 +218,12 @@ def cmd_fit(args) -> int:
     }
     for k in range(len(sensors)):
         files.update(_image_names(out, k, len(sensors)))
-    _confirm_overwrite(list(files.values()), args.overwrite)
+    confirm_overwrite(list(files.values()), args.overwrite)
 
     show = not args.quiet
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
-    ff = timer.stage(
-        "form_factors",
-        compute_form_factors,
-        patches,
-        rays=args.rays,
-        seed=args.seed,
-        show_progress=show,
-    )
+    method, ff_options = form_factor_options(args)
+    ff, _ = form_factors(args, patches, method, ff_options, timer, show)
     problem = timer.stage(
         "camera_weights",
         fit_problem,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._formfactors._compute import FormFactors
+from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
 from .._solvers._solve import Solution
 

@@ -33,11 +33,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .._core._errors import DiffradError
-from .._formfactors._compute import FormFactors, compute_form_factors
+from .._formfactors._compute import compute_form_factors
+from .._formfactors._matrix import FormFactors
 from .._formfactors._raytrace import DEFAULT_RAYS
 from .._patches._mesh import Patches, make_patches
 from .._render._camera import CameraWeights, camera_weights
 from .._scene._load import Scene
+from .._solvers._operator import RadiosityOperator
+from ._shapes import shape_map
 
 SOLVERS = ("levenberg-marquardt", "gauss-newton", "bfgs")
 DEFAULT_RTOL = 1e-9
@@ -83,8 +86,6 @@ class FitProblem:
         """(H, W) bool: pixels of sensor ``sensor`` whose weights (P's row: filter footprint
         and shading) lie at least ``fraction`` on the patches of shape ``shape_id``: a mask
         for fitting that shape's reflectance on its own pixels."""
-        from ._adjoint import shape_map
-
         indicator = np.zeros((self.patches.n, 3))
         indicator[shape_map(self.patches, [shape_id]).mask] = 1.0
         cam = self.cameras[sensor]
@@ -192,8 +193,6 @@ class FitResult:
     def apply(self, patches: Patches) -> Patches:
         """``patches`` with the fitted values substituted (emission on front sides only)."""
         from dataclasses import replace
-
-        from ._adjoint import shape_map
 
         E, rho = patches.emission.copy(), patches.reflectance.copy()
         for p in self.parameters:
@@ -451,8 +450,6 @@ def fit(
     if not (isinstance(max_steps, int) and max_steps > 0):
         raise DiffradError(f"max_steps {max_steps}: must be a positive integer")
 
-    from ._adjoint import shape_map
-
     patches = problem.patches
     e_map = shape_map(patches, fit_emission, front_only=True)
     r_map = shape_map(patches, fit_reflectance)
@@ -590,8 +587,6 @@ def fit(
 
 def model_images(problem: FitProblem, result: FitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
     """(radiosity (n, 3), [image per sensor]) of the fitted parameters, in float64."""
-    from ._adjoint import RadiosityOperator
-
     fitted = result.apply(problem.patches)
     op = RadiosityOperator(problem.form_factors, precision="float64")
     A3 = op.Array3

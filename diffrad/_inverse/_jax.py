@@ -6,7 +6,7 @@
   segment sum over the CSR entries of F), so JAX differentiates the matrix with respect to
   rho itself (tangent right-hand side dE + drho * (F B)); and
 * ``solve`` / ``transpose_solve`` calling the Dr.Jit Jacobi solver of
-  ``diffrad._adjoint.RadiosityOperator`` (primal and transposed CSR) through
+  ``diffrad._solvers._operator.RadiosityOperator`` (primal and transposed CSR) through
   ``jax.pure_callback``, batched: under ``vmap`` (a Jacobian's columns) all right-hand sides
   go to Dr.Jit as one stacked solve.
 
@@ -15,7 +15,7 @@ both work, so optimistix's Gauss-Newton and Levenberg-Marquardt (forward-mode Ja
 and BFGS (reverse-mode gradients) run unchanged. ``setup()`` turns on float64 in JAX; it is
 called when a bridge is built, never when diffrad is imported.
 
-``JaxCamera`` is the pixel map ``image = P B`` of ``diffrad._camera.CameraWeights`` in JAX,
+``JaxCamera`` is the pixel map ``image = P B`` of ``diffrad._render._camera.CameraWeights`` in JAX,
 and ``JaxModel`` the whole forward model from per-shape emission / reflectance to images.
 """
 
@@ -29,9 +29,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core._errors import DiffradError
-from .._formfactors._compute import FormFactors
+from .._formfactors._matrix import FormFactors
 from .._render._camera import CameraWeights
-from ._adjoint import DEFAULT_MAX_ITER, RadiosityOperator, ShapeMap, SolveStats
+from .._solvers._operator import DEFAULT_MAX_ITER, RadiosityOperator, SolveStats
+from ._shapes import ShapeMap
 
 
 def setup() -> None:

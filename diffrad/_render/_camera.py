@@ -25,7 +25,7 @@ only statistically, not to float precision.
 
 P is stored factored as P = P_slot W: P_slot maps pixels to "slots" (patches for flat
 shading; vertex sides for smooth shading) and W maps slots to patches (identity for flat,
-the area-weighted vertex means of ``diffrad._render.vertex_radiosity`` for smooth).
+the area-weighted vertex means of ``diffrad._render._shading.vertex_radiosity`` for smooth).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from .._formfactors._specular import DEFAULT_MAX_BOUNCES, check_grey, transport
 from .._formfactors._tracing import TraceScene
 from .._patches._mesh import Patches
 from ._eyepass import eye_rng
-from ._view import PASS_SPP, _sensor
+from ._passes import pass_counts, sensor_of
 
 
 @dataclass(frozen=True, eq=False)
@@ -351,7 +351,7 @@ def camera_weights(
     With specular objects it follows diffrad's eye pass (``eye_pass="diffrad"``): the image
     is still linear in B, each sample weighted by its specular chain's throughput."""
     t0 = time.perf_counter()
-    cam = _sensor(mi_scene, sensor)
+    cam = sensor_of(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
     if not (isinstance(spp, int) and spp > 0):
         raise DiffradError(f"--spp {spp}: must be a positive integer")
@@ -367,7 +367,7 @@ def camera_weights(
         mi.UInt32(patches.faces.astype(np.uint32).ravel()),
         len(patches.vertices),
     )
-    passes = [PASS_SPP] * (spp // PASS_SPP) + ([spp % PASS_SPP] if spp % PASS_SPP else [])
+    passes = pass_counts(spp)
     keys, vals = [], []
     npix = width * height
     bar = progress(passes, desc="camera", unit="pass", disable=not show_progress)

@@ -37,7 +37,7 @@ from .._core._errors import DiffradError
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, specular_shapes, transport
 from .._formfactors._tracing import OFFSET_ULPS, TraceScene, _frac, _radical_inverse
 from .._patches._mesh import Patches
-from ._view import PatchShading, vertex_radiosity
+from ._shading import PatchShading, vertex_radiosity
 
 _INTEGRATORS: dict[str, type] = {}
 # The back sides of two-sided patches are a second emitter mesh (area lights emit from the

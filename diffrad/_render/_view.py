@@ -9,64 +9,17 @@ flat (per patch) or Gouraud-interpolated from area-weighted vertex values.
 
 from __future__ import annotations
 
-import math
-
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 from .._core._errors import DiffradError
-from .._core._progress import progress
-from .._formfactors._tracing import PatchSides, trace_mesh
+from .._formfactors._specular import DEFAULT_MAX_BOUNCES
+from .._formfactors._tracing import PatchSides, TraceScene, trace_mesh
 from .._patches._mesh import Patches
-
-PASS_SPP = 64  # samples per pixel per render pass: bounds memory, drives the progress bar
-
-
-def vertex_radiosity(patches: Patches, radiosity: np.ndarray) -> np.ndarray:
-    """(2V, 3): area-weighted mean B of the patches around each vertex, front then back side."""
-    nv = len(patches.vertices)
-    corners = patches.faces[patches.patch_tri]  # (n, 3)
-    slot = (corners + nv * (patches.patch_side < 0)[:, None]).ravel()
-    w = np.repeat(patches.area, 3)
-    total = np.bincount(slot, weights=w, minlength=2 * nv)
-    out = np.stack(
-        [
-            np.bincount(slot, weights=w * np.repeat(radiosity[:, c], 3), minlength=2 * nv)
-            for c in range(3)
-        ],
-        axis=1,
-    )
-    return out / np.maximum(total, np.finfo(float).tiny)[:, None]
-
-
-class PatchShading:
-    """The radiance B / pi a camera ray sees where it hits a patch side: flat (per patch) or
-    Gouraud-interpolated from the area-weighted vertex values of that side."""
-
-    def __init__(self, patches: Patches, radiosity: np.ndarray, *, smooth: bool = True):
-        self.smooth = smooth
-        self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
-        self.nv = len(patches.vertices)
-        radiance = np.asarray(radiosity, dtype=np.float64) / math.pi
-        self.patch_radiance = mi.Color3f(*radiance.T.astype(np.float32))
-        self.vertex_radiance = mi.Color3f(
-            *(vertex_radiosity(patches, radiosity) / math.pi).T.astype(np.float32)
-        )
-
-    def radiance(self, tri, uv, front, patch, shown):
-        """At barycentrics ``uv`` of triangle ``tri``, side ``front``, patch ``patch``."""
-        if not self.smooth:
-            j = mi.UInt32(dr.maximum(patch, 0))
-            return dr.gather(mi.Color3f, self.patch_radiance, j, shown)
-        side = dr.select(front, 0, self.nv)
-        b1, b2 = uv.x, uv.y
-        L = mi.Color3f(0.0)
-        for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
-            v = dr.gather(mi.UInt32, self.faces, tri * 3 + k) + side
-            L += w * dr.gather(mi.Color3f, self.vertex_radiance, v, shown)
-        return L
-
+from ._eyepass import choose_eye_pass, derived_scene, eye_pass_integrator
+from ._passes import render_passes, sensor_of
+from ._shading import PatchShading
 
 _INTEGRATORS: dict[str, type] = {}
 
@@ -101,42 +54,6 @@ def _define_integrator() -> type:
     return RadiosityIntegrator
 
 
-def _sensor(scene, index: int):
-    """Sensor ``index`` of a Mitsuba scene; a sensor object is returned as it is."""
-    if isinstance(scene, mi.Sensor):
-        return scene
-    sensors = scene.sensors()
-    if not sensors:
-        raise DiffradError("the scene has no sensor to render from (use --no-render)")
-    if not (0 <= index < len(sensors)):
-        raise DiffradError(f"--sensor {index}: the scene has {len(sensors)} sensor(s)")
-    return sensors[index]
-
-
-def render_passes(
-    scene, integrator, sensor, spp: int, *, seed: int = 0, desc: str, show_progress=True
-):
-    """Render ``spp`` samples per pixel in passes of at most ``PASS_SPP``; mean of the passes."""
-    if not (isinstance(spp, int) and spp > 0):
-        raise DiffradError(f"--spp {spp}: must be a positive integer")
-    passes = [PASS_SPP] * (spp // PASS_SPP) + ([spp % PASS_SPP] if spp % PASS_SPP else [])
-    acc = None
-    bar = progress(passes, desc=desc, unit="pass", disable=not show_progress or len(passes) < 2)
-    # mi.render(spp=...) sets the sensor's sample count: restore it for the next caller.
-    sampler = (
-        sensor.sampler() if isinstance(sensor, mi.Sensor) else scene.sensors()[sensor].sampler()
-    )
-    original = sampler.sample_count()
-    try:
-        for k, count in enumerate(bar):
-            img = mi.render(scene, sensor=sensor, integrator=integrator, spp=count, seed=seed + k)
-            img = np.array(img, dtype=np.float64) * count
-            acc = img if acc is None else acc + img
-    finally:
-        sampler.set_sample_count(original)
-    return (acc / spp)[..., :3].astype(np.float32)
-
-
 def render(
     patches: Patches,
     radiosity: np.ndarray,
@@ -159,12 +76,7 @@ def render(
     ``eye_pass="mitsuba"`` path-traces the derived scene with Mitsuba's ``path`` instead
     (no final gather); ``"auto"`` does so when a specular object is rough or glossy.
     """
-    # _eyepass builds on this module: imported here, not at the top.
-    from .._formfactors._specular import DEFAULT_MAX_BOUNCES
-    from .._formfactors._tracing import TraceScene
-    from ._eyepass import choose_eye_pass, derived_scene, eye_pass_integrator
-
-    cam = _sensor(mi_scene, sensor)
+    cam = sensor_of(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
     bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
     eye_pass = choose_eye_pass(patches, eye_pass, final_gather)
@@ -208,7 +120,7 @@ def render_reference(
     """Mitsuba's path tracer on the same scene (unbounded depth by default)."""
     if max_depth < -1 or max_depth == 0:
         raise DiffradError(f"--max-depth {max_depth}: use -1 (unbounded) or a positive depth")
-    cam = _sensor(mi_scene, sensor)
+    cam = sensor_of(mi_scene, sensor)
     integrator = mi.load_dict({"type": "path", "max_depth": max_depth})
     return render_passes(
         mi_scene, integrator, cam, spp, seed=seed, desc="path tracing", show_progress=show_progress

@@ -75,7 +75,7 @@ from .._formfactors._raytrace import CHUNK_RAYS, DEFAULT_RAYS
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, mirror_world_hits
 from .._formfactors._tracing import Tracer
 from .._patches._mesh import Patches
-from ._solve import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution
+from ._solution import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution
 
 DEFAULT_BATCH = 16  # shooters per kernel (16 x 1024 rays)
 OVERSHOOT = (False, True, "gather", "ambient")

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._core._errors import DiffradError
-from .._formfactors._compute import FormFactors
+from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
 from ._solve import solve
 

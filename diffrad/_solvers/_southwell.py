@@ -51,9 +51,9 @@ import numpy as np
 
 from .._core._errors import DiffradError
 from .._core._progress import progress
-from .._formfactors._compute import FormFactors
+from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
-from ._solve import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution, relative_residual
+from ._solution import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution, relative_residual
 
 COLUMNS = ("reciprocity", "transpose")
 HISTORY_POINTS_PER_SWEEP = 8  # default recording density of the history

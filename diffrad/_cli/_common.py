@@ -1,0 +1,260 @@
+"""What every command shares: the one-line-error parser, typed arguments, the option groups
+(each declared once), the form-factor cache, timing, and never overwriting without asking."""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import math
+import os
+import sys
+import time
+
+import drjit as dr
+
+from .._core import _imageio as io
+from .._core._errors import DiffradError
+from .._formfactors._cache import default_cache_dir, geometry_key, load_cached, store_cached
+from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors, effective_options
+from ._presets import quality
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, not argparse's usage block
+        raise DiffradError(f"{self.prog}: {message}")
+
+
+def int_arg(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+
+
+def positive_int(text: str) -> int:
+    value = int_arg(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{value} must be a positive integer")
+    return value
+
+
+def nonneg_int(text: str) -> int:
+    value = int_arg(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 0")
+    return value
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"{value} must be a positive finite number")
+    return value
+
+
+def depth(text: str) -> int:
+    value = int_arg(text)
+    if value < -1 or value == 0:
+        raise argparse.ArgumentTypeError(f"{value}: use -1 (unbounded) or a positive depth")
+    return value
+
+
+def ff_methods() -> list[str]:
+    return list(FORM_FACTOR_METHODS)
+
+
+def form_factor_options(args) -> tuple[str, dict]:
+    """The chosen form-factor method and the options it takes, from the command line."""
+    method = args.ff_method
+    if method not in FORM_FACTOR_METHODS:
+        raise DiffradError(f"--form-factors {method!r}: choose one of {', '.join(ff_methods())}")
+    accepted = inspect.signature(FORM_FACTOR_METHODS[method]).parameters
+    given = {"rays": args.rays, "seed": args.seed, "resolution": args.resolution,
+             "samples": args.samples, "shadow_rays": args.shadow_rays,
+             "mirror_world": False if args.no_mirror_world else None,
+             "max_bounces": getattr(args, "max_bounces", None)}  # fmt: skip
+    for name, value in given.items():
+        if value is not None and name not in accepted and name not in ("rays", "seed"):
+            flag = "--no-mirror-world" if name == "mirror_world" else "--" + name.replace("_", "-")
+            raise DiffradError(f"{flag} does not apply to --form-factors {method}")
+    return method, {k: v for k, v in given.items() if k in accepted and v is not None}
+
+
+def add_scene_options(p) -> None:
+    """Patches and form factors: what ``solve``, ``form-factors`` and ``fit`` build."""
+    p.add_argument(
+        "--max-edge",
+        type=positive_float,
+        metavar="H",
+        help="longest patch edge in scene units (default: scene diagonal / 16, or the "
+        "--quality preset's)",
+    )
+    p.add_argument(
+        "--rays",
+        type=positive_int,
+        metavar="N",
+        help="form-factor rays per patch (default: 1024, or the --quality preset's)",
+    )
+    p.add_argument(
+        "--form-factors",
+        dest="ff_method",
+        default="raytrace",
+        metavar="METHOD",
+        help="form-factor method: " + ", ".join(ff_methods()) + " (default: raytrace)",
+    )
+    p.add_argument(
+        "--resolution",
+        type=positive_int,
+        metavar="R",
+        help="grid resolution of the hemicube, hemisphere and single-plane methods",
+    )
+    p.add_argument(
+        "--samples",
+        type=positive_int,
+        metavar="N",
+        help="source sample points per patch pair of the disk method",
+    )
+    p.add_argument(
+        "--shadow-rays",
+        type=positive_int,
+        metavar="N",
+        help="shadow rays per patch pair of the analytic method",
+    )
+    p.add_argument(
+        "--quality",
+        choices=("draft", "medium", "high"),
+        default="medium",
+        help="preset for --max-edge and --rays (draft: diag/16, 128 rays; medium: diag/16, "
+        "1024 rays, the default; high: diag/32, 1024 rays); explicit options win",
+    )
+    p.add_argument(
+        "--seed", type=nonneg_int, default=0, metavar="S", help="random seed (default: 0)"
+    )
+    p.add_argument(
+        "--approximate-bsdf",
+        action="store_true",
+        help="use a non-diffuse BSDF's diffuse albedo (with a warning) instead of keeping "
+        "the shape as a specular object",
+    )
+    p.add_argument(
+        "--no-mirror-world",
+        action="store_true",
+        help="specular objects only block form-factor rays (default: rays continue "
+        "through mirrors and glass to the diffuse patch they reach; raytrace only)",
+    )
+
+
+def add_max_bounces(p, ray: str = "a form-factor or eye ray") -> None:
+    p.add_argument(
+        "--max-bounces",
+        type=nonneg_int,
+        metavar="N",
+        help=f"specular bounces {ray} may take (default: 32)",
+    )
+
+
+def add_cache_options(p) -> None:
+    p.add_argument(
+        "--cache",
+        metavar="DIR",
+        help="form-factor cache, keyed by geometry and form-factor settings "
+        "(default: $XDG_CACHE_HOME/diffrad/form-factors)",
+    )
+    p.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
+
+
+def add_run_options(p, *, variant: bool = True) -> None:
+    if variant:
+        p.add_argument(
+            "--variant",
+            default="llvm_ad_rgb",
+            metavar="V",
+            help="Mitsuba variant: llvm_ad_rgb (CPU, default) or cuda_ad_rgb (GPU)",
+        )
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def add_eye_pass_options(p) -> None:
+    p.add_argument(
+        "--final-gather",
+        type=nonneg_int,
+        default=0,
+        metavar="N",
+        help="at each eye ray's first diffuse hit, gather the solution with N cosine rays "
+        "(and N shadow rays to the emitters) instead of showing the patch (default: 0, off)",
+    )
+    p.add_argument(
+        "--eye-pass",
+        choices=("auto", "diffrad", "mitsuba"),
+        default="auto",
+        help="who traces eye rays through specular objects: diffrad's BSDF-sampled chains "
+        "or Mitsuba's path tracer on the derived scene (next-event estimation at rough "
+        "objects; no --final-gather); auto (default): Mitsuba's when an object is rough or "
+        "glossy and there is no final gather",
+    )
+
+
+def confirm_overwrite(paths: list[str], overwrite: bool) -> None:
+    """Nothing a user wrote is replaced without --overwrite or a 'y' at an interactive prompt."""
+    existing = [p for p in paths if os.path.exists(p)]
+    if not existing or overwrite:
+        return
+    if sys.stdin.isatty() and sys.stderr.isatty():
+        answer = input(f"diffrad: overwrite {', '.join(existing)}? [y/N] ").strip().lower()
+        if answer in ("y", "yes"):
+            return
+    raise DiffradError(f"{existing[0]} exists; pass --overwrite to replace it")
+
+
+def write_image(exr: str, png: str, image) -> None:
+    """The linear EXR and its sRGB PNG preview, creating the folder if needed."""
+    parent = os.path.dirname(exr)
+    if parent:
+        os.makedirs(parent, exist_ok=True)
+    io.write_exr(exr, image)
+    io.write_png(png, image)
+
+
+class Timer:
+    def __init__(self):
+        self.times: dict[str, float] = {}
+        self._t0 = time.perf_counter()
+
+    def stage(self, name: str, fn, *args, **kwargs):
+        t = time.perf_counter()
+        out = fn(*args, **kwargs)
+        dr.sync_thread()  # Dr.Jit is asynchronous: finish the work before reading the clock
+        self.times[name] = time.perf_counter() - t
+        return out
+
+    def total(self) -> dict:
+        return {**self.times, "total": time.perf_counter() - self._t0}
+
+
+def apply_quality(args, scene) -> None:
+    """Fill --max-edge and --rays from the --quality preset unless given explicitly."""
+    preset = quality(args.quality)
+    if args.max_edge is None:
+        args.max_edge = scene.extent / preset.edge_fraction
+    if args.rays is None:
+        args.rays = preset.rays
+
+
+def form_factors(args, patches, method, options, timer, show):
+    """Form factors from the cache (keyed by geometry and settings) or computed; (ff, cached)."""
+    cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
+    # The key includes the method's defaults: a changed default must not reuse old results.
+    key = geometry_key(patches, method, effective_options(method, options))
+    ff = load_cached(cache_dir, key) if cache_dir else None
+    if ff is not None:
+        timer.times["form_factors"] = 0.0
+        return ff, True
+    ff = timer.stage(
+        "form_factors", compute_form_factors, patches, method=method, show_progress=show, **options
+    )
+    if cache_dir:
+        store_cached(cache_dir, key, ff)
+    return ff, False

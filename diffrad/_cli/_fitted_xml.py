@@ -1,0 +1,120 @@
+"""``fitted.xml``: the input scene's XML with fitted values substituted, ready to path-trace."""
+
+from __future__ import annotations
+
+import copy
+import os
+import xml.etree.ElementTree as ET
+
+from .._core._errors import DiffradError
+
+
+def _fmt(values) -> str:
+    return ", ".join(f"{float(v):.9g}" for v in values)
+
+
+def _set_property(parent: ET.Element, name: str, values) -> None:
+    """Replace the child property ``name`` (rgb, spectrum, texture, float...) by an rgb."""
+    index = len(parent)
+    for k, child in enumerate(list(parent)):
+        if child.get("name") == name:
+            index = min(index, k)
+            parent.remove(child)
+    parent.insert(index, ET.Element("rgb", {"name": name, "value": _fmt(values)}))
+
+
+def _diffuse_of(bsdf: ET.Element, sid: str, by_id: dict) -> ET.Element:
+    """The diffuse BSDF element inside ``bsdf`` (itself, or a twosided's nested one)."""
+    kind = bsdf.get("type")
+    if kind == "diffuse":
+        return bsdf
+    if kind == "twosided":
+        inner = [c for c in bsdf if c.tag in ("bsdf", "ref")]
+        if len(inner) == 1:
+            child = inner[0]
+            if child.tag == "ref":
+                raise DiffradError(
+                    f"shape {sid!r}: its twosided BSDF refers to BSDF {child.get('id')!r}; "
+                    "write it inline to fit the reflectance"
+                )
+            return _diffuse_of(child, sid, by_id)
+    raise DiffradError(
+        f"shape {sid!r}: BSDF type {kind!r} is not diffuse; its reflectance cannot be written "
+        "to fitted.xml"
+    )
+
+
+class FittedScene:
+    """The scene's XML with values substituted: the emitter radiance of a shape (added if it
+    had none) and the reflectance of its diffuse BSDF. A BSDF shared through ``<ref>`` with
+    other shapes is copied, so that only the fitted shape changes."""
+
+    def __init__(self, path: str):
+        try:
+            parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
+            self.tree = ET.parse(path, parser=parser)
+        except (ET.ParseError, OSError) as exc:
+            raise DiffradError(
+                f"{path}: cannot parse the XML to write fitted.xml ({exc})"
+            ) from None
+        self.path = path
+        self.root = self.tree.getroot()
+
+    def _shape(self, sid: str) -> ET.Element:
+        found = [e for e in self.root.iter("shape") if e.get("id") == sid]
+        if not found:
+            raise DiffradError(
+                f'shape {sid!r} is not in {self.path} as <shape id="{sid}"> (an '
+                "included file, or a shape without an id?); give it an id in the XML"
+            )
+        return found[0]
+
+    def set_emission(self, sid: str, radiance) -> None:
+        shape = self._shape(sid)
+        emitters = [c for c in shape if c.tag == "emitter"]
+        if emitters:
+            emitter = emitters[0]
+            if emitter.get("type") != "area":
+                raise DiffradError(f"shape {sid!r}: emitter type {emitter.get('type')!r}")
+        else:
+            emitter = ET.SubElement(shape, "emitter", {"type": "area"})
+        _set_property(emitter, "radiance", radiance)
+
+    def set_reflectance(self, sid: str, rho) -> None:
+        shape = self._shape(sid)
+        by_id = {e.get("id"): e for e in self.root if e.tag == "bsdf" and e.get("id")}
+        inline = [c for c in shape if c.tag == "bsdf"]
+        refs = [c for c in shape if c.tag == "ref" and c.get("name") in (None, "bsdf")]
+        if inline:
+            bsdf = inline[0]
+        elif refs:
+            ref = refs[0]
+            bid = ref.get("id")
+            if bid not in by_id:
+                raise DiffradError(f"shape {sid!r}: BSDF {bid!r} is not a top-level <bsdf>")
+            users = [r for r in self.root.iter("ref") if r.get("id") == bid]
+            bsdf = by_id[bid]
+            if len(users) > 1:  # shared: this shape gets its own copy
+                new_id, k = f"{bid}__{sid}", 1
+                while new_id in by_id:
+                    new_id, k = f"{bid}__{sid}_{k}", k + 1
+                bsdf = copy.deepcopy(bsdf)
+                bsdf.set("id", new_id)
+                pos = list(self.root).index(by_id[bid])
+                self.root.insert(pos + 1, bsdf)
+                ref.set("id", new_id)
+        else:
+            raise DiffradError(f"shape {sid!r} has no BSDF in {self.path}")
+        _set_property(_diffuse_of(bsdf, sid, by_id), "reflectance", rho)
+
+    def write(self, out_path: str) -> None:
+        """Write, with relative file names re-expressed relative to the new location."""
+        src = os.path.dirname(os.path.abspath(self.path))
+        dst = os.path.dirname(os.path.abspath(out_path))
+        for e in self.root.iter("string"):
+            if e.get("name") == "filename":
+                value = e.get("value", "")
+                if value and not os.path.isabs(value) and "$" not in value:
+                    e.set("value", os.path.relpath(os.path.join(src, value), dst))
+        ET.indent(self.tree, space="    ")
+        self.tree.write(out_path, encoding="utf-8", xml_declaration=True)

@@ -1,0 +1,234 @@
+"""``diffrad solve``: a scene solved, rendered from its sensor and reported."""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+
+from .._core import _imageio as io
+from .._core._errors import DiffradError
+from .._core._variant import set_variant
+from .._patches._mesh import make_patches
+from .._render._eyepass import check_eye_pass
+from .._render._view import render
+from .._scene._load import load_scene
+from .._solvers._progressive import progressive
+from .._solvers._saved import SOLUTION_FILE, save_solution
+from .._solvers._solve import solve
+from ._common import (
+    Timer,
+    add_cache_options,
+    add_eye_pass_options,
+    add_max_bounces,
+    add_run_options,
+    add_scene_options,
+    apply_quality,
+    confirm_overwrite,
+    form_factor_options,
+    form_factors,
+    nonneg_int,
+    positive_float,
+    positive_int,
+)
+from ._presets import quality
+from ._report import solve_report
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "solve",
+        help="solve a scene and render it from its own sensor",
+        description="Solve B = E + rho F B and write DIR/report.json, DIR/radiosity.exr, "
+        "DIR/radiosity.png and DIR/patches.ply.",
+    )
+    p.add_argument("scene", help="Mitsuba 3 XML scene file")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    add_scene_options(p)
+    add_max_bounces(p)
+    add_run_options(p)
+    p.add_argument(
+        "--solver",
+        default="jacobi",
+        choices=("jacobi", "gauss-seidel", "direct", "southwell", "progressive"),
+        help="jacobi (default), block gauss-seidel, direct (dense float64, small scenes), "
+        "southwell (relax the largest residual), or progressive (shooting, form factors "
+        "traced on the fly: O(n) memory)",
+    )
+    p.add_argument(
+        "--frames",
+        type=positive_int,
+        metavar="K",
+        help="write DIR/frames/ images every K iterations (progressive: every K shots, with "
+        "and without the ambient term)",
+    )
+    p.add_argument(
+        "--ambient",
+        choices=("cohen", "open", "none"),
+        default="open",
+        help="progressive: ambient term for display: 'open' (default) is Cohen et al.'s 1988 "
+        "term corrected for the light that escapes an open scene (equal in closed scenes); "
+        "'cohen' is the original",
+    )
+    p.add_argument(
+        "--overshoot",
+        choices=("none", "gather", "ambient"),
+        default="none",
+        help="progressive: over-relaxation of each shot",
+    )
+    p.add_argument(
+        "--tol",
+        type=positive_float,
+        default=1e-6,
+        metavar="T",
+        help="stop at relative residual max|B_new - B| / max|E| <= T (default: 1e-6)",
+    )
+    p.add_argument(
+        "--max-iter",
+        type=positive_int,
+        default=1000,
+        metavar="K",
+        help="iteration cap (default: 1000)",
+    )
+    p.add_argument(
+        "--precision",
+        default="float32",
+        choices=("float32", "float64"),
+        help="iterative solver precision (default: float32)",
+    )
+    p.add_argument(
+        "--spp", type=positive_int, metavar="N", help="samples per pixel (default: the film's)"
+    )
+    p.add_argument(
+        "--sensor", type=nonneg_int, default=0, metavar="I", help="sensor index (default: 0)"
+    )
+    p.add_argument(
+        "--flat", action="store_true", help="flat-shaded patches instead of Gouraud (smooth)"
+    )
+    add_eye_pass_options(p)
+    p.add_argument("--no-render", action="store_true", help="solve only; write no image")
+    add_cache_options(p)
+    p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
+
+
+def run(args) -> int:
+    out = args.out
+    files = {
+        "report": os.path.join(out, "report.json"),
+        "patches": os.path.join(out, "patches.ply"),
+        "solution": os.path.join(out, SOLUTION_FILE),
+    }
+    if not args.no_render:
+        files["exr"] = os.path.join(out, "radiosity.exr")
+        files["png"] = os.path.join(out, "radiosity.png")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise DiffradError(f"--out {out}: exists and is not a directory")
+    confirm_overwrite(list(files.values()), args.overwrite)
+    timer = Timer()
+    variant = set_variant(args.variant)
+    show = not args.quiet
+    scene = timer.stage("load", load_scene, args.scene, max_edge=args.max_edge,
+                        edge_fraction=quality(args.quality).edge_fraction,
+                        approximate_bsdf=args.approximate_bsdf)  # fmt: skip
+    apply_quality(args, scene)
+    check_eye_pass(args.eye_pass, args.final_gather)  # before the expensive stages
+    if not args.no_render:  # check the sensor before the expensive stages
+        if not scene.sensors:
+            raise DiffradError(f"{args.scene}: the scene has no sensor (pass --no-render)")
+        if args.sensor >= len(scene.sensors):
+            raise DiffradError(
+                f"--sensor {args.sensor}: the scene has {len(scene.sensors)} sensor(s)"
+            )
+    patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
+    method, ff_options = form_factor_options(args)
+    if args.frames and args.no_render:
+        raise DiffradError("--frames needs images: drop --no-render")
+    frame_dir = os.path.join(out, "frames")
+
+    # How every image of this run is rendered (frames and the final one alike).
+    view = {"sensor": args.sensor, "spp": args.spp, "smooth": not args.flat, "seed": args.seed,
+            "final_gather": args.final_gather, "max_bounces": args.max_bounces,
+            "eye_pass": args.eye_pass}  # fmt: skip
+
+    def write_frame(name: str, radiosity) -> None:
+        os.makedirs(frame_dir, exist_ok=True)
+        img = render(patches, radiosity, scene.mi_scene, **view, show_progress=False)
+        io.write_exr(os.path.join(frame_dir, name + ".exr"), img)
+        io.write_png(os.path.join(frame_dir, name + ".png"), img)
+
+    cached = False
+    if args.solver == "progressive":
+        if method != "raytrace":
+            raise DiffradError(
+                "--solver progressive traces its own rays: use --form-factors raytrace"
+            )
+
+        def shot_frame(frame):
+            write_frame(f"shot_{frame.shots:06d}", frame.radiosity)
+            write_frame(f"shot_{frame.shots:06d}_ambient", frame.with_ambient)
+
+        ambient = {"cohen": True, "open": "open", "none": False}[args.ambient]
+        overshoot = {"none": False, "gather": "gather", "ambient": "ambient"}[args.overshoot]
+        ff = None
+        solution = timer.stage(
+            "solve", progressive, patches, tol=args.tol, max_shots=args.max_iter * patches.n,
+            rays=args.rays, seed=args.seed, overshoot=overshoot, ambient=ambient,
+            frames=args.frames, callback=shot_frame if args.frames else None,
+            mirror_world=not args.no_mirror_world, show_progress=show,
+            **({} if args.max_bounces is None else {"max_bounces": args.max_bounces}),
+        )  # fmt: skip
+    else:
+        ff, cached = form_factors(args, patches, method, ff_options, timer, show)
+        solution = timer.stage(
+            "solve", solve, patches, ff, method=args.solver, tol=args.tol,
+            max_iter=args.max_iter, precision=args.precision, show_progress=show,
+            frames=args.frames,
+            callback=(lambda k, b: write_frame(f"iteration_{k:05d}", b)) if args.frames else None,
+        )  # fmt: skip
+    if solution.status == "no_emission":
+        warnings.warn("the scene emits nothing: the radiosity is zero everywhere", stacklevel=1)
+    elif solution.status != "converged":
+        warnings.warn(
+            f"{args.solver} stopped at --max-iter {args.max_iter} with relative residual "
+            f"{solution.residual:.3g} > --tol {args.tol}",
+            stacklevel=1,
+        )
+    os.makedirs(out, exist_ok=True)
+    if not args.no_render:
+        image = timer.stage(
+            "render", render, patches, solution.radiosity, scene.mi_scene, **view,
+            show_progress=show,
+        )  # fmt: skip
+        io.write_exr(files["exr"], image)
+        io.write_png(files["png"], image)
+    io.write_ply(files["patches"], patches, solution.radiosity)
+    save_solution(files["solution"], patches, solution.radiosity, scene_path=args.scene)
+    report = solve_report(
+        scene_path=args.scene,
+        variant=variant,
+        patches=patches,
+        ff=ff,
+        solution=solution,
+        options={"tol": args.tol, "max_iter": args.max_iter, "precision": args.precision},
+        timings=timer.total(),
+        outputs=files,
+    )
+    report["form_factors"]["cached"] = cached
+    if not args.no_render:
+        report["render"] = {k: view[k] for k in ("spp", "smooth", "final_gather", "eye_pass",
+                                                 "max_bounces")}  # fmt: skip
+    with open(files["report"], "w") as fh:
+        json.dump(report, fh, indent=2)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        s = report["solver"]
+        print(
+            f"{patches.n} patches, {report['form_factors']['method']} {ff_options}; "
+            f"{s['method']}: {s['iterations']} "
+            f"iterations, residual {s['residual']:.2e}; {report['timings_s']['total']:.2f} s"
+        )
+        for key, path in files.items():
+            print(f"  {key:8s} {path}")
+    return 0

@@ -1,0 +1,53 @@
+"""Rendering through Mitsuba in passes: the scene's own sensor, film and filter, at most
+``PASS_SPP`` samples per pixel per ``mi.render`` call."""
+
+from __future__ import annotations
+
+import mitsuba as mi
+import numpy as np
+
+from .._core._errors import DiffradError
+from .._core._progress import progress
+
+PASS_SPP = 64  # samples per pixel per render pass: bounds memory, drives the progress bar
+
+
+def pass_counts(spp: int) -> list[int]:
+    """Samples per pixel of each pass: ``spp`` in passes of at most ``PASS_SPP``."""
+    return [PASS_SPP] * (spp // PASS_SPP) + ([spp % PASS_SPP] if spp % PASS_SPP else [])
+
+
+def sensor_of(scene, index: int):
+    """Sensor ``index`` of a Mitsuba scene; a sensor object is returned as it is."""
+    if isinstance(scene, mi.Sensor):
+        return scene
+    sensors = scene.sensors()
+    if not sensors:
+        raise DiffradError("the scene has no sensor to render from (use --no-render)")
+    if not (0 <= index < len(sensors)):
+        raise DiffradError(f"--sensor {index}: the scene has {len(sensors)} sensor(s)")
+    return sensors[index]
+
+
+def render_passes(
+    scene, integrator, sensor, spp: int, *, seed: int = 0, desc: str, show_progress=True
+):
+    """Render ``spp`` samples per pixel in passes of at most ``PASS_SPP``; mean of the passes."""
+    if not (isinstance(spp, int) and spp > 0):
+        raise DiffradError(f"--spp {spp}: must be a positive integer")
+    passes = pass_counts(spp)
+    acc = None
+    bar = progress(passes, desc=desc, unit="pass", disable=not show_progress or len(passes) < 2)
+    # mi.render(spp=...) sets the sensor's sample count: restore it for the next caller.
+    sampler = (
+        sensor.sampler() if isinstance(sensor, mi.Sensor) else scene.sensors()[sensor].sampler()
+    )
+    original = sampler.sample_count()
+    try:
+        for k, count in enumerate(bar):
+            img = mi.render(scene, sensor=sensor, integrator=integrator, spp=count, seed=seed + k)
+            img = np.array(img, dtype=np.float64) * count
+            acc = img if acc is None else acc + img
+    finally:
+        sampler.set_sample_count(original)
+    return (acc / spp)[..., :3].astype(np.float32)

@@ -1,0 +1,206 @@
+"""The radiosity operator: F as Dr.Jit CSR arrays, with the one sparse product and the one
+Jacobi iteration that every Dr.Jit solve uses (the forward Jacobi and block Gauss-Seidel
+solves, and the tangent and adjoint solves of ``diffrad._inverse``).
+
+``RadiosityOperator.solve`` solves (I - diag(rho) F) x = rhs, or its transpose, batched over
+right-hand sides: x <- rhs + rho * (F x), resp. x <- rhs + F^T (rho * x), from x = rhs.
+F^T diag(rho) has the spectrum of diag(rho) F, so its spectral radius is < 1 and the
+transposed iteration converges too; unlike the primal one its max-norm need not decrease
+monotonically (columns of F may sum to more than 1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .._core._errors import DiffradError
+from .._core._progress import progress
+from .._formfactors._matrix import FormFactors
+
+PRECISIONS = ("float32", "float64")
+DEFAULT_TOL = {"float32": 1e-6, "float64": 1e-12}  # of the tangent and adjoint solves
+DEFAULT_MAX_ITER = 10_000  # of the tangent and adjoint solves
+
+
+def array_types(precision: str, channels: int = 3):
+    """(Float, per-patch value, UInt32) types of the current Mitsuba variant (LLVM or CUDA)
+    in ``precision``; the value is Array3 for three colour channels, Float for one."""
+    if precision == "float32":
+        return mi.Float, mi.Array3f if channels == 3 else mi.Float, mi.UInt32
+    if precision == "float64":
+        return mi.Float64, mi.Array3f64 if channels == 3 else mi.Float64, mi.UInt32
+    raise DiffradError(f"precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
+
+
+@dataclass(frozen=True)
+class SolveStats:
+    """How a (batched) Jacobi solve ended. ``delta``: the largest relative update
+    max|x_new - x| / max|rhs| over the batch at the last iteration."""
+
+    iterations: int
+    delta: float
+    status: str  # "converged", "max_iter" or "zero" (all right-hand sides are zero)
+    transpose: bool
+    batch: int
+
+    @property
+    def converged(self) -> bool:
+        return self.status in ("converged", "zero")
+
+
+def iterate(step, x, measure, *, tol: float, max_iter: int, show_progress=False, callback=None):
+    """The one fixed-point loop: x <- step(x) until ``measure(|x_new - x|) <= tol`` or
+    ``max_iter`` steps. ``callback(k, x)`` sees every iterate. Returns (x, history, status)."""
+    history: list[float] = []
+    status = "max_iter"
+    bar = progress(range(max_iter), desc="solve", unit="it", disable=not show_progress)
+    for _ in bar:
+        x_new = step(x)
+        change = dr.abs(x_new - x)
+        dr.eval(x_new, change)  # one kernel for the step and its update
+        delta = measure(change)
+        x = x_new
+        history.append(delta)
+        if not math.isfinite(delta):
+            raise DiffradError("the radiosity solve diverged (NaN or inf): is rho < 1?")
+        bar.set_postfix_str(f"residual {delta:.1e}", refresh=False)
+        if callback is not None:
+            callback(len(history), x)
+        if delta <= tol:
+            status = "converged"
+            break
+    bar.close()
+    return x, history, status
+
+
+class RadiosityOperator:
+    """F as Dr.Jit CSR arrays (and, by swapping rows and columns, F^T), built once per form
+    factors, in float32 or float64, for three colour channels or one (a grey scene).
+    Vectors are values (``Value``) of width ``batch * n``."""
+
+    def __init__(self, ff: FormFactors, *, precision: str = "float64", channels: int = 3):
+        self.Float, self.Value, self.UInt32 = array_types(precision, channels)
+        self.precision = precision
+        self.channels = channels
+        self.n = ff.n
+        self.nnz = ff.nnz
+        self.indptr = ff.indptr
+        self.rows = self.UInt32(ff.rows.astype(np.uint32))
+        self.cols = self.UInt32(ff.indices.astype(np.uint32))
+        self.vals = self.Float(ff.values)
+        dr.eval(self.rows, self.cols, self.vals)
+
+    @property
+    def Array3(self):  # noqa: N802 (a type)
+        """The per-patch value type (Array3 of three channels)."""
+        return self.Value
+
+    def vector(self, values: np.ndarray):
+        """(n, 3) host values as a Dr.Jit value (its first channel only for one channel)."""
+        return self.Value(*values[:, : self.channels].T)
+
+    def to_numpy(self, x) -> np.ndarray:
+        """A value of width n as (n, 3) float64 (one channel repeated for a grey scene)."""
+        values = np.array(x, dtype=np.float64).reshape(self.channels, -1).T
+        return np.repeat(values, 3 // self.channels, axis=1)
+
+    # -- sparse products ----------------------------------------------------------------
+
+    def product(self, x, rows, cols, vals, size: int):
+        """y_i = sum_j v_ij x_j over the CSR entries (rows, cols, vals): a scatter-add into
+        ``size`` rows; differentiable in x."""
+        y = dr.zeros(self.Value, size)
+        dr.scatter_reduce(dr.ReduceOp.Add, y, vals * dr.gather(self.Value, x, cols), rows)
+        return y
+
+    def _entries(self, batch: int):
+        if batch == 1:
+            return self.rows, self.cols, self.vals
+        idx = dr.arange(self.UInt32, batch * self.nnz)
+        e = idx % self.nnz
+        offset = (idx // self.nnz) * self.n
+        return (
+            dr.gather(self.UInt32, self.rows, e) + offset,
+            dr.gather(self.UInt32, self.cols, e) + offset,
+            dr.gather(self.Float, self.vals, e),
+        )
+
+    def F(self, x, *, transpose: bool = False, batch: int = 1):  # noqa: N802 (the matrix)
+        """F x (or F^T x) for each of ``batch`` stacked vectors; differentiable in x."""
+        rows, cols, vals = self._entries(batch)
+        if transpose:
+            rows, cols = cols, rows
+        return self.product(x, rows, cols, vals, batch * self.n)
+
+    def broadcast(self, rho, batch: int):
+        """rho of width n (shared) or batch * n, as width batch * n."""
+        width = dr.width(rho)
+        if width == batch * self.n:
+            return rho
+        if width != self.n:
+            raise DiffradError(f"rho has {width} entries: expected {self.n} or {batch * self.n}")
+        if batch == 1:
+            return rho
+        return dr.gather(self.Value, rho, dr.arange(self.UInt32, batch * self.n) % self.n)
+
+    # -- the batched solve of the tangent and adjoint systems ----------------------------
+
+    def _max_abs(self, x, batch: int) -> np.ndarray:
+        """(batch, channels): max over patches of |x| per vector and channel."""
+        a = np.abs(np.asarray(x.numpy(), dtype=np.float64)).reshape(self.channels, batch, self.n)
+        return a.max(axis=2).T
+
+    def solve(
+        self,
+        rhs,
+        rho,
+        *,
+        transpose: bool = False,
+        tol: float | None = None,
+        max_iter: int = DEFAULT_MAX_ITER,
+        batch: int = 1,
+    ):
+        """x with (I - diag(rho) F) x = rhs, or (I - diag(rho) F)^T x = rhs (``transpose``).
+
+        Jacobi (``iterate``) until max|x_new - x| <= tol * max|rhs| (max over patches) for
+        every vector of the batch and every channel (the channels are independent systems).
+        Returns (x, SolveStats). Inputs are detached: this is the primal solver, not an AD
+        operation.
+        """
+        tol = DEFAULT_TOL[self.precision] if tol is None else tol
+        if not (tol > 0):
+            raise DiffradError(f"tol {tol}: must be positive")
+        if not (isinstance(max_iter, int) and max_iter > 0):
+            raise DiffradError(f"max_iter {max_iter}: must be a positive integer")
+        rhs = self.Value(dr.detach(rhs))
+        rho = self.broadcast(self.Value(dr.detach(rho)), batch)
+        if dr.width(rhs) != batch * self.n:
+            raise DiffradError(
+                f"right-hand side has {dr.width(rhs)} entries: expected {batch * self.n}"
+            )
+        dr.eval(rhs, rho)
+        scale = self._max_abs(rhs, batch)
+        if not np.all(np.isfinite(scale)):
+            raise DiffradError("right-hand side of the radiosity solve has NaN or inf")
+        active = scale > 0
+        if not np.any(active):
+            return dr.zeros(self.Value, batch * self.n), SolveStats(
+                0, 0.0, "zero", transpose, batch
+            )
+        inv = np.where(active, 1.0 / np.where(active, scale, 1.0), 0.0)
+
+        def step(x):
+            if transpose:
+                return rhs + self.F(rho * x, transpose=True, batch=batch)
+            return rhs + rho * self.F(x, batch=batch)
+
+        def measure(change) -> float:
+            return float(np.max(self._max_abs(change, batch) * inv))
+
+        x, history, status = iterate(step, self.Value(rhs), measure, tol=tol, max_iter=max_iter)
+        return x, SolveStats(len(history), history[-1], status, transpose, batch)

@@ -1,0 +1,44 @@
+"""What every solver returns: the radiosity per patch and how the solver got there."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._formfactors._matrix import FormFactors
+from .._patches._mesh import Patches
+
+DEFAULT_TOL = 1e-6
+DEFAULT_MAX_ITER = 1000  # sweeps of the forward solvers (the adjoint has its own cap)
+
+
+@dataclass(frozen=True, eq=False)
+class Solution:
+    """Radiosity per patch plus how the solver got there."""
+
+    radiosity: np.ndarray  # (n, 3) W/m^2
+    method: str
+    iterations: int
+    residual: float  # true relative residual max|E - (I - rho F) B| / max|E| of the result
+    history: tuple[float, ...]  # stopping quantity per iteration
+    status: str  # "converged", "max_iter" or "no_emission"
+    seconds: float
+    channels: int = 3  # 1 when the scene is grey (rho and E equal in R, G and B)
+
+    @property
+    def converged(self) -> bool:
+        return self.status in ("converged", "no_emission")
+
+
+def is_grey(patches: Patches) -> bool:
+    """True when rho and E are the same in all three channels: one channel is solved."""
+    rho, e = patches.reflectance, patches.emission
+    return bool(np.all(rho == rho[:, :1]) and np.all(e == e[:, :1]))
+
+
+def relative_residual(patches: Patches, ff: FormFactors, radiosity: np.ndarray) -> float:
+    """max|E - (I - diag(rho) F) B| / max|E|, evaluated in float64 on the host."""
+    r = patches.emission + patches.reflectance * ff.dot(radiosity) - radiosity
+    scale = np.abs(patches.emission).max()
+    return float(np.abs(r).max() / scale) if scale > 0 else float(np.abs(r).max())

@@ -16,6 +16,12 @@ before a refactor. The children run with PYTHONSAFEPATH=1: with ``python -c`` an
 repository root, Python would otherwise put the cwd before PYTHONPATH and import the working
 tree's diffrad whatever --python-path says. The diffrad each child imported is recorded.
 
+With Dr.Jit's default thread pool the baseline is not bitwise reproducible run to run: the
+float32 scatter-adds of the Jacobi / Gauss-Seidel products and of Mitsuba's film accumulation
+run in thread order (B ~1e-9 relative, solver residual/history up to ~1e-4 relative, pixels
+~1e-7). ``--drjit-threads 1`` (drjit.set_thread_count(1) in each child) made two baseline runs
+equal bit for bit: use it to compare a refactor with the baseline exactly.
+
 The second form prints every entry that differs between two snapshots (numbers with the size of
 the difference) and exits 1 if any does, 0 if they are equal. Wall times are recorded under
 "meta" and never compared.

@@ -110,6 +110,10 @@ def test_reference_and_compare(tmp_path, capsys, cornell_path):
     assert code == 0
     assert json.loads(out)["relative_mse"] == 0.0
     assert (tmp_path / "e.png").is_file()
+    # An error image in a folder that does not exist yet: the folder is made, as for --out.
+    new = tmp_path / "new" / "e.png"
+    code, _, err = _run(capsys, "compare", str(ref), str(ref), "--error-image", str(new))
+    assert code == 0 and new.is_file(), err
 
 
 def _bad_scene(tmp_path, body):

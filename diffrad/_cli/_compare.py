@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
@@ -34,6 +35,7 @@ def run(args) -> int:
         )
     err = compare_images(a, b)
     if args.error_image:
+        os.makedirs(os.path.dirname(args.error_image) or ".", exist_ok=True)
         write_error_png(args.error_image, error_image(a, b))
     if args.json:
         print(json.dumps(err.as_dict()))

@@ -43,6 +43,18 @@ class Patches:
     dropped_degenerate: int  # zero-area input triangles removed
     # Specular objects of the scene (no patches): occluders, or mirror-world transport.
     specular: tuple[Shape, ...] = ()
+    # Emitters other than area lights (point, spot, directional, environment): they reach
+    # the patches as direct irradiance, traced by shadow rays before the solve.
+    lights: tuple = ()
+    irradiance: np.ndarray | None = None  # (n, 3) W/m^2 from ``lights``, once traced
+
+    @property
+    def source(self) -> np.ndarray:
+        """(n, 3) the radiosity system's right-hand side: E + rho * (direct irradiance from
+        the non-area emitters). Equal to E in a scene lit by area lights only."""
+        if self.irradiance is None:
+            return self.emission
+        return self.emission + self.reflectance * self.irradiance
 
     @property
     def n(self) -> int:

@@ -23,7 +23,5 @@ def direct(patches: Patches, ff: FormFactors) -> np.ndarray:
     eye = np.eye(ff.n)
     out = np.empty((ff.n, 3))
     for c in range(3):  # one LU per colour channel: rho differs per channel
-        out[:, c] = np.linalg.solve(
-            eye - patches.reflectance[:, c, None] * F, patches.emission[:, c]
-        )
+        out[:, c] = np.linalg.solve(eye - patches.reflectance[:, c, None] * F, patches.source[:, c])
     return out

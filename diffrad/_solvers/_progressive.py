@@ -206,7 +206,7 @@ def progressive(
     if max_shots is None:
         max_shots = DEFAULT_MAX_ITER * n
     rho = np.asarray(patches.reflectance, dtype=np.float64)
-    E = np.asarray(patches.emission, dtype=np.float64)
+    E = np.asarray(patches.source, dtype=np.float64)
     area = np.asarray(patches.area, dtype=np.float64)
     emitted = (area[:, None] * E).sum(axis=0)
     total = float(emitted.sum())

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._core._errors import DiffradError
 from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
 
@@ -31,14 +32,25 @@ class Solution:
         return self.status in ("converged", "no_emission")
 
 
+def check_direct_light(patches: Patches) -> None:
+    """A scene lit by point, spot, directional or environment emitters needs their direct
+    irradiance traced before it can be solved (``compute_direct_light``)."""
+    if patches.lights and patches.irradiance is None:
+        raise DiffradError(
+            f"the scene has {len(patches.lights)} emitter(s) other than area lights: trace "
+            "their direct light first (diffrad.compute_direct_light)"
+        )
+
+
 def is_grey(patches: Patches) -> bool:
     """True when rho and E are the same in all three channels: one channel is solved."""
-    rho, e = patches.reflectance, patches.emission
+    rho, e = patches.reflectance, patches.source
     return bool(np.all(rho == rho[:, :1]) and np.all(e == e[:, :1]))
 
 
 def relative_residual(patches: Patches, ff: FormFactors, radiosity: np.ndarray) -> float:
-    """max|E - (I - diag(rho) F) B| / max|E|, evaluated in float64 on the host."""
-    r = patches.emission + patches.reflectance * ff.dot(radiosity) - radiosity
-    scale = np.abs(patches.emission).max()
+    """max|S - (I - diag(rho) F) B| / max|S| (S = ``patches.source``, E in a scene of area
+    lights only), evaluated in float64 on the host."""
+    r = patches.source + patches.reflectance * ff.dot(radiosity) - radiosity
+    scale = np.abs(patches.source).max()
     return float(np.abs(r).max() / scale) if scale > 0 else float(np.abs(r).max())

@@ -23,7 +23,14 @@ from ._direct import direct
 from ._gauss_seidel import DEFAULT_BLOCKS, gauss_seidel_step
 from ._operator import RadiosityOperator, iterate
 from ._progressive import progressive
-from ._solution import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution, is_grey, relative_residual
+from ._solution import (
+    DEFAULT_MAX_ITER,
+    DEFAULT_TOL,
+    Solution,
+    check_direct_light,
+    is_grey,
+    relative_residual,
+)
 from ._southwell import southwell
 
 METHODS = ("jacobi", "gauss-seidel", "direct")  # solve exactly the stored system F
@@ -40,7 +47,7 @@ def _max_abs(x) -> float:
 def _iterative(patches, ff, method, tol, max_iter, precision, blocks, frames, callback, show):
     """Jacobi or block Gauss-Seidel in Dr.Jit: (B, history, status)."""
     op = RadiosityOperator(ff, precision=precision, channels=1 if is_grey(patches) else 3)
-    E, rho = op.vector(patches.emission), op.vector(patches.reflectance)
+    E, rho = op.vector(patches.source), op.vector(patches.reflectance)
     if method == "jacobi":
 
         def step(B):
@@ -93,6 +100,7 @@ def solve(
         raise DiffradError(f"--max-iter {max_iter}: must be a positive integer")
     if ff.n != patches.n:
         raise DiffradError(f"form factors are for {ff.n} patches, the scene has {patches.n}")
+    check_direct_light(patches)
     if method == "southwell":
         return southwell(patches, ff, tol=tol, max_iter=max_iter, show_progress=show_progress)
     if method == "progressive":
@@ -100,7 +108,7 @@ def solve(
                            seed=ff.seed, frames=frames, callback=callback,
                            show_progress=show_progress)  # fmt: skip
     t0 = time.perf_counter()
-    if not np.any(patches.emission > 0):
+    if not np.any(patches.source > 0):
         zero = np.zeros((patches.n, 3))
         return Solution(zero, method, 0, 0.0, (), "no_emission", time.perf_counter() - t0)
     rho_max = float(patches.reflectance.max())

@@ -130,7 +130,7 @@ def southwell(
     t0 = time.perf_counter()
     n = patches.n
     method = "southwell"
-    if not np.any(patches.emission > 0):
+    if not np.any(patches.source > 0):
         zero = np.zeros((n, 3))
         return SouthwellSolution(
             zero, method, 0, 0.0, (), "no_emission", time.perf_counter() - t0,
@@ -138,7 +138,7 @@ def southwell(
         )  # fmt: skip
     indptr, cols, cvals = _column_structure(patches, ff, columns)
     rho = np.asarray(patches.reflectance, dtype=np.float64)
-    E = np.asarray(patches.emission, dtype=np.float64)
+    E = np.asarray(patches.source, dtype=np.float64)
     area = np.asarray(patches.area, dtype=np.float64)
     rows = np.repeat(np.arange(n), np.diff(indptr))
     diag = np.bincount(rows[cols == rows], cvals[cols == rows], minlength=n)

@@ -213,4 +213,5 @@ def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         max_edge=float(max_edge),
         dropped_degenerate=dropped,
         specular=scene.specular,
+        lights=scene.lights,
     )

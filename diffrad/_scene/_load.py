@@ -59,6 +59,7 @@ class Scene:
     shapes: tuple[Shape, ...]
     mi_scene: object
     specular: tuple[Shape, ...] = ()
+    lights: tuple = ()  # emitters other than area lights (mi.Emitter)
 
     @property
     def sensors(self) -> list:
@@ -108,13 +109,9 @@ def load_scene(
     ``edge_fraction``) only guides the tessellation of spheres, disks and cylinders."""
     mi_scene = load_mitsuba(path)
 
-    for emitter in mi_scene.emitters():
-        if emitter.class_name() != "AreaLight":
-            name = emitter.id() or emitter.class_name()
-            raise DiffradError(
-                f"{path}: emitter {name!r} ({emitter.class_name()}) is not supported; "
-                "radiosity models area emitters only"
-            )
+    # Area lights are patches; every other emitter (point, spot, directional, environment)
+    # reaches the patches as direct irradiance, by shadow rays (diffrad.compute_direct_light).
+    lights = tuple(e for e in mi_scene.emitters() if e.class_name() != "AreaLight")
 
     mi_shapes = list(mi_scene.shapes())
     if not mi_shapes:
@@ -181,4 +178,6 @@ def load_scene(
         (specular if is_specular else shapes).append(shape)
     if not shapes:
         raise DiffradError(f"{path}: the scene has no diffuse shape to solve radiosity on")
-    return Scene(path=path, shapes=tuple(shapes), mi_scene=mi_scene, specular=tuple(specular))
+    return Scene(
+        path=path, shapes=tuple(shapes), mi_scene=mi_scene, specular=tuple(specular), lights=lights
+    )

@@ -9,6 +9,7 @@ from ._core._errors import DiffradError
 from ._core._llvm import find_libllvm
 from ._core._variant import set_variant
 from ._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors
+from ._formfactors._direct import compute_direct_light
 from ._formfactors._matrix import FormFactors
 from ._formfactors._raytrace import DEFAULT_RAYS
 from ._inverse._fit import FitResult, fit, fit_problem
@@ -38,6 +39,7 @@ __all__ = [
     "Shape",
     "Solution",
     "compare_images",
+    "compute_direct_light",
     "compute_form_factors",
     "error_image",
     "find_libllvm",

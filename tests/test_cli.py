@@ -170,7 +170,6 @@ def test_bad_arguments(tmp_path, capsys, cornell_path, argv):
             'value="missing.exr"/></emitter>',
             "bad.xml",
         ),  # fmt: skip
-        ('<shape type="rectangle"/><emitter type="point" id="bulb"/>', "'bulb'"),
     ],
 )
 def test_bad_scenes(tmp_path, capsys, body, needle):
@@ -313,3 +312,20 @@ def test_specular_scene_solve_final_gather_and_render(tmp_path, capsys):
                         "--sensor-from", str(ROOT / "scenes" / "cornell_box.xml"))  # fmt: skip
     _one_line_error(code, err)
     assert "specular objects" in err
+
+
+def test_solve_traces_the_direct_light_of_a_point_light(tmp_path, capsys):
+    """Point, spot, directional and environment emitters are solved, not refused: their
+    direct light is a stage of its own (timed in the report)."""
+    scene = _bad_scene(
+        tmp_path,
+        '<shape type="rectangle" id="plate"><bsdf type="diffuse"/></shape>'
+        '<emitter type="point" id="bulb"><point name="position" x="0" y="0" z="1"/></emitter>',
+    )
+    out = tmp_path / "o"
+    code, stdout, err = _run(capsys, "solve", scene, "--out", str(out), "--no-render",
+                             "--json", "--quiet", "--light-samples", "8")  # fmt: skip
+    assert code == 0, err
+    report = json.loads(stdout)
+    assert "direct_light" in report["timings_s"]
+    assert report["groups"]["plate"]["radiosity"][0] > 0

@@ -16,6 +16,7 @@ from .._core import _imageio as io
 from .._core._errors import DiffradError
 from .._formfactors._cache import default_cache_dir, geometry_key, load_cached, store_cached
 from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors, effective_options
+from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES, compute_direct_light
 from ._presets import quality
 
 
@@ -147,6 +148,17 @@ def add_scene_options(p) -> None:
     )
 
 
+def add_light_options(p) -> None:
+    p.add_argument(
+        "--light-samples",
+        type=positive_int,
+        default=DEFAULT_LIGHT_SAMPLES,
+        metavar="N",
+        help="shadow-ray points per patch for point, spot, directional and environment "
+        f"emitters (default: {DEFAULT_LIGHT_SAMPLES})",
+    )
+
+
 def add_max_bounces(p, ray: str = "a form-factor or eye ray") -> None:
     p.add_argument(
         "--max-bounces",
@@ -241,6 +253,19 @@ def apply_quality(args, scene) -> None:
         args.max_edge = scene.extent / preset.edge_fraction
     if args.rays is None:
         args.rays = preset.rays
+
+
+def direct_light(args, patches, timer, show):
+    """Patches with the direct irradiance of the scene's non-area emitters (if it has any)."""
+    if not patches.lights:
+        return patches
+    bounces = (
+        {} if getattr(args, "max_bounces", None) is None else {"max_bounces": args.max_bounces}
+    )
+    return timer.stage(
+        "direct_light", compute_direct_light, patches, samples=args.light_samples,
+        seed=args.seed, show_progress=show, **bounces,
+    )  # fmt: skip
 
 
 def form_factors(args, patches, method, options, timer, show):

@@ -20,11 +20,13 @@ from ._common import (
     Timer,
     add_cache_options,
     add_eye_pass_options,
+    add_light_options,
     add_max_bounces,
     add_run_options,
     add_scene_options,
     apply_quality,
     confirm_overwrite,
+    direct_light,
     form_factor_options,
     form_factors,
     nonneg_int,
@@ -45,6 +47,7 @@ def add_parser(sub) -> None:
     p.add_argument("scene", help="Mitsuba 3 XML scene file")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     add_scene_options(p)
+    add_light_options(p)
     add_max_bounces(p)
     add_run_options(p)
     p.add_argument(
@@ -141,6 +144,7 @@ def run(args) -> int:
                 f"--sensor {args.sensor}: the scene has {len(scene.sensors)} sensor(s)"
             )
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
+    patches = direct_light(args, patches, timer, show)
     method, ff_options = form_factor_options(args)
     if args.frames and args.no_render:
         raise DiffradError("--frames needs images: drop --no-render")

@@ -91,6 +91,8 @@ class Transported(NamedTuple):
     front: object  # Bool: the hit side is the triangle's front
     bad: object  # Int32 scene index of a specular object with a coloured weight, or -1
     rng: object  # the random generator, advanced
+    escaped: object  # Bool: the last ray left the scene (it sees the environment)
+    throughput: object  # Color3f weight of the chain, also where no patch was reached
 
 
 def ray_rng(stream, seed: int):
@@ -126,10 +128,11 @@ def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=Tr
     limit = dr.opaque(mi.UInt32, max_bounces)
     patch_ptr = scene.patch_shape
 
-    def body(o, d, t, tri, uv, front, weight, patch, depth, active, rng, bad):
+    def body(o, d, t, tri, uv, front, weight, patch, depth, active, rng, bad, escaped):
         ray = mi.Ray3f(o, d)
         hit = scene.scene.ray_intersect_preliminary(ray, coherent=False, active=active)
         valid = active & hit.is_valid()
+        escaped = escaped | (active & ~hit.is_valid())
         on_patch = valid & (hit.shape == patch_ptr)
         tri = dr.select(on_patch, hit.prim_index, tri)
         hit_front, j = scene.sides.patch(d, tri)
@@ -152,7 +155,7 @@ def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=Tr
         d = dr.select(spec, nxt.d, d)
         depth = dr.select(spec, depth + 1, depth)
         active = spec & (w_max > 0)
-        return o, d, t, tri, uv, front, weight, patch, depth, active, rng, bad
+        return o, d, t, tri, uv, front, weight, patch, depth, active, rng, bad, escaped
 
     state = (
         mi.Point3f(ray.o),
@@ -167,9 +170,12 @@ def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=Tr
         mi.Bool(active) | dr.zeros(mi.Bool, n),
         rng,
         dr.full(mi.Int32, -1, n),
+        dr.zeros(mi.Bool, n),
     )
-    o, d, t, tri, uv, front, weight, patch, depth, _, rng, bad = dr.while_loop(
+    o, d, t, tri, uv, front, throughput, patch, depth, _, rng, bad, escaped = dr.while_loop(
         state, lambda *s: s[9], body, label="diffrad_mirror_world"
     )
-    weight = dr.select(patch >= 0, weight, 0.0)
-    return Transported(patch, weight, depth, mi.Ray3f(o, d), t, tri, uv, front, bad, rng)
+    weight = dr.select(patch >= 0, throughput, 0.0)
+    return Transported(
+        patch, weight, depth, mi.Ray3f(o, d), t, tri, uv, front, bad, rng, escaped, throughput
+    )

@@ -37,7 +37,7 @@ from .._core._errors import DiffradError
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, specular_shapes, transport
 from .._formfactors._tracing import OFFSET_ULPS, TraceScene, _frac, _radical_inverse
 from .._patches._mesh import Patches
-from ._shading import PatchShading, vertex_radiosity
+from ._shading import PatchShading, environment_radiance, environments, vertex_radiosity
 
 _INTEGRATORS: dict[str, type] = {}
 # The back sides of two-sided patches are a second emitter mesh (area lights emit from the
@@ -121,6 +121,8 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
         vals = back_vals[two][:, ::-1]
         entries["patches_back"] = _emitter_mesh("patches_back", back_v, back_f, vals)
     entries.update(specular_shapes(patches.specular, np.zeros(3)))
+    # The other emitters light rough and glossy objects and are seen through them.
+    entries.update({f"light_{k}": e for k, e in enumerate(patches.lights)})
     return mi.load_dict({"type": "scene", **entries, "sensor": sensor})
 
 
@@ -185,6 +187,7 @@ def _define_integrator() -> type:
             self.max_bounces = max_bounces
             self.shading = PatchShading(patches, radiosity, smooth=smooth)
             self.faces = self.shading.faces
+            self.environments = environments(patches)
             radiosity = np.asarray(radiosity, dtype=np.float64)
             if final_gather:
                 self._setup_gather(patches, radiosity)
@@ -194,6 +197,10 @@ def _define_integrator() -> type:
             self.emission = _color(e)
             self.reflected = _color(radiosity - e)  # what gather rays take; NEE takes E
             self.rho = _color(patches.reflectance)
+            # Light of the non-area emitters (and the sky), per patch: gather rays that leave
+            # the scene take nothing, since this already holds it.
+            direct = patches.irradiance if patches.irradiance is not None else np.zeros_like(e)
+            self.direct = _color(direct)
             self.normal = mi.Vector3f(*patches.normal.T.astype(np.float32))
             self.vertices = mi.Point3f(*(patches.vertices - self.trace.origin).T.astype(np.float32))
             power = patches.area * e.mean(axis=1)
@@ -261,7 +268,8 @@ def _define_integrator() -> type:
             )
             e = dr.gather(mi.Color3f, self.emission, i, shown)
             rho = dr.gather(mi.Color3f, self.rho, i, shown)
-            return (e + rho * acc * inv) * (1.0 / math.pi)
+            direct = dr.gather(mi.Color3f, self.direct, i, shown)
+            return (e + rho * (acc * inv + direct)) * (1.0 / math.pi)
 
         def _direct(self, origin, n, k, r, inv, rng, active):
             """Irradiance at ``origin`` from one point on an emissive patch (one shadow ray)."""
@@ -296,6 +304,10 @@ def _define_integrator() -> type:
                 L = self._final_gather(hit, shown, hit.rng)
             else:
                 L = self.shading.radiance(hit.tri, hit.uv, hit.front, hit.patch, shown)
-            return dr.select(shown, hit.weight * L, 0.0), shown | ~active, []
+            L = dr.select(shown, hit.weight * L, 0.0)
+            if self.environments:  # eye paths that leave the scene see the sky
+                sky = environment_radiance(self.environments, hit.ray.d, active & hit.escaped)
+                L += hit.throughput * sky
+            return L, shown | ~active | bool(self.environments), []
 
     return EyePassIntegrator

@@ -54,3 +54,18 @@ class PatchShading:
             v = dr.gather(mi.UInt32, self.faces, tri * 3 + k) + side
             L += w * dr.gather(mi.Color3f, self.vertex_radiance, v, shown)
         return L
+
+
+def environments(patches: Patches) -> list:
+    """The scene's environment emitters (envmap, constant, sky): what escaping rays see."""
+    return [e for e in patches.lights if e.is_environment()]
+
+
+def environment_radiance(emitters, d, active):
+    """Radiance of the environment ``emitters`` seen along directions ``d`` (Color3f)."""
+    si = dr.zeros(mi.SurfaceInteraction3f, dr.width(d))
+    si.wi = -d  # Mitsuba's environments look up -wi
+    L = mi.Color3f(0.0)
+    for emitter in emitters:
+        L += emitter.eval(si, active)
+    return dr.select(active, L, 0.0)

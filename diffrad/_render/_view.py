@@ -19,7 +19,7 @@ from .._formfactors._tracing import PatchSides, TraceScene, trace_mesh
 from .._patches._mesh import Patches
 from ._eyepass import choose_eye_pass, derived_scene, eye_pass_integrator
 from ._passes import render_passes, sensor_of
-from ._shading import PatchShading
+from ._shading import PatchShading, environment_radiance, environments
 
 _INTEGRATORS: dict[str, type] = {}
 
@@ -41,6 +41,7 @@ def _define_integrator() -> type:
             super().__init__(mi.Properties())
             self.sides = PatchSides(patches)
             self.shading = PatchShading(patches, radiosity, smooth=smooth)
+            self.environments = environments(patches)
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
             hit = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
@@ -49,7 +50,10 @@ def _define_integrator() -> type:
             front, patch = self.sides.patch(ray.d, tri)
             shown = valid & (patch >= 0)
             L = self.shading.radiance(tri, hit.prim_uv, front, patch, shown)
-            return dr.select(shown, L, 0.0), valid, []
+            L = dr.select(shown, L, 0.0)
+            if self.environments:  # a ray that leaves the scene sees the sky
+                L += environment_radiance(self.environments, ray.d, active & ~valid)
+            return L, valid | bool(self.environments), []
 
     return RadiosityIntegrator
 

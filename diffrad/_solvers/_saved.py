@@ -15,18 +15,22 @@ from .._scene._load import load_scene
 
 SOLUTION_FILE = "solution.npz"
 _FORMAT = 2  # 2: specular object ids
+# Mitsuba objects are not stored: specular objects (their BSDFs) and non-area emitters are
+# re-read from the scene file (``diffrad render`` loads it anyway).
+_MITSUBA_FIELDS = ("specular", "lights")
 
 
 def _saved_fields():
-    """Patches fields stored in a solution: all but the specular objects, which hold Mitsuba
-    BSDFs and are re-read from the scene file (``diffrad render`` loads it anyway)."""
-    return [f for f in dataclasses.fields(Patches) if f.name != "specular"]
+    """Patches fields stored in a solution: all but the Mitsuba objects."""
+    return [f for f in dataclasses.fields(Patches) if f.name not in _MITSUBA_FIELDS]
 
 
 def save_solution(path: str, patches: Patches, radiosity: np.ndarray, *, scene_path: str) -> None:
     arrays = {f.name: getattr(patches, f.name) for f in _saved_fields()}
+    arrays = {k: v for k, v in arrays.items() if v is not None}  # optional fields: absent
     arrays["shape_ids"] = np.array(json.dumps(list(patches.shape_ids)))  # no pickled objects
     arrays["specular_ids"] = np.array(json.dumps([s.id for s in patches.specular]))
+    arrays["lights"] = np.array(len(patches.lights))
     np.savez_compressed(
         path,
         radiosity=radiosity,
@@ -47,23 +51,28 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
                 raise DiffradError(f"{path}: solution format {int(data['format'])} unsupported")
             fields = {}
             for f in _saved_fields():
+                if f.name not in data and f.default is None:
+                    continue  # an optional field that was not set
                 value = data[f.name]
                 fields[f.name] = value.item() if value.ndim == 0 else value
             fields["shape_ids"] = tuple(json.loads(str(data["shape_ids"])))
             specular_ids = json.loads(str(data["specular_ids"]))
+            lights = int(data["lights"]) if "lights" in data else 0
             radiosity = data["radiosity"]
             scene_path = str(data["scene_path"])
     except (KeyError, ValueError, OSError) as exc:
         raise DiffradError(f"{path}: not a diffrad solution ({exc})") from None
     fields["dropped_degenerate"] = int(fields["dropped_degenerate"])
     fields["max_edge"] = float(fields["max_edge"])
-    if specular_ids:  # Mitsuba BSDFs are not stored: take them from the scene file again
+    if specular_ids or lights:  # Mitsuba objects: take them from the scene file again
         if not os.path.isfile(scene_path):
             raise DiffradError(
-                f"{path}: its specular objects come from {scene_path}, which is gone"
+                f"{path}: its specular objects and emitters come from {scene_path}, which is gone"
             )
-        specular = load_scene(scene_path).specular
-        if [s.id for s in specular] != specular_ids:
-            raise DiffradError(f"{scene_path}: its specular objects changed since the solve")
-        fields["specular"] = specular
+        scene = load_scene(scene_path)
+        if [s.id for s in scene.specular] != specular_ids or len(scene.lights) != lights:
+            raise DiffradError(
+                f"{scene_path}: its specular objects or emitters changed since the solve"
+            )
+        fields["specular"], fields["lights"] = scene.specular, scene.lights
     return Patches(**fields), radiosity, scene_path

@@ -1,0 +1,130 @@
+"""Direct light from the emitters that are not patches: point, spot, directional, environment.
+
+The irradiance of patch i from those emitters,
+
+    H_i = (1 / A_i) int_{A_i} int L_e(x, w) cos(theta) V(x, w) dw dx,
+
+enters the radiosity system as the source term rho_i H_i (``Patches.source``). It is found by
+next-event estimation: at ``samples`` stratified points per patch (``Tracer.rays``' origins,
+on a seed of their own) every emitter is sampled with its own ``sample_direction`` (delta
+lights exactly, an environment map by importance sampling of its luminance), and a shadow ray
+through the patch mesh and the specular objects tests visibility: Mitsuba's own estimator of
+direct light.
+
+A shadow ray cannot find light that reaches a patch through glass or by a mirror. Where the
+scene has specular objects, the same points also shoot cosine-distributed rays through them
+(``_specular.transport``); a ray that leaves the scene after at least one specular bounce
+adds pi L_env(w) times its throughput / samples (cosine sampling: pdf = cos / pi). Paths with
+no specular bounce are the shadow rays' and paths with one or more are these rays', so each
+is counted once and H is unbiased.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .._core._errors import DiffradError
+from .._core._progress import progress
+from .._patches._mesh import Patches
+from ._raytrace import CHUNK_RAYS
+from ._specular import DEFAULT_MAX_BOUNCES, check_max_bounces, ray_rng, transport
+from ._tracing import Tracer, _frac, _radical_inverse
+
+DEFAULT_LIGHT_SAMPLES = 256  # points per patch, each with one sample of every emitter
+_SHADOW_EPSILON = 1e-4  # relative: a shadow ray stops this short of a point light
+
+
+def _emitter_samples(patch, k, samples: int, seed_v, salt: int):
+    """A rotated Hammersley 2D sample per (patch, point), strata permuted per patch and
+    emitter so that they are independent of the point strata."""
+    r = [mi.sample_tea_float32(patch * 4 + c, seed_v ^ salt, 4) for c in (2, 3)]
+    perm = mi.sample_tea_32(patch, seed_v ^ (0x632BE5AB + salt), 4)[0]
+    kk = mi.permute_kensler(k, samples, perm)
+    x = _frac((mi.Float(kk) + 0.5) * (1.0 / samples) + r[0])
+    y = _frac(_radical_inverse(kk) + r[1])
+    return mi.Point2f(x, y)
+
+
+def _direct(tracer: Tracer, lights, ray, patch, k, samples, seed_v):
+    """Sum over emitters of L cos / pdf at the ray origins, shadow-tested (Color3f)."""
+    n = dr.gather(mi.Normal3f, tracer.normal, patch)
+    it = dr.zeros(mi.Interaction3f, dr.width(patch))
+    it.p = ray.o + mi.Vector3f(*(float(c) for c in tracer.origin))  # the emitters' world frame
+    it.n = n
+    total = mi.Color3f(0.0)
+    for index, emitter in enumerate(lights):
+        u = _emitter_samples(patch, k, samples, seed_v, 0x9E37 * (index + 1))
+        ds, weight = emitter.sample_direction(it, u)
+        cos = dr.dot(ds.d, n)
+        lit = (cos > 0) & (dr.max(weight) > 0)
+        maxt = dr.select(dr.isfinite(ds.dist), ds.dist * (1.0 - _SHADOW_EPSILON), dr.inf)
+        blocked = tracer.scene.ray_test(mi.Ray3f(ray.o, ds.d, maxt), lit)
+        total += dr.select(lit & ~blocked, weight * cos, 0.0)
+    return total
+
+
+def _through_specular(tracer: Tracer, environments, ray, stream, seed: int, max_bounces: int):
+    """pi L_env throughput of cosine rays that escape after one or more specular bounces."""
+    out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
+    escaped = out.escaped & (out.bounces > 0)
+    si = dr.zeros(mi.SurfaceInteraction3f, dr.width(stream))
+    si.wi = -out.ray.d
+    total = mi.Color3f(0.0)
+    for env in environments:
+        total += dr.select(escaped, out.throughput * env.eval(si, escaped), 0.0)
+    return math.pi * total
+
+
+def direct_irradiance(
+    patches: Patches,
+    *,
+    samples: int = DEFAULT_LIGHT_SAMPLES,
+    seed: int = 0,
+    max_bounces: int = DEFAULT_MAX_BOUNCES,
+    show_progress: bool = True,
+) -> np.ndarray:
+    """(n, 3) irradiance H (W/m^2) of every patch from ``patches.lights`` (module docstring):
+    ``samples`` points per patch, one shadow ray per emitter each."""
+    if not (isinstance(samples, int) and not isinstance(samples, bool) and samples > 0):
+        raise DiffradError(f"--light-samples {samples}: must be a positive integer")
+    if not (isinstance(seed, int) and 0 <= seed < 2**32):
+        raise DiffradError(f"--seed {seed}: must be an integer in [0, 2^32)")
+    check_max_bounces(max_bounces)
+    n = patches.n
+    if not patches.lights:
+        return np.zeros((n, 3))
+    tracer = Tracer(patches)
+    environments = [e for e in patches.lights if e.is_environment()]
+    caustic = bool(patches.specular) and bool(environments)
+    per_chunk = max(1, CHUNK_RAYS // samples)
+    seed_v = dr.opaque(mi.UInt32, seed)
+    out = np.zeros((n, 3))
+    starts = range(0, n, per_chunk)
+    for first in progress(starts, desc="direct light", unit="chunk", disable=not show_progress):
+        count = min(per_chunk, n - first)
+        # Seeded apart from the form factors: a patch's light samples are then independent
+        # of its form-factor rays.
+        ray = tracer.rays(first, count, samples, (seed + 0x5BD1E995) % 2**32)
+        idx = dr.arange(mi.UInt32, count * samples)
+        patch = dr.opaque(mi.UInt32, first) + idx // samples
+        k = idx % samples
+        h = _direct(tracer, patches.lights, ray, patch, k, samples, seed_v)
+        if caustic:
+            stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
+            h += _through_specular(tracer, environments, ray, stream, seed, max_bounces)
+        values = np.array(h, dtype=np.float64).reshape(3, count, samples)
+        out[first : first + count] = values.mean(axis=2).T
+    return out
+
+
+def compute_direct_light(patches: Patches, **options) -> Patches:
+    """``patches`` with ``irradiance`` traced from their non-area emitters (``direct_irradiance``
+    options); unchanged when the scene has none."""
+    if not patches.lights:
+        return patches
+    return dataclasses.replace(patches, irradiance=direct_irradiance(patches, **options))

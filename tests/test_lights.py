@@ -1,0 +1,182 @@
+"""Point, spot, directional and environment emitters: their direct light reaches the patches by
+shadow rays, checked against closed forms (issue 12)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import diffrad
+from diffrad._formfactors._direct import direct_irradiance
+
+
+def _scene(tmp_path, body: str, *, name="scene.xml") -> str:
+    path = tmp_path / name
+    path.write_text(f'<scene version="3.0.0">{body}</scene>')
+    return str(path)
+
+
+PLATE = (
+    '<shape type="rectangle" id="plate">{transform}'
+    '<bsdf type="diffuse"><rgb name="reflectance" value="{rho}"/></bsdf></shape>'
+)
+
+
+def _patches(path, max_edge=0.25):
+    return diffrad.make_patches(diffrad.load_scene(path), max_edge=max_edge)
+
+
+def test_point_light_over_a_plate_gives_intensity_times_solid_angle(tmp_path):
+    """Mean irradiance of a plate under an isotropic point light is I * Omega / A, Omega the
+    plate's solid angle seen from the light (the rectangle [-1, 1]^2 at distance h)."""
+    h, intensity = 0.7, 10.0
+    path = _scene(
+        tmp_path,
+        PLATE.format(transform="", rho=0.5)
+        + f'<emitter type="point"><point name="position" x="0.3" y="0" z="{h}"/>'
+        f'<rgb name="intensity" value="{intensity}"/></emitter>',
+    )
+    patches = _patches(path)
+    samples = 64
+    H = direct_irradiance(patches, samples=samples, show_progress=False)
+    area = patches.area.sum()
+    mean = float((H[:, 0] * patches.area).sum() / area)
+
+    def corner(x, y):  # solid angle of [0, x] x [0, y] at height h over the origin (signed)
+        return math.atan(x * y / (h * math.sqrt(x * x + y * y + h * h)))
+
+    xs, ys = (-1.3, 0.7), (-1.0, 1.0)  # the plate relative to the light's foot point
+    omega = sum(corner(x, y) * np.sign(x) * np.sign(y) for x in xs for y in ys)
+    expected = intensity * omega / area
+    # Each sample is I h / d^3 at a point of the plate (uniform in area, stratified, which can
+    # only lower the variance): sigma / sqrt(N) of that integrand bounds the error; 5 sigma.
+    g = np.linspace(-1, 1, 801)
+    x, y = np.meshgrid(g - 0.3, g)
+    f = intensity * h / (x * x + y * y + h * h) ** 1.5
+    sigma = f.std() / math.sqrt(patches.n * samples)
+    assert mean == pytest.approx(expected, abs=5 * sigma)
+    assert sigma < 1e-2 * expected  # the check is sharp enough to mean something
+
+
+def test_directional_light_on_a_tilted_plate_gives_irradiance_times_cosine(tmp_path):
+    """B = rho E cos(theta): a delta light and a flat plate, so exact up to float32."""
+    theta, irradiance, rho = 0.6, 3.0, 0.4
+    path = _scene(
+        tmp_path,
+        PLATE.format(
+            transform=f'<transform name="to_world"><rotate x="1" angle="{math.degrees(theta)}"/>'
+            "</transform>",
+            rho=rho,
+        )
+        + '<emitter type="directional"><vector name="direction" x="0" y="0" z="-1"/>'
+        f'<rgb name="irradiance" value="{irradiance}"/></emitter>',
+    )
+    patches = diffrad.compute_direct_light(_patches(path), samples=4, show_progress=False)
+    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
+    B = diffrad.solve(patches, ff).radiosity
+    # float32 cosines and radiance products: a few ulps of 1.2e-7.
+    np.testing.assert_allclose(B, rho * irradiance * math.cos(theta), rtol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["constant", "envmap"])
+def test_plate_under_a_uniform_sky_gives_rho_pi_L(tmp_path, kind):
+    """An upward plate under a sky of radiance L: H = pi L, B = rho pi L. ``envmap`` (a
+    constant bitmap, sampled by its luminance) and ``constant`` must agree with the closed
+    form; the estimator's own spread bounds the error (5 standard errors of the patch mean)."""
+    L, rho = 1.5, 0.6
+    if kind == "constant":
+        sky = f'<emitter type="constant"><rgb name="radiance" value="{L}"/></emitter>'
+    else:
+        img = np.full((16, 32, 3), L, dtype=np.float32)
+        exr = tmp_path / "sky.exr"
+        from diffrad._core._imageio import write_exr
+
+        write_exr(str(exr), img)
+        sky = f'<emitter type="envmap"><string name="filename" value="{exr}"/></emitter>'
+    path = _scene(tmp_path, PLATE.format(transform="", rho=rho) + sky)
+    patches = _patches(path, max_edge=0.5)
+    samples = 256
+    H = direct_irradiance(patches, samples=samples, show_progress=False)
+    # Worst case for the sampling: the sphere sampled uniformly, each sample 4 pi L cos on the
+    # upper half (0 below): sd = 4 pi L sqrt(1/6 - 1/16) per sample.
+    sigma = 4 * math.pi * L * math.sqrt(1 / 6 - 1 / 16) / math.sqrt(samples)
+    np.testing.assert_allclose(H, math.pi * L, atol=5 * sigma)
+    assert np.mean(H) == pytest.approx(math.pi * L, abs=5 * sigma / math.sqrt(patches.n))
+    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
+    solved = diffrad.solve(dataclass_replace(patches, irradiance=H), ff).radiosity
+    np.testing.assert_allclose(solved, rho * H, rtol=1e-5)  # a lone plate: B = rho H
+
+
+def dataclass_replace(patches, **kw):
+    import dataclasses
+
+    return dataclasses.replace(patches, **kw)
+
+
+def test_an_occluder_casts_an_exact_shadow(tmp_path):
+    """Patches below an opaque square that covers the point light's whole view of them get
+    no light at all (every shadow ray is blocked); patches outside it get light."""
+    path = _scene(
+        tmp_path,
+        PLATE.format(transform="", rho=0.5)
+        + '<shape type="rectangle" id="blocker"><transform name="to_world">'
+        '<scale value="0.3"/><translate z="0.5"/></transform>'
+        '<bsdf type="diffuse"/></shape>'
+        '<emitter type="point"><point name="position" x="0" y="0" z="1"/>'
+        '<rgb name="intensity" value="1"/></emitter>',
+    )
+    patches = _patches(path, max_edge=0.1)
+    H = direct_irradiance(patches, samples=16, show_progress=False)
+    plate = np.array([patches.shape_ids[s] == "plate" for s in patches.shape])
+    corners = patches.vertices[patches.faces[patches.patch_tri]]  # (n, 3, 3)
+    # The blocker (half-width 0.3 at height 0.5) shadows |x|, |y| < 0.6 on the plate.
+    umbra = plate & np.all(np.abs(corners[..., :2]).max(axis=1) < 0.59, axis=1)
+    lit = plate & np.all(np.abs(corners[..., :2]).min(axis=1) > 0.61, axis=1)
+    assert umbra.sum() > 10 and lit.sum() > 10
+    assert np.all(H[umbra] == 0.0)
+    assert np.all(H[lit] > 0.0)
+
+
+def test_solve_refuses_untraced_direct_light(tmp_path):
+    path = _scene(
+        tmp_path,
+        PLATE.format(transform="", rho=0.5)
+        + '<emitter type="point"><point name="position" x="0" y="0" z="1"/></emitter>',
+    )
+    patches = _patches(path)
+    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
+    with pytest.raises(diffrad.DiffradError, match="compute_direct_light"):
+        diffrad.solve(patches, ff)
+
+
+def test_the_sky_is_seen_where_eye_rays_leave_the_scene(tmp_path):
+    """A camera looking past a small plate into a constant sky: every pixel that misses the
+    plate shows L exactly, as in Mitsuba's path tracer."""
+    L = 0.8
+    path = _scene(
+        tmp_path,
+        PLATE.format(
+            transform='<transform name="to_world"><scale value="0.2"/></transform>', rho=0.5
+        )
+        + f'<emitter type="constant"><rgb name="radiance" value="{L}"/></emitter>'
+        '<sensor type="perspective"><float name="fov" value="40"/>'
+        '<transform name="to_world"><lookat origin="0, 0, 3" target="0, 0, 0" up="0, 1, 0"/>'
+        '</transform><film type="hdrfilm"><integer name="width" value="24"/>'
+        '<integer name="height" value="16"/><rfilter type="box"/></film>'
+        '<sampler type="independent"><integer name="sample_count" value="4"/></sampler>'
+        "</sensor>",
+    )
+    scene = diffrad.load_scene(path)
+    patches = diffrad.compute_direct_light(
+        diffrad.make_patches(scene, max_edge=0.1), samples=64, show_progress=False
+    )
+    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
+    B = diffrad.solve(patches, ff).radiosity
+    img = diffrad.render(patches, B, scene.mi_scene, show_progress=False)
+    border = np.concatenate([img[0], img[-1], img[:, 0], img[:, -1]])
+    np.testing.assert_allclose(border, L, rtol=1e-6)  # float32 film accumulation
+    # The plate itself: B / pi = rho H / pi, about rho L at the centre.
+    centre = img[img.shape[0] // 2, img.shape[1] // 2]
+    assert centre == pytest.approx(np.full(3, 0.5 * L), rel=0.05)

@@ -180,3 +180,38 @@ def test_the_sky_is_seen_where_eye_rays_leave_the_scene(tmp_path):
     # The plate itself: B / pi = rho H / pi, about rho L at the centre.
     centre = img[img.shape[0] // 2, img.shape[1] // 2]
     assert centre == pytest.approx(np.full(3, 0.5 * L), rel=0.05)
+
+
+def test_camera_weights_carry_the_sky_as_a_background(tmp_path):
+    """With an environment the model image of ``fit`` is P B + background, and it still
+    reproduces ``diffrad.render`` (the same samples; float32 film against float64 sums)."""
+    from diffrad._render._camera import camera_weights
+
+    img = np.linspace(0.2, 2.0, 16 * 32 * 3, dtype=np.float32).reshape(16, 32, 3)
+    from diffrad._core._imageio import write_exr
+
+    write_exr(str(tmp_path / "sky.exr"), img)
+    path = _scene(
+        tmp_path,
+        PLATE.format(
+            transform='<transform name="to_world"><scale value="0.3"/></transform>', rho=0.5
+        )
+        + f'<emitter type="envmap"><string name="filename" value="{tmp_path / "sky.exr"}"/>'
+        "</emitter>"
+        '<sensor type="perspective"><float name="fov" value="60"/>'
+        '<transform name="to_world"><lookat origin="0.5, 0.3, 2" target="0, 0, 0" up="0, 1, 0"/>'
+        '</transform><film type="hdrfilm"><integer name="width" value="20"/>'
+        '<integer name="height" value="14"/></film>'
+        '<sampler type="independent"><integer name="sample_count" value="4"/></sampler>'
+        "</sensor>",
+    )
+    scene = diffrad.load_scene(path)
+    patches = diffrad.compute_direct_light(
+        diffrad.make_patches(scene, max_edge=0.2), samples=16, show_progress=False
+    )
+    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
+    B = diffrad.solve(patches, ff).radiosity
+    rendered = diffrad.render(patches, B, scene.mi_scene, show_progress=False)
+    cam = camera_weights(patches, scene.mi_scene)
+    assert cam.background is not None and cam.background.max() > 0.2
+    np.testing.assert_allclose(cam.image(B), rendered, rtol=2e-6, atol=1e-6)

@@ -99,7 +99,7 @@ def direct_irradiance(
     if not patches.lights:
         return np.zeros((n, 3))
     tracer = Tracer(patches)
-    environments = [e for e in patches.lights if e.is_environment()]
+    environments = patches.environments
     caustic = bool(patches.specular) and bool(environments)
     per_chunk = max(1, CHUNK_RAYS // samples)
     seed_v = dr.opaque(mi.UInt32, seed)

@@ -82,6 +82,8 @@ class TraceScene:
             [int(i.split("_")[1]) if i.startswith("specular_") else -1 for i in ids]
         )
         self.specular = patches.specular
+        # What rays that leave the scene see (envmap, constant, sky emitters).
+        self.environments = patches.environments
 
 
 class Tracer(TraceScene):

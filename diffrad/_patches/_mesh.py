@@ -57,6 +57,12 @@ class Patches:
         return self.emission + self.reflectance * self.irradiance
 
     @property
+    def environments(self) -> list:
+        """The environment emitters among ``lights`` (envmap, constant, sky): what rays that
+        leave the scene see."""
+        return [e for e in self.lights if e.is_environment()]
+
+    @property
     def n(self) -> int:
         return len(self.patch_tri)
 

@@ -45,6 +45,7 @@ from .._formfactors._tracing import TraceScene
 from .._patches._mesh import Patches
 from ._eyepass import eye_rng
 from ._passes import pass_counts, sensor_of
+from ._shading import environment_radiance
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,6 +72,9 @@ class CameraWeights:
     seed: int
     smooth: bool
     seconds: float
+    # (H, W, 3) radiance of the environment where camera rays leave the scene (constant in
+    # B: the image is P B + background), or None in a scene without an environment.
+    background: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -112,8 +116,8 @@ class CameraWeights:
         img = np.stack(
             [np.bincount(rows, self.pixel_weight * s[self.pixel_slot, c], npix) for c in range(3)],
             axis=1,
-        )
-        return img.reshape(self.height, self.width, 3)
+        ).reshape(self.height, self.width, 3)
+        return img if self.background is None else img + self.background
 
     def matrix_entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(pixel, patch, weight) of the composed P = P_slot W, duplicates summed."""
@@ -163,6 +167,7 @@ class _PixelAccumulator:
         self.keys: list[np.ndarray] = []
         self.vals: list[np.ndarray] = []
         self.weight = np.zeros(npix)
+        self.background = np.zeros((npix, 3))
 
     def add(self, key: np.ndarray, value: np.ndarray) -> None:
         self.keys.append(key)
@@ -173,7 +178,8 @@ class _PixelAccumulator:
         key, val = _reduce_sorted_runs(self.keys, self.vals)
         w = self.weight[key // self.nslots]
         keep = w > 0  # a pixel no sample reached develops to 0, as in the film
-        return key[keep], (scale * RADIANCE_PER_RADIOSITY) * val[keep] / w[keep]
+        sky = scale * self.background / np.maximum(self.weight, np.finfo(float).tiny)[:, None]
+        return key[keep], (scale * RADIANCE_PER_RADIOSITY) * val[keep] / w[keep], sky
 
 
 def _reduce_sorted_runs(keys: list[np.ndarray], vals: list[np.ndarray]):
@@ -240,6 +246,7 @@ def _replay_pass(
         tri, front, patch, uv = eye.tri, eye.front, eye.patch, eye.uv
         shown = patch >= 0
         throughput = eye.weight.x
+        sky = eye.throughput * environment_radiance(trace.environments, eye.ray.d, eye.escaped)
     else:
         # -- what RadiosityIntegrator.sample sees
         hit = scene.ray_intersect_preliminary(ray, coherent=True)
@@ -249,6 +256,7 @@ def _replay_pass(
         shown = valid & (patch >= 0)
         uv = hit.prim_uv
         throughput = dr.full(mi.Float, 1.0, wavefront)
+        sky = environment_radiance(trace.environments, ray.d, ~valid)
     slots, bary = [], []
     if smooth:
         side = dr.select(front, 0, nv)
@@ -277,6 +285,7 @@ def _replay_pass(
     T = len(taps_x)
     local = base - mi.Vector2i(*(int(c) for c in crop_off))
     wsum = dr.zeros(mi.Float64, width * height)
+    bg = dr.zeros(mi.Float64, 3 * width * height) if trace.environments else None
     for dy in range(T):
         for dx in range(T):
             px, py = local.x + dx, local.y + dy
@@ -284,8 +293,14 @@ def _replay_pass(
             index = mi.UInt32(dr.select(inside, py * width + px, 0))
             w = mi.Float64(taps_x[dx] * taps_y[dy])
             dr.scatter_reduce(dr.ReduceOp.Add, wsum, w, index, inside)
-    dr.eval(local, taps_x, taps_y, slots, bary, wsum)
+            if bg is not None:  # the sky these samples see, splatted like their weight
+                for c in range(3):
+                    value = w * mi.Float64(sky[c])
+                    dr.scatter_reduce(dr.ReduceOp.Add, bg, value, index * 3 + c, inside)
+    dr.eval(local, taps_x, taps_y, slots, bary, wsum, bg)
     acc.weight += wsum.numpy()
+    if bg is not None:
+        acc.background += bg.numpy().reshape(-1, 3)
 
     # Stage 1 (numpy): group the (sample, corner) rows by footprint origin and slot; rows
     # of a group land on the same pixel for every filter tap. Footprint origins lie in
@@ -370,13 +385,15 @@ def camera_weights(
     passes = pass_counts(spp)
     keys, vals = [], []
     npix = width * height
+    background = np.zeros((npix, 3))
     bar = progress(passes, desc="camera", unit="pass", disable=not show_progress)
     for k, count in enumerate(bar):
         acc = _PixelAccumulator(npix, nslots)
         _replay_pass(scene, trace_sensor, count, seed + k, smooth, acc, tables)
-        key, val = acc.finish(count / spp)
+        key, val, sky = acc.finish(count / spp)
         keys.append(key)
         vals.append(val)
+        background += sky
     uniq, val = _reduce_sorted_runs(keys, vals)
     pix, slot = uniq // nslots, uniq % nslots
     indptr = np.zeros(npix + 1, dtype=np.int64)
@@ -397,4 +414,5 @@ def camera_weights(
         seed=seed,
         smooth=smooth,
         seconds=time.perf_counter() - t0,
+        background=background.reshape(height, width, 3) if trace.environments else None,
     )

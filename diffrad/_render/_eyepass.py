@@ -37,7 +37,7 @@ from .._core._errors import DiffradError
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, specular_shapes, transport
 from .._formfactors._tracing import OFFSET_ULPS, TraceScene, _frac, _radical_inverse
 from .._patches._mesh import Patches
-from ._shading import PatchShading, environment_radiance, environments, vertex_radiosity
+from ._shading import PatchShading, environment_radiance, vertex_radiosity
 
 _INTEGRATORS: dict[str, type] = {}
 # The back sides of two-sided patches are a second emitter mesh (area lights emit from the
@@ -187,7 +187,7 @@ def _define_integrator() -> type:
             self.max_bounces = max_bounces
             self.shading = PatchShading(patches, radiosity, smooth=smooth)
             self.faces = self.shading.faces
-            self.environments = environments(patches)
+            self.environments = patches.environments
             radiosity = np.asarray(radiosity, dtype=np.float64)
             if final_gather:
                 self._setup_gather(patches, radiosity)

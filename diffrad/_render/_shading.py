@@ -56,11 +56,6 @@ class PatchShading:
         return L
 
 
-def environments(patches: Patches) -> list:
-    """The scene's environment emitters (envmap, constant, sky): what escaping rays see."""
-    return [e for e in patches.lights if e.is_environment()]
-
-
 def environment_radiance(emitters, d, active):
     """Radiance of the environment ``emitters`` seen along directions ``d`` (Color3f)."""
     si = dr.zeros(mi.SurfaceInteraction3f, dr.width(d))

@@ -19,7 +19,7 @@ from .._formfactors._tracing import PatchSides, TraceScene, trace_mesh
 from .._patches._mesh import Patches
 from ._eyepass import choose_eye_pass, derived_scene, eye_pass_integrator
 from ._passes import render_passes, sensor_of
-from ._shading import PatchShading, environment_radiance, environments
+from ._shading import PatchShading, environment_radiance
 
 _INTEGRATORS: dict[str, type] = {}
 
@@ -41,7 +41,7 @@ def _define_integrator() -> type:
             super().__init__(mi.Properties())
             self.sides = PatchSides(patches)
             self.shading = PatchShading(patches, radiosity, smooth=smooth)
-            self.environments = environments(patches)
+            self.environments = patches.environments
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
             hit = scene.ray_intersect_preliminary(ray, coherent=True, active=active)

@@ -84,15 +84,28 @@ def test_mirror_world_gives_r_times_the_mirrored_form_factor(tmp_path):
     assert off.nnz == 0
 
 
-def test_coloured_mirror_is_refused_by_name(tmp_path):
+def test_coloured_mirror_gives_form_factors_per_channel(tmp_path):
+    """A mirror of reflectance (0.9, 0.5, 0.2): F is stored per colour channel, each R_c times
+    the mirrored offset-plate form factor (the same rays in every channel, so the channels are
+    exactly proportional up to float32 weights)."""
+    r = np.array([0.9, 0.5, 0.2])
     patches = diffrad.make_patches(
         diffrad.load_scene(_write(tmp_path, _plates() + _mirror("0.9, 0.5, 0.2")))
     )
-    with pytest.raises(DiffradError, match="'mirror': its specular reflectance .* coloured"):
-        diffrad.compute_form_factors(patches, rays=64, show_progress=False)
+    rays = 4096
+    ff = diffrad.compute_form_factors(patches, rays=rays, show_progress=False)
+    assert ff.channels == 3 and ff.values.shape == (ff.nnz, 3)
+    np.testing.assert_allclose(ff.values / r, np.repeat(ff.values[:, :1] / r[0], 3, 1), rtol=1e-6)
+    receiver = patches.shape == 0
+    to_emitter = ff.dot(np.repeat((patches.shape == 1)[:, None], 3, axis=1).astype(float))
+    f = (patches.area[receiver, None] * to_emitter[receiver]).sum(0) / patches.area[receiver].sum()
+    exact = _offset_parallel(1.0, 0.5, 1.0, 1.0, 1.0)
+    n_rays = rays * int(np.sum(receiver))
+    se = r * math.sqrt(exact * (1 - exact) / n_rays)  # binomial, scaled by R_c
+    assert np.all(np.abs(f - r * exact) <= Z * se), (f, r * exact, se)
     # Without mirror-world transport a coloured mirror is just an occluder.
-    ff = diffrad.compute_form_factors(patches, rays=64, mirror_world=False, show_progress=False)
-    assert ff.nnz == 0
+    off = diffrad.compute_form_factors(patches, rays=64, mirror_world=False, show_progress=False)
+    assert off.nnz == 0
 
 
 FURNACE_RHO, FURNACE_E = 0.5, 1.0

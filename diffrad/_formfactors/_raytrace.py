@@ -9,7 +9,8 @@ position and direction strata are decorrelated. Every ray on its own is unbiased
 
 With ``mirror_world`` (the default), a ray that hits a specular object continues through it
 (``_specular.transport``) and adds its throughput to the patch it finally reaches; without
-it, specular objects only block.
+it, specular objects only block. A coloured mirror or glass (brass, gold, tinted glass) makes
+the throughput RGB, and F is then stored per colour channel.
 """
 
 from __future__ import annotations
@@ -30,23 +31,27 @@ CHUNK_RAYS = 1 << 22  # rays traced per kernel: bounds memory at O(chunk), not O
 
 def _csr_rows(hits: np.ndarray, weights: np.ndarray | None = None):
     """Run-length encode sorted rows of hit patch ids: (row, col, count or summed weight)
-    of each non-zero."""
+    of each non-zero; ``weights`` (rows, rays) grey or (rows, rays, 3) RGB."""
     rows, rays = hits.shape
     if weights is None:
         s = np.sort(hits, axis=1).ravel()
     else:
         order = np.argsort(hits, axis=1, kind="stable")
         s = np.take_along_axis(hits, order, axis=1).ravel()
-        weights = np.take_along_axis(weights, order, axis=1).ravel()
+        if weights.ndim == 3:
+            order = order[..., None]
+        weights = np.take_along_axis(weights, order, axis=1).reshape(rows * rays, -1)
     row = np.repeat(np.arange(rows), rays)
     start = np.ones(len(s), dtype=bool)
     start[1:] = (s[1:] != s[:-1]) | (row[1:] != row[:-1])
     pos = np.flatnonzero(start)
     if weights is None:
         counts = np.diff(np.append(pos, len(s)))
+        keep = (s[pos] >= 0) & (counts > 0)
     else:
-        counts = np.add.reduceat(weights.astype(np.float64), pos)
-    keep = (s[pos] >= 0) & (counts > 0)
+        counts = np.add.reduceat(weights.astype(np.float64), pos, axis=0)
+        keep = (s[pos] >= 0) & np.any(counts > 0, axis=1)
+        counts = counts[:, 0] if counts.shape[1] == 1 else counts
     return row[pos][keep], s[pos][keep], counts[keep]
 
 
@@ -83,7 +88,9 @@ def raytrace(
             stream = dr.arange(mi.UInt32, count * rays) + dr.opaque(
                 mi.UInt32, (first * rays) % 2**32
             )
-            hit, weight = mirror_world_hits(tracer, ray, stream, seed, max_bounces, (count, rays))
+            hit, weight, _ = mirror_world_hits(
+                tracer, ray, stream, seed, max_bounces, (count, rays)
+            )
         else:
             hit = np.array(tracer.first_hit(ray), dtype=np.int32).reshape(count, rays)
             weight = None
@@ -91,4 +98,6 @@ def raytrace(
         rows.append(r + first)
         cols.append(c)
         counts.append(k)
+    if any(k.ndim == 2 for k in counts):  # a coloured mirror or glass: F per channel
+        counts = [k if k.ndim == 2 else np.repeat(k[:, None], 3, axis=1) for k in counts]
     return np.concatenate(rows), np.concatenate(cols), np.concatenate(counts) / rays

@@ -23,8 +23,8 @@ from .._core._errors import DiffradError
 from .._scene._load import Shape
 
 DEFAULT_MAX_BOUNCES = 32  # specular bounces a ray may take before it is dropped
-# A BSDF weight whose channels differ by more than this (relative) is coloured: F is one
-# scalar per patch pair, so a coloured mirror cannot be carried by it.
+# A BSDF weight whose channels differ by more than this (relative) is coloured: form factors
+# through it are then stored per colour channel (F is one scalar per patch pair otherwise).
 _GREY_TOLERANCE = 1e-5
 
 
@@ -66,15 +66,23 @@ def specular_shapes(shapes: tuple[Shape, ...], origin: np.ndarray) -> dict:
     return out
 
 
-def check_grey(tracer, bad) -> None:
-    """Raise naming the first specular object whose BSDF weight was not grey (``bad``: scene
-    shape indices from ``transport``)."""
-    worst = int(dr.max(bad)[0])  # reduced on the device: one number comes back
-    if worst >= 0:
-        sid = tracer.specular[tracer.specular_index[worst]].id
+def coloured_objects(tracer, bad) -> list[str]:
+    """Ids of the specular objects whose BSDF weight was not grey (``bad``: scene shape
+    indices from ``transport``); reduced on the device, so one number comes back if none."""
+    if int(dr.max(bad)[0]) < 0:
+        return []
+    hit = np.unique(np.array(bad, dtype=np.int64))
+    return [tracer.specular[tracer.specular_index[k]].id for k in hit[hit >= 0]]
+
+
+def check_grey(tracer, bad, what: str = "this pass") -> None:
+    """Raise naming the first specular object whose BSDF weight was not grey, for passes that
+    carry one number per sample (camera weights)."""
+    coloured = coloured_objects(tracer, bad)
+    if coloured:
         raise DiffradError(
-            f"shape {sid!r}: its specular reflectance or transmittance is coloured; "
-            "mirror-world transport carries grey weights only (use --no-mirror-world)"
+            f"shape {coloured[0]!r}: its specular reflectance or transmittance is coloured; "
+            f"{what} carries grey weights only"
         )
 
 
@@ -110,13 +118,17 @@ def check_max_bounces(max_bounces) -> None:
 
 
 def mirror_world_hits(tracer, ray, stream, seed: int, max_bounces: int, shape):
-    """Form-factor rays through the mirror world, on the host: (patch ids, grey weights),
-    each reshaped to ``shape``. ``stream`` is each ray's global raytrace index, so that
-    stored (``raytrace``) and shot (``progressive``) form factors use the same rays."""
+    """Form-factor rays through the mirror world, on the host: (patch ids reshaped to
+    ``shape``, weights, coloured). The weights are grey, ``shape``, unless a coloured mirror
+    or glass was met (``coloured`` True): then ``shape + (3,)``, RGB. ``stream`` is each ray's
+    global raytrace index, so that stored (``raytrace``) and shot (``progressive``) form
+    factors use the same rays."""
     out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
-    check_grey(tracer, out.bad)
     hit = np.array(out.patch, dtype=np.int64).reshape(shape)
-    return hit, np.array(out.weight.x, dtype=np.float64).reshape(shape)
+    if not coloured_objects(tracer, out.bad):
+        return hit, np.array(out.weight.x, dtype=np.float64).reshape(shape), False
+    rgb = np.array(out.weight, dtype=np.float64)  # (3, rays)
+    return hit, np.moveaxis(rgb.reshape((3, *shape)), 0, -1), True
 
 
 def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=True):

@@ -242,7 +242,7 @@ def _replay_pass(
     if trace.specular:
         # -- what EyePassIntegrator.sample sees: its random stream, then the specular chain
         eye = transport(trace, ray, eye_rng(sampler, wavefront), DEFAULT_MAX_BOUNCES)
-        check_grey(trace, eye.bad)
+        check_grey(trace, eye.bad, "the camera weights of diffrad fit")
         tri, front, patch, uv = eye.tri, eye.front, eye.patch, eye.uv
         shown = patch >= 0
         throughput = eye.weight.x

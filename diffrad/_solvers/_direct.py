@@ -22,6 +22,8 @@ def direct(patches: Patches, ff: FormFactors) -> np.ndarray:
     F = ff.to_dense()
     eye = np.eye(ff.n)
     out = np.empty((ff.n, 3))
-    for c in range(3):  # one LU per colour channel: rho differs per channel
+    for c in range(3):  # one LU per colour channel: rho (and a coloured F) differ per channel
+        if c and ff.channels == 3:
+            F = ff.to_dense(c)
         out[:, c] = np.linalg.solve(eye - patches.reflectance[:, c, None] * F, patches.source[:, c])
     return out

@@ -294,22 +294,26 @@ def progressive(
             r = dr.arange(mi.UInt32, k * rays)
             shooter = dr.gather(mi.UInt32, mi.UInt32(ids.astype(np.uint32)), r // rays)
             stream = shooter * rays + r % rays
-            hit, weight = mirror_world_hits(tracer, ray, stream, seed, max_bounces, (k, rays))
+            hit, weight, _ = mirror_world_hits(
+                tracer, ray, stream, seed, max_bounces, (k, rays)
+            )
         else:
             hit = np.array(tracer.first_hit(ray), dtype=np.int64).reshape(k, rays)
             weight = (hit >= 0).astype(np.float64)
+        # (k, rays, 1) grey or (k, rays, 3) RGB ray weights (coloured mirrors or glass).
+        weight = weight if weight.ndim == 3 else weight[..., None]
         valid = hit >= 0
         target = np.where(valid, hit, 0)
         amount = dB[ids].copy()
         if mode == "gather":  # rho_i sum_j F_ij dB_j from the shooter's own rays
-            gathered = (dB[target] * weight[..., None]).sum(axis=1) / rays
+            gathered = (dB[target] * weight).sum(axis=1) / rays
             amount += rho[ids] * gathered
         elif mode == "ambient":
             amount += rho[ids] * ambient_term()
         dB[ids] -= amount
         per_ray = area[ids, None] * amount / rays  # (k, 3) power carried by each ray
-        hits_per_shooter = weight.sum(axis=1)
-        escape[ids] = 1.0 - hits_per_shooter / rays
+        hits_per_shooter = weight.sum(axis=1)  # (k, 1) or (k, 3)
+        escape[ids] = 1.0 - hits_per_shooter.mean(axis=1) / rays
         has_shot[ids] = True
         # Incident power per receiver: rays of the batch summed per distinct receiver u, so
         # that only the rows that change are touched (O(k rays) plus O(n) integer passes).
@@ -319,12 +323,15 @@ def progressive(
         u = np.flatnonzero(np.bincount(receivers, minlength=n))
         slot = np.searchsorted(u, receivers)
         incident = np.stack(
-            [np.bincount(slot, per_ray[owner, c] * w, minlength=len(u)) for c in range(3)],
+            [
+                np.bincount(slot, per_ray[owner, c] * w[:, min(c, w.shape[1] - 1)], len(u))
+                for c in range(3)
+            ],
             axis=1,
         )
         H[u] += incident
         shot_power += per_ray.sum(axis=0) * rays
-        escaped += ((rays - hits_per_shooter)[:, None] * per_ray).sum(axis=0)
+        escaped += ((rays - hits_per_shooter) * per_ray).sum(axis=0)
         gain = rho[u] * incident / area[u, None]
         B[u] += gain
         dB[u] += gain

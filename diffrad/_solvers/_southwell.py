@@ -75,10 +75,18 @@ class SouthwellSolution(Solution):
     history_seconds: tuple[float, ...] = ()
 
 
+def _reciprocal_values(patches: Patches, ff: FormFactors) -> np.ndarray:
+    """A_i F_ij / A_j for every stored entry (per channel for a coloured F)."""
+    a, b = patches.area[ff.rows], patches.area[ff.indices]
+    if ff.channels == 3:
+        a, b = a[:, None], b[:, None]
+    return ff.values * a / b
+
+
 def reciprocal_form_factors(patches: Patches, ff: FormFactors) -> FormFactors:
     """F' = A^-1 F^T A, F'_ji = A_i F_ij / A_j: the matrix that shooting from the stored rows
     uses. Equal to F where F is exactly reciprocal; the same structure transposed."""
-    scaled = ff.values * patches.area[ff.rows] / patches.area[ff.indices]
+    scaled = _reciprocal_values(patches, ff)
     options = {**ff.options, "reciprocal": True}
     return FormFactors.from_entries(
         ff.n, ff.indices, ff.rows, scaled, method=ff.method, options=options
@@ -102,14 +110,14 @@ def _check(patches: Patches, ff: FormFactors, tol, max_iter, block, columns, rec
 
 def _column_structure(patches: Patches, ff: FormFactors, columns: str):
     """(indptr, cols, vals): row i lists the j with C_ij = F_ji, the coefficients of r_j's
-    update when patch i is relaxed."""
+    update when patch i is relaxed; vals (nnz, 1), or (nnz, 3) for a coloured F."""
     if columns == "reciprocity":
-        vals = ff.values * patches.area[ff.rows] / patches.area[ff.indices]
-        return ff.indptr, ff.indices.astype(np.int64), vals
+        vals = _reciprocal_values(patches, ff)
+        return ff.indptr, ff.indices.astype(np.int64), vals.reshape(ff.nnz, -1)
     t = FormFactors.from_entries(
         ff.n, ff.indices, ff.rows, ff.values, method=ff.method, options=ff.options
     )
-    return t.indptr, t.indices.astype(np.int64), t.values
+    return t.indptr, t.indices.astype(np.int64), t.values.reshape(t.nnz, -1)
 
 
 def southwell(
@@ -141,9 +149,12 @@ def southwell(
     E = np.asarray(patches.source, dtype=np.float64)
     area = np.asarray(patches.area, dtype=np.float64)
     rows = np.repeat(np.arange(n), np.diff(indptr))
-    diag = np.bincount(rows[cols == rows], cvals[cols == rows], minlength=n)
-    relax = 1.0 / (1.0 - rho * diag[:, None])  # 1 when F_ii = 0 (planar patches): exact
-    coef = rho[cols] * cvals[:, None]  # (nnz, 3): rho_j C_ij
+    own = cols == rows
+    diag = np.stack(
+        [np.bincount(rows[own], cvals[own, c], minlength=n) for c in range(cvals.shape[1])], 1
+    )
+    relax = 1.0 / (1.0 - rho * diag)  # 1 when F_ii = 0 (planar patches): exact
+    coef = rho[cols] * cvals  # (nnz, 3): rho_j C_ij
     row_len = np.diff(indptr)
     nnz = max(int(indptr[-1]), 1)
 

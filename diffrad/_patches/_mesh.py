@@ -47,6 +47,9 @@ class Patches:
     # the patches as direct irradiance, traced by shadow rays before the solve.
     lights: tuple = ()
     irradiance: np.ndarray | None = None  # (n, 3) W/m^2 from ``lights``, once traced
+    # Shapes whose BSDF was split: (shape index, BSDF). Their diffuse lobe is the patches'
+    # reflectance; the eye pass traces the rest (coating, gloss) with Mitsuba's path tracer.
+    glossy: tuple = ()
 
     @property
     def source(self) -> np.ndarray:

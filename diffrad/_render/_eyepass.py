@@ -37,6 +37,7 @@ from .._core._errors import DiffradError
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, specular_shapes, transport
 from .._formfactors._tracing import OFFSET_ULPS, TraceScene, _frac, _radical_inverse
 from .._patches._mesh import Patches
+from ._gloss import non_diffuse
 from ._shading import PatchShading, environment_radiance, vertex_radiosity
 
 _INTEGRATORS: dict[str, type] = {}
@@ -46,9 +47,10 @@ _INTEGRATORS: dict[str, type] = {}
 BACK_OFFSET_ULPS = 256.0
 
 
-def _emitter_mesh(name, v, f, texels_v):
-    """A black diffuse mesh emitting the per-vertex radiance ``texels_v`` (T, 3, 3) of its
-    triangles through a bitmap texture of 2 x 2 texel blocks (module docstring)."""
+def _emitter_mesh(name, v, f, texels_v, bsdf=None):
+    """A mesh emitting the per-vertex radiance ``texels_v`` (T, 3, 3) of its triangles through
+    a bitmap texture of 2 x 2 texel blocks (module docstring); black diffuse unless ``bsdf``
+    (the non-diffuse part of a split BSDF) is given."""
     t = len(f)
     cols = max(1, math.ceil(math.sqrt(t)))
     rows = math.ceil(t / cols)
@@ -67,7 +69,7 @@ def _emitter_mesh(name, v, f, texels_v):
     uv[..., 1] = (by[:, None] + corners[None, :, 1] + 0.5) / height
     # Mitsuba's bitmap puts row 0 at v = 0 (no flip for a raw TensorXf).
     props = mi.Properties()
-    props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": 0.0})
+    props["bsdf"] = bsdf or mi.load_dict({"type": "diffuse", "reflectance": 0.0})
     props["emitter"] = mi.load_dict(
         {
             "type": "area",
@@ -103,7 +105,15 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
         flat = radiosity / math.pi
         front_vals = np.repeat(flat[patches.tri_front][:, None], 3, axis=1)
         back_vals = np.repeat(flat[np.maximum(patches.tri_back, 0)][:, None], 3, axis=1)
-    entries = {"patches": _emitter_mesh("patches", patches.vertices, faces, front_vals)}
+    # One mesh per shape whose BSDF was split (it keeps its non-diffuse lobes), one for the rest.
+    groups = [(None, ~np.isin(patches.tri_shape, [k for k, _ in patches.glossy]))]
+    groups += [(non_diffuse(b), patches.tri_shape == k) for k, b in patches.glossy]
+    entries = {}
+    for g, (bsdf, tris) in enumerate(groups):
+        if tris.any():
+            name = f"patches_{g}"
+            entries[name] = _emitter_mesh(name, patches.vertices, faces[tris], front_vals[tris],
+                                          bsdf)  # fmt: skip
     two = patches.tri_back >= 0
     if two.any():
         tri = patches.vertices[faces]
@@ -117,9 +127,12 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
         shift = BACK_OFFSET_ULPS * float(np.spacing(np.float32(extent)))
         back_v = patches.vertices - shift * normal_v
         # Reversed winding: the back side's front, so the area light emits from it.
-        back_f = faces[two][:, ::-1]
-        vals = back_vals[two][:, ::-1]
-        entries["patches_back"] = _emitter_mesh("patches_back", back_v, back_f, vals)
+        for g, (bsdf, tris) in enumerate(groups):
+            sel = two & tris
+            if sel.any():
+                name = f"patches_back_{g}"
+                entries[name] = _emitter_mesh(name, back_v, faces[sel][:, ::-1],
+                                              back_vals[sel][:, ::-1], bsdf)  # fmt: skip
     entries.update(specular_shapes(patches.specular, np.zeros(3)))
     # The other emitters light rough and glossy objects and are seen through them.
     entries.update({f"light_{k}": e for k, e in enumerate(patches.lights)})
@@ -141,7 +154,8 @@ def choose_eye_pass(patches: Patches, eye_pass: str, final_gather: int) -> str:
         return eye_pass
     lobes = int(mi.BSDFFlags.Glossy | mi.BSDFFlags.Diffuse)
     rough = any(int(s.bsdf.flags()) & lobes for s in patches.specular)
-    return "mitsuba" if rough and not final_gather else "diffrad"
+    # A split BSDF's coating (glossy or delta) is only traced by Mitsuba's path tracer.
+    return "mitsuba" if (rough or patches.glossy) and not final_gather else "diffrad"
 
 
 def eye_pass_integrator(

@@ -17,7 +17,7 @@ SOLUTION_FILE = "solution.npz"
 _FORMAT = 2  # 2: specular object ids
 # Mitsuba objects are not stored: specular objects (their BSDFs) and non-area emitters are
 # re-read from the scene file (``diffrad render`` loads it anyway).
-_MITSUBA_FIELDS = ("specular", "lights")
+_MITSUBA_FIELDS = ("specular", "lights", "glossy")
 
 
 def _saved_fields():

@@ -37,7 +37,7 @@ def test_high_reflectance_converges_in_log_tol_over_log_rho(tmp_path, rho):
     patches, ff = _load(tmp_path, _closed_box(rho, 1.0), max_edge=1.0)
     assert np.all(ff.row_sums() == 1.0)  # closed: every one of the 64 rays per patch hits
     tol = 1e-6
-    sol = diffrad.solve(patches, ff, tol=tol, max_iter=50_000, precision="float64")
+    sol = diffrad.solve(patches, ff, method="jacobi", tol=tol, max_iter=50_000, precision="float64")
     assert sol.status == "converged"
     # Furnace: B_k = E (1 + rho + ... + rho^k), so the update max|B_k+1 - B_k| / E = rho^(k+1)
     # and Jacobi stops after exactly ceil(ln tol / ln rho) iterations, i.e. ~ ln(1/tol)/(1-rho).
@@ -52,7 +52,7 @@ def test_high_reflectance_converges_in_log_tol_over_log_rho(tmp_path, rho):
 def test_reflectance_above_0999_warns(tmp_path):
     patches, ff = _load(tmp_path, _closed_box(0.9995, 1.0), max_edge=1.0)
     with pytest.warns(UserWarning, match="0.9995 > 0.999"):
-        sol = diffrad.solve(patches, ff, max_iter=10)
+        sol = diffrad.solve(patches, ff, method="jacobi", max_iter=10)
     assert sol.status == "max_iter"  # stops at the cap instead of hanging
     import warnings
 
@@ -62,9 +62,11 @@ def test_reflectance_above_0999_warns(tmp_path):
         diffrad.solve(patches, ff)
 
 
-def test_reflectance_one_is_refused(tmp_path):
-    with pytest.raises(DiffradError, match=r"'box': reflectance .* outside \[0, 1\)"):
-        _load(tmp_path, _closed_box(1.0, 1.0), max_edge=1.0)
+def test_reflectance_above_one_is_refused(tmp_path):
+    # Reflectance 1 is accepted on loading (whether the system has a solution is decided on
+    # F: _solvers/_convergence.py); above 1 is not physical (Mitsuba refuses an RGB one).
+    with pytest.raises(DiffradError, match=r"scene.xml: .*reflectance .*\[0, 1\]"):
+        _load(tmp_path, _closed_box(1.01, 1.0), max_edge=1.0)
 
 
 def test_no_emission_gives_zeros(tmp_path):
@@ -83,7 +85,7 @@ def test_emission_dynamic_range_1e6_to_1e3(tmp_path):
         rho, 1e-3 / math.pi, '<translate x="10"/>', sid="dim"
     )
     patches, ff = _load(tmp_path, body, max_edge=1.0)
-    sol = diffrad.solve(patches, ff, tol=1e-6)
+    sol = diffrad.solve(patches, ff, method="jacobi", tol=1e-6)
     bright = patches.shape == 0
     # Both rooms converge like rho^k, so the stopping rule (relative to max E = 1e6) leaves
     # each with relative error <= tol / (1 - rho); float32 adds ~ iterations * eps32.
@@ -124,7 +126,7 @@ def test_patch_areas_from_1e8_to_1e4_in_one_scene(tmp_path):
     mu = 2 * 4096 / patches.area[room].min() * ulp * edges
     lost = room.sum() * 4096 - rows[room].sum() * 4096
     assert lost <= mu + 5 * math.sqrt(mu), (lost, mu)
-    sol = diffrad.solve(patches, ff, precision="float64")
+    sol = diffrad.solve(patches, ff, method="jacobi", precision="float64")
     # Jacobi's tail after stopping at tol 1e-6 is <= 1e-6 * B (see the test above).
     exact = patches.emission / (1 - patches.reflectance)
     np.testing.assert_allclose(sol.radiosity, exact, rtol=1e-6)
@@ -179,8 +181,8 @@ def test_far_from_origin_gives_the_same_answer(tmp_path, cornell_path):
     np.testing.assert_array_equal(f_far.indptr, f_here.indptr)
     np.testing.assert_array_equal(f_far.indices, f_here.indices)
     np.testing.assert_array_equal(f_far.values, f_here.values)
-    b_far = diffrad.solve(far, f_far).radiosity
-    b_here = diffrad.solve(here, f_here).radiosity
+    b_far = diffrad.solve(far, f_far, method="jacobi").radiosity
+    b_here = diffrad.solve(here, f_here, method="jacobi").radiosity
     # The solve adds each row with atomic scatter-adds on two threads, in varying order:
     # each row sum may round differently, by at most (row length) * eps32 relative, and the
     # differences propagate through the iteration with gain <= 1 / (1 - rho_max).
@@ -192,8 +194,8 @@ def test_far_from_origin_gives_the_same_answer(tmp_path, cornell_path):
 def test_float32_and_float64_solutions_agree(cornell_path):
     patches = diffrad.make_patches(diffrad.load_scene(cornell_path), max_edge=0.5)
     ff = diffrad.compute_form_factors(patches, rays=256, show_progress=False)
-    b32 = diffrad.solve(patches, ff, precision="float32", tol=1e-7)
-    b64 = diffrad.solve(patches, ff, precision="float64", tol=1e-7)
+    b32 = diffrad.solve(patches, ff, method="jacobi", precision="float32", tol=1e-7)
+    b64 = diffrad.solve(patches, ff, method="jacobi", precision="float64", tol=1e-7)
     # Each Jacobi sweep rounds once per term in float32; errors contract by rho_max per
     # sweep, so the steady-state difference is about eps32 * max|B| / (1 - rho_max) (x4 for
     # the row sums' accumulation), plus both solvers' tol-level truncation.

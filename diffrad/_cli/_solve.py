@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import warnings
 
 from .._core import _imageio as io
@@ -15,7 +16,8 @@ from .._render._view import render
 from .._scene._load import load_scene
 from .._solvers._progressive import progressive
 from .._solvers._saved import SOLUTION_FILE, save_solution
-from .._solvers._solve import solve
+from .._solvers._solution import DEFAULT_MAX_ITER
+from .._solvers._solve import SOLVERS, solve
 from ._common import (
     Timer,
     add_cache_options,
@@ -36,6 +38,8 @@ from ._common import (
 from ._presets import quality
 from ._report import solve_report
 
+EXIT_UNCONVERGED = 3  # the solve missed --tol within the derived iteration limit
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
@@ -52,11 +56,13 @@ def add_parser(sub) -> None:
     add_run_options(p)
     p.add_argument(
         "--solver",
-        default="jacobi",
-        choices=("jacobi", "gauss-seidel", "direct", "southwell", "progressive"),
-        help="jacobi (default), block gauss-seidel, direct (dense float64, small scenes), "
-        "southwell (relax the largest residual), or progressive (shooting, form factors "
-        "traced on the fly: O(n) memory)",
+        default="auto",
+        choices=SOLVERS,
+        help="auto (default: jacobi at low reflectance, else bicgstab), jacobi, block "
+        "gauss-seidel, direct (dense float64, small scenes), bicgstab (Krylov, F as stored), "
+        "cg (conjugate gradients on the symmetrised F: a different system), southwell (relax "
+        "the largest residual), or progressive (shooting, form factors traced on the fly: "
+        "O(n) memory)",
     )
     p.add_argument(
         "--frames",
@@ -84,14 +90,16 @@ def add_parser(sub) -> None:
         type=positive_float,
         default=1e-6,
         metavar="T",
-        help="stop at relative residual max|B_new - B| / max|E| <= T (default: 1e-6)",
+        help="stop at relative residual max|S - (I - rho F) B| / max|S| <= T (jacobi, "
+        "gauss-seidel: of the previous iterate, max|B_new - B| / max|S|) (default: 1e-6)",
     )
     p.add_argument(
         "--max-iter",
         type=positive_int,
-        default=1000,
+        default=None,
         metavar="K",
-        help="iteration cap (default: 1000)",
+        help="iteration cap; an unconverged solve then warns and exits 0 (default: derived "
+        f"from the scene's reflectance; a solve that misses --tol exits {EXIT_UNCONVERGED})",
     )
     p.add_argument(
         "--precision",
@@ -176,7 +184,8 @@ def run(args) -> int:
         overshoot = {"none": False, "gather": "gather", "ambient": "ambient"}[args.overshoot]
         ff = None
         solution = timer.stage(
-            "solve", progressive, patches, tol=args.tol, max_shots=args.max_iter * patches.n,
+            "solve", progressive, patches, tol=args.tol,
+            max_shots=(args.max_iter or DEFAULT_MAX_ITER) * patches.n,
             rays=args.rays, seed=args.seed, overshoot=overshoot, ambient=ambient,
             frames=args.frames, callback=shot_frame if args.frames else None,
             mirror_world=not args.no_mirror_world, show_progress=show,
@@ -190,14 +199,19 @@ def run(args) -> int:
             frames=args.frames,
             callback=(lambda k, b: write_frame(f"iteration_{k:05d}", b)) if args.frames else None,
         )  # fmt: skip
+    unconverged = None
     if solution.status == "no_emission":
         warnings.warn("the scene emits nothing: the radiosity is zero everywhere", stacklevel=1)
     elif solution.status != "converged":
-        warnings.warn(
-            f"{args.solver} stopped at --max-iter {args.max_iter} with relative residual "
-            f"{solution.residual:.3g} > --tol {args.tol}",
-            stacklevel=1,
+        # The residual of the system solved (cg: the symmetrised one), as the stopping rule.
+        reached = getattr(solution, "system_residual", solution.residual)
+        why = "at --max-iter" if solution.status == "max_iter" else f"({solution.status})"
+        unconverged = (
+            f"{solution.method} stopped {why} after {solution.iterations} iterations with "
+            f"relative residual {reached:.3g} > --tol {args.tol:g}"
         )
+        if args.max_iter is not None:
+            warnings.warn(unconverged, stacklevel=1)
     os.makedirs(out, exist_ok=True)
     if not args.no_render:
         image = timer.stage(
@@ -235,4 +249,11 @@ def run(args) -> int:
         )
         for key, path in files.items():
             print(f"  {key:8s} {path}")
+    if unconverged is not None and args.max_iter is None:
+        print(
+            f"diffrad: {unconverged}; the outputs in {out} are unconverged (give --max-iter "
+            "to accept them)",
+            file=sys.stderr,
+        )
+        return EXIT_UNCONVERGED
     return 0

@@ -12,8 +12,16 @@
 
 Forward mode (``jvp``, ``linearize``, ``jacfwd``) and reverse mode (``vjp``, ``grad``)
 both work, so optimistix's Gauss-Newton and Levenberg-Marquardt (forward-mode Jacobians)
-and BFGS (reverse-mode gradients) run unchanged. ``setup()`` turns on float64 in JAX; it is
-called when a bridge is built, never when diffrad is imported.
+and BFGS (reverse-mode gradients) run unchanged. The Dr.Jit solver is Jacobi by default or
+BiCGSTAB (``solver="bicgstab"``), on the primal and the transposed system alike.
+
+``setup()`` turns on float64 in JAX and JAX's persistent compilation cache in
+``jax_cache_dir()`` ($XDG_CACHE_HOME/diffrad/jax, else ~/.cache/diffrad/jax), so a second
+process reuses compiled XLA programs instead of compiling them again (all but those that
+contain the Dr.Jit callback, which JAX does not persist);
+``DIFFRAD_JAX_CACHE=0`` switches that off, and a cache directory the user configured for JAX
+(``JAX_COMPILATION_CACHE_DIR``) is kept. It is called when a bridge is built, never when
+diffrad is imported.
 
 ``JaxCamera`` is the pixel map ``image = P B`` of ``diffrad._render._camera.CameraWeights`` in JAX,
 and ``JaxModel`` the whole forward model from per-shape emission / reflectance to images.
@@ -21,6 +29,7 @@ and ``JaxModel`` the whole forward model from per-shape emission / reflectance t
 
 from __future__ import annotations
 
+import os
 import threading
 
 import equinox as eqx
@@ -31,23 +40,79 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._formfactors._matrix import FormFactors
 from .._render._camera import CameraWeights
-from .._solvers._operator import DEFAULT_MAX_ITER, RadiosityOperator, SolveStats
+from .._solvers._operator import (
+    DEFAULT_MAX_ITER,
+    OPERATOR_METHODS,
+    RadiosityOperator,
+    SolveStats,
+)
 from ._shapes import ShapeMap
+
+JAX_CACHE_ENV = "DIFFRAD_JAX_CACHE"  # "0": no persistent compilation cache
+# Every program is cached whatever its compile time (JAX's default, 1 s, keeps none of the
+# fit's: 30 programs of 5 ms to 1.4 s) and size. JAX never writes programs that hold a host
+# callback, which the two largest do (the optimiser's loop and the residual Jacobian call the
+# Dr.Jit solve through pure_callback): measured on a small fit, the cache saves 0.6 s of 2.4 s
+# of XLA compilation in a second process (docs/benchmarks/krylov.md).
+JAX_CACHE_MIN_COMPILE_SECONDS = 0.0
+_cache_dir_set: str | None = None  # the directory setup() gave JAX, if any
+
+
+def jax_cache_dir() -> str | None:
+    """Where JAX's compiled programs are cached: $XDG_CACHE_HOME/diffrad/jax (else
+    ~/.cache/diffrad/jax), or None when ``DIFFRAD_JAX_CACHE=0``."""
+    if os.environ.get(JAX_CACHE_ENV, "1").strip() == "0":
+        return None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "diffrad", "jax")
+
+
+def _setup_compilation_cache() -> None:
+    global _cache_dir_set
+    from jax.experimental.compilation_cache import compilation_cache
+
+    current = jax.config.jax_compilation_cache_dir
+    if current is not None and current != _cache_dir_set:
+        return  # the user's own JAX cache directory
+    wanted = jax_cache_dir()
+    if wanted == current:
+        return
+    if wanted is None:
+        jax.config.update("jax_compilation_cache_dir", None)
+    else:
+        try:
+            os.makedirs(wanted, exist_ok=True)
+        except OSError:
+            return  # an unwritable cache directory: compile as before
+        jax.config.update("jax_compilation_cache_dir", wanted)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                          JAX_CACHE_MIN_COMPILE_SECONDS)  # fmt: skip
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    _cache_dir_set = wanted
+    # JAX decides once per process whether to use the cache: let it decide again.
+    compilation_cache.reset_cache()
 
 
 def setup() -> None:
-    """Float64 on the JAX side (the Dr.Jit solves run in float64 too)."""
+    """Float64 on the JAX side (the Dr.Jit solves run in float64 too), and the persistent
+    compilation cache (module docstring)."""
     jax.config.update("jax_enable_x64", True)
+    _setup_compilation_cache()
 
 
 class HostSolver:
-    """The Dr.Jit side of the bridge: numpy in, batched Jacobi in Dr.Jit, numpy out.
+    """The Dr.Jit side of the bridge: numpy in, batched Jacobi or BiCGSTAB (``method``) in
+    Dr.Jit, numpy out.
 
     Hashed by identity (a static field of ``JaxRadiosity``); records every solve."""
 
-    def __init__(self, ff: FormFactors, *, tol: float, max_iter: int, precision: str):
+    def __init__(
+        self, ff: FormFactors, *, tol: float, max_iter: int, precision: str, method="jacobi"
+    ):
+        if method not in OPERATOR_METHODS:
+            raise DiffradError(f"solver {method!r}: choose one of {', '.join(OPERATOR_METHODS)}")
         self.n = ff.n
-        self.tol, self.max_iter = tol, max_iter
+        self.tol, self.max_iter, self.method = tol, max_iter, method
         self.operator = RadiosityOperator(ff, precision=precision)
         self.lock = threading.Lock()  # XLA may run host callbacks on its own threads
         self.solves: list[SolveStats] = []
@@ -87,6 +152,7 @@ class HostSolver:
                 tol=self.tol,
                 max_iter=self.max_iter,
                 batch=packed,
+                method=self.method,
             )
             x = np.asarray(x.numpy(), dtype=np.float64).T.reshape(packed, n, 3)
             self.solves.append(stats)
@@ -135,12 +201,13 @@ class JaxRadiosity(eqx.Module):
         tol: float = 1e-12,
         max_iter: int = DEFAULT_MAX_ITER,
         precision: str = "float64",
+        solver: str = "jacobi",
     ):
         setup()
         self.rows = jnp.asarray(ff.rows, dtype=jnp.int32)
         self.cols = jnp.asarray(ff.indices, dtype=jnp.int32)
         self.vals = jnp.asarray(ff.values, dtype=jnp.float64)
-        self.host = HostSolver(ff, tol=tol, max_iter=max_iter, precision=precision)
+        self.host = HostSolver(ff, tol=tol, max_iter=max_iter, precision=precision, method=solver)
 
     @property
     def n(self) -> int:

@@ -1,12 +1,18 @@
 """The radiosity operator: F as Dr.Jit CSR arrays, with the one sparse product and the one
-Jacobi iteration that every Dr.Jit solve uses (the forward Jacobi and block Gauss-Seidel
-solves, and the tangent and adjoint solves of ``diffrad._inverse``).
+Jacobi iteration that every Dr.Jit solve uses (the forward Jacobi, block Gauss-Seidel and
+Krylov solves, and the tangent and adjoint solves of ``diffrad._inverse``).
 
 ``RadiosityOperator.solve`` solves (I - diag(rho) F) x = rhs, or its transpose, batched over
-right-hand sides: x <- rhs + rho * (F x), resp. x <- rhs + F^T (rho * x), from x = rhs.
-F^T diag(rho) has the spectrum of diag(rho) F, so its spectral radius is < 1 and the
-transposed iteration converges too; unlike the primal one its max-norm need not decrease
-monotonically (columns of F may sum to more than 1).
+right-hand sides, by Jacobi (``method="jacobi"``): x <- rhs + rho * (F x), resp.
+x <- rhs + F^T (rho * x), from x = rhs. F^T diag(rho) has the spectrum of diag(rho) F, so its
+spectral radius is < 1 and the transposed iteration converges too; unlike the primal one its
+max-norm need not decrease monotonically (columns of F may sum to more than 1). Or by
+BiCGSTAB (``method="bicgstab"``, ``_krylov``) on the same primal or transposed system.
+
+``RadiosityOperator(ff, area=A)`` holds the symmetrised F~ = A^-1 (A F + (A F)^T) / 2 instead
+of F (for ``cg``): its entries are F's and those of A^-1 F^T A, each halved, without merging
+the pairs that appear twice (the scatter-add sums them), so it has 2 nnz entries and no CSR
+row pointer.
 """
 
 from __future__ import annotations
@@ -21,10 +27,12 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._formfactors._matrix import FormFactors
+from ._krylov import krylov
 
 PRECISIONS = ("float32", "float64")
 DEFAULT_TOL = {"float32": 1e-6, "float64": 1e-12}  # of the tangent and adjoint solves
 DEFAULT_MAX_ITER = 10_000  # of the tangent and adjoint solves
+OPERATOR_METHODS = ("jacobi", "bicgstab")  # of the tangent and adjoint solves
 
 
 def array_types(precision: str, channels: int = 3):
@@ -39,14 +47,16 @@ def array_types(precision: str, channels: int = 3):
 
 @dataclass(frozen=True)
 class SolveStats:
-    """How a (batched) Jacobi solve ended. ``delta``: the largest relative update
-    max|x_new - x| / max|rhs| over the batch at the last iteration."""
+    """How a (batched) solve ended. ``delta``: Jacobi's largest relative update
+    max|x_new - x| / max|rhs| over the batch at the last iteration (the residual of the
+    iterate before it); BiCGSTAB's largest true relative residual max|rhs - A x| / max|rhs|."""
 
     iterations: int
     delta: float
-    status: str  # "converged", "max_iter" or "zero" (all right-hand sides are zero)
+    status: str  # "converged", "max_iter", "stagnated" or "zero" (all right-hand sides zero)
     transpose: bool
     batch: int
+    method: str = "jacobi"
 
     @property
     def converged(self) -> bool:
@@ -83,17 +93,48 @@ class RadiosityOperator:
     factors, in float32 or float64, for three colour channels or one (a grey scene).
     Vectors are values (``Value``) of width ``batch * n``."""
 
-    def __init__(self, ff: FormFactors, *, precision: str = "float64", channels: int = 3):
+    def __init__(
+        self,
+        ff: FormFactors,
+        *,
+        precision: str = "float64",
+        channels: int = 3,
+        area: np.ndarray | None = None,
+    ):
         self.Float, self.Value, self.UInt32 = array_types(precision, channels)
         self.precision = precision
         self.channels = channels
         self.n = ff.n
-        self.nnz = ff.nnz
-        self.indptr = ff.indptr
-        self.rows = self.UInt32(ff.rows.astype(np.uint32))
-        self.cols = self.UInt32(ff.indices.astype(np.uint32))
-        self.vals = self.Float(ff.values)
+        rows, cols, vals = ff.rows, ff.indices, ff.values
+        if area is None:
+            self.system = "stored"
+            self.indptr = ff.indptr
+        else:
+            area = np.asarray(area, dtype=np.float64)
+            if area.shape != (ff.n,) or not np.all(area > 0):
+                raise DiffradError(f"area: expected {ff.n} positive patch areas")
+            self.system = "symmetrised"
+            self.indptr = None  # not CSR: F's entries, then those of A^-1 F^T A
+            rows, cols = np.concatenate([rows, cols]), np.concatenate([cols, rows])
+            vals = 0.5 * np.concatenate([vals, vals * area[ff.rows] / area[ff.indices]])
+        self.nnz = len(vals)
+        self._values = vals  # host float64 values, for another precision of the same matrix
+        self.rows = self.UInt32(rows.astype(np.uint32))
+        self.cols = self.UInt32(cols.astype(np.uint32))
+        self.vals = self.Float(vals)
         dr.eval(self.rows, self.cols, self.vals)
+
+    def with_precision(self, precision: str) -> RadiosityOperator:
+        """The same matrix in ``precision`` (sharing the index arrays)."""
+        if precision == self.precision:
+            return self
+        other = object.__new__(RadiosityOperator)
+        other.__dict__.update(self.__dict__)
+        other.Float, other.Value, other.UInt32 = array_types(precision, self.channels)
+        other.precision = precision
+        other.vals = other.Float(self._values)
+        dr.eval(other.vals)
+        return other
 
     @property
     def Array3(self):  # noqa: N802 (a type)
@@ -164,19 +205,32 @@ class RadiosityOperator:
         tol: float | None = None,
         max_iter: int = DEFAULT_MAX_ITER,
         batch: int = 1,
+        method: str = "jacobi",
     ):
         """x with (I - diag(rho) F) x = rhs, or (I - diag(rho) F)^T x = rhs (``transpose``).
 
-        Jacobi (``iterate``) until max|x_new - x| <= tol * max|rhs| (max over patches) for
-        every vector of the batch and every channel (the channels are independent systems).
+        ``method="jacobi"`` (``iterate``) until max|x_new - x| <= tol * max|rhs| (max over
+        patches) for every vector of the batch and every channel (the channels are
+        independent systems); ``method="bicgstab"`` (``_krylov``) until the true residual
+        max|rhs - A x| <= tol * max|rhs| for each of them, in this operator's precision.
         Returns (x, SolveStats). Inputs are detached: this is the primal solver, not an AD
         operation.
         """
         tol = DEFAULT_TOL[self.precision] if tol is None else tol
+        if method not in OPERATOR_METHODS:
+            raise DiffradError(f"method {method!r}: choose one of {', '.join(OPERATOR_METHODS)}")
         if not (tol > 0):
             raise DiffradError(f"tol {tol}: must be positive")
         if not (isinstance(max_iter, int) and max_iter > 0):
             raise DiffradError(f"max_iter {max_iter}: must be a positive integer")
+        if self.system != "stored":
+            raise DiffradError("the symmetrised operator is solved by cg only (krylov)")
+        if method == "bicgstab":
+            result = krylov("bicgstab", self, rhs, rho, tol=tol, max_iter=max_iter,
+                            transpose=transpose, batch=batch)  # fmt: skip
+            stats = SolveStats(result.iterations, result.residual, result.status, transpose,
+                               batch, method)  # fmt: skip
+            return result.x, stats
         rhs = self.Value(dr.detach(rhs))
         rho = self.broadcast(self.Value(dr.detach(rho)), batch)
         if dr.width(rhs) != batch * self.n:

@@ -1,10 +1,19 @@
-"""Stage 4: solve B = E + diag(rho) F B for the three colour channels together.
+"""Stage 4: solve B = S + diag(rho) F B for the three colour channels together (S =
+``patches.source``: E, plus rho times the direct irradiance of non-area emitters).
 
 Iterative solvers run in Dr.Jit on the sparse F (``RadiosityOperator``); the direct solver
-is a dense float64 LU in numpy, a reference for small scenes. The stopping quantity is the
-relative max-norm of the update, max|B_new - B| / max|E|. For Jacobi this is exactly the
-residual of B, and it decreases monotonically because ||diag(rho) F||_inf <= max(rho) < 1
-when rows sum to <= 1.
+is a dense float64 LU in numpy, a reference for small scenes. Jacobi and Gauss-Seidel stop on
+the relative max-norm of the update, max|B_new - B| / max|S|: for Jacobi this is exactly the
+residual of B, and it decreases monotonically because ||diag(rho) F||_inf <= q < 1 (q =
+max_i rho_i sum_j F_ij, at most max rho when rows sum to <= 1). The Krylov solvers
+(``_krylov``: ``bicgstab`` on the stored F, ``cg`` on the symmetrised one) stop on the true
+relative residual max|S - (I - diag(rho) F) B| / max|S| of the system they solve, evaluated
+in float64.
+
+``method="auto"`` (the default) picks a method from the scene (``choose_method``):
+``jacobi`` when its guaranteed sweep count ln(tol) / ln(q) is small, ``bicgstab`` otherwise
+(never ``cg``, which solves a different system). When
+``max_iter`` is not given, the limit follows from the same estimate (``iteration_limit``).
 """
 
 from __future__ import annotations
@@ -12,6 +21,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from dataclasses import dataclass
 
 import drjit as dr
 import numpy as np
@@ -21,6 +31,7 @@ from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
 from ._direct import direct
 from ._gauss_seidel import DEFAULT_BLOCKS, gauss_seidel_step
+from ._krylov import krylov
 from ._operator import RadiosityOperator, iterate
 from ._progressive import progressive
 from ._solution import (
@@ -33,15 +44,119 @@ from ._solution import (
 )
 from ._southwell import southwell
 
-METHODS = ("jacobi", "gauss-seidel", "direct")  # solve exactly the stored system F
-# Southwell (reciprocity columns) and progressive refinement (rays traced per shot) solve
-# F' = A^-1 F^T A, which equals F up to Monte-Carlo noise: see their modules.
-SOLVERS = (*METHODS, "southwell", "progressive")
-SLOW_REFLECTANCE = 0.999  # above this, iterative solvers get a warning about their cost
+METHODS = ("jacobi", "gauss-seidel", "direct", "bicgstab")  # solve exactly the stored system F
+# cg solves the symmetrised F~ = A^-1 (A F + (A F)^T) / 2 (``_krylov``); Southwell
+# (reciprocity columns) and progressive refinement (rays traced per shot) solve
+# F' = A^-1 F^T A. Both equal F up to Monte-Carlo noise: see their modules.
+SOLVERS = ("auto", *METHODS, "cg", "southwell", "progressive")
+FRAME_METHODS = ("jacobi", "gauss-seidel", "bicgstab", "cg", "progressive")
+SLOW_REFLECTANCE = 0.999  # above this, Jacobi and Gauss-Seidel get a warning about their cost
+
+# The auto rule (measured by experiments/krylov.py on 2 shared CPU cores, see choose_method
+# and docs/benchmarks/krylov.md): jacobi while its guaranteed sweep count is at most this.
+AUTO_JACOBI_SWEEPS = 40
+# Iteration limits when max_iter is not given (iteration_limit).
+JACOBI_SAFETY = 1.1  # x the guaranteed sweep count, + JACOBI_SLACK for rounding
+JACOBI_SLACK = 10
+KRYLOV_SLACK = 50
+LIMIT_CAP = {"jacobi": 1_000_000, "gauss-seidel": 1_000_000, "cg": 100_000, "bicgstab": 100_000}
+CONTRACTION_STEPS = 32  # products of M on the host to bound its spectral radius below 1
 
 
-def _max_abs(x) -> float:
-    return float(np.max(np.abs(np.asarray(x)))) if dr.width(x) else 0.0
+@dataclass(frozen=True, eq=False)
+class KrylovSolution(Solution):
+    """A Solution of ``cg`` or ``bicgstab``. ``system``: "stored" (F as given) or "symmetrised"
+    (cg: F~ = A^-1 (A F + (A F)^T) / 2); ``residual`` is always the one against the stored F,
+    ``system_residual`` the one of the system solved (the stopping rule's). ``iterations``
+    are Krylov iterations (bicgstab: 2 products each, cg: 1); ``products`` counts all sparse
+    products, the ``checks`` of the true residual included; ``precision`` is the working
+    precision of the iterations (residuals and B accumulate in float64)."""
+
+    system: str = "stored"
+    system_residual: float = 0.0
+    products: int = 0
+    checks: int = 0
+    precision: str = "float32"
+
+
+def contraction(patches: Patches, ff: FormFactors) -> float:
+    """An upper bound q < 1 on the spectral radius of M = diag(rho) F per step, for the
+    iteration limits and the auto rule: q = ||M||_inf = max_i max_c rho_ic sum_j F_ij, Jacobi's
+    guaranteed factor per sweep (its error and update shrink at least like q^k). With
+    reflectance 1 that can be 1 although the system is convergent (light leaves a closed
+    reflectance-1 region only after several bounces); then q = ||M^k||_inf^(1/k) for the
+    first k <= CONTRACTION_STEPS at which ||M^k||_inf = max(M^k 1) < 1 (M >= 0), k host
+    products, else 1 (no estimate)."""
+    if ff.n == 0:
+        return 0.0
+    rows_f = ff.row_sums()
+    v = patches.reflectance * rows_f[:, None]  # M 1, per channel
+    q = float(v.max())
+    for k in range(2, CONTRACTION_STEPS + 1):
+        if q < 1:
+            break
+        v = patches.reflectance * ff.dot(v)
+        top = float(v.max())
+        q = top ** (1 / k) if top < 1 else 1.0
+    return min(q, 1.0)
+
+
+def jacobi_sweeps(q: float, tol: float) -> float:
+    """Sweeps that guarantee Jacobi's update <= tol (from q^(k+1) <= tol): ln(tol) / ln(q)."""
+    if q <= 0:
+        return 1.0
+    if q >= 1:
+        return math.inf
+    return math.log(tol) / math.log(q)
+
+
+def iteration_limit(method: str, q: float, tol: float) -> int:
+    """The iteration limit of ``method`` when none is given, from the estimate q:
+
+    * jacobi, gauss-seidel: JACOBI_SAFETY x ln(tol) / ln(q) + JACOBI_SLACK (block Gauss-
+      Seidel contracts at least as fast: each block update uses the same bound q);
+    * cg, bicgstab: sqrt(kappa) ln(2 / tol) + KRYLOV_SLACK, kappa = (1 + q) / (1 - q) the
+      condition estimate of I - diag(rho) F (eigenvalues of diag(rho) F within [-q, q]): twice
+      CG's bound 1/2 sqrt(kappa) ln(2 / tol), which BiCGSTAB has no theorem for.
+
+    Without an estimate (q = 1, see ``contraction``) or beyond it: LIMIT_CAP[method]."""
+    if method in ("jacobi", "gauss-seidel"):
+        need = JACOBI_SAFETY * jacobi_sweeps(q, tol) + JACOBI_SLACK
+    elif q < 1:
+        need = math.sqrt((1 + q) / (1 - q)) * math.log(2 / tol) + KRYLOV_SLACK
+    else:
+        need = math.inf
+    return int(min(math.ceil(need), LIMIT_CAP[method]))
+
+
+def choose_method(patches: Patches, ff: FormFactors, tol: float, q: float | None = None) -> str:
+    """The ``auto`` rule: ``jacobi`` when its guaranteed sweep count ln(tol) / ln(q) is at most
+    AUTO_JACOBI_SWEEPS (q = ``contraction``: low reflectance), else ``bicgstab``.
+
+    Why (docs/benchmarks/krylov.md): a Jacobi sweep is one sparse product, a BiCGSTAB
+    iteration two plus six reductions, and on the scenes measured BiCGSTAB needs 6-8
+    iterations at tol 1e-6 where Jacobi needs 22-26 sweeps (about a fifth to a half of the
+    bound), so BiCGSTAB is already faster on the Cornell box (q = 0.886, bound 114), and its
+    iteration count does not grow like 1 / (1 - rho): the furnace at rho = 0.999 needs
+    ~13,800 Jacobi sweeps. Below the threshold (q <= 0.71 at tol 1e-6) Jacobi's sweeps are
+    as few as BiCGSTAB's products, and it is the simpler, monotone iteration. BiCGSTAB solves F
+    as stored (Monte-Carlo, mirror world, per channel) and, in float32, refines to float64
+    residuals.
+
+    Size does not enter: both methods cost about one pass over F per product, and
+    ``direct`` (dense LU) was slower than both at every size measured (0.6 s at 210
+    patches on shared cores, where Jacobi takes 9 ms). Symmetry: never ``cg``, which solves
+    the symmetrised F~, a system that differs from F by F's Monte-Carlo noise (and can be
+    indefinite in a closed scene with rho near 1)."""
+    q = contraction(patches, ff) if q is None else q
+    if jacobi_sweeps(q, tol) <= AUTO_JACOBI_SWEEPS:
+        return "jacobi"
+    return "bicgstab"
+
+
+def _device_max(x) -> float:
+    """max |x| over patches and channels, reduced on the device (one scalar read)."""
+    return float(dr.max(dr.max(x, axis=None)).numpy().reshape(-1)[0]) if dr.width(x) else 0.0
 
 
 def _iterative(patches, ff, method, tol, max_iter, precision, blocks, frames, callback, show):
@@ -55,26 +170,55 @@ def _iterative(patches, ff, method, tol, max_iter, precision, blocks, frames, ca
 
     else:
         step = gauss_seidel_step(op, E, rho, blocks)
-    scale = _max_abs(E)
+    scale = float(np.abs(patches.source).max())
 
     def each(k, B):
         if frames and callback is not None and k % frames == 0:
             callback(k, op.to_numpy(B))
 
     B, history, status = iterate(
-        step, op.Value(E), lambda change: _max_abs(change) / scale, tol=tol,
+        step, op.Value(E), lambda change: _device_max(change) / scale, tol=tol,
         max_iter=max_iter, show_progress=show, callback=each,
     )  # fmt: skip
     return op.to_numpy(B), history, status
+
+
+def symmetrised_residual(patches: Patches, ff: FormFactors, radiosity: np.ndarray) -> float:
+    """``relative_residual`` against F~ = A^-1 (A F + (A F)^T) / 2, float64 on the host."""
+    area = patches.area[:, None]
+    FtAB = np.stack(
+        [np.bincount(ff.indices, ff.values * (area * radiosity)[ff.rows, c], ff.n)
+         for c in range(radiosity.shape[1])], axis=1,
+    )  # fmt: skip
+    r = patches.source + patches.reflectance * 0.5 * (ff.dot(radiosity) + FtAB / area) - radiosity
+    scale = np.abs(patches.source).max()
+    return float(np.abs(r).max() / scale) if scale > 0 else float(np.abs(r).max())
+
+
+def _krylov(patches, ff, method, tol, max_iter, precision, frames, callback, show):
+    """cg or bicgstab in Dr.Jit: (B, KrylovResult). The iterations run in ``precision``, the
+    true residuals and B in float64 (iterative refinement; ``_krylov``)."""
+    channels = 1 if is_grey(patches) else 3
+    area = patches.area if method == "cg" else None
+    op = RadiosityOperator(ff, precision=precision, channels=channels, area=area)
+    exact = op.with_precision("float64")
+    scale = np.full((1, channels), np.abs(patches.source).max())  # relative_residual's
+    result = krylov(
+        method, op, exact.vector(patches.source), exact.vector(patches.reflectance), tol=tol,
+        max_iter=max_iter, exact=exact, scale=scale, area=area, show_progress=show,
+        frames=frames, callback=None if callback is None else (
+            lambda k, x: callback(k, exact.to_numpy(x))),
+    )  # fmt: skip
+    return exact.to_numpy(result.x), result
 
 
 def solve(
     patches: Patches,
     ff: FormFactors,
     *,
-    method: str = "jacobi",
+    method: str = "auto",
     tol: float = DEFAULT_TOL,
-    max_iter: int = DEFAULT_MAX_ITER,
+    max_iter: int | None = None,
     precision: str = "float32",
     blocks: int = DEFAULT_BLOCKS,
     frames: int | None = None,
@@ -83,59 +227,93 @@ def solve(
 ) -> Solution:
     """Solve the radiosity system by ``method`` (one of ``SOLVERS``); options keyword-only.
 
-    ``frames=K`` calls ``callback(iteration, B)`` every K iterations (jacobi, gauss-seidel),
-    or ``callback(Frame)`` every K shots (progressive, with and without its ambient term).
-    Progressive refinement traces its own rays, the same ones as ``ff`` (rays and seed)."""
+    ``method="auto"`` picks one by ``choose_method``; ``Solution.method`` then reads e.g.
+    "auto: bicgstab". ``max_iter=None`` derives the limit from the scene
+    (``iteration_limit``; Southwell and progressive refinement: DEFAULT_MAX_ITER sweeps).
+    ``frames=K`` calls ``callback(iteration, B)`` every K iterations (jacobi, gauss-seidel,
+    bicgstab, cg), or ``callback(Frame)`` every K shots (progressive, with and without its
+    ambient term). Progressive refinement traces its own rays, the same ones as ``ff`` (rays
+    and seed)."""
     if method not in SOLVERS:
         raise DiffradError(f"--solver {method!r}: choose one of {', '.join(SOLVERS)}")
-    if frames is not None and method in ("direct", "southwell"):
-        raise DiffradError(
-            f"--frames: applies to jacobi, gauss-seidel and progressive, not {method}"
-        )
     if not (tol > 0):
         raise DiffradError(f"--tol {tol}: must be positive")
     if precision not in ("float32", "float64"):
         raise DiffradError(f"--precision {precision!r}: choose float32 or float64")
-    if not (isinstance(max_iter, int) and not isinstance(max_iter, bool) and max_iter > 0):
+    if max_iter is not None and not (
+        isinstance(max_iter, int) and not isinstance(max_iter, bool) and max_iter > 0
+    ):
         raise DiffradError(f"--max-iter {max_iter}: must be a positive integer")
     if ff.n != patches.n:
         raise DiffradError(f"form factors are for {ff.n} patches, the scene has {patches.n}")
     check_direct_light(patches)
-    if method == "southwell":
-        return southwell(patches, ff, tol=tol, max_iter=max_iter, show_progress=show_progress)
-    if method == "progressive":
-        return progressive(patches, tol=tol, max_shots=max_iter * patches.n, rays=ff.rays,
+    # (room for the convergence check of the system: _convergence.check_convergent)
+    t0 = time.perf_counter()
+    q = None  # the contraction estimate, computed when a rule or a limit needs it
+    if method == "auto":
+        q = contraction(patches, ff)
+        chosen = choose_method(patches, ff, tol, q)
+    else:
+        chosen = method
+    if frames is not None and chosen not in FRAME_METHODS:  # auto picks only frame methods
+        raise DiffradError(f"--frames: applies to {', '.join(FRAME_METHODS)}, not {method}")
+    label = f"auto: {chosen}" if method == "auto" else chosen
+    if chosen == "southwell":
+        limit = DEFAULT_MAX_ITER if max_iter is None else max_iter
+        return southwell(patches, ff, tol=tol, max_iter=limit, show_progress=show_progress)
+    if chosen == "progressive":
+        limit = DEFAULT_MAX_ITER if max_iter is None else max_iter
+        return progressive(patches, tol=tol, max_shots=limit * patches.n, rays=ff.rays,
                            seed=ff.seed, frames=frames, callback=callback,
                            show_progress=show_progress)  # fmt: skip
-    t0 = time.perf_counter()
+    channels = 1 if is_grey(patches) else 3
     if not np.any(patches.source > 0):
         zero = np.zeros((patches.n, 3))
-        return Solution(zero, method, 0, 0.0, (), "no_emission", time.perf_counter() - t0)
+        return Solution(zero, label, 0, 0.0, (), "no_emission", time.perf_counter() - t0, channels)
+    slow = chosen in ("jacobi", "gauss-seidel")  # the warning below needs q too
+    if q is None and chosen != "direct" and (max_iter is None or slow):
+        q = contraction(patches, ff)
+    if max_iter is not None:
+        limit = max_iter
+    elif chosen == "direct":
+        limit = 1
+    else:
+        limit = iteration_limit(chosen, q, tol)
     rho_max = float(patches.reflectance.max())
-    if method != "direct" and rho_max > SLOW_REFLECTANCE:
-        # The error of an iterate shrinks like rho_max^k: ln(tol) / ln(rho_max) iterations.
-        need = math.ceil(math.log(tol) / math.log(rho_max))
+    if slow and rho_max > SLOW_REFLECTANCE:
+        # The error of an iterate shrinks like q^k: ln(tol) / ln(q) iterations.
+        need = jacobi_sweeps(q, tol)
         warnings.warn(
-            f"max reflectance {rho_max:.6g} > {SLOW_REFLECTANCE}: {method} needs about {need} "
-            f"iterations to --tol {tol:g} (--max-iter is {max_iter})",
+            f"max reflectance {rho_max:.6g} > {SLOW_REFLECTANCE}: {chosen} needs about "
+            f"{need:.0f} iterations to --tol {tol:g} (--max-iter is {limit}); bicgstab needs "
+            "far fewer",
             stacklevel=2,
         )
-    if method == "direct":
+    if chosen == "direct":
         B = direct(patches, ff)
         history, status, iterations = [], "converged", 1
+    elif chosen in ("cg", "bicgstab"):
+        B, result = _krylov(
+            patches, ff, chosen, tol, limit, precision, frames, callback, show_progress
+        )
+        if chosen == "cg":
+            residual = relative_residual(patches, ff, B)
+            system_residual = result.residual
+        else:  # the stopping rule's float64 residual is relative_residual's, on the device
+            residual = system_residual = result.residual
+        return KrylovSolution(
+            B, label, result.iterations, residual, result.history, result.status,
+            time.perf_counter() - t0, channels, system="symmetrised" if chosen == "cg" else
+            "stored", system_residual=system_residual, products=result.products,
+            checks=result.checks, precision=precision,
+        )  # fmt: skip
     else:
         B, history, status = _iterative(
-            patches, ff, method, tol, max_iter, precision, blocks, frames, callback, show_progress
+            patches, ff, chosen, tol, limit, precision, blocks, frames, callback, show_progress
         )
         iterations = len(history)
     residual = relative_residual(patches, ff, B)
     return Solution(
-        B,
-        method,
-        iterations,
-        residual,
-        tuple(history),
-        status,
-        time.perf_counter() - t0,
-        1 if is_grey(patches) else 3,
-    )
+        B, label, iterations, residual, tuple(history), status, time.perf_counter() - t0,
+        channels,
+    )  # fmt: skip

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -118,12 +119,11 @@ def test_textured_reflectance_is_averaged_per_patch(tmp_path):
         ),
         ('<shape type="rectangle" id="m"><bsdf type="conductor"/></shape>', "no diffuse shape"),
         (
-            '<shape type="rectangle" id="w"><bsdf type="diffuse"><rgb name="reflectance" '
-            'value="1.0"/></bsdf></shape>',
-            "'w': reflectance",
+            # (Mitsuba itself refuses an RGB reflectance above 1, not a float one.)
+            '<shape type="rectangle" id="w"><bsdf type="diffuse"><float name="reflectance" '
+            'value="1.2"/></bsdf></shape>',
+            r"'w': reflectance in \[1.2, 1.2\] is outside \[0, 1\]",
         ),  # fmt: skip
-        ('<shape type="rectangle"/><emitter type="point"/>', "PointLight"),
-        ('<shape type="rectangle"/><emitter type="constant"/>', "Constant"),
     ],
 )
 def test_unsupported_content_is_refused(tmp_path, body, message):
@@ -150,7 +150,10 @@ def test_non_diffuse_shapes_become_specular_objects(tmp_path):
     assert patches.specular == scene.specular
 
 
-def test_approximate_bsdf_uses_diffuse_albedo(tmp_path):
+def test_approximate_bsdf_uses_the_hemispherical_albedo(tmp_path):
+    from diffrad._patches._mesh import ALBEDO_SAMPLES, TEXTURE_SAMPLES
+    from diffrad._scene._materials import albedo
+
     path = _write(
         tmp_path,
         '<shape type="rectangle" id="p"><bsdf type="roughplastic"><rgb name="diffuse_reflectance"'
@@ -159,8 +162,22 @@ def test_approximate_bsdf_uses_diffuse_albedo(tmp_path):
     with pytest.warns(UserWarning, match="approximated"):
         scene = diffrad.load_scene(path, approximate_bsdf=True)
     patches = diffrad.make_patches(scene)
-    # Mitsuba's eval_diffuse_reflectance for roughplastic returns its diffuse_reflectance.
-    np.testing.assert_allclose(patches.reflectance, 0.3, rtol=1e-6)
+    rho = patches.reflectance
+    # Common random numbers: a uniform BSDF gets one value on every patch (float64 sums of the
+    # same float32 weights).
+    np.testing.assert_allclose(rho, np.broadcast_to(rho[0], rho.shape), rtol=1e-12)
+    # It is the albedo of all lobes (0.349), not the diffuse reflectance parameter (0.3): an
+    # independent estimate with 2^16 samples agrees within 4 combined standard errors, the
+    # patches' one being sd / sqrt(16 * 32) (about 0.0034 here, sd = 0.076).
+    si = dr.zeros(mi.SurfaceInteraction3f, 1)
+    si.sh_frame = mi.Frame3f(mi.Normal3f(0, 0, 1))
+    si.wi = mi.Vector3f(0, 0, 1)
+    value, error = albedo(scene.shapes[0].bsdf, si, samples=1 << 16, seed=7)
+    reference, sem = float(np.array(value)[0, 0]), float(np.array(error)[0, 0])
+    sd = sem * math.sqrt(1 << 16)
+    tol = 4 * math.hypot(sem, sd / math.sqrt(TEXTURE_SAMPLES * ALBEDO_SAMPLES))
+    assert abs(rho[0, 0] - reference) <= tol
+    assert abs(reference - 0.3) > 3 * tol
 
 
 def test_bad_files(tmp_path):

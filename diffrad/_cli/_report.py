@@ -57,6 +57,15 @@ def modelled(patches: Patches, ff: FormFactors | None, solution: Solution) -> di
     }
 
 
+def skipped(patches: Patches) -> dict:
+    """What the scene had that the run left out: zero-area triangles dropped from shapes,
+    and whole shapes (zero area) with the reason."""
+    return {
+        "degenerate_triangles": int(patches.dropped_degenerate),
+        "shapes": [{"id": str(sid), "reason": str(why)} for sid, why in patches.skipped],
+    }
+
+
 def solve_report(
     *,
     scene_path: str,
@@ -99,7 +108,7 @@ def solve_report(
         },
         "timings_s": timings,
         "modelled": modelled(patches, ff, solution),
-        "skipped": {"degenerate_triangles": patches.dropped_degenerate},
+        "skipped": skipped(patches),
         "groups": group_summary(patches, solution.radiosity),
         "outputs": outputs,
     }

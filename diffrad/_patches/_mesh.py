@@ -3,11 +3,16 @@
 A one-sided shape has one patch per triangle (its front); a two-sided shape has two, one per
 side, sharing the triangle. Light reaching the back of a one-sided shape is absorbed, as in
 Mitsuba's path tracer.
+
+Reflectance is the BSDF's diffuse reflectance; a non-diffuse BSDF that ``--approximate-bsdf``
+keeps as patches gets its hemispherical albedo (``_scene._materials.albedo``, all lobes), so
+rho lies in [0, 1] for every BSDF.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import drjit as dr
@@ -16,10 +21,17 @@ import numpy as np
 import trimesh.remesh
 
 from .._core._errors import DiffradError
-from .._scene._load import Scene, Shape
+from .._scene._load import Scene, Shape, degenerate
+from .._scene._materials import albedo
 
 # Points per patch at which textured reflectance and emission are averaged.
 TEXTURE_SAMPLES = 16
+# BSDF samples per texture point for an approximated BSDF's albedo: 16 x 32 per patch, with
+# the same random numbers on every patch (no patch-to-patch noise). Standard error
+# sd(weight) / sqrt(512): about 0.004 for Mitsuba's roughplastic, 0.013 for a dielectric.
+ALBEDO_SAMPLES = 32
+# Reflectance above 1 by less than this is float32 rounding of 1 (textures, sums): set to 1.
+RHO_ROUNDING = 1e-6
 _MAX_SUBDIVISIONS = 24
 
 
@@ -37,7 +49,7 @@ class Patches:
     patch_side: np.ndarray  # (n,) +1 front, -1 back
     area: np.ndarray  # (n,)
     normal: np.ndarray  # (n, 3) unit normal of the side the patch faces
-    reflectance: np.ndarray  # (n, 3) RGB rho in [0, 1)
+    reflectance: np.ndarray  # (n, 3) RGB rho in [0, 1]
     emission: np.ndarray  # (n, 3) RGB radiant exitance E = pi L, W/m^2
     max_edge: float
     dropped_degenerate: int  # zero-area input triangles removed
@@ -50,6 +62,7 @@ class Patches:
     # Shapes whose BSDF was split: (shape index, BSDF). Their diffuse lobe is the patches'
     # reflectance; the eye pass traces the rest (coating, gloss) with Mitsuba's path tracer.
     glossy: tuple = ()
+    skipped: tuple[tuple[str, str], ...] = ()  # (shape id, why) of shapes left out on loading
 
     @property
     def source(self) -> np.ndarray:
@@ -99,12 +112,8 @@ def _subdivide(v: np.ndarray, f: np.ndarray, uv: np.ndarray | None, max_edge: fl
 
 def _drop_degenerate(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, int]:
     """Remove triangles whose area is zero up to float precision of their edges."""
-    tri = v[f]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    edge2 = (np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2) ** 2).max(axis=1)
-    keep = np.linalg.norm(cross, axis=1) > 1e-12 * edge2
-    keep &= edge2 > 0
-    return f[keep], int((~keep).sum())
+    bad = degenerate(v, f)
+    return f[~bad], int(bad.sum())
 
 
 def _triangle_points(count: int) -> np.ndarray:
@@ -142,7 +151,21 @@ def _evaluate(shape: Shape, v, f, uv, tri, side, normal) -> tuple[np.ndarray, np
     # The BSDF's local frame follows the geometric front: a back patch sees wi along -z.
     wz = np.repeat(side, TEXTURE_SAMPLES).astype(np.float32)
     si.wi = mi.Vector3f(0.0, 0.0, mi.Float(wz))
-    rho = _per_patch(shape.bsdf.eval_diffuse_reflectance(si), n)
+    if shape.approximated:
+        value, error = albedo(shape.bsdf, si, samples=ALBEDO_SAMPLES, period=TEXTURE_SAMPLES)
+        rho = _per_patch(value, n)
+        # A passive BSDF reflects at most what it receives: an estimate above 1 is Monte-Carlo
+        # error, unless it is above by more than 4 standard errors (not energy-conserving).
+        sem = _per_patch(error, n) / math.sqrt(TEXTURE_SAMPLES)
+        if np.any(rho > 1.0 + 4.0 * sem):
+            warnings.warn(
+                f"shape {shape.id!r}: BSDF {shape.bsdf.class_name()} reflects up to "
+                f"{rho.max():.4g} of the light it receives; reflectance clipped to 1",
+                stacklevel=3,
+            )
+        rho = np.clip(rho, 0.0, 1.0)
+    else:
+        rho = _per_patch(shape.bsdf.eval_diffuse_reflectance(si), n)
     emission = np.zeros((n, 3))
     if shape.emitter is not None:
         radiance = _per_patch(shape.emitter.eval(si), n)
@@ -151,16 +174,20 @@ def _evaluate(shape: Shape, v, f, uv, tri, side, normal) -> tuple[np.ndarray, np
     return rho, emission
 
 
-def _check_values(sid: str, rho: np.ndarray, emission: np.ndarray) -> None:
+def _check_values(sid: str, rho: np.ndarray, emission: np.ndarray) -> np.ndarray:
+    """rho, with values within float32 rounding above 1 set to 1; refuses what is not
+    physical. Reflectance 1 is accepted: only a closed reflectance-1 enclosure holding light
+    has no solution, which ``_solvers._convergence`` decides once form factors are known."""
     if not np.all(np.isfinite(rho)) or not np.all(np.isfinite(emission)):
         raise DiffradError(f"shape {sid!r}: reflectance or emission is NaN or inf")
-    if rho.size and (rho.min() < 0.0 or rho.max() >= 1.0):
+    if rho.size and (rho.min() < 0.0 or rho.max() > 1.0 + RHO_ROUNDING):
         raise DiffradError(
-            f"shape {sid!r}: reflectance in [{rho.min():.4g}, {rho.max():.4g}] "
-            "is outside [0, 1); radiosity needs rho < 1 to converge"
+            f"shape {sid!r}: reflectance in [{rho.min():.7g}, {rho.max():.7g}] "
+            "is outside [0, 1]; a surface cannot reflect more light than it receives"
         )
     if emission.size and emission.min() < 0.0:
         raise DiffradError(f"shape {sid!r}: negative emission {emission.min():.4g}")
+    return np.minimum(rho, 1.0)
 
 
 def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
@@ -191,7 +218,7 @@ def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         unit = cross / length[:, None]
         p_normal = unit[p_tri] * p_side[:, None]
         rho, emission = _evaluate(shape, v, f, uv, p_tri, p_side, p_normal)
-        _check_values(shape.id, rho, emission)
+        rho = _check_values(shape.id, rho, emission)
         verts.append(v)
         faces.append(f + v_off)
         tri_shape.append(np.full(t, index))
@@ -223,4 +250,5 @@ def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         dropped_degenerate=dropped,
         specular=scene.specular,
         lights=scene.lights,
+        skipped=scene.skipped,
     )

@@ -1,7 +1,12 @@
 """Stage 1: a Mitsuba 3 XML file becomes world-space triangle shapes with their materials.
 
-The scene is loaded with ``optimize=False``: otherwise Mitsuba merges shapes that share a BSDF
-and the shape ids, which every report and fit refers to, are lost.
+The scene is loaded without Mitsuba's optimisations: otherwise it merges shapes that share a
+BSDF and the shape ids, which every report and fit refers to, are lost. A shape without an id
+is named after its file (``models/Mesh432.obj`` -> ``Mesh432``; Mitsuba itself leaves the id
+empty), others after their type and index (``sphere_0``); generated ids never collide.
+
+Shapes of zero area (every triangle degenerate) are skipped with a warning and listed in
+``Scene.skipped``: they exchange no light.
 
 Shapes with a diffuse BSDF become patches. Shapes with any other BSDF (conductor, dielectric,
 plastic, their rough variants, ...) are *specular objects*: they get no patches and no
@@ -13,7 +18,9 @@ from __future__ import annotations
 
 import os
 import re
+import warnings
 from dataclasses import dataclass
+from pathlib import Path
 
 import mitsuba as mi
 import numpy as np
@@ -60,6 +67,7 @@ class Scene:
     mi_scene: object
     specular: tuple[Shape, ...] = ()
     lights: tuple = ()  # emitters other than area lights (mi.Emitter)
+    skipped: tuple[tuple[str, str], ...] = ()  # (shape id, why) of shapes left out
 
     @property
     def sensors(self) -> list:
@@ -86,16 +94,61 @@ def _mesh_arrays(shape) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     return v, f, uv
 
 
+def degenerate(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(T,) True for triangles whose area is zero up to float precision of their edges."""
+    tri = v[f]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    edge2 = (np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2) ** 2).max(axis=1)
+    return ~((np.linalg.norm(cross, axis=1) > 1e-12 * edge2) & (edge2 > 0))
+
+
+def unique_id(name: str, taken: set[str]) -> str:
+    """``name``, or ``name_2``, ``name_3``, ... : the first not in ``taken`` (which gets it)."""
+    sid, k = name, 1
+    while sid in taken:
+        k += 1
+        sid = f"{name}_{k}"
+    taken.add(sid)
+    return sid
+
+
+def _name_after_files(state) -> None:
+    """Give each shape node without an id its file's stem as id: Mitsuba 3 leaves the id of an
+    unnamed mesh empty and keeps the file name only in its printout. Explicit ids (of any
+    object: Mitsuba's ids share one namespace) stay as they are and are never reused."""
+    taken = {n.props.id() for n in state.nodes if n.props.id()}
+    for node in state.nodes:
+        if node.type != mi.ObjectType.Shape or node.props.id() or "filename" not in node.props:
+            continue
+        # '.' separates the levels of mi.traverse keys: not part of an id.
+        stem = Path(str(node.props["filename"])).stem.replace(".", "_") or "shape"
+        node.props.set_id(unique_id(stem, taken))
+
+
 def load_mitsuba(path: str):
-    """``mi.load_file(path, optimize=False)`` with a one-line error for a bad file."""
+    """The Mitsuba scene of ``path`` as ``mi.load_file(path, optimize=False)`` loads it, with
+    unnamed shapes named after their files, and a one-line error for a bad file."""
     if not os.path.isfile(path):
         raise DiffradError(f"{path}: no such scene file")
+    # mi.load_file's own steps (parse, transform, instantiate with the file's folder first on
+    # the resolver), with the ids set in between.
+    config = mi.parser.ParserConfig(mi.variant())
+    config.merge_equivalent = config.merge_meshes = False
+    resolver = mi.file_resolver()
+    local = mi.FileResolver(resolver)
+    local.prepend(os.path.dirname(os.path.abspath(path)))
+    mi.set_file_resolver(local)
     try:
-        return mi.load_file(path, optimize=False)
+        state = mi.parser.parse_file(config, path)
+        mi.parser.transform_all(config, state)
+        _name_after_files(state)
+        return mi.parser.instantiate(config, state)
     except Exception as exc:  # Mitsuba raises RuntimeError with a multi-line message
         text = " ".join(ln.strip() for ln in str(exc).strip(" '\"\n").splitlines())
         text = re.sub(r"\[[\w.]+:\d+\]\s*", "", text)  # Mitsuba's [file.cpp:line] tags
         raise DiffradError(f"{path}: cannot load scene: {text or type(exc).__name__}") from None
+    finally:
+        mi.set_file_resolver(resolver)
 
 
 def load_scene(
@@ -121,14 +174,11 @@ def load_scene(
     if not np.isfinite(extent) or extent <= 0:
         raise DiffradError(f"{path}: the scene's bounding box is empty or not finite")
     tess_edge = max_edge if max_edge is not None else extent / edge_fraction
-    shapes, specular = [], []
-    used: set[str] = set()
+    shapes, specular, skipped = [], [], []
+    taken = {sh.id() for sh in mi_shapes if sh.id()}
     for index, sh in enumerate(mi_shapes):
         kind = sh.class_name()
-        sid = sh.id() or f"{kind.lower()}_{index}"
-        while sid in used:  # Mitsuba ids are unique; generated ones must not collide with them
-            sid = f"{sid}_"
-        used.add(sid)
+        sid = sh.id() or unique_id(f"{kind.lower()}_{index}", taken)
         if kind in _INSTANCING:
             raise DiffradError(
                 f"shape {sid!r}: shape groups and instances are not supported; "
@@ -145,24 +195,37 @@ def load_scene(
                 normals = None if normals is None else -normals
         elif kind in TESSELLATED:
             m = matrix(mi.traverse(sh)["to_world"])
-            v, f, uv = tessellate(kind, m, tess_edge)
-            v = apply(m, v)
-            tri = v[f]
-            tess_area = (
-                0.5
-                * np.linalg.norm(
-                    np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1
-                ).sum()
-            )
-            emission_scale = float(np.asarray(sh.surface_area()).ravel()[0]) / tess_area
-            if sh.has_flipped_normals():
-                f = f[:, ::-1]
+            area = float(np.asarray(sh.surface_area()).ravel()[0])
+            if area > 0:  # (a zero radius or scale leaves nothing to tessellate)
+                v, f, uv = tessellate(kind, m, tess_edge)
+                v = apply(m, v)
+                tri = v[f]
+                tess_area = (
+                    0.5
+                    * np.linalg.norm(
+                        np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1
+                    ).sum()
+                )
+                emission_scale = area / tess_area if tess_area > 0 else 1.0
+                if sh.has_flipped_normals():
+                    f = f[:, ::-1]
+            else:
+                v, f, uv = np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), None
         else:
             raise DiffradError(f"shape {sid!r}: shape type {kind} is not supported")
-        if len(f) == 0:
-            raise DiffradError(f"shape {sid!r}: has no triangles")
         if not np.all(np.isfinite(v)):
             raise DiffradError(f"shape {sid!r}: vertex positions contain NaN or inf")
+        why = None
+        if kind in TESSELLATED and not area > 0:
+            why = "zero area"
+        elif len(f) == 0:
+            why = "has no triangles"
+        elif degenerate(v, f).all():
+            why = f"zero area: all {len(f)} triangles are degenerate"
+        if why is not None:
+            warnings.warn(f"shape {sid!r}: skipped, {why}", stacklevel=2)
+            skipped.append((sid, why))
+            continue
         twosided, approximated, is_specular = classify_bsdf(sid, sh.bsdf(), approximate_bsdf)
         emitter = sh.emitter() if sh.is_emitter() else None
         if is_specular and emitter is not None:
@@ -177,7 +240,10 @@ def load_scene(
                       normals=normals if is_specular else None)  # fmt: skip
         (specular if is_specular else shapes).append(shape)
     if not shapes:
-        raise DiffradError(f"{path}: the scene has no diffuse shape to solve radiosity on")
+        names = ", ".join(repr(s) for s, _ in skipped)
+        also = f" ({len(skipped)} of zero area skipped: {names})" if skipped else ""
+        raise DiffradError(f"{path}: the scene has no diffuse shape to solve radiosity on{also}")
     return Scene(
-        path=path, shapes=tuple(shapes), mi_scene=mi_scene, specular=tuple(specular), lights=lights
-    )
+        path=path, shapes=tuple(shapes), mi_scene=mi_scene, specular=tuple(specular), lights=lights,
+        skipped=tuple(skipped),
+    )  # fmt: skip

@@ -18,7 +18,7 @@ from ._render._view import render, render_reference
 from ._scene._load import Scene, Shape, load_scene
 from ._solvers._progressive import progressive
 from ._solvers._relight import LightBasis, light_basis
-from ._solvers._solve import METHODS, SOLVERS, Solution, solve
+from ._solvers._solve import METHODS, SOLVERS, KrylovSolution, Solution, choose_method, solve
 from ._solvers._southwell import southwell
 
 __version__ = "0.1.0"
@@ -33,11 +33,13 @@ __all__ = [
     "FitResult",
     "FormFactors",
     "ImageError",
+    "KrylovSolution",
     "LightBasis",
     "Patches",
     "Scene",
     "Shape",
     "Solution",
+    "choose_method",
     "compare_images",
     "compute_direct_light",
     "compute_form_factors",

@@ -205,7 +205,13 @@ def run(args) -> int:
     elif solution.status != "converged":
         # The residual of the system solved (cg: the symmetrised one), as the stopping rule.
         reached = getattr(solution, "system_residual", solution.residual)
-        why = "at --max-iter" if solution.status == "max_iter" else f"({solution.status})"
+        why = {
+            "max_iter": f"at --max-iter {args.max_iter}"
+            if args.max_iter
+            else "at the iteration limit derived from the scene",
+            "stagnated": "(stagnated: the residual stopped decreasing)",
+            "indefinite": "(indefinite: the symmetrised system is not positive definite)",
+        }.get(solution.status, f"({solution.status})")
         unconverged = (
             f"{solution.method} stopped {why} after {solution.iterations} iterations with "
             f"relative residual {reached:.3g} > --tol {args.tol:g}"

@@ -59,6 +59,12 @@ from .._core._progress import progress
 KRYLOV_METHODS = ("cg", "bicgstab")
 STAGNATION_CHECKS = 3  # true-residual checks in a row without halving the best: stagnated
 BREAKDOWN = 1e-30  # |<r^, r>| <= BREAKDOWN ||r^|| ||r||: restart the shadow residual
+# One refinement step reduces the residual by at most this before its true residual is checked:
+# a float32 correction is accurate to about u32 kappa, no more (u32 = 6e-8), a float64 one to
+# u64 kappa; the recursive residual goes on shrinking past that, the true one does not.
+REDUCTION = {"float32": 1e-5, "float64": 1e-10}
+PATIENCE = 100  # iterations without halving the recursive residual: check the true one
+ROUNDING_FACTOR = 8  # cg: |p^T M p| below this x u x p^T D p is rounding (see _cg)
 
 
 @dataclass(frozen=True)
@@ -89,6 +95,7 @@ class _Vectors:
         self.V = op.Value
         self.V64 = dr.float64_array_t(op.Value)
         self.channels = op.channels
+        self.unit_roundoff = 2.0**-24 if op.precision == "float32" else 2.0**-53
         self.index = dr.arange(op.UInt32, batch * op.n) // op.n  # system of each entry
         dr.eval(self.index)
 
@@ -118,6 +125,28 @@ class _Vectors:
         return self.V64(*values.T)
 
 
+class _Target:
+    """When an inner solve (one refinement step) hands over to a true-residual check: per
+    system, once its recursive relative residual is below max(tol, REDUCTION x its value at
+    the start of the step), or when the largest has not halved in PATIENCE iterations."""
+
+    def __init__(self, vec: _Vectors, rel0: np.ndarray, tol: float, precision: str):
+        self.host = np.maximum(tol, REDUCTION[precision] * rel0)
+        self.device = vec.upload(self.host)
+        self.best, self.since = math.inf, 0
+
+    def met(self, values: np.ndarray) -> bool:
+        return bool(np.all(values <= self.host))
+
+    def stalled(self, values: np.ndarray) -> bool:
+        worst = float(values.max())
+        if worst <= 0.5 * self.best:
+            self.best, self.since = worst, 0
+        else:
+            self.since += 1
+        return self.since >= PATIENCE
+
+
 def _div(a, b):
     """a / b, 0 where b = 0 (a converged or broken-down system)."""
     return dr.select(b != 0, a / b, 0)
@@ -129,9 +158,10 @@ def _matvec(op, rho, transpose: bool, batch: int):
     return lambda x: x - rho * op.F(x, batch=batch)
 
 
-def _bicgstab(A, vec: _Vectors, r0, active, inv, tol, budget, each):
-    """BiCGSTAB on A d = r0 from d = 0; systems freeze once their recursive residual meets
-    tol. Returns (d, iterations, status); ``each(k, d, rel)`` sees every iteration."""
+def _bicgstab(A, vec: _Vectors, r0, active, inv, target, budget, each):
+    """BiCGSTAB on A d = r0 from d = 0; systems freeze once their recursive relative residual
+    meets their ``target`` (``_Target``). Returns (d, iterations, status); ``each(k, d, rel)``
+    sees every iteration."""
     V, V64 = vec.V, vec.V64
     width = vec.batch * vec.n
     r = V(r0)
@@ -158,18 +188,20 @@ def _bicgstab(A, vec: _Vectors, r0, active, inv, tol, budget, each):
         r = dr.select(mask, s - vec.expand(omega) * t, r)
         rho_old = rho_new
         rel = vec.max_abs(r) * inv
-        active = active & (rel > tol)
+        active = active & (rel > target.device)
         dr.eval(d, r, rh, p, v, rho_old, hh, alpha, omega, rel, active)
-        worst = float(vec.read(rel).max())
-        each(k, d, worst)
-        if not math.isfinite(worst):
+        values = vec.read(rel)
+        each(k, d, float(values.max()))
+        if not np.all(np.isfinite(values)):
             raise DiffradError("the radiosity solve diverged (NaN or inf) in bicgstab")
-        if worst <= tol:
+        if target.met(values):
             return d, k, "converged"
+        if target.stalled(values):
+            return d, k, "stalled"
     return d, budget, "max_iter"
 
 
-def _cg(A, vec: _Vectors, r0, w, active, inv, tol, budget, each):
+def _cg(A, vec: _Vectors, r0, w, active, inv, target, budget, each):
     """Preconditioned CG (preconditioner D = diag(w), w = A / rho) on A d = r0 from d = 0, in
     terms of the unscaled residual (module docstring). Returns (d, iterations, status)."""
     V = vec.V
@@ -181,27 +213,34 @@ def _cg(A, vec: _Vectors, r0, w, active, inv, tol, budget, each):
     for k in range(1, budget + 1):
         u = A(p)
         den = vec.dot(p, u, w)
-        bad = active & (den <= 0)  # p^T (D - A F~) p <= 0: not positive definite
+        # p^T (D - A F~) p, rounded: within ROUNDING_FACTOR u p^T D p of 0 it carries no sign
+        # (a breakdown at the rounding floor: stop and check), clearly below: not SPD.
+        floor = ROUNDING_FACTOR * vec.unit_roundoff * vec.dot(p, p, w)
+        bad = active & (den < -floor)
+        tiny = active & ~bad & (dr.abs(den) <= floor)
         alpha = _div(gamma, den)
-        mask = vec.expand_mask(active & ~bad)
+        mask = vec.expand_mask(active & ~bad & ~tiny)
         d = dr.select(mask, d + vec.expand(alpha) * p, d)
         s = dr.select(mask, s - vec.expand(alpha) * u, s)
         gamma_new = vec.dot(s, s, w)
         p = s + vec.expand(_div(gamma_new, gamma)) * p
         gamma = gamma_new
         rel = vec.max_abs(s) * inv
-        active = active & ~bad & (rel > tol)
-        report = dr.select(bad, -1.0, rel)
+        active = active & ~bad & ~tiny & (rel > target.device)
+        report = dr.select(bad, -1.0, dr.select(tiny, -2.0, rel))
         dr.eval(d, s, p, gamma, rel, active, report)
         values = vec.read(report)
-        worst = float(values.max())
-        if np.any(values < 0):
+        if np.any(values == -1.0):
             return d, k, "indefinite"
-        each(k, d, worst)
-        if not math.isfinite(worst):
+        if np.any(values == -2.0):
+            return d, k, "stalled"
+        each(k, d, float(values.max()))
+        if not np.all(np.isfinite(values)):
             raise DiffradError("the radiosity solve diverged (NaN or inf) in cg")
-        if worst <= tol:
+        if target.met(values):
             return d, k, "converged"
+        if target.stalled(values):
+            return d, k, "stalled"
     return d, budget, "max_iter"
 
 
@@ -302,13 +341,13 @@ def krylov(
             status = "stagnated"
             break
         active = vec.upload(rel) > tol
+        target = _Target(vec, rel, tol, op.precision)
         r_w = V(r)
+        budget = max_iter - iterations
         if method == "cg":
-            d, k, inner_status = _cg(A_w, vec, r_w, w, active, inv, tol, max_iter - iterations,
-                                     each)  # fmt: skip
+            d, k, inner_status = _cg(A_w, vec, r_w, w, active, inv, target, budget, each)
         else:
-            d, k, inner_status = _bicgstab(A_w, vec, r_w, active, inv, tol, max_iter - iterations,
-                                           each)  # fmt: skip
+            d, k, inner_status = _bicgstab(A_w, vec, r_w, active, inv, target, budget, each)
         iterations += k
         products += k * (1 if method == "cg" else 2)
         x = x + VX(d)

@@ -15,7 +15,7 @@ from diffrad._solvers._convergence import check_convergent
 
 def _patches(rho, source, shape=None) -> Patches:
     """Patches with the given (n, 3) reflectance and emission; geometry is not looked at."""
-    rho, source = np.asarray(rho, dtype=float), np.asarray(source, dtype=float)
+    rho, source = np.array(rho, dtype=float), np.array(source, dtype=float)  # copies
     n = len(rho)
     shape = np.zeros(n, dtype=np.int64) if shape is None else np.asarray(shape)
     index = np.arange(n)
@@ -119,12 +119,22 @@ def test_messages_name_the_shapes():
     np.testing.assert_array_equal(fixed.reflectance, [[0.5] * 3, [0.0] * 3, [0.0] * 3])
     # One colour channel below 1 lets that channel's light out: only R and G are closed.
     rho[1:, 2] = 0.999
-    fixed = check_convergent(_patches(rho, dark.emission, shape=[0, 1, 1]), _ff(dense))
+    with pytest.warns(UserWarning, match="see only each other"):
+        fixed = check_convergent(_patches(rho, dark.emission, shape=[0, 1, 1]), _ff(dense))
     np.testing.assert_array_equal(fixed.reflectance[1:], [[0.0, 0.0, 0.999]] * 2)
     # A row sum short of 1 by more than float32 rounding (1e-6) is a leak: accepted as it is.
     leaky = dense.copy()
     leaky[1, 2] = 1 - 1e-5
     assert check_convergent(lit, _ff(leaky)) is lit
+    # A coloured F (through a tinted mirror) leaking in blue only: R and G are closed.
+    rows, cols = np.nonzero(dense)
+    rgb = np.stack([dense[rows, cols], dense[rows, cols], leaky[rows, cols]], axis=1)
+    coloured = FormFactors.from_entries(3, rows, cols, rgb, method="test", options={})
+    with pytest.warns(UserWarning, match="see only each other"):
+        fixed = check_convergent(dark, coloured)
+    np.testing.assert_array_equal(fixed.reflectance[1:], [[0.0, 0.0, 1.0]] * 2)
+    with pytest.raises(DiffradError, match="no finite solution"):
+        check_convergent(lit, coloured)
 
 
 def _xml(tmp_path, body: str) -> str:
@@ -163,7 +173,9 @@ def test_inside_of_a_closed_white_mesh_is_dark(tmp_path):
     assert np.array_equal(fixed.reflectance == 0, np.broadcast_to(inner[:, None], (patches.n, 3))
                           | (patches.reflectance == 0))  # fmt: skip
     for method in ("direct", "jacobi"):
-        solution = diffrad.solve(fixed, ff, method=method, max_iter=5000)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "max reflectance")  # slow Jacobi: expected
+            solution = diffrad.solve(fixed, ff, method=method, max_iter=5000)
         assert solution.converged
         assert np.all(solution.radiosity[inner] == 0)
         assert np.all(solution.radiosity[(patches.shape == 0) & ~inner].mean() > 0)

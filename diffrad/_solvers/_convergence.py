@@ -7,7 +7,8 @@ most 1, so rows of M sum to at most 1 and the series converges unless M's spectr
 K of the graph of F (i -> j where F_ij > 0), and an irreducible M_KK whose rows sum to at most
 1 has radius 1 exactly when every row sums to 1: every patch of K has rho = 1 and sends all
 its light (row sum 1) into K alone. Such a K is a closed reflectance-1 enclosure: light in it
-is never absorbed and never leaves. Per colour channel:
+is never absorbed and never leaves. Per colour channel (of rho, and of F where coloured
+mirrors make it RGB):
 
 * light in K (S > 0 on a patch of K): B grows without bound there, the system has no finite
   solution, and it is refused;
@@ -78,18 +79,22 @@ def check_convergent(patches: Patches, ff: FormFactors) -> Patches:
     one = rho >= 1.0 - ONE
     if not one.any():
         return patches
-    keep = ff.values > 0
-    rows, cols = ff.rows[keep], ff.indices[keep].astype(np.int64)
-    full = ff.row_sums() >= 1.0 - ONE
+    rows, cols = ff.rows, ff.indices.astype(np.int64)
+    sums = ff.row_sums().reshape(patches.n, -1)  # (n, 1), or (n, 3) for a coloured F
     source = patches.source
     lit = np.zeros(patches.n, dtype=bool)
     dark = np.zeros((patches.n, 3), dtype=bool)
-    found: dict[bytes, np.ndarray] = {}  # grey scenes: one graph search for three channels
+    found: dict[tuple, np.ndarray] = {}  # one graph search per distinct (F, tight set)
     for c in range(3):
-        tight = one[:, c] & full
+        k = 0 if ff.channels == 1 else c
+        tight = one[:, c] & (sums[:, k] >= 1.0 - ONE)
         if not tight.any():
             continue
-        label = found.setdefault(tight.tobytes(), _closed_classes(tight, rows, cols))
+        key = (k, tight.tobytes())
+        if key not in found:
+            edge = ff.channel(k) > 0
+            found[key] = _closed_classes(tight, rows[edge], cols[edge])
+        label = found[key]
         closed = label >= 0
         if not closed.any():
             continue

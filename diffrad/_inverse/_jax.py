@@ -206,7 +206,8 @@ class JaxRadiosity(eqx.Module):
         setup()
         self.rows = jnp.asarray(ff.rows, dtype=jnp.int32)
         self.cols = jnp.asarray(ff.indices, dtype=jnp.int32)
-        self.vals = jnp.asarray(ff.values, dtype=jnp.float64)
+        # (nnz, 1), or (nnz, 3) for a coloured F: broadcast against x's channels.
+        self.vals = jnp.asarray(ff.values.reshape(ff.nnz, -1), dtype=jnp.float64)
         self.host = HostSolver(ff, tol=tol, max_iter=max_iter, precision=precision, method=solver)
 
     @property
@@ -220,7 +221,7 @@ class JaxRadiosity(eqx.Module):
     def F(self, x):
         """F x in JAX, x of shape (n, 3)."""
         return jax.ops.segment_sum(
-            self.vals[:, None] * x[self.cols],
+            self.vals * x[self.cols],
             self.rows,
             num_segments=self.host.n,
             indices_are_sorted=True,

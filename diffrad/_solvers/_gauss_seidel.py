@@ -22,7 +22,7 @@ def blocks(indptr: np.ndarray, n: int, count: int):
 
 def gauss_seidel_step(op: RadiosityOperator, E, rho, count: int = DEFAULT_BLOCKS):
     """One sweep x -> x' of block Gauss-Seidel on x = E + diag(rho) F x (values of ``op``)."""
-    Float, Value, UInt32 = op.Float, op.Value, op.UInt32
+    Value, UInt32 = op.Value, op.UInt32
     rows_np = np.repeat(np.arange(op.n), np.diff(op.indptr))
     plan = []
     for a, b in blocks(op.indptr, op.n, count):
@@ -34,7 +34,7 @@ def gauss_seidel_step(op: RadiosityOperator, E, rho, count: int = DEFAULT_BLOCKS
                 idx,
                 UInt32((rows_np[lo:hi] - a).astype(np.uint32)),
                 dr.gather(UInt32, op.cols, entries),
-                dr.gather(Float, op.vals, entries),
+                dr.gather(op.Entry, op.vals, entries),
                 dr.gather(Value, E, idx),
                 dr.gather(Value, rho, idx),
                 b - a,

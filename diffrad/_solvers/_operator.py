@@ -101,6 +101,8 @@ class RadiosityOperator:
         channels: int = 3,
         area: np.ndarray | None = None,
     ):
+        if ff.channels == 3 and channels == 1:
+            raise DiffradError("a coloured F (mirror-world RGB) needs channels=3")
         self.Float, self.Value, self.UInt32 = array_types(precision, channels)
         self.precision = precision
         self.channels = channels
@@ -116,13 +118,23 @@ class RadiosityOperator:
             self.system = "symmetrised"
             self.indptr = None  # not CSR: F's entries, then those of A^-1 F^T A
             rows, cols = np.concatenate([rows, cols]), np.concatenate([cols, rows])
-            vals = 0.5 * np.concatenate([vals, vals * area[ff.rows] / area[ff.indices]])
+            ratio = area[ff.rows] / area[ff.indices]
+            ratio = ratio if vals.ndim == 1 else ratio[:, None]
+            vals = 0.5 * np.concatenate([vals, vals * ratio])
         self.nnz = len(vals)
         self._values = vals  # host float64 values, for another precision of the same matrix
         self.rows = self.UInt32(rows.astype(np.uint32))
         self.cols = self.UInt32(cols.astype(np.uint32))
-        self.vals = self.Float(vals)
+        self.vals = self._entry_values(vals)
         dr.eval(self.rows, self.cols, self.vals)
+
+    @property
+    def Entry(self):  # noqa: N802 (a type)
+        """The type of F's entries: Float, or the per-patch value for a coloured F."""
+        return self.Float if self._values.ndim == 1 else self.Value
+
+    def _entry_values(self, vals: np.ndarray):
+        return self.Float(vals) if vals.ndim == 1 else self.Value(*vals.T)
 
     def with_precision(self, precision: str) -> RadiosityOperator:
         """The same matrix in ``precision`` (sharing the index arrays)."""
@@ -132,7 +144,7 @@ class RadiosityOperator:
         other.__dict__.update(self.__dict__)
         other.Float, other.Value, other.UInt32 = array_types(precision, self.channels)
         other.precision = precision
-        other.vals = other.Float(self._values)
+        other.vals = other._entry_values(self._values)
         dr.eval(other.vals)
         return other
 
@@ -168,7 +180,7 @@ class RadiosityOperator:
         return (
             dr.gather(self.UInt32, self.rows, e) + offset,
             dr.gather(self.UInt32, self.cols, e) + offset,
-            dr.gather(self.Float, self.vals, e),
+            dr.gather(self.Entry, self.vals, e),
         )
 
     def F(self, x, *, transpose: bool = False, batch: int = 1):  # noqa: N802 (the matrix)

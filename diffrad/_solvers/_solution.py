@@ -48,6 +48,11 @@ def is_grey(patches: Patches) -> bool:
     return bool(np.all(rho == rho[:, :1]) and np.all(e == e[:, :1]))
 
 
+def solve_channels(patches: Patches, ff: FormFactors) -> int:
+    """Colour channels a solve carries: 1 when rho, S and F are grey, else 3."""
+    return 1 if is_grey(patches) and ff.channels == 1 else 3
+
+
 def relative_residual(patches: Patches, ff: FormFactors, radiosity: np.ndarray) -> float:
     """max|S - (I - diag(rho) F) B| / max|S| (S = ``patches.source``, E in a scene of area
     lights only), evaluated in float64 on the host."""

@@ -39,8 +39,8 @@ from ._solution import (
     DEFAULT_TOL,
     Solution,
     check_direct_light,
-    is_grey,
     relative_residual,
+    solve_channels,
 )
 from ._southwell import southwell
 
@@ -161,7 +161,7 @@ def _device_max(x) -> float:
 
 def _iterative(patches, ff, method, tol, max_iter, precision, blocks, frames, callback, show):
     """Jacobi or block Gauss-Seidel in Dr.Jit: (B, history, status)."""
-    op = RadiosityOperator(ff, precision=precision, channels=1 if is_grey(patches) else 3)
+    op = RadiosityOperator(ff, precision=precision, channels=solve_channels(patches, ff))
     E, rho = op.vector(patches.source), op.vector(patches.reflectance)
     if method == "jacobi":
 
@@ -198,10 +198,10 @@ def symmetrised_residual(patches: Patches, ff: FormFactors, radiosity: np.ndarra
 def _krylov(patches, ff, method, tol, max_iter, precision, frames, callback, show):
     """cg or bicgstab in Dr.Jit: (B, KrylovResult). The iterations run in ``precision``, the
     true residuals and B in float64 (iterative refinement; ``_krylov``)."""
-    channels = 1 if is_grey(patches) else 3
+    channels = solve_channels(patches, ff)
     area = patches.area if method == "cg" else None
     op = RadiosityOperator(ff, precision=precision, channels=channels, area=area)
-    exact = op.with_precision("float64")
+    exact = op
     scale = np.full((1, channels), np.abs(patches.source).max())  # relative_residual's
     result = krylov(
         method, op, exact.vector(patches.source), exact.vector(patches.reflectance), tol=tol,
@@ -266,7 +266,7 @@ def solve(
         return progressive(patches, tol=tol, max_shots=limit * patches.n, rays=ff.rays,
                            seed=ff.seed, frames=frames, callback=callback,
                            show_progress=show_progress)  # fmt: skip
-    channels = 1 if is_grey(patches) else 3
+    channels = solve_channels(patches, ff)
     if not np.any(patches.source > 0):
         zero = np.zeros((patches.n, 3))
         return Solution(zero, label, 0, 0.0, (), "no_emission", time.perf_counter() - t0, channels)

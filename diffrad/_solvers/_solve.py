@@ -201,7 +201,7 @@ def _krylov(patches, ff, method, tol, max_iter, precision, frames, callback, sho
     channels = solve_channels(patches, ff)
     area = patches.area if method == "cg" else None
     op = RadiosityOperator(ff, precision=precision, channels=channels, area=area)
-    exact = op
+    exact = op.with_precision("float64")
     scale = np.full((1, channels), np.abs(patches.source).max())  # relative_residual's
     result = krylov(
         method, op, exact.vector(patches.source), exact.vector(patches.reflectance), tol=tol,

@@ -81,16 +81,16 @@ class KrylovSolution(Solution):
 
 def contraction(patches: Patches, ff: FormFactors) -> float:
     """An upper bound q < 1 on the spectral radius of M = diag(rho) F per step, for the
-    iteration limits and the auto rule: q = ||M||_inf = max_i max_c rho_ic sum_j F_ij, Jacobi's
-    guaranteed factor per sweep (its error and update shrink at least like q^k). With
-    reflectance 1 that can be 1 although the system is convergent (light leaves a closed
-    reflectance-1 region only after several bounces); then q = ||M^k||_inf^(1/k) for the
-    first k <= CONTRACTION_STEPS at which ||M^k||_inf = max(M^k 1) < 1 (M >= 0), k host
-    products, else 1 (no estimate)."""
+    iteration limits and the auto rule: q = ||M||_inf = max_i max_c rho_ic sum_j F_ij (F of
+    channel c when coloured), Jacobi's guaranteed factor per sweep (its error and update
+    shrink at least like q^k). With reflectance 1 that can be 1 although the system is
+    convergent (light leaves a closed reflectance-1 region only after several bounces); then
+    q = ||M^k||_inf^(1/k) for the first k <= CONTRACTION_STEPS at which
+    ||M^k||_inf = max(M^k 1) < 1 (M >= 0), k host products, else 1 (no estimate)."""
     if ff.n == 0:
         return 0.0
-    rows_f = ff.row_sums()
-    v = patches.reflectance * rows_f[:, None]  # M 1, per channel
+    rows_f = ff.row_sums()  # (n,), or (n, 3) for a coloured F
+    v = patches.reflectance * (rows_f[:, None] if rows_f.ndim == 1 else rows_f)  # M 1
     q = float(v.max())
     for k in range(2, CONTRACTION_STEPS + 1):
         if q < 1:
@@ -187,7 +187,7 @@ def symmetrised_residual(patches: Patches, ff: FormFactors, radiosity: np.ndarra
     """``relative_residual`` against F~ = A^-1 (A F + (A F)^T) / 2, float64 on the host."""
     area = patches.area[:, None]
     FtAB = np.stack(
-        [np.bincount(ff.indices, ff.values * (area * radiosity)[ff.rows, c], ff.n)
+        [np.bincount(ff.indices, ff.channel(c) * (area * radiosity)[ff.rows, c], ff.n)
          for c in range(radiosity.shape[1])], axis=1,
     )  # fmt: skip
     r = patches.source + patches.reflectance * 0.5 * (ff.dot(radiosity) + FtAB / area) - radiosity

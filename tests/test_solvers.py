@@ -131,6 +131,8 @@ def furnace(request, tmp_path_factory):
         ("gauss-seidel", "float32"),
         ("gauss-seidel", "float64"),
         ("direct", "float64"),
+        ("bicgstab", "float32"),
+        ("bicgstab", "float64"),
     ],
 )
 def test_furnace(furnace, method, precision):
@@ -166,6 +168,13 @@ def test_furnace(furnace, method, precision):
     if method == "direct":
         # A float64 solve must be accurate to better than float32 resolution of B.
         assert error <= U32 * c
+    elif method == "bicgstab":
+        # It stops on its true residual, evaluated in float64 (also after float32 iterations):
+        # <= tol max E, plus that evaluation's rounding gamma_{m+3} (max E + 2 max B) in u64.
+        m = _max_row_entries(ff)
+        assert sol.residual <= 1e-6
+        slack = _gamma(m + 3, U64) * (patches.emission.max() + 2 * np.abs(B).max())
+        assert _residual(patches, ff, B) <= 1e-6 * E + slack + _eval_slack(patches, ff, B)
     else:
         bound = _iterative_residual_bound(patches, ff, B, 1e-6, precision)
         assert _residual(patches, ff, B) <= bound + _eval_slack(patches, ff, B)

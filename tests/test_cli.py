@@ -49,7 +49,7 @@ def test_solve_writes_outputs_and_report(tmp_path, capsys, cornell_path):
     assert {"load", "patches", "form_factors", "solve", "render", "total"} <= set(
         report["timings_s"]
     )
-    assert report["solver"]["method"] == "jacobi"
+    assert report["solver"]["method"] in ("auto: jacobi", "auto: bicgstab")  # the default
     assert report["solver"]["status"] == "converged"
     assert report["solver"]["residual"] <= 1e-6
     light = report["groups"]["light"]
@@ -159,11 +159,6 @@ def test_bad_arguments(tmp_path, capsys, cornell_path, argv):
             '<shape type="rectangle" id="hot"><bsdf type="diffuse"><rgb name="reflectance" '
             'value="1.2"/></bsdf></shape>',
             "reflectance",
-        ),  # fmt: skip
-        (
-            '<shape type="rectangle" id="hot"><bsdf type="diffuse"><rgb name="reflectance" '
-            'value="1.0"/></bsdf></shape>',
-            "'hot'",
         ),  # fmt: skip
         (
             '<shape type="rectangle"/><emitter type="envmap" id="sky"><string name="filename" '

@@ -20,6 +20,14 @@ _FORMAT = 2  # 2: specular object ids
 _MITSUBA_FIELDS = ("specular", "lights", "glossy")
 
 
+_JSON_FIELDS = ("shape_ids", "skipped")
+
+
+def _tuples(value):
+    """JSON lists back to the tuples they were."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
+
+
 def _saved_fields():
     """Patches fields stored in a solution: all but the Mitsuba objects."""
     return [f for f in dataclasses.fields(Patches) if f.name not in _MITSUBA_FIELDS]
@@ -28,7 +36,8 @@ def _saved_fields():
 def save_solution(path: str, patches: Patches, radiosity: np.ndarray, *, scene_path: str) -> None:
     arrays = {f.name: getattr(patches, f.name) for f in _saved_fields()}
     arrays = {k: v for k, v in arrays.items() if v is not None}  # optional fields: absent
-    arrays["shape_ids"] = np.array(json.dumps(list(patches.shape_ids)))  # no pickled objects
+    for name in _JSON_FIELDS:  # tuples of strings as JSON: no pickled objects
+        arrays[name] = np.array(json.dumps(getattr(patches, name)))
     arrays["specular_ids"] = np.array(json.dumps([s.id for s in patches.specular]))
     arrays["lights"] = np.array(len(patches.lights))
     np.savez_compressed(
@@ -51,11 +60,13 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
                 raise DiffradError(f"{path}: solution format {int(data['format'])} unsupported")
             fields = {}
             for f in _saved_fields():
-                if f.name not in data and f.default is None:
-                    continue  # an optional field that was not set
+                if f.name not in data and f.default is not dataclasses.MISSING:
+                    continue  # an optional field that was not set (or saved before it existed)
                 value = data[f.name]
-                fields[f.name] = value.item() if value.ndim == 0 else value
-            fields["shape_ids"] = tuple(json.loads(str(data["shape_ids"])))
+                if f.name in _JSON_FIELDS:
+                    fields[f.name] = _tuples(json.loads(str(value)))
+                else:
+                    fields[f.name] = value.item() if value.ndim == 0 else value
             specular_ids = json.loads(str(data["specular_ids"]))
             lights = int(data["lights"]) if "lights" in data else 0
             radiosity = data["radiosity"]

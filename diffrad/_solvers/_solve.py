@@ -12,7 +12,9 @@ in float64.
 
 ``method="auto"`` (the default) picks a method from the scene (``choose_method``):
 ``jacobi`` when its guaranteed sweep count ln(tol) / ln(q) is small, ``bicgstab`` otherwise
-(never ``cg``, which solves a different system). When
+(never ``cg``, which solves a different system); a Jacobi result whose residual float32
+rounding left above tol is refined by ``bicgstab`` ("auto: jacobi + bicgstab"), so every
+converged auto solution meets tol on max|S - (I - diag(rho) F) B| / max|S| in float64. When
 ``max_iter`` is not given, the limit follows from the same estimate (``iteration_limit``).
 """
 
@@ -29,6 +31,7 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
+from ._convergence import check_convergent
 from ._direct import direct
 from ._gauss_seidel import DEFAULT_BLOCKS, gauss_seidel_step
 from ._krylov import krylov
@@ -195,9 +198,9 @@ def symmetrised_residual(patches: Patches, ff: FormFactors, radiosity: np.ndarra
     return float(np.abs(r).max() / scale) if scale > 0 else float(np.abs(r).max())
 
 
-def _krylov(patches, ff, method, tol, max_iter, precision, frames, callback, show):
+def _krylov(patches, ff, method, tol, max_iter, precision, frames, callback, show, x0=None):
     """cg or bicgstab in Dr.Jit: (B, KrylovResult). The iterations run in ``precision``, the
-    true residuals and B in float64 (iterative refinement; ``_krylov``)."""
+    true residuals and B in float64 (iterative refinement; ``_krylov``); from B = S, or x0."""
     channels = solve_channels(patches, ff)
     area = patches.area if method == "cg" else None
     op = RadiosityOperator(ff, precision=precision, channels=channels, area=area)
@@ -206,6 +209,7 @@ def _krylov(patches, ff, method, tol, max_iter, precision, frames, callback, sho
     result = krylov(
         method, op, exact.vector(patches.source), exact.vector(patches.reflectance), tol=tol,
         max_iter=max_iter, exact=exact, scale=scale, area=area, show_progress=show,
+        x0=None if x0 is None else exact.vector(x0),
         frames=frames, callback=None if callback is None else (
             lambda k, x: callback(k, exact.to_numpy(x))),
     )  # fmt: skip
@@ -247,7 +251,9 @@ def solve(
     if ff.n != patches.n:
         raise DiffradError(f"form factors are for {ff.n} patches, the scene has {patches.n}")
     check_direct_light(patches)
-    # (room for the convergence check of the system: _convergence.check_convergent)
+    # A closed reflectance-1 enclosure holding light has no solution (refused); a dark one
+    # gets rho 0, which changes no B and keeps the system nonsingular for every solver.
+    patches = check_convergent(patches, ff)
     t0 = time.perf_counter()
     q = None  # the contraction estimate, computed when a rule or a limit needs it
     if method == "auto":
@@ -313,6 +319,17 @@ def solve(
         )
         iterations = len(history)
     residual = relative_residual(patches, ff, B)
+    if method == "auto" and chosen == "jacobi" and status == "converged" and residual > tol:
+        # Jacobi's update met tol, the residual of its float32 result did not (rounding of B):
+        # BiCGSTAB refines it from there to the float64 residual the stopping rule asks for.
+        B, result = _krylov(patches, ff, "bicgstab", tol, iteration_limit("bicgstab", q, tol),
+                            precision, None, None, show_progress, x0=B)  # fmt: skip
+        return KrylovSolution(
+            B, "auto: jacobi + bicgstab", iterations + result.iterations, result.residual,
+            (*history, *result.history), result.status, time.perf_counter() - t0, channels,
+            system_residual=result.residual, products=iterations + result.products,
+            checks=result.checks, precision=precision,
+        )  # fmt: skip
     return Solution(
         B, label, iterations, residual, tuple(history), status, time.perf_counter() - t0,
         channels,

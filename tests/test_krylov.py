@@ -184,6 +184,24 @@ def test_auto_rule(tmp_path, cornell):
     assert choose_method(patches, ff, 1e-2) == "jacobi"
 
 
+def test_auto_refines_a_jacobi_result_that_float32_rounding_left_above_tol(tmp_path):
+    # rho = 0.1: ln(1e-10) / ln(0.1) = 10 sweeps, so auto picks Jacobi. In float32 its update
+    # reaches 0 at a fixed point while the residual of B stays at float32 rounding of B, up to
+    # (1 - rho) u32 B* / S = 6e-8 (here 3.4e-9: B* happens to lie near a float32 number) > tol;
+    # auto hands B to bicgstab, which refines it to the float64 residual asked for.
+    patches, ff = _cube(tmp_path, 0.1, rays=64)
+    tol = 1e-10
+    assert choose_method(patches, ff, tol) == "jacobi"
+    jacobi = diffrad.solve(patches, ff, method="jacobi", tol=tol)
+    assert jacobi.status == "converged" and jacobi.residual > tol  # the premise
+    sol = diffrad.solve(patches, ff, tol=tol)
+    assert sol.method == "auto: jacobi + bicgstab" and sol.status == "converged"
+    assert sol.residual <= tol and sol.iterations > jacobi.iterations
+    exact = patches.emission / (1 - patches.reflectance)  # rows sum to 1: B* exactly
+    m = int(np.diff(ff.indptr).max())
+    assert np.abs(sol.radiosity / exact - 1).max() <= tol + 3 * _gamma(m + 3) / (1 - 0.1)
+
+
 # ---------------------------------------------------------------------------------------------
 # 2. Agreement with a dense solve of the system each one solves
 
@@ -469,6 +487,19 @@ def test_cli_explicit_max_iter_warns_and_exits_0(tmp_path, capsys, cornell_path)
     assert "> --tol 1e-06" in err
     code, out, err = _solve_cli(capsys, tmp_path, cornell_path)  # the default converges
     assert code == 0 and "residual" in out and "warning" not in err
+
+
+def test_cli_jacobi_whose_residual_misses_tol_exits_3(tmp_path, capsys):
+    # Jacobi's update meets --tol 1e-10 (see the test above) but its residual does not.
+    patches, ff = _cube(tmp_path, 0.1, rays=64)
+    scene = str(tmp_path / "cube_0.1.xml")
+    code, _, err = _solve_cli(capsys, tmp_path, scene, "--solver", "jacobi", "--tol", "1e-10",
+                              "--rays", "64")  # fmt: skip
+    assert code == 3
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "its update met --tol" in lines[0] and "> --tol 1e-10" in lines[0]
+    code, _, err = _solve_cli(capsys, tmp_path, scene, "--tol", "1e-10", "--rays", "64")
+    assert code == 0, err  # auto: jacobi + bicgstab
 
 
 def test_cli_solver_choices(tmp_path, capsys, cornell_path):

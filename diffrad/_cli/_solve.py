@@ -26,6 +26,7 @@ from ._common import (
     add_max_bounces,
     add_run_options,
     add_scene_options,
+    apply_budget,
     apply_quality,
     confirm_overwrite,
     direct_light,
@@ -152,6 +153,7 @@ def run(args) -> int:
                 f"--sensor {args.sensor}: the scene has {len(scene.sensors)} sensor(s)"
             )
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
+    apply_budget(args, patches)
     patches = direct_light(args, patches, timer, show)
     method, ff_options = form_factor_options(args)
     if args.frames and args.no_render:
@@ -200,9 +202,16 @@ def run(args) -> int:
             callback=(lambda k, b: write_frame(f"iteration_{k:05d}", b)) if args.frames else None,
         )  # fmt: skip
     unconverged = None
+    # Jacobi and Gauss-Seidel stop on their update, which float32 rounding of B can shrink
+    # below --tol (to 0 at a float32 fixed point) while the residual of B stays above it.
+    rounded = (
+        solution.status == "converged"
+        and solution.method in ("jacobi", "gauss-seidel")
+        and solution.residual > args.tol
+    )
     if solution.status == "no_emission":
         warnings.warn("the scene emits nothing: the radiosity is zero everywhere", stacklevel=1)
-    elif solution.status != "converged":
+    elif solution.status != "converged" or rounded:
         # The residual of the system solved (cg: the symmetrised one), as the stopping rule.
         reached = getattr(solution, "system_residual", solution.residual)
         why = {
@@ -211,6 +220,8 @@ def run(args) -> int:
             else "at the iteration limit derived from the scene",
             "stagnated": "(stagnated: the residual stopped decreasing)",
             "indefinite": "(indefinite: the symmetrised system is not positive definite)",
+            "converged": "(its update met --tol, the rounding of B left its residual above: "
+            "try --solver bicgstab)",
         }.get(solution.status, f"({solution.status})")
         unconverged = (
             f"{solution.method} stopped {why} after {solution.iterations} iterations with "

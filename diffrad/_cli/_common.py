@@ -19,6 +19,14 @@ from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors, e
 from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES, compute_direct_light
 from ._presets import quality
 
+# Rays traced per stage at the defaults, whatever the patch count: F holds at most one entry
+# per ray (12-28 bytes each with its indices, per colour channel), so this bounds memory at
+# about 1 GB and keeps an artist's scene of half a million patches to seconds per stage.
+# A Cornell box at any preset is far below it (13440 patches x 1024 rays = 1.4e7).
+RAY_BUDGET = 1 << 25
+LIGHT_BUDGET = 1 << 24  # shadow rays per emitter
+MIN_RAYS = 32  # the fewest form-factor rays or light samples per patch a budget leaves
+
 
 class Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, not argparse's usage block
@@ -97,7 +105,8 @@ def add_scene_options(p) -> None:
         "--rays",
         type=positive_int,
         metavar="N",
-        help="form-factor rays per patch (default: 1024, or the --quality preset's)",
+        help="form-factor rays per patch (default: 1024, or the --quality preset's; fewer when "
+        f"patches x rays would exceed {RAY_BUDGET})",
     )
     p.add_argument(
         "--form-factors",
@@ -152,10 +161,10 @@ def add_light_options(p) -> None:
     p.add_argument(
         "--light-samples",
         type=positive_int,
-        default=DEFAULT_LIGHT_SAMPLES,
         metavar="N",
         help="shadow-ray points per patch for point, spot, directional and environment "
-        f"emitters (default: {DEFAULT_LIGHT_SAMPLES})",
+        f"emitters (default: {DEFAULT_LIGHT_SAMPLES}, fewer above "
+        f"{LIGHT_BUDGET // DEFAULT_LIGHT_SAMPLES} patches: {LIGHT_BUDGET} in all)",
     )
 
 
@@ -247,12 +256,21 @@ class Timer:
 
 
 def apply_quality(args, scene) -> None:
-    """Fill --max-edge and --rays from the --quality preset unless given explicitly."""
+    """Fill --max-edge from the --quality preset unless given explicitly (--rays waits for
+    the patch count: ``apply_budget``)."""
     preset = quality(args.quality)
     if args.max_edge is None:
         args.max_edge = scene.extent / preset.edge_fraction
+
+
+def apply_budget(args, patches) -> None:
+    """Fill --rays (the --quality preset's) and --light-samples unless given explicitly,
+    each capped so that the stage traces at most its budget of rays over all patches."""
+    n = max(patches.n, 1)
     if args.rays is None:
-        args.rays = preset.rays
+        args.rays = min(quality(args.quality).rays, max(MIN_RAYS, RAY_BUDGET // n))
+    if getattr(args, "light_samples", 0) is None:
+        args.light_samples = min(DEFAULT_LIGHT_SAMPLES, max(MIN_RAYS, LIGHT_BUDGET // n))
 
 
 def direct_light(args, patches, timer, show):

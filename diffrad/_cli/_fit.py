@@ -32,6 +32,7 @@ from ._common import (
     add_cache_options,
     add_run_options,
     add_scene_options,
+    apply_budget,
     apply_quality,
     confirm_overwrite,
     form_factor_options,
@@ -222,6 +223,7 @@ def run(args) -> int:
 
     show = not args.quiet
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
+    apply_budget(args, patches)
     method, ff_options = form_factor_options(args)
     ff, _ = form_factors(args, patches, method, ff_options, timer, show)
     problem = timer.stage(

@@ -12,6 +12,7 @@ from ._common import (
     add_max_bounces,
     add_run_options,
     add_scene_options,
+    apply_budget,
     apply_quality,
     form_factor_options,
 )
@@ -39,6 +40,7 @@ def run(args) -> int:
                        approximate_bsdf=args.approximate_bsdf)  # fmt: skip
     apply_quality(args, scene)
     patches = make_patches(scene, max_edge=args.max_edge)
+    apply_budget(args, patches)
     method, ff_options = form_factor_options(args)
     ff = compute_form_factors(patches, method=method, show_progress=not args.quiet, **ff_options)
     matrix = ff.grouped(patches)

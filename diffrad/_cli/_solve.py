@@ -26,6 +26,7 @@ from ._common import (
     add_max_bounces,
     add_run_options,
     add_scene_options,
+    apply_budget,
     apply_quality,
     confirm_overwrite,
     direct_light,
@@ -152,6 +153,7 @@ def run(args) -> int:
                 f"--sensor {args.sensor}: the scene has {len(scene.sensors)} sensor(s)"
             )
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
+    apply_budget(args, patches)
     patches = direct_light(args, patches, timer, show)
     method, ff_options = form_factor_options(args)
     if args.frames and args.no_render:

@@ -151,8 +151,12 @@ def _evaluate(shape: Shape, v, f, uv, tri, side, normal) -> tuple[np.ndarray, np
     # The BSDF's local frame follows the geometric front: a back patch sees wi along -z.
     wz = np.repeat(side, TEXTURE_SAMPLES).astype(np.float32)
     si.wi = mi.Vector3f(0.0, 0.0, mi.Float(wz))
-    if shape.approximated:
-        value, error = albedo(shape.bsdf, si, samples=ALBEDO_SAMPLES, period=TEXTURE_SAMPLES)
+    if shape.approximated or shape.split:
+        # The whole BSDF's albedo, or for a split BSDF that of its diffuse lobe alone.
+        lobes = mi.BSDFFlags.Diffuse if shape.split else mi.BSDFFlags.All
+        value, error = albedo(
+            shape.bsdf, si, samples=ALBEDO_SAMPLES, period=TEXTURE_SAMPLES, type_mask=lobes
+        )
         rho = _per_patch(value, n)
         # A passive BSDF reflects at most what it receives: an estimate above 1 is Monte-Carlo
         # error, unless it is above by more than 4 standard errors (not energy-conserving).
@@ -188,6 +192,11 @@ def _check_values(sid: str, rho: np.ndarray, emission: np.ndarray) -> np.ndarray
     if emission.size and emission.min() < 0.0:
         raise DiffradError(f"shape {sid!r}: negative emission {emission.min():.4g}")
     return np.minimum(rho, 1.0)
+
+
+def glossy_of(scene: Scene) -> tuple:
+    """(shape index, BSDF) of the shapes whose BSDF is split (``Patches.glossy``)."""
+    return tuple((k, s.bsdf) for k, s in enumerate(scene.shapes) if s.split)
 
 
 def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
@@ -251,4 +260,5 @@ def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         specular=scene.specular,
         lights=scene.lights,
         skipped=scene.skipped,
+        glossy=glossy_of(scene),
     )

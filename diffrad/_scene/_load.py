@@ -55,6 +55,9 @@ class Shape:
     to_world: np.ndarray | None = None  # (4, 4) of a sphere, disk or cylinder
     flip_normals: bool = False  # of that analytic shape
     normals: np.ndarray | None = None  # (V, 3) vertex normals of a mesh, if it has them
+    # A BSDF with a diffuse lobe and others: the patches take the diffuse lobe's albedo, the
+    # eye pass traces the rest (``diffrad._render._gloss``).
+    split: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -226,7 +229,7 @@ def load_scene(
             warnings.warn(f"shape {sid!r}: skipped, {why}", stacklevel=2)
             skipped.append((sid, why))
             continue
-        twosided, approximated, is_specular = classify_bsdf(sid, sh.bsdf(), approximate_bsdf)
+        twosided, approximated, is_specular, split = classify_bsdf(sid, sh.bsdf(), approximate_bsdf)
         emitter = sh.emitter() if sh.is_emitter() else None
         if is_specular and emitter is not None:
             raise DiffradError(
@@ -237,7 +240,7 @@ def load_scene(
                       emission_scale, specular=is_specular,
                       to_world=m if is_specular else None,
                       flip_normals=bool(sh.has_flipped_normals()),
-                      normals=normals if is_specular else None)  # fmt: skip
+                      normals=normals if is_specular else None, split=split)  # fmt: skip
         (specular if is_specular else shapes).append(shape)
     if not shapes:
         names = ", ".join(repr(s) for s, _ in skipped)

@@ -1,20 +1,57 @@
-"""Materials: which BSDFs radiosity models as diffuse patches and which make specular objects."""
+"""Materials: which BSDFs radiosity models as diffuse patches, which are split into a diffuse
+lobe for the patches and the rest for the eye pass, and which make specular objects."""
 
 from __future__ import annotations
 
 import warnings
+from typing import NamedTuple
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from .._core._errors import DiffradError
 
 _DIFFUSE_CLASSES = ("SmoothDiffuse", "TwoSidedBRDF")
 
 
-def classify_bsdf(sid: str, bsdf, approximate: bool) -> tuple[bool, bool, bool]:
-    """(twosided, approximated, specular): a non-diffuse BSDF makes a specular object unless
-    ``approximate`` replaces it by its diffuse albedo."""
+class Material(NamedTuple):
+    """How a shape's BSDF is modelled."""
+
+    twosided: bool
+    approximated: bool  # a non-diffuse BSDF replaced by its albedo (--approximate-bsdf)
+    specular: bool  # no diffuse lobe: a specular object, no patches
+    split: bool  # a diffuse lobe and others: patches of that lobe, the rest in the eye pass
+
+
+# Samples of the split check: the diffuse and the other lobes' albedos must add up to the
+# whole BSDF's. Standard error of a sum of weights in [0, ~2] over 4096 pairs: <= 0.016.
+_SPLIT_SAMPLES = 4096
+_SPLIT_SLACK = 0.05
+
+
+def _splits(bsdf) -> bool:
+    """Whether the BSDF honours a lobe mask when sampled, so that its diffuse lobe can be
+    taken apart from the rest (Mitsuba's ``principled`` samples every lobe whatever the
+    mask: its parts would add up to more than the whole)."""
+    si = dr.zeros(mi.SurfaceInteraction3f, 1)
+    si.n = mi.Normal3f(0.0, 0.0, 1.0)
+    si.sh_frame = mi.Frame3f(si.n)
+    si.uv = mi.Point2f(0.5, 0.5)
+    si.wi = mi.Vector3f(0.0, 0.0, 1.0)
+    diffuse = int(mi.BSDFFlags.Diffuse)
+    parts = [
+        float(np.mean(np.array(albedo(bsdf, si, samples=_SPLIT_SAMPLES, type_mask=m)[0])))
+        for m in (int(mi.BSDFFlags.All), diffuse, int(mi.BSDFFlags.All) & ~diffuse)
+    ]
+    return parts[1] + parts[2] <= parts[0] + _SPLIT_SLACK
+
+
+def classify_bsdf(sid: str, bsdf, approximate: bool) -> Material:
+    """A diffuse BSDF makes patches; one with a diffuse lobe and others (plastic, rough
+    plastic, a blend of diffuse and metal, a mask, ...) is split: its diffuse lobe makes
+    patches and the eye pass traces the rest; one without a diffuse lobe makes a specular
+    object. ``approximate`` replaces every non-diffuse BSDF by its albedo instead."""
     if bsdf is None:
         raise DiffradError(f"shape {sid!r}: has no BSDF")
     flags = int(bsdf.flags())
@@ -22,20 +59,25 @@ def classify_bsdf(sid: str, bsdf, approximate: bool) -> tuple[bool, bool, bool]:
         mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
     )
     twosided = bool(flags & int(mi.BSDFFlags.BackSide))
-    is_diffuse = (
-        bsdf.class_name() in _DIFFUSE_CLASSES
-        and flags & ~diffuse_only == 0
-        and flags & int(mi.BSDFFlags.DiffuseReflection)
-    )
-    if is_diffuse:
-        return twosided, False, False
-    if not approximate:
-        return twosided, False, True
-    warnings.warn(
-        f"shape {sid!r}: BSDF {bsdf.class_name()} approximated by its diffuse albedo",
-        stacklevel=3,
-    )
-    return twosided, True, False
+    has_diffuse = bool(flags & int(mi.BSDFFlags.DiffuseReflection))
+    is_diffuse = bsdf.class_name() in _DIFFUSE_CLASSES and flags & ~diffuse_only == 0
+    if is_diffuse and has_diffuse:
+        return Material(twosided, False, False, False)
+    if approximate:
+        warnings.warn(
+            f"shape {sid!r}: BSDF {bsdf.class_name()} approximated by its diffuse albedo",
+            stacklevel=3,
+        )
+        return Material(twosided, True, False, False)
+    if has_diffuse:
+        if _splits(bsdf):
+            return Material(twosided, False, False, True)
+        warnings.warn(
+            f"shape {sid!r}: BSDF {bsdf.class_name()} ignores lobe masks, so its diffuse lobe "
+            "cannot be split off; it is traced as a specular object (or use --approximate-bsdf)",
+            stacklevel=3,
+        )
+    return Material(twosided, False, True, False)
 
 
 def albedo(

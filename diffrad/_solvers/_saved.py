@@ -10,7 +10,7 @@ import os
 import numpy as np
 
 from .._core._errors import DiffradError
-from .._patches._mesh import Patches
+from .._patches._mesh import Patches, glossy_of
 from .._scene._load import load_scene
 
 SOLUTION_FILE = "solution.npz"
@@ -40,6 +40,7 @@ def save_solution(path: str, patches: Patches, radiosity: np.ndarray, *, scene_p
         arrays[name] = np.array(json.dumps(getattr(patches, name)))
     arrays["specular_ids"] = np.array(json.dumps([s.id for s in patches.specular]))
     arrays["lights"] = np.array(len(patches.lights))
+    arrays["glossy"] = np.array(len(patches.glossy))
     np.savez_compressed(
         path,
         radiosity=radiosity,
@@ -69,21 +70,24 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
                     fields[f.name] = value.item() if value.ndim == 0 else value
             specular_ids = json.loads(str(data["specular_ids"]))
             lights = int(data["lights"]) if "lights" in data else 0
+            glossy = int(data["glossy"]) if "glossy" in data else 0
             radiosity = data["radiosity"]
             scene_path = str(data["scene_path"])
     except (KeyError, ValueError, OSError) as exc:
         raise DiffradError(f"{path}: not a diffrad solution ({exc})") from None
     fields["dropped_degenerate"] = int(fields["dropped_degenerate"])
     fields["max_edge"] = float(fields["max_edge"])
-    if specular_ids or lights:  # Mitsuba objects: take them from the scene file again
+    if specular_ids or lights or glossy:  # Mitsuba objects: take them from the scene file again
         if not os.path.isfile(scene_path):
             raise DiffradError(
                 f"{path}: its specular objects and emitters come from {scene_path}, which is gone"
             )
         scene = load_scene(scene_path)
-        if [s.id for s in scene.specular] != specular_ids or len(scene.lights) != lights:
+        changed = [s.id for s in scene.specular] != specular_ids or len(scene.lights) != lights
+        if changed or len(glossy_of(scene)) != glossy:
             raise DiffradError(
                 f"{scene_path}: its specular objects or emitters changed since the solve"
             )
         fields["specular"], fields["lights"] = scene.specular, scene.lights
+        fields["glossy"] = glossy_of(scene)
     return Patches(**fields), radiosity, scene_path

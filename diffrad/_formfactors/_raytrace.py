@@ -74,7 +74,7 @@ def raytrace(
         raise DiffradError(f"mirror_world {mirror_world!r}: must be True or False")
     check_max_bounces(max_bounces)
     tracer = Tracer(patches)
-    mirror = mirror_world and bool(patches.specular)
+    mirror = mirror_world and bool(patches.specular or patches.glossy)
     n = patches.n
     per_chunk = max(1, CHUNK_RAYS // rays)
     rows, cols, counts = [], [], []
@@ -89,7 +89,7 @@ def raytrace(
                 mi.UInt32, (first * rays) % 2**32
             )
             hit, weight, _ = mirror_world_hits(
-                tracer, ray, stream, seed, max_bounces, (count, rays)
+                tracer, ray, stream, seed, max_bounces, (count, rays), coatings=True
             )
         else:
             hit = np.array(tracer.first_hit(ray), dtype=np.int32).reshape(count, rays)

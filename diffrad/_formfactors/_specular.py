@@ -20,50 +20,12 @@ import mitsuba as mi
 import numpy as np
 
 from .._core._errors import DiffradError
-from .._scene._load import Shape
+from ._tracing import OFFSET_ULPS
 
 DEFAULT_MAX_BOUNCES = 32  # specular bounces a ray may take before it is dropped
 # A BSDF weight whose channels differ by more than this (relative) is coloured: form factors
 # through it are then stored per colour channel (F is one scalar per patch pair otherwise).
 _GREY_TOLERANCE = 1e-5
-
-
-def specular_shapes(shapes: tuple[Shape, ...], origin: np.ndarray) -> dict:
-    """Mitsuba shapes of the specular objects, translated by -origin, with their BSDFs."""
-    out = {}
-    for k, s in enumerate(shapes):
-        if s.to_world is not None:  # analytic: the exact surface, not its tessellation
-            m = np.array(s.to_world, dtype=np.float64)
-            m[:3, 3] -= origin
-            out[f"specular_{k}"] = mi.load_dict(
-                {
-                    "type": s.kind.lower(),
-                    "to_world": mi.ScalarTransform4f(m.tolist()),
-                    "flip_normals": s.flip_normals,
-                    "bsdf": s.bsdf,
-                }
-            )
-            continue
-        props = mi.Properties()
-        props["bsdf"] = s.bsdf
-        mesh = mi.Mesh(
-            f"diffrad_specular_{k}",
-            len(s.vertices),
-            len(s.faces),
-            props,
-            has_vertex_normals=s.normals is not None,
-            has_vertex_texcoords=s.uv is not None,
-        )
-        params = mi.traverse(mesh)
-        params["vertex_positions"] = mi.Float((s.vertices - origin).astype(np.float32).ravel())
-        params["faces"] = mi.UInt32(s.faces.astype(np.uint32).ravel())
-        if s.normals is not None:
-            params["vertex_normals"] = mi.Float(s.normals.astype(np.float32).ravel())
-        if s.uv is not None:
-            params["vertex_texcoords"] = mi.Float(s.uv.astype(np.float32).ravel())
-        params.update()
-        out[f"specular_{k}"] = mesh
-    return out
 
 
 def coloured_objects(tracer, bad) -> list[str]:
@@ -117,18 +79,76 @@ def check_max_bounces(max_bounces) -> None:
         raise DiffradError(f"--max-bounces {max_bounces}: must be a non-negative integer")
 
 
-def mirror_world_hits(tracer, ray, stream, seed: int, max_bounces: int, shape):
+def mirror_world_hits(
+    tracer, ray, stream, seed: int, max_bounces: int, shape, *, coatings: bool = False
+):
     """Form-factor rays through the mirror world, on the host: (patch ids reshaped to
     ``shape``, weights, coloured). The weights are grey, ``shape``, unless a coloured mirror
     or glass was met (``coloured`` True): then ``shape + (3,)``, RGB. ``stream`` is each ray's
     global raytrace index, so that stored (``raytrace``) and shot (``progressive``) form
-    factors use the same rays."""
+    factors use the same rays.
+
+    With ``coatings``, a ray that reaches the patch of a split BSDF also continues off its
+    coating (``coating_rays``), up to ``COATING_BOUNCES`` times: every ray then has one
+    record per reflection, and the arrays are ``shape`` with the last axis that many times
+    longer (each record's weight the product along the chain)."""
     out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
-    hit = np.array(out.patch, dtype=np.int64).reshape(shape)
-    if not coloured_objects(tracer, out.bad):
-        return hit, np.array(out.weight.x, dtype=np.float64).reshape(shape), False
-    rgb = np.array(out.weight, dtype=np.float64)  # (3, rays)
-    return hit, np.moveaxis(rgb.reshape((3, *shape)), 0, -1), True
+    records = [(out.patch, out.weight)]
+    coloured = bool(coloured_objects(tracer, out.bad))
+    if coatings and tracer.glossy:
+        throughput, active = mi.Color3f(out.weight), out.patch >= 0
+        for _ in range(COATING_BOUNCES):
+            ray2, w, active, rng = coating_rays(tracer, out, active)
+            if not dr.any(active):
+                break
+            out = transport(tracer, ray2, rng, max_bounces, active)
+            coloured |= bool(coloured_objects(tracer, out.bad))
+            throughput = throughput * w
+            records.append((out.patch, dr.select(out.patch >= 0, throughput * out.weight, 0.0)))
+            throughput = throughput * out.throughput
+            active &= out.patch >= 0
+    hits = [np.array(h, dtype=np.int64).reshape(shape) for h, _ in records]
+    rgb = [np.moveaxis(np.array(w, dtype=np.float64).reshape((3, *shape)), 0, -1)
+           for _, w in records]  # fmt: skip
+    hit = np.concatenate(hits, axis=-1)
+    weight = np.concatenate(rgb, axis=-2)
+    if not coloured:  # one grey channel decides (exactly as before coatings existed)
+        coloured = bool(np.any(np.abs(weight - weight[..., :1]) > _GREY_TOLERANCE * weight))
+    return hit, (weight if coloured else weight[..., 0]), coloured
+
+
+COATING_BOUNCES = 4  # reflections off split BSDFs' coatings per ray (weights ~F^k)
+_NON_DIFFUSE = int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.Diffuse)
+
+
+def coating_rays(scene, out, active):
+    """Rays reflected by the non-diffuse lobes (coating, gloss) of split BSDFs where the rays
+    of ``out`` (a ``transport`` result) reached their patches: (ray, weight, active, rng),
+    sampled with Mitsuba's own ``bsdf.sample`` under a context that masks the diffuse lobes
+    out (which the split checked the BSDF honours)."""
+    tri = out.tri
+    slot = dr.gather(mi.Int32, scene.tri_glossy, tri, active)
+    active = active & (out.patch >= 0) & (slot >= 0)
+    bsdf = dr.gather(mi.BSDFPtr, scene.glossy_bsdfs, mi.UInt32(dr.maximum(slot, 0)), active)
+    # The hit point from the barycentrics (o + t d carries the float32 error of t).
+    b1, b2 = out.uv.x, out.uv.y
+    e1 = dr.gather(mi.Vector3f, scene.tri_e1, tri, active)
+    e2 = dr.gather(mi.Vector3f, scene.tri_e2, tri, active)
+    p = dr.gather(mi.Point3f, scene.tri_p0, tri, active) + b1 * e1 + b2 * e2
+    n = dr.normalize(dr.cross(e1, e2))  # the geometric front; a back hit has wi.z < 0
+    si = dr.zeros(mi.SurfaceInteraction3f, dr.width(tri))
+    si.p, si.n, si.sh_frame = p, n, mi.Frame3f(n)
+    si.wi = si.sh_frame.to_local(-out.ray.d)
+    rng = out.rng
+    u1 = rng.next_float32(active)
+    u2 = mi.Point2f(rng.next_float32(active), rng.next_float32(active))
+    ctx = mi.BSDFContext(mi.TransportMode.Radiance, _NON_DIFFUSE)
+    bs, w = bsdf.sample(ctx, si, u1, u2, active)
+    wo = si.sh_frame.to_world(bs.wo)
+    side = dr.select(dr.dot(wo, n) >= 0, 1.0, -1.0)
+    off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(p)), 1e-30) * 1.1920929e-07
+    active &= (bs.pdf > 0) & (dr.max(w) > 0)
+    return mi.Ray3f(p + (side * off) * n, wo), dr.select(active, w, 0.0), active, rng
 
 
 def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=True):

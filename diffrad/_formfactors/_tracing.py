@@ -12,7 +12,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._patches._mesh import Patches
-from ._specular import specular_shapes
+from .._scene._load import Shape
 
 PATCH_MESH = "patches"  # scene key, and so the Mitsuba id, of the patch mesh
 
@@ -26,6 +26,44 @@ def _frac(x):
 
 def _radical_inverse(index):
     return mi.radical_inverse_2(index, mi.UInt32(0))
+
+
+def specular_shapes(shapes: tuple[Shape, ...], origin: np.ndarray) -> dict:
+    """Mitsuba shapes of the specular objects, translated by -origin, with their BSDFs."""
+    out = {}
+    for k, s in enumerate(shapes):
+        if s.to_world is not None:  # analytic: the exact surface, not its tessellation
+            m = np.array(s.to_world, dtype=np.float64)
+            m[:3, 3] -= origin
+            out[f"specular_{k}"] = mi.load_dict(
+                {
+                    "type": s.kind.lower(),
+                    "to_world": mi.ScalarTransform4f(m.tolist()),
+                    "flip_normals": s.flip_normals,
+                    "bsdf": s.bsdf,
+                }
+            )
+            continue
+        props = mi.Properties()
+        props["bsdf"] = s.bsdf
+        mesh = mi.Mesh(
+            f"diffrad_specular_{k}",
+            len(s.vertices),
+            len(s.faces),
+            props,
+            has_vertex_normals=s.normals is not None,
+            has_vertex_texcoords=s.uv is not None,
+        )
+        params = mi.traverse(mesh)
+        params["vertex_positions"] = mi.Float((s.vertices - origin).astype(np.float32).ravel())
+        params["faces"] = mi.UInt32(s.faces.astype(np.uint32).ravel())
+        if s.normals is not None:
+            params["vertex_normals"] = mi.Float(s.normals.astype(np.float32).ravel())
+        if s.uv is not None:
+            params["vertex_texcoords"] = mi.Float(s.uv.astype(np.float32).ravel())
+        params.update()
+        out[f"specular_{k}"] = mesh
+    return out
 
 
 def trace_mesh(patches: Patches, origin: np.ndarray, **entries):
@@ -84,6 +122,17 @@ class TraceScene:
         self.specular = patches.specular
         # What rays that leave the scene see (envmap, constant, sky emitters).
         self.environments = patches.environments
+        # Split BSDFs' coatings (their non-diffuse lobes) reflect what reaches their patches.
+        self.glossy = bool(patches.glossy)
+        if self.glossy:
+            slot = np.full(len(patches.shape_ids), -1)
+            slot[[k for k, _ in patches.glossy]] = np.arange(len(patches.glossy))
+            self.tri_glossy = mi.Int32(slot[patches.tri_shape].astype(np.int32))
+            self.glossy_bsdfs = mi.BSDFPtr([b for _, b in patches.glossy])
+            tri = patches.vertices[patches.faces] - self.origin
+            self.tri_p0 = mi.Point3f(*tri[:, 0].T.astype(np.float32))
+            self.tri_e1 = mi.Vector3f(*(tri[:, 1] - tri[:, 0]).T.astype(np.float32))
+            self.tri_e2 = mi.Vector3f(*(tri[:, 2] - tri[:, 0]).T.astype(np.float32))
 
 
 class Tracer(TraceScene):

@@ -34,8 +34,14 @@ import mitsuba as mi
 import numpy as np
 
 from .._core._errors import DiffradError
-from .._formfactors._specular import DEFAULT_MAX_BOUNCES, specular_shapes, transport
-from .._formfactors._tracing import OFFSET_ULPS, TraceScene, _frac, _radical_inverse
+from .._formfactors._specular import DEFAULT_MAX_BOUNCES, transport
+from .._formfactors._tracing import (
+    OFFSET_ULPS,
+    TraceScene,
+    _frac,
+    _radical_inverse,
+    specular_shapes,
+)
 from .._patches._mesh import Patches
 from ._gloss import non_diffuse
 from ._shading import PatchShading, environment_radiance, vertex_radiosity

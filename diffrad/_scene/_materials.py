@@ -32,8 +32,9 @@ _SPLIT_SLACK = 0.05
 
 def _splits(bsdf) -> bool:
     """Whether the BSDF honours a lobe mask when sampled, so that its diffuse lobe can be
-    taken apart from the rest (Mitsuba's ``principled`` samples every lobe whatever the
-    mask: its parts would add up to more than the whole)."""
+    taken apart from the rest: the parts must add up to the whole. Mitsuba's ``principled``
+    samples every lobe whatever the mask (its parts add up to more), ``mask`` samples
+    nothing once its null lobe is masked out (its parts add up to less)."""
     si = dr.zeros(mi.SurfaceInteraction3f, 1)
     si.n = mi.Normal3f(0.0, 0.0, 1.0)
     si.sh_frame = mi.Frame3f(si.n)
@@ -44,7 +45,7 @@ def _splits(bsdf) -> bool:
         float(np.mean(np.array(albedo(bsdf, si, samples=_SPLIT_SAMPLES, type_mask=m)[0])))
         for m in (int(mi.BSDFFlags.All), diffuse, int(mi.BSDFFlags.All) & ~diffuse)
     ]
-    return parts[1] + parts[2] <= parts[0] + _SPLIT_SLACK
+    return abs(parts[1] + parts[2] - parts[0]) <= _SPLIT_SLACK
 
 
 def classify_bsdf(sid: str, bsdf, approximate: bool) -> Material:

@@ -1,10 +1,10 @@
 """Krylov solvers and ``--solver auto`` (issue 14): solve time and iterations per solver on
-closed boxes of uniform reflectance 0.8, 0.99, 0.999 and 0.9999 (exact B = E / (1 - rho)), a
-closed box at 0.999 lit by its ceiling only (no closed form; a harder Krylov case: the
-furnace's first residual is an eigenvector of F, so Krylov methods converge in one step
-there), and the Cornell box; whole ``diffrad solve --no-render`` processes with a cold
-form-factor cache; the effect of symmetrising F (``cg``) on B over 8 seeds; and JAX's
-persistent compilation cache for a small fit. Prints markdown tables.
+closed boxes of uniform reflectance 0.8, 0.99, 0.999 and 0.9999 (exact B = E / (1 - rho)), the
+closed box at 0.8 and 0.999 lit by its ceiling only (no closed form; the harder Krylov case:
+the furnace's first residual is an eigenvector of F, so Krylov methods converge in one step
+there up to rounding), and the Cornell box; whole ``diffrad solve --no-render`` processes
+with a cold form-factor cache; the effect of symmetrising F (``cg``) on B over 8 seeds; and
+JAX's persistent compilation cache for a small fit. Prints markdown tables.
 
   .venv/bin/python experiments/krylov.py [--seeds 8] [--jacobi-cap 2000] [--skip-processes]
       [--skip-variance] [--skip-jax]
@@ -73,7 +73,8 @@ def scenes(directory: Path) -> list[tuple[str, str, bool]]:
     out = [
         (f"furnace rho={rho}", box_xml(directory, rho), True) for rho in (0.8, 0.99, 0.999, 0.9999)
     ]
-    out.append(("box rho=0.999, ceiling light", box_xml(directory, 0.999, "top"), False))
+    for rho in (0.8, 0.999):
+        out.append((f"box rho={rho}, ceiling light", box_xml(directory, rho, "top"), False))
     out.append(("Cornell box", str(CORNELL), False))
     return out
 
@@ -221,7 +222,10 @@ def main() -> None:
         f"\nAt the defaults (auto), the rho = 0.999 furnace solves in {r:.2f}x the time of "
         f"rho = 0.8 ({defaults['furnace rho=0.999']:.3f} s against "
         f"{defaults['furnace rho=0.8']:.3f} s); 0.9999: "
-        f"{defaults['furnace rho=0.9999'] / defaults['furnace rho=0.8']:.2f}x.\n"
+        f"{defaults['furnace rho=0.9999'] / defaults['furnace rho=0.8']:.2f}x; lit by the "
+        "ceiling only (not an eigenvector start), rho = 0.999 in "
+        f"{defaults['box rho=0.999, ceiling light'] / defaults['box rho=0.8, ceiling light']:.2f}"
+        "x the time of rho = 0.8.\n"
     )
 
     if not args.skip_processes:

@@ -13,7 +13,9 @@ import numpy as np
 from .._patches._mesh import Patches
 from ._matrix import FormFactors
 
-_FORMAT = 2  # part of every key: 2 since specular objects joined the geometry
+# Part of every key: 2 since specular objects joined the geometry, 3 since coloured F and
+# split BSDFs' coatings.
+_FORMAT = 3
 
 
 def default_cache_dir() -> str:
@@ -33,6 +35,8 @@ def geometry_key(patches: Patches, method: str, options: dict) -> str:
             if array is not None:
                 h.update(np.ascontiguousarray(array).tobytes())
         h.update(f"{shape.kind} {shape.flip_normals} {shape.bsdf}".encode())  # BSDF parameters
+    for index, bsdf in patches.glossy:  # split BSDFs' coatings reflect rays on
+        h.update(f"glossy {index} {bsdf}".encode())
     h.update(json.dumps({"method": method, **options, "format": _FORMAT}, sort_keys=True).encode())
     return h.hexdigest()[:32]
 

@@ -105,3 +105,16 @@ def test_furnace_of_a_split_bsdf_conserves_energy(tmp_path):
     full = E * (1 - a_c) / (1 - a_c - a_d)
     assert abs(full / expected - 1) < 0.02  # what a patch shows, B / (1 - a_c) -> E / (1 - a)
     assert abs(B.mean() - E / (1 - a_d)) > 0.1 * expected
+
+
+def test_diffuse_lobe_angular_shape():
+    """A Lambertian lobe is flat (g = 1: every sample weighs rho exactly); a plastic's diffuse
+    lobe leaves through its coating with weight 1 - F(theta_o), so it is darker at grazing
+    angles (F -> 1) and brighter than its mean head-on (F(0) = 4% for eta = 1.5)."""
+    from diffrad._render._gloss import diffuse_shape
+
+    g = diffuse_shape(mi.load_dict({"type": "diffuse", "reflectance": 0.6}))
+    np.testing.assert_allclose(g, 1.0, rtol=1e-6)
+    g = diffuse_shape(mi.load_dict({"type": "roughplastic", "alpha": 0.1}))
+    assert g[0] < 0.5 < 1.0 < g[-1]
+    assert np.all(np.diff(g[:-4]) > 0)  # rising with cos(theta_o) away from normal incidence

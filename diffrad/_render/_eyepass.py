@@ -43,7 +43,7 @@ from .._formfactors._tracing import (
     specular_shapes,
 )
 from .._patches._mesh import Patches
-from ._gloss import non_diffuse
+from ._gloss import diffuse_shape, directional_radiance, non_diffuse
 from ._shading import PatchShading, environment_radiance, vertex_radiosity
 
 _INTEGRATORS: dict[str, type] = {}
@@ -53,10 +53,11 @@ _INTEGRATORS: dict[str, type] = {}
 BACK_OFFSET_ULPS = 256.0
 
 
-def _emitter_mesh(name, v, f, texels_v, bsdf=None):
+def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None):
     """A mesh emitting the per-vertex radiance ``texels_v`` (T, 3, 3) of its triangles through
     a bitmap texture of 2 x 2 texel blocks (module docstring); black diffuse unless ``bsdf``
-    (the non-diffuse part of a split BSDF) is given."""
+    (the non-diffuse part of a split BSDF) is given, with ``table`` the angular shape of its
+    diffuse lobe (``_gloss.directional_radiance``)."""
     t = len(f)
     cols = max(1, math.ceil(math.sqrt(t)))
     rows = math.ceil(t / cols)
@@ -76,18 +77,18 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None):
     # Mitsuba's bitmap puts row 0 at v = 0 (no flip for a raw TensorXf).
     props = mi.Properties()
     props["bsdf"] = bsdf or mi.load_dict({"type": "diffuse", "reflectance": 0.0})
-    props["emitter"] = mi.load_dict(
+    radiance = mi.load_dict(
         {
-            "type": "area",
-            "radiance": {
-                "type": "bitmap",
-                "data": mi.TensorXf(img),
-                "raw": True,
-                "filter_type": "bilinear",
-                "wrap_mode": "clamp",
-            },
+            "type": "bitmap",
+            "data": mi.TensorXf(img),
+            "raw": True,
+            "filter_type": "bilinear",
+            "wrap_mode": "clamp",
         }
     )
+    if table is not None:
+        radiance = directional_radiance(radiance, table)
+    props["emitter"] = mi.load_dict({"type": "area", "radiance": radiance})
     mesh = mi.Mesh(name, 3 * t, t, props, has_vertex_texcoords=True)
     params = mi.traverse(mesh)
     params["vertex_positions"] = mi.Float(v[f].reshape(-1, 3).astype(np.float32).ravel())
@@ -112,14 +113,16 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
         front_vals = np.repeat(flat[patches.tri_front][:, None], 3, axis=1)
         back_vals = np.repeat(flat[np.maximum(patches.tri_back, 0)][:, None], 3, axis=1)
     # One mesh per shape whose BSDF was split (it keeps its non-diffuse lobes), one for the rest.
-    groups = [(None, ~np.isin(patches.tri_shape, [k for k, _ in patches.glossy]))]
-    groups += [(non_diffuse(b), patches.tri_shape == k) for k, b in patches.glossy]
+    groups = [(None, None, ~np.isin(patches.tri_shape, [k for k, _ in patches.glossy]))]
+    groups += [
+        (non_diffuse(b), diffuse_shape(b), patches.tri_shape == k) for k, b in patches.glossy
+    ]
     entries = {}
-    for g, (bsdf, tris) in enumerate(groups):
+    for g, (bsdf, table, tris) in enumerate(groups):
         if tris.any():
             name = f"patches_{g}"
             entries[name] = _emitter_mesh(name, patches.vertices, faces[tris], front_vals[tris],
-                                          bsdf)  # fmt: skip
+                                          bsdf, table)  # fmt: skip
     two = patches.tri_back >= 0
     if two.any():
         tri = patches.vertices[faces]
@@ -133,12 +136,12 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
         shift = BACK_OFFSET_ULPS * float(np.spacing(np.float32(extent)))
         back_v = patches.vertices - shift * normal_v
         # Reversed winding: the back side's front, so the area light emits from it.
-        for g, (bsdf, tris) in enumerate(groups):
+        for g, (bsdf, table, tris) in enumerate(groups):
             sel = two & tris
             if sel.any():
                 name = f"patches_back_{g}"
                 entries[name] = _emitter_mesh(name, back_v, faces[sel][:, ::-1],
-                                              back_vals[sel][:, ::-1], bsdf)  # fmt: skip
+                                              back_vals[sel][:, ::-1], bsdf, table)  # fmt: skip
     entries.update(specular_shapes(patches.specular, np.zeros(3)))
     # The other emitters light rough and glossy objects and are seen through them.
     entries.update({f"light_{k}": e for k, e in enumerate(patches.lights)})

@@ -70,7 +70,7 @@ def test_furnace_of_a_split_bsdf_conserves_energy(tmp_path):
     distribution, so every patch gathers B / (1 - a_c) and B = E (1 - a_c) / (1 - a_c - a_d):
     what a patch shows, B / (1 - a_c), is E / (1 - a). Without the mirror world's coating
     rays B would be E / (1 - a_d), far lower."""
-    rho, w = 0.8, 0.3
+    rho, w = 0.8, 0.1  # a mirror weight like a coating's albedo
     bsdf = (
         f'<bsdf type="blendbsdf"><float name="weight" value="{w}"/>'
         f'<bsdf type="diffuse"><rgb name="reflectance" value="{rho}"/></bsdf>'

@@ -107,17 +107,26 @@ def mirror_world_hits(
             records.append((out.patch, dr.select(out.patch >= 0, throughput * out.weight, 0.0)))
             throughput = throughput * out.throughput
             active &= out.patch >= 0
-    hits = [np.array(h, dtype=np.int64).reshape(shape) for h, _ in records]
+    if not coloured:  # coatings may tint (a plastic's specular_reflectance)
+        coloured = any(bool(dr.any(_tinted(w))) for _, w in records[1:])
+    hit = np.concatenate([np.array(h, dtype=np.int64).reshape(shape) for h, _ in records], -1)
+    if not coloured:  # one grey channel (exactly as before coatings existed)
+        weight = [np.array(w.x, dtype=np.float64).reshape(shape) for _, w in records]
+        return hit, np.concatenate(weight, axis=-1), False
     rgb = [np.moveaxis(np.array(w, dtype=np.float64).reshape((3, *shape)), 0, -1)
            for _, w in records]  # fmt: skip
-    hit = np.concatenate(hits, axis=-1)
-    weight = np.concatenate(rgb, axis=-2)
-    if not coloured:  # one grey channel decides (exactly as before coatings existed)
-        coloured = bool(np.any(np.abs(weight - weight[..., :1]) > _GREY_TOLERANCE * weight))
-    return hit, (weight if coloured else weight[..., 0]), coloured
+    return hit, np.concatenate(rgb, axis=-2), True
 
 
-COATING_BOUNCES = 4  # reflections off split BSDFs' coatings per ray (weights ~F^k)
+def _tinted(w):
+    """Weights whose channels differ by more than the grey tolerance."""
+    w_max = dr.max(w)
+    return w_max - dr.min(w) > _GREY_TOLERANCE * w_max
+
+
+# Reflections off split BSDFs' coatings followed per ray: each weighs about a coating's
+# albedo (a plastic's 5-10%), so a third would add under 1% of a percent.
+COATING_BOUNCES = 2
 _NON_DIFFUSE = int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.Diffuse)
 
 

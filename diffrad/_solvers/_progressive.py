@@ -294,9 +294,7 @@ def progressive(
             r = dr.arange(mi.UInt32, k * rays)
             shooter = dr.gather(mi.UInt32, mi.UInt32(ids.astype(np.uint32)), r // rays)
             stream = shooter * rays + r % rays
-            hit, weight, _ = mirror_world_hits(
-                tracer, ray, stream, seed, max_bounces, (k, rays)
-            )
+            hit, weight, _ = mirror_world_hits(tracer, ray, stream, seed, max_bounces, (k, rays))
         else:
             hit = np.array(tracer.first_hit(ray), dtype=np.int64).reshape(k, rays)
             weight = (hit >= 0).astype(np.float64)

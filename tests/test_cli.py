@@ -51,6 +51,9 @@ def test_solve_writes_outputs_and_report(tmp_path, capsys, cornell_path):
     )
     assert report["solver"]["method"] in ("auto: jacobi", "auto: bicgstab")  # the default
     assert report["solver"]["status"] == "converged"
+    # How each shape was modelled: the Cornell box is diffuse throughout.
+    assert set(report["modelled"]["shapes"].values()) == {"diffuse"}
+    assert set(report["modelled"]["shapes"]) == set(report["groups"])
     assert report["solver"]["residual"] <= 1e-6
     light = report["groups"]["light"]
     np.testing.assert_allclose(
@@ -324,3 +327,15 @@ def test_solve_traces_the_direct_light_of_a_point_light(tmp_path, capsys):
     report = json.loads(stdout)
     assert "direct_light" in report["timings_s"]
     assert report["groups"]["plate"]["radiosity"][0] > 0
+
+
+def test_report_says_how_each_shape_was_modelled(tmp_path, capsys):
+    """Rough-plastic boxes are split (patches of their diffuse lobe, the coating traced)."""
+    scene = str(Path(__file__).resolve().parents[1] / "scenes" / "cornell_roughplastic.xml")
+    out = tmp_path / "o"
+    code, stdout, err = _run(capsys, "solve", scene, "--out", str(out), "--no-render",
+                             "--json", "--quiet", "--rays", "32")  # fmt: skip
+    assert code == 0, err
+    shapes = json.loads(stdout)["modelled"]["shapes"]
+    assert shapes["small-box"] == shapes["large-box"] == "split"
+    assert shapes["floor"] == "diffuse"

@@ -54,7 +54,19 @@ def modelled(patches: Patches, ff: FormFactors | None, solution: Solution) -> di
         "two_sided_shapes": [s for s, t in zip(patches.shape_ids, two_sided, strict=True) if t],
         # Shapes that no light reaches, directly or by reflection: B = 0 on every patch.
         "unlit_shapes": [s for s, x in zip(patches.shape_ids, lit, strict=True) if not x],
+        "shapes": shape_models(patches),
+        "emitters": [e.class_name() for e in patches.lights],  # besides area lights
     }
+
+
+def shape_models(patches: Patches) -> dict:
+    """How each shape was modelled: ``diffuse`` patches, ``split`` (patches of the diffuse
+    lobe, the rest traced), ``specular`` (traced only) or ``skipped`` (with the reason)."""
+    split = {k for k, _ in patches.glossy}
+    models = {sid: "split" if k in split else "diffuse" for k, sid in enumerate(patches.shape_ids)}
+    models.update({s.id: "specular" for s in patches.specular})
+    models.update({sid: f"skipped: {why}" for sid, why in patches.skipped})
+    return models
 
 
 def skipped(patches: Patches) -> dict:

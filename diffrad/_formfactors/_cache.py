@@ -12,6 +12,7 @@ import numpy as np
 
 from .._patches._mesh import Patches
 from ._matrix import FormFactors
+from ._specular import COATING_BOUNCES
 
 # Part of every key: 2 since specular objects joined the geometry, 3 since coloured F and
 # split BSDFs' coatings.
@@ -36,7 +37,7 @@ def geometry_key(patches: Patches, method: str, options: dict) -> str:
                 h.update(np.ascontiguousarray(array).tobytes())
         h.update(f"{shape.kind} {shape.flip_normals} {shape.bsdf}".encode())  # BSDF parameters
     for index, bsdf in patches.glossy:  # split BSDFs' coatings reflect rays on
-        h.update(f"glossy {index} {bsdf}".encode())
+        h.update(f"glossy {index} {bsdf} {COATING_BOUNCES}".encode())
     h.update(json.dumps({"method": method, **options, "format": _FORMAT}, sort_keys=True).encode())
     return h.hexdigest()[:32]
 

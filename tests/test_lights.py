@@ -24,6 +24,28 @@ PLATE = (
 )
 
 
+def _sensor(fov, origin: str, width: int, height: int, rfilter: str = "") -> str:
+    """A perspective camera looking at the origin, 4 spp."""
+    return (
+        f'<sensor type="perspective"><float name="fov" value="{fov}"/>'
+        f'<transform name="to_world"><lookat origin="{origin}" target="0, 0, 0" up="0, 1, 0"/>'
+        f'</transform><film type="hdrfilm"><integer name="width" value="{width}"/>'
+        f'<integer name="height" value="{height}"/>{rfilter}</film>'
+        '<sampler type="independent"><integer name="sample_count" value="4"/></sampler>'
+        "</sensor>"
+    )
+
+
+def _solved(path, *, max_edge, samples):
+    """(scene, patches with their direct light, B) of a small scene."""
+    scene = diffrad.load_scene(path)
+    patches = diffrad.compute_direct_light(
+        diffrad.make_patches(scene, max_edge=max_edge), samples=samples, show_progress=False
+    )
+    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
+    return scene, patches, diffrad.solve(patches, ff).radiosity
+
+
 def _patches(path, max_edge=0.25):
     return diffrad.make_patches(diffrad.load_scene(path), max_edge=max_edge)
 
@@ -161,19 +183,9 @@ def test_the_sky_is_seen_where_eye_rays_leave_the_scene(tmp_path):
             transform='<transform name="to_world"><scale value="0.2"/></transform>', rho=0.5
         )
         + f'<emitter type="constant"><rgb name="radiance" value="{L}"/></emitter>'
-        '<sensor type="perspective"><float name="fov" value="40"/>'
-        '<transform name="to_world"><lookat origin="0, 0, 3" target="0, 0, 0" up="0, 1, 0"/>'
-        '</transform><film type="hdrfilm"><integer name="width" value="24"/>'
-        '<integer name="height" value="16"/><rfilter type="box"/></film>'
-        '<sampler type="independent"><integer name="sample_count" value="4"/></sampler>'
-        "</sensor>",
+        + _sensor(40, "0, 0, 3", 24, 16, '<rfilter type="box"/>'),
     )
-    scene = diffrad.load_scene(path)
-    patches = diffrad.compute_direct_light(
-        diffrad.make_patches(scene, max_edge=0.1), samples=64, show_progress=False
-    )
-    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
-    B = diffrad.solve(patches, ff).radiosity
+    scene, patches, B = _solved(path, max_edge=0.1, samples=64)
     img = diffrad.render(patches, B, scene.mi_scene, show_progress=False)
     border = np.concatenate([img[0], img[-1], img[:, 0], img[:, -1]])
     np.testing.assert_allclose(border, L, rtol=1e-6)  # float32 film accumulation
@@ -197,20 +209,9 @@ def test_camera_weights_carry_the_sky_as_a_background(tmp_path):
             transform='<transform name="to_world"><scale value="0.3"/></transform>', rho=0.5
         )
         + f'<emitter type="envmap"><string name="filename" value="{tmp_path / "sky.exr"}"/>'
-        "</emitter>"
-        '<sensor type="perspective"><float name="fov" value="60"/>'
-        '<transform name="to_world"><lookat origin="0.5, 0.3, 2" target="0, 0, 0" up="0, 1, 0"/>'
-        '</transform><film type="hdrfilm"><integer name="width" value="20"/>'
-        '<integer name="height" value="14"/></film>'
-        '<sampler type="independent"><integer name="sample_count" value="4"/></sampler>'
-        "</sensor>",
+        "</emitter>" + _sensor(60, "0.5, 0.3, 2", 20, 14),
     )
-    scene = diffrad.load_scene(path)
-    patches = diffrad.compute_direct_light(
-        diffrad.make_patches(scene, max_edge=0.2), samples=16, show_progress=False
-    )
-    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
-    B = diffrad.solve(patches, ff).radiosity
+    scene, patches, B = _solved(path, max_edge=0.2, samples=16)
     rendered = diffrad.render(patches, B, scene.mi_scene, show_progress=False)
     cam = camera_weights(patches, scene.mi_scene)
     assert cam.background is not None and cam.background.max() > 0.2

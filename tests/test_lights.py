@@ -216,3 +216,50 @@ def test_camera_weights_carry_the_sky_as_a_background(tmp_path):
     cam = camera_weights(patches, scene.mi_scene)
     assert cam.background is not None and cam.background.max() > 0.2
     np.testing.assert_allclose(cam.image(B), rendered, rtol=2e-6, atol=1e-6)
+
+
+ORTHO = (
+    '<sensor type="orthographic"><transform name="to_world">'
+    '<lookat origin="0, 0, 5" target="0, 0, 0" up="0, 1, 0"/></transform>'
+    '<film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="32"/>'
+    '<rfilter type="box"/></film><sampler type="independent">'
+    '<integer name="sample_count" value="{spp}"/></sampler></sensor>'
+)
+
+
+@pytest.mark.parametrize(
+    "light",
+    [
+        '<emitter type="spot"><transform name="to_world"><lookat origin="0.4, 0.2, 1.2" '
+        'target="0, 0, 0" up="0, 1, 0"/></transform><rgb name="intensity" value="20"/>'
+        '<float name="cutoff_angle" value="40"/><float name="beam_width" value="25"/></emitter>',
+        '<emitter type="sunsky"><float name="sun_scale" value="0.2"/></emitter>',
+    ],
+    ids=["spot", "sunsky"],
+)
+def test_other_emitters_agree_with_the_path_tracer(tmp_path, light):
+    """A lone plate seen straight down by an orthographic camera that it fills: every pixel
+    shows rho H(x) / pi, so the image mean is rho / pi times the plate's mean irradiance, the
+    quantity diffrad traces; Mitsuba's path tracer on the same file must agree within five
+    standard errors of the two estimates (the path tracer's from four independent quarter
+    renders, diffrad's from four seeds)."""
+    rho, spp = 0.5, 64
+    path = _scene(tmp_path, PLATE.format(transform="", rho=rho) + light + ORTHO.format(spp=spp))
+    scene = diffrad.load_scene(path)
+    patches = diffrad.make_patches(scene, max_edge=0.25)
+    means = [
+        float((direct_irradiance(patches, samples=64, seed=k, show_progress=False).mean(axis=1)
+               * patches.area).sum() / patches.area.sum())
+        for k in range(4)
+    ]  # fmt: skip
+    ours = rho / math.pi * float(np.mean(means))
+    se_ours = rho / math.pi * float(np.std(means, ddof=1)) / 2.0
+    quarters = [
+        float(diffrad.render_reference(scene.mi_scene, spp=spp, seed=k, show_progress=False)
+              .mean())
+        for k in range(4)
+    ]  # fmt: skip
+    ref = float(np.mean(quarters))
+    se_ref = float(np.std(quarters, ddof=1)) / 2.0
+    assert ref > 0
+    assert abs(ours - ref) <= 5 * math.hypot(se_ours, se_ref) + 1e-6 * ref, (ours, ref)

@@ -339,3 +339,19 @@ def test_report_says_how_each_shape_was_modelled(tmp_path, capsys):
     shapes = json.loads(stdout)["modelled"]["shapes"]
     assert shapes["small-box"] == shapes["large-box"] == "split"
     assert shapes["floor"] == "diffuse"
+
+
+def test_saved_solution_of_split_bsdfs_renders_as_solved(tmp_path, capsys):
+    """A saved solution re-reads its split BSDFs from the scene file: ``diffrad render``
+    of it reproduces the solve's own image (the same eye pass, passes and seeds)."""
+    scene = str(Path(__file__).resolve().parents[1] / "scenes" / "cornell_roughplastic.xml")
+    out = tmp_path / "o"
+    code, _, err = _run(capsys, "solve", scene, "--out", str(out), "--rays", "32",
+                        "--spp", "4", "--quiet")  # fmt: skip
+    assert code == 0, err
+    again = tmp_path / "again.exr"
+    code, _, err = _run(capsys, "render", str(out), "--out", str(again), "--spp", "4", "--quiet")
+    assert code == 0, err
+    a, b = read_exr(str(out / "radiosity.exr")), read_exr(str(again))
+    # Mitsuba's film adds samples in thread order: a few float32 ulps of the pixel values.
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

@@ -28,9 +28,9 @@ _COMMANDS = {name: module.run for name, module in _MODULES.items()}
 def build_parser() -> Parser:
     parser = Parser(
         prog="diffrad",
-        description="Differentiable radiosity for Mitsuba 3 scenes of diffuse surfaces and "
-        "area lights, with mirrors and glass by ray tracing: form factors, solve, render, and "
-        "comparison with Mitsuba's path tracer.",
+        description="Differentiable radiosity for Mitsuba 3 scenes: diffuse patches lit by "
+        "any Mitsuba emitter, with mirrors, glass and glossy coatings by ray tracing: form "
+        "factors, solve, render, fit, and comparison with Mitsuba's path tracer.",
     )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for module in _MODULES.values():

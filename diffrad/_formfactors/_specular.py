@@ -93,6 +93,7 @@ def mirror_world_hits(
     record per reflection, and the arrays are ``shape`` with the last axis that many times
     longer (each record's weight the product along the chain)."""
     out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
+    dr.eval(out)  # one kernel for every output of the loop (each read would rerun it)
     records = [(out.patch, out.weight)]
     coloured = bool(coloured_objects(tracer, out.bad))
     if coatings and tracer.glossy:
@@ -102,6 +103,7 @@ def mirror_world_hits(
             if not dr.any(active):
                 break
             out = transport(tracer, ray2, rng, max_bounces, active)
+            dr.eval(out)
             coloured |= bool(coloured_objects(tracer, out.bad))
             throughput = throughput * w
             records.append((out.patch, dr.select(out.patch >= 0, throughput * out.weight, 0.0)))

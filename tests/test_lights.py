@@ -263,3 +263,47 @@ def test_other_emitters_agree_with_the_path_tracer(tmp_path, light):
     se_ref = float(np.std(quarters, ddof=1)) / 2.0
     assert ref > 0
     assert abs(ours - ref) <= 5 * math.hypot(se_ours, se_ref) + 1e-6 * ref, (ours, ref)
+
+
+def test_fit_recovers_a_reflectance_lit_by_the_sky(tmp_path):
+    """``diffrad fit`` models the sky too: source E + rho H (H traced once) and camera pixels
+    that see the sky. A target in the model's range (P B(rho*) + background) must give rho*
+    back to the optimiser's tolerance; a model without the sky could not fit it at all."""
+    path = _scene(
+        tmp_path,
+        PLATE.format(
+            transform='<transform name="to_world"><scale value="0.3"/></transform>', rho=0.5
+        )
+        + '<emitter type="constant"><rgb name="radiance" value="1.2"/></emitter>'
+        + _sensor(60, "0.5, 0.3, 2", 20, 14),
+    )
+    scene = diffrad.load_scene(path)
+    problem = diffrad.fit_problem(scene, max_edge=0.2, rays=16)
+    assert problem.patches.irradiance is not None
+    exact = diffrad.solve(problem.patches, problem.form_factors, tol=1e-12, precision="float64")
+    target = problem.cameras[0].image(exact.radiosity)
+    assert problem.cameras[0].background.max() > 1.0  # pixels that see the sky
+    start = {"plate": (0.2, 0.2, 0.2)}
+    res = diffrad.fit(problem, [target], fit_reflectance=["plate"], initial_reflectance=start)
+    assert res.status == "converged"
+    np.testing.assert_allclose(res.reflectance("plate"), 0.5, rtol=1e-6)
+
+
+def test_light_basis_counts_the_direct_light_once(tmp_path):
+    """Relighting by linearity with an area light and a sky: one unit solution per area
+    light (without the sky) and one for the sky; their sum at unit strengths is the solve."""
+    path = _scene(
+        tmp_path,
+        PLATE.format(transform="", rho=0.5)
+        + '<shape type="rectangle" id="lamp"><transform name="to_world"><scale value="0.2"/>'
+        '<rotate x="1" angle="180"/><translate z="1"/></transform><bsdf type="diffuse"/>'
+        '<emitter type="area"><rgb name="radiance" value="3"/></emitter></shape>'
+        '<emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>',
+    )
+    patches = diffrad.compute_direct_light(_patches(path), samples=16, show_progress=False)
+    ff = diffrad.compute_form_factors(patches, rays=64, show_progress=False)
+    basis = diffrad.light_basis(patches, ff, tol=1e-10, precision="float64")
+    assert basis.ids == ("lamp", "direct light")
+    B, _ = basis.combine({})
+    full = diffrad.solve(patches, ff, tol=1e-10, precision="float64").radiosity
+    np.testing.assert_allclose(B, full, rtol=1e-8, atol=1e-12)  # linearity, float64 solves

@@ -30,11 +30,13 @@ from .._scene._load import load_scene
 from ._common import (
     Timer,
     add_cache_options,
+    add_light_options,
     add_run_options,
     add_scene_options,
     apply_budget,
     apply_quality,
     confirm_overwrite,
+    direct_light,
     form_factor_options,
     form_factors,
     positive_float,
@@ -99,6 +101,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="pixel weights (grey, 0 = ignore): once for all sensors or once per sensor",
     )
     add_scene_options(p)
+    add_light_options(p)
     add_cache_options(p)
     p.add_argument(
         "--spp",
@@ -224,6 +227,7 @@ def run(args) -> int:
     show = not args.quiet
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
     apply_budget(args, patches)
+    patches = direct_light(args, patches, timer, show)
     method, ff_options = form_factor_options(args)
     ff, _ = form_factors(args, patches, method, ff_options, timer, show)
     problem = timer.stage(

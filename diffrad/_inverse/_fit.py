@@ -1,7 +1,9 @@
 """Inverse radiosity: per-shape emission and reflectance from images of the scene's sensors.
 
-The model image of sensor k is P_k B(E, rho) (``diffrad._camera``: the exact linear map of
-``diffrad.render``), B the radiosity solution (``diffrad._jax``: the Dr.Jit solver as a JAX
+The model image of sensor k is P_k B(E, rho) (``diffrad._render._camera``: the exact linear
+map of ``diffrad.render``, plus the sky camera rays see), B the radiosity solution of the
+source E + rho H, H the direct light of non-area emitters (``diffrad._inverse._jax``: the
+Dr.Jit solver as a JAX
 function with implicit forward and reverse derivatives). ``fit`` minimises
 
     0.5 * sum_k sum_pixels w_k (P_k B - target_k)^2      (w_k: the mask, 1 by default)
@@ -34,6 +36,7 @@ import numpy as np
 
 from .._core._errors import DiffradError
 from .._formfactors._compute import compute_form_factors
+from .._formfactors._direct import compute_direct_light
 from .._formfactors._matrix import FormFactors
 from .._formfactors._raytrace import DEFAULT_RAYS
 from .._patches._mesh import Patches, make_patches
@@ -89,8 +92,9 @@ class FitProblem:
         indicator = np.zeros((self.patches.n, 3))
         indicator[shape_map(self.patches, [shape_id]).mask] = 1.0
         cam = self.cameras[sensor]
-        share = cam.image(indicator)[..., 0] * math.pi  # P includes the 1 / pi of radiance
-        total = cam.image(np.ones((self.patches.n, 3)))[..., 0] * math.pi
+        # P includes the 1 / pi of radiance; the sky seen beside a shape is no part of it.
+        share = cam.image(indicator, background=False)[..., 0] * math.pi
+        total = cam.image(np.ones((self.patches.n, 3)), background=False)[..., 0] * math.pi
         return share >= fraction * np.maximum(total, np.finfo(float).tiny)
 
     def jax_cameras(self):
@@ -119,6 +123,8 @@ def fit_problem(
         raise DiffradError(f"{scene.path}: the scene has no sensor to fit images of")
     if patches is None:
         patches = make_patches(scene, max_edge=max_edge)
+    if patches.lights and patches.irradiance is None:  # point, spot, sun, sky: traced once
+        patches = compute_direct_light(patches, seed=seed, show_progress=show_progress)
     if form_factors is None:
         form_factors = compute_form_factors(
             patches, rays=rays, seed=seed, show_progress=show_progress
@@ -469,7 +475,13 @@ def fit(
     setup()
     radiosity = problem.radiosity_fn(tol=solve_tol)
     model = JaxModel(
-        radiosity, problem.jax_cameras(), e_map, r_map, patches.emission, patches.reflectance
+        radiosity,
+        problem.jax_cameras(),
+        e_map,
+        r_map,
+        patches.emission,
+        patches.reflectance,
+        irradiance=patches.irradiance,
     )
     data = []
     for t, m in zip(targets, masks, strict=True):
@@ -590,6 +602,6 @@ def model_images(problem: FitProblem, result: FitResult, *, solve_tol: float = D
     fitted = result.apply(problem.patches)
     op = RadiosityOperator(problem.form_factors, precision="float64")
     A3 = op.Array3
-    B, stats = op.solve(A3(*fitted.emission.T), A3(*fitted.reflectance.T), tol=solve_tol)
+    B, stats = op.solve(A3(*fitted.source.T), A3(*fitted.reflectance.T), tol=solve_tol)
     radiosity = np.asarray(B.numpy(), dtype=np.float64).T
     return radiosity, [cam.image(radiosity) for cam in problem.cameras]

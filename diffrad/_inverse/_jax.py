@@ -207,7 +207,7 @@ class JaxRadiosity(eqx.Module):
         self.rows = jnp.asarray(ff.rows, dtype=jnp.int32)
         self.cols = jnp.asarray(ff.indices, dtype=jnp.int32)
         # (nnz, 1), or (nnz, 3) for a coloured F: broadcast against x's channels.
-        self.vals = jnp.asarray(ff.values.reshape(ff.nnz, -1), dtype=jnp.float64)
+        self.vals = jnp.asarray(ff.values.reshape(ff.nnz, ff.channels), dtype=jnp.float64)
         self.host = HostSolver(ff, tol=tol, max_iter=max_iter, precision=precision, method=solver)
 
     @property
@@ -253,7 +253,8 @@ class JaxRadiosity(eqx.Module):
 
 
 class JaxCamera(eqx.Module):
-    """image (H, W, 3) = P B in JAX, from ``CameraWeights`` (P = P_slot W, both sparse)."""
+    """image (H, W, 3) = P B + background in JAX, from ``CameraWeights`` (P = P_slot W, both
+    sparse; the background is the sky camera rays see, constant in B)."""
 
     pixel_rows: jax.Array
     pixel_slot: jax.Array
@@ -261,6 +262,7 @@ class JaxCamera(eqx.Module):
     slot_index: jax.Array
     slot_patch: jax.Array
     slot_weight: jax.Array
+    background: jax.Array
     shape: tuple[int, int, int] = eqx.field(static=True)
     n_slots: int = eqx.field(static=True)
 
@@ -274,6 +276,8 @@ class JaxCamera(eqx.Module):
         self.slot_index = jnp.asarray(weights.slot_index, dtype=jnp.int32)
         self.slot_patch = jnp.asarray(weights.slot_patch, dtype=jnp.int32)
         self.slot_weight = jnp.asarray(weights.slot_weight, dtype=jnp.float64)
+        sky = weights.background if weights.background is not None else np.zeros(self.shape)
+        self.background = jnp.asarray(sky, dtype=jnp.float64)
 
     def __call__(self, B):
         s = jax.ops.segment_sum(
@@ -287,14 +291,16 @@ class JaxCamera(eqx.Module):
             num_segments=self.shape[0] * self.shape[1],
             indices_are_sorted=True,
         )
-        return img.reshape(self.shape)
+        return img.reshape(self.shape) + self.background
 
 
 class JaxModel(eqx.Module):
     """Per-shape emission and reflectance (G_e, 3), (G_r, 3) -> images, one per camera.
 
     Patches of a fitted shape take its value (emission: front sides only, as an area light
-    emits); all other patches keep ``base_emission`` / ``base_reflectance``."""
+    emits); all other patches keep ``base_emission`` / ``base_reflectance``. The source of the
+    solve is E + rho * ``irradiance`` (the direct light of non-area emitters), so a fitted
+    reflectance also scales the light it reflects from the sun or the sky."""
 
     radiosity: JaxRadiosity
     cameras: tuple[JaxCamera, ...]
@@ -304,6 +310,7 @@ class JaxModel(eqx.Module):
     r_mask: jax.Array
     base_emission: jax.Array
     base_reflectance: jax.Array
+    irradiance: jax.Array
 
     def __init__(
         self,
@@ -313,6 +320,7 @@ class JaxModel(eqx.Module):
         reflectance_map: ShapeMap,
         base_emission: np.ndarray,
         base_reflectance: np.ndarray,
+        irradiance: np.ndarray | None = None,
     ):
         setup()
         self.radiosity = radiosity
@@ -323,6 +331,8 @@ class JaxModel(eqx.Module):
         self.r_mask = jnp.asarray(reflectance_map.mask)[:, None]
         self.base_emission = jnp.asarray(base_emission, dtype=jnp.float64)
         self.base_reflectance = jnp.asarray(base_reflectance, dtype=jnp.float64)
+        h = np.zeros_like(base_emission) if irradiance is None else irradiance
+        self.irradiance = jnp.asarray(h, dtype=jnp.float64)
 
     def patch_values(self, emission, reflectance):
         E = self.base_emission
@@ -331,7 +341,7 @@ class JaxModel(eqx.Module):
         rho = self.base_reflectance
         if reflectance.shape[0]:
             rho = jnp.where(self.r_mask, reflectance[self.r_idx], rho)
-        return E, rho
+        return E + rho * self.irradiance, rho
 
     def solution(self, emission, reflectance):
         return self.radiosity(*self.patch_values(emission, reflectance))

@@ -103,8 +103,9 @@ class CameraWeights:
             axis=1,
         )
 
-    def image(self, radiosity: np.ndarray) -> np.ndarray:
-        """(H, W, 3) float64 image of a radiosity solution (n, 3), as ``diffrad.render``."""
+    def image(self, radiosity: np.ndarray, *, background: bool = True) -> np.ndarray:
+        """(H, W, 3) float64 image of a radiosity solution (n, 3), as ``diffrad.render``
+        (without the sky where ``background`` is False: P B alone)."""
         radiosity = np.asarray(radiosity, dtype=np.float64)
         if radiosity.shape != (self.n_patches, 3):
             raise DiffradError(
@@ -117,7 +118,7 @@ class CameraWeights:
             [np.bincount(rows, self.pixel_weight * s[self.pixel_slot, c], npix) for c in range(3)],
             axis=1,
         ).reshape(self.height, self.width, 3)
-        return img if self.background is None else img + self.background
+        return img if self.background is None or not background else img + self.background
 
     def matrix_entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(pixel, patch, weight) of the composed P = P_slot W, duplicates summed."""

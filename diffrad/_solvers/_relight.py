@@ -19,6 +19,8 @@ from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
 from ._solve import solve
 
+DIRECT = "direct light"  # the basis term of the non-area emitters, in ``LightBasis.ids``
+
 
 @dataclass(frozen=True, eq=False)
 class LightBasis:
@@ -50,17 +52,27 @@ def light_basis(patches: Patches, ff: FormFactors, *, render=None, **solve_optio
             patches.shape, weights=patches.emission.sum(axis=1), minlength=len(patches.shape_ids)
         )
     )
-    if len(emitting) == 0:
+    direct = patches.irradiance is not None and bool(np.any(patches.irradiance > 0))
+    if len(emitting) == 0 and not direct:
         raise DiffradError("the scene emits nothing: there is no light to relight")
+    # One unit solution per emitting shape, without the light of the other emitters, and
+    # one for all point, spot, directional and environment emitters together (their direct
+    # light is one traced term).
+    dark = None if patches.irradiance is None else np.zeros_like(patches.irradiance)
+    cases = [
+        (np.where((patches.shape == s)[:, None], patches.emission, 0.0), dark) for s in emitting
+    ]
+    if direct:
+        cases.append((np.zeros_like(patches.emission), patches.irradiance))
     solutions, images = [], []
-    for s in emitting:
-        unit = np.where((patches.shape == s)[:, None], patches.emission, 0.0)
-        b = solve(dataclasses.replace(patches, emission=unit), ff, **solve_options).radiosity
+    for unit, irradiance in cases:
+        case = dataclasses.replace(patches, emission=unit, irradiance=irradiance)
+        b = solve(case, ff, **solve_options).radiosity
         solutions.append(b)
         if render is not None:
             images.append(render(b))
     return LightBasis(
-        ids=tuple(patches.shape_ids[s] for s in emitting),
+        ids=tuple(patches.shape_ids[s] for s in emitting) + ((DIRECT,) if direct else ()),
         radiosity=np.stack(solutions),
         images=np.stack(images) if render is not None else None,
     )

@@ -113,11 +113,11 @@ def _column_structure(patches: Patches, ff: FormFactors, columns: str):
     update when patch i is relaxed; vals (nnz, 1), or (nnz, 3) for a coloured F."""
     if columns == "reciprocity":
         vals = _reciprocal_values(patches, ff)
-        return ff.indptr, ff.indices.astype(np.int64), vals.reshape(ff.nnz, -1)
+        return ff.indptr, ff.indices.astype(np.int64), vals.reshape(ff.nnz, ff.channels)
     t = FormFactors.from_entries(
         ff.n, ff.indices, ff.rows, ff.values, method=ff.method, options=ff.options
     )
-    return t.indptr, t.indices.astype(np.int64), t.values.reshape(t.nnz, -1)
+    return t.indptr, t.indices.astype(np.int64), t.values.reshape(t.nnz, t.channels)
 
 
 def southwell(

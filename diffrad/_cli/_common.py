@@ -86,7 +86,12 @@ def form_factor_options(args) -> tuple[str, dict]:
              "mirror_world": False if args.no_mirror_world else None,
              "max_bounces": getattr(args, "max_bounces", None)}  # fmt: skip
     for name, value in given.items():
-        if value is not None and name not in accepted and name not in ("rays", "seed"):
+        # --rays and --seed have other uses; --max-bounces steers eye rays and direct light.
+        if (
+            value is not None
+            and name not in accepted
+            and name not in ("rays", "seed", "max_bounces")
+        ):
             flag = "--no-mirror-world" if name == "mirror_world" else "--" + name.replace("_", "-")
             raise DiffradError(f"{flag} does not apply to --form-factors {method}")
     return method, {k: v for k, v in given.items() if k in accepted and v is not None}

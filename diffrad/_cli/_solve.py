@@ -238,7 +238,8 @@ def run(args) -> int:
         io.write_exr(files["exr"], image)
         io.write_png(files["png"], image)
     io.write_ply(files["patches"], patches, solution.radiosity)
-    save_solution(files["solution"], patches, solution.radiosity, scene_path=args.scene)
+    save_solution(files["solution"], patches, solution.radiosity, scene_path=args.scene,
+                  approximate_bsdf=args.approximate_bsdf)  # fmt: skip
     report = solve_report(
         scene_path=args.scene,
         variant=variant,

@@ -32,7 +32,7 @@ def geometry_key(patches: Patches, method: str, options: dict) -> str:
         h.update(np.ascontiguousarray(array).tobytes())
         h.update(str(array.shape).encode())
     for shape in patches.specular:  # specular objects occlude or redirect rays
-        for array in (shape.vertices, shape.faces, shape.to_world, shape.normals):
+        for array in (shape.vertices, shape.faces, shape.to_world, shape.normals, shape.uv):
             if array is not None:
                 h.update(np.ascontiguousarray(array).tobytes())
         h.update(f"{shape.kind} {shape.flip_normals} {shape.bsdf}".encode())  # BSDF parameters

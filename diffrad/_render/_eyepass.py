@@ -114,8 +114,11 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
         back_vals = np.repeat(flat[np.maximum(patches.tri_back, 0)][:, None], 3, axis=1)
     # One mesh per shape whose BSDF was split (it keeps its non-diffuse lobes), one for the rest.
     groups = [(None, None, ~np.isin(patches.tri_shape, [k for k, _ in patches.glossy]))]
+    # An area light emits uniformly: a split shape that emits keeps a flat angular shape.
+    emits = np.bincount(patches.shape, patches.emission.sum(axis=1), len(patches.shape_ids)) > 0
     groups += [
-        (non_diffuse(b), diffuse_shape(b), patches.tri_shape == k) for k, b in patches.glossy
+        (non_diffuse(b), None if emits[k] else diffuse_shape(b), patches.tri_shape == k)
+        for k, b in patches.glossy
     ]
     entries = {}
     for g, (bsdf, table, tris) in enumerate(groups):

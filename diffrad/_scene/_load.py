@@ -234,7 +234,8 @@ def load_scene(
         if is_specular and emitter is not None:
             raise DiffradError(
                 f"shape {sid!r}: an emitter with a non-diffuse BSDF ({sh.bsdf().class_name()})"
-                " is not supported; radiosity needs emitters to be diffuse patches"
+                " is not supported; radiosity needs emitters to be diffuse patches (give the "
+                "light a diffuse BSDF)"
             )
         shape = Shape(sid, kind, v, f, uv, twosided, sh.bsdf(), emitter, approximated,
                       emission_scale, specular=is_specular,

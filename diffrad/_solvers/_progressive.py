@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -75,7 +76,7 @@ from .._formfactors._raytrace import CHUNK_RAYS, DEFAULT_RAYS
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, mirror_world_hits
 from .._formfactors._tracing import Tracer
 from .._patches._mesh import Patches
-from ._solution import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution
+from ._solution import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution, check_direct_light
 
 DEFAULT_BATCH = 16  # shooters per kernel (16 x 1024 rays)
 OVERSHOOT = (False, True, "gather", "ambient")
@@ -199,6 +200,13 @@ def progressive(
     show; ``radiosity`` never includes an ambient term. With ``mirror_world`` the shot rays
     continue through specular objects (``_specular.transport``), as ``raytrace`` does."""
     _check(patches, tol, max_shots, rays, seed, batch, overshoot, ambient, frames, callback)
+    check_direct_light(patches)
+    if patches.glossy:
+        warnings.warn(
+            "progressive refinement does not follow the coatings of split BSDFs (raytrace "
+            "form factors do): their glossy reflection is left out of the transport",
+            stacklevel=2,
+        )
     mode = "gather" if overshoot is True else overshoot
     open_ambient = ambient == "open"
     t0 = time.perf_counter()

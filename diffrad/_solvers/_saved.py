@@ -33,14 +33,24 @@ def _saved_fields():
     return [f for f in dataclasses.fields(Patches) if f.name not in _MITSUBA_FIELDS]
 
 
-def save_solution(path: str, patches: Patches, radiosity: np.ndarray, *, scene_path: str) -> None:
+def save_solution(
+    path: str,
+    patches: Patches,
+    radiosity: np.ndarray,
+    *,
+    scene_path: str,
+    approximate_bsdf: bool = False,
+) -> None:
+    """Write ``solution.npz``; ``approximate_bsdf`` is how the scene was loaded, so that its
+    specular objects, split BSDFs and emitters are re-read the same way."""
     arrays = {f.name: getattr(patches, f.name) for f in _saved_fields()}
     arrays = {k: v for k, v in arrays.items() if v is not None}  # optional fields: absent
     for name in _JSON_FIELDS:  # tuples of strings as JSON: no pickled objects
         arrays[name] = np.array(json.dumps(getattr(patches, name)))
     arrays["specular_ids"] = np.array(json.dumps([s.id for s in patches.specular]))
     arrays["lights"] = np.array(len(patches.lights))
-    arrays["glossy"] = np.array(len(patches.glossy))
+    arrays["glossy"] = np.array(json.dumps([k for k, _ in patches.glossy]))
+    arrays["approximate_bsdf"] = np.array(bool(approximate_bsdf))
     np.savez_compressed(
         path,
         radiosity=radiosity,
@@ -70,7 +80,8 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
                     fields[f.name] = value.item() if value.ndim == 0 else value
             specular_ids = json.loads(str(data["specular_ids"]))
             lights = int(data["lights"]) if "lights" in data else 0
-            glossy = int(data["glossy"]) if "glossy" in data else 0
+            glossy = json.loads(str(data["glossy"])) if "glossy" in data else []
+            approximate = bool(data["approximate_bsdf"]) if "approximate_bsdf" in data else False
             radiosity = data["radiosity"]
             scene_path = str(data["scene_path"])
     except (KeyError, ValueError, OSError) as exc:
@@ -82,9 +93,9 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
             raise DiffradError(
                 f"{path}: its specular objects and emitters come from {scene_path}, which is gone"
             )
-        scene = load_scene(scene_path)
+        scene = load_scene(scene_path, approximate_bsdf=approximate)
         changed = [s.id for s in scene.specular] != specular_ids or len(scene.lights) != lights
-        if changed or len(glossy_of(scene)) != glossy:
+        if changed or [k for k, _ in glossy_of(scene)] != glossy:
             raise DiffradError(
                 f"{scene_path}: its specular objects or emitters changed since the solve"
             )

@@ -53,7 +53,13 @@ from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
-from ._solution import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution, relative_residual
+from ._solution import (
+    DEFAULT_MAX_ITER,
+    DEFAULT_TOL,
+    Solution,
+    check_direct_light,
+    relative_residual,
+)
 
 COLUMNS = ("reciprocity", "transpose")
 HISTORY_POINTS_PER_SWEEP = 8  # default recording density of the history
@@ -135,6 +141,7 @@ def southwell(
     relaxations each); ``record_every`` (steps) sets the history's density, by default
     ``HISTORY_POINTS_PER_SWEEP`` points per sweep."""
     _check(patches, ff, tol, max_iter, block, columns, record_every)
+    check_direct_light(patches)
     t0 = time.perf_counter()
     n = patches.n
     method = "southwell"

@@ -2,7 +2,7 @@
 
 ``radiosity(E, rho, operator)`` is one ``dr.CustomOp`` ("RadiositySolve"):
 
-* eval: Jacobi, B <- E + rho * (F B), to a relative tolerance;
+* eval: Jacobi, B <- E + rho * (F B), to a relative tolerance (or BiCGSTAB, ``solver``);
 * forward: the tangent system (I - diag(rho) F) dB = dE + drho * (F B), by the same solver;
 * backward: the adjoint system (I - diag(rho) F)^T lam = dL/dB, i.e.
   lam <- g + F^T (rho * lam), by the same solver on the transposed sparse structure (the CSR

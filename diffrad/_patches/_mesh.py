@@ -4,9 +4,10 @@ A one-sided shape has one patch per triangle (its front); a two-sided shape has 
 side, sharing the triangle. Light reaching the back of a one-sided shape is absorbed, as in
 Mitsuba's path tracer.
 
-Reflectance is the BSDF's diffuse reflectance; a non-diffuse BSDF that ``--approximate-bsdf``
-keeps as patches gets its hemispherical albedo (``_scene._materials.albedo``, all lobes), so
-rho lies in [0, 1] for every BSDF.
+Reflectance is the BSDF's diffuse reflectance; a split BSDF's patches take the sampled albedo
+of its diffuse lobe, and a non-diffuse BSDF that ``--approximate-bsdf`` keeps as patches its
+whole hemispherical albedo (``_scene._materials.albedo``), so rho lies in [0, 1] for every
+BSDF.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """The two parts of a split BSDF in the eye pass: its non-diffuse lobes, and the angular shape
 of its diffuse lobe.
 
-A BSDF with a diffuse lobe and others (``plastic``, ``roughplastic``, ``principled``, a
-``blendbsdf`` of diffuse and metal, ...) is split as in the classic two-pass method: its
+A BSDF with a diffuse lobe and others (``plastic``, ``roughplastic``, a ``blendbsdf`` of
+diffuse and metal, ...) is split as in the classic two-pass method: its
 diffuse lobe goes to the patches (their reflectance is that lobe's albedo), the rest stays
 for the eye pass. ``non_diffuse(bsdf)`` is that rest: a Mitsuba BSDF that forwards every call
 to ``bsdf`` with the diffuse lobes masked out of the context's ``type_mask``, which the split

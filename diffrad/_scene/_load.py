@@ -8,10 +8,13 @@ empty), others after their type and index (``sphere_0``); generated ids never co
 Shapes of zero area (every triangle degenerate) are skipped with a warning and listed in
 ``Scene.skipped``: they exchange no light.
 
-Shapes with a diffuse BSDF become patches. Shapes with any other BSDF (conductor, dielectric,
-plastic, their rough variants, ...) are *specular objects*: they get no patches and no
-radiosity; form factors treat them as occluders or, with mirror-world transport, continue
-through them, and the eye pass path-traces them with their own BSDF.
+Shapes with a diffuse BSDF become patches; a BSDF with a diffuse lobe and others (plastic,
+rough plastic, ...) is split (``_materials``): patches of its diffuse lobe, the rest traced.
+Shapes whose BSDF has no diffuse lobe (conductor, dielectric, their rough variants, ...) are
+*specular objects*: they get no patches and no radiosity; form factors treat them as
+occluders or, with mirror-world transport, continue through them, and the eye pass
+path-traces them with their own BSDF. Emitters other than area lights are kept as
+``Scene.lights``: they light the patches by shadow rays.
 """
 
 from __future__ import annotations

@@ -50,7 +50,7 @@ def _splits(bsdf) -> bool:
 
 def classify_bsdf(sid: str, bsdf, approximate: bool) -> Material:
     """A diffuse BSDF makes patches; one with a diffuse lobe and others (plastic, rough
-    plastic, a blend of diffuse and metal, a mask, ...) is split: its diffuse lobe makes
+    plastic, a blend of diffuse and metal, ...) is split: its diffuse lobe makes
     patches and the eye pass traces the rest; one without a diffuse lobe makes a specular
     object. ``approximate`` replaces every non-diffuse BSDF by its albedo instead."""
     if bsdf is None:

@@ -13,7 +13,7 @@ form factors (``Tracer.rays``): a ray of i whose first hit is the front of j car
 power A_i dB_i / rays to j. With the same ``rays`` and ``seed`` the rays, and so the F, are
 exactly those of ``compute_form_factors(patches, rays=rays, seed=seed)``: progressive
 refinement then solves B = E + diag(rho) F' B with F' = A^-1 F^T A
-(``diffrad._southwell.reciprocal_form_factors``), the system Southwell's ``reciprocity``
+(``diffrad._solvers._southwell.reciprocal_form_factors``), the system Southwell's ``reciprocity``
 mode solves; it is Southwell relaxation in power (Gortler, Cohen & Slusallek 1993), and
 B - dB is exactly Southwell's iterate. A patch shoots the same rays every time it shoots.
 

@@ -41,6 +41,7 @@ from ._common import (
     form_factors,
     positive_float,
     positive_int,
+    write_image,
 )
 from ._fitted_xml import FittedScene
 from ._presets import quality
@@ -268,8 +269,7 @@ def run(args) -> int:
         names = _image_names(out, k, len(images))
         tag = "" if len(images) == 1 else f"_{k}"
         img32 = img.astype(np.float32)
-        io.write_exr(names[f"fitted_exr{tag}"], img32)
-        io.write_png(names[f"fitted_png{tag}"], img32)
+        write_image(names[f"fitted_exr{tag}"], names[f"fitted_png{tag}"], img32)
         io.write_exr(names[f"residual_exr{tag}"], (target - img).astype(np.float32))
         write_error_png(names[f"residual_png{tag}"], error_image(img32, target))
         errors.append(compare_images(img32, target).as_dict())

@@ -35,6 +35,7 @@ from ._common import (
     nonneg_int,
     positive_float,
     positive_int,
+    write_image,
 )
 from ._presets import quality
 from ._report import solve_report
@@ -166,10 +167,9 @@ def run(args) -> int:
             "eye_pass": args.eye_pass}  # fmt: skip
 
     def write_frame(name: str, radiosity) -> None:
-        os.makedirs(frame_dir, exist_ok=True)
         img = render(patches, radiosity, scene.mi_scene, **view, show_progress=False)
-        io.write_exr(os.path.join(frame_dir, name + ".exr"), img)
-        io.write_png(os.path.join(frame_dir, name + ".png"), img)
+        write_image(os.path.join(frame_dir, name + ".exr"), os.path.join(frame_dir, name + ".png"),
+                    img)  # fmt: skip
 
     cached = False
     if args.solver == "progressive":
@@ -235,8 +235,7 @@ def run(args) -> int:
             "render", render, patches, solution.radiosity, scene.mi_scene, **view,
             show_progress=show,
         )  # fmt: skip
-        io.write_exr(files["exr"], image)
-        io.write_png(files["png"], image)
+        write_image(files["exr"], files["png"], image)
     io.write_ply(files["patches"], patches, solution.radiosity)
     save_solution(files["solution"], patches, solution.radiosity, scene_path=args.scene,
                   approximate_bsdf=args.approximate_bsdf)  # fmt: skip

@@ -192,13 +192,22 @@ def _bicgstab(A, vec: _Vectors, r0, active, inv, target, budget, each):
         dr.eval(d, r, rh, p, v, rho_old, hh, alpha, omega, rel, active)
         values = vec.read(rel)
         each(k, d, float(values.max()))
-        if not np.all(np.isfinite(values)):
-            raise DiffradError("the radiosity solve diverged (NaN or inf) in bicgstab")
-        if target.met(values):
-            return d, k, "converged"
-        if target.stalled(values):
-            return d, k, "stalled"
+        status = _verdict(values, target, "bicgstab")
+        if status:
+            return d, k, status
     return d, budget, "max_iter"
+
+
+def _verdict(values, target, method: str) -> str | None:
+    """Why a Krylov iteration stops after this step (None: it goes on), from the residuals
+    read on the host."""
+    if not np.all(np.isfinite(values)):
+        raise DiffradError(f"the radiosity solve diverged (NaN or inf) in {method}")
+    if target.met(values):
+        return "converged"
+    if target.stalled(values):
+        return "stalled"
+    return None
 
 
 def _cg(A, vec: _Vectors, r0, w, active, inv, target, budget, each):
@@ -235,12 +244,9 @@ def _cg(A, vec: _Vectors, r0, w, active, inv, target, budget, each):
         if np.any(values == -2.0):
             return d, k, "stalled"
         each(k, d, float(values.max()))
-        if not np.all(np.isfinite(values)):
-            raise DiffradError("the radiosity solve diverged (NaN or inf) in cg")
-        if target.met(values):
-            return d, k, "converged"
-        if target.stalled(values):
-            return d, k, "stalled"
+        status = _verdict(values, target, "cg")
+        if status:
+            return d, k, status
     return d, budget, "max_iter"
 
 

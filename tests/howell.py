@@ -98,3 +98,35 @@ def coaxial_disks_xml(r1: float, r2: float, h: float) -> str:
 
 def scene_xml(body: str) -> str:
     return f'<scene version="3.0.0">{body}</scene>'
+
+
+# Inward-facing faces of the cube [-1, 1]^3: (rotation, translation) of a unit rectangle.
+BOX_FACES = {
+    "bottom": ("", (0, 0, -1)),
+    "top": ('<rotate x="1" angle="180"/>', (0, 0, 1)),
+    "left": ('<rotate y="1" angle="90"/>', (-1, 0, 0)),
+    "right": ('<rotate y="1" angle="-90"/>', (1, 0, 0)),
+    "front": ('<rotate x="1" angle="-90"/>', (0, -1, 0)),
+    "back": ('<rotate x="1" angle="90"/>', (0, 1, 0)),
+}
+
+
+def box_xml(reflectance, emitting=(), radiance: float = 1.0) -> str:
+    """A whole scene: the closed cube [-1, 1]^3 as six inward-facing diffuse rectangles named
+    after ``BOX_FACES``; ``reflectance`` is one value or one per face, the faces in
+    ``emitting`` emit ``radiance`` (E = pi radiance)."""
+    shapes = ""
+    for name, (rot, t) in BOX_FACES.items():
+        rho = reflectance[name] if isinstance(reflectance, dict) else reflectance
+        emitter = (
+            f'<emitter type="area"><rgb name="radiance" value="{radiance!r}"/></emitter>'
+            if name in emitting
+            else ""
+        )
+        shapes += (
+            f'<shape type="rectangle" id="{name}"><transform name="to_world">{rot}'
+            f'<translate x="{t[0]}" y="{t[1]}" z="{t[2]}"/></transform>'
+            f'<bsdf type="diffuse"><rgb name="reflectance" value="{rho!r}"/></bsdf>'
+            f"{emitter}</shape>"
+        )
+    return f'<scene version="3.0.0">{shapes}</scene>'

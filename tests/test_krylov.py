@@ -20,6 +20,7 @@ import subprocess
 import sys
 
 import drjit as dr
+import howell  # tests/howell.py
 import numpy as np
 import pytest
 
@@ -58,29 +59,10 @@ def _cube(tmp_path, rho: float, rays: int = 256, max_edge: float = 1.0, seed: in
     return patches, ff
 
 
-_FACES = {
-    "bottom": ("", (0, 0, -1)),
-    "top": ('<rotate x="1" angle="180"/>', (0, 0, 1)),
-    "left": ('<rotate y="1" angle="90"/>', (-1, 0, 0)),
-    "right": ('<rotate y="1" angle="-90"/>', (1, 0, 0)),
-    "front": ('<rotate x="1" angle="-90"/>', (0, -1, 0)),
-    "back": ('<rotate x="1" angle="90"/>', (0, 1, 0)),
-}
-
-
 def _room(tmp_path, rhos: dict, lit: tuple[str, ...]):
     """A closed box of six inward rectangles with their own reflectance; ``lit`` faces emit."""
-    shapes = ""
-    for name, (rot, t) in _FACES.items():
-        em = '<emitter type="area"><rgb name="radiance" value="1.0"/></emitter>'
-        shapes += (
-            f'<shape type="rectangle" id="{name}"><transform name="to_world">{rot}'
-            f'<translate x="{t[0]}" y="{t[1]}" z="{t[2]}"/></transform><bsdf type="diffuse">'
-            f'<rgb name="reflectance" value="{rhos[name]}"/></bsdf>'
-            f"{em if name in lit else ''}</shape>"
-        )
     path = tmp_path / "room.xml"
-    path.write_text(f'<scene version="3.0.0">{shapes}</scene>')
+    path.write_text(howell.box_xml(rhos, lit))
     patches = diffrad.make_patches(diffrad.load_scene(str(path)), max_edge=0.75)
     ff = diffrad.compute_form_factors(patches, rays=256, seed=0, show_progress=False)
     return patches, ff

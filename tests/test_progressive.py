@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import howell  # tests/howell.py
 import numpy as np
 import pytest
 
@@ -42,35 +43,12 @@ U64 = 2.0**-53
 TOL = 1e-6
 Z = 5.0  # standard errors for the Poisson bound on lost rays (as in test_formfactors)
 
-# Inward-facing faces of the cube [-1, 1]^3: (rotation, translation).
-_FACES = {
-    "bottom": ("", (0, 0, -1)),
-    "top": ('<rotate x="1" angle="180"/>', (0, 0, 1)),
-    "left": ('<rotate y="1" angle="90"/>', (-1, 0, 0)),
-    "right": ('<rotate y="1" angle="-90"/>', (1, 0, 0)),
-    "front": ('<rotate x="1" angle="-90"/>', (0, -1, 0)),
-    "back": ('<rotate x="1" angle="90"/>', (0, 1, 0)),
-}
-
 
 def _box(tmp_path: Path, rho: float, emitting: tuple[str, ...]) -> str:
     """A closed box of six inward-facing rectangles, diffuse rho; faces in ``emitting`` emit
     radiance 1 (E = pi)."""
-    shapes = []
-    for name, (rot, t) in _FACES.items():
-        emitter = (
-            '<emitter type="area"><rgb name="radiance" value="1"/></emitter>'
-            if name in emitting
-            else ""
-        )
-        shapes.append(
-            f'<shape type="rectangle" id="{name}"><transform name="to_world">{rot}'
-            f'<translate x="{t[0]}" y="{t[1]}" z="{t[2]}"/></transform>'
-            f'<bsdf type="diffuse"><rgb name="reflectance" value="{rho!r}"/></bsdf>'
-            f"{emitter}</shape>"
-        )
     path = tmp_path / "box.xml"
-    path.write_text(f'<scene version="3.0.0">{"".join(shapes)}</scene>')
+    path.write_text(howell.box_xml(rho, emitting))
     return str(path)
 
 
@@ -327,7 +305,7 @@ def test_power_balance_over_a_run(cornell, overshoot):
 @pytest.fixture(scope="module")
 def furnace(tmp_path_factory):
     """A closed box, rho 0.5, every face emitting radiance 1: uniform rho and E."""
-    path = _box(tmp_path_factory.mktemp("furnace"), 0.5, tuple(_FACES))
+    path = _box(tmp_path_factory.mktemp("furnace"), 0.5, tuple(howell.BOX_FACES))
     patches = diffrad.make_patches(diffrad.load_scene(path), max_edge=0.75)
     np.testing.assert_array_equal(patches.reflectance, 0.5)
     np.testing.assert_array_equal(patches.emission, patches.emission[0, 0])

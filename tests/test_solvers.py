@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import howell  # tests/howell.py
 import numpy as np
 import pytest
 
@@ -38,33 +39,13 @@ def _gamma(k: int, u: float) -> float:
 # ---------------------------------------------------------------------------------------------
 # Scenes and bounds
 
-# Inward-facing faces of the cube [-1, 1]^3: (rotation, translation).
-_BOX_FACES = {
-    "bottom": ("", (0, 0, -1)),
-    "top": ('<rotate x="1" angle="180"/>', (0, 0, 1)),
-    "left": ('<rotate y="1" angle="90"/>', (-1, 0, 0)),
-    "right": ('<rotate y="1" angle="-90"/>', (1, 0, 0)),
-    "front": ('<rotate x="1" angle="-90"/>', (0, -1, 0)),
-    "back": ('<rotate x="1" angle="90"/>', (0, 1, 0)),
-}
-
 
 def _box(tmp_path: Path, rho: float, radiance: float | None) -> str:
     """A closed box of six inward-facing rectangles, each diffuse rho, each emitting
     ``radiance`` (none if None)."""
-    emitter = (
-        f'<emitter type="area"><rgb name="radiance" value="{radiance!r}"/></emitter>'
-        if radiance is not None
-        else ""
-    )
-    shapes = "".join(
-        f'<shape type="rectangle" id="{name}"><transform name="to_world">{rot}'
-        f'<translate x="{t[0]}" y="{t[1]}" z="{t[2]}"/></transform>'
-        f'<bsdf type="diffuse"><rgb name="reflectance" value="{rho!r}"/></bsdf>{emitter}</shape>'
-        for name, (rot, t) in _BOX_FACES.items()
-    )
+    lit = () if radiance is None else tuple(howell.BOX_FACES)
     path = tmp_path / "box.xml"
-    path.write_text(f'<scene version="3.0.0">{shapes}</scene>')
+    path.write_text(howell.box_xml(rho, lit, 1.0 if radiance is None else radiance))
     return str(path)
 
 

@@ -25,6 +25,9 @@ from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
 from .._inverse._fit import SOLVERS, fit, fit_problem, model_images
+from .._inverse._mapfit import DEFAULT_MAX_ITER as MAP_MAX_ITER
+from .._inverse._mapfit import EXPOSURES, fit_maps, map_images
+from .._inverse._unknowns import PRIORS
 from .._patches._mesh import make_patches
 from .._scene._load import load_scene
 from ._common import (
@@ -43,17 +46,29 @@ from ._common import (
     positive_int,
     write_image,
 )
+from ._fitted_maps import map_files, write_maps
 from ._fitted_xml import FittedScene
 from ._presets import quality
 
-QUANTITIES = ("emission", "reflectance")
+QUANTITIES = ("emission", "reflectance", "emission-map", "reflectance-map")
+
+
+def nonnegative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value >= 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"{value} must be a finite number >= 0")
+    return value
 
 
 def _fit_spec(text: str) -> tuple[str, tuple[str, ...]]:
     quantity, sep, ids = text.partition(":")
     if not sep or quantity not in QUANTITIES:
         raise argparse.ArgumentTypeError(
-            f"{text!r}: expected emission:ID[,ID...] or reflectance:ID[,ID...]"
+            f"{text!r}: expected emission:ID[,ID...], reflectance:ID[,ID...], "
+            "emission-map:ID[,ID...] or reflectance-map:ID[,ID...]"
         )
     names = tuple(i.strip() for i in ids.split(",") if i.strip())
     if not names:
@@ -86,7 +101,31 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         required=True,
         type=_fit_spec,
         metavar="WHAT:ID[,ID...]",
-        help="emission:ID[,ID...] or reflectance:ID[,ID...] (repeatable)",
+        help="emission:ID[,ID...] or reflectance:ID[,ID...] (one RGB value per shape), "
+        "emission-map:ID[,ID...] or reflectance-map:ID[,ID...] (one per patch: a map fit, "
+        "matrix-free L-BFGS-B; written to fitted.xml as bitmap textures) (repeatable)",
+    )
+    p.add_argument(
+        "--exposure",
+        choices=EXPOSURES,
+        default="fixed",
+        help="free: fit one exposure scale per target (photographs, whose scale in "
+        "W/m^2/sr is unknown; target 0's stays 1 when every light is fitted); implies the "
+        "map-fit engine (default: fixed)",
+    )
+    p.add_argument(
+        "--prior",
+        choices=PRIORS,
+        default="smooth",
+        help="prior on maps: smooth (Dirichlet energy over adjacent patches), sparse "
+        "(area-weighted L1, for emission) or none (default: smooth)",
+    )
+    p.add_argument(
+        "--prior-weight",
+        type=nonnegative_float,
+        metavar="W",
+        help="weight of the prior against the relative squared image error (default: "
+        "chosen by hold-out validation of 1 pixel in 8, over 1, 0.1, ..., 1e-10)",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument(
@@ -114,9 +153,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--max-steps",
         type=positive_int,
-        default=100,
         metavar="K",
-        help="optimiser step limit (default: 100)",
+        help="optimiser step limit (default: 100; 500 L-BFGS-B iterations for a map fit)",
     )
     p.add_argument(
         "--rtol",
@@ -165,7 +203,7 @@ def run(args) -> int:
     out = args.out
     if os.path.exists(out) and not os.path.isdir(out):
         raise DiffradError(f"--out {out}: exists and is not a directory")
-    wanted: dict[str, list[str]] = {"emission": [], "reflectance": []}
+    wanted: dict[str, list[str]] = {q: [] for q in QUANTITIES}
     for quantity, ids in args.fit:
         for sid in ids:
             if sid not in wanted[quantity]:
@@ -215,6 +253,11 @@ def run(args) -> int:
         xml_check.set_emission(sid, (1.0, 1.0, 1.0))
     for sid in wanted["reflectance"]:
         xml_check.set_reflectance(sid, (0.5, 0.5, 0.5))
+    for sid in wanted["emission-map"]:
+        xml_check.set_emission(sid, texture="check.exr")
+    for sid in wanted["reflectance-map"]:
+        xml_check.set_reflectance(sid, texture="check.exr")
+    maps = bool(wanted["emission-map"] or wanted["reflectance-map"]) or args.exposure == "free"
 
     files = {
         "report": os.path.join(out, "fit.json"),
@@ -241,6 +284,10 @@ def run(args) -> int:
         smooth=not args.flat,
         seed=args.seed,
     )
+    mask = (masks if len(masks) > 1 else masks[0]) if masks else None
+    if maps:
+        return _run_maps(args, wanted, scene, patches, ff, problem, targets, mask, files,
+                         timer, variant, show)  # fmt: skip
     result = timer.stage(
         "fit",
         fit,
@@ -249,14 +296,15 @@ def run(args) -> int:
         fit_emission=wanted["emission"],
         fit_reflectance=wanted["reflectance"],
         solver=args.solver,
-        mask=(masks if len(masks) > 1 else masks[0]) if masks else None,
+        mask=mask,
         rtol=args.rtol,
         atol=args.atol,
-        max_steps=args.max_steps,
+        max_steps=args.max_steps or 100,
     )
     radiosity, images = timer.stage("render", model_images, problem, result)
 
     os.makedirs(out, exist_ok=True)
+    errors = _write_images(out, images, targets)
     fitted = FittedScene(args.scene)
     for p in result.parameters:
         if p.quantity == "emission":
@@ -264,31 +312,13 @@ def run(args) -> int:
         else:
             fitted.set_reflectance(p.shape_id, p.value)
     fitted.write(files["scene"])
-    errors = []
-    for k, (img, target) in enumerate(zip(images, targets, strict=True)):
-        names = _image_names(out, k, len(images))
-        tag = "" if len(images) == 1 else f"_{k}"
-        img32 = img.astype(np.float32)
-        write_image(names[f"fitted_exr{tag}"], names[f"fitted_png{tag}"], img32)
-        io.write_exr(names[f"residual_exr{tag}"], (target - img).astype(np.float32))
-        write_error_png(names[f"residual_png{tag}"], error_image(img32, target))
-        errors.append(compare_images(img32, target).as_dict())
     with open(files["convergence"], "w") as fh:
         fh.write("step,loss,loss_accepted,solves\n")
         for h in result.history:
             fh.write(f"{h.step},{h.loss!r},{h.loss_accepted!r},{h.solves}\n")
 
     report = {
-        "scene": args.scene,
-        "variant": variant,
-        "targets": list(args.target),
-        "masks": list(args.mask or []),
-        "patches": patches.n,
-        "form_factors": {"method": ff.method, "rays": ff.rays, "seed": ff.seed, "nnz": ff.nnz},
-        "camera": [
-            {"sensor": c.sensor, "spp": c.spp, "smooth": c.smooth, "nnz": c.nnz}
-            for c in problem.cameras
-        ],
+        **_report_head(args, variant, patches, ff, problem),
         **result.as_dict(),
         "image_error": errors,
         "timings_s": timer.total(),
@@ -310,5 +340,116 @@ def run(args) -> int:
             v = ", ".join(f"{a:.6g} ± {b:.2g}" for a, b in zip(p.value, p.uncertainty, strict=True))
             print(f"  {p.shape_id:16s} {p.quantity:11s} {v}")
         for key, path in files.items():
+            print(f"  {key:14s} {path}")
+    return 0
+
+
+def _report_head(args, variant, patches, ff, problem) -> dict:
+    return {
+        "scene": args.scene,
+        "variant": variant,
+        "targets": list(args.target),
+        "masks": list(args.mask or []),
+        "patches": patches.n,
+        "form_factors": {"method": ff.method, "rays": ff.rays, "seed": ff.seed, "nnz": ff.nnz},
+        "camera": [
+            {"sensor": c.sensor, "spp": c.spp, "smooth": c.smooth, "nnz": c.nnz}
+            for c in problem.cameras
+        ],
+    }
+
+
+def _write_images(out: str, images, targets) -> list[dict]:
+    """fitted and residual images per sensor; returns their errors against the targets."""
+    errors = []
+    for k, (img, target) in enumerate(zip(images, targets, strict=True)):
+        names = _image_names(out, k, len(images))
+        tag = "" if len(images) == 1 else f"_{k}"
+        img32 = img.astype(np.float32)
+        write_image(names[f"fitted_exr{tag}"], names[f"fitted_png{tag}"], img32)
+        io.write_exr(names[f"residual_exr{tag}"], (target - img).astype(np.float32))
+        write_error_png(names[f"residual_png{tag}"], error_image(img32, target))
+        errors.append(compare_images(img32, target).as_dict())
+    return errors
+
+
+def _run_maps(args, wanted, scene, patches, ff, problem, targets, mask, files, timer,
+              variant, show) -> int:  # fmt: skip
+    """The map fit (``_inverse._mapfit``): per-patch and per-shape unknowns, exposures."""
+    out = args.out
+    result = timer.stage(
+        "fit",
+        fit_maps,
+        problem,
+        targets,
+        emission=wanted["emission"],
+        reflectance=wanted["reflectance"],
+        emission_maps=wanted["emission-map"],
+        reflectance_maps=wanted["reflectance-map"],
+        mask=mask,
+        exposure=args.exposure,
+        prior=args.prior,
+        prior_weight=args.prior_weight,
+        max_iter=args.max_steps or MAP_MAX_ITER,
+        seed=args.seed,
+        show_progress=show,
+    )
+    confirm_overwrite(map_files(out, result), args.overwrite)
+    radiosity, images = timer.stage("render", map_images, problem, result)
+    os.makedirs(out, exist_ok=True)
+    errors = _write_images(out, images, targets)
+    fitted = FittedScene(args.scene)
+    for b, x in zip(result.blocks, result.values, strict=True):
+        if b.per_patch:
+            continue
+        for k, sid in enumerate(b.shape_ids):
+            if b.quantity == "emission":
+                fitted.set_emission(sid, x[k] / math.pi)
+            else:
+                fitted.set_reflectance(sid, x[k])
+    map_paths = write_maps(out, patches, result, fitted)
+    fitted.write(files["scene"])
+    with open(files["convergence"], "w") as fh:
+        fh.write("step,objective\n")
+        for k, f in enumerate(result.history, 1):
+            fh.write(f"{k},{f!r}\n")
+    body = result.as_dict(patches)
+    for b, x, sigma in zip(result.blocks, result.values, result.uncertainty, strict=True):
+        if not b.per_patch:
+            body.setdefault("parameters", []).extend(
+                {
+                    "shape": sid,
+                    "quantity": b.quantity,
+                    "value": list(map(float, x[k])),
+                    "uncertainty": list(map(float, sigma[k])),
+                }  # fmt: skip
+                for k, sid in enumerate(b.shape_ids)
+            )
+    report = {
+        **_report_head(args, variant, patches, ff, problem),
+        **body,
+        "image_error": errors,
+        "timings_s": timer.total(),
+        "outputs": {**files, **map_paths},
+    }
+    with open(files["report"], "w") as fh:
+        json.dump(report, fh, indent=2)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(
+            f"map fit (L-BFGS-B): {result.status} after {result.iterations} iterations, "
+            f"{result.solves} solves, relative error {result.relative_error:.3e}, prior "
+            f"{result.prior} weight {result.prior_weight:g}, {result.seconds:.1f} s"
+        )
+        for row in body["shapes"]:
+            key = "power" if "power" in row else "mean"
+            v = ", ".join(f"{a:.6g}" for a in row[key])
+            print(f"  {row['shape']:16s} {row['quantity']:16s} {key} {v}")
+        if result.exposure_fitted.any():
+            print("  exposure " + ", ".join(f"{e:.6g}" for e in result.exposure))
+        for note in result.notes:
+            print(f"  note: {note}")
+        for key, path in {**files, **map_paths}.items():
             print(f"  {key:14s} {path}")
     return 0

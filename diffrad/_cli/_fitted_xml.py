@@ -13,14 +13,28 @@ def _fmt(values) -> str:
     return ", ".join(f"{float(v):.9g}" for v in values)
 
 
-def _set_property(parent: ET.Element, name: str, values) -> None:
-    """Replace the child property ``name`` (rgb, spectrum, texture, float...) by an rgb."""
+def _bitmap(name: str, filename: str) -> ET.Element:
+    """A bitmap texture of one texel per triangle: nearest filtering, so each triangle shows
+    its own value."""
+    tex = ET.Element("texture", {"type": "bitmap", "name": name})
+    ET.SubElement(tex, "string", {"name": "filename", "value": filename})
+    ET.SubElement(tex, "string", {"name": "filter_type", "value": "nearest"})
+    ET.SubElement(tex, "boolean", {"name": "raw", "value": "true"})  # linear values
+    return tex
+
+
+def _set_property(parent: ET.Element, name: str, values=None, *, texture=None) -> None:
+    """Replace the child property ``name`` (rgb, spectrum, texture, float...) by an rgb, or
+    by a bitmap texture of file ``texture``."""
     index = len(parent)
     for k, child in enumerate(list(parent)):
         if child.get("name") == name:
             index = min(index, k)
             parent.remove(child)
-    parent.insert(index, ET.Element("rgb", {"name": name, "value": _fmt(values)}))
+    if texture is not None:
+        parent.insert(index, _bitmap(name, texture))
+    else:
+        parent.insert(index, ET.Element("rgb", {"name": name, "value": _fmt(values)}))
 
 
 def _diffuse_of(bsdf: ET.Element, sid: str, by_id: dict) -> ET.Element:
@@ -59,6 +73,7 @@ class FittedScene:
             ) from None
         self.path = path
         self.root = self.tree.getroot()
+        self.generated: set[str] = set()  # file names relative to the written XML
 
     def _shape(self, sid: str) -> ET.Element:
         found = [e for e in self.root.iter("shape") if e.get("id") == sid]
@@ -69,7 +84,20 @@ class FittedScene:
             )
         return found[0]
 
-    def set_emission(self, sid: str, radiance) -> None:
+    def set_mesh(self, sid: str, filename: str) -> None:
+        """Make shape ``sid`` a PLY mesh (world-space triangles, front winding): a map's
+        patches with the texture coordinates of its per-triangle bitmap. Its BSDF and
+        emitter are kept; its geometry parameters (file, transform, radius...) go."""
+        shape = self._shape(sid)
+        for child in list(shape):
+            if child.tag is not ET.Comment and child.tag not in ("bsdf", "ref", "emitter"):
+                shape.remove(child)
+        shape.set("type", "ply")
+        shape.insert(0, ET.Element("string", {"name": "filename", "value": filename}))
+        shape.insert(1, ET.Element("boolean", {"name": "face_normals", "value": "true"}))
+        self.generated.add(filename)
+
+    def set_emission(self, sid: str, radiance=None, *, texture: str | None = None) -> None:
         shape = self._shape(sid)
         emitters = [c for c in shape if c.tag == "emitter"]
         if emitters:
@@ -78,9 +106,11 @@ class FittedScene:
                 raise DiffradError(f"shape {sid!r}: emitter type {emitter.get('type')!r}")
         else:
             emitter = ET.SubElement(shape, "emitter", {"type": "area"})
-        _set_property(emitter, "radiance", radiance)
+        _set_property(emitter, "radiance", radiance, texture=texture)
+        if texture is not None:
+            self.generated.add(texture)
 
-    def set_reflectance(self, sid: str, rho) -> None:
+    def set_reflectance(self, sid: str, rho=None, *, texture: str | None = None) -> None:
         shape = self._shape(sid)
         by_id = {e.get("id"): e for e in self.root if e.tag == "bsdf" and e.get("id")}
         inline = [c for c in shape if c.tag == "bsdf"]
@@ -105,7 +135,9 @@ class FittedScene:
                 ref.set("id", new_id)
         else:
             raise DiffradError(f"shape {sid!r} has no BSDF in {self.path}")
-        _set_property(_diffuse_of(bsdf, sid, by_id), "reflectance", rho)
+        _set_property(_diffuse_of(bsdf, sid, by_id), "reflectance", rho, texture=texture)
+        if texture is not None:
+            self.generated.add(texture)
 
     def write(self, out_path: str) -> None:
         """Write, with relative file names re-expressed relative to the new location."""
@@ -114,7 +146,8 @@ class FittedScene:
         for e in self.root.iter("string"):
             if e.get("name") == "filename":
                 value = e.get("value", "")
-                if value and not os.path.isabs(value) and "$" not in value:
+                generated = value in self.generated
+                if value and not generated and not os.path.isabs(value) and "$" not in value:
                     e.set("value", os.path.relpath(os.path.join(src, value), dst))
         ET.indent(self.tree, space="    ")
         self.tree.write(out_path, encoding="utf-8", xml_declaration=True)

@@ -123,6 +123,8 @@ class RadiosityOperator:
             vals = 0.5 * np.concatenate([vals, vals * ratio])
         self.nnz = len(vals)
         self._values = vals  # host float64 values, for another precision of the same matrix
+        self._rows, self._cols = rows, cols  # host indices, for the sorted transpose
+        self._transpose = None
         self.rows = self.UInt32(rows.astype(np.uint32))
         self.cols = self.UInt32(cols.astype(np.uint32))
         self.vals = self._entry_values(vals)
@@ -145,6 +147,7 @@ class RadiosityOperator:
         other.Float, other.Value, other.UInt32 = array_types(precision, self.channels)
         other.precision = precision
         other.vals = other._entry_values(self._values)
+        other._transpose = None
         dr.eval(other.vals)
         return other
 
@@ -171,23 +174,38 @@ class RadiosityOperator:
         dr.scatter_reduce(dr.ReduceOp.Add, y, vals * dr.gather(self.Value, x, cols), rows)
         return y
 
-    def _entries(self, batch: int):
+    def _transposed(self):
+        """F^T's entries sorted by their row (F's column), made on first use: a scatter-add
+        into rows in order is ~5x faster than into F's columns, which are scattered (3360
+        Cornell patches: a float64 adjoint BiCGSTAB solve 0.43 s against 0.12 s primal)."""
+        if self._transpose is None:
+            order = np.argsort(self._cols, kind="stable")
+            vals = self._values[order]
+            self._transpose = (
+                self.UInt32(self._cols[order].astype(np.uint32)),
+                self.UInt32(self._rows[order].astype(np.uint32)),
+                self._entry_values(vals),
+                vals,
+            )
+            dr.eval(*self._transpose[:3])
+        return self._transpose[:3]
+
+    def _entries(self, batch: int, transpose: bool = False):
+        rows, cols, vals = self._transposed() if transpose else (self.rows, self.cols, self.vals)
         if batch == 1:
-            return self.rows, self.cols, self.vals
+            return rows, cols, vals
         idx = dr.arange(self.UInt32, batch * self.nnz)
         e = idx % self.nnz
         offset = (idx // self.nnz) * self.n
         return (
-            dr.gather(self.UInt32, self.rows, e) + offset,
-            dr.gather(self.UInt32, self.cols, e) + offset,
-            dr.gather(self.Entry, self.vals, e),
+            dr.gather(self.UInt32, rows, e) + offset,
+            dr.gather(self.UInt32, cols, e) + offset,
+            dr.gather(self.Entry, vals, e),
         )
 
     def F(self, x, *, transpose: bool = False, batch: int = 1):  # noqa: N802 (the matrix)
         """F x (or F^T x) for each of ``batch`` stacked vectors; differentiable in x."""
-        rows, cols, vals = self._entries(batch)
-        if transpose:
-            rows, cols = cols, rows
+        rows, cols, vals = self._entries(batch, transpose)
         return self.product(x, rows, cols, vals, batch * self.n)
 
     def broadcast(self, rho, batch: int):
@@ -218,8 +236,10 @@ class RadiosityOperator:
         max_iter: int = DEFAULT_MAX_ITER,
         batch: int = 1,
         method: str = "jacobi",
+        x0=None,
     ):
-        """x with (I - diag(rho) F) x = rhs, or (I - diag(rho) F)^T x = rhs (``transpose``).
+        """x with (I - diag(rho) F) x = rhs, or (I - diag(rho) F)^T x = rhs (``transpose``),
+        starting from ``x0`` (default rhs: the first bounce).
 
         ``method="jacobi"`` (``iterate``) until max|x_new - x| <= tol * max|rhs| (max over
         patches) for every vector of the batch and every channel (the channels are
@@ -239,7 +259,7 @@ class RadiosityOperator:
             raise DiffradError("the symmetrised operator is solved by cg only (krylov)")
         if method == "bicgstab":
             result = krylov("bicgstab", self, rhs, rho, tol=tol, max_iter=max_iter,
-                            transpose=transpose, batch=batch)  # fmt: skip
+                            transpose=transpose, batch=batch, x0=x0)  # fmt: skip
             stats = SolveStats(result.iterations, result.residual, result.status, transpose,
                                batch, method)  # fmt: skip
             return result.x, stats
@@ -268,5 +288,6 @@ class RadiosityOperator:
         def measure(change) -> float:
             return float(np.max(self._max_abs(change, batch) * inv))
 
-        x, history, status = iterate(step, self.Value(rhs), measure, tol=tol, max_iter=max_iter)
+        start = self.Value(rhs if x0 is None else dr.detach(x0))
+        x, history, status = iterate(step, start, measure, tol=tol, max_iter=max_iter)
         return x, SolveStats(len(history), history[-1], status, transpose, batch)

@@ -1,0 +1,137 @@
+"""A map fit's files: per mapped shape a PLY mesh of its triangles, the map as a bitmap of
+one texel per triangle (what fitted.xml's texture reads, so Mitsuba's path tracer renders the
+fitted scene directly), and a picture of the map and of its uncertainty.
+
+    DIR/maps/ID.ply                        the shape's triangles, uv at their texels
+    DIR/maps/ID.QUANTITY.exr               the map (emission: radiance L = E / pi)
+    DIR/maps/ID.QUANTITY.png               the map's luminance over the shape, plotted
+    DIR/maps/ID.QUANTITY.sigma.exr         its conditional 1-sigma error (same units)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import mitsuba as mi
+import numpy as np
+
+from .._core import _imageio as io
+from .._inverse._mapfit import MapFitResult
+from .._patches._mesh import Patches
+from ._fitted_xml import FittedScene
+
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 Y of linear RGB
+TEXEL_FILL = 0.25  # half-size of a triangle's uv footprint inside its texel, in texels
+
+
+def atlas_shape(count: int) -> tuple[int, int]:
+    """(height, width) of a near-square atlas with ``count`` texels."""
+    w = max(1, math.ceil(math.sqrt(count)))
+    return max(1, math.ceil(count / w)), w
+
+
+def atlas_image(values: np.ndarray) -> np.ndarray:
+    """(H, W, 3): texel t = row t // W, column t % W holds values[t]."""
+    h, w = atlas_shape(len(values))
+    img = np.zeros((h * w, 3))
+    img[: len(values)] = values
+    return img.reshape(h, w, 3)
+
+
+def write_mesh(path: str, patches: Patches, tris: np.ndarray) -> None:
+    """The triangles ``tris`` as a PLY mesh, three vertices of their own each, with uvs in
+    a small triangle at the centre of their texel (``atlas_shape``)."""
+    h, w = atlas_shape(len(tris))
+    k = np.arange(len(tris))
+    cu, cv = (k % w + 0.5) / w, (k // w + 0.5) / h
+    du, dv = TEXEL_FILL / w, TEXEL_FILL / h
+    # Mitsuba looks a bitmap up at (u, 1 - v): row 0 of the image is v = 1.
+    uv = np.stack(
+        [
+            np.stack([cu - du, 1 - (cv - dv)], 1),
+            np.stack([cu + du, 1 - (cv - dv)], 1),
+            np.stack([cu - du, 1 - (cv + dv)], 1),
+        ],
+        axis=1,
+    ).reshape(-1, 2)
+    positions = patches.vertices[patches.faces[tris]].reshape(-1, 3)
+    mesh = mi.Mesh("map", len(positions), len(tris), has_vertex_texcoords=True)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(positions.ravel().astype(np.float32))
+    params["faces"] = mi.UInt32(np.arange(3 * len(tris), dtype=np.uint32))
+    params["vertex_texcoords"] = mi.Float(uv.ravel().astype(np.float32))
+    params.update()
+    mesh.write_ply(path)
+
+
+def _plot(path: str, patches: Patches, tris: np.ndarray, values, title: str, unit: str):
+    """Luminance of per-triangle ``values`` over the shape, projected on its best-fit plane."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.tri import Triangulation
+
+    v = patches.vertices[patches.faces[tris]].reshape(-1, 3)
+    centre = v.mean(axis=0)
+    _, _, axes = np.linalg.svd(v - centre, full_matrices=False)
+    xy = (v - centre) @ axes[:2].T
+    tri = Triangulation(xy[:, 0], xy[:, 1], np.arange(len(v)).reshape(-1, 3))
+    fig, ax = plt.subplots(figsize=(6, 5))
+    art = ax.tripcolor(tri, facecolors=values @ LUMINANCE, cmap="inferno", shading="flat")
+    fig.colorbar(art, ax=ax, label=unit)
+    ax.set_aspect("equal")
+    ax.set_title(title)
+    ax.set_xlabel("m (principal axis 1)")
+    ax.set_ylabel("m (principal axis 2)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def map_files(out: str, result: MapFitResult) -> list[str]:
+    """The paths ``write_maps`` will write, for the overwrite check."""
+    paths = []
+    for b in result.blocks:
+        if b.per_patch:
+            for sid in b.shape_ids:
+                stem = os.path.join(out, "maps", f"{sid}.{b.quantity}")
+                paths += [os.path.join(out, "maps", f"{sid}.ply"), f"{stem}.exr", f"{stem}.png"]
+                paths.append(f"{stem}.sigma.exr")
+    return paths
+
+
+def write_maps(out: str, patches: Patches, result: MapFitResult, xml: FittedScene) -> dict:
+    """Write every map's files and point ``xml``'s shapes at them; returns {name: path}."""
+    folder = os.path.join(out, "maps")
+    os.makedirs(folder, exist_ok=True)
+    written, meshes = {}, set()
+    for b, x, sigma in zip(result.blocks, result.values, result.uncertainty, strict=True):
+        if not b.per_patch:
+            continue
+        for k, sid in enumerate(b.shape_ids):
+            g = np.flatnonzero(b.group_shape == k)
+            tris = b.group_tri[g]
+            mesh = os.path.join(folder, f"{sid}.ply")
+            if sid not in meshes:  # emission and reflectance maps of one shape share it
+                write_mesh(mesh, patches, tris)
+                xml.set_mesh(sid, os.path.join("maps", f"{sid}.ply"))
+                meshes.add(sid)
+                written[f"{sid}.mesh"] = mesh
+            emission = b.quantity == "emission"
+            scale = 1.0 / math.pi if emission else 1.0  # the XML's radiance L = E / pi
+            stem = os.path.join(folder, f"{sid}.{b.quantity}")
+            io.write_exr(f"{stem}.exr", atlas_image(x[g] * scale).astype(np.float32))
+            io.write_exr(f"{stem}.sigma.exr", atlas_image(sigma[g] * scale).astype(np.float32))
+            unit = "radiance L (W/m²/sr)" if emission else "reflectance"
+            _plot(f"{stem}.png", patches, tris, x[g] * scale, f"{sid}: fitted {b.quantity}", unit)
+            rel = os.path.join("maps", f"{sid}.{b.quantity}.exr")
+            if emission:
+                xml.set_emission(sid, texture=rel)
+            else:
+                xml.set_reflectance(sid, texture=rel)
+            written[f"{sid}.{b.quantity}"] = f"{stem}.exr"
+            written[f"{sid}.{b.quantity}.png"] = f"{stem}.png"
+            written[f"{sid}.{b.quantity}.sigma"] = f"{stem}.sigma.exr"
+    return written

@@ -1,0 +1,621 @@
+"""Fits at patch resolution: emission and reflectance maps, per-shape values and an exposure
+per target, matrix-free.
+
+The model image of target k is s_k (P_k B + bg_k), with B the solution of
+(I - diag(rho) F) B = E + rho H (``diffrad._render._camera``: P, bg; ``_unknowns``: which
+patches E and rho come from), s_k the target's exposure (1 unless fitted). The objective is
+
+    f(x) = 1/2 sum_k ||sqrt(w_k) (s_k (P_k B + bg_k) - t_k)||^2 / sum_k ||sqrt(w_k) t_k||^2
+           + lambda * sum_(map blocks) R(x)
+
+(the data term is a relative squared error, so lambda has no units; R: ``_unknowns``).
+Its gradient takes one adjoint solve per evaluation, never a Jacobian:
+
+    y = (I - diag(rho) F)^-T sum_k s_k P_k^T r_k,   df/dE = y,   df/drho = y (F B + H),
+    df/ds_k = r_k . (P_k B + bg_k),
+
+and scipy's L-BFGS-B takes projected quasi-Newton steps inside the bounds E >= 0,
+0 <= rho <= RHO_MAX, s > 0 (non-negativity is a bound, so a panel that is off can be
+exactly 0, which a log-parameterisation cannot reach). Every solve is a float64 BiCGSTAB of
+``RadiosityOperator`` (the adjoint on F's sorted transpose), warm-started from the previous
+evaluation's solution.
+
+The prior weight, when not given, is chosen by hold-out validation along a continuation
+path: one selected pixel in HOLDOUT (a fixed random subset) is left out, lambda runs down
+from lambda_0 (``path_weights``) by factors of 10, each fit warm-started from the last,
+until the held-out error has risen twice; the lambda with the least held-out error is
+refitted on all pixels. Unlike the discrepancy principle this needs no noise level, and it
+is not fooled by model error (radiosity against the path tracer that made the targets),
+which no lambda can fit away.
+
+Uncertainty: conditional 1-sigma errors s / sqrt(H_ii), H the Gauss-Newton Hessian of the
+objective (data and prior), s^2 the residual variance: the error of one unknown with the
+others held at their fitted values, a lower bound on its marginal error. diag(J^T J) comes
+from PROBES random sign vectors u in pixel space, E[(J^T u)_i^2] = sum_p J_pi^2, in one
+batched adjoint solve (relative error sqrt(2 / PROBES) of the variance: 25%, 12% of sigma).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import scipy.optimize
+import scipy.sparse as sp
+
+from .._core._errors import DiffradError
+from .._core._progress import progress
+from .._patches._mesh import Patches
+from .._solvers._operator import RadiosityOperator
+from ._fit import FitProblem, _check_masks, _check_targets
+from ._unknowns import PRIORS, Block, make_block, smoothness_matrix
+
+RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for the solve
+EXPOSURE_MIN = 1e-9
+DEFAULT_SOLVE_TOL = 1e-8  # relative residual of each BiCGSTAB solve (float64)
+DEFAULT_MAX_ITER = 500  # L-BFGS-B iterations of the final fit
+PATH_MAX_ITER = 150  # ... of each fit along the prior-weight path
+PATH_STAGES = 9  # prior weights lambda_0 * 10^-k, k < PATH_STAGES
+HOLDOUT = 8  # one pixel in HOLDOUT is held out to choose the prior weight
+PROBES = 32
+WINDOW, PLATEAU = 10, 1e-4  # stop when f fell by < 0.01% of itself over 10 iterations
+EXPOSURES = ("fixed", "free")
+
+
+@dataclass(frozen=True, eq=False)
+class MapFitResult:
+    """Fitted values per block (``values[b]``: (G_b, 3)), exposures, and how the fit went."""
+
+    blocks: tuple[Block, ...]
+    values: tuple[np.ndarray, ...]
+    initial: tuple[np.ndarray, ...]
+    uncertainty: tuple[np.ndarray, ...]  # conditional 1 sigma (see module docstring)
+    exposure: np.ndarray  # (K,) per target
+    exposure_fitted: np.ndarray  # (K,) bool
+    prior: str
+    prior_weight: float
+    prior_chosen: bool  # by hold-out validation (else given)
+    prior_path: tuple[dict, ...]  # lambda, training and held-out relative error per stage
+    status: str  # "converged" or "max_iter" (or scipy's message)
+    iterations: int
+    evaluations: int
+    solves: int
+    seconds: float
+    relative_error: float  # sum w (model - t)^2 / sum w t^2 over all selected pixels
+    residuals: int  # selected pixels x 3
+    history: tuple[float, ...]  # objective per iteration of the final fit
+    notes: tuple[str, ...]
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+    def apply(self, patches: Patches) -> Patches:
+        """``patches`` with the fitted emission and reflectance."""
+        E, rho = patches.emission, patches.reflectance
+        for b, x in zip(self.blocks, self.values, strict=True):
+            if b.quantity == "emission":
+                E = b.scatter(E, x)
+            else:
+                rho = b.scatter(rho, x)
+        return replace(patches, emission=E, reflectance=rho)
+
+    def shape_totals(self, patches: Patches) -> list[dict]:
+        """Per fitted shape: emitted power sum E A (W, RGB) or mean reflectance, fitted and
+        initial."""
+        out = []
+        for b, x, x0 in zip(self.blocks, self.values, self.initial, strict=True):
+            for k, sid in enumerate(b.shape_ids):
+                g = b.group_shape == k
+                a = b.group_area[g]
+                if b.quantity == "emission":
+                    row = {
+                        "power": (a[:, None] * x[g]).sum(0),
+                        "initial": (a[:, None] * x0[g]).sum(0),
+                    }
+                else:
+                    w = a[:, None] / a.sum()
+                    row = {"mean": (w * x[g]).sum(0), "initial": (w * x0[g]).sum(0)}
+                out.append(
+                    {
+                        "shape": sid,
+                        "quantity": b.label,
+                        "unknowns": int(3 * g.sum()),
+                        "area": float(a.sum()),
+                    }  # fmt: skip
+                    | {k2: [float(v) for v in val] for k2, val in row.items()}
+                )
+        return out
+
+    def as_dict(self, patches: Patches) -> dict:
+        return {
+            "engine": "l-bfgs-b (matrix-free, adjoint gradients)",
+            "status": self.status,
+            "iterations": self.iterations,
+            "evaluations": self.evaluations,
+            "solves": self.solves,
+            "seconds": self.seconds,
+            "relative_error": self.relative_error,
+            "residuals": self.residuals,
+            "unknowns": int(sum(3 * b.groups for b in self.blocks) + self.exposure_fitted.sum()),
+            "prior": self.prior,
+            "prior_weight": self.prior_weight,
+            "prior_weight_rule": "hold-out validation" if self.prior_chosen else "given",
+            "prior_path": list(self.prior_path),
+            "exposure": [float(s) for s in self.exposure],
+            "exposure_fitted": [bool(f) for f in self.exposure_fitted],
+            "shapes": self.shape_totals(patches),
+            "history": list(self.history),
+            "notes": list(self.notes),
+        }
+
+
+class _Model:
+    """The objective and its adjoint gradient over the variables z (blocks' values, emission
+    divided by ``e_ref``, then the free exposures)."""
+
+    def __init__(self, problem, blocks, targets, masks, exposure_free, solve_tol, rng):
+        patches = problem.patches
+        self.patches, self.blocks = patches, blocks
+        self.op = RadiosityOperator(problem.form_factors, precision="float64")
+        self.solve_tol = solve_tol
+        self.H = patches.irradiance if patches.irradiance is not None else np.zeros((patches.n, 3))
+        self.data = []  # per target: (P (pixels, n) scaled by sqrt(w), bg, t, train mask)
+        norm = 0.0
+        for cam, t, m in zip(problem.cameras, targets, masks, strict=True):
+            w = m.ravel()
+            sel = np.flatnonzero(w > 0)
+            pix, patch, wgt = cam.matrix_entries()
+            local = np.full(cam.height * cam.width, -1)
+            local[sel] = np.arange(len(sel))
+            keep = local[pix] >= 0
+            sw = np.sqrt(w[sel])
+            P = sp.csr_matrix(
+                (wgt[keep] * sw[local[pix[keep]]], (local[pix[keep]], patch[keep])),
+                shape=(len(sel), patches.n),
+            )
+            bg = np.zeros((len(sel), 3))
+            if cam.background is not None:
+                bg = cam.background.reshape(-1, 3)[sel] * sw[:, None]
+            tk = t.reshape(-1, 3)[sel] * sw[:, None]
+            train = rng.integers(0, HOLDOUT, len(sel)) != 0
+            self.data.append((P, bg, tk, train))
+            norm += float(np.sum(tk * tk))
+        if not norm > 0:
+            raise DiffradError("the targets are black where the mask selects pixels")
+        self.norm = norm
+        self.exposure_free = exposure_free
+        self.sizes = [3 * b.groups for b in blocks]
+        self.e_ref = 1.0
+        self.laplacians = [smoothness_matrix(patches, b) for b in blocks]
+        self.B = self.y = None  # the last solution and adjoint: the next solves' start
+        self.solves = 0
+        self.evaluations = 0
+
+    # -- variables ----------------------------------------------------------------------
+
+    def split(self, z):
+        out, k = [], 0
+        for b, size in zip(self.blocks, self.sizes, strict=True):
+            x = z[k : k + size].reshape(-1, 3)
+            out.append(x * self.e_ref if b.quantity == "emission" else x)
+            k += size
+        s = np.ones(len(self.data))
+        s[self.exposure_free] = z[k:]
+        return out, s
+
+    def join(self, values, exposure):
+        parts = [
+            (x / self.e_ref if b.quantity == "emission" else x).ravel()
+            for b, x in zip(self.blocks, values, strict=True)
+        ]
+        return np.concatenate(parts + [exposure[self.exposure_free]])
+
+    def bounds(self):
+        lo, hi = [], []
+        for b, size in zip(self.blocks, self.sizes, strict=True):
+            lo.append(np.zeros(size))
+            hi.append(np.full(size, np.inf if b.quantity == "emission" else RHO_MAX))
+        ne = int(self.exposure_free.sum())
+        lo.append(np.full(ne, EXPOSURE_MIN))
+        hi.append(np.full(ne, np.inf))
+        return scipy.optimize.Bounds(np.concatenate(lo), np.concatenate(hi))
+
+    def patch_values(self, values):
+        E, rho = self.patches.emission, self.patches.reflectance
+        for b, x in zip(self.blocks, values, strict=True):
+            if b.quantity == "emission":
+                E = b.scatter(E, x)
+            else:
+                rho = b.scatter(rho, x)
+        return E, rho
+
+    # -- solves -------------------------------------------------------------------------
+
+    def _solve(self, rhs, rho, *, transpose=False, batch=1, x0=None):
+        op = self.op
+        x, stats = op.solve(
+            op.Value(*rhs.reshape(-1, 3).T),
+            op.Value(*rho.T),
+            transpose=transpose,
+            tol=self.solve_tol,
+            batch=batch,
+            method="bicgstab",
+            x0=None if x0 is None else op.Value(*x0.T),
+        )
+        self.solves += 1
+        if not stats.converged:
+            raise DiffradError(
+                f"a radiosity solve of the fit did not converge (residual {stats.delta:.1e} "
+                f"> {self.solve_tol:g})"
+            )
+        return np.asarray(x.numpy(), dtype=np.float64).T.reshape(rhs.shape)
+
+    def solution(self, values):
+        E, rho = self.patch_values(values)
+        B = self._solve(E + rho * self.H, rho, x0=self.B)
+        return E, rho, B
+
+    # -- objective ----------------------------------------------------------------------
+
+    def images(self, B, s):
+        return [sk * (P @ B + bg) for (P, bg, _, _), sk in zip(self.data, s, strict=True)]
+
+    def errors(self, B, s):
+        """(training, held-out, all) relative squared errors."""
+        tr = ho = 0.0
+        tn = hn = 0.0
+        for img, (_, _, t, train) in zip(self.images(B, s), self.data, strict=True):
+            r2, t2 = ((img - t) ** 2).sum(1), (t * t).sum(1)
+            tr, ho = tr + r2[train].sum(), ho + r2[~train].sum()
+            tn, hn = tn + t2[train].sum(), hn + t2[~train].sum()
+        tiny = np.finfo(float).tiny
+        return tr / max(tn, tiny), ho / max(hn, tiny), (tr + ho) / max(tn + hn, tiny)
+
+    def prior(self, z, kind):
+        """(R, dR/dz) over the map blocks."""
+        value, grad, k = 0.0, np.zeros_like(z), 0
+        for b, size, lap in zip(self.blocks, self.sizes, self.laplacians, strict=True):
+            if b.per_patch and kind != "none":
+                x = z[k : k + size].reshape(-1, 3)
+                if kind == "smooth":
+                    g = lap @ x
+                    value += 0.5 * float(np.sum(x * g))
+                else:  # sparse: area-weighted L1 of non-negative unknowns
+                    a = (b.group_area / b.group_area.sum())[:, None] / 3.0
+                    g = np.broadcast_to(a, x.shape)
+                    value += float(np.sum(a * x))
+                grad[k : k + size] = g.ravel()
+            k += size
+        return value, grad
+
+    def objective(self, z, prior_kind, weight, subset):
+        """f(z) and its gradient; ``subset``: "train" or "all" pixels."""
+        values, s = self.split(z)
+        E, rho, B = self.solution(values)
+        self.B = B
+        self.evaluations += 1
+        loss, g = 0.0, np.zeros_like(B)
+        ds = np.zeros(len(self.data))
+        for k, ((P, bg, t, train), sk) in enumerate(zip(self.data, s, strict=True)):
+            base = P @ B + bg
+            r = sk * base - t
+            if subset == "train":
+                r = r * train[:, None]
+            loss += 0.5 * float(np.sum(r * r))
+            g += sk * (P.T @ r)
+            ds[k] = float(np.sum(r * base))
+        loss, g, ds = loss / self.norm, g / self.norm, ds / self.norm
+        y = self._solve(g, rho, transpose=True, x0=self.y)
+        self.y = y
+        grad_E, grad_rho = y, y * (self.op.to_numpy(self.op.F(self.op.vector(B))) + self.H)
+        parts = []
+        for b in self.blocks:
+            if b.quantity == "emission":
+                parts.append((b.gather(grad_E) * self.e_ref).ravel())
+            else:
+                parts.append(b.gather(grad_rho).ravel())
+        grad = np.concatenate(parts + [ds[self.exposure_free]])
+        if weight > 0:
+            rv, rg = self.prior(z, prior_kind)
+            loss, grad = loss + weight * rv, grad + weight * rg
+        return loss, grad
+
+    def minimise(self, z0, prior_kind, weight, subset, max_iter, desc, show_progress):
+        """L-BFGS-B from z0 in the variables w = d z (Jacobi-preconditioned: d = the
+        square root of the objective Hessian's diagonal, so every unknown moves the
+        objective alike), until the objective falls by less than PLATEAU of itself over
+        WINDOW iterations (``plateau``) or max_iter."""
+        h = self.curvature(z0) + weight * self.prior_diagonal(prior_kind)
+        positive = h[h > 0]
+        floor = 1e-6 * float(np.median(positive)) if positive.size else 1.0
+        d = np.sqrt(np.maximum(h, floor))
+        bounds = self.bounds()
+        history: list[float] = []
+        bar = progress(range(max_iter), desc=desc, unit="it", disable=not show_progress)
+
+        def fun(w):
+            f, g = self.objective(w / d, prior_kind, weight, subset)
+            return f, g / d
+
+        def callback(intermediate_result):
+            history.append(float(intermediate_result.fun))
+            bar.update(1)
+            bar.set_postfix_str(f"f {history[-1]:.3e}", refresh=False)
+            if len(history) > WINDOW and history[-WINDOW - 1] - history[-1] <= PLATEAU * abs(
+                history[-1]
+            ):
+                raise StopIteration
+
+        res = scipy.optimize.minimize(
+            fun,
+            z0 * d,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=scipy.optimize.Bounds(bounds.lb * d, bounds.ub * d),
+            callback=callback,
+            options={"maxiter": max_iter, "ftol": 0.0, "gtol": 1e-12, "maxcor": 20},
+        )
+        bar.close()
+        plateau = len(history) > WINDOW and history[-WINDOW - 1] - history[-1] <= PLATEAU * abs(
+            history[-1]
+        )
+        status = "converged" if (res.success or plateau) else (
+            "max_iter" if res.nit >= max_iter else str(res.message)
+        )  # fmt: skip
+        return res.x / d, status, int(res.nit), history
+
+    # -- curvature and uncertainty ------------------------------------------------------
+
+    def curvature(self, z, seed: int = 0) -> np.ndarray:
+        """Diagonal of the data term's Gauss-Newton Hessian J^T J / norm in the variables z,
+        by PROBES random sign vectors (module docstring); exposures exactly."""
+        values, s = self.split(z)
+        E, rho, B = self.solution(values)
+        rng = np.random.default_rng(seed)
+        g = np.zeros((self.patches.n, PROBES * 3))
+        for (P, _, t, _), sk in zip(self.data, s, strict=True):
+            u = rng.choice([-1.0, 1.0], size=(len(t), PROBES * 3))  # (pixel, probe x RGB)
+            g += sk * (P.T @ u)
+        g = g.reshape(-1, PROBES, 3).transpose(1, 0, 2)
+        y = self._solve(g, rho, transpose=True, batch=PROBES)
+        need_fb = any(b.quantity == "reflectance" for b in self.blocks)
+        fb = self.op.to_numpy(self.op.F(self.op.vector(B))) + self.H if need_fb else None
+        parts = []
+        for b in self.blocks:
+            if b.quantity == "emission":
+                jt = np.stack([b.gather(yk) for yk in y]) * self.e_ref
+            else:
+                jt = np.stack([b.gather(yk * fb) for yk in y])
+            parts.append((jt**2).mean(0).ravel())
+        base = [float(np.sum((P @ B + bg) ** 2)) for (P, bg, _, _) in self.data]
+        parts.append(np.asarray(base)[self.exposure_free])
+        return np.concatenate(parts) / self.norm
+
+    def path_weights(self, z, kind: str) -> list[float]:
+        """The continuation path of prior weights, from lambda_0 where the prior outweighs
+        the data on every unknown: for "smooth", the ratio of the data Hessian's to the
+        Laplacian's median diagonal over the maps (curvatures balance); for "sparse", the
+        smallest weight at which all-zero maps are optimal, max_i (-df/dz_i) / a_i (the
+        lasso's lambda_max)."""
+        maps = np.concatenate(
+            [np.full(3 * b.groups, b.per_patch) for b in self.blocks]
+            + [np.zeros(int(self.exposure_free.sum()), dtype=bool)]
+        )
+        if kind == "smooth":
+            h, lap = self.curvature(z)[maps], self.prior_diagonal(kind)[maps]
+            lam0 = float(np.median(h[h > 0])) / float(np.median(lap[lap > 0]))
+        else:
+            zero = np.where(maps, 0.0, z)
+            _, g = self.objective(zero, kind, 0.0, "train")
+            _, a = self.prior(zero, kind)
+            ratio = -g[maps] / np.where(a[maps] > 0, a[maps], np.inf)
+            lam0 = float(max(ratio.max(), np.finfo(float).tiny))
+        return [lam0 * 10.0**-k for k in range(PATH_STAGES)]
+
+    def prior_diagonal(self, kind: str) -> np.ndarray:
+        """Diagonal of the prior's Hessian in z (the smoothness Laplacian's; L1 has none)."""
+        parts = []
+        for b, lap in zip(self.blocks, self.laplacians, strict=True):
+            diag = lap.diagonal() if (b.per_patch and kind == "smooth") else np.zeros(b.groups)
+            parts.append(np.repeat(diag, 3))
+        parts.append(np.zeros(int(self.exposure_free.sum())))
+        return np.concatenate(parts)
+
+    def uncertainty(self, z, prior_kind, weight, seed):
+        """Conditional 1 sigma of every block's unknowns (see the module docstring), in
+        physical units: sigma^2 = s^2 / H_ii, H = J^T J + norm * weight * (prior Hessian)."""
+        values, s = self.split(z)
+        _, _, B = self.solution(values)
+        m = sum(3 * len(t) for (_, _, t, _) in self.data)
+        p = len(z)
+        r2 = sum(
+            float(np.sum((img - t) ** 2))
+            for img, (_, _, t, _) in zip(self.images(B, s), self.data, strict=True)
+        )
+        s2 = r2 / max(m - p, 1)  # residual variance per weighted pixel value
+        h = self.norm * (self.curvature(z, seed) + weight * self.prior_diagonal(prior_kind))
+        with np.errstate(divide="ignore"):
+            sigma_z = np.where(h > 0, np.sqrt(s2 / np.where(h > 0, h, 1.0)), np.inf)
+        return self.split(sigma_z)[0]
+
+
+def _emission_scale(problem: FitProblem, values) -> float:
+    top = max(
+        [float(np.max(v)) for v in values if v.size] + [float(problem.patches.emission.max())]
+    )
+    return top if top > 0 else 1.0
+
+
+def fit_maps(
+    problem: FitProblem,
+    targets,
+    *,
+    emission=(),
+    reflectance=(),
+    emission_maps=(),
+    reflectance_maps=(),
+    mask=None,
+    exposure: str = "fixed",
+    prior: str = "smooth",
+    prior_weight: float | None = None,
+    initial_emission: dict | None = None,
+    initial_reflectance: dict | None = None,
+    max_iter: int = DEFAULT_MAX_ITER,
+    solve_tol: float = DEFAULT_SOLVE_TOL,
+    uncertainty: bool = True,
+    seed: int = 0,
+    show_progress: bool = False,
+) -> MapFitResult:
+    """Fit emission / reflectance per shape (``emission``, ``reflectance``: shape ids) and
+    per patch (``emission_maps``, ``reflectance_maps``), and with ``exposure="free"`` one
+    exposure scale per target, to ``targets`` (one (H, W, 3) linear image per sensor).
+
+    ``prior``: "smooth", "sparse" or "none", on the maps; ``prior_weight`` None chooses it
+    by hold-out validation. Initial values: the scene's (``initial_*`` map shape ids to RGB).
+    """
+    if not isinstance(problem, FitProblem):
+        raise DiffradError("fit_maps: the first argument must be a FitProblem")
+    if prior not in PRIORS:
+        raise DiffradError(f"--prior {prior!r}: choose one of {', '.join(PRIORS)}")
+    if exposure not in EXPOSURES:
+        raise DiffradError(f"--exposure {exposure!r}: choose one of {', '.join(EXPOSURES)}")
+    if prior_weight is not None and not (prior_weight >= 0 and math.isfinite(prior_weight)):
+        raise DiffradError(f"--prior-weight {prior_weight}: must be a finite number >= 0")
+    if not (isinstance(max_iter, int) and max_iter > 0):
+        raise DiffradError(f"max_iter {max_iter}: must be a positive integer")
+    patches = problem.patches
+    specs = [
+        ("emission", emission, False),
+        ("emission", emission_maps, True),
+        ("reflectance", reflectance, False),
+        ("reflectance", reflectance_maps, True),
+    ]
+    blocks = tuple(
+        make_block(patches, q, ids, per_patch=pp) for q, ids, pp in specs if len(tuple(ids))
+    )
+    if not blocks:
+        raise DiffradError("nothing to fit: give emission / reflectance shape ids or maps")
+    for q in ("emission", "reflectance"):
+        seen = [s for b in blocks if b.quantity == q for s in b.shape_ids]
+        twice = sorted({s for s in seen if seen.count(s) > 1})
+        if twice:
+            raise DiffradError(f"{q} of shape(s) {', '.join(twice)} fitted twice (map and value)")
+    targets = _check_targets(problem, targets)
+    masks = _check_masks(problem, mask)
+
+    notes = []
+    k_targets = len(targets)
+    exposure_free = np.full(k_targets, exposure == "free")
+    if exposure == "free":
+        fitted = np.zeros(patches.n, dtype=bool)
+        for b in blocks:
+            if b.quantity == "emission":
+                fitted[b.entry_patch] = True
+        fixed_light = (
+            np.any(patches.emission[~fitted] > 0)
+            or (patches.irradiance is not None and np.any(patches.irradiance > 0))
+            or any(c.background is not None for c in problem.cameras)
+        )
+        if not fixed_light:
+            exposure_free[0] = False
+            notes.append(
+                "every light of the scene is fitted, so the images fix emission only up to "
+                "a common scale: target 0's exposure is held at 1"
+            )
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    model = _Model(problem, blocks, targets, masks, exposure_free, solve_tol, rng)
+    initial = []
+    for b in blocks:
+        values = patches.emission if b.quantity == "emission" else patches.reflectance
+        x = b.mean(values, patches)
+        given = initial_emission if b.quantity == "emission" else initial_reflectance
+        for sid, v in (given or {}).items():
+            if sid in b.shape_ids:
+                x[b.group_shape == b.shape_ids.index(sid)] = np.broadcast_to(
+                    np.asarray(v, dtype=np.float64), (3,)
+                )
+        if b.quantity == "reflectance":
+            x = np.clip(x, 0.0, RHO_MAX)
+        elif np.any(x < 0):
+            raise DiffradError("initial emission must be >= 0")
+        initial.append(x)
+    model.e_ref = _emission_scale(
+        problem, [x for b, x in zip(blocks, initial, strict=True) if b.quantity == "emission"]
+    )
+    z = model.join(initial, np.ones(k_targets))
+
+    has_prior = prior != "none" and any(b.per_patch for b in blocks)
+    path: list[dict] = []
+    chosen = prior_weight is None and has_prior
+    if not has_prior:
+        weight = 0.0
+    elif prior_weight is not None:
+        weight = float(prior_weight)
+    else:  # hold-out validation along a continuation path, warm-started
+        best = (math.inf, None, None)
+        rises = 0
+        for lam in model.path_weights(z, prior):
+            z, _, nit, _ = model.minimise(
+                z, prior, lam, "train", PATH_MAX_ITER, f"prior {lam:.1e}", show_progress
+            )
+            values, s = model.split(z)
+            train, held, _ = model.errors(model.solution(values)[2], s)
+            path.append({"weight": lam, "train_error": train, "holdout_error": held,
+                         "iterations": nit})  # fmt: skip
+            if held < best[0]:
+                best, rises = (held, lam, z.copy()), 0
+            else:
+                rises += 1
+                if rises == 2:
+                    break
+        _, weight, z = best
+
+    z, status, nit, history = model.minimise(
+        z, prior, weight, "all", max_iter, "fit", show_progress
+    )
+    values, s = model.split(z)
+    _, _, B = model.solution(values)
+    rel = model.errors(B, s)[2]
+    sigma = (
+        model.uncertainty(z, prior, weight, seed)
+        if uncertainty
+        else [np.full(x.shape, np.nan) for x in values]
+    )
+    return MapFitResult(
+        blocks=blocks,
+        values=tuple(values),
+        initial=tuple(initial),
+        uncertainty=tuple(sigma),
+        exposure=s,
+        exposure_fitted=exposure_free,
+        prior=prior if has_prior else "none",
+        prior_weight=weight,
+        prior_chosen=chosen,
+        prior_path=tuple(path),
+        status=str(status),
+        iterations=nit,
+        evaluations=model.evaluations,
+        solves=model.solves,
+        seconds=time.perf_counter() - t0,
+        relative_error=float(rel),
+        residuals=int(sum(3 * len(t) for (_, _, t, _) in model.data)),
+        history=tuple(history),
+        notes=tuple(notes),
+    )
+
+
+def map_images(problem: FitProblem, result: MapFitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
+    """(radiosity (n, 3), [image per sensor, exposure applied]) of a map fit."""
+    fitted = result.apply(problem.patches)
+    op = RadiosityOperator(problem.form_factors, precision="float64")
+    B, _ = op.solve(op.vector(fitted.source), op.vector(fitted.reflectance), tol=solve_tol,
+                    method="bicgstab")  # fmt: skip
+    radiosity = op.to_numpy(B)
+    return radiosity, [
+        s * cam.image(radiosity) for cam, s in zip(problem.cameras, result.exposure, strict=True)
+    ]

@@ -1,0 +1,143 @@
+"""The unknowns of a map fit: which patches take which fitted value, and the priors on them.
+
+A ``Block`` is one fitted quantity (emission or reflectance) over some shapes, in groups of
+patches that share one RGB value: a whole shape (``per_shape``, today's unknowns) or one
+triangle of a mapped shape (a map: every patch is an unknown). Emission groups hold front
+sides only (an area emitter emits from its front); reflectance groups hold both sides of a
+triangle, because a texture, and so a fitted map, describes the surface, not one side.
+
+The smoothness prior of a map is the discrete Dirichlet energy
+    R = 1/2 sum_(i,j adjacent) (l_ij / d_ij) |x_i - x_j|^2
+(l_ij the shared edge's length, d_ij the distance between the triangles' centroids: the
+two-point flux approximation of 1/2 int |grad x|^2 dA, which in 2-D does not change with the
+mesh's resolution or the surface's size). The sparsity prior is the area-weighted L1 norm,
+R = sum_i A_i x_i / sum_i A_i, linear because the unknowns are non-negative.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import trimesh.graph
+
+from .._core._errors import DiffradError
+from .._patches._mesh import Patches
+
+QUANTITIES = ("emission", "reflectance")
+PRIORS = ("smooth", "sparse", "none")
+
+
+@dataclass(frozen=True, eq=False)
+class Block:
+    """One fitted quantity over ``shape_ids``: group g's value (RGB) goes to the patches
+    ``entry_patch[entry_group == g]``."""
+
+    quantity: str  # "emission" or "reflectance"
+    shape_ids: tuple[str, ...]
+    per_patch: bool  # a map (one group per triangle) or one group per shape
+    entry_patch: np.ndarray  # (m,) patch of each entry
+    entry_group: np.ndarray  # (m,) its group
+    group_shape: np.ndarray  # (G,) index into shape_ids
+    group_tri: np.ndarray  # (G,) triangle of a map group, -1 for a whole shape
+    group_area: np.ndarray  # (G,) area of one side
+
+    @property
+    def groups(self) -> int:
+        return len(self.group_shape)
+
+    @property
+    def label(self) -> str:
+        return f"{self.quantity}{'-map' if self.per_patch else ''}"
+
+    def scatter(self, base: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """(n, 3) ``base`` with the group values x (G, 3) put on their patches."""
+        out = base.copy()
+        out[self.entry_patch] = x[self.entry_group]
+        return out
+
+    def gather(self, patch_values: np.ndarray) -> np.ndarray:
+        """(G, 3) sum over each group's patches of (n, 3) ``patch_values`` (the adjoint of
+        ``scatter``)."""
+        g, v = self.entry_group, patch_values[self.entry_patch]
+        return np.stack([np.bincount(g, v[:, c], self.groups) for c in range(3)], axis=1)
+
+    def mean(self, patch_values: np.ndarray, patches: Patches) -> np.ndarray:
+        """(G, 3) area-weighted mean over each group's patches."""
+        w = patches.area[self.entry_patch]
+        v = patch_values[self.entry_patch] * w[:, None]
+        total = np.bincount(self.entry_group, w, self.groups)
+        s = np.stack([np.bincount(self.entry_group, v[:, c], self.groups) for c in range(3)], 1)
+        return s / np.maximum(total, np.finfo(float).tiny)[:, None]
+
+
+def make_block(patches: Patches, quantity: str, ids, *, per_patch: bool) -> Block:
+    """The block of ``quantity`` over shapes ``ids``, per shape or per triangle (a map)."""
+    if quantity not in QUANTITIES:
+        raise DiffradError(f"{quantity!r}: choose one of {', '.join(QUANTITIES)}")
+    ids = tuple(ids)
+    known = {sid: k for k, sid in enumerate(patches.shape_ids)}
+    for sid in ids:
+        if sid not in known:
+            raise DiffradError(
+                f"unknown shape id {sid!r}; the scene has: {', '.join(patches.shape_ids)}"
+            )
+    if len(set(ids)) != len(ids):
+        raise DiffradError(f"shape ids repeated: {', '.join(ids)}")
+    lookup = np.full(len(patches.shape_ids), -1, dtype=np.int64)
+    lookup[[known[s] for s in ids]] = np.arange(len(ids))
+    tri_param = lookup[patches.tri_shape]
+    tris = np.flatnonzero(tri_param >= 0)
+    front, back = patches.tri_front[tris], patches.tri_back[tris]
+    area = patches.area[front]
+    if per_patch:
+        group_of_tri = np.arange(len(tris))
+        group_shape, group_tri, group_area = tri_param[tris], tris, area
+    else:
+        group_of_tri = tri_param[tris]
+        group_shape = np.arange(len(ids))
+        group_tri = np.full(len(ids), -1, dtype=np.int64)
+        group_area = np.bincount(group_of_tri, area, len(ids))
+    entry_patch, entry_group = [front], [group_of_tri]
+    if quantity == "reflectance":
+        two = back >= 0
+        entry_patch.append(back[two])
+        entry_group.append(group_of_tri[two])
+    block = Block(
+        quantity,
+        ids,
+        per_patch,
+        np.concatenate(entry_patch).astype(np.int64),
+        np.concatenate(entry_group).astype(np.int64),
+        group_shape.astype(np.int64),
+        group_tri.astype(np.int64),
+        group_area,
+    )
+    empty = np.bincount(block.group_shape, minlength=len(ids)) == 0
+    if np.any(empty):
+        raise DiffradError(f"shape(s) {', '.join(np.array(ids)[empty])} have no patches")
+    return block
+
+
+def smoothness_matrix(patches: Patches, block: Block) -> sp.csr_matrix:
+    """(G, G) the Laplacian L of the Dirichlet energy over a map's adjacent triangles (within
+    one shape): R(x) = 1/2 sum_c x_c^T L x_c. Zero for a per-shape block."""
+    g = block.groups
+    if not block.per_patch or g < 2:
+        return sp.csr_matrix((g, g))
+    faces = patches.faces[block.group_tri]
+    pairs, edges = trimesh.graph.face_adjacency(faces=faces, return_edges=True)
+    if len(pairs) == 0:
+        return sp.csr_matrix((g, g))
+    same = block.group_shape[pairs[:, 0]] == block.group_shape[pairs[:, 1]]
+    pairs, edges = pairs[same], edges[same]
+    v = patches.vertices
+    length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+    c = v[faces].mean(axis=1)
+    dist = np.linalg.norm(c[pairs[:, 0]] - c[pairs[:, 1]], axis=1)
+    w = length / np.maximum(dist, np.finfo(float).tiny)
+    i, j = pairs[:, 0], pairs[:, 1]
+    off = sp.coo_matrix((-w, (i, j)), shape=(g, g))
+    lap = off + off.T
+    return (lap - sp.diags(np.asarray(lap.sum(axis=1)).ravel())).tocsr()

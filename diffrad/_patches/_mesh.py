@@ -8,6 +8,12 @@ Reflectance is the BSDF's diffuse reflectance; a split BSDF's patches take the s
 of its diffuse lobe, and a non-diffuse BSDF that ``--approximate-bsdf`` keeps as patches its
 whole hemispherical albedo (``_scene._materials.albedo``), so rho lies in [0, 1] for every
 BSDF.
+
+Textures: per patch, rho and E are their means over ``TEXTURE_SAMPLES`` points. A shape whose
+diffuse reflectance or emitted radiance varies among those points is *textured*: its BSDF or
+emitter is kept in ``Patches.textures``, with the vertices' texture coordinates and each
+patch's mean of the texture itself, so that the renderer (``_render._texture``) shows the
+texture's detail inside the patch, B(x) = E(x) + (rho(x) / rho_patch) (B - E).
 """
 
 from __future__ import annotations
@@ -33,6 +39,9 @@ TEXTURE_SAMPLES = 16
 ALBEDO_SAMPLES = 32
 # Reflectance above 1 by less than this is float32 rounding of 1 (textures, sums): set to 1.
 RHO_ROUNDING = 1e-6
+# Texture values that differ by less than this (relative) are float32 rounding of one value
+# (bilinear interpolation of equal texels): such a shape is not textured.
+TEXTURE_ROUNDING = 1e-6
 _MAX_SUBDIVISIONS = 24
 
 
@@ -64,6 +73,15 @@ class Patches:
     # reflectance; the eye pass traces the rest (coating, gloss) with Mitsuba's path tracer.
     glossy: tuple = ()
     skipped: tuple[tuple[str, str], ...] = ()  # (shape id, why) of shapes left out on loading
+    # Textured shapes: (shape index, BSDF or None, area emitter or None), the BSDF where its
+    # diffuse reflectance varies over the shape, the emitter where its radiance does.
+    textures: tuple = ()
+    uv: np.ndarray | None = None  # (V, 2) texture coordinates (0 without), if ``textures``
+    # (n, 3) per patch, if ``textures``: the mean over its texture points of the BSDF's
+    # ``eval_diffuse_reflectance`` (rho itself for a diffuse BSDF; a split BSDF's rho is its
+    # lobe's albedo) and of the emitter's radiance (0 on sides that do not emit).
+    texture_mean: np.ndarray | None = None
+    radiance_mean: np.ndarray | None = None
 
     @property
     def source(self) -> np.ndarray:
@@ -128,14 +146,36 @@ def _triangle_points(count: int) -> np.ndarray:
     return np.stack([1.0 - b1 - b2, b1, b2], axis=1)
 
 
-def _per_patch(color, n: int) -> np.ndarray:
-    """Mean over each patch's samples of a Color3f (constant textures come back width 1)."""
+def _samples(color, n: int) -> np.ndarray:
+    """(3, n, S) values of a Color3f at each patch's samples (constant textures: width 1)."""
     color = mi.Color3f(color) + dr.zeros(mi.Color3f, n * TEXTURE_SAMPLES)
-    values = np.array(color, dtype=np.float64).reshape(3, n, TEXTURE_SAMPLES)
-    return values.mean(axis=2).T
+    return np.array(color, dtype=np.float64).reshape(3, n, TEXTURE_SAMPLES)
 
 
-def _evaluate(shape: Shape, v, f, uv, tri, side, normal) -> tuple[np.ndarray, np.ndarray]:
+def _per_patch(color, n: int) -> np.ndarray:
+    """Mean over each patch's samples of a Color3f."""
+    return _samples(color, n).mean(axis=2).T
+
+
+def _varies(values: np.ndarray) -> bool:
+    """Whether (3, n, S) samples differ anywhere on the shape by more than float32 rounding
+    (a bilinear lookup of equal texels): a textured shape."""
+    flat = values.reshape(3, -1)
+    high = flat.max(axis=1)
+    return bool(np.any(high - flat.min(axis=1) > TEXTURE_ROUNDING * high))
+
+
+@dataclass(frozen=True)
+class _Evaluated:
+    rho: np.ndarray  # (n, 3)
+    emission: np.ndarray  # (n, 3)
+    texture_mean: np.ndarray  # (n, 3) mean diffuse reflectance
+    radiance_mean: np.ndarray  # (n, 3) mean emitted radiance of the emitting sides
+    textured_rho: bool
+    textured_emission: bool
+
+
+def _evaluate(shape: Shape, v, f, uv, tri, side, normal) -> _Evaluated:
     """Average the shape's reflectance and emission over ``TEXTURE_SAMPLES`` points per patch."""
     bary = _triangle_points(TEXTURE_SAMPLES)  # (S, 3)
     n = len(tri)
@@ -152,6 +192,10 @@ def _evaluate(shape: Shape, v, f, uv, tri, side, normal) -> tuple[np.ndarray, np
     # The BSDF's local frame follows the geometric front: a back patch sees wi along -z.
     wz = np.repeat(side, TEXTURE_SAMPLES).astype(np.float32)
     si.wi = mi.Vector3f(0.0, 0.0, mi.Float(wz))
+    diffuse = _samples(shape.bsdf.eval_diffuse_reflectance(si), n)
+    texture_mean = diffuse.mean(axis=2).T
+    # An approximated BSDF's albedo has no texture of its own that rho(x) could follow.
+    textured_rho = not shape.approximated and _varies(diffuse)
     if shape.approximated or shape.split:
         # The whole BSDF's albedo, or for a split BSDF that of its diffuse lobe alone.
         lobes = mi.BSDFFlags.Diffuse if shape.split else mi.BSDFFlags.All
@@ -170,13 +214,16 @@ def _evaluate(shape: Shape, v, f, uv, tri, side, normal) -> tuple[np.ndarray, np
             )
         rho = np.clip(rho, 0.0, 1.0)
     else:
-        rho = _per_patch(shape.bsdf.eval_diffuse_reflectance(si), n)
-    emission = np.zeros((n, 3))
+        rho = texture_mean
+    emission = radiance_mean = np.zeros((n, 3))
+    textured_emission = False
     if shape.emitter is not None:
-        radiance = _per_patch(shape.emitter.eval(si), n)
+        values = _samples(shape.emitter.eval(si), n)
+        textured_emission = _varies(values)
         # Area lights emit from the front; scaled to the true area of tessellated shapes.
-        emission = shape.emission_scale * math.pi * radiance * (side > 0)[:, None]
-    return rho, emission
+        radiance_mean = values.mean(axis=2).T * (side > 0)[:, None]
+        emission = shape.emission_scale * math.pi * radiance_mean
+    return _Evaluated(rho, emission, texture_mean, radiance_mean, textured_rho, textured_emission)
 
 
 def _check_values(sid: str, rho: np.ndarray, emission: np.ndarray) -> np.ndarray:
@@ -200,6 +247,19 @@ def glossy_of(scene: Scene) -> tuple:
     return tuple((k, s.bsdf) for k, s in enumerate(scene.shapes) if s.split)
 
 
+def textures_of(scene: Scene, kinds) -> tuple:
+    """``Patches.textures`` from (shape index, reflectance textured, emission textured)."""
+    return tuple(
+        (k, scene.shapes[k].bsdf if rho else None, scene.shapes[k].emitter if emit else None)
+        for k, rho, emit in kinds
+    )
+
+
+def texture_kinds(patches: Patches) -> list[tuple[int, bool, bool]]:
+    """(shape index, reflectance textured, emission textured) of ``patches.textures``."""
+    return [(k, b is not None, e is not None) for k, b, e in patches.textures]
+
+
 def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
     """Subdivide every shape to ``max_edge`` and evaluate rho and E per patch."""
     if max_edge is None:
@@ -208,6 +268,7 @@ def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         raise DiffradError(f"--max-edge {max_edge}: must be a positive number")
     verts, faces, tri_shape, fronts, backs = [], [], [], [], []
     rhos, emissions, tris, sides, normals, areas = [], [], [], [], [], []
+    uvs, texture_means, radiance_means, kinds = [], [], [], []
     dropped = 0
     v_off = t_off = p_off = 0
     for index, shape in enumerate(scene.shapes):
@@ -227,8 +288,13 @@ def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         p_side = np.concatenate([np.ones(t), -np.ones(t)]) if shape.twosided else np.ones(t)
         unit = cross / length[:, None]
         p_normal = unit[p_tri] * p_side[:, None]
-        rho, emission = _evaluate(shape, v, f, uv, p_tri, p_side, p_normal)
-        rho = _check_values(shape.id, rho, emission)
+        ev = _evaluate(shape, v, f, uv, p_tri, p_side, p_normal)
+        rho, emission = _check_values(shape.id, ev.rho, ev.emission), ev.emission
+        if ev.textured_rho or ev.textured_emission:
+            kinds.append((index, ev.textured_rho, ev.textured_emission))
+        uvs.append(uv if uv is not None else np.zeros((len(v), 2)))
+        texture_means.append(ev.texture_mean)
+        radiance_means.append(ev.radiance_mean)
         verts.append(v)
         faces.append(f + v_off)
         tri_shape.append(np.full(t, index))
@@ -262,4 +328,9 @@ def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         lights=scene.lights,
         skipped=scene.skipped,
         glossy=glossy_of(scene),
+        # Kept only where a shape is textured: the other scenes' patches stay as they were.
+        textures=textures_of(scene, kinds),
+        uv=np.concatenate(uvs) if kinds else None,
+        texture_mean=np.concatenate(texture_means) if kinds else None,
+        radiance_mean=np.concatenate(radiance_means) if kinds else None,
     )

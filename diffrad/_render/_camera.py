@@ -23,6 +23,16 @@ should a Mitsuba release change it, that test fails rather than the fit drifting
 Tracing the film's sample positions ourselves was the alternative; it would match the render
 only statistically, not to float precision.
 
+**Textures** (``_texture``): at a camera sample on a textured shape the render shows
+B(x) = E(x) + r(x) (B - E_i). On a patch that emits nothing that is r(x) B, so the sample's
+entries of P take the factor r(x) = rho(x) / rho_i, per channel, and P B stays exact. On an
+emitting patch B(x) = r B + (e - r) E_i is affine in B, with E_i (a fit parameter) in the
+offset; its entries take e(x) = L_e(x) / L_e,i instead, exact where the patch reflects nothing
+(B = E_i) or r = e, and otherwise the approximation that remains: the reflected part B - E_i
+of a textured emitter shows its emission texture instead of its reflectance texture (and an
+untextured light that reflects through a textured reflectance shows that part flat). A
+coloured texture makes the factors differ between channels: ``pixel_tint`` holds them.
+
 P is stored factored as P = P_slot W: P_slot maps pixels to "slots" (patches for flat
 shading; vertex sides for smooth shading) and W maps slots to patches (identity for flat,
 the area-weighted vertex means of ``diffrad._render._shading.vertex_radiosity`` for smooth).
@@ -46,6 +56,7 @@ from .._patches._mesh import Patches
 from ._eyepass import eye_rng
 from ._passes import pass_counts, sensor_of
 from ._shading import environment_radiance
+from ._texture import TextureDetail
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,6 +86,10 @@ class CameraWeights:
     # (H, W, 3) radiance of the environment where camera rays leave the scene (constant in
     # B: the image is P B + background), or None in a scene without an environment.
     background: np.ndarray | None = None
+    # (nnz, 3) per-channel factors of ``pixel_weight`` where a coloured texture's detail
+    # makes P's entries differ between channels (``pixel_weight`` is then their channel
+    # mean), or None: every entry the same in R, G and B.
+    pixel_tint: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -115,13 +130,21 @@ class CameraWeights:
         rows = self.pixel_rows
         npix = self.height * self.width
         img = np.stack(
-            [np.bincount(rows, self.pixel_weight * s[self.pixel_slot, c], npix) for c in range(3)],
+            [np.bincount(rows, self.channel_weight(c) * s[self.pixel_slot, c], npix)
+             for c in range(3)],
             axis=1,
-        ).reshape(self.height, self.width, 3)
+        ).reshape(self.height, self.width, 3)  # fmt: skip
         return img if self.background is None or not background else img + self.background
 
+    def channel_weight(self, c: int) -> np.ndarray:
+        """(nnz,) P_slot's entries in channel ``c``."""
+        if self.pixel_tint is None:
+            return self.pixel_weight
+        return self.pixel_weight * self.pixel_tint[:, c]
+
     def matrix_entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(pixel, patch, weight) of the composed P = P_slot W, duplicates summed."""
+        """(pixel, patch, weight) of the composed P = P_slot W, duplicates summed; weight is
+        (k, 3), one per channel, where ``pixel_tint`` is set."""
         order = np.argsort(self.slot_index, kind="stable")
         si, sp, sw = self.slot_index[order], self.slot_patch[order], self.slot_weight[order]
         start = np.searchsorted(si, np.arange(self.n_slots))
@@ -129,13 +152,19 @@ class CameraWeights:
         rows = self.pixel_rows
         reps = count[self.pixel_slot]
         pix = np.repeat(rows, reps)
-        wgt = np.repeat(self.pixel_weight, reps)
+        weight = self.pixel_weight
+        if self.pixel_tint is not None:
+            weight = weight[:, None] * self.pixel_tint
+        wgt = np.repeat(weight, reps, axis=0)
         offs = np.arange(len(pix)) - np.repeat(np.cumsum(reps) - reps, reps)
         k = np.repeat(start[self.pixel_slot], reps) + offs
         n = self.n_patches
         key = pix * n + sp[k]
         uniq, inverse = np.unique(key, return_inverse=True)
-        return uniq // n, uniq % n, np.bincount(inverse, wgt * sw[k], len(uniq))
+        if wgt.ndim == 1:
+            return uniq // n, uniq % n, np.bincount(inverse, wgt * sw[k], len(uniq))
+        total = [np.bincount(inverse, wgt[:, c] * sw[k], len(uniq)) for c in range(3)]
+        return uniq // n, uniq % n, np.stack(total, axis=1)
 
 
 def _slot_matrix(patches: Patches, smooth: bool):
@@ -180,7 +209,8 @@ class _PixelAccumulator:
         w = self.weight[key // self.nslots]
         keep = w > 0  # a pixel no sample reached develops to 0, as in the film
         sky = scale * self.background / np.maximum(self.weight, np.finfo(float).tiny)[:, None]
-        return key[keep], (scale * RADIANCE_PER_RADIOSITY) * val[keep] / w[keep], sky
+        w = w[keep].reshape((-1,) + (1,) * (val.ndim - 1))  # per channel if val is (m, 3)
+        return key[keep], (scale * RADIANCE_PER_RADIOSITY) * val[keep] / w, sky
 
 
 def _reduce_sorted_runs(keys: list[np.ndarray], vals: list[np.ndarray]):
@@ -199,7 +229,7 @@ def _replay_pass(
     scene, sensor, count: int, seed: int, smooth: bool, acc: _PixelAccumulator, tables
 ):
     """Replay one ``mi.render`` pass of ``count`` spp; add its samples to ``acc``."""
-    trace, faces, nv = tables
+    trace, faces, nv, detail = tables
     sides = trace.sides
     film = sensor.film()
     rfilter = film.rfilter()
@@ -258,6 +288,16 @@ def _replay_pass(
         uv = hit.prim_uv
         throughput = dr.full(mi.Float, 1.0, wavefront)
         sky = environment_radiance(trace.environments, ray.d, ~valid)
+    # -- a textured shape's detail at the sample: a factor per channel (``_texture``)
+    tint = None
+    if detail.enabled:
+        factor = detail.camera_factor(tri, uv.x, uv.y, patch, shown)
+        dr.eval(factor)
+        f = np.array(factor, dtype=np.float64)  # (3, wavefront)
+        if np.array_equal(f[0], f[1]) and np.array_equal(f[0], f[2]):
+            throughput = throughput * factor.x  # grey detail: still one weight per sample
+        else:
+            tint = f.T
     slots, bary = [], []
     if smooth:
         side = dr.select(front, 0, nv)
@@ -323,20 +363,25 @@ def _replay_pass(
     if len(uniq) == 0:
         return
 
-    # Stage 2 (Dr.Jit): per group and tap, the sum of filter weight x barycentric weight.
+    # Stage 2 (Dr.Jit): per group and tap, the sum of filter weight x barycentric weight
+    # (per channel, C = 3, where a coloured texture tints the samples).
     taps2 = T * T
+    C = 1 if tint is None else 3
     src = mi.UInt32((keep % wavefront).astype(np.uint32))
     corner = keep // wavefront
     bw = mi.Float64(np.concatenate([v.numpy() for v in bary])[keep])
+    tint = None if tint is None else tint[keep % wavefront]
     target = mi.UInt32((group * taps2).astype(np.uint32))
     del keep, corner, group
-    buf = dr.zeros(mi.Float64, len(uniq) * taps2)
-    for dy in range(T):
-        wy = mi.Float64(dr.gather(mi.Float, taps_y[dy], src)) * bw
-        for dx in range(T):
-            w = mi.Float64(dr.gather(mi.Float, taps_x[dx], src)) * wy
-            dr.scatter_reduce(dr.ReduceOp.Add, buf, w, target + (dy * T + dx))
-    buf = buf.numpy().reshape(-1, taps2)
+    buf = dr.zeros(mi.Float64, len(uniq) * taps2 * C)
+    for c in range(C):
+        bwc = bw if tint is None else bw * mi.Float64(tint[:, c])
+        for dy in range(T):
+            wy = mi.Float64(dr.gather(mi.Float, taps_y[dy], src)) * bwc
+            for dx in range(T):
+                w = mi.Float64(dr.gather(mi.Float, taps_x[dx], src)) * wy
+                dr.scatter_reduce(dr.ReduceOp.Add, buf, w, (target + (dy * T + dx)) * C + c)
+    buf = buf.numpy().reshape(-1, taps2, C)
 
     # Stage 3 (numpy): each group's taps go to pixel origin + (dx, dy); each tap's list stays
     # sorted by (pixel, slot), and the accumulator merges the sorted runs.
@@ -347,8 +392,9 @@ def _replay_pass(
         py = u_y + dy
         for dx in range(T):
             px = u_x + dx
-            vals = buf[:, dy * T + dx]
-            ok = (px >= 0) & (px < width) & (py >= 0) & (py < height) & (vals != 0)
+            vals = buf[:, dy * T + dx, 0] if C == 1 else buf[:, dy * T + dx]
+            nonzero = vals != 0 if C == 1 else np.any(vals != 0, axis=1)
+            ok = (px >= 0) & (px < width) & (py >= 0) & (py < height) & nonzero
             acc.add((py * width + px)[ok] * acc.nslots + u_slot[ok], vals[ok])
 
 
@@ -382,6 +428,7 @@ def camera_weights(
         trace,
         mi.UInt32(patches.faces.astype(np.uint32).ravel()),
         len(patches.vertices),
+        TextureDetail(patches),
     )
     passes = pass_counts(spp)
     keys, vals = [], []
@@ -395,7 +442,15 @@ def camera_weights(
         keys.append(key)
         vals.append(val)
         background += sky
+    if any(v.ndim == 2 for v in vals):  # a pass with coloured detail: all passes per channel
+        vals = [v if v.ndim == 2 else np.repeat(v[:, None], 3, axis=1) for v in vals]
     uniq, val = _reduce_sorted_runs(keys, vals)
+    tint = None
+    if val.ndim == 2:
+        mean = val.mean(axis=1)
+        safe = np.where(mean != 0, mean, 1.0)[:, None]
+        tint = np.where(mean[:, None] != 0, val / safe, 0.0)
+        val = mean
     pix, slot = uniq // nslots, uniq % nslots
     indptr = np.zeros(npix + 1, dtype=np.int64)
     np.cumsum(np.bincount(pix, minlength=npix), out=indptr[1:])
@@ -416,4 +471,5 @@ def camera_weights(
         smooth=smooth,
         seconds=time.perf_counter() - t0,
         background=background.reshape(height, width, 3) if trace.environments else None,
+        pixel_tint=tint,
     )

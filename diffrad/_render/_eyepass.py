@@ -15,6 +15,8 @@ triangle owns a 2 x 2 texel block whose bilinear interpolation is exactly the ba
 per-vertex ``mesh_attribute`` radiance would be simpler, but Mitsuba 3.9 evaluates it at the
 wrong place when the emitter is sampled (measured 2-7x off against BSDF sampling alone on a
 two-quad probe), while a texture is looked up by uv, which emitter sampling does get right.
+On meshes that hold textured shapes that bitmap is wrapped in ``_texture``'s detail texture,
+which recovers the triangle and barycentrics from the uv and shows B(x) exactly.
 
 **Final gather** (``final_gather=N``): at the first diffuse hit x of an eye path, instead of
 showing the patch's value, B(x) = E_i + rho_i H(x) is computed at x from N cosine-weighted
@@ -22,7 +24,9 @@ rays that gather the radiosity solution. The emitted part of radiosity is taken 
 next-event estimation (N shadow rays to points on emissive patches, chosen by power) and the
 reflected part B - E by the gather rays; a gather ray that reaches an emitter through a
 mirror or glass adds its full B, which the shadow rays cannot reach. Each part is counted
-once, so H(x) is unbiased given B, and the blotches of noisy form factors average out.
+once, so H(x) is unbiased given B, and the blotches of noisy form factors average out. On
+textured shapes the gather point takes rho(x) and E(x), the points that gather rays and
+shadow rays reach their B(y) and E(y) (``_texture``).
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from .._formfactors._tracing import (
 from .._patches._mesh import Patches
 from ._gloss import diffuse_shape, directional_radiance, non_diffuse
 from ._shading import PatchShading, environment_radiance, vertex_radiosity
+from ._texture import TextureDetail, detail_radiance
 
 _INTEGRATORS: dict[str, type] = {}
 # The back sides of two-sided patches are a second emitter mesh (area lights emit from the
@@ -53,11 +58,12 @@ _INTEGRATORS: dict[str, type] = {}
 BACK_OFFSET_ULPS = 256.0
 
 
-def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None):
+def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None):
     """A mesh emitting the per-vertex radiance ``texels_v`` (T, 3, 3) of its triangles through
     a bitmap texture of 2 x 2 texel blocks (module docstring); black diffuse unless ``bsdf``
     (the non-diffuse part of a split BSDF) is given, with ``table`` the angular shape of its
-    diffuse lobe (``_gloss.directional_radiance``)."""
+    diffuse lobe (``_gloss.directional_radiance``). ``detail`` = (TextureDetail, patches,
+    patch triangle of each triangle, back side) multiplies in the texture detail."""
     t = len(f)
     cols = max(1, math.ceil(math.sqrt(t)))
     rows = math.ceil(t / cols)
@@ -86,6 +92,8 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None):
             "wrap_mode": "clamp",
         }
     )
+    if detail is not None:
+        radiance = detail_radiance(radiance, *detail[:3], cols=cols, rows=rows, back=detail[3])
     if table is not None:
         radiance = directional_radiance(radiance, table)
     props["emitter"] = mi.load_dict({"type": "area", "radiance": radiance})
@@ -100,7 +108,9 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None):
 
 def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bool = True):
     """The derived scene as a Mitsuba scene (world frame): every diffuse patch side emits its
-    radiosity B / pi and reflects nothing; specular objects keep their BSDFs."""
+    radiosity B / pi and reflects nothing; specular objects keep their BSDFs. Meshes holding
+    textured shapes emit B(x) / pi with the texture detail at x (``_texture``), exactly: their
+    radiance texture recovers the patch triangle and barycentrics from the hit's uv."""
     radiosity = np.asarray(radiosity, dtype=np.float64)
     faces = patches.faces
     nv = len(patches.vertices)
@@ -120,12 +130,20 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
         (non_diffuse(b), None if emits[k] else diffuse_shape(b), patches.tri_shape == k)
         for k, b in patches.glossy
     ]
+    texture = TextureDetail(patches)
+    textured = np.isin(patches.tri_shape, [k for k, _, _ in patches.textures])
+
+    def detail(sel, back):
+        if not textured[sel].any():
+            return None
+        return texture, patches, np.flatnonzero(sel), back
+
     entries = {}
     for g, (bsdf, table, tris) in enumerate(groups):
         if tris.any():
             name = f"patches_{g}"
             entries[name] = _emitter_mesh(name, patches.vertices, faces[tris], front_vals[tris],
-                                          bsdf, table)  # fmt: skip
+                                          bsdf, table, detail(tris, False))  # fmt: skip
     two = patches.tri_back >= 0
     if two.any():
         tri = patches.vertices[faces]
@@ -144,7 +162,8 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
             if sel.any():
                 name = f"patches_back_{g}"
                 entries[name] = _emitter_mesh(name, back_v, faces[sel][:, ::-1],
-                                              back_vals[sel][:, ::-1], bsdf, table)  # fmt: skip
+                                              back_vals[sel][:, ::-1], bsdf, table,
+                                              detail(sel, True))  # fmt: skip
     entries.update(specular_shapes(patches.specular, np.zeros(3)))
     # The other emitters light rough and glossy objects and are seen through them.
     entries.update({f"light_{k}": e for k, e in enumerate(patches.lights)})
@@ -223,6 +242,8 @@ def _define_integrator() -> type:
             self.emission = _color(e)
             self.reflected = _color(radiosity - e)  # what gather rays take; NEE takes E
             self.rho = _color(patches.reflectance)
+            self.detail = self.shading.detail
+            self.patch_tri = mi.UInt32(patches.patch_tri.astype(np.uint32))
             # Light of the non-area emitters (and the sky), per patch: gather rays that leave
             # the scene take nothing, since this already holds it.
             direct = patches.irradiance if patches.irradiance is not None else np.zeros_like(e)
@@ -278,10 +299,13 @@ def _define_integrator() -> type:
                 j = mi.UInt32(dr.maximum(g.patch, 0))
                 reached = shown & (g.patch >= 0)
                 value = dr.gather(mi.Color3f, self.reflected, j, reached)
-                value += dr.select(
+                seen = dr.select(
                     g.bounces > 0, dr.gather(mi.Color3f, self.emission, j, reached), 0.0
                 )
-                acc += g.weight * value
+                if self.detail.enabled:  # B(y) - E_j of the texture at the point reached
+                    ry, ey = self.detail.ratios(g.tri, g.uv.x, g.uv.y, g.patch, reached)
+                    value, seen = ry * value, ey * seen
+                acc += g.weight * (value + seen)
                 if self.has_lights:
                     acc += self._direct(origin, n, k, r[2], inv, rng, shown)
                 return k + 1, acc, rng
@@ -294,6 +318,9 @@ def _define_integrator() -> type:
             )
             e = dr.gather(mi.Color3f, self.emission, i, shown)
             rho = dr.gather(mi.Color3f, self.rho, i, shown)
+            if self.detail.enabled:  # rho(x) and E(x) at the gather point
+                rx, ex = self.detail.ratios(hit.tri, b1, b2, hit.patch, shown)
+                rho, e = rx * rho, ex * e
             direct = dr.gather(mi.Color3f, self.direct, i, shown)
             return (e + rho * (acc * inv + direct)) * (1.0 / math.pi)
 
@@ -318,6 +345,9 @@ def _define_integrator() -> type:
             shadow = mi.Ray3f(mi.Ray3f(origin, d), dist * (1.0 - 1e-4))  # (o, d, maxt)
             ok &= ~self.trace.scene.ray_test(shadow, ok)
             e = dr.gather(mi.Color3f, self.emission, light, ok)
+            if self.detail.enabled:  # E(y) of a textured emitter at the point sampled
+                tri = dr.gather(mi.UInt32, self.patch_tri, light, ok)
+                e *= self.detail.ratios(tri, b.x, b.y, mi.Int32(light), ok)[1]
             scale = dr.gather(mi.Float, self.light_scale, idx, ok)
             g = cos_x * cos_y / dr.maximum(dist2, 1e-30) * scale * (1.0 / math.pi)
             return dr.select(ok, e * g, 0.0)

@@ -1,4 +1,5 @@
-"""What a camera ray sees where it hits a patch: B / pi, flat or Gouraud-interpolated."""
+"""What a camera ray sees where it hits a patch: B / pi, flat or Gouraud-interpolated, with the
+detail of the patch's textures (``_texture``)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._patches._mesh import Patches
+from ._texture import TextureDetail
 
 
 def vertex_radiosity(patches: Patches, radiosity: np.ndarray) -> np.ndarray:
@@ -30,7 +32,8 @@ def vertex_radiosity(patches: Patches, radiosity: np.ndarray) -> np.ndarray:
 
 class PatchShading:
     """The radiance B / pi a camera ray sees where it hits a patch side: flat (per patch) or
-    Gouraud-interpolated from the area-weighted vertex values of that side."""
+    Gouraud-interpolated from the area-weighted vertex values of that side, times the detail
+    of a textured shape's reflectance and emission at the hit (``_texture``)."""
 
     def __init__(self, patches: Patches, radiosity: np.ndarray, *, smooth: bool = True):
         self.smooth = smooth
@@ -41,9 +44,20 @@ class PatchShading:
         self.vertex_radiance = mi.Color3f(
             *(vertex_radiosity(patches, radiosity) / math.pi).T.astype(np.float32)
         )
+        self.detail = TextureDetail(patches)
+        if self.detail.enabled:
+            self.patch_emitted = mi.Color3f(*(patches.emission / math.pi).T.astype(np.float32))
 
     def radiance(self, tri, uv, front, patch, shown):
         """At barycentrics ``uv`` of triangle ``tri``, side ``front``, patch ``patch``."""
+        L = self._interpolated(tri, uv, front, patch, shown)
+        if not self.detail.enabled:
+            return L
+        j = mi.UInt32(dr.maximum(patch, 0))
+        emitted = dr.gather(mi.Color3f, self.patch_emitted, j, shown)
+        return self.detail.shown(L, emitted, tri, uv.x, uv.y, patch, shown)
+
+    def _interpolated(self, tri, uv, front, patch, shown):
         if not self.smooth:
             j = mi.UInt32(dr.maximum(patch, 0))
             return dr.gather(mi.Color3f, self.patch_radiance, j, shown)

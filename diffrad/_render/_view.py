@@ -4,7 +4,8 @@ Both use the scene's own sensor, film (resolution, reconstruction filter) and sa
 so a radiosity image compares pixel for pixel with Mitsuba's path tracer on the same file.
 Patches are Lambertian emitters of radiance B / pi that reflect nothing: the radiosity
 integrator returns, for each camera ray, the radiance of the patch side it hits first,
-flat (per patch) or Gouraud-interpolated from area-weighted vertex values.
+flat (per patch) or Gouraud-interpolated from area-weighted vertex values, and on a textured
+shape times the texture's detail at the hit (``_texture``).
 """
 
 from __future__ import annotations

@@ -10,14 +10,15 @@ import os
 import numpy as np
 
 from .._core._errors import DiffradError
-from .._patches._mesh import Patches, glossy_of
+from .._patches._mesh import Patches, glossy_of, texture_kinds, textures_of
 from .._scene._load import load_scene
 
 SOLUTION_FILE = "solution.npz"
 _FORMAT = 2  # 2: specular object ids
-# Mitsuba objects are not stored: specular objects (their BSDFs) and non-area emitters are
-# re-read from the scene file (``diffrad render`` loads it anyway).
-_MITSUBA_FIELDS = ("specular", "lights", "glossy")
+# Mitsuba objects are not stored: specular objects (their BSDFs), non-area emitters and the
+# textured shapes' BSDFs and emitters are re-read from the scene file (``diffrad render``
+# loads it anyway).
+_MITSUBA_FIELDS = ("specular", "lights", "glossy", "textures")
 
 
 _JSON_FIELDS = ("shape_ids", "skipped")
@@ -50,6 +51,7 @@ def save_solution(
     arrays["specular_ids"] = np.array(json.dumps([s.id for s in patches.specular]))
     arrays["lights"] = np.array(len(patches.lights))
     arrays["glossy"] = np.array(json.dumps([k for k, _ in patches.glossy]))
+    arrays["textures"] = np.array(json.dumps(texture_kinds(patches)))
     arrays["approximate_bsdf"] = np.array(bool(approximate_bsdf))
     np.savez_compressed(
         path,
@@ -81,6 +83,7 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
             specular_ids = json.loads(str(data["specular_ids"]))
             lights = int(data["lights"]) if "lights" in data else 0
             glossy = json.loads(str(data["glossy"])) if "glossy" in data else []
+            textures = json.loads(str(data["textures"])) if "textures" in data else []
             approximate = bool(data["approximate_bsdf"]) if "approximate_bsdf" in data else False
             radiosity = data["radiosity"]
             scene_path = str(data["scene_path"])
@@ -88,7 +91,7 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
         raise DiffradError(f"{path}: not a diffrad solution ({exc})") from None
     fields["dropped_degenerate"] = int(fields["dropped_degenerate"])
     fields["max_edge"] = float(fields["max_edge"])
-    if specular_ids or lights or glossy:  # Mitsuba objects: take them from the scene file again
+    if specular_ids or lights or glossy or textures:  # Mitsuba objects: from the scene again
         if not os.path.isfile(scene_path):
             raise DiffradError(
                 f"{path}: its specular objects and emitters come from {scene_path}, which is gone"
@@ -101,4 +104,5 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
             )
         fields["specular"], fields["lights"] = scene.specular, scene.lights
         fields["glossy"] = glossy_of(scene)
+        fields["textures"] = textures_of(scene, textures)
     return Patches(**fields), radiosity, scene_path

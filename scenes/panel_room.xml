@@ -2,8 +2,9 @@
 <!-- Inverse lighting test (issue 15): a closed 4 x 3 x 5 m room whose whole ceiling is one
      area emitter, a grid of 4 x 4 panels (1 x 1.25 m) of which 7 are lit at different
      strengths (textures/ceiling_panels.exr: radiance 0 to 8 W/m^2/sr, nearest filtering).
-     Neither camera sees the ceiling: the panels' strengths are in the images only through
-     the light they throw on the floor, the walls and the two boxes. A user who does not know
+     Neither camera sees the ceiling (both look across the room, at the walls up to just
+     below it): the panels' strengths are in the images only through the light they throw
+     on the walls, the floor and the two boxes. A user who does not know
      which panels are on fits the ceiling's emission map (`diffrad fit` with
      `emission-map:ceiling`). The ceiling also reflects (0.7). Integrator depth -1: the
      path-traced targets are unbiased. -->
@@ -13,10 +14,10 @@
     </integrator>
 
     <sensor type="perspective" id="front">
-        <float name="fov" value="45"/>
+        <float name="fov" value="36"/>
         <string name="fov_axis" value="y"/>
         <transform name="to_world">
-            <lookat origin="0, 1.5, 2.3" target="0, 0.3, -1.5" up="0, 1, 0"/>
+            <lookat origin="0, 1.5, 2.4" target="0, 1.2, -2.5" up="0, 1, 0"/>
         </transform>
         <sampler type="independent">
             <integer name="sample_count" value="16"/>
@@ -30,10 +31,10 @@
     </sensor>
 
     <sensor type="perspective" id="corner">
-        <float name="fov" value="40"/>
+        <float name="fov" value="34"/>
         <string name="fov_axis" value="y"/>
         <transform name="to_world">
-            <lookat origin="-1.7, 1.2, -2.2" target="1.0, 0.2, 1.5" up="0, 1, 0"/>
+            <lookat origin="1.7, 1.4, -2.3" target="-1.6, 1.1, 2.5" up="0, 1, 0"/>
         </transform>
         <sampler type="independent">
             <integer name="sample_count" value="16"/>

@@ -116,9 +116,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--prior",
         choices=PRIORS,
-        default="smooth",
+        default="auto",
         help="prior on maps: smooth (Dirichlet energy over adjacent patches), sparse "
-        "(area-weighted L1, for emission) or none (default: smooth)",
+        "(area-weighted L1) or none; auto: sparse on emission maps, smooth on reflectance "
+        "maps (default: auto)",
     )
     p.add_argument(
         "--prior-weight",

@@ -272,7 +272,10 @@ class JaxCamera(eqx.Module):
         self.n_slots = weights.n_slots
         self.pixel_rows = jnp.asarray(weights.pixel_rows, dtype=jnp.int32)
         self.pixel_slot = jnp.asarray(weights.pixel_slot, dtype=jnp.int32)
-        self.pixel_weight = jnp.asarray(weights.pixel_weight, dtype=jnp.float64)
+        # (nnz, 3): a coloured texture's detail weighs the channels apart (pixel_tint)
+        w = np.asarray(weights.pixel_weight, dtype=np.float64)[:, None]
+        tint = weights.pixel_tint
+        self.pixel_weight = jnp.asarray(w * tint if tint is not None else np.repeat(w, 3, 1))
         self.slot_index = jnp.asarray(weights.slot_index, dtype=jnp.int32)
         self.slot_patch = jnp.asarray(weights.slot_patch, dtype=jnp.int32)
         self.slot_weight = jnp.asarray(weights.slot_weight, dtype=jnp.float64)
@@ -286,7 +289,7 @@ class JaxCamera(eqx.Module):
             num_segments=self.n_slots,
         )
         img = jax.ops.segment_sum(
-            self.pixel_weight[:, None] * s[self.pixel_slot],
+            self.pixel_weight * s[self.pixel_slot],
             self.pixel_rows,
             num_segments=self.shape[0] * self.shape[1],
             indices_are_sorted=True,

@@ -50,13 +50,13 @@ from .._core._progress import progress
 from .._patches._mesh import Patches
 from .._solvers._operator import RadiosityOperator
 from ._fit import FitProblem, _check_masks, _check_targets
-from ._unknowns import PRIORS, Block, make_block, smoothness_matrix
+from ._unknowns import PRIORS, Block, make_block, prior_kind, smoothness_matrix
 
 RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for the solve
 EXPOSURE_MIN = 1e-9
 DEFAULT_SOLVE_TOL = 1e-8  # relative residual of each BiCGSTAB solve (float64)
 DEFAULT_MAX_ITER = 500  # L-BFGS-B iterations of the final fit
-PATH_MAX_ITER = 150  # ... of each fit along the prior-weight path
+PATH_MAX_ITER = 60  # ... of each fit along the prior-weight path
 PATH_STAGES = 9  # prior weights lambda_0 * 10^-k, k < PATH_STAGES
 HOLDOUT = 8  # one pixel in HOLDOUT is held out to choose the prior weight
 PROBES = 32
@@ -152,6 +152,28 @@ class MapFitResult:
         }
 
 
+class _PixelMap:
+    """P of one target over its selected pixels: one sparse matrix for all channels, or one
+    per channel where a coloured texture's detail weighs them apart (``pixel_tint``)."""
+
+    def __init__(self, mats):
+        self.mats = mats
+
+    def __matmul__(self, B):
+        if len(self.mats) == 1:
+            return self.mats[0] @ B
+        return np.stack([m @ B[:, c] for c, m in enumerate(self.mats)], axis=1)
+
+    def rmatmul(self, r):
+        """P^T r, r (pixels, 3) or (pixels, 3 k) for k probes (channels innermost)."""
+        if len(self.mats) == 1:
+            return self.mats[0].T @ r
+        out = np.empty((self.mats[0].shape[1], r.shape[1]))
+        for c, m in enumerate(self.mats):
+            out[:, c::3] = m.T @ r[:, c::3]
+        return out
+
+
 class _Model:
     """The objective and its adjoint gradient over the variables z (blocks' values, emission
     divided by ``e_ref``, then the free exposures)."""
@@ -172,9 +194,13 @@ class _Model:
             local[sel] = np.arange(len(sel))
             keep = local[pix] >= 0
             sw = np.sqrt(w[sel])
-            P = sp.csr_matrix(
-                (wgt[keep] * sw[local[pix[keep]]], (local[pix[keep]], patch[keep])),
-                shape=(len(sel), patches.n),
+            rows = local[pix[keep]]
+            wgt = wgt[keep] * (sw[rows] if wgt.ndim == 1 else sw[rows, None])
+            P = _PixelMap(
+                [
+                    sp.csr_matrix((wc, (rows, patch[keep])), shape=(len(sel), patches.n))
+                    for wc in (wgt.T if wgt.ndim == 2 else [wgt])
+                ]  # fmt: skip
             )
             bg = np.zeros((len(sel), 3))
             if cam.background is not None:
@@ -190,6 +216,7 @@ class _Model:
         self.sizes = [3 * b.groups for b in blocks]
         self.e_ref = 1.0
         self.laplacians = [smoothness_matrix(patches, b) for b in blocks]
+        self.kinds = tuple("none" for _ in blocks)  # the prior on each block (fit_maps)
         self.B = self.y = None  # the last solution and adjoint: the next solves' start
         self.solves = 0
         self.evaluations = 0
@@ -274,11 +301,12 @@ class _Model:
         tiny = np.finfo(float).tiny
         return tr / max(tn, tiny), ho / max(hn, tiny), (tr + ho) / max(tn + hn, tiny)
 
-    def prior(self, z, kind):
-        """(R, dR/dz) over the map blocks."""
+    def prior(self, z):
+        """(R, dR/dz) over the map blocks, each with its own kind (``self.kinds``)."""
         value, grad, k = 0.0, np.zeros_like(z), 0
-        for b, size, lap in zip(self.blocks, self.sizes, self.laplacians, strict=True):
-            if b.per_patch and kind != "none":
+        for b, size, lap, kind in zip(self.blocks, self.sizes, self.laplacians, self.kinds,
+                                      strict=True):  # fmt: skip
+            if kind != "none":
                 x = z[k : k + size].reshape(-1, 3)
                 if kind == "smooth":
                     g = lap @ x
@@ -291,7 +319,7 @@ class _Model:
             k += size
         return value, grad
 
-    def objective(self, z, prior_kind, weight, subset):
+    def objective(self, z, weight, subset):
         """f(z) and its gradient; ``subset``: "train" or "all" pixels."""
         values, s = self.split(z)
         E, rho, B = self.solution(values)
@@ -305,7 +333,7 @@ class _Model:
             if subset == "train":
                 r = r * train[:, None]
             loss += 0.5 * float(np.sum(r * r))
-            g += sk * (P.T @ r)
+            g += sk * P.rmatmul(r)
             ds[k] = float(np.sum(r * base))
         loss, g, ds = loss / self.norm, g / self.norm, ds / self.norm
         y = self._solve(g, rho, transpose=True, x0=self.y)
@@ -319,16 +347,16 @@ class _Model:
                 parts.append(b.gather(grad_rho).ravel())
         grad = np.concatenate(parts + [ds[self.exposure_free]])
         if weight > 0:
-            rv, rg = self.prior(z, prior_kind)
+            rv, rg = self.prior(z)
             loss, grad = loss + weight * rv, grad + weight * rg
         return loss, grad
 
-    def minimise(self, z0, prior_kind, weight, subset, max_iter, desc, show_progress):
+    def minimise(self, z0, weight, subset, max_iter, desc, show_progress):
         """L-BFGS-B from z0 in the variables w = d z (Jacobi-preconditioned: d = the
         square root of the objective Hessian's diagonal, so every unknown moves the
         objective alike), until the objective falls by less than PLATEAU of itself over
         WINDOW iterations (``plateau``) or max_iter."""
-        h = self.curvature(z0) + weight * self.prior_diagonal(prior_kind)
+        h = self.curvature(z0) + weight * self.prior_diagonal()
         positive = h[h > 0]
         floor = 1e-6 * float(np.median(positive)) if positive.size else 1.0
         d = np.sqrt(np.maximum(h, floor))
@@ -337,7 +365,7 @@ class _Model:
         bar = progress(range(max_iter), desc=desc, unit="it", disable=not show_progress)
 
         def fun(w):
-            f, g = self.objective(w / d, prior_kind, weight, subset)
+            f, g = self.objective(w / d, weight, subset)
             return f, g / d
 
         def callback(intermediate_result):
@@ -378,7 +406,7 @@ class _Model:
         g = np.zeros((self.patches.n, PROBES * 3))
         for (P, _, t, _), sk in zip(self.data, s, strict=True):
             u = rng.choice([-1.0, 1.0], size=(len(t), PROBES * 3))  # (pixel, probe x RGB)
-            g += sk * (P.T @ u)
+            g += sk * P.rmatmul(u)
         g = g.reshape(-1, PROBES, 3).transpose(1, 0, 2)
         y = self._solve(g, rho, transpose=True, batch=PROBES)
         need_fb = any(b.quantity == "reflectance" for b in self.blocks)
@@ -394,37 +422,39 @@ class _Model:
         parts.append(np.asarray(base)[self.exposure_free])
         return np.concatenate(parts) / self.norm
 
-    def path_weights(self, z, kind: str) -> list[float]:
+    def path_weights(self, z) -> list[float]:
         """The continuation path of prior weights, from lambda_0 where the prior outweighs
-        the data on every unknown: for "smooth", the ratio of the data Hessian's to the
-        Laplacian's median diagonal over the maps (curvatures balance); for "sparse", the
-        smallest weight at which all-zero maps are optimal, max_i (-df/dz_i) / a_i (the
-        lasso's lambda_max)."""
-        maps = np.concatenate(
-            [np.full(3 * b.groups, b.per_patch) for b in self.blocks]
-            + [np.zeros(int(self.exposure_free.sum()), dtype=bool)]
+        the data on every unknown: for smooth maps, the ratio of the data Hessian's to the
+        Laplacian's median diagonal (curvatures balance); for sparse maps, the smallest
+        weight at which all-zero maps are optimal, max_i (-df/dz_i) / a_i (the lasso's
+        lambda_max); the larger of the two where both kinds are fitted."""
+        kinds = np.concatenate(
+            [np.full(3 * b.groups, kind) for b, kind in zip(self.blocks, self.kinds, strict=True)]
+            + [np.full(int(self.exposure_free.sum()), "none")]
         )
-        if kind == "smooth":
-            h, lap = self.curvature(z)[maps], self.prior_diagonal(kind)[maps]
-            lam0 = float(np.median(h[h > 0])) / float(np.median(lap[lap > 0]))
-        else:
-            zero = np.where(maps, 0.0, z)
-            _, g = self.objective(zero, kind, 0.0, "train")
-            _, a = self.prior(zero, kind)
-            ratio = -g[maps] / np.where(a[maps] > 0, a[maps], np.inf)
-            lam0 = float(max(ratio.max(), np.finfo(float).tiny))
+        lam0 = np.finfo(float).tiny
+        if np.any(kinds == "smooth"):
+            m = kinds == "smooth"
+            h, lap = self.curvature(z)[m], self.prior_diagonal()[m]
+            lam0 = max(lam0, float(np.median(h[h > 0])) / float(np.median(lap[lap > 0])))
+        if np.any(kinds == "sparse"):
+            m = kinds == "sparse"
+            zero = np.where(m, 0.0, z)
+            _, g = self.objective(zero, 0.0, "train")
+            _, a = self.prior(zero)
+            lam0 = max(lam0, float(np.max(-g[m] / a[m])))
         return [lam0 * 10.0**-k for k in range(PATH_STAGES)]
 
-    def prior_diagonal(self, kind: str) -> np.ndarray:
+    def prior_diagonal(self) -> np.ndarray:
         """Diagonal of the prior's Hessian in z (the smoothness Laplacian's; L1 has none)."""
         parts = []
-        for b, lap in zip(self.blocks, self.laplacians, strict=True):
-            diag = lap.diagonal() if (b.per_patch and kind == "smooth") else np.zeros(b.groups)
+        for b, lap, kind in zip(self.blocks, self.laplacians, self.kinds, strict=True):
+            diag = lap.diagonal() if kind == "smooth" else np.zeros(b.groups)
             parts.append(np.repeat(diag, 3))
         parts.append(np.zeros(int(self.exposure_free.sum())))
         return np.concatenate(parts)
 
-    def uncertainty(self, z, prior_kind, weight, seed):
+    def uncertainty(self, z, weight, seed):
         """Conditional 1 sigma of every block's unknowns (see the module docstring), in
         physical units: sigma^2 = s^2 / H_ii, H = J^T J + norm * weight * (prior Hessian)."""
         values, s = self.split(z)
@@ -436,7 +466,7 @@ class _Model:
             for img, (_, _, t, _) in zip(self.images(B, s), self.data, strict=True)
         )
         s2 = r2 / max(m - p, 1)  # residual variance per weighted pixel value
-        h = self.norm * (self.curvature(z, seed) + weight * self.prior_diagonal(prior_kind))
+        h = self.norm * (self.curvature(z, seed) + weight * self.prior_diagonal())
         with np.errstate(divide="ignore"):
             sigma_z = np.where(h > 0, np.sqrt(s2 / np.where(h > 0, h, 1.0)), np.inf)
         return self.split(sigma_z)[0]
@@ -459,7 +489,7 @@ def fit_maps(
     reflectance_maps=(),
     mask=None,
     exposure: str = "fixed",
-    prior: str = "smooth",
+    prior: str = "auto",
     prior_weight: float | None = None,
     initial_emission: dict | None = None,
     initial_reflectance: dict | None = None,
@@ -473,8 +503,9 @@ def fit_maps(
     per patch (``emission_maps``, ``reflectance_maps``), and with ``exposure="free"`` one
     exposure scale per target, to ``targets`` (one (H, W, 3) linear image per sensor).
 
-    ``prior``: "smooth", "sparse" or "none", on the maps; ``prior_weight`` None chooses it
-    by hold-out validation. Initial values: the scene's (``initial_*`` map shape ids to RGB).
+    ``prior``: "auto" (sparse emission maps, smooth reflectance maps), "smooth", "sparse"
+    or "none"; ``prior_weight`` None chooses it by hold-out validation. Initial values: the
+    scene's (``initial_*`` map shape ids to RGB).
     """
     if not isinstance(problem, FitProblem):
         raise DiffradError("fit_maps: the first argument must be a FitProblem")
@@ -549,7 +580,8 @@ def fit_maps(
     )
     z = model.join(initial, np.ones(k_targets))
 
-    has_prior = prior != "none" and any(b.per_patch for b in blocks)
+    model.kinds = tuple(prior_kind(b, prior) for b in blocks)
+    has_prior = any(k != "none" for k in model.kinds)
     path: list[dict] = []
     chosen = prior_weight is None and has_prior
     if not has_prior:
@@ -559,9 +591,9 @@ def fit_maps(
     else:  # hold-out validation along a continuation path, warm-started
         best = (math.inf, None, None)
         rises = 0
-        for lam in model.path_weights(z, prior):
+        for lam in model.path_weights(z):
             z, _, nit, _ = model.minimise(
-                z, prior, lam, "train", PATH_MAX_ITER, f"prior {lam:.1e}", show_progress
+                z, lam, "train", PATH_MAX_ITER, f"prior {lam:.1e}", show_progress
             )
             values, s = model.split(z)
             train, held, _ = model.errors(model.solution(values)[2], s)
@@ -575,14 +607,12 @@ def fit_maps(
                     break
         _, weight, z = best
 
-    z, status, nit, history = model.minimise(
-        z, prior, weight, "all", max_iter, "fit", show_progress
-    )
+    z, status, nit, history = model.minimise(z, weight, "all", max_iter, "fit", show_progress)
     values, s = model.split(z)
     _, _, B = model.solution(values)
     rel = model.errors(B, s)[2]
     sigma = (
-        model.uncertainty(z, prior, weight, seed)
+        model.uncertainty(z, weight, seed)
         if uncertainty
         else [np.full(x.shape, np.nan) for x in values]
     )
@@ -593,7 +623,7 @@ def fit_maps(
         uncertainty=tuple(sigma),
         exposure=s,
         exposure_fitted=exposure_free,
-        prior=prior if has_prior else "none",
+        prior=",".join(sorted(set(model.kinds) - {"none"})) or "none",
         prior_weight=weight,
         prior_chosen=chosen,
         prior_path=tuple(path),

@@ -26,7 +26,18 @@ from .._core._errors import DiffradError
 from .._patches._mesh import Patches
 
 QUANTITIES = ("emission", "reflectance")
-PRIORS = ("smooth", "sparse", "none")
+PRIORS = ("auto", "smooth", "sparse", "none")
+
+
+def prior_kind(block: Block, prior: str) -> str:
+    """The prior on ``block``: none on per-shape values; "auto" is sparse on emission maps
+    (a surface's light is where its lamps are, most of it is dark) and smooth on
+    reflectance maps (materials vary gradually between their edges)."""
+    if not block.per_patch or prior == "none":
+        return "none"
+    if prior == "auto":
+        return "sparse" if block.quantity == "emission" else "smooth"
+    return prior
 
 
 @dataclass(frozen=True, eq=False)

@@ -46,12 +46,12 @@ def write_mesh(path: str, patches: Patches, tris: np.ndarray) -> None:
     k = np.arange(len(tris))
     cu, cv = (k % w + 0.5) / w, (k // w + 0.5) / h
     du, dv = TEXEL_FILL / w, TEXEL_FILL / h
-    # Mitsuba looks a bitmap up at (u, 1 - v): row 0 of the image is v = 1.
+    # Mitsuba's bitmap has row 0 at v = 0 (and its PLY reader keeps v as written).
     uv = np.stack(
         [
-            np.stack([cu - du, 1 - (cv - dv)], 1),
-            np.stack([cu + du, 1 - (cv - dv)], 1),
-            np.stack([cu - du, 1 - (cv + dv)], 1),
+            np.stack([cu - du, cv - dv], 1),
+            np.stack([cu + du, cv - dv], 1),
+            np.stack([cu - du, cv + dv], 1),
         ],
         axis=1,
     ).reshape(-1, 2)

@@ -390,7 +390,10 @@ class _Model:
         plateau = len(history) > WINDOW and history[-WINDOW - 1] - history[-1] <= PLATEAU * abs(
             history[-1]
         )
-        status = "converged" if (res.success or plateau) else (
+        # A line search that can no longer descend ("ABNORMAL") once the images match to
+        # the solves' precision (relative error sqrt(2 f) <= 100 tol) has converged too.
+        floor = math.sqrt(2.0 * max(float(res.fun), 0.0)) <= 100.0 * self.solve_tol
+        status = "converged" if (res.success or plateau or floor) else (
             "max_iter" if res.nit >= max_iter else str(res.message)
         )  # fmt: skip
         return res.x / d, status, int(res.nit), history

@@ -1,0 +1,273 @@
+"""Maps as unknowns (issue 15): recover known maps from path-traced images, check the fitted
+scene on a view that was not fitted, and time a large reflectance map.
+
+  .venv/bin/python experiments/inverse_maps.py [--out DIR] [--spp 256] [--part panels|large]
+
+panels: scenes/panel_room.xml, whose ceiling is one emitter of 4 x 4 panels (7 lit). Two
+  path-traced targets of the room's sensors (neither sees the ceiling; the second is scaled
+  by 0.5, an unknown exposure), a start scene whose ceiling glows uniformly, and
+  `diffrad fit --fit emission-map:ceiling --exposure free` as a whole process. Per panel:
+  fitted power (sum E A over the panel's patches of fitted.xml, loaded back by diffrad)
+  against the truth. Held-back view: fitted.xml and the true scene path-traced from a third
+  camera at the same spp, each scored against a 16x-spp reference of the true scene.
+large: the Cornell box with a checkerboard floor and back wall (reflectance textures), both
+  fitted as reflectance maps (`reflectance-map:floor,back`) from a uniform grey start:
+  2 x 2048 patches x RGB = 12,288 unknowns, whole-process wall time, and the recovered
+  maps' per-patch error.
+
+Writes DIR/inverse_maps.md (tables) and DIR/panels.png (true, fitted, error per panel).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import mitsuba as mi  # noqa: E402
+
+from diffrad._core._compare import compare_images  # noqa: E402
+from diffrad._core._imageio import write_exr  # noqa: E402
+from diffrad._core._variant import set_variant  # noqa: E402
+
+EXE = str(Path(sys.executable).with_name("diffrad"))
+PANEL_SCENE = ROOT / "scenes" / "panel_room.xml"
+EXPOSURE = 0.5  # the second target's (unknown) exposure
+MAX_EDGE = 0.6  # m: the panel room's patches (8 triangles per panel on the ceiling)
+HELD_OUT = {"origin": [-1.8, 1.3, 2.3], "target": [1.6, 0.9, -2.0], "fov": 36.0}
+
+
+def run(argv: list[str]) -> float:
+    t = time.perf_counter()
+    proc = subprocess.run(argv, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(argv)} failed:\n{proc.stderr[-3000:]}")
+    return time.perf_counter() - t
+
+
+def render(scene, sensor, spp: int, seed: int = 0) -> np.ndarray:
+    return np.asarray(mi.render(scene, sensor=sensor, spp=spp, seed=seed), dtype=np.float64)
+
+
+def held_out_sensor(film_of):
+    film = film_of.film()
+    w, h = (int(c) for c in film.crop_size())
+    return mi.load_dict(
+        {
+            "type": "perspective",
+            "fov": HELD_OUT["fov"],
+            "fov_axis": "y",
+            "to_world": mi.ScalarTransform4f().look_at(
+                origin=HELD_OUT["origin"], target=HELD_OUT["target"], up=[0, 1, 0]
+            ),
+            "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "gaussian"}},
+        }
+    )
+
+
+def panel_powers(xml: str, max_edge: float) -> np.ndarray:
+    """(4, 4) grey power sum E A of the ceiling's front patches per panel (rows: z)."""
+    from diffrad._patches._mesh import make_patches
+    from diffrad._scene._load import load_scene
+
+    p = make_patches(load_scene(xml), max_edge=max_edge)
+    m = (p.shape == p.shape_ids.index("ceiling")) & (p.patch_side > 0)
+    c = p.centroid[m]
+    i = np.clip(np.floor((c[:, 0] + 2.0) / 1.0).astype(int), 0, 3)
+    j = np.clip(np.floor((c[:, 2] + 2.5) / 1.25).astype(int), 0, 3)
+    out = np.zeros((4, 4))
+    np.add.at(out, (j, i), (p.emission[m] * p.area[m][:, None]).mean(axis=1))
+    return out
+
+
+def part_panels(out: Path, spp: int) -> list[str]:
+    scene = mi.load_file(str(PANEL_SCENE), optimize=False)
+    targets = []
+    for k in range(2):
+        img = render(scene, k, spp, seed=k) * (EXPOSURE if k == 1 else 1.0)
+        path = out / f"panel_target_{k}.exr"
+        write_exr(str(path), img.astype(np.float32))
+        targets.append(str(path))
+    truth = panel_powers(str(PANEL_SCENE), MAX_EDGE)
+    # The start: the same room with a uniformly glowing ceiling of the true mean radiance.
+    xml = PANEL_SCENE.read_text()
+    mean_l = truth.sum() / (np.pi * 4.0 * 5.0)
+    start = re.sub(
+        r'<texture type="bitmap" name="radiance">.*?</texture>',
+        f'<rgb name="radiance" value="{mean_l:.6g}"/>',
+        xml,
+        flags=re.S,
+    )
+    start_xml = out / "panel_start.xml"
+    start_xml.write_text(start)
+    fit_dir = out / "panel_fit"
+    argv = [EXE, "fit", str(start_xml), "--target", targets[0], "--target", targets[1],
+            "--fit", "emission-map:ceiling", "--exposure", "free", "--max-edge", str(MAX_EDGE),
+            "--out", str(fit_dir), "--overwrite", "--quiet", "--no-cache"]  # fmt: skip
+    wall = run(argv)
+    report = json.loads((fit_dir / "fit.json").read_text())
+    fitted = panel_powers(str(fit_dir / "fitted.xml"), MAX_EDGE)
+    lit = truth > 0
+    rel = (fitted - truth) / np.where(lit, truth, 1.0)
+
+    # Held-back view: fitted and true scenes at the same spp against a 16x reference.
+    true_scene = mi.load_file(str(PANEL_SCENE), optimize=False)
+    fit_scene = mi.load_file(str(fit_dir / "fitted.xml"), optimize=False)
+    sensor = held_out_sensor(true_scene.sensors()[0])
+    test_spp = 64
+    ref = render(true_scene, sensor, 16 * test_spp, seed=100)
+    e_true = compare_images(render(true_scene, sensor, test_spp, seed=7), ref).relative_mse
+    e_fit = compare_images(render(fit_scene, sensor, test_spp, seed=7), ref).relative_mse
+    write_exr(str(out / "held_out_reference.exr"), ref.astype(np.float32))
+
+    _plot_panels(out / "panels.png", truth, fitted)
+    lines = [
+        "## Panel room: a ceiling emission map from two views that do not show it",
+        "",
+        f"`{' '.join(Path(a).name if '/' in a else a for a in argv)}`",
+        "",
+        f"Targets: Mitsuba `path` (max_depth -1) at {spp} spp, the second scaled by "
+        f"{EXPOSURE}. Patches: {report['patches']} (max edge {MAX_EDGE} m), "
+        f"{report['unknowns']} unknowns. Whole process: {wall:.1f} s "
+        f"(fit {report['seconds']:.1f} s: {report['iterations']} L-BFGS-B iterations of the "
+        f"final fit, {report['solves']} solves in all); status {report['status']}; prior "
+        f"{report['prior']}, weight {report['prior_weight']:.3g} "
+        f"({report['prior_weight_rule']}); image relative error {report['relative_error']:.3e}.",
+        f"Exposure of target 1: fitted {report['exposure'][1]:.4f}, true {EXPOSURE}.",
+        "",
+        "| panel (row, col) | true power (W) | fitted power (W) | error |",
+        "|---|---|---|---|",
+    ]
+    for j in range(4):
+        for i in range(4):
+            err = f"{100 * rel[j, i]:+.1f}%" if lit[j, i] else "(off)"
+            lines.append(f"| ({j}, {i}) | {truth[j, i]:.3f} | {fitted[j, i]:.3f} | {err} |")
+    lines += [
+        "",
+        f"Lit panels: largest error {100 * np.abs(rel[lit]).max():.1f}%, mean "
+        f"{100 * np.abs(rel[lit]).mean():.1f}%. Power fitted to the 9 panels that are off: "
+        f"{100 * fitted[~lit].sum() / truth.sum():.2f}% of the total. Total power: fitted "
+        f"{fitted.sum():.2f} W, true {truth.sum():.2f} W.",
+        "",
+        f"Held-back view (camera at {HELD_OUT['origin']} towards {HELD_OUT['target']}, not "
+        f"fitted): relative MSE against a {16 * test_spp}-spp reference of the true scene: "
+        f"fitted.xml at {test_spp} spp {e_fit:.3e}, the true scene at {test_spp} spp "
+        f"{e_true:.3e}: ratio {e_fit / e_true:.2f}.",
+        "",
+    ]
+    return lines
+
+
+def _plot_panels(path: Path, truth, fitted):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(11, 3.4))
+    vmax = max(truth.max(), fitted.max())
+    for a, data, title in ((ax[0], truth, "true power (W)"), (ax[1], fitted, "fitted (W)")):
+        im = a.imshow(data, vmin=0, vmax=vmax, cmap="inferno")
+        a.set_title(title)
+        fig.colorbar(im, ax=a)
+    im = ax[2].imshow(fitted - truth, cmap="coolwarm", vmin=-0.1 * vmax, vmax=0.1 * vmax)
+    ax[2].set_title("fitted - true (W)")
+    fig.colorbar(im, ax=ax[2])
+    for a in ax:
+        a.set_xlabel("panel column (x)")
+        a.set_ylabel("panel row (z)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+LARGE_TEXTURE = (
+    '<texture type="checkerboard" name="reflectance">'
+    '<rgb name="color0" value="0.75, 0.7, 0.6"/><rgb name="color1" value="0.2, 0.25, 0.3"/>'
+    '<transform name="to_uv"><scale x="4" y="4"/></transform></texture>'
+)
+
+
+def part_large(out: Path, spp: int) -> list[str]:
+    """Cornell box, checkerboard floor and back wall, reflectance maps of both."""
+    xml = (ROOT / "scenes" / "cornell_box.xml").read_text()
+    true_xml = out / "cornell_checker.xml"
+    start_xml = out / "cornell_grey.xml"
+    text = xml
+    for sid in ("floor", "back"):
+        pattern = rf'(<shape[^>]*id="{sid}"[^>]*>.*?)<ref id="[^"]*"/>'
+        if not re.search(pattern, text, flags=re.S):
+            raise SystemExit(f"cornell_box.xml: shape {sid} has no <ref> BSDF to replace")
+        text = re.sub(pattern, rf'\1<bsdf type="diffuse">{LARGE_TEXTURE}</bsdf>', text,
+                      count=1, flags=re.S)  # fmt: skip
+    true_xml.write_text(text)
+    start_xml.write_text(
+        text.replace(LARGE_TEXTURE, '<rgb name="reflectance" value="0.5, 0.5, 0.5"/>')
+    )
+    scene = mi.load_file(str(true_xml), optimize=False)
+    target = out / "cornell_checker_target.exr"
+    write_exr(str(target), render(scene, 0, spp).astype(np.float32))
+    fit_dir = out / "large_fit"
+    max_edge = "0.09"  # 2048 triangles on each of the two walls
+    argv = [EXE, "fit", str(start_xml), "--target", str(target), "--fit",
+            "reflectance-map:floor,back", "--max-edge", max_edge, "--rays", "256",
+            "--out", str(fit_dir), "--overwrite", "--quiet", "--no-cache"]  # fmt: skip
+    wall = run(argv)
+    report = json.loads((fit_dir / "fit.json").read_text())
+    lines = [
+        "## A large reflectance map: Cornell box, checkerboard floor and back wall",
+        "",
+        f"`{' '.join(Path(a).name if '/' in a else a for a in argv)}`",
+        "",
+        f"Target: Mitsuba `path` at {spp} spp. Patches: {report['patches']}; unknowns "
+        f"{report['unknowns']}. Whole process (cold form-factor cache, camera weights, fit, "
+        f"outputs): {wall:.1f} s; fit {report['seconds']:.1f} s, {report['iterations']} "
+        f"iterations, {report['solves']} solves, status {report['status']}, prior "
+        f"{report['prior']} weight {report['prior_weight']:.3g} "
+        f"({report['prior_weight_rule']}); image relative error "
+        f"{report['relative_error']:.3e}.",
+        "",
+        "| shape | mean fitted reflectance (RGB) | true mean (checkerboard) |",
+        "|---|---|---|",
+    ]
+    true_mean = (np.array([0.75, 0.7, 0.6]) + np.array([0.2, 0.25, 0.3])) / 2
+    for row in report["shapes"]:
+        lines.append(
+            f"| {row['shape']} | {', '.join(f'{v:.3f}' for v in row['mean'])} | "
+            f"{', '.join(f'{v:.3f}' for v in true_mean)} |"
+        )
+    lines.append("")
+    return lines
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="out/inverse_maps")
+    ap.add_argument("--spp", type=int, default=256)
+    ap.add_argument("--part", choices=("panels", "large", "all"), default="all")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    set_variant("llvm_ad_rgb")
+    lines = ["# Maps as unknowns (issue 15)", ""]
+    if args.part in ("panels", "all"):
+        lines += part_panels(out, args.spp)
+    if args.part in ("large", "all"):
+        lines += part_large(out, args.spp)
+    text = "\n".join(lines)
+    (out / f"inverse_maps_{args.part}.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

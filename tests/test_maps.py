@@ -1,0 +1,289 @@
+"""Map fits (issue 15): per-patch unknowns, exposures, priors, adjoint gradients, fitted.xml
+with bitmap maps, and the command line."""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import diffrad
+from diffrad._cli import main
+from diffrad._cli._fitted_maps import write_maps
+from diffrad._cli._fitted_xml import FittedScene
+from diffrad._core._imageio import write_exr
+from diffrad._inverse._fit import FitProblem, fit_problem
+from diffrad._inverse._mapfit import _Model, fit_maps, map_images
+from diffrad._inverse._unknowns import make_block, prior_kind, smoothness_matrix
+from diffrad._solvers._operator import RadiosityOperator
+
+MAX_EDGE = 0.5
+
+
+def _small_xml(src: str, size: int = 32, spp: int = 4) -> str:
+    xml = open(src).read()
+    xml = xml.replace('name="width" value="256"', f'name="width" value="{size}"')
+    xml = xml.replace('name="height" value="256"', f'name="height" value="{size}"')
+    return xml.replace('name="sample_count" value="64"', f'name="sample_count" value="{spp}"')
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory, cornell_path):
+    path = tmp_path_factory.mktemp("maps") / "cornell_32.xml"
+    path.write_text(_small_xml(cornell_path))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def problem(small) -> FitProblem:
+    return fit_problem(diffrad.load_scene(small), max_edge=MAX_EDGE, rays=128)
+
+
+def _images(problem, patches, exposure=(1.0,)):
+    op = RadiosityOperator(problem.form_factors)
+    B, _ = op.solve(op.vector(patches.source), op.vector(patches.reflectance), tol=1e-13,
+                    method="bicgstab")  # fmt: skip
+    radiosity = op.to_numpy(B)
+    return [s * c.image(radiosity) for c, s in zip(problem.cameras, exposure, strict=True)]
+
+
+def _light_map(patches):
+    """The light's emission times a ramp along x (0.5 to 1.5): a map to recover."""
+    block = make_block(patches, "emission", ["light"], per_patch=True)
+    x = patches.centroid[block.entry_patch, 0]
+    ramp = 0.5 + (x - x.min()) / np.ptp(x)
+    E = patches.emission.copy()
+    E[block.entry_patch] *= ramp[:, None]
+    return replace(patches, emission=E), block
+
+
+# ---------------------------------------------------------------------------------------------
+# Unknowns and priors
+
+
+def test_blocks_take_front_sides_for_emission_and_both_for_reflectance(problem):
+    p = problem.patches
+    e = make_block(p, "emission", ["light"], per_patch=True)
+    r = make_block(p, "reflectance", ["floor", "back"], per_patch=True)
+    s = make_block(p, "reflectance", ["floor", "back"], per_patch=False)
+    assert np.all(p.patch_side[e.entry_patch] > 0)
+    assert e.groups == np.count_nonzero(p.tri_shape == p.shape_ids.index("light"))
+    # one group per triangle; every patch of the shapes (all sides) in exactly one entry
+    mask = np.isin(p.shape, [p.shape_ids.index("floor"), p.shape_ids.index("back")])
+    assert sorted(r.entry_patch) == sorted(np.flatnonzero(mask))
+    assert r.groups == len(np.unique(p.patch_tri[mask]))
+    assert s.groups == 2 and set(s.entry_group) == {0, 1}
+    # scatter then gather (its adjoint) of ones counts the patches of each group
+    ones = np.ones((s.groups, 3))
+    counts = s.gather(s.scatter(np.zeros((p.n, 3)), ones))
+    np.testing.assert_array_equal(counts[:, 0], np.bincount(s.entry_group))
+    assert prior_kind(e, "auto") == "sparse" and prior_kind(r, "auto") == "smooth"
+    assert prior_kind(s, "smooth") == "none"  # per-shape values get no prior
+
+
+def test_smoothness_matrix_is_a_graph_laplacian(problem):
+    p = problem.patches
+    block = make_block(p, "reflectance", ["floor", "back"], per_patch=True)
+    L = smoothness_matrix(p, block)
+    assert abs(L - L.T).max() == 0
+    # constants are in its null space (per shape), up to float64 rounding of the row sums
+    scale = abs(L).sum(axis=1).max()
+    assert np.abs(L @ np.ones(block.groups)).max() <= 1e-12 * scale
+    assert np.all(L.diagonal() > 0)
+    # no coupling across shapes: floor and back meet along an edge, yet are separate maps
+    g = block.group_shape
+    Lc = L.tocoo()
+    assert np.all(g[Lc.row] == g[Lc.col])
+    # PSD: x^T L x = sum_edges w (x_i - x_j)^2 >= 0
+    x = np.random.default_rng(0).normal(size=block.groups)
+    assert x @ (L @ x) > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# The adjoint gradient against finite differences
+
+
+@pytest.mark.parametrize("exposure", ["fixed", "free"])
+def test_gradient_matches_finite_differences(problem, exposure):
+    p = problem.patches
+    truth, _ = _light_map(p)
+    targets = _images(problem, truth)
+    blocks = (
+        make_block(p, "emission", ["light"], per_patch=True),
+        make_block(p, "reflectance", ["red-wall"], per_patch=True),
+        make_block(p, "reflectance", ["small-box"], per_patch=False),
+    )
+    masks = [np.ones(c.shape) for c in problem.cameras]
+    free = np.full(1, exposure == "free")
+    model = _Model(problem, blocks, targets, masks, free, 1e-13, np.random.default_rng(0))
+    model.kinds = ("sparse", "smooth", "none")
+    model.e_ref = float(p.emission.max())
+    rng = np.random.default_rng(1)
+    values = [b.mean(p.emission if b.quantity == "emission" else p.reflectance, p) * 0.8
+              for b in blocks]  # fmt: skip
+    z = model.join(values, np.array([1.3]))
+    weight = 1e-3
+    f, g = model.objective(z, weight, "train")
+    for _ in range(3):
+        v = rng.normal(size=z.shape)
+        h = 1e-5
+        fp = model.objective(z + h * v, weight, "train")[0]
+        fm = model.objective(z - h * v, weight, "train")[0]
+        fd = (fp - fm) / (2 * h)
+        # central differences: error O(h^2 f''') ~ 1e-10 relative here, plus the solves'
+        # 1e-13 residual amplified by 1/h: ~1e-8 of |f| / h; 1e-6 leaves a margin of 100
+        assert abs(fd - g @ v) <= 1e-6 * max(abs(fd), abs(g @ v))
+
+
+# ---------------------------------------------------------------------------------------------
+# Recovery
+
+
+def test_emission_map_recovered_from_a_radiosity_target(problem):
+    truth, block = _light_map(problem.patches)
+    targets = _images(problem, truth)
+    result = fit_maps(problem, targets, emission_maps=["light"], prior="none")
+    assert result.converged, result.status
+    # A target the model renders exactly: the image error goes to the solver's noise.
+    assert result.relative_error < 1e-8
+    want = block.mean(truth.emission, truth)
+    # The light is seen directly, so every patch is pinned by its own pixels; what is left is
+    # the stopping rule's (f falls < 1e-4 of itself over 10 iterations, with f ~ error^2).
+    np.testing.assert_allclose(result.values[0], want, rtol=1e-3, atol=1e-3 * want.max())
+    totals = result.shape_totals(problem.patches)
+    power = (block.group_area[:, None] * want).sum(0)
+    np.testing.assert_allclose(totals[0]["power"], power, rtol=1e-4)
+    # the conditional sigma is finite and small for the seen patches
+    assert np.all(np.isfinite(result.uncertainty[0]))
+
+
+def test_exposure_and_reflectance_recovered(problem):
+    p = problem.patches
+    rho = p.reflectance.copy()
+    back = p.shape == p.shape_ids.index("back")
+    rho[back] = [0.3, 0.45, 0.6]
+    truth = replace(p, reflectance=rho)
+    targets = _images(problem, truth, exposure=(0.5,))
+    result = fit_maps(problem, targets, reflectance=["back"], exposure="free")
+    assert result.exposure_fitted[0]  # the light is fixed: the scale is identifiable
+    # zero-residual target, 4 unknowns and ~1000 pixels: recovered up to the stopping rule
+    assert abs(result.exposure[0] - 0.5) < 1e-4
+    np.testing.assert_allclose(result.values[0][0], [0.3, 0.45, 0.6], atol=1e-4)
+
+
+def test_exposure_held_when_every_light_is_fitted(problem):
+    targets = _images(problem, problem.patches)
+    result = fit_maps(problem, targets, emission=["light"], exposure="free", max_iter=5,
+                      uncertainty=False)  # fmt: skip
+    assert not result.exposure_fitted[0] and result.exposure[0] == 1.0
+    assert any("common scale" in n for n in result.notes)
+
+
+def test_prior_weight_chosen_by_holdout(problem):
+    truth, _ = _light_map(problem.patches)
+    targets = _images(problem, truth)
+    noisy = [t * (1 + 0.05 * np.random.default_rng(3).normal(size=t.shape)) for t in targets]
+    result = fit_maps(problem, noisy, emission_maps=["light"], uncertainty=False)
+    assert result.prior_chosen and result.prior == "sparse"
+    errors = {s["weight"]: s["holdout_error"] for s in result.prior_path}
+    assert result.prior_weight == min(errors, key=errors.get)
+    weights = [s["weight"] for s in result.prior_path]
+    assert all(a > b for a, b in zip(weights, weights[1:], strict=False))
+
+
+# ---------------------------------------------------------------------------------------------
+# fitted.xml: maps as bitmap textures that Mitsuba and diffrad read back
+
+
+def test_fitted_xml_carries_the_maps(problem, small, tmp_path):
+    truth, block = _light_map(problem.patches)
+    targets = _images(problem, truth)
+    result = fit_maps(problem, targets, emission_maps=["light"],
+                      reflectance_maps=["red-wall"], prior="none", max_iter=30)  # fmt: skip
+    xml = FittedScene(small)
+    write_maps(str(tmp_path), problem.patches, result, xml)
+    xml.write(str(tmp_path / "fitted.xml"))
+    assert (tmp_path / "maps" / "light.emission.png").is_file()
+    back = diffrad.make_patches(diffrad.load_scene(str(tmp_path / "fitted.xml")),
+                                max_edge=MAX_EDGE)  # fmt: skip
+    fitted = result.apply(problem.patches)
+    for k, (b, quantity) in enumerate(((result.blocks[0], "emission"),
+                                       (result.blocks[1], "reflectance"))):  # fmt: skip
+        sid = b.shape_ids[0]
+        got = back.shape == back.shape_ids.index(sid)
+        if quantity == "emission":
+            got &= back.patch_side > 0
+        # the PLY holds the map's own triangles in order: patch i of the shape reads texel i
+        values = (back.emission if quantity == "emission" else back.reflectance)[got]
+        want = result.values[k]
+        # EXR float32 (relative 2^-24) and the XML's radiance E / pi round trip
+        np.testing.assert_allclose(values, want, rtol=1e-6, atol=1e-6 * want.max())
+    # map_images renders the fitted values as a solve of the applied patches does: its
+    # BiCGSTAB stops at a residual of 1e-8 of max|S|, which the inverse (<= 1 / (1 - 0.8)
+    # in the box) spreads to at most 5e-8 of the brightest pixel anywhere; 1e-7 of it here
+    _, images = map_images(problem, result)
+    want = _images(problem, fitted)[0]
+    np.testing.assert_allclose(images[0], want, rtol=0, atol=1e-7 * want.max())
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory, cornell_path, problem):
+    d = tmp_path_factory.mktemp("maps_cli")
+    scene = d / "cornell_32.xml"
+    scene.write_text(_small_xml(cornell_path))
+    truth, _ = _light_map(problem.patches)
+    write_exr(str(d / "target.exr"), _images(problem, truth)[0].astype(np.float32))
+    return scene, d / "target.exr"
+
+
+def _cli(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_map_fit_writes_maps_and_totals(capsys, tiny, tmp_path):
+    scene, target = tiny
+    out = tmp_path / "fit"
+    code, stdout, err = _cli(capsys, "fit", scene, "--target", target, "--fit",
+                             "emission-map:light", "--prior", "none", "--max-edge", MAX_EDGE,
+                             "--rays", 128, "--out", out, "--quiet")  # fmt: skip
+    assert code == 0, err
+    report = json.loads((out / "fit.json").read_text())
+    assert report["shapes"][0]["shape"] == "light" and len(report["shapes"][0]["power"]) == 3
+    assert report["unknowns"] == 3 * report["shapes"][0]["unknowns"] // 3
+    for name in ("light.ply", "light.emission.exr", "light.emission.png"):
+        assert (out / "maps" / name).is_file()
+    xml = (out / "fitted.xml").read_text()
+    assert re.search(r'<shape type="ply" id="light">', xml)
+    assert "maps/light.emission.exr" in xml
+    # and Mitsuba loads and renders it
+    import mitsuba as mi
+
+    img = np.asarray(mi.render(mi.load_file(str(out / "fitted.xml")), spp=4))
+    assert np.all(np.isfinite(img)) and img.mean() > 0
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--fit", "emission-map:nosuch"], "nosuch"),
+        (["--fit", "emission-map:light", "--prior-weight", "-1"], "--prior-weight"),
+        (["--fit", "emission-map:light", "--fit", "emission:light"], "fitted twice"),
+        (["--fit", "colour-map:light"], "emission-map"),
+    ],
+)
+def test_cli_map_fit_errors(capsys, tiny, tmp_path, extra, needle):
+    scene, target = tiny
+    code, _, err = _cli(capsys, "fit", scene, "--target", target, *extra, "--max-edge",
+                        MAX_EDGE, "--rays", 64, "--out", tmp_path / "x", "--quiet")  # fmt: skip
+    assert code == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], err

@@ -13,6 +13,7 @@ from ._formfactors._direct import compute_direct_light
 from ._formfactors._matrix import FormFactors
 from ._formfactors._raytrace import DEFAULT_RAYS
 from ._inverse._fit import FitResult, fit, fit_problem
+from ._inverse._mapfit import MapFitResult, fit_maps
 from ._patches._mesh import Patches, make_patches
 from ._render._view import render, render_reference
 from ._scene._load import Scene, Shape, load_scene
@@ -35,6 +36,7 @@ __all__ = [
     "ImageError",
     "KrylovSolution",
     "LightBasis",
+    "MapFitResult",
     "Patches",
     "Scene",
     "Shape",
@@ -46,6 +48,7 @@ __all__ = [
     "error_image",
     "find_libllvm",
     "fit",
+    "fit_maps",
     "fit_problem",
     "light_basis",
     "load_scene",

@@ -188,8 +188,10 @@ def test_prior_weight_chosen_by_holdout(problem):
     noisy = [t * (1 + 0.05 * np.random.default_rng(3).normal(size=t.shape)) for t in targets]
     result = fit_maps(problem, noisy, emission_maps=["light"], uncertainty=False)
     assert result.prior_chosen and result.prior == "sparse"
-    errors = {s["weight"]: s["holdout_error"] for s in result.prior_path}
-    assert result.prior_weight == min(errors, key=errors.get)
+    best = min(result.prior_path, key=lambda p: p["holdout_error"])
+    one_se = [p["weight"] for p in result.prior_path
+              if p["holdout_error"] <= best["holdout_error"] + best["holdout_se"]]  # fmt: skip
+    assert result.prior_weight == max(one_se)  # the one-standard-error rule
     weights = [s["weight"] for s in result.prior_path]
     assert all(a > b for a, b in zip(weights, weights[1:], strict=False))
 

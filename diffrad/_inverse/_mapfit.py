@@ -23,7 +23,8 @@ evaluation's solution.
 The prior weight, when not given, is chosen by hold-out validation along a continuation
 path: one selected pixel in HOLDOUT (a fixed random subset) is left out, lambda runs down
 from lambda_0 (``path_weights``) by factors of 10, each fit warm-started from the last,
-until the held-out error has risen twice; the lambda with the least held-out error is
+until the held-out error has risen twice; the largest lambda whose held-out error is within
+one standard error of the least (the one-standard-error rule of cross-validation) is
 refitted on all pixels. Unlike the discrepancy principle this needs no noise level, and it
 is not fooled by model error (radiosity against the path tracer that made the targets),
 which no lambda can fit away.
@@ -291,15 +292,20 @@ class _Model:
         return [sk * (P @ B + bg) for (P, bg, _, _), sk in zip(self.data, s, strict=True)]
 
     def errors(self, B, s):
-        """(training, held-out, all) relative squared errors."""
+        """(training, held-out, all) relative squared errors, and the held-out error's
+        standard error (over its pixels: sqrt(N) std(r_p^2) / sum t^2)."""
         tr = ho = 0.0
         tn = hn = 0.0
+        held = []
         for img, (_, _, t, train) in zip(self.images(B, s), self.data, strict=True):
             r2, t2 = ((img - t) ** 2).sum(1), (t * t).sum(1)
             tr, ho = tr + r2[train].sum(), ho + r2[~train].sum()
             tn, hn = tn + t2[train].sum(), hn + t2[~train].sum()
+            held.append(r2[~train])
         tiny = np.finfo(float).tiny
-        return tr / max(tn, tiny), ho / max(hn, tiny), (tr + ho) / max(tn + hn, tiny)
+        held = np.concatenate(held)
+        se = math.sqrt(len(held)) * float(np.std(held)) / max(hn, tiny) if len(held) else 0.0
+        return tr / max(tn, tiny), ho / max(hn, tiny), (tr + ho) / max(tn + hn, tiny), se
 
     def prior(self, z):
         """(R, dR/dz) over the map blocks, each with its own kind (``self.kinds``)."""
@@ -592,23 +598,27 @@ def fit_maps(
     elif prior_weight is not None:
         weight = float(prior_weight)
     else:  # hold-out validation along a continuation path, warm-started
-        best = (math.inf, None, None)
-        rises = 0
+        fits, rises, best = [], 0, math.inf
         for lam in model.path_weights(z):
             z, _, nit, _ = model.minimise(
                 z, lam, "train", PATH_MAX_ITER, f"prior {lam:.1e}", show_progress
             )
             values, s = model.split(z)
-            train, held, _ = model.errors(model.solution(values)[2], s)
+            train, held, _, se = model.errors(model.solution(values)[2], s)
             path.append({"weight": lam, "train_error": train, "holdout_error": held,
-                         "iterations": nit})  # fmt: skip
-            if held < best[0]:
-                best, rises = (held, lam, z.copy()), 0
-            else:
-                rises += 1
-                if rises == 2:
-                    break
-        _, weight, z = best
+                         "holdout_se": se, "iterations": nit})  # fmt: skip
+            fits.append(z.copy())
+            rises = 0 if held < best else rises + 1
+            best = min(best, held)
+            if rises == 2:
+                break
+        # The one-standard-error rule: the largest weight whose held-out error is within one
+        # standard error of the least (smaller weights fit the held-out pixels no better
+        # than their noise can tell).
+        k_best = int(np.argmin([p["holdout_error"] for p in path]))
+        limit = path[k_best]["holdout_error"] + path[k_best]["holdout_se"]
+        k = next(i for i, p in enumerate(path) if p["holdout_error"] <= limit)
+        weight, z = path[k]["weight"], fits[k]
 
     z, status, nit, history = model.minimise(z, weight, "all", max_iter, "fit", show_progress)
     values, s = model.split(z)

@@ -310,6 +310,8 @@ def krylov(
         w = dr.select(rho_w > 0, a / rho_w, 0.0)  # rho = 0: eliminated (module docstring)
         dr.eval(w)
     x = VX(b if x0 is None else dr.detach(x0))
+    if x0 is not None:  # a system whose right-hand side is 0 has x = 0, whatever the start
+        x = x * VX(vex.expand(vex.upload((scale > 0).astype(np.float64))))
 
     history: list[float] = []
     iterations = products = checks = 0

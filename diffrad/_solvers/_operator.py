@@ -289,5 +289,8 @@ class RadiosityOperator:
             return float(np.max(self._max_abs(change, batch) * inv))
 
         start = self.Value(rhs if x0 is None else dr.detach(x0))
+        if x0 is not None and not np.all(active):  # x = 0 where the right-hand side is 0
+            keep = np.repeat(active.T.astype(np.float64), self.n, axis=1)  # (channels, width)
+            start = start * (self.Value(*keep) if self.channels == 3 else self.Value(keep[0]))
         x, history, status = iterate(step, start, measure, tol=tol, max_iter=max_iter)
         return x, SolveStats(len(history), history[-1], status, transpose, batch)

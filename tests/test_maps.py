@@ -289,3 +289,21 @@ def test_cli_map_fit_errors(capsys, tiny, tmp_path, extra, needle):
     assert code == 2, err
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0], err
+
+
+@pytest.mark.parametrize("method", ["bicgstab", "jacobi"])
+def test_warm_start_leaves_no_stale_channel(problem, method):
+    """A warm start x0 must not survive in a channel whose right-hand side is 0 (its
+    solution is 0; the stopping rule, relative to max|rhs| = 0, cannot see it)."""
+    p = problem.patches
+    op = RadiosityOperator(problem.form_factors)
+    rho = op.vector(p.reflectance)
+    old, _ = op.solve(op.vector(p.emission), rho, tol=1e-10, method=method)
+    E = p.emission.copy()
+    E[:, 1:] = 0.0
+    warm, _ = op.solve(op.vector(E), rho, tol=1e-10, method=method, x0=old)
+    cold, _ = op.solve(op.vector(E), rho, tol=1e-10, method=method)
+    warm, cold = op.to_numpy(warm), op.to_numpy(cold)
+    assert np.all(warm[:, 1:] == 0.0)
+    # both solve the red channel to a residual of 1e-10 of max|E|, times <= 1 / (1 - 0.8)
+    np.testing.assert_allclose(warm, cold, rtol=0, atol=1e-9 * cold.max())

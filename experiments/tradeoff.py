@@ -1,13 +1,26 @@
-"""Speed against accuracy on one scene (issue 6): sweeps and scaling, with the path tracer's
-own error-against-time curve measured in the same run.
+"""Speed against accuracy on one scene (issues 6 and 14): sweeps and scaling, with the path
+tracer's own error-against-time curve measured in the same run.
 
   .venv/bin/python experiments/tradeoff.py SCENE [--ref-spp 8192] [--out DIR] [--scaling]
+                                                [--duel 3] [--docs]
 
 Every configuration runs as its own ``diffrad solve`` process (no form-factor cache), so its
-wall time is what a user waits and its peak memory is that process's maximum resident set.
-Writes DIR/tradeoff.csv, DIR/tradeoff.png (relative MSE against time, log-log, radiosity
-configurations beside Mitsuba's path tracer), and with --scaling DIR/scaling.csv and
-DIR/scaling.png (time and peak memory against patch count, with fitted exponents).
+wall time is what a user waits and its peak memory is that process's maximum resident set;
+its error is that of the image ``solve`` wrote (with ``--final-gather N --spp S`` the
+gathered image), scored as ``diffrad compare`` scores it. The sweep covers patch size, rays,
+tolerance and solver (auto, jacobi) for the plain patch view, the other form-factor methods,
+and final-gather configurations (gather rays x spp on coarser meshes with fewer form-factor
+rays: a gather hides a coarse solution). The path tracer's time at each configuration's
+error is interpolated on its curve (log-log, between the spp that bracket it).
+
+Writes DIR/tradeoff.csv (a ``pareto`` column marks the radiosity configurations no other
+beats in both time and error), DIR/tradeoff.md (the table), DIR/tradeoff.png (relative MSE
+against time, log-log, beside Mitsuba's path tracer). --duel K then times the --quality
+presets and the path tracer at the spp that reaches each preset's error, interleaved
+(preset, path tracer, preset, ...) K times so that load on the shared cores hits both alike,
+and reports the medians (DIR/duel.csv, appended to DIR/tradeoff.md). --docs copies the
+table and plot to docs/benchmarks/tradeoff_NAME.{md,png}. With --scaling also DIR/scaling.csv
+and DIR/scaling.png (time and peak memory against patch count, with fitted exponents).
 """
 
 from __future__ import annotations
@@ -16,6 +29,10 @@ import argparse
 import csv
 import itertools
 import json
+import math
+import os
+import shutil
+import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -32,6 +49,11 @@ from diffrad._core._compare import compare_images  # noqa: E402
 from diffrad._core._imageio import read_exr  # noqa: E402
 
 EXE = str(Path(sys.executable).with_name("diffrad"))
+
+
+def load() -> float:
+    """One-minute load average of the (shared) machine."""
+    return os.getloadavg()[0]
 
 
 def run(argv: list[str]) -> tuple[float, float]:
@@ -54,54 +76,124 @@ def reference(scene: str, spp: int, out: Path) -> np.ndarray:
     return read_exr(str(path))
 
 
+def label(c: dict) -> str:
+    """A configuration in words (the table's first column)."""
+    if "quality" in c:
+        return f"--quality {c['quality']}"
+    setting = "rays" if c["method"] == "raytrace" else f"{c['method']} resolution"
+    text = f"diag/{c['edge_fraction']:g}, {c['rays']} {setting}, {c['solver']}, tol {c['tol']:g}"
+    if c["gather"]:
+        text += f", gather {c['gather']} x {c['gather_spp']} spp"
+    return text
+
+
+def solve_argv(scene: str, extent: float, c: dict, tmp: str) -> list[str]:
+    argv = [EXE, "solve", scene, "--out", tmp, "--overwrite", "--quiet", "--no-cache"]
+    if "quality" in c:  # a preset as a user runs it: nothing else given
+        return argv + ["--quality", c["quality"]]
+    argv += ["--max-edge", f"{extent / c['edge_fraction']:.6g}", "--tol", str(c["tol"]),
+             "--solver", c["solver"], "--final-gather", str(c["gather"])]  # fmt: skip
+    if c["gather"]:
+        argv += ["--spp", str(c["gather_spp"])]
+    if c["method"] == "raytrace":
+        argv += ["--rays", str(c["rays"])]
+    else:  # rays stands for the method's resolution setting here
+        argv += ["--form-factors", c["method"], "--resolution", str(c["rays"])]
+    return argv
+
+
+def solve_once(scene: str, extent: float, ref: np.ndarray, c: dict, tmp: str) -> dict:
+    """One configuration as its own process: time, peak memory, error of the image it wrote."""
+    before = load()
+    seconds, peak = run(solve_argv(scene, extent, c, tmp))
+    report = json.loads((Path(tmp) / "report.json").read_text())
+    err = compare_images(read_exr(str(Path(tmp) / "radiosity.exr")), ref).relative_mse
+    rendered = report.get("render", {})
+    return {
+        "kind": "radiosity",
+        **c,
+        "config": label(c),
+        "patches": report["patches"],
+        "rays_used": report["form_factors"].get("rays"),
+        "solver_used": report["solver"]["method"],
+        "final_gather_used": rendered.get("final_gather"),
+        "spp_used": rendered.get("spp"),
+        "iterations": report["solver"]["iterations"],
+        "seconds": seconds,
+        "peak_mb": peak,
+        "rel_mse": err,
+        "load_before": before,
+        "load_after": load(),
+        **{f"t_{k}": v for k, v in report["timings_s"].items()},
+    }
+
+
 def sweep(scene: str, ref: np.ndarray, out: Path, configs) -> list[dict]:
     rows = []
+    extent = scene_extent(scene)
     with tempfile.TemporaryDirectory() as tmp:
-        for edge_fraction, rays, tol, solver, method in configs:
-            h = scene_extent(scene) / edge_fraction
-            argv = [EXE, "solve", scene, "--out", tmp, "--overwrite", "--quiet", "--no-cache",
-                    "--max-edge", f"{h:.6g}", "--tol", str(tol), "--solver", solver]  # fmt: skip
-            if method == "raytrace":
-                argv += ["--rays", str(rays)]
-            else:  # rays stands for the method's resolution setting here
-                argv += ["--form-factors", method, "--resolution", str(rays)]
-            seconds, peak = run(argv)
-            report = json.loads((Path(tmp) / "report.json").read_text())
-            err = compare_images(read_exr(str(Path(tmp) / "radiosity.exr")), ref).relative_mse
-            row = {
-                "kind": "radiosity",
-                "edge_fraction": edge_fraction,
-                "max_edge": h,
-                "patches": report["patches"],
-                "rays": rays,
-                "tol": tol,
-                "solver": solver,
-                "method": method,
-                "iterations": report["solver"]["iterations"],
-                "seconds": seconds,
-                "peak_mb": peak,
-                "rel_mse": err,
-                **{f"t_{k}": v for k, v in report["timings_s"].items()},
-            }
+        for c in configs:
+            row = solve_once(scene, extent, ref, c, tmp)
             rows.append(row)
-            print(f"  {method} h=diag/{edge_fraction:<3g} n={row['patches']:<6d} rays={rays:<5d} "
-                  f"tol={tol:g} {solver}: {seconds:6.2f} s {peak:6.0f} MB relMSE {err:.2e}",
-                  flush=True)  # fmt: skip
+            print(f"  {row['config']:58s} n={row['patches']:<6d} {row['seconds']:6.2f} s "
+                  f"{row['peak_mb']:6.0f} MB relMSE {row['rel_mse']:.2e} "
+                  f"(load {row['load_before']:.1f})", flush=True)  # fmt: skip
     return rows
+
+
+def path_tracer_once(scene: str, ref: np.ndarray, spp: int, tmp: str) -> dict:
+    exr = Path(tmp) / "pt.exr"
+    before = load()
+    seconds, peak = run([EXE, "reference", scene, "--spp", str(spp), "--out", str(exr),
+                         "--quiet", "--overwrite", "--seed", "7"])  # fmt: skip
+    err = compare_images(read_exr(str(exr)), ref).relative_mse
+    return {"kind": "path tracer", "config": f"path tracer {spp} spp", "spp": spp,
+            "seconds": seconds, "peak_mb": peak, "rel_mse": err, "load_before": before,
+            "load_after": load()}  # fmt: skip
 
 
 def path_tracer_curve(scene: str, ref: np.ndarray, out: Path, spps) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for spp in spps:
-            exr = Path(tmp) / "pt.exr"
-            seconds, peak = run([EXE, "reference", scene, "--spp", str(spp), "--out", str(exr),
-                                 "--quiet", "--overwrite", "--seed", "7"])  # fmt: skip
-            err = compare_images(read_exr(str(exr)), ref).relative_mse
-            rows.append({"kind": "path tracer", "spp": spp, "seconds": seconds,
-                         "peak_mb": peak, "rel_mse": err})  # fmt: skip
-            print(f"  path tracer {spp:5d} spp: {seconds:6.2f} s relMSE {err:.2e}", flush=True)
+            rows.append(path_tracer_once(scene, ref, spp, tmp))
+            print(f"  path tracer {spp:5d} spp: {rows[-1]['seconds']:6.2f} s relMSE "
+                  f"{rows[-1]['rel_mse']:.2e} (load {rows[-1]['load_before']:.1f})",
+                  flush=True)  # fmt: skip
     return rows
+
+
+def _interpolate(pt: list[dict], err: float, key: str) -> tuple[float | None, str]:
+    """The path tracer's ``key`` (seconds or spp) at relative MSE ``err``, interpolated
+    log-log between the two spp of its curve that bracket ``err``, with "" ; beyond its
+    most accurate point extrapolated, with "extrapolated"; (None, why) above its least."""
+    curve = sorted(pt, key=lambda p: p["spp"])
+    if err < min(p["rel_mse"] for p in curve):
+        # Beyond the curve: error ~ 1/spp (the path tracer is unbiased) and time linear in
+        # spp through its last two points; an estimate, marked as such.
+        a, b = curve[-2], curve[-1]
+        spp = b["spp"] * b["rel_mse"] / err
+        if key == "spp":
+            return spp, "extrapolated"
+        slope = (b["seconds"] - a["seconds"]) / (b["spp"] - a["spp"])
+        return b["seconds"] + slope * (spp - b["spp"]), "extrapolated"
+    if err >= curve[0]["rel_mse"]:
+        return None, f"< {curve[0][key]:.3g}"
+    for a, b in itertools.pairwise(curve):
+        lo, hi = sorted((a["rel_mse"], b["rel_mse"]))
+        if lo <= err <= hi and a["rel_mse"] != b["rel_mse"]:
+            w = math.log(err / a["rel_mse"]) / math.log(b["rel_mse"] / a["rel_mse"])
+            return math.exp((1 - w) * math.log(a[key]) + w * math.log(b[key])), ""
+    return None, "not bracketed"
+
+
+def pt_time_at(pt: list[dict], err: float) -> tuple[float | None, str]:
+    return _interpolate(pt, err, "seconds")
+
+
+def pt_spp_at(pt: list[dict], err: float) -> int | None:
+    spp, why = _interpolate(pt, err, "spp")
+    return None if spp is None or why else math.ceil(spp)
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
@@ -117,8 +209,25 @@ def pareto(rows: list[dict]) -> list[dict]:
     return [
         r
         for r in rows
-        if not any(o["seconds"] <= r["seconds"] and o["rel_mse"] < r["rel_mse"] for o in rows)
+        if not any(
+            o is not r
+            and o["seconds"] <= r["seconds"]
+            and o["rel_mse"] <= r["rel_mse"]
+            and (o["seconds"] < r["seconds"] or o["rel_mse"] < r["rel_mse"])
+            for o in rows
+        )
     ]
+
+
+def mark_pareto(rad: list[dict], pt: list[dict]) -> None:
+    """The ``pareto`` flag and the path tracer's time at each configuration's error."""
+    front = {id(r) for r in pareto(rad)}
+    for r in rad:
+        r["pareto"] = id(r) in front
+        seconds, why = pt_time_at(pt, r["rel_mse"])
+        r["pt_seconds_equal_error"] = seconds
+        r["pt_equal_error_note"] = why
+        r["speedup_vs_pt"] = None if seconds is None else seconds / r["seconds"]
 
 
 def plot_tradeoff(path: Path, rad: list[dict], pt: list[dict], title: str) -> None:
@@ -127,30 +236,145 @@ def plot_tradeoff(path: Path, rad: list[dict], pt: list[dict], title: str) -> No
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.6), dpi=110)
-    for frac in sorted({r["edge_fraction"] for r in rad}):
-        sel = [r for r in rad if r["edge_fraction"] == frac and r["method"] == "raytrace"]
-        ax.scatter([r["seconds"] for r in sel], [r["rel_mse"] for r in sel],
-                   label=f"radiosity, max edge = diag/{frac:g}")  # fmt: skip
-    for method in sorted({r["method"] for r in rad} - {"raytrace"}):
-        sel = [r for r in rad if r["method"] == method]
-        ax.scatter([r["seconds"] for r in sel], [r["rel_mse"] for r in sel], marker="x",
-                   label=f"{method}, diag/16")  # fmt: skip
+    fig, ax = plt.subplots(figsize=(7.2, 5.0), dpi=110)
+    fractions = sorted({r["edge_fraction"] for r in rad})
+    colour = {f: plt.cm.viridis(i / max(len(fractions) - 1, 1)) for i, f in enumerate(fractions)}
+    kinds = [  # (label, marker, selection)
+        ("patches, auto", "o", lambda r: r["method"] == "raytrace" and not r["gather"]
+         and r["solver"] == "auto"),
+        ("patches, jacobi", "D", lambda r: r["method"] == "raytrace" and not r["gather"]
+         and r["solver"] == "jacobi"),
+        ("final gather", "^", lambda r: r["gather"]),
+        ("other form factors", "x", lambda r: r["method"] != "raytrace"),
+    ]  # fmt: skip
+    for kind, marker, pick in kinds:
+        for f in fractions:
+            sel = [r for r in rad if pick(r) and r["edge_fraction"] == f]
+            if sel:
+                ax.scatter([r["seconds"] for r in sel], [r["rel_mse"] for r in sel], s=18,
+                           marker=marker, color=colour[f], alpha=0.8,
+                           label=f"{kind}, diag/{f:g}")  # fmt: skip
     front = sorted(pareto(rad), key=lambda r: r["seconds"])
     ax.plot([r["seconds"] for r in front], [r["rel_mse"] for r in front], "k--", lw=0.8,
             label="radiosity Pareto front")  # fmt: skip
     ax.plot([r["seconds"] for r in pt], [r["rel_mse"] for r in pt], "o-", color="tab:red",
             label="Mitsuba path tracer (spp doubling)")  # fmt: skip
+    ax.axhline(1e-3, color="grey", lw=0.6, ls=":")
     ax.set_xscale("log")
     ax.set_yscale("log")
+    from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
+
+    ax.xaxis.set_major_locator(LogLocator(subs=(1, 2, 5)))
+    ax.xaxis.set_major_formatter(FormatStrFormatter("%g"))
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("wall time of the whole process (s)")
     ax.set_ylabel("relative MSE vs reference (eps 1e-2)")
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def table(rad: list[dict], pt: list[dict], name: str, ref_spp: int) -> str:
+    loads = [r["load_before"] for r in rad + pt]
+    lines = [
+        f"## {name}: every configuration (one run each; reference {ref_spp} spp)\n",
+        "Whole `diffrad solve` processes with no form-factor cache, on 2 CPU cores shared with "
+        f"other work (1-minute load {min(loads):.1f}-{max(loads):.1f} over the run). Path "
+        "tracer time at equal error: interpolated log-log on its curve below, measured in the "
+        "same run; ~: extrapolated beyond its last spp as error ~ 1/spp, time linear in spp. "
+        "Sorted by time.\n",
+        "| configuration | patches | s | peak MB | relative MSE | Pareto | path tracer s at "
+        "that error | ratio |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rad, key=lambda r: r["seconds"]):
+        t, note = r["pt_seconds_equal_error"], r["pt_equal_error_note"]
+        approx = "~" if note else ""  # extrapolated beyond the curve
+        pt_s = f"{approx}{t:.2f}" if t is not None else note
+        ratio = f"{approx}{r['speedup_vs_pt']:.2f}x" if t is not None else ""
+        lines.append(
+            f"| {r['config']} | {r['patches']} | {r['seconds']:.2f} | {r['peak_mb']:.0f} | "
+            f"{r['rel_mse']:.2e} | {'yes' if r['pareto'] else 'no'} | {pt_s} | {ratio} |"
+        )
+    lines += ["", "| path tracer | s | peak MB | relative MSE |", "|---|---|---|---|"]
+    for p in pt:
+        lines.append(f"| {p['spp']} spp | {p['seconds']:.2f} | {p['peak_mb']:.0f} | "
+                     f"{p['rel_mse']:.2e} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def duel(scene: str, ref: np.ndarray, pt: list[dict], presets: list[str], repeats: int):
+    """Each preset and the path tracer at the spp that reaches that preset's error (from the
+    curve), as whole processes interleaved ``repeats`` times."""
+    from diffrad._cli._presets import quality
+
+    extent = scene_extent(scene)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        # One preset run first to know its error, hence the path tracer's spp.
+        spp = {}
+        for q in presets:
+            probe = solve_once(scene, extent, ref, {"quality": q}, tmp)
+            spp[q] = pt_spp_at(pt, probe["rel_mse"])
+            print(f"  probe {q}: relMSE {probe['rel_mse']:.2e} -> path tracer {spp[q]} spp",
+                  flush=True)  # fmt: skip
+        for k in range(repeats):
+            for q in presets:
+                r = solve_once(scene, extent, ref, {"quality": q}, tmp)
+                rows.append({**r, "repeat": k, "preset": q, "describe": quality(q).describe()})
+                print(f"  [{k}] {q}: {r['seconds']:.2f} s relMSE {r['rel_mse']:.2e} "
+                      f"(load {r['load_before']:.1f})", flush=True)  # fmt: skip
+                if spp[q] is not None:
+                    p = path_tracer_once(scene, ref, spp[q], tmp)
+                    rows.append({**p, "repeat": k, "preset": q})
+                    print(f"  [{k}] path tracer {spp[q]} spp: {p['seconds']:.2f} s relMSE "
+                          f"{p['rel_mse']:.2e} (load {p['load_before']:.1f})",
+                          flush=True)  # fmt: skip
+    return rows
+
+
+def duel_table(rows: list[dict]) -> str:
+    """The duel's markdown: medians over the rounds, and each preset's spread."""
+    from diffrad._cli._presets import quality
+
+    presets = list(dict.fromkeys(r["preset"] for r in rows))
+    repeats = len({r["repeat"] for r in rows})
+    loads = [r["load_before"] for r in rows]
+    lines = [
+        f"## Presets against the path tracer at equal error ({repeats} interleaved rounds, "
+        "medians)\n",
+        "Each round runs each preset, then the path tracer at the spp its curve needs for "
+        "that preset's error (rounded up), as whole processes one after the other, so that "
+        "load on the 2 shared cores hits both alike (1-minute load "
+        f"{min(loads):.1f}-{max(loads):.1f}). Preset: `diffrad solve SCENE` with "
+        "`--quality` only (no form-factor cache).\n",
+        "| preset | configuration | s (min-max) | peak MB | relative MSE | path tracer spp | "
+        "path tracer s (min-max) | path tracer relative MSE | ratio |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def spread(sel):
+        t = [r["seconds"] for r in sel]
+        return statistics.median(t), f"{statistics.median(t):.2f} ({min(t):.2f}-{max(t):.2f})"
+
+    for q in presets:
+        mine = [r for r in rows if r["preset"] == q and r["kind"] == "radiosity"]
+        theirs = [r for r in rows if r["preset"] == q and r["kind"] == "path tracer"]
+        t, t_text = spread(mine)
+        e = statistics.median(r["rel_mse"] for r in mine)
+        mb = statistics.median(r["peak_mb"] for r in mine)
+        if theirs:
+            pt_t, pt_text = spread(theirs)
+            pt_e = statistics.median(r["rel_mse"] for r in theirs)
+            cells = f"{theirs[0]['spp']} | {pt_text} | {pt_e:.2e} | {pt_t / t:.2f}x"
+        else:
+            cells = "beyond its curve: not run | | |"
+        describe = mine[0].get("describe") or quality(q).describe()
+        lines.append(f"| {q} | {describe} | {t_text} | {mb:.0f} | {e:.2e} | {cells} |")
+    return "\n".join(lines) + "\n"
 
 
 def scaling(scene: str, out: Path, fractions, rays: int) -> list[dict]:
@@ -190,20 +414,73 @@ def fit_exponent(x, y) -> float:
     return float(np.polyfit(np.log(x), np.log(y), 1)[0])
 
 
+def read_csv(path: Path) -> list[dict]:
+    def value(text: str):
+        for cast in (int, float):
+            try:
+                return cast(text)
+            except ValueError:
+                pass
+        return {"True": True, "False": False, "": None}.get(text, text)
+
+    with open(path, newline="") as f:
+        return [{k: value(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def configs_from(args) -> list[dict]:
+    def floats(text):
+        return [float(x) for x in text.split(",") if x]
+
+    def ints(text):
+        return [int(x) for x in text.split(",") if x]
+
+    base = {"method": "raytrace", "gather": 0, "gather_spp": None}
+    configs = [
+        {**base, "edge_fraction": f, "rays": r, "tol": t, "solver": s}
+        for f, r, t, s in itertools.product(floats(args.edge_fractions), ints(args.rays),
+                                            floats(args.tols), args.solvers.split(","))
+    ]  # fmt: skip
+    # Other form-factor methods at their resolutions, at the default patch size and tol.
+    for spec in filter(None, args.methods.split(",")):
+        method, _, res = spec.partition(":")
+        configs += [{**base, "edge_fraction": 16.0, "rays": int(r), "tol": 1e-6, "solver": "auto",
+                     "method": method} for r in res.split("/")]  # fmt: skip
+    # Final gathers (N rays x spp) over coarser meshes and fewer form-factor rays.
+    gathers = [tuple(int(x) for x in g.split("x")) for g in args.gathers.split(",") if g]
+    for f, r, (n, spp) in itertools.product(floats(args.gather_edge_fractions),
+                                            ints(args.gather_rays), gathers):  # fmt: skip
+        configs.append({**base, "edge_fraction": f, "rays": r, "tol": 1e-6, "solver": "auto",
+                        "gather": n, "gather_spp": spp})  # fmt: skip
+    return configs
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene", nargs="?", default=str(ROOT / "scenes" / "cornell_box.xml"))
     ap.add_argument("--ref-spp", type=int, default=8192)
     ap.add_argument("--out", default=None)
-    ap.add_argument("--edge-fractions", default="8,16,32")
-    ap.add_argument("--rays", default="128,512,2048")
+    ap.add_argument("--edge-fractions", default="8,16,32", help="plain patch view: diag/F")
+    ap.add_argument("--rays", default="128,512,2048", help="plain patch view: rays per patch")
     ap.add_argument("--tols", default="1e-3,1e-6")
+    ap.add_argument("--solvers", default="auto,jacobi")
     ap.add_argument(
         "--methods",
         default="hemicube:32/64,hemisphere:16/32",
         help="other form-factor methods as METHOD:RES/RES,...",
     )
+    ap.add_argument("--gathers", default="4x4,4x8,4x16,8x4,8x8,8x16,16x4,16x8,16x16,32x4,32x8",
+                    help="final gathers as RAYSxSPP,...")  # fmt: skip
+    ap.add_argument("--gather-edge-fractions", default="4,8,16")
+    ap.add_argument("--gather-rays", default="64,256,1024")
     ap.add_argument("--pt-spp", default="8,16,32,64,128,256,512")
+    ap.add_argument("--duel", type=int, default=0, metavar="K",
+                    help="then presets against the path tracer, K interleaved rounds")  # fmt: skip
+    ap.add_argument("--duel-presets", default="draft,medium,high")
+    ap.add_argument("--duel-only", action="store_true",
+                    help="no sweep: the path tracer's curve from DIR/tradeoff.csv")  # fmt: skip
+    ap.add_argument("--report-only", action="store_true",
+                    help="no runs: table, plot from DIR/tradeoff.csv, duel.csv")  # fmt: skip
+    ap.add_argument("--docs", action="store_true", help="copy the table and plot to docs/")
     ap.add_argument("--scaling", action="store_true", help="also time n = 1e3 .. 5e4 patches")
     ap.add_argument("--scaling-fractions", default="8,16,32,64,128")
     ap.add_argument("--scaling-rays", type=int, default=256)
@@ -212,38 +489,51 @@ def main() -> None:
     out = Path(args.out or ROOT / "out" / "tradeoff" / name)
     out.mkdir(parents=True, exist_ok=True)
 
-    print(f"reference: {args.ref_spp} spp (cached in {out})", flush=True)
+    print(f"reference: {args.ref_spp} spp (cached in {out}); load {load():.2f}", flush=True)
     ref = reference(args.scene, args.ref_spp, out)
-    configs = list(
-        itertools.product(
-            [float(x) for x in args.edge_fractions.split(",")],
-            [int(x) for x in args.rays.split(",")],
-            [float(x) for x in args.tols.split(",")],
-            ["jacobi"],
-            ["raytrace"],
-        )
+    md = out / "tradeoff.md"
+    if args.duel_only or args.report_only:  # the sweep of an earlier run, as it was measured
+        rows = read_csv(out / "tradeoff.csv")
+        rad = [r for r in rows if r["kind"] == "radiosity"]
+        pt = [r for r in rows if r["kind"] == "path tracer"]
+        mark_pareto(rad, pt)
+        plot_tradeoff(out / "tradeoff.png", rad, pt, f"{name}: error against time")
+        text = table(rad, pt, name, args.ref_spp)
+    else:
+        configs = configs_from(args)
+        print(f"{len(configs)} radiosity configurations:", flush=True)
+        rad = sweep(args.scene, ref, out, configs)
+        print("path tracer:", flush=True)
+        pt = path_tracer_curve(args.scene, ref, out, [int(x) for x in args.pt_spp.split(",")])
+        mark_pareto(rad, pt)
+        write_csv(out / "tradeoff.csv", rad + pt)
+        plot_tradeoff(out / "tradeoff.png", rad, pt, f"{name}: error against time")
+        text = table(rad, pt, name, args.ref_spp)
+        print()
+        front = [ln for ln in text.splitlines() if ln.startswith("| configuration")
+                 or "| yes |" in ln]  # fmt: skip
+        print("\n".join(front))
+    if args.duel:
+        print("duel:", flush=True)
+        rows = duel(args.scene, ref, pt, args.duel_presets.split(","), args.duel)
+        write_csv(out / "duel.csv", rows)
+    if args.duel or (args.report_only and (out / "duel.csv").exists()):
+        duel_text = duel_table(read_csv(out / "duel.csv"))
+        print(duel_text)
+        text = duel_text + "\n" + text
+    header = (
+        f"# {name}: radiosity configurations and presets against Mitsuba's path tracer\n\n"
+        f"Made by `experiments/tradeoff.py` (reference: {args.ref_spp} spp, `diffrad "
+        f"reference`); plot: `tradeoff_{name}.png`.\n\n"
     )
-    # Other form-factor methods at their resolutions, at the default patch size and tol.
-    for spec in filter(None, args.methods.split(",")):
-        method, _, res = spec.partition(":")
-        configs += [(16.0, int(r), 1e-6, "jacobi", method) for r in res.split("/")]
-    print("radiosity configurations:", flush=True)
-    rad = sweep(args.scene, ref, out, configs)
-    print("path tracer:", flush=True)
-    pt = path_tracer_curve(args.scene, ref, out, [int(x) for x in args.pt_spp.split(",")])
-    write_csv(out / "tradeoff.csv", rad + pt)
-    plot_tradeoff(out / "tradeoff.png", rad, pt, f"{name}: error against time")
-
-    print(f"\n| configuration ({name}) | patches | s | MB | relMSE | path tracer s at that error |")
-    print("|---|---|---|---|---|---|")
-    for r in sorted(pareto(rad), key=lambda r: r["seconds"]):
-        match = next((p for p in pt if p["rel_mse"] <= r["rel_mse"]), None)
-        pt_s = f"{match['seconds']:.2f} ({match['spp']} spp)" if match else "not reached"
-        setting = "rays" if r["method"] == "raytrace" else f"{r['method']} resolution"
-        print(f"| diag/{r['edge_fraction']:g}, {r['rays']} {setting}, tol {r['tol']:g} | "
-              f"{r['patches']} | {r['seconds']:.2f} | {r['peak_mb']:.0f} | {r['rel_mse']:.2e} | "
-              f"{pt_s} |")  # fmt: skip
-    print(f"\nwrote {out / 'tradeoff.csv'} and {out / 'tradeoff.png'}")
+    md.write_text(header + text)
+    print(f"\nwrote {out / 'tradeoff.csv'}, {md} and {out / 'tradeoff.png'}")
+    if args.docs:
+        docs = ROOT / "docs" / "benchmarks"
+        shutil.copy(md, docs / f"tradeoff_{name}.md")
+        if (out / "tradeoff.png").exists():
+            shutil.copy(out / "tradeoff.png", docs / f"tradeoff_{name}.png")
+        print(f"copied to {docs}/tradeoff_{name}.{{md,png}}")
 
     if args.scaling:
         print("scaling:", flush=True)

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The main job: set up, solve and render the default scene (the Cornell box), path-trace a
-# reference of the same file, and report the error, then re-render the solution with a final
-# gather and report its error too. Outputs go to out/cornell_box/.
+# The main job: set up, solve and render the default scene (the Cornell box) at the default
+# quality (its image is a final gather over the solution), path-trace a reference of the same
+# file, and report the error, then re-render the same solution as the plain patch view (no
+# final gather) and report its error too. Outputs go to out/cornell_box/.
 # DIFFRAD_REFERENCE_SPP sets the reference's samples per pixel (default 2048); the reference
 # is cached and reused while the scene file is unchanged.
 set -euo pipefail
@@ -26,11 +27,12 @@ echo "report:          $out/report.json"
 echo "error image:     $out/error.png"
 echo -n "error against the ${spp}-spp path-traced reference: "
 $dr compare "$out/radiosity.exr" "$ref" --error-image "$out/error.png" --overwrite
-# The same solution with a final gather (16 rays at 16 spp): a new render, no new solve.
-$dr render "$out" --out "$out/final_gather.exr" --final-gather 16 --spp 16 --overwrite --quiet
-echo "final gather:    $out/final_gather.png ($out/final_gather.exr)"
-echo -n "final gather against the same reference: "
-$dr compare "$out/final_gather.exr" "$ref" --overwrite
+# The same solution without the final gather (the patches as solved, at the film's spp): a
+# new render, no new solve.
+$dr render "$out" --out "$out/patches_view.exr" --final-gather 0 --overwrite --quiet
+echo "patch view:      $out/patches_view.png ($out/patches_view.exr)"
+echo -n "patch view (no final gather) against the same reference: "
+$dr compare "$out/patches_view.exr" "$ref" --overwrite
 if [ "${DIFFRAD_UPDATE_DOCS:-0}" = 1 ] && [ "$name" = cornell_box ]; then
   mkdir -p docs
   cp "$out/radiosity.png" docs/cornell_radiosity.png

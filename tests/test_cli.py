@@ -12,7 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import diffrad
 from diffrad._cli import main
+from diffrad._cli._common import RAY_BUDGET
+from diffrad._cli._presets import DEFAULT_QUALITY, QUALITY
 from diffrad._core._imageio import read_exr, write_exr
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -355,3 +358,81 @@ def test_saved_solution_of_split_bsdfs_renders_as_solved(tmp_path, capsys):
     a, b = read_exr(str(out / "radiosity.exr")), read_exr(str(again))
     # Mitsuba's film adds samples in thread order: a few float32 ulps of the pixel values.
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def _small_film(tmp_path, scene: str) -> str:
+    """The scene with a 16 x 16 film: a preset's whole pipeline (its final gather too) in
+    about a second."""
+    text = Path(scene).read_text()
+    for size in ('name="width" value="256"', 'name="height" value="256"'):
+        assert size in text
+        text = text.replace(size, size.replace("256", "16"))
+    tmp_path.mkdir(exist_ok=True)
+    path = tmp_path / Path(scene).name
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize("name", list(QUALITY))
+def test_solve_uses_the_preset_table(tmp_path, capsys, cornell_path, name):
+    """``--quality NAME`` (and the default, medium) solve with the table's patch size, rays,
+    final gather and gather spp, and ``render`` of the solution follows them."""
+    preset = QUALITY[name]
+    scene = _small_film(tmp_path, cornell_path)
+    out = tmp_path / name
+    argv = ["solve", scene, "--out", str(out), "--quiet", "--json"]
+    code, stdout, err = _run(capsys, *argv, *([] if name == DEFAULT_QUALITY else
+                                              ["--quality", name]))  # fmt: skip
+    assert code == 0, err
+    report = json.loads(stdout)
+    assert report["quality"] == name
+    extent = diffrad.load_scene(scene).extent
+    assert report["max_edge"] == pytest.approx(extent / preset.edge_fraction, rel=1e-6)
+    assert report["patches"] * preset.rays <= RAY_BUDGET  # no budget cap on the Cornell box
+    assert report["form_factors"]["rays"] == preset.rays_for(preset.final_gather)
+    assert report["render"]["final_gather"] == preset.final_gather
+    assert report["render"]["spp"] == preset.spp
+    if preset.final_gather:  # without its gather the patches are seen: the preset's plain rays
+        plain = [*argv[:3], str(tmp_path / "plain"), *argv[4:], "--quality", name]
+        code, stdout, err = _run(capsys, *plain, "--final-gather", "0", "--no-render")
+        assert code == 0, err
+        assert json.loads(stdout)["form_factors"]["rays"] == preset.rays_for(0)
+    # render of the saved solution: the same gather and spp, hence the same image.
+    again = tmp_path / "again.exr"
+    code, stdout, err = _run(capsys, "render", str(out), "--out", str(again), "--quiet")
+    assert code == 0, err
+    assert ("final gather" in stdout) == bool(preset.final_gather)
+    np.testing.assert_allclose(read_exr(str(again)), read_exr(str(out / "radiosity.exr")),
+                               rtol=1e-5, atol=1e-6)  # fmt: skip
+
+
+def test_explicit_options_win_over_the_preset(tmp_path, capsys, cornell_path):
+    scene = _small_film(tmp_path, cornell_path)
+    gathered = next((n for n, q in QUALITY.items() if q.final_gather), None)
+    if gathered is None:
+        pytest.skip("no preset sets a final gather")
+    preset = QUALITY[gathered]
+    common = ["--quality", gathered, "--max-edge", "0.5", "--rays", "64", "--quiet", "--json"]
+
+    def render_block(*extra, scene=scene):
+        code, stdout, err = _run(capsys, "solve", scene, "--out", str(tmp_path / "o"),
+                                 "--overwrite", *common, *extra)  # fmt: skip
+        assert code == 0, err
+        report = json.loads(stdout)
+        assert report["max_edge"] == 0.5 and report["form_factors"]["rays"] == 64
+        return report["render"]
+
+    assert render_block("--final-gather", "0")["final_gather"] == 0
+    assert render_block("--final-gather", "0")["spp"] is None  # the film's, not the gather's
+    assert render_block("--spp", "3") == {**render_block("--spp", "3"), "spp": 3,
+                                          "final_gather": preset.final_gather}  # fmt: skip
+    assert render_block("--eye-pass", "mitsuba")["final_gather"] == 0
+    # Rough coatings are Mitsuba's eye pass under auto: the preset's gather is not forced on.
+    rough = _small_film(tmp_path / "rough", str(ROOT / "scenes" / "cornell_roughplastic.xml"))
+    assert render_block(scene=rough)["final_gather"] == 0
+    # render: an explicit --final-gather 0 wins over the solve's gather.
+    render_block()
+    plain = tmp_path / "plain.exr"
+    code, stdout, _ = _run(capsys, "render", str(tmp_path / "o"), "--out", str(plain),
+                           "--final-gather", "0", "--quiet")  # fmt: skip
+    assert code == 0 and "final gather" not in stdout

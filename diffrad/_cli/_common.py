@@ -17,7 +17,8 @@ from .._core._errors import DiffradError
 from .._formfactors._cache import default_cache_dir, geometry_key, load_cached, store_cached
 from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors, effective_options
 from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES, compute_direct_light
-from ._presets import quality
+from .._render._eyepass import choose_eye_pass
+from ._presets import DEFAULT_QUALITY, QUALITY, quality
 
 # Rays traced per stage at the defaults, whatever the patch count: F holds at most one entry
 # per ray (12-28 bytes each with its indices, per colour channel), so this bounds memory at
@@ -103,14 +104,14 @@ def add_scene_options(p) -> None:
         "--max-edge",
         type=positive_float,
         metavar="H",
-        help="longest patch edge in scene units (default: scene diagonal / 16, or the "
-        "--quality preset's)",
+        help="longest patch edge in scene units (default: the --quality preset's, a fraction "
+        "of the scene diagonal)",
     )
     p.add_argument(
         "--rays",
         type=positive_int,
         metavar="N",
-        help="form-factor rays per patch (default: 1024, or the --quality preset's; fewer when "
+        help="form-factor rays per patch (default: the --quality preset's; fewer when "
         f"patches x rays would exceed {RAY_BUDGET})",
     )
     p.add_argument(
@@ -138,12 +139,16 @@ def add_scene_options(p) -> None:
         metavar="N",
         help="shadow rays per patch pair of the analytic method",
     )
+    presets = "; ".join(
+        f"{name}: {q.describe()}" + (", the default" if name == DEFAULT_QUALITY else "")
+        for name, q in QUALITY.items()
+    )
     p.add_argument(
         "--quality",
-        choices=("draft", "medium", "high"),
-        default="medium",
-        help="preset for --max-edge and --rays (draft: diag/16, 128 rays; medium: diag/16, "
-        "1024 rays, the default; high: diag/32, 1024 rays); explicit options win",
+        choices=tuple(QUALITY),
+        default=DEFAULT_QUALITY,
+        help=f"preset for --max-edge, --rays and solve's --final-gather and --spp ({presets}); "
+        "explicit options win",
     )
     p.add_argument(
         "--seed", type=nonneg_int, default=0, metavar="S", help="random seed (default: 0)"
@@ -203,14 +208,15 @@ def add_run_options(p, *, variant: bool = True) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def add_eye_pass_options(p) -> None:
+def add_eye_pass_options(p, gather_default: str) -> None:
     p.add_argument(
         "--final-gather",
         type=nonneg_int,
-        default=0,
+        default=None,
         metavar="N",
         help="at each eye ray's first diffuse hit, gather the solution with N cosine rays "
-        "(and N shadow rays to the emitters) instead of showing the patch (default: 0, off)",
+        "(and N shadow rays to the emitters) instead of showing the patch; 0: off (default: "
+        f"{gather_default})",
     )
     p.add_argument(
         "--eye-pass",
@@ -268,12 +274,30 @@ def apply_quality(args, scene) -> None:
         args.max_edge = scene.extent / preset.edge_fraction
 
 
+def apply_gather(args, patches, preset: str) -> None:
+    """Fill --final-gather (and, with it, --spp) from the ``preset`` unless given explicitly:
+    the preset's gather where diffrad's eye pass renders, none where Mitsuba's does
+    (--eye-pass mitsuba, or auto with rough or glossy objects, whose coatings only Mitsuba's
+    path tracer traces)."""
+    if args.final_gather is not None:
+        return
+    q = quality(preset)
+    args.final_gather = 0
+    if q.final_gather and args.eye_pass != "mitsuba":
+        if choose_eye_pass(patches, args.eye_pass, 0) == "diffrad":
+            args.final_gather = q.final_gather
+            if args.spp is None:
+                args.spp = q.spp
+
+
 def apply_budget(args, patches) -> None:
-    """Fill --rays (the --quality preset's) and --light-samples unless given explicitly,
-    each capped so that the stage traces at most its budget of rays over all patches."""
+    """Fill --rays (the --quality preset's, for the final gather in use: ``apply_gather``
+    first) and --light-samples unless given explicitly, each capped so that the stage traces
+    at most its budget of rays over all patches."""
     n = max(patches.n, 1)
     if args.rays is None:
-        args.rays = min(quality(args.quality).rays, max(MIN_RAYS, RAY_BUDGET // n))
+        rays = quality(args.quality).rays_for(getattr(args, "final_gather", None) or 0)
+        args.rays = min(rays, max(MIN_RAYS, RAY_BUDGET // n))
     if getattr(args, "light_samples", 0) is None:
         args.light_samples = min(DEFAULT_LIGHT_SAMPLES, max(MIN_RAYS, LIGHT_BUDGET // n))
 

@@ -1,5 +1,6 @@
 """Quality presets: points on the measured error/time Pareto front of the Cornell box
-(``experiments/tradeoff.py``; figures in the README). Explicit --max-edge / --rays win."""
+(``experiments/tradeoff.py``; figures in the README and docs/benchmarks/tradeoff_*.md).
+Explicit --max-edge / --rays / --final-gather / --spp win."""
 
 from __future__ import annotations
 
@@ -11,18 +12,43 @@ from .._core._errors import DiffradError
 @dataclass(frozen=True)
 class Quality:
     edge_fraction: float  # max edge = scene diagonal / edge_fraction
-    rays: int  # form-factor rays per patch
+    rays: int  # form-factor rays per patch under the preset's final gather (it hides noise)
+    final_gather: int = 0  # gather rays at each eye ray's first diffuse hit (0: the patches)
+    spp: int | None = None  # samples per pixel of the gather (None: the film's)
+    plain_rays: int | None = None  # rays where the patches are seen: no gather, fit (None: rays)
+
+    def rays_for(self, final_gather: int) -> int:
+        """Form-factor rays per patch for an image with (or without) a final gather."""
+        return self.rays if final_gather or self.plain_rays is None else self.plain_rays
+
+    def describe(self) -> str:
+        text = f"diag/{self.edge_fraction:g}, {self.rays} rays"
+        if self.final_gather:
+            text += f", final gather {self.final_gather} at {self.spp or 'the film'} spp"
+            if self.plain_rays is not None:
+                text += f" ({self.plain_rays} rays without)"
+        return text
 
 
-# From experiments/tradeoff.py on the Cornell box (relative MSE against 8192 spp; whole
-# process on 2 shared cores): diag/16 with 128 rays 6.2e-3 in 2.6 s; diag/16 with 1024 rays
-# 1.75e-3 in ~2.1 s (bench_forward); diag/32 with 512 rays 8.9e-4 in 3.8 s and with 2048 rays
-# 4.3e-4 in 13 s. "high" takes 1024 rays at diag/32, between the two, for margin below 1e-3.
+# From experiments/tradeoff.py (docs/benchmarks/tradeoff_cornell_box.md, tradeoff_occlusion.md):
+# whole `diffrad solve` processes, cold form-factor cache, 2 shared cores, relative MSE of the
+# image solve writes against 8192 spp. The front is final gathers: the gather's own noise
+# (~1/(rays x spp)) sets the error, the solution under it hardly matters (on the Cornell box
+# diag/16 with 256 or 1024 form-factor rays under 8 x 8: 7.46e-4 / 7.29e-4, at 64 rays
+# 1.25e-3), while the plain patch view stops near 1.5e-3 at diag/16 however many rays.
+# Presets, each timed against the path tracer at the spp reaching its error, interleaved,
+# medians of 3 (load 3.8-4.1; occlusion in tradeoff_occlusion.md):
+#   draft  1.75 s, 1.76e-3 (path tracer 55 spp: 3.23 s, 1.8x)
+#   medium 1.91 s, 7.46e-4 (132 spp: 6.33 s, 3.3x); occlusion 7.92e-4
+#   high   4.68 s, 2.30e-4 (447 spp: 19.3 s, 4.1x)
+# Without the gather (--final-gather 0, rough or glossy objects under Mitsuba's eye pass, fit)
+# the patches are seen and plain_rays apply: medium diag/16 x 1024 rays 1.75e-3 as before.
 QUALITY = {
-    "draft": Quality(edge_fraction=16.0, rays=128),
-    "medium": Quality(edge_fraction=16.0, rays=1024),  # the defaults
-    "high": Quality(edge_fraction=32.0, rays=1024),
+    "draft": Quality(edge_fraction=8.0, rays=256, final_gather=8, spp=4, plain_rays=512),
+    "medium": Quality(edge_fraction=16.0, rays=256, final_gather=8, spp=8, plain_rays=1024),
+    "high": Quality(edge_fraction=32.0, rays=256, final_gather=16, spp=16, plain_rays=1024),
 }
+DEFAULT_QUALITY = "medium"
 
 
 def quality(name: str) -> Quality:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -17,12 +18,14 @@ from ._common import (
     add_eye_pass_options,
     add_max_bounces,
     add_run_options,
+    apply_gather,
     confirm_overwrite,
     nonneg_int,
     positive_float,
     positive_int,
     write_image,
 )
+from ._presets import QUALITY
 
 
 def add_parser(sub) -> None:
@@ -45,9 +48,18 @@ def add_parser(sub) -> None:
         "--resolution", nargs=2, type=positive_int, metavar=("W", "H"),
         help="film size for --lookat (default: the original film's, else 256 256)",
     )  # fmt: skip
-    p.add_argument("--spp", type=positive_int, metavar="N", help="samples per pixel")
+    p.add_argument(
+        "--spp",
+        type=positive_int,
+        metavar="N",
+        help="samples per pixel (default: the solve's with its final gather, else the film's)",
+    )
     p.add_argument("--flat", action="store_true", help="flat-shaded patches")
-    add_eye_pass_options(p)
+    add_eye_pass_options(
+        p,
+        "the solve's: its final gather and spp, or its --quality preset's when it rendered "
+        "no image",
+    )
     add_max_bounces(p, "an eye ray")
     p.add_argument("--seed", type=nonneg_int, default=0, metavar="S", help="random seed")
     p.add_argument("--overwrite", action="store_true", help="replace an existing FILE.exr")
@@ -64,6 +76,34 @@ def _vector(text: str, name: str) -> list[float]:
     return values
 
 
+def _solve_report(solution: str) -> dict:
+    """The report.json that ``diffrad solve`` wrote beside the solution ({} if none)."""
+    folder = solution if os.path.isdir(solution) else os.path.dirname(solution)
+    try:
+        with open(os.path.join(folder, "report.json")) as fh:
+            report = json.load(fh)
+    except (OSError, ValueError):
+        return {}
+    return report if isinstance(report, dict) else {}
+
+
+def follow_solve(args, patches, report: dict) -> None:
+    """Unless given explicitly, --final-gather (and with a gather, --spp) as the solve rendered
+    its image, or as its --quality preset sets them when it rendered none."""
+    if args.final_gather is not None:
+        return
+    rendered = report.get("render")
+    if isinstance(rendered, dict):
+        gather = int(rendered.get("final_gather") or 0)
+        args.final_gather = gather if args.eye_pass != "mitsuba" else 0
+        if args.final_gather and args.spp is None:
+            args.spp = rendered.get("spp")
+    elif report.get("quality") in QUALITY:
+        apply_gather(args, patches, report["quality"])
+    else:
+        args.final_gather = 0
+
+
 def run(args) -> int:
     if not args.out.lower().endswith(".exr"):
         raise DiffradError(f"--out {args.out}: must end in .exr")
@@ -73,6 +113,7 @@ def run(args) -> int:
     confirm_overwrite([args.out, png], args.overwrite)
     set_variant(args.variant)
     patches, radiosity, scene_path = load_solution(args.solution)
+    follow_solve(args, patches, _solve_report(args.solution))
     original = load_mitsuba(scene_path) if os.path.isfile(scene_path) else None
     if args.lookat:
         origin, target, up = (
@@ -113,5 +154,6 @@ def run(args) -> int:
                    show_progress=not args.quiet)  # fmt: skip
     seconds = time.perf_counter() - t
     write_image(args.out, png, image)
-    print(f"rendered in {seconds:.2f} s: {args.out}, {png}")
+    gather = f" with final gather {args.final_gather}" if args.final_gather else ""
+    print(f"rendered{gather} in {seconds:.2f} s: {args.out}, {png}")
     return 0

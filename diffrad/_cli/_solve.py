@@ -27,6 +27,7 @@ from ._common import (
     add_run_options,
     add_scene_options,
     apply_budget,
+    apply_gather,
     apply_quality,
     confirm_overwrite,
     direct_light,
@@ -110,7 +111,11 @@ def add_parser(sub) -> None:
         help="iterative solver precision (default: float32)",
     )
     p.add_argument(
-        "--spp", type=positive_int, metavar="N", help="samples per pixel (default: the film's)"
+        "--spp",
+        type=positive_int,
+        metavar="N",
+        help="samples per pixel (default: the --quality preset's with its final gather, else "
+        "the film's)",
     )
     p.add_argument(
         "--sensor", type=nonneg_int, default=0, metavar="I", help="sensor index (default: 0)"
@@ -118,7 +123,11 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--flat", action="store_true", help="flat-shaded patches instead of Gouraud (smooth)"
     )
-    add_eye_pass_options(p)
+    add_eye_pass_options(
+        p,
+        "the --quality preset's, where diffrad's eye pass renders: not with --eye-pass "
+        "mitsuba, nor for rough or glossy objects under --eye-pass auto",
+    )
     p.add_argument("--no-render", action="store_true", help="solve only; write no image")
     add_cache_options(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
@@ -154,6 +163,7 @@ def run(args) -> int:
                 f"--sensor {args.sensor}: the scene has {len(scene.sensors)} sensor(s)"
             )
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
+    apply_gather(args, patches, args.quality)  # before the rays: a gather hides their noise
     apply_budget(args, patches)
     patches = direct_light(args, patches, timer, show)
     method, ff_options = form_factor_options(args)
@@ -250,6 +260,7 @@ def run(args) -> int:
         outputs=files,
     )
     report["form_factors"]["cached"] = cached
+    report["quality"] = args.quality  # render's default final gather follows it
     if not args.no_render:
         report["render"] = {k: view[k] for k in ("spp", "smooth", "final_gather", "eye_pass",
                                                  "max_bounces")}  # fmt: skip

@@ -239,13 +239,33 @@ def part_large(out: Path, spp: int) -> list[str]:
         "| shape | mean fitted reflectance (RGB) | true mean (checkerboard) |",
         "|---|---|---|",
     ]
+    # Per patch: the fitted map against the true texture's mean over each patch (diffrad's
+    # own 16-point average of the checkerboard, on the same patches).
+    from diffrad._inverse._unknowns import make_block
+    from diffrad._patches._mesh import make_patches
+    from diffrad._scene._load import load_scene
+
+    truth = make_patches(load_scene(str(true_xml)), max_edge=float(max_edge))
+    fitted = make_patches(load_scene(str(fit_dir / "fitted.xml")), max_edge=float(max_edge))
+    per_patch = []
+    for sid in ("floor", "back"):
+        b_true = make_block(truth, "reflectance", [sid], per_patch=True)
+        b_fit = make_block(fitted, "reflectance", [sid], per_patch=True)
+        err = np.abs(b_fit.mean(fitted.reflectance, fitted) - b_true.mean(truth.reflectance, truth))
+        per_patch.append((sid, np.median(err), np.percentile(err, 90)))
     true_mean = (np.array([0.75, 0.7, 0.6]) + np.array([0.2, 0.25, 0.3])) / 2
     for row in report["shapes"]:
         lines.append(
             f"| {row['shape']} | {', '.join(f'{v:.3f}' for v in row['mean'])} | "
             f"{', '.join(f'{v:.3f}' for v in true_mean)} |"
         )
-    lines.append("")
+    lines += [
+        "",
+        "Per patch, |fitted - true| (the true texture averaged over each patch): "
+        + "; ".join(f"{sid}: median {m:.3f}, 90th percentile {q:.3f}" for sid, m, q in per_patch)
+        + ".",
+        "",
+    ]
     return lines
 
 

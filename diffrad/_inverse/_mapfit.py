@@ -57,8 +57,9 @@ RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for t
 EXPOSURE_MIN = 1e-9
 DEFAULT_SOLVE_TOL = 1e-8  # relative residual of each BiCGSTAB solve (float64)
 DEFAULT_MAX_ITER = 500  # L-BFGS-B iterations of the final fit
-PATH_MAX_ITER = 60  # ... of each fit along the prior-weight path
+PATH_MAX_ITER = 30  # ... of each fit along the prior-weight path
 PATH_STAGES = 9  # prior weights lambda_0 * 10^-k, k < PATH_STAGES
+SMOOTH_START = 1e3  # lambda_0 of a smooth prior, over the curvature-balance weight
 HOLDOUT = 8  # one pixel in HOLDOUT is held out to choose the prior weight
 PROBES = 32
 WINDOW, PLATEAU = 10, 1e-4  # stop when f fell by < 0.01% of itself over 10 iterations
@@ -433,10 +434,11 @@ class _Model:
 
     def path_weights(self, z) -> list[float]:
         """The continuation path of prior weights, from lambda_0 where the prior outweighs
-        the data on every unknown: for smooth maps, the ratio of the data Hessian's to the
-        Laplacian's median diagonal (curvatures balance); for sparse maps, the smallest
-        weight at which all-zero maps are optimal, max_i (-df/dz_i) / a_i (the lasso's
-        lambda_max); the larger of the two where both kinds are fitted."""
+        the data: for smooth maps, SMOOTH_START times the weight at which the Laplacian's
+        median diagonal equals the data Hessian's (curvatures balance on the median unknown;
+        many unknowns are seen by few pixels, so balance there smooths too little to start
+        from); for sparse maps, the smallest weight at which all-zero maps are optimal,
+        max_i (-df/dz_i) / a_i (the lasso's lambda_max); the larger where both are fitted."""
         kinds = np.concatenate(
             [np.full(3 * b.groups, kind) for b, kind in zip(self.blocks, self.kinds, strict=True)]
             + [np.full(int(self.exposure_free.sum()), "none")]
@@ -445,7 +447,8 @@ class _Model:
         if np.any(kinds == "smooth"):
             m = kinds == "smooth"
             h, lap = self.curvature(z)[m], self.prior_diagonal()[m]
-            lam0 = max(lam0, float(np.median(h[h > 0])) / float(np.median(lap[lap > 0])))
+            balance = float(np.median(h[h > 0])) / float(np.median(lap[lap > 0]))
+            lam0 = max(lam0, SMOOTH_START * balance)
         if np.any(kinds == "sparse"):
             m = kinds == "sparse"
             zero = np.where(m, 0.0, z)

@@ -328,11 +328,7 @@ def run(args) -> int:
     for entry in report["parameters"]:
         if entry["quantity"] == "emission":  # the XML's area-light radiance L = E / pi
             entry["radiance"] = [v / math.pi for v in entry["value"]]
-    with open(files["report"], "w") as fh:
-        json.dump(report, fh, indent=2)
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
+    if _write_report(files["report"], report, args.json):
         print(
             f"{result.solver}: {result.status} after {result.iterations} steps, residual RMS "
             f"{result.residual_rms:.3e}, {result.seconds:.2f} s"
@@ -343,6 +339,15 @@ def run(args) -> int:
         for key, path in files.items():
             print(f"  {key:14s} {path}")
     return 0
+
+
+def _write_report(path: str, report: dict, as_json: bool) -> bool:
+    """Write fit.json (and print it with --json); True when a summary is to be printed."""
+    with open(path, "w") as fh:
+        json.dump(report, fh, indent=2)
+    if as_json:
+        print(json.dumps(report, indent=2))
+    return not as_json
 
 
 def _report_head(args, variant, patches, ff, problem) -> dict:
@@ -433,11 +438,7 @@ def _run_maps(args, wanted, scene, patches, ff, problem, targets, mask, files, t
         "timings_s": timer.total(),
         "outputs": {**files, **map_paths},
     }
-    with open(files["report"], "w") as fh:
-        json.dump(report, fh, indent=2)
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
+    if _write_report(files["report"], report, args.json):
         print(
             f"map fit (L-BFGS-B): {result.status} after {result.iterations} iterations, "
             f"{result.solves} solves, relative error {result.relative_error:.3e}, prior "

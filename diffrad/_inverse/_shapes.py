@@ -38,9 +38,9 @@ class ShapeMap:
         )
 
 
-def shape_map(patches: Patches, ids, *, front_only: bool = False) -> ShapeMap:
-    """Map shape ``ids`` (in that order) to their patches; ``front_only`` leaves back sides
-    out (an area emitter emits from its front only)."""
+def shape_lookup(patches: Patches, ids) -> np.ndarray:
+    """(shapes,) the position of each scene shape in ``ids`` (-1: not listed); an unknown
+    or repeated id is an error."""
     ids = tuple(ids)
     known = {sid: k for k, sid in enumerate(patches.shape_ids)}
     for sid in ids:
@@ -52,7 +52,14 @@ def shape_map(patches: Patches, ids, *, front_only: bool = False) -> ShapeMap:
         raise DiffradError(f"shape ids repeated: {', '.join(ids)}")
     lookup = np.full(len(patches.shape_ids), -1, dtype=np.int64)
     lookup[[known[s] for s in ids]] = np.arange(len(ids))
-    param = lookup[patches.shape]
+    return lookup
+
+
+def shape_map(patches: Patches, ids, *, front_only: bool = False) -> ShapeMap:
+    """Map shape ``ids`` (in that order) to their patches; ``front_only`` leaves back sides
+    out (an area emitter emits from its front only)."""
+    ids = tuple(ids)
+    param = shape_lookup(patches, ids)[patches.shape]
     if front_only:
         param = np.where(patches.patch_side > 0, param, -1)
     return ShapeMap(ids, param)

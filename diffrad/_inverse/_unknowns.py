@@ -24,6 +24,7 @@ import trimesh.graph
 
 from .._core._errors import DiffradError
 from .._patches._mesh import Patches
+from ._shapes import shape_lookup
 
 QUANTITIES = ("emission", "reflectance")
 PRIORS = ("auto", "smooth", "sparse", "none")
@@ -88,17 +89,7 @@ def make_block(patches: Patches, quantity: str, ids, *, per_patch: bool) -> Bloc
     if quantity not in QUANTITIES:
         raise DiffradError(f"{quantity!r}: choose one of {', '.join(QUANTITIES)}")
     ids = tuple(ids)
-    known = {sid: k for k, sid in enumerate(patches.shape_ids)}
-    for sid in ids:
-        if sid not in known:
-            raise DiffradError(
-                f"unknown shape id {sid!r}; the scene has: {', '.join(patches.shape_ids)}"
-            )
-    if len(set(ids)) != len(ids):
-        raise DiffradError(f"shape ids repeated: {', '.join(ids)}")
-    lookup = np.full(len(patches.shape_ids), -1, dtype=np.int64)
-    lookup[[known[s] for s in ids]] = np.arange(len(ids))
-    tri_param = lookup[patches.tri_shape]
+    tri_param = shape_lookup(patches, ids)[patches.tri_shape]
     tris = np.flatnonzero(tri_param >= 0)
     front, back = patches.tri_front[tris], patches.tri_back[tris]
     area = patches.area[front]

@@ -307,3 +307,26 @@ def test_warm_start_leaves_no_stale_channel(problem, method):
     assert np.all(warm[:, 1:] == 0.0)
     # both solve the red channel to a residual of 1e-10 of max|E|, times <= 1 / (1 - 0.8)
     np.testing.assert_allclose(warm, cold, rtol=0, atol=1e-9 * cold.max())
+
+
+def test_cli_lbfgs_engine_for_per_shape_values(capsys, tiny, tmp_path):
+    """--solver l-bfgs-b fits per-shape values with the map engine: from a radiosity target
+    with the light 1.5x brighter, the light comes back to the stopping rule's precision."""
+    scene, _ = tiny
+    prob = fit_problem(diffrad.load_scene(str(scene)), max_edge=MAX_EDGE, rays=128)
+    p = prob.patches
+    light = p.shape == p.shape_ids.index("light")
+    brighter = replace(p, emission=np.where(light[:, None], 1.5 * p.emission, p.emission))
+    target = tmp_path / "brighter.exr"
+    write_exr(str(target), _images(prob, brighter)[0].astype(np.float32))
+    out = tmp_path / "fit"
+    code, _, err = _cli(capsys, "fit", scene, "--target", target, "--fit", "emission:light",
+                        "--solver", "l-bfgs-b", "--quiet",
+                        "--max-edge", MAX_EDGE, "--rays", 128, "--out", out)  # fmt: skip
+    assert code == 0, err
+    report = json.loads((out / "fit.json").read_text())
+    got = report["parameters"][0]["value"]
+    want = brighter.emission[light & (p.patch_side > 0)].max(axis=0)
+    # the float32 EXR target (2^-24 relative) and the plateau rule bound the agreement
+    np.testing.assert_allclose(got, want, rtol=1e-4)
+    assert report["iterations"] > 1

@@ -132,8 +132,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--solver",
         default="levenberg-marquardt",
-        choices=SOLVERS,
-        help="optimistix solver (default: levenberg-marquardt)",
+        choices=(*SOLVERS, "l-bfgs-b"),
+        help="optimistix solver, or l-bfgs-b: the matrix-free engine of map fits (adjoint "
+        "gradients, no JAX compilation; chosen for maps and --exposure free whatever this "
+        "says) (default: levenberg-marquardt)",
     )
     p.add_argument(
         "--mask",
@@ -258,7 +260,11 @@ def run(args) -> int:
         xml_check.set_emission(sid, texture="check.exr")
     for sid in wanted["reflectance-map"]:
         xml_check.set_reflectance(sid, texture="check.exr")
-    maps = bool(wanted["emission-map"] or wanted["reflectance-map"]) or args.exposure == "free"
+    maps = (
+        bool(wanted["emission-map"] or wanted["reflectance-map"])
+        or args.exposure == "free"
+        or args.solver == "l-bfgs-b"
+    )
 
     files = {
         "report": os.path.join(out, "fit.json"),

@@ -118,9 +118,9 @@ def test_gradient_matches_finite_differences(problem, exposure):
     )
     masks = [np.ones(c.shape) for c in problem.cameras]
     free = np.full(1, exposure == "free")
-    model = _Model(problem, blocks, targets, masks, free, 1e-13, np.random.default_rng(0))
-    model.kinds = ("sparse", "smooth", "none")
-    model.e_ref = float(p.emission.max())
+    kinds = ("sparse", "smooth", "none")
+    model = _Model(problem, blocks, kinds, targets, masks, free, float(p.emission.max()), 1e-13,
+                   np.random.default_rng(0))  # fmt: skip
     rng = np.random.default_rng(1)
     values = [b.mean(p.emission if b.quantity == "emission" else p.reflectance, p) * 0.8
               for b in blocks]  # fmt: skip
@@ -223,6 +223,12 @@ def test_fitted_xml_carries_the_maps(problem, small, tmp_path):
         want = result.values[k]
         # EXR float32 (relative 2^-24) and the XML's radiance E / pi round trip
         np.testing.assert_allclose(values, want, rtol=1e-6, atol=1e-6 * want.max())
+    # the PLY gives each triangle its own vertices: adjacency by position finds the same
+    # Laplacian as on the original mesh (equal up to float32 vertex rounding in the PLY)
+    b_back = make_block(back, "reflectance", ["red-wall"], per_patch=True)
+    L0 = smoothness_matrix(problem.patches, result.blocks[1]).toarray()
+    L1 = smoothness_matrix(back, b_back).toarray()
+    np.testing.assert_allclose(L1, L0, rtol=0, atol=1e-5 * np.abs(L0).max())
     # map_images renders the fitted values as a solve of the applied patches does: its
     # BiCGSTAB stops at a residual of 1e-8 of max|S|, which the inverse (<= 1 / (1 - 0.8)
     # in the box) spreads to at most 5e-8 of the brightest pixel anywhere; 1e-7 of it here
@@ -260,7 +266,7 @@ def test_cli_map_fit_writes_maps_and_totals(capsys, tiny, tmp_path):
     assert code == 0, err
     report = json.loads((out / "fit.json").read_text())
     assert report["shapes"][0]["shape"] == "light" and len(report["shapes"][0]["power"]) == 3
-    assert report["unknowns"] == 3 * report["shapes"][0]["unknowns"] // 3
+    assert report["unknowns"] == report["shapes"][0]["unknowns"]
     for name in ("light.ply", "light.emission.exr", "light.emission.png"):
         assert (out / "maps" / name).is_file()
     xml = (out / "fitted.xml").read_text()
@@ -278,7 +284,7 @@ def test_cli_map_fit_writes_maps_and_totals(capsys, tiny, tmp_path):
     [
         (["--fit", "emission-map:nosuch"], "nosuch"),
         (["--fit", "emission-map:light", "--prior-weight", "-1"], "--prior-weight"),
-        (["--fit", "emission-map:light", "--fit", "emission:light"], "fitted twice"),
+        (["--fit", "emission-map:light", "--fit", "emission:light"], "value and a map"),
         (["--fit", "colour-map:light"], "emission-map"),
     ],
 )
@@ -330,3 +336,31 @@ def test_cli_lbfgs_engine_for_per_shape_values(capsys, tiny, tmp_path):
     # the float32 EXR target (2^-24 relative) and the plateau rule bound the agreement
     np.testing.assert_allclose(got, want, rtol=1e-4)
     assert report["iterations"] > 1
+
+
+def test_cli_map_fit_refuses_to_overwrite_before_fitting(capsys, tiny, tmp_path):
+    scene, target = tiny
+    out = tmp_path / "fit"
+    (out / "maps").mkdir(parents=True)
+    (out / "maps" / "light.emission.exr").write_text("the user's")
+    code, _, err = _cli(capsys, "fit", scene, "--target", target, "--fit", "emission-map:light",
+                        "--max-edge", MAX_EDGE, "--rays", 64, "--out", out, "--quiet")  # fmt: skip
+    assert code == 2 and "light.emission.exr" in err, err
+    assert (out / "maps" / "light.emission.exr").read_text() == "the user's"
+    assert not (out / "fit.json").exists()  # refused before any work
+
+
+def test_cli_map_fit_refuses_a_shape_with_another_texture(capsys, tiny, tmp_path):
+    scene, target = tiny
+    xml = open(scene).read()
+    xml = xml.replace(
+        '<rgb name="reflectance" value="0.570068, 0.0430135, 0.0443706"/>',
+        '<texture type="checkerboard" name="reflectance"/>',
+    )
+    assert "checkerboard" in xml
+    textured = tmp_path / "textured.xml"
+    textured.write_text(xml)
+    code, _, err = _cli(capsys, "fit", textured, "--target", target, "--fit",
+                        "emission-map:red-wall", "--max-edge", MAX_EDGE, "--rays", 64, "--out",
+                        tmp_path / "x", "--quiet")  # fmt: skip
+    assert code == 2 and "red-wall" in err and "checkerboard" in err, err

@@ -51,6 +51,7 @@ from ._fitted_xml import FittedScene
 from ._presets import quality
 
 QUANTITIES = ("emission", "reflectance", "emission-map", "reflectance-map")
+MAP_CHECK = "diffrad-map-check.exr"  # the texture a map puts in place, in the early XML check
 
 
 def nonnegative_float(text: str) -> float:
@@ -256,10 +257,22 @@ def run(args) -> int:
         xml_check.set_emission(sid, (1.0, 1.0, 1.0))
     for sid in wanted["reflectance"]:
         xml_check.set_reflectance(sid, (0.5, 0.5, 0.5))
+    for quantity in ("emission", "reflectance"):
+        twice = sorted(set(wanted[quantity]) & set(wanted[f"{quantity}-map"]))
+        if twice:
+            raise DiffradError(
+                f"--fit: the {quantity} of {', '.join(twice)} is asked for as a value and a map"
+            )
+    mapped = wanted["emission-map"] + wanted["reflectance-map"]
+    for sid in mapped:
+        if sid in (os.curdir, os.pardir) or os.sep in sid or (os.altsep and os.altsep in sid):
+            raise DiffradError(f"--fit ...-map:{sid}: a mapped shape's id names its files")
     for sid in wanted["emission-map"]:
-        xml_check.set_emission(sid, texture="check.exr")
+        xml_check.set_emission(sid, texture=MAP_CHECK)
     for sid in wanted["reflectance-map"]:
-        xml_check.set_reflectance(sid, texture="check.exr")
+        xml_check.set_reflectance(sid, texture=MAP_CHECK)
+    for sid in dict.fromkeys(mapped):
+        xml_check.check_textures(sid, MAP_CHECK)
     maps = (
         bool(wanted["emission-map"] or wanted["reflectance-map"])
         or args.exposure == "free"
@@ -273,7 +286,10 @@ def run(args) -> int:
     }
     for k in range(len(sensors)):
         files.update(_image_names(out, k, len(sensors)))
-    confirm_overwrite(list(files.values()), args.overwrite)
+    confirm_overwrite(
+        list(files.values()) + map_files(out, wanted["emission-map"], wanted["reflectance-map"]),
+        args.overwrite,
+    )
 
     show = not args.quiet
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
@@ -406,7 +422,6 @@ def _run_maps(args, wanted, scene, patches, ff, problem, targets, mask, files, t
         seed=args.seed,
         show_progress=show,
     )
-    confirm_overwrite(map_files(out, result), args.overwrite)
     radiosity, images = timer.stage("render", map_images, problem, result)
     os.makedirs(out, exist_ok=True)
     errors = _write_images(out, images, targets)
@@ -434,7 +449,12 @@ def _run_maps(args, wanted, scene, patches, ff, problem, targets, mask, files, t
                     "quantity": b.quantity,
                     "value": list(map(float, x[k])),
                     "uncertainty": list(map(float, sigma[k])),
-                }  # fmt: skip
+                }
+                | (
+                    {"radiance": [float(v) / math.pi for v in x[k]]}
+                    if b.quantity == "emission"
+                    else {}
+                )  # fmt: skip
                 for k, sid in enumerate(b.shape_ids)
             )
     report = {

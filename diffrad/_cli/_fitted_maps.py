@@ -90,16 +90,15 @@ def _plot(path: str, patches: Patches, tris: np.ndarray, values, title: str, uni
     plt.close(fig)
 
 
-def map_files(out: str, result: MapFitResult) -> list[str]:
-    """The paths ``write_maps`` will write, for the overwrite check."""
+def map_files(out: str, emission_maps, reflectance_maps) -> list[str]:
+    """The paths ``write_maps`` will write for these mapped shapes (the overwrite check)."""
     paths = []
-    for b in result.blocks:
-        if b.per_patch:
-            for sid in b.shape_ids:
-                stem = os.path.join(out, "maps", f"{sid}.{b.quantity}")
-                paths += [os.path.join(out, "maps", f"{sid}.ply"), f"{stem}.exr", f"{stem}.png"]
-                paths.append(f"{stem}.sigma.exr")
-    return paths
+    for quantity, ids in (("emission", emission_maps), ("reflectance", reflectance_maps)):
+        for sid in ids:
+            stem = os.path.join(out, "maps", f"{sid}.{quantity}")
+            paths += [os.path.join(out, "maps", f"{sid}.ply"), f"{stem}.exr", f"{stem}.png"]
+            paths.append(f"{stem}.sigma.exr")
+    return list(dict.fromkeys(paths))
 
 
 def write_maps(out: str, patches: Patches, result: MapFitResult, xml: FittedScene) -> dict:

@@ -97,6 +97,24 @@ class FittedScene:
         shape.insert(1, ET.Element("boolean", {"name": "face_normals", "value": "true"}))
         self.generated.add(filename)
 
+    def check_textures(self, sid: str, keep: str) -> None:
+        """A mapped shape gets new texture coordinates (its map's atlas), so any texture on it
+        other than its maps' (file ``keep``) — a bitmap reflectance, a bump or normal map, a
+        textured radiance — would be read at the wrong places: refuse it, naming the shape."""
+        shape = self._shape(sid)
+        by_id = {e.get("id"): e for e in self.root if e.tag == "bsdf" and e.get("id")}
+        parts = [c for c in shape if c.tag in ("bsdf", "emitter")]
+        parts += [by_id[r.get("id")] for r in shape if r.tag == "ref" and r.get("id") in by_id]
+        for part in parts:
+            for tex in part.iter("texture"):
+                name = tex.find("string[@name='filename']")
+                if name is None or name.get("value") != keep:
+                    raise DiffradError(
+                        f"shape {sid!r} keeps a {tex.get('type')} texture ({tex.get('name')!r}) "
+                        "that a map's new texture coordinates would misplace: fit a map of "
+                        "that quantity too, or no map of this shape"
+                    )
+
     def set_emission(self, sid: str, radiance=None, *, texture: str | None = None) -> None:
         shape = self._shape(sid)
         emitters = [c for c in shape if c.tag == "emitter"]

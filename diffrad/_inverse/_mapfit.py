@@ -180,14 +180,15 @@ class _Model:
     """The objective and its adjoint gradient over the variables z (blocks' values, emission
     divided by ``e_ref``, then the free exposures)."""
 
-    def __init__(self, problem, blocks, targets, masks, exposure_free, solve_tol, rng):
+    def __init__(self, problem, blocks, kinds, targets, masks, exposure_free, e_ref, solve_tol,
+                 rng):  # fmt: skip
         patches = problem.patches
         self.patches, self.blocks = patches, blocks
         self.op = RadiosityOperator(problem.form_factors, precision="float64")
         self.solve_tol = solve_tol
         self.H = patches.irradiance if patches.irradiance is not None else np.zeros((patches.n, 3))
         self.data = []  # per target: (P (pixels, n) scaled by sqrt(w), bg, t, train mask)
-        norm = 0.0
+        norm = norm_train = 0.0
         for cam, t, m in zip(problem.cameras, targets, masks, strict=True):
             w = m.ravel()
             sel = np.flatnonzero(w > 0)
@@ -211,14 +212,21 @@ class _Model:
             train = rng.integers(0, HOLDOUT, len(sel)) != 0
             self.data.append((P, bg, tk, train))
             norm += float(np.sum(tk * tk))
-        if not norm > 0:
-            raise DiffradError("the targets are black where the mask selects pixels")
+            norm_train += float(np.sum(tk[train] ** 2))
+        if not norm_train > 0 or norm_train == norm:
+            raise DiffradError(
+                "the targets are black where the mask selects pixels, or too few pixels are "
+                f"selected to hold one in {HOLDOUT} out"
+            )
         self.norm = norm
+        # Each subset's data term is relative to its own targets, so that a prior weight
+        # chosen on the training pixels means the same on all of them.
+        self.norms = {"all": norm, "train": norm_train}
         self.exposure_free = exposure_free
         self.sizes = [3 * b.groups for b in blocks]
-        self.e_ref = 1.0
+        self.e_ref = e_ref  # emission's unit in the variables z
         self.laplacians = [smoothness_matrix(patches, b) for b in blocks]
-        self.kinds = tuple("none" for _ in blocks)  # the prior on each block (fit_maps)
+        self.kinds = tuple(kinds)  # the prior on each block: "smooth", "sparse" or "none"
         self.B = self.y = None  # the last solution and adjoint: the next solves' start
         self.solves = 0
         self.evaluations = 0
@@ -342,7 +350,8 @@ class _Model:
             loss += 0.5 * float(np.sum(r * r))
             g += sk * P.rmatmul(r)
             ds[k] = float(np.sum(r * base))
-        loss, g, ds = loss / self.norm, g / self.norm, ds / self.norm
+        norm = self.norms[subset]
+        loss, g, ds = loss / norm, g / norm, ds / norm
         y = self._solve(g, rho, transpose=True, x0=self.y)
         self.y = y
         grad_E, grad_rho = y, y * (self.op.to_numpy(self.op.F(self.op.vector(B))) + self.H)
@@ -522,11 +531,11 @@ def fit_maps(
     if not isinstance(problem, FitProblem):
         raise DiffradError("fit_maps: the first argument must be a FitProblem")
     if prior not in PRIORS:
-        raise DiffradError(f"--prior {prior!r}: choose one of {', '.join(PRIORS)}")
+        raise DiffradError(f"prior {prior!r}: choose one of {', '.join(PRIORS)}")
     if exposure not in EXPOSURES:
-        raise DiffradError(f"--exposure {exposure!r}: choose one of {', '.join(EXPOSURES)}")
+        raise DiffradError(f"exposure {exposure!r}: choose one of {', '.join(EXPOSURES)}")
     if prior_weight is not None and not (prior_weight >= 0 and math.isfinite(prior_weight)):
-        raise DiffradError(f"--prior-weight {prior_weight}: must be a finite number >= 0")
+        raise DiffradError(f"prior_weight {prior_weight}: must be a finite number >= 0")
     if not (isinstance(max_iter, int) and max_iter > 0):
         raise DiffradError(f"max_iter {max_iter}: must be a positive integer")
     patches = problem.patches
@@ -571,7 +580,6 @@ def fit_maps(
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    model = _Model(problem, blocks, targets, masks, exposure_free, solve_tol, rng)
     initial = []
     for b in blocks:
         values = patches.emission if b.quantity == "emission" else patches.reflectance
@@ -587,12 +595,18 @@ def fit_maps(
         elif np.any(x < 0):
             raise DiffradError("initial emission must be >= 0")
         initial.append(x)
-    model.e_ref = _emission_scale(
+    e_ref = _emission_scale(
         problem, [x for b, x in zip(blocks, initial, strict=True) if b.quantity == "emission"]
     )
+    kinds = tuple(prior_kind(b, prior) for b in blocks)
+    model = _Model(problem, blocks, kinds, targets, masks, exposure_free, e_ref, solve_tol, rng)
     z = model.join(initial, np.ones(k_targets))
-
-    model.kinds = tuple(prior_kind(b, prior) for b in blocks)
+    for b, kind, lap in zip(blocks, kinds, model.laplacians, strict=True):
+        if kind == "smooth" and lap.nnz == 0:
+            notes.append(
+                f"{b.label} of {', '.join(b.shape_ids)}: no two of its triangles share an edge, "
+                "so the smooth prior has nothing to act on"
+            )
     has_prior = any(k != "none" for k in model.kinds)
     path: list[dict] = []
     chosen = prior_weight is None and has_prior
@@ -603,13 +617,13 @@ def fit_maps(
     else:  # hold-out validation along a continuation path, warm-started
         fits, rises, best = [], 0, math.inf
         for lam in model.path_weights(z):
-            z, _, nit, _ = model.minimise(
+            z, stage, nit, _ = model.minimise(
                 z, lam, "train", PATH_MAX_ITER, f"prior {lam:.1e}", show_progress
             )
             values, s = model.split(z)
             train, held, _, se = model.errors(model.solution(values)[2], s)
             path.append({"weight": lam, "train_error": train, "holdout_error": held,
-                         "holdout_se": se, "iterations": nit})  # fmt: skip
+                         "holdout_se": se, "iterations": nit, "status": stage})  # fmt: skip
             fits.append(z.copy())
             rises = 0 if held < best else rises + 1
             best = min(best, held)
@@ -622,6 +636,12 @@ def fit_maps(
         limit = path[k_best]["holdout_error"] + path[k_best]["holdout_se"]
         k = next(i for i, p in enumerate(path) if p["holdout_error"] <= limit)
         weight, z = path[k]["weight"], fits[k]
+        if any(p["status"] != "converged" for p in path[: k + 1]):
+            notes.append(
+                f"fits along the prior-weight path stop after {PATH_MAX_ITER} iterations; "
+                "some did not converge, so the held-out errors that chose the weight are "
+                "of unconverged fits"
+            )
 
     z, status, nit, history = model.minimise(z, weight, "all", max_iter, "fit", show_progress)
     values, s = model.split(z)

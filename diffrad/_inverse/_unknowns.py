@@ -128,15 +128,22 @@ def smoothness_matrix(patches: Patches, block: Block) -> sp.csr_matrix:
     g = block.groups
     if not block.per_patch or g < 2:
         return sp.csr_matrix((g, g))
-    faces = patches.faces[block.group_tri]
+    # Adjacency by position, not by vertex index: meshes split their vertices at uv and
+    # normal seams (and a fitted.xml PLY gives every triangle its own three).
+    v = patches.vertices
+    tol = 1e-9 * float(np.ptp(v, axis=0).max() or 1.0)
+    _, merged = np.unique(np.round(v / tol), axis=0, return_inverse=True)
+    faces = merged.reshape(-1)[patches.faces[block.group_tri]]
     pairs, edges = trimesh.graph.face_adjacency(faces=faces, return_edges=True)
     if len(pairs) == 0:
         return sp.csr_matrix((g, g))
     same = block.group_shape[pairs[:, 0]] == block.group_shape[pairs[:, 1]]
     pairs, edges = pairs[same], edges[same]
-    v = patches.vertices
-    length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
-    c = v[faces].mean(axis=1)
+    first = np.zeros(merged.max() + 1, dtype=np.int64)
+    first[merged.reshape(-1)] = np.arange(len(v))  # a position of each merged vertex
+    ends = v[first[edges]]
+    length = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1)
+    c = v[patches.faces[block.group_tri]].mean(axis=1)
     dist = np.linalg.norm(c[pairs[:, 0]] - c[pairs[:, 1]], axis=1)
     w = length / np.maximum(dist, np.finfo(float).tiny)
     i, j = pairs[:, 0], pairs[:, 1]

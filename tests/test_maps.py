@@ -364,3 +364,26 @@ def test_cli_map_fit_refuses_a_shape_with_another_texture(capsys, tiny, tmp_path
                         "emission-map:red-wall", "--max-edge", MAX_EDGE, "--rays", 64, "--out",
                         tmp_path / "x", "--quiet")  # fmt: skip
     assert code == 2 and "red-wall" in err and "checkerboard" in err, err
+
+
+def test_conditional_sigma_matches_a_brute_force_jacobian(problem):
+    """Per-shape emission is linear in E: J's columns are the images of unit emission, so
+    s / sqrt((J^T J)_ii) is computable exactly and the probe estimate must agree with it."""
+    p = problem.patches
+    targets = _images(problem, p)
+    rng = np.random.default_rng(5)
+    noisy = [t + 0.01 * t.mean() * rng.normal(size=t.shape) for t in targets]
+    result = fit_maps(problem, noisy, emission=["light"])
+    light = (p.shape == p.shape_ids.index("light")) & (p.patch_side > 0)
+    columns = []
+    for c in range(3):
+        unit = np.zeros((p.n, 3))
+        unit[light, c] = 1.0
+        columns.append(_images(problem, replace(p, emission=unit))[0].ravel())
+    J = np.stack(columns, axis=1)  # the images are linear in E (fixed reflectance, no H)
+    r = _images(problem, result.apply(p))[0].ravel() - noisy[0].ravel()
+    s2 = float(r @ r) / (r.size - 3)
+    want = np.sqrt(s2 / (J * J).sum(axis=0))
+    # 32 probes estimate (J^T J)_ii with relative error sqrt(2 / 32) = 25% (1 sigma), so
+    # sigma to ~12.5%; 3 sigma of that is 38%
+    np.testing.assert_allclose(result.uncertainty[0][0], want, rtol=0.38)

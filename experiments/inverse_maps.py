@@ -6,7 +6,7 @@ scene on a view that was not fitted, and time a large reflectance map.
 panels: scenes/panel_room.xml, whose ceiling is one emitter of 4 x 4 panels (7 lit). Two
   path-traced targets of the room's sensors (neither sees the ceiling; the second is scaled
   by 0.5, an unknown exposure), a start scene whose ceiling glows uniformly, and
-  `diffrad fit --fit emission-map:ceiling --exposure free` as a whole process. Per panel:
+  `diffrad fit --fit emission-map:ceiling --exposure free [--rays N]` as a whole process. Per panel:
   fitted power (sum E A over the panel's patches of fitted.xml, loaded back by diffrad)
   against the truth. Held-back view: fitted.xml and the true scene path-traced from a third
   camera at the same spp, each scored against a 16x-spp reference of the true scene.
@@ -89,7 +89,7 @@ def panel_powers(xml: str, max_edge: float) -> np.ndarray:
     return out
 
 
-def part_panels(out: Path, spp: int) -> list[str]:
+def part_panels(out: Path, spp: int, rays: int) -> list[str]:
     scene = mi.load_file(str(PANEL_SCENE), optimize=False)
     targets = []
     for k in range(2):
@@ -112,7 +112,8 @@ def part_panels(out: Path, spp: int) -> list[str]:
     fit_dir = out / "panel_fit"
     argv = [EXE, "fit", str(start_xml), "--target", targets[0], "--target", targets[1],
             "--fit", "emission-map:ceiling", "--exposure", "free", "--max-edge", str(MAX_EDGE),
-            "--out", str(fit_dir), "--overwrite", "--quiet", "--no-cache"]  # fmt: skip
+            "--rays", str(rays), "--out", str(fit_dir), "--overwrite", "--quiet",
+            "--no-cache"]  # fmt: skip
     wall = run(argv)
     report = json.loads((fit_dir / "fit.json").read_text())
     fitted = panel_powers(str(fit_dir / "fitted.xml"), MAX_EDGE)
@@ -274,13 +275,14 @@ def main() -> int:
     ap.add_argument("--out", default="out/inverse_maps")
     ap.add_argument("--spp", type=int, default=256)
     ap.add_argument("--part", choices=("panels", "large", "all"), default="all")
+    ap.add_argument("--rays", type=int, default=1024, help="form-factor rays of the panel fit")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     set_variant("llvm_ad_rgb")
     lines = ["# Maps as unknowns (issue 15)", ""]
     if args.part in ("panels", "all"):
-        lines += part_panels(out, args.spp)
+        lines += part_panels(out, args.spp, args.rays)
     if args.part in ("large", "all"):
         lines += part_large(out, args.spp)
     text = "\n".join(lines)

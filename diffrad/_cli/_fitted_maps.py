@@ -77,14 +77,23 @@ def _plot(path: str, patches: Patches, tris: np.ndarray, values, title: str, uni
     centre = v.mean(axis=0)
     _, _, axes = np.linalg.svd(v - centre, full_matrices=False)
     xy = (v - centre) @ axes[:2].T
+    # The principal axes of a square are any two: turn the plot to the smallest bounding box
+    # (1-degree steps), so that a rectangle's sides run along x and y.
+    hull = xy[np.unique(np.round(xy, 9), axis=0, return_index=True)[1]]
+    turns = np.deg2rad(np.arange(90.0))
+    c, s_ = np.cos(turns), np.sin(turns)
+    x = hull[:, :1] * c - hull[:, 1:] * s_  # (points, angles)
+    y = hull[:, :1] * s_ + hull[:, 1:] * c
+    a = turns[np.argmin(np.ptp(x, axis=0) * np.ptp(y, axis=0))]
+    xy = xy @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
     tri = Triangulation(xy[:, 0], xy[:, 1], np.arange(len(v)).reshape(-1, 3))
     fig, ax = plt.subplots(figsize=(6, 5))
     art = ax.tripcolor(tri, facecolors=values @ LUMINANCE, cmap="inferno", shading="flat")
     fig.colorbar(art, ax=ax, label=unit)
     ax.set_aspect("equal")
     ax.set_title(title)
-    ax.set_xlabel("m (principal axis 1)")
-    ax.set_ylabel("m (principal axis 2)")
+    ax.set_xlabel("m (in the shape's plane of best fit)")
+    ax.set_ylabel("m")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

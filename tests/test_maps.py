@@ -267,7 +267,12 @@ def test_cli_map_fit_writes_maps_and_totals(capsys, tiny, tmp_path):
     report = json.loads((out / "fit.json").read_text())
     assert report["shapes"][0]["shape"] == "light" and len(report["shapes"][0]["power"]) == 3
     assert report["unknowns"] == report["shapes"][0]["unknowns"]
-    for name in ("light.ply", "light.emission.exr", "light.emission.png"):
+    for name in (
+        "light.ply",
+        "light.emission.exr",
+        "light.emission.png",
+        "light.emission.sigma.png",
+    ):
         assert (out / "maps" / name).is_file()
     xml = (out / "fitted.xml").read_text()
     assert re.search(r'<shape type="ply" id="light">', xml)

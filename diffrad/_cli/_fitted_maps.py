@@ -5,7 +5,7 @@ fitted scene directly), and a picture of the map and of its uncertainty.
     DIR/maps/ID.ply                        the shape's triangles, uv at their texels
     DIR/maps/ID.QUANTITY.exr               the map (emission: radiance L = E / pi)
     DIR/maps/ID.QUANTITY.png               the map's luminance over the shape, plotted
-    DIR/maps/ID.QUANTITY.sigma.exr         its conditional 1-sigma error (same units)
+    DIR/maps/ID.QUANTITY.sigma.{exr,png}   its conditional 1-sigma error (same units)
 """
 
 from __future__ import annotations
@@ -106,7 +106,7 @@ def map_files(out: str, emission_maps, reflectance_maps) -> list[str]:
         for sid in ids:
             stem = os.path.join(out, "maps", f"{sid}.{quantity}")
             paths += [os.path.join(out, "maps", f"{sid}.ply"), f"{stem}.exr", f"{stem}.png"]
-            paths.append(f"{stem}.sigma.exr")
+            paths += [f"{stem}.sigma.exr", f"{stem}.sigma.png"]
     return list(dict.fromkeys(paths))
 
 
@@ -134,6 +134,9 @@ def write_maps(out: str, patches: Patches, result: MapFitResult, xml: FittedScen
             io.write_exr(f"{stem}.sigma.exr", atlas_image(sigma[g] * scale).astype(np.float32))
             unit = "radiance L (W/m²/sr)" if emission else "reflectance"
             _plot(f"{stem}.png", patches, tris, x[g] * scale, f"{sid}: fitted {b.quantity}", unit)
+            seen = np.where(np.isfinite(sigma[g]), sigma[g], np.nan) * scale  # unseen: blank
+            _plot(f"{stem}.sigma.png", patches, tris, seen,
+                  f"{sid}: conditional 1-sigma of the {b.quantity}", unit)  # fmt: skip
             rel = os.path.join("maps", f"{sid}.{b.quantity}.exr")
             if emission:
                 xml.set_emission(sid, texture=rel)
@@ -142,4 +145,5 @@ def write_maps(out: str, patches: Patches, result: MapFitResult, xml: FittedScen
             written[f"{sid}.{b.quantity}"] = f"{stem}.exr"
             written[f"{sid}.{b.quantity}.png"] = f"{stem}.png"
             written[f"{sid}.{b.quantity}.sigma"] = f"{stem}.sigma.exr"
+            written[f"{sid}.{b.quantity}.sigma.png"] = f"{stem}.sigma.png"
     return written

@@ -51,7 +51,7 @@ from .._core._progress import progress
 from .._patches._mesh import Patches
 from .._solvers._operator import RadiosityOperator
 from ._fit import FitProblem, _check_masks, _check_targets
-from ._unknowns import PRIORS, Block, make_block, prior_kind, smoothness_matrix
+from ._unknowns import PRIORS, Block, apply_blocks, make_block, prior_kind, smoothness_matrix
 
 RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for the solve
 EXPOSURE_MIN = 1e-9
@@ -96,12 +96,7 @@ class MapFitResult:
 
     def apply(self, patches: Patches) -> Patches:
         """``patches`` with the fitted emission and reflectance."""
-        E, rho = patches.emission, patches.reflectance
-        for b, x in zip(self.blocks, self.values, strict=True):
-            if b.quantity == "emission":
-                E = b.scatter(E, x)
-            else:
-                rho = b.scatter(rho, x)
+        E, rho = apply_blocks(patches, self.blocks, self.values)
         return replace(patches, emission=E, reflectance=rho)
 
     def shape_totals(self, patches: Patches) -> list[dict]:
@@ -260,15 +255,6 @@ class _Model:
         hi.append(np.full(ne, np.inf))
         return scipy.optimize.Bounds(np.concatenate(lo), np.concatenate(hi))
 
-    def patch_values(self, values):
-        E, rho = self.patches.emission, self.patches.reflectance
-        for b, x in zip(self.blocks, values, strict=True):
-            if b.quantity == "emission":
-                E = b.scatter(E, x)
-            else:
-                rho = b.scatter(rho, x)
-        return E, rho
-
     # -- solves -------------------------------------------------------------------------
 
     def _solve(self, rhs, rho, *, transpose=False, batch=1, x0=None):
@@ -291,9 +277,16 @@ class _Model:
         return np.asarray(x.numpy(), dtype=np.float64).T.reshape(rhs.shape)
 
     def solution(self, values):
-        E, rho = self.patch_values(values)
+        E, rho = apply_blocks(self.patches, self.blocks, values)
         B = self._solve(E + rho * self.H, rho, x0=self.B)
         return E, rho, B
+
+    def _reflected(self, B):
+        """F B + H, what d rho multiplies in the tangent source (None without a fitted
+        reflectance: one sparse product per evaluation saved)."""
+        if not any(b.quantity == "reflectance" for b in self.blocks):
+            return None
+        return self.op.to_numpy(self.op.F(self.op.vector(B))) + self.H
 
     # -- objective ----------------------------------------------------------------------
 
@@ -354,13 +347,13 @@ class _Model:
         loss, g, ds = loss / norm, g / norm, ds / norm
         y = self._solve(g, rho, transpose=True, x0=self.y)
         self.y = y
-        grad_E, grad_rho = y, y * (self.op.to_numpy(self.op.F(self.op.vector(B))) + self.H)
+        fb = self._reflected(B)
         parts = []
         for b in self.blocks:
             if b.quantity == "emission":
-                parts.append((b.gather(grad_E) * self.e_ref).ravel())
+                parts.append((b.gather(y) * self.e_ref).ravel())
             else:
-                parts.append(b.gather(grad_rho).ravel())
+                parts.append(b.gather(y * fb).ravel())
         grad = np.concatenate(parts + [ds[self.exposure_free]])
         if weight > 0:
             rv, rg = self.prior(z)
@@ -388,9 +381,7 @@ class _Model:
             history.append(float(intermediate_result.fun))
             bar.update(1)
             bar.set_postfix_str(f"f {history[-1]:.3e}", refresh=False)
-            if len(history) > WINDOW and history[-WINDOW - 1] - history[-1] <= PLATEAU * abs(
-                history[-1]
-            ):
+            if _plateau(history):
                 raise StopIteration
 
         res = scipy.optimize.minimize(
@@ -403,13 +394,11 @@ class _Model:
             options={"maxiter": max_iter, "ftol": 0.0, "gtol": 1e-12, "maxcor": 20},
         )
         bar.close()
-        plateau = len(history) > WINDOW and history[-WINDOW - 1] - history[-1] <= PLATEAU * abs(
-            history[-1]
-        )
+        plateau = _plateau(history)
         # A line search that can no longer descend ("ABNORMAL") once the images match to
         # the solves' precision (relative error sqrt(2 f) <= 100 tol) has converged too.
-        floor = math.sqrt(2.0 * max(float(res.fun), 0.0)) <= 100.0 * self.solve_tol
-        status = "converged" if (res.success or plateau or floor) else (
+        precise = math.sqrt(2.0 * max(float(res.fun), 0.0)) <= 100.0 * self.solve_tol
+        status = "converged" if (res.success or plateau or precise) else (
             "max_iter" if res.nit >= max_iter else str(res.message)
         )  # fmt: skip
         return res.x / d, status, int(res.nit), history
@@ -427,16 +416,13 @@ class _Model:
             u = rng.choice([-1.0, 1.0], size=(len(t), PROBES * 3))  # (pixel, probe x RGB)
             g += sk * P.rmatmul(u)
         g = g.reshape(-1, PROBES, 3).transpose(1, 0, 2)
-        y = self._solve(g, rho, transpose=True, batch=PROBES)
-        need_fb = any(b.quantity == "reflectance" for b in self.blocks)
-        fb = self.op.to_numpy(self.op.F(self.op.vector(B))) + self.H if need_fb else None
+        y = self._solve(g, rho, transpose=True, batch=PROBES)  # (PROBES, n, 3)
+        fb = self._reflected(B)
         parts = []
         for b in self.blocks:
-            if b.quantity == "emission":
-                jt = np.stack([b.gather(yk) for yk in y]) * self.e_ref
-            else:
-                jt = np.stack([b.gather(yk * fb) for yk in y])
-            parts.append((jt**2).mean(0).ravel())
+            v = y * self.e_ref if b.quantity == "emission" else y * fb
+            jt = b.gather(v.transpose(1, 0, 2).reshape(self.patches.n, -1))  # (G, PROBES x 3)
+            parts.append((jt.reshape(b.groups, PROBES, 3) ** 2).mean(axis=1).ravel())
         base = [float(np.sum((P @ B + bg) ** 2)) for (P, bg, _, _) in self.data]
         parts.append(np.asarray(base)[self.exposure_free])
         return np.concatenate(parts) / self.norm
@@ -491,6 +477,13 @@ class _Model:
         with np.errstate(divide="ignore"):
             sigma_z = np.where(h > 0, np.sqrt(s2 / np.where(h > 0, h, 1.0)), np.inf)
         return self.split(sigma_z)[0]
+
+
+def _plateau(history: list[float]) -> bool:
+    """The objective fell by no more than PLATEAU of itself over the last WINDOW iterations."""
+    return len(history) > WINDOW and history[-WINDOW - 1] - history[-1] <= PLATEAU * abs(
+        history[-1]
+    )
 
 
 def _emission_scale(problem: FitProblem, values) -> float:

@@ -70,18 +70,29 @@ class Block:
         return out
 
     def gather(self, patch_values: np.ndarray) -> np.ndarray:
-        """(G, 3) sum over each group's patches of (n, 3) ``patch_values`` (the adjoint of
-        ``scatter``)."""
-        g, v = self.entry_group, patch_values[self.entry_patch]
-        return np.stack([np.bincount(g, v[:, c], self.groups) for c in range(3)], axis=1)
+        """(G, C) sum over each group's patches of (n, C) ``patch_values`` (the adjoint of
+        ``scatter``; C = 3, or 3 per probe for many vectors at once)."""
+        n = patch_values.shape[0]
+        ones = np.ones(len(self.entry_patch))
+        G = sp.csr_matrix((ones, (self.entry_group, self.entry_patch)), shape=(self.groups, n))
+        return np.asarray(G @ patch_values)
 
     def mean(self, patch_values: np.ndarray, patches: Patches) -> np.ndarray:
         """(G, 3) area-weighted mean over each group's patches."""
-        w = patches.area[self.entry_patch]
-        v = patch_values[self.entry_patch] * w[:, None]
-        total = np.bincount(self.entry_group, w, self.groups)
-        s = np.stack([np.bincount(self.entry_group, v[:, c], self.groups) for c in range(3)], 1)
-        return s / np.maximum(total, np.finfo(float).tiny)[:, None]
+        w = patches.area[:, None]
+        total = self.gather(w)
+        return self.gather(patch_values * w) / np.maximum(total, np.finfo(float).tiny)
+
+
+def apply_blocks(patches: Patches, blocks, values) -> tuple[np.ndarray, np.ndarray]:
+    """(E, rho) of ``patches`` with each block's group values (G, 3) put on its patches."""
+    E, rho = patches.emission, patches.reflectance
+    for b, x in zip(blocks, values, strict=True):
+        if b.quantity == "emission":
+            E = b.scatter(E, x)
+        else:
+            rho = b.scatter(rho, x)
+    return E, rho
 
 
 def make_block(patches: Patches, quantity: str, ids, *, per_patch: bool) -> Block:

@@ -147,6 +147,15 @@ class _Target:
         return self.since >= PATIENCE
 
 
+def start_from(op, x0, scale: np.ndarray, batch: int):
+    """The start x0 of a warm-started solve, with the systems whose right-hand side is 0
+    (``scale``: (batch, channels) max|rhs|) set to 0: their solution, which a stopping rule
+    relative to max|rhs| = 0 cannot check."""
+    vec = _Vectors(op, batch)
+    keep = vec.expand(vec.upload((np.asarray(scale) > 0).astype(np.float64)))
+    return op.Value(dr.detach(x0)) * op.Value(keep)
+
+
 def _div(a, b):
     """a / b, 0 where b = 0 (a converged or broken-down system)."""
     return dr.select(b != 0, a / b, 0)
@@ -309,9 +318,7 @@ def krylov(
         a = dr.gather(op.Float, op.Float(np.asarray(area, dtype=np.float64)), vec.index % op.n)
         w = dr.select(rho_w > 0, a / rho_w, 0.0)  # rho = 0: eliminated (module docstring)
         dr.eval(w)
-    x = VX(b if x0 is None else dr.detach(x0))
-    if x0 is not None:  # a system whose right-hand side is 0 has x = 0, whatever the start
-        x = x * VX(vex.expand(vex.upload((scale > 0).astype(np.float64))))
+    x = VX(b) if x0 is None else start_from(exact, x0, scale, batch)
 
     history: list[float] = []
     iterations = products = checks = 0

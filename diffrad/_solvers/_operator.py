@@ -27,7 +27,7 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._formfactors._matrix import FormFactors
-from ._krylov import krylov
+from ._krylov import krylov, start_from
 
 PRECISIONS = ("float32", "float64")
 DEFAULT_TOL = {"float32": 1e-6, "float64": 1e-12}  # of the tangent and adjoint solves
@@ -288,9 +288,6 @@ class RadiosityOperator:
         def measure(change) -> float:
             return float(np.max(self._max_abs(change, batch) * inv))
 
-        start = self.Value(rhs if x0 is None else dr.detach(x0))
-        if x0 is not None and not np.all(active):  # x = 0 where the right-hand side is 0
-            keep = np.repeat(active.T.astype(np.float64), self.n, axis=1)  # (channels, width)
-            start = start * (self.Value(*keep) if self.channels == 3 else self.Value(keep[0]))
+        start = self.Value(rhs) if x0 is None else start_from(self, x0, scale, batch)
         x, history, status = iterate(step, start, measure, tol=tol, max_iter=max_iter)
         return x, SolveStats(len(history), history[-1], status, transpose, batch)

@@ -597,11 +597,20 @@ def fit(
     )
 
 
+def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
+                 method: str = "jacobi", exposure=None):  # fmt: skip
+    """(radiosity (n, 3), [image per sensor, times its ``exposure``]) of ``patches``' values
+    on the problem's form factors and cameras, solved in float64."""
+    op = RadiosityOperator(problem.form_factors, precision="float64")
+    B, _ = op.solve(op.vector(patches.source), op.vector(patches.reflectance), tol=solve_tol,
+                    method=method)  # fmt: skip
+    radiosity = op.to_numpy(B)
+    scales = np.ones(len(problem.cameras)) if exposure is None else exposure
+    return radiosity, [
+        s * cam.image(radiosity) for cam, s in zip(problem.cameras, scales, strict=True)
+    ]
+
+
 def model_images(problem: FitProblem, result: FitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
     """(radiosity (n, 3), [image per sensor]) of the fitted parameters, in float64."""
-    fitted = result.apply(problem.patches)
-    op = RadiosityOperator(problem.form_factors, precision="float64")
-    A3 = op.Array3
-    B, stats = op.solve(A3(*fitted.source.T), A3(*fitted.reflectance.T), tol=solve_tol)
-    radiosity = np.asarray(B.numpy(), dtype=np.float64).T
-    return radiosity, [cam.image(radiosity) for cam in problem.cameras]
+    return patch_images(problem, result.apply(problem.patches), solve_tol=solve_tol)

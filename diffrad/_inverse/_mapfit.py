@@ -50,7 +50,7 @@ from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._patches._mesh import Patches
 from .._solvers._operator import RadiosityOperator
-from ._fit import FitProblem, _check_masks, _check_targets
+from ._fit import FitProblem, _check_masks, _check_targets, patch_images
 from ._unknowns import PRIORS, Block, apply_blocks, make_block, prior_kind, smoothness_matrix
 
 RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for the solve
@@ -670,11 +670,5 @@ def fit_maps(
 
 def map_images(problem: FitProblem, result: MapFitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
     """(radiosity (n, 3), [image per sensor, exposure applied]) of a map fit."""
-    fitted = result.apply(problem.patches)
-    op = RadiosityOperator(problem.form_factors, precision="float64")
-    B, _ = op.solve(op.vector(fitted.source), op.vector(fitted.reflectance), tol=solve_tol,
-                    method="bicgstab")  # fmt: skip
-    radiosity = op.to_numpy(B)
-    return radiosity, [
-        s * cam.image(radiosity) for cam, s in zip(problem.cameras, result.exposure, strict=True)
-    ]
+    return patch_images(problem, result.apply(problem.patches), solve_tol=solve_tol,
+                        method="bicgstab", exposure=result.exposure)  # fmt: skip

@@ -23,7 +23,7 @@ def _bitmap(name: str, filename: str) -> ET.Element:
     return tex
 
 
-def _set_property(parent: ET.Element, name: str, values=None, *, texture=None) -> None:
+def _set_property(parent: ET.Element, name: str, values=None, *, texture=None) -> ET.Element:
     """Replace the child property ``name`` (rgb, spectrum, texture, float...) by an rgb, or
     by a bitmap texture of file ``texture``."""
     index = len(parent)
@@ -32,9 +32,11 @@ def _set_property(parent: ET.Element, name: str, values=None, *, texture=None) -
             index = min(index, k)
             parent.remove(child)
     if texture is not None:
-        parent.insert(index, _bitmap(name, texture))
+        prop = _bitmap(name, texture)
     else:
-        parent.insert(index, ET.Element("rgb", {"name": name, "value": _fmt(values)}))
+        prop = ET.Element("rgb", {"name": name, "value": _fmt(values)})
+    parent.insert(index, prop)
+    return prop
 
 
 def _diffuse_of(bsdf: ET.Element, sid: str, by_id: dict) -> ET.Element:
@@ -73,7 +75,8 @@ class FittedScene:
             ) from None
         self.path = path
         self.root = self.tree.getroot()
-        self.generated: set[str] = set()  # file names relative to the written XML
+        # <string name="filename"> elements this class wrote: already relative to the output
+        self.generated: list[ET.Element] = []
 
     def _shape(self, sid: str) -> ET.Element:
         found = [e for e in self.root.iter("shape") if e.get("id") == sid]
@@ -93,9 +96,10 @@ class FittedScene:
             if child.tag is not ET.Comment and child.tag not in ("bsdf", "ref", "emitter"):
                 shape.remove(child)
         shape.set("type", "ply")
-        shape.insert(0, ET.Element("string", {"name": "filename", "value": filename}))
+        name = ET.Element("string", {"name": "filename", "value": filename})
+        shape.insert(0, name)
         shape.insert(1, ET.Element("boolean", {"name": "face_normals", "value": "true"}))
-        self.generated.add(filename)
+        self.generated.append(name)
 
     def check_textures(self, sid: str, keep: str) -> None:
         """A mapped shape gets new texture coordinates (its map's atlas), so any texture on it
@@ -124,9 +128,7 @@ class FittedScene:
                 raise DiffradError(f"shape {sid!r}: emitter type {emitter.get('type')!r}")
         else:
             emitter = ET.SubElement(shape, "emitter", {"type": "area"})
-        _set_property(emitter, "radiance", radiance, texture=texture)
-        if texture is not None:
-            self.generated.add(texture)
+        self._written(_set_property(emitter, "radiance", radiance, texture=texture))
 
     def set_reflectance(self, sid: str, rho=None, *, texture: str | None = None) -> None:
         shape = self._shape(sid)
@@ -153,9 +155,13 @@ class FittedScene:
                 ref.set("id", new_id)
         else:
             raise DiffradError(f"shape {sid!r} has no BSDF in {self.path}")
-        _set_property(_diffuse_of(bsdf, sid, by_id), "reflectance", rho, texture=texture)
-        if texture is not None:
-            self.generated.add(texture)
+        self._written(_set_property(_diffuse_of(bsdf, sid, by_id), "reflectance", rho,
+                                    texture=texture))  # fmt: skip
+
+    def _written(self, prop: ET.Element) -> None:
+        name = prop.find("string[@name='filename']")
+        if name is not None:  # a map's bitmap
+            self.generated.append(name)
 
     def write(self, out_path: str) -> None:
         """Write, with relative file names re-expressed relative to the new location."""
@@ -164,7 +170,7 @@ class FittedScene:
         for e in self.root.iter("string"):
             if e.get("name") == "filename":
                 value = e.get("value", "")
-                generated = value in self.generated
+                generated = any(e is g for g in self.generated)
                 if value and not generated and not os.path.isabs(value) and "$" not in value:
                     e.set("value", os.path.relpath(os.path.join(src, value), dst))
         ET.indent(self.tree, space="    ")

@@ -110,6 +110,18 @@ class Patches:
     def centroid(self) -> np.ndarray:
         return self.vertices[self.faces[self.patch_tri]].mean(axis=1)
 
+    def sample_points(self, patch: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(k, 3) points distributed uniformly by area over patches ``patch`` (k,), from
+        uniform numbers ``u`` (k, 3) in [0, 1): ``u[:, 0]`` is kept for choosing among a
+        patch's triangles, ``u[:, 1:]`` places the point on the triangle (square-root warp)."""
+        corners = self.vertices[self.faces[self.patch_tri[patch]]]  # (k, 3, 3)
+        t = np.sqrt(1.0 - u[:, 1])
+        b1, b2 = 1.0 - t, t * u[:, 2]
+        b0 = 1.0 - b1 - b2
+        return (
+            b0[:, None] * corners[:, 0] + b1[:, None] * corners[:, 1] + b2[:, None] * corners[:, 2]
+        )
+
 
 def _subdivide(v: np.ndarray, f: np.ndarray, uv: np.ndarray | None, max_edge: float):
     """Midpoint-subdivide triangles with an edge longer than ``max_edge`` (trimesh)."""

@@ -17,6 +17,7 @@ from .._core._errors import DiffradError
 from .._formfactors._cache import default_cache_dir, geometry_key, load_cached, store_cached
 from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors, effective_options
 from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES, compute_direct_light
+from .._patches._mesh import PATCH_BUDGET, check_budget
 from .._render._eyepass import choose_eye_pass
 from ._presets import DEFAULT_QUALITY, QUALITY, quality
 
@@ -65,6 +66,13 @@ def positive_float(text: str) -> float:
     return value
 
 
+def patch_budget(text: str) -> int | str:
+    try:
+        return check_budget(text)
+    except DiffradError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--patches ")) from None
+
+
 def depth(text: str) -> int:
     value = int_arg(text)
     if value < -1 or value == 0:
@@ -106,6 +114,16 @@ def add_scene_options(p) -> None:
         metavar="H",
         help="longest patch edge in scene units (default: the --quality preset's, a fraction "
         "of the scene diagonal)",
+    )
+    p.add_argument(
+        "--patches",
+        type=patch_budget,
+        default="auto",
+        metavar="N|auto|off",
+        help="patch budget: N merges triangles far below the target area (total area / N) "
+        "into connected patches of similar normal and splits larger ones (without "
+        f"--max-edge) to about N patches; auto (default): merge toward {PATCH_BUDGET} only "
+        "where a scene has more patches at --max-edge; off: never merge",
     )
     p.add_argument(
         "--rays",
@@ -267,10 +285,10 @@ class Timer:
 
 
 def apply_quality(args, scene) -> None:
-    """Fill --max-edge from the --quality preset unless given explicitly (--rays waits for
-    the patch count: ``apply_budget``)."""
+    """Fill --max-edge from the --quality preset unless given explicitly or --patches N sets
+    it (--rays waits for the patch count: ``apply_budget``)."""
     preset = quality(args.quality)
-    if args.max_edge is None:
+    if args.max_edge is None and not isinstance(getattr(args, "patches", None), int):
         args.max_edge = scene.extent / preset.edge_fraction
 
 

@@ -292,7 +292,8 @@ def run(args) -> int:
     )
 
     show = not args.quiet
-    patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
+    patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge,
+                          budget=args.patches)  # fmt: skip
     apply_budget(args, patches)
     patches = direct_light(args, patches, timer, show)
     method, ff_options = form_factor_options(args)

@@ -39,7 +39,7 @@ def run(args) -> int:
                        edge_fraction=quality(args.quality).edge_fraction,
                        approximate_bsdf=args.approximate_bsdf)  # fmt: skip
     apply_quality(args, scene)
-    patches = make_patches(scene, max_edge=args.max_edge)
+    patches = make_patches(scene, max_edge=args.max_edge, budget=args.patches)
     apply_budget(args, patches)
     method, ff_options = form_factor_options(args)
     ff = compute_form_factors(patches, method=method, show_progress=not args.quiet, **ff_options)

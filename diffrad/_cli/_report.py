@@ -78,6 +78,19 @@ def skipped(patches: Patches) -> dict:
     }
 
 
+def merging(patches: Patches, option) -> dict:
+    """What --patches did: its value, the target area, how many triangles were merged into
+    how many patches, and the patch count without merging."""
+    counts = np.diff(patches.patch_start) if patches.merged else np.ones(patches.n, int)
+    return {
+        "option": option,
+        "target_area": patches.target_area,
+        "merged_triangles": patches.merged_triangles,
+        "merged_patches": int((counts > 1).sum()),
+        "patches_unmerged": int(counts.sum()),
+    }
+
+
 def solve_report(
     *,
     scene_path: str,
@@ -106,6 +119,7 @@ def solve_report(
         "patches": int(patches.n),
         "triangles": int(len(patches.faces)),
         "max_edge": patches.max_edge,
+        "patch_merging": merging(patches, options.get("patches")),
         "form_factors": ff_summary,
         "specular_objects": [s.id for s in patches.specular],
         "solver": {

@@ -162,7 +162,8 @@ def run(args) -> int:
             raise DiffradError(
                 f"--sensor {args.sensor}: the scene has {len(scene.sensors)} sensor(s)"
             )
-    patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge)
+    patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge,
+                          budget=args.patches)  # fmt: skip
     apply_gather(args, patches, args.quality)  # before the rays: a gather hides their noise
     apply_budget(args, patches)
     patches = direct_light(args, patches, timer, show)
@@ -255,7 +256,12 @@ def run(args) -> int:
         patches=patches,
         ff=ff,
         solution=solution,
-        options={"tol": args.tol, "max_iter": args.max_iter, "precision": args.precision},
+        options={
+            "tol": args.tol,
+            "max_iter": args.max_iter,
+            "precision": args.precision,
+            "patches": args.patches,
+        },  # fmt: skip
         timings=timer.total(),
         outputs=files,
     )

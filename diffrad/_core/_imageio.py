@@ -56,22 +56,24 @@ def write_png(path: str, rgb: np.ndarray, exposure: float = 1.0) -> None:
 def write_ply(path: str, patches, radiosity: np.ndarray) -> None:
     """Patch mesh with per-face radiosity, emission, reflectance and shape index (float PLY).
 
-    A two-sided shape contributes one face per side; back faces wind the other way.
+    A two-sided shape contributes one face per side; back faces wind the other way. A merged
+    patch is all of its triangles, each with the patch's values.
     """
     import trimesh
 
-    faces = patches.faces[patches.patch_tri]
-    back = patches.patch_side < 0
+    patch, tri = patches.members()
+    faces = patches.faces[tri]
+    back = patches.patch_side[patch] < 0
     faces[back] = faces[back][:, ::-1]
     mesh = trimesh.Trimesh(patches.vertices, faces, process=False)
-    attrs = {"shape": patches.shape.astype(np.float32)}
+    attrs = {"shape": patches.shape[patch].astype(np.float32)}
     for name, value in (
         ("radiosity", radiosity),
         ("emission", patches.emission),
         ("reflectance", patches.reflectance),
     ):
         for c, channel in enumerate("rgb"):
-            attrs[f"{name}_{channel}"] = value[:, c].astype(np.float32)
+            attrs[f"{name}_{channel}"] = value[patch, c].astype(np.float32)
     mesh.face_attributes.update(attrs)
     with open(path, "wb") as f:
         f.write(trimesh.exchange.ply.export_ply(mesh, include_attributes=True))

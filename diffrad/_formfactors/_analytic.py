@@ -136,7 +136,14 @@ def triangle_rule(m: int) -> tuple[np.ndarray, np.ndarray]:
 
 def patch_corners(patches: Patches) -> np.ndarray:
     """(n, 3, 3) float64 corners wound counter-clockwise about each patch's own normal (a back
-    patch of a two-sided shape reverses its triangle)."""
+    patch of a two-sided shape reverses its triangle). The closed forms of the analytic and
+    disk methods integrate over one triangle per patch: merged patches are refused."""
+    if patches.merged:
+        raise DiffradError(
+            "--form-factors analytic and disk integrate over one triangle per patch, and "
+            f"{patches.merged_triangles} triangles are merged into patches of several: "
+            "pass --patches off, or use raytrace"
+        )
     corners = patches.vertices[patches.faces[patches.patch_tri]].astype(np.float64)
     back = patches.patch_side < 0
     corners[back] = corners[back][:, ::-1]

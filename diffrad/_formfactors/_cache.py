@@ -31,6 +31,10 @@ def geometry_key(patches: Patches, method: str, options: dict) -> str:
                   patches.patch_tri, patches.patch_side):  # fmt: skip
         h.update(np.ascontiguousarray(array).tobytes())
         h.update(str(array.shape).encode())
+    if patches.merged:  # which triangles make each patch (absent: one each, keys as before)
+        for array in (patches.patch_tris, patches.patch_start):
+            h.update(np.ascontiguousarray(array).tobytes())
+            h.update(str(array.shape).encode())
     for shape in patches.specular:  # specular objects occlude or redirect rays
         for array in (shape.vertices, shape.faces, shape.to_world, shape.normals, shape.uv):
             if array is not None:

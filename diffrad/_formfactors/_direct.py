@@ -50,9 +50,9 @@ def _emitter_samples(patch, k, samples: int, seed_v, salt: int):
     return mi.Point2f(x, y)
 
 
-def _direct(tracer: Tracer, lights, ray, patch, k, samples, seed_v):
-    """Sum over emitters of L cos / pdf at the ray origins, shadow-tested (Color3f)."""
-    n = dr.gather(mi.Normal3f, tracer.normal, patch)
+def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v):
+    """Sum over emitters of L cos / pdf at the ray origins (normals ``n``), shadow-tested
+    (Color3f)."""
     it = dr.zeros(mi.Interaction3f, dr.width(patch))
     it.p = ray.o + mi.Vector3f(*(float(c) for c in tracer.origin))  # the emitters' world frame
     it.n = n
@@ -109,11 +109,11 @@ def direct_irradiance(
         count = min(per_chunk, n - first)
         # Seeded apart from the form factors: a patch's light samples are then independent
         # of its form-factor rays.
-        ray = tracer.rays(first, count, samples, (seed + 0x5BD1E995) % 2**32)
+        ray, n = tracer.rays(first, count, samples, (seed + 0x5BD1E995) % 2**32, normals=True)
         idx = dr.arange(mi.UInt32, count * samples)
         patch = dr.opaque(mi.UInt32, first) + idx // samples
         k = idx % samples
-        h = _direct(tracer, patches.lights, ray, patch, k, samples, seed_v)
+        h = _direct(tracer, patches.lights, ray, n, patch, k, samples, seed_v)
         if caustic:
             stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
             h += _through_specular(tracer, environments, ray, stream, seed, max_bounces)

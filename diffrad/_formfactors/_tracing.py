@@ -144,6 +144,7 @@ class Tracer(TraceScene):
             patches, 0.5 * (patches.vertices.min(axis=0) + patches.vertices.max(axis=0))
         )
         tri = patches.vertices[patches.faces] - self.origin
+        # The point methods (hemicube, ...) look from each patch's (centre) triangle.
         corners = tri[patches.patch_tri]
         self.p0 = mi.Point3f(*corners[:, 0].T.astype(np.float32))
         self.e1 = mi.Vector3f(*(corners[:, 1] - corners[:, 0]).T.astype(np.float32))
@@ -155,9 +156,56 @@ class Tracer(TraceScene):
         # (1 + max|p|) * 8.9e-5, which passes through such gaps.)
         extent = np.abs(corners).max(axis=(1, 2)).astype(np.float32)
         self.offset = mi.Float(OFFSET_ULPS * np.spacing(np.maximum(extent, 1e-30)))
+        self.merged = patches.merged
+        if self.merged:
+            self._setup_members(patches, tri)
 
-    def rays(self, first: int, count: int, rays: int, seed: int):
-        """Rays of patches [first, first + count): stratified points and cosine directions."""
+    def _setup_members(self, patches: Patches, tri: np.ndarray):
+        """A merged patch's rays start on its triangles, chosen by area, each from its own
+        triangle's plane: the per-triangle arrays and each patch's area CDF over them."""
+        patch, member = patches.members()
+        corners = tri[member]
+        self.m_p0 = mi.Point3f(*corners[:, 0].T.astype(np.float32))
+        self.m_e1 = mi.Vector3f(*(corners[:, 1] - corners[:, 0]).T.astype(np.float32))
+        self.m_e2 = mi.Vector3f(*(corners[:, 2] - corners[:, 0]).T.astype(np.float32))
+        cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        side = patches.patch_side[patch].astype(np.float64)[:, None]
+        unit = side * cross / np.linalg.norm(cross, axis=1, keepdims=True)
+        self.m_normal = mi.Normal3f(*unit.T.astype(np.float32))
+        extent = np.abs(corners).max(axis=(1, 2)).astype(np.float32)
+        self.m_offset = mi.Float(OFFSET_ULPS * np.spacing(np.maximum(extent, 1e-30)))
+        # Within-patch CDF by area, its last value exactly 1 (float64 sums, then float32).
+        area = patches.member_area()
+        cum = np.cumsum(area)
+        start = patches.patch_start
+        base = np.concatenate([[0.0], cum])[start[:-1]][patch]
+        cdf = (cum - base) / patches.area[patch]
+        last = np.zeros(len(member), dtype=bool)
+        last[start[1:] - 1] = True
+        cdf[last] = 1.0
+        self.m_cdf = mi.Float(cdf.astype(np.float32))
+        self.m_patch = mi.UInt32(patch.astype(np.uint32))
+        self.m_start = mi.UInt32(start[:-1].astype(np.uint32))
+        self.m_count = len(member)
+
+    def _member(self, patch, x):
+        """(member, x remapped to [0, 1) within it) of the triangle of ``patch`` that the
+        uniform number ``x`` picks by area: one binary search over all members, which are
+        sorted by patch, then by the patch's CDF."""
+
+        def before(i):
+            p = dr.gather(mi.UInt32, self.m_patch, i)
+            return (p < patch) | ((p == patch) & (dr.gather(mi.Float, self.m_cdf, i) <= x))
+
+        m = dr.binary_search(0, self.m_count - 1, before)
+        hi = dr.gather(mi.Float, self.m_cdf, m)
+        first = m == dr.gather(mi.UInt32, self.m_start, patch)
+        lo = dr.select(first, 0.0, dr.gather(mi.Float, self.m_cdf, m - 1, ~first))
+        return m, dr.clip((x - lo) / dr.maximum(hi - lo, 1e-30), 0.0, 0.99999994)
+
+    def rays(self, first: int, count: int, rays: int, seed: int, *, normals: bool = False):
+        """Rays of patches [first, first + count): stratified points and cosine directions;
+        with ``normals``, (rays, the normal at each origin)."""
         idx = dr.arange(mi.UInt32, count * rays)
         # Opaque scalars: one compiled kernel serves every chunk and seed (a literal would be
         # baked into the kernel source and force a recompilation per chunk).
@@ -173,26 +221,35 @@ class Tracer(TraceScene):
         # Position: rotated Hammersley point, warped onto the triangle (uniform in area).
         x1 = _frac((mi.Float(k) + 0.5) * inv + r[0])
         y1 = _frac(_radical_inverse(k) + r[1])
+        if self.merged:  # x1 picks the triangle, then places the point on it
+            m, x1 = self._member(patch, x1)
+            p0 = dr.gather(mi.Point3f, self.m_p0, m)
+            e1 = dr.gather(mi.Vector3f, self.m_e1, m)
+            e2 = dr.gather(mi.Vector3f, self.m_e2, m)
+            n = dr.gather(mi.Normal3f, self.m_normal, m)
+            offset = dr.gather(mi.Float, self.m_offset, m)
+        else:
+            p0 = dr.gather(mi.Point3f, self.p0, patch)
+            e1 = dr.gather(mi.Vector3f, self.e1, patch)
+            e2 = dr.gather(mi.Vector3f, self.e2, patch)
+            n = dr.gather(mi.Normal3f, self.normal, patch)
+            offset = dr.gather(mi.Float, self.offset, patch)
         t = dr.sqrt(1.0 - x1)
         b1, b2 = 1.0 - t, t * y1
-        p0 = dr.gather(mi.Point3f, self.p0, patch)
-        e1 = dr.gather(mi.Vector3f, self.e1, patch)
-        e2 = dr.gather(mi.Vector3f, self.e2, patch)
-        n = dr.gather(mi.Normal3f, self.normal, patch)
         # Direction: a second rotated Hammersley set, paired by a per-patch permutation.
         k2 = mi.permute_kensler(k, rays, perm_seed)
         x2 = _frac((mi.Float(k2) + 0.5) * inv + r[2])
         y2 = _frac(_radical_inverse(k2) + r[3])
         local = mi.warp.square_to_cosine_hemisphere(mi.Point2f(x2, y2))
         d = mi.Frame3f(n).to_world(local)
-        offset = dr.gather(mi.Float, self.offset, patch)
         p = p0 + b1 * e1 + b2 * e2
         # A point on a triangle edge (float32 rounding or a stratum boundary) would stay in
         # the plane of a perpendicular neighbour and slip past it: nudge it inwards too.
         inward = p0 + (e1 + e2) * (1.0 / 3.0) - p
         dist = dr.norm(inward)
         p += inward * (dr.minimum(offset, 0.5 * dist) / dr.maximum(dist, 1e-30))
-        return mi.Ray3f(p + offset * n, d)
+        ray = mi.Ray3f(p + offset * n, d)
+        return (ray, n) if normals else ray
 
     def first_hit(self, ray) -> mi.Int32:
         """Patch whose front the ray hits first; -1 for a miss or the back of a one-sided shape."""

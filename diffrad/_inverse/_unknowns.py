@@ -100,8 +100,16 @@ def make_block(patches: Patches, quantity: str, ids, *, per_patch: bool) -> Bloc
     if quantity not in QUANTITIES:
         raise DiffradError(f"{quantity!r}: choose one of {', '.join(QUANTITIES)}")
     ids = tuple(ids)
+    if per_patch and patches.merged:
+        raise DiffradError(
+            f"--fit {quantity}-map: maps have one value per triangle, and "
+            f"{patches.merged_triangles} triangles are merged into patches: pass --patches off"
+        )
     tri_param = shape_lookup(patches, ids)[patches.tri_shape]
     tris = np.flatnonzero(tri_param >= 0)
+    if patches.merged:  # one entry per patch: its first triangle stands for it
+        _, once = np.unique(patches.tri_front[tris], return_index=True)
+        tris = tris[np.sort(once)]
     front, back = patches.tri_front[tris], patches.tri_back[tris]
     area = patches.area[front]
     if per_patch:

@@ -1,8 +1,14 @@
-"""Stage 2: shapes become patches (triangles no longer than ``max_edge``) with rho and E.
+"""Stage 2: shapes become patches (triangles no longer than ``max_edge``, small triangles
+merged into patches of several) with rho and E.
 
 A one-sided shape has one patch per triangle (its front); a two-sided shape has two, one per
 side, sharing the triangle. Light reaching the back of a one-sided shape is absorbed, as in
 Mitsuba's path tracer.
+
+Merging (``merge_patches``, clusters from ``_clusters``): triangles far below a target area
+are merged into patches of about that area. Every triangle is kept, for tracing and display:
+a merged patch is a set of triangles (``patch_tris``, ``patch_start``) with the area-weighted
+means of its triangles' rho and E, the sum of their areas and their area-weighted normal.
 
 Reflectance is the BSDF's diffuse reflectance; a split BSDF's patches take the sampled albedo
 of its diffuse lobe, and a non-diffuse BSDF that ``--approximate-bsdf`` keeps as patches its
@@ -18,6 +24,7 @@ texture's detail inside the patch, B(x) = E(x) + (rho(x) / rho_patch) (B - E).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from dataclasses import dataclass
@@ -30,6 +37,7 @@ import trimesh.remesh
 from .._core._errors import DiffradError
 from .._scene._load import Scene, Shape, degenerate
 from .._scene._materials import albedo
+from ._clusters import cluster_triangles
 
 # Points per patch at which textured reflectance and emission are averaged.
 TEXTURE_SAMPLES = 16
@@ -43,6 +51,9 @@ RHO_ROUNDING = 1e-6
 # (bilinear interpolation of equal texels): such a shape is not textured.
 TEXTURE_ROUNDING = 1e-6
 _MAX_SUBDIVISIONS = 24
+# --patches auto: scenes with more patches than this at --max-edge merge their small
+# triangles toward it (an artist's mesh); scenes below it are left as they are.
+PATCH_BUDGET = 65536
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,7 +66,9 @@ class Patches:
     tri_shape: np.ndarray  # (T,) shape index of each triangle
     tri_front: np.ndarray  # (T,) patch on the front side
     tri_back: np.ndarray  # (T,) patch on the back side, -1 where the shape is one-sided
-    patch_tri: np.ndarray  # (n,) triangle of each patch
+    # (n,) triangle of each patch; of a merged patch, its centre triangle (the one whose
+    # centroid is nearest the patch's), where the point methods (hemicube) look from.
+    patch_tri: np.ndarray
     patch_side: np.ndarray  # (n,) +1 front, -1 back
     area: np.ndarray  # (n,)
     normal: np.ndarray  # (n, 3) unit normal of the side the patch faces
@@ -82,6 +95,11 @@ class Patches:
     # lobe's albedo) and of the emitter's radiance (0 on sides that do not emit).
     texture_mean: np.ndarray | None = None
     radiance_mean: np.ndarray | None = None
+    # Merged patches only (else None: patch k is triangle patch_tri[k] alone): the triangles
+    # of patch k are patch_tris[patch_start[k]:patch_start[k + 1]].
+    patch_tris: np.ndarray | None = None  # (m,)
+    patch_start: np.ndarray | None = None  # (n + 1,)
+    target_area: float | None = None  # the area merging aimed at (None: no merging asked)
 
     @property
     def source(self) -> np.ndarray:
@@ -107,20 +125,69 @@ class Patches:
         return self.tri_shape[self.patch_tri]
 
     @property
+    def merged(self) -> bool:
+        """Whether some patch holds several triangles."""
+        return self.patch_tris is not None
+
+    def members(self) -> tuple[np.ndarray, np.ndarray]:
+        """(patch, triangle) of every (m,) triangle side of a patch, grouped by patch."""
+        if not self.merged:
+            return np.arange(self.n), self.patch_tri
+        counts = np.diff(self.patch_start)
+        return np.repeat(np.arange(self.n), counts), self.patch_tris
+
+    def member_area(self) -> np.ndarray:
+        """(m,) area of each ``members`` triangle (the patch areas where none is merged)."""
+        if not self.merged:
+            return self.area
+        return triangle_areas(self.vertices, self.faces[self.patch_tris])
+
+    @property
+    def merged_triangles(self) -> int:
+        """How many triangles lie in patches of more than one triangle."""
+        if not self.merged:
+            return 0
+        counts = np.diff(self.patch_start)
+        return len(np.unique(self.patch_tris[np.repeat(counts > 1, counts)]))
+
+    @property
     def centroid(self) -> np.ndarray:
-        return self.vertices[self.faces[self.patch_tri]].mean(axis=1)
+        """(n, 3) area-weighted centroid of each patch (off the surface of a curved one)."""
+        if not self.merged:
+            return self.vertices[self.faces[self.patch_tri]].mean(axis=1)
+        patch, tri = self.members()
+        c = self.vertices[self.faces[tri]].mean(axis=1) * self.member_area()[:, None]
+        sums = np.stack([np.bincount(patch, c[:, d], self.n) for d in range(3)], axis=1)
+        return sums / self.area[:, None]
 
     def sample_points(self, patch: np.ndarray, u: np.ndarray) -> np.ndarray:
         """(k, 3) points distributed uniformly by area over patches ``patch`` (k,), from
-        uniform numbers ``u`` (k, 3) in [0, 1): ``u[:, 0]`` is kept for choosing among a
-        patch's triangles, ``u[:, 1:]`` places the point on the triangle (square-root warp)."""
-        corners = self.vertices[self.faces[self.patch_tri[patch]]]  # (k, 3, 3)
+        uniform numbers ``u`` (k, 3) in [0, 1): ``u[:, 0]`` chooses among a patch's
+        triangles by area, ``u[:, 1:]`` places the point on the triangle (square-root warp)."""
+        patch = np.asarray(patch)
+        if self.merged:
+            # Cumulative member area over the whole scene: patch k's triangles cover
+            # [cum[start_k], cum[start_k+1]), so one search over all of them finds the triangle.
+            cum = np.concatenate([[0.0], np.cumsum(self.member_area())])
+            start, end = self.patch_start[patch], self.patch_start[patch + 1]
+            x = cum[start] + u[:, 0] * (cum[end] - cum[start])
+            member = np.clip(np.searchsorted(cum, x, side="right") - 1, start, end - 1)
+            tri = self.patch_tris[member]
+        else:
+            tri = self.patch_tri[patch]
+        corners = self.vertices[self.faces[tri]]  # (k, 3, 3)
         t = np.sqrt(1.0 - u[:, 1])
         b1, b2 = 1.0 - t, t * u[:, 2]
         b0 = 1.0 - b1 - b2
         return (
             b0[:, None] * corners[:, 0] + b1[:, None] * corners[:, 1] + b2[:, None] * corners[:, 2]
         )
+
+
+def triangle_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(T,) areas of triangles ``f`` of vertices ``v``."""
+    tri = v[f]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
 
 def _subdivide(v: np.ndarray, f: np.ndarray, uv: np.ndarray | None, max_edge: float):
@@ -272,7 +339,126 @@ def texture_kinds(patches: Patches) -> list[tuple[int, bool, bool]]:
     return [(k, b is not None, e is not None) for k, b, e in patches.textures]
 
 
-def make_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
+def check_budget(budget) -> int | str:
+    """``budget`` as ``make_patches`` takes it: "auto", "off" or a positive patch count."""
+    if budget in ("auto", "off"):
+        return budget
+    if isinstance(budget, str):
+        try:
+            budget = int(budget)
+        except ValueError:
+            budget = None
+    if isinstance(budget, bool) or not isinstance(budget, int) or budget <= 0:
+        raise DiffradError(f"--patches {budget}: use auto, off or a positive patch count")
+    return budget
+
+
+def _total_area(scene: Scene) -> float:
+    """Area of every patch side of the scene (two-sided shapes twice)."""
+    return float(
+        sum(
+            triangle_areas(s.vertices, s.faces).sum() * (2 if s.twosided else 1)
+            for s in scene.shapes
+        )
+    )
+
+
+def make_patches(
+    scene: Scene, *, max_edge: float | None = None, budget: int | str = "auto"
+) -> Patches:
+    """Subdivide every shape to ``max_edge``, evaluate rho and E per patch, and merge small
+    triangles (``merge_patches``) as ``budget`` says: a patch count N (target area = total
+    area / N; without ``max_edge``, triangles are also split to about that area), "auto"
+    (toward ``PATCH_BUDGET`` patches when there are more; else nothing) or "off"."""
+    budget = check_budget(budget)
+    target = None
+    if isinstance(budget, int):
+        target = _total_area(scene) / budget
+        if max_edge is None:
+            # Subdivided right triangles of hypotenuse h have areas in (h^2/16, h^2/4]: a
+            # geometric mean of h^2/8 = target. None of them is below SMALL_FRACTION of it.
+            max_edge = math.sqrt(8.0 * target)
+    patches = _split_patches(scene, max_edge=max_edge)
+    if budget == "auto" and patches.n > PATCH_BUDGET:
+        target = _total_area(scene) / PATCH_BUDGET
+    if target is None:
+        return patches
+    return merge_patches(patches, target)
+
+
+def merge_patches(patches: Patches, target: float) -> Patches:
+    """``patches`` with triangles of less than ``SMALL_FRACTION * target`` merged into
+    clusters (``_clusters.cluster_triangles``) of at most ``target`` area, one patch per
+    cluster and side. Area is summed; rho, E and the texture means are area-weighted means
+    (so area-weighted totals are kept exactly); the normal is the area-weighted mean."""
+    if not (target > 0 and math.isfinite(target)):
+        raise DiffradError(f"--patches: target patch area {target} must be a positive number")
+    if patches.merged:
+        raise DiffradError("patches are merged already")
+    tri_area = triangle_areas(patches.vertices, patches.faces)
+    # The front normal of each triangle: the normal of its front patch, or of the back one
+    # reversed (every triangle has a front patch).
+    tri_normal = patches.normal[patches.tri_front]
+    labels = cluster_triangles(
+        patches.vertices, patches.faces, patches.tri_shape, tri_normal, tri_area, target
+    )
+    if labels.max() + 1 == len(labels):  # nothing merged: the patches as they were
+        return dataclasses.replace(patches, target_area=float(target))
+    # A new patch per (cluster, side), in the order of the old patches (shape by shape, front
+    # sides first), so that patch order, shapes and sides keep their layout.
+    key = 2 * labels[patches.patch_tri] + (patches.patch_side < 0)
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    new = rank[inverse.reshape(-1)]  # new patch of each old one
+    first = first[np.argsort(first, kind="stable")]  # an old patch of each new one
+    n = len(first)
+    area = np.bincount(new, patches.area, n)
+
+    def mean(values):
+        if values is None:
+            return None
+        w = patches.area[:, None] * values
+        return np.stack([np.bincount(new, w[:, c], n) for c in range(3)], axis=1) / area[:, None]
+
+    normal = mean(patches.normal)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    order = np.argsort(new, kind="stable")
+    start = np.concatenate([[0], np.cumsum(np.bincount(new, minlength=n))]).astype(np.int64)
+    members = patches.patch_tri[order]
+    # Centre triangle: the member whose centroid is nearest the patch's area-weighted one.
+    tri_centroid = patches.vertices[patches.faces[members]].mean(axis=1)
+    member_patch = new[order]
+    weighted = tri_centroid * patches.area[order][:, None]
+    centroid = np.stack([np.bincount(member_patch, weighted[:, d], n) for d in range(3)], 1)
+    centroid /= area[:, None]
+    dist = np.linalg.norm(tri_centroid - centroid[member_patch], axis=1)
+    nearest = np.lexsort((dist, member_patch))
+    head = np.ones(len(nearest), dtype=bool)
+    head[1:] = member_patch[nearest][1:] != member_patch[nearest][:-1]
+    centre = members[nearest[head]]
+    back = patches.tri_back
+    return dataclasses.replace(
+        patches,
+        tri_front=new[patches.tri_front],
+        tri_back=np.where(back >= 0, new[np.maximum(back, 0)], -1),
+        patch_tri=centre.astype(np.int64),
+        patch_side=patches.patch_side[first],
+        area=area,
+        normal=normal,
+        # A mean of values <= 1 rounds to at most 1 ulp above 1.
+        reflectance=np.minimum(mean(patches.reflectance), 1.0),
+        emission=mean(patches.emission),
+        irradiance=mean(patches.irradiance),
+        texture_mean=mean(patches.texture_mean),
+        radiance_mean=mean(patches.radiance_mean),
+        patch_tris=members.astype(np.int64),
+        patch_start=start,
+        target_area=float(target),
+    )
+
+
+def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
     """Subdivide every shape to ``max_edge`` and evaluate rho and E per patch."""
     if max_edge is None:
         max_edge = scene.default_max_edge

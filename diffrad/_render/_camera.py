@@ -174,11 +174,12 @@ def _slot_matrix(patches: Patches, smooth: bool):
         idx = np.arange(n, dtype=np.int64)  # a slot per patch
         return n, idx, idx.copy(), np.ones(n)
     nv = len(patches.vertices)
-    corners = patches.faces[patches.patch_tri]  # (n, 3)
-    slot = (corners + nv * (patches.patch_side < 0)[:, None]).ravel()
-    w = np.repeat(patches.area, 3)
+    member_patch, tri = patches.members()  # a merged patch's value on each of its triangles
+    corners = patches.faces[tri]  # (m, 3)
+    slot = (corners + nv * (patches.patch_side[member_patch] < 0)[:, None]).ravel()
+    w = np.repeat(patches.member_area(), 3)
     total = np.bincount(slot, weights=w, minlength=2 * nv)
-    patch = np.repeat(np.arange(n, dtype=np.int64), 3)
+    patch = np.repeat(member_patch.astype(np.int64), 3)
     return 2 * nv, slot.astype(np.int64), patch, w / total[slot]
 
 

@@ -243,31 +243,40 @@ def _define_integrator() -> type:
             self.reflected = _color(radiosity - e)  # what gather rays take; NEE takes E
             self.rho = _color(patches.reflectance)
             self.detail = self.shading.detail
-            self.patch_tri = mi.UInt32(patches.patch_tri.astype(np.uint32))
             # Light of the non-area emitters (and the sky), per patch: gather rays that leave
             # the scene take nothing, since this already holds it.
             direct = patches.irradiance if patches.irradiance is not None else np.zeros_like(e)
             self.direct = _color(direct)
             self.normal = mi.Vector3f(*patches.normal.T.astype(np.float32))
             self.vertices = mi.Point3f(*(patches.vertices - self.trace.origin).T.astype(np.float32))
-            power = patches.area * e.mean(axis=1)
+            # Lights are the triangles of emitting patches (a merged patch's E is uniform over
+            # its triangles), each with its own area and normal.
+            member_patch, member_tri = patches.members()
+            member_area = patches.member_area()
+            power = member_area * e[member_patch].mean(axis=1)
             self.has_lights = bool(power.sum() > 0)
             if self.has_lights:
                 lights = np.flatnonzero(power > 0)
-                self.lights = mi.UInt32(lights.astype(np.uint32))
+                self.lights = mi.UInt32(member_patch[lights].astype(np.uint32))
+                self.light_tri = mi.UInt32(member_tri[lights].astype(np.uint32))
                 self.light_dist = mi.DiscreteDistribution(
                     mi.Float((power[lights] / power.sum()).astype(np.float32))
                 )
                 # Area / probability of each light: turns a point sample into irradiance.
                 self.light_scale = mi.Float(
-                    (patches.area[lights] * power.sum() / power[lights]).astype(np.float32)
+                    (member_area[lights] * power.sum() / power[lights]).astype(np.float32)
                 )
-                corners = patches.vertices[patches.faces[patches.patch_tri[lights]]]
+                corners = patches.vertices[patches.faces[member_tri[lights]]]
                 corners -= self.trace.origin
                 self.l0 = mi.Point3f(*corners[:, 0].T.astype(np.float32))
                 self.l1 = mi.Vector3f(*(corners[:, 1] - corners[:, 0]).T.astype(np.float32))
                 self.l2 = mi.Vector3f(*(corners[:, 2] - corners[:, 0]).T.astype(np.float32))
-                self.light_normal = mi.Vector3f(*patches.normal[lights].T.astype(np.float32))
+                normal = patches.normal[member_patch[lights]]
+                if patches.merged:  # each triangle's own side normal
+                    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+                    side = patches.patch_side[member_patch[lights]][:, None]
+                    normal = side * cross / np.linalg.norm(cross, axis=1, keepdims=True)
+                self.light_normal = mi.Vector3f(*normal.T.astype(np.float32))
 
         def _final_gather(self, hit, shown, rng):
             """L = (E_i + rho_i H(x)) / pi at the hit point x of patch i."""
@@ -346,7 +355,7 @@ def _define_integrator() -> type:
             ok &= ~self.trace.scene.ray_test(shadow, ok)
             e = dr.gather(mi.Color3f, self.emission, light, ok)
             if self.detail.enabled:  # E(y) of a textured emitter at the point sampled
-                tri = dr.gather(mi.UInt32, self.patch_tri, light, ok)
+                tri = dr.gather(mi.UInt32, self.light_tri, idx, ok)
                 e *= self.detail.ratios(tri, b.x, b.y, mi.Int32(light), ok)[1]
             scale = dr.gather(mi.Float, self.light_scale, idx, ok)
             g = cos_x * cos_y / dr.maximum(dist2, 1e-30) * scale * (1.0 / math.pi)

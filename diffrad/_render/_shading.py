@@ -14,17 +14,17 @@ from ._texture import TextureDetail
 
 
 def vertex_radiosity(patches: Patches, radiosity: np.ndarray) -> np.ndarray:
-    """(2V, 3): area-weighted mean B of the patches around each vertex, front then back side."""
+    """(2V, 3): area-weighted mean B of the patch triangles around each vertex, front then
+    back side (a merged patch's B on each of its triangles)."""
     nv = len(patches.vertices)
-    corners = patches.faces[patches.patch_tri]  # (n, 3)
-    slot = (corners + nv * (patches.patch_side < 0)[:, None]).ravel()
-    w = np.repeat(patches.area, 3)
+    patch, tri = patches.members()
+    corners = patches.faces[tri]  # (m, 3)
+    slot = (corners + nv * (patches.patch_side[patch] < 0)[:, None]).ravel()
+    w = np.repeat(patches.member_area(), 3)
     total = np.bincount(slot, weights=w, minlength=2 * nv)
+    b = radiosity[patch]
     out = np.stack(
-        [
-            np.bincount(slot, weights=w * np.repeat(radiosity[:, c], 3), minlength=2 * nv)
-            for c in range(3)
-        ],
+        [np.bincount(slot, weights=w * np.repeat(b[:, c], 3), minlength=2 * nv) for c in range(3)],
         axis=1,
     )
     return out / np.maximum(total, np.finfo(float).tiny)[:, None]

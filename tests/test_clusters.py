@@ -317,3 +317,26 @@ def test_cli_reports_the_budget(tmp_path, capsys, cornell_path):
         code = main(["solve", cornell_path, "--out", str(tmp_path / "x"), "--patches", bad])
         err = capsys.readouterr().err
         assert code == 2 and "--patches" in err and len(err.strip().splitlines()) == 1
+
+
+def test_sky_light_on_merged_patches_over_several_chunks(tmp_path, monkeypatch):
+    # An upward plate under a constant sky of radiance L: H = pi L on every patch. Shadow-ray
+    # origins and their cosines come from each merged patch's own triangles; small chunks
+    # make the patches span several kernels.
+    from diffrad._formfactors import _direct
+
+    L = 1.5
+    path = tmp_path / "sky.xml"
+    path.write_text(
+        '<scene version="3.0.0"><shape type="rectangle"><bsdf type="diffuse"/></shape>'
+        f'<emitter type="constant"><rgb name="radiance" value="{L}"/></emitter></scene>'
+    )
+    patches = diffrad.make_patches(diffrad.load_scene(str(path)), max_edge=0.1, budget=20)
+    assert patches.merged
+    samples = 256
+    monkeypatch.setattr(_direct, "CHUNK_RAYS", 5 * samples)  # 5 patches per chunk
+    H = _direct.direct_irradiance(patches, samples=samples, show_progress=False)
+    # test_lights' bound: the sphere sampled uniformly, each sample 4 pi L cos on the upper
+    # half (0 below): sd = 4 pi L sqrt(1/6 - 1/16) per sample; 5 standard errors.
+    sigma = 4 * math.pi * L * math.sqrt(1 / 6 - 1 / 16) / math.sqrt(samples)
+    np.testing.assert_allclose(H, math.pi * L, atol=5 * sigma)

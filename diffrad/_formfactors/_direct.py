@@ -109,11 +109,11 @@ def direct_irradiance(
         count = min(per_chunk, n - first)
         # Seeded apart from the form factors: a patch's light samples are then independent
         # of its form-factor rays.
-        ray, n = tracer.rays(first, count, samples, (seed + 0x5BD1E995) % 2**32, normals=True)
+        ray, normal = tracer.rays(first, count, samples, (seed + 0x5BD1E995) % 2**32, normals=True)
         idx = dr.arange(mi.UInt32, count * samples)
         patch = dr.opaque(mi.UInt32, first) + idx // samples
         k = idx % samples
-        h = _direct(tracer, patches.lights, ray, n, patch, k, samples, seed_v)
+        h = _direct(tracer, patches.lights, ray, normal, patch, k, samples, seed_v)
         if caustic:
             stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
             h += _through_specular(tracer, environments, ray, stream, seed, max_bounces)

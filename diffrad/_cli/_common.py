@@ -92,6 +92,7 @@ def form_factor_options(args) -> tuple[str, dict]:
     accepted = inspect.signature(FORM_FACTOR_METHODS[method]).parameters
     given = {"rays": args.rays, "seed": args.seed, "resolution": args.resolution,
              "samples": args.samples, "shadow_rays": args.shadow_rays,
+             "tol": getattr(args, "link_tol", None),
              "mirror_world": False if args.no_mirror_world else None,
              "max_bounces": getattr(args, "max_bounces", None)}  # fmt: skip
     for name, value in given.items():
@@ -101,7 +102,9 @@ def form_factor_options(args) -> tuple[str, dict]:
             and name not in accepted
             and name not in ("rays", "seed", "max_bounces")
         ):
-            flag = "--no-mirror-world" if name == "mirror_world" else "--" + name.replace("_", "-")
+            flag = {"mirror_world": "--no-mirror-world", "tol": "--link-tol"}.get(
+                name, "--" + name.replace("_", "-")
+            )
             raise DiffradError(f"{flag} does not apply to --form-factors {method}")
     return method, {k: v for k, v in given.items() if k in accepted and v is not None}
 
@@ -149,7 +152,16 @@ def add_scene_options(p) -> None:
         "--samples",
         type=positive_int,
         metavar="N",
-        help="source sample points per patch pair of the disk method",
+        help="source sample points per patch pair of the disk method; point pairs per link "
+        "of the hierarchical method",
+    )
+    p.add_argument(
+        "--link-tol",
+        dest="link_tol",
+        type=positive_float,
+        metavar="T",
+        help="hierarchical method: refine a link while the radiosity it may carry wrongly "
+        "exceeds T times the scene's mean (default 0.003)",
     )
     p.add_argument(
         "--shadow-rays",

@@ -277,6 +277,8 @@ def run(args) -> int:
         bool(wanted["emission-map"] or wanted["reflectance-map"])
         or args.exposure == "free"
         or args.solver == "l-bfgs-b"
+        # Hierarchical links are no matrix for JAX: the matrix-free engine fits over them.
+        or args.ff_method == "hierarchical"
     )
 
     files = {

@@ -110,6 +110,7 @@ def solve_report(
             "method": ff.method,
             **ff.options,
             "nonzeros": int(ff.nnz),
+            **getattr(ff, "info", {}),  # hierarchical: links per level, rounds
             "row_sum_min": float(row_sums.min()),
             "row_sum_mean": float(row_sums.mean()),
         }

@@ -11,6 +11,7 @@ import os
 import numpy as np
 
 from .._patches._mesh import Patches
+from ._hierarchy import LinkedFormFactors
 from ._matrix import FormFactors
 from ._specular import COATING_BOUNCES
 
@@ -52,6 +53,19 @@ def load_cached(cache_dir: str, key: str) -> FormFactors | None:
         return None
     try:
         with np.load(path, allow_pickle=False) as data:
+            if "recv" in data:  # hierarchical links
+                return LinkedFormFactors(
+                    n=int(data["n"]),
+                    parent=data["parent"],
+                    sizes=tuple(int(s) for s in data["sizes"]),
+                    node_area=data["node_area"],
+                    recv=data["recv"],
+                    send=data["send"],
+                    values=data["values"],
+                    method=str(data["method"]),
+                    options=json.loads(str(data["options"])),
+                    info=json.loads(str(data["info"])),
+                )
             return FormFactors(
                 n=int(data["n"]),
                 indptr=data["indptr"],
@@ -64,16 +78,26 @@ def load_cached(cache_dir: str, key: str) -> FormFactors | None:
         return None  # a damaged cache entry is recomputed, not trusted
 
 
-def store_cached(cache_dir: str, key: str, ff: FormFactors) -> None:
+def store_cached(cache_dir: str, key: str, ff: FormFactors | LinkedFormFactors) -> None:
     os.makedirs(cache_dir, exist_ok=True)
     tmp = os.path.join(cache_dir, f".{key}.{os.getpid()}.npz")
+    if isinstance(ff, LinkedFormFactors):
+        arrays = {
+            "parent": ff.parent,
+            "sizes": np.array(ff.sizes),
+            "node_area": ff.node_area,
+            "recv": ff.recv,
+            "send": ff.send,
+            "info": np.array(json.dumps(ff.info)),
+        }
+    else:
+        arrays = {"indptr": ff.indptr, "indices": ff.indices}
     np.savez(
         tmp,
         n=np.array(ff.n),
-        indptr=ff.indptr,
-        indices=ff.indices,
         values=ff.values,
         method=np.array(ff.method),
         options=np.array(json.dumps(ff.options)),
+        **arrays,
     )
     os.replace(tmp, os.path.join(cache_dir, f"{key}.npz"))  # atomic: no half-written entry

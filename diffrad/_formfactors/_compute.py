@@ -15,6 +15,7 @@ from ._analytic import analytic
 from ._disk import disk
 from ._hemicube import hemicube
 from ._hemisphere import hemisphere
+from ._hierarchy import LinkedFormFactors, hierarchical
 from ._matrix import FormFactors
 from ._raytrace import raytrace
 from ._single_plane import single_plane
@@ -27,6 +28,9 @@ FORM_FACTOR_METHODS = {
     "hemisphere": hemisphere,  # Nusselt's analogue on a deterministic stratified grid
     "hemicube": hemicube,  # Cohen & Greenberg 1985: delta form factors, ray-cast item buffer
     "single-plane": single_plane,  # Sillion & Puech 1989: one plane above the patch
+    # Hanrahan et al. 1991, Smits et al. 1994: links in a hierarchy of patches and clusters;
+    # returns LinkedFormFactors (K = Push L Pull), not CSR.
+    "hierarchical": hierarchical,
 }
 
 
@@ -48,7 +52,7 @@ def effective_options(method: str, options: dict) -> dict:
 
 def compute_form_factors(
     patches: Patches, *, method: str = "raytrace", show_progress: bool = True, **options
-) -> FormFactors:
+) -> FormFactors | LinkedFormFactors:
     """Form factors of all patch pairs by ``method``; options are the method's own
     (``raytrace``: ``rays`` (default 1024), ``seed``)."""
     if method not in FORM_FACTOR_METHODS:
@@ -61,7 +65,8 @@ def compute_form_factors(
             "(mirror-world transport needs --form-factors raytrace)",
             stacklevel=2,
         )
-    rows, cols, values = FORM_FACTOR_METHODS[method](
-        patches, show_progress=show_progress, **options
-    )
+    result = FORM_FACTOR_METHODS[method](patches, show_progress=show_progress, **options)
+    if isinstance(result, LinkedFormFactors):
+        return result
+    rows, cols, values = result
     return FormFactors.from_entries(patches.n, rows, cols, values, method=method, options=options)

@@ -55,7 +55,7 @@ from .._patches._mesh import Patches
 from ._analytic import shadow_rays_between
 from ._tracing import Tracer
 
-DEFAULT_TOL = 1e-5  # of the total power, per link
+DEFAULT_TOL = 3e-3  # error a link may carry, relative to the mean radiosity
 DEFAULT_SAMPLES = 16  # point pairs per link between nodes that are not near
 DEFAULT_RAYS = 512  # hemisphere rays per patch for the links between near patches
 NEAR = 1.0  # nodes closer than NEAR (r_p + r_q) are always split

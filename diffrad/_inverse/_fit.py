@@ -42,7 +42,7 @@ from .._formfactors._raytrace import DEFAULT_RAYS
 from .._patches._mesh import Patches, make_patches
 from .._render._camera import CameraWeights, camera_weights
 from .._scene._load import Scene
-from .._solvers._operator import RadiosityOperator
+from .._solvers._hierarchical import operator_for
 from ._shapes import shape_map
 
 SOLVERS = ("levenberg-marquardt", "gauss-newton", "bfgs")
@@ -601,7 +601,7 @@ def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
                  method: str = "jacobi", exposure=None):  # fmt: skip
     """(radiosity (n, 3), [image per sensor, times its ``exposure``]) of ``patches``' values
     on the problem's form factors and cameras, solved in float64."""
-    op = RadiosityOperator(problem.form_factors, precision="float64")
+    op = operator_for(problem.form_factors, precision="float64")
     B, _ = op.solve(op.vector(patches.source), op.vector(patches.reflectance), tol=solve_tol,
                     method=method)  # fmt: skip
     radiosity = op.to_numpy(B)

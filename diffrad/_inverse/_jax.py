@@ -40,10 +40,10 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._formfactors._matrix import FormFactors
 from .._render._camera import CameraWeights
+from .._solvers._hierarchical import operator_for
 from .._solvers._operator import (
     DEFAULT_MAX_ITER,
     OPERATOR_METHODS,
-    RadiosityOperator,
     SolveStats,
 )
 from ._shapes import ShapeMap
@@ -113,7 +113,7 @@ class HostSolver:
             raise DiffradError(f"solver {method!r}: choose one of {', '.join(OPERATOR_METHODS)}")
         self.n = ff.n
         self.tol, self.max_iter, self.method = tol, max_iter, method
-        self.operator = RadiosityOperator(ff, precision=precision)
+        self.operator = operator_for(ff, precision=precision)
         self.lock = threading.Lock()  # XLA may run host callbacks on its own threads
         self.solves: list[SolveStats] = []
 
@@ -204,6 +204,11 @@ class JaxRadiosity(eqx.Module):
         solver: str = "jacobi",
     ):
         setup()
+        if not isinstance(ff, FormFactors):
+            raise DiffradError(
+                "the optimistix fit needs F as a matrix: fits over --form-factors "
+                "hierarchical run on --solver l-bfgs-b"
+            )
         self.rows = jnp.asarray(ff.rows, dtype=jnp.int32)
         self.cols = jnp.asarray(ff.indices, dtype=jnp.int32)
         # (nnz, 1), or (nnz, 3) for a coloured F: broadcast against x's channels.

@@ -49,7 +49,7 @@ import scipy.sparse as sp
 from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._patches._mesh import Patches
-from .._solvers._operator import RadiosityOperator
+from .._solvers._hierarchical import operator_for
 from ._fit import FitProblem, _check_masks, _check_targets, patch_images
 from ._unknowns import PRIORS, Block, apply_blocks, make_block, prior_kind, smoothness_matrix
 
@@ -179,7 +179,7 @@ class _Model:
                  rng):  # fmt: skip
         patches = problem.patches
         self.patches, self.blocks = patches, blocks
-        self.op = RadiosityOperator(problem.form_factors, precision="float64")
+        self.op = operator_for(problem.form_factors, precision="float64")
         self.solve_tol = solve_tol
         self.H = patches.irradiance if patches.irradiance is not None else np.zeros((patches.n, 3))
         self.data = []  # per target: (P (pixels, n) scaled by sqrt(w), bg, t, train mask)

@@ -79,6 +79,14 @@ def check_convergent(patches: Patches, ff: FormFactors) -> Patches:
     one = rho >= 1.0 - ONE
     if not one.any():
         return patches
+    if not hasattr(ff, "indptr"):  # hierarchical links: no patch graph to search
+        warnings.warn(
+            f"{_shapes(patches, one.any(axis=1))}: reflectance 1 with --form-factors "
+            "hierarchical, whose links cannot tell a closed enclosure (no finite solution) "
+            "from an open one; a solve that does not converge says so",
+            stacklevel=2,
+        )
+        return patches
     rows, cols = ff.rows, ff.indices.astype(np.int64)
     sums = ff.row_sums().reshape(patches.n, -1)  # (n, 1), or (n, 3) for a coloured F
     source = patches.source

@@ -146,3 +146,26 @@ class HierarchicalOperator(RadiosityOperator):
         for lv in range(top - 1, -1, -1):
             acc = gathered[lv] + self._down(acc, lv, batch, weighted=transpose)
         return acc
+
+
+# Solvers that need F as a matrix over the patches (its rows, columns or dense form).
+MATRIX_SOLVERS = ("gauss-seidel", "southwell", "progressive", "direct", "cg")
+
+
+def operator_for(ff, *, precision: str = "float64", channels: int = 3, area=None):
+    """The Dr.Jit operator of ``ff``: ``RadiosityOperator`` of a CSR F, or
+    ``HierarchicalOperator`` of hierarchical links (no symmetrised form: ``area`` refused)."""
+    if isinstance(ff, LinkedFormFactors):
+        if area is not None:
+            raise DiffradError("--solver cg does not apply to --form-factors hierarchical")
+        return HierarchicalOperator(ff, precision=precision, channels=channels)
+    return RadiosityOperator(ff, precision=precision, channels=channels, area=area)
+
+
+def check_solver(ff, method: str) -> None:
+    """Refuse a solver that needs F as a matrix when ``ff`` is hierarchical links."""
+    if isinstance(ff, LinkedFormFactors) and method in MATRIX_SOLVERS:
+        raise DiffradError(
+            f"--solver {method} does not apply to --form-factors hierarchical (its links are "
+            "no matrix over the patches): use auto, jacobi or bicgstab"
+        )

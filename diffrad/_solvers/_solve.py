@@ -34,8 +34,9 @@ from .._patches._mesh import Patches
 from ._convergence import check_convergent
 from ._direct import direct
 from ._gauss_seidel import DEFAULT_BLOCKS, gauss_seidel_step
+from ._hierarchical import check_solver, operator_for
 from ._krylov import krylov
-from ._operator import RadiosityOperator, iterate
+from ._operator import iterate
 from ._progressive import progressive
 from ._solution import (
     DEFAULT_MAX_ITER,
@@ -164,7 +165,7 @@ def _device_max(x) -> float:
 
 def _iterative(patches, ff, method, tol, max_iter, precision, blocks, frames, callback, show):
     """Jacobi or block Gauss-Seidel in Dr.Jit: (B, history, status)."""
-    op = RadiosityOperator(ff, precision=precision, channels=solve_channels(patches, ff))
+    op = operator_for(ff, precision=precision, channels=solve_channels(patches, ff))
     E, rho = op.vector(patches.source), op.vector(patches.reflectance)
     if method == "jacobi":
 
@@ -203,7 +204,7 @@ def _krylov(patches, ff, method, tol, max_iter, precision, frames, callback, sho
     true residuals and B in float64 (iterative refinement; ``_krylov``); from B = S, or x0."""
     channels = solve_channels(patches, ff)
     area = patches.area if method == "cg" else None
-    op = RadiosityOperator(ff, precision=precision, channels=channels, area=area)
+    op = operator_for(ff, precision=precision, channels=channels, area=area)
     exact = op.with_precision("float64")
     scale = np.full((1, channels), np.abs(patches.source).max())  # relative_residual's
     result = krylov(
@@ -261,6 +262,7 @@ def solve(
         chosen = choose_method(patches, ff, tol, q)
     else:
         chosen = method
+    check_solver(ff, chosen)
     if frames is not None and chosen not in FRAME_METHODS:  # auto picks only frame methods
         raise DiffradError(f"--frames: applies to {', '.join(FRAME_METHODS)}, not {method}")
     label = f"auto: {chosen}" if method == "auto" else chosen

@@ -12,28 +12,39 @@ the top level one cluster of the whole scene. Sorting by shape and side first ke
 lower clusters on one surface, facing one way.
 
 **Links** are refined top-down, one level of the candidate list at a time (vectorised, not a
-loop over links). A candidate (receiver p, sender q) is split when
+loop over links), from all pairs of the first level with at most ``START_NODES`` nodes. For a
+candidate (receiver p, sender q) at centre distance d, with bounding-sphere radii r_p, r_q,
+the oracle bounds the error in p's radiosity that accepting it may make (the "B F" oracle of
+HSA91, split by its two causes), relative to the scene's mean radiosity:
 
-* the nodes are close, d < ``NEAR`` (r_p + r_q) (centre distance against bounding-sphere
-  radii): the far-field estimate below is not valid there;
-* or the power it can carry, rho_p A_p F^_pq B_q (the oracle of HSA91, with the receiver's
-  largest reflectance, the sender's largest estimated radiosity and an unoccluded bound F^),
-  exceeds ``tol`` times the scene's total power; a receiver cluster whose normals spread more
-  than ``CONE`` is split at 1/16 of that power, because its gathered light is pushed to all
-  its patches alike.
+* at the receiver, rho_p F^ B_q^max g_p: the gathered light is pushed to all of p's patches
+  alike, though it varies across p by a fraction g_p = min(1, ``SPREAD`` r_p / d) (1 for a
+  receiver whose normals spread past ``CONE``);
+* at the sender, rho_p F^ (B_q^max - B_q^min) g_q: the pull takes q's area mean of B, though
+  p sees its parts with weights that vary by g_q = min(1, ``SPREAD`` r_q / d) (1 for a sender
+  whose normals spread),
 
-The larger node (in area) of the pair is split; a self-link (p, p) splits into the four pairs
-of its children. Pairs facing away from each other (a planar receiver and a sender behind its
-plane, or two nodes in one plane) are dropped. A pair of patches is never split: the mesh
-sets the finest level (``_patches``, ``--max-edge``). The estimated radiosity is the source S
-plus the ambient term of Cohen et al. (1988), S + rho^/(1 - rho^) <S>_A.
+with F^ = min(1, A_q / (pi (d - r_p - r_q)^2)) the unoccluded bound on F_pq. The node whose
+term exceeds ``tol`` (the larger, if both) is split; nodes nearer than ``NEAR`` (r_p + r_q)
+are split in any case (the larger in area), down to patch pairs; a self-link (p, p) splits
+into the four pairs of its children. Pairs that exchange no light (a planar node and the
+other wholly behind its plane, or two nodes in one plane) are dropped. Patches are never
+split: the mesh sets the finest level (``_patches``, ``--max-edge``, ``--patches``).
 
-**Form factors of accepted links** are Monte-Carlo estimates with ``samples`` point pairs
-(``4 * samples`` for patch-to-patch links), x area-uniform on p and y on q, one shadow ray each:
+The radiosity range of the first pass is the source S up to S plus the ambient term of Cohen
+et al. (1988), rho^/(1 - rho^) <S>_A; each further pass (``passes``) refines anew from the
+range of the previous pass's solution (a host Jacobi solve to 1e-3).
 
-    F_pq ~ 1/S sum_s A_q cos(t_x) cos(t_y) V(x, y) / (pi r^2 + A_q / S),
+**Form factors.** A far link (not near) is estimated from ``samples`` point pairs, x on p and
+y on q, area-uniform over their patches' triangles (stratified over the triangles, so each
+patch of a cluster is sampled in proportion to its area), one shadow ray each:
 
-the source-disk kernel of Wallace et al. (1989) (``_disk``), bounded near a common edge.
+    F_pq ~ 1/S sum_s A_q cos(t_x) cos(t_y) V(x, y) / (pi r^2);
+
+it is unbiased, and bounded because far nodes are at least (NEAR - 1)(r_p + r_q) apart. A
+near pair of patches is estimated by ``rays`` cosine-weighted hemisphere rays per patch, the
+rays of ``_raytrace`` (blocking exact, no 1/r^2 at a common edge or between touching faces):
+F_ij is the fraction of i's rays whose first hit is the front of j.
 
 **The solve on the links** (``_solvers._hierarchical``): pull (a node's radiosity is the area
 mean of its patches'), gather along links, push (a patch receives what every node above it
@@ -58,9 +69,9 @@ from ._tracing import Tracer
 DEFAULT_TOL = 3e-3  # error a link may carry, relative to the mean radiosity
 DEFAULT_SAMPLES = 16  # point pairs per link between nodes that are not near
 DEFAULT_RAYS = 512  # hemisphere rays per patch for the links between near patches
-NEAR = 1.0  # nodes closer than NEAR (r_p + r_q) are always split
-CONE = 0.95  # a receiver whose normals deviate by more than acos(CONE) from their mean ...
-CONE_FACTOR = 1.0 / 16  # ... is split at this fraction of the power threshold
+NEAR = 1.5  # nodes closer than NEAR (r_p + r_q) are always split
+SPREAD = 2.0  # the oracle's variation across a node: SPREAD r / d
+CONE = 0.95  # a node whose normals deviate by more than acos(CONE) from their mean spreads
 START_NODES = 64  # refinement starts from all pairs of the first level with at most this many
 CHUNK = 1 << 21  # shadow rays per Dr.Jit kernel: memory O(chunk)
 CHUNK_HEMISPHERE = 1 << 22  # hemisphere rays per kernel
@@ -347,7 +358,7 @@ def _estimate(tracer, elements, nodes, recv, send, samples: int, seed: int):
         facing = (cx > 0) & (cy > 0)
         blocked = tracer.scene.ray_test(shadow_rays_between(x, nx, y, ny), facing)
         aq = dr.gather(mi.Float64, mi.Float64(nodes.area[s]), link)
-        kernel = dr.select(facing & ~blocked, aq * cx * cy / (dr.pi * r2 + aq * inv), 0.0)
+        kernel = dr.select(facing & ~blocked, aq * cx * cy / (dr.pi * r2), 0.0)
         out[a : a + count] = np.array(dr.block_sum(kernel, samples), dtype=np.float64)
     return out / samples
 
@@ -477,8 +488,8 @@ def _refine(patches, order, order_inv, sizes, nodes, tracer, elements, rng, tol,
         f_hat = np.where(near, 1.0, np.minimum(1.0, nodes.area[send] / (math.pi * gap * gap)))
         # How much the gathered light varies across the receiver (geometry; any receiver
         # whose normals spread) and how far the sender's radiosity is from uniform.
-        g_p = np.where(near | (nodes.cone[recv] < CONE), 1.0, np.minimum(1.0, 2 * rp / d))
-        g_q = np.where(near, 1.0, np.minimum(1.0, 2 * rq / d))
+        g_p = np.where(near | (nodes.cone[recv] < CONE), 1.0, np.minimum(1.0, SPREAD * rp / d))
+        g_q = np.where(near | (nodes.cone[send] < CONE), 1.0, np.minimum(1.0, SPREAD * rq / d))
         scale = nodes.rho[recv] * f_hat / b_ref
         err_p = scale * node_max[send] * g_p
         err_q = scale * node_spread[send] * g_q

@@ -468,6 +468,8 @@ def _refine(patches, order, order_inv, sizes, nodes, tracer, elements, rng, tol,
     node_max = _node_range(b_max, order, nodes, np.maximum)
     node_spread = node_max - _node_range(b_min, order, nodes, np.minimum)
     b_ref = float((patches.area * b_max).sum() / patches.area.sum())
+    if not b_ref > 0:  # no light: refine by geometry alone, as if B were anywhere in [0, 1]
+        node_max, node_spread, b_ref = np.ones_like(node_max), np.ones_like(node_max), 1.0
     start = next(lv for lv, s in enumerate(sizes) if s <= START_NODES)
     ids = np.arange(sizes[start]) + offsets[start] if start > 0 else np.arange(n)
     recv, send = (a.ravel() for a in np.meshgrid(ids, ids, indexing="ij"))
@@ -484,10 +486,11 @@ def _refine(patches, order, order_inv, sizes, nodes, tracer, elements, rng, tol,
         d = np.linalg.norm(nodes.centre[send] - nodes.centre[recv], axis=1)
         rp, rq = nodes.radius[recv], nodes.radius[send]
         near = (d < NEAR * (rp + rq)) | (recv == send)
-        gap = np.maximum(d - rp - rq, 1e-300)
+        gap = np.maximum(d - rp - rq, 1e-150)  # near pairs: F^ = 1 below in any case
         f_hat = np.where(near, 1.0, np.minimum(1.0, nodes.area[send] / (math.pi * gap * gap)))
         # How much the gathered light varies across the receiver (geometry; any receiver
         # whose normals spread) and how far the sender's radiosity is from uniform.
+        d = np.maximum(d, 1e-300)  # a self-link's d = 0: near
         g_p = np.where(near | (nodes.cone[recv] < CONE), 1.0, np.minimum(1.0, SPREAD * rp / d))
         g_q = np.where(near | (nodes.cone[send] < CONE), 1.0, np.minimum(1.0, SPREAD * rq / d))
         scale = nodes.rho[recv] * f_hat / b_ref

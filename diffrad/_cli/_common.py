@@ -289,7 +289,8 @@ class Timer:
         t = time.perf_counter()
         out = fn(*args, **kwargs)
         dr.sync_thread()  # Dr.Jit is asynchronous: finish the work before reading the clock
-        self.times[name] = time.perf_counter() - t
+        # A stage run again (adaptive refinement's rounds) adds to its time.
+        self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t
         return out
 
     def total(self) -> dict:

@@ -7,13 +7,17 @@ import os
 import sys
 import warnings
 
+import numpy as np
+
 from .._core import _imageio as io
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
 from .._patches._mesh import make_patches
+from .._patches._refine import split_patches
 from .._render._eyepass import check_eye_pass
 from .._render._view import render
 from .._scene._load import load_scene
+from .._solvers._adaptive import DEFAULT_GRADIENT, min_area_for, refinement_marks
 from .._solvers._progressive import progressive
 from .._solvers._saved import SOLUTION_FILE, save_solution
 from .._solvers._solution import DEFAULT_MAX_ITER
@@ -129,6 +133,23 @@ def add_parser(sub) -> None:
         "mitsuba, nor for rough or glossy objects under --eye-pass auto",
     )
     p.add_argument("--no-render", action="store_true", help="solve only; write no image")
+    p.add_argument(
+        "--refine",
+        type=nonneg_int,
+        default=0,
+        metavar="K",
+        help="adaptive refinement: K rounds of splitting the patches that straddle a shadow "
+        "edge or whose radiosity jumps to a neighbour's by more than --refine-gradient, "
+        "then solving again (default: 0, none)",
+    )
+    p.add_argument(
+        "--refine-gradient",
+        type=positive_float,
+        default=DEFAULT_GRADIENT,
+        metavar="G",
+        help=f"relative jump of radiosity between neighbours that --refine splits "
+        f"(default: {DEFAULT_GRADIENT})",
+    )
     add_cache_options(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
@@ -183,6 +204,9 @@ def run(args) -> int:
                     img)  # fmt: skip
 
     cached = False
+    refinement: list[dict] = []
+    if args.refine and args.solver == "progressive":
+        raise DiffradError("--refine needs stored form factors: not with --solver progressive")
     if args.solver == "progressive":
         if method != "raytrace":
             raise DiffradError(
@@ -212,6 +236,21 @@ def run(args) -> int:
             frames=args.frames,
             callback=(lambda k, b: write_frame(f"iteration_{k:05d}", b)) if args.frames else None,
         )  # fmt: skip
+        min_area = min_area_for(patches)
+        for k in range(args.refine):
+            marks = timer.stage("refine", refinement_marks, patches, solution.radiosity,
+                                min_area=min_area, gradient=args.refine_gradient,
+                                seed=args.seed + k)  # fmt: skip
+            refinement.append({"round": k + 1, "split": int(marks.sum())})
+            if not marks.any():
+                break
+            patches = split_patches(patches, marks)
+            patches = direct_light(args, patches, timer, show)
+            ff, cached = form_factors(args, patches, method, ff_options, timer, show)
+            solution = timer.stage(
+                "solve", solve, patches, ff, method=args.solver, tol=args.tol,
+                max_iter=args.max_iter, precision=args.precision, show_progress=show,
+            )  # fmt: skip
     unconverged = None
     # Jacobi and Gauss-Seidel stop on their update, which float32 rounding of B can shrink
     # below --tol (to 0 at a float32 fixed point) while the residual of B stays above it.
@@ -266,6 +305,13 @@ def run(args) -> int:
         outputs=files,
     )
     report["form_factors"]["cached"] = cached
+    if args.refine:
+        counts = np.bincount(patches.shape, minlength=len(patches.shape_ids))
+        report["refinement"] = {
+            "rounds": refinement,
+            "gradient": args.refine_gradient,
+            "patches_per_shape": dict(zip(patches.shape_ids, counts.tolist(), strict=True)),
+        }
     report["quality"] = args.quality  # render's default final gather follows it
     if not args.no_render:
         report["render"] = {k: view[k] for k in ("spp", "smooth", "final_gather", "eye_pass",

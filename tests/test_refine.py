@@ -1,0 +1,132 @@
+"""Adaptive refinement (``solve --refine``): splitting keeps the surface and the values, the
+split mesh has no cracks (closed-box row sums stay 1, the furnace stays exact), shadow
+boundaries are found where geometry puts the penumbra, and the command line reports it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import howell
+import numpy as np
+import pytest
+
+import diffrad
+from diffrad._cli import main
+from diffrad._patches._refine import split_patches
+from diffrad._solvers._adaptive import gradient_marks, shadow_marks
+
+
+@pytest.fixture(scope="module")
+def box(tmp_path_factory):
+    path = tmp_path_factory.mktemp("box") / "box.xml"
+    path.write_text(howell.box_xml(0.6, emitting=("top",), radiance=1.0))
+    return diffrad.make_patches(diffrad.load_scene(str(path)), max_edge=0.8)
+
+
+def test_split_keeps_area_values_and_ids(box):
+    rng = np.random.default_rng(0)
+    chosen = rng.choice(box.n, size=box.n // 3, replace=False)
+    split = split_patches(box, chosen)
+    assert split.n == box.n + 3 * len(chosen)
+    # Every other patch keeps its id and values; children carry their parent's.
+    keep = np.setdiff1d(np.arange(box.n), chosen)
+    assert np.array_equal(split.area[keep], box.area[keep])
+    assert np.array_equal(split.reflectance[: box.n], box.reflectance)
+    assert np.array_equal(split.emission[: box.n], box.emission)
+    # Area per shape is conserved up to float64 rounding of quarters (exact) and sums.
+    for k in range(len(box.shape_ids)):
+        a = split.area[split.shape == k].sum()
+        b = box.area[box.shape == k].sum()
+        assert abs(a - b) <= 1e-12 * b
+    # The triangles' own areas agree with the patches' (midpoint children are quarters).
+    tri = split.vertices[split.faces[split.patch_tri]]
+    own = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    assert np.allclose(own, split.area, rtol=1e-12)
+
+
+def test_split_mesh_has_no_cracks_and_the_furnace_stays_exact(box):
+    """T-junctions must not leak rays: in the closed box every form-factor ray hits a patch,
+    so every row of F sums to 1 exactly (counts / rays); and with uniform rho and E the
+    furnace B = E / (1 - rho) holds to the solver's tolerance."""
+    chosen = np.flatnonzero(box.shape == box.shape_ids.index("bottom"))[::2]
+    split = split_patches(split_patches(box, chosen), np.arange(0, box.n, 5))
+    ff = diffrad.compute_form_factors(split, rays=256, show_progress=False)
+    assert np.array_equal(ff.row_sums(), np.ones(split.n))
+    furnace = dataclasses.replace(
+        split, reflectance=np.full((split.n, 3), 0.6), emission=np.full((split.n, 3), math.pi)
+    )
+    sol = diffrad.solve(furnace, ff, tol=1e-10, precision="float64")
+    # Residual 1e-10 of max E, amplified by at most 1 / (1 - rho) = 2.5.
+    assert np.abs(sol.radiosity - math.pi / 0.4).max() <= 2.5 * 1e-10 * math.pi * 1.01
+
+
+def _shadow_scene(tmp_path):
+    """Floor [-2, 2]^2 at z = 0 facing up, an occluder [-0.25, 0.25]^2 at z = 1, a light
+    [-0.25, 0.25]^2 at z = 2 facing down. Umbra: max(|x|, |y|) <= 0.25; fully lit:
+    max(|x|, |y|) >= 0.75 (similar triangles: the occluder is halfway)."""
+    diffuse = '<bsdf type="diffuse"><rgb name="reflectance" value="0.5"/></bsdf>'
+    body = (
+        f'<shape type="rectangle" id="floor">{diffuse}<transform name="to_world">'
+        '<scale value="2"/></transform></shape>'
+        f'<shape type="rectangle" id="occluder"><bsdf type="twosided">{diffuse}</bsdf>'
+        '<transform name="to_world"><scale value="0.25"/><translate z="1"/></transform></shape>'
+        f'<shape type="rectangle" id="light">{diffuse}<emitter type="area">'
+        '<rgb name="radiance" value="10"/></emitter><transform name="to_world">'
+        '<scale value="0.25"/><rotate x="1" angle="180"/><translate z="2"/></transform></shape>'
+    )
+    path = tmp_path / "shadow.xml"
+    path.write_text(howell.scene_xml(body))
+    return diffrad.make_patches(diffrad.load_scene(str(path)), max_edge=0.1)
+
+
+def test_shadow_marks_lie_in_the_penumbra(tmp_path):
+    patches = _shadow_scene(tmp_path)
+    marks = shadow_marks(patches)
+    floor = patches.shape == patches.shape_ids.index("floor")
+    tri = patches.vertices[patches.faces[patches.patch_tri]]  # (n, 3, 3)
+    r = np.abs(tri[:, :, :2]).max(axis=2)  # max(|x|, |y|) of each corner
+    lo, hi = r.min(axis=1), r.max(axis=1)
+    # A triangle is convex and max(|x|,|y|) convex: inside it r lies in [0, hi]; its
+    # minimum over the triangle is >= 0 and at most lo. Marked => some point is partly lit,
+    # so the triangle reaches into 0.25 < r < 0.75: hi > 0.25 and its minimum < 0.75.
+    assert marks[floor].any()
+    assert np.all(hi[floor & marks] > 0.25)
+    assert np.all(lo[floor & marks] < 0.75)
+    # Triangles wholly inside the penumbra's middle (0.35 < r < 0.65, visible fraction away
+    # from 0 and 1 by >= 0.1 / 0.5 per axis) are marked: 16 rays all agreeing there is
+    # unlikely (< 0.8^16 + 0.2^16 ~ 3% each), so at least 80% of them.
+    deep = floor & (lo > 0.35) & (hi < 0.65)
+    assert deep.sum() >= 10
+    assert marks[deep].mean() >= 0.8
+    # The occluder and the light are not floor: the light emits (never marked as receiver).
+    assert not marks[patches.shape == patches.shape_ids.index("light")].any()
+
+
+def test_gradient_marks_pair_across_a_jump(box):
+    """B jumps from 1 to 3 across x = 0 on the bottom face (midpoint subdivision puts no
+    triangle across that line): exactly the bottom patches with an edge on x = 0 are
+    marked; jumps between shapes (bottom against the walls) are not jumps of one surface."""
+    bottom = box.shape == box.shape_ids.index("bottom")
+    B = np.ones((box.n, 3))
+    B[bottom & (box.centroid[:, 0] > 0)] = 3.0
+    marks = gradient_marks(box, B, 0.25)
+    corners = box.vertices[box.faces[box.patch_tri]]
+    on_line = (np.abs(corners[:, :, 0]) < 1e-9).sum(axis=1) == 2  # an edge on x = 0
+    assert np.array_equal(marks, bottom & on_line)
+    assert marks.sum() >= 2
+
+
+def test_cli_refine_reports_rounds_and_counts(tmp_path, cornell_path, capsys):
+    code = main([
+        "solve", cornell_path, "--out", str(tmp_path / "o"), "--max-edge", "0.5", "--rays",
+        "64", "--quiet", "--no-render", "--refine", "2",
+    ])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    ref = report["refinement"]
+    assert [r["round"] for r in ref["rounds"]] == [1, 2][: len(ref["rounds"])]
+    counts = ref["patches_per_shape"]
+    assert sum(counts.values()) == report["patches"] > 840
+    assert report["patches"] == 840 + 3 * sum(r["split"] for r in ref["rounds"])

@@ -78,6 +78,7 @@ CHUNK_HEMISPHERE = 1 << 22  # hemisphere rays per kernel
 MAX_ROUNDS = 200
 DEFAULT_PASSES = 2  # refinements: the first by an estimate of B, the next by its solution
 ROUGH_ITERATIONS = 200  # Jacobi sweeps of the solve between passes, at most
+ROUGH_FACTOR = 4.0  # passes before the last refine to this multiple of the tolerance
 
 
 @dataclass(frozen=True, eq=False)
@@ -373,19 +374,20 @@ def _near_form_factors(tracer, n, recv, send, rays, seed, show_progress) -> np.n
     counts = np.zeros(len(keys))
     senders = np.unique(recv)
     per_chunk = max(1, CHUNK_HEMISPHERE // rays)
-    # Rays only from the patches that have near links, in runs of consecutive patch ids.
-    starts = np.flatnonzero(np.diff(np.concatenate([[-2], senders])) != 1)
-    runs = np.split(senders, starts[1:]) if len(senders) else []
-    for run in progress(runs, desc="near links", unit="run", disable=not show_progress):
-        for first in range(int(run[0]), int(run[-1]) + 1, per_chunk):
-            count = min(per_chunk, int(run[-1]) + 1 - first)
-            hit = np.array(tracer.first_hit(tracer.rays(first, count, rays, seed)), dtype=np.int64)
-            src = np.repeat(np.arange(first, first + count), rays)
-            ok = hit >= 0
-            k = src[ok] * n + hit[ok]
-            pos = np.minimum(np.searchsorted(keys, k), max(len(keys) - 1, 0))
-            match = keys[pos] == k if len(keys) else np.zeros(len(k), dtype=bool)
-            counts += np.bincount(pos[match], minlength=len(keys))
+    # Rays from the patches that have near links: chunks of consecutive ids between the
+    # first and the last of them (one kernel each; patches in between without near links
+    # only add rays, which find no key).
+    lo, hi = (int(senders[0]), int(senders[-1]) + 1) if len(senders) else (0, 0)
+    starts = range(lo, hi, per_chunk)
+    for first in progress(starts, desc="near links", unit="chunk", disable=not show_progress):
+        count = min(per_chunk, hi - first)
+        hit = np.array(tracer.first_hit(tracer.rays(first, count, rays, seed)), dtype=np.int64)
+        src = np.repeat(np.arange(first, first + count), rays)
+        ok = hit >= 0
+        k = src[ok] * n + hit[ok]
+        pos = np.minimum(np.searchsorted(keys, k), max(len(keys) - 1, 0))
+        match = keys[pos] == k if len(keys) else np.zeros(len(k), dtype=bool)
+        counts += np.bincount(pos[match], minlength=len(keys))
     out = np.empty(len(keys))
     out[order] = counts / rays
     return out
@@ -425,9 +427,12 @@ def hierarchical(
     elements = _Elements(patches, order_inv, tracer.origin)
     rng = np.random.default_rng(seed)
     for k in range(passes):
-        # Every pass but the last ends in a rough solve whose B drives the next oracle.
-        ff = _refine(patches, order, order_inv, sizes, nodes, tracer, elements, rng, tol,
-                     samples, rays, b_max, b_min, show_progress)  # fmt: skip
+        # Every pass but the last ends in a rough solve whose B drives the next oracle; it
+        # needs no more than a rough B, so it refines to a coarser tolerance.
+        last = k + 1 == passes
+        ff = _refine(patches, order, order_inv, sizes, nodes, tracer, elements, rng,
+                     tol if last else ROUGH_FACTOR * tol, samples, rays, b_max, b_min,
+                     show_progress)  # fmt: skip
         if k + 1 < passes:
             b = _rough_solve(ff, patches)
             b_max, b_min = b.max(axis=1), b.min(axis=1)
@@ -557,19 +562,19 @@ def _refine(patches, order, order_inv, sizes, nodes, tracer, elements, rng, tol,
 
 def _facing_away(nodes: _Nodes, recv, send) -> np.ndarray:
     """Pairs that exchange no light: a planar node and the other wholly behind or in its
-    plane (up to the other's bounding sphere)."""
+    plane (up to the other's bounding sphere), or two planar nodes in one plane."""
     out = np.zeros(len(recv), dtype=bool)
     for a, b in ((recv, send), (send, recv)):
-        pl = nodes.planar[a]
-        h = np.einsum("ij,ij->i", nodes.normal[a], nodes.centre[b]) - nodes.offset[a]
-        out |= pl & (h + nodes.radius[b] <= 1e-9 * (1 + np.abs(nodes.offset[a])))
-    # Two planar nodes in one plane facing one way.
-    same = nodes.planar[recv] & nodes.planar[send]
-    same &= np.einsum("ij,ij->i", nodes.normal[recv], nodes.normal[send]) > 1 - 1e-9
-    same &= np.abs(nodes.offset[recv] - nodes.offset[send]) <= 1e-6 * (
-        1 + np.abs(nodes.offset[recv])
-    )
-    return out | same
+        k = np.flatnonzero(nodes.planar[a])  # only planar nodes have a plane to test
+        pa, pb = a[k], b[k]
+        h = np.einsum("ij,ij->i", nodes.normal[pa], nodes.centre[pb]) - nodes.offset[pa]
+        out[k] |= h + nodes.radius[pb] <= 1e-9 * (1 + np.abs(nodes.offset[pa]))
+    k = np.flatnonzero(nodes.planar[recv] & nodes.planar[send] & ~out)
+    pr, ps = recv[k], send[k]
+    same = np.einsum("ij,ij->i", nodes.normal[pr], nodes.normal[ps]) > 1 - 1e-9
+    same &= np.abs(nodes.offset[pr] - nodes.offset[ps]) <= 1e-6 * (1 + np.abs(nodes.offset[pr]))
+    out[k[same]] = True
+    return out
 
 
 def _split(recv, send, split_p, nodes, offsets, order, sizes):

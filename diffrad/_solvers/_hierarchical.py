@@ -51,20 +51,11 @@ class HierarchicalOperator(RadiosityOperator):
             self._weights.append(a / pa[parent])
         self._upload()
 
-    def _upload(self):
+    def _upload(self) -> None:
+        """Link values and pull weights in this operator's precision (``with_precision``)."""
         self.vals = self.Float(self._values)
         self.weights = [self.Float(w) for w in self._weights]
         dr.eval(self.recv, self.send, self.vals, self.up, self.weights)
-
-    def with_precision(self, precision: str) -> HierarchicalOperator:
-        if precision == self.precision:
-            return self
-        other = object.__new__(HierarchicalOperator)
-        other.__dict__.update(self.__dict__)
-        other.Float, other.Value, other.UInt32 = array_types(precision, self.channels)
-        other.precision = precision
-        other._upload()
-        return other
 
     @property
     def Entry(self):  # noqa: N802 (a type)

@@ -142,14 +142,18 @@ class RadiosityOperator:
         """The same matrix in ``precision`` (sharing the index arrays)."""
         if precision == self.precision:
             return self
-        other = object.__new__(RadiosityOperator)
+        other = object.__new__(type(self))
         other.__dict__.update(self.__dict__)
         other.Float, other.Value, other.UInt32 = array_types(precision, self.channels)
         other.precision = precision
-        other.vals = other._entry_values(self._values)
-        other._transpose = None
-        dr.eval(other.vals)
+        other._upload()
         return other
+
+    def _upload(self) -> None:
+        """The matrix's values in this operator's precision (the indices are shared)."""
+        self.vals = self._entry_values(self._values)
+        self._transpose = None
+        dr.eval(self.vals)
 
     @property
     def Array3(self):  # noqa: N802 (a type)

@@ -19,7 +19,9 @@ import pytest
 import diffrad
 from diffrad._formfactors._hierarchy import LinkedFormFactors, _hierarchy
 from diffrad._inverse._adjoint import radiosity
-from diffrad._solvers._hierarchical import HierarchicalOperator
+from diffrad._inverse._fit import fit_problem
+from diffrad._inverse._mapfit import fit_maps
+from diffrad._solvers._hierarchical import HierarchicalOperator, operator_for
 
 U64 = 2.0**-53
 
@@ -183,3 +185,26 @@ def test_cli_solves_caches_and_refuses_matrix_solvers(tmp_path, cornell_path):
     assert bad.returncode == 2
     lines = bad.stderr.strip().splitlines()
     assert len(lines) == 1 and "--solver gauss-seidel" in lines[0] and "hierarchical" in lines[0]
+
+
+def test_fit_over_links_recovers_a_reflectance(tmp_path, cornell_path):
+    """``fit`` over hierarchical links (the matrix-free engine, adjoint solves on K^T): the
+    back wall's reflectance from an image made by the same links, from the scene's value."""
+    xml = open(cornell_path).read()
+    xml = xml.replace('name="width" value="256"', 'name="width" value="32"')
+    xml = xml.replace('name="height" value="256"', 'name="height" value="32"')
+    path = tmp_path / "cornell_32.xml"
+    path.write_text(xml)
+    scene = diffrad.load_scene(str(path))
+    patches = diffrad.make_patches(scene, max_edge=0.5)
+    ff = diffrad.compute_form_factors(patches, method="hierarchical", show_progress=False)
+    problem = fit_problem(scene, patches=patches, form_factors=ff)
+    rho = patches.reflectance.copy()
+    rho[patches.shape == patches.shape_ids.index("back")] = [0.3, 0.45, 0.6]
+    op = operator_for(ff)
+    B, _ = op.solve(op.vector(patches.source), op.vector(rho), tol=1e-13, method="bicgstab")
+    targets = [c.image(op.to_numpy(B)) for c in problem.cameras]
+    result = fit_maps(problem, targets, reflectance=["back"])
+    # A zero-residual target and 3 unknowns over ~1000 pixels: recovered up to the optimiser's
+    # stopping rule (as for F in test_maps).
+    np.testing.assert_allclose(result.values[0][0], [0.3, 0.45, 0.6], atol=1e-4)

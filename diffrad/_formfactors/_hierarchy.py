@@ -305,8 +305,16 @@ class _Elements:
         elem = dr.clip(elem, first, last)
         r = dr.sqrt(1.0 - mi.Float64(u1))
         b1, b2 = 1.0 - r, r * mi.Float64(u2)
-        p = (dr.gather(mi.Point3d, self.p0, elem) + b1 * dr.gather(mi.Vector3d, self.e1, elem)
-             + b2 * dr.gather(mi.Vector3d, self.e2, elem))  # fmt: skip
+        p0 = dr.gather(mi.Point3d, self.p0, elem)
+        e1, e2 = dr.gather(mi.Vector3d, self.e1, elem), dr.gather(mi.Vector3d, self.e2, elem)
+        p = p0 + b1 * e1 + b2 * e2
+        # A point on or next to a triangle edge would start its shadow ray inside the plane
+        # of a perpendicular neighbour (a corner, a contact) and hit it: move it inwards by
+        # the shadow ray's own offset (``shadow_rays_between``), as ``Tracer.rays`` does.
+        inward = p0 + (e1 + e2) * (1.0 / 3.0) - p
+        dist = dr.norm(inward)
+        step = (1.0 + dr.max(dr.abs(p))) * float(mi.math.RayEpsilon)
+        p += inward * (dr.minimum(step, 0.5 * dist) / dr.maximum(dist, 1e-300))
         return p, dr.gather(mi.Vector3d, self.normal, elem)
 
     def ranges(self, nodes, ids: np.ndarray):

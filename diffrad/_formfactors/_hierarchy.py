@@ -74,6 +74,7 @@ SPREAD = 2.0  # the oracle's variation across a node: SPREAD r / d
 CONE = 0.95  # a node whose normals deviate by more than acos(CONE) from their mean spreads
 START_NODES = 64  # refinement starts from all pairs of the first level with at most this many
 CHUNK = 1 << 21  # shadow rays per Dr.Jit kernel: memory O(chunk)
+CANDIDATES = 1 << 21  # candidate links assessed at once
 CHUNK_HEMISPHERE = 1 << 22  # hemisphere rays per kernel
 MAX_ROUNDS = 200
 DEFAULT_PASSES = 2  # refinements: the first by an estimate of B, the next by its solution
@@ -93,9 +94,9 @@ class LinkedFormFactors:
     parent: np.ndarray  # (n,) int64 level-1 node of each patch (its sorted position // 2)
     sizes: tuple[int, ...]  # nodes per level, sizes[0] == n
     node_area: np.ndarray  # (N,) float64, N = sum(sizes)
-    recv: np.ndarray  # (m,) int64 node ids
-    send: np.ndarray  # (m,) int64
-    values: np.ndarray  # (m,) float64 F_pq, grey
+    recv: np.ndarray  # (m,) int32 node ids
+    send: np.ndarray  # (m,) int32
+    values: np.ndarray  # (m,) float32 F_pq, grey
     method: str = "hierarchical"
     options: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)  # refinement statistics (report)
@@ -493,52 +494,40 @@ def _refine(patches, order, order_inv, sizes, nodes, tracer, elements, rng, tol,
     while len(recv) and rounds < MAX_ROUNDS:
         rounds += 1
         bar.update(1)
-        keep = ~((recv == send) & (nodes.level[recv] == 0))  # a patch sees none of itself
-        keep &= ~_facing_away(nodes, recv, send)
-        recv, send = recv[keep], send[keep]
-        d = np.linalg.norm(nodes.centre[send] - nodes.centre[recv], axis=1)
-        rp, rq = nodes.radius[recv], nodes.radius[send]
-        near = (d < NEAR * (rp + rq)) | (recv == send)
-        gap = np.maximum(d - rp - rq, 1e-150)  # near pairs: F^ = 1 below in any case
-        f_hat = np.where(near, 1.0, np.minimum(1.0, nodes.area[send] / (math.pi * gap * gap)))
-        # How much the gathered light varies across the receiver (geometry; any receiver
-        # whose normals spread) and how far the sender's radiosity is from uniform.
-        d = np.maximum(d, 1e-300)  # a self-link's d = 0: near
-        g_p = np.where(near | (nodes.cone[recv] < CONE), 1.0, np.minimum(1.0, SPREAD * rp / d))
-        g_q = np.where(near | (nodes.cone[send] < CONE), 1.0, np.minimum(1.0, SPREAD * rq / d))
-        scale = nodes.rho[recv] * f_hat / b_ref
-        err_p = scale * node_max[send] * g_p
-        err_q = scale * node_spread[send] * g_q
-        leaf_p, leaf_q = nodes.level[recv] == 0, nodes.level[send] == 0
-        # Near pairs are split down to patches, whose exchange the hemisphere rays estimate.
-        want_p = ((err_p > tol) | near) & ~leaf_p
-        want_q = ((err_q > tol) | near) & ~leaf_q
-        split = want_p | want_q
-        larger = nodes.area[recv] >= nodes.area[send]
-        split_p = want_p & (~want_q | np.where(near, larger, err_p >= err_q))
-        done = ~split
-        close = done & near
-        near_r.append(recv[close])
-        near_s.append(send[close])
-        far = done & ~near
-        if far.any():
-            r, s = recv[far], send[far]
-            v = _estimate(tracer, elements, nodes, r, s, samples, int(rng.integers(2**32)))
-            nz = v > 0
-            links_r.append(r[nz])
-            links_s.append(s[nz])
-            links_v.append(v[nz])
+        children_r, children_s = [], []
+        # Candidates in chunks: memory O(CANDIDATES), whatever a level holds.
+        for a in range(0, len(recv), CANDIDATES):
+            r, s = recv[a : a + CANDIDATES], send[a : a + CANDIDATES]
+            keep = ~((r == s) & (nodes.level[r] == 0))  # a patch sees none of itself
+            keep &= ~_facing_away(nodes, r, s)
+            r, s = r[keep], s[keep]
+            split, split_p, near = _oracle(nodes, r, s, node_max, node_spread, b_ref, tol)
+            done = ~split
+            close = done & near
+            near_r.append(r[close])
+            near_s.append(s[close])
+            far = done & ~near
+            if far.any():
+                fr, fs = r[far], s[far]
+                v = _estimate(tracer, elements, nodes, fr, fs, samples, int(rng.integers(2**32)))
+                nz = v > 0
+                links_r.append(fr[nz].astype(np.int32))
+                links_s.append(fs[nz].astype(np.int32))
+                links_v.append(v[nz].astype(np.float32))
+            cr, cs = _split(r[split], s[split], split_p[split], nodes, offsets, order, sizes)
+            children_r.append(cr)
+            children_s.append(cs)
         bar.set_postfix_str(
             f"{sum(map(len, links_r))} links, {len(recv)} candidates", refresh=False
         )
-        recv, send = _split(recv[split], send[split], split_p[split], nodes, offsets, order, sizes)
+        recv, send = np.concatenate(children_r), np.concatenate(children_s)
     bar.close()
     r, s = np.concatenate(near_r), np.concatenate(near_s)
     v = _near_form_factors(tracer, n, r, s, rays, int(rng.integers(2**32)), show_progress)
     nz = v > 0
-    links_r.append(r[nz])
-    links_s.append(s[nz])
-    links_v.append(v[nz])
+    links_r.append(r[nz].astype(np.int32))
+    links_s.append(s[nz].astype(np.int32))
+    links_v.append(v[nz].astype(np.float32))
     patch_links = int(nz.sum())
     if len(recv):
         raise DiffradError(
@@ -560,12 +549,36 @@ def _refine(patches, order, order_inv, sizes, nodes, tracer, elements, rng, tol,
         parent=(order_inv // 2).astype(np.int64),
         sizes=sizes,
         node_area=nodes.area,
-        recv=recv.astype(np.int64),
-        send=send.astype(np.int64),
-        values=values.astype(np.float64),
+        recv=recv.astype(np.int32),  # node ids < 2n
+        send=send.astype(np.int32),
+        values=values.astype(np.float32),  # Monte-Carlo estimates: float32 is ample
         options={"tol": tol, "samples": samples, "rays": rays},
         info=info,
     )
+
+
+def _oracle(nodes: _Nodes, recv, send, node_max, node_spread, b_ref: float, tol: float):
+    """(split, split the receiver, near) of candidate links (module docstring)."""
+    d = np.linalg.norm(nodes.centre[send] - nodes.centre[recv], axis=1)
+    rp, rq = nodes.radius[recv], nodes.radius[send]
+    near = (d < NEAR * (rp + rq)) | (recv == send)
+    gap = np.maximum(d - rp - rq, 1e-150)  # near pairs: F^ = 1 below in any case
+    f_hat = np.where(near, 1.0, np.minimum(1.0, nodes.area[send] / (math.pi * gap * gap)))
+    # How much the gathered light varies across the receiver (geometry; any receiver
+    # whose normals spread) and how far the sender's radiosity is from uniform.
+    d = np.maximum(d, 1e-300)  # a self-link's d = 0: near
+    g_p = np.where(near | (nodes.cone[recv] < CONE), 1.0, np.minimum(1.0, SPREAD * rp / d))
+    g_q = np.where(near | (nodes.cone[send] < CONE), 1.0, np.minimum(1.0, SPREAD * rq / d))
+    scale = nodes.rho[recv] * f_hat / b_ref
+    err_p = scale * node_max[send] * g_p
+    err_q = scale * node_spread[send] * g_q
+    leaf_p, leaf_q = nodes.level[recv] == 0, nodes.level[send] == 0
+    # Near pairs are split down to patches, whose exchange the hemisphere rays estimate.
+    want_p = ((err_p > tol) | near) & ~leaf_p
+    want_q = ((err_q > tol) | near) & ~leaf_q
+    larger = nodes.area[recv] >= nodes.area[send]
+    split_p = want_p & (~want_q | np.where(near, larger, err_p >= err_q))
+    return want_p | want_q, split_p, near
 
 
 def _facing_away(nodes: _Nodes, recv, send) -> np.ndarray:

@@ -130,3 +130,21 @@ def test_cli_refine_reports_rounds_and_counts(tmp_path, cornell_path, capsys):
     counts = ref["patches_per_shape"]
     assert sum(counts.values()) == report["patches"] > 840
     assert report["patches"] == 840 + 3 * sum(r["split"] for r in ref["rounds"])
+
+
+def test_seen_patches_face_the_sensor(cornell_path):
+    """Without specular objects a camera ray reaches only patch sides that face it: every
+    seen patch faces the sensor's position, and the walls it looks at are seen."""
+    import mitsuba as mi
+
+    from diffrad._render._camera import seen_patches
+
+    scene = diffrad.load_scene(cornell_path)
+    patches = diffrad.make_patches(scene, max_edge=0.5)
+    seen = seen_patches(patches, scene.mi_scene)
+    sensor = scene.mi_scene.sensors()[0]
+    eye = np.array(sensor.world_transform() @ mi.ScalarPoint3f(0, 0, 0), dtype=np.float64).ravel()
+    facing = np.einsum("ij,ij->i", patches.normal, eye - patches.centroid) > 0
+    assert seen.any() and np.all(facing[seen])
+    back = patches.shape == patches.shape_ids.index("back")
+    assert seen[back].mean() > 0.5  # the back wall faces the camera, mostly unoccluded

@@ -14,6 +14,7 @@ from .._core._errors import DiffradError
 from .._core._variant import set_variant
 from .._patches._mesh import make_patches
 from .._patches._refine import split_patches
+from .._render._camera import seen_patches
 from .._render._eyepass import check_eye_pass
 from .._render._view import render
 from .._scene._load import load_scene
@@ -143,6 +144,13 @@ def add_parser(sub) -> None:
         "then solving again (default: 0, none)",
     )
     p.add_argument(
+        "--refine-where",
+        choices=("seen", "all"),
+        default="seen",
+        help="--refine splits only patches the sensor sees (seen: the default when rendering; "
+        "light reaching them from unseen ones is solved on the coarser mesh) or any (all)",
+    )
+    p.add_argument(
         "--refine-gradient",
         type=positive_float,
         default=DEFAULT_GRADIENT,
@@ -241,6 +249,9 @@ def run(args) -> int:
             marks = timer.stage("refine", refinement_marks, patches, solution.radiosity,
                                 min_area=min_area, gradient=args.refine_gradient,
                                 seed=args.seed + k)  # fmt: skip
+            if args.refine_where == "seen" and not args.no_render:
+                marks &= timer.stage("refine", seen_patches, patches, scene.mi_scene,
+                                     sensor=args.sensor)  # fmt: skip
             refinement.append({"round": k + 1, "split": int(marks.sum())})
             if not marks.any():
                 break
@@ -310,6 +321,7 @@ def run(args) -> int:
         report["refinement"] = {
             "rounds": refinement,
             "gradient": args.refine_gradient,
+            "where": args.refine_where,
             "patches_per_shape": dict(zip(patches.shape_ids, counts.tolist(), strict=True)),
         }
     report["quality"] = args.quality  # render's default final gather follows it

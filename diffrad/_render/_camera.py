@@ -474,3 +474,14 @@ def camera_weights(
         background=background.reshape(height, width, 3) if trace.environments else None,
         pixel_tint=tint,
     )
+
+
+def seen_patches(patches: Patches, mi_scene, *, sensor: int = 0, spp: int = 4) -> np.ndarray:
+    """(n,) bool: the patches that some sample of ``spp`` per pixel of the sensor reaches
+    (directly or through specular objects): what adaptive refinement refines for a view."""
+    weights = camera_weights(patches, mi_scene, sensor=sensor, spp=spp, smooth=False)
+    used = np.zeros(weights.n_slots, dtype=bool)
+    used[weights.pixel_slot[weights.pixel_weight != 0]] = True
+    seen = np.zeros(patches.n, dtype=bool)
+    seen[weights.slot_patch[used[weights.slot_index] & (weights.slot_weight != 0)]] = True
+    return seen

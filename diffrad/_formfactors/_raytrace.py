@@ -33,26 +33,38 @@ def _csr_rows(hits: np.ndarray, weights: np.ndarray | None = None):
     """Run-length encode sorted rows of hit patch ids: (row, col, count or summed weight)
     of each non-zero; ``weights`` (rows, rays) grey or (rows, rays, 3) RGB."""
     rows, rays = hits.shape
-    if weights is None:
+    if weights is None:  # counts: a sort per row is faster than the list below
         s = np.sort(hits, axis=1).ravel()
-    else:
-        order = np.argsort(hits, axis=1, kind="stable")
-        s = np.take_along_axis(hits, order, axis=1).ravel()
-        if weights.ndim == 3:
-            order = order[..., None]
-        weights = np.take_along_axis(weights, order, axis=1).reshape(rows * rays, -1)
-    row = np.repeat(np.arange(rows), rays)
-    start = np.ones(len(s), dtype=bool)
-    start[1:] = (s[1:] != s[:-1]) | (row[1:] != row[:-1])
-    pos = np.flatnonzero(start)
-    if weights is None:
+        row = np.repeat(np.arange(rows), rays)
+        start = np.ones(len(s), dtype=bool)
+        start[1:] = (s[1:] != s[:-1]) | (row[1:] != row[:-1])
+        pos = np.flatnonzero(start)
         counts = np.diff(np.append(pos, len(s)))
-        keep = (s[pos] >= 0) & (counts > 0)
-    else:
-        counts = np.add.reduceat(weights.astype(np.float64), pos, axis=0)
-        keep = (s[pos] >= 0) & np.any(counts > 0, axis=1)
-        counts = counts[:, 0] if counts.shape[1] == 1 else counts
-    return row[pos][keep], s[pos][keep], counts[keep]
+        keep = s[pos] >= 0
+        return row[pos][keep], s[pos][keep], counts[keep]
+    # Only the hits (a coating record is mostly misses), as one row-major list: a stable sort
+    # by (row, patch) then orders each row's hits exactly as a stable sort of that row does,
+    # so the sums below add the same numbers in the same order.
+    idx = np.flatnonzero(hits.ravel() >= 0)
+    n = max(int(hits.max()) + 1, 1)
+    key = (idx // rays) * n + hits.ravel()[idx]
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    start = np.ones(len(k), dtype=bool)
+    start[1:] = k[1:] != k[:-1]
+    pos = np.flatnonzero(start)
+    row, col = k[pos] // n, (k[pos] % n).astype(hits.dtype)
+    flat = idx[order]
+    channels = weights.reshape(rows * rays, -1)
+    # One contiguous channel at a time: reduceat along axis 0 of an (N, 3) array is several
+    # times slower.
+    counts = np.stack(
+        [np.add.reduceat(channels[:, c][flat].astype(np.float64), pos)
+         for c in range(channels.shape[1])], axis=-1,
+    )  # fmt: skip
+    keep = np.any(counts > 0, axis=1)
+    counts = counts[:, 0] if counts.shape[1] == 1 else counts
+    return row[keep], col[keep], counts[keep]
 
 
 def raytrace(

@@ -93,31 +93,47 @@ def mirror_world_hits(
     record per reflection, and the arrays are ``shape`` with the last axis that many times
     longer (each record's weight the product along the chain)."""
     out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
-    dr.eval(out)  # one kernel for every output of the loop (each read would rerun it)
+    # One kernel for every output of the loop (each read would rerun it). A NamedTuple is no
+    # PyTree to Dr.Jit (dr.eval(out) does nothing): pass its fields.
+    dr.eval(tuple(out))
     records = [(out.patch, out.weight)]
     coloured = bool(coloured_objects(tracer, out.bad))
     if coatings and tracer.glossy:
+        n = dr.width(out.patch)
+        lanes = None  # the full-width lane of each compacted one (None: not yet compacted)
         throughput, active = mi.Color3f(out.weight), out.patch >= 0
         for _ in range(COATING_BOUNCES):
             ray2, w, active, rng = coating_rays(tracer, out, active)
-            if not dr.any(active):
-                break
-            out = transport(tracer, ray2, rng, max_bounces, active)
-            dr.eval(out)
-            coloured |= bool(coloured_objects(tracer, out.bad))
             throughput = throughput * w
-            records.append((out.patch, dr.select(out.patch >= 0, throughput * out.weight, 0.0)))
+            # Evaluated once: compress and the gathers would each rerun the BSDF.
+            dr.eval(ray2, active, rng, throughput)
+            # Only the reflected rays go on (a third of them, then fewer), compacted: a masked
+            # loop over every lane costs about as much as one over all of them.
+            sub = dr.compress(active)
+            if dr.width(sub) == 0:
+                break
+            ray2, rng, throughput = (dr.gather(type(x), x, sub) for x in (ray2, rng, throughput))
+            lanes = sub if lanes is None else dr.gather(mi.UInt32, lanes, sub)
+            out = transport(tracer, ray2, rng, max_bounces)
+            weight = dr.select(out.patch >= 0, throughput * out.weight, 0.0)
             throughput = throughput * out.throughput
-            active &= out.patch >= 0
+            active = out.patch >= 0
+            patch = dr.full(mi.Int32, -1, n)
+            dr.scatter(patch, out.patch, lanes)
+            full = dr.zeros(mi.Color3f, n)
+            dr.scatter(full, weight, lanes)
+            dr.eval(tuple(out), throughput, active, lanes, patch, full)
+            coloured |= bool(coloured_objects(tracer, out.bad))
+            records.append((patch, full))
     if not coloured:  # coatings may tint (a plastic's specular_reflectance)
         coloured = any(bool(dr.any(_tinted(w))) for _, w in records[1:])
-    hit = np.concatenate([np.array(h, dtype=np.int64).reshape(shape) for h, _ in records], -1)
+    # float32 and int32 off the device, widened in one pass (np.array(w, np.float64) is slower).
+    hit = np.concatenate([np.array(h).reshape(shape) for h, _ in records], -1, dtype=np.int64)
     if not coloured:  # one grey channel (exactly as before coatings existed)
-        weight = [np.array(w.x, dtype=np.float64).reshape(shape) for _, w in records]
-        return hit, np.concatenate(weight, axis=-1), False
-    rgb = [np.moveaxis(np.array(w, dtype=np.float64).reshape((3, *shape)), 0, -1)
-           for _, w in records]  # fmt: skip
-    return hit, np.concatenate(rgb, axis=-2), True
+        weight = [np.array(w.x).reshape(shape) for _, w in records]
+        return hit, np.concatenate(weight, axis=-1, dtype=np.float64), False
+    rgb = [np.moveaxis(np.array(w).reshape((3, *shape)), 0, -1) for _, w in records]
+    return hit, np.concatenate(rgb, axis=-2, dtype=np.float64), True
 
 
 def _tinted(w):

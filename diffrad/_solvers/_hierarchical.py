@@ -42,6 +42,10 @@ class HierarchicalOperator(RadiosityOperator):
         self.send = self.UInt32(ff.send.astype(np.uint32))
         # Per level below the top: parent index in the next level, and the pull weight
         # A_node / A_parent (the push of K^T uses the same weights).
+        self.node_index = [
+            self.UInt32(np.arange(o, o + size, dtype=np.uint32))
+            for o, size in zip(self.offsets, ff.sizes, strict=True)
+        ]
         self.up, self._weights = [], []
         for lv in range(len(ff.sizes) - 1):
             parent = ff.parents(lv)
@@ -91,14 +95,21 @@ class HierarchicalOperator(RadiosityOperator):
         v = dr.gather(self.Value, y, self._index(self.up[lv], size, batch, target))
         return v * self._tile(self.weights[lv], size, batch) if weighted else v
 
+    def _global(self, lv: int, batch: int):
+        """Index of each lane of level ``lv`` (batch stacked) in the vector of all nodes."""
+        if batch == 1:
+            return self.node_index[lv]  # an input array: one kernel serves every level
+        size = dr.opaque(self.UInt32, self.sizes[lv])
+        lane = dr.arange(self.UInt32, batch * self.sizes[lv])
+        total = dr.opaque(self.UInt32, self.total)
+        return (lane // size) * total + lane % size + dr.opaque(self.UInt32, self.offsets[lv])
+
     def _links(self, levels, batch: int, transpose: bool):
         """Per-level node values -> per-level sums over links (reversed for ``transpose``)."""
         total = self.total
         nodes = dr.zeros(self.Value, batch * total)
         for lv, v in enumerate(levels):
-            size = self.sizes[lv]
-            lane = dr.arange(self.UInt32, batch * size)
-            dr.scatter(nodes, v, (lane // size) * total + lane % size + self.offsets[lv])
+            dr.scatter(nodes, v, self._global(lv, batch))
         to, frm = (self.send, self.recv) if transpose else (self.recv, self.send)
         m = self.nnz
         if batch == 1:
@@ -113,14 +124,8 @@ class HierarchicalOperator(RadiosityOperator):
         dr.scatter_reduce(
             dr.ReduceOp.Add, out, vals * dr.gather(self.Value, nodes, idx_frm), idx_to
         )
-        result = []
-        for lv in range(len(self.sizes)):
-            size = self.sizes[lv]
-            lane = dr.arange(self.UInt32, batch * size)
-            result.append(
-                dr.gather(self.Value, out, (lane // size) * total + lane % size + self.offsets[lv])
-            )
-        return result
+        levels = range(len(self.sizes))
+        return [dr.gather(self.Value, out, self._global(lv, batch)) for lv in levels]
 
     def F(self, x, *, transpose: bool = False, batch: int = 1):  # noqa: N802 (the matrix)
         """K x, or K^T x, for ``batch`` stacked vectors; differentiable in x."""

@@ -416,11 +416,11 @@ def hierarchical(
     if not (isinstance(tol, float | int) and not isinstance(tol, bool) and 0 < tol < 1):
         raise DiffradError(f"--link-tol {tol}: must be a number in (0, 1)")
     if not (isinstance(samples, int) and not isinstance(samples, bool) and samples > 0):
-        raise DiffradError(f"--link-samples {samples}: must be a positive integer")
+        raise DiffradError(f"--samples {samples}: must be a positive integer")
     if not (isinstance(rays, int) and not isinstance(rays, bool) and rays > 0):
         raise DiffradError(f"--rays {rays}: must be a positive integer")
     if not (isinstance(passes, int) and not isinstance(passes, bool) and passes > 0):
-        raise DiffradError(f"--link-passes {passes}: must be a positive integer")
+        raise DiffradError(f"passes {passes}: must be a positive integer")
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
         raise DiffradError(f"--seed {seed}: must be an integer in [0, 2^32)")
     source = patches.source

@@ -255,9 +255,17 @@ def test_auto_merges_only_above_the_budget(cornell_path, monkeypatch):
     assert not auto.merged and auto.target_area is None
     for name in ("faces", "patch_tri", "area", "normal", "reflectance", "emission"):
         np.testing.assert_array_equal(getattr(auto, name), getattr(flat, name))
-    monkeypatch.setattr(_mesh, "PATCH_BUDGET", 300)
-    fine = diffrad.make_patches(scene, max_edge=0.1)  # 16x the triangles of 300 patches
-    assert fine.merged and fine.target_area == pytest.approx(flat.area.sum() / 300)
+    given = sum(len(s.faces) * (2 if s.twosided else 1) for s in scene.shapes)
+    # A mesh made fine by --max-edge is the resolution asked for: not merged back, however
+    # many patches, while the scene's own triangles are fewer than the budget.
+    monkeypatch.setattr(_mesh, "PATCH_BUDGET", given + 1)
+    fine = diffrad.make_patches(scene, max_edge=0.1)
+    assert fine.n > 10 * (given + 1) and not fine.merged
+    # A scene that comes with more triangles than the budget is merged toward it.
+    budget = given - 1
+    monkeypatch.setattr(_mesh, "PATCH_BUDGET", budget)
+    fine = diffrad.make_patches(scene, max_edge=0.1)
+    assert fine.merged and fine.target_area == pytest.approx(flat.area.sum() / budget)
     assert fine.n < 0.5 * flat.n
 
 

@@ -369,7 +369,8 @@ def make_patches(
     """Subdivide every shape to ``max_edge``, evaluate rho and E per patch, and merge small
     triangles (``merge_patches``) as ``budget`` says: a patch count N (target area = total
     area / N; without ``max_edge``, triangles are also split to about that area), "auto"
-    (toward ``PATCH_BUDGET`` patches when there are more; else nothing) or "off"."""
+    (toward ``PATCH_BUDGET`` patches when the scene's own triangles, and the patches, are
+    more; else nothing) or "off"."""
     budget = check_budget(budget)
     target = None
     if isinstance(budget, int):
@@ -379,7 +380,10 @@ def make_patches(
             # geometric mean of h^2/8 = target. None of them is below SMALL_FRACTION of it.
             max_edge = math.sqrt(8.0 * target)
     patches = _split_patches(scene, max_edge=max_edge)
-    if budget == "auto" and patches.n > PATCH_BUDGET:
+    # "auto" serves meshes that *come* with more triangles than the budget (an artist's);
+    # a mesh made fine by --max-edge is the resolution asked for and is not merged back.
+    given = sum(len(shape.faces) * (2 if shape.twosided else 1) for shape in scene.shapes)
+    if budget == "auto" and min(patches.n, given) > PATCH_BUDGET:
         target = _total_area(scene) / PATCH_BUDGET
     if target is None:
         return patches

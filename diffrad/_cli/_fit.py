@@ -24,7 +24,7 @@ from .._core import _imageio as io
 from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
-from .._inverse._fit import SOLVERS, fit, fit_problem, model_images
+from .._inverse._fit import DEFAULT_SOLVER, SOLVERS, fit, fit_problem, model_images
 from .._inverse._mapfit import DEFAULT_MAX_ITER as MAP_MAX_ITER
 from .._inverse._mapfit import EXPOSURES, fit_maps, map_images
 from .._inverse._unknowns import PRIORS
@@ -132,11 +132,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument(
         "--solver",
-        default="levenberg-marquardt",
+        default=DEFAULT_SOLVER,
         choices=(*SOLVERS, "l-bfgs-b"),
-        help="optimistix solver, or l-bfgs-b: the matrix-free engine of map fits (adjoint "
-        "gradients, no JAX compilation; chosen for maps and --exposure free whatever this "
-        "says) (default: levenberg-marquardt)",
+        help="variable-projection: per-shape values without JAX (emission by non-negative "
+        "least squares, Gauss-Newton in the reflectances, each colour channel on its own); "
+        "levenberg-marquardt, gauss-newton or bfgs: optimistix on the JAX bridge; l-bfgs-b: "
+        "the matrix-free engine of map fits (adjoint gradients; chosen for maps, --exposure "
+        f"free and hierarchical form factors whatever this says) (default: {DEFAULT_SOLVER})",
     )
     p.add_argument(
         "--mask",

@@ -9,8 +9,26 @@ function with implicit forward and reverse derivatives). ``fit`` minimises
     0.5 * sum_k sum_pixels w_k (P_k B - target_k)^2      (w_k: the mask, 1 by default)
 
 over the emission E (radiant exitance, W/m^2, front side) and/or the reflectance rho of the
-chosen shapes, with optimistix's Levenberg-Marquardt, Gauss-Newton (forward-mode Jacobians)
-or BFGS (reverse-mode gradients). Constraints by reparameterisation: E = exp(u) > 0 and
+chosen shapes.
+
+The default solver, "variable-projection", needs no JAX. Radiosity never mixes colour
+channels, so each channel c is its own problem in (E_c, rho_c), and for fixed rho the image
+is linear in the fitted emissions: P B = sum_j E_j P b_j + P b_0, with b_j = A^-1 m_j (m_j:
+the front patches of emitter j), b_0 = A^-1 (E_fixed + rho H), A = I - diag(rho) F. Each
+iteration solves (one batched Dr.Jit BiCGSTAB, warm-started from the last iteration's
+solutions) for b_0 and the b_j, takes E_c from non-negative least squares on those columns
+(exact: the start of E plays no part), and then makes a Gauss-Newton step in rho_c alone on
+the projected problem (Kaufman's variable projection: the rho columns of the Jacobian,
+P A^-1 (n_i (F B + H)), one more batched solve, with their components along the active
+emission columns removed), backtracked per channel until the loss falls, rho kept in
+[0, RHO_MAX] (a reflectance on a bound that the step pushes outwards is held there). A
+channel stops when its step is within atol + rtol |rho|, or within STEP_SIGMAS of the
+Gauss-Newton standard errors, or (a target in the model's range) below the solves' own
+precision. Two batched solves per iteration, no compilation.
+
+optimistix's Levenberg-Marquardt, Gauss-Newton (forward-mode Jacobians) and BFGS
+(reverse-mode gradients) run on the JAX bridge. Their constraints are by
+reparameterisation: E = exp(u) > 0 and
 rho = (1 + v / sqrt(1 + v^2)) / 2 in (0, 1), an algebraic sigmoid: its slope decays like
 |v|^-3, not exponentially as the logistic's, so a step that overshoots cannot strand rho on
 a flat plateau (measured: from rho = 0.9 towards 0.043 the logistic map stuck at 1e-82).
@@ -45,7 +63,15 @@ from .._scene._load import Scene
 from .._solvers._hierarchical import operator_for
 from ._shapes import shape_map
 
-SOLVERS = ("levenberg-marquardt", "gauss-newton", "bfgs")
+SOLVERS = ("variable-projection", "levenberg-marquardt", "gauss-newton", "bfgs")
+DEFAULT_SOLVER = "variable-projection"
+RHO_MAX = 0.999  # a reflectance step stays in [0, RHO_MAX]: A stays invertible
+BACKTRACKS = 8  # step halvings per channel before a step counts as no longer descending
+# A channel has converged when its Gauss-Newton step is within this many of its parameters'
+# 1 sigma (Mahalanobis norm): further steps move the fit by much less than its uncertainty.
+STEP_SIGMAS = 1e-3
+TANGENT_TOL = 1e-8  # relative tolerance of the reflectance tangents' solves
+SOLVE_FLOOR = 100.0  # residuals and steps < this x solve_tol |target| are the solves' noise
 DEFAULT_RTOL = 1e-9
 DEFAULT_ATOL = 1e-9
 DEFAULT_MAX_STEPS = 100
@@ -423,7 +449,7 @@ def fit(
     *,
     fit_emission=(),
     fit_reflectance=(),
-    solver: str = "levenberg-marquardt",
+    solver: str = DEFAULT_SOLVER,
     mask=None,
     initial_emission: dict | None = None,
     initial_reflectance: dict | None = None,
@@ -440,6 +466,9 @@ def fit(
     defaults). ``mask``: None, an (H, W) weight image for all sensors, or one per sensor
     (0 excludes a pixel). Initial values default to the scene's (per-shape area means);
     ``initial_emission`` / ``initial_reflectance`` map shape ids to RGB values.
+    ``solver``: "variable-projection" (no JAX; the emission's start plays no part, its
+    values come from least squares) or optimistix's "levenberg-marquardt", "gauss-newton",
+    "bfgs" (module docstring).
     """
     if solver not in SOLVERS:
         raise DiffradError(f"--solver {solver!r}: choose one of {', '.join(SOLVERS)}")
@@ -465,6 +494,9 @@ def fit(
     r0 = _initial(problem, r_map, "reflectance", initial_reflectance)
     targets = _check_targets(problem, targets)
     masks = _check_masks(problem, mask)
+    if solver == "variable-projection":
+        return _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, rtol=rtol,
+                              atol=atol, max_steps=max_steps, solve_tol=solve_tol)  # fmt: skip
 
     import jax
     import jax.numpy as jnp
@@ -597,6 +629,309 @@ def fit(
     )
 
 
+# ---------------------------------------------------------------------------------------------
+# Variable projection (the default: no JAX)
+
+
+class PixelMap:
+    """P of one target over its selected pixels: one sparse matrix for all channels, or one
+    per channel where a coloured texture's detail weighs them apart (``pixel_tint``)."""
+
+    def __init__(self, mats):
+        self.mats = mats
+
+    def __matmul__(self, B):
+        if len(self.mats) == 1:
+            return self.mats[0] @ B
+        return np.stack([m @ B[:, c] for c, m in enumerate(self.mats)], axis=1)
+
+    def rmatmul(self, r):
+        """P^T r, r (pixels, 3) or (pixels, 3 k) for k probes (channels innermost)."""
+        if len(self.mats) == 1:
+            return self.mats[0].T @ r
+        out = np.empty((self.mats[0].shape[1], r.shape[1]))
+        for c, m in enumerate(self.mats):
+            out[:, c::3] = m.T @ r[:, c::3]
+        return out
+
+
+def pixel_system(cam: CameraWeights, target: np.ndarray, weight: np.ndarray, n: int):
+    """(P, background, target) over the pixels of weight > 0, each row times sqrt(weight):
+    the weighted least-squares rows of one sensor."""
+    import scipy.sparse as sp
+
+    w = weight.ravel()
+    sel = np.flatnonzero(w > 0)
+    pix, patch, wgt = cam.matrix_entries()
+    local = np.full(cam.height * cam.width, -1)
+    local[sel] = np.arange(len(sel))
+    keep = local[pix] >= 0
+    sw = np.sqrt(w[sel])
+    rows = local[pix[keep]]
+    wgt = wgt[keep] * (sw[rows] if wgt.ndim == 1 else sw[rows, None])
+    P = PixelMap(
+        [
+            sp.csr_matrix((wc, (rows, patch[keep])), shape=(len(sel), n))
+            for wc in (wgt.T if wgt.ndim == 2 else [wgt])
+        ]  # fmt: skip
+    )
+    bg = np.zeros((len(sel), 3))
+    if cam.background is not None:
+        bg = cam.background.reshape(-1, 3)[sel] * sw[:, None]
+    return P, bg, target.reshape(-1, 3)[sel] * sw[:, None]
+
+
+class _Solver:
+    """Batched float64 BiCGSTAB solves of (I - diag(rho) F) x = rhs, counted."""
+
+    def __init__(self, problem: FitProblem, tol: float):
+        self.op = operator_for(problem.form_factors, precision="float64")
+        self.tol = tol
+        self.solves = self.iterations = 0
+
+    def __call__(self, rhs: np.ndarray, rho: np.ndarray, x0: np.ndarray | None,
+                 tol: float | None = None) -> np.ndarray:  # fmt: skip
+        """rhs, x0: (k, n, 3); rho: (n, 3) shared by the k systems."""
+        op = self.op
+        k = rhs.shape[0]
+        tol = self.tol if tol is None else tol
+        x, stats = op.solve(
+            op.Value(*rhs.reshape(-1, 3).T),
+            op.Value(*rho.T),
+            tol=tol,
+            batch=k,
+            method="bicgstab",
+            x0=None if x0 is None else op.Value(*x0.reshape(-1, 3).T),
+        )
+        self.solves += 1
+        self.iterations += stats.iterations
+        if not stats.converged:
+            raise DiffradError(
+                f"a radiosity solve of the fit did not converge (residual {stats.delta:.1e} "
+                f"> {tol:g})"
+            )
+        return np.asarray(x.numpy(), dtype=np.float64).T.reshape(rhs.shape)
+
+    def reflected(self, B: np.ndarray) -> np.ndarray:
+        """F B, (n, 3)."""
+        return self.op.to_numpy(self.op.F(self.op.vector(B)))
+
+
+def _nnls_columns(Phi: np.ndarray, y: np.ndarray):
+    """argmin_{e >= 0} ||Phi e - y|| for a tall Phi (m, J), through its QR factor (J x J):
+    the same minimiser, at J^2 instead of m J cost per active-set step."""
+    import scipy.optimize
+
+    J = Phi.shape[1]
+    if J == 0:
+        return np.zeros(0)
+    Q, R = np.linalg.qr(Phi)
+    if J == 1:  # the common case: one light, a projection clipped at 0
+        d = float(R[0, 0])
+        return np.array([max(float(Q[:, 0] @ y) / d, 0.0)]) if d != 0 else np.zeros(1)
+    e, _ = scipy.optimize.nnls(R, Q.T @ y)
+    return e
+
+
+def _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, *, rtol, atol, max_steps,
+                   solve_tol) -> FitResult:  # fmt: skip
+    """The variable-projection fit (module docstring)."""
+    t0 = time.perf_counter()
+    patches = problem.patches
+    n = patches.n
+    H = patches.irradiance if patches.irradiance is not None else np.zeros((n, 3))
+    data = [pixel_system(c, t, m, n) for c, t, m in zip(problem.cameras, targets, masks,
+                                                         strict=True)]  # fmt: skip
+    # All sensors' weighted rows stacked: y = t - bg, and P's product stacks likewise.
+    y_all = np.concatenate([t - bg for _, bg, t in data])
+
+    def image(X):  # (n, 3) -> the stacked weighted model rows (pixels, 3), no background
+        return np.concatenate([P @ X for P, _, _ in data])
+
+    ne, nr = len(e_map.shape_ids), len(r_map.shape_ids)
+    emitters = np.zeros((ne, n, 3))  # m_j: the front patches of emitter j, every channel
+    for j in range(ne):
+        emitters[j, e_map.patch_param == j] = 1.0
+    E_fixed = np.where(e_map.mask[:, None], 0.0, patches.emission)
+    r_mask = r_map.mask
+    r_idx = r_map.patch_param[r_mask]
+    shape_of_r = [r_map.patch_param == i for i in range(nr)]
+
+    def rho_patches(rho):
+        out = patches.reflectance.copy()
+        out[r_mask] = rho[r_idx]
+        return out
+
+    solve = _Solver(problem, solve_tol)
+    fixed_source = bool(np.any(E_fixed) or np.any(H))
+
+    def columns(rho, x0):
+        """Emission columns (ne, pixels, 3), the fixed part's rows, and the solutions."""
+        rhs = list(emitters)
+        rp = rho_patches(rho)
+        if fixed_source:
+            rhs.append(E_fixed + rp * H)
+        if not rhs:
+            return np.zeros((0,) + y_all.shape), np.zeros_like(y_all), np.zeros((0, n, 3)), rp
+        X = solve(np.stack(rhs), rp, x0)
+        Phi = np.stack([image(b) for b in X[:ne]]) if ne else np.zeros((0,) + y_all.shape)
+        base = image(X[ne]) if fixed_source else np.zeros_like(y_all)
+        return Phi, base, X, rp
+
+    def project(Phi, base):
+        """Per channel: optimal emission (ne, 3) and residual rows (pixels, 3)."""
+        e = np.zeros((ne, 3))
+        r = base - y_all
+        for c in range(3):
+            e[:, c] = _nnls_columns(Phi[:, :, c].T, y_all[:, c] - base[:, c])
+            r[:, c] += Phi[:, :, c].T @ e[:, c]
+        return e, r
+
+    rho = r0.copy()
+    Phi, base, X, rp = columns(rho, None)
+    e, r = project(Phi, base)
+    loss = 0.5 * np.sum(r * r, axis=0)  # per channel
+    history = [FitStep(1, float(loss.sum()), float(loss.sum()), solve.solves)]
+    T = None  # the rho tangents' solutions, warm starts of the next ones
+    # The tangents only steer: an error eps in J moves the point where the steps vanish by
+    # ~eps |r| / |J|, i.e. by eps sqrt(dof) sigma: 5e-6 sigma at eps = 1e-8 and 2e5 pixel
+    # values, far below STEP_SIGMAS. The residual itself comes from the primal solves (solve_tol).
+    tangent_tol = max(solve_tol, TANGENT_TOL)
+    status, iterations = "max_steps", 0
+    Jr = np.zeros((nr,) + y_all.shape)
+    current = False  # Jr belongs to the current parameters
+    done = np.full(3, nr == 0)  # emission only: the least squares above is the whole fit
+    dof = max(r[:, 0].size - ne - nr, 1)
+    y_norm = np.linalg.norm(y_all, axis=0)
+    while not np.all(done) and iterations < max_steps:
+        iterations += 1
+        B = np.einsum("jnc,jc->nc", X[:ne], e) + (X[ne] if fixed_source else 0.0)
+        FBH = solve.reflected(B) + H
+        T = solve(np.stack([np.where(m[:, None], FBH, 0.0) for m in shape_of_r]), rp, T,
+                  tangent_tol)  # fmt: skip
+        Jr = np.stack([image(t) for t in T])  # (nr, pixels, 3): d image / d rho_i
+        current = True
+        step = np.zeros((nr, 3))
+        for c in np.flatnonzero(~done):
+            J = Jr[:, :, c].T
+            active = Phi[:, :, c].T[:, e[:, c] > 0]
+            if active.shape[1]:  # Kaufman: the rho columns' part outside the emission ones
+                Q, _ = np.linalg.qr(active)
+                J = J - Q @ (Q.T @ J)
+            step[:, c] = -np.linalg.lstsq(J, r[:, c], rcond=None)[0]
+            # A reflectance on a bound that the step pushes outwards stays there; the others
+            # take the step of the problem without it (an active set, as the NNLS's).
+            held = ((rho[:, c] <= 0) & (step[:, c] < 0)) | (
+                (rho[:, c] >= RHO_MAX) & (step[:, c] > 0)
+            )
+            if np.any(held):
+                step[:, c] = 0.0
+                if not np.all(held):
+                    free = ~held
+                    step[free, c] = -np.linalg.lstsq(J[:, free], r[:, c], rcond=None)[0]
+            # Converged once the step is within atol + rtol |rho|; or within STEP_SIGMAS of
+            # the parameters' own 1 sigma: with s^2 = 2 loss / dof, step^T J^T J step / s^2
+            # = dof |J step|^2 / (2 loss) (J: the projected columns); or, where the target
+            # lies in the model's range to the solves' precision (|r| and |J step| within
+            # SOLVE_FLOOR x solve_tol |target|), once losses compare only rounding.
+            Js = float(np.linalg.norm(J @ step[:, c]))
+            steps_in_sigma2 = dof * Js**2 / max(2.0 * loss[c], np.finfo(float).tiny)
+            tiny = np.all(np.abs(step[:, c]) <= atol + rtol * np.abs(rho[:, c]))
+            level = SOLVE_FLOOR * solve_tol * y_norm[c]
+            floor = Js <= level and math.sqrt(2.0 * loss[c]) <= level
+            done[c] = tiny or floor or steps_in_sigma2 <= STEP_SIGMAS**2
+        moving = ~done
+        if not np.any(moving):
+            break
+        # Backtracking per channel: a channel whose step does not lower its loss halves it;
+        # after BACKTRACKS halvings it is at a minimum to the solves' precision.
+        alpha = np.where(moving, 1.0, 0.0)
+        accepted = np.zeros(3, dtype=bool)
+        for _ in range(BACKTRACKS):
+            trial = np.clip(rho + alpha * step, 0.0, RHO_MAX)
+            Phi_t, base_t, X_t, rp_t = columns(trial, X)
+            e_t, r_t = project(Phi_t, base_t)
+            loss_t = 0.5 * np.sum(r_t * r_t, axis=0)
+            accepted = moving & (loss_t < loss)
+            history.append(FitStep(len(history) + 1, float(loss_t.sum()),
+                                   float(np.where(accepted, loss_t, loss).sum()),
+                                   solve.solves))  # fmt: skip
+            if np.all(accepted | ~moving):
+                break
+            alpha = np.where(accepted | ~moving, alpha, 0.5 * alpha)
+        done |= moving & ~accepted
+        current = not np.any(accepted)
+        keep = np.where(accepted, 1.0, 0.0)[None, :]
+        rho = keep * trial + (1 - keep) * rho
+        if np.all(accepted | ~moving):
+            Phi, base, X, rp, e, r, loss = Phi_t, base_t, X_t, rp_t, e_t, r_t, loss_t
+        else:
+            # A channel found no descent: it keeps its old values, solved once more so
+            # that every column belongs to the accepted parameters.
+            Phi, base, X, rp = columns(rho, X_t)
+            e, r = project(Phi, base)
+            loss = 0.5 * np.sum(r * r, axis=0)
+    if np.all(done):
+        status = "converged"
+
+    # Gauss-Newton covariance in the physical parameters, per channel (independent systems):
+    # J = [Phi_c, Jr_c] at the optimum (Jr from the last iteration: at these parameters
+    # unless the last iteration moved them).
+    if nr and not current:
+        B = np.einsum("jnc,jc->nc", X[:ne], e) + (X[ne] if fixed_source else 0.0)
+        T = solve(np.stack([np.where(m[:, None], solve.reflected(B) + H, 0.0)
+                            for m in shape_of_r]), rp, T, tangent_tol)  # fmt: skip
+        Jr = np.stack([image(t) for t in T])
+    m_res = r.size
+    p = 3 * (ne + nr)
+    rss = float(np.sum(r * r))
+    s2 = rss / max(m_res - p, 1)
+    sigma_e, sigma_r = np.full((ne, 3), np.inf), np.full((nr, 3), np.inf)
+    for c in range(3):
+        J = np.concatenate([Phi[:, :, c], Jr[:, :, c]]).T if ne + nr else np.zeros((0, 0))
+        JtJ = J.T @ J
+        visible = np.diag(JtJ) > 0
+        sig = np.full(ne + nr, np.inf)
+        if np.any(visible):
+            cov = s2 * np.linalg.pinv(JtJ[np.ix_(visible, visible)])
+            sig[visible] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        sigma_e[:, c], sigma_r[:, c] = sig[:ne], sig[ne:]
+    seconds = time.perf_counter() - t0
+    params = [
+        FittedValue(
+            sid,
+            "emission",
+            tuple(map(float, e[k])),
+            tuple(map(float, sigma_e[k])),
+            tuple(map(float, e0[k])),
+        )
+        for k, sid in enumerate(e_map.shape_ids)
+    ] + [
+        FittedValue(
+            sid,
+            "reflectance",
+            tuple(map(float, rho[k])),
+            tuple(map(float, sigma_r[k])),
+            tuple(map(float, r0[k])),
+        )
+        for k, sid in enumerate(r_map.shape_ids)
+    ]
+    return FitResult(
+        parameters=tuple(params),
+        status=status,
+        solver="variable-projection",
+        iterations=iterations,
+        loss=0.5 * rss,
+        residual_rms=math.sqrt(rss / max(m_res, 1)),
+        residual_variance=s2,
+        residuals=m_res,
+        seconds=seconds,
+        solves=solve.solves,
+        solve_iterations=solve.iterations,
+        history=tuple(history),
+    )
+
+
 def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
                  method: str = "jacobi", exposure=None):  # fmt: skip
     """(radiosity (n, 3), [image per sensor, times its ``exposure``]) of ``patches``' values
@@ -612,5 +947,7 @@ def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
 
 
 def model_images(problem: FitProblem, result: FitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
-    """(radiosity (n, 3), [image per sensor]) of the fitted parameters, in float64."""
-    return patch_images(problem, result.apply(problem.patches), solve_tol=solve_tol)
+    """(radiosity (n, 3), [image per sensor]) of the fitted parameters, in float64
+    (BiCGSTAB: ~5x fewer products than Jacobi at this tolerance on the Cornell box)."""
+    return patch_images(problem, result.apply(problem.patches), solve_tol=solve_tol,
+                        method="bicgstab")  # fmt: skip

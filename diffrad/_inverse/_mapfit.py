@@ -43,14 +43,12 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.optimize
-import scipy.sparse as sp
 
 from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._patches._mesh import Patches
 from .._solvers._hierarchical import operator_for
-from ._fit import FitProblem, _check_masks, _check_targets, patch_images
+from ._fit import FitProblem, _check_masks, _check_targets, patch_images, pixel_system
 from ._unknowns import PRIORS, Block, apply_blocks, make_block, prior_kind, smoothness_matrix
 
 RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for the solve
@@ -149,28 +147,6 @@ class MapFitResult:
         }
 
 
-class _PixelMap:
-    """P of one target over its selected pixels: one sparse matrix for all channels, or one
-    per channel where a coloured texture's detail weighs them apart (``pixel_tint``)."""
-
-    def __init__(self, mats):
-        self.mats = mats
-
-    def __matmul__(self, B):
-        if len(self.mats) == 1:
-            return self.mats[0] @ B
-        return np.stack([m @ B[:, c] for c, m in enumerate(self.mats)], axis=1)
-
-    def rmatmul(self, r):
-        """P^T r, r (pixels, 3) or (pixels, 3 k) for k probes (channels innermost)."""
-        if len(self.mats) == 1:
-            return self.mats[0].T @ r
-        out = np.empty((self.mats[0].shape[1], r.shape[1]))
-        for c, m in enumerate(self.mats):
-            out[:, c::3] = m.T @ r[:, c::3]
-        return out
-
-
 class _Model:
     """The objective and its adjoint gradient over the variables z (blocks' values, emission
     divided by ``e_ref``, then the free exposures)."""
@@ -185,26 +161,8 @@ class _Model:
         self.data = []  # per target: (P (pixels, n) scaled by sqrt(w), bg, t, train mask)
         norm = norm_train = 0.0
         for cam, t, m in zip(problem.cameras, targets, masks, strict=True):
-            w = m.ravel()
-            sel = np.flatnonzero(w > 0)
-            pix, patch, wgt = cam.matrix_entries()
-            local = np.full(cam.height * cam.width, -1)
-            local[sel] = np.arange(len(sel))
-            keep = local[pix] >= 0
-            sw = np.sqrt(w[sel])
-            rows = local[pix[keep]]
-            wgt = wgt[keep] * (sw[rows] if wgt.ndim == 1 else sw[rows, None])
-            P = _PixelMap(
-                [
-                    sp.csr_matrix((wc, (rows, patch[keep])), shape=(len(sel), patches.n))
-                    for wc in (wgt.T if wgt.ndim == 2 else [wgt])
-                ]  # fmt: skip
-            )
-            bg = np.zeros((len(sel), 3))
-            if cam.background is not None:
-                bg = cam.background.reshape(-1, 3)[sel] * sw[:, None]
-            tk = t.reshape(-1, 3)[sel] * sw[:, None]
-            train = rng.integers(0, HOLDOUT, len(sel)) != 0
+            P, bg, tk = pixel_system(cam, t, m, patches.n)
+            train = rng.integers(0, HOLDOUT, len(tk)) != 0
             self.data.append((P, bg, tk, train))
             norm += float(np.sum(tk * tk))
             norm_train += float(np.sum(tk[train] ** 2))
@@ -253,6 +211,8 @@ class _Model:
         ne = int(self.exposure_free.sum())
         lo.append(np.full(ne, EXPOSURE_MIN))
         hi.append(np.full(ne, np.inf))
+        import scipy.optimize  # here: ~0.2 s of import that a per-shape fit never needs
+
         return scipy.optimize.Bounds(np.concatenate(lo), np.concatenate(hi))
 
     # -- solves -------------------------------------------------------------------------
@@ -383,6 +343,8 @@ class _Model:
             bar.set_postfix_str(f"f {history[-1]:.3e}", refresh=False)
             if _plateau(history):
                 raise StopIteration
+
+        import scipy.optimize
 
         res = scipy.optimize.minimize(
             fun,

@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+import scipy.sparse as sp
 
 from .._core._errors import DiffradError
 from .._core._progress import progress
@@ -339,53 +340,76 @@ def _replay_pass(
                 for c in range(3):
                     value = w * mi.Float64(sky[c])
                     dr.scatter_reduce(dr.ReduceOp.Add, bg, value, index * 3 + c, inside)
-    dr.eval(local, taps_x, taps_y, slots, bary, wsum, bg)
+    hit_side = (tri, front) if smooth else ()  # smooth: the sort key is the triangle side
+    dr.eval(local, taps_x, taps_y, slots, bary, wsum, bg, *hit_side)
     acc.weight += wsum.numpy()
     if bg is not None:
         acc.background += bg.numpy().reshape(-1, 3)
 
-    # Stage 1 (numpy): group the (sample, corner) rows by footprint origin and slot; rows
-    # of a group land on the same pixel for every filter tap. Footprint origins lie in
-    # [-T, size + T), hence the padded stride.
+    # Stage 1: group the samples by footprint origin and the triangle side they hit (which
+    # fixes their slots); every sample of a group lands on the same pixels with every
+    # filter tap. Sorting samples, not (sample, corner) rows by slot as before, takes a third
+    # of the rows; the key is made in Dr.Jit (one array to the host instead of eight), and
+    # samples that show no patch sort last (key 2^64 - 1).
     stride = width + 2 * T
-    origin = (local.y.numpy().astype(np.int64) + T) * stride + (local.x.numpy() + T)
-    slot = np.concatenate([v.numpy() for v in slots]).astype(np.int64)
-    keep = np.flatnonzero(slot >= 0)
-    key = origin[keep % wavefront] * acc.nslots + slot[keep]
-    del origin, slot
+    span = 2 * (dr.width(faces) // 3) if smooth else max(acc.nslots, 1)
+    code = (2 * mi.UInt64(tri) + dr.select(front, 1, 0)) if smooth else mi.UInt64(slots[0])
+    origin = mi.UInt64(mi.Int32(local.y) + T) * stride + mi.UInt64(mi.Int32(local.x) + T)
+    key = dr.select(slots[0] >= 0, origin * span + code, 0xFFFFFFFFFFFFFFFF)
+    key = key.numpy()
     order = np.argsort(key)
-    sorted_key = key[order]
-    first = np.concatenate([[True], sorted_key[1:] != sorted_key[:-1]]) if len(key) else []
-    group_sorted = np.cumsum(first) - 1
-    group = np.empty_like(group_sorted)
-    group[order] = group_sorted
-    uniq = sorted_key[np.flatnonzero(first)]
-    del key, order, sorted_key, first, group_sorted
-    if len(uniq) == 0:
+    key = key[order]
+    m = int(np.searchsorted(key, np.uint64(0xFFFFFFFFFFFFFFFF)))
+    if m == 0:
         return
+    keep, key = order[:m], key[:m]  # the samples that show a patch, sorted by key
+    del order
+    step = key[1:] != key[:-1]
+    first = np.flatnonzero(np.concatenate([[True], step]))
+    run = np.cumsum(np.concatenate([[False], step]), dtype=np.int64)  # group of each sample
+    origin = (key[first] // np.uint64(span)).astype(np.int64)
+    lead = mi.UInt32(keep[first].astype(np.uint32))  # a sample of each group: its slots
+    slot = [dr.gather(mi.Int32, v, lead).numpy().astype(np.int64) for v in slots]
+    del key, step, lead
 
-    # Stage 2 (Dr.Jit): per group and tap, the sum of filter weight x barycentric weight
-    # (per channel, C = 3, where a coloured texture tints the samples).
-    taps2 = T * T
+    # Stage 2 (Dr.Jit): per group, corner, tap (and channel, C = 3 where a coloured texture
+    # tints the samples) the sum of barycentric weight x filter weight.
+    K, taps2 = len(slot), T * T
     C = 1 if tint is None else 3
-    src = mi.UInt32((keep % wavefront).astype(np.uint32))
-    corner = keep // wavefront
-    bw = mi.Float64(np.concatenate([v.numpy() for v in bary])[keep])
-    tint = None if tint is None else tint[keep % wavefront]
-    target = mi.UInt32((group * taps2).astype(np.uint32))
-    del keep, corner, group
-    buf = dr.zeros(mi.Float64, len(uniq) * taps2 * C)
+    width_group = K * taps2 * C
+    # Lanes in sorted order: a group's samples are adjacent, summed before one atomic add
+    # (ReduceMode.Local: ~2x faster than Auto here, ~10x than Direct).
+    perm = mi.UInt32(keep.astype(np.uint32))
+    target = mi.UInt32(run.astype(np.uint32)) * width_group
+    del run
+    buf = dr.zeros(mi.Float64, len(first) * width_group)
+    # Gathered in float32, then widened: a widened source would be materialised first (13
+    # fresh arrays of 4M doubles at 64 spp: page faults cost more than the sums).
+    tx = [mi.Float64(dr.gather(mi.Float, t, perm)) for t in taps_x]
+    ty = [mi.Float64(dr.gather(mi.Float, t, perm)) for t in taps_y]
     for c in range(C):
-        bwc = bw if tint is None else bw * mi.Float64(tint[:, c])
-        for dy in range(T):
-            wy = mi.Float64(dr.gather(mi.Float, taps_y[dy], src)) * bwc
-            for dx in range(T):
-                w = mi.Float64(dr.gather(mi.Float, taps_x[dx], src)) * wy
-                dr.scatter_reduce(dr.ReduceOp.Add, buf, w, (target + (dy * T + dx)) * C + c)
-    buf = buf.numpy().reshape(-1, taps2, C)
+        tc = None if tint is None else mi.Float64(tint[keep, c])
+        for k in range(K):
+            bw = mi.Float64(dr.gather(mi.Float, bary[k], perm))
+            bw = bw if tc is None else bw * tc
+            for dy in range(T):
+                wy = ty[dy] * bw
+                for dx in range(T):
+                    at = target + ((k * T + dy) * T + dx) * C + c
+                    dr.scatter_reduce(dr.ReduceOp.Add, buf, tx[dx] * wy, at,
+                                      mode=dr.ReduceMode.Local)  # fmt: skip
+    buf = buf.numpy().reshape(len(first) * K, taps2 * C)  # rows (group, corner)
 
-    # Stage 3 (numpy): each group's taps go to pixel origin + (dx, dy); each tap's list stays
-    # sorted by (pixel, slot), and the accumulator merges the sorted runs.
+    # Stage 3 (numpy): merge the rows of equal (origin, slot) (triangles share vertices),
+    # then each tap's rows go to pixel origin + (dx, dy); each tap's list stays sorted by
+    # (pixel, slot), and the accumulator merges the sorted runs.
+    key = np.repeat(origin, K) * acc.nslots + np.stack(slot, axis=1).ravel()
+    uniq, inverse = np.unique(key, return_inverse=True)
+    # The sum over rows of equal key as a sparse product (10x numpy's reduceat over rows).
+    merge = sp.csr_matrix((np.ones(len(key)), (inverse, np.arange(len(key)))),
+                          shape=(len(uniq), len(key)))  # fmt: skip
+    vals_all = (merge @ buf).reshape(len(uniq), taps2, C)
+    del buf, key, inverse, merge
     u_origin, u_slot = uniq // acc.nslots, uniq % acc.nslots
     u_y = u_origin // stride - T
     u_x = u_origin % stride - T
@@ -393,7 +417,7 @@ def _replay_pass(
         py = u_y + dy
         for dx in range(T):
             px = u_x + dx
-            vals = buf[:, dy * T + dx, 0] if C == 1 else buf[:, dy * T + dx]
+            vals = vals_all[:, dy * T + dx, 0] if C == 1 else vals_all[:, dy * T + dx]
             nonzero = vals != 0 if C == 1 else np.any(vals != 0, axis=1)
             ok = (px >= 0) & (px < width) & (py >= 0) & (py < height) & nonzero
             acc.add((py * width + px)[ok] * acc.nslots + u_slot[ok], vals[ok])

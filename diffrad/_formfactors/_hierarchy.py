@@ -79,7 +79,8 @@ CHUNK_HEMISPHERE = 1 << 22  # hemisphere rays per kernel
 MAX_ROUNDS = 200
 DEFAULT_PASSES = 2  # refinements: the first by an estimate of B, the next by its solution
 ROUGH_ITERATIONS = 200  # Jacobi sweeps of the solve between passes, at most
-ROUGH_FACTOR = 4.0  # passes before the last refine to this multiple of the tolerance
+ROUGH_FACTOR = 4.0  # passes before the last refine to this multiple of the tolerance ...
+ROUGH_FACTOR_SAMPLES = 4  # ... with this fraction of the samples and rays
 
 
 @dataclass(frozen=True, eq=False)
@@ -440,8 +441,10 @@ def hierarchical(
         # needs no more than a rough B, so it refines to a coarser tolerance.
         last = k + 1 == passes
         ff = _refine(patches, order, order_inv, sizes, nodes, tracer, elements, rng,
-                     tol if last else ROUGH_FACTOR * tol, samples, rays, b_max, b_min,
-                     show_progress)  # fmt: skip
+                     tol if last else ROUGH_FACTOR * tol,
+                     samples if last else max(1, samples // ROUGH_FACTOR_SAMPLES),
+                     rays if last else max(32, rays // ROUGH_FACTOR_SAMPLES),
+                     b_max, b_min, show_progress)  # fmt: skip
         if k + 1 < passes:
             b = _rough_solve(ff, patches)
             b_max, b_min = b.max(axis=1), b.min(axis=1)

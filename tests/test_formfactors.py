@@ -385,3 +385,19 @@ def test_bad_seed_raises(tmp_path, seed):
     patches = _patches(_write(tmp_path, _rect("plate")), max_edge=2.0)
     with pytest.raises(diffrad.DiffradError, match="seed"):
         diffrad.compute_form_factors(patches, rays=16, seed=seed, show_progress=False)
+
+
+def test_no_ray_leaks_through_the_seams_of_a_closed_box(tmp_path):
+    """Six rectangles that only meet at their edges: Embree alone lets about one ray in 10^6
+    slip through such a seam (measured: a row short by 1/256 at 3072 patches x 256 rays, a
+    1.3% loss of B in a furnace of rho = 0.9999). Over 6 M rays ~6 would leak (P(none) ~
+    e^-6); with the second try of ``Tracer.first_hit`` every row of F sums to 1 exactly."""
+    import howell
+
+    path = tmp_path / "box.xml"
+    path.write_text(howell.box_xml(0.5))
+    patches = diffrad.make_patches(diffrad.load_scene(str(path)), max_edge=0.25)
+    rays = 2048
+    assert patches.n * rays >= 6e6
+    ff = diffrad.compute_form_factors(patches, rays=rays, show_progress=False)
+    assert np.array_equal(ff.row_sums(), np.ones(patches.n))

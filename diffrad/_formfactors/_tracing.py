@@ -17,6 +17,12 @@ from .._scene._load import Shape
 PATCH_MESH = "patches"  # scene key, and so the Mitsuba id, of the patch mesh
 
 OFFSET_ULPS = 32.0
+SEAM_TURN = 1e-5  # radians a missing form-factor ray is turned by for its second try
+
+
+def _orthogonal(d):
+    """A unit vector orthogonal to each unit direction ``d`` (Duff et al. 2017)."""
+    return mi.Frame3f(d).s
 
 
 def _frac(x):
@@ -252,8 +258,21 @@ class Tracer(TraceScene):
         return (ray, n) if normals else ray
 
     def first_hit(self, ray) -> mi.Int32:
-        """Patch whose front the ray hits first; -1 for a miss or the back of a one-sided shape."""
+        """Patch whose front the ray hits first; -1 for a miss or the back of a one-sided shape.
+
+        A ray that misses everything is traced once more with its direction turned by
+        ``SEAM_TURN`` radians: Embree (built without its robust flag) lets about one ray in
+        10^6 slip through the seam of two triangles that share an edge, which a closed scene
+        of reflectance 0.9999 turns into a 1% loss of B; the turned ray hits, while a ray
+        that truly leaves the scene still leaves it (up to rays grazing an edge within the
+        turn, which either way are a valid sample)."""
         hit = self.scene.ray_intersect_preliminary(ray, coherent=False)
-        on_patch = hit.is_valid() & (hit.shape == self.patch_shape)
-        _, j = self.sides.patch(ray.d, dr.select(on_patch, hit.prim_index, 0))
+        miss = ~hit.is_valid()
+        turned = mi.Ray3f(ray.o, dr.normalize(ray.d + SEAM_TURN * _orthogonal(ray.d)))
+        again = self.scene.ray_intersect_preliminary(turned, coherent=False, active=miss)
+        use = miss & again.is_valid()
+        shape = dr.select(use, again.shape, hit.shape)
+        prim = dr.select(use, again.prim_index, hit.prim_index)
+        on_patch = (hit.is_valid() | use) & (shape == self.patch_shape)
+        _, j = self.sides.patch(ray.d, dr.select(on_patch, prim, 0))
         return dr.select(on_patch, j, -1)

@@ -130,3 +130,11 @@ def box_xml(reflectance, emitting=(), radiance: float = 1.0) -> str:
             f"{emitter}</shape>"
         )
     return f'<scene version="3.0.0">{shapes}</scene>'
+
+
+def small_cornell_xml(src: str, size: int = 32, spp: int = 4) -> str:
+    """The Cornell box file ``src`` with a ``size``^2 film at ``spp`` samples (fit tests)."""
+    xml = open(src).read()
+    xml = xml.replace('name="width" value="256"', f'name="width" value="{size}"')
+    xml = xml.replace('name="height" value="256"', f'name="height" value="{size}"')
+    return xml.replace('name="sample_count" value="64"', f'name="sample_count" value="{spp}"')

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import howell
 import numpy as np
 import pytest
 import scipy.optimize
@@ -31,17 +32,10 @@ START = dict(
 )
 
 
-def _small_xml(src: str, size: int = 32, spp: int = 8) -> str:
-    xml = open(src).read()
-    xml = xml.replace('name="width" value="256"', f'name="width" value="{size}"')
-    xml = xml.replace('name="height" value="256"', f'name="height" value="{size}"')
-    return xml.replace('name="sample_count" value="64"', f'name="sample_count" value="{spp}"')
-
-
 @pytest.fixture(scope="module")
 def small(tmp_path_factory, cornell_path):
     path = tmp_path_factory.mktemp("fit_speed") / "cornell_32.xml"
-    path.write_text(_small_xml(cornell_path))
+    path.write_text(howell.small_cornell_xml(cornell_path, spp=8))
     return str(path)
 
 

@@ -190,11 +190,8 @@ def test_cli_solves_caches_and_refuses_matrix_solvers(tmp_path, cornell_path):
 def test_fit_over_links_recovers_a_reflectance(tmp_path, cornell_path):
     """``fit`` over hierarchical links (the matrix-free engine, adjoint solves on K^T): the
     back wall's reflectance from an image made by the same links, from the scene's value."""
-    xml = open(cornell_path).read()
-    xml = xml.replace('name="width" value="256"', 'name="width" value="32"')
-    xml = xml.replace('name="height" value="256"', 'name="height" value="32"')
     path = tmp_path / "cornell_32.xml"
-    path.write_text(xml)
+    path.write_text(howell.small_cornell_xml(cornell_path, spp=64))
     scene = diffrad.load_scene(str(path))
     patches = diffrad.make_patches(scene, max_edge=0.5)
     ff = diffrad.compute_form_factors(patches, method="hierarchical", show_progress=False)

@@ -7,6 +7,7 @@ import json
 import re
 from dataclasses import replace
 
+import howell
 import numpy as np
 import pytest
 
@@ -23,17 +24,10 @@ from diffrad._solvers._operator import RadiosityOperator
 MAX_EDGE = 0.5
 
 
-def _small_xml(src: str, size: int = 32, spp: int = 4) -> str:
-    xml = open(src).read()
-    xml = xml.replace('name="width" value="256"', f'name="width" value="{size}"')
-    xml = xml.replace('name="height" value="256"', f'name="height" value="{size}"')
-    return xml.replace('name="sample_count" value="64"', f'name="sample_count" value="{spp}"')
-
-
 @pytest.fixture(scope="module")
 def small(tmp_path_factory, cornell_path):
     path = tmp_path_factory.mktemp("maps") / "cornell_32.xml"
-    path.write_text(_small_xml(cornell_path))
+    path.write_text(howell.small_cornell_xml(cornell_path, spp=4))
     return str(path)
 
 
@@ -245,7 +239,7 @@ def test_fitted_xml_carries_the_maps(problem, small, tmp_path):
 def tiny(tmp_path_factory, cornell_path, problem):
     d = tmp_path_factory.mktemp("maps_cli")
     scene = d / "cornell_32.xml"
-    scene.write_text(_small_xml(cornell_path))
+    scene.write_text(howell.small_cornell_xml(cornell_path, spp=4))
     truth, _ = _light_map(problem.patches)
     write_exr(str(d / "target.exr"), _images(problem, truth)[0].astype(np.float32))
     return scene, d / "target.exr"

@@ -897,25 +897,22 @@ def _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, *, rtol, atol,
             sig[visible] = np.sqrt(np.maximum(np.diag(cov), 0.0))
         sigma_e[:, c], sigma_r[:, c] = sig[:ne], sig[ne:]
     seconds = time.perf_counter() - t0
-    params = [
-        FittedValue(
-            sid,
-            "emission",
-            tuple(map(float, e[k])),
-            tuple(map(float, sigma_e[k])),
-            tuple(map(float, e0[k])),
-        )
-        for k, sid in enumerate(e_map.shape_ids)
-    ] + [
-        FittedValue(
-            sid,
-            "reflectance",
-            tuple(map(float, rho[k])),
-            tuple(map(float, sigma_r[k])),
-            tuple(map(float, r0[k])),
-        )
-        for k, sid in enumerate(r_map.shape_ids)
-    ]
+
+    def fitted(quantity, smap, value, sigma, start):
+        return [
+            FittedValue(
+                sid,
+                quantity,
+                tuple(map(float, value[k])),
+                tuple(map(float, sigma[k])),
+                tuple(map(float, start[k])),
+            )  # fmt: skip
+            for k, sid in enumerate(smap.shape_ids)
+        ]
+
+    params = fitted("emission", e_map, e, sigma_e, e0) + fitted(
+        "reflectance", r_map, rho, sigma_r, r0
+    )
     return FitResult(
         parameters=tuple(params),
         status=status,

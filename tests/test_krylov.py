@@ -28,7 +28,7 @@ import diffrad
 import diffrad._solvers._solve as solve_module
 from diffrad._cli import main
 from diffrad._inverse._adjoint import radiosity
-from diffrad._solvers._operator import RadiosityOperator
+from diffrad._solvers._operator import PAD, RadiosityOperator
 from diffrad._solvers._solve import (
     choose_method,
     contraction,
@@ -280,7 +280,8 @@ def test_cg_reports_an_indefinite_symmetrised_system(tmp_path):
 def test_symmetrised_operator(cornell):
     patches, ff = cornell
     op = RadiosityOperator(ff, precision="float64", area=patches.area)
-    assert op.system == "symmetrised" and op.nnz == 2 * ff.nnz
+    # F's entries twice, then zero entries up to a multiple of PAD (no partial vector).
+    assert op.system == "symmetrised" and op.nnz == 2 * ff.nnz + (-2 * ff.nnz) % PAD
     rng = np.random.default_rng(3)
     x = rng.random((patches.n, 3))
     Fx = op.to_numpy(op.F(op.vector(x)))

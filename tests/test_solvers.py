@@ -330,3 +330,21 @@ def test_float32_matches_float64(cornell, method):
     # The same from the residuals actually reached (tighter, as rigorous).
     tight = _a_posteriori(patches, ff, s32.radiosity) + _a_posteriori(patches, ff, s64.radiosity)
     assert diff <= tight, (diff, tight)
+
+
+@pytest.mark.slow
+def test_solve_of_37m_entries_does_not_crash(tmp_path, cornell_path):
+    """The Cornell box at 13,440 patches x 8192 rays has 37,087,229 entries of F; its first
+    float64 product crashed the LLVM backend (exit 139) until F's entries were padded to a
+    multiple of ``_operator.PAD`` (a partial last vector: Dr.Jit's masked-tail failures)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = str(Path(sys.executable).with_name("diffrad"))
+    run = subprocess.run(
+        [exe, "solve", cornell_path, "--out", str(tmp_path / "o"), "--max-edge", "0.125",
+         "--rays", "8192", "--no-render", "--quiet", "--no-cache"],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]

@@ -17,7 +17,7 @@ import numpy as np
 
 from .._core._errors import DiffradError
 from .._formfactors._hierarchy import LinkedFormFactors
-from ._operator import RadiosityOperator, array_types
+from ._operator import RadiosityOperator, _padded, array_types
 
 
 class HierarchicalOperator(RadiosityOperator):
@@ -31,15 +31,15 @@ class HierarchicalOperator(RadiosityOperator):
         self.system = "stored"
         self.indptr = None  # no CSR: block Gauss-Seidel does not apply
         self.ff = ff
-        self.nnz = ff.nnz
         self.sizes = ff.sizes
         self.total = int(sum(ff.sizes))
         offsets = ff.offsets
         self.offsets = [int(o) for o in offsets]
-        self._values = ff.values
         self._transpose = None
-        self.recv = self.UInt32(ff.recv.astype(np.uint32))
-        self.send = self.UInt32(ff.send.astype(np.uint32))
+        recv, send, self._values = _padded(ff.recv, ff.send, ff.values.astype(np.float64))
+        self.nnz = len(self._values)
+        self.recv = self.UInt32(recv.astype(np.uint32))
+        self.send = self.UInt32(send.astype(np.uint32))
         # Per level below the top: parent index in the next level, and the pull weight
         # A_node / A_parent (the push of K^T uses the same weights).
         self.node_index = [

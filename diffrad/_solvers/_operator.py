@@ -63,6 +63,22 @@ class SolveStats:
         return self.status in ("converged", "zero")
 
 
+PAD = 64  # entries of F are stored in multiples of this (zeros at patch 0)
+
+
+def _padded(rows, cols, vals):
+    """F's entries with zero entries at (0, 0) appended to a multiple of ``PAD``: no kernel
+    over them has a partial last vector. With a partial one (37,087,229 float64 entries:
+    the Cornell box at 13,440 patches x 8192 rays) the LLVM backend crashed in the first
+    product, the size-dependent masked-tail failure of Dr.Jit's issue #468."""
+    extra = -len(vals) % PAD
+    if extra == 0:
+        return rows, cols, vals
+    zeros = np.zeros((extra, *vals.shape[1:]))
+    pad = np.zeros(extra, dtype=np.asarray(rows).dtype)
+    return np.concatenate([rows, pad]), np.concatenate([cols, pad]), np.concatenate([vals, zeros])
+
+
 def iterate(step, x, measure, *, tol: float, max_iter: int, show_progress=False, callback=None):
     """The one fixed-point loop: x <- step(x) until ``measure(|x_new - x|) <= tol`` or
     ``max_iter`` steps. ``callback(k, x)`` sees every iterate. Returns (x, history, status)."""
@@ -121,6 +137,7 @@ class RadiosityOperator:
             ratio = area[ff.rows] / area[ff.indices]
             ratio = ratio if vals.ndim == 1 else ratio[:, None]
             vals = 0.5 * np.concatenate([vals, vals * ratio])
+        rows, cols, vals = _padded(rows, cols, vals)
         self.nnz = len(vals)
         self._values = vals  # host float64 values, for another precision of the same matrix
         self._rows, self._cols = rows, cols  # host indices, for the sorted transpose

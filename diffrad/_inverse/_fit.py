@@ -131,6 +131,31 @@ class FitProblem:
         return self._cache["cameras"]
 
 
+def _gauss_newton_sigma(JtJ: np.ndarray, s2: float) -> np.ndarray:
+    """Gauss-Newton standard errors sqrt(diag(s2 (J^T J)^+)) of the parameters the data
+    see (a non-zero diagonal of J^T J); inf for the others."""
+    sigma = np.full(len(JtJ), np.inf)
+    visible = np.diag(JtJ) > 0
+    if np.any(visible):
+        cov = s2 * np.linalg.pinv(JtJ[np.ix_(visible, visible)])
+        sigma[visible] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return sigma
+
+
+def _fitted(quantity: str, ids, value, sigma, start) -> list:
+    """``FittedValue``s of shapes ``ids`` from (k, 3) values, standard errors and starts."""
+    return [
+        FittedValue(
+            sid,
+            quantity,
+            tuple(map(float, value[k])),
+            tuple(map(float, sigma[k])),
+            tuple(map(float, start[k])),
+        )  # fmt: skip
+        for k, sid in enumerate(ids)
+    ]
+
+
 def fit_problem(
     scene: Scene,
     *,
@@ -583,35 +608,9 @@ def fit(
     rss = float(r @ r)
     dof = max(m_res - p, 1)
     s2 = rss / dof
-    JtJ = J.T @ J
-    sigma = np.full(p, np.inf)
-    visible = np.diag(JtJ) > 0
-    if np.any(visible):
-        cov = s2 * np.linalg.pinv(JtJ[np.ix_(visible, visible)])
-        sigma[visible] = np.sqrt(np.maximum(np.diag(cov), 0.0))
-
-    params = []
-    for k, sid in enumerate(fit_emission):
-        params.append(
-            FittedValue(
-                sid,
-                "emission",
-                tuple(map(float, e_hat[k])),
-                tuple(map(float, sigma[3 * k : 3 * k + 3])),
-                tuple(map(float, e0[k])),
-            )
-        )
-    for k, sid in enumerate(fit_reflectance):
-        j = ne + 3 * k
-        params.append(
-            FittedValue(
-                sid,
-                "reflectance",
-                tuple(map(float, r_hat[k])),
-                tuple(map(float, sigma[j : j + 3])),
-                tuple(map(float, r0[k])),
-            )
-        )
+    sigma = _gauss_newton_sigma(J.T @ J, s2)
+    params = _fitted("emission", fit_emission, e_hat, sigma[:ne].reshape(-1, 3), e0)
+    params += _fitted("reflectance", fit_reflectance, r_hat, sigma[ne:].reshape(-1, 3), r0)
     solves = radiosity.solves[solves_before:]
     return FitResult(
         parameters=tuple(params),
@@ -889,30 +888,11 @@ def _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, *, rtol, atol,
     sigma_e, sigma_r = np.full((ne, 3), np.inf), np.full((nr, 3), np.inf)
     for c in range(3):
         J = np.concatenate([Phi[:, :, c], Jr[:, :, c]]).T if ne + nr else np.zeros((0, 0))
-        JtJ = J.T @ J
-        visible = np.diag(JtJ) > 0
-        sig = np.full(ne + nr, np.inf)
-        if np.any(visible):
-            cov = s2 * np.linalg.pinv(JtJ[np.ix_(visible, visible)])
-            sig[visible] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        sig = _gauss_newton_sigma(J.T @ J, s2)
         sigma_e[:, c], sigma_r[:, c] = sig[:ne], sig[ne:]
     seconds = time.perf_counter() - t0
-
-    def fitted(quantity, smap, value, sigma, start):
-        return [
-            FittedValue(
-                sid,
-                quantity,
-                tuple(map(float, value[k])),
-                tuple(map(float, sigma[k])),
-                tuple(map(float, start[k])),
-            )  # fmt: skip
-            for k, sid in enumerate(smap.shape_ids)
-        ]
-
-    params = fitted("emission", e_map, e, sigma_e, e0) + fitted(
-        "reflectance", r_map, rho, sigma_r, r0
-    )
+    params = _fitted("emission", e_map.shape_ids, e, sigma_e, e0)
+    params += _fitted("reflectance", r_map.shape_ids, rho, sigma_r, r0)
     return FitResult(
         parameters=tuple(params),
         status=status,

@@ -209,8 +209,29 @@ class _Nodes:
     level: np.ndarray  # (N,)
 
 
+def _patch_extent(patches: Patches):
+    """Per patch, over all its triangles (a merged patch has several): the bounding box
+    (lo, hi), the least cosine between a triangle's normal and the patch's, and whether
+    they all lie in the patch's plane."""
+    patch, tri = patches.members()  # grouped by patch
+    corners = patches.vertices[patches.faces[tri]]  # (m, 3, 3)
+    start = np.flatnonzero(np.r_[True, patch[1:] != patch[:-1]])
+    lo = np.minimum.reduceat(corners.min(axis=1), start, axis=0)
+    hi = np.maximum.reduceat(corners.max(axis=1), start, axis=0)
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    unit = cross / np.linalg.norm(cross, axis=1)[:, None] * patches.patch_side[patch][:, None]
+    normal = patches.normal[patch]
+    cone = np.minimum.reduceat(np.einsum("ij,ij->i", unit, normal), start)
+    offset = np.einsum("ij,ij->i", normal, patches.centroid[patch])
+    height = np.abs(np.einsum("ij,ikj->ik", normal, corners) - offset[:, None]).max(axis=1)
+    off = np.einsum("ij,ij->i", patches.normal, patches.centroid)
+    flat = (cone > 1.0 - 1e-9) & (np.maximum.reduceat(height, start) <= 1e-6 * (1.0 + np.abs(off)))
+    return lo, hi, cone, flat
+
+
 def _hierarchy(patches: Patches):
-    """(order, sizes, _Nodes): the sorted patch order, nodes per level, their statistics."""
+    """(order, inverse order, sizes, _Nodes): the sorted patch order and each patch's place
+    in it, the nodes per level, and their statistics."""
     n = patches.n
     centroid = patches.centroid
     code = _morton(centroid)
@@ -218,8 +239,7 @@ def _hierarchy(patches: Patches):
     sizes = [n]
     while sizes[-1] > 1:
         sizes.append((sizes[-1] + 1) // 2)
-    corners = patches.vertices[patches.faces[patches.patch_tri]][order]  # (n, 3, 3)
-    lo_leaf, hi_leaf = corners.min(axis=1), corners.max(axis=1)
+    lo_leaf, hi_leaf, member_cone, member_flat = (x[order] for x in _patch_extent(patches))
     nrm = patches.normal[order]
     area = patches.area[order]
     plane = np.einsum("ij,ij->i", nrm, centroid[order])
@@ -237,10 +257,14 @@ def _hierarchy(patches: Patches):
         mean = s / np.maximum(length, 1e-300)[:, None]
         owner = np.repeat(np.arange(size), count)
         cone = np.minimum.reduceat(np.einsum("ij,ij->i", nrm, mean[owner]), first)
+        # A merged patch's triangles spread about its normal too (angles add up to at most
+        # the two together; the smaller cosine is the oracle's estimate).
+        cone = np.minimum(cone, red(np.minimum, member_cone))
         cone = np.where(length > 1e-12 * a, cone, -1.0)
         off = red(np.add, plane * area) / a
         spread = red(np.maximum, np.abs(plane - off[owner]))
         planar = (cone > 1.0 - 1e-9) & (spread <= 1e-6 * (1.0 + np.abs(off)))
+        planar &= red(np.minimum, member_flat).astype(bool)
         for key, value in (("area", a), ("centre", 0.5 * (lo + hi)),
                            ("radius", 0.5 * np.linalg.norm(hi - lo, axis=1)), ("normal", mean),
                            ("cone", cone), ("planar", planar), ("offset", off),

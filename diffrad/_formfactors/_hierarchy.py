@@ -64,7 +64,8 @@ from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._patches._mesh import Patches
 from ._analytic import shadow_rays_between
-from ._tracing import Tracer
+from ._raytrace import _csr_rows
+from ._tracing import Tracer, nudge_inward
 
 DEFAULT_TOL = 3e-3  # error a link may carry, relative to the mean radiosity
 DEFAULT_SAMPLES = 16  # point pairs per link between nodes that are not near
@@ -334,14 +335,9 @@ class _Elements:
         p0 = dr.gather(mi.Point3d, self.p0, elem)
         e1, e2 = dr.gather(mi.Vector3d, self.e1, elem), dr.gather(mi.Vector3d, self.e2, elem)
         p = p0 + b1 * e1 + b2 * e2
-        # A point on or next to a triangle edge would start its shadow ray inside the plane
-        # of a perpendicular neighbour (a corner, a contact) and hit it: move it inwards by
-        # the shadow ray's own offset (``shadow_rays_between``), as ``Tracer.rays`` does.
-        inward = p0 + (e1 + e2) * (1.0 / 3.0) - p
-        dist = dr.norm(inward)
+        # Moved inwards by the shadow ray's own offset (``shadow_rays_between``).
         step = (1.0 + dr.max(dr.abs(p))) * float(mi.math.RayEpsilon)
-        p += inward * (dr.minimum(step, 0.5 * dist) / dr.maximum(dist, 1e-300))
-        return p, dr.gather(mi.Vector3d, self.normal, elem)
+        return nudge_inward(p, p0, e1, e2, step), dr.gather(mi.Vector3d, self.normal, elem)
 
     def ranges(self, nodes, ids: np.ndarray):
         """(first, last, lo, hi) element ranges and their cumulative areas of nodes ``ids``."""
@@ -415,13 +411,13 @@ def _near_form_factors(tracer, n, recv, send, rays, seed, show_progress) -> np.n
     starts = range(lo, hi, per_chunk)
     for first in progress(starts, desc="near links", unit="chunk", disable=not show_progress):
         count = min(per_chunk, hi - first)
-        hit = np.array(tracer.first_hit(tracer.rays(first, count, rays, seed)), dtype=np.int64)
-        src = np.repeat(np.arange(first, first + count), rays)
-        ok = hit >= 0
-        k = src[ok] * n + hit[ok]
+        hit = np.array(tracer.first_hit(tracer.rays(first, count, rays, seed)), dtype=np.int32)
+        # Hits counted per (patch, patch) as the raytrace method does, then matched to keys.
+        row, col, hits = _csr_rows(hit.reshape(count, rays))
+        k = (row + first) * n + col
         pos = np.minimum(np.searchsorted(keys, k), max(len(keys) - 1, 0))
         match = keys[pos] == k if len(keys) else np.zeros(len(k), dtype=bool)
-        counts += np.bincount(pos[match], minlength=len(keys))
+        counts += np.bincount(pos[match], hits[match], minlength=len(keys))
     out = np.empty(len(keys))
     out[order] = counts / rays
     return out

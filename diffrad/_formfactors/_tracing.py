@@ -20,6 +20,16 @@ OFFSET_ULPS = 32.0
 SEAM_TURN = 1e-5  # radians a missing form-factor ray is turned by for its second try
 
 
+def nudge_inward(p, p0, e1, e2, step):
+    """``p`` on the triangle (p0, p0 + e1, p0 + e2) moved towards its centroid by ``step``
+    (at most half the way). A point on or next to an edge (float32 rounding, a stratum
+    boundary) would start its ray in the plane of a perpendicular neighbour (a corner, a
+    contact) and slip past it or hit it."""
+    inward = p0 + (e1 + e2) * (1.0 / 3.0) - p
+    dist = dr.norm(inward)
+    return p + inward * (dr.minimum(step, 0.5 * dist) / dr.maximum(dist, 1e-30))
+
+
 def _orthogonal(d):
     """A unit vector orthogonal to each unit direction ``d`` (Duff et al. 2017)."""
     return mi.Frame3f(d).s
@@ -248,12 +258,7 @@ class Tracer(TraceScene):
         y2 = _frac(_radical_inverse(k2) + r[3])
         local = mi.warp.square_to_cosine_hemisphere(mi.Point2f(x2, y2))
         d = mi.Frame3f(n).to_world(local)
-        p = p0 + b1 * e1 + b2 * e2
-        # A point on a triangle edge (float32 rounding or a stratum boundary) would stay in
-        # the plane of a perpendicular neighbour and slip past it: nudge it inwards too.
-        inward = p0 + (e1 + e2) * (1.0 / 3.0) - p
-        dist = dr.norm(inward)
-        p += inward * (dr.minimum(offset, 0.5 * dist) / dr.maximum(dist, 1e-30))
+        p = nudge_inward(p0 + b1 * e1 + b2 * e2, p0, e1, e2, offset)
         ray = mi.Ray3f(p + offset * n, d)
         return (ray, n) if normals else ray
 

@@ -17,12 +17,11 @@ area at the start (``min_area``), so refinement ends.
 
 from __future__ import annotations
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 from .._formfactors._analytic import shadow_rays_between
-from .._formfactors._tracing import Tracer
+from .._formfactors._tracing import TraceScene
 from .._patches._mesh import Patches
 
 DEFAULT_GRADIENT = 0.25  # relative jump of B between neighbours that marks both
@@ -89,7 +88,9 @@ def shadow_marks(patches: Patches, *, seed: int = 0) -> np.ndarray:
     nx, ny = patches.normal[patch], patches.normal[light]
     d = y - x
     facing = (np.einsum("ij,ij->i", d, nx) > 0) & (np.einsum("ij,ij->i", d, ny) < 0)
-    tracer = Tracer(patches)
+    tracer = TraceScene(
+        patches, 0.5 * (patches.vertices.min(axis=0) + patches.vertices.max(axis=0))
+    )
     o = tracer.origin
     ray = shadow_rays_between(
         mi.Point3d(*(x - o).T), mi.Vector3d(*nx.T), mi.Point3d(*(y - o).T), mi.Vector3d(*ny.T)
@@ -101,7 +102,6 @@ def shadow_marks(patches: Patches, *, seed: int = 0) -> np.ndarray:
     any_seen = np.bincount(patch, seen, patches.n) > 0
     any_hidden = np.bincount(patch, hidden, patches.n) > 0
     marks[any_seen & any_hidden] = True
-    dr.eval()
     return marks
 
 

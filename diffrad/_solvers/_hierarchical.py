@@ -30,22 +30,21 @@ class HierarchicalOperator(RadiosityOperator):
         self.n = ff.n
         self.system = "stored"
         self.indptr = None  # no CSR: block Gauss-Seidel does not apply
-        self.ff = ff
         self.sizes = ff.sizes
         self.total = int(sum(ff.sizes))
         offsets = ff.offsets
         self.offsets = [int(o) for o in offsets]
-        self._transpose = None
         recv, send, self._values = _padded(ff.recv, ff.send, ff.values.astype(np.float64))
         self.nnz = len(self._values)
         self.recv = self.UInt32(recv.astype(np.uint32))
         self.send = self.UInt32(send.astype(np.uint32))
-        # Per level below the top: parent index in the next level, and the pull weight
-        # A_node / A_parent (the push of K^T uses the same weights).
+        # Each level's place in the vector of all nodes.
         self.node_index = [
             self.UInt32(np.arange(o, o + size, dtype=np.uint32))
             for o, size in zip(self.offsets, ff.sizes, strict=True)
         ]
+        # Per level below the top: parent index in the next level, and the pull weight
+        # A_node / A_parent (the push of K^T uses the same weights).
         self.up, self._weights = [], []
         for lv in range(len(ff.sizes) - 1):
             parent = ff.parents(lv)

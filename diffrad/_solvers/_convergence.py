@@ -30,6 +30,7 @@ import warnings
 import numpy as np
 
 from .._core._errors import DiffradError
+from .._formfactors._hierarchy import LinkedFormFactors
 from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
 
@@ -79,7 +80,7 @@ def check_convergent(patches: Patches, ff: FormFactors) -> Patches:
     one = rho >= 1.0 - ONE
     if not one.any():
         return patches
-    if not hasattr(ff, "indptr"):  # hierarchical links: no patch graph to search
+    if isinstance(ff, LinkedFormFactors):  # links between clusters: no patch graph to search
         warnings.warn(
             f"{_shapes(patches, one.any(axis=1))}: reflectance 1 with --form-factors "
             "hierarchical, whose links cannot tell a closed enclosure (no finite solution) "

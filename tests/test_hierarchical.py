@@ -205,3 +205,19 @@ def test_fit_over_links_recovers_a_reflectance(tmp_path, cornell_path):
     # A zero-residual target and 3 unknowns over ~1000 pixels: recovered up to the optimiser's
     # stopping rule (as for F in test_maps).
     np.testing.assert_allclose(result.values[0][0], [0.3, 0.45, 0.6], atol=1e-4)
+
+
+def test_reflectance_one_is_warned_not_searched(coarse):
+    """Links between clusters give no patch graph for the closed-enclosure search: with a
+    reflectance-1 patch the check warns, naming the shape, and leaves the patches as they are."""
+    import dataclasses
+
+    from diffrad._solvers._convergence import check_convergent
+
+    patches, ff = coarse
+    rho = patches.reflectance.copy()
+    back = patches.shape == patches.shape_ids.index("back")
+    rho[back] = 1.0
+    one = dataclasses.replace(patches, reflectance=rho)
+    with pytest.warns(UserWarning, match="'back'.*hierarchical"):
+        assert check_convergent(one, ff) is one

@@ -59,6 +59,7 @@ from .._formfactors._matrix import FormFactors
 from .._formfactors._raytrace import DEFAULT_RAYS
 from .._patches._mesh import Patches, make_patches
 from .._render._camera import CameraWeights, camera_weights
+from .._render._gather_camera import GatherCamera, gather_camera
 from .._scene._load import Scene
 from .._solvers._hierarchical import operator_for
 from ._shapes import shape_map
@@ -95,6 +96,9 @@ class FitProblem:
     patches: Patches
     form_factors: FormFactors
     cameras: tuple[CameraWeights, ...]
+    # The gathered view of each sensor (``diffrad._render._gather_camera``), or () for the
+    # plain view: map fits take their images from it (``cameras`` then hold its flat view).
+    gathers: tuple[GatherCamera, ...] = ()
     _cache: dict = field(default_factory=dict, repr=False)
 
     def radiosity_fn(self, *, tol: float = DEFAULT_SOLVE_TOL):
@@ -109,7 +113,8 @@ class FitProblem:
     def with_values(self, result: FitResult) -> FitProblem:
         """The same problem (form factors, cameras, compiled bridge shared) with a fit's
         values substituted into the patches: the start of a staged fit."""
-        return FitProblem(result.apply(self.patches), self.form_factors, self.cameras, self._cache)
+        return FitProblem(result.apply(self.patches), self.form_factors, self.cameras,
+                          gathers=self.gathers, _cache=self._cache)  # fmt: skip
 
     def shape_pixels(self, shape_id: str, *, sensor: int = 0, fraction: float = 0.99):
         """(H, W) bool: pixels of sensor ``sensor`` whose weights (P's row: filter footprint
@@ -166,9 +171,11 @@ def fit_problem(
     smooth: bool = True,
     patches: Patches | None = None,
     form_factors: FormFactors | None = None,
+    final_gather: int = 0,
     show_progress: bool = False,
 ) -> FitProblem:
-    """Patches, form factors and camera weights of every sensor of ``scene``."""
+    """Patches, form factors and camera weights of every sensor of ``scene``; with
+    ``final_gather`` N > 0 the gathered view of each (N rays per camera sample) instead."""
     sensors = scene.sensors
     if not sensors:
         raise DiffradError(f"{scene.path}: the scene has no sensor to fit images of")
@@ -184,6 +191,20 @@ def fit_problem(
         raise DiffradError(
             f"form factors are for {form_factors.n} patches, the scene has {patches.n}"
         )
+    if final_gather:
+        gathers = tuple(
+            gather_camera(
+                patches,
+                scene.mi_scene,
+                sensor=k,
+                spp=spp,
+                rays=final_gather,
+                seed=seed,
+                show_progress=show_progress,
+            )  # fmt: skip
+            for k in range(len(sensors))
+        )
+        return FitProblem(patches, form_factors, tuple(g.flat for g in gathers), gathers)
     cams = tuple(
         camera_weights(patches, scene.mi_scene, sensor=k, spp=spp, smooth=smooth, seed=seed)
         for k in range(len(sensors))

@@ -48,8 +48,9 @@ from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._patches._mesh import Patches
 from .._solvers._hierarchical import operator_for
-from ._fit import FitProblem, _check_masks, _check_targets, patch_images, pixel_system
+from ._fit import FitProblem, _check_masks, _check_targets, patch_images
 from ._unknowns import PRIORS, Block, apply_blocks, make_block, prior_kind, smoothness_matrix
+from ._views import full_image, views
 
 RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for the solve
 EXPOSURE_MIN = 1e-9
@@ -158,12 +159,12 @@ class _Model:
         self.op = operator_for(problem.form_factors, precision="float64")
         self.solve_tol = solve_tol
         self.H = patches.irradiance if patches.irradiance is not None else np.zeros((patches.n, 3))
-        self.data = []  # per target: (P (pixels, n) scaled by sqrt(w), bg, t, train mask)
+        self.data = []  # per target: (view, its selected target pixels, train mask)
         norm = norm_train = 0.0
-        for cam, t, m in zip(problem.cameras, targets, masks, strict=True):
-            P, bg, tk = pixel_system(cam, t, m, patches.n)
+        for view in views(problem, targets, masks, self.H):
+            tk = view.target
             train = rng.integers(0, HOLDOUT, len(tk)) != 0
-            self.data.append((P, bg, tk, train))
+            self.data.append((view, tk, train))
             norm += float(np.sum(tk * tk))
             norm_train += float(np.sum(tk[train] ** 2))
         if not norm_train > 0 or norm_train == norm:
@@ -250,16 +251,16 @@ class _Model:
 
     # -- objective ----------------------------------------------------------------------
 
-    def images(self, B, s):
-        return [sk * (P @ B + bg) for (P, bg, _, _), sk in zip(self.data, s, strict=True)]
+    def images(self, E, rho, B, s):
+        return [sk * v.image(E, rho, B) for (v, _, _), sk in zip(self.data, s, strict=True)]
 
-    def errors(self, B, s):
+    def errors(self, E, rho, B, s):
         """(training, held-out, all) relative squared errors, and the held-out error's
         standard error (over its pixels: sqrt(N) std(r_p^2) / sum t^2)."""
         tr = ho = 0.0
         tn = hn = 0.0
         held = []
-        for img, (_, _, t, train) in zip(self.images(B, s), self.data, strict=True):
+        for img, (_, t, train) in zip(self.images(E, rho, B, s), self.data, strict=True):
             r2, t2 = ((img - t) ** 2).sum(1), (t * t).sum(1)
             tr, ho = tr + r2[train].sum(), ho + r2[~train].sum()
             tn, hn = tn + t2[train].sum(), hn + t2[~train].sum()
@@ -293,32 +294,53 @@ class _Model:
         E, rho, B = self.solution(values)
         self.B = B
         self.evaluations += 1
-        loss, g = 0.0, np.zeros_like(B)
+        loss = 0.0
         ds = np.zeros(len(self.data))
-        for k, ((P, bg, t, train), sk) in enumerate(zip(self.data, s, strict=True)):
-            base = P @ B + bg
+        residuals = []
+        for k, ((view, t, train), sk) in enumerate(zip(self.data, s, strict=True)):
+            base = view.image(E, rho, B)
             r = sk * base - t
             if subset == "train":
                 r = r * train[:, None]
             loss += 0.5 * float(np.sum(r * r))
-            g += sk * P.rmatmul(r)
+            residuals.append(sk * r)
             ds[k] = float(np.sum(r * base))
         norm = self.norms[subset]
-        loss, g, ds = loss / norm, g / norm, ds / norm
+        loss, ds = loss / norm, ds / norm
+        dE, drho, g = self._pull([r / norm for r in residuals], rho)
         y = self._solve(g, rho, transpose=True, x0=self.y)
         self.y = y
-        fb = self._reflected(B)
+        dE, drho = y + dE, self._through_rho(y, B) + drho
         parts = []
         for b in self.blocks:
             if b.quantity == "emission":
-                parts.append((b.gather(y) * self.e_ref).ravel())
+                parts.append((b.gather(dE) * self.e_ref).ravel())
             else:
-                parts.append(b.gather(y * fb).ravel())
+                parts.append(b.gather(drho).ravel())
         grad = np.concatenate(parts + [ds[self.exposure_free]])
         if weight > 0:
             rv, rg = self.prior(z)
             loss, grad = loss + weight * rv, grad + weight * rg
         return loss, grad
+
+    def _pull(self, residuals, rho):
+        """Sum over the targets of each view's (dE, drho, dB) of r . image, (n, 3 k)."""
+        total = [0.0, 0.0, 0.0]
+        for (view, _, _), r in zip(self.data, residuals, strict=True):
+            for i, part in enumerate(view.pull(r, rho)):
+                if part is not None:
+                    total[i] = total[i] + part
+        shape = (self.patches.n, residuals[0].shape[1])
+        return [np.zeros(shape) if isinstance(t, float) else t for t in total]
+
+    def _through_rho(self, y, B):
+        """y (F B + H): the adjoint's part of d/d rho (0 without a fitted reflectance)."""
+        fb = self._reflected(B)
+        return (
+            0.0
+            if fb is None
+            else y * (fb if y.shape[1] == 3 else np.tile(fb, (1, y.shape[1] // 3)))
+        )
 
     def minimise(self, z0, weight, subset, max_iter, desc, show_progress):
         """L-BFGS-B from z0 in the variables w = d z (Jacobi-preconditioned: d = the
@@ -373,19 +395,21 @@ class _Model:
         values, s = self.split(z)
         E, rho, B = self.solution(values)
         rng = np.random.default_rng(seed)
-        g = np.zeros((self.patches.n, PROBES * 3))
-        for (P, _, t, _), sk in zip(self.data, s, strict=True):
-            u = rng.choice([-1.0, 1.0], size=(len(t), PROBES * 3))  # (pixel, probe x RGB)
-            g += sk * P.rmatmul(u)
+        probes = []
+        base = []
+        for (view, t, _), sk in zip(self.data, s, strict=True):
+            base.append(float(np.sum(view.image(E, rho, B) ** 2)))  # also sets the view's state
+            probes.append(sk * rng.choice([-1.0, 1.0], size=(len(t), PROBES * 3)))
+        dE, drho, g = self._pull(probes, rho)  # (n, probe x RGB)
         g = g.reshape(-1, PROBES, 3).transpose(1, 0, 2)
         y = self._solve(g, rho, transpose=True, batch=PROBES)  # (PROBES, n, 3)
-        fb = self._reflected(B)
+        y = y.transpose(1, 0, 2).reshape(self.patches.n, -1)
+        dE, drho = y + dE, self._through_rho(y, B) + drho
         parts = []
         for b in self.blocks:
-            v = y * self.e_ref if b.quantity == "emission" else y * fb
-            jt = b.gather(v.transpose(1, 0, 2).reshape(self.patches.n, -1))  # (G, PROBES x 3)
+            v = dE * self.e_ref if b.quantity == "emission" else drho
+            jt = b.gather(v)  # (G, PROBES x 3)
             parts.append((jt.reshape(b.groups, PROBES, 3) ** 2).mean(axis=1).ravel())
-        base = [float(np.sum((P @ B + bg) ** 2)) for (P, bg, _, _) in self.data]
         parts.append(np.asarray(base)[self.exposure_free])
         return np.concatenate(parts) / self.norm
 
@@ -427,12 +451,12 @@ class _Model:
         """Conditional 1 sigma of every block's unknowns (see the module docstring), in
         physical units: sigma^2 = s^2 / H_ii, H = J^T J + norm * weight * (prior Hessian)."""
         values, s = self.split(z)
-        _, _, B = self.solution(values)
-        m = sum(3 * len(t) for (_, _, t, _) in self.data)
+        E, rho, B = self.solution(values)
+        m = sum(3 * len(t) for (_, t, _) in self.data)
         p = len(z)
         r2 = sum(
             float(np.sum((img - t) ** 2))
-            for img, (_, _, t, _) in zip(self.images(B, s), self.data, strict=True)
+            for img, (_, t, _) in zip(self.images(E, rho, B, s), self.data, strict=True)
         )
         s2 = r2 / max(m - p, 1)  # residual variance per weighted pixel value
         h = self.norm * (self.curvature(z, seed) + weight * self.prior_diagonal())
@@ -576,7 +600,7 @@ def fit_maps(
                 z, lam, "train", PATH_MAX_ITER, f"prior {lam:.1e}", show_progress
             )
             values, s = model.split(z)
-            train, held, _, se = model.errors(model.solution(values)[2], s)
+            train, held, _, se = model.errors(*model.solution(values), s)
             path.append({"weight": lam, "train_error": train, "holdout_error": held,
                          "holdout_se": se, "iterations": nit, "status": stage})  # fmt: skip
             fits.append(z.copy())
@@ -600,8 +624,7 @@ def fit_maps(
 
     z, status, nit, history = model.minimise(z, weight, "all", max_iter, "fit", show_progress)
     values, s = model.split(z)
-    _, _, B = model.solution(values)
-    rel = model.errors(B, s)[2]
+    rel = model.errors(*model.solution(values), s)[2]
     sigma = (
         model.uncertainty(z, weight, seed)
         if uncertainty
@@ -624,13 +647,24 @@ def fit_maps(
         solves=model.solves,
         seconds=time.perf_counter() - t0,
         relative_error=float(rel),
-        residuals=int(sum(3 * len(t) for (_, _, t, _) in model.data)),
+        residuals=int(sum(3 * len(t) for (_, t, _) in model.data)),
         history=tuple(history),
         notes=tuple(notes),
     )
 
 
 def map_images(problem: FitProblem, result: MapFitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
-    """(radiosity (n, 3), [image per sensor, exposure applied]) of a map fit."""
-    return patch_images(problem, result.apply(problem.patches), solve_tol=solve_tol,
-                        method="bicgstab", exposure=result.exposure)  # fmt: skip
+    """(radiosity (n, 3), [image per sensor, exposure applied]) of a map fit, in the fit's
+    own camera model (gathered where the problem has gather cameras)."""
+    patches = result.apply(problem.patches)
+    radiosity, images = patch_images(problem, patches, solve_tol=solve_tol, method="bicgstab",
+                                     exposure=result.exposure)  # fmt: skip
+    if problem.gathers:
+        images = [
+            s
+            * full_image(
+                problem, k, patches.emission, patches.reflectance, radiosity, patches.irradiance
+            )  # fmt: skip
+            for k, s in enumerate(result.exposure)
+        ]
+    return radiosity, images

@@ -194,8 +194,9 @@ class _PixelAccumulator:
     Each ``add`` is sorted by key (a shifted copy of a sorted list), so the final merge is a
     stable sort of few sorted runs."""
 
-    def __init__(self, npix: int, nslots: int):
+    def __init__(self, npix: int, nslots: int, n_patches: int | None = None):
         self.npix, self.nslots = npix, nslots
+        self.n_patches = nslots if n_patches is None else n_patches  # flat shading's slots
         self.keys: list[np.ndarray] = []
         self.vals: list[np.ndarray] = []
         self.weight = np.zeros(npix)
@@ -228,9 +229,17 @@ def _reduce_sorted_runs(keys: list[np.ndarray], vals: list[np.ndarray]):
 
 
 def _replay_pass(
-    scene, sensor, count: int, seed: int, smooth: bool, acc: _PixelAccumulator, tables
-):
-    """Replay one ``mi.render`` pass of ``count`` spp; add its samples to ``acc``."""
+    scene, sensor, count: int, seed: int, smooth: bool, acc: _PixelAccumulator, tables,
+    on_samples=None,
+):  # fmt: skip
+    """Replay one ``mi.render`` pass of ``count`` spp; add its samples to ``acc``.
+
+    ``on_samples`` (flat shading only) keys the entries by *sample group* instead of by
+    patch: a group is the samples of one pixel cell (their footprint origin) that show one
+    patch, its key ``origin * n_patches + patch`` (``acc.nslots`` must be the number of
+    origins times n_patches). It is called once with (sample indices, their group keys,
+    the Dr.Jit arrays ``tri``, ``uv``, ``front``, ``patch`` of the whole wavefront) of the
+    samples that show a patch: what ``_gather_camera`` gathers from."""
     trace, faces, nv, detail = tables
     sides = trace.sides
     film = sensor.film()
@@ -352,7 +361,7 @@ def _replay_pass(
     # of the rows; the key is made in Dr.Jit (one array to the host instead of eight), and
     # samples that show no patch sort last (key 2^64 - 1).
     stride = width + 2 * T
-    span = 2 * (dr.width(faces) // 3) if smooth else max(acc.nslots, 1)
+    span = 2 * (dr.width(faces) // 3) if smooth else max(acc.n_patches, 1)
     code = (2 * mi.UInt64(tri) + dr.select(front, 1, 0)) if smooth else mi.UInt64(slots[0])
     origin = mi.UInt64(mi.Int32(local.y) + T) * stride + mi.UInt64(mi.Int32(local.x) + T)
     key = dr.select(slots[0] >= 0, origin * span + code, 0xFFFFFFFFFFFFFFFF)
@@ -371,6 +380,10 @@ def _replay_pass(
     lead = mi.UInt32(keep[first].astype(np.uint32))  # a sample of each group: its slots
     slot = [dr.gather(mi.Int32, v, lead).numpy().astype(np.int64) for v in slots]
     del key, step, lead
+    if on_samples is not None:
+        group = origin * acc.n_patches + slot[0]
+        on_samples(keep, group[run], tri, uv, front, patch)
+        slot = [group]
 
     # Stage 2 (Dr.Jit): per group, corner, tap (and channel, C = 3 where a coloured texture
     # tints the samples) the sum of barycentric weight x filter weight.
@@ -423,6 +436,16 @@ def _replay_pass(
             acc.add((py * width + px)[ok] * acc.nslots + u_slot[ok], vals[ok])
 
 
+def footprint_origins(sensor) -> int:
+    """How many footprint origins (pixel cells, the film's border included) a pass of
+    ``sensor`` can splat from: the range of ``_replay_pass``'s ``origin``."""
+    film = sensor.film()
+    rfilter = film.rfilter()
+    taps = 1 if rfilter.is_box_filter() else 2 * math.ceil(rfilter.radius() - 0.5) + 1
+    width, height = (int(c) for c in film.crop_size())
+    return (width + 2 * taps) * (height + 2 * taps)
+
+
 def camera_weights(
     patches: Patches,
     mi_scene,
@@ -438,6 +461,69 @@ def camera_weights(
     With specular objects it follows diffrad's eye pass (``eye_pass="diffrad"``): the image
     is still linear in B, each sample weighted by its specular chain's throughput."""
     t0 = time.perf_counter()
+    nslots, s_idx, s_patch, s_w = _slot_matrix(patches, smooth)
+    r = replay(patches, mi_scene, sensor=sensor, spp=spp, smooth=smooth, seed=seed,
+               nslots=nslots, show_progress=show_progress)  # fmt: skip
+    return r.weights(patches, nslots, r.slot, s_idx, s_patch, s_w, time.perf_counter() - t0)
+
+
+@dataclass(frozen=True, eq=False)
+class Replayed:
+    """The entries (pixel, slot, weight) of every pass of a sensor, reduced: what
+    ``camera_weights`` packs (``_gather_camera`` takes sample groups for slots)."""
+
+    height: int
+    width: int
+    spp: int
+    sensor: int
+    seed: int
+    smooth: bool
+    pixel: np.ndarray  # (nnz,) int64, sorted
+    slot: np.ndarray  # (nnz,) int64
+    weight: np.ndarray  # (nnz,) float64: the channel mean where ``tint`` is set
+    tint: np.ndarray | None  # (nnz, 3) or None
+    background: np.ndarray | None  # (H, W, 3) or None
+
+    def weights(self, patches, nslots, slot, s_idx, s_patch, s_w, seconds) -> CameraWeights:
+        npix = self.height * self.width
+        indptr = np.zeros(npix + 1, dtype=np.int64)
+        np.cumsum(np.bincount(self.pixel, minlength=npix), out=indptr[1:])
+        return CameraWeights(
+            height=self.height,
+            width=self.width,
+            n_patches=patches.n,
+            n_slots=nslots,
+            pixel_indptr=indptr,
+            pixel_slot=slot,
+            pixel_weight=self.weight,
+            slot_index=s_idx,
+            slot_patch=s_patch,
+            slot_weight=s_w,
+            sensor=self.sensor,
+            spp=self.spp,
+            seed=self.seed,
+            smooth=self.smooth,
+            seconds=seconds,
+            background=self.background,
+            pixel_tint=self.tint,
+        )
+
+
+def replay(
+    patches: Patches,
+    mi_scene,
+    *,
+    sensor: int,
+    spp: int | None,
+    smooth: bool,
+    seed: int,
+    nslots: int,
+    show_progress: bool = False,
+    on_pass=None,
+    desc: str = "camera",
+) -> Replayed:
+    """Replay the passes of ``diffrad.render`` (``_replay_pass``); ``on_pass(k, count,
+    trace)`` returns pass k's ``on_samples`` (flat shading keyed by sample group)."""
     cam = sensor_of(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
     if not (isinstance(spp, int) and spp > 0):
@@ -447,8 +533,6 @@ def camera_weights(
     trace_sensor = scene.sensors()[0]
     film = trace_sensor.film()
     width, height = (int(c) for c in film.crop_size())
-    nslots, s_idx, s_patch, s_w = _slot_matrix(patches, smooth)
-
     tables = (
         trace,
         mi.UInt32(patches.faces.astype(np.uint32).ravel()),
@@ -459,10 +543,11 @@ def camera_weights(
     keys, vals = [], []
     npix = width * height
     background = np.zeros((npix, 3))
-    bar = progress(passes, desc="camera", unit="pass", disable=not show_progress)
+    bar = progress(passes, desc=desc, unit="pass", disable=not show_progress)
     for k, count in enumerate(bar):
-        acc = _PixelAccumulator(npix, nslots)
-        _replay_pass(scene, trace_sensor, count, seed + k, smooth, acc, tables)
+        acc = _PixelAccumulator(npix, nslots, None if on_pass is None else patches.n)
+        hook = None if on_pass is None else on_pass(k, count, trace)
+        _replay_pass(scene, trace_sensor, count, seed + k, smooth, acc, tables, hook)
         key, val, sky = acc.finish(count / spp)
         keys.append(key)
         vals.append(val)
@@ -476,27 +561,18 @@ def camera_weights(
         safe = np.where(mean != 0, mean, 1.0)[:, None]
         tint = np.where(mean[:, None] != 0, val / safe, 0.0)
         val = mean
-    pix, slot = uniq // nslots, uniq % nslots
-    indptr = np.zeros(npix + 1, dtype=np.int64)
-    np.cumsum(np.bincount(pix, minlength=npix), out=indptr[1:])
-    return CameraWeights(
+    return Replayed(
         height=height,
         width=width,
-        n_patches=patches.n,
-        n_slots=nslots,
-        pixel_indptr=indptr,
-        pixel_slot=slot,
-        pixel_weight=val,
-        slot_index=s_idx,
-        slot_patch=s_patch,
-        slot_weight=s_w,
-        sensor=sensor,
         spp=spp,
+        sensor=sensor,
         seed=seed,
         smooth=smooth,
-        seconds=time.perf_counter() - t0,
+        pixel=uniq // nslots,
+        slot=uniq % nslots,
+        weight=val,
+        tint=tint,
         background=background.reshape(height, width, 3) if trace.environments else None,
-        pixel_tint=tint,
     )
 
 

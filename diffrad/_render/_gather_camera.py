@@ -1,0 +1,283 @@
+"""The final gather as a camera model: image = W L + bg, linear in the solution.
+
+The plain view shows a patch's mean B at every point of it (``_camera``: image = P B). Where
+light changes across a patch (near a lamp, along a shadow), that is the model's error, and a
+fit that matches such images to photographs moves power between unknowns to explain it.
+The final gather (``_eyepass``) instead computes B(x) = E_i + rho_i H(x) at each camera
+sample x of patch i, H(x) gathered from the solution by cosine-weighted rays. This module
+writes that image as a sparse map of the solution, so a fit evaluates it without tracing:
+
+    image_p = sum_g W_pg L_g + bg_p,    L_g = E_i(g) + rho_i(g) (G_g X + H_i(g)),
+
+with X = [B; E] (n + n rows). A *group* g is the camera samples of one pixel cell that show
+one patch i(g); W_pg is the summed film-filter weight of its samples on pixel p (the
+replay of ``_camera``, so the samples, filter and specular chains are those of
+``diffrad.render``), and G_g is the mean over its samples of what their gather rays reach:
+(1/N) sum_k w_k [r(y_k) B_j(k) + (e(y_k) - r(y_k)) E_j(k)] for ray k reaching patch j at
+y_k through a specular chain of throughput w_k (r, e: a texture's detail, ``_texture``).
+Rays that leave the scene take nothing: H holds the sky and the non-area lights.
+
+Decoupling the filter weight from the gather within a group (one G_g for all the samples of
+a cell, not one per sample) is the only approximation beside Monte Carlo: it is exact for a
+box filter, whose samples all land on their own pixel, and otherwise second order in how
+much H changes across a pixel cell. Gather rays take emitters by BSDF sampling (no
+next-event estimation: its light choice by power would depend on the emission a fit is
+solving for), unbiased and cheap for large lights, noisier for small ones.
+
+Given E, rho and B the image is linear in each; a fit's gradient is W^T r pulled back to
+E (directly and through G to E's columns), to rho (times G X + H) and to B (through G),
+then through the adjoint solve (``diffrad._inverse._mapfit``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import scipy.sparse as sp
+
+from .._core._errors import DiffradError
+from .._formfactors._specular import DEFAULT_MAX_BOUNCES, ray_rng, transport
+from .._formfactors._tracing import OFFSET_ULPS, _frac, _radical_inverse
+from .._patches._mesh import Patches
+from ._camera import CameraWeights, _reduce_sorted_runs, footprint_origins, replay
+from ._passes import sensor_of
+from ._texture import TextureDetail
+
+DEFAULT_GATHER_RAYS = 8  # gather rays per camera sample (the render's --final-gather default)
+
+
+@dataclass(frozen=True, eq=False)
+class GatherCamera:
+    """image = W L + bg (module docstring). ``flat``: the plain view P of the same samples
+    (P_pi = sum over the groups g of patch i of W_pg), for the fit's checks and masks."""
+
+    flat: CameraWeights
+    n_patches: int
+    group_patch: np.ndarray  # (G,) int64: the patch each group's samples show
+    group_samples: np.ndarray  # (G,) int64: its camera samples (over all passes)
+    weight: tuple  # W: one (H*W, G) CSR matrix, or one per channel (coloured detail)
+    gather: tuple  # G: one (G, 2n) CSR matrix over X = [B; E], or one per channel
+    rays: int
+    seconds: float
+
+    @property
+    def height(self) -> int:
+        return self.flat.height
+
+    @property
+    def width(self) -> int:
+        return self.flat.width
+
+    @property
+    def background(self):
+        return self.flat.background
+
+    @property
+    def nnz(self) -> int:
+        return int(sum(m.nnz for m in self.weight) + sum(m.nnz for m in self.gather))
+
+    def reflected(self, B: np.ndarray, E: np.ndarray, H: np.ndarray | None) -> np.ndarray:
+        """(G, 3): G_g X + H_i(g), what rho_i(g) multiplies in L_g."""
+        X = np.concatenate([B, E])
+        out = _apply(self.gather, X)
+        return out if H is None else out + H[self.group_patch]
+
+    def radiance(self, E, rho, B, H=None) -> np.ndarray:
+        """(G, 3): L_g."""
+        gp = self.group_patch
+        return E[gp] + rho[gp] * self.reflected(B, E, H)
+
+    def image(self, E, rho, B, H=None, *, background: bool = True) -> np.ndarray:
+        """(H, W, 3) float64: the gathered view of the solution B of emission E and
+        reflectance rho (H: the patches' irradiance from non-area lights, or None)."""
+        n = self.n_patches
+        for name, a in (("emission", E), ("reflectance", rho), ("radiosity", B)):
+            if np.shape(a) != (n, 3):
+                raise DiffradError(f"{name} of shape {np.shape(a)}: expected ({n}, 3)")
+        L = self.radiance(*(np.asarray(a, dtype=np.float64) for a in (E, rho, B)), H)
+        img = _apply(self.weight, L).reshape(self.height, self.width, 3)
+        if background and self.background is not None:
+            img = img + self.background
+        return img
+
+
+def _apply(mats, X):
+    """M X per channel: one matrix for all channels or one per channel."""
+    if len(mats) == 1:
+        return mats[0] @ X
+    return np.stack([m @ X[:, c] for c, m in enumerate(mats)], axis=1)
+
+
+def _per_channel(rows, cols, vals, shape):
+    """One CSR matrix if every entry is grey, else one per channel (duplicates summed)."""
+    grey = np.array_equal(vals[:, 0], vals[:, 1]) and np.array_equal(vals[:, 0], vals[:, 2])
+    chans = [vals[:, 0]] if grey else [vals[:, c] for c in range(3)]
+    return tuple(sp.csr_matrix((v, (rows, cols)), shape=shape) for v in chans)
+
+
+class _Gathers:
+    """Collects, pass by pass, the gather entries (group key, column of X, RGB weight) and
+    the samples per group key."""
+
+    def __init__(self, patches: Patches, rays: int, seed: int, max_bounces: int):
+        self.n = patches.n
+        self.rays, self.seed, self.max_bounces = rays, seed, max_bounces
+        self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
+        self.vertices = mi.Point3f(*patches.vertices.T.astype(np.float32))  # origin 0
+        tri = patches.vertices[patches.faces]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        cross /= np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
+        self.tri_normal = mi.Vector3f(*cross.T.astype(np.float32))
+        self.detail = TextureDetail(patches)
+        self.entries: list[tuple] = []  # per pass: (group key, column of X, [R, G, B])
+        self.counts: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def on_pass(self, k: int, count: int, trace):
+        def on_samples(keep, group, tri, uv, front, patch):
+            self._gather(k, trace, keep, group, tri, uv, front)
+
+        return on_samples
+
+    def _gather(self, k, trace, keep, group, tri_all, uv_all, front_all):
+        idx = mi.UInt32(keep.astype(np.uint32))
+        tri = dr.gather(mi.UInt32, tri_all, idx)
+        uv = dr.gather(mi.Point2f, uv_all, idx)
+        front = dr.gather(mi.Bool, front_all, idx)
+        m = len(keep)
+        # x from the barycentrics and the triangle's corners (not o + t d: see _eyepass),
+        # left along the side's own triangle normal (a merged patch's normal is a mean).
+        b1, b2 = uv.x, uv.y
+        x = mi.Point3f(0.0)
+        for c, w in enumerate((1.0 - b1 - b2, b1, b2)):
+            v = dr.gather(mi.UInt32, self.faces, tri * 3 + c)
+            x += w * dr.gather(mi.Point3f, self.vertices, v)
+        nrm = dr.gather(mi.Vector3f, self.tri_normal, tri)
+        nrm = dr.select(front, nrm, -nrm)
+        off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(x)), 1e-30) * 1.1920929e-07
+        origin = mi.Point3f(x + off * nrm)
+        N = self.rays
+        # Every (sample, ray) is one lane: sample s's ray r is lane s * N + r.
+        lane = dr.arange(mi.UInt32, m * N)
+        s = lane // N
+        r = lane - s * N
+        rng = ray_rng(lane, (self.seed * 65599 + k) & 0xFFFFFFFF)
+        rot = ray_rng(s, (self.seed * 65599 + k + 0x9E37) & 0xFFFFFFFF)  # one per sample
+        r0, r1 = rot.next_float32(), rot.next_float32()
+        u = mi.Point2f(_frac((mi.Float(r) + 0.5) * (1.0 / N) + r0),
+                       _frac(_radical_inverse(r) + r1))  # fmt: skip  # stratified per sample
+        frame = mi.Frame3f(dr.gather(mi.Vector3f, nrm, s))
+        d = frame.to_world(mi.warp.square_to_cosine_hemisphere(u))
+        o = dr.gather(mi.Point3f, origin, s)
+        g = transport(trace, mi.Ray3f(o, d), rng, self.max_bounces)
+        reached = g.patch >= 0
+        w_b = g.weight * (1.0 / N)
+        w_e = dr.zeros(mi.Color3f, m * N)
+        if self.detail.enabled:
+            ry, ey = self.detail.ratios(g.tri, g.uv.x, g.uv.y, g.patch, reached)
+            w_e = w_b * (ey - ry)
+            w_b = w_b * ry
+        dr.eval(g.patch, w_b, w_e)
+        j = g.patch.numpy().astype(np.int64)
+        ok = j >= 0
+        gk = np.repeat(group, N)[ok]
+        col = j[ok]
+        vals = [np.asarray(c.numpy())[ok] for c in (w_b.x, w_b.y, w_b.z)]
+        if self.detail.enabled:  # a textured emitter's own columns E_j
+            ve = [np.asarray(c.numpy())[ok] for c in (w_e.x, w_e.y, w_e.z)]
+            e_ok = (ve[0] != 0) | (ve[1] != 0) | (ve[2] != 0)
+            gk = np.concatenate([gk, gk[e_ok]])
+            col = np.concatenate([col, self.n + col[e_ok]])
+            vals = [np.concatenate([v, w[e_ok]]) for v, w in zip(vals, ve, strict=True)]
+        self.entries.append((gk, col, vals))
+        self.counts.append(np.unique(group, return_counts=True))
+
+
+def gather_camera(
+    patches: Patches,
+    mi_scene,
+    *,
+    sensor: int = 0,
+    spp: int | None = None,
+    rays: int = DEFAULT_GATHER_RAYS,
+    seed: int = 0,
+    max_bounces: int = DEFAULT_MAX_BOUNCES,
+    show_progress: bool = False,
+) -> GatherCamera:
+    """The gathered view of sensor ``sensor`` as a map of the solution (module docstring):
+    ``spp`` camera samples per pixel (the sensor's own count by default), ``rays`` gather
+    rays from each."""
+    if not (isinstance(rays, int) and not isinstance(rays, bool) and rays > 0):
+        raise DiffradError(f"--final-gather {rays}: must be a positive integer")
+    t0 = time.perf_counter()
+    n = patches.n
+    origins = footprint_origins(sensor_of(mi_scene, sensor))
+    nslots = origins * n
+    if nslots * 2 * n >= 2**62:  # group keys times the columns of X must fit an int64
+        raise DiffradError(
+            f"the gather camera model of {n} patches at this film size exceeds its 64-bit "
+            "indices: lower the resolution or the patch count"
+        )
+    gathers = _Gathers(patches, rays, seed, max_bounces)
+    r = replay(patches, mi_scene, sensor=sensor, spp=spp, smooth=False, seed=seed,
+               nslots=nslots, show_progress=show_progress, on_pass=gathers.on_pass,
+               desc="gather camera")  # fmt: skip
+
+    # Dense group ids over every group key that has pixel weights.
+    gkeys = np.unique(r.slot)
+    gid = np.searchsorted(gkeys, r.slot)
+    G = len(gkeys)
+    group_patch = gkeys % n
+    samples = np.zeros(G, dtype=np.int64)
+    for keys, counts in gathers.counts:
+        pos = np.searchsorted(gkeys, keys)
+        hit = (pos < G) & (gkeys[np.minimum(pos, G - 1)] == keys)
+        np.add.at(samples, pos[hit], counts[hit])
+
+    weight = r.weight if r.tint is None else r.weight[:, None] * r.tint
+    w3 = np.repeat(weight[:, None], 3, axis=1) if weight.ndim == 1 else weight
+    W = _per_channel(r.pixel, gid, w3, (r.height * r.width, G))
+
+    gk = np.concatenate([e[0] for e in gathers.entries] or [np.zeros(0, np.int64)])
+    col = np.concatenate([e[1] for e in gathers.entries] or [np.zeros(0, np.int64)])
+    chans = [np.concatenate([e[2][c] for e in gathers.entries] or [np.zeros(0, np.float32)])
+             for c in range(3)]  # fmt: skip
+    del gathers.entries
+    pos = np.searchsorted(gkeys, gk)
+    hit = (pos < G) & (gkeys[np.minimum(pos, G - 1)] == gk)
+    rows, col = pos[hit], col[hit]
+    grey = np.array_equal(chans[0], chans[1]) and np.array_equal(chans[0], chans[2])
+    mean = sp.diags(1.0 / np.maximum(samples, 1))  # the mean over each group's samples
+    gather = tuple(
+        mean @ sp.csr_matrix((c[hit].astype(np.float64), (rows, col)), shape=(G, 2 * n))
+        for c in (chans[:1] if grey else chans)
+    )  # duplicates summed by the CSR conversion
+
+    # The plain view of the same samples: W summed over each patch's groups.
+    flat_key = r.pixel * n + group_patch[gid]
+    order = np.argsort(flat_key, kind="stable")
+    fk, fv = _reduce_sorted_runs([flat_key[order]], [w3[order]])
+    if r.tint is None:
+        f_weight, f_tint = fv[:, 0], None
+    else:
+        f_weight = fv.mean(axis=1)
+        safe = np.where(f_weight != 0, f_weight, 1.0)[:, None]
+        f_tint = np.where(f_weight[:, None] != 0, fv / safe, 0.0)
+    idx = np.arange(n, dtype=np.int64)
+    flat_r = type(r)(**{**r.__dict__, "pixel": fk // n, "slot": fk % n, "weight": f_weight,
+                        "tint": f_tint})  # fmt: skip
+    seconds = time.perf_counter() - t0
+    flat = flat_r.weights(patches, n, flat_r.slot, idx, idx.copy(), np.ones(n), seconds)
+    return GatherCamera(
+        flat=flat,
+        n_patches=n,
+        group_patch=group_patch,
+        group_samples=samples,
+        weight=W,
+        gather=gather,
+        rays=rays,
+        seconds=seconds,
+    )

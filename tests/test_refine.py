@@ -1,6 +1,9 @@
 """Adaptive refinement (``solve --refine``): splitting keeps the surface and the values, the
 split mesh has no cracks (closed-box row sums stay 1, the furnace stays exact), shadow
-boundaries are found where geometry puts the penumbra, and the command line reports it."""
+boundaries are found where geometry puts the penumbra, and the command line reports it.
+Sampled area lights (``solve --area-lights sampled``): the shadow-ray irradiance is Howell's
+form factor times E, the split solve B = E + R agrees with the plain one, and its partly
+blocked patches lie in the penumbra."""
 
 from __future__ import annotations
 
@@ -14,8 +17,10 @@ import pytest
 
 import diffrad
 from diffrad._cli import main
-from diffrad._patches._refine import split_patches
+from diffrad._formfactors._arealight import area_light_irradiance
+from diffrad._patches._refine import split_patches, split_with_parents
 from diffrad._solvers._adaptive import gradient_marks, shadow_marks
+from diffrad._solvers._saved import load_solution
 
 
 @pytest.fixture(scope="module")
@@ -148,3 +153,107 @@ def test_seen_patches_face_the_sensor(cornell_path):
     assert seen.any() and np.all(facing[seen])
     back = patches.shape == patches.shape_ids.index("back")
     assert seen[back].mean() > 0.5  # the back wall faces the camera, mostly unoccluded
+
+
+def test_split_parents_contain_their_children(box):
+    chosen = np.arange(0, box.n, 3)
+    split, parent = split_with_parents(box, chosen)
+    assert np.array_equal(parent[: box.n], np.arange(box.n))
+    assert np.array_equal(np.unique(parent[box.n :]), np.unique(chosen))
+    assert np.all(np.bincount(parent[box.n :], minlength=box.n)[chosen] == 3)
+    # Each child's centroid lies inside its parent's triangle, on the same side.
+    tri = box.vertices[box.faces[box.patch_tri[parent]]]  # (n', 3, 3) the parents' corners
+    e1, e2, q = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], split.centroid - tri[:, 0]
+    # Barycentrics by least squares in the triangle's plane.
+    g = np.stack([e1, e2], axis=2)  # (n', 3, 2)
+    rhs = np.einsum("nki,nk->ni", g, q)[..., None]
+    b = np.linalg.solve(np.einsum("nki,nkj->nij", g, g), rhs)[..., 0]
+    assert np.all(b >= -1e-9) and np.all(b.sum(axis=1) <= 1 + 1e-9)
+    assert np.allclose(np.einsum("nki,ni->nk", g, b), q, atol=1e-12)
+    assert np.array_equal(split.normal, box.normal[parent])
+    # The children of a parent (it included) tile it: areas add up to the parent's.
+    assert np.allclose(np.bincount(parent, split.area, box.n), box.area, rtol=1e-12)
+
+
+def _plates_xml(a: float, c: float, radiance: float) -> str:
+    """Plate 1: a x a in z = 0 facing +z; plate 2, the light: a x a in z = c facing -z."""
+    s = f'<scale x="{a / 2}" y="{a / 2}"/>'
+    diffuse = '<bsdf type="diffuse"><rgb name="reflectance" value="0.5"/></bsdf>'
+    return howell.scene_xml(
+        f'<shape type="rectangle" id="1">{diffuse}<transform name="to_world">{s}</transform>'
+        f'</shape><shape type="rectangle" id="2">{diffuse}<emitter type="area"><rgb '
+        f'name="radiance" value="{radiance}"/></emitter><transform name="to_world">{s}'
+        f'<rotate x="1" angle="180"/><translate z="{c}"/></transform></shape>'
+    )
+
+
+def test_sampled_irradiance_is_howells_form_factor_times_e(tmp_path):
+    """Opposed a x a plates: the area-weighted mean H over plate 1 is F_12 E (Howell C-11),
+    per patch H = sum_j F_ij E_j with F by the analytic method; the light itself gets none."""
+    a, c, radiance = 1.0, 0.5, 2.0
+    path = tmp_path / "plates.xml"
+    path.write_text(_plates_xml(a, c, radiance))
+    patches = diffrad.make_patches(diffrad.load_scene(str(path)), max_edge=0.26)
+    H, partial = area_light_irradiance(patches, samples=4096, seed=3)
+    one = patches.shape == patches.shape_ids.index("1")
+    E = math.pi * radiance
+    mean = (patches.area[one] @ H[one, 0]) / patches.area[one].sum()
+    assert mean / E == pytest.approx(howell.parallel_rectangles(a, a, c), rel=3e-3)
+    assert np.all(H[~one] == 0) and not partial.any()  # nothing blocks: no penumbra
+    ff = diffrad.compute_form_factors(patches, method="analytic", show_progress=False)
+    exact = ff.dot(patches.emission)[:, 0]
+    assert np.allclose(H[one, 0], exact[one], rtol=0.03)
+    assert np.allclose(H[:, 1], H[:, 0]) and np.allclose(H[:, 2], H[:, 0])  # grey light
+
+
+def test_sampled_area_lights_solve_agrees_with_the_rays(tmp_path, capsys):
+    """The closed box lit from its top: B = E + R with R solved from the sampled H agrees
+    with B from form-factor rays alone, per face to 1% (both unbiased; 4096 rays, 256
+    samples), emitters included (their E added back once)."""
+    path = tmp_path / "box.xml"
+    path.write_text(howell.box_xml(0.6, emitting=("top",), radiance=1.0))
+    B = {}
+    for how in ("rays", "sampled"):
+        code = main([
+            "solve", str(path), "--out", str(tmp_path / how), "--max-edge", "0.8", "--rays",
+            "4096", "--quiet", "--no-render", "--no-cache", "--area-lights", how,
+            "--area-light-samples", "256",
+        ])  # fmt: skip
+        assert code == 0, capsys.readouterr().err
+        patches, B[how], _ = load_solution(str(tmp_path / how))
+        report = json.loads((tmp_path / how / "report.json").read_text())
+        assert report["area_lights"]["method"] == how
+    for k in range(len(patches.shape_ids)):
+        face = patches.shape == k
+        w = patches.area[face]
+        r, s = (w @ B[h][face, 0] / w.sum() for h in ("rays", "sampled"))
+        assert s == pytest.approx(r, rel=0.01), patches.shape_ids[k]
+    top = patches.shape == patches.shape_ids.index("top")
+    assert np.all(B["sampled"][top, 0] > math.pi)  # E = pi, plus what the top reflects
+
+
+def test_sampled_partial_marks_lie_in_the_penumbra(tmp_path):
+    patches = _shadow_scene(tmp_path)
+    _, partial = area_light_irradiance(patches, samples=64)
+    floor = patches.shape == patches.shape_ids.index("floor")
+    r = np.abs(patches.vertices[patches.faces[patches.patch_tri]][:, :, :2]).max(axis=2)
+    lo, hi = r.min(axis=1), r.max(axis=1)
+    assert partial[floor].any()
+    assert np.all(hi[floor & partial] > 0.25) and np.all(lo[floor & partial] < 0.75)
+    deep = floor & (lo > 0.35) & (hi < 0.65)
+    assert partial[deep].mean() >= 0.95  # 64 rays, not 16: nearly all of them
+    assert not partial[patches.shape == patches.shape_ids.index("light")].any()
+
+
+def test_cli_sampled_refine_reports_rounds_and_samples(tmp_path, cornell_path, capsys):
+    code = main([
+        "solve", cornell_path, "--out", str(tmp_path / "o"), "--max-edge", "0.5", "--rays",
+        "64", "--quiet", "--no-render", "--refine", "2",
+        "--area-lights", "sampled", "--area-light-samples", "16",
+    ])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    ref = report["refinement"]
+    assert report["area_lights"] == {"method": "sampled", "samples": 16}
+    assert report["patches"] == 840 + 3 * sum(r["split"] for r in ref["rounds"]) > 840
+    assert report["timings_s"]["area_lights"] > 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -12,8 +13,9 @@ import numpy as np
 from .._core import _imageio as io
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
+from .._formfactors._arealight import DEFAULT_AREA_SAMPLES, area_light_irradiance
 from .._patches._mesh import make_patches
-from .._patches._refine import split_patches
+from .._patches._refine import split_with_parents
 from .._render._camera import seen_patches
 from .._render._eyepass import check_eye_pass
 from .._render._view import render
@@ -158,6 +160,22 @@ def add_parser(sub) -> None:
         help=f"relative jump of radiosity between neighbours that --refine splits "
         f"(default: {DEFAULT_GRADIENT})",
     )
+    p.add_argument(
+        "--area-lights",
+        choices=("rays", "sampled"),
+        default="rays",
+        help="how light emitted by area emitters reaches the patches: by the form-factor rays "
+        "that hit them (rays, the default), or by --area-light-samples shadow rays per patch "
+        "to points on the emitters (sampled: far less noise in the plain view; F then carries "
+        "only reflected light; not with specular objects)",
+    )
+    p.add_argument(
+        "--area-light-samples",
+        type=positive_int,
+        default=DEFAULT_AREA_SAMPLES,
+        metavar="N",
+        help=f"--area-lights sampled: shadow rays per patch (default: {DEFAULT_AREA_SAMPLES})",
+    )
     add_cache_options(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
@@ -213,6 +231,29 @@ def run(args) -> int:
 
     cached = False
     refinement: list[dict] = []
+    sampled = args.area_lights == "sampled"
+    if sampled and (args.solver == "progressive" or patches.specular or patches.glossy):
+        raise DiffradError(
+            "--area-lights sampled: not with --solver progressive, specular objects or glossy "
+            "coatings (light by mirrors, glass and coatings needs the form-factor rays)"
+        )
+    partial = None  # patches whose area-light shadow rays are partly blocked
+
+    def solve_patches(patches, ff, **options):
+        """The solve; with --area-lights sampled, B = E + R with R = rho H + rho F R and H
+        the area lights' direct irradiance by shadow and cosine rays (``_arealight``)."""
+        nonlocal partial
+        if not sampled:
+            return timer.stage("solve", solve, patches, ff, **options)
+        H, partial = timer.stage("area_lights", area_light_irradiance, patches,
+                                 samples=args.area_light_samples, seed=args.seed)  # fmt: skip
+        if patches.irradiance is not None:
+            H = H + patches.irradiance
+        reflected = dataclasses.replace(patches, emission=np.zeros_like(patches.emission),
+                                        irradiance=H)  # fmt: skip
+        sol = timer.stage("solve", solve, reflected, ff, **options)
+        return dataclasses.replace(sol, radiosity=sol.radiosity + patches.emission)
+
     if args.refine and args.solver == "progressive":
         raise DiffradError("--refine needs stored form factors: not with --solver progressive")
     if args.solver == "progressive":
@@ -237,30 +278,36 @@ def run(args) -> int:
             **({} if args.max_bounces is None else {"max_bounces": args.max_bounces}),
         )  # fmt: skip
     else:
+        if sampled and args.frames:
+            raise DiffradError("--area-lights sampled: --frames shows no reflected-only frames")
         ff, cached = form_factors(args, patches, method, ff_options, timer, show)
-        solution = timer.stage(
-            "solve", solve, patches, ff, method=args.solver, tol=args.tol,
-            max_iter=args.max_iter, precision=args.precision, show_progress=show,
-            frames=args.frames,
+        solution = solve_patches(
+            patches, ff, method=args.solver, tol=args.tol, max_iter=args.max_iter,
+            precision=args.precision, show_progress=show, frames=args.frames,
             callback=(lambda k, b: write_frame(f"iteration_{k:05d}", b)) if args.frames else None,
         )  # fmt: skip
         min_area = min_area_for(patches)
+        seen = None  # traced once: a child of an unseen patch is unseen, of a seen one may be
+        if args.refine and args.refine_where == "seen" and not args.no_render:
+            seen = timer.stage("refine", seen_patches, patches, scene.mi_scene,
+                               sensor=args.sensor)  # fmt: skip
         for k in range(args.refine):
             marks = timer.stage("refine", refinement_marks, patches, solution.radiosity,
                                 min_area=min_area, gradient=args.refine_gradient,
-                                seed=args.seed + k)  # fmt: skip
-            if args.refine_where == "seen" and not args.no_render:
-                marks &= timer.stage("refine", seen_patches, patches, scene.mi_scene,
-                                     sensor=args.sensor)  # fmt: skip
+                                seed=args.seed + k, shadow=partial)  # fmt: skip
+            if seen is not None:
+                marks &= seen
             refinement.append({"round": k + 1, "split": int(marks.sum())})
             if not marks.any():
                 break
-            patches = split_patches(patches, marks)
+            patches, parent = split_with_parents(patches, marks)
+            if seen is not None:
+                seen = seen[parent]
             patches = direct_light(args, patches, timer, show)
             ff, cached = form_factors(args, patches, method, ff_options, timer, show)
-            solution = timer.stage(
-                "solve", solve, patches, ff, method=args.solver, tol=args.tol,
-                max_iter=args.max_iter, precision=args.precision, show_progress=show,
+            solution = solve_patches(
+                patches, ff, method=args.solver, tol=args.tol, max_iter=args.max_iter,
+                precision=args.precision, show_progress=show,
             )  # fmt: skip
     unconverged = None
     # Jacobi and Gauss-Seidel stop on their update, which float32 rounding of B can shrink
@@ -316,6 +363,9 @@ def run(args) -> int:
         outputs=files,
     )
     report["form_factors"]["cached"] = cached
+    report["area_lights"] = {"method": args.area_lights}
+    if sampled:
+        report["area_lights"]["samples"] = args.area_light_samples
     if args.refine:
         counts = np.bincount(patches.shape, minlength=len(patches.shape_ids))
         report["refinement"] = {

@@ -23,6 +23,12 @@ from ._mesh import Patches
 
 def split_patches(patches: Patches, chosen: np.ndarray) -> Patches:
     """``patches`` with the patches ``chosen`` (indices or a boolean mask) split in four."""
+    return split_with_parents(patches, chosen)[0]
+
+
+def split_with_parents(patches: Patches, chosen: np.ndarray) -> tuple[Patches, np.ndarray]:
+    """(``split_patches(patches, chosen)``, parent (n',): the patch of ``patches`` each new
+    patch lies in; i for the first n, which keep their ids)."""
     chosen = np.asarray(chosen)
     mask = np.zeros(patches.n, dtype=bool)
     mask[chosen] = True
@@ -31,7 +37,7 @@ def split_patches(patches: Patches, chosen: np.ndarray) -> Patches:
         mask &= counts == 1  # a merged patch stays whole
     tri = np.unique(patches.patch_tri[mask])
     if len(tri) == 0:
-        return patches
+        return patches, np.arange(patches.n)
     v, f = patches.vertices, patches.faces
     t = len(f)
     k = len(tri)
@@ -96,7 +102,7 @@ def split_patches(patches: Patches, chosen: np.ndarray) -> Patches:
         patch_start = np.concatenate(
             [patches.patch_start, patches.patch_start[-1] + 1 + np.arange(len(child_tri))]
         )
-    return dataclasses.replace(
+    out = dataclasses.replace(
         patches,
         vertices=vertices,
         faces=faces.astype(np.int64),
@@ -116,3 +122,4 @@ def split_patches(patches: Patches, chosen: np.ndarray) -> Patches:
         patch_tris=patch_tris,
         patch_start=patch_start,
     )
+    return out, np.concatenate([np.arange(n), parent])

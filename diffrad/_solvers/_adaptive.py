@@ -112,9 +112,14 @@ def refinement_marks(
     min_area: float,
     gradient: float = DEFAULT_GRADIENT,
     seed: int = 0,
+    shadow: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(n,) bool: the patches to split (module docstring), larger than ``min_area``."""
-    marks = gradient_marks(patches, radiosity, gradient) | shadow_marks(patches, seed=seed)
+    """(n,) bool: the patches to split (module docstring), larger than ``min_area``;
+    ``shadow``: the shadow-boundary marks when already traced (``--area-lights sampled``'s
+    shadow rays), else ``shadow_marks``."""
+    if shadow is None:
+        shadow = shadow_marks(patches, seed=seed)
+    marks = gradient_marks(patches, radiosity, gradient) | shadow
     return marks & (patches.area > min_area)
 
 

@@ -100,8 +100,18 @@ def test_smoothness_matrix_is_a_graph_laplacian(problem):
 # The adjoint gradient against finite differences
 
 
+@pytest.fixture(scope="module")
+def gathered(small) -> FitProblem:
+    """The same problem with the gathered camera model (4 rays per camera sample)."""
+    return fit_problem(diffrad.load_scene(small), max_edge=MAX_EDGE, rays=128, final_gather=4,
+                       emitters=["light"])  # fmt: skip
+
+
+@pytest.mark.parametrize("view", ["plain", "gathered"])
 @pytest.mark.parametrize("exposure", ["fixed", "free"])
-def test_gradient_matches_finite_differences(problem, exposure):
+def test_gradient_matches_finite_differences(request, view, exposure):
+    problem = request.getfixturevalue("problem" if view == "plain" else "gathered")
+    assert bool(problem.gathers) == (view == "gathered")
     p = problem.patches
     truth, _ = _light_map(p)
     targets = _images(problem, truth)
@@ -278,6 +288,27 @@ def test_cli_map_fit_writes_maps_and_totals(capsys, tiny, tmp_path):
     assert np.all(np.isfinite(img)) and img.mean() > 0
 
 
+def test_cli_fit_with_the_gathered_camera_model(capsys, tiny, tmp_path, problem):
+    """--final-gather N fits through the gathered view (on the map engine, per-shape values
+    included) and writes that view's images."""
+    scene, target = tiny
+    out = tmp_path / "fit"
+    code, _, err = _cli(capsys, "fit", scene, "--target", target, "--fit", "emission:light",
+                        "--final-gather", 2, "--max-edge", MAX_EDGE, "--rays", 128, "--out",
+                        out, "--quiet")  # fmt: skip
+    assert code == 0, err
+    report = json.loads((out / "fit.json").read_text())
+    assert report["camera"][0]["final_gather"] == 2
+    assert report["status"] == "converged"
+    # The target is the plain view of a light map (a ramp): one value for the light cannot
+    # match it, and the two camera models differ, so the fit is near the map's mean, not
+    # on it; a light fitted 20% off would be a broken model, not model error.
+    truth, block = _light_map(problem.patches)
+    want = block.mean(truth.emission, truth)[0]
+    got = np.array(next(p for p in report["parameters"] if p["shape"] == "light")["value"])
+    assert np.all(np.abs(got / want - 1) < 0.2), (got, want)
+
+
 @pytest.mark.parametrize(
     ("extra", "needle"),
     [
@@ -285,6 +316,7 @@ def test_cli_map_fit_writes_maps_and_totals(capsys, tiny, tmp_path):
         (["--fit", "emission-map:light", "--prior-weight", "-1"], "--prior-weight"),
         (["--fit", "emission-map:light", "--fit", "emission:light"], "value and a map"),
         (["--fit", "colour-map:light"], "emission-map"),
+        (["--fit", "emission:light", "--final-gather", "2", "--flat"], "--final-gather"),
     ],
 )
 def test_cli_map_fit_errors(capsys, tiny, tmp_path, extra, needle):

@@ -42,6 +42,7 @@ from ._common import (
     direct_light,
     form_factor_options,
     form_factors,
+    nonneg_int,
     positive_float,
     positive_int,
     write_image,
@@ -156,6 +157,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="camera samples per pixel of the model image (default: the film's)",
     )
     p.add_argument("--flat", action="store_true", help="flat-shaded model images")
+    p.add_argument(
+        "--final-gather",
+        type=nonneg_int,
+        default=0,
+        metavar="N",
+        help="model images as a final gather of N rays per camera sample (the solution "
+        "gathered at each sample's point: no patch-constant light, so less model error "
+        "against photographs and path-traced targets); implies the map-fit engine; 0: the "
+        "patch view (default: 0)",
+    )
     p.add_argument(
         "--max-steps",
         type=positive_int,
@@ -281,7 +292,10 @@ def run(args) -> int:
         or args.solver == "l-bfgs-b"
         # Hierarchical links are no matrix for JAX: the matrix-free engine fits over them.
         or args.ff_method == "hierarchical"
+        or args.final_gather > 0  # only the map engine has the gathered camera model
     )
+    if args.final_gather and args.flat:
+        raise DiffradError("--final-gather shows gathered light, not shading: drop --flat")
 
     files = {
         "report": os.path.join(out, "fit.json"),
@@ -311,6 +325,9 @@ def run(args) -> int:
         spp=args.spp,
         smooth=not args.flat,
         seed=args.seed,
+        final_gather=args.final_gather,
+        emitters=wanted["emission"] + wanted["emission-map"],
+        show_progress=show,
     )
     mask = (masks if len(masks) > 1 else masks[0]) if masks else None
     if maps:
@@ -387,7 +404,10 @@ def _report_head(args, variant, patches, ff, problem) -> dict:
         "form_factors": {"method": ff.method, "rays": ff.rays, "seed": ff.seed, "nnz": ff.nnz},
         "camera": [
             {"sensor": c.sensor, "spp": c.spp, "smooth": c.smooth, "nnz": c.nnz}
-            for c in problem.cameras
+            | ({"final_gather": g.rays, "nnz": g.nnz} if g is not None else {})
+            for c, g in zip(
+                problem.cameras, problem.gathers or [None] * len(problem.cameras), strict=True
+            )  # fmt: skip
         ],
     }
 

@@ -172,10 +172,12 @@ def fit_problem(
     patches: Patches | None = None,
     form_factors: FormFactors | None = None,
     final_gather: int = 0,
+    emitters=(),
     show_progress: bool = False,
 ) -> FitProblem:
     """Patches, form factors and camera weights of every sensor of ``scene``; with
-    ``final_gather`` N > 0 the gathered view of each (N rays per camera sample) instead."""
+    ``final_gather`` N > 0 the gathered view of each (N rays per camera sample) instead,
+    ``emitters`` naming the shapes whose emission a fit may make non-zero."""
     sensors = scene.sensors
     if not sensors:
         raise DiffradError(f"{scene.path}: the scene has no sensor to fit images of")
@@ -192,6 +194,8 @@ def fit_problem(
             f"form factors are for {form_factors.n} patches, the scene has {patches.n}"
         )
     if final_gather:
+        fitted = tuple(emitters)
+        emit = shape_map(patches, fitted, front_only=True).mask if fitted else None
         gathers = tuple(
             gather_camera(
                 patches,
@@ -200,6 +204,7 @@ def fit_problem(
                 spp=spp,
                 rays=final_gather,
                 seed=seed,
+                emitters=emit,
                 show_progress=show_progress,
             )  # fmt: skip
             for k in range(len(sensors))

@@ -6,7 +6,7 @@ over the target's selected pixels (each row times sqrt of its weight); ``pull(r)
 parts of d(r . image) by E, rho and B. The fit sends the B part through the adjoint solve.
 
 - ``PlainView``: image = P B + bg (``diffrad._render._camera``), so only B has a part.
-- ``GatherView``: image = W L + bg with L_g = E_i(g) + rho_i(g) (G_g [B; E] + H_i(g))
+- ``GatherView``: image = W L + bg with L_g = E_i(g) + rho_i(g) (G_g [B; E] + D_g E + H_i(g))
   (``diffrad._render._gather_camera``): E and rho have direct parts too.
 
 A residual of k probes is (pixels, 3 k), channels innermost; so are the parts.
@@ -54,6 +54,7 @@ class GatherView:
         scale = sp.diags(sw)
         self.W = PixelMap([scale @ m[sel] for m in gc.weight])
         self.G = PixelMap(list(gc.gather))
+        self.D, self.emitters = gc.direct, gc.emitters
         self.gp = gc.group_patch
         groups = len(self.gp)
         self.S = sp.csr_matrix((np.ones(groups), (self.gp, np.arange(groups))), shape=(n, groups))
@@ -68,6 +69,8 @@ class GatherView:
     def reflected(self, E, B):
         """(G, 3): G_g [B; E] + H_i(g)."""
         out = self.G @ np.concatenate([B, E])
+        if self.D is not None:
+            out = out + self.D @ E[self.emitters]
         return out if self.H is None else out + self.H[self.gp]
 
     def image(self, E, rho, B):
@@ -81,6 +84,8 @@ class GatherView:
         v = u * _tile(rho[self.gp], k)  # ... / d(G X)
         dX = self.G.rmatmul(v)  # (2 n, 3 k)
         dE = self.S @ u + dX[self.n :]
+        if self.D is not None:
+            dE[self.emitters] += self.D.T @ v
         drho = self.S @ (u * _tile(self._refl, k))
         return dE, drho, dX[: self.n]
 

@@ -40,6 +40,16 @@ import numpy as np
 import scipy.sparse as sp
 
 from .._core._errors import DiffradError
+from .._formfactors._analytic import (
+    PolygonSampler,
+    _lambert_jit,
+    clip_triangles,
+    hammersley,
+    pair_hash,
+    plane_tolerance,
+    polygon_edges,
+    shadow_rays_between,
+)
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, ray_rng, transport
 from .._formfactors._tracing import OFFSET_ULPS, _frac, _radical_inverse
 from .._patches._mesh import Patches
@@ -48,6 +58,9 @@ from ._passes import sensor_of
 from ._texture import TextureDetail
 
 DEFAULT_GATHER_RAYS = 8  # gather rays per camera sample (the render's --final-gather default)
+DEFAULT_SHADOW_RAYS = 1  # visibility rays per (group, emitter triangle)
+DIRECT_MAX_ENTRIES = 2**24  # pixels x emitter patches up to which D is tabulated (~0.2 GB)
+PAIR_CHUNK = 2**20  # (group, emitter triangle) pairs per Dr.Jit kernel
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +74,10 @@ class GatherCamera:
     group_samples: np.ndarray  # (G,) int64: its camera samples (over all passes)
     weight: tuple  # W: one (H*W, G) CSR matrix, or one per channel (coloured detail)
     gather: tuple  # G: one (G, 2n) CSR matrix over X = [B; E], or one per channel
+    # D (G, len(emitters)): the emitters' light at each group's point in closed form (then G
+    # holds only the reflected part B - E of what its rays reach), or None: G takes all of B.
+    direct: np.ndarray | None
+    emitters: np.ndarray  # (m,) int64: the patches whose E may be non-zero
     rays: int
     seconds: float
 
@@ -78,12 +95,15 @@ class GatherCamera:
 
     @property
     def nnz(self) -> int:
-        return int(sum(m.nnz for m in self.weight) + sum(m.nnz for m in self.gather))
+        dense = 0 if self.direct is None else self.direct.size
+        return int(sum(m.nnz for m in self.weight) + sum(m.nnz for m in self.gather) + dense)
 
     def reflected(self, B: np.ndarray, E: np.ndarray, H: np.ndarray | None) -> np.ndarray:
         """(G, 3): G_g X + H_i(g), what rho_i(g) multiplies in L_g."""
         X = np.concatenate([B, E])
         out = _apply(self.gather, X)
+        if self.direct is not None:
+            out = out + self.direct @ E[self.emitters]
         return out if H is None else out + H[self.group_patch]
 
     def radiance(self, E, rho, B, H=None) -> np.ndarray:
@@ -133,10 +153,16 @@ class _Gathers:
         cross /= np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
         self.tri_normal = mi.Vector3f(*cross.T.astype(np.float32))
         self.detail = TextureDetail(patches)
+        self.emitter = np.zeros(patches.n, dtype=bool)  # set by gather_camera
+        self.direct = False  # the emitters' light comes from ``direct_light`` (not the rays)
+        self.trace = None
         self.entries: list[tuple] = []  # per pass: (group key, column of X, [R, G, B])
+        self.points: list[tuple] = []  # per pass: (group key, point, normal) per sample
         self.counts: list[tuple[np.ndarray, np.ndarray]] = []
 
     def on_pass(self, k: int, count: int, trace):
+        self.trace = trace
+
         def on_samples(keep, group, tri, uv, front, patch):
             self._gather(k, trace, keep, group, tri, uv, front)
 
@@ -174,26 +200,143 @@ class _Gathers:
         o = dr.gather(mi.Point3f, origin, s)
         g = transport(trace, mi.Ray3f(o, d), rng, self.max_bounces)
         reached = g.patch >= 0
-        w_b = g.weight * (1.0 / N)
-        w_e = dr.zeros(mi.Color3f, m * N)
+        w = g.weight * (1.0 / N)
+        ry = ey = dr.full(mi.Color3f, 1.0, m * N)
         if self.detail.enabled:
             ry, ey = self.detail.ratios(g.tri, g.uv.x, g.uv.y, g.patch, reached)
-            w_e = w_b * (ey - ry)
-            w_b = w_b * ry
-        dr.eval(g.patch, w_b, w_e)
+        # B_j and E_j of what a ray reaches: r B_j + (e - r) E_j, or with ``direct`` (the
+        # emitters' E straight from the direct term) r (B_j - E_j), and e E_j only through
+        # a specular chain (bounces > 0), which the direct term's shadow rays cannot follow.
+        w_b = w * ry
+        w_e = w * (dr.select(g.bounces > 0, ey, 0.0) - ry) if self.direct else w * (ey - ry)
+        dr.eval(g.patch, w_b, w_e, x, nrm)
         j = g.patch.numpy().astype(np.int64)
         ok = j >= 0
         gk = np.repeat(group, N)[ok]
         col = j[ok]
         vals = [np.asarray(c.numpy())[ok] for c in (w_b.x, w_b.y, w_b.z)]
-        if self.detail.enabled:  # a textured emitter's own columns E_j
-            ve = [np.asarray(c.numpy())[ok] for c in (w_e.x, w_e.y, w_e.z)]
-            e_ok = (ve[0] != 0) | (ve[1] != 0) | (ve[2] != 0)
-            gk = np.concatenate([gk, gk[e_ok]])
-            col = np.concatenate([col, self.n + col[e_ok]])
-            vals = [np.concatenate([v, w[e_ok]]) for v, w in zip(vals, ve, strict=True)]
+        ve = [np.asarray(c.numpy())[ok] for c in (w_e.x, w_e.y, w_e.z)]
+        e_ok = self.emitter[col] & ((ve[0] != 0) | (ve[1] != 0) | (ve[2] != 0))
+        gk = np.concatenate([gk, gk[e_ok]])
+        col = np.concatenate([col, self.n + col[e_ok]])  # E_j: only emitters have one
+        vals = [np.concatenate([v, e[e_ok]]) for v, e in zip(vals, ve, strict=True)]
         self.entries.append((gk, col, vals))
         self.counts.append(np.unique(group, return_counts=True))
+        point, normal = (v.numpy().T.astype(np.float64) for v in (x, nrm))
+        self.points.append((group, point, normal))
+
+
+def _vec3(cls, a: np.ndarray):
+    """(P, 3) float64 numpy -> a Dr.Jit float64 3-vector array."""
+    return cls(*(mi.Float64(np.ascontiguousarray(a[:, c])) for c in range(3)))
+
+
+def _lambert(x, n, poly, count) -> np.ndarray:
+    """F_{dx -> polygon} (P,) by Lambert's formula in Dr.Jit float64 (``_analytic``)."""
+    start, end, valid = polygon_edges(poly, count)
+    to = [_vec3(mi.Point3d, a[:, k]) for a in (start, end) for k in range(4)]
+    ok = [mi.Bool(np.ascontiguousarray(valid[:, k])) for k in range(4)]
+    F = _lambert_jit(_vec3(mi.Point3d, x), _vec3(mi.Vector3d, n), to[:4], to[4:], ok)
+    return np.asarray(F.numpy(), dtype=np.float64)
+
+
+def _unblocked(trace, x, n, poly, e_normal, i, j, rays: int) -> np.ndarray:
+    """Fraction (P,) of ``rays`` shadow rays from x (normal n) to stratified points of each
+    polygon that nothing blocks (Hammersley points rotated by a hash of the pair (i, j))."""
+    m = len(x)
+    ux, uy = hammersley(rays).T
+    idx = dr.arange(mi.UInt32, m * rays)
+    which, k = idx // rays, idx % rays
+    shift = pair_hash(i, j, 2)
+    u = [dr.gather(mi.Float64, mi.Float64(base), k)
+         + dr.gather(mi.Float64, mi.Float64(np.ascontiguousarray(shift[:, c])), which)
+         for c, base in enumerate((ux, uy))]  # fmt: skip
+    u = [v - dr.floor(v) for v in u]
+    y = PolygonSampler(poly, trace.origin)(which, u[0], u[1])
+    xo = dr.gather(
+        mi.Point3d,
+        mi.Point3d(*(mi.Float64(np.ascontiguousarray(c)) for c in (x - trace.origin).T)),
+        which,
+    )
+    nx = dr.gather(
+        mi.Vector3d, mi.Vector3d(*(mi.Float64(np.ascontiguousarray(c)) for c in n.T)), which
+    )
+    ny = dr.gather(
+        mi.Vector3d, mi.Vector3d(*(mi.Float64(np.ascontiguousarray(c)) for c in e_normal.T)), which
+    )
+    blocked = trace.scene.ray_test(shadow_rays_between(xo, nx, y, ny), True)
+    free = dr.block_sum(dr.select(blocked, 0, 1), rays)
+    return np.asarray(free, dtype=np.float64) / rays
+
+
+def _direct_table(trace, patches: Patches, point, normal, emit, *, shadow_rays: int, seed: int):
+    """(D (G, n_emit) float64, emitter patch ids): F(x_g -> triangle) by Lambert's contour
+    formula (``_formfactors._analytic``) on each emitter triangle clipped to the half-space
+    in front of x_g, times the unblocked fraction of ``shadow_rays`` rays to stratified
+    points of the clipped part, summed over each emitter patch's triangles.
+
+    Pairs whose triangle lies wholly above x_g's horizon (nearly all) are done in one Dr.Jit
+    kernel per chunk; the few that cross it are clipped in numpy."""
+    member_patch, member_tri = patches.members()
+    on = emit[member_patch]
+    e_patch, e_tri = member_patch[on], member_tri[on]
+    corners = patches.vertices[patches.faces[e_tri]].astype(np.float64) - trace.origin
+    back = patches.patch_side[e_patch] < 0
+    corners[back] = corners[back][:, ::-1]  # wound counter-clockwise about the emitting side
+    e_normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    e_normal /= np.maximum(np.linalg.norm(e_normal, axis=1, keepdims=True), 1e-300)
+    emitters = np.flatnonzero(emit)
+    column = np.searchsorted(emitters, e_patch)
+    point = point - trace.origin
+    G, T, M = len(point), len(e_tri), len(emitters)
+    eps = plane_tolerance(patches)
+    v = [_vec3(mi.Point3d, corners[:, k]) for k in range(3)]
+    ne, col = _vec3(mi.Vector3d, e_normal), mi.UInt32(column.astype(np.uint32))
+    xs, ns = _vec3(mi.Point3d, point), _vec3(mi.Vector3d, normal)
+    table = dr.zeros(mi.Float64, G * M)
+    crossing = []
+    ux, uy = hammersley(max(shadow_rays, 1)).T
+    for start in range(0, G * T, PAIR_CHUNK):
+        pair = dr.arange(mi.UInt32, start, min(G * T, start + PAIR_CHUNK))
+        g, t = pair // T, pair % T
+        x, n = dr.gather(mi.Point3d, xs, g), dr.gather(mi.Vector3d, ns, g)
+        a, b, c = (dr.gather(mi.Point3d, vk, t) for vk in v)
+        nt = dr.gather(mi.Vector3d, ne, t)
+        front = dr.dot(nt, x - a) > eps
+        d = [dr.dot(n, p - x) for p in (a, b, c)]
+        above = (d[0] > eps) & (d[1] > eps) & (d[2] > eps)
+        some = (d[0] > eps) | (d[1] > eps) | (d[2] > eps)
+        ok = front & above
+        F = _lambert_jit(x, n, [a, b, c], [b, c, a], [ok, ok, ok])
+        if shadow_rays:
+            # Stratified points of the triangle, rotated per pair by a hash of it.
+            h0 = mi.sample_tea_float32(g, t ^ mi.UInt32(seed & 0xFFFFFFFF))
+            h1 = mi.sample_tea_float32(t, g ^ mi.UInt32((seed * 7 + 1) & 0xFFFFFFFF))
+            free = dr.zeros(mi.Float64, dr.width(pair))
+            for k in range(shadow_rays):
+                u = mi.Point2f(_frac(float(ux[k]) + h0), _frac(float(uy[k]) + h1))
+                w = mi.warp.square_to_uniform_triangle(u)
+                y = a + mi.Float64(w.x) * (b - a) + mi.Float64(w.y) * (c - a)
+                blocked = trace.scene.ray_test(shadow_rays_between(x, n, y, nt), ok)
+                free += dr.select(blocked, 0.0, 1.0)
+            F = F * free * (1.0 / shadow_rays)
+        dr.scatter_reduce(dr.ReduceOp.Add, table, F, g * M + dr.gather(mi.UInt32, col, t), ok)
+        cut = front & ~above & some
+        crossing.append(dr.compress(cut).numpy().astype(np.int64) + start)
+        dr.eval(table)
+    D = table.numpy().reshape(G, M)
+    cut = np.concatenate(crossing) if crossing else np.zeros(0, np.int64)
+    if len(cut):  # clipped to the horizon in numpy
+        g, t = cut // T, cut % T
+        x, n = point[g], normal[g]
+        poly, count, _ = clip_triangles(corners[t], n, x, eps)
+        ok = count >= 3
+        g, t, x, n, poly, count = g[ok], t[ok], x[ok], n[ok], poly[ok], count[ok]
+        F = _lambert(x, n, poly, count)
+        if shadow_rays:
+            F = F * _unblocked(trace, x, n, poly, e_normal[t], g + seed * G, t, shadow_rays)
+        np.add.at(D, (g, column[t]), F)
+    return D, emitters
 
 
 def gather_camera(
@@ -205,11 +348,14 @@ def gather_camera(
     rays: int = DEFAULT_GATHER_RAYS,
     seed: int = 0,
     max_bounces: int = DEFAULT_MAX_BOUNCES,
+    emitters: np.ndarray | None = None,
+    shadow_rays: int = DEFAULT_SHADOW_RAYS,
     show_progress: bool = False,
 ) -> GatherCamera:
     """The gathered view of sensor ``sensor`` as a map of the solution (module docstring):
     ``spp`` camera samples per pixel (the sensor's own count by default), ``rays`` gather
-    rays from each."""
+    rays from each. ``emitters`` (n,) bool: the patches whose E may be non-zero (default:
+    those that emit; a fit adds the patches whose emission it fits)."""
     if not (isinstance(rays, int) and not isinstance(rays, bool) and rays > 0):
         raise DiffradError(f"--final-gather {rays}: must be a positive integer")
     t0 = time.perf_counter()
@@ -222,6 +368,15 @@ def gather_camera(
             "indices: lower the resolution or the patch count"
         )
     gathers = _Gathers(patches, rays, seed, max_bounces)
+    emit = patches.emission.max(axis=1) > 0
+    if emitters is not None:
+        emit = emit | np.asarray(emitters, dtype=bool)
+    gathers.emitter = emit
+    # The emitters' light in closed form where the dense (group x emitter) table D is
+    # small enough: groups are about the pixels, so the film size decides it up front.
+    width, height = (int(c) for c in sensor_of(mi_scene, sensor).film().crop_size())
+    n_emit = int(np.count_nonzero(emit))
+    gathers.direct = 0 < n_emit and width * height * n_emit <= DIRECT_MAX_ENTRIES
     r = replay(patches, mi_scene, sensor=sensor, spp=spp, smooth=False, seed=seed,
                nslots=nslots, show_progress=show_progress, on_pass=gathers.on_pass,
                desc="gather camera")  # fmt: skip
@@ -255,6 +410,23 @@ def gather_camera(
         mean @ sp.csr_matrix((c[hit].astype(np.float64), (rows, col)), shape=(G, 2 * n))
         for c in (chans[:1] if grey else chans)
     )  # duplicates summed by the CSR conversion
+    del gk, col, chans, pos, hit, rows
+
+    # Each group's point and normal: the mean over its samples.
+    point = np.zeros((G, 3))
+    normal = np.zeros((G, 3))
+    for keys, x, nrm in gathers.points:
+        pos = np.searchsorted(gkeys, keys)
+        hit = (pos < G) & (gkeys[np.minimum(pos, G - 1)] == keys)
+        np.add.at(point, pos[hit], x[hit])
+        np.add.at(normal, pos[hit], nrm[hit])
+    del gathers.points
+    point /= np.maximum(samples, 1)[:, None]
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    direct = None
+    if gathers.direct:
+        direct = _direct_table(gathers.trace, patches, point, normal, emit,
+                               shadow_rays=shadow_rays, seed=seed)  # fmt: skip
 
     # The plain view of the same samples: W summed over each patch's groups.
     flat_key = r.pixel * n + group_patch[gid]
@@ -278,6 +450,8 @@ def gather_camera(
         group_samples=samples,
         weight=W,
         gather=gather,
+        direct=None if direct is None else direct[0],
+        emitters=np.flatnonzero(emit) if direct is None else direct[1],
         rays=rays,
         seconds=seconds,
     )

@@ -11,12 +11,16 @@ lights exactly, an environment map by importance sampling of its luminance), and
 through the patch mesh and the specular objects tests visibility: Mitsuba's own estimator of
 direct light.
 
-A shadow ray cannot find light that reaches a patch through glass or by a mirror. Where the
-scene has specular objects, the same points also shoot cosine-distributed rays through them
-(``_specular.transport``); a ray that leaves the scene after at least one specular bounce
-adds pi L_env(w) times its throughput / samples (cosine sampling: pdf = cos / pi). Paths with
-no specular bounce are the shadow rays' and paths with one or more are these rays', so each
-is counted once and H is unbiased.
+A shadow ray cannot find light that reaches a patch through glass, by a mirror or off the
+coating of a split BSDF (a rough plastic floor reflecting the sky seen through a window onto
+the walls). Where the scene has specular objects or split BSDFs, the same points also shoot
+cosine-distributed rays through them (``_specular.transport``), continued off the coatings of
+the split patches they reach (``_specular.coating_rays``, up to ``COATING_BOUNCES`` times,
+as the form-factor rays are); a ray that leaves the scene after at least one specular bounce
+or coating reflection adds pi L_env(w) times its throughput / samples (cosine sampling:
+pdf = cos / pi). Paths with neither are the shadow rays' and the others these rays', so each
+is counted once and H is unbiased. (The coating's reflection of the sky onto the patches was
+missing before: on the living room it is 5-20% of the light on its walls.)
 """
 
 from __future__ import annotations
@@ -32,7 +36,14 @@ from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._patches._mesh import Patches
 from ._raytrace import CHUNK_RAYS
-from ._specular import DEFAULT_MAX_BOUNCES, check_max_bounces, ray_rng, transport
+from ._specular import (
+    COATING_BOUNCES,
+    DEFAULT_MAX_BOUNCES,
+    check_max_bounces,
+    coating_rays,
+    ray_rng,
+    transport,
+)
 from ._tracing import Tracer, _frac, _radical_inverse
 
 DEFAULT_LIGHT_SAMPLES = 256  # points per patch, each with one sample of every emitter
@@ -68,15 +79,41 @@ def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v):
     return total
 
 
-def _through_specular(tracer: Tracer, environments, ray, stream, seed: int, max_bounces: int):
-    """pi L_env throughput of cosine rays that escape after one or more specular bounces."""
-    out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
-    escaped = out.escaped & (out.bounces > 0)
-    si = dr.zeros(mi.SurfaceInteraction3f, dr.width(stream))
+def _sky(environments, out, throughput, escaped):
+    """throughput L_env along the last rays of ``out`` where they ``escaped``."""
+    si = dr.zeros(mi.SurfaceInteraction3f, dr.width(escaped))
     si.wi = -out.ray.d
     total = mi.Color3f(0.0)
     for env in environments:
-        total += dr.select(escaped, out.throughput * env.eval(si, escaped), 0.0)
+        total += dr.select(escaped, throughput * env.eval(si, escaped), 0.0)
+    return total
+
+
+def _through_specular(tracer: Tracer, environments, ray, stream, seed: int, max_bounces: int):
+    """pi L_env throughput of cosine rays that escape after one or more specular bounces or
+    reflections off split BSDFs' coatings (module docstring)."""
+    out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
+    total = _sky(environments, out, out.throughput, out.escaped & (out.bounces > 0))
+    if tracer.glossy:
+        dr.eval(tuple(out), total)  # one kernel for the loop's outputs (each read reruns it)
+        lanes = None  # the full-width lane of each compacted one (None: not yet compacted)
+        throughput, active = out.throughput, out.patch >= 0
+        for _ in range(COATING_BOUNCES):
+            ray2, w, active, rng = coating_rays(tracer, out, active)
+            throughput = throughput * w
+            dr.eval(ray2, active, rng, throughput)
+            # Only the reflected rays go on, compacted (as in ``mirror_world_hits``): a masked
+            # loop over every lane costs about as much as one over all of them.
+            sub = dr.compress(active)
+            if dr.width(sub) == 0:
+                break
+            ray2, rng, throughput = (dr.gather(type(x), x, sub) for x in (ray2, rng, throughput))
+            lanes = sub if lanes is None else dr.gather(mi.UInt32, lanes, sub)
+            out = transport(tracer, ray2, rng, max_bounces)
+            throughput = throughput * out.throughput
+            dr.scatter_add(total, _sky(environments, out, throughput, out.escaped), lanes)
+            active = out.patch >= 0
+            dr.eval(tuple(out), throughput, active, lanes, total)
     return math.pi * total
 
 
@@ -100,7 +137,7 @@ def direct_irradiance(
         return np.zeros((n, 3))
     tracer = Tracer(patches)
     environments = patches.environments
-    caustic = bool(patches.specular) and bool(environments)
+    caustic = bool(patches.specular or patches.glossy) and bool(environments)
     per_chunk = max(1, CHUNK_RAYS // samples)
     seed_v = dr.opaque(mi.UInt32, seed)
     out = np.zeros((n, 3))

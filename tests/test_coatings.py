@@ -1,0 +1,64 @@
+"""Split BSDFs' coatings (a rough plastic's gloss), checked against Mitsuba's path tracer on
+the same file (issue 12): the sky they reflect onto the patches (direct light)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+import diffrad
+from diffrad._formfactors._direct import direct_irradiance
+
+SKY = '<emitter type="constant"><rgb name="radiance" value="1"/></emitter>'
+# A 4 x 4 rough plastic floor whose diffuse lobe is black: only its coating reflects.
+FLOOR = (
+    '<shape type="rectangle" id="floor"><transform name="to_world"><scale value="2"/>'
+    '</transform><bsdf type="roughplastic"><float name="alpha" value="0.2"/>'
+    '<rgb name="diffuse_reflectance" value="0"/></bsdf></shape>'
+)
+METER = (
+    '<sensor type="irradiancemeter"><film type="hdrfilm"><integer name="width" value="1"/>'
+    '<integer name="height" value="1"/><rfilter type="box"/></film><sampler type="independent">'
+    '<integer name="sample_count" value="65536"/></sampler></sensor>'
+)
+
+
+def _scene(tmp_path, name: str, body: str) -> str:
+    path = tmp_path / name
+    path.write_text(f'<scene version="3.0.0"><integrator type="path"/>{body}</scene>')
+    return str(path)
+
+
+def _mean_se(values) -> tuple[float, float]:
+    v = np.asarray(values, dtype=np.float64)
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v)))
+
+
+def test_sky_reflected_by_a_coating_reaches_the_patches(tmp_path):
+    """A black plate 0.5 over the floor, facing it: its irradiance is the sky seen past the
+    floor's edges (shadow rays) plus the sky the floor's coating reflects up, which no shadow
+    ray finds (before the fix: 0.157, about half of it). Truth: Mitsuba's irradiance meter on
+    the plate (path tracer, unbounded depth; the plate is black, so nothing comes back)."""
+    receiver = (
+        '<shape type="rectangle" id="receiver"><transform name="to_world"><scale value="0.25"/>'
+        '<rotate x="1" angle="180"/><translate z="0.5"/></transform>'
+        '<bsdf type="diffuse"><rgb name="reflectance" value="0"/></bsdf>{meter}</shape>'
+    )
+    ours_path = _scene(tmp_path, "ours.xml", SKY + FLOOR + receiver.format(meter=""))
+    patches = diffrad.make_patches(diffrad.load_scene(ours_path), max_edge=0.25)
+    assert patches.glossy  # the floor is split: patches of its (black) diffuse lobe
+    on = patches.shape == list(patches.shape_ids).index("receiver")
+    area = patches.area[on]
+    runs = 12
+    ours = _mean_se(
+        [float((direct_irradiance(patches, samples=256, seed=k, show_progress=False)[on]
+                .mean(axis=1) * area).sum() / area.sum()) for k in range(runs)]
+    )  # fmt: skip
+    import mitsuba as mi
+
+    meter = mi.load_file(_scene(tmp_path, "meter.xml", SKY + FLOOR + receiver.format(meter=METER)))
+    truth = _mean_se([float(np.array(mi.render(meter, seed=k)).mean()) for k in range(runs)])
+    assert truth[0] > 0.3  # the coating's part is about half of it
+    # Five standard errors of the difference, each from the spread of independent runs.
+    assert abs(ours[0] - truth[0]) <= 5 * math.hypot(ours[1], truth[1]), (ours, truth)

@@ -1,11 +1,13 @@
-"""Split BSDFs' coatings (a rough plastic's gloss), checked against Mitsuba's path tracer on
-the same file (issue 12): the sky they reflect onto the patches (direct light)."""
+"""Split BSDFs' coatings (a rough plastic's gloss) carry light both ways, checked against
+Mitsuba's path tracer on the same file (issue 12): the sky they reflect onto the patches
+(direct light) and what diffrad's eye pass shows in them."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pytest
 
 import diffrad
 from diffrad._formfactors._direct import direct_irradiance
@@ -61,4 +63,43 @@ def test_sky_reflected_by_a_coating_reaches_the_patches(tmp_path):
     truth = _mean_se([float(np.array(mi.render(meter, seed=k)).mean()) for k in range(runs)])
     assert truth[0] > 0.3  # the coating's part is about half of it
     # Five standard errors of the difference, each from the spread of independent runs.
+    assert abs(ours[0] - truth[0]) <= 5 * math.hypot(ours[1], truth[1]), (ours, truth)
+
+
+@pytest.mark.parametrize("eye_pass", ["diffrad", "mitsuba"])
+def test_eye_pass_shows_the_coating_as_the_path_tracer_does(tmp_path, eye_pass):
+    """The floor seen obliquely under the sky, with an emitting wall it reflects: every pixel
+    is its coating's reflection (its diffuse lobe is black), which both eye passes trace on
+    the patches (the wall's B = E exactly) and the sky; the image mean must agree with
+    Mitsuba's path tracer of the same file within five standard errors of the two estimates
+    (each from four independent renders)."""
+    wall = (
+        '<shape type="rectangle" id="wall"><transform name="to_world"><scale x="2" y="0.6"/>'
+        '<rotate x="1" angle="90"/><translate y="1.5" z="0.6"/></transform>'
+        '<bsdf type="diffuse"><rgb name="reflectance" value="0"/></bsdf>'
+        '<emitter type="area"><rgb name="radiance" value="3"/></emitter></shape>'
+    )
+    sensor = (
+        '<sensor type="perspective"><float name="fov" value="30"/><transform name="to_world">'
+        '<lookat origin="0, -2.2, 0.9" target="0, 0.3, 0" up="0, 0, 1"/></transform>'
+        '<film type="hdrfilm"><integer name="width" value="32"/><integer name="height" '
+        'value="24"/><rfilter type="box"/></film><sampler type="independent"><integer '
+        'name="sample_count" value="64"/></sampler></sensor>'
+    )
+    path = _scene(tmp_path, "seen.xml", SKY + FLOOR + wall + sensor)
+    scene = diffrad.load_scene(path)
+    patches = diffrad.compute_direct_light(
+        diffrad.make_patches(scene, max_edge=0.5), samples=16, show_progress=False
+    )
+    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
+    B = diffrad.solve(patches, ff).radiosity
+    ours = _mean_se(
+        [float(diffrad.render(patches, B, scene.mi_scene, spp=64, seed=k, eye_pass=eye_pass,
+                              show_progress=False).mean()) for k in range(4)]
+    )  # fmt: skip
+    truth = _mean_se(
+        [float(diffrad.render_reference(scene.mi_scene, spp=64, seed=100 + k,
+                                        show_progress=False).mean()) for k in range(4)]
+    )  # fmt: skip
+    assert truth[0] > 0.05
     assert abs(ours[0] - truth[0]) <= 5 * math.hypot(ours[1], truth[1]), (ours, truth)

@@ -252,10 +252,11 @@ def add_eye_pass_options(p, gather_default: str) -> None:
         "--eye-pass",
         choices=("auto", "diffrad", "mitsuba"),
         default="auto",
-        help="who traces eye rays through specular objects: diffrad's BSDF-sampled chains "
-        "or Mitsuba's path tracer on the derived scene (next-event estimation at rough "
-        "objects; no --final-gather); auto (default): Mitsuba's when an object is rough or "
-        "glossy and there is no final gather",
+        help="who traces eye rays through specular objects and coatings: diffrad's "
+        "BSDF-sampled chains or Mitsuba's path tracer on the derived scene (next-event "
+        "estimation at rough objects; no --final-gather); auto (default): Mitsuba's when an "
+        "object is rough or glossy and there is no final gather, except for coatings in a "
+        "scene lit by the sky alone",
     )
 
 
@@ -308,14 +309,18 @@ def apply_quality(args, scene) -> None:
 def apply_gather(args, patches, preset: str) -> None:
     """Fill --final-gather (and, with it, --spp) from the ``preset`` unless given explicitly:
     the preset's gather where diffrad's eye pass renders, none where Mitsuba's does
-    (--eye-pass mitsuba, or auto with rough or glossy objects, whose coatings only Mitsuba's
-    path tracer traces)."""
+    (--eye-pass mitsuba, or auto with rough or glossy objects where next-event estimation
+    pays); where diffrad's pass samples split BSDFs' coatings, no gather and the preset's
+    coating spp."""
     if args.final_gather is not None:
         return
     q = quality(preset)
     args.final_gather = 0
-    if q.final_gather and args.eye_pass != "mitsuba":
-        if choose_eye_pass(patches, args.eye_pass, 0) == "diffrad":
+    if args.eye_pass != "mitsuba" and choose_eye_pass(patches, args.eye_pass, 0) == "diffrad":
+        if patches.glossy:  # coatings are sampled per eye sample: spp, not a gather
+            if args.spp is None:
+                args.spp = q.coating_spp
+        elif q.final_gather:
             args.final_gather = q.final_gather
             if args.spp is None:
                 args.spp = q.spp

@@ -16,6 +16,7 @@ class Quality:
     final_gather: int = 0  # gather rays at each eye ray's first diffuse hit (0: the patches)
     spp: int | None = None  # samples per pixel of the gather (None: the film's)
     plain_rays: int | None = None  # rays where the patches are seen: no gather, fit (None: rays)
+    coating_spp: int = 256  # eye samples per pixel where split BSDFs' coatings are sampled
 
     def rays_for(self, final_gather: int) -> int:
         """Form-factor rays per patch for an image with (or without) a final gather."""
@@ -27,7 +28,7 @@ class Quality:
             text += f", final gather {self.final_gather} at {self.spp or 'the film'} spp"
             if self.plain_rays is not None:
                 text += f" ({self.plain_rays} rays without)"
-        return text
+        return text + f", coatings at {self.coating_spp} spp"
 
 
 # From experiments/tradeoff.py (docs/benchmarks/tradeoff_cornell_box.md, tradeoff_occlusion.md):
@@ -43,11 +44,19 @@ class Quality:
 #   high   4.68 s, 2.30e-4 (447 spp: 19.3 s, 4.1x)
 # Without the gather (--final-gather 0, rough or glossy objects under Mitsuba's eye pass, fit)
 # the patches are seen and plain_rays apply: medium diag/16 x 1024 rays 1.75e-3 as before.
+# Split BSDFs' coatings (rough plastic floors) under diffrad's eye pass: no gather (on the
+# living room, lit by the sky through windows, a gather only re-samples the indirect light:
+# relative MSE 1.47e-2 -> 1.57e-2 on its diffuse shapes with 4 rays at 64 spp), and the eye
+# samples the coating needs: its noise falls as 1/spp (4.34e-2 at 100 spp, 3.36e-2 at 256 in
+# 20 s of rendering; docs/benchmarks/real_scene.md, "Error decomposition").
 QUALITY = {
-    "draft": Quality(edge_fraction=8.0, rays=256, final_gather=8, spp=4, plain_rays=512),
-    "medium": Quality(edge_fraction=16.0, rays=256, final_gather=8, spp=8, plain_rays=1024),
-    "high": Quality(edge_fraction=32.0, rays=256, final_gather=16, spp=16, plain_rays=1024),
-}
+    "draft": Quality(edge_fraction=8.0, rays=256, final_gather=8, spp=4, plain_rays=512,
+                     coating_spp=64),
+    "medium": Quality(edge_fraction=16.0, rays=256, final_gather=8, spp=8, plain_rays=1024,
+                      coating_spp=256),
+    "high": Quality(edge_fraction=32.0, rays=256, final_gather=16, spp=16, plain_rays=1024,
+                    coating_spp=1024),
+}  # fmt: skip
 DEFAULT_QUALITY = "medium"
 
 

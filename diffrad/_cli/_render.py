@@ -96,7 +96,7 @@ def follow_solve(args, patches, report: dict) -> None:
     if isinstance(rendered, dict):
         gather = int(rendered.get("final_gather") or 0)
         args.final_gather = gather if args.eye_pass != "mitsuba" else 0
-        if args.final_gather and args.spp is None:
+        if args.spp is None:  # the gather's, or the coatings' (None: the film's)
             args.spp = rendered.get("spp")
     elif report.get("quality") in QUALITY:
         apply_gather(args, patches, report["quality"])

@@ -27,6 +27,15 @@ mirror or glass adds its full B, which the shadow rays cannot reach. Each part i
 once, so H(x) is unbiased given B, and the blotches of noisy form factors average out. On
 textured shapes the gather point takes rho(x) and E(x), the points that gather rays and
 shadow rays reach their B(y) and E(y) (``_texture``).
+
+**Coatings** of split BSDFs (a rough plastic's gloss): diffrad's pass shows a split patch's
+diffuse lobe with its angular shape g(mu) (``_gloss.diffuse_shape``, as the derived scene's
+radiance texture does) and continues the eye path off the coating by sampling its non-diffuse
+lobes (``_specular.coating_rays``, up to ``COATING_BOUNCES`` reflections): what the coating
+reflects is the patch view (B / pi times g) of the patch reached, or the sky. Gather rays
+that reach a split patch also continue off its coating once and take the full B there (the
+shadow rays only cover the direct path). With it the final gather serves scenes with rough
+plastic floors too.
 """
 
 from __future__ import annotations
@@ -38,7 +47,12 @@ import mitsuba as mi
 import numpy as np
 
 from .._core._errors import DiffradError
-from .._formfactors._specular import DEFAULT_MAX_BOUNCES, transport
+from .._formfactors._specular import (
+    COATING_BOUNCES,
+    DEFAULT_MAX_BOUNCES,
+    coating_rays,
+    transport,
+)
 from .._formfactors._tracing import (
     OFFSET_ULPS,
     TraceScene,
@@ -47,7 +61,7 @@ from .._formfactors._tracing import (
     specular_shapes,
 )
 from .._patches._mesh import Patches
-from ._gloss import diffuse_shape, directional_radiance, non_diffuse
+from ._gloss import TABLE, diffuse_shape, directional_radiance, non_diffuse
 from ._shading import PatchShading, environment_radiance, vertex_radiosity
 from ._texture import TextureDetail, detail_radiance
 
@@ -177,16 +191,28 @@ def check_eye_pass(eye_pass: str, final_gather: int) -> None:
         raise DiffradError("--final-gather is diffrad's own eye pass: drop --eye-pass mitsuba")
 
 
+def lit_by_sky_only(patches: Patches) -> bool:
+    """No area light (emitting patch) and no emitter but environments: the light is what
+    rays that leave the scene see, which next-event estimation behind windows cannot reach."""
+    no_area = not bool(np.any(patches.emission > 0))
+    return no_area and len(patches.environments) == len(patches.lights)
+
+
 def choose_eye_pass(patches: Patches, eye_pass: str, final_gather: int) -> str:
-    """``auto``: Mitsuba's path tracer when a specular object has a rough or glossy lobe
-    (where next-event estimation pays) and no final gather is asked for, else diffrad's."""
+    """``auto``: Mitsuba's path tracer when a specular object has a rough or glossy lobe or a
+    split BSDF a coating (where next-event estimation pays) and no final gather is asked for,
+    else diffrad's. Coatings in a scene lit by the sky alone go to diffrad's pass, which
+    traces them by sampling as well: on the living room (sky through glass, which Mitsuba's
+    shadow rays cannot pass) the two agree per shape within 0.5% and diffrad's pass takes
+    about a third of the time per sample (docs/benchmarks/real_scene.md)."""
     check_eye_pass(eye_pass, final_gather)
     if eye_pass != "auto":
         return eye_pass
     lobes = int(mi.BSDFFlags.Glossy | mi.BSDFFlags.Diffuse)
     rough = any(int(s.bsdf.flags()) & lobes for s in patches.specular)
-    # A split BSDF's coating (glossy or delta) is only traced by Mitsuba's path tracer.
-    return "mitsuba" if (rough or patches.glossy) and not final_gather else "diffrad"
+    if final_gather or not (rough or patches.glossy):
+        return "diffrad"
+    return "diffrad" if patches.glossy and lit_by_sky_only(patches) else "mitsuba"
 
 
 def eye_pass_integrator(
@@ -234,8 +260,57 @@ def _define_integrator() -> type:
             self.faces = self.shading.faces
             self.environments = patches.environments
             radiosity = np.asarray(radiosity, dtype=np.float64)
+            self.coated = trace.glossy
+            if self.coated:
+                self._setup_coatings(patches)
             if final_gather:
                 self._setup_gather(patches, radiosity)
+
+        def _setup_coatings(self, patches):
+            """The angular shape g(mu) of each split shape's diffuse lobe (flat where it
+            emits: an area light emits uniformly), TABLE values per glossy slot."""
+            area = np.bincount(patches.shape, patches.emission.sum(axis=1), len(patches.shape_ids))
+            tables = [np.ones(TABLE) if area[k] > 0 else diffuse_shape(b)
+                      for k, b in patches.glossy]  # fmt: skip
+            self.g_table = mi.Float(np.concatenate(tables).astype(np.float32))
+
+        def _g(self, tri, d, active):
+            """g(mu) where a ray of direction ``d`` reaches triangle ``tri``: 1 off split shapes
+            (interpolated in mu as ``_gloss``'s radiance texture does)."""
+            slot = dr.gather(mi.Int32, self.trace.tri_glossy, tri, active)
+            on = active & (slot >= 0)
+            e1 = dr.gather(mi.Vector3f, self.trace.tri_e1, tri, on)
+            e2 = dr.gather(mi.Vector3f, self.trace.tri_e2, tri, on)
+            mu = dr.clip(dr.abs(dr.dot(dr.normalize(dr.cross(e1, e2)), d)), 0.0, 1.0)
+            x = mu * TABLE - 0.5
+            i = mi.UInt32(dr.clip(dr.floor(x), 0, TABLE - 2))
+            t = dr.clip(x - mi.Float(i), 0.0, 1.0)
+            base = mi.UInt32(dr.maximum(slot, 0)) * TABLE + i
+            g0 = dr.gather(mi.Float, self.g_table, base, on)
+            g1 = dr.gather(mi.Float, self.g_table, base + 1, on)
+            return dr.select(on, g0 + t * (g1 - g0), 1.0)
+
+        def _coating(self, hit, active):
+            """Radiance the coating of a split patch reached by ``hit`` reflects (per unit
+            throughput of the chain to it): up to COATING_BOUNCES reflections, each ending on
+            the patch view (B / pi times g) of the patch reached, or on the sky."""
+            L = dr.zeros(mi.Color3f, dr.width(hit.patch))
+            throughput = dr.full(mi.Color3f, 1.0, dr.width(hit.patch))
+            out = hit
+            for _ in range(COATING_BOUNCES):
+                ray, w, active, rng = coating_rays(self.trace, out, active)
+                throughput = throughput * w
+                out = transport(self.trace, ray, rng, self.max_bounces, active)
+                reached = active & (out.patch >= 0)
+                seen = self.shading.radiance(out.tri, out.uv, out.front, out.patch, reached)
+                seen *= self._g(out.tri, out.ray.d, reached)
+                L += dr.select(reached, throughput * out.weight * seen, 0.0)
+                if self.environments:
+                    sky = environment_radiance(self.environments, out.ray.d, active & out.escaped)
+                    L += throughput * out.throughput * sky
+                throughput = throughput * out.throughput
+                active = reached
+            return L, out.rng
 
         def _setup_gather(self, patches, radiosity):
             e = patches.emission
@@ -315,11 +390,23 @@ def _define_integrator() -> type:
                     ry, ey = self.detail.ratios(g.tri, g.uv.x, g.uv.y, g.patch, reached)
                     value, seen = ry * value, ey * seen
                 acc += g.weight * (value + seen)
+                if self.coated:  # off a split patch's coating: the full B where it lands
+                    ray2, w2, on, rng = coating_rays(self.trace, g, reached)
+                    c = transport(self.trace, ray2, rng, self.max_bounces, on)
+                    rng = c.rng
+                    j2 = mi.UInt32(dr.maximum(c.patch, 0))
+                    on &= c.patch >= 0
+                    reflected = dr.gather(mi.Color3f, self.reflected, j2, on)
+                    emitted = dr.gather(mi.Color3f, self.emission, j2, on)
+                    if self.detail.enabled:
+                        ry, ey = self.detail.ratios(c.tri, c.uv.x, c.uv.y, c.patch, on)
+                        reflected, emitted = ry * reflected, ey * emitted
+                    acc += dr.select(on, g.weight * w2 * c.weight * (reflected + emitted), 0.0)
                 if self.has_lights:
                     acc += self._direct(origin, n, k, r[2], inv, rng, shown)
                 return k + 1, acc, rng
 
-            _, acc, _ = dr.while_loop(
+            _, acc, rng = dr.while_loop(
                 (mi.UInt32(0), dr.zeros(mi.Color3f, dr.width(x)), rng),
                 lambda k, acc, rng: k < count,
                 body,
@@ -331,7 +418,7 @@ def _define_integrator() -> type:
                 rx, ex = self.detail.ratios(hit.tri, b1, b2, hit.patch, shown)
                 rho, e = rx * rho, ex * e
             direct = dr.gather(mi.Color3f, self.direct, i, shown)
-            return (e + rho * (acc * inv + direct)) * (1.0 / math.pi)
+            return (e + rho * (acc * inv + direct)) * (1.0 / math.pi), rng
 
         def _direct(self, origin, n, k, r, inv, rng, active):
             """Irradiance at ``origin`` from one point on an emissive patch (one shadow ray)."""
@@ -366,9 +453,14 @@ def _define_integrator() -> type:
             hit = transport(self.trace, ray, rng, self.max_bounces, active)
             shown = active & (hit.patch >= 0)
             if self.gather:
-                L = self._final_gather(hit, shown, hit.rng)
+                L, rng = self._final_gather(hit, shown, hit.rng)
             else:
                 L = self.shading.radiance(hit.tri, hit.uv, hit.front, hit.patch, shown)
+                rng = hit.rng
+            if self.coated:  # a split patch: its diffuse lobe's angular shape, and its coating
+                L *= self._g(hit.tri, hit.ray.d, shown)
+                coat, _ = self._coating(hit._replace(rng=rng), shown)
+                L += coat
             L = dr.select(shown, hit.weight * L, 0.0)
             if self.environments:  # eye paths that leave the scene see the sky
                 sky = environment_radiance(self.environments, hit.ray.d, active & hit.escaped)

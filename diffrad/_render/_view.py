@@ -76,10 +76,11 @@ def render(
     """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``.
 
     A scene of diffuse patches only is shown directly (B / pi of the first patch hit). With
-    specular objects or ``final_gather`` > 0 the eye pass (``_eyepass``) ray-traces through
-    mirrors and glass and, with ``final_gather`` = N, gathers N rays at the first diffuse hit.
-    ``eye_pass="mitsuba"`` path-traces the derived scene with Mitsuba's ``path`` instead
-    (no final gather); ``"auto"`` does so when a specular object is rough or glossy.
+    specular objects, split BSDFs or ``final_gather`` > 0 the eye pass (``_eyepass``)
+    ray-traces through mirrors and glass, samples the coatings of split BSDFs and, with
+    ``final_gather`` = N, gathers N rays at the first diffuse hit. ``eye_pass="mitsuba"``
+    path-traces the derived scene with Mitsuba's ``path`` instead (no final gather);
+    ``"auto"`` chooses as ``_eyepass.choose_eye_pass`` says.
     """
     cam = sensor_of(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
@@ -92,7 +93,7 @@ def render(
         # add noise where every weight is exactly known).
         depth = bounces + 1
         integrator = mi.load_dict({"type": "path", "max_depth": depth, "rr_depth": depth + 1})
-    elif patches.specular or final_gather:
+    elif patches.specular or patches.glossy or final_gather:  # chains, coatings, gathers
         trace = TraceScene(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
         scene = trace.scene
         integrator = eye_pass_integrator(

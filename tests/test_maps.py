@@ -107,9 +107,12 @@ def gathered(small) -> FitProblem:
                        emitters=["light"])  # fmt: skip
 
 
-@pytest.mark.parametrize("view", ["plain", "gathered"])
-@pytest.mark.parametrize("exposure", ["fixed", "free"])
-def test_gradient_matches_finite_differences(request, view, exposure):
+@pytest.mark.parametrize(
+    ("view", "exposure", "prior"),
+    [("plain", "fixed", "sparse"), ("plain", "free", "sparse"), ("gathered", "fixed", "tv"),
+     ("gathered", "free", "sparse"), ("plain", "fixed", "tv")],
+)  # fmt: skip
+def test_gradient_matches_finite_differences(request, view, exposure, prior):
     problem = request.getfixturevalue("problem" if view == "plain" else "gathered")
     assert bool(problem.gathers) == (view == "gathered")
     p = problem.patches
@@ -122,7 +125,7 @@ def test_gradient_matches_finite_differences(request, view, exposure):
     )
     masks = [np.ones(c.shape) for c in problem.cameras]
     free = np.full(1, exposure == "free")
-    kinds = ("sparse", "smooth", "none")
+    kinds = (prior, "smooth", "none")
     model = _Model(problem, blocks, kinds, targets, masks, free, float(p.emission.max()), 1e-13,
                    np.random.default_rng(0))  # fmt: skip
     rng = np.random.default_rng(1)

@@ -120,8 +120,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         choices=PRIORS,
         default="auto",
         help="prior on maps: smooth (Dirichlet energy over adjacent patches), sparse "
-        "(area-weighted L1) or none; auto: sparse on emission maps, smooth on reflectance "
-        "maps (default: auto)",
+        "(area-weighted L1), tv (total variation: edge-length-weighted jumps, for piecewise "
+        "constant maps such as panels and windows) or none; auto: sparse on emission maps, "
+        "smooth on reflectance maps (default: auto)",
     )
     p.add_argument(
         "--prior-weight",

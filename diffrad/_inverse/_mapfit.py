@@ -49,7 +49,16 @@ from .._core._progress import progress
 from .._patches._mesh import Patches
 from .._solvers._hierarchical import operator_for
 from ._fit import FitProblem, _check_masks, _check_targets, patch_images
-from ._unknowns import PRIORS, Block, apply_blocks, make_block, prior_kind, smoothness_matrix
+from ._unknowns import (
+    PRIORS,
+    Block,
+    adjacency,
+    apply_blocks,
+    make_block,
+    prior_kind,
+    smoothness_matrix,
+    total_variation,
+)
 from ._views import full_image, views
 
 RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for the solve
@@ -63,6 +72,7 @@ HOLDOUT = 8  # one pixel in HOLDOUT is held out to choose the prior weight
 PROBES = 32
 WINDOW, PLATEAU = 10, 1e-4  # stop when f fell by < 0.01% of itself over 10 iterations
 EXPOSURES = ("fixed", "free")
+TV_DELTA = 1e-3  # the total variation's smoothing, in the unknowns' units (E / e_ref, rho)
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,7 +190,9 @@ class _Model:
         self.sizes = [3 * b.groups for b in blocks]
         self.e_ref = e_ref  # emission's unit in the variables z
         self.laplacians = [smoothness_matrix(patches, b) for b in blocks]
-        self.kinds = tuple(kinds)  # the prior on each block: "smooth", "sparse" or "none"
+        self.kinds = tuple(kinds)  # the prior on each block: smooth, sparse, tv or none
+        self.edges = [adjacency(patches, b)[:3] if k == "tv" else None
+                      for b, k in zip(blocks, self.kinds, strict=True)]  # fmt: skip
         self.B = self.y = None  # the last solution and adjoint: the next solves' start
         self.solves = 0
         self.evaluations = 0
@@ -273,11 +285,14 @@ class _Model:
     def prior(self, z):
         """(R, dR/dz) over the map blocks, each with its own kind (``self.kinds``)."""
         value, grad, k = 0.0, np.zeros_like(z), 0
-        for b, size, lap, kind in zip(self.blocks, self.sizes, self.laplacians, self.kinds,
-                                      strict=True):  # fmt: skip
+        for b, size, lap, kind, edges in zip(self.blocks, self.sizes, self.laplacians,
+                                             self.kinds, self.edges, strict=True):  # fmt: skip
             if kind != "none":
                 x = z[k : k + size].reshape(-1, 3)
-                if kind == "smooth":
+                if kind == "tv":
+                    v, g = total_variation(x, edges, TV_DELTA)
+                    value += v
+                elif kind == "smooth":
                     g = lap @ x
                     value += 0.5 * float(np.sum(x * g))
                 else:  # sparse: area-weighted L1 of non-negative unknowns
@@ -430,6 +445,20 @@ class _Model:
             h, lap = self.curvature(z)[m], self.prior_diagonal()[m]
             balance = float(np.median(h[h > 0])) / float(np.median(lap[lap > 0]))
             lam0 = max(lam0, SMOOTH_START * balance)
+        if np.any(kinds == "tv"):
+            # The weight at which TV's subgradient (at most sum_j l_ij per unknown, where
+            # neighbours are equal) can cancel the data gradient of every unknown: from
+            # there a constant map is (nearly) stationary.
+            m = kinds == "tv"
+            _, g = self.objective(z, 0.0, "train")
+            reach = np.concatenate([
+                np.repeat(np.bincount(e[0], e[2], b.groups) + np.bincount(e[1], e[2], b.groups), 3)
+                if e is not None else np.zeros(3 * b.groups)
+                for b, e in zip(self.blocks, self.edges, strict=True)
+            ] + [np.zeros(int(self.exposure_free.sum()))])  # fmt: skip
+            ok = m & (reach > 0)
+            if ok.any():
+                lam0 = max(lam0, float(np.max(np.abs(g[ok]) / reach[ok])))
         if np.any(kinds == "sparse"):
             m = kinds == "sparse"
             zero = np.where(m, 0.0, z)

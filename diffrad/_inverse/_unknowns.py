@@ -11,7 +11,10 @@ The smoothness prior of a map is the discrete Dirichlet energy
 (l_ij the shared edge's length, d_ij the distance between the triangles' centroids: the
 two-point flux approximation of 1/2 int |grad x|^2 dA, which in 2-D does not change with the
 mesh's resolution or the surface's size). The sparsity prior is the area-weighted L1 norm,
-R = sum_i A_i x_i / sum_i A_i, linear because the unknowns are non-negative.
+R = sum_i A_i x_i / sum_i A_i, linear because the unknowns are non-negative. The total
+variation prior, R = sum_(i,j adjacent) l_ij |x_i - x_j| (smoothed within a small delta), is
+the perimeter-weighted jump, the discrete int |grad x| dA: it keeps a map piecewise constant
+(panels, windows) where the Dirichlet energy would blur their edges.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from .._patches._mesh import Patches
 from ._shapes import shape_lookup
 
 QUANTITIES = ("emission", "reflectance")
-PRIORS = ("auto", "smooth", "sparse", "none")
+PRIORS = ("auto", "smooth", "sparse", "tv", "none")
 
 
 def prior_kind(block: Block, prior: str) -> str:
@@ -145,8 +148,37 @@ def smoothness_matrix(patches: Patches, block: Block) -> sp.csr_matrix:
     """(G, G) the Laplacian L of the Dirichlet energy over a map's adjacent triangles (within
     one shape): R(x) = 1/2 sum_c x_c^T L x_c. Zero for a per-shape block."""
     g = block.groups
-    if not block.per_patch or g < 2:
+    i, j, length, dist = adjacency(patches, block)
+    if len(i) == 0:
         return sp.csr_matrix((g, g))
+    w = length / np.maximum(dist, np.finfo(float).tiny)
+    off = sp.coo_matrix((-w, (i, j)), shape=(g, g))
+    lap = off + off.T
+    return (lap - sp.diags(np.asarray(lap.sum(axis=1)).ravel())).tocsr()
+
+
+def total_variation(x: np.ndarray, edges, delta: float):
+    """(R, dR/dx) of the total variation R = sum_(i,j adjacent) l_ij phi(x_i - x_j) per
+    channel, phi(t) = sqrt(t^2 + delta^2) - delta (|t| smoothed within delta, so that
+    L-BFGS-B sees a gradient), for x (G, 3) and ``edges`` = (i, j, l) of ``adjacency``."""
+    i, j, length = edges
+    t = x[i] - x[j]
+    root = np.sqrt(t * t + delta * delta)
+    value = float(np.sum(length[:, None] * (root - delta)))
+    flux = length[:, None] * t / root
+    grad = np.zeros_like(x)
+    np.add.at(grad, i, flux)
+    np.add.at(grad, j, -flux)
+    return value, grad
+
+
+def adjacency(patches: Patches, block: Block):
+    """(i, j, shared edge length, centroid distance) of the adjacent triangle pairs of a
+    map (within one shape); empty for a per-shape block."""
+    g = block.groups
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+    if not block.per_patch or g < 2:
+        return empty
     # Adjacency by position, not by vertex index: meshes split their vertices at uv and
     # normal seams (and a fitted.xml PLY gives every triangle its own three).
     v = patches.vertices
@@ -155,7 +187,7 @@ def smoothness_matrix(patches: Patches, block: Block) -> sp.csr_matrix:
     faces = merged.reshape(-1)[patches.faces[block.group_tri]]
     pairs, edges = trimesh.graph.face_adjacency(faces=faces, return_edges=True)
     if len(pairs) == 0:
-        return sp.csr_matrix((g, g))
+        return empty
     same = block.group_shape[pairs[:, 0]] == block.group_shape[pairs[:, 1]]
     pairs, edges = pairs[same], edges[same]
     first = np.zeros(merged.max() + 1, dtype=np.int64)
@@ -164,8 +196,4 @@ def smoothness_matrix(patches: Patches, block: Block) -> sp.csr_matrix:
     length = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1)
     c = v[patches.faces[block.group_tri]].mean(axis=1)
     dist = np.linalg.norm(c[pairs[:, 0]] - c[pairs[:, 1]], axis=1)
-    w = length / np.maximum(dist, np.finfo(float).tiny)
-    i, j = pairs[:, 0], pairs[:, 1]
-    off = sp.coo_matrix((-w, (i, j)), shape=(g, g))
-    lap = off + off.T
-    return (lap - sp.diags(np.asarray(lap.sum(axis=1)).ravel())).tocsr()
+    return pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64), length, dist

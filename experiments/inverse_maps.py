@@ -89,7 +89,7 @@ def panel_powers(xml: str, max_edge: float) -> np.ndarray:
     return out
 
 
-def part_panels(out: Path, spp: int, rays: int) -> list[str]:
+def part_panels(out: Path, spp: int, rays: int, extra: list[str]) -> list[str]:
     scene = mi.load_file(str(PANEL_SCENE), optimize=False)
     targets = []
     for k in range(2):
@@ -113,7 +113,7 @@ def part_panels(out: Path, spp: int, rays: int) -> list[str]:
     argv = [EXE, "fit", str(start_xml), "--target", targets[0], "--target", targets[1],
             "--fit", "emission-map:ceiling", "--exposure", "free", "--max-edge", str(MAX_EDGE),
             "--rays", str(rays), "--out", str(fit_dir), "--overwrite", "--quiet",
-            "--no-cache"]  # fmt: skip
+            "--no-cache", *extra]  # fmt: skip
     wall = run(argv)
     report = json.loads((fit_dir / "fit.json").read_text())
     fitted = panel_powers(str(fit_dir / "fitted.xml"), MAX_EDGE)
@@ -276,13 +276,21 @@ def main() -> int:
     ap.add_argument("--spp", type=int, default=256)
     ap.add_argument("--part", choices=("panels", "large", "all"), default="all")
     ap.add_argument("--rays", type=int, default=1024, help="form-factor rays of the panel fit")
+    ap.add_argument(
+        "--final-gather",
+        type=int,
+        default=0,
+        help="the panel fit's camera model: N gather rays per sample (0: plain)",
+    )
+    ap.add_argument("--prior", default="auto", help="the panel fit's map prior")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     set_variant("llvm_ad_rgb")
     lines = ["# Maps as unknowns (issue 15)", ""]
     if args.part in ("panels", "all"):
-        lines += part_panels(out, args.spp, args.rays)
+        extra = ["--final-gather", str(args.final_gather), "--prior", args.prior]
+        lines += part_panels(out, args.spp, args.rays, extra)
     if args.part in ("large", "all"):
         lines += part_large(out, args.spp)
     text = "\n".join(lines)

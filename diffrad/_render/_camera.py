@@ -509,6 +509,13 @@ class Replayed:
         )
 
 
+def split_tint(val: np.ndarray):
+    """(m, 3) per-channel weights -> (their channel mean, the factors per channel)."""
+    mean = val.mean(axis=1)
+    safe = np.where(mean != 0, mean, 1.0)[:, None]
+    return mean, np.where(mean[:, None] != 0, val / safe, 0.0)
+
+
 def replay(
     patches: Patches,
     mi_scene,
@@ -555,12 +562,7 @@ def replay(
     if any(v.ndim == 2 for v in vals):  # a pass with coloured detail: all passes per channel
         vals = [v if v.ndim == 2 else np.repeat(v[:, None], 3, axis=1) for v in vals]
     uniq, val = _reduce_sorted_runs(keys, vals)
-    tint = None
-    if val.ndim == 2:
-        mean = val.mean(axis=1)
-        safe = np.where(mean != 0, mean, 1.0)[:, None]
-        tint = np.where(mean[:, None] != 0, val / safe, 0.0)
-        val = mean
+    val, tint = split_tint(val) if val.ndim == 2 else (val, None)
     return Replayed(
         height=height,
         width=width,

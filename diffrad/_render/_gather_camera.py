@@ -32,7 +32,7 @@ then through the adjoint solve (``diffrad._inverse._mapfit``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import drjit as dr
 import mitsuba as mi
@@ -53,7 +53,7 @@ from .._formfactors._analytic import (
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, ray_rng, transport
 from .._formfactors._tracing import OFFSET_ULPS, _frac, _radical_inverse
 from .._patches._mesh import Patches
-from ._camera import CameraWeights, _reduce_sorted_runs, footprint_origins, replay
+from ._camera import CameraWeights, _reduce_sorted_runs, footprint_origins, replay, split_tint
 from ._passes import sensor_of
 from ._texture import TextureDetail
 
@@ -432,15 +432,9 @@ def gather_camera(
     flat_key = r.pixel * n + group_patch[gid]
     order = np.argsort(flat_key, kind="stable")
     fk, fv = _reduce_sorted_runs([flat_key[order]], [w3[order]])
-    if r.tint is None:
-        f_weight, f_tint = fv[:, 0], None
-    else:
-        f_weight = fv.mean(axis=1)
-        safe = np.where(f_weight != 0, f_weight, 1.0)[:, None]
-        f_tint = np.where(f_weight[:, None] != 0, fv / safe, 0.0)
+    f_weight, f_tint = (fv[:, 0], None) if r.tint is None else split_tint(fv)
     idx = np.arange(n, dtype=np.int64)
-    flat_r = type(r)(**{**r.__dict__, "pixel": fk // n, "slot": fk % n, "weight": f_weight,
-                        "tint": f_tint})  # fmt: skip
+    flat_r = replace(r, pixel=fk // n, slot=fk % n, weight=f_weight, tint=f_tint)
     seconds = time.perf_counter() - t0
     flat = flat_r.weights(patches, n, flat_r.slot, idx, idx.copy(), np.ones(n), seconds)
     return GatherCamera(

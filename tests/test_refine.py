@@ -257,3 +257,29 @@ def test_cli_sampled_refine_reports_rounds_and_samples(tmp_path, cornell_path, c
     assert report["area_lights"] == {"method": "sampled", "samples": 16}
     assert report["patches"] == 840 + 3 * sum(r["split"] for r in ref["rounds"]) > 840
     assert report["timings_s"]["area_lights"] > 0
+
+
+def test_seen_patches_through_a_coloured_mirror(tmp_path):
+    """A gold mirror (a coloured specular chain) shows the wall behind the camera: the wall
+    counts as seen, and the chain's colour is no error here (only the fit's camera weights
+    need grey chains)."""
+    from diffrad._render._camera import seen_patches
+
+    xml = (
+        '<scene version="3.0.0">'
+        '<shape type="rectangle" id="mirror"><bsdf type="conductor"><string name="material" '
+        'value="Au"/></bsdf></shape>'
+        '<shape type="rectangle" id="wall"><bsdf type="diffuse"/><transform name="to_world">'
+        '<scale value="4"/><rotate x="1" angle="180"/><translate z="3"/></transform></shape>'
+        '<sensor type="perspective"><float name="fov" value="30"/><transform name="to_world">'
+        '<lookat origin="0, 0, 2" target="0, 0, 0" up="0, 1, 0"/></transform>'
+        '<film type="hdrfilm"><integer name="width" value="16"/><integer name="height" '
+        'value="16"/></film></sensor></scene>'
+    )
+    path = tmp_path / "gold.xml"
+    path.write_text(xml)
+    scene = diffrad.load_scene(str(path))
+    patches = diffrad.make_patches(scene, max_edge=1.0)
+    seen = seen_patches(patches, scene.mi_scene)
+    wall = patches.shape == patches.shape_ids.index("wall")
+    assert seen[wall].any() and not seen[~wall].any()

@@ -55,7 +55,7 @@ from .._formfactors._specular import DEFAULT_MAX_BOUNCES, check_grey, transport
 from .._formfactors._tracing import TraceScene
 from .._patches._mesh import Patches
 from ._eyepass import eye_rng
-from ._passes import pass_counts, sensor_of
+from ._passes import pass_counts, pass_seed, sensor_of
 from ._shading import environment_radiance
 from ._texture import TextureDetail
 
@@ -240,7 +240,7 @@ def _replay_pass(
     origins times n_patches). It is called once with (sample indices, their group keys,
     the Dr.Jit arrays ``tri``, ``uv``, ``front``, ``patch`` of the whole wavefront) of the
     samples that show a patch: what ``_gather_camera`` gathers from."""
-    trace, faces, nv, detail = tables
+    trace, faces, nv, detail, grey = tables
     sides = trace.sides
     film = sensor.film()
     rfilter = film.rfilter()
@@ -284,10 +284,11 @@ def _replay_pass(
     if trace.specular:
         # -- what EyePassIntegrator.sample sees: its random stream, then the specular chain
         eye = transport(trace, ray, eye_rng(sampler, wavefront), DEFAULT_MAX_BOUNCES)
-        check_grey(trace, eye.bad, "the camera weights of diffrad fit")
+        if grey:  # seen_patches wants the patches reached, not the chains' weights
+            check_grey(trace, eye.bad, "the camera weights of diffrad fit")
         tri, front, patch, uv = eye.tri, eye.front, eye.patch, eye.uv
         shown = patch >= 0
-        throughput = eye.weight.x
+        throughput = eye.weight.x if grey else dr.max(eye.weight)
         sky = eye.throughput * environment_radiance(trace.environments, eye.ray.d, eye.escaped)
     else:
         # -- what RadiosityIntegrator.sample sees
@@ -528,6 +529,7 @@ def replay(
     show_progress: bool = False,
     on_pass=None,
     desc: str = "camera",
+    grey: bool = True,
 ) -> Replayed:
     """Replay the passes of ``diffrad.render`` (``_replay_pass``); ``on_pass(k, count,
     trace)`` returns pass k's ``on_samples`` (flat shading keyed by sample group)."""
@@ -545,6 +547,7 @@ def replay(
         mi.UInt32(patches.faces.astype(np.uint32).ravel()),
         len(patches.vertices),
         TextureDetail(patches),
+        grey,
     )
     passes = pass_counts(spp)
     keys, vals = [], []
@@ -554,7 +557,7 @@ def replay(
     for k, count in enumerate(bar):
         acc = _PixelAccumulator(npix, nslots, None if on_pass is None else patches.n)
         hook = None if on_pass is None else on_pass(k, count, trace)
-        _replay_pass(scene, trace_sensor, count, seed + k, smooth, acc, tables, hook)
+        _replay_pass(scene, trace_sensor, count, pass_seed(seed, k), smooth, acc, tables, hook)
         key, val, sky = acc.finish(count / spp)
         keys.append(key)
         vals.append(val)
@@ -581,9 +584,9 @@ def replay(
 def seen_patches(patches: Patches, mi_scene, *, sensor: int = 0, spp: int = 4) -> np.ndarray:
     """(n,) bool: the patches that some sample of ``spp`` per pixel of the sensor reaches
     (directly or through specular objects): what adaptive refinement refines for a view."""
-    weights = camera_weights(patches, mi_scene, sensor=sensor, spp=spp, smooth=False)
-    used = np.zeros(weights.n_slots, dtype=bool)
-    used[weights.pixel_slot[weights.pixel_weight != 0]] = True
+    # Any chain counts, coloured (brass, gold) or not: only the patches reached matter.
+    r = replay(patches, mi_scene, sensor=sensor, spp=spp, smooth=False, seed=0,
+               nslots=patches.n, grey=False)  # fmt: skip
     seen = np.zeros(patches.n, dtype=bool)
-    seen[weights.slot_patch[used[weights.slot_index] & (weights.slot_weight != 0)]] = True
+    seen[r.slot[r.weight != 0]] = True
     return seen

@@ -17,6 +17,13 @@ def pass_counts(spp: int) -> list[int]:
     return [PASS_SPP] * (spp // PASS_SPP) + ([spp % PASS_SPP] if spp % PASS_SPP else [])
 
 
+def pass_seed(seed: int, k: int) -> int:
+    """Mitsuba's seed of render pass k of a render seeded ``seed``: seeds of different
+    renders' passes never coincide (seed + k would give seeds 0 and 1 three passes in common
+    at 256 spp) for seeds below 2^16 and up to 2^16 passes."""
+    return ((int(seed) << 16) + k) & 0xFFFFFFFF
+
+
 def sensor_of(scene, index: int):
     """Sensor ``index`` of a Mitsuba scene; a sensor object is returned as it is."""
     if isinstance(scene, mi.Sensor):
@@ -45,7 +52,8 @@ def render_passes(
     original = sampler.sample_count()
     try:
         for k, count in enumerate(bar):
-            img = mi.render(scene, sensor=sensor, integrator=integrator, spp=count, seed=seed + k)
+            img = mi.render(scene, sensor=sensor, integrator=integrator, spp=count,
+                            seed=pass_seed(seed, k))  # fmt: skip
             img = np.array(img, dtype=np.float64) * count
             acc = img if acc is None else acc + img
     finally:

@@ -53,7 +53,8 @@ class GatherView:
         sel, sw = _rows(weight)
         scale = sp.diags(sw)
         self.W = PixelMap([scale @ m[sel] for m in gc.weight])
-        self.G = PixelMap(list(gc.gather))
+        self.gc = gc
+        self.G = PixelMap(list(gc.gather))  # its transpose, for the pullback
         self.D, self.emitters = gc.direct, gc.emitters
         self.gp = gc.group_patch
         groups = len(self.gp)
@@ -66,15 +67,8 @@ class GatherView:
         self.target = target.reshape(-1, 3)[sel] * sw[:, None]
         self._refl = None
 
-    def reflected(self, E, B):
-        """(G, 3): G_g [B; E] + H_i(g)."""
-        out = self.G @ np.concatenate([B, E])
-        if self.D is not None:
-            out = out + self.D @ E[self.emitters]
-        return out if self.H is None else out + self.H[self.gp]
-
     def image(self, E, rho, B):
-        self._refl = refl = self.reflected(E, B)
+        self._refl = refl = self.gc.reflected(B, E, self.H)  # (G, 3): G X + D E + H
         return self.W @ (E[self.gp] + rho[self.gp] * refl) + self.bg
 
     def pull(self, r, rho):

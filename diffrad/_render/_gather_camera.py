@@ -4,29 +4,36 @@ The plain view shows a patch's mean B at every point of it (``_camera``: image =
 light changes across a patch (near a lamp, along a shadow), that is the model's error, and a
 fit that matches such images to photographs moves power between unknowns to explain it.
 The final gather (``_eyepass``) instead computes B(x) = E_i + rho_i H(x) at each camera
-sample x of patch i, H(x) gathered from the solution by cosine-weighted rays. This module
-writes that image as a sparse map of the solution, so a fit evaluates it without tracing:
+sample x of patch i. This module writes that image as a sparse map of the solution, so a
+fit evaluates it without tracing:
 
-    image_p = sum_g W_pg L_g + bg_p,    L_g = E_i(g) + rho_i(g) (G_g X + H_i(g)),
+    image_p = sum_g W_pg L_g + bg_p,    L_g = E_i(g) + rho_i(g) (G_g X + D_g E + H_i(g)),
 
 with X = [B; E] (n + n rows). A *group* g is the camera samples of one pixel cell that show
 one patch i(g); W_pg is the summed film-filter weight of its samples on pixel p (the
 replay of ``_camera``, so the samples, filter and specular chains are those of
-``diffrad.render``), and G_g is the mean over its samples of what their gather rays reach:
-(1/N) sum_k w_k [r(y_k) B_j(k) + (e(y_k) - r(y_k)) E_j(k)] for ray k reaching patch j at
-y_k through a specular chain of throughput w_k (r, e: a texture's detail, ``_texture``).
-Rays that leave the scene take nothing: H holds the sky and the non-area lights.
+``diffrad.render``; summed over a patch's groups W is the plain view's P again).
 
-Decoupling the filter weight from the gather within a group (one G_g for all the samples of
-a cell, not one per sample) is the only approximation beside Monte Carlo: it is exact for a
-box filter, whose samples all land on their own pixel, and otherwise second order in how
-much H changes across a pixel cell. Gather rays take emitters by BSDF sampling (no
-next-event estimation: its light choice by power would depend on the emission a fit is
-solving for), unbiased and cheap for large lights, noisier for small ones.
+- D_g E is the emitters' light at the group's point in closed form: for each triangle of an
+  emitter (a patch that emits, or whose emission a fit solves for), Lambert's contour
+  integral (``_formfactors._analytic``) over the part in front of the point's horizon,
+  times the unblocked fraction of shadow rays to it. No Monte-Carlo noise where nothing
+  occludes, and no light choice by power (which would depend on the emission being fitted).
+- G_g X is the mean over the group's samples of N cosine gather rays each, taking the
+  reflected part of what a ray reaches: w_k r(y_k) (B_j - E_j) for patch j reached at y_k
+  through a specular chain of throughput w_k (r, e: a texture's detail, ``_texture``), and
+  w_k e(y_k) E_j where the chain has bounces (light through mirrors and glass, which shadow
+  rays cannot follow). Rays that leave the scene take nothing: H holds the sky and the
+  non-area lights. Where the dense D would be too large (pixels x emitters >
+  DIRECT_MAX_ENTRIES), the rays take all of B instead (D = None), unbiased but noisier.
+
+The light is evaluated once per group, at its samples' mean point, not per sample: exact
+where it is linear across a pixel's footprint, second order in the footprint otherwise (a
+footprint stretched along a grazing surface shows it; ``tests/test_gather_camera.py``).
 
 Given E, rho and B the image is linear in each; a fit's gradient is W^T r pulled back to
-E (directly and through G to E's columns), to rho (times G X + H) and to B (through G),
-then through the adjoint solve (``diffrad._inverse._mapfit``).
+E (directly, through D and through G's E columns), to rho (times G X + D E + H) and to B
+(through G), then through the adjoint solve (``diffrad._inverse._views``).
 """
 
 from __future__ import annotations

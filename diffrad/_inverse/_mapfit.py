@@ -3,7 +3,9 @@ per target, matrix-free.
 
 The model image of target k is s_k (P_k B + bg_k), with B the solution of
 (I - diag(rho) F) B = E + rho H (``diffrad._render._camera``: P, bg; ``_unknowns``: which
-patches E and rho come from), s_k the target's exposure (1 unless fitted). The objective is
+patches E and rho come from), s_k the target's exposure (1 unless fitted); with gather
+cameras, P_k B is the gathered view's W L (``_views``, ``diffrad._render._gather_camera``),
+whose pullback adds direct parts to df/dE and df/drho. The objective is
 
     f(x) = 1/2 sum_k ||sqrt(w_k) (s_k (P_k B + bg_k) - t_k)||^2 / sum_k ||sqrt(w_k) t_k||^2
            + lambda * sum_(map blocks) R(x)
@@ -434,7 +436,9 @@ class _Model:
         median diagonal equals the data Hessian's (curvatures balance on the median unknown;
         many unknowns are seen by few pixels, so balance there smooths too little to start
         from); for sparse maps, the smallest weight at which all-zero maps are optimal,
-        max_i (-df/dz_i) / a_i (the lasso's lambda_max); the larger where both are fitted."""
+        max_i (-df/dz_i) / a_i (the lasso's lambda_max); for total variation, the weight at
+        which its subgradient (at most sum_j l_ij per unknown) can cancel every unknown's data
+        gradient; the largest where several are fitted."""
         kinds = np.concatenate(
             [np.full(3 * b.groups, kind) for b, kind in zip(self.blocks, self.kinds, strict=True)]
             + [np.full(int(self.exposure_free.sum()), "none")]

@@ -37,10 +37,9 @@ from .._core._progress import progress
 from .._patches._mesh import Patches
 from ._raytrace import CHUNK_RAYS
 from ._specular import (
-    COATING_BOUNCES,
     DEFAULT_MAX_BOUNCES,
     check_max_bounces,
-    coating_rays,
+    coating_chain,
     ray_rng,
     transport,
 )
@@ -96,24 +95,10 @@ def _through_specular(tracer: Tracer, environments, ray, stream, seed: int, max_
     total = _sky(environments, out, out.throughput, out.escaped & (out.bounces > 0))
     if tracer.glossy:
         dr.eval(tuple(out), total)  # one kernel for the loop's outputs (each read reruns it)
-        lanes = None  # the full-width lane of each compacted one (None: not yet compacted)
-        throughput, active = out.throughput, out.patch >= 0
-        for _ in range(COATING_BOUNCES):
-            ray2, w, active, rng = coating_rays(tracer, out, active)
-            throughput = throughput * w
-            dr.eval(ray2, active, rng, throughput)
-            # Only the reflected rays go on, compacted (as in ``mirror_world_hits``): a masked
-            # loop over every lane costs about as much as one over all of them.
-            sub = dr.compress(active)
-            if dr.width(sub) == 0:
-                break
-            ray2, rng, throughput = (dr.gather(type(x), x, sub) for x in (ray2, rng, throughput))
-            lanes = sub if lanes is None else dr.gather(mi.UInt32, lanes, sub)
-            out = transport(tracer, ray2, rng, max_bounces)
-            throughput = throughput * out.throughput
-            dr.scatter_add(total, _sky(environments, out, throughput, out.escaped), lanes)
-            active = out.patch >= 0
-            dr.eval(tuple(out), throughput, active, lanes, total)
+        for lanes, after, throughput in coating_chain(tracer, out, out.throughput, max_bounces):
+            sky = _sky(environments, after, throughput * after.throughput, after.escaped)
+            dr.scatter_add(total, sky, lanes)
+            dr.eval(total)
     return math.pi * total
 
 

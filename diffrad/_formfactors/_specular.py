@@ -100,30 +100,15 @@ def mirror_world_hits(
     coloured = bool(coloured_objects(tracer, out.bad))
     if coatings and tracer.glossy:
         n = dr.width(out.patch)
-        lanes = None  # the full-width lane of each compacted one (None: not yet compacted)
-        throughput, active = mi.Color3f(out.weight), out.patch >= 0
-        for _ in range(COATING_BOUNCES):
-            ray2, w, active, rng = coating_rays(tracer, out, active)
-            throughput = throughput * w
-            # Evaluated once: compress and the gathers would each rerun the BSDF.
-            dr.eval(ray2, active, rng, throughput)
-            # Only the reflected rays go on (a third of them, then fewer), compacted: a masked
-            # loop over every lane costs about as much as one over all of them.
-            sub = dr.compress(active)
-            if dr.width(sub) == 0:
-                break
-            ray2, rng, throughput = (dr.gather(type(x), x, sub) for x in (ray2, rng, throughput))
-            lanes = sub if lanes is None else dr.gather(mi.UInt32, lanes, sub)
-            out = transport(tracer, ray2, rng, max_bounces)
-            weight = dr.select(out.patch >= 0, throughput * out.weight, 0.0)
-            throughput = throughput * out.throughput
-            active = out.patch >= 0
+        for lanes, after, throughput in coating_chain(tracer, out, mi.Color3f(out.weight),
+                                                      max_bounces):  # fmt: skip
+            weight = dr.select(after.patch >= 0, throughput * after.weight, 0.0)
             patch = dr.full(mi.Int32, -1, n)
-            dr.scatter(patch, out.patch, lanes)
+            dr.scatter(patch, after.patch, lanes)
             full = dr.zeros(mi.Color3f, n)
             dr.scatter(full, weight, lanes)
-            dr.eval(tuple(out), throughput, active, lanes, patch, full)
-            coloured |= bool(coloured_objects(tracer, out.bad))
+            dr.eval(patch, full)
+            coloured |= bool(coloured_objects(tracer, after.bad))
             records.append((patch, full))
     if not coloured:  # coatings may tint (a plastic's specular_reflectance)
         coloured = any(bool(dr.any(_tinted(w))) for _, w in records[1:])
@@ -146,6 +131,32 @@ def _tinted(w):
 # albedo (a plastic's 5-10%), so a third would add under 1% of a percent.
 COATING_BOUNCES = 2
 _NON_DIFFUSE = int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.Diffuse)
+
+
+def coating_chain(tracer, out, throughput, max_bounces: int):
+    """Follow reflections off split BSDFs' coatings from the hits ``out``, up to
+    COATING_BOUNCES times: per bounce yields (lanes, the transport of the reflected rays,
+    their throughput up to it), ``lanes`` the full-width lane of each (compacted) ray.
+
+    Only the reflected rays go on (a third of them, then fewer), compacted: a masked loop
+    over every lane costs about as much as one over all of them."""
+    lanes = None  # None: not yet compacted
+    active = out.patch >= 0
+    for _ in range(COATING_BOUNCES):
+        ray, w, active, rng = coating_rays(tracer, out, active)
+        throughput = throughput * w
+        dr.eval(ray, active, rng, throughput)  # once: compress and gathers would rerun the BSDF
+        sub = dr.compress(active)
+        if dr.width(sub) == 0:
+            return
+        ray, rng, throughput = (dr.gather(type(x), x, sub) for x in (ray, rng, throughput))
+        lanes = sub if lanes is None else dr.gather(mi.UInt32, lanes, sub)
+        out = transport(tracer, ray, rng, max_bounces)
+        dr.eval(tuple(out), lanes)  # a NamedTuple is no PyTree to dr.eval: its fields
+        yield lanes, out, throughput
+        throughput = throughput * out.throughput
+        active = out.patch >= 0
+        dr.eval(throughput, active)
 
 
 def coating_rays(scene, out, active):

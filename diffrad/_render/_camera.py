@@ -465,7 +465,7 @@ def camera_weights(
     nslots, s_idx, s_patch, s_w = _slot_matrix(patches, smooth)
     r = replay(patches, mi_scene, sensor=sensor, spp=spp, smooth=smooth, seed=seed,
                nslots=nslots, show_progress=show_progress)  # fmt: skip
-    return r.weights(patches, nslots, r.slot, s_idx, s_patch, s_w, time.perf_counter() - t0)
+    return r.weights(patches, nslots, s_idx, s_patch, s_w, time.perf_counter() - t0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -485,7 +485,7 @@ class Replayed:
     tint: np.ndarray | None  # (nnz, 3) or None
     background: np.ndarray | None  # (H, W, 3) or None
 
-    def weights(self, patches, nslots, slot, s_idx, s_patch, s_w, seconds) -> CameraWeights:
+    def weights(self, patches, nslots, s_idx, s_patch, s_w, seconds) -> CameraWeights:
         npix = self.height * self.width
         indptr = np.zeros(npix + 1, dtype=np.int64)
         np.cumsum(np.bincount(self.pixel, minlength=npix), out=indptr[1:])
@@ -495,7 +495,7 @@ class Replayed:
             n_patches=patches.n,
             n_slots=nslots,
             pixel_indptr=indptr,
-            pixel_slot=slot,
+            pixel_slot=self.slot,
             pixel_weight=self.weight,
             slot_index=s_idx,
             slot_patch=s_patch,

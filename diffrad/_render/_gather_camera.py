@@ -48,12 +48,12 @@ import scipy.sparse as sp
 
 from .._core._errors import DiffradError
 from .._formfactors._analytic import (
-    PolygonSampler,
     _lambert_jit,
     clip_triangles,
     hammersley,
-    pair_hash,
+    pair_visibility,
     plane_tolerance,
+    point_polygon,
     polygon_edges,
     shadow_rays_between,
 )
@@ -139,13 +139,6 @@ def _apply(mats, X):
     return np.stack([m @ X[:, c] for c, m in enumerate(mats)], axis=1)
 
 
-def _per_channel(rows, cols, vals, shape):
-    """One CSR matrix if every entry is grey, else one per channel (duplicates summed)."""
-    grey = np.array_equal(vals[:, 0], vals[:, 1]) and np.array_equal(vals[:, 0], vals[:, 2])
-    chans = [vals[:, 0]] if grey else [vals[:, c] for c in range(3)]
-    return tuple(sp.csr_matrix((v, (rows, cols)), shape=shape) for v in chans)
-
-
 class _Gathers:
     """Collects, pass by pass, the gather entries (group key, column of X, RGB weight) and
     the samples per group key."""
@@ -161,7 +154,7 @@ class _Gathers:
         self.tri_normal = mi.Vector3f(*cross.T.astype(np.float32))
         self.detail = TextureDetail(patches)
         self.emitter = np.zeros(patches.n, dtype=bool)  # set by gather_camera
-        self.direct = False  # the emitters' light comes from ``direct_light`` (not the rays)
+        self.direct = False  # the emitters' light comes from ``_direct_table``, not the rays
         self.trace = None
         self.entries: list[tuple] = []  # per pass: (group key, column of X, [R, G, B])
         self.points: list[tuple] = []  # per pass: (group key, point, normal) per sample
@@ -238,42 +231,10 @@ def _vec3(cls, a: np.ndarray):
     return cls(*(mi.Float64(np.ascontiguousarray(a[:, c])) for c in range(3)))
 
 
-def _lambert(x, n, poly, count) -> np.ndarray:
-    """F_{dx -> polygon} (P,) by Lambert's formula in Dr.Jit float64 (``_analytic``)."""
-    start, end, valid = polygon_edges(poly, count)
-    to = [_vec3(mi.Point3d, a[:, k]) for a in (start, end) for k in range(4)]
-    ok = [mi.Bool(np.ascontiguousarray(valid[:, k])) for k in range(4)]
-    F = _lambert_jit(_vec3(mi.Point3d, x), _vec3(mi.Vector3d, n), to[:4], to[4:], ok)
-    return np.asarray(F.numpy(), dtype=np.float64)
-
-
-def _unblocked(trace, x, n, poly, e_normal, i, j, rays: int) -> np.ndarray:
-    """Fraction (P,) of ``rays`` shadow rays from x (normal n) to stratified points of each
-    polygon that nothing blocks (Hammersley points rotated by a hash of the pair (i, j))."""
-    m = len(x)
-    ux, uy = hammersley(rays).T
-    idx = dr.arange(mi.UInt32, m * rays)
-    which, k = idx // rays, idx % rays
-    shift = pair_hash(i, j, 2)
-    u = [dr.gather(mi.Float64, mi.Float64(base), k)
-         + dr.gather(mi.Float64, mi.Float64(np.ascontiguousarray(shift[:, c])), which)
-         for c, base in enumerate((ux, uy))]  # fmt: skip
-    u = [v - dr.floor(v) for v in u]
-    y = PolygonSampler(poly, trace.origin)(which, u[0], u[1])
-    xo = dr.gather(
-        mi.Point3d,
-        mi.Point3d(*(mi.Float64(np.ascontiguousarray(c)) for c in (x - trace.origin).T)),
-        which,
-    )
-    nx = dr.gather(
-        mi.Vector3d, mi.Vector3d(*(mi.Float64(np.ascontiguousarray(c)) for c in n.T)), which
-    )
-    ny = dr.gather(
-        mi.Vector3d, mi.Vector3d(*(mi.Float64(np.ascontiguousarray(c)) for c in e_normal.T)), which
-    )
-    blocked = trace.scene.ray_test(shadow_rays_between(xo, nx, y, ny), True)
-    free = dr.block_sum(dr.select(blocked, 0, 1), rays)
-    return np.asarray(free, dtype=np.float64) / rays
+def _lookup(gkeys: np.ndarray, keys: np.ndarray):
+    """(row in the sorted ``gkeys`` of each key, whether it is there)."""
+    pos = np.searchsorted(gkeys, keys)
+    return pos, (pos < len(gkeys)) & (gkeys[np.minimum(pos, len(gkeys) - 1)] == keys)
 
 
 def _direct_table(trace, patches: Patches, point, normal, emit, *, shadow_rays: int, seed: int):
@@ -339,9 +300,13 @@ def _direct_table(trace, patches: Patches, point, normal, emit, *, shadow_rays: 
         poly, count, _ = clip_triangles(corners[t], n, x, eps)
         ok = count >= 3
         g, t, x, n, poly, count = g[ok], t[ok], x[ok], n[ok], poly[ok], count[ok]
-        F = _lambert(x, n, poly, count)
-        if shadow_rays:
-            F = F * _unblocked(trace, x, n, poly, e_normal[t], g + seed * G, t, shadow_rays)
+        start_e, end_e, valid = polygon_edges(poly, count)
+        F = point_polygon(x.T, n.T, start_e.transpose(1, 2, 0), end_e.transpose(1, 2, 0),
+                          valid.T)  # fmt: skip
+        if shadow_rays:  # from the point (a polygon of one point) to the clipped part
+            here = np.repeat(x[:, None], 4, axis=1)
+            F = F * pair_visibility(trace, g + seed * G, t, here, n, poly, e_normal[t],
+                                    shadow_rays)  # fmt: skip
         np.add.at(D, (g, column[t]), F)
     return D, emitters
 
@@ -367,7 +332,8 @@ def gather_camera(
         raise DiffradError(f"--final-gather {rays}: must be a positive integer")
     t0 = time.perf_counter()
     n = patches.n
-    origins = footprint_origins(sensor_of(mi_scene, sensor))
+    cam = sensor_of(mi_scene, sensor)
+    origins = footprint_origins(cam)
     nslots = origins * n
     if nslots * 2 * n >= 2**62:  # group keys times the columns of X must fit an int64
         raise DiffradError(
@@ -381,7 +347,7 @@ def gather_camera(
     gathers.emitter = emit
     # The emitters' light in closed form where the dense (group x emitter) table D is
     # small enough: groups are about the pixels, so the film size decides it up front.
-    width, height = (int(c) for c in sensor_of(mi_scene, sensor).film().crop_size())
+    width, height = (int(c) for c in cam.film().crop_size())
     n_emit = int(np.count_nonzero(emit))
     gathers.direct = 0 < n_emit and width * height * n_emit <= DIRECT_MAX_ENTRIES
     r = replay(patches, mi_scene, sensor=sensor, spp=spp, smooth=False, seed=seed,
@@ -395,21 +361,22 @@ def gather_camera(
     group_patch = gkeys % n
     samples = np.zeros(G, dtype=np.int64)
     for keys, counts in gathers.counts:
-        pos = np.searchsorted(gkeys, keys)
-        hit = (pos < G) & (gkeys[np.minimum(pos, G - 1)] == keys)
+        pos, hit = _lookup(gkeys, keys)
         np.add.at(samples, pos[hit], counts[hit])
 
+    # (m,) weights, or (m, 3) per channel where a coloured texture tints them
     weight = r.weight if r.tint is None else r.weight[:, None] * r.tint
-    w3 = np.repeat(weight[:, None], 3, axis=1) if weight.ndim == 1 else weight
-    W = _per_channel(r.pixel, gid, w3, (r.height * r.width, G))
+    W = tuple(
+        sp.csr_matrix((w, (r.pixel, gid)), shape=(r.height * r.width, G))
+        for w in ([weight] if weight.ndim == 1 else weight.T)
+    )
 
     gk = np.concatenate([e[0] for e in gathers.entries] or [np.zeros(0, np.int64)])
     col = np.concatenate([e[1] for e in gathers.entries] or [np.zeros(0, np.int64)])
     chans = [np.concatenate([e[2][c] for e in gathers.entries] or [np.zeros(0, np.float32)])
              for c in range(3)]  # fmt: skip
     del gathers.entries
-    pos = np.searchsorted(gkeys, gk)
-    hit = (pos < G) & (gkeys[np.minimum(pos, G - 1)] == gk)
+    pos, hit = _lookup(gkeys, gk)
     rows, col = pos[hit], col[hit]
     grey = np.array_equal(chans[0], chans[1]) and np.array_equal(chans[0], chans[2])
     mean = sp.diags(1.0 / np.maximum(samples, 1))  # the mean over each group's samples
@@ -423,8 +390,7 @@ def gather_camera(
     point = np.zeros((G, 3))
     normal = np.zeros((G, 3))
     for keys, x, nrm in gathers.points:
-        pos = np.searchsorted(gkeys, keys)
-        hit = (pos < G) & (gkeys[np.minimum(pos, G - 1)] == keys)
+        pos, hit = _lookup(gkeys, keys)
         np.add.at(point, pos[hit], x[hit])
         np.add.at(normal, pos[hit], nrm[hit])
     del gathers.points
@@ -438,12 +404,12 @@ def gather_camera(
     # The plain view of the same samples: W summed over each patch's groups.
     flat_key = r.pixel * n + group_patch[gid]
     order = np.argsort(flat_key, kind="stable")
-    fk, fv = _reduce_sorted_runs([flat_key[order]], [w3[order]])
-    f_weight, f_tint = (fv[:, 0], None) if r.tint is None else split_tint(fv)
+    fk, fv = _reduce_sorted_runs([flat_key[order]], [weight[order]])
+    f_weight, f_tint = (fv, None) if r.tint is None else split_tint(fv)
     idx = np.arange(n, dtype=np.int64)
     flat_r = replace(r, pixel=fk // n, slot=fk % n, weight=f_weight, tint=f_tint)
     seconds = time.perf_counter() - t0
-    flat = flat_r.weights(patches, n, flat_r.slot, idx, idx.copy(), np.ones(n), seconds)
+    flat = flat_r.weights(patches, n, idx, idx.copy(), np.ones(n), seconds)
     return GatherCamera(
         flat=flat,
         n_patches=n,

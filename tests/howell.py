@@ -138,3 +138,10 @@ def small_cornell_xml(src: str, size: int = 32, spp: int = 4) -> str:
     xml = xml.replace('name="width" value="256"', f'name="width" value="{size}"')
     xml = xml.replace('name="height" value="256"', f'name="height" value="{size}"')
     return xml.replace('name="sample_count" value="64"', f'name="sample_count" value="{spp}"')
+
+
+def light_and_red_wall(patches):
+    """The Cornell box's true light emission (front side) and red-wall reflectance (RGB)."""
+    light = patches.shape == patches.shape_ids.index("light")
+    red = patches.shape == patches.shape_ids.index("red-wall")
+    return patches.emission[light & (patches.patch_side > 0)][0], patches.reflectance[red][0]

@@ -13,6 +13,7 @@ import json
 import math
 import re
 
+import howell
 import numpy as np
 import pytest
 
@@ -76,10 +77,7 @@ def problem(small) -> FitProblem:
 
 @pytest.fixture(scope="module")
 def truth(problem):
-    p = problem.patches
-    light = p.shape == p.shape_ids.index("light")
-    red = p.shape == p.shape_ids.index("red-wall")
-    return p.emission[light & (p.patch_side > 0)][0], p.reflectance[red][0]
+    return howell.light_and_red_wall(problem.patches)
 
 
 def _exact_radiosity(problem):

@@ -14,6 +14,7 @@ import pytest
 from scipy.ndimage import binary_erosion
 
 import diffrad
+from diffrad._formfactors._compute import compute_form_factors
 from diffrad._formfactors._tracing import TraceScene
 from diffrad._patches._mesh import make_patches
 from diffrad._render._camera import camera_weights
@@ -141,14 +142,8 @@ def test_gathered_image_of_a_lamp_over_a_floor_matches_the_path_tracer(tmp_path)
     patches = make_patches(scene, max_edge=0.4)
     gc = gather_camera(patches, scene.mi_scene, rays=2)
     cw = camera_weights(patches, scene.mi_scene, smooth=True)
-    op_patches = patches
-    from diffrad._formfactors._compute import compute_form_factors
-    from diffrad._solvers._operator import RadiosityOperator
-
-    ff = compute_form_factors(op_patches, rays=4096, seed=0)
-    op = RadiosityOperator(ff)
-    B, _ = op.solve(op.vector(patches.source), op.vector(patches.reflectance), tol=1e-12)
-    B = op.to_numpy(B)
+    ff = compute_form_factors(patches, rays=4096, seed=0)
+    B = diffrad.solve(patches, ff, method="direct").radiosity
     model = gc.image(patches.emission, patches.reflectance, B, patches.irradiance)
     plain = cw.image(B)
     mi_scene = mi.load_file(str(tmp_path / "scene.xml"), optimize=False)

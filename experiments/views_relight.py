@@ -122,7 +122,7 @@ def main() -> None:
     # new emitter strengths is a weighted sum of images: no solve, no render.
     basis, t_basis = _seconds(
         diffrad.light_basis, patches, ff,
-        render=lambda b: diffrad.render(patches, b, scene.mi_scene, show_progress=False),
+        render=lambda case, b: diffrad.render(case, b, scene.mi_scene, show_progress=False),
     )  # fmt: skip
     (b_new, img_new), t_basis_relight = _seconds(basis.combine, {"light": (0.5, 1.0, 3.0)})
     check = relight()

@@ -197,7 +197,7 @@ def test_eye_pass_equals_the_direct_view_without_specular_objects(cornell_path):
     sensor = trace.scene.sensors()[0]
     for smooth in (True, False):
         eye = eye_pass_integrator(trace, patches, b, smooth=smooth)
-        direct = radiosity_integrator(patches, b, smooth=smooth)
+        direct = radiosity_integrator(patches, b, trace.scene, smooth=smooth)
         a = render_passes(trace.scene, eye, sensor, 4, desc="", show_progress=False)
         c = render_passes(trace.scene, direct, sensor, 4, desc="", show_progress=False)
         # Same camera samples, same first hits, same interpolation: equal to float32 rounding.

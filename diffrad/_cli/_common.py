@@ -258,6 +258,14 @@ def add_eye_pass_options(p, gather_default: str) -> None:
         "object is rough or glossy and there is no final gather, except for coatings in a "
         "scene lit by the sky alone",
     )
+    p.add_argument(
+        "--direct",
+        choices=("pixel", "patch"),
+        default="pixel",
+        help="the direct light of point, spot, directional and environment emitters: drawn "
+        "at each pixel by shadow rays (pixel, default: sharp shadows and sunlit spots; "
+        "diffrad's eye pass only) or shown per patch as the solve found it (patch)",
+    )
 
 
 def confirm_overwrite(paths: list[str], overwrite: bool) -> None:

@@ -150,7 +150,7 @@ def run(args) -> int:
     t = time.perf_counter()
     image = render(patches, radiosity, source, sensor=args.sensor, spp=args.spp,
                    smooth=not args.flat, seed=args.seed, final_gather=args.final_gather,
-                   max_bounces=args.max_bounces, eye_pass=args.eye_pass,
+                   max_bounces=args.max_bounces, eye_pass=args.eye_pass, direct=args.direct,
                    show_progress=not args.quiet)  # fmt: skip
     seconds = time.perf_counter() - t
     write_image(args.out, png, image)

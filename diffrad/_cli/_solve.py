@@ -222,7 +222,7 @@ def run(args) -> int:
     # How every image of this run is rendered (frames and the final one alike).
     view = {"sensor": args.sensor, "spp": args.spp, "smooth": not args.flat, "seed": args.seed,
             "final_gather": args.final_gather, "max_bounces": args.max_bounces,
-            "eye_pass": args.eye_pass}  # fmt: skip
+            "eye_pass": args.eye_pass, "direct": args.direct}  # fmt: skip
 
     def write_frame(name: str, radiosity) -> None:
         img = render(patches, radiosity, scene.mi_scene, **view, show_progress=False)
@@ -377,7 +377,7 @@ def run(args) -> int:
     report["quality"] = args.quality  # render's default final gather follows it
     if not args.no_render:
         report["render"] = {k: view[k] for k in ("spp", "smooth", "final_gather", "eye_pass",
-                                                 "max_bounces")}  # fmt: skip
+                                                 "direct", "max_bounces")}  # fmt: skip
     with open(files["report"], "w") as fh:
         json.dump(report, fh, indent=2)
     if args.json:

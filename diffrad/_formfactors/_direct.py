@@ -60,22 +60,30 @@ def _emitter_samples(patch, k, samples: int, seed_v, salt: int):
     return mi.Point2f(x, y)
 
 
-def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v):
-    """Sum over emitters of L cos / pdf at the ray origins (normals ``n``), shadow-tested
-    (Color3f)."""
-    it = dr.zeros(mi.Interaction3f, dr.width(patch))
-    it.p = ray.o + mi.Vector3f(*(float(c) for c in tracer.origin))  # the emitters' world frame
+def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True):
+    """Sum over emitters of L cos / pdf at the points ``o`` (normals ``n``), each tested by a
+    shadow ray through ``scene`` (Color3f): ``u[index]`` is the 2D sample of emitter
+    ``index``, and ``o + shift`` the points in the emitters' world frame."""
+    it = dr.zeros(mi.Interaction3f, dr.width(o))
+    it.p = o + mi.Vector3f(*(float(c) for c in shift))
     it.n = n
     total = mi.Color3f(0.0)
     for index, emitter in enumerate(lights):
-        u = _emitter_samples(patch, k, samples, seed_v, 0x9E37 * (index + 1))
-        ds, weight = emitter.sample_direction(it, u)
+        ds, weight = emitter.sample_direction(it, u[index], active)
         cos = dr.dot(ds.d, n)
-        lit = (cos > 0) & (dr.max(weight) > 0)
+        lit = active & (cos > 0) & (dr.max(weight) > 0)
         maxt = dr.select(dr.isfinite(ds.dist), ds.dist * (1.0 - _SHADOW_EPSILON), dr.inf)
-        blocked = tracer.scene.ray_test(mi.Ray3f(ray.o, ds.d, maxt), lit)
+        blocked = scene.ray_test(mi.Ray3f(o, ds.d, maxt), lit)
         total += dr.select(lit & ~blocked, weight * cos, 0.0)
     return total
+
+
+def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v):
+    """Sum over emitters of L cos / pdf at the ray origins (normals ``n``), shadow-tested
+    (Color3f)."""
+    u = [_emitter_samples(patch, k, samples, seed_v, 0x9E37 * (index + 1))
+         for index in range(len(lights))]  # fmt: skip
+    return emitter_light(tracer.scene, lights, ray.o, n, u, tracer.origin)
 
 
 def _sky(environments, out, throughput, escaped):
@@ -112,6 +120,12 @@ def direct_irradiance(
 ) -> np.ndarray:
     """(n, 3) irradiance H (W/m^2) of every patch from ``patches.lights`` (module docstring):
     ``samples`` points per patch, one shadow ray per emitter each."""
+    return _traced(patches, samples=samples, seed=seed, max_bounces=max_bounces,
+                   show_progress=show_progress)[0]  # fmt: skip
+
+
+def _traced(patches: Patches, *, samples, seed, max_bounces, show_progress):
+    """(H, the part of H the shadow rays found), both (n, 3)."""
     if not (isinstance(samples, int) and not isinstance(samples, bool) and samples > 0):
         raise DiffradError(f"--light-samples {samples}: must be a positive integer")
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
@@ -119,13 +133,14 @@ def direct_irradiance(
     check_max_bounces(max_bounces)
     n = patches.n
     if not patches.lights:
-        return np.zeros((n, 3))
+        return np.zeros((n, 3)), np.zeros((n, 3))
     tracer = Tracer(patches)
     environments = patches.environments
     caustic = bool(patches.specular or patches.glossy) and bool(environments)
     per_chunk = max(1, CHUNK_RAYS // samples)
     seed_v = dr.opaque(mi.UInt32, seed)
     out = np.zeros((n, 3))
+    shadow = np.zeros((n, 3))
     starts = range(0, n, per_chunk)
     for first in progress(starts, desc="direct light", unit="chunk", disable=not show_progress):
         count = min(per_chunk, n - first)
@@ -136,17 +151,23 @@ def direct_irradiance(
         patch = dr.opaque(mi.UInt32, first) + idx // samples
         k = idx % samples
         h = _direct(tracer, patches.lights, ray, normal, patch, k, samples, seed_v)
+        values = np.array(h, dtype=np.float64).reshape(3, count, samples)
+        shadow[first : first + count] = values.mean(axis=2).T
         if caustic:
             stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
-            h += _through_specular(tracer, environments, ray, stream, seed, max_bounces)
-        values = np.array(h, dtype=np.float64).reshape(3, count, samples)
-        out[first : first + count] = values.mean(axis=2).T
-    return out
+            h = _through_specular(tracer, environments, ray, stream, seed, max_bounces)
+            values = np.array(h, dtype=np.float64).reshape(3, count, samples)
+            out[first : first + count] = values.mean(axis=2).T
+    return out + shadow, shadow
 
 
 def compute_direct_light(patches: Patches, **options) -> Patches:
     """``patches`` with ``irradiance`` traced from their non-area emitters (``direct_irradiance``
-    options); unchanged when the scene has none."""
+    options), and its shadow-ray part ``shadow_irradiance`` (what the eye pass redraws at each
+    pixel); unchanged when the scene has none."""
     if not patches.lights:
         return patches
-    return dataclasses.replace(patches, irradiance=direct_irradiance(patches, **options))
+    options = {"samples": DEFAULT_LIGHT_SAMPLES, "seed": 0, "max_bounces": DEFAULT_MAX_BOUNCES,
+               "show_progress": True, **options}  # fmt: skip
+    total, shadow = _traced(patches, **options)
+    return dataclasses.replace(patches, irradiance=total, shadow_irradiance=shadow)

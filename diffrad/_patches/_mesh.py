@@ -82,6 +82,9 @@ class Patches:
     # the patches as direct irradiance, traced by shadow rays before the solve.
     lights: tuple = ()
     irradiance: np.ndarray | None = None  # (n, 3) W/m^2 from ``lights``, once traced
+    # (n, 3) the part of ``irradiance`` that shadow rays to ``lights`` found, which the eye
+    # pass draws anew at each pixel (``_render._pixel_direct``).
+    shadow_irradiance: np.ndarray | None = None
     # Shapes whose BSDF was split: (shape index, BSDF). Their diffuse lobe is the patches'
     # reflectance; the eye pass traces the rest (coating, gloss) with Mitsuba's path tracer.
     glossy: tuple = ()
@@ -454,6 +457,7 @@ def merge_patches(patches: Patches, target: float) -> Patches:
         reflectance=np.minimum(mean(patches.reflectance), 1.0),
         emission=mean(patches.emission),
         irradiance=mean(patches.irradiance),
+        shadow_irradiance=mean(patches.shadow_irradiance),
         texture_mean=mean(patches.texture_mean),
         radiance_mean=mean(patches.radiance_mean),
         patch_tris=members.astype(np.int64),

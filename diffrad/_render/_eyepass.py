@@ -62,6 +62,7 @@ from .._formfactors._tracing import (
 )
 from .._patches._mesh import Patches
 from ._gloss import TABLE, diffuse_shape, directional_radiance, non_diffuse
+from ._pixel_direct import PixelDirect, has_pixel_direct, shown_radiosity
 from ._shading import PatchShading, environment_radiance, vertex_radiosity
 from ._texture import TextureDetail, detail_radiance
 
@@ -223,8 +224,11 @@ def eye_pass_integrator(
     smooth: bool = True,
     final_gather: int = 0,
     max_bounces: int = DEFAULT_MAX_BOUNCES,
+    direct: str = "pixel",
 ):
-    """A Mitsuba integrator for the eye pass over ``trace`` (built in the sensor's frame)."""
+    """A Mitsuba integrator for the eye pass over ``trace`` (built in the sensor's frame);
+    ``direct="pixel"`` draws the emitters' direct light at each patch it shows
+    (``_pixel_direct``)."""
     if not (isinstance(final_gather, int) and not isinstance(final_gather, bool)):
         raise DiffradError(f"--final-gather {final_gather}: must be a non-negative integer")
     if final_gather < 0:
@@ -234,7 +238,7 @@ def eye_pass_integrator(
         _INTEGRATORS[variant] = _define_integrator()
     return _INTEGRATORS[variant](
         trace, patches, radiosity, smooth=smooth, final_gather=final_gather,
-        max_bounces=max_bounces,
+        max_bounces=max_bounces, direct=direct,
     )  # fmt: skip
 
 
@@ -251,12 +255,18 @@ def _color(a: np.ndarray):
 
 def _define_integrator() -> type:
     class EyePassIntegrator(mi.SamplingIntegrator):
-        def __init__(self, trace, patches, radiosity, *, smooth, final_gather, max_bounces):
+        def __init__(self, trace, patches, radiosity, *, smooth, final_gather, max_bounces,
+                     direct):  # fmt: skip
             super().__init__(mi.Properties())
             self.trace = trace
             self.gather = final_gather
             self.max_bounces = max_bounces
-            self.shading = PatchShading(patches, radiosity, smooth=smooth)
+            shown = shown_radiosity(patches, radiosity, direct)
+            self.shading = PatchShading(patches, shown, smooth=smooth)
+            self.direct_light = None  # the emitters' light per pixel (``_pixel_direct``)
+            if direct == "pixel" and has_pixel_direct(patches):
+                self.direct_light = PixelDirect(patches, trace.scene, self.shading.detail,
+                                                trace.origin)  # fmt: skip
             self.faces = self.shading.faces
             self.environments = patches.environments
             radiosity = np.asarray(radiosity, dtype=np.float64)
@@ -290,7 +300,16 @@ def _define_integrator() -> type:
             g1 = dr.gather(mi.Float, self.g_table, base + 1, on)
             return dr.select(on, g0 + t * (g1 - g0), 1.0)
 
-        def _coating(self, hit, active):
+        def _seen(self, hit, active, drng):
+            """The patch view where ``hit`` reaches a patch: B / pi (flat or Gouraud), with
+            the emitters' direct light drawn there when it is per pixel."""
+            L = self.shading.radiance(hit.tri, hit.uv, hit.front, hit.patch, active)
+            if self.direct_light is not None:
+                L += self.direct_light.radiance(hit.tri, hit.uv, hit.front, hit.patch, drng,
+                                                active)  # fmt: skip
+            return L
+
+        def _coating(self, hit, active, drng=None):
             """Radiance the coating of a split patch reached by ``hit`` reflects (per unit
             throughput of the chain to it): up to COATING_BOUNCES reflections, each ending on
             the patch view (B / pi times g) of the patch reached, or on the sky."""
@@ -302,7 +321,7 @@ def _define_integrator() -> type:
                 throughput = throughput * w
                 out = transport(self.trace, ray, rng, self.max_bounces, active)
                 reached = active & (out.patch >= 0)
-                seen = self.shading.radiance(out.tri, out.uv, out.front, out.patch, reached)
+                seen = self._seen(out, reached, drng)
                 seen *= self._g(out.tri, out.ray.d, reached)
                 L += dr.select(reached, throughput * out.weight * seen, 0.0)
                 if self.environments:
@@ -353,7 +372,7 @@ def _define_integrator() -> type:
                     normal = side * cross / np.linalg.norm(cross, axis=1, keepdims=True)
                 self.light_normal = mi.Vector3f(*normal.T.astype(np.float32))
 
-        def _final_gather(self, hit, shown, rng):
+        def _final_gather(self, hit, shown, rng, drng=None):
             """L = (E_i + rho_i H(x)) / pi at the hit point x of patch i."""
             i = mi.UInt32(dr.maximum(hit.patch, 0))
             n = dr.gather(mi.Vector3f, self.normal, i, shown)
@@ -418,6 +437,9 @@ def _define_integrator() -> type:
                 rx, ex = self.detail.ratios(hit.tri, b1, b2, hit.patch, shown)
                 rho, e = rx * rho, ex * e
             direct = dr.gather(mi.Color3f, self.direct, i, shown)
+            if self.direct_light is not None:  # H(x) of the emitters in place of their H_i
+                direct += self.direct_light.correction(hit.tri, hit.uv, hit.front, hit.patch,
+                                                       drng, shown)  # fmt: skip
             return (e + rho * (acc * inv + direct)) * (1.0 / math.pi), rng
 
         def _direct(self, origin, n, k, r, inv, rng, active):
@@ -450,16 +472,18 @@ def _define_integrator() -> type:
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
             rng = eye_rng(sampler, dr.width(ray.d), active)
+            # The direct light's own stream: the eye path's stays as ``_camera`` replays it.
+            drng = None if self.direct_light is None else eye_rng(sampler, dr.width(ray.d), active)
             hit = transport(self.trace, ray, rng, self.max_bounces, active)
             shown = active & (hit.patch >= 0)
             if self.gather:
-                L, rng = self._final_gather(hit, shown, hit.rng)
+                L, rng = self._final_gather(hit, shown, hit.rng, drng)
             else:
-                L = self.shading.radiance(hit.tri, hit.uv, hit.front, hit.patch, shown)
+                L = self._seen(hit, shown, drng)
                 rng = hit.rng
             if self.coated:  # a split patch: its diffuse lobe's angular shape, and its coating
                 L *= self._g(hit.tri, hit.ray.d, shown)
-                coat, _ = self._coating(hit._replace(rng=rng), shown)
+                coat, _ = self._coating(hit._replace(rng=rng), shown, drng)
                 L += coat
             L = dr.select(shown, hit.weight * L, 0.0)
             if self.environments:  # eye paths that leave the scene see the sky

@@ -18,31 +18,40 @@ from .._core._errors import DiffradError
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES
 from .._formfactors._tracing import PatchSides, TraceScene, trace_mesh
 from .._patches._mesh import Patches
-from ._eyepass import choose_eye_pass, derived_scene, eye_pass_integrator
+from ._eyepass import choose_eye_pass, derived_scene, eye_pass_integrator, eye_rng
 from ._passes import render_passes, sensor_of
+from ._pixel_direct import DIRECT_CHOICES, PixelDirect, has_pixel_direct, shown_radiosity
 from ._shading import PatchShading, environment_radiance
 
 _INTEGRATORS: dict[str, type] = {}
 
 
-def radiosity_integrator(patches: Patches, radiosity: np.ndarray, *, smooth: bool = True):
-    """A Mitsuba integrator showing the solution. Its class is made per variant, because
-    Mitsuba's integrator base class exists only once a variant is set."""
+def radiosity_integrator(
+    patches: Patches, radiosity: np.ndarray, scene, *, smooth: bool = True, direct: str = "pixel"
+):
+    """A Mitsuba integrator showing the solution, traced in ``scene`` (``trace_mesh`` in the
+    world frame). Its class is made per variant, because Mitsuba's integrator base class
+    exists only once a variant is set."""
     variant = mi.variant()
     if variant not in _INTEGRATORS:
         _INTEGRATORS[variant] = _define_integrator()
-    return _INTEGRATORS[variant](patches, radiosity, smooth=smooth)
+    return _INTEGRATORS[variant](patches, radiosity, scene, smooth=smooth, direct=direct)
 
 
 def _define_integrator() -> type:
     class RadiosityIntegrator(mi.SamplingIntegrator):
-        """Primary rays only: the radiance B / pi of the first patch side hit."""
+        """Primary rays only: the radiance B / pi of the first patch side hit (with
+        ``direct="pixel"``, the emitters' direct light drawn at the hit, ``_pixel_direct``)."""
 
-        def __init__(self, patches: Patches, radiosity: np.ndarray, *, smooth: bool = True):
+        def __init__(self, patches, radiosity, scene, *, smooth=True, direct="pixel"):
             super().__init__(mi.Properties())
             self.sides = PatchSides(patches)
-            self.shading = PatchShading(patches, radiosity, smooth=smooth)
+            shown = shown_radiosity(patches, radiosity, direct)
+            self.shading = PatchShading(patches, shown, smooth=smooth)
             self.environments = patches.environments
+            self.direct = None
+            if direct == "pixel" and has_pixel_direct(patches):
+                self.direct = PixelDirect(patches, scene, self.shading.detail)
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
             hit = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
@@ -51,12 +60,20 @@ def _define_integrator() -> type:
             front, patch = self.sides.patch(ray.d, tri)
             shown = valid & (patch >= 0)
             L = self.shading.radiance(tri, hit.prim_uv, front, patch, shown)
+            if self.direct is not None:
+                rng = eye_rng(sampler, dr.width(ray.d), active)
+                L += self.direct.radiance(tri, hit.prim_uv, front, patch, rng, shown)
             L = dr.select(shown, L, 0.0)
             if self.environments:  # a ray that leaves the scene sees the sky
                 L += environment_radiance(self.environments, ray.d, active & ~valid)
             return L, valid | bool(self.environments), []
 
     return RadiosityIntegrator
+
+
+def check_direct(direct: str) -> None:
+    if direct not in DIRECT_CHOICES:
+        raise DiffradError(f"--direct {direct!r}: choose {' or '.join(DIRECT_CHOICES)}")
 
 
 def render(
@@ -71,6 +88,7 @@ def render(
     final_gather: int = 0,
     max_bounces: int | None = None,
     eye_pass: str = "auto",
+    direct: str = "pixel",
     show_progress: bool = True,
 ) -> np.ndarray:
     """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``.
@@ -80,8 +98,11 @@ def render(
     ray-traces through mirrors and glass, samples the coatings of split BSDFs and, with
     ``final_gather`` = N, gathers N rays at the first diffuse hit. ``eye_pass="mitsuba"``
     path-traces the derived scene with Mitsuba's ``path`` instead (no final gather);
-    ``"auto"`` chooses as ``_eyepass.choose_eye_pass`` says.
+    ``"auto"`` chooses as ``_eyepass.choose_eye_pass`` says. ``direct="pixel"`` draws the
+    point, spot, directional and environment emitters' direct light at each hit
+    (``_pixel_direct``; Mitsuba's pass shows it per patch), ``"patch"`` shows it per patch.
     """
+    check_direct(direct)
     cam = sensor_of(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
     bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
@@ -98,11 +119,11 @@ def render(
         scene = trace.scene
         integrator = eye_pass_integrator(
             trace, patches, radiosity, smooth=smooth, final_gather=final_gather,
-            max_bounces=bounces,
+            max_bounces=bounces, direct=direct,
         )  # fmt: skip
     else:
         scene = trace_mesh(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
-        integrator = radiosity_integrator(patches, radiosity, smooth=smooth)
+        integrator = radiosity_integrator(patches, radiosity, scene, smooth=smooth, direct=direct)
     return render_passes(
         scene,
         integrator,

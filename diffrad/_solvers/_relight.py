@@ -46,7 +46,8 @@ class LightBasis:
 
 
 def light_basis(patches: Patches, ff: FormFactors, *, render=None, **solve_options) -> LightBasis:
-    """Solve once per emitting shape; ``render(B) -> image`` also makes the basis images."""
+    """Solve once per emitting shape; ``render(case, B) -> image`` also makes the basis
+    images (``case``: the patches of that unit solution, whose direct light it holds)."""
     emitting = np.flatnonzero(
         np.bincount(
             patches.shape, weights=patches.emission.sum(axis=1), minlength=len(patches.shape_ids)
@@ -55,22 +56,31 @@ def light_basis(patches: Patches, ff: FormFactors, *, render=None, **solve_optio
     direct = patches.irradiance is not None and bool(np.any(patches.irradiance > 0))
     if len(emitting) == 0 and not direct:
         raise DiffradError("the scene emits nothing: there is no light to relight")
+
     # One unit solution per emitting shape, without the light of the other emitters, and
     # one for all point, spot, directional and environment emitters together (their direct
     # light is one traced term).
-    dark = None if patches.irradiance is None else np.zeros_like(patches.irradiance)
+    def dark(values):
+        return None if values is None else np.zeros_like(values)
+
     cases = [
-        (np.where((patches.shape == s)[:, None], patches.emission, 0.0), dark) for s in emitting
-    ]
+        (np.where((patches.shape == s)[:, None], patches.emission, 0.0),
+         dark(patches.irradiance), dark(patches.shadow_irradiance))
+        for s in emitting
+    ]  # fmt: skip
     if direct:
-        cases.append((np.zeros_like(patches.emission), patches.irradiance))
+        cases.append(
+            (np.zeros_like(patches.emission), patches.irradiance, patches.shadow_irradiance)
+        )
     solutions, images = [], []
-    for unit, irradiance in cases:
-        case = dataclasses.replace(patches, emission=unit, irradiance=irradiance)
+    for unit, irradiance, shadow in cases:
+        case = dataclasses.replace(
+            patches, emission=unit, irradiance=irradiance, shadow_irradiance=shadow
+        )
         b = solve(case, ff, **solve_options).radiosity
         solutions.append(b)
         if render is not None:
-            images.append(render(b))
+            images.append(render(case, b))
     return LightBasis(
         ids=tuple(patches.shape_ids[s] for s in emitting) + ((DIRECT,) if direct else ()),
         radiosity=np.stack(solutions),

@@ -1,0 +1,112 @@
+"""The emitters' direct light drawn at the pixel (``_render._pixel_direct``): unbiased against
+Mitsuba's path tracer where per-patch direct light is not, and the patch view where it is off."""
+
+from __future__ import annotations
+
+import math
+
+import mitsuba as mi
+import numpy as np
+import pytest
+from scipy.ndimage import binary_erosion
+
+import diffrad
+from diffrad._render._pixel_direct import has_pixel_direct
+
+# A plate under a point light and a directional light, with a black square above it: the plate
+# sees nothing but the lights and the black square, so its radiance is rho H(x) / pi exactly
+# and only the direct light can be wrong. Its shadows cross the plate's 0.5-wide patches.
+SHADOWED_PLATE = """<scene version="3.0.0">
+<integrator type="path"><integer name="max_depth" value="-1"/></integrator>
+<shape type="rectangle" id="plate">
+  <bsdf type="diffuse"><rgb name="reflectance" value="0.5"/></bsdf></shape>
+<shape type="rectangle" id="occluder">
+  <transform name="to_world"><scale value="0.3"/><translate z="0.4"/></transform>
+  <bsdf type="diffuse"><rgb name="reflectance" value="0"/></bsdf></shape>
+<emitter type="point"><point name="position" x="0.2" y="0.1" z="1.2"/>
+  <rgb name="intensity" value="3"/></emitter>
+<emitter type="directional"><vector name="direction" x="-0.3" y="0.2" z="-1"/>
+  <rgb name="irradiance" value="1"/></emitter>
+<sensor type="perspective"><float name="fov" value="50"/>
+  <transform name="to_world"><lookat origin="0.5, -2.2, 2.5" target="0, 0, 0" up="0, 0, 1"/>
+  </transform>
+  <film type="hdrfilm"><integer name="width" value="48"/><integer name="height" value="40"/>
+    <rfilter type="box"/></film>
+  <sampler type="independent"><integer name="sample_count" value="4"/></sampler></sensor>
+</scene>"""
+
+
+@pytest.fixture(scope="module")
+def shadowed(tmp_path_factory):
+    path = tmp_path_factory.mktemp("pixel_direct") / "scene.xml"
+    path.write_text(SHADOWED_PLATE)
+    scene = diffrad.load_scene(str(path))
+    patches = diffrad.compute_direct_light(
+        diffrad.make_patches(scene, max_edge=0.5), samples=1024, show_progress=False
+    )
+    ff = diffrad.compute_form_factors(patches, rays=64, show_progress=False)
+    B = diffrad.solve(patches, ff, method="direct").radiosity
+    mi_scene = mi.load_file(str(path), optimize=False)
+    pt = [np.asarray(mi.render(mi_scene, spp=1024, seed=s), dtype=np.float64) for s in (1, 2)]
+    return scene, patches, B, pt
+
+
+@pytest.mark.parametrize("final_gather", [0, 2])
+def test_direct_light_at_the_pixel_matches_the_path_tracer(shadowed, final_gather):
+    """Squared bias per pixel, estimated with both images' noise subtracted (two independent
+    renders of each; box filter: pixels independent), within 4 standard errors of zero; the
+    per-patch view fails the same test. ``final_gather`` 2 takes diffrad's eye pass (gather
+    rays, here onto the black square only), 0 the plain patch view's integrator."""
+    scene, patches, B, (a1, a2) = shadowed
+    assert has_pixel_direct(patches)
+
+    def renders(direct):
+        return [np.asarray(diffrad.render(patches, B, scene.mi_scene, spp=256, seed=s,
+                                          final_gather=final_gather, direct=direct,
+                                          show_progress=False), dtype=np.float64)
+                for s in (0, 1 << 10)]  # fmt: skip
+
+    mean = 0.5 * (a1 + a2)
+    plate = binary_erosion((mean > 0).all(axis=2))  # wholly plate: not its edge pixels
+    norm = float(np.mean(mean[plate] ** 2))
+
+    def excess(i1, i2):
+        """Mean over plate pixels of (mean of the two images - mean of the two PT images)^2
+        less both means' variances, (i1 - i2)^2 / 4 and (a1 - a2)^2 / 4: an unbiased estimate
+        of the squared bias, relative to the mean squared target; and its standard error."""
+        d = 0.5 * (i1 + i2) - mean
+        q = (d**2 - 0.25 * (i1 - i2) ** 2 - 0.25 * (a1 - a2) ** 2)[plate].sum(axis=1) / norm
+        return float(q.mean()), float(q.std() / math.sqrt(len(q)))
+
+    bias2, se = excess(*renders("pixel"))
+    assert abs(bias2) <= 4 * se, (bias2, se)
+    patch_bias2, patch_se = excess(*renders("patch"))
+    assert patch_bias2 > 4 * patch_se, (patch_bias2, patch_se)  # fails the same test
+
+
+def test_pixel_direct_is_the_patch_view_where_light_is_uniform(tmp_path):
+    """Under a directional light alone, every point of an unoccluded plate gets the same
+    irradiance: f(x) - f(y) is 0 for every sample, so both views agree to float32 rounding."""
+    path = tmp_path / "scene.xml"
+    text = SHADOWED_PLATE.replace('value="0.3"/><translate z="0.4"/>', 'value="0.3"/>'
+                                  '<translate z="-3"/>')  # fmt: skip
+    text = text.replace('<emitter type="point">', "<!--").replace(
+        '<rgb name="intensity" value="3"/></emitter>', "-->"
+    )
+    path.write_text(text)
+    scene = diffrad.load_scene(str(path))
+    patches = diffrad.compute_direct_light(
+        diffrad.make_patches(scene, max_edge=0.5), samples=4, show_progress=False
+    )
+    B = patches.source  # nothing reflects back: B = rho H
+    images = [diffrad.render(patches, B, scene.mi_scene, spp=4, direct=d, show_progress=False)
+              for d in ("pixel", "patch")]  # fmt: skip
+    # rho H = 0.5 cos(theta) (direction (-0.3, 0.2, -1)); float32 sums: ~1e-7 relative.
+    np.testing.assert_allclose(images[0], images[1], rtol=1e-5, atol=1e-7)
+    assert images[0].max() > 0.1
+
+
+def test_direct_option_is_checked(shadowed):
+    scene, patches, B, _ = shadowed
+    with pytest.raises(diffrad.DiffradError, match="--direct 'sharp'"):
+        diffrad.render(patches, B, scene.mi_scene, direct="sharp", show_progress=False)

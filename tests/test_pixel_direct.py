@@ -11,7 +11,7 @@ import pytest
 from scipy.ndimage import binary_erosion
 
 import diffrad
-from diffrad._render._pixel_direct import has_pixel_direct
+from diffrad._render._pixel_direct import drawn_lights
 
 # A plate under a point light and a directional light, with a black square above it: the plate
 # sees nothing but the lights and the black square, so its radiance is rho H(x) / pi exactly
@@ -58,7 +58,7 @@ def test_direct_light_at_the_pixel_matches_the_path_tracer(shadowed, final_gathe
     per-patch view fails the same test. ``final_gather`` 2 takes diffrad's eye pass (gather
     rays, here onto the black square only), 0 the plain patch view's integrator."""
     scene, patches, B, (a1, a2) = shadowed
-    assert has_pixel_direct(patches)
+    assert drawn_lights(patches, "auto") == [0, 1]  # both delta lights
 
     def renders(direct):
         return [np.asarray(diffrad.render(patches, B, scene.mi_scene, spp=256, seed=s,
@@ -78,7 +78,7 @@ def test_direct_light_at_the_pixel_matches_the_path_tracer(shadowed, final_gathe
         q = (d**2 - 0.25 * (i1 - i2) ** 2 - 0.25 * (a1 - a2) ** 2)[plate].sum(axis=1) / norm
         return float(q.mean()), float(q.std() / math.sqrt(len(q)))
 
-    bias2, se = excess(*renders("pixel"))
+    bias2, se = excess(*renders("auto"))
     assert abs(bias2) <= 4 * se, (bias2, se)
     patch_bias2, patch_se = excess(*renders("patch"))
     assert patch_bias2 > 4 * patch_se, (patch_bias2, patch_se)  # fails the same test
@@ -110,3 +110,21 @@ def test_direct_option_is_checked(shadowed):
     scene, patches, B, _ = shadowed
     with pytest.raises(diffrad.DiffradError, match="--direct 'sharp'"):
         diffrad.render(patches, B, scene.mi_scene, direct="sharp", show_progress=False)
+
+
+def test_auto_draws_delta_lights_and_leaves_environments_per_patch(tmp_path):
+    path = tmp_path / "scene.xml"
+    path.write_text(SHADOWED_PLATE.replace(
+        "</scene>", '<emitter type="constant"><rgb name="radiance" value="0.5"/></emitter></scene>'
+    ))  # fmt: skip
+    patches = diffrad.compute_direct_light(
+        diffrad.make_patches(diffrad.load_scene(str(path)), max_edge=0.5), samples=16,
+        show_progress=False,
+    )  # fmt: skip
+    sky = [e.is_environment() for e in patches.lights]
+    assert sum(sky) == 1
+    assert drawn_lights(patches, "auto") == [k for k in range(3) if not sky[k]]
+    assert drawn_lights(patches, "pixel") == [0, 1, 2]
+    assert drawn_lights(patches, "patch") == []
+    # The per-emitter parts are the shadow rays' share of H: here all of it (no glass).
+    np.testing.assert_allclose(patches.light_irradiance.sum(axis=0), patches.irradiance)

@@ -260,11 +260,12 @@ def add_eye_pass_options(p, gather_default: str) -> None:
     )
     p.add_argument(
         "--direct",
-        choices=("pixel", "patch"),
-        default="pixel",
-        help="the direct light of point, spot, directional and environment emitters: drawn "
-        "at each pixel by shadow rays (pixel, default: sharp shadows and sunlit spots; "
-        "diffrad's eye pass only) or shown per patch as the solve found it (patch)",
+        choices=("auto", "pixel", "patch"),
+        default="auto",
+        help="which emitters' direct light is drawn at each pixel by shadow rays, sharp, "
+        "instead of shown per patch as the solve found it: auto (default) point, spot and "
+        "directional lights (exact, noise-free), pixel environments too (noisy where the "
+        "sky is seen through openings), patch none; diffrad's eye pass only",
     )
 
 

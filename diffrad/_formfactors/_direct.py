@@ -60,27 +60,27 @@ def _emitter_samples(patch, k, samples: int, seed_v, salt: int):
     return mi.Point2f(x, y)
 
 
-def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True):
-    """Sum over emitters of L cos / pdf at the points ``o`` (normals ``n``), each tested by a
-    shadow ray through ``scene`` (Color3f): ``u[index]`` is the 2D sample of emitter
+def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True) -> list:
+    """L cos / pdf of each emitter at the points ``o`` (normals ``n``), tested by a shadow ray
+    through ``scene`` (a Color3f per emitter): ``u[index]`` is the 2D sample of emitter
     ``index``, and ``o + shift`` the points in the emitters' world frame."""
     it = dr.zeros(mi.Interaction3f, dr.width(o))
     it.p = o + mi.Vector3f(*(float(c) for c in shift))
     it.n = n
-    total = mi.Color3f(0.0)
+    out = []
     for index, emitter in enumerate(lights):
         ds, weight = emitter.sample_direction(it, u[index], active)
         cos = dr.dot(ds.d, n)
         lit = active & (cos > 0) & (dr.max(weight) > 0)
         maxt = dr.select(dr.isfinite(ds.dist), ds.dist * (1.0 - _SHADOW_EPSILON), dr.inf)
         blocked = scene.ray_test(mi.Ray3f(o, ds.d, maxt), lit)
-        total += dr.select(lit & ~blocked, weight * cos, 0.0)
-    return total
+        out.append(dr.select(lit & ~blocked, weight * cos, 0.0))
+    return out
 
 
-def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v):
-    """Sum over emitters of L cos / pdf at the ray origins (normals ``n``), shadow-tested
-    (Color3f)."""
+def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v) -> list:
+    """L cos / pdf of each emitter at the ray origins (normals ``n``), shadow-tested (a
+    Color3f per emitter)."""
     u = [_emitter_samples(patch, k, samples, seed_v, 0x9E37 * (index + 1))
          for index in range(len(lights))]  # fmt: skip
     return emitter_light(tracer.scene, lights, ray.o, n, u, tracer.origin)
@@ -125,7 +125,7 @@ def direct_irradiance(
 
 
 def _traced(patches: Patches, *, samples, seed, max_bounces, show_progress):
-    """(H, the part of H the shadow rays found), both (n, 3)."""
+    """(H (n, 3), the part of H the shadow rays to each emitter found (L, n, 3))."""
     if not (isinstance(samples, int) and not isinstance(samples, bool) and samples > 0):
         raise DiffradError(f"--light-samples {samples}: must be a positive integer")
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
@@ -133,14 +133,14 @@ def _traced(patches: Patches, *, samples, seed, max_bounces, show_progress):
     check_max_bounces(max_bounces)
     n = patches.n
     if not patches.lights:
-        return np.zeros((n, 3)), np.zeros((n, 3))
+        return np.zeros((n, 3)), np.zeros((0, n, 3))
     tracer = Tracer(patches)
     environments = patches.environments
     caustic = bool(patches.specular or patches.glossy) and bool(environments)
     per_chunk = max(1, CHUNK_RAYS // samples)
     seed_v = dr.opaque(mi.UInt32, seed)
     out = np.zeros((n, 3))
-    shadow = np.zeros((n, 3))
+    shadow = np.zeros((len(patches.lights), n, 3))
     starts = range(0, n, per_chunk)
     for first in progress(starts, desc="direct light", unit="chunk", disable=not show_progress):
         count = min(per_chunk, n - first)
@@ -150,24 +150,25 @@ def _traced(patches: Patches, *, samples, seed, max_bounces, show_progress):
         idx = dr.arange(mi.UInt32, count * samples)
         patch = dr.opaque(mi.UInt32, first) + idx // samples
         k = idx % samples
-        h = _direct(tracer, patches.lights, ray, normal, patch, k, samples, seed_v)
-        values = np.array(h, dtype=np.float64).reshape(3, count, samples)
-        shadow[first : first + count] = values.mean(axis=2).T
+        for index, h in enumerate(_direct(tracer, patches.lights, ray, normal, patch, k,
+                                          samples, seed_v)):  # fmt: skip
+            values = np.array(h, dtype=np.float64).reshape(3, count, samples)
+            shadow[index, first : first + count] = values.mean(axis=2).T
         if caustic:
             stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
             h = _through_specular(tracer, environments, ray, stream, seed, max_bounces)
             values = np.array(h, dtype=np.float64).reshape(3, count, samples)
             out[first : first + count] = values.mean(axis=2).T
-    return out + shadow, shadow
+    return out + shadow.sum(axis=0), shadow
 
 
 def compute_direct_light(patches: Patches, **options) -> Patches:
     """``patches`` with ``irradiance`` traced from their non-area emitters (``direct_irradiance``
-    options), and its shadow-ray part ``shadow_irradiance`` (what the eye pass redraws at each
-    pixel); unchanged when the scene has none."""
+    options), and its shadow-ray part per emitter ``light_irradiance`` (what the eye pass can
+    draw anew at each pixel); unchanged when the scene has none."""
     if not patches.lights:
         return patches
     options = {"samples": DEFAULT_LIGHT_SAMPLES, "seed": 0, "max_bounces": DEFAULT_MAX_BOUNCES,
                "show_progress": True, **options}  # fmt: skip
     total, shadow = _traced(patches, **options)
-    return dataclasses.replace(patches, irradiance=total, shadow_irradiance=shadow)
+    return dataclasses.replace(patches, irradiance=total, light_irradiance=shadow)

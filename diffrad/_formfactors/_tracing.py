@@ -151,12 +151,15 @@ class TraceScene:
             self.tri_e2 = mi.Vector3f(*(tri[:, 2] - tri[:, 0]).T.astype(np.float32))
 
 
-class PatchPoints:
-    """Points uniform in area on the patches (in a frame shifted by -origin), each with the
-    normal of the side its patch faces and the offset a ray from it leaves the surface by."""
+class Tracer(TraceScene):
+    """Dr.Jit state for tracing rays from patches (built once per geometry)."""
 
-    def __init__(self, patches: Patches, origin: np.ndarray):
-        tri = patches.vertices[patches.faces] - origin
+    def __init__(self, patches: Patches):
+        # Trace in a frame centred on the scene: float32 keeps its precision far from the origin.
+        super().__init__(
+            patches, 0.5 * (patches.vertices.min(axis=0) + patches.vertices.max(axis=0))
+        )
+        tri = patches.vertices[patches.faces] - self.origin
         # The point methods (hemicube, ...) look from each patch's (centre) triangle.
         corners = tri[patches.patch_tri]
         self.p0 = mi.Point3f(*corners[:, 0].T.astype(np.float32))
@@ -174,7 +177,7 @@ class PatchPoints:
             self._setup_members(patches, tri)
 
     def _setup_members(self, patches: Patches, tri: np.ndarray):
-        """A merged patch's points lie on its triangles, chosen by area, each with its own
+        """A merged patch's rays start on its triangles, chosen by area, each from its own
         triangle's plane: the per-triangle arrays and each patch's area CDF over them."""
         patch, member = patches.members()
         corners = tri[member]
@@ -216,41 +219,6 @@ class PatchPoints:
         lo = dr.select(first, 0.0, dr.gather(mi.Float, self.m_cdf, m - 1, ~first))
         return m, dr.clip((x - lo) / dr.maximum(hi - lo, 1e-30), 0.0, 0.99999994)
 
-    def sample(self, patch, x1, y1, active=True):
-        """(ray origin: the point off the surface by its offset, normal) of the point of
-        ``patch`` that the uniform numbers (x1, y1) place (uniform in area)."""
-        if self.merged:  # x1 picks the triangle, then places the point on it
-            m, x1 = self._member(patch, x1)
-            p0 = dr.gather(mi.Point3f, self.m_p0, m, active)
-            e1 = dr.gather(mi.Vector3f, self.m_e1, m, active)
-            e2 = dr.gather(mi.Vector3f, self.m_e2, m, active)
-            n = dr.gather(mi.Normal3f, self.m_normal, m, active)
-            offset = dr.gather(mi.Float, self.m_offset, m, active)
-        else:
-            p0 = dr.gather(mi.Point3f, self.p0, patch, active)
-            e1 = dr.gather(mi.Vector3f, self.e1, patch, active)
-            e2 = dr.gather(mi.Vector3f, self.e2, patch, active)
-            n = dr.gather(mi.Normal3f, self.normal, patch, active)
-            offset = dr.gather(mi.Float, self.offset, patch, active)
-        t = dr.sqrt(1.0 - x1)
-        b1, b2 = 1.0 - t, t * y1
-        p = nudge_inward(p0 + b1 * e1 + b2 * e2, p0, e1, e2, offset)
-        return p + offset * n, n
-
-
-class Tracer(TraceScene):
-    """Dr.Jit state for tracing rays from patches (built once per geometry)."""
-
-    def __init__(self, patches: Patches):
-        # Trace in a frame centred on the scene: float32 keeps its precision far from the origin.
-        super().__init__(
-            patches, 0.5 * (patches.vertices.min(axis=0) + patches.vertices.max(axis=0))
-        )
-        self.points = PatchPoints(patches, self.origin)
-        # The point methods (hemicube, ...) look from each patch's (centre) triangle.
-        pts = self.points
-        self.p0, self.e1, self.e2, self.normal = pts.p0, pts.e1, pts.e2, pts.normal
-
     def rays(self, first: int, count: int, rays: int, seed: int, *, normals: bool = False):
         """Rays of patches [first, first + count): stratified points and cosine directions;
         with ``normals``, (rays, the normal at each origin)."""
@@ -269,14 +237,29 @@ class Tracer(TraceScene):
         # Position: rotated Hammersley point, warped onto the triangle (uniform in area).
         x1 = _frac((mi.Float(k) + 0.5) * inv + r[0])
         y1 = _frac(_radical_inverse(k) + r[1])
-        origin, n = self.points.sample(patch, x1, y1)
+        if self.merged:  # x1 picks the triangle, then places the point on it
+            m, x1 = self._member(patch, x1)
+            p0 = dr.gather(mi.Point3f, self.m_p0, m)
+            e1 = dr.gather(mi.Vector3f, self.m_e1, m)
+            e2 = dr.gather(mi.Vector3f, self.m_e2, m)
+            n = dr.gather(mi.Normal3f, self.m_normal, m)
+            offset = dr.gather(mi.Float, self.m_offset, m)
+        else:
+            p0 = dr.gather(mi.Point3f, self.p0, patch)
+            e1 = dr.gather(mi.Vector3f, self.e1, patch)
+            e2 = dr.gather(mi.Vector3f, self.e2, patch)
+            n = dr.gather(mi.Normal3f, self.normal, patch)
+            offset = dr.gather(mi.Float, self.offset, patch)
+        t = dr.sqrt(1.0 - x1)
+        b1, b2 = 1.0 - t, t * y1
         # Direction: a second rotated Hammersley set, paired by a per-patch permutation.
         k2 = mi.permute_kensler(k, rays, perm_seed)
         x2 = _frac((mi.Float(k2) + 0.5) * inv + r[2])
         y2 = _frac(_radical_inverse(k2) + r[3])
         local = mi.warp.square_to_cosine_hemisphere(mi.Point2f(x2, y2))
         d = mi.Frame3f(n).to_world(local)
-        ray = mi.Ray3f(origin, d)
+        p = nudge_inward(p0 + b1 * e1 + b2 * e2, p0, e1, e2, offset)
+        ray = mi.Ray3f(p + offset * n, d)
         return (ray, n) if normals else ray
 
     def first_hit(self, ray) -> mi.Int32:

@@ -82,9 +82,9 @@ class Patches:
     # the patches as direct irradiance, traced by shadow rays before the solve.
     lights: tuple = ()
     irradiance: np.ndarray | None = None  # (n, 3) W/m^2 from ``lights``, once traced
-    # (n, 3) the part of ``irradiance`` that shadow rays to ``lights`` found, which the eye
-    # pass draws anew at each pixel (``_render._pixel_direct``).
-    shadow_irradiance: np.ndarray | None = None
+    # (L, n, 3) the part of ``irradiance`` that shadow rays to each of ``lights`` found,
+    # which the eye pass can draw anew at each pixel (``_render._pixel_direct``).
+    light_irradiance: np.ndarray | None = None
     # Shapes whose BSDF was split: (shape index, BSDF). Their diffuse lobe is the patches'
     # reflectance; the eye pass traces the rest (coating, gloss) with Mitsuba's path tracer.
     glossy: tuple = ()
@@ -457,7 +457,9 @@ def merge_patches(patches: Patches, target: float) -> Patches:
         reflectance=np.minimum(mean(patches.reflectance), 1.0),
         emission=mean(patches.emission),
         irradiance=mean(patches.irradiance),
-        shadow_irradiance=mean(patches.shadow_irradiance),
+        light_irradiance=None
+        if patches.light_irradiance is None
+        else np.stack([mean(h) for h in patches.light_irradiance]),
         texture_mean=mean(patches.texture_mean),
         radiance_mean=mean(patches.radiance_mean),
         patch_tris=members.astype(np.int64),

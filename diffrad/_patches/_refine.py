@@ -116,7 +116,7 @@ def split_with_parents(patches: Patches, chosen: np.ndarray) -> tuple[Patches, n
         reflectance=grow(patches.reflectance),
         emission=grow(patches.emission),
         irradiance=None,
-        shadow_irradiance=None,
+        light_irradiance=None,
         uv=uv,
         texture_mean=grow(patches.texture_mean),
         radiance_mean=grow(patches.radiance_mean),

@@ -62,7 +62,7 @@ from .._formfactors._tracing import (
 )
 from .._patches._mesh import Patches
 from ._gloss import TABLE, diffuse_shape, directional_radiance, non_diffuse
-from ._pixel_direct import PixelDirect, has_pixel_direct, shown_radiosity
+from ._pixel_direct import PixelDirect, drawn_lights, shown_radiosity
 from ._shading import PatchShading, environment_radiance, vertex_radiosity
 from ._texture import TextureDetail, detail_radiance
 
@@ -224,10 +224,10 @@ def eye_pass_integrator(
     smooth: bool = True,
     final_gather: int = 0,
     max_bounces: int = DEFAULT_MAX_BOUNCES,
-    direct: str = "pixel",
+    direct: str = "auto",
 ):
     """A Mitsuba integrator for the eye pass over ``trace`` (built in the sensor's frame);
-    ``direct="pixel"`` draws the emitters' direct light at each patch it shows
+    ``direct`` says which emitters' direct light it draws at each patch it shows
     (``_pixel_direct``)."""
     if not (isinstance(final_gather, int) and not isinstance(final_gather, bool)):
         raise DiffradError(f"--final-gather {final_gather}: must be a non-negative integer")
@@ -261,12 +261,15 @@ def _define_integrator() -> type:
             self.trace = trace
             self.gather = final_gather
             self.max_bounces = max_bounces
-            shown = shown_radiosity(patches, radiosity, direct)
-            self.shading = PatchShading(patches, shown, smooth=smooth)
-            self.direct_light = None  # the emitters' light per pixel (``_pixel_direct``)
-            if direct == "pixel" and has_pixel_direct(patches):
+            lights = drawn_lights(patches, direct)
+            self.shading = PatchShading(patches, shown_radiosity(patches, radiosity, lights),
+                                        smooth=smooth)  # fmt: skip
+            self.direct_light = None  # emitters drawn at the pixel (``_pixel_direct``)
+            self.drawn_h = None
+            if lights:
                 self.direct_light = PixelDirect(patches, trace.scene, self.shading.detail,
-                                                trace.origin)  # fmt: skip
+                                                lights, trace.origin)  # fmt: skip
+                self.drawn_h = _color(patches.light_irradiance[lights].sum(axis=0))
             self.faces = self.shading.faces
             self.environments = patches.environments
             radiosity = np.asarray(radiosity, dtype=np.float64)
@@ -437,9 +440,9 @@ def _define_integrator() -> type:
                 rx, ex = self.detail.ratios(hit.tri, b1, b2, hit.patch, shown)
                 rho, e = rx * rho, ex * e
             direct = dr.gather(mi.Color3f, self.direct, i, shown)
-            if self.direct_light is not None:  # H(x) of the emitters in place of their H_i
-                direct += self.direct_light.correction(hit.tri, hit.uv, hit.front, hit.patch,
-                                                       drng, shown)  # fmt: skip
+            if self.direct_light is not None:  # f(x) of the drawn emitters for their H_i
+                direct -= dr.gather(mi.Color3f, self.drawn_h, i, shown)
+                direct += self.direct_light.irradiance(hit.tri, hit.uv, hit.front, drng, shown)
             return (e + rho * (acc * inv + direct)) * (1.0 / math.pi), rng
 
         def _direct(self, origin, n, k, r, inv, rng, active):

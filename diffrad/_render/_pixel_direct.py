@@ -1,23 +1,25 @@
 """Direct light at the pixel: the emitters' light where an eye ray meets a patch.
 
-A patch holds one direct irradiance H_i, the mean over its area of what shadow rays to the
-point, spot, directional and environment emitters find (``Patches.shadow_irradiance``). Shown
-per patch, a shadow edge or a patch of sunlight through a window is blurred over the patch
-(and over its neighbours by Gouraud interpolation): on the living room this blur was most of
-the error left at the defaults (docs/benchmarks/real_scene.md). Here the eye pass draws it
-anew at the point x it shows, by a correlated (control-variate) estimate:
+A patch holds one direct irradiance per emitter, the mean over its area of what shadow rays
+to a point, spot, directional or environment emitter found (``Patches.light_irradiance``).
+Shown per patch, a shadow edge or a spot of light is blurred over the patch, and over its
+neighbours by Gouraud interpolation. The eye pass can instead draw that light at the point x
+it shows: it shows the patch value of B - rho H_i (the reflected light of everything else,
+flat or Gouraud-interpolated) plus rho(x) f(x) / pi, with
 
-    H(x) ~ H_i + f(x, u) - f(y, u),   f(p, u) = sum_e L_e cos_p V(p, w_e(u)) / pdf_e(u),
+    f(x) = sum_e L_e cos V(x, w_e) / pdf_e(w_e)
 
-with y a point uniform in area on the same patch and u the same emitter samples at both. Its
-mean is H_i + H(x) - H_i = H(x) whatever u is, and where x and y see the same emitters (the
-whole patch lit, or the whole patch in shadow) the two terms cancel: the estimate is noisy
-only where visibility changes inside a patch, which is where the patch value is wrong.
+one sample of each drawn emitter per eye sample, its shadow ray traced from x (rho(x) the
+texture's detail at x). Its mean is H(x), and the per-patch estimate's own noise leaves the
+image with it.
 
-So the eye pass shows the patch value of B - rho H_i (the reflected light of everything
-else, flat or Gouraud-interpolated) plus rho(x) (H_i + f(x) - f(y)) / pi (with rho(x) the
-texture's detail at x): only the emitters' direct light is drawn per pixel, its noise is paid
-for only where it varies, and the expected image is the patch view with H(x) in place of H_i.
+For a point, spot or directional light f(x) is exact: one direction, one shadow ray, no noise
+but the pixel's own coverage. An environment is sampled by importance of its luminance, so
+where it is seen through small openings most samples are blocked and f(x) is noisy: on the
+living room (sky through windows) one sample per eye sample at 256 spp adds a relative MSE of
+about 2.7e-2, more than the per-patch blur it removes (docs/benchmarks/real_scene.md). So
+``direct="auto"`` draws the delta lights at the pixel and shows environments per patch;
+``"pixel"`` draws every emitter, ``"patch"`` none.
 """
 
 from __future__ import annotations
@@ -28,41 +30,52 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._core._errors import DiffradError
 from .._formfactors._direct import emitter_light
-from .._formfactors._tracing import OFFSET_ULPS, PatchPoints
+from .._formfactors._tracing import OFFSET_ULPS
 from .._patches._mesh import Patches
 
-DIRECT_CHOICES = ("pixel", "patch")
+DIRECT_CHOICES = ("auto", "pixel", "patch")
 
 
-def has_pixel_direct(patches: Patches) -> bool:
-    """Whether there is shadow-ray light to draw per pixel."""
-    h = patches.shadow_irradiance
-    return bool(patches.lights) and h is not None and bool(np.any(h > 0))
+def check_direct(direct: str) -> None:
+    if direct not in DIRECT_CHOICES:
+        raise DiffradError(f"--direct {direct!r}: choose {', '.join(DIRECT_CHOICES)}")
 
 
-def shown_radiosity(patches: Patches, radiosity: np.ndarray, direct: str) -> np.ndarray:
-    """What the patch view shows: B, or with ``direct="pixel"`` B - rho H_i (the eye pass adds
-    the emitters' light per pixel, ``PixelDirect``)."""
+def drawn_lights(patches: Patches, direct: str) -> list[int]:
+    """Indices into ``patches.lights`` of the emitters drawn at the pixel (module docstring):
+    those with traced light on some patch."""
+    check_direct(direct)
+    h = patches.light_irradiance
+    if direct == "patch" or h is None or len(h) != len(patches.lights):
+        return []
+    delta = int(mi.EmitterFlags.Delta)
+    return [k for k, e in enumerate(patches.lights)
+            if np.any(h[k] > 0) and (direct == "pixel" or int(e.flags()) & delta)]  # fmt: skip
+
+
+def shown_radiosity(patches: Patches, radiosity: np.ndarray, lights: list[int]) -> np.ndarray:
+    """What the patch view shows: B less rho H_i of the emitters ``lights`` drawn at the pixel."""
     radiosity = np.asarray(radiosity, dtype=np.float64)
-    if direct != "pixel" or not has_pixel_direct(patches):
+    if not lights:
         return radiosity
-    return radiosity - patches.reflectance * patches.shadow_irradiance
+    return radiosity - patches.reflectance * patches.light_irradiance[lights].sum(axis=0)
 
 
 class PixelDirect:
-    """The emitters' direct light at eye-ray hits on patches (module docstring), traced in
-    ``scene`` (a frame shifted by -``origin`` from the world's, as ``TraceScene`` builds)."""
+    """The direct light of the emitters ``lights`` (indices into ``patches.lights``) at
+    eye-ray hits on patches (module docstring), traced in ``scene`` (a frame shifted by
+    -``origin`` from the world's, as ``TraceScene`` builds); ``detail``: the shading's
+    ``TextureDetail``, for rho(x) on textured shapes."""
 
-    def __init__(self, patches: Patches, scene, detail, origin=(0.0, 0.0, 0.0)):
+    def __init__(self, patches: Patches, scene, detail, lights: list[int], origin=(0, 0, 0)):
         origin = np.asarray(origin, dtype=np.float64)
         self.scene = scene
-        self.detail = detail  # the shading's TextureDetail: rho(x) on textured shapes
-        self.rho = mi.Color3f(*patches.reflectance.T.astype(np.float32))
-        self.lights = patches.lights
+        self.detail = detail
+        self.lights = [patches.lights[k] for k in lights]
         self.shift = origin
-        self.points = PatchPoints(patches, origin)
-        self.h = mi.Color3f(*patches.shadow_irradiance.T.astype(np.float32))
+        self.rho = mi.Color3f(*patches.reflectance.T.astype(np.float32))
         self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
         self.vertices = mi.Point3f(*(patches.vertices - origin).T.astype(np.float32))
         tri = patches.vertices[patches.faces]
@@ -84,22 +97,16 @@ class PixelDirect:
         off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(x)), 1e-30) * 1.1920929e-07
         return x + off * n, n
 
-    def correction(self, tri, uv, front, patch, rng, active):
-        """f(x, u) - f(y, u) (Color3f): what H(x) differs by from the patch's H_i, in mean."""
+    def irradiance(self, tri, uv, front, rng, active):
+        """f(x) (Color3f): one sample of each drawn emitter at the hit, shadow-tested."""
         u = [mi.Point2f(rng.next_float32(active), rng.next_float32(active)) for _ in self.lights]
-        i = mi.UInt32(dr.maximum(patch, 0))
-        x, nx = self._point(tri, uv, front, active)
-        y, ny = self.points.sample(i, rng.next_float32(active), rng.next_float32(active), active)
-        fx = emitter_light(self.scene, self.lights, x, nx, u, self.shift, active)
-        fy = emitter_light(self.scene, self.lights, y, mi.Vector3f(ny), u, self.shift, active)
-        return dr.select(active, fx - fy, 0.0)
+        x, n = self._point(tri, uv, front, active)
+        f = emitter_light(self.scene, self.lights, x, n, u, self.shift, active)
+        return dr.select(active, sum(f[1:], f[0]), 0.0)
 
     def radiance(self, tri, uv, front, patch, rng, active):
-        """rho(x) (H_i + f(x) - f(y)) / pi: the direct light's radiance at the hit."""
-        i = mi.UInt32(dr.maximum(patch, 0))
-        rho = dr.gather(mi.Color3f, self.rho, i, active)
+        """rho(x) f(x) / pi: the drawn emitters' direct light, as radiance, at the hit."""
+        rho = dr.gather(mi.Color3f, self.rho, mi.UInt32(dr.maximum(patch, 0)), active)
         if self.detail.enabled:
             rho *= self.detail.ratios(tri, uv.x, uv.y, patch, active)[0]
-        h = dr.gather(mi.Color3f, self.h, i, active)
-        h += self.correction(tri, uv, front, patch, rng, active)
-        return dr.select(active, rho * h * (1.0 / math.pi), 0.0)
+        return rho * self.irradiance(tri, uv, front, rng, active) * (1.0 / math.pi)

@@ -20,14 +20,14 @@ from .._formfactors._tracing import PatchSides, TraceScene, trace_mesh
 from .._patches._mesh import Patches
 from ._eyepass import choose_eye_pass, derived_scene, eye_pass_integrator, eye_rng
 from ._passes import render_passes, sensor_of
-from ._pixel_direct import DIRECT_CHOICES, PixelDirect, has_pixel_direct, shown_radiosity
+from ._pixel_direct import PixelDirect, check_direct, drawn_lights, shown_radiosity
 from ._shading import PatchShading, environment_radiance
 
 _INTEGRATORS: dict[str, type] = {}
 
 
 def radiosity_integrator(
-    patches: Patches, radiosity: np.ndarray, scene, *, smooth: bool = True, direct: str = "pixel"
+    patches: Patches, radiosity: np.ndarray, scene, *, smooth: bool = True, direct: str = "auto"
 ):
     """A Mitsuba integrator showing the solution, traced in ``scene`` (``trace_mesh`` in the
     world frame). Its class is made per variant, because Mitsuba's integrator base class
@@ -40,18 +40,19 @@ def radiosity_integrator(
 
 def _define_integrator() -> type:
     class RadiosityIntegrator(mi.SamplingIntegrator):
-        """Primary rays only: the radiance B / pi of the first patch side hit (with
-        ``direct="pixel"``, the emitters' direct light drawn at the hit, ``_pixel_direct``)."""
+        """Primary rays only: the radiance B / pi of the first patch side hit (with the
+        direct light of the emitters that ``direct`` draws at the hit, ``_pixel_direct``)."""
 
-        def __init__(self, patches, radiosity, scene, *, smooth=True, direct="pixel"):
+        def __init__(self, patches, radiosity, scene, *, smooth=True, direct="auto"):
             super().__init__(mi.Properties())
             self.sides = PatchSides(patches)
-            shown = shown_radiosity(patches, radiosity, direct)
+            lights = drawn_lights(patches, direct)
+            shown = shown_radiosity(patches, radiosity, lights)
             self.shading = PatchShading(patches, shown, smooth=smooth)
             self.environments = patches.environments
             self.direct = None
-            if direct == "pixel" and has_pixel_direct(patches):
-                self.direct = PixelDirect(patches, scene, self.shading.detail)
+            if lights:
+                self.direct = PixelDirect(patches, scene, self.shading.detail, lights)
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
             hit = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
@@ -71,11 +72,6 @@ def _define_integrator() -> type:
     return RadiosityIntegrator
 
 
-def check_direct(direct: str) -> None:
-    if direct not in DIRECT_CHOICES:
-        raise DiffradError(f"--direct {direct!r}: choose {' or '.join(DIRECT_CHOICES)}")
-
-
 def render(
     patches: Patches,
     radiosity: np.ndarray,
@@ -88,7 +84,7 @@ def render(
     final_gather: int = 0,
     max_bounces: int | None = None,
     eye_pass: str = "auto",
-    direct: str = "pixel",
+    direct: str = "auto",
     show_progress: bool = True,
 ) -> np.ndarray:
     """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``.
@@ -98,9 +94,10 @@ def render(
     ray-traces through mirrors and glass, samples the coatings of split BSDFs and, with
     ``final_gather`` = N, gathers N rays at the first diffuse hit. ``eye_pass="mitsuba"``
     path-traces the derived scene with Mitsuba's ``path`` instead (no final gather);
-    ``"auto"`` chooses as ``_eyepass.choose_eye_pass`` says. ``direct="pixel"`` draws the
-    point, spot, directional and environment emitters' direct light at each hit
-    (``_pixel_direct``; Mitsuba's pass shows it per patch), ``"patch"`` shows it per patch.
+    ``"auto"`` chooses as ``_eyepass.choose_eye_pass`` says. ``direct`` says which emitters'
+    direct light is drawn at each hit instead of per patch (``_pixel_direct``): ``"auto"``
+    the point, spot and directional lights, ``"pixel"`` environments too, ``"patch"`` none
+    (Mitsuba's pass shows it per patch).
     """
     check_direct(direct)
     cam = sensor_of(mi_scene, sensor)

@@ -65,17 +65,17 @@ def light_basis(patches: Patches, ff: FormFactors, *, render=None, **solve_optio
 
     cases = [
         (np.where((patches.shape == s)[:, None], patches.emission, 0.0),
-         dark(patches.irradiance), dark(patches.shadow_irradiance))
+         dark(patches.irradiance), dark(patches.light_irradiance))
         for s in emitting
     ]  # fmt: skip
     if direct:
         cases.append(
-            (np.zeros_like(patches.emission), patches.irradiance, patches.shadow_irradiance)
+            (np.zeros_like(patches.emission), patches.irradiance, patches.light_irradiance)
         )
     solutions, images = [], []
     for unit, irradiance, shadow in cases:
         case = dataclasses.replace(
-            patches, emission=unit, irradiance=irradiance, shadow_irradiance=shadow
+            patches, emission=unit, irradiance=irradiance, light_irradiance=shadow
         )
         b = solve(case, ff, **solve_options).radiosity
         solutions.append(b)

@@ -186,7 +186,8 @@ def test_the_sky_is_seen_where_eye_rays_leave_the_scene(tmp_path):
         + _sensor(40, "0, 0, 3", 24, 16, '<rfilter type="box"/>'),
     )
     scene, patches, B = _solved(path, max_edge=0.1, samples=64)
-    img = diffrad.render(patches, B, scene.mi_scene, show_progress=False)
+    # The patch view (the sky's light on the plate per patch, not drawn at each pixel).
+    img = diffrad.render(patches, B, scene.mi_scene, direct="patch", show_progress=False)
     border = np.concatenate([img[0], img[-1], img[:, 0], img[:, -1]])
     np.testing.assert_allclose(border, L, rtol=1e-6)  # float32 film accumulation
     # The plate itself: B / pi = rho H / pi, about rho L at the centre.
@@ -212,7 +213,8 @@ def test_camera_weights_carry_the_sky_as_a_background(tmp_path):
         "</emitter>" + _sensor(60, "0.5, 0.3, 2", 20, 14),
     )
     scene, patches, B = _solved(path, max_edge=0.2, samples=16)
-    rendered = diffrad.render(patches, B, scene.mi_scene, show_progress=False)
+    # The camera weights model the patch view (the direct light per patch, as solved).
+    rendered = diffrad.render(patches, B, scene.mi_scene, direct="patch", show_progress=False)
     cam = camera_weights(patches, scene.mi_scene)
     assert cam.background is not None and cam.background.max() > 0.2
     np.testing.assert_allclose(cam.image(B), rendered, rtol=2e-6, atol=1e-6)

@@ -3,6 +3,7 @@ Mitsuba's path tracer where per-patch direct light is not, and the patch view wh
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import mitsuba as mi
@@ -36,19 +37,70 @@ SHADOWED_PLATE = """<scene version="3.0.0">
 </scene>"""
 
 
-@pytest.fixture(scope="module")
-def shadowed(tmp_path_factory):
-    path = tmp_path_factory.mktemp("pixel_direct") / "scene.xml"
-    path.write_text(SHADOWED_PLATE)
+def _black(sx, sy, x, y, z):
+    return (f'<shape type="rectangle"><transform name="to_world"><scale x="{sx}" y="{sy}"/>'
+            f'<translate x="{x}" y="{y}" z="{z}"/></transform>'
+            '<bsdf type="twosided"><bsdf type="diffuse"><rgb name="reflectance" value="0"/>'
+            "</bsdf></bsdf></shape>")  # fmt: skip
+
+
+# The plate in a black box of height 1 whose roof has a 0.6 x 0.4 window, under a uniform sky:
+# the plate's radiance is rho / pi times the sky it sees through the window, so most sky
+# samples by luminance (uniform) end on the box; walls are rotated rectangles.
+_WALL = ('<shape type="rectangle"><transform name="to_world"><rotate x="1" angle="90"/>'
+         '<translate z="0.5"/><scale z="1"/><rotate z="1" angle="{a}"/>'
+         '<translate x="{x}" y="{y}"/></transform><bsdf type="twosided"><bsdf type="diffuse">'
+         '<rgb name="reflectance" value="0"/></bsdf></bsdf></shape>')  # fmt: skip
+WINDOWED_PLATE = (
+    SHADOWED_PLATE.split("<shape")[0]
+    + '<shape type="rectangle" id="plate">'
+    '<bsdf type="diffuse"><rgb name="reflectance" value="0.5"/></bsdf></shape>'
+    + _black(0.35, 1, -0.65, 0, 1) + _black(0.35, 1, 0.65, 0, 1)
+    + _black(0.3, 0.4, 0, -0.6, 1) + _black(0.3, 0.4, 0, 0.6, 1)
+    + "".join(_WALL.format(a=a, x=x, y=y) for a, x, y in
+              ((0, 0, 1), (180, 0, -1), (90, -1, 0), (270, 1, 0)))
+    + '<emitter type="constant"><rgb name="radiance" value="1"/></emitter>'
+    + SHADOWED_PLATE[SHADOWED_PLATE.index("<sensor"):]
+    .replace("0.5, -2.2, 2.5", "0.1, -0.95, 0.95")
+    .replace('value="50"', 'value="70"')
+)  # fmt: skip
+
+
+def _excess(i1, i2, a1, a2):
+    """Mean over plate pixels of (mean of the two images - mean of the two PT images)^2 less
+    both means' variances, (i1 - i2)^2 / 4 and (a1 - a2)^2 / 4: an unbiased estimate of the
+    squared bias, relative to the mean squared target; and its standard error."""
+    mean = 0.5 * (a1 + a2)
+    plate = binary_erosion((mean > 0).all(axis=2))  # wholly plate: not its edge pixels
+    d = 0.5 * (i1 + i2) - mean
+    q = (d**2 - 0.25 * (i1 - i2) ** 2 - 0.25 * (a1 - a2) ** 2)[plate].sum(axis=1)
+    q /= float(np.mean(mean[plate] ** 2))
+    return float(q.mean()), float(q.std() / math.sqrt(len(q)))
+
+
+def _setup(path, text, samples):
+    path.write_text(text)
     scene = diffrad.load_scene(str(path))
     patches = diffrad.compute_direct_light(
-        diffrad.make_patches(scene, max_edge=0.5), samples=1024, show_progress=False
+        diffrad.make_patches(scene, max_edge=0.5), samples=samples, show_progress=False
     )
     ff = diffrad.compute_form_factors(patches, rays=64, show_progress=False)
     B = diffrad.solve(patches, ff, method="direct").radiosity
     mi_scene = mi.load_file(str(path), optimize=False)
     pt = [np.asarray(mi.render(mi_scene, spp=1024, seed=s), dtype=np.float64) for s in (1, 2)]
     return scene, patches, B, pt
+
+
+@pytest.fixture(scope="module")
+def shadowed(tmp_path_factory):
+    path = tmp_path_factory.mktemp("pixel_direct") / "scene.xml"
+    return _setup(path, SHADOWED_PLATE, samples=1024)
+
+
+def _renders(scene, patches, B, direct, **view):
+    return [np.asarray(diffrad.render(patches, B, scene.mi_scene, seed=s, direct=direct,
+                                      show_progress=False, **view), dtype=np.float64)
+            for s in (0, 1 << 10)]  # fmt: skip
 
 
 @pytest.mark.parametrize("final_gather", [0, 2])
@@ -59,29 +111,30 @@ def test_direct_light_at_the_pixel_matches_the_path_tracer(shadowed, final_gathe
     rays, here onto the black square only), 0 the plain patch view's integrator."""
     scene, patches, B, (a1, a2) = shadowed
     assert drawn_lights(patches, "auto") == [0, 1]  # both delta lights
-
-    def renders(direct):
-        return [np.asarray(diffrad.render(patches, B, scene.mi_scene, spp=256, seed=s,
-                                          final_gather=final_gather, direct=direct,
-                                          show_progress=False), dtype=np.float64)
-                for s in (0, 1 << 10)]  # fmt: skip
-
-    mean = 0.5 * (a1 + a2)
-    plate = binary_erosion((mean > 0).all(axis=2))  # wholly plate: not its edge pixels
-    norm = float(np.mean(mean[plate] ** 2))
-
-    def excess(i1, i2):
-        """Mean over plate pixels of (mean of the two images - mean of the two PT images)^2
-        less both means' variances, (i1 - i2)^2 / 4 and (a1 - a2)^2 / 4: an unbiased estimate
-        of the squared bias, relative to the mean squared target; and its standard error."""
-        d = 0.5 * (i1 + i2) - mean
-        q = (d**2 - 0.25 * (i1 - i2) ** 2 - 0.25 * (a1 - a2) ** 2)[plate].sum(axis=1) / norm
-        return float(q.mean()), float(q.std() / math.sqrt(len(q)))
-
-    bias2, se = excess(*renders("auto"))
+    view = {"spp": 256, "final_gather": final_gather}
+    bias2, se = _excess(*_renders(scene, patches, B, "auto", **view), a1, a2)
     assert abs(bias2) <= 4 * se, (bias2, se)
-    patch_bias2, patch_se = excess(*renders("patch"))
+    patch_bias2, patch_se = _excess(*_renders(scene, patches, B, "patch", **view), a1, a2)
     assert patch_bias2 > 4 * patch_se, (patch_bias2, patch_se)  # fails the same test
+
+
+def test_sky_through_a_window_at_the_pixel_matches_the_path_tracer(tmp_path):
+    """The sky drawn at the pixel by the patches' sky guide (resampled importance sampling)
+    is unbiased: the same test as above, on the plate lit through a window in a black box.
+    Measured: squared bias 3e-3 +- 6.5e-3 relative (patch view 1.5e-2 +- 2e-3), and the
+    guide's noise a fifth of luminance sampling's (image variance 0.030 against 0.153)."""
+    scene, patches, B, (a1, a2) = _setup(tmp_path / "scene.xml", WINDOWED_PLATE, samples=1024)
+    assert patches.sky_guide is not None
+    assert drawn_lights(patches, "auto") == [0]
+    bias2, se = _excess(*_renders(scene, patches, B, "auto", spp=256), a1, a2)
+    assert abs(bias2) <= 4 * se, (bias2, se)
+    patch_bias2, patch_se = _excess(*_renders(scene, patches, B, "patch", spp=256), a1, a2)
+    assert patch_bias2 > 4 * patch_se, (patch_bias2, patch_se)
+    # Without the guide the sky is sampled by its luminance: unbiased too, five times noisier.
+    plain = _renders(scene, dataclasses.replace(patches, sky_guide=None), B, "pixel", spp=256)
+    guided = _renders(scene, patches, B, "auto", spp=256)
+    var = [float(np.mean((i[0] - i[1]) ** 2)) for i in (plain, guided)]
+    assert var[1] < 0.5 * var[0], var
 
 
 def test_pixel_direct_is_the_patch_view_where_light_is_uniform(tmp_path):
@@ -112,7 +165,7 @@ def test_direct_option_is_checked(shadowed):
         diffrad.render(patches, B, scene.mi_scene, direct="sharp", show_progress=False)
 
 
-def test_auto_draws_delta_lights_and_leaves_environments_per_patch(tmp_path):
+def test_auto_draws_delta_lights_and_a_guided_sky(tmp_path):
     path = tmp_path / "scene.xml"
     path.write_text(SHADOWED_PLATE.replace(
         "</scene>", '<emitter type="constant"><rgb name="radiance" value="0.5"/></emitter></scene>'
@@ -122,9 +175,14 @@ def test_auto_draws_delta_lights_and_leaves_environments_per_patch(tmp_path):
         show_progress=False,
     )  # fmt: skip
     sky = [e.is_environment() for e in patches.lights]
-    assert sum(sky) == 1
-    assert drawn_lights(patches, "auto") == [k for k in range(3) if not sky[k]]
-    assert drawn_lights(patches, "pixel") == [0, 1, 2]
+    assert sum(sky) == 1 and patches.sky_guide is not None
+    assert drawn_lights(patches, "auto") == [0, 1, 2]
+    unguided = dataclasses.replace(patches, sky_guide=None)
+    assert drawn_lights(unguided, "auto") == [k for k in range(3) if not sky[k]]
+    assert drawn_lights(unguided, "pixel") == [0, 1, 2]
     assert drawn_lights(patches, "patch") == []
     # The per-emitter parts are the shadow rays' share of H: here all of it (no glass).
     np.testing.assert_allclose(patches.light_irradiance.sum(axis=0), patches.irradiance)
+    # The guide is a share of light per bin: in [0, 1] (float64 sums of a subset of the
+    # same positive terms, then float32: rounding only).
+    assert patches.sky_guide.min() >= 0 and patches.sky_guide.max() <= 1 + 1e-6

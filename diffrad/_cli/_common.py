@@ -264,8 +264,8 @@ def add_eye_pass_options(p, gather_default: str) -> None:
         default="auto",
         help="which emitters' direct light is drawn at each pixel by shadow rays, sharp, "
         "instead of shown per patch as the solve found it: auto (default) point, spot and "
-        "directional lights (exact, noise-free), pixel environments too (noisy where the "
-        "sky is seen through openings), patch none; diffrad's eye pass only",
+        "directional lights (exact) and a sky, sampled where its patch saw it; pixel every "
+        "emitter; patch none (the fastest, blurred at shadow edges); diffrad's eye pass only",
     )
 
 

@@ -36,6 +36,7 @@ from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._patches._mesh import Patches
 from ._raytrace import CHUNK_RAYS
+from ._skyguide import BINS, visibility
 from ._specular import (
     DEFAULT_MAX_BOUNCES,
     check_max_bounces,
@@ -60,10 +61,11 @@ def _emitter_samples(patch, k, samples: int, seed_v, salt: int):
     return mi.Point2f(x, y)
 
 
-def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True) -> list:
+def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True, *, seen=None):
     """L cos / pdf of each emitter at the points ``o`` (normals ``n``), tested by a shadow ray
-    through ``scene`` (a Color3f per emitter): ``u[index]`` is the 2D sample of emitter
-    ``index``, and ``o + shift`` the points in the emitters' world frame."""
+    through ``scene`` (a list, a Color3f per emitter): ``u[index]`` is the 2D sample of
+    emitter ``index``, and ``o + shift`` the points in the emitters' world frame. A list
+    ``seen`` receives each emitter's (direction, L cos / pdf before the shadow test)."""
     it = dr.zeros(mi.Interaction3f, dr.width(o))
     it.p = o + mi.Vector3f(*(float(c) for c in shift))
     it.n = n
@@ -75,15 +77,17 @@ def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True) ->
         maxt = dr.select(dr.isfinite(ds.dist), ds.dist * (1.0 - _SHADOW_EPSILON), dr.inf)
         blocked = scene.ray_test(mi.Ray3f(o, ds.d, maxt), lit)
         out.append(dr.select(lit & ~blocked, weight * cos, 0.0))
+        if seen is not None:
+            seen.append((ds.d, dr.select(lit, weight * cos, 0.0)))
     return out
 
 
-def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v) -> list:
+def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v, seen=None) -> list:
     """L cos / pdf of each emitter at the ray origins (normals ``n``), shadow-tested (a
-    Color3f per emitter)."""
+    Color3f per emitter; ``seen``: as ``emitter_light``)."""
     u = [_emitter_samples(patch, k, samples, seed_v, 0x9E37 * (index + 1))
          for index in range(len(lights))]  # fmt: skip
-    return emitter_light(tracer.scene, lights, ray.o, n, u, tracer.origin)
+    return emitter_light(tracer.scene, lights, ray.o, n, u, tracer.origin, seen=seen)
 
 
 def _sky(environments, out, throughput, escaped):
@@ -125,7 +129,8 @@ def direct_irradiance(
 
 
 def _traced(patches: Patches, *, samples, seed, max_bounces, show_progress):
-    """(H (n, 3), the part of H the shadow rays to each emitter found (L, n, 3))."""
+    """(H (n, 3), the part of H the shadow rays to each emitter found (L, n, 3), the sky
+    guide (n, BINS) of the one environment emitter, or None: ``_skyguide``)."""
     if not (isinstance(samples, int) and not isinstance(samples, bool) and samples > 0):
         raise DiffradError(f"--light-samples {samples}: must be a positive integer")
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
@@ -133,7 +138,7 @@ def _traced(patches: Patches, *, samples, seed, max_bounces, show_progress):
     check_max_bounces(max_bounces)
     n = patches.n
     if not patches.lights:
-        return np.zeros((n, 3)), np.zeros((0, n, 3))
+        return np.zeros((n, 3)), np.zeros((0, n, 3)), None
     tracer = Tracer(patches)
     environments = patches.environments
     caustic = bool(patches.specular or patches.glossy) and bool(environments)
@@ -141,6 +146,8 @@ def _traced(patches: Patches, *, samples, seed, max_bounces, show_progress):
     seed_v = dr.opaque(mi.UInt32, seed)
     out = np.zeros((n, 3))
     shadow = np.zeros((len(patches.lights), n, 3))
+    sky = [k for k, e in enumerate(patches.lights) if e.is_environment()]
+    guide = np.zeros((n, BINS), dtype=np.float32) if len(sky) == 1 else None
     starts = range(0, n, per_chunk)
     for first in progress(starts, desc="direct light", unit="chunk", disable=not show_progress):
         count = min(per_chunk, n - first)
@@ -150,16 +157,20 @@ def _traced(patches: Patches, *, samples, seed, max_bounces, show_progress):
         idx = dr.arange(mi.UInt32, count * samples)
         patch = dr.opaque(mi.UInt32, first) + idx // samples
         k = idx % samples
+        seen = []
         for index, h in enumerate(_direct(tracer, patches.lights, ray, normal, patch, k,
-                                          samples, seed_v)):  # fmt: skip
+                                          samples, seed_v, seen)):  # fmt: skip
             values = np.array(h, dtype=np.float64).reshape(3, count, samples)
             shadow[index, first : first + count] = values.mean(axis=2).T
+            if guide is not None and index == sky[0]:
+                d, unblocked = seen[index]
+                guide[first : first + count] = visibility(h, unblocked, d, count, samples)
         if caustic:
             stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
             h = _through_specular(tracer, environments, ray, stream, seed, max_bounces)
             values = np.array(h, dtype=np.float64).reshape(3, count, samples)
             out[first : first + count] = values.mean(axis=2).T
-    return out + shadow.sum(axis=0), shadow
+    return out + shadow.sum(axis=0), shadow, guide
 
 
 def compute_direct_light(patches: Patches, **options) -> Patches:
@@ -170,5 +181,6 @@ def compute_direct_light(patches: Patches, **options) -> Patches:
         return patches
     options = {"samples": DEFAULT_LIGHT_SAMPLES, "seed": 0, "max_bounces": DEFAULT_MAX_BOUNCES,
                "show_progress": True, **options}  # fmt: skip
-    total, shadow = _traced(patches, **options)
-    return dataclasses.replace(patches, irradiance=total, light_irradiance=shadow)
+    total, shadow, guide = _traced(patches, **options)
+    return dataclasses.replace(patches, irradiance=total, light_irradiance=shadow,
+                               sky_guide=guide)  # fmt: skip

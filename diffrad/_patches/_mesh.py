@@ -85,6 +85,10 @@ class Patches:
     # (L, n, 3) the part of ``irradiance`` that shadow rays to each of ``lights`` found,
     # which the eye pass can draw anew at each pixel (``_render._pixel_direct``).
     light_irradiance: np.ndarray | None = None
+    # (n, BINS) the share of each patch's sky light its shadow rays found unblocked, per
+    # direction bin, if one environment lights the scene (``_formfactors._skyguide``): how
+    # the eye pass samples the sky at the pixel.
+    sky_guide: np.ndarray | None = None
     # Shapes whose BSDF was split: (shape index, BSDF). Their diffuse lobe is the patches'
     # reflectance; the eye pass traces the rest (coating, gloss) with Mitsuba's path tracer.
     glossy: tuple = ()
@@ -460,6 +464,7 @@ def merge_patches(patches: Patches, target: float) -> Patches:
         light_irradiance=None
         if patches.light_irradiance is None
         else np.stack([mean(h) for h in patches.light_irradiance]),
+        sky_guide=None,  # a sampling aid only: without it the sky is sampled by luminance
         texture_mean=mean(patches.texture_mean),
         radiance_mean=mean(patches.radiance_mean),
         patch_tris=members.astype(np.int64),

@@ -117,6 +117,7 @@ def split_with_parents(patches: Patches, chosen: np.ndarray) -> tuple[Patches, n
         emission=grow(patches.emission),
         irradiance=None,
         light_irradiance=None,
+        sky_guide=None,
         uv=uv,
         texture_mean=grow(patches.texture_mean),
         radiance_mean=grow(patches.radiance_mean),

@@ -458,9 +458,10 @@ def camera_weights(
     show_progress: bool = False,
 ) -> CameraWeights:
     """P of sensor ``sensor`` such that ``P.image(B)`` equals ``diffrad.render(patches, B,
-    mi_scene, sensor=..., spp=..., smooth=..., seed=...)`` (same passes, seeds and filter).
-    With specular objects it follows diffrad's eye pass (``eye_pass="diffrad"``): the image
-    is still linear in B, each sample weighted by its specular chain's throughput."""
+    mi_scene, sensor=..., spp=..., smooth=..., seed=..., direct="patch")`` (same passes, seeds
+    and filter; the direct light per patch, as the solve has it). With specular objects it
+    follows diffrad's eye pass (``eye_pass="diffrad"``): the image is still linear in B,
+    each sample weighted by its specular chain's throughput."""
     t0 = time.perf_counter()
     nslots, s_idx, s_patch, s_w = _slot_matrix(patches, smooth)
     r = replay(patches, mi_scene, sensor=sensor, spp=spp, smooth=smooth, seed=seed,

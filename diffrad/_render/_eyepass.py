@@ -442,7 +442,8 @@ def _define_integrator() -> type:
             direct = dr.gather(mi.Color3f, self.direct, i, shown)
             if self.direct_light is not None:  # f(x) of the drawn emitters for their H_i
                 direct -= dr.gather(mi.Color3f, self.drawn_h, i, shown)
-                direct += self.direct_light.irradiance(hit.tri, hit.uv, hit.front, drng, shown)
+                direct += self.direct_light.irradiance(hit.tri, hit.uv, hit.front, hit.patch,
+                                                       drng, shown)  # fmt: skip
             return (e + rho * (acc * inv + direct)) * (1.0 / math.pi), rng
 
         def _direct(self, origin, n, k, r, inv, rng, active):

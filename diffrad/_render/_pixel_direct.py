@@ -5,21 +5,21 @@ to a point, spot, directional or environment emitter found (``Patches.light_irra
 Shown per patch, a shadow edge or a spot of light is blurred over the patch, and over its
 neighbours by Gouraud interpolation. The eye pass can instead draw that light at the point x
 it shows: it shows the patch value of B - rho H_i (the reflected light of everything else,
-flat or Gouraud-interpolated) plus rho(x) f(x) / pi, with
-
-    f(x) = sum_e L_e cos V(x, w_e) / pdf_e(w_e)
-
-one sample of each drawn emitter per eye sample, its shadow ray traced from x (rho(x) the
-texture's detail at x). Its mean is H(x), and the per-patch estimate's own noise leaves the
-image with it.
+flat or Gouraud-interpolated) plus rho(x) f(x) / pi, f(x) one sample of L cos V / pdf of
+each drawn emitter per eye sample, its shadow ray traced from x (rho(x): the texture's
+detail at x). Its mean is H(x), and the per-patch estimate's own noise leaves the image.
 
 For a point, spot or directional light f(x) is exact: one direction, one shadow ray, no noise
-but the pixel's own coverage. An environment is sampled by importance of its luminance, so
-where it is seen through small openings most samples are blocked and f(x) is noisy: on the
-living room (sky through windows) one sample per eye sample at 256 spp adds a relative MSE of
-about 2.7e-2, more than the per-patch blur it removes (docs/benchmarks/real_scene.md). So
-``direct="auto"`` draws the delta lights at the pixel and shows environments per patch;
-``"pixel"`` draws every emitter, ``"patch"`` none.
+but the pixel's own coverage. An environment sampled by the importance of its luminance is
+noisy where it is seen through openings, as most samples end on a wall: so it is sampled by
+resampled importance sampling towards the directions in which the patch's own shadow rays
+saw it (``_sky_light``, ``_formfactors._skyguide``). On the living room (sky through
+windows) at 256 spp, luminance sampling adds a relative MSE of 2.7e-2, the guided sampling
+1.5e-2, while the blur it removes is about 8e-3 (docs/benchmarks/real_scene.md).
+
+``direct="auto"`` draws the delta lights and an environment that has its sky guide,
+``"pixel"`` every emitter (environments without a guide by their luminance), ``"patch"``
+none.
 """
 
 from __future__ import annotations
@@ -32,10 +32,16 @@ import numpy as np
 
 from .._core._errors import DiffradError
 from .._formfactors._direct import emitter_light
+from .._formfactors._skyguide import BINS, bin_of
 from .._formfactors._tracing import OFFSET_ULPS
 from .._patches._mesh import Patches
 
 DIRECT_CHOICES = ("auto", "pixel", "patch")
+# Sky at the pixel by resampled importance sampling: candidate directions per shadow ray, and
+# the visibility the target gives a bin its patch saw blocked (its share is estimated from the
+# patch's shadow rays, so it may still be seen from a pixel).
+CANDIDATES = 8
+VISIBILITY_FLOOR = 0.05
 
 
 def check_direct(direct: str) -> None:
@@ -51,8 +57,12 @@ def drawn_lights(patches: Patches, direct: str) -> list[int]:
     if direct == "patch" or h is None or len(h) != len(patches.lights):
         return []
     delta = int(mi.EmitterFlags.Delta)
-    return [k for k, e in enumerate(patches.lights)
-            if np.any(h[k] > 0) and (direct == "pixel" or int(e.flags()) & delta)]  # fmt: skip
+    guided = patches.sky_guide is not None
+
+    def drawn(e) -> bool:
+        return direct == "pixel" or bool(int(e.flags()) & delta) or (e.is_environment() and guided)
+
+    return [k for k, e in enumerate(patches.lights) if np.any(h[k] > 0) and drawn(e)]
 
 
 def shown_radiosity(patches: Patches, radiosity: np.ndarray, lights: list[int]) -> np.ndarray:
@@ -75,6 +85,14 @@ class PixelDirect:
         self.detail = detail
         self.lights = [patches.lights[k] for k in lights]
         self.shift = origin
+        # The environment drawn through each patch's sky guide (``_skyguide``), if any.
+        self.sky = None
+        guide = patches.sky_guide
+        if guide is not None and guide.shape == (patches.n, BINS):
+            sky = [j for j, k in enumerate(lights) if patches.lights[k].is_environment()]
+            if len(sky) == 1:
+                self._setup_guide(guide.astype(np.float64))
+                self.sky = self.lights.pop(sky[0])
         self.rho = mi.Color3f(*patches.reflectance.T.astype(np.float32))
         self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
         self.vertices = mi.Point3f(*(patches.vertices - origin).T.astype(np.float32))
@@ -82,6 +100,39 @@ class PixelDirect:
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         unit = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
         self.tri_normal = mi.Vector3f(*unit.T.astype(np.float32))
+
+    def _setup_guide(self, guide: np.ndarray):
+        self.g_vis = mi.Float(guide.astype(np.float32).ravel())
+
+    def _sky_light(self, x, n, i, rng, active):
+        """L cos V / pdf of the sky at ``x`` by resampled importance sampling (Talbot et al.
+        2005): CANDIDATES directions from the environment's own importance sampling, one of
+        them chosen by the target lum(L) cos (v_i[b] + VISIBILITY_FLOOR), patch ``i``'s guide
+        saying how much of bin b it saw; one shadow ray. Unbiased: the target is positive
+        wherever L cos is."""
+        it = dr.zeros(mi.Interaction3f, dr.width(x))
+        it.p = x + mi.Vector3f(*(float(c) for c in self.shift))
+        it.n = n
+        total = mi.Float(0.0)
+        chosen_w = mi.Color3f(0.0)
+        chosen_r = mi.Float(0.0)
+        chosen_d = mi.Vector3f(0.0, 0.0, 1.0)
+        base = i * BINS
+        for _ in range(CANDIDATES):
+            u = mi.Point2f(rng.next_float32(active), rng.next_float32(active))
+            ds, weight = self.sky.sample_direction(it, u, active)
+            w = dr.select(dr.dot(ds.d, n) > 0, weight * dr.dot(ds.d, n), 0.0)
+            v = dr.gather(mi.Float, self.g_vis, base + bin_of(ds.d), active)
+            r = mi.luminance(w) * (v + VISIBILITY_FLOOR)
+            total += r
+            take = active & (r > 0) & (rng.next_float32(active) * total < r)
+            chosen_w = dr.select(take, w, chosen_w)
+            chosen_r = dr.select(take, r, chosen_r)
+            chosen_d = dr.select(take, ds.d, chosen_d)
+        ok = active & (chosen_r > 0)
+        ok &= ~self.scene.ray_test(mi.Ray3f(x, chosen_d), ok)
+        scale = total / (CANDIDATES * dr.maximum(chosen_r, 1e-30))
+        return dr.select(ok, chosen_w * scale, 0.0)
 
     def _point(self, tri, uv, front, active):
         """(ray origin just off the surface, normal of the side seen) at barycentrics ``uv``
@@ -97,11 +148,13 @@ class PixelDirect:
         off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(x)), 1e-30) * 1.1920929e-07
         return x + off * n, n
 
-    def irradiance(self, tri, uv, front, rng, active):
+    def irradiance(self, tri, uv, front, patch, rng, active):
         """f(x) (Color3f): one sample of each drawn emitter at the hit, shadow-tested."""
         u = [mi.Point2f(rng.next_float32(active), rng.next_float32(active)) for _ in self.lights]
         x, n = self._point(tri, uv, front, active)
         f = emitter_light(self.scene, self.lights, x, n, u, self.shift, active)
+        if self.sky is not None:
+            f.append(self._sky_light(x, n, mi.UInt32(dr.maximum(patch, 0)), rng, active))
         return dr.select(active, sum(f[1:], f[0]), 0.0)
 
     def radiance(self, tri, uv, front, patch, rng, active):
@@ -109,4 +162,4 @@ class PixelDirect:
         rho = dr.gather(mi.Color3f, self.rho, mi.UInt32(dr.maximum(patch, 0)), active)
         if self.detail.enabled:
             rho *= self.detail.ratios(tri, uv.x, uv.y, patch, active)[0]
-        return rho * self.irradiance(tri, uv, front, rng, active) * (1.0 / math.pi)
+        return rho * self.irradiance(tri, uv, front, patch, rng, active) * (1.0 / math.pi)

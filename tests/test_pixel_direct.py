@@ -121,18 +121,20 @@ def test_direct_light_at_the_pixel_matches_the_path_tracer(shadowed, final_gathe
 def test_sky_through_a_window_at_the_pixel_matches_the_path_tracer(tmp_path):
     """The sky drawn at the pixel by the patches' sky guide (resampled importance sampling)
     is unbiased: the same test as above, on the plate lit through a window in a black box.
-    Measured: squared bias 3e-3 +- 6.5e-3 relative (patch view 1.5e-2 +- 2e-3), and the
-    guide's noise a fifth of luminance sampling's (image variance 0.030 against 0.153)."""
+    Measured: squared bias -9e-3 +- 9e-3 relative (patch view 1.5e-2 +- 2e-3), and the
+    guide's noise a third of luminance sampling's (image variance 0.049 against 0.153)."""
     scene, patches, B, (a1, a2) = _setup(tmp_path / "scene.xml", WINDOWED_PLATE, samples=1024)
     assert patches.sky_guide is not None
-    assert drawn_lights(patches, "auto") == [0]
-    bias2, se = _excess(*_renders(scene, patches, B, "auto", spp=256), a1, a2)
+    # auto draws the guided sky from SKY_PIXEL_SPP spp on; pixel always.
+    assert drawn_lights(patches, "auto", spp=256) == [] and drawn_lights(patches, "auto") == [0]
+    assert drawn_lights(patches, "pixel", spp=256) == [0]
+    bias2, se = _excess(*_renders(scene, patches, B, "pixel", spp=256), a1, a2)
     assert abs(bias2) <= 4 * se, (bias2, se)
     patch_bias2, patch_se = _excess(*_renders(scene, patches, B, "patch", spp=256), a1, a2)
     assert patch_bias2 > 4 * patch_se, (patch_bias2, patch_se)
-    # Without the guide the sky is sampled by its luminance: unbiased too, five times noisier.
+    # Without the guide the sky is sampled by its luminance: unbiased too, three times noisier.
     plain = _renders(scene, dataclasses.replace(patches, sky_guide=None), B, "pixel", spp=256)
-    guided = _renders(scene, patches, B, "auto", spp=256)
+    guided = _renders(scene, patches, B, "pixel", spp=256)
     var = [float(np.mean((i[0] - i[1]) ** 2)) for i in (plain, guided)]
     assert var[1] < 0.5 * var[0], var
 

@@ -62,7 +62,7 @@ from .._formfactors._tracing import (
 )
 from .._patches._mesh import Patches
 from ._gloss import TABLE, diffuse_shape, directional_radiance, non_diffuse
-from ._pixel_direct import PixelDirect, drawn_lights, shown_radiosity
+from ._pixel_direct import PixelDirect, shown_radiosity
 from ._shading import PatchShading, environment_radiance, vertex_radiosity
 from ._texture import TextureDetail, detail_radiance
 
@@ -224,11 +224,11 @@ def eye_pass_integrator(
     smooth: bool = True,
     final_gather: int = 0,
     max_bounces: int = DEFAULT_MAX_BOUNCES,
-    direct: str = "auto",
+    drawn=(),
 ):
     """A Mitsuba integrator for the eye pass over ``trace`` (built in the sensor's frame);
-    ``direct`` says which emitters' direct light it draws at each patch it shows
-    (``_pixel_direct``)."""
+    ``drawn``: the emitters (indices into ``patches.lights``) whose direct light it draws at
+    each patch it shows (``_pixel_direct``)."""
     if not (isinstance(final_gather, int) and not isinstance(final_gather, bool)):
         raise DiffradError(f"--final-gather {final_gather}: must be a non-negative integer")
     if final_gather < 0:
@@ -238,7 +238,7 @@ def eye_pass_integrator(
         _INTEGRATORS[variant] = _define_integrator()
     return _INTEGRATORS[variant](
         trace, patches, radiosity, smooth=smooth, final_gather=final_gather,
-        max_bounces=max_bounces, direct=direct,
+        max_bounces=max_bounces, drawn=drawn,
     )  # fmt: skip
 
 
@@ -256,12 +256,12 @@ def _color(a: np.ndarray):
 def _define_integrator() -> type:
     class EyePassIntegrator(mi.SamplingIntegrator):
         def __init__(self, trace, patches, radiosity, *, smooth, final_gather, max_bounces,
-                     direct):  # fmt: skip
+                     drawn):  # fmt: skip
             super().__init__(mi.Properties())
             self.trace = trace
             self.gather = final_gather
             self.max_bounces = max_bounces
-            lights = drawn_lights(patches, direct)
+            lights = list(drawn)
             self.shading = PatchShading(patches, shown_radiosity(patches, radiosity, lights),
                                         smooth=smooth)  # fmt: skip
             self.direct_light = None  # emitters drawn at the pixel (``_pixel_direct``)

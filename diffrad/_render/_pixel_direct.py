@@ -15,11 +15,12 @@ noisy where it is seen through openings, as most samples end on a wall: so it is
 resampled importance sampling towards the directions in which the patch's own shadow rays
 saw it (``_sky_light``, ``_formfactors._skyguide``). On the living room (sky through
 windows) at 256 spp, luminance sampling adds a relative MSE of 2.7e-2, the guided sampling
-1.5e-2, while the blur it removes is about 8e-3 (docs/benchmarks/real_scene.md).
+1.6e-2 (4 candidates; 1.5e-2 with 8 at half again the time), while the blur it removes is
+about 8e-3 (docs/benchmarks/real_scene.md).
 
-``direct="auto"`` draws the delta lights and an environment that has its sky guide,
-``"pixel"`` every emitter (environments without a guide by their luminance), ``"patch"``
-none.
+``direct="auto"`` draws the delta lights, and an environment that has its sky guide where
+the eye pass takes at least ``SKY_PIXEL_SPP`` samples per pixel; ``"pixel"`` draws every
+emitter (environments without a guide by their luminance), ``"patch"`` none.
 """
 
 from __future__ import annotations
@@ -40,8 +41,13 @@ DIRECT_CHOICES = ("auto", "pixel", "patch")
 # Sky at the pixel by resampled importance sampling: candidate directions per shadow ray, and
 # the visibility the target gives a bin its patch saw blocked (its share is estimated from the
 # patch's shadow rays, so it may still be seen from a pixel).
-CANDIDATES = 8
+CANDIDATES = 4
 VISIBILITY_FLOOR = 0.05
+# ``auto`` draws a guided sky at the pixel from this many eye samples per pixel on: its noise
+# falls as 1 / spp, the blur it removes does not. On the living room at 256 spp the two
+# balance (relative MSE 2.51e-2 with the sky at the pixel, 2.41e-2 without, 16 s against 7 s
+# of rendering); at 1024 spp the pixel sky takes 1.92e-2 to 1.29e-2.
+SKY_PIXEL_SPP = 512
 
 
 def check_direct(direct: str) -> None:
@@ -49,15 +55,16 @@ def check_direct(direct: str) -> None:
         raise DiffradError(f"--direct {direct!r}: choose {', '.join(DIRECT_CHOICES)}")
 
 
-def drawn_lights(patches: Patches, direct: str) -> list[int]:
-    """Indices into ``patches.lights`` of the emitters drawn at the pixel (module docstring):
-    those with traced light on some patch."""
+def drawn_lights(patches: Patches, direct: str, spp: int | None = None) -> list[int]:
+    """Indices into ``patches.lights`` of the emitters drawn at the pixel (module docstring),
+    among those with traced light on some patch, for an eye pass of ``spp`` samples per
+    pixel (None: many)."""
     check_direct(direct)
     h = patches.light_irradiance
     if direct == "patch" or h is None or len(h) != len(patches.lights):
         return []
     delta = int(mi.EmitterFlags.Delta)
-    guided = patches.sky_guide is not None
+    guided = patches.sky_guide is not None and (spp is None or spp >= SKY_PIXEL_SPP)
 
     def drawn(e) -> bool:
         return direct == "pixel" or bool(int(e.flags()) & delta) or (e.is_environment() and guided)

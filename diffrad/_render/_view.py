@@ -20,14 +20,14 @@ from .._formfactors._tracing import PatchSides, TraceScene, trace_mesh
 from .._patches._mesh import Patches
 from ._eyepass import choose_eye_pass, derived_scene, eye_pass_integrator, eye_rng
 from ._passes import render_passes, sensor_of
-from ._pixel_direct import PixelDirect, check_direct, drawn_lights, shown_radiosity
+from ._pixel_direct import PixelDirect, drawn_lights, shown_radiosity
 from ._shading import PatchShading, environment_radiance
 
 _INTEGRATORS: dict[str, type] = {}
 
 
 def radiosity_integrator(
-    patches: Patches, radiosity: np.ndarray, scene, *, smooth: bool = True, direct: str = "auto"
+    patches: Patches, radiosity: np.ndarray, scene, *, smooth: bool = True, drawn=()
 ):
     """A Mitsuba integrator showing the solution, traced in ``scene`` (``trace_mesh`` in the
     world frame). Its class is made per variant, because Mitsuba's integrator base class
@@ -35,18 +35,18 @@ def radiosity_integrator(
     variant = mi.variant()
     if variant not in _INTEGRATORS:
         _INTEGRATORS[variant] = _define_integrator()
-    return _INTEGRATORS[variant](patches, radiosity, scene, smooth=smooth, direct=direct)
+    return _INTEGRATORS[variant](patches, radiosity, scene, smooth=smooth, drawn=drawn)
 
 
 def _define_integrator() -> type:
     class RadiosityIntegrator(mi.SamplingIntegrator):
         """Primary rays only: the radiance B / pi of the first patch side hit (with the
-        direct light of the emitters that ``direct`` draws at the hit, ``_pixel_direct``)."""
+        direct light of the emitters ``drawn`` drawn at the hit, ``_pixel_direct``)."""
 
-        def __init__(self, patches, radiosity, scene, *, smooth=True, direct="auto"):
+        def __init__(self, patches, radiosity, scene, *, smooth=True, drawn=()):
             super().__init__(mi.Properties())
             self.sides = PatchSides(patches)
-            lights = drawn_lights(patches, direct)
+            lights = list(drawn)
             shown = shown_radiosity(patches, radiosity, lights)
             self.shading = PatchShading(patches, shown, smooth=smooth)
             self.environments = patches.environments
@@ -95,11 +95,12 @@ def render(
     ``final_gather`` = N, gathers N rays at the first diffuse hit. ``eye_pass="mitsuba"``
     path-traces the derived scene with Mitsuba's ``path`` instead (no final gather);
     ``"auto"`` chooses as ``_eyepass.choose_eye_pass`` says. ``direct`` says which emitters'
-    direct light is drawn at each hit instead of per patch (``_pixel_direct``): ``"auto"``
-    the point, spot and directional lights, ``"pixel"`` environments too, ``"patch"`` none
+    direct light is drawn at each hit instead of per patch (``_pixel_direct.drawn_lights``):
+    ``"auto"`` the point, spot and directional lights (and a guided sky from
+    ``SKY_PIXEL_SPP`` spp on), ``"pixel"`` every emitter, ``"patch"`` none
     (Mitsuba's pass shows it per patch).
     """
-    check_direct(direct)
+    drawn = drawn_lights(patches, direct, spp)
     cam = sensor_of(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
     bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
@@ -116,11 +117,11 @@ def render(
         scene = trace.scene
         integrator = eye_pass_integrator(
             trace, patches, radiosity, smooth=smooth, final_gather=final_gather,
-            max_bounces=bounces, direct=direct,
+            max_bounces=bounces, drawn=drawn,
         )  # fmt: skip
     else:
         scene = trace_mesh(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
-        integrator = radiosity_integrator(patches, radiosity, scene, smooth=smooth, direct=direct)
+        integrator = radiosity_integrator(patches, radiosity, scene, smooth=smooth, drawn=drawn)
     return render_passes(
         scene,
         integrator,

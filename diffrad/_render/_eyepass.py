@@ -194,7 +194,8 @@ def check_eye_pass(eye_pass: str, final_gather: int) -> None:
 
 def lit_by_sky_only(patches: Patches) -> bool:
     """No area light (emitting patch) and no emitter but environments: the light is what
-    rays that leave the scene see, which next-event estimation behind windows cannot reach."""
+    rays that leave the scene see, which next-event estimation by the sky's luminance mostly
+    misses behind windows (its samples end on the walls)."""
     no_area = not bool(np.any(patches.emission > 0))
     return no_area and len(patches.environments) == len(patches.lights)
 
@@ -203,9 +204,9 @@ def choose_eye_pass(patches: Patches, eye_pass: str, final_gather: int) -> str:
     """``auto``: Mitsuba's path tracer when a specular object has a rough or glossy lobe or a
     split BSDF a coating (where next-event estimation pays) and no final gather is asked for,
     else diffrad's. Coatings in a scene lit by the sky alone go to diffrad's pass, which
-    traces them by sampling as well: on the living room (sky through glass, which Mitsuba's
-    shadow rays cannot pass) the two agree per shape within 0.5% and diffrad's pass takes
-    about a third of the time per sample (docs/benchmarks/real_scene.md)."""
+    traces them by sampling as well: on the living room (sky through windows, which
+    Mitsuba's shadow rays to the sky mostly miss) the two agree per shape within 0.5% and
+    diffrad's pass takes about a third of the time per sample (docs/benchmarks/real_scene.md)."""
     check_eye_pass(eye_pass, final_gather)
     if eye_pass != "auto":
         return eye_pass

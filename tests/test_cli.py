@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_pixel_direct import SHADOWED_PLATE
 
 import diffrad
 from diffrad._cli import main
@@ -436,3 +437,31 @@ def test_explicit_options_win_over_the_preset(tmp_path, capsys, cornell_path):
     code, stdout, _ = _run(capsys, "render", str(tmp_path / "o"), "--out", str(plain),
                            "--final-gather", "0", "--quiet")  # fmt: skip
     assert code == 0 and "final gather" not in stdout
+
+
+@pytest.mark.parametrize("direct", ["patch", "auto"])
+def test_render_follows_the_solves_direct_light(tmp_path, capsys, direct):
+    """``render`` of a solution draws the emitters' direct light as its solve did
+    (report.json's ``direct``) unless told otherwise: the same image as the solve's, and
+    another one with the other choice (the point light's shadow drawn per pixel or not)."""
+    scene = tmp_path / "plate.xml"
+    scene.write_text(SHADOWED_PLATE)
+    out = tmp_path / "o"
+    code, _, err = _run(capsys, "solve", str(scene), "--out", str(out), "--rays", "16",
+                        "--max-edge", "0.5", "--spp", "16", "--direct", direct,
+                        "--quiet")  # fmt: skip
+    assert code == 0, err
+    assert json.loads((out / "report.json").read_text())["render"]["direct"] == direct
+    images = {}
+    for name, extra in (("same", []), ("other", ["--direct", "auto" if direct == "patch"
+                                                 else "patch"])):  # fmt: skip
+        path = tmp_path / f"{name}.exr"
+        code, _, err = _run(capsys, "render", str(out), "--out", str(path), "--spp", "16",
+                            "--quiet", *extra)  # fmt: skip
+        assert code == 0, err
+        images[name] = read_exr(str(path))
+    solved = read_exr(str(out / "radiosity.exr"))
+    # The same passes and seeds: float32 film accumulation in thread order only.
+    np.testing.assert_allclose(images["same"], solved, rtol=1e-5, atol=1e-6)
+    # The shadow's edge lies inside patches: drawn per pixel it differs by far more.
+    assert np.abs(images["other"] - solved).max() > 0.05 * solved.max()

@@ -261,11 +261,12 @@ def add_eye_pass_options(p, gather_default: str) -> None:
     p.add_argument(
         "--direct",
         choices=("auto", "pixel", "patch"),
-        default="auto",
+        default=None,
         help="which emitters' direct light is drawn at each pixel by shadow rays, sharp, "
-        "instead of shown per patch as the solve found it: auto (default) point, spot and "
-        "directional lights (exact) and a sky, sampled where its patch saw it; pixel every "
-        "emitter; patch none (the fastest, blurred at shadow edges); diffrad's eye pass only",
+        "instead of shown per patch as the solve found it: auto point, spot and directional "
+        "lights (exact) and, from 512 spp on, a sky sampled where its patch saw it; pixel "
+        "every emitter; patch none (the fastest, blurred at shadow edges); diffrad's eye pass "
+        "only (default: auto; render: as the solve rendered)",
     )
 
 

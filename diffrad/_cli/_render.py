@@ -89,10 +89,14 @@ def _solve_report(solution: str) -> dict:
 
 def follow_solve(args, patches, report: dict) -> None:
     """Unless given explicitly, --final-gather (and with a gather, --spp) as the solve rendered
-    its image, or as its --quality preset sets them when it rendered none."""
+    its image, or as its --quality preset sets them when it rendered none; --direct as the
+    solve rendered (else auto)."""
+    rendered = report.get("render")
+    if args.direct is None:
+        solved = rendered.get("direct") if isinstance(rendered, dict) else None
+        args.direct = solved if solved in ("auto", "pixel", "patch") else "auto"
     if args.final_gather is not None:
         return
-    rendered = report.get("render")
     if isinstance(rendered, dict):
         gather = int(rendered.get("final_gather") or 0)
         args.final_gather = gather if args.eye_pass != "mitsuba" else 0

@@ -202,6 +202,7 @@ def run(args) -> int:
                         approximate_bsdf=args.approximate_bsdf)  # fmt: skip
     apply_quality(args, scene)
     check_eye_pass(args.eye_pass, args.final_gather)  # before the expensive stages
+    args.direct = args.direct or "auto"
     if not args.no_render:  # check the sensor before the expensive stages
         if not scene.sensors:
             raise DiffradError(f"{args.scene}: the scene has no sensor (pass --no-render)")

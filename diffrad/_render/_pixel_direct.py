@@ -46,7 +46,7 @@ VISIBILITY_FLOOR = 0.05
 # ``auto`` draws a guided sky at the pixel from this many eye samples per pixel on: its noise
 # falls as 1 / spp, the blur it removes does not. On the living room at 256 spp the two
 # balance (relative MSE 2.51e-2 with the sky at the pixel, 2.41e-2 without, 16 s against 7 s
-# of rendering); at 1024 spp the pixel sky takes 1.92e-2 to 1.29e-2.
+# of rendering); at 1024 spp the pixel sky takes 1.92e-2 to 1.33e-2.
 SKY_PIXEL_SPP = 512
 
 

@@ -100,9 +100,9 @@ def render(
     ``SKY_PIXEL_SPP`` spp on), ``"pixel"`` every emitter, ``"patch"`` none
     (Mitsuba's pass shows it per patch).
     """
-    drawn = drawn_lights(patches, direct, spp)
     cam = sensor_of(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
+    drawn = drawn_lights(patches, direct, spp)
     bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
     eye_pass = choose_eye_pass(patches, eye_pass, final_gather)
     if eye_pass == "mitsuba":

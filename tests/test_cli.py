@@ -465,3 +465,31 @@ def test_render_follows_the_solves_direct_light(tmp_path, capsys, direct):
     np.testing.assert_allclose(images["same"], solved, rtol=1e-5, atol=1e-6)
     # The shadow's edge lies inside patches: drawn per pixel it differs by far more.
     assert np.abs(images["other"] - solved).max() > 0.05 * solved.max()
+
+
+def test_medium_preset_draws_a_lone_sky_on_coatings_at_the_pixel(tmp_path, capsys):
+    """A coated (rough plastic) plate lit by a sky alone: the medium preset renders its
+    coatings at sky_spp eye samples, where the sky is drawn at the pixel, over form factors
+    of sky_rays rays (the patches carry only the indirect light); --direct patch keeps the
+    coating spp and the plain rays."""
+    q = QUALITY["medium"]
+    scene = tmp_path / "sky.xml"
+    scene.write_text(
+        SHADOWED_PLATE.replace('<bsdf type="diffuse"><rgb name="reflectance" value="0.5"/></bsdf>',
+                               '<bsdf type="roughplastic"/>')
+        .replace('<emitter type="point">', "<!--")
+        .replace("</emitter>\n<emitter type=\"directional\">", "--><!--")
+        .replace('<rgb name="irradiance" value="1"/></emitter>',
+                 '--><emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>')
+    )  # fmt: skip
+    reports = {}
+    for direct in ("auto", "patch"):
+        out = tmp_path / direct
+        code, _, err = _run(capsys, "solve", str(scene), "--out", str(out), "--max-edge", "0.5",
+                            "--direct", direct, "--quiet")  # fmt: skip
+        assert code == 0, err
+        reports[direct] = json.loads((out / "report.json").read_text())
+    assert reports["auto"]["render"]["spp"] == q.sky_spp
+    assert reports["auto"]["form_factors"]["rays"] == q.sky_rays
+    assert reports["patch"]["render"]["spp"] == q.coating_spp
+    assert reports["patch"]["form_factors"]["rays"] == q.plain_rays

@@ -18,7 +18,7 @@ from .._formfactors._cache import default_cache_dir, geometry_key, load_cached, 
 from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors, effective_options
 from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES, compute_direct_light
 from .._patches._mesh import PATCH_BUDGET, check_budget
-from .._render._eyepass import choose_eye_pass
+from .._render._eyepass import choose_eye_pass, lit_by_sky_only
 from ._presets import DEFAULT_QUALITY, QUALITY, quality
 
 # Rays traced per stage at the defaults, whatever the patch count: F holds at most one entry
@@ -330,10 +330,19 @@ def apply_gather(args, patches, preset: str) -> None:
         if patches.glossy:  # coatings are sampled per eye sample: spp, not a gather
             if args.spp is None:
                 args.spp = q.coating_spp
+                if q.sky_spp is not None and sky_at_pixel(args, patches):
+                    args.spp, args.sky_rays = q.sky_spp, q.sky_rays
         elif q.final_gather:
             args.final_gather = q.final_gather
             if args.spp is None:
                 args.spp = q.spp
+
+
+def sky_at_pixel(args, patches) -> bool:
+    """Whether the image will draw the scene's one sky at the pixel (``_pixel_direct``): lit by
+    it alone, and --direct not patch."""
+    one = len(patches.environments) == 1 and lit_by_sky_only(patches)
+    return one and getattr(args, "direct", None) in (None, "auto", "pixel")
 
 
 def apply_budget(args, patches) -> None:
@@ -342,7 +351,9 @@ def apply_budget(args, patches) -> None:
     at most its budget of rays over all patches."""
     n = max(patches.n, 1)
     if args.rays is None:
-        rays = quality(args.quality).rays_for(getattr(args, "final_gather", None) or 0)
+        rays = getattr(args, "sky_rays", None)  # the patches carry the indirect light only
+        if rays is None:
+            rays = quality(args.quality).rays_for(getattr(args, "final_gather", None) or 0)
         args.rays = min(rays, max(MIN_RAYS, RAY_BUDGET // n))
     if getattr(args, "light_samples", 0) is None:
         args.light_samples = min(DEFAULT_LIGHT_SAMPLES, max(MIN_RAYS, LIGHT_BUDGET // n))

@@ -17,6 +17,10 @@ class Quality:
     spp: int | None = None  # samples per pixel of the gather (None: the film's)
     plain_rays: int | None = None  # rays where the patches are seen: no gather, fit (None: rays)
     coating_spp: int = 256  # eye samples per pixel where split BSDFs' coatings are sampled
+    # Coatings in a scene lit by one sky alone, drawn at the pixel (``_pixel_direct``): eye
+    # samples and form-factor rays (None: coating_spp and the plain rays, the sky per patch).
+    sky_spp: int | None = None
+    sky_rays: int | None = None
 
     def rays_for(self, final_gather: int) -> int:
         """Form-factor rays per patch for an image with (or without) a final gather."""
@@ -28,7 +32,10 @@ class Quality:
             text += f", final gather {self.final_gather} at {self.spp or 'the film'} spp"
             if self.plain_rays is not None:
                 text += f" ({self.plain_rays} rays without)"
-        return text + f", coatings at {self.coating_spp} spp"
+        text += f", coatings at {self.coating_spp} spp"
+        if self.sky_spp is not None:
+            text += f" ({self.sky_spp} spp, {self.sky_rays} rays lit by a sky alone)"
+        return text
 
 
 # From experiments/tradeoff.py (docs/benchmarks/tradeoff_cornell_box.md, tradeoff_occlusion.md):
@@ -49,13 +56,19 @@ class Quality:
 # relative MSE 1.47e-2 -> 1.57e-2 on its diffuse shapes with 4 rays at 64 spp), and the eye
 # samples the coating needs: its noise falls as 1/spp (4.34e-2 at 100 spp, 3.36e-2 at 256 in
 # 20 s of rendering; docs/benchmarks/real_scene.md, "Error decomposition").
+# Lit by one sky alone, the coated scene's sky is drawn at the pixel from 512 spp on: its
+# noise falls with the eye samples, and the patches then carry only the indirect light, which
+# needs few form-factor rays (living room, --spp 1024: 503 / 256 / 128 rays 1.33e-2 /
+# 1.34e-2 / 1.36e-2). Against 8192 spp, whole processes, path tracer in the same run:
+#   medium (256 spp, sky per patch, 503 rays) 2.41e-2 in 88 s (path tracer 2.31x faster)
+#   1024 spp, 256 rays 1.34e-2 in 113 s (1.64x); 2048 spp, 256 rays 1.15e-2 in 159 s (1.93x)
 QUALITY = {
     "draft": Quality(edge_fraction=8.0, rays=256, final_gather=8, spp=4, plain_rays=512,
                      coating_spp=64),
     "medium": Quality(edge_fraction=16.0, rays=256, final_gather=8, spp=8, plain_rays=1024,
-                      coating_spp=256),
+                      coating_spp=256, sky_spp=1024, sky_rays=256),
     "high": Quality(edge_fraction=32.0, rays=256, final_gather=16, spp=16, plain_rays=1024,
-                    coating_spp=1024),
+                    coating_spp=1024, sky_spp=2048, sky_rays=256),
 }  # fmt: skip
 DEFAULT_QUALITY = "medium"
 

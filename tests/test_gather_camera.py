@@ -11,7 +11,7 @@ import howell
 import mitsuba as mi
 import numpy as np
 import pytest
-from scipy.ndimage import binary_erosion
+from pt_bias import squared_bias
 
 import diffrad
 from diffrad._formfactors._compute import compute_form_factors
@@ -149,19 +149,8 @@ def test_gathered_image_of_a_lamp_over_a_floor_matches_the_path_tracer(tmp_path)
     mi_scene = mi.load_file(str(tmp_path / "scene.xml"), optimize=False)
     a1, a2 = (np.asarray(mi.render(mi_scene, spp=1024, seed=s), dtype=np.float64)
               for s in (1, 2))  # fmt: skip
-    mean = 0.5 * (a1 + a2)
-    floor = binary_erosion((mean > 0).all(axis=2))  # wholly floor: not its edge pixels
-    norm = float(np.mean(mean[floor] ** 2))
-
-    def excess(img):
-        """Mean over floor pixels of (img - mean)^2 - (a1 - a2)^2 / 4 (an unbiased estimate
-        of the squared bias per pixel: the PT mean's own variance subtracted), relative to
-        the mean squared target, and its standard error."""
-        q = ((img - mean) ** 2 - 0.25 * (a1 - a2) ** 2)[floor].sum(axis=1) / norm
-        return float(q.mean()), float(q.std() / math.sqrt(len(q)))
-
-    bias2, se = excess(model)
+    bias2, se = squared_bias(model, model, a1, a2)  # the model has no noise of its own
     # Unbiased within 4 standard errors of the estimate (pixels independent: box filter).
     assert bias2 <= 4 * se, (bias2, se)
-    plain_bias2, plain_se = excess(plain)
+    plain_bias2, plain_se = squared_bias(plain, plain, a1, a2)
     assert plain_bias2 > 10 * plain_se  # the test can fail: the patch view's bias shows

@@ -4,12 +4,11 @@ Mitsuba's path tracer where per-patch direct light is not, and the patch view wh
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import mitsuba as mi
 import numpy as np
 import pytest
-from scipy.ndimage import binary_erosion
+from pt_bias import squared_bias
 
 import diffrad
 from diffrad._render._pixel_direct import drawn_lights
@@ -66,18 +65,6 @@ WINDOWED_PLATE = (
 )  # fmt: skip
 
 
-def _excess(i1, i2, a1, a2):
-    """Mean over plate pixels of (mean of the two images - mean of the two PT images)^2 less
-    both means' variances, (i1 - i2)^2 / 4 and (a1 - a2)^2 / 4: an unbiased estimate of the
-    squared bias, relative to the mean squared target; and its standard error."""
-    mean = 0.5 * (a1 + a2)
-    plate = binary_erosion((mean > 0).all(axis=2))  # wholly plate: not its edge pixels
-    d = 0.5 * (i1 + i2) - mean
-    q = (d**2 - 0.25 * (i1 - i2) ** 2 - 0.25 * (a1 - a2) ** 2)[plate].sum(axis=1)
-    q /= float(np.mean(mean[plate] ** 2))
-    return float(q.mean()), float(q.std() / math.sqrt(len(q)))
-
-
 def _setup(path, text, samples):
     path.write_text(text)
     scene = diffrad.load_scene(str(path))
@@ -112,9 +99,9 @@ def test_direct_light_at_the_pixel_matches_the_path_tracer(shadowed, final_gathe
     scene, patches, B, (a1, a2) = shadowed
     assert drawn_lights(patches, "auto") == [0, 1]  # both delta lights
     view = {"spp": 256, "final_gather": final_gather}
-    bias2, se = _excess(*_renders(scene, patches, B, "auto", **view), a1, a2)
+    bias2, se = squared_bias(*_renders(scene, patches, B, "auto", **view), a1, a2)
     assert abs(bias2) <= 4 * se, (bias2, se)
-    patch_bias2, patch_se = _excess(*_renders(scene, patches, B, "patch", **view), a1, a2)
+    patch_bias2, patch_se = squared_bias(*_renders(scene, patches, B, "patch", **view), a1, a2)
     assert patch_bias2 > 4 * patch_se, (patch_bias2, patch_se)  # fails the same test
 
 
@@ -128,9 +115,9 @@ def test_sky_through_a_window_at_the_pixel_matches_the_path_tracer(tmp_path):
     # auto draws the guided sky from SKY_PIXEL_SPP spp on; pixel always.
     assert drawn_lights(patches, "auto", spp=256) == [] and drawn_lights(patches, "auto") == [0]
     assert drawn_lights(patches, "pixel", spp=256) == [0]
-    bias2, se = _excess(*_renders(scene, patches, B, "pixel", spp=256), a1, a2)
+    bias2, se = squared_bias(*_renders(scene, patches, B, "pixel", spp=256), a1, a2)
     assert abs(bias2) <= 4 * se, (bias2, se)
-    patch_bias2, patch_se = _excess(*_renders(scene, patches, B, "patch", spp=256), a1, a2)
+    patch_bias2, patch_se = squared_bias(*_renders(scene, patches, B, "patch", spp=256), a1, a2)
     assert patch_bias2 > 4 * patch_se, (patch_bias2, patch_se)
     # Without the guide the sky is sampled by its luminance: unbiased too, three times noisier.
     plain = _renders(scene, dataclasses.replace(patches, sky_guide=None), B, "pixel", spp=256)

@@ -19,6 +19,7 @@ from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors, e
 from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES, compute_direct_light
 from .._patches._mesh import PATCH_BUDGET, check_budget
 from .._render._eyepass import choose_eye_pass, lit_by_sky_only
+from .._render._pixel_direct import DIRECT_CHOICES
 from ._presets import DEFAULT_QUALITY, QUALITY, quality
 
 # Rays traced per stage at the defaults, whatever the patch count: F holds at most one entry
@@ -260,7 +261,7 @@ def add_eye_pass_options(p, gather_default: str) -> None:
     )
     p.add_argument(
         "--direct",
-        choices=("auto", "pixel", "patch"),
+        choices=DIRECT_CHOICES,
         default=None,
         help="which emitters' direct light is drawn at each pixel by shadow rays, sharp, "
         "instead of shown per patch as the solve found it: auto point, spot and directional "
@@ -342,7 +343,7 @@ def sky_at_pixel(args, patches) -> bool:
     """Whether the image will draw the scene's one sky at the pixel (``_pixel_direct``): lit by
     it alone, and --direct not patch."""
     one = len(patches.environments) == 1 and lit_by_sky_only(patches)
-    return one and getattr(args, "direct", None) in (None, "auto", "pixel")
+    return one and getattr(args, "direct", None) != "patch"
 
 
 def apply_budget(args, patches) -> None:

@@ -11,6 +11,7 @@ import mitsuba as mi
 
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
+from .._render._pixel_direct import DIRECT_CHOICES
 from .._render._view import render
 from .._scene._load import load_mitsuba
 from .._solvers._saved import load_solution
@@ -94,7 +95,7 @@ def follow_solve(args, patches, report: dict) -> None:
     rendered = report.get("render")
     if args.direct is None:
         solved = rendered.get("direct") if isinstance(rendered, dict) else None
-        args.direct = solved if solved in ("auto", "pixel", "patch") else "auto"
+        args.direct = solved if solved in DIRECT_CHOICES else "auto"
     if args.final_gather is not None:
         return
     if isinstance(rendered, dict):

@@ -128,7 +128,14 @@ def direct_irradiance(
                    show_progress=show_progress)[0]  # fmt: skip
 
 
-def _traced(patches: Patches, *, samples, seed, max_bounces, show_progress):
+def _traced(
+    patches: Patches,
+    *,
+    samples: int = DEFAULT_LIGHT_SAMPLES,
+    seed: int = 0,
+    max_bounces: int = DEFAULT_MAX_BOUNCES,
+    show_progress: bool = True,
+):
     """(H (n, 3), the part of H the shadow rays to each emitter found (L, n, 3), the sky
     guide (n, BINS) of the one environment emitter, or None: ``_skyguide``)."""
     if not (isinstance(samples, int) and not isinstance(samples, bool) and samples > 0):
@@ -158,8 +165,9 @@ def _traced(patches: Patches, *, samples, seed, max_bounces, show_progress):
         patch = dr.opaque(mi.UInt32, first) + idx // samples
         k = idx % samples
         seen = []
-        for index, h in enumerate(_direct(tracer, patches.lights, ray, normal, patch, k,
-                                          samples, seed_v, seen)):  # fmt: skip
+        hs = _direct(tracer, patches.lights, ray, normal, patch, k, samples, seed_v, seen)
+        dr.eval(*hs, *(x for pair in seen for x in pair))  # one kernel: the guide reads them too
+        for index, h in enumerate(hs):
             values = np.array(h, dtype=np.float64).reshape(3, count, samples)
             shadow[index, first : first + count] = values.mean(axis=2).T
             if guide is not None and index == sky[0]:
@@ -179,8 +187,6 @@ def compute_direct_light(patches: Patches, **options) -> Patches:
     draw anew at each pixel); unchanged when the scene has none."""
     if not patches.lights:
         return patches
-    options = {"samples": DEFAULT_LIGHT_SAMPLES, "seed": 0, "max_bounces": DEFAULT_MAX_BOUNCES,
-               "show_progress": True, **options}  # fmt: skip
     total, shadow, guide = _traced(patches, **options)
     return dataclasses.replace(patches, irradiance=total, light_irradiance=shadow,
                                sky_guide=guide)  # fmt: skip

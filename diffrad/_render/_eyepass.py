@@ -266,11 +266,9 @@ def _define_integrator() -> type:
             self.shading = PatchShading(patches, shown_radiosity(patches, radiosity, lights),
                                         smooth=smooth)  # fmt: skip
             self.direct_light = None  # emitters drawn at the pixel (``_pixel_direct``)
-            self.drawn_h = None
             if lights:
                 self.direct_light = PixelDirect(patches, trace.scene, self.shading.detail,
                                                 lights, trace.origin)  # fmt: skip
-                self.drawn_h = _color(patches.light_irradiance[lights].sum(axis=0))
             self.faces = self.shading.faces
             self.environments = patches.environments
             radiosity = np.asarray(radiosity, dtype=np.float64)
@@ -442,7 +440,7 @@ def _define_integrator() -> type:
                 rho, e = rx * rho, ex * e
             direct = dr.gather(mi.Color3f, self.direct, i, shown)
             if self.direct_light is not None:  # f(x) of the drawn emitters for their H_i
-                direct -= dr.gather(mi.Color3f, self.drawn_h, i, shown)
+                direct -= dr.gather(mi.Color3f, self.direct_light.h, i, shown)
                 direct += self.direct_light.irradiance(hit.tri, hit.uv, hit.front, hit.patch,
                                                        drng, shown)  # fmt: skip
             return (e + rho * (acc * inv + direct)) * (1.0 / math.pi), rng

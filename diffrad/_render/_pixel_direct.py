@@ -101,6 +101,9 @@ class PixelDirect:
                 self._setup_guide(guide.astype(np.float64))
                 self.sky = self.lights.pop(sky[0])
         self.rho = mi.Color3f(*patches.reflectance.T.astype(np.float32))
+        # H_i of the drawn emitters, which the patch view no longer shows (``shown_radiosity``).
+        drawn = patches.light_irradiance[lights].sum(axis=0)
+        self.h = mi.Color3f(*drawn.T.astype(np.float32))
         self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
         self.vertices = mi.Point3f(*(patches.vertices - origin).T.astype(np.float32))
         tri = patches.vertices[patches.faces]

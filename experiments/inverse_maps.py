@@ -283,13 +283,15 @@ def main() -> int:
         help="the panel fit's camera model: N gather rays per sample (0: plain)",
     )
     ap.add_argument("--prior", default="auto", help="the panel fit's map prior")
+    ap.add_argument("--form-factors", default="raytrace", help="the panel fit's form factors")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     set_variant("llvm_ad_rgb")
     lines = ["# Maps as unknowns (issue 15)", ""]
     if args.part in ("panels", "all"):
-        extra = ["--final-gather", str(args.final_gather), "--prior", args.prior]
+        extra = ["--final-gather", str(args.final_gather), "--prior", args.prior,
+                 "--form-factors", args.form_factors]  # fmt: skip
         lines += part_panels(out, args.spp, args.rays, extra)
     if args.part in ("large", "all"):
         lines += part_large(out, args.spp)

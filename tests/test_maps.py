@@ -274,6 +274,9 @@ def test_cli_map_fit_writes_maps_and_totals(capsys, tiny, tmp_path):
     report = json.loads((out / "fit.json").read_text())
     assert report["shapes"][0]["shape"] == "light" and len(report["shapes"][0]["power"]) == 3
     assert report["unknowns"] == report["shapes"][0]["unknowns"]
+    # the map's columns of F in closed form (--emitter-columns exact, the default): one
+    # per unknown RGB triple
+    assert report["form_factors"]["exact_columns"] * 3 == report["unknowns"]
     for name in (
         "light.ply",
         "light.emission.exr",

@@ -16,6 +16,7 @@ import argparse
 import json
 import math
 import os
+import warnings
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -24,9 +25,12 @@ from .._core import _imageio as io
 from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
+from .._formfactors._exact import exact_columns
+from .._formfactors._matrix import FormFactors
 from .._inverse._fit import DEFAULT_SOLVER, SOLVERS, fit, fit_problem, model_images
 from .._inverse._mapfit import DEFAULT_MAX_ITER as MAP_MAX_ITER
 from .._inverse._mapfit import EXPOSURES, fit_maps, map_images
+from .._inverse._shapes import shape_map
 from .._inverse._unknowns import PRIORS
 from .._patches._mesh import make_patches
 from .._scene._load import load_scene
@@ -52,6 +56,7 @@ from ._fitted_xml import FittedScene
 from ._presets import quality
 
 QUANTITIES = ("emission", "reflectance", "emission-map", "reflectance-map")
+EMITTER_COLUMNS = ("exact", "rays")
 MAP_CHECK = "diffrad-map-check.exr"  # the texture a map puts in place, in the early XML check
 
 
@@ -167,6 +172,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "gathered at each sample's point: no patch-constant light, so less model error "
         "against photographs and path-traced targets); implies the map-fit engine; 0: the "
         "patch view (default: 0)",
+    )
+    p.add_argument(
+        "--emitter-columns",
+        choices=EMITTER_COLUMNS,
+        default="exact",
+        help="form factors toward the patches of an emission map: exact (Lambert's closed "
+        "form with shadow-ray visibility, so no patch of the map looks brighter or darker "
+        "than it is by the luck of its rays) or rays (the ray-traced F as it is); exact "
+        "needs --form-factors raytrace and no specular objects (default: exact)",
     )
     p.add_argument(
         "--max-steps",
@@ -317,6 +331,7 @@ def run(args) -> int:
     patches = direct_light(args, patches, timer, show)
     method, ff_options = form_factor_options(args)
     ff, _ = form_factors(args, patches, method, ff_options, timer, show)
+    ff = _exact_emitters(args, patches, ff, wanted["emission-map"], timer, show)
     problem = timer.stage(
         "camera_weights",
         fit_problem,
@@ -395,6 +410,20 @@ def _write_report(path: str, report: dict, as_json: bool) -> bool:
     return not as_json
 
 
+def _exact_emitters(args, patches, ff, ids, timer, show):
+    """F with the emission maps' columns in closed form (``_formfactors._exact``), where
+    ``--emitter-columns exact`` asks for it and the form factors allow it."""
+    if not ids or args.emitter_columns != "exact":
+        return ff
+    if not isinstance(ff, FormFactors) or ff.method != "raytrace" or patches.specular:
+        why = "specular objects" if patches.specular else f"--form-factors {ff.method}"
+        warnings.warn(f"--emitter-columns exact skipped ({why}): the emission maps' form "
+                      "factors stay as computed", stacklevel=1)  # fmt: skip
+        return ff
+    only = shape_map(patches, ids, front_only=True).mask
+    return timer.stage("exact_columns", exact_columns, ff, patches, only, show_progress=show)
+
+
 def _report_head(args, variant, patches, ff, problem) -> dict:
     return {
         "scene": args.scene,
@@ -402,7 +431,13 @@ def _report_head(args, variant, patches, ff, problem) -> dict:
         "targets": list(args.target),
         "masks": list(args.mask or []),
         "patches": patches.n,
-        "form_factors": {"method": ff.method, "rays": ff.rays, "seed": ff.seed, "nnz": ff.nnz},
+        "form_factors": {
+            "method": ff.method,
+            "rays": ff.rays,
+            "seed": ff.seed,
+            "nnz": ff.nnz,
+            "exact_columns": ff.options.get("exact_columns", 0),
+        },  # fmt: skip
         "camera": [
             {"sensor": c.sensor, "spp": c.spp, "smooth": c.smooth, "nnz": c.nnz}
             | ({"final_gather": g.rays, "nnz": g.nnz} if g is not None else {})

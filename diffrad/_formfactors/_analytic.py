@@ -155,27 +155,34 @@ def plane_tolerance(patches: Patches) -> float:
     return PLANE_EPS * float(max(np.abs(v).max(), np.ptp(v, axis=0).max()))
 
 
-def candidate_pairs(corners: np.ndarray, normal: np.ndarray, eps: float, show_progress=False):
-    """Unordered pairs (i < j) with j partly in front of i's plane and i partly in front of j's."""
+def candidate_pairs(
+    corners: np.ndarray, normal: np.ndarray, eps: float, show_progress=False, *, only=None
+):
+    """Unordered pairs (i < j) with j partly in front of i's plane and i partly in front of
+    j's; with ``only`` (n,) bool, just the pairs with a member in it (O(|only| n) tests)."""
     n = len(corners)
     offset = np.einsum("nd,nd->n", normal, corners[:, 0])
     flat = corners.reshape(-1, 3)
     block = max(1, CANDIDATE_BLOCK // (3 * n))
+    subset = np.arange(n) if only is None else np.flatnonzero(only)
     rows, cols = [], []
-    starts = range(0, n, block)
+    starts = range(0, len(subset), block)
     for first in progress(starts, desc="candidate pairs", unit="block", disable=not show_progress):
-        last = min(n, first + block)
-        # j_front[a, j]: some vertex of j lies in front of the plane of patch first + a;
-        # i_front[a, j]: some vertex of patch first + a lies in front of j's plane.
-        d_ij = (normal[first:last] @ flat.T).reshape(last - first, n, 3)
-        j_front = (d_ij - offset[first:last, None, None]).max(axis=2) > eps
-        d_ji = (normal @ corners[first:last].reshape(-1, 3).T).reshape(n, last - first, 3)
+        a = subset[first : first + block]
+        # j_front[a, j]: some vertex of j lies in front of the plane of patch a;
+        # i_front[a, j]: some vertex of patch a lies in front of j's plane.
+        d_ij = (normal[a] @ flat.T).reshape(len(a), n, 3)
+        j_front = (d_ij - offset[a, None, None]).max(axis=2) > eps
+        d_ji = (normal @ corners[a].reshape(-1, 3).T).reshape(n, len(a), 3)
         i_front = (d_ji - offset[:, None, None]).max(axis=2).T > eps
         ok = j_front & i_front
-        ok &= np.arange(n)[None, :] > np.arange(first, last)[:, None]
+        # each unordered pair once: as (i < j), or from its member in ``only``
+        ok &= (np.arange(n)[None, :] > a[:, None]) | (False if only is None else ~only[None, :])
         r, c = np.nonzero(ok)
-        rows.append(r + first)
-        cols.append(c)
+        r = a[r]
+        lo, hi = np.minimum(r, c), np.maximum(r, c)
+        rows.append(lo)
+        cols.append(hi)
     if not rows:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(rows), np.concatenate(cols)
@@ -518,6 +525,22 @@ def analytic(
     ``order`` uses one fixed rule of that degree per patch, without refinement. ``shadow_rays``
     rays per pair estimate visibility (0: no visibility test, for scenes without occluders).
     """
+    return analytic_entries(patches, order=order, shadow_rays=shadow_rays, tol=tol,
+                            max_depth=max_depth, show_progress=show_progress)  # fmt: skip
+
+
+def analytic_entries(
+    patches: Patches,
+    *,
+    only: np.ndarray | None = None,
+    order: int | None = None,
+    shadow_rays: int = DEFAULT_SHADOW_RAYS,
+    tol: float = DEFAULT_TOL,
+    max_depth: int = DEFAULT_MAX_DEPTH,
+    show_progress: bool = True,
+):
+    """``analytic``'s entries; with ``only`` (n,) bool, just those whose row or column is in
+    it (``diffrad._formfactors._exact.exact_columns``)."""
     if order is not None:
         _check_int("order", order, 1)
     _check_int("shadow_rays", shadow_rays, 0)
@@ -528,7 +551,8 @@ def analytic(
     normal = patches.normal.astype(np.float64)
     area = patches.area.astype(np.float64)
     eps = plane_tolerance(patches)
-    first_i, first_j = candidate_pairs(corners, normal, eps, show_progress=show_progress)
+    first_i, first_j = candidate_pairs(corners, normal, eps, show_progress=show_progress,
+                                       only=only)  # fmt: skip
     tracer = Tracer(patches) if shadow_rays and len(first_i) else None
     rows, cols, values = [], [], []
     starts = range(0, len(first_i), CHUNK_PAIRS)

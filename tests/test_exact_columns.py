@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import diffrad
-from diffrad._formfactors._exact import exact_columns
+from diffrad._formfactors._exact import MAX_PAIRS, exact_columns, within_budget
 from diffrad._inverse._shapes import shape_map
 
 MAX_EDGE = 0.5
@@ -64,3 +64,13 @@ def test_refusals(patches, light):
     with pytest.raises(diffrad.DiffradError, match="specular"):
         exact_columns(rays, replace(patches, specular=("mirror",)), light)
     assert exact_columns(rays, patches, np.zeros(patches.n, bool)) is rays
+
+
+def test_budget():
+    """|S| x n pair tests at most MAX_PAIRS (2^24): 2^12 of 2^12 patches, or one of 2^24."""
+    assert MAX_PAIRS == 1 << 24
+    assert within_budget(np.ones(1 << 12, bool))
+    assert not within_budget(np.ones((1 << 12) + 1, bool))
+    one = np.zeros(MAX_PAIRS + 1, bool)
+    one[0] = True
+    assert not within_budget(one) and within_budget(one[:-1])

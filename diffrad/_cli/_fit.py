@@ -25,7 +25,7 @@ from .._core import _imageio as io
 from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
-from .._formfactors._exact import exact_columns
+from .._formfactors._exact import MAX_PAIRS, exact_columns, within_budget
 from .._formfactors._matrix import FormFactors
 from .._inverse._fit import DEFAULT_SOLVER, SOLVERS, fit, fit_problem, model_images
 from .._inverse._mapfit import DEFAULT_MAX_ITER as MAP_MAX_ITER
@@ -413,14 +413,19 @@ def _write_report(path: str, report: dict, as_json: bool) -> bool:
 def _exact_emitters(args, patches, ff, ids, timer, show):
     """F with the emission maps' columns in closed form (``_formfactors._exact``), where
     ``--emitter-columns exact`` asks for it and the form factors allow it."""
-    if not ids or args.emitter_columns != "exact":
-        return ff
+    if not ids or args.emitter_columns != "exact" or getattr(ff, "method", "") == "analytic":
+        return ff  # (analytic: every column is in closed form already)
     if not isinstance(ff, FormFactors) or ff.method != "raytrace" or patches.specular:
         why = "specular objects" if patches.specular else f"--form-factors {ff.method}"
         warnings.warn(f"--emitter-columns exact skipped ({why}): the emission maps' form "
                       "factors stay as computed", stacklevel=1)  # fmt: skip
         return ff
     only = shape_map(patches, ids, front_only=True).mask
+    if not within_budget(only):
+        warnings.warn(f"--emitter-columns exact skipped: {int(only.sum())} map patches x "
+                      f"{patches.n} patches exceed {MAX_PAIRS} pairs; the emission maps' form "
+                      "factors stay ray-traced", stacklevel=1)  # fmt: skip
+        return ff
     return timer.stage("exact_columns", exact_columns, ff, patches, only, show_progress=show)
 
 

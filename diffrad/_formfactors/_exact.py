@@ -27,6 +27,15 @@ from .._patches._mesh import Patches
 from ._analytic import DEFAULT_SHADOW_RAYS, analytic_entries
 from ._matrix import FormFactors
 
+# |S| x n pair tests at most (the panel room: 512 x 3312 = 1.7e6, 12.7 s); beyond it the
+# closed form's cost grows past the rays' and callers keep the rays (``within_budget``).
+MAX_PAIRS = 1 << 24
+
+
+def within_budget(only: np.ndarray) -> bool:
+    """Whether the closed form for the patches of ``only`` stays within MAX_PAIRS tests."""
+    return int(np.count_nonzero(only)) * len(only) <= MAX_PAIRS
+
 
 def exact_columns(
     ff: FormFactors,

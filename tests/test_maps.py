@@ -424,3 +424,25 @@ def test_conditional_sigma_matches_a_brute_force_jacobian(problem):
     # 32 probes estimate (J^T J)_ii with relative error sqrt(2 / 32) = 25% (1 sigma), so
     # sigma to ~12.5%; 3 sigma of that is 38%
     np.testing.assert_allclose(result.uncertainty[0][0], want, rtol=0.38)
+
+
+@pytest.mark.parametrize("budget", [True, False])
+def test_cli_map_fit_keeps_the_rays_where_asked_or_beyond_the_budget(
+    capsys, tiny, tmp_path, monkeypatch, budget
+):
+    """--emitter-columns rays keeps the ray-traced F; so does a map beyond the pair budget,
+    with a warning that says so."""
+    scene, target = tiny
+    extra = []
+    if budget:
+        monkeypatch.setattr("diffrad._formfactors._exact.MAX_PAIRS", 1)
+    else:
+        extra = ["--emitter-columns", "rays"]
+    out = tmp_path / "fit"
+    code, _, err = _cli(capsys, "fit", scene, "--target", target, "--fit",
+                        "emission-map:light", "--prior", "none", "--max-edge", MAX_EDGE,
+                        "--rays", 128, "--max-steps", 3, "--out", out, "--quiet",
+                        *extra)  # fmt: skip
+    assert code == 0, err
+    assert ("--emitter-columns exact skipped" in err) == budget  # the CLI prints warnings
+    assert json.loads((out / "fit.json").read_text())["form_factors"]["exact_columns"] == 0

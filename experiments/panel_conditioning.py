@@ -114,6 +114,31 @@ def fit(A, bg, T):
     return nnls_fit(A, bg, T, r.x)[0], r.x
 
 
+def held_back(mscene, out: Path, panels: np.ndarray):
+    """(relative MSE of the panel fit, of the true scene) on inverse_maps.py's held-back view
+    at 64 spp against a 1024-spp reference of the true scene (its seeds)."""
+    from diffrad._core._compare import compare_images
+    from diffrad._core._imageio import write_exr
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from inverse_maps import held_out_sensor
+
+    # panels (16, 3) E in row-major (z, x) order, as the texture's rows and columns
+    texture = (out / "panels_fitted.exr").resolve()
+    write_exr(str(texture), (panels / np.pi).reshape(4, 4, 3).astype(np.float32))
+    xml = SCENE.read_text().replace('value="textures/ceiling_panels.exr"', f'value="{texture}"')
+    path = out / "panel_room_fitted.xml"
+    path.write_text(xml.replace('value="textures/', f'value="{SCENE.parent}/textures/'))
+    fitted = mi.load_file(str(path), optimize=False)
+    sensor = held_out_sensor(mscene.sensors()[0])
+    ref = np.asarray(mi.render(mscene, sensor=sensor, spp=16 * 64, seed=100), dtype=np.float64)
+    errors = []
+    for scene in (fitted, mscene):
+        img = np.asarray(mi.render(scene, sensor=sensor, spp=64, seed=7), dtype=np.float64)
+        errors.append(compare_images(img, ref).relative_mse)
+    return errors
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/panel_conditioning")
@@ -200,9 +225,19 @@ def main() -> int:
             M[np.arange(block.groups), panel] = 1.0
             zp, _ = fit([np.einsum("pcg,gq->pcq", a, M) for a in A], bg, tt)
             cells.append(score(M @ zp))
+            if label == "path tracer" and name == "rays, seed 0":
+                held = held_back(mscene, out, zp)
             lines.append(f"| {name} | {label} | " + " | ".join(cells) + " |")
             print(lines[-1], flush=True)
-    lines += ["", f"Total {time.perf_counter() - t0:.0f} s."]
+    lines += [
+        "",
+        "Held-back view (inverse_maps.py's third camera, not fitted): the 16-panel fit (rays, "
+        "seed 0, path-traced targets) written as the ceiling's 4 x 4 texture and path-traced "
+        f"at 64 spp, relative MSE against a {16 * 64}-spp reference of the true scene: "
+        f"{held[0]:.3e}; the true scene at 64 spp: {held[1]:.3e}; ratio {held[0] / held[1]:.3f}.",
+        "",
+        f"Total {time.perf_counter() - t0:.0f} s.",
+    ]
     text = "\n".join(lines)
     (out / "panel_conditioning.md").write_text(text)
     print(text)

@@ -131,7 +131,9 @@ def held_back(mscene, out: Path, panels: np.ndarray):
     path.write_text(xml.replace('value="textures/', f'value="{SCENE.parent}/textures/'))
     fitted = mi.load_file(str(path), optimize=False)
     sensor = held_out_sensor(mscene.sensors()[0])
-    ref = np.asarray(mi.render(mscene, sensor=sensor, spp=16 * 64, seed=100), dtype=np.float64)
+    # 16 passes of 64 spp (seeds 100 + k): one pass of 1024 spp holds all its paths at once
+    ref = np.mean([np.asarray(mi.render(mscene, sensor=sensor, spp=64, seed=100 + k),
+                              dtype=np.float64) for k in range(16)], axis=0)  # fmt: skip
     errors = []
     for scene in (fitted, mscene):
         img = np.asarray(mi.render(scene, sensor=sensor, spp=64, seed=7), dtype=np.float64)

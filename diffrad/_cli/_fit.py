@@ -442,7 +442,7 @@ def _report_head(args, variant, patches, ff, problem) -> dict:
             "seed": ff.seed,
             "nnz": ff.nnz,
             "exact_columns": ff.options.get("exact_columns", 0),
-        },  # fmt: skip
+        },
         "camera": [
             {"sensor": c.sensor, "spp": c.spp, "smooth": c.smooth, "nnz": c.nnz}
             | ({"final_gather": g.rays, "nnz": g.nnz} if g is not None else {})

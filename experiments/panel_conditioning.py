@@ -24,6 +24,8 @@ Writes DIR/panel_conditioning.md.
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -114,18 +116,28 @@ def fit(A, bg, T):
     return nnls_fit(A, bg, T, r.x)[0], r.x
 
 
-def held_back(mscene, out: Path, panels: np.ndarray):
+def held_back(out: Path, panels: np.ndarray):
     """(relative MSE of the panel fit, of the true scene) on inverse_maps.py's held-back view
-    at 64 spp against a 1024-spp reference of the true scene (its seeds)."""
-    from diffrad._core._compare import compare_images
+    at 64 spp against a 1024-spp reference of the true scene. In a process of its own: in
+    this one, after the Jacobians' work, Mitsuba's area emitter crashed (segfault) twice."""
     from diffrad._core._imageio import write_exr
-
-    sys.path.insert(0, str(ROOT / "experiments"))
-    from inverse_maps import held_out_sensor
 
     # panels (16, 3) E in row-major (z, x) order, as the texture's rows and columns
     texture = (out / "panels_fitted.exr").resolve()
     write_exr(str(texture), (panels / np.pi).reshape(4, 4, 3).astype(np.float32))
+    run = subprocess.run([sys.executable, "-P", __file__, "--held-back", str(texture)],
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def held_back_errors(texture: Path):
+    from diffrad._core._compare import compare_images
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from inverse_maps import held_out_sensor
+
+    mscene = mi.load_file(str(SCENE), optimize=False)
+    out = texture.parent
     xml = SCENE.read_text().replace('value="textures/ceiling_panels.exr"', f'value="{texture}"')
     path = out / "panel_room_fitted.xml"
     path.write_text(xml.replace('value="textures/', f'value="{SCENE.parent}/textures/'))
@@ -138,7 +150,7 @@ def held_back(mscene, out: Path, panels: np.ndarray):
     for scene in (fitted, mscene):
         img = np.asarray(mi.render(scene, sensor=sensor, spp=64, seed=7), dtype=np.float64)
         errors.append(compare_images(img, ref).relative_mse)
-    return errors
+    print(json.dumps(errors))
 
 
 def main() -> int:
@@ -147,7 +159,12 @@ def main() -> int:
     ap.add_argument("--spp", type=int, default=1024, help="path-traced targets' spp")
     ap.add_argument("--gather", type=int, default=64, help="gather rays of the camera model")
     ap.add_argument("--rays", type=int, default=1024, help="form-factor rays")
+    ap.add_argument("--held-back", type=Path, help=argparse.SUPPRESS)  # held_back's process
     args = ap.parse_args()
+    if args.held_back:
+        set_variant("llvm_ad_rgb")
+        held_back_errors(args.held_back)
+        return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     set_variant("llvm_ad_rgb")
@@ -228,7 +245,7 @@ def main() -> int:
             zp, _ = fit([np.einsum("pcg,gq->pcq", a, M) for a in A], bg, tt)
             cells.append(score(M @ zp))
             if label == "path tracer" and name == "rays, seed 0":
-                held = held_back(mscene, out, zp)
+                held = held_back(out, zp)
             lines.append(f"| {name} | {label} | " + " | ".join(cells) + " |")
             print(lines[-1], flush=True)
     lines += [

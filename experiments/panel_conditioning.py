@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 import time
@@ -127,7 +128,8 @@ def held_back(out: Path, panels: np.ndarray):
     write_exr(str(texture), (panels / np.pi).reshape(4, 4, 3).astype(np.float32))
     run = subprocess.run([sys.executable, "-P", __file__, "--held-back", str(texture)],
                          capture_output=True, text=True, check=True)  # fmt: skip
-    return json.loads(run.stdout.strip().splitlines()[-1])
+    # the last JSON list printed: Mitsuba's log colours can share its line
+    return json.loads(re.findall(r"\[[^\[\]]*\]", run.stdout)[-1])
 
 
 def held_back_errors(texture: Path):

@@ -26,7 +26,6 @@ from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
 from .._formfactors._exact import MAX_PAIRS, exact_columns, within_budget
-from .._formfactors._matrix import FormFactors
 from .._inverse._fit import DEFAULT_SOLVER, SOLVERS, fit, fit_problem, model_images
 from .._inverse._mapfit import DEFAULT_MAX_ITER as MAP_MAX_ITER
 from .._inverse._mapfit import EXPOSURES, fit_maps, map_images
@@ -413,9 +412,9 @@ def _write_report(path: str, report: dict, as_json: bool) -> bool:
 def _exact_emitters(args, patches, ff, ids, timer, show):
     """F with the emission maps' columns in closed form (``_formfactors._exact``), where
     ``--emitter-columns exact`` asks for it and the form factors allow it."""
-    if not ids or args.emitter_columns != "exact" or getattr(ff, "method", "") == "analytic":
+    if not ids or args.emitter_columns != "exact" or ff.method == "analytic":
         return ff  # (analytic: every column is in closed form already)
-    if not isinstance(ff, FormFactors) or ff.method != "raytrace" or patches.specular:
+    if ff.method != "raytrace" or patches.specular:  # (hierarchical F is not a matrix)
         why = "specular objects" if patches.specular else f"--form-factors {ff.method}"
         warnings.warn(f"--emitter-columns exact skipped ({why}): the emission maps' form "
                       "factors stay as computed", stacklevel=1)  # fmt: skip

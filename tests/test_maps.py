@@ -18,7 +18,7 @@ from diffrad._cli._fitted_xml import FittedScene
 from diffrad._core._imageio import write_exr
 from diffrad._inverse._fit import FitProblem, fit_problem
 from diffrad._inverse._mapfit import _Model, fit_maps, map_images
-from diffrad._inverse._unknowns import make_block, prior_kind, smoothness_matrix
+from diffrad._inverse._unknowns import adjacency, make_block, prior_kind, smoothness_matrix
 from diffrad._solvers._operator import RadiosityOperator
 
 MAX_EDGE = 0.5
@@ -94,6 +94,84 @@ def test_smoothness_matrix_is_a_graph_laplacian(problem):
     # PSD: x^T L x = sum_edges w (x_i - x_j)^2 >= 0
     x = np.random.default_rng(0).normal(size=block.groups)
     assert x @ (L @ x) > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Texel-grid maps (ID@WxH): one unknown per cell of a grid on the shape's uv
+
+
+def _back_by_cell(patches, values):
+    """``patches`` with the back wall's reflectance set per 2 x 2 uv cell of its triangles'
+    centroids (``values``: (4, 3), row-major, row = v), and each back patch's cell."""
+    back = np.flatnonzero(patches.shape == patches.shape_ids.index("back"))
+    uv = patches.uv[patches.faces[patches.patch_tri[back]]].mean(axis=1)
+    cell = (uv[:, 1] >= 0.5) * 2 + (uv[:, 0] >= 0.5)
+    rho = patches.reflectance.copy()
+    rho[back] = values[cell]
+    return replace(patches, reflectance=rho), back, cell
+
+
+def test_grid_block_groups_the_triangles_of_each_uv_cell(problem):
+    p = problem.patches
+    block = make_block(p, "reflectance", ["back"], per_patch=True, grids={"back": (2, 2)})
+    assert block.groups == 4 and block.grids == ((2, 2),)
+    _, back, cell = _back_by_cell(p, np.zeros((4, 3)))
+    # every patch of the wall (both sides) in the group of the cell its uv centroid is in
+    got = dict(zip(block.entry_patch.tolist(), block.group_cell[block.entry_group].tolist()))
+    assert sorted(got) == sorted(back.tolist())
+    assert [got[k] for k in back] == cell.tolist()
+    # the wall is 2 x 2 m and its 4 x 4 quads align with the cells: 1 m^2 each
+    np.testing.assert_allclose(block.group_area, 1.0, rtol=1e-12)
+    # a 1 x 1 grid is the per-shape value
+    one = make_block(p, "reflectance", ["back"], per_patch=True, grids={"back": (1, 1)})
+    shape = make_block(p, "reflectance", ["back"], per_patch=False)
+    np.testing.assert_array_equal(one.entry_patch, shape.entry_patch)
+    np.testing.assert_array_equal(one.entry_group, shape.entry_group)
+    # cells meet along 1 m edges, 1 m between centroids (the wall's quads tile each cell)
+    i, j, length, dist = adjacency(p, block)
+    np.testing.assert_allclose(length, 1.0, rtol=1e-12)
+    np.testing.assert_allclose(dist, 1.0, rtol=1e-12)
+    pairs = {frozenset(c) for c in zip(block.group_cell[i], block.group_cell[j], strict=True)}
+    assert pairs == {frozenset(c) for c in ((0, 1), (0, 2), (1, 3), (2, 3))}
+
+
+def test_grid_map_errors(problem):
+    p = problem.patches
+    with pytest.raises(diffrad.DiffradError, match="texture coordinates"):
+        make_block(replace(p, uv=None), "emission", ["light"], per_patch=True,
+                   grids={"light": (2, 2)})  # fmt: skip
+    with pytest.raises(diffrad.DiffradError, match="not in the emission map"):
+        make_block(p, "emission", ["light"], per_patch=True, grids={"floor": (2, 2)})
+    with pytest.raises(diffrad.DiffradError, match="per-shape"):
+        make_block(p, "emission", ["light"], per_patch=False, grids={"light": (2, 2)})
+
+
+def test_grid_map_recovered_and_written_as_the_shapes_own_texture(problem, small, tmp_path):
+    cells = np.array([[0.2, 0.3, 0.4], [0.7, 0.6, 0.5], [0.5, 0.5, 0.5], [0.1, 0.8, 0.3]])
+    truth, back, cell = _back_by_cell(problem.patches, cells)
+    targets = _images(problem, truth)
+    result = fit_maps(problem, targets, reflectance_maps={"back": (2, 2)}, prior="none")
+    assert result.converged and result.blocks[0].groups == 4
+    # 12 unknowns seen directly by ~1000 pixels of a target the model renders exactly: what
+    # is left is the stopping rule's (f falls < 1e-4 of itself over 10 iterations)
+    got = result.values[0][np.argsort(result.blocks[0].group_cell)]
+    np.testing.assert_allclose(got, cells, atol=1e-3)
+    # fitted.xml keeps the rectangle and gives it the 2 x 2 texture (row 0 at v = 0)
+    xml = FittedScene(small)
+    write_maps(str(tmp_path), problem.patches, result, xml)
+    xml.write(str(tmp_path / "fitted.xml"))
+    text = (tmp_path / "fitted.xml").read_text()
+    assert re.search(r'<shape type="rectangle" id="back">', text)
+    assert not (tmp_path / "maps" / "back.ply").exists()
+    from diffrad._core._imageio import read_exr
+
+    np.testing.assert_allclose(read_exr(str(tmp_path / "maps" / "back.reflectance.exr")),
+                               got.reshape(2, 2, 3), rtol=1e-6)  # fmt: skip (float32)
+    # diffrad reads it back: each patch's texture mean is its cell's texel (nearest filter,
+    # every triangle inside one cell), to float32
+    again = diffrad.make_patches(diffrad.load_scene(str(tmp_path / "fitted.xml")),
+                                 max_edge=MAX_EDGE)  # fmt: skip
+    np.testing.assert_allclose(again.reflectance[back], got[cell], rtol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -294,6 +372,29 @@ def test_cli_map_fit_writes_maps_and_totals(capsys, tiny, tmp_path):
     assert np.all(np.isfinite(img)) and img.mean() > 0
 
 
+def test_cli_grid_map_fit(capsys, tiny, tmp_path):
+    """reflectance-map:back@2x2: 4 cells x RGB unknowns, the wall kept as a rectangle with
+    a 2 x 2 texture that Mitsuba renders."""
+    scene, target = tiny
+    out = tmp_path / "fit"
+    code, _, err = _cli(capsys, "fit", scene, "--target", target, "--fit",
+                        "reflectance-map:back@2x2", "--max-edge", MAX_EDGE, "--rays", 128,
+                        "--max-steps", 20, "--out", out, "--quiet")  # fmt: skip
+    assert code == 0, err
+    report = json.loads((out / "fit.json").read_text())
+    assert report["unknowns"] == 12 and report["shapes"][0]["unknowns"] == 12
+    xml = (out / "fitted.xml").read_text()
+    assert re.search(r'<shape type="rectangle" id="back">', xml)
+    assert "maps/back.reflectance.exr" in xml and not (out / "maps" / "back.ply").exists()
+    from diffrad._core._imageio import read_exr
+
+    assert read_exr(str(out / "maps" / "back.reflectance.exr")).shape == (2, 2, 3)
+    import mitsuba as mi
+
+    img = np.asarray(mi.render(mi.load_file(str(out / "fitted.xml")), spp=4))
+    assert np.all(np.isfinite(img)) and img.mean() > 0
+
+
 def test_cli_fit_with_the_gathered_camera_model(capsys, tiny, tmp_path, problem):
     """--final-gather N fits through the gathered view (on the map engine, per-shape values
     included) and writes that view's images."""
@@ -323,6 +424,10 @@ def test_cli_fit_with_the_gathered_camera_model(capsys, tiny, tmp_path, problem)
         (["--fit", "emission-map:light", "--fit", "emission:light"], "value and a map"),
         (["--fit", "colour-map:light"], "emission-map"),
         (["--fit", "emission:light", "--final-gather", "2", "--flat"], "--final-gather"),
+        (["--fit", "emission:light@2x2"], "maps only"),
+        (["--fit", "emission-map:light@2"], "ID@WxH"),
+        (["--fit", "emission-map:light@0x2"], "ID@WxH"),
+        (["--fit", "emission-map:light@2x2", "--fit", "emission-map:light"], "different grids"),
     ],
 )
 def test_cli_map_fit_errors(capsys, tiny, tmp_path, extra, needle):

@@ -183,7 +183,7 @@ def test_constant_texture_is_no_texture(tmp_path):
     for refl in (_bitmap("reflectance", str(const), "bilinear"),
                  '<rgb name="reflectance" value="0.5"/>'):  # fmt: skip
         scene, patches, B = _solved(_scene(tmp_path, refl, res=32), 0.5)
-        assert patches.textures == () and patches.uv is None
+        assert patches.textures == ()
         rhos.append(patches.reflectance)
         images.append(diffrad.render(patches, B, scene.mi_scene, show_progress=False))
     # Bilinear weights round a texel's 0.5 by an ulp at most: rho's mean is 0.5 to 1e-7.

@@ -16,6 +16,7 @@ import argparse
 import json
 import math
 import os
+import re
 import warnings
 
 import numpy as np
@@ -69,17 +70,33 @@ def nonnegative_float(text: str) -> float:
     return value
 
 
-def _fit_spec(text: str) -> tuple[str, tuple[str, ...]]:
+def _fit_spec(text: str) -> tuple[str, tuple[str, ...], dict]:
+    """(quantity, shape ids, {id: (columns, rows)} of the ids given a texel grid as ID@WxH)."""
     quantity, sep, ids = text.partition(":")
     if not sep or quantity not in QUANTITIES:
         raise argparse.ArgumentTypeError(
             f"{text!r}: expected emission:ID[,ID...], reflectance:ID[,ID...], "
-            "emission-map:ID[,ID...] or reflectance-map:ID[,ID...]"
+            "emission-map:ID[@WxH][,ID...] or reflectance-map:ID[@WxH][,ID...]"
         )
-    names = tuple(i.strip() for i in ids.split(",") if i.strip())
+    names, grids = [], {}
+    for item in (i.strip() for i in ids.split(",")):
+        if not item:
+            continue
+        sid, at, grid = item.partition("@")
+        names.append(sid)
+        if not at:
+            continue
+        if not quantity.endswith("-map"):
+            raise argparse.ArgumentTypeError(f"{text!r}: a texel grid (@WxH) is for maps only")
+        size = re.fullmatch(r"([1-9][0-9]*)x([1-9][0-9]*)", grid)
+        if not size:
+            raise argparse.ArgumentTypeError(
+                f"{item!r}: expected ID@WxH, W and H the grid's positive columns and rows"
+            )
+        grids[sid] = (int(size[1]), int(size[2]))
     if not names:
         raise argparse.ArgumentTypeError(f"{text!r}: no shape id after {quantity}:")
-    return quantity, names
+    return quantity, tuple(names), grids
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -109,7 +126,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         metavar="WHAT:ID[,ID...]",
         help="emission:ID[,ID...] or reflectance:ID[,ID...] (one RGB value per shape), "
         "emission-map:ID[,ID...] or reflectance-map:ID[,ID...] (one per patch: a map fit, "
-        "matrix-free L-BFGS-B; written to fitted.xml as bitmap textures) (repeatable)",
+        "matrix-free L-BFGS-B; written to fitted.xml as bitmap textures); ID@WxH: one per "
+        "cell of a W x H texel grid on the shape's uv instead (e.g. a ceiling of 4 x 4 "
+        "panels: ceiling@4x4) (repeatable)",
     )
     p.add_argument(
         "--exposure",
@@ -235,10 +254,13 @@ def run(args) -> int:
     if os.path.exists(out) and not os.path.isdir(out):
         raise DiffradError(f"--out {out}: exists and is not a directory")
     wanted: dict[str, list[str]] = {q: [] for q in QUANTITIES}
-    for quantity, ids in args.fit:
+    grids: dict[str, dict] = {q: {} for q in QUANTITIES}  # per map: {id: (columns, rows)}
+    for quantity, ids, grid in args.fit:
         for sid in ids:
             if sid not in wanted[quantity]:
                 wanted[quantity].append(sid)
+            if grids[quantity].setdefault(sid, grid.get(sid)) != grid.get(sid):
+                raise DiffradError(f"--fit {quantity}:{sid}: given twice, with different grids")
     # Targets and masks are checked before anything expensive.
     targets = [io.read_exr(p) for p in args.target]
     for path, t in zip(args.target, targets, strict=True):
@@ -346,7 +368,7 @@ def run(args) -> int:
     )
     mask = (masks if len(masks) > 1 else masks[0]) if masks else None
     if maps:
-        return _run_maps(args, wanted, scene, patches, ff, problem, targets, mask, files,
+        return _run_maps(args, wanted, grids, scene, patches, ff, problem, targets, mask, files,
                          timer, variant, show)  # fmt: skip
     result = timer.stage(
         "fit",
@@ -466,7 +488,7 @@ def _write_images(out: str, images, targets) -> list[dict]:
     return errors
 
 
-def _run_maps(args, wanted, scene, patches, ff, problem, targets, mask, files, timer,
+def _run_maps(args, wanted, grids, scene, patches, ff, problem, targets, mask, files, timer,
               variant, show) -> int:  # fmt: skip
     """The map fit (``_inverse._mapfit``): per-patch and per-shape unknowns, exposures."""
     out = args.out
@@ -477,8 +499,8 @@ def _run_maps(args, wanted, scene, patches, ff, problem, targets, mask, files, t
         targets,
         emission=wanted["emission"],
         reflectance=wanted["reflectance"],
-        emission_maps=wanted["emission-map"],
-        reflectance_maps=wanted["reflectance-map"],
+        emission_maps=grids["emission-map"],
+        reflectance_maps=grids["reflectance-map"],
         mask=mask,
         exposure=args.exposure,
         prior=args.prior,

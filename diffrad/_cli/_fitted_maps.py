@@ -1,6 +1,8 @@
-"""A map fit's files: per mapped shape a PLY mesh of its triangles, the map as a bitmap of
-one texel per triangle (what fitted.xml's texture reads, so Mitsuba's path tracer renders the
-fitted scene directly), and a picture of the map and of its uncertainty.
+"""A map fit's files: per mapped shape the map as a bitmap texture (what fitted.xml's texture
+reads, so Mitsuba's path tracer renders the fitted scene directly), and a picture of the map
+and of its uncertainty. A per-triangle map is a bitmap of one texel per triangle on a PLY
+mesh of the shape's triangles; a grid map (``ID@WxH``) is the W x H bitmap itself, on the
+shape's own uv (unless the shape also has a per-triangle map, whose mesh it then shares).
 
     DIR/maps/ID.ply                        the shape's triangles, uv at their texels
     DIR/maps/ID.QUANTITY.exr               the map (emission: radiance L = E / pi)
@@ -15,6 +17,7 @@ import os
 
 import mitsuba as mi
 import numpy as np
+from scipy import ndimage
 
 from .._core import _imageio as io
 from .._inverse._mapfit import MapFitResult
@@ -37,6 +40,22 @@ def atlas_image(values: np.ndarray) -> np.ndarray:
     img = np.zeros((h * w, 3))
     img[: len(values)] = values
     return img.reshape(h, w, 3)
+
+
+def grid_image(values: np.ndarray, cells: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    """(rows, columns, 3): each occupied cell's value; a cell no triangle's centroid falls in
+    takes its nearest occupied cell's (it holds no patch, but a bitmap must hold a value)."""
+    columns, rows = grid
+    img = np.zeros((rows * columns, 3))
+    img[cells] = values
+    empty = np.ones(rows * columns, dtype=bool)
+    empty[cells] = False
+    if empty.any():
+        near = ndimage.distance_transform_edt(
+            empty.reshape(rows, columns), return_distances=False, return_indices=True
+        )
+        img = img.reshape(rows, columns, 3)[near[0], near[1]].reshape(-1, 3)
+    return img.reshape(rows, columns, 3)
 
 
 def write_mesh(path: str, patches: Patches, tris: np.ndarray) -> None:
@@ -114,28 +133,44 @@ def write_maps(out: str, patches: Patches, result: MapFitResult, xml: FittedScen
     """Write every map's files and point ``xml``'s shapes at them; returns {name: path}."""
     folder = os.path.join(out, "maps")
     os.makedirs(folder, exist_ok=True)
+    # Shapes with a per-triangle map get a mesh of their own; their grid maps go on it too.
+    per_triangle = {
+        sid
+        for b in result.blocks
+        if b.per_patch
+        for sid, grid in zip(b.shape_ids, b.grids, strict=True)
+        if grid is None
+    }
     written, meshes = {}, set()
     for b, x, sigma in zip(result.blocks, result.values, result.uncertainty, strict=True):
         if not b.per_patch:
             continue
-        for k, sid in enumerate(b.shape_ids):
-            g = np.flatnonzero(b.group_shape == k)
-            tris = b.group_tri[g]
-            mesh = os.path.join(folder, f"{sid}.ply")
-            if sid not in meshes:  # emission and reflectance maps of one shape share it
-                write_mesh(mesh, patches, tris)
-                xml.set_mesh(sid, os.path.join("maps", f"{sid}.ply"))
-                meshes.add(sid)
-                written[f"{sid}.mesh"] = mesh
+        for k, (sid, grid) in enumerate(zip(b.shape_ids, b.grids, strict=True)):
+            mine = b.group_shape[b.tri_group] == k
+            tris, tri_group = b.tri[mine], b.tri_group[mine]
             emission = b.quantity == "emission"
             scale = 1.0 / math.pi if emission else 1.0  # the XML's radiance L = E / pi
+            if sid in per_triangle:
+                mesh = os.path.join(folder, f"{sid}.ply")
+                if sid not in meshes:  # emission and reflectance maps of one shape share it
+                    write_mesh(mesh, patches, tris)
+                    xml.set_mesh(sid, os.path.join("maps", f"{sid}.ply"))
+                    meshes.add(sid)
+                    written[f"{sid}.mesh"] = mesh
+                image = atlas_image(x[tri_group] * scale)
+                image_sigma = atlas_image(sigma[tri_group] * scale)
+            else:
+                g = np.flatnonzero(b.group_shape == k)
+                image = grid_image(x[g] * scale, b.group_cell[g], grid)
+                image_sigma = grid_image(sigma[g] * scale, b.group_cell[g], grid)
             stem = os.path.join(folder, f"{sid}.{b.quantity}")
-            io.write_exr(f"{stem}.exr", atlas_image(x[g] * scale).astype(np.float32))
-            io.write_exr(f"{stem}.sigma.exr", atlas_image(sigma[g] * scale).astype(np.float32))
+            io.write_exr(f"{stem}.exr", image.astype(np.float32))
+            io.write_exr(f"{stem}.sigma.exr", image_sigma.astype(np.float32))
             unit = "radiance L (W/m²/sr)" if emission else "reflectance"
-            _plot(f"{stem}.png", patches, tris, x[g] * scale, f"{sid}: fitted {b.quantity}", unit)
-            seen = np.where(np.isfinite(sigma[g]), sigma[g], np.nan) * scale  # unseen: blank
-            _plot(f"{stem}.sigma.png", patches, tris, seen,
+            values = x[tri_group] * scale
+            _plot(f"{stem}.png", patches, tris, values, f"{sid}: fitted {b.quantity}", unit)
+            seen = np.where(np.isfinite(sigma[tri_group]), sigma[tri_group], np.nan) * scale
+            _plot(f"{stem}.sigma.png", patches, tris, seen,  # (unseen: blank)
                   f"{sid}: conditional 1-sigma of the {b.quantity}", unit)  # fmt: skip
             rel = os.path.join("maps", f"{sid}.{b.quantity}.exr")
             if emission:

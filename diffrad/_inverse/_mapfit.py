@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -533,8 +534,10 @@ def fit_maps(
     show_progress: bool = False,
 ) -> MapFitResult:
     """Fit emission / reflectance per shape (``emission``, ``reflectance``: shape ids) and
-    per patch (``emission_maps``, ``reflectance_maps``), and with ``exposure="free"`` one
-    exposure scale per target, to ``targets`` (one (H, W, 3) linear image per sensor).
+    per patch (``emission_maps``, ``reflectance_maps``: shape ids, or a mapping of shape id
+    to a texel grid (columns, rows) whose cells are the unknowns, or None for one per
+    triangle), and with ``exposure="free"`` one exposure scale per target, to ``targets``
+    (one (H, W, 3) linear image per sensor).
 
     ``prior``: "auto" (sparse emission maps, smooth reflectance maps), "smooth", "sparse"
     or "none"; ``prior_weight`` None chooses it by hold-out validation. Initial values: the
@@ -558,7 +561,9 @@ def fit_maps(
         ("reflectance", reflectance_maps, True),
     ]
     blocks = tuple(
-        make_block(patches, q, ids, per_patch=pp) for q, ids, pp in specs if len(tuple(ids))
+        make_block(patches, q, ids, per_patch=pp, grids=ids if isinstance(ids, Mapping) else None)
+        for q, ids, pp in specs
+        if len(tuple(ids))
     )
     if not blocks:
         raise DiffradError("nothing to fit: give emission / reflectance shape ids or maps")

@@ -1,14 +1,17 @@
 """The unknowns of a map fit: which patches take which fitted value, and the priors on them.
 
 A ``Block`` is one fitted quantity (emission or reflectance) over some shapes, in groups of
-patches that share one RGB value: a whole shape (``per_shape``, today's unknowns) or one
-triangle of a mapped shape (a map: every patch is an unknown). Emission groups hold front
-sides only (an area emitter emits from its front); reflectance groups hold both sides of a
-triangle, because a texture, and so a fitted map, describes the surface, not one side.
+patches that share one RGB value: a whole shape (``per_shape``, today's unknowns), one
+triangle of a mapped shape (a map: every patch is an unknown), or one cell of a W x H texel
+grid laid on a mapped shape's texture coordinates (a grid map: the triangles whose uv
+centroid falls in a cell share its value, as a W x H bitmap texture would give them).
+Emission groups hold front sides only (an area emitter emits from its front); reflectance
+groups hold both sides of a triangle, because a texture, and so a fitted map, describes the
+surface, not one side.
 
 The smoothness prior of a map is the discrete Dirichlet energy
     R = 1/2 sum_(i,j adjacent) (l_ij / d_ij) |x_i - x_j|^2
-(l_ij the shared edge's length, d_ij the distance between the triangles' centroids: the
+(l_ij the length of the groups' shared boundary, d_ij the distance between their centroids: the
 two-point flux approximation of 1/2 int |grad x|^2 dA, which in 2-D does not change with the
 mesh's resolution or the surface's size). The sparsity prior is the area-weighted L1 norm,
 R = sum_i A_i x_i / sum_i A_i, linear because the unknowns are non-negative. The total
@@ -19,6 +22,7 @@ the perimeter-weighted jump, the discrete int |grad x| dA: it keeps a map piecew
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,8 +59,14 @@ class Block:
     entry_patch: np.ndarray  # (m,) patch of each entry
     entry_group: np.ndarray  # (m,) its group
     group_shape: np.ndarray  # (G,) index into shape_ids
-    group_tri: np.ndarray  # (G,) triangle of a map group, -1 for a whole shape
+    group_tri: np.ndarray  # (G,) triangle of a per-triangle map group, else -1
     group_area: np.ndarray  # (G,) area of one side
+    tri: np.ndarray  # (t,) the block's triangles
+    tri_group: np.ndarray  # (t,) the group of each
+    # Per shape: the (columns, rows) of its texel grid, None where a map is per triangle (or
+    # the block is per shape); group_cell: a grid group's cell, row * columns + column, else -1.
+    grids: tuple[tuple[int, int] | None, ...] = ()
+    group_cell: np.ndarray | None = None
 
     @property
     def groups(self) -> int:
@@ -98,11 +108,25 @@ def apply_blocks(patches: Patches, blocks, values) -> tuple[np.ndarray, np.ndarr
     return E, rho
 
 
-def make_block(patches: Patches, quantity: str, ids, *, per_patch: bool) -> Block:
-    """The block of ``quantity`` over shapes ``ids``, per shape or per triangle (a map)."""
+def make_block(
+    patches: Patches,
+    quantity: str,
+    ids,
+    *,
+    per_patch: bool,
+    grids: Mapping[str, tuple[int, int] | None] | None = None,
+) -> Block:
+    """The block of ``quantity`` over shapes ``ids``, per shape or as a map: per triangle,
+    or for the shapes in ``grids`` (id: (columns, rows)) per cell of a texel grid in uv."""
     if quantity not in QUANTITIES:
         raise DiffradError(f"{quantity!r}: choose one of {', '.join(QUANTITIES)}")
     ids = tuple(ids)
+    grids = {sid: g for sid, g in (grids or {}).items() if g is not None}
+    if grids and not per_patch:
+        raise DiffradError(f"{quantity}: a texel grid is for maps, not per-shape values")
+    stray = sorted(set(grids) - set(ids))
+    if stray:
+        raise DiffradError(f"texel grid for {', '.join(stray)}, which is not in the {quantity} map")
     if per_patch and patches.merged:
         raise DiffradError(
             f"--fit {quantity}-map: maps have one value per triangle, and "
@@ -113,15 +137,30 @@ def make_block(patches: Patches, quantity: str, ids, *, per_patch: bool) -> Bloc
     if patches.merged:  # one entry per patch: its first triangle stands for it
         _, once = np.unique(patches.tri_front[tris], return_index=True)
         tris = tris[np.sort(once)]
+    shape_of = tri_param[tris]
     front, back = patches.tri_front[tris], patches.tri_back[tris]
     area = patches.area[front]
+    cell = np.full(len(tris), -1, dtype=np.int64)
+    for k, sid in enumerate(ids):  # (a loop over the mapped shapes, a few)
+        if sid in grids:
+            mine = shape_of == k
+            cell[mine] = _cells(patches, tris[mine], grids[sid], f"{quantity}-map:{sid}")
     if per_patch:
-        group_of_tri = np.arange(len(tris))
-        group_shape, group_tri, group_area = tri_param[tris], tris, area
+        # A group per triangle, or per occupied cell of a grid: numbered by first triangle.
+        key = np.stack([shape_of, cell, np.where(cell < 0, np.arange(len(tris)), -1)], axis=1)
+        _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        order = np.argsort(first)
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        group_of_tri = rank[inverse.ravel()]
+        first = first[order]
+        group_shape, group_cell = shape_of[first], cell[first]
+        group_tri = np.where(group_cell < 0, tris[first], -1)
+        group_area = np.bincount(group_of_tri, area, len(first))
     else:
-        group_of_tri = tri_param[tris]
+        group_of_tri = shape_of
         group_shape = np.arange(len(ids))
-        group_tri = np.full(len(ids), -1, dtype=np.int64)
+        group_tri = group_cell = np.full(len(ids), -1, dtype=np.int64)
         group_area = np.bincount(group_of_tri, area, len(ids))
     entry_patch, entry_group = [front], [group_of_tri]
     if quantity == "reflectance":
@@ -137,11 +176,34 @@ def make_block(patches: Patches, quantity: str, ids, *, per_patch: bool) -> Bloc
         group_shape.astype(np.int64),
         group_tri.astype(np.int64),
         group_area,
+        tris.astype(np.int64),
+        group_of_tri.astype(np.int64),
+        tuple(grids.get(sid) for sid in ids),
+        group_cell.astype(np.int64),
     )
     empty = np.bincount(block.group_shape, minlength=len(ids)) == 0
     if np.any(empty):
         raise DiffradError(f"shape(s) {', '.join(np.array(ids)[empty])} have no patches")
     return block
+
+
+def _cells(patches: Patches, tris: np.ndarray, grid: tuple[int, int], what: str) -> np.ndarray:
+    """The cell (row * columns + column) of a ``grid`` = (columns, rows) texel grid that
+    each triangle's uv centroid falls in; uv wraps, as a bitmap texture repeats."""
+    columns, rows = grid
+    if not (columns >= 1 and rows >= 1):
+        raise DiffradError(f"{what}@{columns}x{rows}: a texel grid needs at least 1 x 1 cells")
+    uv = None if patches.uv is None else patches.uv[patches.faces[tris]]  # (t, 3, 2)
+    if uv is None or not np.ptp(uv.reshape(-1, 2), axis=0).all():
+        raise DiffradError(
+            f"{what}@{columns}x{rows}: the shape has no texture coordinates (uv) that span "
+            "both directions, to lay a texel grid on"
+        )
+    c = np.mod(uv.mean(axis=1), 1.0)
+    # Mitsuba's bitmap has row 0 at v = 0: cell (row, column) is texel (row, column).
+    col = np.minimum((c[:, 0] * columns).astype(np.int64), columns - 1)
+    row = np.minimum((c[:, 1] * rows).astype(np.int64), rows - 1)
+    return row * columns + col
 
 
 def smoothness_matrix(patches: Patches, block: Block) -> sp.csr_matrix:
@@ -173,8 +235,9 @@ def total_variation(x: np.ndarray, edges, delta: float):
 
 
 def adjacency(patches: Patches, block: Block):
-    """(i, j, shared edge length, centroid distance) of the adjacent triangle pairs of a
-    map (within one shape); empty for a per-shape block."""
+    """(i, j, shared boundary length, centroid distance) of the adjacent group pairs of a
+    map (within one shape; groups adjacent where their triangles share edges); empty for a
+    per-shape block."""
     g = block.groups
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
     if not block.per_patch or g < 2:
@@ -184,16 +247,31 @@ def adjacency(patches: Patches, block: Block):
     v = patches.vertices
     tol = 1e-9 * float(np.ptp(v, axis=0).max() or 1.0)
     _, merged = np.unique(np.round(v / tol), axis=0, return_inverse=True)
-    faces = merged.reshape(-1)[patches.faces[block.group_tri]]
-    pairs, edges = trimesh.graph.face_adjacency(faces=faces, return_edges=True)
+    merged = merged.reshape(-1)
+    tri_faces = patches.faces[block.tri]
+    pairs, edges = trimesh.graph.face_adjacency(faces=merged[tri_faces], return_edges=True)
     if len(pairs) == 0:
         return empty
-    same = block.group_shape[pairs[:, 0]] == block.group_shape[pairs[:, 1]]
-    pairs, edges = pairs[same], edges[same]
+    gi, gj = block.tri_group[pairs[:, 0]], block.tri_group[pairs[:, 1]]
+    keep = (gi != gj) & (block.group_shape[gi] == block.group_shape[gj])
+    if not keep.any():
+        return empty
+    gi, gj, edges = gi[keep], gj[keep], edges[keep]
     first = np.zeros(merged.max() + 1, dtype=np.int64)
-    first[merged.reshape(-1)] = np.arange(len(v))  # a position of each merged vertex
+    first[merged] = np.arange(len(v))  # a position of each merged vertex
     ends = v[first[edges]]
     length = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1)
-    c = v[patches.faces[block.group_tri]].mean(axis=1)
-    dist = np.linalg.norm(c[pairs[:, 0]] - c[pairs[:, 1]], axis=1)
-    return pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64), length, dist
+    lo, hi = np.minimum(gi, gj), np.maximum(gi, gj)
+    key, inverse = np.unique(lo * g + hi, return_inverse=True)
+    length = np.bincount(inverse.ravel(), length, len(key))
+    i, j = key // g, key % g
+    # Group centroids: the area-weighted mean of their triangles' centroids.
+    w = patches.area[patches.tri_front[block.tri]]
+    c = (
+        np.stack(
+            [np.bincount(block.tri_group, w * x, g) for x in v[tri_faces].mean(axis=1).T], axis=1
+        )
+        / np.bincount(block.tri_group, w, g)[:, None]
+    )
+    dist = np.linalg.norm(c[i] - c[j], axis=1)
+    return i.astype(np.int64), j.astype(np.int64), length, dist

@@ -96,7 +96,9 @@ class Patches:
     # Textured shapes: (shape index, BSDF or None, area emitter or None), the BSDF where its
     # diffuse reflectance varies over the shape, the emitter where its radiance does.
     textures: tuple = ()
-    uv: np.ndarray | None = None  # (V, 2) texture coordinates (0 without), if ``textures``
+    # (V, 2) texture coordinates (0 where a shape has none), if a shape has them: textures
+    # and the texel grids of map fits read them.
+    uv: np.ndarray | None = None
     # (n, 3) per patch, if ``textures``: the mean over its texture points of the BSDF's
     # ``eval_diffuse_reflectance`` (rho itself for a diffuse BSDF; a split BSDF's rho is its
     # lobe's albedo) and of the emitter's radiance (0 on sides that do not emit).
@@ -481,7 +483,7 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         raise DiffradError(f"--max-edge {max_edge}: must be a positive number")
     verts, faces, tri_shape, fronts, backs = [], [], [], [], []
     rhos, emissions, tris, sides, normals, areas = [], [], [], [], [], []
-    uvs, texture_means, radiance_means, kinds = [], [], [], []
+    uvs, texture_means, radiance_means, kinds, any_uv = [], [], [], [], False
     dropped = 0
     v_off = t_off = p_off = 0
     for index, shape in enumerate(scene.shapes):
@@ -506,6 +508,7 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         if ev.textured_rho or ev.textured_emission:
             kinds.append((index, ev.textured_rho, ev.textured_emission))
         uvs.append(uv if uv is not None else np.zeros((len(v), 2)))
+        any_uv |= uv is not None
         texture_means.append(ev.texture_mean)
         radiance_means.append(ev.radiance_mean)
         verts.append(v)
@@ -543,7 +546,7 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         glossy=glossy_of(scene),
         # Kept only where a shape is textured: the other scenes' patches stay as they were.
         textures=textures_of(scene, kinds),
-        uv=np.concatenate(uvs) if kinds else None,
+        uv=np.concatenate(uvs) if any_uv else None,
         texture_mean=np.concatenate(texture_means) if kinds else None,
         radiance_mean=np.concatenate(radiance_means) if kinds else None,
     )

@@ -117,7 +117,8 @@ def test_grid_block_groups_the_triangles_of_each_uv_cell(problem):
     assert block.groups == 4 and block.grids == ((2, 2),)
     _, back, cell = _back_by_cell(p, np.zeros((4, 3)))
     # every patch of the wall (both sides) in the group of the cell its uv centroid is in
-    got = dict(zip(block.entry_patch.tolist(), block.group_cell[block.entry_group].tolist()))
+    cells = block.group_cell[block.entry_group]
+    got = dict(zip(block.entry_patch.tolist(), cells.tolist(), strict=True))
     assert sorted(got) == sorted(back.tolist())
     assert [got[k] for k in back] == cell.tolist()
     # the wall is 2 x 2 m and its 4 x 4 quads align with the cells: 1 m^2 each
@@ -165,8 +166,9 @@ def test_grid_map_recovered_and_written_as_the_shapes_own_texture(problem, small
     assert not (tmp_path / "maps" / "back.ply").exists()
     from diffrad._core._imageio import read_exr
 
-    np.testing.assert_allclose(read_exr(str(tmp_path / "maps" / "back.reflectance.exr")),
-                               got.reshape(2, 2, 3), rtol=1e-6)  # fmt: skip (float32)
+    np.testing.assert_allclose(
+        read_exr(str(tmp_path / "maps" / "back.reflectance.exr")), got.reshape(2, 2, 3), rtol=1e-6
+    )  # fmt: skip (float32)
     # diffrad reads it back: each patch's texture mean is its cell's texel (nearest filter,
     # every triangle inside one cell), to float32
     again = diffrad.make_patches(diffrad.load_scene(str(tmp_path / "fitted.xml")),

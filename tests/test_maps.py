@@ -166,9 +166,8 @@ def test_grid_map_recovered_and_written_as_the_shapes_own_texture(problem, small
     assert not (tmp_path / "maps" / "back.ply").exists()
     from diffrad._core._imageio import read_exr
 
-    np.testing.assert_allclose(
-        read_exr(str(tmp_path / "maps" / "back.reflectance.exr")), got.reshape(2, 2, 3), rtol=1e-6
-    )  # fmt: skip (float32)
+    texture = read_exr(str(tmp_path / "maps" / "back.reflectance.exr"))
+    np.testing.assert_allclose(texture, got.reshape(2, 2, 3), rtol=1e-6)  # (a float32 EXR)
     # diffrad reads it back: each patch's texture mean is its cell's texel (nearest filter,
     # every triangle inside one cell), to float32
     again = diffrad.make_patches(diffrad.load_scene(str(tmp_path / "fitted.xml")),

@@ -2,11 +2,13 @@
 scene on a view that was not fitted, and time a large reflectance map.
 
   .venv/bin/python experiments/inverse_maps.py [--out DIR] [--spp 256] [--part panels|large]
+      [--grids patch,4x4,...]
 
 panels: scenes/panel_room.xml, whose ceiling is one emitter of 4 x 4 panels (7 lit). Two
   path-traced targets of the room's sensors (neither sees the ceiling; the second is scaled
   by 0.5, an unknown exposure), a start scene whose ceiling glows uniformly, and
-  `diffrad fit --fit emission-map:ceiling --exposure free [--rays N]` as a whole process. Per panel:
+  `diffrad fit --fit emission-map:ceiling[@WxH] --exposure free [--rays N]` as a whole
+  process, once per map resolution of --grids (patch: per triangle). Per panel:
   fitted power (sum E A over the panel's patches of fitted.xml, loaded back by diffrad)
   against the truth. Held-back view: fitted.xml and the true scene path-traced from a third
   camera at the same spp, each scored against a 16x-spp reference of the true scene.
@@ -15,7 +17,8 @@ large: the Cornell box with a checkerboard floor and back wall (reflectance text
   2 x 2048 patches x RGB = 12,288 unknowns, whole-process wall time, and the recovered
   maps' per-patch error.
 
-Writes DIR/inverse_maps.md (tables) and DIR/panels.png (true, fitted, error per panel).
+Writes DIR/inverse_maps_PART.md (tables) and DIR/panels_GRID.png (true, fitted, error per
+panel).
 """
 
 from __future__ import annotations
@@ -89,7 +92,9 @@ def panel_powers(xml: str, max_edge: float) -> np.ndarray:
     return out
 
 
-def part_panels(out: Path, spp: int, rays: int, extra: list[str]) -> list[str]:
+def part_panels(out: Path, spp: int, rays: int, extra: list[str], grids: list[str]) -> list[str]:
+    """The panel room fitted once per map resolution in ``grids`` ("patch": one unknown per
+    ceiling triangle; "WxH": per cell of a W x H texel grid), from the same targets."""
     scene = mi.load_file(str(PANEL_SCENE), optimize=False)
     targets = []
     for k in range(2):
@@ -98,6 +103,7 @@ def part_panels(out: Path, spp: int, rays: int, extra: list[str]) -> list[str]:
         write_exr(str(path), img.astype(np.float32))
         targets.append(str(path))
     truth = panel_powers(str(PANEL_SCENE), MAX_EDGE)
+    lit = truth > 0
     # The start: the same room with a uniformly glowing ceiling of the true mean radiance.
     xml = PANEL_SCENE.read_text()
     mean_l = truth.sum() / (np.pi * 4.0 * 5.0)
@@ -109,63 +115,73 @@ def part_panels(out: Path, spp: int, rays: int, extra: list[str]) -> list[str]:
     )
     start_xml = out / "panel_start.xml"
     start_xml.write_text(start)
-    fit_dir = out / "panel_fit"
-    argv = [EXE, "fit", str(start_xml), "--target", targets[0], "--target", targets[1],
-            "--fit", "emission-map:ceiling", "--exposure", "free", "--max-edge", str(MAX_EDGE),
-            "--rays", str(rays), "--out", str(fit_dir), "--overwrite", "--quiet",
-            "--no-cache", *extra]  # fmt: skip
-    wall = run(argv)
-    report = json.loads((fit_dir / "fit.json").read_text())
-    fitted = panel_powers(str(fit_dir / "fitted.xml"), MAX_EDGE)
-    lit = truth > 0
-    rel = (fitted - truth) / np.where(lit, truth, 1.0)
 
-    # Held-back view: fitted and true scenes at the same spp against a 16x reference.
-    true_scene = mi.load_file(str(PANEL_SCENE), optimize=False)
-    fit_scene = mi.load_file(str(fit_dir / "fitted.xml"), optimize=False)
-    sensor = held_out_sensor(true_scene.sensors()[0])
+    # Held-back view: each fitted scene and the true one at the same spp, against a 16x
+    # reference of the true scene.
+    sensor = held_out_sensor(scene.sensors()[0])
     test_spp = 64
-    ref = render(true_scene, sensor, 16 * test_spp, seed=100)
-    e_true = compare_images(render(true_scene, sensor, test_spp, seed=7), ref).relative_mse
-    e_fit = compare_images(render(fit_scene, sensor, test_spp, seed=7), ref).relative_mse
+    ref = render(scene, sensor, 16 * test_spp, seed=100)
+    e_true = compare_images(render(scene, sensor, test_spp, seed=7), ref).relative_mse
     write_exr(str(out / "held_out_reference.exr"), ref.astype(np.float32))
 
-    _plot_panels(out / "panels.png", truth, fitted)
-    lines = [
+    rows, panel_rows, argv = [], [], []
+    for grid in grids:
+        spec = "ceiling" if grid == "patch" else f"ceiling@{grid}"
+        fit_dir = out / f"panel_fit_{grid}"
+        argv = [EXE, "fit", str(start_xml), "--target", targets[0], "--target", targets[1],
+                "--fit", f"emission-map:{spec}", "--exposure", "free", "--max-edge",
+                str(MAX_EDGE), "--rays", str(rays), "--out", str(fit_dir), "--overwrite",
+                "--quiet", "--no-cache", *extra]  # fmt: skip
+        wall = run(argv)
+        report = json.loads((fit_dir / "fit.json").read_text())
+        fitted = panel_powers(str(fit_dir / "fitted.xml"), MAX_EDGE)
+        rel = (fitted - truth) / np.where(lit, truth, 1.0)
+        fit_scene = mi.load_file(str(fit_dir / "fitted.xml"), optimize=False)
+        e_fit = compare_images(render(fit_scene, sensor, test_spp, seed=7), ref).relative_mse
+        _plot_panels(out / f"panels_{grid}.png", truth, fitted)
+        rows.append(
+            f"| {grid} | {report['unknowns']} | {100 * np.abs(rel[lit]).mean():.1f}% / "
+            f"{100 * np.abs(rel[lit]).max():.1f}% | {100 * fitted[~lit].sum() / truth.sum():.2f}% "
+            f"| {report['exposure'][1]:.4f} | {report['prior']} {report['prior_weight']:.2g} "
+            f"| {e_fit / e_true:.3f} | {wall:.1f} |"
+        )
+        panel_rows.append(
+            f"| {grid} | "
+            + " | ".join(
+                f"{100 * r:+.1f}%" for r, on in zip(rel.ravel(), lit.ravel(), strict=True) if on
+            )  # fmt: skip
+            + " |"
+        )
+        print(rows[-1], flush=True)
+    lit_names = [f"({j}, {i})" for j in range(4) for i in range(4) if lit[j, i]]
+    return [
         "## Panel room: a ceiling emission map from two views that do not show it",
         "",
-        f"`{' '.join(Path(a).name if '/' in a else a for a in argv)}`",
+        f"`{' '.join(Path(a).name if '/' in a else a for a in argv)}` (the last run; the "
+        "others differ in the `--fit` grid only)",
         "",
         f"Targets: Mitsuba `path` (max_depth -1) at {spp} spp, the second scaled by "
-        f"{EXPOSURE}. Patches: {report['patches']} (max edge {MAX_EDGE} m), "
-        f"{report['unknowns']} unknowns. Whole process: {wall:.1f} s "
-        f"(fit {report['seconds']:.1f} s: {report['iterations']} L-BFGS-B iterations of the "
-        f"final fit, {report['solves']} solves in all); status {report['status']}; prior "
-        f"{report['prior']}, weight {report['prior_weight']:.3g} "
-        f"({report['prior_weight_rule']}); image relative error {report['relative_error']:.3e}.",
-        f"Exposure of target 1: fitted {report['exposure'][1]:.4f}, true {EXPOSURE}.",
+        f"{EXPOSURE} (an unknown exposure, fitted). Ceiling: 16 x 16 quads (max edge "
+        f"{MAX_EDGE} m), 4 x 4 panels of 4 x 4 quads, 7 lit. Map resolution: patch = one "
+        "unknown RGB per ceiling triangle; WxH = per cell of a W x H texel grid on the "
+        "ceiling's uv. Held-back view: camera at "
+        f"{HELD_OUT['origin']} towards {HELD_OUT['target']}, not fitted; fitted.xml and the "
+        f"true scene at {test_spp} spp against a {16 * test_spp}-spp reference of the true "
+        f"scene (the true scene scores {e_true:.3e}). Wall: the whole `diffrad fit` process "
+        "(cold form factors, --no-cache).",
         "",
-        "| panel (row, col) | true power (W) | fitted power (W) | error |",
-        "|---|---|---|---|",
-    ]
-    for j in range(4):
-        for i in range(4):
-            err = f"{100 * rel[j, i]:+.1f}%" if lit[j, i] else "(off)"
-            lines.append(f"| ({j}, {i}) | {truth[j, i]:.3f} | {fitted[j, i]:.3f} | {err} |")
-    lines += [
+        "| map | unknowns | lit panels' power error, mean / max | power on the 9 off panels "
+        "| exposure 1 (true 0.5) | prior, weight | held-back ratio | wall (s) |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
         "",
-        f"Lit panels: largest error {100 * np.abs(rel[lit]).max():.1f}%, mean "
-        f"{100 * np.abs(rel[lit]).mean():.1f}%. Power fitted to the 9 panels that are off: "
-        f"{100 * fitted[~lit].sum() / truth.sum():.2f}% of the total. Total power: fitted "
-        f"{fitted.sum():.2f} W, true {truth.sum():.2f} W.",
+        "Each lit panel's power error:",
         "",
-        f"Held-back view (camera at {HELD_OUT['origin']} towards {HELD_OUT['target']}, not "
-        f"fitted): relative MSE against a {16 * test_spp}-spp reference of the true scene: "
-        f"fitted.xml at {test_spp} spp {e_fit:.3e}, the true scene at {test_spp} spp "
-        f"{e_true:.3e}: ratio {e_fit / e_true:.2f}.",
+        "| map | " + " | ".join(lit_names) + " |",
+        "|---|" + "---|" * len(lit_names),
+        *panel_rows,
         "",
     ]
-    return lines
 
 
 def _plot_panels(path: Path, truth, fitted):
@@ -284,7 +300,16 @@ def main() -> int:
     )
     ap.add_argument("--prior", default="auto", help="the panel fit's map prior")
     ap.add_argument("--form-factors", default="raytrace", help="the panel fit's form factors")
+    ap.add_argument(
+        "--grids",
+        default="patch,4x4",
+        help="comma-separated map resolutions of the panel fit: patch (per triangle) or WxH",
+    )
     args = ap.parse_args()
+    grids = [g.strip() for g in args.grids.split(",") if g.strip()]
+    for g in grids:
+        if g != "patch" and not re.fullmatch(r"[1-9][0-9]*x[1-9][0-9]*", g):
+            ap.error(f"--grids: {g!r} is neither patch nor WxH")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     set_variant("llvm_ad_rgb")
@@ -292,7 +317,7 @@ def main() -> int:
     if args.part in ("panels", "all"):
         extra = ["--final-gather", str(args.final_gather), "--prior", args.prior,
                  "--form-factors", args.form_factors]  # fmt: skip
-        lines += part_panels(out, args.spp, args.rays, extra)
+        lines += part_panels(out, args.spp, args.rays, extra, grids)
     if args.part in ("large", "all"):
         lines += part_large(out, args.spp)
     text = "\n".join(lines)

@@ -175,6 +175,34 @@ def test_grid_map_recovered_and_written_as_the_shapes_own_texture(problem, small
     np.testing.assert_allclose(again.reflectance[back], got[cell], rtol=1e-6)
 
 
+def test_unaligned_grid_mixes_texels_as_the_fitted_texture_does(problem, small, tmp_path):
+    """A 3 x 3 grid on a wall of 4 x 4 quads: patches straddle texels and take the mean of
+    the texels under their texture points, which is what diffrad computes when it loads the
+    fitted scene with that bitmap: the fit's patches are the fitted scene's."""
+    p = problem.patches
+    block = make_block(p, "reflectance", ["back"], per_patch=True, grids={"back": (3, 3)})
+    assert block.groups == 9 and block.entry_weight is not None
+    rows = np.unique(block.entry_patch)
+    M = block.matrix(p.n)
+    np.testing.assert_allclose(np.asarray(M[rows].sum(axis=1)).ravel(), 1.0, rtol=1e-12)
+    assert np.count_nonzero(np.diff(M[rows].indptr) > 1) > 0  # some patches mix texels
+    targets = _images(problem, p)
+    result = fit_maps(problem, targets, reflectance_maps={"back": (3, 3)}, prior="none",
+                      max_iter=2, uncertainty=False)  # fmt: skip
+    x = np.random.default_rng(5).uniform(0.1, 0.9, (9, 3))
+    result = replace(result, values=(x,), uncertainty=(np.zeros((9, 3)),))
+    xml = FittedScene(small)
+    write_maps(str(tmp_path), p, result, xml)
+    xml.write(str(tmp_path / "fitted.xml"))
+    again = diffrad.make_patches(diffrad.load_scene(str(tmp_path / "fitted.xml")),
+                                 max_edge=MAX_EDGE)  # fmt: skip
+    want = result.apply(p).reflectance[rows]
+    # float32 texels and uv: the same texels under the same points, means to float32
+    np.testing.assert_allclose(again.reflectance[rows], want, rtol=1e-6)
+    # (and not trivially: the wall's patches differ from each other)
+    assert np.ptp(want[:, 0]) > 0.1
+
+
 # ---------------------------------------------------------------------------------------------
 # The adjoint gradient against finite differences
 

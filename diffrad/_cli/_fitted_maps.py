@@ -43,8 +43,8 @@ def atlas_image(values: np.ndarray) -> np.ndarray:
 
 
 def grid_image(values: np.ndarray, cells: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
-    """(rows, columns, 3): each occupied cell's value; a cell no triangle's centroid falls in
-    takes its nearest occupied cell's (it holds no patch, but a bitmap must hold a value)."""
+    """(rows, columns, 3): each occupied cell's value; a cell under no texture point of any
+    triangle takes its nearest occupied cell's (no patch reads it, but a bitmap holds one)."""
     columns, rows = grid
     img = np.zeros((rows * columns, 3))
     img[cells] = values
@@ -150,6 +150,8 @@ def write_maps(out: str, patches: Patches, result: MapFitResult, xml: FittedScen
             tris, tri_group = b.tri[mine], b.tri_group[mine]
             emission = b.quantity == "emission"
             scale = 1.0 / math.pi if emission else 1.0  # the XML's radiance L = E / pi
+            # Each triangle's value (a grid map's patches mix the texels under them).
+            per_tri = b.scatter(np.zeros((patches.n, 3)), x)[patches.tri_front[tris]]
             if sid in per_triangle:
                 mesh = os.path.join(folder, f"{sid}.ply")
                 if sid not in meshes:  # emission and reflectance maps of one shape share it
@@ -157,7 +159,7 @@ def write_maps(out: str, patches: Patches, result: MapFitResult, xml: FittedScen
                     xml.set_mesh(sid, os.path.join("maps", f"{sid}.ply"))
                     meshes.add(sid)
                     written[f"{sid}.mesh"] = mesh
-                image = atlas_image(x[tri_group] * scale)
+                image = atlas_image(per_tri * scale)
                 image_sigma = atlas_image(sigma[tri_group] * scale)
             else:
                 g = np.flatnonzero(b.group_shape == k)
@@ -167,8 +169,8 @@ def write_maps(out: str, patches: Patches, result: MapFitResult, xml: FittedScen
             io.write_exr(f"{stem}.exr", image.astype(np.float32))
             io.write_exr(f"{stem}.sigma.exr", image_sigma.astype(np.float32))
             unit = "radiance L (W/m²/sr)" if emission else "reflectance"
-            values = x[tri_group] * scale
-            _plot(f"{stem}.png", patches, tris, values, f"{sid}: fitted {b.quantity}", unit)
+            _plot(f"{stem}.png", patches, tris, per_tri * scale, f"{sid}: fitted {b.quantity}",
+                  unit)  # fmt: skip
             seen = np.where(np.isfinite(sigma[tri_group]), sigma[tri_group], np.nan) * scale
             _plot(f"{stem}.sigma.png", patches, tris, seen,  # (unseen: blank)
                   f"{sid}: conditional 1-sigma of the {b.quantity}", unit)  # fmt: skip

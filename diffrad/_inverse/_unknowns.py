@@ -2,9 +2,10 @@
 
 A ``Block`` is one fitted quantity (emission or reflectance) over some shapes, in groups of
 patches that share one RGB value: a whole shape (``per_shape``, today's unknowns), one
-triangle of a mapped shape (a map: every patch is an unknown), or one cell of a W x H texel
-grid laid on a mapped shape's texture coordinates (a grid map: the triangles whose uv
-centroid falls in a cell share its value, as a W x H bitmap texture would give them).
+triangle of a mapped shape (a map: every patch is an unknown), or one texel of a W x H grid
+laid on a mapped shape's texture coordinates (a grid map: a patch takes the mean of the texels
+under it, at the points where diffrad's patches average a texture, ``TEXTURE_SAMPLES`` per
+triangle, so that the fit's patches are those of the fitted scene with the W x H bitmap).
 Emission groups hold front sides only (an area emitter emits from its front); reflectance
 groups hold both sides of a triangle, because a texture, and so a fitted map, describes the
 surface, not one side.
@@ -30,7 +31,7 @@ import scipy.sparse as sp
 import trimesh.graph
 
 from .._core._errors import DiffradError
-from .._patches._mesh import Patches
+from .._patches._mesh import TEXTURE_SAMPLES, Patches, triangle_points
 from ._shapes import shape_lookup
 
 QUANTITIES = ("emission", "reflectance")
@@ -57,16 +58,17 @@ class Block:
     shape_ids: tuple[str, ...]
     per_patch: bool  # a map (one group per triangle) or one group per shape
     entry_patch: np.ndarray  # (m,) patch of each entry
-    entry_group: np.ndarray  # (m,) its group
+    entry_group: np.ndarray  # (m,) its group (a patch of a grid map: one entry per texel)
     group_shape: np.ndarray  # (G,) index into shape_ids
     group_tri: np.ndarray  # (G,) triangle of a per-triangle map group, else -1
     group_area: np.ndarray  # (G,) area of one side
     tri: np.ndarray  # (t,) the block's triangles
-    tri_group: np.ndarray  # (t,) the group of each
+    tri_group: np.ndarray  # (t,) the group of each (of a grid map: the texel most under it)
     # Per shape: the (columns, rows) of its texel grid, None where a map is per triangle (or
     # the block is per shape); group_cell: a grid group's cell, row * columns + column, else -1.
     grids: tuple[tuple[int, int] | None, ...] = ()
     group_cell: np.ndarray | None = None
+    entry_weight: np.ndarray | None = None  # (m,) the group's share of the patch (None: 1)
 
     @property
     def groups(self) -> int:
@@ -76,19 +78,22 @@ class Block:
     def label(self) -> str:
         return f"{self.quantity}{'-map' if self.per_patch else ''}"
 
+    def matrix(self, n: int) -> sp.csr_matrix:
+        """(n, G) M: the block's patches take M x of the group values x (rows of the other
+        patches are 0); a 0/1 partition but for grid maps, whose patches mix texels."""
+        w = np.ones(len(self.entry_patch)) if self.entry_weight is None else self.entry_weight
+        return sp.csr_matrix((w, (self.entry_patch, self.entry_group)), shape=(n, self.groups))
+
     def scatter(self, base: np.ndarray, x: np.ndarray) -> np.ndarray:
         """(n, 3) ``base`` with the group values x (G, 3) put on their patches."""
         out = base.copy()
-        out[self.entry_patch] = x[self.entry_group]
+        out[self.entry_patch] = (self.matrix(len(base)) @ x)[self.entry_patch]
         return out
 
     def gather(self, patch_values: np.ndarray) -> np.ndarray:
-        """(G, C) sum over each group's patches of (n, C) ``patch_values`` (the adjoint of
-        ``scatter``; C = 3, or 3 per probe for many vectors at once)."""
-        n = patch_values.shape[0]
-        ones = np.ones(len(self.entry_patch))
-        G = sp.csr_matrix((ones, (self.entry_group, self.entry_patch)), shape=(self.groups, n))
-        return np.asarray(G @ patch_values)
+        """(G, C) M^T of (n, C) ``patch_values``: the sum over each group's patches,
+        weighted by its share (the adjoint of ``scatter``; C = 3, or 3 per probe)."""
+        return np.asarray(self.matrix(patch_values.shape[0]).T @ patch_values)
 
     def mean(self, patch_values: np.ndarray, patches: Patches) -> np.ndarray:
         """(G, 3) area-weighted mean over each group's patches."""
@@ -140,33 +145,53 @@ def make_block(
     shape_of = tri_param[tris]
     front, back = patches.tri_front[tris], patches.tri_back[tris]
     area = patches.area[front]
-    cell = np.full(len(tris), -1, dtype=np.int64)
+    # Per triangle, the texel under each of its texture points (-1: a per-triangle group).
+    cell = np.full((len(tris), TEXTURE_SAMPLES), -1, dtype=np.int64)
     for k, sid in enumerate(ids):  # (a loop over the mapped shapes, a few)
         if sid in grids:
             mine = shape_of == k
             cell[mine] = _cells(patches, tris[mine], grids[sid], f"{quantity}-map:{sid}")
+    weight = None
     if per_patch:
-        # A group per triangle, or per occupied cell of a grid: numbered by first triangle.
-        key = np.stack([shape_of, cell, np.where(cell < 0, np.arange(len(tris)), -1)], axis=1)
+        # One entry per (triangle, texel under it), weighted by its share of the points.
+        pairs, count = np.unique(
+            np.stack([np.repeat(np.arange(len(tris)), TEXTURE_SAMPLES), cell.ravel()], axis=1),
+            axis=0,
+            return_counts=True,
+        )
+        t, c = pairs[:, 0], pairs[:, 1]
+        weight = count / TEXTURE_SAMPLES
+        # Groups: a triangle, or a texel of a grid; numbered by their first entry.
+        key = np.stack([shape_of[t], c, np.where(c < 0, t, -1)], axis=1)
         _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
         order = np.argsort(first)
         rank = np.empty_like(order)
         rank[order] = np.arange(len(order))
-        group_of_tri = rank[inverse.ravel()]
+        entry_of_pair = rank[inverse.ravel()]
         first = first[order]
-        group_shape, group_cell = shape_of[first], cell[first]
-        group_tri = np.where(group_cell < 0, tris[first], -1)
-        group_area = np.bincount(group_of_tri, area, len(first))
+        group_shape, group_cell = shape_of[t[first]], c[first]
+        group_tri = np.where(group_cell < 0, tris[t[first]], -1)
+        group_area = np.bincount(entry_of_pair, weight * area[t], len(first))
+        # The group most of each triangle lies in (pairs are sorted by triangle).
+        most = np.lexsort((-weight, t))
+        head = most[np.r_[True, t[most][1:] != t[most][:-1]]]
+        group_of_tri = entry_of_pair[head]
+        entry_patch, entry_group, entry_weight = [front[t]], [entry_of_pair], [weight]
+        if quantity == "reflectance":
+            two = back[t] >= 0
+            entry_patch.append(back[t][two])
+            entry_group.append(entry_of_pair[two])
+            entry_weight.append(weight[two])
     else:
         group_of_tri = shape_of
         group_shape = np.arange(len(ids))
         group_tri = group_cell = np.full(len(ids), -1, dtype=np.int64)
         group_area = np.bincount(group_of_tri, area, len(ids))
-    entry_patch, entry_group = [front], [group_of_tri]
-    if quantity == "reflectance":
-        two = back >= 0
-        entry_patch.append(back[two])
-        entry_group.append(group_of_tri[two])
+        entry_patch, entry_group, entry_weight = [front], [group_of_tri], None
+        if quantity == "reflectance":
+            two = back >= 0
+            entry_patch.append(back[two])
+            entry_group.append(group_of_tri[two])
     block = Block(
         quantity,
         ids,
@@ -180,6 +205,8 @@ def make_block(
         group_of_tri.astype(np.int64),
         tuple(grids.get(sid) for sid in ids),
         group_cell.astype(np.int64),
+        # (None where every entry is a whole patch: the partition as before)
+        None if weight is None or np.all(weight == 1.0) else np.concatenate(entry_weight),
     )
     empty = np.bincount(block.group_shape, minlength=len(ids)) == 0
     if np.any(empty):
@@ -188,8 +215,9 @@ def make_block(
 
 
 def _cells(patches: Patches, tris: np.ndarray, grid: tuple[int, int], what: str) -> np.ndarray:
-    """The cell (row * columns + column) of a ``grid`` = (columns, rows) texel grid that
-    each triangle's uv centroid falls in; uv wraps, as a bitmap texture repeats."""
+    """(t, TEXTURE_SAMPLES) the texel (row * columns + column) of a ``grid`` = (columns,
+    rows) bitmap under each texture point of each triangle (``triangle_points``, where
+    diffrad's patches average a texture); uv wraps, as a bitmap texture repeats."""
     columns, rows = grid
     if not (columns >= 1 and rows >= 1):
         raise DiffradError(f"{what}@{columns}x{rows}: a texel grid needs at least 1 x 1 cells")
@@ -199,10 +227,10 @@ def _cells(patches: Patches, tris: np.ndarray, grid: tuple[int, int], what: str)
             f"{what}@{columns}x{rows}: the shape has no texture coordinates (uv) that span "
             "both directions, to lay a texel grid on"
         )
-    c = np.mod(uv.mean(axis=1), 1.0)
-    # Mitsuba's bitmap has row 0 at v = 0: cell (row, column) is texel (row, column).
-    col = np.minimum((c[:, 0] * columns).astype(np.int64), columns - 1)
-    row = np.minimum((c[:, 1] * rows).astype(np.int64), rows - 1)
+    points = np.mod(np.einsum("sk,tkd->tsd", triangle_points(TEXTURE_SAMPLES), uv), 1.0)
+    # Mitsuba's bitmap has row 0 at v = 0, and a nearest lookup takes texel floor(u W).
+    col = np.minimum((points[..., 0] * columns).astype(np.int64), columns - 1)
+    row = np.minimum((points[..., 1] * rows).astype(np.int64), rows - 1)
     return row * columns + col
 
 

@@ -223,7 +223,7 @@ def _drop_degenerate(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, int]:
     return f[~bad], int(bad.sum())
 
 
-def _triangle_points(count: int) -> np.ndarray:
+def triangle_points(count: int) -> np.ndarray:
     """Barycentrics (b0, b1, b2) of ``count`` Hammersley points warped onto a triangle."""
     k = np.arange(count)
     u = (k + 0.5) / count
@@ -265,7 +265,7 @@ class _Evaluated:
 
 def _evaluate(shape: Shape, v, f, uv, tri, side, normal) -> _Evaluated:
     """Average the shape's reflectance and emission over ``TEXTURE_SAMPLES`` points per patch."""
-    bary = _triangle_points(TEXTURE_SAMPLES)  # (S, 3)
+    bary = triangle_points(TEXTURE_SAMPLES)  # (S, 3)
     n = len(tri)
     corners = v[f[tri]]  # (n, 3, 3)
     p = np.einsum("sk,nkd->nsd", bary, corners).reshape(-1, 3)

@@ -1,24 +1,27 @@
 """Maps as unknowns (issue 15): recover known maps from path-traced images, check the fitted
 scene on a view that was not fitted, and time a large reflectance map.
 
-  .venv/bin/python experiments/inverse_maps.py [--out DIR] [--spp 256] [--part panels|large]
-      [--grids patch,4x4,...]
+  .venv/bin/python experiments/inverse_maps.py [--out DIR] [--spp 256]
+      [--part panels|panes|large|all] [--grids patch,layout,...]
 
-panels: scenes/panel_room.xml, whose ceiling is one emitter of 4 x 4 panels (7 lit). Two
-  path-traced targets of the room's sensors (neither sees the ceiling; the second is scaled
-  by 0.5, an unknown exposure), a start scene whose ceiling glows uniformly, and
-  `diffrad fit --fit emission-map:ceiling[@WxH] --exposure free [--rays N]` as a whole
-  process, once per map resolution of --grids (patch: per triangle). Per panel:
-  fitted power (sum E A over the panel's patches of fitted.xml, loaded back by diffrad)
-  against the truth. Held-back view: fitted.xml and the true scene path-traced from a third
-  camera at the same spp, each scored against a 16x-spp reference of the true scene.
+panels, panes: a room whose emitter is a grid of cells, some lit (bitmap radiance, nearest
+  filtering): scenes/panel_room.xml (a ceiling of 4 x 4 panels, 7 lit; the panels' edges
+  are the mesh's) and scenes/pane_wall.xml (a wall of 3 x 2 panes, 4 lit in colour; the
+  panes cut through the mesh's quads). Two path-traced targets of the room's sensors
+  (neither sees the emitter; the second is scaled by 0.5, an unknown exposure), a start
+  scene whose emitter glows uniformly, and `diffrad fit --fit emission-map:ID[@WxH]
+  --exposure free [--rays N]` as a whole process, once per map resolution of --grids
+  (patch: per triangle; layout: the emitter's own cells). Per cell: fitted power (sum E A
+  over the cell's patches of fitted.xml, loaded back by diffrad) against the truth.
+  Held-back view: fitted.xml and the true scene path-traced from a third camera at the same
+  spp, each scored against a 16x-spp reference of the true scene.
 large: the Cornell box with a checkerboard floor and back wall (reflectance textures), both
   fitted as reflectance maps (`reflectance-map:floor,back`) from a uniform grey start:
   2 x 2048 patches x RGB = 12,288 unknowns, whole-process wall time, and the recovered
   maps' per-patch error.
 
-Writes DIR/inverse_maps_PART.md (tables) and DIR/panels_GRID.png (true, fitted, error per
-panel).
+Writes DIR/inverse_maps_PART.md (tables) and DIR/ROOM/cells_GRID.png (true, fitted, error
+per cell).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import re
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,10 +47,33 @@ from diffrad._core._imageio import write_exr  # noqa: E402
 from diffrad._core._variant import set_variant  # noqa: E402
 
 EXE = str(Path(sys.executable).with_name("diffrad"))
-PANEL_SCENE = ROOT / "scenes" / "panel_room.xml"
 EXPOSURE = 0.5  # the second target's (unknown) exposure
-MAX_EDGE = 0.6  # m: the panel room's patches (8 triangles per panel on the ceiling)
-HELD_OUT = {"origin": [-1.8, 1.3, 2.3], "target": [1.6, 0.9, -2.0], "fov": 36.0}
+
+
+@dataclass(frozen=True)
+class Room:
+    """A scene whose emitter ``shape`` is a grid of lit and dark cells (its bitmap radiance
+    ``texture``, nearest filtered), seen by two sensors that do not show it."""
+
+    name: str
+    scene: Path
+    shape: str
+    texture: Path
+    max_edge: float  # m
+    held_out: dict  # the third camera's origin, target and fov (not fitted)
+
+
+ROOMS = {
+    # 512 ceiling triangles (16 x 16 quads): 32 per panel, their edges on the panels'.
+    "panels": Room("panel room", ROOT / "scenes" / "panel_room.xml", "ceiling",
+                   ROOT / "scenes" / "textures" / "ceiling_panels.exr", 0.6,
+                   {"origin": [-1.8, 1.3, 2.3], "target": [1.6, 0.9, -2.0], "fov": 36.0}),
+    # 512 wall triangles (16 x 16 quads): the 3 pane columns cut through quads. The held-
+    # back camera sees the panes themselves.
+    "panes": Room("pane wall", ROOT / "scenes" / "pane_wall.xml", "panes",
+                  ROOT / "scenes" / "textures" / "wall_panes.exr", 0.5,
+                  {"origin": [2.3, 1.5, 1.8], "target": [-2.5, 1.2, -1.0], "fov": 40.0}),
+}  # fmt: skip
 
 
 def run(argv: list[str]) -> float:
@@ -61,125 +88,150 @@ def render(scene, sensor, spp: int, seed: int = 0) -> np.ndarray:
     return np.asarray(mi.render(scene, sensor=sensor, spp=spp, seed=seed), dtype=np.float64)
 
 
-def held_out_sensor(film_of):
+def held_out_sensor(film_of, held_out: dict):
     film = film_of.film()
     w, h = (int(c) for c in film.crop_size())
     return mi.load_dict(
         {
             "type": "perspective",
-            "fov": HELD_OUT["fov"],
+            "fov": held_out["fov"],
             "fov_axis": "y",
             "to_world": mi.ScalarTransform4f().look_at(
-                origin=HELD_OUT["origin"], target=HELD_OUT["target"], up=[0, 1, 0]
+                origin=held_out["origin"], target=held_out["target"], up=[0, 1, 0]
             ),
             "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "gaussian"}},
         }
     )
 
 
-def panel_powers(xml: str, max_edge: float) -> np.ndarray:
-    """(4, 4) grey power sum E A of the ceiling's front patches per panel (rows: z)."""
+def cell_powers(xml: str, room: Room, truth_patches=None) -> np.ndarray:
+    """(rows, columns, 3) power sum E A of the emitter's front patches per cell of its true
+    texture, by the patch centroids' uv under the true shape's uv map (a rectangle's is
+    affine: fitted by least squares), so that fitted scenes whose mesh was rewritten (per-
+    triangle maps: a PLY with atlas uv) are binned like the true one."""
+    from diffrad._core._imageio import read_exr
     from diffrad._patches._mesh import make_patches
     from diffrad._scene._load import load_scene
 
-    p = make_patches(load_scene(xml), max_edge=max_edge)
-    m = (p.shape == p.shape_ids.index("ceiling")) & (p.patch_side > 0)
-    c = p.centroid[m]
-    i = np.clip(np.floor((c[:, 0] + 2.0) / 1.0).astype(int), 0, 3)
-    j = np.clip(np.floor((c[:, 2] + 2.5) / 1.25).astype(int), 0, 3)
-    out = np.zeros((4, 4))
-    np.add.at(out, (j, i), (p.emission[m] * p.area[m][:, None]).mean(axis=1))
+    rows, columns = read_exr(str(room.texture)).shape[:2]
+    ref = truth_patches or make_patches(load_scene(str(room.scene)), max_edge=room.max_edge)
+    tri = np.flatnonzero(ref.tri_shape == ref.shape_ids.index(room.shape))
+    corners = ref.faces[tri].ravel()
+    affine, *_ = np.linalg.lstsq(
+        np.c_[ref.vertices[corners], np.ones(len(corners))], ref.uv[corners], rcond=None
+    )
+    p = make_patches(load_scene(xml), max_edge=room.max_edge)
+    m = (p.shape == p.shape_ids.index(room.shape)) & (p.patch_side > 0)
+    uv = np.c_[p.centroid[m], np.ones(m.sum())] @ affine
+    i = np.clip(np.floor(uv[:, 0] * columns).astype(int), 0, columns - 1)
+    j = np.clip(np.floor(uv[:, 1] * rows).astype(int), 0, rows - 1)
+    out = np.zeros((rows, columns, 3))
+    np.add.at(out, (j, i), p.emission[m] * p.area[m][:, None])
     return out
 
 
-def part_panels(out: Path, spp: int, rays: int, extra: list[str], grids: list[str]) -> list[str]:
-    """The panel room fitted once per map resolution in ``grids`` ("patch": one unknown per
-    ceiling triangle; "WxH": per cell of a W x H texel grid), from the same targets."""
-    scene = mi.load_file(str(PANEL_SCENE), optimize=False)
+def part_room(room: Room, out: Path, spp: int, rays: int, extra: list[str],
+              grids: list[str]) -> list[str]:  # fmt: skip
+    """``room`` fitted once per map resolution in ``grids`` ("patch": one unknown per
+    emitter triangle; "WxH": per texel of a W x H grid), from the same targets."""
+    from diffrad._patches._mesh import make_patches
+    from diffrad._scene._load import load_scene
+
+    out = out / room.name.replace(" ", "_")
+    out.mkdir(parents=True, exist_ok=True)
+    scene = mi.load_file(str(room.scene), optimize=False)
     targets = []
     for k in range(2):
         img = render(scene, k, spp, seed=k) * (EXPOSURE if k == 1 else 1.0)
-        path = out / f"panel_target_{k}.exr"
+        path = out / f"target_{k}.exr"
         write_exr(str(path), img.astype(np.float32))
         targets.append(str(path))
-    truth = panel_powers(str(PANEL_SCENE), MAX_EDGE)
-    lit = truth > 0
-    # The start: the same room with a uniformly glowing ceiling of the true mean radiance.
-    xml = PANEL_SCENE.read_text()
-    mean_l = truth.sum() / (np.pi * 4.0 * 5.0)
+    ref_patches = make_patches(load_scene(str(room.scene)), max_edge=room.max_edge)
+    truth = cell_powers(str(room.scene), room, ref_patches)  # (rows, columns, 3)
+    grey = truth.mean(axis=2)
+    lit = grey > 0
+    n_rows, n_cols = grey.shape
+    emitter_tris = int(np.count_nonzero(ref_patches.tri_shape
+                                        == ref_patches.shape_ids.index(room.shape)))  # fmt: skip
+    # The start: the same room with the emitter glowing uniformly at the true mean radiance.
+    area = float(ref_patches.area[(ref_patches.shape == ref_patches.shape_ids.index(room.shape))
+                                  & (ref_patches.patch_side > 0)].sum())  # fmt: skip
+    mean_l = grey.sum() / (np.pi * area)
     start = re.sub(
         r'<texture type="bitmap" name="radiance">.*?</texture>',
         f'<rgb name="radiance" value="{mean_l:.6g}"/>',
-        xml,
+        room.scene.read_text(),
         flags=re.S,
     )
-    start_xml = out / "panel_start.xml"
+    start_xml = out / "start.xml"
     start_xml.write_text(start)
 
     # Held-back view: each fitted scene and the true one at the same spp, against a 16x
     # reference of the true scene.
-    sensor = held_out_sensor(scene.sensors()[0])
+    sensor = held_out_sensor(scene.sensors()[0], room.held_out)
     test_spp = 64
     ref = render(scene, sensor, 16 * test_spp, seed=100)
     e_true = compare_images(render(scene, sensor, test_spp, seed=7), ref).relative_mse
     write_exr(str(out / "held_out_reference.exr"), ref.astype(np.float32))
 
-    rows, panel_rows, argv = [], [], []
-    for grid in grids:
-        spec = "ceiling" if grid == "patch" else f"ceiling@{grid}"
-        fit_dir = out / f"panel_fit_{grid}"
+    rows, cell_rows, argv = [], [], []
+    # "layout": the emitter's own cells (a user who knows the layout, not which are lit);
+    # "layout2": each cell halved both ways.
+    layout = {"layout": f"{n_cols}x{n_rows}", "layout2": f"{2 * n_cols}x{2 * n_rows}"}
+    for grid in (layout.get(g, g) for g in grids):
+        spec = room.shape if grid == "patch" else f"{room.shape}@{grid}"
+        fit_dir = out / f"fit_{grid}"
         argv = [EXE, "fit", str(start_xml), "--target", targets[0], "--target", targets[1],
                 "--fit", f"emission-map:{spec}", "--exposure", "free", "--max-edge",
-                str(MAX_EDGE), "--rays", str(rays), "--out", str(fit_dir), "--overwrite",
+                str(room.max_edge), "--rays", str(rays), "--out", str(fit_dir), "--overwrite",
                 "--quiet", "--no-cache", *extra]  # fmt: skip
         wall = run(argv)
         report = json.loads((fit_dir / "fit.json").read_text())
-        fitted = panel_powers(str(fit_dir / "fitted.xml"), MAX_EDGE)
-        rel = (fitted - truth) / np.where(lit, truth, 1.0)
+        fitted = cell_powers(str(fit_dir / "fitted.xml"), room, ref_patches)
+        rel = (fitted.mean(axis=2) - grey) / np.where(lit, grey, 1.0)
+        channel = np.abs(fitted - truth)[lit] / np.where(truth[lit] > 0, truth[lit], np.inf)
         fit_scene = mi.load_file(str(fit_dir / "fitted.xml"), optimize=False)
         e_fit = compare_images(render(fit_scene, sensor, test_spp, seed=7), ref).relative_mse
-        _plot_panels(out / f"panels_{grid}.png", truth, fitted)
+        _plot_panels(out / f"cells_{grid}.png", grey, fitted.mean(axis=2))
         rows.append(
             f"| {grid} | {report['unknowns']} | {100 * np.abs(rel[lit]).mean():.1f}% / "
-            f"{100 * np.abs(rel[lit]).max():.1f}% | {100 * fitted[~lit].sum() / truth.sum():.2f}% "
+            f"{100 * np.abs(rel[lit]).max():.1f}% | {100 * channel.max():.1f}% "
+            f"| {100 * fitted.mean(axis=2)[~lit].sum() / grey.sum():.2f}% "
             f"| {report['exposure'][1]:.4f} | {report['prior']} {report['prior_weight']:.2g} "
             f"| {e_fit / e_true:.3f} | {wall:.1f} |"
         )
-        panel_rows.append(
-            f"| {grid} | "
-            + " | ".join(
-                f"{100 * r:+.1f}%" for r, on in zip(rel.ravel(), lit.ravel(), strict=True) if on
-            )  # fmt: skip
-            + " |"
-        )
+        cell_rows.append(f"| {grid} | " + " | ".join(f"{100 * r:+.1f}%" for r in rel[lit]) + " |")
         print(rows[-1], flush=True)
-    lit_names = [f"({j}, {i})" for j in range(4) for i in range(4) if lit[j, i]]
+    names = [f"({j}, {i})" for j, i in zip(*np.nonzero(lit), strict=True)]
     return [
-        "## Panel room: a ceiling emission map from two views that do not show it",
+        f"## {room.name.capitalize()}: an emission map from two views that do not show it",
         "",
         f"`{' '.join(Path(a).name if '/' in a else a for a in argv)}` (the last run; the "
         "others differ in the `--fit` grid only)",
         "",
-        f"Targets: Mitsuba `path` (max_depth -1) at {spp} spp, the second scaled by "
-        f"{EXPOSURE} (an unknown exposure, fitted). Ceiling: 16 x 16 quads (max edge "
-        f"{MAX_EDGE} m), 4 x 4 panels of 4 x 4 quads, 7 lit. Map resolution: patch = one "
-        "unknown RGB per ceiling triangle; WxH = per cell of a W x H texel grid on the "
-        "ceiling's uv. Held-back view: camera at "
-        f"{HELD_OUT['origin']} towards {HELD_OUT['target']}, not fitted; fitted.xml and the "
-        f"true scene at {test_spp} spp against a {16 * test_spp}-spp reference of the true "
-        f"scene (the true scene scores {e_true:.3e}). Wall: the whole `diffrad fit` process "
-        "(cold form factors, --no-cache).",
+        f"Scene `{room.scene.relative_to(ROOT)}`: the emitter `{room.shape}` is {n_cols} x "
+        f"{n_rows} cells, {int(lit.sum())} lit; {emitter_tris} triangles at max edge "
+        f"{room.max_edge} m. Targets: Mitsuba `path` (max_depth -1) at {spp} spp, the second "
+        f"scaled by {EXPOSURE} (an unknown exposure, fitted). Map resolution: patch = one "
+        "unknown RGB per emitter triangle; WxH = per texel of a W x H grid on its uv. Cell "
+        "powers: sum E A over the front patches of fitted.xml as diffrad loads it, binned by "
+        "the true cells. Held-back view: camera at "
+        f"{room.held_out['origin']} towards {room.held_out['target']}, not fitted; "
+        f"fitted.xml and the true scene at {test_spp} spp against a {16 * test_spp}-spp "
+        f"reference of the true scene (the true scene scores {e_true:.3e}). Wall: the whole "
+        "`diffrad fit` process (cold form factors, --no-cache).",
         "",
-        "| map | unknowns | lit panels' power error, mean / max | power on the 9 off panels "
-        "| exposure 1 (true 0.5) | prior, weight | held-back ratio | wall (s) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| map | unknowns | lit cells' power error, mean / max | worst channel of a lit cell "
+        "| power on the dark cells | exposure 1 (true 0.5) | prior, weight | held-back ratio "
+        "| wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
-        "Each lit panel's power error:",
+        "Each lit cell's power error (row, column; row 0 at v = 0):",
         "",
-        "| map | " + " | ".join(lit_names) + " |",
-        "|---|" + "---|" * len(lit_names),
-        *panel_rows,
+        "| map | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+        *cell_rows,
         "",
     ]
 
@@ -200,8 +252,8 @@ def _plot_panels(path: Path, truth, fitted):
     ax[2].set_title("fitted - true (W)")
     fig.colorbar(im, ax=ax[2])
     for a in ax:
-        a.set_xlabel("panel column (x)")
-        a.set_ylabel("panel row (z)")
+        a.set_xlabel("cell column (u)")
+        a.set_ylabel("cell row (v)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -290,7 +342,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/inverse_maps")
     ap.add_argument("--spp", type=int, default=256)
-    ap.add_argument("--part", choices=("panels", "large", "all"), default="all")
+    ap.add_argument("--part", choices=("panels", "panes", "large", "all"), default="all")
     ap.add_argument("--rays", type=int, default=1024, help="form-factor rays of the panel fit")
     ap.add_argument(
         "--final-gather",
@@ -302,22 +354,26 @@ def main() -> int:
     ap.add_argument("--form-factors", default="raytrace", help="the panel fit's form factors")
     ap.add_argument(
         "--grids",
-        default="patch,4x4",
-        help="comma-separated map resolutions of the panel fit: patch (per triangle) or WxH",
+        default="patch,layout",
+        help="comma-separated map resolutions of the room fits: patch (per triangle), WxH, "
+        "layout (the emitter's own cell grid) or layout2 (its cells halved both ways)",
     )
     args = ap.parse_args()
     grids = [g.strip() for g in args.grids.split(",") if g.strip()]
     for g in grids:
-        if g != "patch" and not re.fullmatch(r"[1-9][0-9]*x[1-9][0-9]*", g):
-            ap.error(f"--grids: {g!r} is neither patch nor WxH")
+        if g not in ("patch", "layout", "layout2") and not re.fullmatch(
+            r"[1-9][0-9]*x[1-9][0-9]*", g
+        ):
+            ap.error(f"--grids: {g!r} is not patch, layout, layout2 or WxH")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     set_variant("llvm_ad_rgb")
     lines = ["# Maps as unknowns (issue 15)", ""]
-    if args.part in ("panels", "all"):
-        extra = ["--final-gather", str(args.final_gather), "--prior", args.prior,
-                 "--form-factors", args.form_factors]  # fmt: skip
-        lines += part_panels(out, args.spp, args.rays, extra, grids)
+    extra = ["--final-gather", str(args.final_gather), "--prior", args.prior,
+             "--form-factors", args.form_factors]  # fmt: skip
+    for name in ("panels", "panes"):
+        if args.part in (name, "all"):
+            lines += part_room(ROOMS[name], out, args.spp, args.rays, extra, grids)
     if args.part in ("large", "all"):
         lines += part_large(out, args.spp)
     text = "\n".join(lines)

@@ -104,39 +104,88 @@ def held_out_sensor(film_of, held_out: dict):
     )
 
 
-def cell_powers(xml: str, room: Room, truth_patches=None) -> np.ndarray:
-    """(rows, columns, 3) power sum E A of the emitter's front patches per cell of its true
-    texture, by the patch centroids' uv under the true shape's uv map (a rectangle's is
-    affine: fitted by least squares), so that fitted scenes whose mesh was rewritten (per-
-    triangle maps: a PLY with atlas uv) are binned like the true one."""
+def true_powers(room: Room, area: float) -> np.ndarray:
+    """(rows, columns, 3) power of each cell of the true emitter: pi L times the cell's area
+    (a rectangle's uv is affine: each of the W x H cells has 1 / (W H) of ``area``)."""
     from diffrad._core._imageio import read_exr
-    from diffrad._patches._mesh import make_patches
+
+    radiance = read_exr(str(room.texture)).astype(np.float64)
+    rows, columns = radiance.shape[:2]
+    return np.pi * radiance * area / (rows * columns)
+
+
+def _overlap(n_from: int, n_to: int) -> np.ndarray:
+    """(n_to, n_from) length of [i, i+1) / n_from within [j, j+1) / n_to, over [0, 1)."""
+    a = np.arange(n_from + 1) / n_from
+    b = np.arange(n_to + 1) / n_to
+    lo = np.maximum(b[:-1, None], a[None, :-1])
+    hi = np.minimum(b[1:, None], a[None, 1:])
+    return np.clip(hi - lo, 0.0, None)
+
+
+def grid_powers(texture: str, shape: tuple[int, int], area: float) -> np.ndarray:
+    """(rows, columns, 3) power of each true cell under a fitted W' x H' radiance texture on
+    the same uv: its texels integrated over the cells' uv rectangles, exactly."""
+    from diffrad._core._imageio import read_exr
+
+    radiance = read_exr(texture).astype(np.float64)
+    ov = _overlap(radiance.shape[0], shape[0])  # rows (v)
+    ou = _overlap(radiance.shape[1], shape[1])  # columns (u)
+    return np.pi * area * np.einsum("jr,rcx,ic->jix", ov, radiance, ou)
+
+
+def cell_powers(xml: str, room: Room) -> dict:
+    """Power (``powers``: rows x columns x RGB) per true cell of the emitter of a fitted
+    scene whose patches are uniform (a per-triangle map: a PLY with atlas uv): sum over its
+    front patches of E A times the share of the patch in the cell, by 1024 points per
+    triangle under the true shape's uv map (a rectangle's is affine: fitted by least
+    squares); with the true emitter's triangle count and area.
+
+    In a process of its own: Mitsuba's renders in the same process as diffrad's patch work
+    segfault (measured here: two renders, make_patches, a third render)."""
+    argv = [sys.executable, "-P", __file__, "--cell-powers", xml, room.name]
+    proc = subprocess.run(argv, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"cell powers of {xml} failed:\n{proc.stderr[-3000:]}")
+    # The last line is the JSON (Mitsuba's log colours may share its start).
+    last = proc.stdout.strip().splitlines()[-1]
+    out = json.loads(last[last.index("{") :])
+    out["powers"] = np.array(out["powers"])
+    return out
+
+
+def _cell_powers_here(xml: str, room: Room) -> dict:
+    from diffrad._core._imageio import read_exr
+    from diffrad._patches._mesh import make_patches, triangle_points
     from diffrad._scene._load import load_scene
 
     rows, columns = read_exr(str(room.texture)).shape[:2]
-    ref = truth_patches or make_patches(load_scene(str(room.scene)), max_edge=room.max_edge)
+    ref = make_patches(load_scene(str(room.scene)), max_edge=room.max_edge)
     tri = np.flatnonzero(ref.tri_shape == ref.shape_ids.index(room.shape))
     corners = ref.faces[tri].ravel()
     affine, *_ = np.linalg.lstsq(
         np.c_[ref.vertices[corners], np.ones(len(corners))], ref.uv[corners], rcond=None
     )
+    front = (ref.shape == ref.shape_ids.index(room.shape)) & (ref.patch_side > 0)
+    result = {"triangles": len(tri), "area": float(ref.area[front].sum())}
     p = make_patches(load_scene(xml), max_edge=room.max_edge)
-    m = (p.shape == p.shape_ids.index(room.shape)) & (p.patch_side > 0)
-    uv = np.c_[p.centroid[m], np.ones(m.sum())] @ affine
+    m = np.flatnonzero((p.shape == p.shape_ids.index(room.shape)) & (p.patch_side > 0))
+    bary = triangle_points(1024)
+    pts = np.einsum("sk,nkd->nsd", bary, p.vertices[p.faces[p.patch_tri[m]]])  # (n, S, 3)
+    uv = np.c_[pts.reshape(-1, 3), np.ones(pts.shape[0] * pts.shape[1])] @ affine
     i = np.clip(np.floor(uv[:, 0] * columns).astype(int), 0, columns - 1)
     j = np.clip(np.floor(uv[:, 1] * rows).astype(int), 0, rows - 1)
+    share = (p.emission[m] * p.area[m][:, None] / len(bary)).repeat(len(bary), axis=0)
     out = np.zeros((rows, columns, 3))
-    np.add.at(out, (j, i), p.emission[m] * p.area[m][:, None])
-    return out
+    np.add.at(out, (j, i), share)
+    result["powers"] = out.tolist()
+    return result
 
 
 def part_room(room: Room, out: Path, spp: int, rays: int, extra: list[str],
               grids: list[str]) -> list[str]:  # fmt: skip
     """``room`` fitted once per map resolution in ``grids`` ("patch": one unknown per
     emitter triangle; "WxH": per texel of a W x H grid), from the same targets."""
-    from diffrad._patches._mesh import make_patches
-    from diffrad._scene._load import load_scene
-
     out = out / room.name.replace(" ", "_")
     out.mkdir(parents=True, exist_ok=True)
     scene = mi.load_file(str(room.scene), optimize=False)
@@ -146,17 +195,14 @@ def part_room(room: Room, out: Path, spp: int, rays: int, extra: list[str],
         path = out / f"target_{k}.exr"
         write_exr(str(path), img.astype(np.float32))
         targets.append(str(path))
-    ref_patches = make_patches(load_scene(str(room.scene)), max_edge=room.max_edge)
-    truth = cell_powers(str(room.scene), room, ref_patches)  # (rows, columns, 3)
+    true_cells = cell_powers(str(room.scene), room)  # (its powers: the patches' view)
+    truth = true_powers(room, true_cells["area"])  # (rows, columns, 3)
     grey = truth.mean(axis=2)
     lit = grey > 0
     n_rows, n_cols = grey.shape
-    emitter_tris = int(np.count_nonzero(ref_patches.tri_shape
-                                        == ref_patches.shape_ids.index(room.shape)))  # fmt: skip
+    emitter_tris = true_cells["triangles"]
     # The start: the same room with the emitter glowing uniformly at the true mean radiance.
-    area = float(ref_patches.area[(ref_patches.shape == ref_patches.shape_ids.index(room.shape))
-                                  & (ref_patches.patch_side > 0)].sum())  # fmt: skip
-    mean_l = grey.sum() / (np.pi * area)
+    mean_l = grey.sum() / (np.pi * true_cells["area"])
     start = re.sub(
         r'<texture type="bitmap" name="radiance">.*?</texture>',
         f'<rgb name="radiance" value="{mean_l:.6g}"/>',
@@ -175,6 +221,16 @@ def part_room(room: Room, out: Path, spp: int, rays: int, extra: list[str],
     write_exr(str(out / "held_out_reference.exr"), ref.astype(np.float32))
 
     rows, cell_rows, argv = [], [], []
+    # What patches of the true emission hold per cell: where the cells cut through
+    # triangles, the patches' means spread light over the cell edges, a per-triangle map's
+    # floor.
+    floor = (true_cells["powers"].mean(axis=2) - grey) / np.where(lit, grey, 1.0)
+    rows.append(
+        f"| (true emission, per patch) | - | {100 * np.abs(floor[lit]).mean():.1f}% / "
+        f"{100 * np.abs(floor[lit]).max():.1f}% | - "
+        f"| {100 * true_cells['powers'].mean(axis=2)[~lit].sum() / grey.sum():.2f}% "
+        "| - | - | - | - |"
+    )
     # "layout": the emitter's own cells (a user who knows the layout, not which are lit);
     # "layout2": each cell halved both ways.
     layout = {"layout": f"{n_cols}x{n_rows}", "layout2": f"{2 * n_cols}x{2 * n_rows}"}
@@ -187,7 +243,11 @@ def part_room(room: Room, out: Path, spp: int, rays: int, extra: list[str],
                 "--quiet", "--no-cache", *extra]  # fmt: skip
         wall = run(argv)
         report = json.loads((fit_dir / "fit.json").read_text())
-        fitted = cell_powers(str(fit_dir / "fitted.xml"), room, ref_patches)
+        if grid == "patch":
+            fitted = cell_powers(str(fit_dir / "fitted.xml"), room)["powers"]
+        else:  # the fitted texture itself, on the emitter's own uv
+            fitted = grid_powers(str(fit_dir / "maps" / f"{room.shape}.emission.exr"),
+                                 grey.shape, true_cells["area"])  # fmt: skip
         rel = (fitted.mean(axis=2) - grey) / np.where(lit, grey, 1.0)
         channel = np.abs(fitted - truth)[lit] / np.where(truth[lit] > 0, truth[lit], np.inf)
         fit_scene = mi.load_file(str(fit_dir / "fitted.xml"), optimize=False)
@@ -214,8 +274,9 @@ def part_room(room: Room, out: Path, spp: int, rays: int, extra: list[str],
         f"{room.max_edge} m. Targets: Mitsuba `path` (max_depth -1) at {spp} spp, the second "
         f"scaled by {EXPOSURE} (an unknown exposure, fitted). Map resolution: patch = one "
         "unknown RGB per emitter triangle; WxH = per texel of a W x H grid on its uv. Cell "
-        "powers: sum E A over the front patches of fitted.xml as diffrad loads it, binned by "
-        "the true cells. Held-back view: camera at "
+        "powers: true, pi L times the cell's area; fitted, a grid map's texture integrated "
+        "over the cells' uv, or a per-triangle map's patches (sum E A, split between cells "
+        "by 1024 points per triangle). Held-back view: camera at "
         f"{room.held_out['origin']} towards {room.held_out['target']}, not fitted; "
         f"fitted.xml and the true scene at {test_spp} spp against a {16 * test_spp}-spp "
         f"reference of the true scene (the true scene scores {e_true:.3e}). Wall: the whole "
@@ -339,6 +400,11 @@ def part_large(out: Path, spp: int) -> list[str]:
 
 
 def main() -> int:
+    if sys.argv[1:2] == ["--cell-powers"]:  # the child of ``cell_powers``
+        set_variant("llvm_ad_rgb")
+        room = next(r for r in ROOMS.values() if r.name == sys.argv[3])
+        print(json.dumps(_cell_powers_here(sys.argv[2], room)))
+        return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/inverse_maps")
     ap.add_argument("--spp", type=int, default=256)

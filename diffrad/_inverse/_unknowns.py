@@ -167,20 +167,20 @@ def make_block(
         order = np.argsort(first)
         rank = np.empty_like(order)
         rank[order] = np.arange(len(order))
-        entry_of_pair = rank[inverse.ravel()]
+        group_of_pair = rank[inverse.ravel()]
         first = first[order]
         group_shape, group_cell = shape_of[t[first]], c[first]
         group_tri = np.where(group_cell < 0, tris[t[first]], -1)
-        group_area = np.bincount(entry_of_pair, weight * area[t], len(first))
+        group_area = np.bincount(group_of_pair, weight * area[t], len(first))
         # The group most of each triangle lies in (pairs are sorted by triangle).
         most = np.lexsort((-weight, t))
         head = most[np.r_[True, t[most][1:] != t[most][:-1]]]
-        group_of_tri = entry_of_pair[head]
-        entry_patch, entry_group, entry_weight = [front[t]], [entry_of_pair], [weight]
+        group_of_tri = group_of_pair[head]
+        entry_patch, entry_group, entry_weight = [front[t]], [group_of_pair], [weight]
         if quantity == "reflectance":
             two = back[t] >= 0
             entry_patch.append(back[t][two])
-            entry_group.append(entry_of_pair[two])
+            entry_group.append(group_of_pair[two])
             entry_weight.append(weight[two])
     else:
         group_of_tri = shape_of

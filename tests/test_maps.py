@@ -16,6 +16,7 @@ from diffrad._cli import main
 from diffrad._cli._fitted_maps import write_maps
 from diffrad._cli._fitted_xml import FittedScene
 from diffrad._core._imageio import write_exr
+from diffrad._inverse import _mapfit as mapfit
 from diffrad._inverse._fit import FitProblem, fit_problem
 from diffrad._inverse._mapfit import _Model, fit_maps, map_images
 from diffrad._inverse._unknowns import adjacency, make_block, prior_kind, smoothness_matrix
@@ -539,9 +540,11 @@ def test_cli_map_fit_refuses_a_shape_with_another_texture(capsys, tiny, tmp_path
     assert code == 2 and "red-wall" in err and "checkerboard" in err, err
 
 
-def test_conditional_sigma_matches_a_brute_force_jacobian(problem):
+def test_conditional_sigma_matches_a_brute_force_jacobian(problem, monkeypatch):
     """Per-shape emission is linear in E: J's columns are the images of unit emission, so
-    s / sqrt((J^T J)_ii) is computable exactly and the probe estimate must agree with it."""
+    s / sqrt((J^T J)_ii) is computable exactly and the probe estimate must agree with it
+    (the conditional sigma: the marginal one is turned off here)."""
+    monkeypatch.setattr(mapfit, "MARGINAL_MAX", 0)
     p = problem.patches
     targets = _images(problem, p)
     rng = np.random.default_rng(5)
@@ -559,7 +562,51 @@ def test_conditional_sigma_matches_a_brute_force_jacobian(problem):
     want = np.sqrt(s2 / (J * J).sum(axis=0))
     # 32 probes estimate (J^T J)_ii with relative error sqrt(2 / 32) = 25% (1 sigma), so
     # sigma to ~12.5%; 3 sigma of that is 38%
+    assert result.uncertainty_kind == "conditional"
     np.testing.assert_allclose(result.uncertainty[0][0], want, rtol=0.38)
+
+
+def test_marginal_sigma_matches_a_brute_force_jacobian(problem, monkeypatch):
+    """An emission map of few groups gets marginal sigmas s sqrt((J^T J)^-1_ii), from its
+    explicit Jacobian; brute force: J's columns are the images of each triangle's unit
+    emission per channel (the images are linear in E). With the exposure free its column,
+    the image itself, couples them all."""
+    # A fixed second emitter (the back wall, dimly) sets the scale, so the exposure is free.
+    E = problem.patches.emission.copy()
+    E[(problem.patches.shape == problem.patches.shape_ids.index("back"))] = 0.5
+    problem = replace(problem, patches=replace(problem.patches, emission=E))
+    p = problem.patches
+    truth, block = _light_map(p)
+    targets = _images(problem, truth, exposure=(0.7,))
+    rng = np.random.default_rng(6)
+    noisy = [t + 0.01 * t.mean() * rng.normal(size=t.shape) for t in targets]
+    result = fit_maps(problem, noisy, emission_maps=["light"], prior="none", exposure="free")
+    assert result.uncertainty_kind == "marginal" and result.exposure_fitted[0]
+    fitted = result.apply(p)
+    s = result.exposure[0]
+    columns = []
+    for g in range(block.groups):
+        for c in range(3):
+            unit = np.zeros((p.n, 3))
+            unit[block.entry_patch[block.entry_group == g], c] = 1.0
+            columns.append(s * _images(problem, replace(p, emission=unit))[0].ravel())
+    # (the images of unit emission: linear in E, the back wall's part being fixed, so
+    # without it)
+    columns.append(_images(problem, fitted)[0].ravel())  # d image / d exposure
+    J = np.stack(columns, axis=1)
+    r = s * _images(problem, fitted)[0].ravel() - noisy[0].ravel()
+    s2 = float(r @ r) / (r.size - J.shape[1])
+    want = np.sqrt(s2 * np.diag(np.linalg.inv(J.T @ J)))[:-1].reshape(-1, 3)
+    # the solves stop at 1e-8 of the residual, the stopping rule leaves the fit 1e-4 of f
+    # off its optimum (s^2 moves by that): 1e-3 bounds both
+    np.testing.assert_allclose(result.uncertainty[0], want, rtol=1e-3)
+    # and it is never below the conditional sigma, which holds the others fixed
+    monkeypatch.setattr(mapfit, "MARGINAL_MAX", 0)
+    conditional = fit_maps(problem, noisy, emission_maps=["light"], prior="none",
+                           exposure="free", max_iter=1)  # fmt: skip
+    cond_want = np.sqrt(s2 / np.diag(J.T @ J))[:-1].reshape(-1, 3)
+    assert np.all(want >= cond_want * (1 - 1e-12))
+    assert conditional.uncertainty_kind == "conditional"
 
 
 @pytest.mark.parametrize("budget", [True, False])

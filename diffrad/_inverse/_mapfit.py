@@ -28,13 +28,18 @@ from lambda_0 (``path_weights``) by factors of 10, each fit warm-started from th
 until the held-out error has risen twice; the largest lambda whose held-out error exceeds
 the least by at most one standard error of that excess (the one-standard-error rule of
 cross-validation; the excess is measured on the same pixels, so its standard error is that
-of the per-pixel differences) is refitted on all pixels. Unlike the discrepancy principle this needs no noise level, and it
-is not fooled by model error (radiosity against the path tracer that made the targets),
-which no lambda can fit away.
+of the per-pixel differences) is refitted on all pixels. Unlike the discrepancy principle
+this needs no noise level, and it is not fooled by model error (radiosity against the path
+tracer that made the targets), which no lambda can fit away.
 
-Uncertainty: conditional 1-sigma errors s / sqrt(H_ii), H the Gauss-Newton Hessian of the
-objective (data and prior), s^2 the residual variance: the error of one unknown with the
-others held at their fitted values, a lower bound on its marginal error. diag(J^T J) comes
+Uncertainty: where every fitted quantity is an emission (the images are then linear in the
+unknowns) and there are at most MARGINAL_MAX groups, marginal 1-sigma errors
+s sqrt((H^-1)_ii), H = J^T J + (prior Hessian) from the explicit Jacobian (one batched solve
+of one right-hand side per group: a column's three channels are independent); they include
+what unknowns trade off between them (two panels that light the same wall). Otherwise
+conditional 1-sigma errors s / sqrt(H_ii), H the Gauss-Newton Hessian of the objective (data
+and prior), s^2 the residual variance: the error of one unknown with the others held at
+their fitted values, a lower bound on its marginal error. diag(J^T J) comes
 from PROBES random sign vectors u in pixel space, E[(J^T u)_i^2] = sum_p J_pi^2, in one
 batched adjoint solve (relative error sqrt(2 / PROBES) of the variance: 25%, 12% of sigma).
 """
@@ -74,6 +79,7 @@ PATH_STAGES = 9  # prior weights lambda_0 * 10^-k, k < PATH_STAGES
 SMOOTH_START = 1e3  # lambda_0 of a smooth prior, over the curvature-balance weight
 HOLDOUT = 8  # one pixel in HOLDOUT is held out to choose the prior weight
 PROBES = 32
+MARGINAL_MAX = 256  # emission groups up to which the uncertainty is marginal (explicit J)
 WINDOW, PLATEAU = 10, 1e-4  # stop when f fell by < 0.01% of itself over 10 iterations
 EXPOSURES = ("fixed", "free")
 TV_DELTA = 1e-3  # the total variation's smoothing, in the unknowns' units (E / e_ref, rho)
@@ -86,7 +92,7 @@ class MapFitResult:
     blocks: tuple[Block, ...]
     values: tuple[np.ndarray, ...]
     initial: tuple[np.ndarray, ...]
-    uncertainty: tuple[np.ndarray, ...]  # conditional 1 sigma (see module docstring)
+    uncertainty: tuple[np.ndarray, ...]  # 1 sigma (see module docstring)
     exposure: np.ndarray  # (K,) per target
     exposure_fitted: np.ndarray  # (K,) bool
     prior: str
@@ -102,6 +108,7 @@ class MapFitResult:
     residuals: int  # selected pixels x 3
     history: tuple[float, ...]  # objective per iteration of the final fit
     notes: tuple[str, ...]
+    uncertainty_kind: str = "conditional"  # "marginal", "conditional" or "none"
 
     @property
     def converged(self) -> bool:
@@ -154,6 +161,7 @@ class MapFitResult:
             "prior_weight": self.prior_weight,
             "prior_weight_rule": "hold-out validation" if self.prior_chosen else "given",
             "prior_path": list(self.prior_path),
+            "uncertainty": self.uncertainty_kind,
             "exposure": [float(s) for s in self.exposure],
             "exposure_fitted": [bool(f) for f in self.exposure_fitted],
             "shapes": self.shape_totals(patches),
@@ -484,8 +492,10 @@ class _Model:
         return np.concatenate(parts)
 
     def uncertainty(self, z, weight, seed):
-        """Conditional 1 sigma of every block's unknowns (see the module docstring), in
-        physical units: sigma^2 = s^2 / H_ii, H = J^T J + norm * weight * (prior Hessian)."""
+        """(kind, 1 sigma of every block's unknowns) in physical units (module docstring):
+        marginal, sigma^2 = s^2 (H^-1)_ii, where the images are linear in few unknowns;
+        else conditional, sigma^2 = s^2 / H_ii; H = J^T J + norm * weight * (prior
+        Hessian)."""
         values, s = self.split(z)
         E, rho, B = self.solution(values)
         m = sum(3 * len(t) for (_, t, _) in self.data)
@@ -495,10 +505,57 @@ class _Model:
             for img, (_, t, _) in zip(self.images(E, rho, B, s), self.data, strict=True)
         )
         s2 = r2 / max(m - p, 1)  # residual variance per weighted pixel value
+        linear = all(b.quantity == "emission" for b in self.blocks)
+        if linear and sum(b.groups for b in self.blocks) <= MARGINAL_MAX:
+            h = self.gauss_newton(z, E, rho, B, s)
+            h = h + self.norm * weight * self.prior_hessian()
+            variance = np.diag(np.linalg.pinv(h, hermitian=True))
+            return "marginal", self.split(np.sqrt(s2 * np.maximum(variance, 0.0)))[0]
         h = self.norm * (self.curvature(z, seed) + weight * self.prior_diagonal())
         with np.errstate(divide="ignore"):
             sigma_z = np.where(h > 0, np.sqrt(s2 / np.where(h > 0, h, 1.0)), np.inf)
-        return self.split(sigma_z)[0]
+        return "conditional", self.split(sigma_z)[0]
+
+    def gauss_newton(self, z, E, rho, B, s) -> np.ndarray:
+        """J^T J in the variables z, from the explicit Jacobian of images linear in the
+        (emission) unknowns: the image of each group's unit emission, less the image of
+        none, from one batched solve; the exposures' columns are the unscaled images."""
+        n, groups = self.patches.n, sum(b.groups for b in self.blocks)
+        unit = np.concatenate([b.matrix(n).toarray().T for b in self.blocks])  # (groups, n)
+        rhs = np.repeat(unit[:, :, None], 3, axis=2)  # all three channels at once
+        cols = self._solve(rhs, rho, batch=groups)  # (groups, n, 3)
+        zero = np.zeros((n, 3))
+        p = len(z)
+        jtj = np.zeros((p, p))
+        k_exposure = groups * 3
+        free = np.flatnonzero(self.exposure_free)
+        for k, ((view, _, _), sk) in enumerate(zip(self.data, s, strict=True)):
+            none = view.image(zero, rho, zero)
+            # (pixels, groups, 3): the view of each group's unit emission, in z's units
+            img = np.stack([view.image(unit[g][:, None] * np.ones(3), rho, cols[g]) - none
+                            for g in range(groups)], axis=1) * (sk * self.e_ref)  # fmt: skip
+            for c in range(3):  # channels are independent: J is block diagonal in them
+                idx = np.arange(groups) * 3 + c
+                jtj[np.ix_(idx, idx)] += img[:, :, c].T @ img[:, :, c]
+            if self.exposure_free[k]:
+                e = k_exposure + int(np.searchsorted(free, k))
+                base = view.image(E, rho, B)  # (pixels, 3): d image_k / d s_k
+                cross = np.einsum("pgc,pc->gc", img, base).ravel()
+                jtj[e, : groups * 3] += cross
+                jtj[: groups * 3, e] += cross
+                jtj[e, e] += float(np.sum(base * base))
+        return jtj
+
+    def prior_hessian(self) -> np.ndarray:
+        """The prior's Hessian in z, dense (smooth: the Laplacian in each channel; the L1
+        and smoothed TV priors are taken as flat)."""
+        p = sum(self.sizes) + int(self.exposure_free.sum())
+        out, k = np.zeros((p, p)), 0
+        for size, lap, kind in zip(self.sizes, self.laplacians, self.kinds, strict=True):
+            if kind == "smooth":
+                out[k : k + size, k : k + size] = np.kron(lap.toarray(), np.eye(3))
+            k += size
+        return out
 
 
 def _plateau(history: list[float]) -> bool:
@@ -673,16 +730,17 @@ def fit_maps(
     z, status, nit, history = model.minimise(z, weight, "all", max_iter, "fit", show_progress)
     values, s = model.split(z)
     rel = model.errors(*model.solution(values), s)[2]
-    sigma = (
+    kind, sigma = (
         model.uncertainty(z, weight, seed)
         if uncertainty
-        else [np.full(x.shape, np.nan) for x in values]
+        else ("none", [np.full(x.shape, np.nan) for x in values])
     )
     return MapFitResult(
         blocks=blocks,
         values=tuple(values),
         initial=tuple(initial),
         uncertainty=tuple(sigma),
+        uncertainty_kind=kind,
         exposure=s,
         exposure_fitted=exposure_free,
         prior=",".join(sorted(set(model.kinds) - {"none"})) or "none",

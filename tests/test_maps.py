@@ -253,6 +253,47 @@ def test_gradient_matches_finite_differences(request, view, exposure, prior):
         assert abs(fd - g @ v) <= 1e-6 * max(abs(fd), abs(g @ v))
 
 
+@pytest.mark.parametrize(("view", "exposure"), [("plain", "free"), ("gathered", "free"),
+                                              ("gathered", "fixed")])  # fmt: skip
+def test_explicit_jacobian_objective_equals_the_solved_one(request, monkeypatch, view,
+                                                           exposure):  # fmt: skip
+    """Emission unknowns make the images affine in them: the objective through the explicit
+    Jacobian (built once) is the one through a solve per evaluation, value and gradient."""
+    problem = request.getfixturevalue("problem" if view == "plain" else "gathered")
+    E = problem.patches.emission.copy()
+    E[problem.patches.shape == problem.patches.shape_ids.index("back")] = 0.5  # a fixed light
+    problem = replace(problem, patches=replace(problem.patches, emission=E))
+    p = problem.patches
+    truth, _ = _light_map(p)
+    targets = _images(problem, truth)
+    blocks = (make_block(p, "emission", ["light"], per_patch=True),)
+    masks = [np.ones(c.shape) for c in problem.cameras]
+    free = np.full(1, exposure == "free")
+
+    def model():
+        return _Model(problem, blocks, ("sparse",), targets, masks, free, float(E.max()),
+                      1e-13, np.random.default_rng(0))  # fmt: skip
+
+    explicit = model()
+    monkeypatch.setattr(mapfit, "EXPLICIT_MAX", 0)
+    solved = model()
+    assert explicit.explicit is not None and solved.explicit is None
+    rng = np.random.default_rng(2)
+    for subset in ("train", "all"):
+        z = rng.uniform(0.2, 1.0, len(explicit.join([np.ones((blocks[0].groups, 3))],
+                                                    np.ones(1))))  # fmt: skip
+        f1, g1 = explicit.objective(z, 1e-3, subset)
+        f2, g2 = solved.objective(z, 1e-3, subset)
+        # both exact up to the solves' 1e-13 residual (and the sums' rounding)
+        np.testing.assert_allclose(f1, f2, rtol=1e-9)
+        np.testing.assert_allclose(g1, g2, rtol=1e-7, atol=1e-9 * np.abs(g2).max())
+    # the curvature: exact from the explicit J, from 32 probes by solves (each entry +-25%
+    # at 1 sigma: 1.0 is 4 sigma)
+    c1, c2 = explicit.curvature(z), solved.curvature(z)
+    np.testing.assert_allclose(c1, c2, rtol=1.0)
+    assert explicit.solves == 1  # the Jacobian's one batched solve
+
+
 # ---------------------------------------------------------------------------------------------
 # Recovery
 
@@ -509,7 +550,10 @@ def test_cli_lbfgs_engine_for_per_shape_values(capsys, tiny, tmp_path):
     want = brighter.emission[light & (p.patch_side > 0)].max(axis=0)
     # the float32 EXR target (2^-24 relative) and the plateau rule bound the agreement
     np.testing.assert_allclose(got, want, rtol=1e-4)
-    assert report["iterations"] > 1
+    # from the scene's light, 1 / 1.5 of that (a quadratic in three independent channels:
+    # L-BFGS-B, preconditioned by the exact diagonal, may take it in one step)
+    start = p.emission[light & (p.patch_side > 0)].max(axis=0)
+    assert report["iterations"] >= 1 and np.all(np.abs(np.asarray(got) / start - 1.5) < 1e-3)
 
 
 def test_cli_map_fit_refuses_to_overwrite_before_fitting(capsys, tiny, tmp_path):
@@ -544,7 +588,7 @@ def test_conditional_sigma_matches_a_brute_force_jacobian(problem, monkeypatch):
     """Per-shape emission is linear in E: J's columns are the images of unit emission, so
     s / sqrt((J^T J)_ii) is computable exactly and the probe estimate must agree with it
     (the conditional sigma: the marginal one is turned off here)."""
-    monkeypatch.setattr(mapfit, "MARGINAL_MAX", 0)
+    monkeypatch.setattr(mapfit, "EXPLICIT_MAX", 0)
     p = problem.patches
     targets = _images(problem, p)
     rng = np.random.default_rng(5)
@@ -601,7 +645,7 @@ def test_marginal_sigma_matches_a_brute_force_jacobian(problem, monkeypatch):
     # off its optimum (s^2 moves by that): 1e-3 bounds both
     np.testing.assert_allclose(result.uncertainty[0], want, rtol=1e-3)
     # and it is never below the conditional sigma, which holds the others fixed
-    monkeypatch.setattr(mapfit, "MARGINAL_MAX", 0)
+    monkeypatch.setattr(mapfit, "EXPLICIT_MAX", 0)
     conditional = fit_maps(problem, noisy, emission_maps=["light"], prior="none",
                            exposure="free", max_iter=1)  # fmt: skip
     cond_want = np.sqrt(s2 / np.diag(J.T @ J))[:-1].reshape(-1, 3)

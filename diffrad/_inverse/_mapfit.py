@@ -32,8 +32,15 @@ of the per-pixel differences) is refitted on all pixels. Unlike the discrepancy 
 this needs no noise level, and it is not fooled by model error (radiosity against the path
 tracer that made the targets), which no lambda can fit away.
 
-Uncertainty: where every fitted quantity is an emission (the images are then linear in the
-unknowns) and there are at most MARGINAL_MAX groups, marginal 1-sigma errors
+Linear problems: where every fitted quantity is an emission, the images are affine in the
+unknowns, image_k = s_k (c_k + J_k z). With at most EXPLICIT_MAX groups J_k is built once,
+from one batched solve of one right-hand side per group (a column's three channels are
+independent), and the objective and its gradient are then products with it: no solve per
+evaluation, and the same function (the model is exactly linear; the solves' tolerance
+apart).
+
+Uncertainty: where every fitted quantity is an emission and there are at most EXPLICIT_MAX
+groups, marginal 1-sigma errors
 s sqrt((H^-1)_ii), H = J^T J + (prior Hessian) from the explicit Jacobian (one batched solve
 of one right-hand side per group: a column's three channels are independent); they include
 what unknowns trade off between them (two panels that light the same wall). Otherwise
@@ -79,7 +86,8 @@ PATH_STAGES = 9  # prior weights lambda_0 * 10^-k, k < PATH_STAGES
 SMOOTH_START = 1e3  # lambda_0 of a smooth prior, over the curvature-balance weight
 HOLDOUT = 8  # one pixel in HOLDOUT is held out to choose the prior weight
 PROBES = 32
-MARGINAL_MAX = 256  # emission groups up to which the uncertainty is marginal (explicit J)
+EXPLICIT_MAX = 256  # emission groups up to which J is explicit (objective, marginal sigma)
+EXPLICIT_BYTES = 2**30  # ... and whose explicit J takes at most this much memory
 WINDOW, PLATEAU = 10, 1e-4  # stop when f fell by < 0.01% of itself over 10 iterations
 EXPOSURES = ("fixed", "free")
 TV_DELTA = 1e-3  # the total variation's smoothing, in the unknowns' units (E / e_ref, rho)
@@ -208,6 +216,66 @@ class _Model:
         self.B = self.y = None  # the last solution and adjoint: the next solves' start
         self.solves = 0
         self.evaluations = 0
+        self.explicit = self._explicit_jacobian() if self._linear() else None
+
+    # -- explicit Jacobian of a linear problem ------------------------------------------
+
+    def _linear(self) -> bool:
+        groups = sum(b.groups for b in self.blocks)
+        pixels = sum(len(t) for (_, t, _) in self.data)
+        return (
+            all(b.quantity == "emission" for b in self.blocks)
+            and groups <= EXPLICIT_MAX
+            and pixels * groups * 3 * 8 <= EXPLICIT_BYTES
+        )
+
+    def _explicit_jacobian(self):
+        """(c_k, J_k) per target: the view of the emission the blocks do not fit (their
+        patches at 0) and, (pixels, groups, 3), of each group's unit emission in z's units
+        (less the view of none); the images are s_k (c_k + J_k z)."""
+        n = self.patches.n
+        rho = self.patches.reflectance
+        E0 = self.patches.emission
+        for b in self.blocks:
+            E0 = b.scatter(E0, np.zeros((b.groups, 3)))
+        unit = np.concatenate([b.matrix(n).toarray().T for b in self.blocks])  # (groups, n)
+        groups = len(unit)
+        rhs = np.concatenate([(E0 + rho * self.H)[None], np.repeat(unit[:, :, None], 3, 2)])
+        B = self._solve(rhs, rho, batch=groups + 1)  # (1 + groups, n, 3)
+        zero = np.zeros((n, 3))
+        out = []
+        for view, _, _ in self.data:
+            none = view.image(zero, rho, zero)
+            columns = [view.image(unit[g][:, None] * np.ones(3), rho, B[1 + g]) - none
+                       for g in range(groups)]  # fmt: skip
+            out.append((view.image(E0, rho, B[0]), np.stack(columns, axis=1) * self.e_ref))
+        return out
+
+    def _explicit_objective(self, z, weight, subset):
+        """``objective`` through the explicit Jacobian: products, no solves."""
+        size = sum(self.sizes)
+        x = z[:size].reshape(-1, 3)
+        s = self.split(z)[1]
+        self.evaluations += 1
+        loss, grad = 0.0, np.zeros_like(z)
+        ds = np.zeros(len(self.data))
+        for k, (((_, t, train), sk), (c, J)) in enumerate(
+            zip(zip(self.data, s, strict=True), self.explicit, strict=True)
+        ):
+            base = c + np.einsum("pgc,gc->pc", J, x)
+            r = sk * base - t
+            if subset == "train":
+                r = r * train[:, None]
+            loss += 0.5 * float(np.sum(r * r))
+            grad[:size] += sk * np.einsum("pgc,pc->gc", J, r).ravel()
+            ds[k] = float(np.sum(r * base))
+        norm = self.norms[subset]
+        loss, grad = loss / norm, grad / norm
+        grad[size:] = ds[self.exposure_free] / norm
+        if weight > 0:
+            rv, rg = self.prior(z)
+            loss, grad = loss + weight * rv, grad + weight * rg
+        return loss, grad
 
     # -- variables ----------------------------------------------------------------------
 
@@ -318,6 +386,8 @@ class _Model:
 
     def objective(self, z, weight, subset):
         """f(z) and its gradient; ``subset``: "train" or "all" pixels."""
+        if self.explicit is not None:
+            return self._explicit_objective(z, weight, subset)
         values, s = self.split(z)
         E, rho, B = self.solution(values)
         self.B = B
@@ -419,8 +489,17 @@ class _Model:
 
     def curvature(self, z, seed: int = 0) -> np.ndarray:
         """Diagonal of the data term's Gauss-Newton Hessian J^T J / norm in the variables z,
-        by PROBES random sign vectors (module docstring); exposures exactly."""
+        by PROBES random sign vectors (module docstring), or exactly from an explicit
+        Jacobian; exposures exactly."""
         values, s = self.split(z)
+        if self.explicit is not None:
+            x = z[: sum(self.sizes)].reshape(-1, 3)
+            diag = [sum(sk * sk * np.einsum("pgc,pgc->gc", J, J).ravel()
+                        for sk, (_, J) in zip(s, self.explicit, strict=True))]  # fmt: skip
+            for k, (c, J) in enumerate(self.explicit):
+                if self.exposure_free[k]:
+                    diag.append([float(np.sum((c + np.einsum("pgc,gc->pc", J, x)) ** 2))])
+            return np.concatenate(diag) / self.norm
         E, rho, B = self.solution(values)
         rng = np.random.default_rng(seed)
         probes = []
@@ -505,8 +584,7 @@ class _Model:
             for img, (_, t, _) in zip(self.images(E, rho, B, s), self.data, strict=True)
         )
         s2 = r2 / max(m - p, 1)  # residual variance per weighted pixel value
-        linear = all(b.quantity == "emission" for b in self.blocks)
-        if linear and sum(b.groups for b in self.blocks) <= MARGINAL_MAX:
+        if self.explicit is not None:
             h = self.gauss_newton(z, E, rho, B, s)
             h = h + self.norm * weight * self.prior_hessian()
             variance = np.diag(np.linalg.pinv(h, hermitian=True))
@@ -517,23 +595,17 @@ class _Model:
         return "conditional", self.split(sigma_z)[0]
 
     def gauss_newton(self, z, E, rho, B, s) -> np.ndarray:
-        """J^T J in the variables z, from the explicit Jacobian of images linear in the
-        (emission) unknowns: the image of each group's unit emission, less the image of
-        none, from one batched solve; the exposures' columns are the unscaled images."""
-        n, groups = self.patches.n, sum(b.groups for b in self.blocks)
-        unit = np.concatenate([b.matrix(n).toarray().T for b in self.blocks])  # (groups, n)
-        rhs = np.repeat(unit[:, :, None], 3, axis=2)  # all three channels at once
-        cols = self._solve(rhs, rho, batch=groups)  # (groups, n, 3)
-        zero = np.zeros((n, 3))
+        """J^T J in the variables z, from the explicit Jacobian (``_explicit_jacobian``);
+        the exposures' columns are the unscaled images."""
+        groups = sum(b.groups for b in self.blocks)
         p = len(z)
         jtj = np.zeros((p, p))
         k_exposure = groups * 3
         free = np.flatnonzero(self.exposure_free)
-        for k, ((view, _, _), sk) in enumerate(zip(self.data, s, strict=True)):
-            none = view.image(zero, rho, zero)
-            # (pixels, groups, 3): the view of each group's unit emission, in z's units
-            img = np.stack([view.image(unit[g][:, None] * np.ones(3), rho, cols[g]) - none
-                            for g in range(groups)], axis=1) * (sk * self.e_ref)  # fmt: skip
+        for k, (((view, _, _), sk), (_, J)) in enumerate(
+            zip(zip(self.data, s, strict=True), self.explicit, strict=True)
+        ):
+            img = J * sk  # (pixels, groups, 3)
             for c in range(3):  # channels are independent: J is block diagonal in them
                 idx = np.arange(groups) * 3 + c
                 jtj[np.ix_(idx, idx)] += img[:, :, c].T @ img[:, :, c]

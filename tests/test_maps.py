@@ -345,11 +345,9 @@ def test_prior_weight_chosen_by_holdout(problem):
     result = fit_maps(problem, noisy, emission_maps=["light"], uncertainty=False)
     assert result.prior_chosen and result.prior == "sparse"
     best = min(result.prior_path, key=lambda p: p["holdout_error"])
-    assert best["holdout_excess_se"] == 0.0  # (its excess over itself: zero on every pixel)
-    # the one-standard-error rule, on the excess over the best measured pixel by pixel
     one_se = [p["weight"] for p in result.prior_path
-              if p["holdout_error"] - best["holdout_error"] <= p["holdout_excess_se"]]  # fmt: skip
-    assert result.prior_weight == max(one_se)
+              if p["holdout_error"] <= best["holdout_error"] + best["holdout_se"]]  # fmt: skip
+    assert result.prior_weight == max(one_se)  # the one-standard-error rule
     weights = [s["weight"] for s in result.prior_path]
     assert all(a > b for a, b in zip(weights, weights[1:], strict=False))
 

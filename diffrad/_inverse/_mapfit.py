@@ -25,12 +25,13 @@ evaluation's solution.
 The prior weight, when not given, is chosen by hold-out validation along a continuation
 path: one selected pixel in HOLDOUT (a fixed random subset) is left out, lambda runs down
 from lambda_0 (``path_weights``) by factors of 10, each fit warm-started from the last,
-until the held-out error has risen twice; the largest lambda whose held-out error exceeds
-the least by at most one standard error of that excess (the one-standard-error rule of
-cross-validation; the excess is measured on the same pixels, so its standard error is that
-of the per-pixel differences) is refitted on all pixels. Unlike the discrepancy principle
-this needs no noise level, and it is not fooled by model error (radiosity against the path
-tracer that made the targets), which no lambda can fit away.
+until the held-out error has risen twice; the largest lambda whose held-out error is within
+one standard error of the least (the one-standard-error rule of cross-validation) is
+refitted on all pixels. Unlike the discrepancy principle this needs no noise level, and it
+is not fooled by model error (radiosity against the path tracer that made the targets),
+which no lambda can fit away. (The excess over the least, measured pixel by pixel, has a
+far smaller standard error; a rule on it chose weights about 100x weaker, which recovered
+a pane wall better and a large reflectance map worse: docs/benchmarks/inverse_maps.md.)
 
 Linear problems: where every fitted quantity is an emission, the images are affine in the
 unknowns, image_k = s_k (c_k + J_k z). With at most EXPLICIT_MAX groups J_k is built once,
@@ -347,9 +348,8 @@ class _Model:
         return [sk * v.image(E, rho, B) for (v, _, _), sk in zip(self.data, s, strict=True)]
 
     def errors(self, E, rho, B, s):
-        """(training, held-out, all) relative squared errors, the held-out error's standard
-        error (over its pixels: sqrt(N) std(r_p^2) / sum t^2), and the held-out pixels'
-        r_p^2 / sum t^2 (to compare two fits on the same pixels)."""
+        """(training, held-out, all) relative squared errors, and the held-out error's
+        standard error (over its pixels: sqrt(N) std(r_p^2) / sum t^2)."""
         tr = ho = 0.0
         tn = hn = 0.0
         held = []
@@ -359,9 +359,9 @@ class _Model:
             tn, hn = tn + t2[train].sum(), hn + t2[~train].sum()
             held.append(r2[~train])
         tiny = np.finfo(float).tiny
-        held = np.concatenate(held) / max(hn, tiny)
-        se = math.sqrt(len(held)) * float(np.std(held))
-        return tr / max(tn, tiny), ho / max(hn, tiny), (tr + ho) / max(tn + hn, tiny), se, held
+        held = np.concatenate(held)
+        se = math.sqrt(len(held)) * float(np.std(held)) / max(hn, tiny) if len(held) else 0.0
+        return tr / max(tn, tiny), ho / max(hn, tiny), (tr + ho) / max(tn + hn, tiny), se
 
     def prior(self, z):
         """(R, dR/dz) over the map blocks, each with its own kind (``self.kinds``)."""
@@ -763,34 +763,26 @@ def fit_maps(
     elif prior_weight is not None:
         weight = float(prior_weight)
     else:  # hold-out validation along a continuation path, warm-started
-        fits, held_pixels, rises, best = [], [], 0, math.inf
+        fits, rises, best = [], 0, math.inf
         for lam in model.path_weights(z):
             z, stage, nit, _ = model.minimise(
                 z, lam, "train", PATH_MAX_ITER, f"prior {lam:.1e}", show_progress
             )
             values, s = model.split(z)
-            train, held, _, se, pixels = model.errors(*model.solution(values), s)
+            train, held, _, se = model.errors(*model.solution(values), s)
             path.append({"weight": lam, "train_error": train, "holdout_error": held,
                          "holdout_se": se, "iterations": nit, "status": stage})  # fmt: skip
             fits.append(z.copy())
-            held_pixels.append(pixels)
             rises = 0 if held < best else rises + 1
             best = min(best, held)
             if rises == 2:
                 break
-        # The one-standard-error rule: the largest weight whose held-out error exceeds the
-        # least by no more than one standard error of that excess (smaller weights fit the
-        # held-out pixels no better than their noise can tell). The excess is compared on
-        # the same pixels, so its error is that of the per-pixel differences, far below
-        # either error's own (which would choose too strong a prior).
+        # The one-standard-error rule: the largest weight whose held-out error is within one
+        # standard error of the least (smaller weights fit the held-out pixels no better
+        # than their noise can tell).
         k_best = int(np.argmin([p["holdout_error"] for p in path]))
-        for p, pixels in zip(path, held_pixels, strict=True):
-            d = pixels - held_pixels[k_best]
-            p["holdout_excess_se"] = math.sqrt(len(d)) * float(np.std(d))
-        least = path[k_best]["holdout_error"]
-        k = next(
-            i for i, p in enumerate(path) if p["holdout_error"] - least <= p["holdout_excess_se"]
-        )
+        limit = path[k_best]["holdout_error"] + path[k_best]["holdout_se"]
+        k = next(i for i, p in enumerate(path) if p["holdout_error"] <= limit)
         weight, z = path[k]["weight"], fits[k]
         if any(p["status"] != "converged" for p in path[: k + 1]):
             notes.append(

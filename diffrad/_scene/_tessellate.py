@@ -41,8 +41,11 @@ def tessellate(kind: str, m: np.ndarray, max_edge: float):
     """
     scale = float(np.max(np.linalg.norm(m[:3, :3], axis=0)))
     if kind == "Sphere":
-        # Icosphere edge ~ 1.1 / 2^k for the unit sphere.
-        k = max(2, math.ceil(math.log2(max(1.1 * scale / max_edge, 1.0))))
+        # Icosphere edge ~ 1.1 / 2^k for the unit sphere. At least k = 3 (edges of 8 degrees,
+        # as the 32 segments of a disk or cylinder give 11): the eye sees the facets, and at
+        # k = 2 (16 degrees) their normals put 2-4% errors into a ball's pixels (measured
+        # against the path tracer on scenes/pane_wall.xml's ball).
+        k = max(3, math.ceil(math.log2(max(1.1 * scale / max_edge, 1.0))))
         ico = trimesh.creation.icosphere(subdivisions=min(k, 7), radius=1.0)
         v = np.asarray(ico.vertices, dtype=np.float64)
         f = _orient_outward(v, np.asarray(ico.faces, dtype=np.int64), np.zeros(3))

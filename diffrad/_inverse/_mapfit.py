@@ -40,16 +40,14 @@ independent), and the objective and its gradient are then products with it: no s
 evaluation, and the same function (the model is exactly linear; the solves' tolerance
 apart).
 
-Uncertainty: where every fitted quantity is an emission and there are at most EXPLICIT_MAX
-groups, marginal 1-sigma errors
-s sqrt((H^-1)_ii), H = J^T J + (prior Hessian) from the explicit Jacobian (one batched solve
-of one right-hand side per group: a column's three channels are independent); they include
-what unknowns trade off between them (two panels that light the same wall). Otherwise
-conditional 1-sigma errors s / sqrt(H_ii), H the Gauss-Newton Hessian of the objective (data
-and prior), s^2 the residual variance: the error of one unknown with the others held at
-their fitted values, a lower bound on its marginal error. diag(J^T J) comes
-from PROBES random sign vectors u in pixel space, E[(J^T u)_i^2] = sum_p J_pi^2, in one
-batched adjoint solve (relative error sqrt(2 / PROBES) of the variance: 25%, 12% of sigma).
+Uncertainty: with that explicit Jacobian, marginal 1-sigma errors s sqrt((H^-1)_ii),
+H = J^T J + (prior Hessian); they include what unknowns trade off between them (two panels
+that light the same wall). Otherwise conditional 1-sigma errors s / sqrt(H_ii), H the
+Gauss-Newton Hessian of the objective (data and prior), s^2 the residual variance: the error
+of one unknown with the others held at their fitted values, a lower bound on its marginal
+error. diag(J^T J) comes from PROBES random sign vectors u in pixel space,
+E[(J^T u)_i^2] = sum_p J_pi^2, in one batched adjoint solve (relative error sqrt(2 / PROBES)
+of the variance: 25%, 12% of sigma).
 """
 
 from __future__ import annotations
@@ -252,18 +250,21 @@ class _Model:
             out.append((view.image(E0, rho, B[0]), np.stack(columns, axis=1) * self.e_ref))
         return out
 
+    def _explicit_images(self, z) -> list[np.ndarray]:
+        """Per target, c_k + J_k z: its image before the exposure, from the explicit J."""
+        x = z[: sum(self.sizes)].reshape(-1, 3)
+        return [c + np.einsum("pgc,gc->pc", J, x) for c, J in self.explicit]
+
     def _explicit_objective(self, z, weight, subset):
         """``objective`` through the explicit Jacobian: products, no solves."""
         size = sum(self.sizes)
-        x = z[:size].reshape(-1, 3)
         s = self.split(z)[1]
         self.evaluations += 1
         loss, grad = 0.0, np.zeros_like(z)
         ds = np.zeros(len(self.data))
-        for k, (((_, t, train), sk), (c, J)) in enumerate(
-            zip(zip(self.data, s, strict=True), self.explicit, strict=True)
+        for k, ((_, t, train), sk, (_, J), base) in enumerate(
+            zip(self.data, s, self.explicit, self._explicit_images(z), strict=True)
         ):
-            base = c + np.einsum("pgc,gc->pc", J, x)
             r = sk * base - t
             if subset == "train":
                 r = r * train[:, None]
@@ -493,12 +494,11 @@ class _Model:
         Jacobian; exposures exactly."""
         values, s = self.split(z)
         if self.explicit is not None:
-            x = z[: sum(self.sizes)].reshape(-1, 3)
             diag = [sum(sk * sk * np.einsum("pgc,pgc->gc", J, J).ravel()
                         for sk, (_, J) in zip(s, self.explicit, strict=True))]  # fmt: skip
-            for k, (c, J) in enumerate(self.explicit):
+            for k, base in enumerate(self._explicit_images(z)):
                 if self.exposure_free[k]:
-                    diag.append([float(np.sum((c + np.einsum("pgc,gc->pc", J, x)) ** 2))])
+                    diag.append([float(np.sum(base * base))])
             return np.concatenate(diag) / self.norm
         E, rho, B = self.solution(values)
         rng = np.random.default_rng(seed)
@@ -585,7 +585,7 @@ class _Model:
         )
         s2 = r2 / max(m - p, 1)  # residual variance per weighted pixel value
         if self.explicit is not None:
-            h = self.gauss_newton(z, E, rho, B, s)
+            h = self.gauss_newton(z, s)
             h = h + self.norm * weight * self.prior_hessian()
             variance = np.diag(np.linalg.pinv(h, hermitian=True))
             return "marginal", self.split(np.sqrt(s2 * np.maximum(variance, 0.0)))[0]
@@ -594,7 +594,7 @@ class _Model:
             sigma_z = np.where(h > 0, np.sqrt(s2 / np.where(h > 0, h, 1.0)), np.inf)
         return "conditional", self.split(sigma_z)[0]
 
-    def gauss_newton(self, z, E, rho, B, s) -> np.ndarray:
+    def gauss_newton(self, z, s) -> np.ndarray:
         """J^T J in the variables z, from the explicit Jacobian (``_explicit_jacobian``);
         the exposures' columns are the unscaled images."""
         groups = sum(b.groups for b in self.blocks)
@@ -602,16 +602,15 @@ class _Model:
         jtj = np.zeros((p, p))
         k_exposure = groups * 3
         free = np.flatnonzero(self.exposure_free)
-        for k, (((view, _, _), sk), (_, J)) in enumerate(
-            zip(zip(self.data, s, strict=True), self.explicit, strict=True)
+        for k, (sk, (_, J), base) in enumerate(
+            zip(s, self.explicit, self._explicit_images(z), strict=True)
         ):
             img = J * sk  # (pixels, groups, 3)
             for c in range(3):  # channels are independent: J is block diagonal in them
                 idx = np.arange(groups) * 3 + c
                 jtj[np.ix_(idx, idx)] += img[:, :, c].T @ img[:, :, c]
             if self.exposure_free[k]:
-                e = k_exposure + int(np.searchsorted(free, k))
-                base = view.image(E, rho, B)  # (pixels, 3): d image_k / d s_k
+                e = k_exposure + int(np.searchsorted(free, k))  # (base: d image_k / d s_k)
                 cross = np.einsum("pgc,pc->gc", img, base).ravel()
                 jtj[e, : groups * 3] += cross
                 jtj[: groups * 3, e] += cross

@@ -145,14 +145,13 @@ def make_block(
     shape_of = tri_param[tris]
     front, back = patches.tri_front[tris], patches.tri_back[tris]
     area = patches.area[front]
-    # Per triangle, the texel under each of its texture points (-1: a per-triangle group).
-    cell = np.full((len(tris), TEXTURE_SAMPLES), -1, dtype=np.int64)
-    for k, sid in enumerate(ids):  # (a loop over the mapped shapes, a few)
-        if sid in grids:
-            mine = shape_of == k
-            cell[mine] = _cells(patches, tris[mine], grids[sid], f"{quantity}-map:{sid}")
-    weight = None
     if per_patch:
+        # Per triangle, the texel under each of its texture points (-1: a per-triangle group).
+        cell = np.full((len(tris), TEXTURE_SAMPLES), -1, dtype=np.int64)
+        for k, sid in enumerate(ids):  # (a loop over the mapped shapes, a few)
+            if sid in grids:
+                mine = shape_of == k
+                cell[mine] = _cells(patches, tris[mine], grids[sid], f"{quantity}-map:{sid}")
         # One entry per (triangle, texel under it), weighted by its share of the points.
         pairs, count = np.unique(
             np.stack([np.repeat(np.arange(len(tris)), TEXTURE_SAMPLES), cell.ravel()], axis=1),
@@ -171,27 +170,23 @@ def make_block(
         first = first[order]
         group_shape, group_cell = shape_of[t[first]], c[first]
         group_tri = np.where(group_cell < 0, tris[t[first]], -1)
-        group_area = np.bincount(group_of_pair, weight * area[t], len(first))
         # The group most of each triangle lies in (pairs are sorted by triangle).
         most = np.lexsort((-weight, t))
         head = most[np.r_[True, t[most][1:] != t[most][:-1]]]
         group_of_tri = group_of_pair[head]
-        entry_patch, entry_group, entry_weight = [front[t]], [group_of_pair], [weight]
-        if quantity == "reflectance":
-            two = back[t] >= 0
-            entry_patch.append(back[t][two])
-            entry_group.append(group_of_pair[two])
-            entry_weight.append(weight[two])
-    else:
-        group_of_tri = shape_of
+    else:  # one entry per triangle, in its shape's group
+        t = np.arange(len(tris))
+        weight = np.ones(len(tris))
+        group_of_pair = group_of_tri = shape_of
         group_shape = np.arange(len(ids))
         group_tri = group_cell = np.full(len(ids), -1, dtype=np.int64)
-        group_area = np.bincount(group_of_tri, area, len(ids))
-        entry_patch, entry_group, entry_weight = [front], [group_of_tri], None
-        if quantity == "reflectance":
-            two = back >= 0
-            entry_patch.append(back[two])
-            entry_group.append(group_of_tri[two])
+    group_area = np.bincount(group_of_pair, weight * area[t], len(group_shape))
+    entry_patch, entry_group, entry_weight = [front[t]], [group_of_pair], [weight]
+    if quantity == "reflectance":
+        two = back[t] >= 0
+        entry_patch.append(back[t][two])
+        entry_group.append(group_of_pair[two])
+        entry_weight.append(weight[two])
     block = Block(
         quantity,
         ids,
@@ -206,7 +201,7 @@ def make_block(
         tuple(grids.get(sid) for sid in ids),
         group_cell.astype(np.int64),
         # (None where every entry is a whole patch: the partition as before)
-        None if weight is None or np.all(weight == 1.0) else np.concatenate(entry_weight),
+        None if np.all(weight == 1.0) else np.concatenate(entry_weight),
     )
     empty = np.bincount(block.group_shape, minlength=len(ids)) == 0
     if np.any(empty):

@@ -544,7 +544,8 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         lights=scene.lights,
         skipped=scene.skipped,
         glossy=glossy_of(scene),
-        # Kept only where a shape is textured: the other scenes' patches stay as they were.
+        # The texture fields are kept only where a shape is textured (the other scenes'
+        # patches stay as they were); uv wherever a shape has it (grid maps read it).
         textures=textures_of(scene, kinds),
         uv=np.concatenate(uvs) if any_uv else None,
         texture_mean=np.concatenate(texture_means) if kinds else None,

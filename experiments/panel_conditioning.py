@@ -48,35 +48,24 @@ from diffrad._inverse._fit import fit_problem  # noqa: E402
 from diffrad._inverse._mapfit import _Model  # noqa: E402
 from diffrad._inverse._shapes import shape_map  # noqa: E402
 from diffrad._inverse._unknowns import adjacency, make_block  # noqa: E402
-from diffrad._inverse._views import views  # noqa: E402
 
 SCENE = ROOT / "scenes" / "panel_room.xml"
 MAX_EDGE = 0.6
 EXPOSURE = 0.5
-CHUNK = 64  # columns per batched solve
 TV_DELTA = 1e-3  # IRLS smoothing of |t|, in W/m^2 (the panels' E are 10 to 25)
 
 
 def columns(problem, block, targets):
-    """(A_k (pixels, 3, G), bg_k (pixels, 3)) per target, and the targets' selected rows."""
-    p = problem.patches
+    """(A_k (pixels, 3, G), bg_k (pixels, 3)) per target, and the targets' selected rows:
+    the fit's own explicit Jacobian (``_Model._explicit_jacobian``: one batched solve of
+    one right-hand side per ceiling triangle), which a fit builds by itself only up to
+    EXPLICIT_MAX groups."""
     masks = [np.ones(t.shape[:2]) for t in targets]
-    vs = views(problem, targets, masks, None)
     model = _Model(problem, [block], ["none"], targets, masks, np.array([False, True]), 1.0,
                    1e-10, np.random.default_rng(0))  # fmt: skip
-    g = block.groups
-    base = block.scatter(p.emission, np.zeros((g, 3)))
-    A = [np.zeros((len(v.target), 3, g)) for v in vs]
-    for first in range(0, g, CHUNK):
-        k = min(CHUNK, g - first)
-        unit = np.zeros((k, g, 3))
-        unit[np.arange(k), first + np.arange(k)] = 1.0
-        rhs = np.stack([block.scatter(base, u) for u in unit])
-        B = model._solve(rhs, p.reflectance, batch=k)
-        for j in range(k):
-            for a, v in zip(A, vs, strict=True):
-                a[:, :, first + j] = v.image(rhs[j], p.reflectance, B[j]) - v.bg
-    return A, [v.bg for v in vs], [v.target for v in vs]
+    explicit = model.explicit or model._explicit_jacobian()
+    A = [J.transpose(0, 2, 1) for _, J in explicit]  # (e_ref 1: z is E itself)
+    return A, [c for c, _ in explicit], [t for _, t, _ in model.data]
 
 
 def nnls_fit(A, bg, T, s1, lam=0.0, tv=None):
@@ -136,7 +125,7 @@ def held_back_errors(texture: Path):
     from diffrad._core._compare import compare_images
 
     sys.path.insert(0, str(ROOT / "experiments"))
-    from inverse_maps import held_out_sensor
+    from inverse_maps import ROOMS, held_out_sensor
 
     mscene = mi.load_file(str(SCENE), optimize=False)
     out = texture.parent
@@ -144,7 +133,7 @@ def held_back_errors(texture: Path):
     path = out / "panel_room_fitted.xml"
     path.write_text(xml.replace('value="textures/', f'value="{SCENE.parent}/textures/'))
     fitted = mi.load_file(str(path), optimize=False)
-    sensor = held_out_sensor(mscene.sensors()[0])
+    sensor = held_out_sensor(mscene.sensors()[0], ROOMS["panels"].held_out)
     # 16 passes of 64 spp (seeds 100 + k): one pass of 1024 spp holds all its paths at once
     ref = np.mean([np.asarray(mi.render(mscene, sensor=sensor, spp=64, seed=100 + k),
                               dtype=np.float64) for k in range(16)], axis=0)  # fmt: skip

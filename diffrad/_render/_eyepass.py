@@ -54,7 +54,6 @@ from .._formfactors._specular import (
     transport,
 )
 from .._formfactors._tracing import (
-    OFFSET_ULPS,
     TraceScene,
     _frac,
     _radical_inverse,
@@ -63,7 +62,7 @@ from .._formfactors._tracing import (
 from .._patches._mesh import Patches
 from ._gloss import TABLE, diffuse_shape, directional_radiance, non_diffuse
 from ._pixel_direct import PixelDirect, shown_radiosity
-from ._shading import PatchShading, environment_radiance, vertex_radiosity
+from ._shading import PatchShading, SurfacePoints, environment_radiance, vertex_radiosity
 from ._texture import TextureDetail, detail_radiance
 
 _INTEGRATORS: dict[str, type] = {}
@@ -269,7 +268,6 @@ def _define_integrator() -> type:
             if lights:
                 self.direct_light = PixelDirect(patches, trace.scene, self.shading.detail,
                                                 lights, trace.origin)  # fmt: skip
-            self.faces = self.shading.faces
             self.environments = patches.environments
             radiosity = np.asarray(radiosity, dtype=np.float64)
             self.coated = trace.glossy
@@ -343,8 +341,7 @@ def _define_integrator() -> type:
             # the scene take nothing, since this already holds it.
             direct = patches.irradiance if patches.irradiance is not None else np.zeros_like(e)
             self.direct = _color(direct)
-            self.normal = mi.Vector3f(*patches.normal.T.astype(np.float32))
-            self.vertices = mi.Point3f(*(patches.vertices - self.trace.origin).T.astype(np.float32))
+            self.points = SurfacePoints(patches, self.trace.origin)
             # Lights are the triangles of emitting patches (a merged patch's E is uniform over
             # its triangles), each with its own area and normal.
             member_patch, member_tri = patches.members()
@@ -377,18 +374,8 @@ def _define_integrator() -> type:
         def _final_gather(self, hit, shown, rng, drng=None):
             """L = (E_i + rho_i H(x)) / pi at the hit point x of patch i."""
             i = mi.UInt32(dr.maximum(hit.patch, 0))
-            n = dr.gather(mi.Vector3f, self.normal, i, shown)
-            # x from the barycentrics and the triangle's corners, not o + t d: a camera ray's
-            # t carries float32 error of the camera distance, which is far more than the
-            # offset below, and gathers would hit their own patch.
+            origin, n = self.points.at(hit.tri, hit.uv, hit.front, shown)
             b1, b2 = hit.uv.x, hit.uv.y
-            x = mi.Point3f(0.0)
-            for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
-                v = dr.gather(mi.UInt32, self.faces, hit.tri * 3 + k)
-                x += w * dr.gather(mi.Point3f, self.vertices, v, shown)
-            # Leave the surface by OFFSET_ULPS ulps of x (as the form-factor rays do).
-            off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(x)), 1e-30) * 1.1920929e-07
-            origin = x + off * n
             frame = mi.Frame3f(n)
             count = self.gather
             inv = 1.0 / count
@@ -428,7 +415,7 @@ def _define_integrator() -> type:
                 return k + 1, acc, rng
 
             _, acc, rng = dr.while_loop(
-                (mi.UInt32(0), dr.zeros(mi.Color3f, dr.width(x)), rng),
+                (mi.UInt32(0), dr.zeros(mi.Color3f, dr.width(origin)), rng),
                 lambda k, acc, rng: k < count,
                 body,
                 label="diffrad_final_gather",

@@ -58,10 +58,11 @@ from .._formfactors._analytic import (
     shadow_rays_between,
 )
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, ray_rng, transport
-from .._formfactors._tracing import OFFSET_ULPS, _frac, _radical_inverse
+from .._formfactors._tracing import _frac, _radical_inverse
 from .._patches._mesh import Patches
 from ._camera import CameraWeights, _reduce_sorted_runs, footprint_origins, replay, split_tint
 from ._passes import sensor_of
+from ._shading import SurfacePoints
 from ._texture import TextureDetail
 
 DEFAULT_GATHER_RAYS = 8  # gather rays per camera sample (the render's --final-gather default)
@@ -146,12 +147,7 @@ class _Gathers:
     def __init__(self, patches: Patches, rays: int, seed: int, max_bounces: int):
         self.n = patches.n
         self.rays, self.seed, self.max_bounces = rays, seed, max_bounces
-        self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
-        self.vertices = mi.Point3f(*patches.vertices.T.astype(np.float32))  # origin 0
-        tri = patches.vertices[patches.faces]
-        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        cross /= np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
-        self.tri_normal = mi.Vector3f(*cross.T.astype(np.float32))
+        self.surface = SurfacePoints(patches)  # origin 0
         self.detail = TextureDetail(patches)
         self.emitter = np.zeros(patches.n, dtype=bool)  # set by gather_camera
         self.direct = False  # the emitters' light comes from ``_direct_table``, not the rays
@@ -174,17 +170,8 @@ class _Gathers:
         uv = dr.gather(mi.Point2f, uv_all, idx)
         front = dr.gather(mi.Bool, front_all, idx)
         m = len(keep)
-        # x from the barycentrics and the triangle's corners (not o + t d: see _eyepass),
-        # left along the side's own triangle normal (a merged patch's normal is a mean).
-        b1, b2 = uv.x, uv.y
-        x = mi.Point3f(0.0)
-        for c, w in enumerate((1.0 - b1 - b2, b1, b2)):
-            v = dr.gather(mi.UInt32, self.faces, tri * 3 + c)
-            x += w * dr.gather(mi.Point3f, self.vertices, v)
-        nrm = dr.gather(mi.Vector3f, self.tri_normal, tri)
-        nrm = dr.select(front, nrm, -nrm)
-        off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(x)), 1e-30) * 1.1920929e-07
-        origin = mi.Point3f(x + off * nrm)
+        x, nrm = self.surface.point(tri, uv), self.surface.normal(tri, front)
+        origin = self.surface.leave(x, nrm)
         N = self.rays
         # Every (sample, ray) is one lane: sample s's ray r is lane s * N + r.
         lane = dr.arange(mi.UInt32, m * N)

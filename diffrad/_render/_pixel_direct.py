@@ -34,8 +34,8 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._formfactors._direct import emitter_light
 from .._formfactors._skyguide import BINS, bin_of
-from .._formfactors._tracing import OFFSET_ULPS
 from .._patches._mesh import Patches
+from ._shading import SurfacePoints
 
 DIRECT_CHOICES = ("auto", "pixel", "patch")
 # Sky at the pixel by resampled importance sampling: candidate directions per shadow ray, and
@@ -104,12 +104,7 @@ class PixelDirect:
         # H_i of the drawn emitters, which the patch view no longer shows (``shown_radiosity``).
         drawn = patches.light_irradiance[lights].sum(axis=0)
         self.h = mi.Color3f(*drawn.T.astype(np.float32))
-        self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
-        self.vertices = mi.Point3f(*(patches.vertices - origin).T.astype(np.float32))
-        tri = patches.vertices[patches.faces]
-        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        unit = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
-        self.tri_normal = mi.Vector3f(*unit.T.astype(np.float32))
+        self.points = SurfacePoints(patches, origin)
 
     def _setup_guide(self, guide: np.ndarray):
         self.g_vis = mi.Float(guide.astype(np.float32).ravel())
@@ -144,24 +139,10 @@ class PixelDirect:
         scale = total / (CANDIDATES * dr.maximum(chosen_r, 1e-30))
         return dr.select(ok, chosen_w * scale, 0.0)
 
-    def _point(self, tri, uv, front, active):
-        """(ray origin just off the surface, normal of the side seen) at barycentrics ``uv``
-        of triangle ``tri``: from the corners, not o + t d, whose float32 error of the camera
-        distance is far more than the offset."""
-        b1, b2 = uv.x, uv.y
-        x = mi.Point3f(0.0)
-        for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
-            v = dr.gather(mi.UInt32, self.faces, tri * 3 + k, active)
-            x += w * dr.gather(mi.Point3f, self.vertices, v, active)
-        n = dr.gather(mi.Vector3f, self.tri_normal, tri, active)
-        n = dr.select(front, n, -n)
-        off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(x)), 1e-30) * 1.1920929e-07
-        return x + off * n, n
-
     def irradiance(self, tri, uv, front, patch, rng, active):
         """f(x) (Color3f): one sample of each drawn emitter at the hit, shadow-tested."""
         u = [mi.Point2f(rng.next_float32(active), rng.next_float32(active)) for _ in self.lights]
-        x, n = self._point(tri, uv, front, active)
+        x, n = self.points.at(tri, uv, front, active)
         f = emitter_light(self.scene, self.lights, x, n, u, self.shift, active)
         if self.sky is not None:
             f.append(self._sky_light(x, n, mi.UInt32(dr.maximum(patch, 0)), rng, active))

@@ -9,6 +9,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._formfactors._tracing import OFFSET_ULPS
 from .._patches._mesh import Patches
 from ._texture import TextureDetail
 
@@ -28,6 +29,48 @@ def vertex_radiosity(patches: Patches, radiosity: np.ndarray) -> np.ndarray:
         axis=1,
     )
     return out / np.maximum(total, np.finfo(float).tiny)[:, None]
+
+
+class SurfacePoints:
+    """Points on the patches' triangles where rays leave them (a gather's, a shadow ray's), in
+    a frame shifted by -``origin`` from the world's (as ``TraceScene`` builds)."""
+
+    def __init__(self, patches: Patches, origin=(0.0, 0.0, 0.0)):
+        origin = np.asarray(origin, dtype=np.float64)
+        self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
+        self.vertices = mi.Point3f(*(patches.vertices - origin).T.astype(np.float32))
+        tri = patches.vertices[patches.faces]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        cross /= np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
+        self.tri_normal = mi.Vector3f(*cross.T.astype(np.float32))
+
+    def at(self, tri, uv, front, active=True):
+        """(origin just off the surface, unit normal of the side ``front``) at barycentrics
+        ``uv`` of triangle ``tri``. The point comes from the corners, not o + t d, whose
+        float32 error of the camera distance is far more than the offset (a gather would hit
+        its own patch); the normal is the triangle's own, since a merged patch's normal is a
+        mean over triangles up to ``_clusters.MERGE_ANGLE`` apart. The offset is OFFSET_ULPS
+        ulps of x, as the form-factor rays leave their patches."""
+        x = self.point(tri, uv, active)
+        n = self.normal(tri, front, active)
+        return self.leave(x, n), n
+
+    def point(self, tri, uv, active=True):
+        b1, b2 = uv.x, uv.y
+        x = mi.Point3f(0.0)
+        for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
+            v = dr.gather(mi.UInt32, self.faces, tri * 3 + k, active)
+            x += w * dr.gather(mi.Point3f, self.vertices, v, active)
+        return x
+
+    def normal(self, tri, front, active=True):
+        n = dr.gather(mi.Vector3f, self.tri_normal, tri, active)
+        return dr.select(front, n, -n)
+
+    @staticmethod
+    def leave(x, n):
+        off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(x)), 1e-30) * 1.1920929e-07
+        return mi.Point3f(x + off * n)
 
 
 class PatchShading:

@@ -322,7 +322,7 @@ def apply_gather(args, patches, preset: str) -> None:
     the preset's gather where diffrad's eye pass renders, none where Mitsuba's does
     (--eye-pass mitsuba, or auto with rough or glossy objects where next-event estimation
     pays); where diffrad's pass samples split BSDFs' coatings, no gather and the preset's
-    coating spp."""
+    coating spp, or, lit by one sky drawn at the pixel, its sky spp and sky gather."""
     if args.final_gather is not None:
         return
     q = quality(preset)
@@ -333,6 +333,7 @@ def apply_gather(args, patches, preset: str) -> None:
                 args.spp = q.coating_spp
                 if q.sky_spp is not None and sky_at_pixel(args, patches):
                     args.spp, args.sky_rays = q.sky_spp, q.sky_rays
+                    args.final_gather = q.sky_gather
         elif q.final_gather:
             args.final_gather = q.final_gather
             if args.spp is None:

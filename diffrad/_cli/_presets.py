@@ -18,9 +18,11 @@ class Quality:
     plain_rays: int | None = None  # rays where the patches are seen: no gather, fit (None: rays)
     coating_spp: int = 256  # eye samples per pixel where split BSDFs' coatings are sampled
     # Coatings in a scene lit by one sky alone, drawn at the pixel (``_pixel_direct``): eye
-    # samples and form-factor rays (None: coating_spp and the plain rays, the sky per patch).
+    # samples, form-factor rays and final-gather rays (None: coating_spp and the plain rays,
+    # the sky per patch, no gather).
     sky_spp: int | None = None
     sky_rays: int | None = None
+    sky_gather: int = 0
 
     def rays_for(self, final_gather: int) -> int:
         """Form-factor rays per patch for an image with (or without) a final gather."""
@@ -34,7 +36,9 @@ class Quality:
                 text += f" ({self.plain_rays} rays without)"
         text += f", coatings at {self.coating_spp} spp"
         if self.sky_spp is not None:
-            text += f" ({self.sky_spp} spp, {self.sky_rays} rays lit by a sky alone)"
+            text += f" ({self.sky_spp} spp, {self.sky_rays} rays"
+            text += f", final gather {self.sky_gather}" if self.sky_gather else ""
+            text += " lit by a sky alone)"
         return text
 
 
@@ -66,9 +70,9 @@ QUALITY = {
     "draft": Quality(edge_fraction=8.0, rays=256, final_gather=8, spp=4, plain_rays=512,
                      coating_spp=64),
     "medium": Quality(edge_fraction=16.0, rays=256, final_gather=8, spp=8, plain_rays=1024,
-                      coating_spp=256, sky_spp=1024, sky_rays=256),
+                      coating_spp=256, sky_spp=1024, sky_rays=128, sky_gather=1),
     "high": Quality(edge_fraction=32.0, rays=256, final_gather=16, spp=16, plain_rays=1024,
-                    coating_spp=1024, sky_spp=2048, sky_rays=256),
+                    coating_spp=1024, sky_spp=2048, sky_rays=256, sky_gather=1),
 }  # fmt: skip
 DEFAULT_QUALITY = "medium"
 

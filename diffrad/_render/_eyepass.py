@@ -270,6 +270,12 @@ def _define_integrator() -> type:
                                                 lights, trace.origin)  # fmt: skip
             self.environments = patches.environments
             radiosity = np.asarray(radiosity, dtype=np.float64)
+            # What coatings reflect: the full B per patch (the drawn emitters' light not drawn
+            # again at each coating hit, which cost a quarter of the living room's render for
+            # a change in its relative MSE of 5e-5: coating reflections are blurred anyway).
+            self.reflection = self.shading
+            if lights:
+                self.reflection = PatchShading(patches, radiosity, smooth=smooth)
             self.coated = trace.glossy
             if self.coated:
                 self._setup_coatings(patches)
@@ -309,10 +315,10 @@ def _define_integrator() -> type:
                                                 active)  # fmt: skip
             return L
 
-        def _coating(self, hit, active, drng=None):
+        def _coating(self, hit, active):
             """Radiance the coating of a split patch reached by ``hit`` reflects (per unit
             throughput of the chain to it): up to COATING_BOUNCES reflections, each ending on
-            the patch view (B / pi times g) of the patch reached, or on the sky."""
+            the patch view (the full B / pi, times g) of the patch reached, or on the sky."""
             L = dr.zeros(mi.Color3f, dr.width(hit.patch))
             throughput = dr.full(mi.Color3f, 1.0, dr.width(hit.patch))
             out = hit
@@ -321,7 +327,7 @@ def _define_integrator() -> type:
                 throughput = throughput * w
                 out = transport(self.trace, ray, rng, self.max_bounces, active)
                 reached = active & (out.patch >= 0)
-                seen = self._seen(out, reached, drng)
+                seen = self.reflection.radiance(out.tri, out.uv, out.front, out.patch, reached)
                 seen *= self._g(out.tri, out.ray.d, reached)
                 L += dr.select(reached, throughput * out.weight * seen, 0.0)
                 if self.environments:
@@ -414,12 +420,9 @@ def _define_integrator() -> type:
                     acc += self._direct(origin, n, k, r[2], inv, rng, shown)
                 return k + 1, acc, rng
 
-            _, acc, rng = dr.while_loop(
-                (mi.UInt32(0), dr.zeros(mi.Color3f, dr.width(origin)), rng),
-                lambda k, acc, rng: k < count,
-                body,
-                label="diffrad_final_gather",
-            )
+            state = (mi.UInt32(0), dr.zeros(mi.Color3f, dr.width(origin)), rng)
+            _, acc, rng = dr.while_loop(state, lambda k, acc, rng: k < count, body,
+                                        label="diffrad_final_gather")  # fmt: skip
             e = dr.gather(mi.Color3f, self.emission, i, shown)
             rho = dr.gather(mi.Color3f, self.rho, i, shown)
             if self.detail.enabled:  # rho(x) and E(x) at the gather point
@@ -473,7 +476,7 @@ def _define_integrator() -> type:
                 rng = hit.rng
             if self.coated:  # a split patch: its diffuse lobe's angular shape, and its coating
                 L *= self._g(hit.tri, hit.ray.d, shown)
-                coat, _ = self._coating(hit._replace(rng=rng), shown, drng)
+                coat, _ = self._coating(hit._replace(rng=rng), shown)
                 L += coat
             L = dr.select(shown, hit.weight * L, 0.0)
             if self.environments:  # eye paths that leave the scene see the sky

@@ -469,9 +469,9 @@ def test_render_follows_the_solves_direct_light(tmp_path, capsys, direct):
 
 def test_medium_preset_draws_a_lone_sky_on_coatings_at_the_pixel(tmp_path, capsys):
     """A coated (rough plastic) plate lit by a sky alone: the medium preset renders its
-    coatings at sky_spp eye samples, where the sky is drawn at the pixel, over form factors
-    of sky_rays rays (the patches carry only the indirect light); --direct patch keeps the
-    coating spp and the plain rays."""
+    coatings at sky_spp eye samples, where the sky is drawn at the pixel, with its sky
+    gather over form factors of sky_rays rays (the patches carry only the indirect light);
+    --direct patch keeps the coating spp, the plain rays and no gather."""
     q = QUALITY["medium"]
     scene = tmp_path / "sky.xml"
     scene.write_text(
@@ -491,5 +491,7 @@ def test_medium_preset_draws_a_lone_sky_on_coatings_at_the_pixel(tmp_path, capsy
         reports[direct] = json.loads((out / "report.json").read_text())
     assert reports["auto"]["render"]["spp"] == q.sky_spp
     assert reports["auto"]["form_factors"]["rays"] == q.sky_rays
+    assert reports["auto"]["render"]["final_gather"] == q.sky_gather > 0
     assert reports["patch"]["render"]["spp"] == q.coating_spp
     assert reports["patch"]["form_factors"]["rays"] == q.plain_rays
+    assert reports["patch"]["render"]["final_gather"] == 0

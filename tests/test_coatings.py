@@ -66,13 +66,17 @@ def test_sky_reflected_by_a_coating_reaches_the_patches(tmp_path):
     assert abs(ours[0] - truth[0]) <= 5 * math.hypot(ours[1], truth[1]), (ours, truth)
 
 
-@pytest.mark.parametrize("eye_pass", ["diffrad", "mitsuba"])
-def test_eye_pass_shows_the_coating_as_the_path_tracer_does(tmp_path, eye_pass):
+@pytest.mark.parametrize(
+    ("eye_pass", "direct", "gather"),
+    [("diffrad", "patch", 0), ("mitsuba", "patch", 0), ("diffrad", "pixel", 1)],
+)
+def test_eye_pass_shows_the_coating_as_the_path_tracer_does(tmp_path, eye_pass, direct, gather):
     """The floor seen obliquely under the sky, with an emitting wall it reflects: every pixel
     is its coating's reflection (its diffuse lobe is black), which both eye passes trace on
     the patches (the wall's B = E exactly) and the sky; the image mean must agree with
     Mitsuba's path tracer of the same file within five standard errors of the two estimates
-    (each from four independent renders)."""
+    (each from four independent renders). With the sky drawn at the pixel (and a gather),
+    coatings still reflect each patch's full B."""
     wall = (
         '<shape type="rectangle" id="wall"><transform name="to_world"><scale x="2" y="0.6"/>'
         '<rotate x="1" angle="90"/><translate y="1.5" z="0.6"/></transform>'
@@ -95,6 +99,7 @@ def test_eye_pass_shows_the_coating_as_the_path_tracer_does(tmp_path, eye_pass):
     B = diffrad.solve(patches, ff).radiosity
     ours = _mean_se(
         [float(diffrad.render(patches, B, scene.mi_scene, spp=64, seed=k, eye_pass=eye_pass,
+                              direct=direct, final_gather=gather,
                               show_progress=False).mean()) for k in range(4)]
     )  # fmt: skip
     truth = _mean_se(

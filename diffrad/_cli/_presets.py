@@ -66,6 +66,10 @@ class Quality:
 # 1.34e-2 / 1.36e-2). Against 8192 spp, whole processes, path tracer in the same run:
 #   medium (256 spp, sky per patch, 503 rays) 2.41e-2 in 88 s (path tracer 2.31x faster)
 #   1024 spp, 256 rays 1.34e-2 in 113 s (1.64x); 2048 spp, 256 rays 1.15e-2 in 159 s (1.93x)
+# With the sky at the pixel a 1-ray final gather computes the first indirect bounce there too
+# (the patches' blur then enters one bounce later): 1024 spp, 128 rays 9.74e-3 in 76-81 s
+# (path tracer 1.02-1.09x faster: at parity); 64 rays with 128 light samples 1.13e-2, 512
+# light samples 8.93e-3 in 84 s (1.02x).
 QUALITY = {
     "draft": Quality(edge_fraction=8.0, rays=256, final_gather=8, spp=4, plain_rays=512,
                      coating_spp=64),

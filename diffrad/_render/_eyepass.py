@@ -32,7 +32,9 @@ shadow rays reach their B(y) and E(y) (``_texture``).
 diffuse lobe with its angular shape g(mu) (``_gloss.diffuse_shape``, as the derived scene's
 radiance texture does) and continues the eye path off the coating by sampling its non-diffuse
 lobes (``_specular.coating_rays``, up to ``COATING_BOUNCES`` reflections): what the coating
-reflects is the patch view (B / pi times g) of the patch reached, or the sky. Gather rays
+reflects is the patch view (B / pi times g) of the patch reached, or the sky; the full B,
+even where the eye pass draws emitters' light at the pixel (``_pixel_direct``), which a
+blurred reflection does not need drawn again. Gather rays
 that reach a split patch also continue off its coating once and take the full B there (the
 shadow rays only cover the direct path). With it the final gather serves scenes with rough
 plastic floors too.

@@ -34,10 +34,9 @@ radiance texture does) and continues the eye path off the coating by sampling it
 lobes (``_specular.coating_rays``, up to ``COATING_BOUNCES`` reflections): what the coating
 reflects is the patch view (B / pi times g) of the patch reached, or the sky; the full B,
 even where the eye pass draws emitters' light at the pixel (``_pixel_direct``), which a
-blurred reflection does not need drawn again. Gather rays
-that reach a split patch also continue off its coating once and take the full B there (the
-shadow rays only cover the direct path). With it the final gather serves scenes with rough
-plastic floors too.
+blurred reflection does not need drawn again. Gather rays that reach a split patch also
+continue off its coating once and take the full B there (the shadow rays only cover the
+direct path). With it the final gather serves scenes with rough plastic floors too.
 """
 
 from __future__ import annotations
@@ -277,7 +276,8 @@ def _define_integrator() -> type:
             # a change in its relative MSE of 5e-5: coating reflections are blurred anyway).
             self.reflection = self.shading
             if lights:
-                self.reflection = PatchShading(patches, radiosity, smooth=smooth)
+                self.reflection = PatchShading(patches, radiosity, smooth=smooth,
+                                               detail=self.shading.detail)  # fmt: skip
             self.coated = trace.glossy
             if self.coated:
                 self._setup_coatings(patches)
@@ -422,9 +422,12 @@ def _define_integrator() -> type:
                     acc += self._direct(origin, n, k, r[2], inv, rng, shown)
                 return k + 1, acc, rng
 
-            state = (mi.UInt32(0), dr.zeros(mi.Color3f, dr.width(origin)), rng)
-            _, acc, rng = dr.while_loop(state, lambda k, acc, rng: k < count, body,
-                                        label="diffrad_final_gather")  # fmt: skip
+            _, acc, rng = dr.while_loop(
+                (mi.UInt32(0), dr.zeros(mi.Color3f, dr.width(origin)), rng),
+                lambda k, acc, rng: k < count,
+                body,
+                label="diffrad_final_gather",
+            )
             e = dr.gather(mi.Color3f, self.emission, i, shown)
             rho = dr.gather(mi.Color3f, self.rho, i, shown)
             if self.detail.enabled:  # rho(x) and E(x) at the gather point

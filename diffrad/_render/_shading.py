@@ -78,7 +78,9 @@ class PatchShading:
     Gouraud-interpolated from the area-weighted vertex values of that side, times the detail
     of a textured shape's reflectance and emission at the hit (``_texture``)."""
 
-    def __init__(self, patches: Patches, radiosity: np.ndarray, *, smooth: bool = True):
+    def __init__(self, patches: Patches, radiosity: np.ndarray, *, smooth: bool = True,
+                 detail: TextureDetail | None = None):  # fmt: skip
+        """``detail``: another shading's TextureDetail of the same patches, to share."""
         self.smooth = smooth
         self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
         self.nv = len(patches.vertices)
@@ -87,7 +89,7 @@ class PatchShading:
         self.vertex_radiance = mi.Color3f(
             *(vertex_radiosity(patches, radiosity) / math.pi).T.astype(np.float32)
         )
-        self.detail = TextureDetail(patches)
+        self.detail = detail if detail is not None else TextureDetail(patches)
         if self.detail.enabled:
             self.patch_emitted = mi.Color3f(*(patches.emission / math.pi).T.astype(np.float32))
 

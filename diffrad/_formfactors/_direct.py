@@ -44,7 +44,7 @@ from ._specular import (
     ray_rng,
     transport,
 )
-from ._tracing import Tracer, _frac, _radical_inverse
+from ._tracing import Tracer, _frac, _radical_inverse, spawn_side
 
 DEFAULT_LIGHT_SAMPLES = 256  # points per patch, each with one sample of every emitter
 _SHADOW_EPSILON = 1e-4  # relative: a shadow ray stops this short of a point light
@@ -61,11 +61,15 @@ def _emitter_samples(patch, k, samples: int, seed_v, salt: int):
     return mi.Point2f(x, y)
 
 
-def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True, *, seen=None):
+def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True, *, seen=None,
+                  plane=None, shape=None):  # fmt: skip
     """L cos / pdf of each emitter at the points ``o`` (normals ``n``), tested by a shadow ray
     through ``scene`` (a list, a Color3f per emitter): ``u[index]`` is the 2D sample of
     emitter ``index``, and ``o + shift`` the points in the emitters' world frame. A list
-    ``seen`` receives each emitter's (direction, L cos / pdf before the shadow test)."""
+    ``seen`` receives each emitter's (direction, L cos / pdf before the shadow test). With a
+    shading normal ``n``, ``plane`` is the surface's own normal (``o`` in front of it): a
+    shadow ray behind that plane leaves from behind it (``_tracing.spawn_side``). ``shape``: a
+    function of the direction that multiplies each sample (a split lobe's angular shape)."""
     it = dr.zeros(mi.Interaction3f, dr.width(o))
     it.p = o + mi.Vector3f(*(float(c) for c in shift))
     it.n = n
@@ -74,9 +78,11 @@ def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True, *,
         ds, weight = emitter.sample_direction(it, u[index], active)
         cos = dr.dot(ds.d, n)
         lit = active & (cos > 0) & (dr.max(weight) > 0)
+        start = o if plane is None else spawn_side(o, plane, ds.d)
         maxt = dr.select(dr.isfinite(ds.dist), ds.dist * (1.0 - _SHADOW_EPSILON), dr.inf)
-        blocked = scene.ray_test(mi.Ray3f(o, ds.d, maxt), lit)
-        out.append(dr.select(lit & ~blocked, weight * cos, 0.0))
+        blocked = scene.ray_test(mi.Ray3f(start, ds.d, maxt), lit)
+        value = weight * cos if shape is None else weight * cos * shape(ds.d)
+        out.append(dr.select(lit & ~blocked, value, 0.0))
         if seen is not None:
             seen.append((ds.d, dr.select(lit, weight * cos, 0.0)))
     return out

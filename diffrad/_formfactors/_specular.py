@@ -174,8 +174,11 @@ def coating_rays(scene, out, active):
     e2 = dr.gather(mi.Vector3f, scene.tri_e2, tri, active)
     p = dr.gather(mi.Point3f, scene.tri_p0, tri, active) + b1 * e1 + b2 * e2
     n = dr.normalize(dr.cross(e1, e2))  # the geometric front; a back hit has wi.z < 0
+    # The lobes live in the shading frame, as Mitsuba's: on a smooth-shaded mesh a glossy
+    # coating seen at grazing angles reflects elsewhere than its flat triangle would.
+    ns = n if scene.shading is None else scene.shading.at(tri, out.uv, n, active)
     si = dr.zeros(mi.SurfaceInteraction3f, dr.width(tri))
-    si.p, si.n, si.sh_frame = p, n, mi.Frame3f(n)
+    si.p, si.n, si.sh_frame = p, n, mi.Frame3f(ns)
     si.wi = si.sh_frame.to_local(-out.ray.d)
     rng = out.rng
     u1 = rng.next_float32(active)

@@ -122,6 +122,45 @@ class PatchSides:
         return front, j
 
 
+class ShadingNormals:
+    """The shading normal where a ray meets a patch triangle: the barycentric blend of its
+    vertex normals (``Patches.vertex_normals``), as Mitsuba shades a mesh that has them.
+    Patches stay flat (form factors and the solve use the triangles' own planes); only
+    what Mitsuba evaluates in the shading frame (a BSDF's lobes, the cosine of the light at
+    the pixel) takes it. Where a shape has no vertex normals (or they cancel), the normal
+    ``n`` the caller gives is kept."""
+
+    def __init__(self, patches: Patches):
+        self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
+        self.normals = mi.Vector3f(*patches.vertex_normals.T.astype(np.float32))
+
+    def at(self, tri, uv, n, active=True):
+        """The unit shading normal at barycentrics ``uv`` (b1, b2) of triangles ``tri``, on
+        the side of the geometric normal ``n`` (a back side's is flipped)."""
+        ns = mi.Vector3f(0.0)
+        for k, w in enumerate((1.0 - uv.x - uv.y, uv.x, uv.y)):
+            v = dr.gather(mi.UInt32, self.faces, tri * 3 + k, active)
+            ns += w * dr.gather(mi.Vector3f, self.normals, v, active)
+        length = dr.norm(ns)
+        ns = dr.select(dr.dot(ns, n) < 0, -ns, ns) / dr.maximum(length, 1e-30)
+        return dr.select(length > 1e-6, ns, n)
+
+
+def spawn_side(origin, plane, d):
+    """The origin of a ray of direction ``d`` from a surface point: ``origin`` is the point
+    just in front of the plane of normal ``plane`` (``OFFSET_ULPS`` ulps off it); a ray that
+    points behind that plane leaves from just behind it instead, as Mitsuba's ``spawn_ray``
+    does. Only a shading normal's hemisphere, tilted past the plane, has such rays: they go
+    into the object (or through a sheet), where Mitsuba's path tracer takes them too."""
+    off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(origin)), 1e-30) * 1.1920929e-07
+    return dr.select(dr.dot(d, plane) < 0, origin - (2.0 * off) * plane, origin)
+
+
+def shading_normals(patches: Patches) -> ShadingNormals | None:
+    """A ``ShadingNormals`` of ``patches``, or None where no shape has vertex normals."""
+    return None if patches.vertex_normals is None else ShadingNormals(patches)
+
+
 class TraceScene:
     """A ``trace_mesh`` scene with what a hit needs: is it a patch, and which side of it."""
 
@@ -149,6 +188,7 @@ class TraceScene:
             self.tri_p0 = mi.Point3f(*tri[:, 0].T.astype(np.float32))
             self.tri_e1 = mi.Vector3f(*(tri[:, 1] - tri[:, 0]).T.astype(np.float32))
             self.tri_e2 = mi.Vector3f(*(tri[:, 2] - tri[:, 0]).T.astype(np.float32))
+            self.shading = shading_normals(patches)  # the coatings' shading frames
 
 
 class Tracer(TraceScene):

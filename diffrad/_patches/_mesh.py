@@ -99,6 +99,11 @@ class Patches:
     # (V, 2) texture coordinates (0 where a shape has none), if a shape has them: textures
     # and the texel grids of map fits read them.
     uv: np.ndarray | None = None
+    # (V, 3) shading normals of the front side (0 where a shape has none), if a mesh has
+    # them: the eye pass shades with them as Mitsuba does (``_formfactors._tracing``). New
+    # vertices of a subdivision hold the midpoint unnormalised, so that blending them is
+    # blending the input triangle's corners, as Mitsuba does.
+    vertex_normals: np.ndarray | None = None
     # (n, 3) per patch, if ``textures``: the mean over its texture points of the BSDF's
     # ``eval_diffuse_reflectance`` (rho itself for a diffuse BSDF; a split BSDF's rho is its
     # lobe's albedo) and of the emitter's radiance (0 on sides that do not emit).
@@ -199,9 +204,10 @@ def triangle_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
 
-def _subdivide(v: np.ndarray, f: np.ndarray, uv: np.ndarray | None, max_edge: float):
-    """Midpoint-subdivide triangles with an edge longer than ``max_edge`` (trimesh)."""
-    attrs = {"uv": uv} if uv is not None else None
+def _subdivide(v: np.ndarray, f: np.ndarray, attrs: dict, max_edge: float):
+    """Midpoint-subdivide triangles with an edge longer than ``max_edge`` (trimesh); the
+    vertex attributes ``attrs`` (uv, normals) are interpolated to the new vertices."""
+    attrs = {k: a for k, a in attrs.items() if a is not None} or None
     for _ in range(_MAX_SUBDIVISIONS):
         tri = v[f]
         longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
@@ -214,7 +220,8 @@ def _subdivide(v: np.ndarray, f: np.ndarray, uv: np.ndarray | None, max_edge: fl
             v, f, attrs = trimesh.remesh.subdivide(
                 v, f, face_index=too_long, vertex_attributes=attrs
             )
-    return v, f, (attrs or {}).get("uv")
+    attrs = attrs or {}
+    return v, f, attrs.get("uv"), attrs.get("normals")
 
 
 def _drop_degenerate(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, int]:
@@ -484,6 +491,7 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
     verts, faces, tri_shape, fronts, backs = [], [], [], [], []
     rhos, emissions, tris, sides, normals, areas = [], [], [], [], [], []
     uvs, texture_means, radiance_means, kinds, any_uv = [], [], [], [], False
+    vns, any_vn = [], False
     dropped = 0
     v_off = t_off = p_off = 0
     for index, shape in enumerate(scene.shapes):
@@ -491,7 +499,8 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         dropped += bad
         if len(f) == 0:
             raise DiffradError(f"shape {shape.id!r}: all triangles are degenerate")
-        v, f, uv = _subdivide(shape.vertices, f, shape.uv, max_edge)
+        attrs = {"uv": shape.uv, "normals": shape.normals}
+        v, f, uv, vn = _subdivide(shape.vertices, f, attrs, max_edge)
         tri = v[f]
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         length = np.linalg.norm(cross, axis=1)
@@ -509,6 +518,8 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
             kinds.append((index, ev.textured_rho, ev.textured_emission))
         uvs.append(uv if uv is not None else np.zeros((len(v), 2)))
         any_uv |= uv is not None
+        vns.append(vn if vn is not None else np.zeros((len(v), 3)))
+        any_vn |= vn is not None
         texture_means.append(ev.texture_mean)
         radiance_means.append(ev.radiance_mean)
         verts.append(v)
@@ -548,6 +559,7 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         # patches stay as they were); uv wherever a shape has it (grid maps read it).
         textures=textures_of(scene, kinds),
         uv=np.concatenate(uvs) if any_uv else None,
+        vertex_normals=np.concatenate(vns) if any_vn else None,
         texture_mean=np.concatenate(texture_means) if kinds else None,
         radiance_mean=np.concatenate(radiance_means) if kinds else None,
     )

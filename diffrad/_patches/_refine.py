@@ -51,6 +51,9 @@ def split_with_parents(patches: Patches, chosen: np.ndarray) -> tuple[Patches, n
     uv = patches.uv
     if uv is not None:
         uv = np.concatenate([uv, 0.5 * (uv[unique[:, 0]] + uv[unique[:, 1]])])
+    vn = patches.vertex_normals
+    if vn is not None:  # unnormalised midpoints, as ``_mesh._subdivide`` keeps them
+        vn = np.concatenate([vn, 0.5 * (vn[unique[:, 0]] + vn[unique[:, 1]])])
     a, b, c = corners.T
     m01, m12, m20 = mid.T
     # Same winding as the parent: corner triangles and the middle one.
@@ -119,6 +122,7 @@ def split_with_parents(patches: Patches, chosen: np.ndarray) -> tuple[Patches, n
         light_irradiance=None,
         sky_guide=None,
         uv=uv,
+        vertex_normals=vn,
         texture_mean=grow(patches.texture_mean),
         radiance_mean=grow(patches.radiance_mean),
         patch_tris=patch_tris,

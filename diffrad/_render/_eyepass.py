@@ -58,6 +58,7 @@ from .._formfactors._tracing import (
     TraceScene,
     _frac,
     _radical_inverse,
+    spawn_side,
     specular_shapes,
 )
 from .._patches._mesh import Patches
@@ -71,14 +72,38 @@ _INTEGRATORS: dict[str, type] = {}
 # front only), moved off the front one by this many float32 ulps of the scene's extent so
 # that a ray from either side meets its own side first.
 BACK_OFFSET_ULPS = 256.0
+# A gather ray that reaches patch j closer than this many patch sizes (sqrt A_j) takes the
+# drawn emitters' light at the point it reached (one more sample, as at the pixel) instead
+# of patch j's mean rho_j H_j. Next to a contact or a shadow line j's mean is not what the
+# gather point sees: the living room's window rails, 8 mm above a sill whose sky-lit patch
+# filled half their hemisphere, showed 20-60% bright. There (1024 spp, 1-ray gather) 2
+# gives a relative MSE of 8.95e-3 for 9.74e-3 without, in 8% more render time; every
+# gather ray would add its noise far from the point for nothing (1.02e-2).
+NEAR_GATHER = 2.0
+NEAR_CANDIDATES = 4
 
 
-def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None):
+def _corner_normals(patches: Patches, faces: np.ndarray) -> np.ndarray | None:
+    """(T, 3, 3) shading normals at the corners of triangles ``faces`` (front winding), the
+    triangle's own normal where its shape has none; None where no shape has any."""
+    vn = patches.vertex_normals
+    if vn is None:
+        return None
+    tri = patches.vertices[faces]
+    own = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    own /= np.maximum(np.linalg.norm(own, axis=1, keepdims=True), 1e-300)
+    corner = vn[faces]
+    missing = np.linalg.norm(corner, axis=2) < 1e-6
+    return np.where(missing[..., None], own[:, None, :], corner)
+
+
+def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, normals=None):
     """A mesh emitting the per-vertex radiance ``texels_v`` (T, 3, 3) of its triangles through
     a bitmap texture of 2 x 2 texel blocks (module docstring); black diffuse unless ``bsdf``
     (the non-diffuse part of a split BSDF) is given, with ``table`` the angular shape of its
     diffuse lobe (``_gloss.directional_radiance``). ``detail`` = (TextureDetail, patches,
-    patch triangle of each triangle, back side) multiplies in the texture detail."""
+    patch triangle of each triangle, back side) multiplies in the texture detail. ``normals``
+    (T, 3, 3): the corners' shading normals, which Mitsuba then shades the BSDF with."""
     t = len(f)
     cols = max(1, math.ceil(math.sqrt(t)))
     rows = math.ceil(t / cols)
@@ -112,9 +137,12 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None):
     if table is not None:
         radiance = directional_radiance(radiance, table)
     props["emitter"] = mi.load_dict({"type": "area", "radiance": radiance})
-    mesh = mi.Mesh(name, 3 * t, t, props, has_vertex_texcoords=True)
+    mesh = mi.Mesh(name, 3 * t, t, props, has_vertex_normals=normals is not None,
+                   has_vertex_texcoords=True)  # fmt: skip
     params = mi.traverse(mesh)
     params["vertex_positions"] = mi.Float(v[f].reshape(-1, 3).astype(np.float32).ravel())
+    if normals is not None:
+        params["vertex_normals"] = mi.Float(normals.reshape(-1).astype(np.float32))
     params["faces"] = mi.UInt32(np.arange(3 * t, dtype=np.uint32))
     params["vertex_texcoords"] = mi.Float(uv.reshape(-1, 2).astype(np.float32).ravel())
     params.update()
@@ -153,12 +181,20 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
             return None
         return texture, patches, np.flatnonzero(sel), back
 
+    corner_n = _corner_normals(patches, faces)
+
+    def normals(sel, back):
+        if corner_n is None:
+            return None
+        return -corner_n[sel][:, ::-1] if back else corner_n[sel]
+
     entries = {}
     for g, (bsdf, table, tris) in enumerate(groups):
         if tris.any():
             name = f"patches_{g}"
             entries[name] = _emitter_mesh(name, patches.vertices, faces[tris], front_vals[tris],
-                                          bsdf, table, detail(tris, False))  # fmt: skip
+                                          bsdf, table, detail(tris, False),
+                                          normals(tris, False))  # fmt: skip
     two = patches.tri_back >= 0
     if two.any():
         tri = patches.vertices[faces]
@@ -178,7 +214,7 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
                 name = f"patches_back_{g}"
                 entries[name] = _emitter_mesh(name, back_v, faces[sel][:, ::-1],
                                               back_vals[sel][:, ::-1], bsdf, table,
-                                              detail(sel, True))  # fmt: skip
+                                              detail(sel, True), normals(sel, True))  # fmt: skip
     entries.update(specular_shapes(patches.specular, np.zeros(3)))
     # The other emitters light rough and glossy objects and are seen through them.
     entries.update({f"light_{k}": e for k, e in enumerate(patches.lights)})
@@ -292,14 +328,18 @@ def _define_integrator() -> type:
                       for k, b in patches.glossy]  # fmt: skip
             self.g_table = mi.Float(np.concatenate(tables).astype(np.float32))
 
-        def _g(self, tri, d, active):
-            """g(mu) where a ray of direction ``d`` reaches triangle ``tri``: 1 off split shapes
-            (interpolated in mu as ``_gloss``'s radiance texture does)."""
+        def _g(self, tri, uv, d, active):
+            """g(mu) where a ray of direction ``d`` reaches triangle ``tri`` at barycentrics
+            ``uv``, mu against the shading normal: 1 off split shapes (interpolated in mu as
+            ``_gloss``'s radiance texture does)."""
             slot = dr.gather(mi.Int32, self.trace.tri_glossy, tri, active)
             on = active & (slot >= 0)
             e1 = dr.gather(mi.Vector3f, self.trace.tri_e1, tri, on)
             e2 = dr.gather(mi.Vector3f, self.trace.tri_e2, tri, on)
-            mu = dr.clip(dr.abs(dr.dot(dr.normalize(dr.cross(e1, e2)), d)), 0.0, 1.0)
+            n = dr.normalize(dr.cross(e1, e2))
+            if self.trace.shading is not None:
+                n = self.trace.shading.at(tri, uv, n, on)
+            mu = dr.clip(dr.abs(dr.dot(n, d)), 0.0, 1.0)
             x = mu * TABLE - 0.5
             i = mi.UInt32(dr.clip(dr.floor(x), 0, TABLE - 2))
             t = dr.clip(x - mi.Float(i), 0.0, 1.0)
@@ -314,8 +354,18 @@ def _define_integrator() -> type:
             L = self.shading.radiance(hit.tri, hit.uv, hit.front, hit.patch, active)
             if self.direct_light is not None:
                 L += self.direct_light.radiance(hit.tri, hit.uv, hit.front, hit.patch, drng,
-                                                active)  # fmt: skip
+                                                active, self._light_shape(hit, active))  # fmt: skip
             return L
+
+        def _light_shape(self, hit, active):
+            """g(mu) of the light's direction at ``hit``, where light arriving there is drawn
+            (pixel direct light, gather rays): a split BSDF's diffuse lobe is
+            rho_d / pi g(mu_i) g(mu_o) (it is reciprocal and, for Mitsuba's plastics,
+            separable), so light from grazing directions enters it less; the patches assume
+            their light uniform (rho_d is the lobe's mean albedo). None off split shapes."""
+            if not self.coated:
+                return None
+            return lambda d: self._g(hit.tri, hit.uv, d, active)
 
         def _coating(self, hit, active):
             """Radiance the coating of a split patch reached by ``hit`` reflects (per unit
@@ -330,7 +380,7 @@ def _define_integrator() -> type:
                 out = transport(self.trace, ray, rng, self.max_bounces, active)
                 reached = active & (out.patch >= 0)
                 seen = self.reflection.radiance(out.tri, out.uv, out.front, out.patch, reached)
-                seen *= self._g(out.tri, out.ray.d, reached)
+                seen *= self._g(out.tri, out.uv, out.ray.d, reached)
                 L += dr.select(reached, throughput * out.weight * seen, 0.0)
                 if self.environments:
                     sky = environment_radiance(self.environments, out.ray.d, active & out.escaped)
@@ -344,6 +394,7 @@ def _define_integrator() -> type:
             self.emission = _color(e)
             self.reflected = _color(radiosity - e)  # what gather rays take; NEE takes E
             self.rho = _color(patches.reflectance)
+            self.size = mi.Float(np.sqrt(patches.area).astype(np.float32))  # NEAR_GATHER's
             self.detail = self.shading.detail
             # Light of the non-area emitters (and the sky), per patch: gather rays that leave
             # the scene take nothing, since this already holds it.
@@ -382,30 +433,42 @@ def _define_integrator() -> type:
         def _final_gather(self, hit, shown, rng, drng=None):
             """L = (E_i + rho_i H(x)) / pi at the hit point x of patch i."""
             i = mi.UInt32(dr.maximum(hit.patch, 0))
-            origin, n = self.points.at(hit.tri, hit.uv, hit.front, shown)
+            origin, plane = self.points.at(hit.tri, hit.uv, hit.front, shown)
+            n = self.points.shading(hit.tri, hit.uv, plane, shown)
             b1, b2 = hit.uv.x, hit.uv.y
             frame = mi.Frame3f(n)
             count = self.gather
             inv = 1.0 / count
             r = [rng.next_float32(shown) for _ in range(3)]
+            shape = self._light_shape(hit, shown)
 
             def body(k, acc, rng):
                 # Directions: a Hammersley set rotated per eye sample (stratified gathers).
                 u = mi.Point2f(_frac((mi.Float(k) + 0.5) * inv + r[0]),
                                _frac(_radical_inverse(k) + r[1]))  # fmt: skip
                 d = frame.to_world(mi.warp.square_to_cosine_hemisphere(u))
-                g = transport(self.trace, mi.Ray3f(origin, d), rng, self.max_bounces, shown)
+                o = spawn_side(origin, plane, d)
+                g = transport(self.trace, mi.Ray3f(o, d), rng, self.max_bounces, shown)
                 rng = g.rng
                 j = mi.UInt32(dr.maximum(g.patch, 0))
                 reached = shown & (g.patch >= 0)
+                w = g.weight if shape is None else g.weight * shape(d)
                 value = dr.gather(mi.Color3f, self.reflected, j, reached)
+                if self.direct_light is not None:  # near the gather point: H at y, not H_j
+                    size = dr.gather(mi.Float, self.size, j, reached)
+                    near = reached & (g.t < NEAR_GATHER * size)
+                    rho_j = dr.gather(mi.Color3f, self.rho, j, near)
+                    h_j = dr.gather(mi.Color3f, self.direct_light.h, j, near)
+                    f = self.direct_light.irradiance(g.tri, g.uv, g.front, g.patch, rng, near,
+                                                     NEAR_CANDIDATES)  # fmt: skip
+                    value += dr.select(near, rho_j * (f - h_j), 0.0)
                 seen = dr.select(
                     g.bounces > 0, dr.gather(mi.Color3f, self.emission, j, reached), 0.0
                 )
                 if self.detail.enabled:  # B(y) - E_j of the texture at the point reached
                     ry, ey = self.detail.ratios(g.tri, g.uv.x, g.uv.y, g.patch, reached)
                     value, seen = ry * value, ey * seen
-                acc += g.weight * (value + seen)
+                acc += w * (value + seen)
                 if self.coated:  # off a split patch's coating: the full B where it lands
                     ray2, w2, on, rng = coating_rays(self.trace, g, reached)
                     c = transport(self.trace, ray2, rng, self.max_bounces, on)
@@ -417,9 +480,9 @@ def _define_integrator() -> type:
                     if self.detail.enabled:
                         ry, ey = self.detail.ratios(c.tri, c.uv.x, c.uv.y, c.patch, on)
                         reflected, emitted = ry * reflected, ey * emitted
-                    acc += dr.select(on, g.weight * w2 * c.weight * (reflected + emitted), 0.0)
+                    acc += dr.select(on, w * w2 * c.weight * (reflected + emitted), 0.0)
                 if self.has_lights:
-                    acc += self._direct(origin, n, k, r[2], inv, rng, shown)
+                    acc += self._direct(origin, n, plane, k, r[2], inv, rng, shown, shape)
                 return k + 1, acc, rng
 
             _, acc, rng = dr.while_loop(
@@ -437,11 +500,13 @@ def _define_integrator() -> type:
             if self.direct_light is not None:  # f(x) of the drawn emitters for their H_i
                 direct -= dr.gather(mi.Color3f, self.direct_light.h, i, shown)
                 direct += self.direct_light.irradiance(hit.tri, hit.uv, hit.front, hit.patch,
-                                                       drng, shown)  # fmt: skip
+                                                       drng, shown, shape=shape)  # fmt: skip
             return (e + rho * (acc * inv + direct)) * (1.0 / math.pi), rng
 
-        def _direct(self, origin, n, k, r, inv, rng, active):
-            """Irradiance at ``origin`` from one point on an emissive patch (one shadow ray)."""
+        def _direct(self, origin, n, plane, k, r, inv, rng, active, shape=None):
+            """Irradiance at ``origin`` from one point on an emissive patch (one shadow ray);
+            ``n`` the shading normal, ``plane`` the surface's own, ``shape`` as
+            ``_light_shape``'s."""
             u = _frac((mi.Float(k) + 0.5) * inv + r)  # stratified choice of the light
             idx = self.light_dist.sample(u, active)
             light = dr.gather(mi.UInt32, self.lights, idx, active)
@@ -458,7 +523,7 @@ def _define_integrator() -> type:
             cos_x = dr.dot(n, d)
             cos_y = -dr.dot(ny, d)
             ok = active & (cos_x > 0) & (cos_y > 0)
-            shadow = mi.Ray3f(mi.Ray3f(origin, d), dist * (1.0 - 1e-4))  # (o, d, maxt)
+            shadow = mi.Ray3f(mi.Ray3f(spawn_side(origin, plane, d), d), dist * (1.0 - 1e-4))
             ok &= ~self.trace.scene.ray_test(shadow, ok)
             e = dr.gather(mi.Color3f, self.emission, light, ok)
             if self.detail.enabled:  # E(y) of a textured emitter at the point sampled
@@ -466,6 +531,8 @@ def _define_integrator() -> type:
                 e *= self.detail.ratios(tri, b.x, b.y, mi.Int32(light), ok)[1]
             scale = dr.gather(mi.Float, self.light_scale, idx, ok)
             g = cos_x * cos_y / dr.maximum(dist2, 1e-30) * scale * (1.0 / math.pi)
+            if shape is not None:
+                g *= shape(d)
             return dr.select(ok, e * g, 0.0)
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
@@ -480,7 +547,7 @@ def _define_integrator() -> type:
                 L = self._seen(hit, shown, drng)
                 rng = hit.rng
             if self.coated:  # a split patch: its diffuse lobe's angular shape, and its coating
-                L *= self._g(hit.tri, hit.ray.d, shown)
+                L *= self._g(hit.tri, hit.uv, hit.ray.d, shown)
                 coat, _ = self._coating(hit._replace(rng=rng), shown)
                 L += coat
             L = dr.select(shown, hit.weight * L, 0.0)

@@ -34,6 +34,7 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._formfactors._direct import emitter_light
 from .._formfactors._skyguide import BINS, bin_of
+from .._formfactors._tracing import spawn_side
 from .._patches._mesh import Patches
 from ._shading import SurfacePoints
 
@@ -109,12 +110,13 @@ class PixelDirect:
     def _setup_guide(self, guide: np.ndarray):
         self.g_vis = mi.Float(guide.astype(np.float32).ravel())
 
-    def _sky_light(self, x, n, i, rng, active):
+    def _sky_light(self, x, n, plane, i, rng, active, candidates=CANDIDATES, shape=None):
         """L cos V / pdf of the sky at ``x`` by resampled importance sampling (Talbot et al.
         2005): CANDIDATES directions from the environment's own importance sampling, one of
         them chosen by the target lum(L) cos (v_i[b] + VISIBILITY_FLOOR), patch ``i``'s guide
         saying how much of bin b it saw; one shadow ray. Unbiased: the target is positive
-        wherever L cos is."""
+        wherever L cos is. ``n``: the shading normal, ``plane`` the surface's own (as in
+        ``emitter_light``)."""
         it = dr.zeros(mi.Interaction3f, dr.width(x))
         it.p = x + mi.Vector3f(*(float(c) for c in self.shift))
         it.n = n
@@ -123,7 +125,7 @@ class PixelDirect:
         chosen_r = mi.Float(0.0)
         chosen_d = mi.Vector3f(0.0, 0.0, 1.0)
         base = i * BINS
-        for _ in range(CANDIDATES):
+        for _ in range(candidates):
             u = mi.Point2f(rng.next_float32(active), rng.next_float32(active))
             ds, weight = self.sky.sample_direction(it, u, active)
             w = dr.select(dr.dot(ds.d, n) > 0, weight * dr.dot(ds.d, n), 0.0)
@@ -135,22 +137,30 @@ class PixelDirect:
             chosen_r = dr.select(take, r, chosen_r)
             chosen_d = dr.select(take, ds.d, chosen_d)
         ok = active & (chosen_r > 0)
-        ok &= ~self.scene.ray_test(mi.Ray3f(x, chosen_d), ok)
-        scale = total / (CANDIDATES * dr.maximum(chosen_r, 1e-30))
+        ok &= ~self.scene.ray_test(mi.Ray3f(spawn_side(x, plane, chosen_d), chosen_d), ok)
+        scale = total / (candidates * dr.maximum(chosen_r, 1e-30))
+        if shape is not None:
+            scale *= shape(chosen_d)
         return dr.select(ok, chosen_w * scale, 0.0)
 
-    def irradiance(self, tri, uv, front, patch, rng, active):
-        """f(x) (Color3f): one sample of each drawn emitter at the hit, shadow-tested."""
+    def irradiance(self, tri, uv, front, patch, rng, active, candidates=CANDIDATES, shape=None):
+        """f(x) (Color3f): one sample of each drawn emitter at the hit, shadow-tested (the sky
+        by RIS over ``candidates``); ``shape``: a function of the light's direction that
+        weights each sample (a split BSDF's diffuse lobe: ``_eyepass``)."""
         u = [mi.Point2f(rng.next_float32(active), rng.next_float32(active)) for _ in self.lights]
-        x, n = self.points.at(tri, uv, front, active)
-        f = emitter_light(self.scene, self.lights, x, n, u, self.shift, active)
+        x, plane = self.points.at(tri, uv, front, active)
+        n = self.points.shading(tri, uv, plane, active)
+        f = emitter_light(self.scene, self.lights, x, n, u, self.shift, active, plane=plane,
+                          shape=shape)  # fmt: skip
         if self.sky is not None:
-            f.append(self._sky_light(x, n, mi.UInt32(dr.maximum(patch, 0)), rng, active))
+            i = mi.UInt32(dr.maximum(patch, 0))
+            f.append(self._sky_light(x, n, plane, i, rng, active, candidates, shape))
         return dr.select(active, sum(f[1:], f[0]), 0.0)
 
-    def radiance(self, tri, uv, front, patch, rng, active):
+    def radiance(self, tri, uv, front, patch, rng, active, shape=None):
         """rho(x) f(x) / pi: the drawn emitters' direct light, as radiance, at the hit."""
         rho = dr.gather(mi.Color3f, self.rho, mi.UInt32(dr.maximum(patch, 0)), active)
         if self.detail.enabled:
             rho *= self.detail.ratios(tri, uv.x, uv.y, patch, active)[0]
-        return rho * self.irradiance(tri, uv, front, patch, rng, active) * (1.0 / math.pi)
+        f = self.irradiance(tri, uv, front, patch, rng, active, shape=shape)
+        return rho * f * (1.0 / math.pi)

@@ -9,7 +9,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .._formfactors._tracing import OFFSET_ULPS
+from .._formfactors._tracing import OFFSET_ULPS, shading_normals
 from .._patches._mesh import Patches
 from ._texture import TextureDetail
 
@@ -43,6 +43,7 @@ class SurfacePoints:
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         cross /= np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
         self.tri_normal = mi.Vector3f(*cross.T.astype(np.float32))
+        self.shading_normals = shading_normals(patches)
 
     def at(self, tri, uv, front, active=True):
         """(origin just off the surface, unit normal of the side ``front``) at barycentrics
@@ -54,6 +55,14 @@ class SurfacePoints:
         x = self.point(tri, uv, active)
         n = self.normal(tri, front, active)
         return self.leave(x, n), n
+
+    def shading(self, tri, uv, n, active=True):
+        """The shading normal at the point (``_tracing.ShadingNormals``) on the side of the
+        normal ``n`` that ``at`` gave: the cosines of light and gather rays are Mitsuba's
+        (a direction below the triangle's plane reaches the point's own surface)."""
+        if self.shading_normals is None:
+            return n
+        return self.shading_normals.at(tri, uv, n, active)
 
     def point(self, tri, uv, active=True):
         b1, b2 = uv.x, uv.y

@@ -54,7 +54,8 @@ class Shape:
     emission_scale: float = 1.0
     specular: bool = False  # a non-diffuse BSDF kept as it is: a specular object, no patches
     # Specular objects are re-created exactly for tracing: analytic shapes from their
-    # transform, meshes with their shading normals (front winding, so never flipped).
+    # transform, meshes with their shading normals (front winding, so never flipped). The
+    # patches keep a mesh's shading normals too: the eye pass shades with them, as Mitsuba.
     to_world: np.ndarray | None = None  # (4, 4) of a sphere, disk or cylinder
     flip_normals: bool = False  # of that analytic shape
     normals: np.ndarray | None = None  # (V, 3) vertex normals of a mesh, if it has them
@@ -244,7 +245,7 @@ def load_scene(
                       emission_scale, specular=is_specular,
                       to_world=m if is_specular else None,
                       flip_normals=bool(sh.has_flipped_normals()),
-                      normals=normals if is_specular else None, split=split)  # fmt: skip
+                      normals=normals, split=split)  # fmt: skip
         (specular if is_specular else shapes).append(shape)
     if not shapes:
         names = ", ".join(repr(s) for s, _ in skipped)

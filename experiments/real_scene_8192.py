@@ -123,6 +123,11 @@ def main() -> None:
     spp = np.array([r["spp"] for r in paths], float)
     wall = np.array([r["wall_s"] for r in paths])
     err = np.array([r["rel_mse"] for r in paths])
+    # Path tracer runs repeated at one spp (--append): one point each, at their mean wall.
+    keys = np.unique(spp)
+    wall = np.array([wall[spp == k].mean() for k in keys])
+    err = np.array([err[spp == k].mean() for k in keys])
+    spp = keys
 
     print(f"\nScene: {args.scene}; reference {args.reference}\n")
     print("| run | relative MSE | wall (s) | load before/after | patches | path tracer "

@@ -16,8 +16,9 @@ from ._matrix import FormFactors
 from ._specular import COATING_BOUNCES
 
 # Part of every key: 2 since specular objects joined the geometry, 3 since coloured F and
-# split BSDFs' coatings.
-_FORMAT = 3
+# split BSDFs' coatings, 4 since coatings shade with vertex normals and split patches'
+# rays weigh their lobe's g(mu).
+_FORMAT = 4
 
 
 def default_cache_dir() -> str:
@@ -43,6 +44,8 @@ def geometry_key(patches: Patches, method: str, options: dict) -> str:
         h.update(f"{shape.kind} {shape.flip_normals} {shape.bsdf}".encode())  # BSDF parameters
     for index, bsdf in patches.glossy:  # split BSDFs' coatings reflect rays on
         h.update(f"glossy {index} {bsdf} {COATING_BOUNCES}".encode())
+    if patches.glossy and patches.vertex_normals is not None:  # the coatings' shading
+        h.update(np.ascontiguousarray(patches.vertex_normals).tobytes())
     h.update(json.dumps({"method": method, **options, "format": _FORMAT}, sort_keys=True).encode())
     return h.hexdigest()[:32]
 

@@ -35,6 +35,7 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._patches._mesh import Patches
+from ._lobes import lobe_shapes
 from ._raytrace import CHUNK_RAYS
 from ._skyguide import BINS, visibility
 from ._specular import (
@@ -84,16 +85,20 @@ def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True, *,
         value = weight * cos if shape is None else weight * cos * shape(ds.d)
         out.append(dr.select(lit & ~blocked, value, 0.0))
         if seen is not None:
-            seen.append((ds.d, dr.select(lit, weight * cos, 0.0)))
+            seen.append((ds.d, dr.select(lit, value, 0.0)))
     return out
 
 
-def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v, seen=None) -> list:
+def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v, seen=None,
+            shapes=None) -> list:  # fmt: skip
     """L cos / pdf of each emitter at the ray origins (normals ``n``), shadow-tested (a
-    Color3f per emitter; ``seen``: as ``emitter_light``)."""
+    Color3f per emitter; ``seen``: as ``emitter_light``), times g(mu) of a split patch's
+    diffuse lobe (``shapes``: ``_lobes.LobeShapes``)."""
     u = [_emitter_samples(patch, k, samples, seed_v, 0x9E37 * (index + 1))
          for index in range(len(lights))]  # fmt: skip
-    return emitter_light(tracer.scene, lights, ray.o, n, u, tracer.origin, seen=seen)
+    shape = None if shapes is None else (lambda d: shapes.of_patch(patch, dr.dot(d, n)))
+    return emitter_light(tracer.scene, lights, ray.o, n, u, tracer.origin, seen=seen,
+                         shape=shape)  # fmt: skip
 
 
 def _sky(environments, out, throughput, escaped):
@@ -153,6 +158,7 @@ def _traced(
     if not patches.lights:
         return np.zeros((n, 3)), np.zeros((0, n, 3)), None
     tracer = Tracer(patches)
+    shapes = lobe_shapes(patches)
     environments = patches.environments
     caustic = bool(patches.specular or patches.glossy) and bool(environments)
     per_chunk = max(1, CHUNK_RAYS // samples)
@@ -171,7 +177,8 @@ def _traced(
         patch = dr.opaque(mi.UInt32, first) + idx // samples
         k = idx % samples
         seen = []
-        hs = _direct(tracer, patches.lights, ray, normal, patch, k, samples, seed_v, seen)
+        hs = _direct(tracer, patches.lights, ray, normal, patch, k, samples, seed_v, seen,
+                     shapes)  # fmt: skip
         dr.eval(*hs, *(x for pair in seen for x in pair))  # one kernel: the guide reads them too
         for index, h in enumerate(hs):
             values = np.array(h, dtype=np.float64).reshape(3, count, samples)
@@ -182,6 +189,8 @@ def _traced(
         if caustic:
             stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
             h = _through_specular(tracer, environments, ray, stream, seed, max_bounces)
+            if shapes is not None:  # the cosine rays' directions, as ``_direct``'s
+                h = h * shapes.of_patch(patch, dr.dot(ray.d, normal))
             values = np.array(h, dtype=np.float64).reshape(3, count, samples)
             out[first : first + count] = values.mean(axis=2).T
     return out + shadow.sum(axis=0), shadow, guide

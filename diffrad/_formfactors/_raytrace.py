@@ -10,7 +10,8 @@ position and direction strata are decorrelated. Every ray on its own is unbiased
 With ``mirror_world`` (the default), a ray that hits a specular object continues through it
 (``_specular.transport``) and adds its throughput to the patch it finally reaches; without
 it, specular objects only block. A coloured mirror or glass (brass, gold, tinted glass) makes
-the throughput RGB, and F is then stored per colour channel.
+the throughput RGB, and F is then stored per colour channel. A ray of a split patch weighs
+g(mu) of its direction (``_lobes``): what the patch's diffuse lobe takes from there.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._patches._mesh import Patches
+from ._lobes import lobe_shapes
 from ._specular import DEFAULT_MAX_BOUNCES, check_max_bounces, mirror_world_hits
 from ._tracing import Tracer
 
@@ -86,6 +88,7 @@ def raytrace(
         raise DiffradError(f"mirror_world {mirror_world!r}: must be True or False")
     check_max_bounces(max_bounces)
     tracer = Tracer(patches)
+    shapes = lobe_shapes(patches)
     mirror = mirror_world and bool(patches.specular or patches.glossy)
     n = patches.n
     per_chunk = max(1, CHUNK_RAYS // rays)
@@ -94,7 +97,7 @@ def raytrace(
     for first in progress(starts, desc="form factors", unit="chunk", disable=not show_progress):
         count = min(per_chunk, n - first)
         # Generation and tracing fuse into one kernel; only the hit ids reach the host.
-        ray = tracer.rays(first, count, rays, seed)
+        ray, normal = tracer.rays(first, count, rays, seed, normals=True)
         if mirror:
             # Each ray's random stream is its global index: independent of the chunking.
             stream = dr.arange(mi.UInt32, count * rays) + dr.opaque(
@@ -106,6 +109,15 @@ def raytrace(
         else:
             hit = np.array(tracer.first_hit(ray), dtype=np.int32).reshape(count, rays)
             weight = None
+        if shapes is not None:  # a split patch takes what its diffuse lobe lets in
+            patch = dr.opaque(mi.UInt32, first) + dr.arange(mi.UInt32, count * rays) // rays
+            g = np.array(shapes.of_patch(patch, dr.dot(ray.d, normal)), dtype=np.float64)
+            g = g.reshape(count, rays)
+            if weight is None:
+                weight = g
+            else:  # one record per coating reflection along the last axis
+                g = np.tile(g, (1, hit.shape[1] // rays))
+                weight = weight * (g if weight.ndim == 2 else g[..., None])
         r, c, k = _csr_rows(hit, weight)
         rows.append(r + first)
         cols.append(c)

@@ -37,6 +37,12 @@ even where the eye pass draws emitters' light at the pixel (``_pixel_direct``), 
 blurred reflection does not need drawn again. Gather rays that reach a split patch also
 continue off its coating once and take the full B there (the shadow rays only cover the
 direct path). With it the final gather serves scenes with rough plastic floors too.
+
+**Shading normals**: where a mesh has vertex normals, the lobes, the light drawn at the
+pixel, the gather's hemisphere and g(mu) use the interpolated normal, as Mitsuba's path
+tracer does (``_formfactors._tracing.ShadingNormals``); the patches stay flat. A split
+lobe is rho_d / pi g(mu_i) g(mu_o), so light arriving at a split patch's point (gather rays,
+drawn lights) is weighted by g of its direction too (``_light_shape``).
 """
 
 from __future__ import annotations
@@ -460,7 +466,8 @@ def _define_integrator() -> type:
                     rho_j = dr.gather(mi.Color3f, self.rho, j, near)
                     h_j = dr.gather(mi.Color3f, self.direct_light.h, j, near)
                     f = self.direct_light.irradiance(g.tri, g.uv, g.front, g.patch, rng, near,
-                                                     NEAR_CANDIDATES)  # fmt: skip
+                                                     NEAR_CANDIDATES,
+                                                     self._light_shape(g, near))  # fmt: skip
                     value += dr.select(near, rho_j * (f - h_j), 0.0)
                 seen = dr.select(
                     g.bounces > 0, dr.gather(mi.Color3f, self.emission, j, reached), 0.0
@@ -468,6 +475,8 @@ def _define_integrator() -> type:
                 if self.detail.enabled:  # B(y) - E_j of the texture at the point reached
                     ry, ey = self.detail.ratios(g.tri, g.uv.x, g.uv.y, g.patch, reached)
                     value, seen = ry * value, ey * seen
+                if self.coated:  # a split patch's lobe leaves towards the point with g(mu)
+                    value *= self._g(g.tri, g.uv, d, reached)
                 acc += w * (value + seen)
                 if self.coated:  # off a split patch's coating: the full B where it lands
                     ray2, w2, on, rng = coating_rays(self.trace, g, reached)

@@ -22,11 +22,13 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .._formfactors._lobes import TABLE, TABLE_SAMPLES, diffuse_shape
+
+__all__ = ["TABLE", "TABLE_SAMPLES", "diffuse_shape", "directional_radiance", "non_diffuse"]
+
 _DEFINED: set[str] = set()
 PLUGIN = "diffrad_non_diffuse"
 TEXTURE = "diffrad_directional"
-TABLE = 32  # cos(theta_o) strata of the directional albedo table
-TABLE_SAMPLES = 4096  # BSDF samples per stratum: standard error <= 0.5 / 64 of a(mu)
 
 
 def _masked(ctx):
@@ -108,31 +110,6 @@ def non_diffuse(bsdf):
     """``bsdf`` without its diffuse lobes (module docstring), for the current variant."""
     _ensure_defined()
     return mi.load_dict({"type": PLUGIN, "nested": bsdf})
-
-
-def diffuse_shape(bsdf, *, seed: int = 0) -> np.ndarray:
-    """(TABLE,) g at mu = (k + 0.5) / TABLE: the diffuse lobe's directional albedo over its
-    cosine-weighted mean (module docstring); Mitsuba's ``bsdf.sample`` with only the diffuse
-    lobes enabled, at a surface point of texture coordinate (0.5, 0.5), one front side."""
-    mu = (np.arange(TABLE) + 0.5) / TABLE
-    n = TABLE * TABLE_SAMPLES
-    lane = dr.arange(mi.UInt32, n)
-    m = mi.Float(np.repeat(mu, TABLE_SAMPLES).astype(np.float32))
-    si = dr.zeros(mi.SurfaceInteraction3f, n)
-    si.n = mi.Normal3f(0.0, 0.0, 1.0)
-    si.sh_frame = mi.Frame3f(si.n)
-    si.uv = mi.Point2f(0.5, 0.5)
-    si.wi = mi.Vector3f(dr.sqrt(dr.maximum(1.0 - m * m, 0.0)), 0.0, m)
-    rng = mi.PCG32()
-    rng.seed(mi.sample_tea_64(mi.UInt32(seed), lane), mi.UInt64(lane))
-    ctx = mi.BSDFContext(mi.TransportMode.Radiance, int(mi.BSDFFlags.Diffuse))
-    bs, w = bsdf.sample(ctx, si, rng.next_float32(), mi.Point2f(rng.next_float32(),
-                                                                rng.next_float32()))  # fmt: skip
-    ok = (bs.pdf > 0) & (mi.Frame3f.cos_theta(bs.wo) > 0)
-    w = dr.select(ok & dr.all(dr.isfinite(w)), dr.mean(w), 0.0)  # channel mean
-    a = np.array(w, dtype=np.float64).reshape(TABLE, TABLE_SAMPLES).mean(axis=1)
-    mean = float(np.sum(a * 2.0 * mu) / TABLE)  # 2 int a mu dmu, midpoint rule
-    return a / mean if mean > 0 else np.ones(TABLE)
 
 
 def directional_radiance(texture, table: np.ndarray):

@@ -57,10 +57,18 @@ class LobeShapes:
         slot[[k for k, _ in patches.glossy]] = np.arange(len(patches.glossy))
         self.table = mi.Float(np.concatenate(tables).astype(np.float32))
         self.patch_slot = mi.Int32(slot[patches.shape].astype(np.int32))
+        self.tri_slot = mi.Int32(slot[patches.tri_shape].astype(np.int32))
 
     def of_patch(self, patch, mu, active=True):
         """g(mu) of patches ``patch`` (UInt32) for light at cosine ``mu``."""
-        slot = dr.gather(mi.Int32, self.patch_slot, patch, active)
+        return self.at(dr.gather(mi.Int32, self.patch_slot, patch, active), mu, active)
+
+    def of_triangle(self, tri, mu, active=True):
+        """g(mu) where a ray at cosine ``mu`` meets triangle ``tri`` (UInt32)."""
+        return self.at(dr.gather(mi.Int32, self.tri_slot, tri, active), mu, active)
+
+    def at(self, slot, mu, active=True):
+        """g(mu) of glossy slot ``slot`` (Int32, -1: not split, 1)."""
         on = active & (slot >= 0)
         x = dr.clip(mu, 0.0, 1.0) * TABLE - 0.5
         i = mi.UInt32(dr.clip(dr.floor(x), 0, TABLE - 2))

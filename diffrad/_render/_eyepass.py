@@ -54,6 +54,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._core._errors import DiffradError
+from .._formfactors._lobes import LobeShapes
 from .._formfactors._specular import (
     COATING_BOUNCES,
     DEFAULT_MAX_BOUNCES,
@@ -68,7 +69,7 @@ from .._formfactors._tracing import (
     specular_shapes,
 )
 from .._patches._mesh import Patches
-from ._gloss import TABLE, diffuse_shape, directional_radiance, non_diffuse
+from ._gloss import diffuse_shape, directional_radiance, non_diffuse
 from ._pixel_direct import PixelDirect, shown_radiosity
 from ._shading import PatchShading, SurfacePoints, environment_radiance, vertex_radiosity
 from ._texture import TextureDetail, detail_radiance
@@ -322,37 +323,21 @@ def _define_integrator() -> type:
                                                detail=self.shading.detail)  # fmt: skip
             self.coated = trace.glossy
             if self.coated:
-                self._setup_coatings(patches)
+                self.lobes = LobeShapes(patches)  # g(mu) of each split shape's diffuse lobe
             if final_gather:
                 self._setup_gather(patches, radiosity)
-
-        def _setup_coatings(self, patches):
-            """The angular shape g(mu) of each split shape's diffuse lobe (flat where it
-            emits: an area light emits uniformly), TABLE values per glossy slot."""
-            area = np.bincount(patches.shape, patches.emission.sum(axis=1), len(patches.shape_ids))
-            tables = [np.ones(TABLE) if area[k] > 0 else diffuse_shape(b)
-                      for k, b in patches.glossy]  # fmt: skip
-            self.g_table = mi.Float(np.concatenate(tables).astype(np.float32))
 
         def _g(self, tri, uv, d, active):
             """g(mu) where a ray of direction ``d`` reaches triangle ``tri`` at barycentrics
             ``uv``, mu against the shading normal: 1 off split shapes (interpolated in mu as
             ``_gloss``'s radiance texture does)."""
-            slot = dr.gather(mi.Int32, self.trace.tri_glossy, tri, active)
-            on = active & (slot >= 0)
+            on = active & (dr.gather(mi.Int32, self.lobes.tri_slot, tri, active) >= 0)
             e1 = dr.gather(mi.Vector3f, self.trace.tri_e1, tri, on)
             e2 = dr.gather(mi.Vector3f, self.trace.tri_e2, tri, on)
             n = dr.normalize(dr.cross(e1, e2))
             if self.trace.shading is not None:
                 n = self.trace.shading.at(tri, uv, n, on)
-            mu = dr.clip(dr.abs(dr.dot(n, d)), 0.0, 1.0)
-            x = mu * TABLE - 0.5
-            i = mi.UInt32(dr.clip(dr.floor(x), 0, TABLE - 2))
-            t = dr.clip(x - mi.Float(i), 0.0, 1.0)
-            base = mi.UInt32(dr.maximum(slot, 0)) * TABLE + i
-            g0 = dr.gather(mi.Float, self.g_table, base, on)
-            g1 = dr.gather(mi.Float, self.g_table, base + 1, on)
-            return dr.select(on, g0 + t * (g1 - g0), 1.0)
+            return self.lobes.of_triangle(tri, dr.abs(dr.dot(n, d)), on)
 
         def _seen(self, hit, active, drng):
             """The patch view where ``hit`` reaches a patch: B / pi (flat or Gouraud), with

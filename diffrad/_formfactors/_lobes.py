@@ -47,12 +47,17 @@ def diffuse_shape(bsdf, *, seed: int = 0) -> np.ndarray:
 
 
 class LobeShapes:
-    """g(mu) per patch of a split shape (1 elsewhere, and on split shapes that emit: an area
-    light emits uniformly), interpolated in mu over the ``TABLE`` strata."""
+    """g(mu) per patch of a split shape (1 elsewhere), interpolated in mu over the ``TABLE``
+    strata. ``flat_emitters``: 1 on split shapes that emit too, for what a patch sends out
+    (an area light emits uniformly, and its E dominates); what a patch takes in (form-factor
+    and light rays) has the lobe's shape whatever it emits, so the form factors do not
+    depend on the emission (which a fit changes and the cache key does not hold)."""
 
-    def __init__(self, patches: Patches):
-        area = np.bincount(patches.shape, patches.emission.sum(axis=1), len(patches.shape_ids))
-        tables = [np.ones(TABLE) if area[k] > 0 else diffuse_shape(b) for k, b in patches.glossy]
+    def __init__(self, patches: Patches, *, flat_emitters: bool = False):
+        emitted = np.bincount(patches.shape, patches.emission.sum(axis=1),
+                              len(patches.shape_ids))  # fmt: skip
+        tables = [np.ones(TABLE) if flat_emitters and emitted[k] > 0 else diffuse_shape(b)
+                  for k, b in patches.glossy]  # fmt: skip
         slot = np.full(len(patches.shape_ids), -1)
         slot[[k for k, _ in patches.glossy]] = np.arange(len(patches.glossy))
         self.table = mi.Float(np.concatenate(tables).astype(np.float32))

@@ -323,7 +323,9 @@ def _define_integrator() -> type:
                                                detail=self.shading.detail)  # fmt: skip
             self.coated = trace.glossy
             if self.coated:
-                self.lobes = LobeShapes(patches)  # g(mu) of each split shape's diffuse lobe
+                # g(mu) of each split shape's diffuse lobe, flat where it emits (as the
+                # derived scene's radiance texture is).
+                self.lobes = LobeShapes(patches, flat_emitters=True)
             if final_gather:
                 self._setup_gather(patches, radiosity)
 
@@ -461,7 +463,7 @@ def _define_integrator() -> type:
                     ry, ey = self.detail.ratios(g.tri, g.uv.x, g.uv.y, g.patch, reached)
                     value, seen = ry * value, ey * seen
                 if self.coated:  # a split patch's lobe leaves towards the point with g(mu)
-                    value *= self._g(g.tri, g.uv, d, reached)
+                    value *= self._g(g.tri, g.uv, g.ray.d, reached)  # (after any mirror)
                 acc += w * (value + seen)
                 if self.coated:  # off a split patch's coating: the full B where it lands
                     ray2, w2, on, rng = coating_rays(self.trace, g, reached)

@@ -58,7 +58,7 @@ from .._formfactors._analytic import (
     shadow_rays_between,
 )
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, ray_rng, transport
-from .._formfactors._tracing import _frac, _radical_inverse, spawn_side
+from .._formfactors._tracing import _frac, _radical_inverse
 from .._patches._mesh import Patches
 from ._camera import CameraWeights, _reduce_sorted_runs, footprint_origins, replay, split_tint
 from ._passes import sensor_of
@@ -171,8 +171,9 @@ class _Gathers:
         front = dr.gather(mi.Bool, front_all, idx)
         m = len(keep)
         x, nrm = self.surface.point(tri, uv), self.surface.normal(tri, front)
+        # Flat: the closed-form light (``_direct_table``) clips at this plane, and its shadow
+        # rays leave along this normal (the eye pass shades with vertex normals instead).
         origin = self.surface.leave(x, nrm)
-        plane, nrm = nrm, self.surface.shading(tri, uv, nrm)  # gathers as the eye pass's
         N = self.rays
         # Every (sample, ray) is one lane: sample s's ray r is lane s * N + r.
         lane = dr.arange(mi.UInt32, m * N)
@@ -185,7 +186,7 @@ class _Gathers:
                        _frac(_radical_inverse(r) + r1))  # fmt: skip  # stratified per sample
         frame = mi.Frame3f(dr.gather(mi.Vector3f, nrm, s))
         d = frame.to_world(mi.warp.square_to_cosine_hemisphere(u))
-        o = spawn_side(dr.gather(mi.Point3f, origin, s), dr.gather(mi.Vector3f, plane, s), d)
+        o = dr.gather(mi.Point3f, origin, s)
         g = transport(trace, mi.Ray3f(o, d), rng, self.max_bounces)
         reached = g.patch >= 0
         w = g.weight * (1.0 / N)

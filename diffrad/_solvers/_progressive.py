@@ -204,7 +204,8 @@ def progressive(
     if patches.glossy:
         warnings.warn(
             "progressive refinement does not follow the coatings of split BSDFs (raytrace "
-            "form factors do): their glossy reflection is left out of the transport",
+            "form factors do): their glossy reflection is left out of the transport, and "
+            "their diffuse lobe takes light evenly from all directions (no g(mu))",
             stacklevel=2,
         )
     mode = "gather" if overshoot is True else overshoot

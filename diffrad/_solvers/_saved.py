@@ -14,7 +14,9 @@ from .._patches._mesh import Patches, glossy_of, texture_kinds, textures_of
 from .._scene._load import load_scene
 
 SOLUTION_FILE = "solution.npz"
-_FORMAT = 2  # 2: specular object ids
+# 2: specular object ids. (Optional fields added since load as None: a solution saved before
+# ``vertex_normals`` renders its meshes flat.)
+_FORMAT = 2
 # Mitsuba objects are not stored: specular objects (their BSDFs), non-area emitters and the
 # textured shapes' BSDFs and emitters are re-read from the scene file (``diffrad render``
 # loads it anyway).

@@ -20,7 +20,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._core._errors import DiffradError
-from ._tracing import OFFSET_ULPS
+from ._tracing import surface_offset
 
 DEFAULT_MAX_BOUNCES = 32  # specular bounces a ray may take before it is dropped
 # A BSDF weight whose channels differ by more than this (relative) is coloured: form factors
@@ -187,9 +187,8 @@ def coating_rays(scene, out, active):
     bs, w = bsdf.sample(ctx, si, u1, u2, active)
     wo = si.sh_frame.to_world(bs.wo)
     side = dr.select(dr.dot(wo, n) >= 0, 1.0, -1.0)
-    off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(p)), 1e-30) * 1.1920929e-07
     active &= (bs.pdf > 0) & (dr.max(w) > 0)
-    return mi.Ray3f(p + (side * off) * n, wo), dr.select(active, w, 0.0), active, rng
+    return mi.Ray3f(p + (side * surface_offset(p)) * n, wo), dr.select(active, w, 0.0), active, rng
 
 
 def transport(scene, ray, rng, max_bounces: int = DEFAULT_MAX_BOUNCES, active=True):

@@ -122,6 +122,22 @@ class PatchSides:
         return front, j
 
 
+def surface_offset(p):
+    """How far a ray leaves the surface point ``p``: OFFSET_ULPS float32 ulps of its largest
+    coordinate, as the form-factor rays leave their patches."""
+    return OFFSET_ULPS * dr.maximum(dr.max(dr.abs(p)), 1e-30) * 1.1920929e-07
+
+
+def blend_corners(faces, values, kind, tri, uv, active=True):
+    """The barycentric blend at ``uv`` (b1, b2) of triangles ``tri`` of the per-vertex
+    ``values`` (a Dr.Jit array of type ``kind``) through the flat index buffer ``faces``."""
+    out = kind(0.0)
+    for k, w in enumerate((1.0 - uv.x - uv.y, uv.x, uv.y)):
+        v = dr.gather(mi.UInt32, faces, tri * 3 + k, active)
+        out += w * dr.gather(kind, values, v, active)
+    return out
+
+
 class ShadingNormals:
     """The shading normal where a ray meets a patch triangle: the barycentric blend of its
     vertex normals (``Patches.vertex_normals``), as Mitsuba shades a mesh that has them.
@@ -137,10 +153,7 @@ class ShadingNormals:
     def at(self, tri, uv, n, active=True):
         """The unit shading normal at barycentrics ``uv`` (b1, b2) of triangles ``tri``, on
         the side of the geometric normal ``n`` (a back side's is flipped)."""
-        ns = mi.Vector3f(0.0)
-        for k, w in enumerate((1.0 - uv.x - uv.y, uv.x, uv.y)):
-            v = dr.gather(mi.UInt32, self.faces, tri * 3 + k, active)
-            ns += w * dr.gather(mi.Vector3f, self.normals, v, active)
+        ns = blend_corners(self.faces, self.normals, mi.Vector3f, tri, uv, active)
         length = dr.norm(ns)
         ns = dr.select(dr.dot(ns, n) < 0, -ns, ns) / dr.maximum(length, 1e-30)
         return dr.select(length > 1e-6, ns, n)
@@ -152,7 +165,7 @@ def spawn_side(origin, plane, d):
     points behind that plane leaves from just behind it instead, as Mitsuba's ``spawn_ray``
     does. Only a shading normal's hemisphere, tilted past the plane, has such rays: they go
     into the object (or through a sheet), where Mitsuba's path tracer takes them too."""
-    off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(origin)), 1e-30) * 1.1920929e-07
+    off = surface_offset(origin)
     return dr.select(dr.dot(d, plane) < 0, origin - (2.0 * off) * plane, origin)
 
 

@@ -9,7 +9,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .._formfactors._tracing import OFFSET_ULPS, shading_normals
+from .._formfactors._tracing import blend_corners, shading_normals, surface_offset
 from .._patches._mesh import Patches
 from ._texture import TextureDetail
 
@@ -65,12 +65,7 @@ class SurfacePoints:
         return self.shading_normals.at(tri, uv, n, active)
 
     def point(self, tri, uv, active=True):
-        b1, b2 = uv.x, uv.y
-        x = mi.Point3f(0.0)
-        for k, w in enumerate((1.0 - b1 - b2, b1, b2)):
-            v = dr.gather(mi.UInt32, self.faces, tri * 3 + k, active)
-            x += w * dr.gather(mi.Point3f, self.vertices, v, active)
-        return x
+        return blend_corners(self.faces, self.vertices, mi.Point3f, tri, uv, active)
 
     def normal(self, tri, front, active=True):
         n = dr.gather(mi.Vector3f, self.tri_normal, tri, active)
@@ -78,8 +73,7 @@ class SurfacePoints:
 
     @staticmethod
     def leave(x, n):
-        off = OFFSET_ULPS * dr.maximum(dr.max(dr.abs(x)), 1e-30) * 1.1920929e-07
-        return mi.Point3f(x + off * n)
+        return mi.Point3f(x + surface_offset(x) * n)
 
 
 class PatchShading:

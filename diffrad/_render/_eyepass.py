@@ -85,9 +85,9 @@ BACK_OFFSET_ULPS = 256.0
 # gather point sees: the living room's window rails, 8 mm above a sill whose sky-lit patch
 # filled half their hemisphere, showed 20-60% bright. There (1024 spp, 1-ray gather) 2
 # gives a relative MSE of 8.95e-3 for 9.74e-3 without, in 8% more render time; every
-# gather ray would add its noise far from the point for nothing (1.02e-2).
+# gather ray would add its noise far from the point for nothing (1.02e-2). (Its sky takes the
+# pixel's RIS candidates: 1 instead of 4 costs as much and gives 8.04e-3 for 7.90e-3.)
 NEAR_GATHER = 2.0
-NEAR_CANDIDATES = 4
 
 
 def _corner_normals(patches: Patches, faces: np.ndarray) -> np.ndarray | None:
@@ -333,13 +333,18 @@ def _define_integrator() -> type:
             """g(mu) where a ray of direction ``d`` reaches triangle ``tri`` at barycentrics
             ``uv``, mu against the shading normal: 1 off split shapes (interpolated in mu as
             ``_gloss``'s radiance texture does)."""
+            return self._lobe_at(tri, uv, active)(d)
+
+        def _lobe_at(self, tri, uv, active):
+            """d -> g(mu) at barycentrics ``uv`` of triangles ``tri``: the normal found once,
+            for every direction asked of it (``_g``, ``_light_shape``)."""
             on = active & (dr.gather(mi.Int32, self.lobes.tri_slot, tri, active) >= 0)
             e1 = dr.gather(mi.Vector3f, self.trace.tri_e1, tri, on)
             e2 = dr.gather(mi.Vector3f, self.trace.tri_e2, tri, on)
             n = dr.normalize(dr.cross(e1, e2))
             if self.trace.shading is not None:
                 n = self.trace.shading.at(tri, uv, n, on)
-            return self.lobes.of_triangle(tri, dr.abs(dr.dot(n, d)), on)
+            return lambda d: self.lobes.of_triangle(tri, dr.abs(dr.dot(n, d)), on)
 
         def _seen(self, hit, active, drng):
             """The patch view where ``hit`` reaches a patch: B / pi (flat or Gouraud), with
@@ -356,9 +361,7 @@ def _define_integrator() -> type:
             rho_d / pi g(mu_i) g(mu_o) (it is reciprocal and, for Mitsuba's plastics,
             separable), so light from grazing directions enters it less; the patches assume
             their light uniform (rho_d is the lobe's mean albedo). None off split shapes."""
-            if not self.coated:
-                return None
-            return lambda d: self._g(hit.tri, hit.uv, d, active)
+            return self._lobe_at(hit.tri, hit.uv, active) if self.coated else None
 
         def _coating(self, hit, active):
             """Radiance the coating of a split patch reached by ``hit`` reflects (per unit
@@ -453,7 +456,6 @@ def _define_integrator() -> type:
                     rho_j = dr.gather(mi.Color3f, self.rho, j, near)
                     h_j = dr.gather(mi.Color3f, self.direct_light.h, j, near)
                     f = self.direct_light.irradiance(g.tri, g.uv, g.front, g.patch, rng, near,
-                                                     NEAR_CANDIDATES,
                                                      self._light_shape(g, near))  # fmt: skip
                     value += dr.select(near, rho_j * (f - h_j), 0.0)
                 seen = dr.select(

@@ -110,7 +110,7 @@ class PixelDirect:
     def _setup_guide(self, guide: np.ndarray):
         self.g_vis = mi.Float(guide.astype(np.float32).ravel())
 
-    def _sky_light(self, x, n, plane, i, rng, active, candidates=CANDIDATES, shape=None):
+    def _sky_light(self, x, n, plane, i, rng, active, shape=None):
         """L cos V / pdf of the sky at ``x`` by resampled importance sampling (Talbot et al.
         2005): CANDIDATES directions from the environment's own importance sampling, one of
         them chosen by the target lum(L) cos (v_i[b] + VISIBILITY_FLOOR), patch ``i``'s guide
@@ -125,7 +125,7 @@ class PixelDirect:
         chosen_r = mi.Float(0.0)
         chosen_d = mi.Vector3f(0.0, 0.0, 1.0)
         base = i * BINS
-        for _ in range(candidates):
+        for _ in range(CANDIDATES):
             u = mi.Point2f(rng.next_float32(active), rng.next_float32(active))
             ds, weight = self.sky.sample_direction(it, u, active)
             w = dr.select(dr.dot(ds.d, n) > 0, weight * dr.dot(ds.d, n), 0.0)
@@ -138,15 +138,15 @@ class PixelDirect:
             chosen_d = dr.select(take, ds.d, chosen_d)
         ok = active & (chosen_r > 0)
         ok &= ~self.scene.ray_test(mi.Ray3f(spawn_side(x, plane, chosen_d), chosen_d), ok)
-        scale = total / (candidates * dr.maximum(chosen_r, 1e-30))
+        scale = total / (CANDIDATES * dr.maximum(chosen_r, 1e-30))
         if shape is not None:
             scale *= shape(chosen_d)
         return dr.select(ok, chosen_w * scale, 0.0)
 
-    def irradiance(self, tri, uv, front, patch, rng, active, candidates=CANDIDATES, shape=None):
-        """f(x) (Color3f): one sample of each drawn emitter at the hit, shadow-tested (the sky
-        by RIS over ``candidates``); ``shape``: a function of the light's direction that
-        weights each sample (a split BSDF's diffuse lobe: ``_eyepass``)."""
+    def irradiance(self, tri, uv, front, patch, rng, active, shape=None):
+        """f(x) (Color3f): one sample of each drawn emitter at the hit, shadow-tested;
+        ``shape``: a function of the light's direction that weights each sample (a split
+        BSDF's diffuse lobe: ``_eyepass``)."""
         u = [mi.Point2f(rng.next_float32(active), rng.next_float32(active)) for _ in self.lights]
         x, plane = self.points.at(tri, uv, front, active)
         n = self.points.shading(tri, uv, plane, active)
@@ -154,7 +154,7 @@ class PixelDirect:
                           shape=shape)  # fmt: skip
         if self.sky is not None:
             i = mi.UInt32(dr.maximum(patch, 0))
-            f.append(self._sky_light(x, n, plane, i, rng, active, candidates, shape))
+            f.append(self._sky_light(x, n, plane, i, rng, active, shape))
         return dr.select(active, sum(f[1:], f[0]), 0.0)
 
     def radiance(self, tri, uv, front, patch, rng, active, shape=None):

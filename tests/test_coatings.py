@@ -108,3 +108,44 @@ def test_eye_pass_shows_the_coating_as_the_path_tracer_does(tmp_path, eye_pass, 
     )  # fmt: skip
     assert truth[0] > 0.05
     assert abs(ours[0] - truth[0]) <= 5 * math.hypot(ours[1], truth[1]), (ours, truth)
+
+
+def test_grazing_light_enters_a_plastic_lobe_by_its_angular_shape(tmp_path):
+    """A rough plastic plate under a directional light 80 degrees off its normal: its diffuse
+    lobe lets in 1 - F of grazing light, so the patch's direct light weighs g(mu) of the
+    light's direction (``_formfactors._lobes``); taken as even it shows the plate 41% bright.
+    The image mean (patches shown, with g of the view) must agree with the path tracer's
+    within five standard errors of the two (four renders each) plus three standard errors of
+    the g table (TABLE_SAMPLES: at most 0.5 / 64 of a(mu))."""
+    from diffrad._formfactors._lobes import TABLE_SAMPLES
+
+    plate = (
+        '<shape type="rectangle" id="plate"><bsdf type="roughplastic"><float name="alpha" '
+        'value="0.1"/><rgb name="diffuse_reflectance" value="0.5"/></bsdf></shape>'
+        '<emitter type="directional"><vector name="direction" x="-0.985" y="0" z="-0.174"/>'
+        '<rgb name="irradiance" value="5"/></emitter>'
+    )
+    sensor = (
+        '<sensor type="perspective"><float name="fov" value="30"/><transform name="to_world">'
+        '<lookat origin="0, -1, 4" target="0, 0, 0" up="0, 0, 1"/></transform>'
+        '<film type="hdrfilm"><integer name="width" value="32"/><integer name="height" '
+        'value="32"/><rfilter type="box"/></film><sampler type="independent"><integer '
+        'name="sample_count" value="64"/></sampler></sensor>'
+    )
+    scene = diffrad.load_scene(_scene(tmp_path, "grazing.xml", plate + sensor))
+    patches = diffrad.compute_direct_light(
+        diffrad.make_patches(scene, max_edge=0.5), samples=16, show_progress=False
+    )
+    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
+    B = diffrad.solve(patches, ff).radiosity
+    ours = _mean_se(
+        [float(diffrad.render(patches, B, scene.mi_scene, spp=64, seed=k, direct="patch",
+                              show_progress=False).mean()) for k in range(4)]
+    )  # fmt: skip
+    truth = _mean_se(
+        [float(diffrad.render_reference(scene.mi_scene, spp=64, seed=100 + k,
+                                        show_progress=False).mean()) for k in range(4)]
+    )  # fmt: skip
+    table_se = 0.5 / math.sqrt(TABLE_SAMPLES) * truth[0]
+    bound = 5 * math.hypot(ours[1], truth[1]) + 3 * table_se
+    assert abs(ours[0] - truth[0]) <= bound, (ours, truth)

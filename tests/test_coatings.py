@@ -37,6 +37,25 @@ def _mean_se(values) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v)))
 
 
+def _solved_means(scene, **render_options):
+    """(ours, truth): the image means and their standard errors of diffrad's render (16 light
+    samples and rays, 64 spp) and of the path tracer, four independent renders each."""
+    patches = diffrad.compute_direct_light(
+        diffrad.make_patches(scene, max_edge=0.5), samples=16, show_progress=False
+    )
+    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
+    B = diffrad.solve(patches, ff).radiosity
+    ours = _mean_se(
+        [float(diffrad.render(patches, B, scene.mi_scene, spp=64, seed=k, show_progress=False,
+                              **render_options).mean()) for k in range(4)]
+    )  # fmt: skip
+    truth = _mean_se(
+        [float(diffrad.render_reference(scene.mi_scene, spp=64, seed=100 + k,
+                                        show_progress=False).mean()) for k in range(4)]
+    )  # fmt: skip
+    return ours, truth
+
+
 def test_sky_reflected_by_a_coating_reaches_the_patches(tmp_path):
     """A black plate 0.5 over the floor, facing it: its irradiance is the sky seen past the
     floor's edges (shadow rays) plus the sky the floor's coating reflects up, which no shadow
@@ -92,20 +111,7 @@ def test_eye_pass_shows_the_coating_as_the_path_tracer_does(tmp_path, eye_pass, 
     )
     path = _scene(tmp_path, "seen.xml", SKY + FLOOR + wall + sensor)
     scene = diffrad.load_scene(path)
-    patches = diffrad.compute_direct_light(
-        diffrad.make_patches(scene, max_edge=0.5), samples=16, show_progress=False
-    )
-    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
-    B = diffrad.solve(patches, ff).radiosity
-    ours = _mean_se(
-        [float(diffrad.render(patches, B, scene.mi_scene, spp=64, seed=k, eye_pass=eye_pass,
-                              direct=direct, final_gather=gather,
-                              show_progress=False).mean()) for k in range(4)]
-    )  # fmt: skip
-    truth = _mean_se(
-        [float(diffrad.render_reference(scene.mi_scene, spp=64, seed=100 + k,
-                                        show_progress=False).mean()) for k in range(4)]
-    )  # fmt: skip
+    ours, truth = _solved_means(scene, eye_pass=eye_pass, direct=direct, final_gather=gather)
     assert truth[0] > 0.05
     assert abs(ours[0] - truth[0]) <= 5 * math.hypot(ours[1], truth[1]), (ours, truth)
 
@@ -133,19 +139,7 @@ def test_grazing_light_enters_a_plastic_lobe_by_its_angular_shape(tmp_path):
         'name="sample_count" value="64"/></sampler></sensor>'
     )
     scene = diffrad.load_scene(_scene(tmp_path, "grazing.xml", plate + sensor))
-    patches = diffrad.compute_direct_light(
-        diffrad.make_patches(scene, max_edge=0.5), samples=16, show_progress=False
-    )
-    ff = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
-    B = diffrad.solve(patches, ff).radiosity
-    ours = _mean_se(
-        [float(diffrad.render(patches, B, scene.mi_scene, spp=64, seed=k, direct="patch",
-                              show_progress=False).mean()) for k in range(4)]
-    )  # fmt: skip
-    truth = _mean_se(
-        [float(diffrad.render_reference(scene.mi_scene, spp=64, seed=100 + k,
-                                        show_progress=False).mean()) for k in range(4)]
-    )  # fmt: skip
+    ours, truth = _solved_means(scene, direct="patch")
     table_se = 0.5 / math.sqrt(TABLE_SAMPLES) * truth[0]
     bound = 5 * math.hypot(ours[1], truth[1]) + 3 * table_se
     assert abs(ours[0] - truth[0]) <= bound, (ours, truth)

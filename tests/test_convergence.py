@@ -156,22 +156,36 @@ def _solve_ready(path: str, max_edge: float):
     return patches, diffrad.compute_form_factors(patches, rays=128, show_progress=False)
 
 
-def test_inside_of_a_closed_white_mesh_is_dark(tmp_path):
+@pytest.mark.parametrize("flip", [False, True])
+def test_inside_of_a_closed_white_mesh_is_dark(tmp_path, flip):
     # A two-sided cube of reflectance 1 (a sofa cushion) under a lamp: the inner faces see
     # only each other (a watertight mesh: every ray hits), no light gets in, B = 0 there.
+    # Wound outward it is a solid: its inner faces' rays are buried and drop out (empty rows
+    # of F, nothing to fix). Wound inward (flip_normals) it is none, and the inner faces, a
+    # closed group of reflectance 1, are found and given rho = 0.
+    flag = '<boolean name="flip_normals" value="true"/>' if flip else ""
     path = _xml(
         tmp_path,
-        '<shape type="cube" id="cushion"><transform name="to_world"><scale value="0.3"/>'
+        f'<shape type="cube" id="cushion">{flag}<transform name="to_world"><scale value="0.3"/>'
         f'</transform><bsdf type="twosided">{_WHITE}</bsdf></shape>'
         '<shape type="rectangle" id="floor"><transform name="to_world"><translate z="-0.5"/>'
         "</transform><bsdf type='diffuse'/></shape>" + _LAMP,
     )
     patches, ff = _solve_ready(path, 0.2)
-    inner = (patches.shape == 0) & (patches.patch_side < 0)
-    with pytest.warns(UserWarning, match=f"shape 'cushion': {inner.sum()} patches"):
-        fixed = check_convergent(patches, ff)
-    assert np.array_equal(fixed.reflectance == 0, np.broadcast_to(inner[:, None], (patches.n, 3))
-                          | (patches.reflectance == 0))  # fmt: skip
+    inner = (patches.shape == 0) & ((patches.patch_side > 0) if flip else (patches.patch_side < 0))
+    assert (patches.solid is None) == flip
+    if flip:
+        with pytest.warns(UserWarning, match=f"shape 'cushion': {inner.sum()} patches"):
+            fixed = check_convergent(patches, ff)
+        assert np.array_equal(fixed.reflectance == 0,
+                              np.broadcast_to(inner[:, None], (patches.n, 3))
+                              | (patches.reflectance == 0))  # fmt: skip
+    else:
+        assert np.all(ff.row_sums()[inner] == 0) and np.all(ff.row_sums()[~inner] > 0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # nothing to fix: no warning
+            fixed = check_convergent(patches, ff)
+        assert fixed is patches
     for method in ("direct", "jacobi"):
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", "max reflectance")  # slow Jacobi: expected

@@ -318,14 +318,20 @@ def test_cornell_box_reciprocity(cornell_path):
     F = ff.grouped(patches)
     g = len(patches.shape_ids)
     area = np.bincount(patches.shape, weights=patches.area, minlength=g)
+    # Rows are means over the kept rays (those not buried under the boxes): A' F_ab, with A'
+    # the exposed area, is sum_i A_i (hits of b) / rays, so each ray of a is still one
+    # Bernoulli trial of probability A' F_ab / A_a, as below.
+    exposed = np.bincount(patches.shape, weights=ff.exposed_area(patches), minlength=g)
+    assert exposed[patches.shape_ids.index("floor")] < area[patches.shape_ids.index("floor")]
     n_eff = np.array([_effective_rays(patches, s, CORNELL_RAYS) for s in range(g)])
-    # The box is open at the front: rays escape, so rows sum to at most 1.
-    assert np.all(ff.row_sums() <= 1.0)
+    # The box is open at the front: rays escape, so rows sum to at most 1, up to the rounding
+    # of (count / kept rays) and of the row's sum: 1 ulp per entry.
+    assert np.all(ff.row_sums() <= 1.0 + np.diff(ff.indptr) * 2.0**-52)
 
     checked, smallest_se = 0, math.inf
     for a in range(g):
         for b in range(a + 1, g):
-            ab, ba = area[a] * F[a, b], area[b] * F[b, a]
+            ab, ba = exposed[a] * F[a, b], exposed[b] * F[b, a]
             # Under reciprocity both estimate the same exchange area; pool them to estimate
             # the true F_ab and F_ba for the standard errors of the two independent estimates.
             pooled = 0.5 * (ab + ba)

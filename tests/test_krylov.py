@@ -311,13 +311,25 @@ def test_frames_callback_sees_krylov_iterates(cornell):
 
 def test_stagnation_instead_of_an_unreachable_tol(cornell):
     # 1e-300 is below float64 rounding of the residual (~1e-17 here): the refinement checks
-    # stop improving and the solve ends long before its limit of ~2,900 iterations.
+    # stop improving and the solve ends long before its limit of ~2,900 iterations. Unless
+    # the float64 residual comes out exactly 0 (an exact float64 solution, which some F of
+    # these rays reach, seed 0's among them): that one has converged at any tol.
     patches, ff = cornell
-    q = contraction(patches, ff)
-    sol = diffrad.solve(patches, ff, tol=1e-300)
-    assert sol.status == "stagnated" and not sol.converged
-    assert sol.iterations < iteration_limit("bicgstab", q, 1e-300) / 2
-    assert sol.residual < 1e-14  # float64 level, from float32 iterations
+    stagnated = 0
+    for seed in (0, 1):
+        if seed != ff.seed:
+            ff = diffrad.compute_form_factors(patches, rays=ff.rays, seed=seed,
+                                              show_progress=False)  # fmt: skip
+        q = contraction(patches, ff)
+        sol = diffrad.solve(patches, ff, tol=1e-300)
+        if sol.residual == 0.0:
+            assert sol.status == "converged"
+        else:
+            assert sol.status == "stagnated" and not sol.converged
+            stagnated += 1
+        assert sol.iterations < iteration_limit("bicgstab", q, 1e-300) / 2
+        assert sol.residual < 1e-14  # float64 level, from float32 iterations
+    assert stagnated  # the stagnation path was taken
 
 
 # ---------------------------------------------------------------------------------------------

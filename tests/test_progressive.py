@@ -2,7 +2,9 @@
 decrease of Southwell's residual, power conservation, the ambient term, frames, bad options.
 
 Systems and error bounds (max norms over patches, per colour channel c; F >= 0 with rows
-summing to <= 1 because a ray has at most one first hit; A = diag(area)):
+summing to <= 1 because a ray has at most one first hit; A = diag(area), the areas outside
+solids, ``FormFactors.exposed_area``: the Cornell box's floor under its two boxes is not
+shot from or to):
 
 * ``columns="transpose"`` Southwell solves B = E + diag(rho) F B, the stored system. For any
   B with residual r = E + diag(rho) F B - B: ||B - B*||_inf <= ||r||_inf / (1 - rho_max).
@@ -80,13 +82,16 @@ def cornell(cornell_path):
     assert np.all(ff.row_sums() <= 1.0) and patches.reflectance.max() < 1.0
     fr = reciprocal_form_factors(patches, ff)
     F, Fp = ff.to_dense(), fr.to_dense()
-    np.testing.assert_allclose(Fp, (patches.area[None, :] * F.T) / patches.area[:, None])
+    area = ff.exposed_area(patches)
+    assert area.sum() < patches.area.sum()  # the boxes stand on part of the floor
+    np.testing.assert_allclose(Fp, (area[None, :] * F.T) / np.maximum(area, 1e-300)[:, None])
     direct = diffrad.solve(patches, ff, method="direct").radiosity
     direct_p = diffrad.solve(patches, fr, method="direct").radiosity
     norms = 1.0 / (1.0 - patches.reflectance.max(axis=0))  # rows of F sum to <= 1
     norms_p = _inverse_norms(patches, Fp)
     return {
         "patches": patches,
+        "area": area,
         "ff": ff,
         "F": F,
         "F_p": Fp,
@@ -186,12 +191,19 @@ def test_shooter_rays_are_the_stored_rays(cornell):
     with the same rays and seed: their hits reproduce the stored rows exactly."""
     patches, F = cornell["patches"], cornell["F"]
     tracer = Tracer(patches)
-    ids = np.array([patches.n - 1, 7, 0, 123, 7])
+    exposure = cornell["ff"].exposure
+    partly = np.flatnonzero((exposure > 0) & (exposure < 1))[0]  # a floor patch under a box
+    ids = np.array([patches.n - 1, 7, 0, 123, 7, partly])
     rays = cornell["ff"].rays
-    hit = np.array(tracer.first_hit(shooter_rays(tracer, ids, rays, 0))).reshape(len(ids), rays)
-    for row, i in zip(hit, ids, strict=True):
-        counts = np.bincount(row[row >= 0], minlength=patches.n) / rays
-        np.testing.assert_array_equal(counts, F[i])  # both are (integer count) / rays
+    hit, _, _, buried = tracer.first_hit(shooter_rays(tracer, ids, rays, 0), details=True)
+    hit = np.array(hit).reshape(len(ids), rays)
+    buried = np.array(buried).reshape(len(ids), rays)
+    assert 0 < buried[-1].sum() < rays
+    for row, out, i in zip(hit, buried, ids, strict=True):
+        kept = row[~out]
+        counts = np.bincount(kept[kept >= 0], minlength=patches.n) / max(len(kept), 1)
+        # Both are (integer count) / (rays not buried), the same float64 division.
+        np.testing.assert_array_equal(counts, F[i])
     other = np.array(tracer.first_hit(shooter_rays(tracer, ids[:1], rays, 1)))
     assert np.any(other != hit[0])  # the seed changes the rays
 
@@ -207,7 +219,7 @@ def test_progressive_agrees_with_direct(cornell, overshoot, batch):
         patches, tol=TOL, rays=ff.rays, seed=ff.seed, batch=batch, overshoot=overshoot
     )
     assert sol.status == "converged" and sol.method == "progressive"
-    B, dB, A = sol.radiosity, sol.unshot_radiosity, patches.area[:, None]
+    B, dB, A = sol.radiosity, sol.unshot_radiosity, cornell["area"][:, None]
     # The stopping quantity, from the returned unshot radiosity.
     unshot = (A * np.abs(dB)).sum() / (A * patches.emission).sum()
     assert unshot == pytest.approx(sol.unshot, rel=1e-12) and unshot < TOL
@@ -223,7 +235,7 @@ def test_progressive_agrees_with_direct(cornell, overshoot, batch):
     # the direct solution's own error (in power: sum A times its max-norm error).
     rho_max = patches.reflectance.max(axis=0)
     bound = rho_max / (1 - rho_max) * (A * np.abs(dB)).sum(axis=0)
-    bound += patches.area.sum() * cornell["err_p"] + slack * patches.area.sum()
+    bound += A.sum() * cornell["err_p"] + slack * A.sum()
     err = (A * np.abs(B - cornell["direct_p"])).sum(axis=0)
     assert np.all(err <= bound), (err, bound)
 
@@ -272,7 +284,7 @@ def test_first_shot_matches_stored_form_factors(cornell):
     patches, ff, F = cornell["patches"], cornell["ff"], cornell["F"]
     emitters = np.flatnonzero(patches.emission.max(axis=1) > 0)
     sol = progressive(patches, max_shots=len(emitters), batch=len(emitters), rays=ff.rays)
-    P = patches.area[emitters, None] * patches.emission[emitters]  # (m, 3)
+    P = cornell["area"][emitters, None] * patches.emission[emitters]  # (m, 3)
     expect = F[emitters].T @ P  # (n, 3) incident power
     scale = P.sum(axis=0)
     np.testing.assert_allclose(sol.incident_power, expect, rtol=0, atol=1e-12 * scale.max())
@@ -287,7 +299,7 @@ def test_power_balance_over_a_run(cornell, overshoot):
     rounding of sums over ~n rays * batches terms); with overshooting dB is signed."""
     patches = cornell["patches"]
     sol = progressive(patches, tol=1e-3, overshoot=overshoot)
-    A = patches.area[:, None]
+    A = cornell["area"][:, None]
     absorbed = ((1 - patches.reflectance) * sol.incident_power).sum(axis=0)
     unshot = (A * sol.unshot_radiosity).sum(axis=0)
     total = sol.emitted_power
@@ -363,7 +375,7 @@ def test_open_ambient_uses_measured_escape(cornell):
     (1 - e) sum dB A / sum A / (1 - (1 - e) rho_avg), Cohen's before any shot (e = 0), and
     never larger than Cohen's on the same state."""
     patches, F = cornell["patches"], cornell["F"]
-    A = patches.area
+    A = cornell["area"]
     emitters = np.flatnonzero(patches.emission.max(axis=1) > 0)
     rho_avg = (A[:, None] * patches.reflectance).sum(axis=0) / A.sum()
     before = progressive(patches, max_shots=0, ambient="open")
@@ -479,8 +491,8 @@ def test_finer_cornell_box_agrees(cornell_path):
     r = np.abs(patches.emission + patches.reflectance * (Fp @ sw.radiosity) - sw.radiosity)
     assert np.all(np.abs(sw.radiosity - B_star).max(axis=0) <= norms * r.max(axis=0) + err_star)
     pr = progressive(patches, tol=TOL, rays=1024, seed=0, overshoot=True)
-    A = patches.area[:, None]
+    A = ff.exposed_area(patches)[:, None]
     rho_max = patches.reflectance.max(axis=0)
     bound = rho_max / (1 - rho_max) * (A * np.abs(pr.unshot_radiosity)).sum(axis=0)
-    bound += patches.area.sum() * err_star * 2
+    bound += A.sum() * err_star * 2
     assert np.all((A * np.abs(pr.radiosity - B_star)).sum(axis=0) <= bound)

@@ -150,8 +150,17 @@ def area_light_irradiance(
         h += dr.gather(mi.Color3f, q_radiance, light) * dr.select(
             lit & (c_x > 0), c_x / (p_hit + c_x * (1.0 / math.pi)), 0.0
         )
+        # A point whose cosine ray first meets a solid's inside is buried (``_patches._solids``):
+        # the means are over the others, the patch's exposed area.
+        kept = np.full((count, 1), samples)
+        buried = tracer.buried(prim, front, on_mesh)
+        if buried is not None:
+            h, seen = dr.select(buried, 0.0, h), seen & ~buried
+            blocked &= ~buried
+            lost = np.array(buried, dtype=np.int64).reshape(count, samples).sum(axis=1)
+            kept = np.maximum(samples - lost, 1)[:, None]
         values = np.array(h, dtype=np.float64).reshape(3, count, samples)
-        H[first : first + count] = values.mean(axis=2).T
+        H[first : first + count] = values.sum(axis=2).T / kept
         got = np.array(seen, dtype=bool).reshape(count, samples).any(axis=1)
         miss = np.array(facing & blocked, dtype=bool).reshape(count, samples).any(axis=1)
         partial[first : first + count] = got & miss

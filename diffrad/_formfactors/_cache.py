@@ -17,8 +17,9 @@ from ._specular import COATING_BOUNCES
 
 # Part of every key: 2 since specular objects joined the geometry, 3 since coloured F and
 # split BSDFs' coatings, 4 since coatings shade with vertex normals and split patches'
-# rays weigh their lobe's g(mu).
-_FORMAT = 4
+# rays weigh their lobe's g(mu), 5 since buried rays drop out (solids) and rays that reach
+# a split patch weigh its g(mu_o).
+_FORMAT = 5
 
 
 def default_cache_dir() -> str:
@@ -46,6 +47,8 @@ def geometry_key(patches: Patches, method: str, options: dict) -> str:
         h.update(f"glossy {index} {bsdf} {COATING_BOUNCES}".encode())
     if patches.glossy and patches.vertex_normals is not None:  # the coatings' shading
         h.update(np.ascontiguousarray(patches.vertex_normals).tobytes())
+    if patches.solid is not None:  # which shapes bury points (it depends on the lights)
+        h.update(np.ascontiguousarray(patches.solid).tobytes())
     h.update(json.dumps({"method": method, **options, "format": _FORMAT}, sort_keys=True).encode())
     return h.hexdigest()[:32]
 
@@ -76,6 +79,7 @@ def load_cached(cache_dir: str, key: str) -> FormFactors | None:
                 values=data["values"],
                 method=str(data["method"]),
                 options=json.loads(str(data["options"])),
+                exposure=data["exposure"] if "exposure" in data else None,
             )
     except (KeyError, ValueError, OSError):
         return None  # a damaged cache entry is recomputed, not trusted
@@ -95,6 +99,8 @@ def store_cached(cache_dir: str, key: str, ff: FormFactors | LinkedFormFactors) 
         }
     else:
         arrays = {"indptr": ff.indptr, "indices": ff.indices}
+        if ff.exposure is not None:
+            arrays["exposure"] = ff.exposure
     np.savez(
         tmp,
         n=np.array(ff.n),

@@ -20,7 +20,8 @@ from ._matrix import FormFactors
 from ._raytrace import raytrace
 from ._single_plane import single_plane
 
-# Every method: fn(patches, *, show_progress, **options) -> (rows, cols, values of F_ij).
+# Every method: fn(patches, *, show_progress, **options) -> (rows, cols, values of F_ij),
+# raytrace's with a fourth: the share of each patch's rays kept (buried ones dropped), or None.
 FORM_FACTOR_METHODS = {
     "raytrace": raytrace,  # Monte-Carlo, cosine-weighted rays (Nusselt's analogue)
     "analytic": analytic,  # Stokes/Lambert contour integral + shadow-ray visibility
@@ -68,5 +69,6 @@ def compute_form_factors(
     result = FORM_FACTOR_METHODS[method](patches, show_progress=show_progress, **options)
     if isinstance(result, LinkedFormFactors):
         return result
-    rows, cols, values = result
-    return FormFactors.from_entries(patches.n, rows, cols, values, method=method, options=options)
+    rows, cols, values, *exposure = result  # raytrace adds each row's exposure (solids)
+    return FormFactors.from_entries(patches.n, rows, cols, values, method=method, options=options,
+                                    exposure=exposure[0] if exposure else None)  # fmt: skip

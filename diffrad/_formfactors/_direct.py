@@ -21,6 +21,9 @@ or coating reflection adds pi L_env(w) times its throughput / samples (cosine sa
 pdf = cos / pi). Paths with neither are the shadow rays' and the others these rays', so each
 is counted once and H is unbiased. (The coating's reflection of the sky onto the patches was
 missing before: on the living room it is 5-20% of the light on its walls.)
+
+Points buried inside a solid (``_patches._solids``: the cosine ray of the point first meets
+the solid's inside) are left out, and H is the mean over the rest, the patch's exposed area.
 """
 
 from __future__ import annotations
@@ -90,14 +93,14 @@ def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True, *,
 
 
 def _direct(tracer: Tracer, lights, ray, n, patch, k, samples, seed_v, seen=None,
-            shapes=None) -> list:  # fmt: skip
-    """L cos / pdf of each emitter at the ray origins (normals ``n``), shadow-tested (a
-    Color3f per emitter; ``seen``: as ``emitter_light``), times g(mu) of a split patch's
-    diffuse lobe (``shapes``: ``_lobes.LobeShapes``)."""
+            shapes=None, active=True) -> list:  # fmt: skip
+    """L cos / pdf of each emitter at the ray origins (normals ``n``) where ``active``,
+    shadow-tested (a Color3f per emitter; ``seen``: as ``emitter_light``), times g(mu) of a
+    split patch's diffuse lobe (``shapes``: ``_lobes.LobeShapes``)."""
     u = [_emitter_samples(patch, k, samples, seed_v, 0x9E37 * (index + 1))
          for index in range(len(lights))]  # fmt: skip
     shape = None if shapes is None else (lambda d: shapes.of_patch(patch, dr.dot(d, n)))
-    return emitter_light(tracer.scene, lights, ray.o, n, u, tracer.origin, seen=seen,
+    return emitter_light(tracer.scene, lights, ray.o, n, u, tracer.origin, active, seen=seen,
                          shape=shape)  # fmt: skip
 
 
@@ -176,13 +179,20 @@ def _traced(
         idx = dr.arange(mi.UInt32, count * samples)
         patch = dr.opaque(mi.UInt32, first) + idx // samples
         k = idx % samples
+        # A buried point (inside a solid: ``_patches._solids``) is no point of the patch: the
+        # means are over the others, the patch's exposed area.
+        buried = None if tracer.tri_solid is None else tracer.first_hit(ray, details=True)[3]
+        kept = np.full((count, 1), samples)
+        if buried is not None:
+            lost = np.array(buried, dtype=np.int64).reshape(count, samples).sum(axis=1)
+            kept = np.maximum(samples - lost, 1)[:, None]
         seen = []
         hs = _direct(tracer, patches.lights, ray, normal, patch, k, samples, seed_v, seen,
-                     shapes)  # fmt: skip
+                     shapes, True if buried is None else ~buried)  # fmt: skip
         dr.eval(*hs, *(x for pair in seen for x in pair))  # one kernel: the guide reads them too
         for index, h in enumerate(hs):
             values = np.array(h, dtype=np.float64).reshape(3, count, samples)
-            shadow[index, first : first + count] = values.mean(axis=2).T
+            shadow[index, first : first + count] = values.sum(axis=2).T / kept
             if guide is not None and index == sky[0]:
                 d, unblocked = seen[index]
                 guide[first : first + count] = visibility(h, unblocked, d, count, samples)
@@ -191,8 +201,10 @@ def _traced(
             h = _through_specular(tracer, environments, ray, stream, seed, max_bounces)
             if shapes is not None:  # the cosine rays' directions, as ``_direct``'s
                 h = h * shapes.of_patch(patch, dr.dot(ray.d, normal))
+            if buried is not None:
+                h = dr.select(buried, 0.0, h)
             values = np.array(h, dtype=np.float64).reshape(3, count, samples)
-            out[first : first + count] = values.mean(axis=2).T
+            out[first : first + count] = values.sum(axis=2).T / kept
     return out + shadow.sum(axis=0), shadow, guide
 
 

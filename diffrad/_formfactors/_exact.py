@@ -71,4 +71,5 @@ def exact_columns(
         np.concatenate([ff.values[keep], v]),
         method=ff.method,
         options=options,
+        exposure=ff.exposure,
     )

@@ -6,7 +6,9 @@ g(mu) = a(mu) / (2 int_0^1 a(mu) mu dmu) its directional albedo over its cosine-
 mean. Patches take the lobe's mean albedo rho_d, as if their light came evenly from all
 directions; where light is traced to a split patch (form-factor rays, its direct light)
 each sample is weighted by g of its direction (``LobeShapes``), so a box lit at grazing
-angles from a ceiling lamp takes what the lobe lets in.
+angles from a ceiling lamp takes what the lobe lets in. Its exitance is then B, and its
+radiance B g(mu_o) / pi: a form-factor ray that reaches a split patch weighs g of the
+angle it sees it at (``LobeShapes.seen``), as the eye pass's rays do.
 """
 
 from __future__ import annotations
@@ -71,6 +73,19 @@ class LobeShapes:
     def of_triangle(self, tri, mu, active=True):
         """g(mu) where a ray at cosine ``mu`` meets triangle ``tri`` (UInt32)."""
         return self.at(dr.gather(mi.Int32, self.tri_slot, tri, active), mu, active)
+
+    def seen(self, trace, tri, uv, active=True):
+        """d -> g(mu) where rays meet triangles ``tri`` of ``trace`` (a ``TraceScene`` of
+        split BSDFs) at barycentrics ``uv``, mu against the shading normal there: the lobe's
+        shape on the way out, towards a ray that sees the point. The normal is found once for
+        every direction asked of it."""
+        on = active & (dr.gather(mi.Int32, self.tri_slot, tri, active) >= 0)
+        e1 = dr.gather(mi.Vector3f, trace.tri_e1, tri, on)
+        e2 = dr.gather(mi.Vector3f, trace.tri_e2, tri, on)
+        n = dr.normalize(dr.cross(e1, e2))
+        if trace.shading is not None:
+            n = trace.shading.at(tri, uv, n, on)
+        return lambda d: self.of_triangle(tri, dr.abs(dr.dot(n, d)), on)
 
     def at(self, slot, mu, active=True):
         """g(mu) of glossy slot ``slot`` (Int32, -1: not split, 1)."""

@@ -22,6 +22,15 @@ class FormFactors:
     values: np.ndarray  # (nnz,) or (nnz, 3) float64 F_ij
     method: str = "raytrace"
     options: dict = field(default_factory=dict)  # the method's settings (rays, seed, ...)
+    # (n,) the share of each patch's area that lies outside solids (``_patches._solids``),
+    # as the share of its rays that were kept; None: all of it. Row i is patch i's exposed
+    # area's, so reciprocity reads A'_i F_ij = A'_j F_ji with A' = A * exposure.
+    exposure: np.ndarray | None = None
+
+    def exposed_area(self, patches: Patches) -> np.ndarray:
+        """(n,) each patch's area outside solids: what its row of F is the mean over."""
+        area = np.asarray(patches.area, dtype=np.float64)
+        return area if self.exposure is None else area * self.exposure
 
     @property
     def rays(self) -> int | None:
@@ -73,18 +82,20 @@ class FormFactors:
 
     def grouped(self, patches: Patches) -> np.ndarray:
         """Shape-level F_GH = (1/A_G) sum_{i in G} A_i sum_{j in H} F_ij (the channel mean of
-        a coloured F)."""
+        a coloured F; A the exposed areas)."""
         shape = patches.shape
         g = len(patches.shape_ids)
         values = self.values if self.channels == 1 else self.values.mean(axis=1)
-        weight = patches.area[self.rows] * values
+        exposed = self.exposed_area(patches)
+        weight = exposed[self.rows] * values
         key = shape[self.rows] * g + shape[self.indices]
         total = np.bincount(key, weights=weight, minlength=g * g).reshape(g, g)
-        area = np.bincount(shape, weights=patches.area, minlength=g)
+        area = np.bincount(shape, weights=exposed, minlength=g)
         return total / area[:, None]
 
     @classmethod
-    def from_entries(cls, n: int, rows, cols, values, *, method: str, options: dict):
+    def from_entries(cls, n: int, rows, cols, values, *, method: str, options: dict,
+                     exposure: np.ndarray | None = None):  # fmt: skip
         """Assemble CSR from (row, col, value) triples, values (m,) or (m, 3) per channel;
         duplicates are summed, zeros dropped."""
         rows = np.asarray(rows, dtype=np.int64)
@@ -105,4 +116,5 @@ class FormFactors:
         r = uniq // n
         indptr = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(np.bincount(r, minlength=n), out=indptr[1:])
-        return cls(n, indptr, (uniq % n).astype(np.int32), summed, method, dict(options))
+        return cls(n, indptr, (uniq % n).astype(np.int32), summed, method, dict(options),
+                   exposure)  # fmt: skip

@@ -11,7 +11,12 @@ With ``mirror_world`` (the default), a ray that hits a specular object continues
 (``_specular.transport``) and adds its throughput to the patch it finally reaches; without
 it, specular objects only block. A coloured mirror or glass (brass, gold, tinted glass) makes
 the throughput RGB, and F is then stored per colour channel. A ray of a split patch weighs
-g(mu) of its direction (``_lobes``): what the patch's diffuse lobe takes from there.
+g(mu) of its direction (``_lobes``): what the patch's diffuse lobe takes from there; a ray
+that reaches a split patch weighs g of the angle it sees it at: what that lobe sends there.
+
+A ray whose origin is buried inside a solid (``_patches._solids``: it first meets the
+solid's inside) is dropped, and F_ij is the fraction of the patch's other rays: the form
+factor of its exposed area.
 """
 
 from __future__ import annotations
@@ -78,8 +83,9 @@ def raytrace(
     max_bounces: int = DEFAULT_MAX_BOUNCES,
     show_progress=True,
 ):
-    """(rows, cols, values) of F from ``rays`` rays per patch; with ``mirror_world``, rays
-    continue through specular objects for up to ``max_bounces`` bounces."""
+    """(rows, cols, values) of F from ``rays`` rays per patch, and the share of each patch's
+    rays that were not buried (None without solids); with ``mirror_world``, rays continue
+    through specular objects for up to ``max_bounces`` bounces."""
     if not (isinstance(rays, int) and not isinstance(rays, bool) and rays > 0):
         raise DiffradError(f"--rays {rays}: must be a positive integer")
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
@@ -93,6 +99,7 @@ def raytrace(
     n = patches.n
     per_chunk = max(1, CHUNK_RAYS // rays)
     rows, cols, counts = [], [], []
+    exposure = np.ones(n) if tracer.tri_solid is not None else None
     starts = range(0, n, per_chunk)
     for first in progress(starts, desc="form factors", unit="chunk", disable=not show_progress):
         count = min(per_chunk, n - first)
@@ -103,25 +110,34 @@ def raytrace(
             stream = dr.arange(mi.UInt32, count * rays) + dr.opaque(
                 mi.UInt32, (first * rays) % 2**32
             )
-            hit, weight, _ = mirror_world_hits(
-                tracer, ray, stream, seed, max_bounces, (count, rays), coatings=True
+            hit, weight, _, buried = mirror_world_hits(
+                tracer, ray, stream, seed, max_bounces, (count, rays), coatings=True, lobes=shapes
             )
         else:
-            hit = np.array(tracer.first_hit(ray), dtype=np.int32).reshape(count, rays)
+            hit, tri, uv, buried = tracer.first_hit(ray, details=True)
             weight = None
+            if shapes is not None:  # a split patch seen at mu_o sends B g(mu_o) / pi there
+                seen = shapes.seen(tracer, tri, uv, hit >= 0)(ray.d)
+                weight = np.array(seen, dtype=np.float64).reshape(count, rays)
+            hit = np.array(hit, dtype=np.int32).reshape(count, rays)
+            if buried is not None:
+                buried = np.array(buried, dtype=bool).reshape(count, rays)
         if shapes is not None:  # a split patch takes what its diffuse lobe lets in
             patch = dr.opaque(mi.UInt32, first) + dr.arange(mi.UInt32, count * rays) // rays
             g = np.array(shapes.of_patch(patch, dr.dot(ray.d, normal)), dtype=np.float64)
             g = g.reshape(count, rays)
-            if weight is None:
-                weight = g
-            else:  # one record per coating reflection along the last axis
-                g = np.tile(g, (1, hit.shape[1] // rays))
-                weight = weight * (g if weight.ndim == 2 else g[..., None])
+            g = np.tile(g, (1, hit.shape[1] // rays))  # one record per coating reflection
+            weight = weight * (g if weight.ndim == 2 else g[..., None])
+        kept = np.full(count, rays)
+        if buried is not None:  # a buried origin is no point of the patch: its rays drop out
+            kept = rays - buried.sum(axis=1)
+            exposure[first : first + count] = kept / rays
+            hit[np.tile(buried, (1, hit.shape[1] // rays))] = -1  # every coating record
         r, c, k = _csr_rows(hit, weight)
         rows.append(r + first)
         cols.append(c)
-        counts.append(k)
+        # F_ij is the fraction of the kept rays (its exposed area's); 0 for a buried patch.
+        counts.append(k / np.maximum(kept[r], 1).reshape(-1, *(1,) * (k.ndim - 1)))
     if any(k.ndim == 2 for k in counts):  # a coloured mirror or glass: F per channel
         counts = [k if k.ndim == 2 else np.repeat(k[:, None], 3, axis=1) for k in counts]
-    return np.concatenate(rows), np.concatenate(cols), np.concatenate(counts) / rays
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(counts), exposure

@@ -80,29 +80,48 @@ def check_max_bounces(max_bounces) -> None:
 
 
 def mirror_world_hits(
-    tracer, ray, stream, seed: int, max_bounces: int, shape, *, coatings: bool = False
+    tracer,
+    ray,
+    stream,
+    seed: int,
+    max_bounces: int,
+    shape,
+    *,
+    coatings: bool = False,
+    lobes=None,
 ):
     """Form-factor rays through the mirror world, on the host: (patch ids reshaped to
-    ``shape``, weights, coloured). The weights are grey, ``shape``, unless a coloured mirror
-    or glass was met (``coloured`` True): then ``shape + (3,)``, RGB. ``stream`` is each ray's
-    global raytrace index, so that stored (``raytrace``) and shot (``progressive``) form
-    factors use the same rays.
+    ``shape``, weights, coloured, buried: which rays start inside a solid, ``shape``, or None
+    where the scene has none: ``TraceScene.buried_of``). The weights are grey, ``shape``,
+    unless a coloured mirror or glass was met (``coloured`` True): then ``shape + (3,)``, RGB.
+    ``stream`` is each ray's global raytrace index, so that stored (``raytrace``) and shot
+    (``progressive``) form factors use the same rays.
 
     With ``coatings``, a ray that reaches the patch of a split BSDF also continues off its
     coating (``coating_rays``), up to ``COATING_BOUNCES`` times: every ray then has one
     record per reflection, and the arrays are ``shape`` with the last axis that many times
-    longer (each record's weight the product along the chain)."""
+    longer (each record's weight the product along the chain). With ``lobes`` (a
+    ``_lobes.LobeShapes``), each record also weighs g of the angle its ray sees a split
+    patch at (``LobeShapes.seen``)."""
     out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
     # One kernel for every output of the loop (each read would rerun it). A NamedTuple is no
     # PyTree to Dr.Jit (dr.eval(out) does nothing): pass its fields.
     dr.eval(tuple(out))
-    records = [(out.patch, out.weight)]
+    buried = tracer.buried_of(out)
+    buried = None if buried is None else np.array(buried, dtype=bool).reshape(shape)
+
+    def seen(hit):  # the lobe's shape towards the ray that reached a split patch
+        if lobes is None:
+            return 1.0
+        return lobes.seen(tracer, hit.tri, hit.uv, hit.patch >= 0)(hit.ray.d)
+
+    records = [(out.patch, out.weight * seen(out))]
     coloured = bool(coloured_objects(tracer, out.bad))
     if coatings and tracer.glossy:
         n = dr.width(out.patch)
         for lanes, after, throughput in coating_chain(tracer, out, mi.Color3f(out.weight),
                                                       max_bounces):  # fmt: skip
-            weight = dr.select(after.patch >= 0, throughput * after.weight, 0.0)
+            weight = dr.select(after.patch >= 0, throughput * after.weight * seen(after), 0.0)
             patch = dr.full(mi.Int32, -1, n)
             dr.scatter(patch, after.patch, lanes)
             full = dr.zeros(mi.Color3f, n)
@@ -116,9 +135,9 @@ def mirror_world_hits(
     hit = np.concatenate([np.array(h).reshape(shape) for h, _ in records], -1, dtype=np.int64)
     if not coloured:  # one grey channel (exactly as before coatings existed)
         weight = [np.array(w.x).reshape(shape) for _, w in records]
-        return hit, np.concatenate(weight, axis=-1, dtype=np.float64), False
+        return hit, np.concatenate(weight, axis=-1, dtype=np.float64), False, buried
     rgb = [np.moveaxis(np.array(w).reshape((3, *shape)), 0, -1) for _, w in records]
-    return hit, np.concatenate(rgb, axis=-2, dtype=np.float64), True
+    return hit, np.concatenate(rgb, axis=-2, dtype=np.float64), True, buried
 
 
 def _tinted(w):

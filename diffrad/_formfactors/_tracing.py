@@ -188,6 +188,9 @@ class TraceScene:
             [int(i.split("_")[1]) if i.startswith("specular_") else -1 for i in ids]
         )
         self.specular = patches.specular
+        # Triangles of solids: a ray that first meets one from behind starts buried.
+        solid = patches.solid
+        self.tri_solid = None if solid is None else mi.Bool(solid[patches.tri_shape])
         # What rays that leave the scene see (envmap, constant, sky emitters).
         self.environments = patches.environments
         # Split BSDFs' coatings (their non-diffuse lobes) reflect what reaches their patches.
@@ -202,6 +205,19 @@ class TraceScene:
             self.tri_e1 = mi.Vector3f(*(tri[:, 1] - tri[:, 0]).T.astype(np.float32))
             self.tri_e2 = mi.Vector3f(*(tri[:, 2] - tri[:, 0]).T.astype(np.float32))
             self.shading = shading_normals(patches)  # the coatings' shading frames
+
+    def buried(self, tri, front, on_patch):
+        """Which rays start buried: they first met the back of a solid's triangle (``tri``,
+        ``front`` where ``on_patch``), so their origins lie inside it (``_patches._solids``).
+        None where the scene has no solid."""
+        if self.tri_solid is None:
+            return None
+        return on_patch & ~front & dr.gather(mi.Bool, self.tri_solid, tri, on_patch)
+
+    def buried_of(self, out):
+        """``buried`` of the first segments of a ``_specular.transport`` result: rays that
+        reached a patch side (t > 0) before any specular bounce."""
+        return self.buried(out.tri, out.front, (out.t > 0) & (out.bounces == 0))
 
 
 class Tracer(TraceScene):
@@ -315,8 +331,9 @@ class Tracer(TraceScene):
         ray = mi.Ray3f(p + offset * n, d)
         return (ray, n) if normals else ray
 
-    def first_hit(self, ray) -> mi.Int32:
+    def first_hit(self, ray, *, details: bool = False):
         """Patch whose front the ray hits first; -1 for a miss or the back of a one-sided shape.
+        With ``details``, (that, the triangle and barycentrics hit, ``TraceScene.buried``).
 
         A ray that misses everything is traced once more with its direction turned by
         ``SEAM_TURN`` radians: Embree (built without its robust flag) lets about one ray in
@@ -332,5 +349,10 @@ class Tracer(TraceScene):
         shape = dr.select(use, again.shape, hit.shape)
         prim = dr.select(use, again.prim_index, hit.prim_index)
         on_patch = (hit.is_valid() | use) & (shape == self.patch_shape)
-        _, j = self.sides.patch(ray.d, dr.select(on_patch, prim, 0))
-        return dr.select(on_patch, j, -1)
+        prim = dr.select(on_patch, prim, 0)
+        front, j = self.sides.patch(ray.d, prim)
+        j = dr.select(on_patch, j, -1)
+        if not details:
+            return j
+        uv = dr.select(use, again.prim_uv, hit.prim_uv)
+        return j, prim, uv, self.buried(prim, front, on_patch)

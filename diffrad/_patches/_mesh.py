@@ -38,6 +38,7 @@ from .._core._errors import DiffradError
 from .._scene._load import Scene, Shape, degenerate
 from .._scene._materials import albedo
 from ._clusters import cluster_triangles
+from ._solids import emitting_points, light_points, solid_shapes
 
 # Points per patch at which textured reflectance and emission are averaged.
 TEXTURE_SAMPLES = 16
@@ -104,6 +105,10 @@ class Patches:
     # vertices of a subdivision hold the midpoint unnormalised, so that blending them is
     # blending the input triangle's corners, as Mitsuba does.
     vertex_normals: np.ndarray | None = None
+    # (S,) the shapes that are solids (closed, wound outward, no light inside: ``_solids``),
+    # or None where none is: a point inside one is buried, and patches are means over the
+    # rest of their area.
+    solid: np.ndarray | None = None
     # (n, 3) per patch, if ``textures``: the mean over its texture points of the BSDF's
     # ``eval_diffuse_reflectance`` (rho itself for a diffuse BSDF; a split BSDF's rho is its
     # lobe's albedo) and of the emitter's radiance (0 on sides that do not emit).
@@ -536,19 +541,25 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         v_off += len(v)
         t_off += t
         p_off += len(p_tri)
+    vertices, faces = np.concatenate(verts), np.concatenate(faces).astype(np.int64)
+    patch_tri, normal = np.concatenate(tris).astype(np.int64), np.concatenate(normals)
+    emission = np.concatenate(emissions)
+    tri_shape = np.concatenate(tri_shape)
+    lit = emitting_points(vertices, faces, patch_tri, normal, emission, tri_shape[patch_tri])
+    lights_at = light_points(scene.lights, lit)
     return Patches(
         shape_ids=tuple(s.id for s in scene.shapes),
-        vertices=np.concatenate(verts),
-        faces=np.concatenate(faces).astype(np.int64),
-        tri_shape=np.concatenate(tri_shape),
+        vertices=vertices,
+        faces=faces,
+        tri_shape=tri_shape,
         tri_front=np.concatenate(fronts).astype(np.int64),
         tri_back=np.concatenate(backs).astype(np.int64),
-        patch_tri=np.concatenate(tris).astype(np.int64),
+        patch_tri=patch_tri,
         patch_side=np.concatenate(sides).astype(np.int8),
         area=np.concatenate(areas),
-        normal=np.concatenate(normals),
+        normal=normal,
         reflectance=np.concatenate(rhos),
-        emission=np.concatenate(emissions),
+        emission=emission,
         max_edge=float(max_edge),
         dropped_degenerate=dropped,
         specular=scene.specular,
@@ -560,6 +571,7 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         textures=textures_of(scene, kinds),
         uv=np.concatenate(uvs) if any_uv else None,
         vertex_normals=np.concatenate(vns) if any_vn else None,
+        solid=solid_shapes(scene.shapes, lights_at),
         texture_mean=np.concatenate(texture_means) if kinds else None,
         radiance_mean=np.concatenate(radiance_means) if kinds else None,
     )

@@ -338,13 +338,7 @@ def _define_integrator() -> type:
         def _lobe_at(self, tri, uv, active):
             """d -> g(mu) at barycentrics ``uv`` of triangles ``tri``: the normal found once,
             for every direction asked of it (``_g``, ``_light_shape``)."""
-            on = active & (dr.gather(mi.Int32, self.lobes.tri_slot, tri, active) >= 0)
-            e1 = dr.gather(mi.Vector3f, self.trace.tri_e1, tri, on)
-            e2 = dr.gather(mi.Vector3f, self.trace.tri_e2, tri, on)
-            n = dr.normalize(dr.cross(e1, e2))
-            if self.trace.shading is not None:
-                n = self.trace.shading.at(tri, uv, n, on)
-            return lambda d: self.lobes.of_triangle(tri, dr.abs(dr.dot(n, d)), on)
+            return self.lobes.seen(self.trace, tri, uv, active)
 
         def _seen(self, hit, active, drng):
             """The patch view where ``hit`` reaches a patch: B / pi (flat or Gouraud), with

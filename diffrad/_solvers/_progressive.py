@@ -17,6 +17,10 @@ refinement then solves B = E + diag(rho) F' B with F' = A^-1 F^T A
 mode solves; it is Southwell relaxation in power (Gortler, Cohen & Slusallek 1993), and
 B - dB is exactly Southwell's iterate. A patch shoots the same rays every time it shoots.
 
+Solids (``_patches._solids``): a ray that starts buried inside one carries nothing, and A_i
+is the patch's exposed area, A_i kept_i / rays from the same rays (``_exposure``), so that
+the rows are again those of ``raytrace`` (fractions of the kept rays).
+
 Batches. One kernel traces the rays of the ``batch`` patches with the most unshot power (only
 patches with unshot power > 0). They shoot simultaneously from their unshot radiosity before
 the batch; power one of them receives from another in the same batch is kept for a later
@@ -151,6 +155,22 @@ def shooter_rays(tracer: Tracer, ids: np.ndarray, rays: int, seed: int):
     return tracer.rays(first, count, rays, seed)
 
 
+def _exposure(tracer: Tracer, n: int, rays: int, seed: int) -> np.ndarray | float:
+    """(n,) the share of each patch's shooting rays that are not buried inside a solid
+    (``_patches._solids``; at least one ray's): its exposed area over its area, from the same
+    rays ``raytrace`` normalises its rows by. 1 where the scene has no solid."""
+    if tracer.tri_solid is None:
+        return 1.0
+    kept = np.empty(n)
+    per_chunk = max(1, CHUNK_RAYS // rays)
+    for first in range(0, n, per_chunk):
+        count = min(per_chunk, n - first)
+        buried = tracer.first_hit(tracer.rays(first, count, rays, seed), details=True)[3]
+        lost = np.array(buried, dtype=np.int64).reshape(count, rays).sum(axis=1)
+        kept[first : first + count] = np.maximum(rays - lost, 1)
+    return kept / rays
+
+
 def _check(patches, tol, max_shots, rays, seed, batch, overshoot, ambient, frames, callback):
     if not (tol > 0):
         raise DiffradError(f"--tol {tol}: must be positive")
@@ -216,7 +236,9 @@ def progressive(
         max_shots = DEFAULT_MAX_ITER * n
     rho = np.asarray(patches.reflectance, dtype=np.float64)
     E = np.asarray(patches.source, dtype=np.float64)
-    area = np.asarray(patches.area, dtype=np.float64)
+    tracer = Tracer(patches)
+    # A patch partly inside a solid sends and takes light on its exposed area alone.
+    area = np.asarray(patches.area, dtype=np.float64) * _exposure(tracer, n, rays, seed)
     emitted = (area[:, None] * E).sum(axis=0)
     total = float(emitted.sum())
     B, dB = E.copy(), E.copy()
@@ -271,7 +293,6 @@ def progressive(
     if total <= 0:
         return solution("no_emission", 0, 0, hist)
     mirror = mirror_world and bool(patches.specular)
-    tracer = Tracer(patches)
     batch = min(batch, max(1, CHUNK_RAYS // rays), n)
     scale = float(E.max())
     shots = batches = 0
@@ -303,24 +324,31 @@ def progressive(
             r = dr.arange(mi.UInt32, k * rays)
             shooter = dr.gather(mi.UInt32, mi.UInt32(ids.astype(np.uint32)), r // rays)
             stream = shooter * rays + r % rays
-            hit, weight, _ = mirror_world_hits(tracer, ray, stream, seed, max_bounces, (k, rays))
+            hit, weight, _, buried = mirror_world_hits(tracer, ray, stream, seed, max_bounces,
+                                                       (k, rays))  # fmt: skip
         else:
-            hit = np.array(tracer.first_hit(ray), dtype=np.int64).reshape(k, rays)
+            hit, _, _, buried = tracer.first_hit(ray, details=True)
+            hit = np.array(hit, dtype=np.int64).reshape(k, rays)
             weight = (hit >= 0).astype(np.float64)
+            buried = None if buried is None else np.array(buried, dtype=bool).reshape(k, rays)
+        own = rays  # each shooter's rays that leave its exposed area (``raytrace``'s)
+        if buried is not None:
+            hit[buried], weight[buried] = -1, 0.0
+            own = np.maximum(rays - buried.sum(axis=1), 1)[:, None]
         # (k, rays, 1) grey or (k, rays, 3) RGB ray weights (coloured mirrors or glass).
         weight = weight if weight.ndim == 3 else weight[..., None]
         valid = hit >= 0
         target = np.where(valid, hit, 0)
         amount = dB[ids].copy()
         if mode == "gather":  # rho_i sum_j F_ij dB_j from the shooter's own rays
-            gathered = (dB[target] * weight).sum(axis=1) / rays
+            gathered = (dB[target] * weight).sum(axis=1) / own
             amount += rho[ids] * gathered
         elif mode == "ambient":
             amount += rho[ids] * ambient_term()
         dB[ids] -= amount
-        per_ray = area[ids, None] * amount / rays  # (k, 3) power carried by each ray
+        per_ray = area[ids, None] * amount / own  # (k, 3) power carried by each ray
         hits_per_shooter = weight.sum(axis=1)  # (k, 1) or (k, 3)
-        escape[ids] = 1.0 - hits_per_shooter.mean(axis=1) / rays
+        escape[ids] = 1.0 - hits_per_shooter.mean(axis=1) / np.ravel(own)
         has_shot[ids] = True
         # Incident power per receiver: rays of the batch summed per distinct receiver u, so
         # that only the rows that change are touched (O(k rays) plus O(n) integer passes).
@@ -337,8 +365,8 @@ def progressive(
             axis=1,
         )
         H[u] += incident
-        shot_power += per_ray.sum(axis=0) * rays
-        escaped += ((rays - hits_per_shooter) * per_ray).sum(axis=0)
+        shot_power += (per_ray * own).sum(axis=0)
+        escaped += ((own - hits_per_shooter) * per_ray).sum(axis=0)
         gain = rho[u] * incident / area[u, None]
         B[u] += gain
         dB[u] += gain

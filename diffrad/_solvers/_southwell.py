@@ -83,7 +83,8 @@ class SouthwellSolution(Solution):
 
 def _reciprocal_values(patches: Patches, ff: FormFactors) -> np.ndarray:
     """A_i F_ij / A_j for every stored entry (per channel for a coloured F)."""
-    a, b = patches.area[ff.rows], patches.area[ff.indices]
+    area = ff.exposed_area(patches)
+    a, b = area[ff.rows], area[ff.indices]
     if ff.channels == 3:
         a, b = a[:, None], b[:, None]
     return ff.values * a / b
@@ -95,8 +96,9 @@ def reciprocal_form_factors(patches: Patches, ff: FormFactors) -> FormFactors:
     scaled = _reciprocal_values(patches, ff)
     options = {**ff.options, "reciprocal": True}
     return FormFactors.from_entries(
-        ff.n, ff.indices, ff.rows, scaled, method=ff.method, options=options
-    )
+        ff.n, ff.indices, ff.rows, scaled, method=ff.method, options=options,
+        exposure=ff.exposure,
+    )  # fmt: skip
 
 
 def _check(patches: Patches, ff: FormFactors, tol, max_iter, block, columns, record_every):
@@ -154,7 +156,7 @@ def southwell(
     indptr, cols, cvals = _column_structure(patches, ff, columns)
     rho = np.asarray(patches.reflectance, dtype=np.float64)
     E = np.asarray(patches.source, dtype=np.float64)
-    area = np.asarray(patches.area, dtype=np.float64)
+    area = ff.exposed_area(patches)  # a patch partly inside a solid: its power is its rest's
     rows = np.repeat(np.arange(n), np.diff(indptr))
     own = cols == rows
     diag = np.stack(

@@ -143,3 +143,51 @@ def test_grazing_light_enters_a_plastic_lobe_by_its_angular_shape(tmp_path):
     table_se = 0.5 / math.sqrt(TABLE_SAMPLES) * truth[0]
     bound = 5 * math.hypot(ours[1], truth[1]) + 3 * table_se
     assert abs(ours[0] - truth[0]) <= bound, (ours, truth)
+
+
+def test_a_plastic_lobe_sends_its_light_by_its_angular_shape(tmp_path):
+    """A black plate standing on a smooth plastic floor lit from straight above: it sees the
+    floor's diffuse lobe at every angle, whose radiance is B g(mu_o) / pi (the lobe's light
+    leaves through the coating with weight 1 - F, like it enters). Its irradiance from the
+    floor's patches (form-factor rays that weigh g where they reach the floor) must agree
+    with Mitsuba's irradiance meter on the plate (path tracer) within five standard errors
+    of the two (independent runs) plus three of the g table. The coating reflects the light
+    straight up, along the plate: none of it reaches the plate. (Measured: 0.2978 against
+    the meter's 0.2985 +- 0.0006; with the floor's lobe taken as even, 0.3197: 7% bright.)"""
+    from diffrad._formfactors._lobes import TABLE_SAMPLES
+
+    floor = (
+        '<shape type="rectangle" id="floor"><transform name="to_world"><scale value="2"/>'
+        '</transform><bsdf type="plastic"><rgb name="diffuse_reflectance" value="0.8"/>'
+        "</bsdf></shape>"
+        '<emitter type="directional"><vector name="direction" x="0" y="0" z="-1"/>'
+        '<rgb name="irradiance" value="1"/></emitter>'
+    )
+    plate = (
+        '<shape type="rectangle" id="plate"><transform name="to_world">'
+        '<scale x="0.25" y="0.5"/><rotate y="1" angle="-90"/><translate z="0.3"/></transform>'
+        '<bsdf type="diffuse"><rgb name="reflectance" value="0"/></bsdf>{meter}</shape>'
+    )
+    ours_path = _scene(tmp_path, "ours.xml", floor + plate.format(meter=""))
+    patches = diffrad.make_patches(diffrad.load_scene(ours_path), max_edge=0.25)
+    assert patches.glossy
+    on = patches.shape == list(patches.shape_ids).index("plate")
+    assert np.all(patches.normal[on] @ [-1.0, 0.0, 0.0] > 0.999)  # it faces -x
+    area = patches.area[on]
+    runs = 8
+    values = []
+    for k in range(runs):
+        lit = diffrad.compute_direct_light(patches, samples=64, seed=k, show_progress=False)
+        ff = diffrad.compute_form_factors(lit, rays=4096, seed=k, show_progress=False)
+        B = diffrad.solve(lit, ff).radiosity
+        H = ff.dot(B)[on].mean(axis=1)  # the floor's light on the plate (no direct light)
+        values.append(float((H * area).sum() / area.sum()))
+    ours = _mean_se(values)
+    import mitsuba as mi
+
+    meter = mi.load_file(_scene(tmp_path, "meter.xml", floor + plate.format(meter=METER)))
+    truth = _mean_se([float(np.array(mi.render(meter, seed=k)).mean()) for k in range(runs)])
+    assert truth[0] > 0.1
+    table_se = 0.5 / math.sqrt(TABLE_SAMPLES) * truth[0]
+    bound = 5 * math.hypot(ours[1], truth[1]) + 3 * table_se
+    assert abs(ours[0] - truth[0]) <= bound, (ours, truth)

@@ -56,7 +56,23 @@ def modelled(patches: Patches, ff: FormFactors | None, solution: Solution) -> di
         "unlit_shapes": [s for s, x in zip(patches.shape_ids, lit, strict=True) if not x],
         "shapes": shape_models(patches),
         "emitters": [e.class_name() for e in patches.lights],  # besides area lights
+        # Closed shapes with no light inside, and the area of patches that lies within them
+        # (m^2 per shape, both sides): left out of every patch's mean (``_patches._solids``).
+        "solid_shapes": []
+        if patches.solid is None
+        else [s for s, x in zip(patches.shape_ids, patches.solid, strict=True) if x],
+        "buried_area": buried_area(patches, ff),
     }
+
+
+def buried_area(patches: Patches, ff: FormFactors | None) -> dict:
+    """Per shape with any, the patch area its form-factor rays found inside solids."""
+    exposure = getattr(ff, "exposure", None)
+    if exposure is None:
+        return {}
+    g = len(patches.shape_ids)
+    buried = np.bincount(patches.shape, weights=patches.area * (1 - exposure), minlength=g)
+    return {s: float(a) for s, a in zip(patches.shape_ids, buried, strict=True) if a > 0}
 
 
 def shape_models(patches: Patches) -> dict:

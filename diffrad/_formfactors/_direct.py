@@ -87,8 +87,8 @@ def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True, *,
         blocked = scene.ray_test(mi.Ray3f(start, ds.d, maxt), lit)
         value = weight * cos if shape is None else weight * cos * shape(ds.d)
         out.append(dr.select(lit & ~blocked, value, 0.0))
-        if seen is not None:
-            seen.append((ds.d, dr.select(lit, value, 0.0)))
+        if seen is not None:  # an inactive lane's sample is undefined: it reports n
+            seen.append((dr.select(active, ds.d, n), dr.select(lit, value, 0.0)))
     return out
 
 

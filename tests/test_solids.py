@@ -1,0 +1,184 @@
+"""Solids (``_patches._solids``): which shapes bury what lies inside them, and the exposed-area
+means that follow. Truth: winding numbers of a cube, and two exact answers of scenes with a
+crate standing on a floor, whose footprint the floor's patches straddle: the furnace (every
+exposed point of a closed room of uniform rho and E has B = E / (1 - rho)) and a directional
+light straight down (every exposed floor point gets its irradiance: the crate's shadow is
+its footprint)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import howell  # tests/howell.py
+import numpy as np
+import trimesh
+
+import diffrad
+from diffrad._patches._solids import winding_numbers
+
+U64 = 2.0**-53
+# A 0.5 x 0.5 x 0.5 crate whose bottom lies exactly in the plane z = ``base`` (0.25 and its
+# multiples are exact in float32: the floor and the crate's bottom are coplanar, bit for
+# bit), off the patch grid in x and y so that floor patches straddle its footprint.
+CRATE = (
+    '<shape type="cube" id="crate"><transform name="to_world"><scale value="0.25"/>'
+    '<translate x="0.13" y="0.21" z="{z}"/></transform>'
+    '<bsdf type="diffuse"><rgb name="reflectance" value="{rho}"/></bsdf>{emitter}</shape>'
+)
+FOOTPRINT = ((0.13 - 0.25, 0.13 + 0.25), (0.21 - 0.25, 0.21 + 0.25))
+
+
+def _write(tmp_path, name: str, body: str) -> str:
+    path = tmp_path / name
+    path.write_text(f'<scene version="3.0.0">{body}</scene>')
+    return str(path)
+
+
+def _exposed_share(patches, on: np.ndarray, points: int = 4096) -> np.ndarray:
+    """(k,) the share of the area of patches ``on`` outside the crate's footprint, from
+    ``points`` uniform points each (their standard error is at most 0.5 / sqrt(points))."""
+    ids = np.repeat(np.flatnonzero(on), points)
+    u = np.random.default_rng(0).random((len(ids), 3))
+    p = patches.sample_points(ids, u)
+    (x0, x1), (y0, y1) = FOOTPRINT
+    inside = (p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > y0) & (p[:, 1] < y1)
+    return 1.0 - inside.reshape(-1, points).mean(axis=1)
+
+
+def test_winding_numbers_of_a_cube():
+    cube = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    points = np.array([[0, 0, 0], [0.9, -0.9, 0.5], [1.1, 0, 0], [0, 0, -3], [5, 5, 5]])
+    w = winding_numbers(points, cube.vertices, cube.faces)
+    # The solid angles sum to 4 pi inside, 0 outside; float64 rounding of 12 terms.
+    np.testing.assert_allclose(w, [1, 1, 0, 0, 0], atol=1e-12)
+    flipped = winding_numbers(points, cube.vertices, cube.faces[:, ::-1])
+    np.testing.assert_allclose(flipped, [-1, -1, 0, 0, 0], atol=1e-12)
+
+
+def test_which_shapes_are_solids(tmp_path, cornell_path):
+    cornell = diffrad.make_patches(diffrad.load_scene(cornell_path), max_edge=1.0)
+    solids = {cornell.shape_ids[k] for k in np.flatnonzero(cornell.solid)}
+    assert solids == {"small-box", "large-box"}  # its five walls and the light are open
+    white = '<bsdf type="twosided"><bsdf type="diffuse"/></bsdf>'
+    path = _write(
+        tmp_path,
+        "solids.xml",
+        # A room built as a closed two-sided box round its lamp holds light: no solid.
+        f'<shape type="cube" id="room"><transform name="to_world"><scale value="2"/>'
+        f"</transform>{white}</shape>"
+        '<shape type="rectangle" id="lamp"><transform name="to_world"><scale value="0.2"/>'
+        '<rotate x="1" angle="180"/><translate z="1.5"/></transform>'
+        '<emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>'
+        # A crate in it, standing on nothing in particular: a solid.
+        '<shape type="cube" id="crate"><transform name="to_world"><scale value="0.3"/>'
+        '<translate z="-1"/></transform><bsdf type="diffuse"/></shape>'
+        # Wound inward (its inside faces out): no solid.
+        '<shape type="cube" id="inward"><boolean name="flip_normals" value="true"/>'
+        '<transform name="to_world"><translate x="10"/></transform><bsdf type="diffuse"/>'
+        "</shape>"
+        # A box round a point light: no solid.
+        '<shape type="cube" id="lantern"><transform name="to_world"><translate x="20"/>'
+        '</transform><bsdf type="diffuse"/></shape>'
+        '<emitter type="point"><point name="position" x="20" y="0.2" z="0"/>'
+        '<rgb name="intensity" value="1"/></emitter>'
+        # A sheet is open.
+        '<shape type="rectangle" id="sheet"><transform name="to_world"><translate x="30"/>'
+        '</transform><bsdf type="diffuse"/></shape>',
+    )
+    patches = diffrad.make_patches(diffrad.load_scene(path), max_edge=1.0)
+    assert {patches.shape_ids[k] for k in np.flatnonzero(patches.solid)} == {"crate"}
+
+
+def test_furnace_with_a_crate_on_the_floor_is_exact(tmp_path):
+    """The closed box [-1, 1]^3 of uniform rho and E with a crate of the same rho and E on its
+    floor: every exposed point has B = E / (1 - rho). Floor patches that straddle the crate's
+    footprint are means over their exposed area; taking the buried part in (its rays hit the
+    crate's inside and are lost) they were darker, by up to rho times the share buried."""
+    rho = 0.5
+    glow = '<emitter type="area"><rgb name="radiance" value="1"/></emitter>'
+    crate = CRATE.format(z="-0.75", rho=rho, emitter=glow)
+    xml = howell.box_xml(rho, emitting=tuple(howell.BOX_FACES), radiance=1.0)
+    path = tmp_path / "furnace.xml"
+    path.write_text(xml.replace("</scene>", crate + "</scene>"))
+    patches = diffrad.make_patches(diffrad.load_scene(str(path)), max_edge=0.5)
+    assert [patches.shape_ids[k] for k in np.flatnonzero(patches.solid)] == ["crate"]
+    ff = diffrad.compute_form_factors(patches, rays=512, seed=0, show_progress=False)
+    floor = patches.shape == patches.shape_ids.index("bottom")
+    share = ff.exposure[floor]
+    straddle = (share > 0) & (share < 1)
+    assert straddle.sum() >= 4  # the test is about these
+    # Each kept ray is one Bernoulli trial of "its origin lies outside the footprint"; the
+    # exposure must agree with the footprint's geometry within 5 standard errors of both.
+    truth = _exposed_share(patches, floor)
+    se = np.sqrt(share * (1 - share) / ff.rays + 0.25 / 4096)
+    assert np.all(np.abs(share - truth) <= 5 * se + 1e-12)
+    # The crate's bottom lies in the floor's plane: its rays leave the room (B = E there,
+    # unseen); every other patch with exposed area sees only exposed points.
+    crate = patches.shape == patches.shape_ids.index("crate")
+    bottom = crate & (patches.normal[:, 2] < -0.5)
+    shown = (ff.exposure > 0) & ~bottom
+    sums = ff.row_sums()
+    m = int(np.diff(ff.indptr).max())
+    assert np.all(sums <= 1.0 + m * 2.0**-52)  # (count / kept) rounded, and its row sum
+    delta = np.maximum(1.0 - sums, 0.0)
+    # Rays lost to float32 cracks (test_clusters' Poisson bound, 5 sigma).
+    tri = patches.vertices[patches.faces]
+    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).sum() / 2
+    ulp = float(np.spacing(np.float32(np.abs(patches.vertices).max())))
+    mu = 2 * ff.rays / patches.area.min() * ulp * edges
+    assert (delta * ff.exposure * ff.rays)[shown].sum() <= mu + 5 * np.sqrt(mu)
+    sol = diffrad.solve(patches, ff, method="bicgstab", tol=1e-10, precision="float64")
+    E, r0 = patches.emission[0, 0], patches.reflectance[0, 0]
+    c = E / (1 - r0)
+    B = sol.radiosity[shown]
+    # As test_clusters: the lost light, plus the solve's error (its residual over 1 - rho).
+    dmax = delta[shown].max()
+    leak = r0 * c * (delta[shown] + r0 * dmax / (1 - r0))
+    res = (patches.emission + patches.reflectance * ff.dot(sol.radiosity) - sol.radiosity)[shown]
+    bound = leak[:, None] + (np.abs(res).max() + 1e-12 * c) / (1 - r0)
+    assert np.all(np.abs(B - c) <= bound)
+    assert np.abs(B - c).max() <= 1e-3 * c  # sharp enough to mean something
+    # Without solids the straddling floor patches lose their buried rays: darker by more than
+    # the bound.
+    blind = dataclasses.replace(patches, solid=None)
+    ff0 = diffrad.compute_form_factors(blind, rays=512, seed=0, show_progress=False)
+    B0 = diffrad.solve(blind, ff0, method="bicgstab", tol=1e-10, precision="float64").radiosity
+    assert np.all(B0[np.flatnonzero(floor)[straddle]] < c - 0.05 * c * (1 - share[straddle, None]))
+
+
+def test_direct_light_of_a_floor_under_a_crate(tmp_path):
+    """A directional light straight down on a floor with a crate on it: the crate's shadow
+    is its footprint, so every exposed floor point gets the light's irradiance (2 W/m^2),
+    and a floor patch's mean over its exposed area is exactly that, where a mean over its
+    whole area gives 2 times its exposed share."""
+    path = _write(
+        tmp_path,
+        "sun.xml",
+        '<shape type="rectangle" id="floor"><bsdf type="diffuse"/></shape>'
+        + CRATE.format(z="0.25", rho=0.5, emitter="")
+        + '<emitter type="directional"><vector name="direction" x="0" y="0" z="-1"/>'
+        '<rgb name="irradiance" value="2"/></emitter>',
+    )
+    patches = diffrad.make_patches(diffrad.load_scene(path), max_edge=0.25)
+    floor = patches.shape == patches.shape_ids.index("floor")
+    share = _exposed_share(patches, floor)
+    lit = diffrad.compute_direct_light(patches, samples=64, show_progress=False)
+    H = lit.irradiance[floor]
+    # Patches with at least a tenth exposed: of 64 stratified samples at least one lands
+    # there (a miss has probability below 0.9^64 = 1e-3 even unstratified). The shadow ray of
+    # a sample within float32 reach of the crate's side may graze it: a bias of at most
+    # 1e-4 of a patch, far below the 1e-3 asserted.
+    some = share >= 0.1
+    assert np.sum(some & (share < 0.9)) >= 4  # straddling patches are among them
+    np.testing.assert_allclose(H[some], 2.0, rtol=1e-3)
+    # Wholly under the crate (every corner inside the footprint): no exposed point.
+    corners = patches.vertices[patches.faces[patches.patch_tri[floor]]]
+    (x0, x1), (y0, y1) = FOOTPRINT
+    under = np.all((corners[..., 0] > x0) & (corners[..., 0] < x1)
+                   & (corners[..., 1] > y0) & (corners[..., 1] < y1), axis=1)  # fmt: skip
+    assert not patches.merged and under.sum() >= 2
+    assert np.all(H[under] == 0)
+    blind = diffrad.compute_direct_light(dataclasses.replace(patches, solid=None), samples=64,
+                                         show_progress=False).irradiance[floor]  # fmt: skip
+    part = some & (share < 0.9)
+    assert np.all(blind[part] < 2.0 * (share[part, None] + 0.1))  # whole-area means: darker

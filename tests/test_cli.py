@@ -58,6 +58,12 @@ def test_solve_writes_outputs_and_report(tmp_path, capsys, cornell_path):
     # How each shape was modelled: the Cornell box is diffuse throughout.
     assert set(report["modelled"]["shapes"].values()) == {"diffuse"}
     assert set(report["modelled"]["shapes"]) == set(report["groups"])
+    # The boxes are solids; the floor under them (two 0.6 x 0.6 footprints) is buried. Its
+    # estimate sum_i A_i (buried rays / 64) has variance <= sum_i A_i^2 / (4 * 64) <= A_floor
+    # max A_i / 256 = 4 * 0.125 / 256 (triangles of edge <= 0.5): 5 standard errors.
+    assert report["modelled"]["solid_shapes"] == ["small-box", "large-box"]
+    buried = report["modelled"]["buried_area"]
+    assert abs(buried["floor"] - 2 * 0.6**2) <= 5 * math.sqrt(4 * 0.125 / 256)
     assert report["solver"]["residual"] <= 1e-6
     light = report["groups"]["light"]
     np.testing.assert_allclose(

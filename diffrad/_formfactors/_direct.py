@@ -115,17 +115,19 @@ def _sky(environments, out, throughput, escaped):
 
 
 def _through_specular(tracer: Tracer, environments, ray, stream, seed: int, max_bounces: int):
-    """pi L_env throughput of cosine rays that escape after one or more specular bounces or
-    reflections off split BSDFs' coatings (module docstring)."""
+    """(pi L_env throughput of cosine rays that escape after one or more specular bounces or
+    reflections off split BSDFs' coatings (module docstring), which rays start buried:
+    ``TraceScene.buried_of``, None without solids)."""
     out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
     total = _sky(environments, out, out.throughput, out.escaped & (out.bounces > 0))
+    dr.eval(tuple(out), total)  # one kernel for the loop's outputs (each read reruns it)
+    buried = tracer.buried_of(out)
     if tracer.glossy:
-        dr.eval(tuple(out), total)  # one kernel for the loop's outputs (each read reruns it)
         for lanes, after, throughput in coating_chain(tracer, out, out.throughput, max_bounces):
             sky = _sky(environments, after, throughput * after.throughput, after.escaped)
             dr.scatter_add(total, sky, lanes)
             dr.eval(total)
-    return math.pi * total
+    return math.pi * total, buried
 
 
 def direct_irradiance(
@@ -180,8 +182,15 @@ def _traced(
         patch = dr.opaque(mi.UInt32, first) + idx // samples
         k = idx % samples
         # A buried point (inside a solid: ``_patches._solids``) is no point of the patch: the
-        # means are over the others, the patch's exposed area.
-        buried = None if tracer.tri_solid is None else tracer.first_hit(ray, details=True)[3]
+        # means are over the others, the patch's exposed area. The cosine rays tell which (the
+        # caustic pass traces them anyway).
+        through = buried = None
+        if caustic:
+            stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
+            through, buried = _through_specular(tracer, environments, ray, stream, seed,
+                                                max_bounces)  # fmt: skip
+        elif tracer.tri_solid is not None:
+            buried = tracer.first_hit(ray, details=True)[3]
         kept = np.full((count, 1), samples)
         if buried is not None:
             lost = np.array(buried, dtype=np.int64).reshape(count, samples).sum(axis=1)
@@ -196,9 +205,8 @@ def _traced(
             if guide is not None and index == sky[0]:
                 d, unblocked = seen[index]
                 guide[first : first + count] = visibility(h, unblocked, d, count, samples)
-        if caustic:
-            stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
-            h = _through_specular(tracer, environments, ray, stream, seed, max_bounces)
+        if through is not None:
+            h = through
             if shapes is not None:  # the cosine rays' directions, as ``_direct``'s
                 h = h * shapes.of_patch(patch, dr.dot(ray.d, normal))
             if buried is not None:

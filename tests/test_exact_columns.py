@@ -16,6 +16,7 @@ import pytest
 import diffrad
 from diffrad._formfactors._exact import MAX_PAIRS, exact_columns, within_budget
 from diffrad._inverse._shapes import shape_map
+from diffrad._patches._solids import exposed_share
 
 MAX_EDGE = 0.5
 
@@ -42,7 +43,11 @@ def test_merge_takes_the_closed_form_on_s_and_the_rays_elsewhere(patches, light)
     on_s = light[:, None] | light[None, :]
     assert light.sum() > 1 and merged.options["exact_columns"] == light.sum()
     # The same entries from the same code (per pair: same quadrature, same hashed shadow
-    # rays), so equal up to float64 summation order.
+    # rays), so equal up to float64 summation order; the rows of patches that stand partly
+    # inside the boxes (solids) over their exposed share, as the rays' rows are.
+    share = exposed_share(patches)
+    assert np.sum(share < 1) > 0
+    A = A / share[:, None]
     np.testing.assert_allclose(M[on_s], A[on_s], rtol=1e-12, atol=1e-15)
     assert np.array_equal(M[~on_s], R[~on_s])  # the rays' entries, bit for bit
 

@@ -183,7 +183,8 @@ def test_cli_solves_caches_and_refuses_matrix_solvers(tmp_path, cornell_path):
     bad = _cli("solve", cornell_path, "--out", str(tmp_path / "c"), "--solver", "gauss-seidel",
                *common)  # fmt: skip
     assert bad.returncode == 2
-    lines = bad.stderr.strip().splitlines()
+    # One error line (besides the warning that the boxes, solids, are not left out).
+    lines = [x for x in bad.stderr.strip().splitlines() if "inside solids" not in x]
     assert len(lines) == 1 and "--solver gauss-seidel" in lines[0] and "hierarchical" in lines[0]
 
 

@@ -69,8 +69,8 @@ def _room(tmp_path, rhos: dict, lit: tuple[str, ...]):
 
 
 def _dense_sym(patches, ff) -> np.ndarray:
-    """F~ = A^-1 (A F + (A F)^T) / 2, dense."""
-    F, a = ff.to_dense(), patches.area
+    """F~ = A^-1 (A F + (A F)^T) / 2, dense (A the exposed areas: ``FormFactors``)."""
+    F, a = ff.to_dense(), ff.exposed_area(patches)
     return 0.5 * (F + (a[None, :] * F.T) / a[:, None])
 
 
@@ -279,7 +279,7 @@ def test_cg_reports_an_indefinite_symmetrised_system(tmp_path):
 
 def test_symmetrised_operator(cornell):
     patches, ff = cornell
-    op = RadiosityOperator(ff, precision="float64", area=patches.area)
+    op = RadiosityOperator(ff, precision="float64", area=ff.exposed_area(patches))
     # F's entries twice, then zero entries up to a multiple of PAD (no partial vector).
     assert op.system == "symmetrised" and op.nnz == 2 * ff.nnz + (-2 * ff.nnz) % PAD
     rng = np.random.default_rng(3)
@@ -292,7 +292,7 @@ def test_symmetrised_operator(cornell):
     # A F~ is symmetric: y . A F~ x = x . A F~ y.
     y = rng.random((patches.n, 3))
     Fy = op.to_numpy(op.F(op.vector(y)))
-    a = patches.area[:, None]
+    a = ff.exposed_area(patches)[:, None]
     lhs, rhs = np.sum(y * a * Fx), np.sum(x * a * Fy)
     assert abs(lhs - rhs) <= 4 * _gamma(m + patches.n) * abs(lhs)
     with pytest.raises(diffrad.DiffradError, match="cg only"):

@@ -79,7 +79,9 @@ def cornell(cornell_path):
     patches = diffrad.make_patches(diffrad.load_scene(cornell_path), max_edge=1.0)
     ff = diffrad.compute_form_factors(patches, rays=1024, seed=0, show_progress=False)
     assert 100 <= patches.n <= 1000
-    assert np.all(ff.row_sums() <= 1.0) and patches.reflectance.max() < 1.0
+    # Rows are (count / kept rays): 1 ulp of rounding per entry and per sum term.
+    assert np.all(ff.row_sums() <= 1.0 + np.diff(ff.indptr) * 2.0**-52)
+    assert patches.reflectance.max() < 1.0
     fr = reciprocal_form_factors(patches, ff)
     F, Fp = ff.to_dense(), fr.to_dense()
     area = ff.exposed_area(patches)
@@ -191,7 +193,7 @@ def test_shooter_rays_are_the_stored_rays(cornell):
     with the same rays and seed: their hits reproduce the stored rows exactly."""
     patches, F = cornell["patches"], cornell["F"]
     tracer = Tracer(patches)
-    exposure = cornell["ff"].exposure
+    exposure = cornell["ff"].exposed_share
     partly = np.flatnonzero((exposure > 0) & (exposure < 1))[0]  # a floor patch under a box
     ids = np.array([patches.n - 1, 7, 0, 123, 7, partly])
     rays = cornell["ff"].rays

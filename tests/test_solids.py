@@ -14,7 +14,8 @@ import numpy as np
 import trimesh
 
 import diffrad
-from diffrad._patches._solids import winding_numbers
+from diffrad._patches._solids import exposed_share, winding_numbers
+from diffrad._solvers._southwell import southwell
 
 U64 = 2.0**-53
 # A 0.5 x 0.5 x 0.5 crate whose bottom lies exactly in the plane z = ``base`` (0.25 and its
@@ -104,7 +105,7 @@ def test_furnace_with_a_crate_on_the_floor_is_exact(tmp_path):
     assert [patches.shape_ids[k] for k in np.flatnonzero(patches.solid)] == ["crate"]
     ff = diffrad.compute_form_factors(patches, rays=512, seed=0, show_progress=False)
     floor = patches.shape == patches.shape_ids.index("bottom")
-    share = ff.exposure[floor]
+    share = ff.exposed_share[floor]
     straddle = (share > 0) & (share < 1)
     assert straddle.sum() >= 4  # the test is about these
     # Each kept ray is one Bernoulli trial of "its origin lies outside the footprint"; the
@@ -116,7 +117,7 @@ def test_furnace_with_a_crate_on_the_floor_is_exact(tmp_path):
     # unseen); every other patch with exposed area sees only exposed points.
     crate = patches.shape == patches.shape_ids.index("crate")
     bottom = crate & (patches.normal[:, 2] < -0.5)
-    shown = (ff.exposure > 0) & ~bottom
+    shown = (ff.exposed_share > 0) & ~bottom
     sums = ff.row_sums()
     m = int(np.diff(ff.indptr).max())
     assert np.all(sums <= 1.0 + m * 2.0**-52)  # (count / kept) rounded, and its row sum
@@ -126,7 +127,7 @@ def test_furnace_with_a_crate_on_the_floor_is_exact(tmp_path):
     edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).sum() / 2
     ulp = float(np.spacing(np.float32(np.abs(patches.vertices).max())))
     mu = 2 * ff.rays / patches.area.min() * ulp * edges
-    assert (delta * ff.exposure * ff.rays)[shown].sum() <= mu + 5 * np.sqrt(mu)
+    assert (delta * ff.exposed_share * ff.rays)[shown].sum() <= mu + 5 * np.sqrt(mu)
     sol = diffrad.solve(patches, ff, method="bicgstab", tol=1e-10, precision="float64")
     E, r0 = patches.emission[0, 0], patches.reflectance[0, 0]
     c = E / (1 - r0)
@@ -138,6 +139,16 @@ def test_furnace_with_a_crate_on_the_floor_is_exact(tmp_path):
     bound = leak[:, None] + (np.abs(res).max() + 1e-12 * c) / (1 - r0)
     assert np.all(np.abs(B - c) <= bound)
     assert np.abs(B - c).max() <= 1e-3 * c  # sharp enough to mean something
+    # CG solves the system symmetrised with the exposed areas, and Southwell shoots from
+    # them: both differ from the stored system by its Monte-Carlo non-reciprocity alone
+    # (test_krylov), noise of mean 0. Their mean difference on the straddling patches must
+    # be within 5 standard errors of that mean (with the whole areas CG put them 20-34%
+    # dark: measured, session 25).
+    part = np.flatnonzero(floor)[straddle]
+    for other in (diffrad.solve(patches, ff, method="cg", tol=1e-10, precision="float64"),
+                  southwell(patches, ff, tol=1e-10)):  # fmt: skip
+        d = (other.radiosity - sol.radiosity)[part, 0]
+        assert abs(d.mean()) <= 5 * d.std(ddof=1) / np.sqrt(len(d)), d
     # Without solids the straddling floor patches lose their buried rays: darker by more than
     # the bound.
     blind = dataclasses.replace(patches, solid=None)
@@ -171,14 +182,34 @@ def test_direct_light_of_a_floor_under_a_crate(tmp_path):
     some = share >= 0.1
     assert np.sum(some & (share < 0.9)) >= 4  # straddling patches are among them
     np.testing.assert_allclose(H[some], 2.0, rtol=1e-3)
-    # Wholly under the crate (every corner inside the footprint): no exposed point.
-    corners = patches.vertices[patches.faces[patches.patch_tri[floor]]]
-    (x0, x1), (y0, y1) = FOOTPRINT
-    under = np.all((corners[..., 0] > x0) & (corners[..., 0] < x1)
-                   & (corners[..., 1] > y0) & (corners[..., 1] < y1), axis=1)  # fmt: skip
-    assert not patches.merged and under.sum() >= 2
-    assert np.all(H[under] == 0)
+    # The share without rays (``exposed_share``: fixed points, winding numbers) against the
+    # footprint's geometry: 5 standard errors of both point sets (binomial at most).
+    fixed = exposed_share(patches)[floor]
+    assert np.all(np.abs(fixed - share) <= 5 * np.sqrt(0.25 / 256 + 0.25 / 4096))
+    assert np.sum((fixed > 0) & (fixed < 1)) >= 4
     blind = diffrad.compute_direct_light(dataclasses.replace(patches, solid=None), samples=64,
                                          show_progress=False).irradiance[floor]  # fmt: skip
     part = some & (share < 0.9)
     assert np.all(blind[part] < 2.0 * (share[part, None] + 0.1))  # whole-area means: darker
+
+
+def test_a_patch_with_no_kept_ray_keeps_the_solvers_finite(tmp_path):
+    """At 16 rays some floor patch with a sliver outside the crate keeps none of its rays
+    (exposed share 0) while other patches' rays reach the sliver: the solvers that divide
+    by exposed areas (Southwell's reciprocal columns, CG, progressive) count half a ray's
+    share there, and stay finite and converge."""
+    glow = '<emitter type="area"><rgb name="radiance" value="1"/></emitter>'
+    xml = howell.box_xml(0.5, emitting=("top",), radiance=1.0)
+    path = tmp_path / "few.xml"
+    path.write_text(xml.replace("</scene>", CRATE.format(z="-0.75", rho=0.5, emitter=glow)
+                                + "</scene>"))  # fmt: skip
+    patches = diffrad.make_patches(diffrad.load_scene(str(path)), max_edge=0.25)
+    ff = diffrad.compute_form_factors(patches, rays=16, seed=0, show_progress=False)
+    nothing = ff.exposed_share == 0
+    reached = np.zeros(patches.n, dtype=bool)
+    reached[ff.indices] = True
+    assert np.any(nothing & reached)  # the case
+    for sol in (southwell(patches, ff, tol=1e-8),
+                diffrad.solve(patches, ff, method="cg", precision="float64"),
+                diffrad.progressive(patches, tol=1e-6, rays=16, seed=0)):  # fmt: skip
+        assert sol.converged and np.all(np.isfinite(sol.radiosity))

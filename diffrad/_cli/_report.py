@@ -67,7 +67,7 @@ def modelled(patches: Patches, ff: FormFactors | None, solution: Solution) -> di
 
 def buried_area(patches: Patches, ff: FormFactors | None) -> dict:
     """Per shape with any, the patch area its form-factor rays found inside solids."""
-    exposure = getattr(ff, "exposure", None)
+    exposure = getattr(ff, "exposed_share", None)
     if exposure is None:
         return {}
     g = len(patches.shape_ids)

@@ -47,8 +47,8 @@ def geometry_key(patches: Patches, method: str, options: dict) -> str:
         h.update(f"glossy {index} {bsdf} {COATING_BOUNCES}".encode())
     if patches.glossy and patches.vertex_normals is not None:  # the coatings' shading
         h.update(np.ascontiguousarray(patches.vertex_normals).tobytes())
-    if patches.solid is not None:  # which shapes bury points (it depends on the lights)
-        h.update(np.ascontiguousarray(patches.solid).tobytes())
+    if patches.solid is not None:  # which triangles bury points (it depends on the lights)
+        h.update(np.ascontiguousarray(patches.solid[patches.tri_shape]).tobytes())
     h.update(json.dumps({"method": method, **options, "format": _FORMAT}, sort_keys=True).encode())
     return h.hexdigest()[:32]
 
@@ -79,7 +79,7 @@ def load_cached(cache_dir: str, key: str) -> FormFactors | None:
                 values=data["values"],
                 method=str(data["method"]),
                 options=json.loads(str(data["options"])),
-                exposure=data["exposure"] if "exposure" in data else None,
+                exposed_share=data["exposed_share"] if "exposed_share" in data else None,
             )
     except (KeyError, ValueError, OSError):
         return None  # a damaged cache entry is recomputed, not trusted
@@ -99,8 +99,8 @@ def store_cached(cache_dir: str, key: str, ff: FormFactors | LinkedFormFactors) 
         }
     else:
         arrays = {"indptr": ff.indptr, "indices": ff.indices}
-        if ff.exposure is not None:
-            arrays["exposure"] = ff.exposure
+        if ff.exposed_share is not None:
+            arrays["exposed_share"] = ff.exposed_share
     np.savez(
         tmp,
         n=np.array(ff.n),

@@ -66,9 +66,16 @@ def compute_form_factors(
             "(mirror-world transport needs --form-factors raytrace)",
             stacklevel=2,
         )
+    if patches.solid is not None and method != "raytrace":
+        warnings.warn(
+            f"--form-factors {method}: patches partly inside solids are taken whole (the "
+            "points inside, which no light reaches, darken their means; raytrace leaves them "
+            "out)",
+            stacklevel=2,
+        )
     result = FORM_FACTOR_METHODS[method](patches, show_progress=show_progress, **options)
     if isinstance(result, LinkedFormFactors):
         return result
-    rows, cols, values, *exposure = result  # raytrace adds each row's exposure (solids)
+    rows, cols, values, *share = result  # raytrace adds each row's exposure (solids)
     return FormFactors.from_entries(patches.n, rows, cols, values, method=method, options=options,
-                                    exposure=exposure[0] if exposure else None)  # fmt: skip
+                                    exposed_share=share[0] if share else None)  # fmt: skip

@@ -24,6 +24,7 @@ import numpy as np
 
 from .._core._errors import DiffradError
 from .._patches._mesh import Patches
+from .._patches._solids import exposed_share
 from ._analytic import DEFAULT_SHADOW_RAYS, analytic_entries
 from ._matrix import FormFactors
 
@@ -63,6 +64,11 @@ def exact_columns(
     keep = ~(only[rows] | only[ff.indices])
     r, c, v = analytic_entries(patches, only=only, shadow_rays=shadow_rays,
                                show_progress=show_progress)  # fmt: skip
+    if ff.exposed_share is not None:
+        # The rays' rows are means over the exposed areas, the closed form's over the whole
+        # patch (its buried points see no light): divided by the exposed share, found without
+        # rays, so that the columns stay free of ray noise.
+        v = v / exposed_share(patches)[r]
     options = {**ff.options, "exact_columns": int(only.sum()), "exact_shadow_rays": shadow_rays}
     return FormFactors.from_entries(
         ff.n,
@@ -71,5 +77,5 @@ def exact_columns(
         np.concatenate([ff.values[keep], v]),
         method=ff.method,
         options=options,
-        exposure=ff.exposure,
+        exposed_share=ff.exposed_share,
     )

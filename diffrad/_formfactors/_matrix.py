@@ -8,6 +8,9 @@ import numpy as np
 
 from .._patches._mesh import Patches
 
+# A patch with no kept ray counts this many rays' share of its area as exposed.
+MIN_RAYS_SHARE = 0.5
+
 
 @dataclass(frozen=True, eq=False)
 class FormFactors:
@@ -24,13 +27,17 @@ class FormFactors:
     options: dict = field(default_factory=dict)  # the method's settings (rays, seed, ...)
     # (n,) the share of each patch's area that lies outside solids (``_patches._solids``),
     # as the share of its rays that were kept; None: all of it. Row i is patch i's exposed
-    # area's, so reciprocity reads A'_i F_ij = A'_j F_ji with A' = A * exposure.
-    exposure: np.ndarray | None = None
+    # area's, so reciprocity reads A'_i F_ij = A'_j F_ji with A' = A * share.
+    exposed_share: np.ndarray | None = None
 
     def exposed_area(self, patches: Patches) -> np.ndarray:
-        """(n,) each patch's area outside solids: what its row of F is the mean over."""
+        """(n,) each patch's area outside solids: what its row of F is the mean over. A patch
+        none of whose rays was kept may still have an exposed sliver that other rays reach:
+        it counts half a ray's share, so that every area divides (``MIN_RAYS_SHARE``)."""
         area = np.asarray(patches.area, dtype=np.float64)
-        return area if self.exposure is None else area * self.exposure
+        if self.exposed_share is None:
+            return area
+        return area * np.maximum(self.exposed_share, MIN_RAYS_SHARE / (self.rays or 1))
 
     @property
     def rays(self) -> int | None:
@@ -91,11 +98,11 @@ class FormFactors:
         key = shape[self.rows] * g + shape[self.indices]
         total = np.bincount(key, weights=weight, minlength=g * g).reshape(g, g)
         area = np.bincount(shape, weights=exposed, minlength=g)
-        return total / area[:, None]
+        return total / np.maximum(area, np.finfo(float).tiny)[:, None]  # 0 where all buried
 
     @classmethod
     def from_entries(cls, n: int, rows, cols, values, *, method: str, options: dict,
-                     exposure: np.ndarray | None = None):  # fmt: skip
+                     exposed_share: np.ndarray | None = None):  # fmt: skip
         """Assemble CSR from (row, col, value) triples, values (m,) or (m, 3) per channel;
         duplicates are summed, zeros dropped."""
         rows = np.asarray(rows, dtype=np.int64)
@@ -117,4 +124,4 @@ class FormFactors:
         indptr = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(np.bincount(r, minlength=n), out=indptr[1:])
         return cls(n, indptr, (uniq % n).astype(np.int32), summed, method, dict(options),
-                   exposure)  # fmt: skip
+                   exposed_share)  # fmt: skip

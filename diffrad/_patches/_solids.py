@@ -24,6 +24,7 @@ import math
 import mitsuba as mi
 import numpy as np
 import trimesh
+import trimesh.graph
 
 _CHUNK = 1 << 20  # (point, triangle) pairs per winding-number block: bounds memory
 
@@ -32,25 +33,48 @@ def winding_numbers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray)
     """(P,) generalised winding number of a closed mesh at each point: the solid angle its
     triangles subtend there over 4 pi (van Oosterom and Strackee 1983); 1 inside an outward
     mesh, 0 outside."""
-    tri = vertices[faces]  # (T, 3, 3)
+    # Coordinates as separate (T,) rows: products of (p, T) blocks, no (p, T, 3) temporaries.
+    tri = [[vertices[faces[:, k], d] for d in range(3)] for k in range(3)]
     out = np.zeros(len(points))
     step = max(1, _CHUNK // max(len(faces), 1))
     for start in range(0, len(points), step):
-        r = tri[None] - points[start : start + step, None, None]  # (p, T, 3, 3)
-        a, b, c = r[:, :, 0], r[:, :, 1], r[:, :, 2]
-        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
-        det = np.einsum("ptk,ptk->pt", a, np.cross(b, c))
-        dot = lambda x, y: np.einsum("ptk,ptk->pt", x, y)  # noqa: E731
-        den = la * lb * lc + dot(a, b) * lc + dot(a, c) * lb + dot(b, c) * la
-        out[start : start + step] = 2.0 * np.arctan2(det, den).sum(axis=1) / (4.0 * math.pi)
+        q = points[start : start + step]
+        (ax, ay, az), (bx, by, bz), (cx, cy, cz) = (
+            [corner[d][None, :] - q[:, d, None] for d in range(3)] for corner in tri
+        )
+        la = np.sqrt(ax * ax + ay * ay + az * az)
+        lb = np.sqrt(bx * bx + by * by + bz * bz)
+        lc = np.sqrt(cx * cx + cy * cy + cz * cz)
+        det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+        den = la * lb * lc + (ax * bx + ay * by + az * bz) * lc
+        den += (ax * cx + ay * cy + az * cz) * lb + (bx * cx + by * cy + bz * cz) * la
+        out[start : start + step] = np.arctan2(det, den).sum(axis=1) / (2.0 * math.pi)
     return out
 
 
 def _closed_outward(vertices: np.ndarray, faces: np.ndarray) -> bool:
     """Watertight and wound outward, once coincident vertices are merged (a Mitsuba cube has
-    four per corner, one per face's normal)."""
+    four per corner, one per face's normal): every connected part of positive volume, so a
+    mesh of two boxes, one inside out, is none (a hollow shell, its inner wall wound inward,
+    is none either: its inside is not all buried)."""
     mesh = trimesh.Trimesh(vertices, faces, process=True)
-    return bool(mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
+    if not (mesh.is_watertight and mesh.is_winding_consistent):
+        return False
+    part = trimesh.graph.connected_component_labels(mesh.face_adjacency, len(mesh.faces))
+    tri = mesh.vertices[mesh.faces]
+    signed = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
+    return bool(np.all(np.bincount(part, weights=signed) > 0))
+
+
+def _holds(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """Whether every one of ``points`` lies inside the closed mesh: a bounding-box test and
+    one point's winding number first, most emitters being far outside most shapes."""
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    if not np.all((points >= lo) & (points <= hi)):
+        return False
+    if winding_numbers(points[:1], vertices, faces)[0] <= 0.5:
+        return False
+    return bool(np.all(winding_numbers(points[1:], vertices, faces) > 0.5))
 
 
 def light_points(lights, emitting: list[np.ndarray]) -> list[np.ndarray]:
@@ -76,8 +100,7 @@ def solid_shapes(shapes, lights_at: list[np.ndarray]) -> np.ndarray | None:
     for k, shape in enumerate(shapes):
         if len(shape.faces) < 4 or not _closed_outward(shape.vertices, shape.faces):
             continue
-        solid[k] = not any(np.all(winding_numbers(points, shape.vertices, shape.faces) > 0.5)
-                           for points in lights_at)  # fmt: skip
+        solid[k] = not any(_holds(points, shape.vertices, shape.faces) for points in lights_at)
     return solid if solid.any() else None
 
 
@@ -89,3 +112,44 @@ def emitting_points(vertices, faces, patch_tri, normal, emission, patch_shape) -
     extent = float(np.linalg.norm(np.ptp(vertices, axis=0))) or 1.0
     points = vertices[faces[patch_tri[lit]]].mean(axis=1) + 1e-6 * extent * normal[lit]
     return [points[patch_shape[lit] == k] for k in np.unique(patch_shape[lit])]
+
+
+def exposed_share(patches, points: int = 256) -> np.ndarray:
+    """(n,) the share of each patch's area outside every solid, without rays: 1 for a
+    patch none of whose triangles reaches into a solid's bounding box, else the share of
+    ``points`` fixed points (a Hammersley set, the same on every run; at least half a
+    point's share) whose winding number is below 1/2 for each solid. Each point is lifted
+    off its patch, as a ray's origin is, so that a floor under a box standing on it (the
+    box's bottom in the floor's plane) lies inside the box. For closed-form form factors,
+    which carry no ray noise."""
+    share = np.ones(patches.n)
+    if patches.solid is None:
+        return share
+    solids = np.flatnonzero(patches.solid)
+    corners = patches.vertices[patches.faces]  # (T, 3, 3)
+    extent = float(np.linalg.norm(np.ptp(patches.vertices, axis=0))) or 1.0
+    lift = 1e-6 * extent
+    near = np.zeros(len(patches.faces), dtype=bool)
+    for shape in solids:
+        v = patches.vertices[np.unique(patches.faces[patches.tri_shape == shape])]
+        lo, hi = v.min(axis=0) - lift, v.max(axis=0) + lift
+        near |= np.any(np.all((corners >= lo) & (corners <= hi), axis=2), axis=1)
+    patch, tri = patches.members()
+    ids = np.unique(patch[near[tri]])
+    if len(ids) == 0:
+        return share
+    k = np.arange(points)
+    radical = np.array([int(f"{i:032b}"[::-1], 2) for i in k], dtype=np.float64) / 2**32
+    u = np.stack([np.mod(k * 0.6180339887498949 + 0.5 / points, 1.0), (k + 0.5) / points,
+                  np.mod(radical + 0.5 / points, 1.0)], axis=1)  # fmt: skip
+    which = np.repeat(ids, points)
+    p = patches.sample_points(which, np.tile(u, (len(ids), 1)))
+    p += lift * patches.normal[which]
+    inside = np.zeros(len(p), dtype=bool)
+    for shape in solids:
+        inside |= (
+            winding_numbers(p, patches.vertices, patches.faces[patches.tri_shape == shape]) > 0.5
+        )
+    out = 1.0 - inside.reshape(len(ids), points).mean(axis=1)
+    share[ids] = np.maximum(out, 0.5 / points)
+    return share

@@ -76,6 +76,7 @@ import numpy as np
 
 from .._core._errors import DiffradError
 from .._core._progress import progress
+from .._formfactors._matrix import MIN_RAYS_SHARE
 from .._formfactors._raytrace import CHUNK_RAYS, DEFAULT_RAYS
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, mirror_world_hits
 from .._formfactors._tracing import Tracer
@@ -157,8 +158,9 @@ def shooter_rays(tracer: Tracer, ids: np.ndarray, rays: int, seed: int):
 
 def _exposure(tracer: Tracer, n: int, rays: int, seed: int) -> np.ndarray | float:
     """(n,) the share of each patch's shooting rays that are not buried inside a solid
-    (``_patches._solids``; at least one ray's): its exposed area over its area, from the same
-    rays ``raytrace`` normalises its rows by. 1 where the scene has no solid."""
+    (``_patches._solids``; at least half a ray's, as ``FormFactors.exposed_area``): its
+    exposed area over its area, from the same rays ``raytrace`` normalises its rows by. 1
+    where the scene has no solid."""
     if tracer.tri_solid is None:
         return 1.0
     kept = np.empty(n)
@@ -167,8 +169,8 @@ def _exposure(tracer: Tracer, n: int, rays: int, seed: int) -> np.ndarray | floa
         count = min(per_chunk, n - first)
         buried = tracer.first_hit(tracer.rays(first, count, rays, seed), details=True)[3]
         lost = np.array(buried, dtype=np.int64).reshape(count, rays).sum(axis=1)
-        kept[first : first + count] = np.maximum(rays - lost, 1)
-    return kept / rays
+        kept[first : first + count] = np.maximum(rays - lost, MIN_RAYS_SHARE)
+    return kept / rays  # (``FormFactors.exposed_area``'s)
 
 
 def _check(patches, tol, max_shots, rays, seed, batch, overshoot, ambient, frames, callback):

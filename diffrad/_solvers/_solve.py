@@ -189,7 +189,7 @@ def _iterative(patches, ff, method, tol, max_iter, precision, blocks, frames, ca
 
 def symmetrised_residual(patches: Patches, ff: FormFactors, radiosity: np.ndarray) -> float:
     """``relative_residual`` against F~ = A^-1 (A F + (A F)^T) / 2, float64 on the host."""
-    area = patches.area[:, None]
+    area = ff.exposed_area(patches)[:, None]  # A' F is the symmetric part (solids)
     FtAB = np.stack(
         [np.bincount(ff.indices, ff.channel(c) * (area * radiosity)[ff.rows, c], ff.n)
          for c in range(radiosity.shape[1])], axis=1,
@@ -203,7 +203,7 @@ def _krylov(patches, ff, method, tol, max_iter, precision, frames, callback, sho
     """cg or bicgstab in Dr.Jit: (B, KrylovResult). The iterations run in ``precision``, the
     true residuals and B in float64 (iterative refinement; ``_krylov``); from B = S, or x0."""
     channels = solve_channels(patches, ff)
-    area = patches.area if method == "cg" else None
+    area = ff.exposed_area(patches) if method == "cg" else None  # A' F is symmetric
     op = operator_for(ff, precision=precision, channels=channels, area=area)
     exact = op.with_precision("float64")
     scale = np.full((1, channels), np.abs(patches.source).max())  # relative_residual's

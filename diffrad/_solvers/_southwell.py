@@ -97,7 +97,7 @@ def reciprocal_form_factors(patches: Patches, ff: FormFactors) -> FormFactors:
     options = {**ff.options, "reciprocal": True}
     return FormFactors.from_entries(
         ff.n, ff.indices, ff.rows, scaled, method=ff.method, options=options,
-        exposure=ff.exposure,
+        exposed_share=ff.exposed_share,
     )  # fmt: skip
 
 

@@ -213,3 +213,23 @@ def test_a_patch_with_no_kept_ray_keeps_the_solvers_finite(tmp_path):
                 diffrad.solve(patches, ff, method="cg", precision="float64"),
                 diffrad.progressive(patches, tol=1e-6, rays=16, seed=0)):  # fmt: skip
         assert sol.converged and np.all(np.isfinite(sol.radiosity))
+
+
+def test_mirror_world_rays_tell_the_buried_ones_as_first_hits_do(tmp_path):
+    """With a glass ball in the room, form-factor rays go through the mirror world
+    (``_specular.transport``), whose first segments must find the same buried rays as the
+    plain first hits of the same rays (``TraceScene.buried_of`` against ``first_hit``): the
+    exposed shares agree exactly, and some floor patches are partly buried."""
+    glass = ('<shape type="sphere"><point name="center" x="-0.5" y="-0.4" z="0"/>'
+             '<float name="radius" value="0.3"/><bsdf type="dielectric"/></shape>')  # fmt: skip
+    xml = howell.box_xml(0.5, emitting=("top",), radiance=1.0)
+    path = tmp_path / "glass.xml"
+    path.write_text(xml.replace("</scene>", CRATE.format(z="-0.75", rho=0.5, emitter="")
+                                + glass + "</scene>"))  # fmt: skip
+    patches = diffrad.make_patches(diffrad.load_scene(str(path)), max_edge=0.5)
+    assert patches.specular
+    traced = [diffrad.compute_form_factors(patches, rays=256, seed=0, mirror_world=m,
+                                           show_progress=False) for m in (True, False)]  # fmt: skip
+    np.testing.assert_array_equal(traced[0].exposed_share, traced[1].exposed_share)
+    share = traced[0].exposed_share
+    assert np.sum((share > 0) & (share < 1)) >= 4

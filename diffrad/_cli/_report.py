@@ -18,8 +18,11 @@ def _weighted(values: np.ndarray, shape: np.ndarray, weight: np.ndarray, groups:
     return sums / np.maximum(total, np.finfo(float).tiny)[:, None]
 
 
-def group_summary(patches: Patches, radiosity: np.ndarray | None = None) -> dict:
-    """For each shape id: geometric area, area-weighted mean E, rho and B (RGB, W/m^2)."""
+def group_summary(patches: Patches, radiosity: np.ndarray | None = None,
+                  exposed: np.ndarray | None = None) -> dict:  # fmt: skip
+    """For each shape id: geometric area, area-weighted mean E, rho and B (RGB, W/m^2); B's
+    weights the ``exposed`` areas where given (``FormFactors.exposed_area``: what can be
+    seen, not the parts inside solids)."""
     g = len(patches.shape_ids)
     shape = patches.shape
     front = patches.patch_side > 0
@@ -27,7 +30,8 @@ def group_summary(patches: Patches, radiosity: np.ndarray | None = None) -> dict
     count = np.bincount(shape, minlength=g)
     emission = _weighted(patches.emission, shape, patches.area, g)
     reflectance = _weighted(patches.reflectance, shape, patches.area, g)
-    b = None if radiosity is None else _weighted(radiosity, shape, patches.area, g)
+    seen = patches.area if exposed is None else exposed
+    b = None if radiosity is None else _weighted(radiosity, shape, seen, g)
     out = {}
     for k, sid in enumerate(patches.shape_ids):
         entry = {
@@ -118,6 +122,7 @@ def solve_report(
     timings: dict,
     outputs: dict,
 ) -> dict:
+    exposed = ff.exposed_area(patches) if isinstance(ff, FormFactors) else None
     if ff is None:  # progressive refinement: form factors traced per shot, never stored
         ff_summary = {"method": "raytrace, on the fly (progressive)", "stored": False}
     else:
@@ -152,6 +157,6 @@ def solve_report(
         "timings_s": timings,
         "modelled": modelled(patches, ff, solution),
         "skipped": skipped(patches),
-        "groups": group_summary(patches, solution.radiosity),
+        "groups": group_summary(patches, solution.radiosity, exposed),
         "outputs": outputs,
     }

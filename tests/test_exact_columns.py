@@ -49,6 +49,9 @@ def test_merge_takes_the_closed_form_on_s_and_the_rays_elsewhere(patches, light)
     assert np.sum(share < 1) > 0
     A = A / share[:, None]
     np.testing.assert_allclose(M[on_s], A[on_s], rtol=1e-12, atol=1e-15)
+    # The rows of S are closed-form throughout: their exposed share is the ray-free one.
+    kept = np.where(light, share, rays.exposed_share)
+    np.testing.assert_array_equal(merged.exposed_share, kept)
     assert np.array_equal(M[~on_s], R[~on_s])  # the rays' entries, bit for bit
 
 

@@ -187,6 +187,26 @@ def test_direct_light_of_a_floor_under_a_crate(tmp_path):
     fixed = exposed_share(patches)[floor]
     assert np.all(np.abs(fixed - share) <= 5 * np.sqrt(0.25 / 256 + 0.25 / 4096))
     assert np.sum((fixed > 0) & (fixed < 1)) >= 4
+    # Wholly under the crate (every corner inside the footprint): no kept sample, H = 0
+    # (not 0 / 0).
+    corners = patches.vertices[patches.faces[patches.patch_tri[floor]]]
+    (x0, x1), (y0, y1) = FOOTPRINT
+    under = np.all((corners[..., 0] > x0) & (corners[..., 0] < x1)
+                   & (corners[..., 1] > y0) & (corners[..., 1] < y1), axis=1)  # fmt: skip
+    assert not patches.merged and under.sum() >= 2
+    assert np.all(H[under] == 0)
+    # A floor of two triangles, none of whose corners lies near the crate: the footprint
+    # (0.25 m^2) straddles its diagonal, so both are partly buried (the same 5 standard
+    # errors against the footprint's geometry).
+    big = _write(tmp_path, "big.xml", '<shape type="rectangle" id="floor"><bsdf type="diffuse"/>'
+                 "</shape>" + CRATE.format(z="0.25", rho=0.5, emitter=""))  # fmt: skip
+    coarse = diffrad.make_patches(diffrad.load_scene(big), max_edge=4.0)
+    on = coarse.shape == coarse.shape_ids.index("floor")
+    assert on.sum() == 2
+    truth = _exposed_share(coarse, on)
+    got = exposed_share(coarse)[on]
+    assert np.all(np.abs(got - truth) <= 5 * np.sqrt(0.25 / 256 + 0.25 / 4096))
+    assert np.all(got < 1)
     blind = diffrad.compute_direct_light(dataclasses.replace(patches, solid=None), samples=64,
                                          show_progress=False).irradiance[floor]  # fmt: skip
     part = some & (share < 0.9)

@@ -17,9 +17,9 @@ from ._specular import COATING_BOUNCES
 
 # Part of every key: 2 since specular objects joined the geometry, 3 since coloured F and
 # split BSDFs' coatings, 4 since coatings shade with vertex normals and split patches'
-# rays weigh their lobe's g(mu), 5 since buried rays drop out (solids) and rays that reach
-# a split patch weigh its g(mu_o).
-_FORMAT = 5
+# rays weigh their lobe's g(mu), 6 since buried rays drop out (solids: exposed_share) and
+# rays that reach a split patch weigh its g(mu_o).
+_FORMAT = 6
 
 
 def default_cache_dir() -> str:

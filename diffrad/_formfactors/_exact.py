@@ -26,7 +26,7 @@ from .._core._errors import DiffradError
 from .._patches._mesh import Patches
 from .._patches._solids import exposed_share
 from ._analytic import DEFAULT_SHADOW_RAYS, analytic_entries
-from ._matrix import FormFactors
+from ._matrix import MIN_RAYS_SHARE, FormFactors
 
 # |S| x n pair tests at most (the panel room: 512 x 3312 = 1.7e6, 12.7 s); beyond it the
 # closed form's cost grows past the rays' and callers keep the rays (``within_budget``).
@@ -64,11 +64,15 @@ def exact_columns(
     keep = ~(only[rows] | only[ff.indices])
     r, c, v = analytic_entries(patches, only=only, shadow_rays=shadow_rays,
                                show_progress=show_progress)  # fmt: skip
-    if ff.exposed_share is not None:
+    share = ff.exposed_share
+    if share is not None:
         # The rays' rows are means over the exposed areas, the closed form's over the whole
         # patch (its buried points see no light): divided by the exposed share, found without
-        # rays, so that the columns stay free of ray noise.
-        v = v / exposed_share(patches)[r]
+        # rays, so that the columns stay free of ray noise. The rows of S are closed-form
+        # throughout: theirs is the share the solvers' exposed areas take.
+        fixed = exposed_share(patches, floor=MIN_RAYS_SHARE)
+        v = np.where(fixed[r] > MIN_RAYS_SHARE / 256, v / fixed[r], 0.0)  # buried: nothing
+        share = np.where(only, fixed, share)
     options = {**ff.options, "exact_columns": int(only.sum()), "exact_shadow_rays": shadow_rays}
     return FormFactors.from_entries(
         ff.n,
@@ -77,5 +81,5 @@ def exact_columns(
         np.concatenate([ff.values[keep], v]),
         method=ff.method,
         options=options,
-        exposed_share=ff.exposed_share,
+        exposed_share=share,
     )

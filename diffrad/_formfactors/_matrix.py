@@ -37,7 +37,7 @@ class FormFactors:
         area = np.asarray(patches.area, dtype=np.float64)
         if self.exposed_share is None:
             return area
-        return area * np.maximum(self.exposed_share, MIN_RAYS_SHARE / (self.rays or 1))
+        return area * np.maximum(self.exposed_share, MIN_RAYS_SHARE / self.rays)
 
     @property
     def rays(self) -> int | None:
@@ -98,7 +98,7 @@ class FormFactors:
         key = shape[self.rows] * g + shape[self.indices]
         total = np.bincount(key, weights=weight, minlength=g * g).reshape(g, g)
         area = np.bincount(shape, weights=exposed, minlength=g)
-        return total / np.maximum(area, np.finfo(float).tiny)[:, None]  # 0 where all buried
+        return total / np.maximum(area, np.finfo(float).tiny)[:, None]
 
     @classmethod
     def from_entries(cls, n: int, rows, cols, values, *, method: str, options: dict,

@@ -114,42 +114,51 @@ def emitting_points(vertices, faces, patch_tri, normal, emission, patch_shape) -
     return [points[patch_shape[lit] == k] for k in np.unique(patch_shape[lit])]
 
 
-def exposed_share(patches, points: int = 256) -> np.ndarray:
+def _hammersley(points: int) -> np.ndarray:
+    """(points, 3) fixed uniform numbers for ``Patches.sample_points``: a golden-ratio
+    sequence picks the triangle, a Hammersley set places the point."""
+    k = np.arange(points, dtype=np.uint32)
+    bits = (k[:, None] >> np.arange(32, dtype=np.uint32)) & 1  # radical inverse in base 2
+    radical = (bits * 2.0 ** -np.arange(1, 33)).sum(axis=1)
+    return np.stack([np.mod(k * 0.6180339887498949 + 0.5 / points, 1.0), (k + 0.5) / points,
+                     np.mod(radical + 0.5 / points, 1.0)], axis=1)  # fmt: skip
+
+
+def exposed_share(patches, points: int = 256, floor: float = 0.5) -> np.ndarray:
     """(n,) the share of each patch's area outside every solid, without rays: 1 for a
-    patch none of whose triangles reaches into a solid's bounding box, else the share of
-    ``points`` fixed points (a Hammersley set, the same on every run; at least half a
-    point's share) whose winding number is below 1/2 for each solid. Each point is lifted
-    off its patch, as a ray's origin is, so that a floor under a box standing on it (the
-    box's bottom in the floor's plane) lies inside the box. For closed-form form factors,
-    which carry no ray noise."""
+    patch none of whose triangles overlaps a solid's bounding box, else the share of
+    ``points`` fixed points (the same on every run; at least ``floor`` points' share) whose
+    winding number is below 1/2 for each solid. Each point is lifted off its patch, as a
+    ray's origin is, so that a floor under a box standing on it (the box's bottom in the
+    floor's plane) lies inside the box. For closed-form form factors, which carry no ray
+    noise."""
     share = np.ones(patches.n)
     if patches.solid is None:
         return share
     solids = np.flatnonzero(patches.solid)
     corners = patches.vertices[patches.faces]  # (T, 3, 3)
+    lo_t, hi_t = corners.min(axis=1), corners.max(axis=1)
     extent = float(np.linalg.norm(np.ptp(patches.vertices, axis=0))) or 1.0
     lift = 1e-6 * extent
-    near = np.zeros(len(patches.faces), dtype=bool)
+    boxes = []
     for shape in solids:
         v = patches.vertices[np.unique(patches.faces[patches.tri_shape == shape])]
-        lo, hi = v.min(axis=0) - lift, v.max(axis=0) + lift
-        near |= np.any(np.all((corners >= lo) & (corners <= hi), axis=2), axis=1)
+        boxes.append((v.min(axis=0) - lift, v.max(axis=0) + lift))
+    near = np.zeros(len(patches.faces), dtype=bool)
+    for lo, hi in boxes:  # triangles whose bounding box overlaps the solid's
+        near |= np.all((lo_t <= hi) & (hi_t >= lo), axis=1)
     patch, tri = patches.members()
     ids = np.unique(patch[near[tri]])
     if len(ids) == 0:
         return share
-    k = np.arange(points)
-    radical = np.array([int(f"{i:032b}"[::-1], 2) for i in k], dtype=np.float64) / 2**32
-    u = np.stack([np.mod(k * 0.6180339887498949 + 0.5 / points, 1.0), (k + 0.5) / points,
-                  np.mod(radical + 0.5 / points, 1.0)], axis=1)  # fmt: skip
     which = np.repeat(ids, points)
-    p = patches.sample_points(which, np.tile(u, (len(ids), 1)))
+    p = patches.sample_points(which, np.tile(_hammersley(points), (len(ids), 1)))
     p += lift * patches.normal[which]
     inside = np.zeros(len(p), dtype=bool)
-    for shape in solids:
-        inside |= (
-            winding_numbers(p, patches.vertices, patches.faces[patches.tri_shape == shape]) > 0.5
-        )
+    for shape, (lo, hi) in zip(solids, boxes, strict=True):
+        test = np.flatnonzero(np.all((p >= lo) & (p <= hi), axis=1) & ~inside)
+        faces = patches.faces[patches.tri_shape == shape]
+        inside[test] = winding_numbers(p[test], patches.vertices, faces) > 0.5
     out = 1.0 - inside.reshape(len(ids), points).mean(axis=1)
-    share[ids] = np.maximum(out, 0.5 / points)
+    share[ids] = np.maximum(out, floor / points)
     return share

@@ -82,12 +82,16 @@ def test_which_shapes_are_solids(tmp_path, cornell_path):
         '</transform><bsdf type="diffuse"/></shape>'
         '<emitter type="point"><point name="position" x="20" y="0.2" z="0"/>'
         '<rgb name="intensity" value="1"/></emitter>'
+        # A glowing ball: its light starts just outside it, its inside stays dark: a solid.
+        '<shape type="sphere" id="ball"><point name="center" x="40" y="0" z="0"/>'
+        '<bsdf type="diffuse"/><emitter type="area"><rgb name="radiance" value="1"/>'
+        "</emitter></shape>"
         # A sheet is open.
         '<shape type="rectangle" id="sheet"><transform name="to_world"><translate x="30"/>'
         '</transform><bsdf type="diffuse"/></shape>',
     )
     patches = diffrad.make_patches(diffrad.load_scene(path), max_edge=1.0)
-    assert {patches.shape_ids[k] for k in np.flatnonzero(patches.solid)} == {"crate"}
+    assert {patches.shape_ids[k] for k in np.flatnonzero(patches.solid)} == {"crate", "ball"}
 
 
 def test_furnace_with_a_crate_on_the_floor_is_exact(tmp_path):

@@ -257,3 +257,44 @@ def test_mirror_world_rays_tell_the_buried_ones_as_first_hits_do(tmp_path):
     np.testing.assert_array_equal(traced[0].exposed_share, traced[1].exposed_share)
     share = traced[0].exposed_share
     assert np.sum((share > 0) & (share < 1)) >= 4
+
+
+def test_sampled_area_light_of_a_floor_under_a_crate(tmp_path):
+    """``--area-lights sampled``: a lamp over a floor with a crate on it. The light and
+    cosine samples of a buried point drop out, so a straddling floor patch's H is the mean
+    over its exposed area, as the form factors' sum_j F_ij E_j is (their rows being means
+    over kept rays). The two estimators must agree on every straddling patch within 5
+    standard errors: the sampled H's from the spread of 4 seeds, the rays' binomial."""
+    from diffrad._formfactors._arealight import area_light_irradiance
+
+    lamp = ('<shape type="rectangle" id="lamp"><transform name="to_world"><scale value="0.5"/>'
+            '<rotate x="1" angle="180"/><translate z="1.5"/></transform>'
+            '<emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>')  # fmt: skip
+    path = _write(
+        tmp_path,
+        "lamp.xml",
+        '<shape type="rectangle" id="floor"><bsdf type="diffuse"/></shape>'
+        + CRATE.format(z="0.25", rho=0.5, emitter="")
+        + lamp,
+    )
+    patches = diffrad.make_patches(diffrad.load_scene(path), max_edge=0.25)
+    floor = patches.shape == patches.shape_ids.index("floor")
+    rays = 8192
+    ff = diffrad.compute_form_factors(patches, rays=rays, seed=0, show_progress=False)
+    share = ff.exposed_share
+    part = floor & (share > 0.2) & (share < 1)
+    assert part.sum() >= 4
+    E = patches.emission[:, 0].max()
+    h_rays = ff.dot(patches.emission)[part, 0]
+    p = h_rays / E  # the share of kept rays that reach the lamp
+    se_rays = E * np.sqrt(p * (1 - p) / (share[part] * rays))
+    runs = np.stack([area_light_irradiance(patches, samples=256, seed=k)[0][part, 0]
+                     for k in range(4)])  # fmt: skip
+    h = runs.mean(axis=0)
+    se = runs.std(axis=0, ddof=1) / 2
+    assert np.all(np.abs(h - h_rays) <= 5 * np.hypot(se, se_rays)), (h, h_rays)
+    blind = area_light_irradiance(dataclasses.replace(patches, solid=None), samples=256)[0]
+    # Whole-area means, summed over those patches: darker (by about sum h (1 - share)),
+    # beyond 5 standard errors of the sum.
+    gap = np.sum(h - blind[part, 0])
+    assert gap > 5 * np.sqrt(np.sum(se**2 + se_rays**2))

@@ -40,7 +40,7 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._patches._mesh import Patches
 from ._raytrace import CHUNK_RAYS
-from ._tracing import Tracer, _frac, _radical_inverse
+from ._tracing import Tracer, _frac, _radical_inverse, kept_rays
 
 DEFAULT_AREA_SAMPLES = 64  # shadow rays per patch to the area lights
 _SALT = 0x2545F491  # this pass's seed offset: independent of the F rays and other lights
@@ -152,13 +152,11 @@ def area_light_irradiance(
         )
         # A point whose cosine ray first meets a solid's inside is buried (``_patches._solids``):
         # the means are over the others, the patch's exposed area.
-        kept = np.full((count, 1), samples)
         buried = tracer.buried(prim, front, on_mesh)
+        kept = np.maximum(kept_rays(buried, count, samples), 1)[:, None]
         if buried is not None:
             h, seen = dr.select(buried, 0.0, h), seen & ~buried
             blocked &= ~buried
-            lost = np.array(buried, dtype=np.int64).reshape(count, samples).sum(axis=1)
-            kept = np.maximum(samples - lost, 1)[:, None]
         values = np.array(h, dtype=np.float64).reshape(3, count, samples)
         H[first : first + count] = values.sum(axis=2).T / kept
         got = np.array(seen, dtype=bool).reshape(count, samples).any(axis=1)

@@ -48,7 +48,7 @@ from ._specular import (
     ray_rng,
     transport,
 )
-from ._tracing import Tracer, _frac, _radical_inverse, spawn_side
+from ._tracing import Tracer, _frac, _radical_inverse, kept_rays, spawn_side
 
 DEFAULT_LIGHT_SAMPLES = 256  # points per patch, each with one sample of every emitter
 _SHADOW_EPSILON = 1e-4  # relative: a shadow ray stops this short of a point light
@@ -191,10 +191,7 @@ def _traced(
                                                 max_bounces)  # fmt: skip
         elif tracer.tri_solid is not None:
             buried = tracer.first_hit(ray, details=True)[3]
-        kept = np.full((count, 1), samples)
-        if buried is not None:
-            lost = np.array(buried, dtype=np.int64).reshape(count, samples).sum(axis=1)
-            kept = np.maximum(samples - lost, 1)[:, None]
+        kept = np.maximum(kept_rays(buried, count, samples), 1)[:, None]
         seen = []
         hs = _direct(tracer, patches.lights, ray, normal, patch, k, samples, seed_v, seen,
                      shapes, True if buried is None else ~buried)  # fmt: skip

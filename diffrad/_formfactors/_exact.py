@@ -24,7 +24,7 @@ import numpy as np
 
 from .._core._errors import DiffradError
 from .._patches._mesh import Patches
-from .._patches._solids import exposed_share
+from .._patches._solids import SHARE_POINTS, exposed_share
 from ._analytic import DEFAULT_SHADOW_RAYS, analytic_entries
 from ._matrix import MIN_RAYS_SHARE, FormFactors
 
@@ -71,7 +71,7 @@ def exact_columns(
         # rays, so that the columns stay free of ray noise. The rows of S are closed-form
         # throughout: theirs is the share the solvers' exposed areas take.
         fixed = exposed_share(patches, floor=MIN_RAYS_SHARE)
-        v = np.where(fixed[r] > MIN_RAYS_SHARE / 256, v / fixed[r], 0.0)  # buried: nothing
+        v = np.where(fixed[r] > MIN_RAYS_SHARE / SHARE_POINTS, v / fixed[r], 0.0)  # buried
         share = np.where(only, fixed, share)
     options = {**ff.options, "exact_columns": int(only.sum()), "exact_shadow_rays": shadow_rays}
     return FormFactors.from_entries(

@@ -30,7 +30,7 @@ from .._core._progress import progress
 from .._patches._mesh import Patches
 from ._lobes import lobe_shapes
 from ._specular import DEFAULT_MAX_BOUNCES, check_max_bounces, mirror_world_hits
-from ._tracing import Tracer
+from ._tracing import Tracer, kept_rays
 
 DEFAULT_RAYS = 1024
 CHUNK_RAYS = 1 << 22  # rays traced per kernel: bounds memory at O(chunk), not O(n * rays)
@@ -128,9 +128,8 @@ def raytrace(
             g = g.reshape(count, rays)
             g = np.tile(g, (1, hit.shape[1] // rays))  # one record per coating reflection
             weight = weight * (g if weight.ndim == 2 else g[..., None])
-        kept = np.full(count, rays)
+        kept = kept_rays(buried, count, rays)
         if buried is not None:  # a buried origin is no point of the patch: its rays drop out
-            kept = rays - buried.sum(axis=1)
             exposure[first : first + count] = kept / rays
             hit[np.tile(buried, (1, hit.shape[1] // rays))] = -1  # every coating record
         r, c, k = _csr_rows(hit, weight)

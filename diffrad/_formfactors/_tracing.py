@@ -169,6 +169,14 @@ def spawn_side(origin, plane, d):
     return dr.select(dr.dot(d, plane) < 0, origin - (2.0 * off) * plane, origin)
 
 
+def kept_rays(buried, count: int, rays: int) -> np.ndarray:
+    """(count,) how many of each of ``count`` patches' ``rays`` rays are kept: not buried
+    (``TraceScene.buried``, a mask of count * rays, Dr.Jit or numpy; None keeps them all)."""
+    if buried is None:
+        return np.full(count, rays)
+    return rays - np.array(buried, dtype=bool).reshape(count, rays).sum(axis=1)
+
+
 def shading_normals(patches: Patches) -> ShadingNormals | None:
     """A ``ShadingNormals`` of ``patches``, or None where no shape has vertex normals."""
     return None if patches.vertex_normals is None else ShadingNormals(patches)

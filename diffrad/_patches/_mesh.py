@@ -38,6 +38,7 @@ from .._core._errors import DiffradError
 from .._scene._load import Scene, Shape, degenerate
 from .._scene._materials import albedo
 from ._clusters import cluster_triangles
+from ._points import hammersley
 from ._solids import emitting_points, light_points, solid_shapes
 
 # Points per patch at which textured reflectance and emission are averaged.
@@ -237,10 +238,7 @@ def _drop_degenerate(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, int]:
 
 def triangle_points(count: int) -> np.ndarray:
     """Barycentrics (b0, b1, b2) of ``count`` Hammersley points warped onto a triangle."""
-    k = np.arange(count)
-    u = (k + 0.5) / count
-    v = np.array([int(f"{i:032b}"[::-1], 2) for i in range(count)], dtype=np.float64) / 2**32
-    v = np.mod(v + 0.5 / count, 1.0)  # centred in its stratum: no point on a triangle edge
+    u, v = hammersley(count).T
     t = np.sqrt(1.0 - u)
     b1, b2 = 1.0 - t, t * v
     return np.stack([1.0 - b1 - b2, b1, b2], axis=1)

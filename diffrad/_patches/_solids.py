@@ -26,6 +26,9 @@ import numpy as np
 import trimesh
 import trimesh.graph
 
+from ._points import hammersley
+
+SHARE_POINTS = 256  # fixed points per patch of ``exposed_share``
 _CHUNK = 1 << 20  # (point, triangle) pairs per winding-number block: bounds memory
 
 
@@ -114,17 +117,14 @@ def emitting_points(vertices, faces, patch_tri, normal, emission, patch_shape) -
     return [points[patch_shape[lit] == k] for k in np.unique(patch_shape[lit])]
 
 
-def _hammersley(points: int) -> np.ndarray:
+def _fixed_numbers(points: int) -> np.ndarray:
     """(points, 3) fixed uniform numbers for ``Patches.sample_points``: a golden-ratio
     sequence picks the triangle, a Hammersley set places the point."""
-    k = np.arange(points, dtype=np.uint32)
-    bits = (k[:, None] >> np.arange(32, dtype=np.uint32)) & 1  # radical inverse in base 2
-    radical = (bits * 2.0 ** -np.arange(1, 33)).sum(axis=1)
-    return np.stack([np.mod(k * 0.6180339887498949 + 0.5 / points, 1.0), (k + 0.5) / points,
-                     np.mod(radical + 0.5 / points, 1.0)], axis=1)  # fmt: skip
+    pick = np.mod(np.arange(points) * 0.6180339887498949 + 0.5 / points, 1.0)
+    return np.concatenate([pick[:, None], hammersley(points)], axis=1)
 
 
-def exposed_share(patches, points: int = 256, floor: float = 0.5) -> np.ndarray:
+def exposed_share(patches, points: int = SHARE_POINTS, floor: float = 0.5) -> np.ndarray:
     """(n,) the share of each patch's area outside every solid, without rays: 1 for a
     patch none of whose triangles overlaps a solid's bounding box, else the share of
     ``points`` fixed points (the same on every run; at least ``floor`` points' share) whose
@@ -152,7 +152,7 @@ def exposed_share(patches, points: int = 256, floor: float = 0.5) -> np.ndarray:
     if len(ids) == 0:
         return share
     which = np.repeat(ids, points)
-    p = patches.sample_points(which, np.tile(_hammersley(points), (len(ids), 1)))
+    p = patches.sample_points(which, np.tile(_fixed_numbers(points), (len(ids), 1)))
     p += lift * patches.normal[which]
     inside = np.zeros(len(p), dtype=bool)
     for shape, (lo, hi) in zip(solids, boxes, strict=True):

@@ -79,7 +79,7 @@ from .._core._progress import progress
 from .._formfactors._matrix import MIN_RAYS_SHARE
 from .._formfactors._raytrace import CHUNK_RAYS, DEFAULT_RAYS
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, mirror_world_hits
-from .._formfactors._tracing import Tracer
+from .._formfactors._tracing import Tracer, kept_rays
 from .._patches._mesh import Patches
 from ._solution import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution, check_direct_light
 
@@ -168,8 +168,7 @@ def _exposure(tracer: Tracer, n: int, rays: int, seed: int) -> np.ndarray | floa
     for first in range(0, n, per_chunk):
         count = min(per_chunk, n - first)
         buried = tracer.first_hit(tracer.rays(first, count, rays, seed), details=True)[3]
-        lost = np.array(buried, dtype=np.int64).reshape(count, rays).sum(axis=1)
-        kept[first : first + count] = np.maximum(rays - lost, MIN_RAYS_SHARE)
+        kept[first : first + count] = np.maximum(kept_rays(buried, count, rays), MIN_RAYS_SHARE)
     return kept / rays  # (``FormFactors.exposed_area``'s)
 
 
@@ -238,9 +237,12 @@ def progressive(
         max_shots = DEFAULT_MAX_ITER * n
     rho = np.asarray(patches.reflectance, dtype=np.float64)
     E = np.asarray(patches.source, dtype=np.float64)
-    tracer = Tracer(patches)
-    # A patch partly inside a solid sends and takes light on its exposed area alone.
-    area = np.asarray(patches.area, dtype=np.float64) * _exposure(tracer, n, rays, seed)
+    # Nothing to shoot (returned below) needs no tracer. A patch partly inside a solid sends
+    # and takes light on its exposed area alone.
+    tracer = Tracer(patches) if np.any(E > 0) else None
+    area = np.asarray(patches.area, dtype=np.float64)
+    if tracer is not None:
+        area = area * _exposure(tracer, n, rays, seed)
     emitted = (area[:, None] * E).sum(axis=0)
     total = float(emitted.sum())
     B, dB = E.copy(), E.copy()
@@ -333,10 +335,10 @@ def progressive(
             hit = np.array(hit, dtype=np.int64).reshape(k, rays)
             weight = (hit >= 0).astype(np.float64)
             buried = None if buried is None else np.array(buried, dtype=bool).reshape(k, rays)
-        own = rays  # each shooter's rays that leave its exposed area (``raytrace``'s)
+        # Each shooter's rays that leave its exposed area (``raytrace``'s).
+        own = rays if buried is None else np.maximum(kept_rays(buried, k, rays), 1)[:, None]
         if buried is not None:
             hit[buried], weight[buried] = -1, 0.0
-            own = np.maximum(rays - buried.sum(axis=1), 1)[:, None]
         # (k, rays, 1) grey or (k, rays, 3) RGB ray weights (coloured mirrors or glass).
         weight = weight if weight.ndim == 3 else weight[..., None]
         valid = hit >= 0

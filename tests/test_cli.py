@@ -65,6 +65,21 @@ def test_solve_writes_outputs_and_report(tmp_path, capsys, cornell_path):
     buried = report["modelled"]["buried_area"]
     assert abs(buried["floor"] - 2 * 0.6**2) <= 5 * math.sqrt(4 * 0.125 / 256)
     assert report["solver"]["residual"] <= 1e-6
+    # Per-shape B, named (issue 27): "radiosity" is the whole-area mean (B times area is the
+    # radiant power), "radiosity_exposed" the mean over the part outside solids. Both from the
+    # saved patch values exactly as defined (float64 sums of the same numbers: 1e-12).
+    saved = np.load(out / "solution.npz")
+    b, area, shape = saved["radiosity"], saved["area"], saved["tri_shape"][saved["patch_tri"]]
+    floor = report["groups"]["floor"]
+    on_floor = shape == json.loads(str(saved["shape_ids"])).index("floor")
+    whole = (b[on_floor] * area[on_floor, None]).sum(0) / area[on_floor].sum()
+    np.testing.assert_allclose(floor["radiosity"], whole, rtol=1e-12)
+    assert floor["exposed_area"] == pytest.approx(floor["area"] - buried["floor"], rel=1e-9)
+    # The exposed mean leaves out the dark patches under the boxes: brighter than the whole.
+    assert all(x > w for x, w in zip(floor["radiosity_exposed"], floor["radiosity"], strict=True))
+    wall = report["groups"]["back"]  # nothing buried: both means are one
+    assert wall["exposed_area"] == pytest.approx(wall["area"], rel=1e-12)
+    np.testing.assert_allclose(wall["radiosity_exposed"], wall["radiosity"], rtol=1e-12)
     light = report["groups"]["light"]
     np.testing.assert_allclose(
         light["emission"], math.pi * np.array([18.387, 13.9873, 6.75357]), rtol=1e-6

@@ -19,10 +19,13 @@ def _weighted(values: np.ndarray, shape: np.ndarray, weight: np.ndarray, groups:
 
 
 def group_summary(patches: Patches, radiosity: np.ndarray | None = None,
-                  exposed: np.ndarray | None = None) -> dict:  # fmt: skip
-    """For each shape id: geometric area, area-weighted mean E, rho and B (RGB, W/m^2); B's
-    weights the ``exposed`` areas where given (``FormFactors.exposed_area``: what can be
-    seen, not the parts inside solids)."""
+                  ff: FormFactors | None = None) -> dict:  # fmt: skip
+    """For each shape id: geometric area, area-weighted mean E, rho and B (RGB, W/m^2: B
+    times area is the shape's radiant power); where the form factors found parts of patches
+    inside solids (``FormFactors.exposed_share``), also ``exposed_area`` (one side, as
+    ``area``: ``area`` less the front side's ``buried_area``) and ``radiosity_exposed``, B's
+    mean over the exposed areas (what can be seen, weighted as the solvers weigh them)."""
+    share = getattr(ff, "exposed_share", None)
     g = len(patches.shape_ids)
     shape = patches.shape
     front = patches.patch_side > 0
@@ -30,8 +33,13 @@ def group_summary(patches: Patches, radiosity: np.ndarray | None = None,
     count = np.bincount(shape, minlength=g)
     emission = _weighted(patches.emission, shape, patches.area, g)
     reflectance = _weighted(patches.reflectance, shape, patches.area, g)
-    seen = patches.area if exposed is None else exposed
-    b = None if radiosity is None else _weighted(radiosity, shape, seen, g)
+    b = b_exposed = None
+    if radiosity is not None:
+        b = _weighted(radiosity, shape, patches.area, g)
+        if share is not None:
+            b_exposed = _weighted(radiosity, shape, ff.exposed_area(patches), g)
+            seen = (patches.area * share)[front]
+            exposed_area = np.bincount(shape[front], weights=seen, minlength=g)
     out = {}
     for k, sid in enumerate(patches.shape_ids):
         entry = {
@@ -42,6 +50,9 @@ def group_summary(patches: Patches, radiosity: np.ndarray | None = None,
         }
         if b is not None:
             entry["radiosity"] = b[k].tolist()
+        if b_exposed is not None:
+            entry["exposed_area"] = float(exposed_area[k])
+            entry["radiosity_exposed"] = b_exposed[k].tolist()
         out[sid] = entry
     return out
 
@@ -122,7 +133,6 @@ def solve_report(
     timings: dict,
     outputs: dict,
 ) -> dict:
-    exposed = ff.exposed_area(patches) if isinstance(ff, FormFactors) else None
     if ff is None:  # progressive refinement: form factors traced per shot, never stored
         ff_summary = {"method": "raytrace, on the fly (progressive)", "stored": False}
     else:
@@ -157,6 +167,6 @@ def solve_report(
         "timings_s": timings,
         "modelled": modelled(patches, ff, solution),
         "skipped": skipped(patches),
-        "groups": group_summary(patches, solution.radiosity, exposed),
+        "groups": group_summary(patches, solution.radiosity, ff),
         "outputs": outputs,
     }

@@ -14,7 +14,13 @@ import drjit as dr
 
 from .._core import _imageio as io
 from .._core._errors import DiffradError
-from .._formfactors._cache import default_cache_dir, geometry_key, load_cached, store_cached
+from .._formfactors._cache import (
+    cache_inputs,
+    default_cache_dir,
+    inputs_key,
+    load_cached,
+    store_cached,
+)
 from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors, effective_options
 from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES, compute_direct_light
 from .._patches._mesh import PATCH_BUDGET, check_budget
@@ -378,8 +384,10 @@ def form_factors(args, patches, method, options, timer, show):
     """Form factors from the cache (keyed by geometry and settings) or computed; (ff, cached)."""
     cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
     # The key includes the method's defaults: a changed default must not reuse old results.
-    key = geometry_key(patches, method, effective_options(method, options))
-    ff = load_cached(cache_dir, key) if cache_dir else None
+    # The entry records these inputs: one copied under another key is recomputed.
+    inputs = cache_inputs(patches, method, effective_options(method, options))
+    key = inputs_key(inputs)
+    ff = load_cached(cache_dir, key, expect=inputs) if cache_dir else None
     if ff is not None:
         timer.times["form_factors"] = 0.0
         return ff, True
@@ -387,5 +395,5 @@ def form_factors(args, patches, method, options, timer, show):
         "form_factors", compute_form_factors, patches, method=method, show_progress=show, **options
     )
     if cache_dir:
-        store_cached(cache_dir, key, ff)
+        store_cached(cache_dir, key, ff, inputs=inputs)  # warns if it cannot
     return ff, False

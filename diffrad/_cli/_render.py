@@ -14,7 +14,7 @@ from .._core._variant import set_variant
 from .._render._pixel_direct import DIRECT_CHOICES
 from .._render._view import render
 from .._scene._load import load_mitsuba
-from .._solvers._saved import load_solution
+from .._solvers._saved import SOLUTION_FILE, load_solution
 from ._common import (
     add_eye_pass_options,
     add_max_bounces,
@@ -26,6 +26,7 @@ from ._common import (
     positive_int,
     write_image,
 )
+from ._outputs import check_free_space, check_member, check_writable_file
 from ._presets import QUALITY
 
 
@@ -116,6 +117,9 @@ def run(args) -> int:
         raise DiffradError("--lookat and --sensor-from exclude each other")
     png = args.out[:-4] + ".png"
     confirm_overwrite([args.out, png], args.overwrite)
+    check_writable_file(args.out, "--out")
+    if os.path.isdir(args.solution):  # a solve's folder: its solution must be its report's
+        check_member(args.solution, SOLUTION_FILE)
     set_variant(args.variant)
     patches, radiosity, scene_path = load_solution(args.solution)
     follow_solve(args, patches, _solve_report(args.solution))
@@ -152,6 +156,10 @@ def run(args) -> int:
         raise DiffradError(
             f"{scene_path} (the solved scene) is gone: pass --sensor-from SCENE.xml or --lookat"
         )
+    sensors = [source] if isinstance(source, mi.Sensor) else source.sensors()
+    film = sensors[args.sensor].film().size() if args.sensor < len(sensors) else (0, 0)
+    # Room for the float32 EXR and the 8-bit PNG, uncompressed: 15 bytes per pixel.
+    check_free_space(os.path.dirname(args.out) or ".", int(film[0]) * int(film[1]) * 15, "--out")
     t = time.perf_counter()
     image = render(patches, radiosity, source, sensor=args.sensor, spp=args.spp,
                    smooth=not args.flat, seed=args.seed, final_gather=args.final_gather,

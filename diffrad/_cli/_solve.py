@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import sys
 import warnings
 
@@ -25,6 +24,7 @@ from .._solvers._progressive import progressive
 from .._solvers._saved import SOLUTION_FILE, save_solution
 from .._solvers._solution import DEFAULT_MAX_ITER
 from .._solvers._solve import SOLVERS, solve
+from ._budget import check_run_size, output_bytes, peak_memory_bytes
 from ._common import (
     Timer,
     add_cache_options,
@@ -36,7 +36,6 @@ from ._common import (
     apply_budget,
     apply_gather,
     apply_quality,
-    confirm_overwrite,
     direct_light,
     form_factor_options,
     form_factors,
@@ -45,6 +44,7 @@ from ._common import (
     positive_int,
     write_image,
 )
+from ._outputs import OutputSet
 from ._presets import quality
 from ._report import solve_report
 
@@ -181,19 +181,32 @@ def add_parser(sub) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
 
 
+# Every output `diffrad solve` can write, relative to --out (``OutputSet``: those a run with
+# --overwrite does not write are stale and removed).
+OUTPUTS = {
+    "report": "report.json",
+    "patches": "patches.ply",
+    "solution": SOLUTION_FILE,
+    "exr": "radiosity.exr",
+    "png": "radiosity.png",
+    "frames": "frames",
+}
+
+
 def run(args) -> int:
-    out = args.out
-    files = {
-        "report": os.path.join(out, "report.json"),
-        "patches": os.path.join(out, "patches.ply"),
-        "solution": os.path.join(out, SOLUTION_FILE),
-    }
+    names = {k: OUTPUTS[k] for k in ("report", "patches", "solution")}
     if not args.no_render:
-        files["exr"] = os.path.join(out, "radiosity.exr")
-        files["png"] = os.path.join(out, "radiosity.png")
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise DiffradError(f"--out {out}: exists and is not a directory")
-    confirm_overwrite(list(files.values()), args.overwrite)
+        names.update(exr=OUTPUTS["exr"], png=OUTPUTS["png"])
+    if args.frames:
+        names["frames"] = OUTPUTS["frames"]
+    with OutputSet(args.out, names.values(), overwrite=args.overwrite,
+                   possible=OUTPUTS.values()) as outputs:  # fmt: skip
+        return _run(args, outputs, names)
+
+
+def _run(args, outputs: OutputSet, names: dict) -> int:
+    out = args.out
+    files = {k: outputs.final(n) for k, n in names.items() if k != "frames"}
     timer = Timer()
     variant = set_variant(args.variant)
     show = not args.quiet
@@ -201,6 +214,7 @@ def run(args) -> int:
                         edge_fraction=quality(args.quality).edge_fraction,
                         approximate_bsdf=args.approximate_bsdf)  # fmt: skip
     apply_quality(args, scene)
+    check_run_size(args, scene)
     check_eye_pass(args.eye_pass, args.final_gather)  # before the expensive stages
     args.direct = args.direct or "auto"
     if not args.no_render:  # check the sensor before the expensive stages
@@ -214,11 +228,12 @@ def run(args) -> int:
                           budget=args.patches)  # fmt: skip
     apply_gather(args, patches, args.quality)  # before the rays: a gather hides their noise
     apply_budget(args, patches)
-    patches = direct_light(args, patches, timer, show)
-    method, ff_options = form_factor_options(args)
     if args.frames and args.no_render:
         raise DiffradError("--frames needs images: drop --no-render")
-    frame_dir = os.path.join(out, "frames")
+    outputs.check_free_space(output_bytes(patches, None if args.no_render else scene.sensors[
+        args.sensor]))  # fmt: skip
+    patches = direct_light(args, patches, timer, show)
+    method, ff_options = form_factor_options(args)
 
     # How every image of this run is rendered (frames and the final one alike).
     view = {"sensor": args.sensor, "spp": args.spp, "smooth": not args.flat, "seed": args.seed,
@@ -227,8 +242,8 @@ def run(args) -> int:
 
     def write_frame(name: str, radiosity) -> None:
         img = render(patches, radiosity, scene.mi_scene, **view, show_progress=False)
-        write_image(os.path.join(frame_dir, name + ".exr"), os.path.join(frame_dir, name + ".png"),
-                    img)  # fmt: skip
+        frame = outputs.path(f"{OUTPUTS['frames']}/{name}")
+        write_image(frame + ".exr", frame + ".png", img)
 
     cached = False
     refinement: list[dict] = []
@@ -338,16 +353,15 @@ def run(args) -> int:
         )
         if args.max_iter is not None:
             warnings.warn(unconverged, stacklevel=1)
-    os.makedirs(out, exist_ok=True)
     if not args.no_render:
         image = timer.stage(
             "render", render, patches, solution.radiosity, scene.mi_scene, **view,
             show_progress=show,
         )  # fmt: skip
-        write_image(files["exr"], files["png"], image)
-    io.write_ply(files["patches"], patches, solution.radiosity)
-    save_solution(files["solution"], patches, solution.radiosity, scene_path=args.scene,
-                  approximate_bsdf=args.approximate_bsdf)  # fmt: skip
+        write_image(outputs.path(names["exr"]), outputs.path(names["png"]), image)
+    io.write_ply(outputs.path(names["patches"]), patches, solution.radiosity)
+    save_solution(outputs.path(names["solution"]), patches, solution.radiosity,
+                  scene_path=args.scene, approximate_bsdf=args.approximate_bsdf)  # fmt: skip
     report = solve_report(
         scene_path=args.scene,
         variant=variant,
@@ -379,8 +393,8 @@ def run(args) -> int:
     if not args.no_render:
         report["render"] = {k: view[k] for k in ("spp", "smooth", "final_gather", "eye_pass",
                                                  "direct", "max_bounces")}  # fmt: skip
-    with open(files["report"], "w") as fh:
-        json.dump(report, fh, indent=2)
+    report["memory"] = {**args.run_estimate, "peak_bytes": peak_memory_bytes()}
+    report = outputs.commit(report)
     if args.json:
         print(json.dumps(report, indent=2))
     else:

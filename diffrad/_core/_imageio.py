@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 
+from ._atomic import atomic_file
 from ._errors import DiffradError
 
 
@@ -13,8 +14,11 @@ def write_exr(path: str, rgb: np.ndarray) -> None:
     import OpenEXR
 
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    with OpenEXR.File(header, {"RGB": np.ascontiguousarray(rgb, dtype=np.float32)}) as f:
-        f.write(path)
+    with (
+        OpenEXR.File(header, {"RGB": np.ascontiguousarray(rgb, dtype=np.float32)}) as f,
+        atomic_file(path) as tmp,
+    ):
+        f.write(tmp)
 
 
 def read_exr(path: str) -> np.ndarray:
@@ -50,7 +54,8 @@ def to_srgb8(rgb: np.ndarray, exposure: float = 1.0) -> np.ndarray:
 def write_png(path: str, rgb: np.ndarray, exposure: float = 1.0) -> None:
     from PIL import Image
 
-    Image.fromarray(to_srgb8(rgb, exposure)).save(path)
+    with atomic_file(path) as tmp:
+        Image.fromarray(to_srgb8(rgb, exposure)).save(tmp)
 
 
 def write_ply(path: str, patches, radiosity: np.ndarray) -> None:
@@ -75,5 +80,5 @@ def write_ply(path: str, patches, radiosity: np.ndarray) -> None:
         for c, channel in enumerate("rgb"):
             attrs[f"{name}_{channel}"] = value[patch, c].astype(np.float32)
     mesh.face_attributes.update(attrs)
-    with open(path, "wb") as f:
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
         f.write(trimesh.exchange.ply.export_ply(mesh, include_attributes=True))

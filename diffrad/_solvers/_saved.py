@@ -6,9 +6,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import zipfile
+import zlib
 
 import numpy as np
 
+from .._core._atomic import atomic_file
 from .._core._errors import DiffradError
 from .._patches._mesh import Patches, glossy_of, texture_kinds, textures_of
 from .._scene._load import load_scene
@@ -55,6 +58,11 @@ def save_solution(
     arrays["glossy"] = np.array(json.dumps([k for k, _ in patches.glossy]))
     arrays["textures"] = np.array(json.dumps(texture_kinds(patches)))
     arrays["approximate_bsdf"] = np.array(bool(approximate_bsdf))
+    with atomic_file(path) as tmp:  # (the temporary keeps the .npz that savez would add)
+        _savez(tmp, radiosity, scene_path, arrays)
+
+
+def _savez(path: str, radiosity: np.ndarray, scene_path: str, arrays: dict) -> None:
     np.savez_compressed(
         path,
         radiosity=radiosity,
@@ -89,8 +97,9 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
             approximate = bool(data["approximate_bsdf"]) if "approximate_bsdf" in data else False
             radiosity = data["radiosity"]
             scene_path = str(data["scene_path"])
-    except (KeyError, ValueError, OSError) as exc:
-        raise DiffradError(f"{path}: not a diffrad solution ({exc})") from None
+    except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        # (a truncated or damaged file: an interrupted write of an older version, a copy)
+        raise DiffradError(f"{path}: not a readable diffrad solution ({exc})") from None
     fields["dropped_degenerate"] = int(fields["dropped_degenerate"])
     fields["max_edge"] = float(fields["max_edge"])
     if specular_ids or lights or glossy or textures:  # Mitsuba objects: from the scene again

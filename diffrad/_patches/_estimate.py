@@ -1,0 +1,87 @@
+"""How large a run will be, before it subdivides or traces anything: the patch count that
+``make_patches`` will make (exact for the subdivision, which is midpoint splitting: a
+triangle whose longest edge is L > h becomes 4^k triangles, k = ceil(log2(L / h)), each edge
+halved per level) and a peak-memory model of the stages that follow, so that a run that would
+not fit the machine's memory is refused in one line instead of running out after minutes.
+
+The memory model, peak resident bytes = BASE + patches x (PER_PATCH + PER_PATCH_RAY x rays),
+is fitted to whole ``diffrad solve --no-render`` processes of the Cornell box at 16,512 to
+264,192 patches with 32 and 256 rays (docs/benchmarks/memory_estimate.md); it covers the
+flat form-factor methods that store F by rays, and it overestimates the others.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._scene._load import Scene
+from ._mesh import PATCH_BUDGET, _drop_degenerate, _total_area, check_budget
+
+BASE_BYTES = 256 << 20  # the interpreter, Mitsuba, Dr.Jit and the scene
+PER_PATCH_BYTES = 1200  # geometry, materials, the subdivision's temporaries
+PER_PATCH_RAY_BYTES = 48  # F's entries and the tracer's wavefront per ray
+
+
+@dataclass(frozen=True)
+class RunEstimate:
+    """``triangles``: patch sides after subdivision (two-sided shapes twice); ``patches``
+    after merging; ``rays`` per patch; the modelled peak memory in bytes."""
+
+    triangles: int
+    patches: int
+    rays: int
+    peak_bytes: int
+
+
+def subdivided_triangles(scene: Scene, max_edge: float) -> int:
+    """Triangles (both sides of two-sided shapes) that subdividing to ``max_edge`` makes."""
+    total = 0.0  # float: an absurd max_edge must not overflow an integer count
+    for shape in scene.shapes:
+        faces, _ = _drop_degenerate(shape.vertices, shape.faces)  # as make_patches drops them
+        tri = shape.vertices[faces]
+        longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+        ratio = np.maximum(longest / max_edge, 1.0)
+        levels = np.ceil(np.log2(ratio) - 1e-12)  # an edge of exactly h is not split
+        total += float(np.sum(4.0**levels)) * (2 if shape.twosided else 1)
+    return int(min(total, 2**62))
+
+
+def estimate_run(scene: Scene, *, max_edge: float | None, budget, rays) -> RunEstimate:
+    """The patches ``make_patches(scene, max_edge=max_edge, budget=budget)`` will make and the
+    peak memory of tracing ``rays`` per patch (``rays`` may be a function of the patch
+    count, as ray budgets are)."""
+    budget = check_budget(budget)
+    if isinstance(budget, int) and max_edge is None:
+        max_edge = math.sqrt(8.0 * _total_area(scene) / budget)  # as make_patches does
+    if max_edge is None:
+        max_edge = scene.default_max_edge
+    triangles = subdivided_triangles(scene, max_edge)
+    patches = triangles
+    if isinstance(budget, int):
+        patches = min(patches, budget)
+    elif budget == "auto":
+        given = sum(len(s.faces) * (2 if s.twosided else 1) for s in scene.shapes)
+        if min(patches, given) > PATCH_BUDGET:
+            patches = PATCH_BUDGET
+    per_patch = rays(patches) if callable(rays) else int(rays)
+    peak = BASE_BYTES + triangles * PER_PATCH_BYTES + patches * per_patch * PER_PATCH_RAY_BYTES
+    return RunEstimate(triangles, patches, per_patch, int(peak))
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux ``MemAvailable``), or None."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None

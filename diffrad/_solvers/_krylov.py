@@ -289,8 +289,8 @@ def krylov(
         raise DiffradError(f"krylov method {method!r}: choose one of {', '.join(KRYLOV_METHODS)}")
     if method == "cg" and (transpose or area is None):
         raise DiffradError("cg solves the symmetrised primal system: it needs area=, no transpose")
-    if not (tol > 0):
-        raise DiffradError(f"tol {tol}: must be positive")
+    if not (0 < tol < 1):  # a relative residual: at 1 the start meets it
+        raise DiffradError(f"tol {tol}: must be in (0, 1)")
     if not (isinstance(max_iter, int) and max_iter > 0):
         raise DiffradError(f"max_iter {max_iter}: must be a positive integer")
     exact = op if exact is None else exact

@@ -272,8 +272,8 @@ class RadiosityOperator:
         tol = DEFAULT_TOL[self.precision] if tol is None else tol
         if method not in OPERATOR_METHODS:
             raise DiffradError(f"method {method!r}: choose one of {', '.join(OPERATOR_METHODS)}")
-        if not (tol > 0):
-            raise DiffradError(f"tol {tol}: must be positive")
+        if not (0 < tol < 1):  # a relative residual: at 1 the start meets it
+            raise DiffradError(f"tol {tol}: must be in (0, 1)")
         if not (isinstance(max_iter, int) and max_iter > 0):
             raise DiffradError(f"max_iter {max_iter}: must be a positive integer")
         if self.system != "stored":

@@ -69,6 +69,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
 import drjit as dr
 import mitsuba as mi
@@ -81,7 +82,7 @@ from .._formfactors._raytrace import CHUNK_RAYS, DEFAULT_RAYS
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, mirror_world_hits
 from .._formfactors._tracing import Tracer, kept_rays
 from .._patches._mesh import Patches
-from ._solution import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution, check_direct_light
+from ._solution import DEFAULT_MAX_ITER, DEFAULT_TOL, Solution, check_direct_light, check_tol
 
 DEFAULT_BATCH = 16  # shooters per kernel (16 x 1024 rays)
 OVERSHOOT = (False, True, "gather", "ambient")
@@ -91,6 +92,9 @@ AMBIENT = (False, True, "cohen", "open")
 @dataclass(frozen=True, eq=False)
 class Frame:
     """State after ``shots`` shots, passed to the ``callback``."""
+
+    # The fields in W/m^2 or W, which scale with the source (``_solution.rescaled``).
+    SCALED: ClassVar[tuple[str, ...]] = ("radiosity", "with_ambient", "ambient", "escaped_power")
 
     shots: int
     batches: int
@@ -114,6 +118,11 @@ class ProgressiveSolution(Solution):
     ``iterations`` counts shots; ``history`` is unshot power / emitted power before each
     batch and at the end; ``residual`` is max|dB| / max|E| (Southwell's residual of B - dB;
     B's own residual in the F' system is diag(rho) F' dB)."""
+
+    SCALED: ClassVar[tuple[str, ...]] = (
+        "radiosity", "displayed", "unshot_radiosity", "incident_power", "ambient",
+        "shot_power", "escaped_power", "emitted_power",
+    )  # fmt: skip
 
     displayed: np.ndarray | None = None  # B + rho * ambient (B if ambient=False)
     unshot_radiosity: np.ndarray | None = None  # (n, 3) dB
@@ -173,8 +182,7 @@ def _exposure(tracer: Tracer, n: int, rays: int, seed: int) -> np.ndarray | floa
 
 
 def _check(patches, tol, max_shots, rays, seed, batch, overshoot, ambient, frames, callback):
-    if not (tol > 0):
-        raise DiffradError(f"--tol {tol}: must be positive")
+    check_tol(tol)
     if max_shots is not None:
         _positive_int(max_shots, "--max-shots", zero=True)
     _positive_int(rays, "--rays")

@@ -16,6 +16,12 @@ in float64.
 rounding left above tol is refined by ``bicgstab`` ("auto: jacobi + bicgstab"), so every
 converged auto solution meets tol on max|S - (I - diag(rho) F) B| / max|S| in float64. When
 ``max_iter`` is not given, the limit follows from the same estimate (``iteration_limit``).
+
+Every method is scale-free: ``solve`` solves for S / 2^e, e from max|S| = m 2^e (m in
+[0.5, 1)), and multiplies B (and whatever else of the solution is in W/m^2 or W, the frames
+included) back by 2^e (``_solution.normalised``, ``rescaled``). Division by a power of two is
+exact, so the normalised system is the same numbers at another exponent; without it the
+float32 Krylov inner products of B overflowed from a light x 1e19 and underflowed from x 1e-15.
 """
 
 from __future__ import annotations
@@ -43,8 +49,12 @@ from ._solution import (
     DEFAULT_TOL,
     Solution,
     check_direct_light,
+    check_tol,
+    normalised,
     relative_residual,
+    rescaled,
     solve_channels,
+    source_exponent,
 )
 from ._southwell import southwell
 
@@ -241,8 +251,7 @@ def solve(
     and seed)."""
     if method not in SOLVERS:
         raise DiffradError(f"--solver {method!r}: choose one of {', '.join(SOLVERS)}")
-    if not (tol > 0):
-        raise DiffradError(f"--tol {tol}: must be positive")
+    check_tol(tol)
     if precision not in ("float32", "float64"):
         raise DiffradError(f"--precision {precision!r}: choose float32 or float64")
     if max_iter is not None and not (
@@ -255,6 +264,27 @@ def solve(
     # A closed reflectance-1 enclosure holding light has no solution (refused); a dark one
     # gets rho 0, which changes no B and keeps the system nonsingular for every solver.
     patches = check_convergent(patches, ff)
+    # Scale-free: every method solves for S / 2^e with max|S / 2^e| in [0.5, 1), and B (and
+    # what else of the solution is in W/m^2) is multiplied back by 2^e. Powers of two are
+    # exact, so this is the same arithmetic at another exponent, and float32 Krylov inner
+    # products of B ~ 1e19 (overflow) or 1e-15 (underflow) never arise.
+    e = source_exponent(patches)
+    if e and callback is not None:  # frames of the normalised system, scaled back
+        inner = callback
+        if method == "progressive":  # (auto never picks it) callback(Frame)
+            callback = lambda frame: inner(rescaled(frame, e))  # noqa: E731
+        else:  # callback(iteration, B)
+            callback = lambda k, B: inner(k, np.ldexp(B, e))  # noqa: E731
+    return rescaled(
+        _dispatch(normalised(patches, e), ff, method, tol, max_iter, precision, blocks, frames,
+                  callback, show_progress),
+        e,
+    )  # fmt: skip
+
+
+def _dispatch(patches, ff, method, tol, max_iter, precision, blocks, frames, callback,
+              show_progress) -> Solution:  # fmt: skip
+    """``solve`` on checked arguments, ``patches`` normalised (max|S| in [0.5, 1), or 0)."""
     t0 = time.perf_counter()
     q = None  # the contraction estimate, computed when a rule or a limit needs it
     if method == "auto":
@@ -295,7 +325,7 @@ def solve(
             f"max reflectance {rho_max:.6g} > {SLOW_REFLECTANCE}: {chosen} needs about "
             f"{need:.0f} iterations to --tol {tol:g} (--max-iter is {limit}); bicgstab needs "
             "far fewer",
-            stacklevel=2,
+            stacklevel=3,  # solve's caller: _dispatch is called by solve
         )
     if chosen == "direct":
         B = direct(patches, ff)

@@ -58,6 +58,7 @@ from ._solution import (
     DEFAULT_TOL,
     Solution,
     check_direct_light,
+    check_tol,
     relative_residual,
 )
 
@@ -102,8 +103,7 @@ def reciprocal_form_factors(patches: Patches, ff: FormFactors) -> FormFactors:
 
 
 def _check(patches: Patches, ff: FormFactors, tol, max_iter, block, columns, record_every):
-    if not (tol > 0):
-        raise DiffradError(f"--tol {tol}: must be positive")
+    check_tol(tol)
     if not (isinstance(max_iter, int) and not isinstance(max_iter, bool) and max_iter > 0):
         raise DiffradError(f"--max-iter {max_iter}: must be a positive integer")
     if not (isinstance(block, int) and not isinstance(block, bool) and block > 0):

@@ -137,7 +137,15 @@ class OutputSet:
                 _remove(os.path.join(self.folder, name))
 
     def __exit__(self, kind, exc, tb) -> None:
+        staging = self.staging
         self._abort()
+        # A write into the staging folder that failed (a full disk, a quota): one line, and
+        # the folder keeps the earlier set.
+        if isinstance(exc, OSError) and staging and str(exc.filename or "").startswith(staging):
+            name = os.path.relpath(exc.filename, staging)
+            raise DiffradError(
+                f"{self.flag} {self.folder}: writing {name} failed ({_why(exc)})"
+            ) from None
 
     def _abort(self) -> None:
         if self.staging is not None:

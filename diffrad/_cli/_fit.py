@@ -13,6 +13,7 @@ Bad input ends in one line on stderr and exit code 2 (``diffrad.DiffradError``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -23,6 +24,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from .._core import _imageio as io
+from .._core._atomic import atomic_file
 from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
@@ -42,7 +44,6 @@ from ._common import (
     add_scene_options,
     apply_budget,
     apply_quality,
-    confirm_overwrite,
     direct_light,
     form_factor_options,
     form_factors,
@@ -53,6 +54,7 @@ from ._common import (
 )
 from ._fitted_maps import map_files, write_maps
 from ._fitted_xml import FittedScene
+from ._outputs import OutputSet
 from ._presets import quality
 
 QUANTITIES = ("emission", "reflectance", "emission-map", "reflectance-map")
@@ -97,6 +99,11 @@ def _fit_spec(text: str) -> tuple[str, tuple[str, ...], dict]:
     if not names:
         raise argparse.ArgumentTypeError(f"{text!r}: no shape id after {quantity}:")
     return quantity, tuple(names), grids
+
+
+# Outputs besides the per-sensor images and the map files (``OutputSet``: with --overwrite,
+# these and the files the earlier fit.json names are stale where this fit does not write them).
+FIT_OUTPUTS = ("fit.json", "fitted.xml", "convergence.csv", "maps")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -249,7 +256,11 @@ def _image_names(out: str, k: int, count: int) -> dict:
 
 def run(args) -> int:
     """Run ``diffrad fit`` (parsed by ``add_parser``); returns the exit code."""
+    with contextlib.ExitStack() as stack:  # holds the output folder's lock (``OutputSet``)
+        return _run(args, stack)
 
+
+def _run(args, stack: contextlib.ExitStack) -> int:
     out = args.out
     if os.path.exists(out) and not os.path.isdir(out):
         raise DiffradError(f"--out {out}: exists and is not a directory")
@@ -340,10 +351,14 @@ def run(args) -> int:
     }
     for k in range(len(sensors)):
         files.update(_image_names(out, k, len(sensors)))
-    confirm_overwrite(
-        list(files.values()) + map_files(out, wanted["emission-map"], wanted["reflectance-map"]),
-        args.overwrite,
-    )
+    written = list(files.values()) + map_files(out, wanted["emission-map"],
+                                               wanted["reflectance-map"])  # fmt: skip
+    # Written in place (fitted.xml refers to the maps and the scene's files by relative
+    # paths), each file atomically, under the folder's lock, fit.json last naming the set.
+    outputs = stack.enter_context(OutputSet(
+        out, [os.path.relpath(p, out) for p in written], overwrite=args.overwrite,
+        possible=FIT_OUTPUTS, report="fit.json", staged=False,
+    ))  # fmt: skip
 
     show = not args.quiet
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge,
@@ -369,7 +384,7 @@ def run(args) -> int:
     mask = (masks if len(masks) > 1 else masks[0]) if masks else None
     if maps:
         return _run_maps(args, wanted, grids, scene, patches, ff, problem, targets, mask, files,
-                         timer, variant, show)  # fmt: skip
+                         timer, variant, show, outputs)  # fmt: skip
     result = timer.stage(
         "fit",
         fit,
@@ -393,8 +408,9 @@ def run(args) -> int:
             fitted.set_emission(p.shape_id, np.array(p.value) / math.pi)
         else:
             fitted.set_reflectance(p.shape_id, p.value)
-    fitted.write(files["scene"])
-    with open(files["convergence"], "w") as fh:
+    with atomic_file(files["scene"]) as tmp:
+        fitted.write(tmp)
+    with atomic_file(files["convergence"]) as tmp, open(tmp, "w") as fh:
         fh.write("step,loss,loss_accepted,solves\n")
         for h in result.history:
             fh.write(f"{h.step},{h.loss!r},{h.loss_accepted!r},{h.solves}\n")
@@ -409,7 +425,7 @@ def run(args) -> int:
     for entry in report["parameters"]:
         if entry["quantity"] == "emission":  # the XML's area-light radiance L = E / pi
             entry["radiance"] = [v / math.pi for v in entry["value"]]
-    if _write_report(files["report"], report, args.json):
+    if _write_report(outputs, report, args.json):
         print(
             f"{result.solver}: {result.status} after {result.iterations} steps, residual RMS "
             f"{result.residual_rms:.3e}, {result.seconds:.2f} s"
@@ -422,10 +438,10 @@ def run(args) -> int:
     return 0
 
 
-def _write_report(path: str, report: dict, as_json: bool) -> bool:
-    """Write fit.json (and print it with --json); True when a summary is to be printed."""
-    with open(path, "w") as fh:
-        json.dump(report, fh, indent=2)
+def _write_report(outputs: OutputSet, report: dict, as_json: bool) -> bool:
+    """Write fit.json, last of the set (and print it with --json); True when a summary is
+    to be printed."""
+    report = outputs.commit(report)
     if as_json:
         print(json.dumps(report, indent=2))
     return not as_json
@@ -489,7 +505,7 @@ def _write_images(out: str, images, targets) -> list[dict]:
 
 
 def _run_maps(args, wanted, grids, scene, patches, ff, problem, targets, mask, files, timer,
-              variant, show) -> int:  # fmt: skip
+              variant, show, outputs) -> int:  # fmt: skip
     """The map fit (``_inverse._mapfit``): per-patch and per-shape unknowns, exposures."""
     out = args.out
     result = timer.stage(
@@ -522,8 +538,9 @@ def _run_maps(args, wanted, grids, scene, patches, ff, problem, targets, mask, f
             else:
                 fitted.set_reflectance(sid, x[k])
     map_paths = write_maps(out, patches, result, fitted)
-    fitted.write(files["scene"])
-    with open(files["convergence"], "w") as fh:
+    with atomic_file(files["scene"]) as tmp:
+        fitted.write(tmp)
+    with atomic_file(files["convergence"]) as tmp, open(tmp, "w") as fh:
         fh.write("step,objective\n")
         for k, f in enumerate(result.history, 1):
             fh.write(f"{k},{f!r}\n")
@@ -551,7 +568,7 @@ def _run_maps(args, wanted, grids, scene, patches, ff, problem, targets, mask, f
         "timings_s": timer.total(),
         "outputs": {**files, **map_paths},
     }
-    if _write_report(files["report"], report, args.json):
+    if _write_report(outputs, report, args.json):
         print(
             f"map fit (L-BFGS-B): {result.status} after {result.iterations} iterations, "
             f"{result.solves} solves, relative error {result.relative_error:.3e}, prior "

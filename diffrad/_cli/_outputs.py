@@ -80,8 +80,10 @@ class OutputSet:
     """
 
     def __init__(self, folder: str, names, *, overwrite: bool, possible=(), flag="--out",
-                 report: str = "report.json"):  # fmt: skip
+                 report: str = "report.json", staged: bool = True):  # fmt: skip
         self.folder = folder
+        self.staged = staged  # False: files are written in place (each atomically), under the
+        # lock, the report last; for outputs that refer to each other by relative paths
         self.names = list(dict.fromkeys([*names, report]))
         self.possible = set(possible) | set(self.names)
         self.overwrite = overwrite
@@ -116,13 +118,17 @@ class OutputSet:
             asked = [os.path.join(folder, n) for n in self.names]
             confirm_overwrite(asked, self.overwrite)
             self._confirmed = {p for p in asked if os.path.lexists(p)}
-            self.staging = os.path.join(folder, f"{STAGING_PREFIX}{os.getpid()}-{uuid.uuid4().hex}")
+            staging = os.path.join(folder, f"{STAGING_PREFIX}{os.getpid()}-{uuid.uuid4().hex}")
             try:
-                os.mkdir(self.staging)
-                probe = os.path.join(self.staging, ".probe")
+                os.mkdir(staging)
+                self.staging = staging
+                probe = os.path.join(staging, ".probe")
                 with open(probe, "wb") as fh:
                     fh.write(b"0")
                 os.remove(probe)
+                if not self.staged:
+                    _remove(staging)
+                    self.staging = None
             except OSError as exc:
                 raise DiffradError(f"{self.flag} {folder}: not writable ({_why(exc)})") from None
         except BaseException:
@@ -161,11 +167,10 @@ class OutputSet:
     # -- writing -------------------------------------------------------------------------
     def path(self, name: str) -> str:
         """Where to write ``name`` (relative to the folder) during the run."""
-        assert self.staging is not None, "OutputSet used outside its with-block"
-        path = os.path.join(self.staging, name)
-        parent = os.path.dirname(path)
-        if parent != self.staging:
-            os.makedirs(parent, exist_ok=True)
+        assert self._fd is not None, "OutputSet used outside its with-block"
+        root = self.staging if self.staged else self.folder
+        path = os.path.join(root, name)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
         return path
 
     def final(self, name: str) -> str:
@@ -178,22 +183,30 @@ class OutputSet:
     def commit(self, report: dict, *, dump=None) -> dict:
         """Write ``report`` (with the set's id and file hashes under ``output_set``) and move
         the set into place, report last; returns the report as written."""
-        assert self.staging is not None
-        staged = sorted(os.listdir(self.staging))
-        extra = [n for n in staged if n not in self.possible]
-        assert not extra, f"outputs {extra} written but not declared"
+        assert self._fd is not None
+        root = self.staging if self.staged else self.folder
+        if self.staged:
+            staged = sorted(os.listdir(root))
+            extra = [n for n in staged if n not in self.possible]
+            assert not extra, f"outputs {extra} written but not declared"
+        else:
+            staged = sorted({n.split("/")[0] for n in self.names if n != self.report})
+            staged = [n for n in staged if os.path.lexists(os.path.join(root, n))]
         files = {}
         for name in staged:
-            top = os.path.join(self.staging, name)
+            top = os.path.join(root, name)
             if os.path.isdir(top):
-                for root, _, leaves in os.walk(top):
+                for under, _, leaves in os.walk(top):
                     for leaf in sorted(leaves):
-                        full = os.path.join(root, leaf)
-                        files[os.path.relpath(full, self.staging)] = sha256_file(full)
+                        full = os.path.join(under, leaf)
+                        files[os.path.relpath(full, root)] = sha256_file(full)
             else:
                 files[name] = sha256_file(top)
         report = {**report, REPORT_KEY: {"id": uuid.uuid4().hex, "files": files}}
         try:
+            if not self.staged:
+                self._report_in_place(report, {*staged, self.report}, dump or _dump)
+                return report
             with open(os.path.join(self.staging, self.report), "w") as fh:
                 (dump or _dump)(report, fh)
             self._move_into_place(staged)
@@ -225,6 +238,13 @@ class OutputSet:
                 _remove(os.path.join(folder, name))
         os.replace(os.path.join(self.staging, self.report), os.path.join(folder, self.report))
         os.remove(marker)
+
+    def _report_in_place(self, report: dict, written: set[str], dump) -> None:
+        if self.overwrite:
+            for name in self._stale(written):
+                _remove(os.path.join(self.folder, name))
+        with atomic_file(os.path.join(self.folder, self.report)) as tmp, open(tmp, "w") as fh:
+            dump(report, fh)
 
     def _stale(self, written: set[str]) -> set[str]:
         """Outputs of an earlier run that this one did not rewrite: the names the command

@@ -329,3 +329,20 @@ def test_the_estimate_counts_the_patches_exactly(tmp_path):
     # The memory model bounds the peak from above where it was fitted (the Cornell box; a
     # process of its own, so the peak is this run's alone).
     assert report["memory"]["peak_bytes"] <= report["memory"]["peak_bytes_estimated"]
+
+
+def test_reference_and_compare_check_their_outputs_before_the_work(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    t = time.perf_counter()
+    code, _, err = _run(capsys, "reference", CORNELL, "--spp", "100000", "--quiet",
+                        "--out", str(blocker / "ref.exr"))  # fmt: skip
+    _one_line_error(code, err, "--out")
+    assert time.perf_counter() - t < 60  # refused before 100,000 spp of path tracing
+    image = tmp_path / "a.exr"
+    from diffrad._core._imageio import write_exr
+
+    write_exr(str(image), np.ones((4, 4, 3), np.float32))
+    code, _, err = _run(capsys, "compare", str(image), str(image),
+                        "--error-image", str(blocker / "e.png"))  # fmt: skip
+    _one_line_error(code, err, "--error-image")

@@ -9,6 +9,7 @@ from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
 from .._core._imageio import read_exr
 from ._common import confirm_overwrite
+from ._outputs import check_writable_file
 
 
 def add_parser(sub) -> None:
@@ -28,6 +29,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     if args.error_image:
         confirm_overwrite([args.error_image], args.overwrite)
+        check_writable_file(args.error_image, "--error-image")
     a, b = read_exr(args.a), read_exr(args.b)
     if a.shape != b.shape:
         raise DiffradError(

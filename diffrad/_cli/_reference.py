@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 from .._core._errors import DiffradError
@@ -13,9 +14,11 @@ from ._common import (
     confirm_overwrite,
     depth,
     nonneg_int,
-    positive_int,
+    spp_count,
+    uint32_int,
     write_image,
 )
+from ._outputs import check_free_space, check_writable_file
 
 
 def add_parser(sub) -> None:
@@ -26,13 +29,13 @@ def add_parser(sub) -> None:
         "Writes FILE.exr and a PNG preview beside it.",
     )
     p.add_argument("scene", help="Mitsuba 3 XML scene file")
-    p.add_argument("--spp", type=positive_int, required=True, metavar="N", help="samples/pixel")
+    p.add_argument("--spp", type=spp_count, required=True, metavar="N", help="samples/pixel")
     p.add_argument("--out", required=True, metavar="FILE.exr", help="output EXR")
     p.add_argument(
         "--max-depth", type=depth, default=-1, metavar="D", help="path depth (-1: unbounded)"
     )
     p.add_argument("--sensor", type=nonneg_int, default=0, metavar="I", help="sensor index")
-    p.add_argument("--seed", type=nonneg_int, default=1 << 20, metavar="S", help="random seed")
+    p.add_argument("--seed", type=uint32_int, default=1 << 20, metavar="S", help="random seed")
     p.add_argument("--overwrite", action="store_true", help="replace an existing FILE.exr")
     add_run_options(p)
 
@@ -42,9 +45,14 @@ def run(args) -> int:
         raise DiffradError(f"--out {args.out}: must end in .exr")
     png = args.out[:-4] + ".png"
     confirm_overwrite([args.out, png], args.overwrite)
+    check_writable_file(args.out, "--out")
     set_variant(args.variant)
     # The path tracer handles more than radiosity does: load the file as Mitsuba would.
     mi_scene = load_mitsuba(args.scene)
+    if 0 <= args.sensor < len(mi_scene.sensors()):  # (render_reference names a bad index)
+        width, height = (int(x) for x in mi_scene.sensors()[args.sensor].film().size())
+        # Room for the float32 EXR and the 8-bit PNG, uncompressed: 15 bytes per pixel.
+        check_free_space(os.path.dirname(args.out) or ".", width * height * 15, "--out")
     t = time.perf_counter()
     image = render_reference(
         mi_scene, spp=args.spp, max_depth=args.max_depth, sensor=args.sensor, seed=args.seed,

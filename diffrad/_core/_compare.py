@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ._atomic import atomic_file
 from ._errors import DiffradError
 
 # Relative MSE of Rousselle et al. 2011: mean((x - y)^2 / (y^2 + eps)). eps keeps dark
@@ -68,5 +69,6 @@ def write_error_png(path: str, err: np.ndarray, *, vmax: float | None = None) ->
     ax.set_title("relative squared error")
     fig.colorbar(im, ax=ax, fraction=0.046)
     fig.tight_layout()
-    fig.savefig(path)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -346,3 +347,23 @@ def test_reference_and_compare_check_their_outputs_before_the_work(tmp_path, cap
     code, _, err = _run(capsys, "compare", str(image), str(image),
                         "--error-image", str(blocker / "e.png"))  # fmt: skip
     _one_line_error(code, err, "--error-image")
+
+
+def test_the_ray_budget_says_when_it_cuts_the_rays():
+    from types import SimpleNamespace
+
+    from diffrad._cli._common import MIN_RAYS, RAY_BUDGET, apply_budget
+    from diffrad._cli._presets import quality
+
+    preset = quality("medium").rays_for(0)
+    many = SimpleNamespace(n=RAY_BUDGET // MIN_RAYS)  # the budget leaves MIN_RAYS per patch
+    args = SimpleNamespace(rays=None, quality="medium", final_gather=0, light_samples=0)
+    with pytest.warns(UserWarning, match=f"--rays {MIN_RAYS} per patch, not .* {preset}"):
+        apply_budget(args, many)
+    assert args.rays == MIN_RAYS
+    few = SimpleNamespace(n=RAY_BUDGET // preset)  # within the budget: nothing to say
+    args = SimpleNamespace(rays=None, quality="medium", final_gather=0, light_samples=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        apply_budget(args, few)
+    assert args.rays == preset

@@ -25,6 +25,7 @@ from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors, e
 from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES, compute_direct_light
 from .._patches._mesh import PATCH_BUDGET, check_budget
 from .._render._eyepass import choose_eye_pass, lit_by_sky_only
+from .._render._passes import PASS_SPP
 from .._render._pixel_direct import DIRECT_CHOICES
 from ._presets import DEFAULT_QUALITY, QUALITY, quality
 
@@ -73,6 +74,61 @@ def positive_float(text: str) -> float:
     return value
 
 
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+
+
+def open_unit_float(text: str) -> float:
+    """A relative tolerance: a number in (0, 1). At 1 or above the start already meets it
+    (``--tol 2`` stopped after one sweep as "converged", B 47-100% low)."""
+    value = _number(text)
+    if not 0 < value < 1:  # NaN too
+        raise argparse.ArgumentTypeError(f"{value} must be a number in (0, 1)")
+    return value
+
+
+def relative_jump(text: str) -> float:
+    """A jump |a - b| relative to the mean (a + b) / 2 of non-negative a, b: in (0, 2), since
+    |a - b| <= a + b; at 2 or above no jump could exceed it."""
+    value = _number(text)
+    if not 0 < value < 2:
+        raise argparse.ArgumentTypeError(
+            f"{value} must be a number in (0, 2): a jump between non-negative values is at "
+            "most twice their mean"
+        )
+    return value
+
+
+UINT32 = 1 << 32  # seeds and loop counters (bounces, gather rays) are 32-bit in Dr.Jit
+
+
+def uint32_int(text: str) -> int:
+    """A seed or a loop count: an integer in [0, 2^32), Dr.Jit's and Mitsuba's unsigned 32-bit
+    range (a larger --seed wrapped around silently, --max-bounces failed inside Dr.Jit)."""
+    value = int_arg(text)
+    if not 0 <= value < UINT32:
+        raise argparse.ArgumentTypeError(f"{value} must be an integer in [0, 2^32)")
+    return value
+
+
+# Render passes of PASS_SPP samples (``_render._passes``) have distinct seeds across renders
+# for up to 2^16 passes: beyond that more samples repeat another seed's, and the list of
+# passes alone ran out of memory at --spp 1e11.
+MAX_SPP = PASS_SPP << 16
+
+
+def spp_count(text: str) -> int:
+    value = positive_int(text)
+    if value > MAX_SPP:
+        raise argparse.ArgumentTypeError(
+            f"{value} must be at most {MAX_SPP} (2^16 render passes of {PASS_SPP})"
+        )
+    return value
+
+
 def patch_budget(text: str) -> int | str:
     try:
         return check_budget(text)
@@ -82,8 +138,10 @@ def patch_budget(text: str) -> int | str:
 
 def depth(text: str) -> int:
     value = int_arg(text)
-    if value < -1 or value == 0:
-        raise argparse.ArgumentTypeError(f"{value}: use -1 (unbounded) or a positive depth")
+    if value < -1 or value == 0 or value >= 1 << 31:  # Mitsuba's max_depth is a 32-bit int
+        raise argparse.ArgumentTypeError(
+            f"{value}: use -1 (unbounded) or a positive depth below 2^31"
+        )
     return value
 
 
@@ -165,7 +223,7 @@ def add_scene_options(p) -> None:
     p.add_argument(
         "--link-tol",
         dest="link_tol",
-        type=positive_float,
+        type=open_unit_float,
         metavar="T",
         help="hierarchical method: refine a link while the radiosity it may carry wrongly "
         "exceeds T times the scene's mean (default 0.003)",
@@ -188,7 +246,7 @@ def add_scene_options(p) -> None:
         "explicit options win",
     )
     p.add_argument(
-        "--seed", type=nonneg_int, default=0, metavar="S", help="random seed (default: 0)"
+        "--seed", type=uint32_int, default=0, metavar="S", help="random seed (default: 0)"
     )
     p.add_argument(
         "--approximate-bsdf",
@@ -218,7 +276,7 @@ def add_light_options(p) -> None:
 def add_max_bounces(p, ray: str = "a form-factor or eye ray") -> None:
     p.add_argument(
         "--max-bounces",
-        type=nonneg_int,
+        type=uint32_int,
         metavar="N",
         help=f"specular bounces {ray} may take (default: 32)",
     )
@@ -248,7 +306,7 @@ def add_run_options(p, *, variant: bool = True) -> None:
 def add_eye_pass_options(p, gather_default: str) -> None:
     p.add_argument(
         "--final-gather",
-        type=nonneg_int,
+        type=uint32_int,
         default=None,
         metavar="N",
         help="at each eye ray's first diffuse hit, gather the solution with N cosine rays "
@@ -364,6 +422,12 @@ def apply_budget(args, patches) -> None:
             rays = quality(args.quality).rays_for(getattr(args, "final_gather", None) or 0)
         args.rays = min(rays, max(MIN_RAYS, RAY_BUDGET // n))
     if getattr(args, "light_samples", 0) is None:
+        if args.rays < rays:  # said, not silent: fewer rays are more noise
+            warnings.warn(
+                f"--rays {args.rays} per patch, not the --quality preset's {rays}: the ray "
+                f"budget of {RAY_BUDGET:,} rays over {n:,} patches (give --rays to choose)",
+                stacklevel=1,
+            )
         args.light_samples = min(DEFAULT_LIGHT_SAMPLES, max(MIN_RAYS, LIGHT_BUDGET // n))
 
 

@@ -2,28 +2,34 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
 import time
 
 import mitsuba as mi
+import numpy as np
 
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
+from .._patches._estimate import available_memory
+from .._render._passes import PASS_SPP
 from .._render._pixel_direct import DIRECT_CHOICES
 from .._render._view import render
 from .._scene._load import load_mitsuba
 from .._solvers._saved import SOLUTION_FILE, load_solution
 from ._common import (
+    UINT32,
     add_eye_pass_options,
     add_max_bounces,
     add_run_options,
     apply_gather,
     confirm_overwrite,
     nonneg_int,
-    positive_float,
     positive_int,
+    spp_count,
+    uint32_int,
     write_image,
 )
 from ._outputs import check_free_space, check_member, check_writable_file
@@ -45,14 +51,16 @@ def add_parser(sub) -> None:
         "--lookat", nargs=3, metavar=("ORIGIN", "TARGET", "UP"),
         help="perspective camera; each argument is x,y,z",
     )  # fmt: skip
-    p.add_argument("--fov", type=positive_float, default=39.3077, help="field of view, degrees")
+    p.add_argument(
+        "--fov", type=fov_degrees, default=39.3077, help="field of view, degrees, in (0, 180)"
+    )
     p.add_argument(
         "--resolution", nargs=2, type=positive_int, metavar=("W", "H"),
         help="film size for --lookat (default: the original film's, else 256 256)",
     )  # fmt: skip
     p.add_argument(
         "--spp",
-        type=positive_int,
+        type=spp_count,
         metavar="N",
         help="samples per pixel (default: the solve's with its final gather, else the film's)",
     )
@@ -63,9 +71,85 @@ def add_parser(sub) -> None:
         "no image",
     )
     add_max_bounces(p, "an eye ray")
-    p.add_argument("--seed", type=nonneg_int, default=0, metavar="S", help="random seed")
+    p.add_argument("--seed", type=uint32_int, default=0, metavar="S", help="random seed")
     p.add_argument("--overwrite", action="store_true", help="replace an existing FILE.exr")
     add_run_options(p)
+
+
+# The film's peak memory per pixel: the growth of a render's peak RSS, measured 95-110 bytes
+# per pixel from 256^2 to 512^2 and 768^2 pixels (the patch view at 64 spp, an 8-ray gather
+# at 4 spp): Mitsuba's film (RGBA and weight, float32), the passes' float64 sum and the
+# float32 image.
+FILM_BYTES = 128
+# Up at an angle theta to the view direction sets the roll through the float32 cross product
+# up x d, whose rounding (u32 = 6e-8 relative) turns the roll by about u32 / sin(theta): at
+# sin(theta) >= 1e-3 that is <= 6e-5 rad, under a pixel of a 10,000-pixel film at the
+# default 39 degree fov (6.9e-5 rad); nearer parallel the roll is rounding, at 0 undefined.
+MIN_UP_SINE = 1e-3
+FLOAT32 = np.finfo(np.float32)
+
+
+def fov_degrees(text: str) -> float:
+    """A perspective field of view in (0, 180) degrees, as Mitsuba stores it (float32) and
+    with tan(fov / 2) a normal float32 (0 and 180 have no finite camera; Mitsuba takes
+    180 - 1e-8 as 180, and 1e-40 as 0)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    stored = float(np.float32(value)) if math.isfinite(value) else math.nan
+    half = math.tan(math.radians(stored) / 2) if 0 < stored < 180 else math.nan
+    if not FLOAT32.tiny <= half <= FLOAT32.max:  # NaN too
+        raise argparse.ArgumentTypeError(f"{value} must be a field of view in (0, 180) degrees")
+    return value
+
+
+def _text(v) -> str:
+    return ",".join(f"{x:g}" for x in v)
+
+
+def _check_view(origin, target, up) -> None:
+    """Refuse a look-at that defines no view, as Mitsuba's float32 transform would see it:
+    origin = target (no direction), up of zero length or parallel to the view direction (no
+    roll: the image was all black, exit 0), or coordinates beyond float32."""
+    o, t, u = (np.asarray(v, dtype=np.float32).astype(np.float64) for v in (origin, target, up))
+    if not all(np.all(np.isfinite(v)) for v in (o, t, u)):
+        raise DiffradError("--lookat: coordinates beyond float32's range (3.4e38)")
+    d = t - o
+    length, up_length = float(np.linalg.norm(d)), float(np.linalg.norm(u))
+    if not FLOAT32.tiny <= length <= FLOAT32.max:
+        raise DiffradError(
+            f"--lookat: ORIGIN {_text(origin)} and TARGET {_text(target)} must be distinct "
+            "points (no view direction)"
+        )
+    if not FLOAT32.tiny <= up_length <= FLOAT32.max:
+        raise DiffradError(f"--lookat: UP {_text(up)} must be a nonzero vector")
+    sine = float(np.linalg.norm(np.cross(d / length, u / up_length)))
+    if not sine >= MIN_UP_SINE:
+        raise DiffradError(
+            f"--lookat: UP {_text(up)} is parallel to the view direction TARGET - ORIGIN (sine of "
+            f"their angle {sine:.2g} < {MIN_UP_SINE:g}): it sets no roll"
+        )
+
+
+def _check_film(width: int, height: int, spp: int) -> None:
+    """Refuse a film that cannot be rendered: one render pass holds width x height x
+    min(spp, PASS_SPP) samples in one Dr.Jit array (at most 2^32 - 1 entries), and the film
+    takes FILM_BYTES per pixel of memory."""
+    pixels = width * height
+    per_pass = min(spp, PASS_SPP)
+    if pixels * per_pass >= UINT32:
+        raise DiffradError(
+            f"--resolution {width} {height}: {pixels:,} pixels x {per_pass} samples in a "
+            "render pass exceed Dr.Jit's 2^32 entries per array; lower --resolution or --spp"
+        )
+    available = available_memory()
+    if available is not None and pixels * FILM_BYTES > available:
+        raise DiffradError(
+            f"--resolution {width} {height}: the film needs about "
+            f"{pixels * FILM_BYTES / 2**30:.1f} GB, more than the {available / 2**30:.1f} GB "
+            "of memory available"
+        )
 
 
 def _vector(text: str, name: str) -> list[float]:
@@ -128,12 +212,14 @@ def run(args) -> int:
         origin, target, up = (
             _vector(t, n) for t, n in zip(args.lookat, ("ORIGIN", "TARGET", "UP"), strict=True)
         )
+        _check_view(origin, target, up)
         if args.resolution:
             width, height = args.resolution
         elif original is not None and original.sensors():
             width, height = (int(x) for x in original.sensors()[0].film().size())
         else:
             width, height = 256, 256
+        _check_film(width, height, args.spp or 64)
         source = mi.load_dict(
             {
                 "type": "perspective",
@@ -148,6 +234,8 @@ def run(args) -> int:
                 "sampler": {"type": "independent", "sample_count": args.spp or 64},
             }
         )
+    elif args.resolution:
+        raise DiffradError("--resolution: applies to --lookat (a scene's sensor has its film)")
     elif args.sensor_from:
         source = load_mitsuba(args.sensor_from)
     elif original is not None:

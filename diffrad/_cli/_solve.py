@@ -40,8 +40,10 @@ from ._common import (
     form_factor_options,
     form_factors,
     nonneg_int,
-    positive_float,
+    open_unit_float,
     positive_int,
+    relative_jump,
+    spp_count,
     write_image,
 )
 from ._outputs import OutputSet
@@ -97,7 +99,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--tol",
-        type=positive_float,
+        type=open_unit_float,
         default=1e-6,
         metavar="T",
         help="stop at relative residual max|S - (I - rho F) B| / max|S| <= T (jacobi, "
@@ -119,7 +121,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--spp",
-        type=positive_int,
+        type=spp_count,
         metavar="N",
         help="samples per pixel (default: the --quality preset's with its final gather, else "
         "the film's)",
@@ -154,7 +156,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--refine-gradient",
-        type=positive_float,
+        type=relative_jump,
         default=DEFAULT_GRADIENT,
         metavar="G",
         help=f"relative jump of radiosity between neighbours that --refine splits "

@@ -47,9 +47,11 @@ from ._common import (
     direct_light,
     form_factor_options,
     form_factors,
-    nonneg_int,
+    open_unit_float,
     positive_float,
     positive_int,
+    spp_count,
+    uint32_int,
     write_image,
 )
 from ._fitted_maps import map_files, write_maps
@@ -183,14 +185,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     add_cache_options(p)
     p.add_argument(
         "--spp",
-        type=positive_int,
+        type=spp_count,
         metavar="N",
         help="camera samples per pixel of the model image (default: the film's)",
     )
     p.add_argument("--flat", action="store_true", help="flat-shaded model images")
     p.add_argument(
         "--final-gather",
-        type=nonneg_int,
+        type=uint32_int,
         default=0,
         metavar="N",
         help="model images as a final gather of N rays per camera sample (the solution "
@@ -215,7 +217,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--rtol",
-        type=positive_float,
+        type=open_unit_float,
         default=1e-9,
         metavar="T",
         help="optimiser relative tolerance (default: 1e-9)",

@@ -112,7 +112,8 @@ def _check_view(origin, target, up) -> None:
     """Refuse a look-at that defines no view, as Mitsuba's float32 transform would see it:
     origin = target (no direction), up of zero length or parallel to the view direction (no
     roll: the image was all black, exit 0), or coordinates beyond float32."""
-    o, t, u = (np.asarray(v, dtype=np.float32).astype(np.float64) for v in (origin, target, up))
+    with np.errstate(over="ignore"):  # a coordinate beyond float32 becomes inf: refused below
+        o, t, u = (np.asarray(v, dtype=np.float32).astype(np.float64) for v in (origin, target, up))
     if not all(np.all(np.isfinite(v)) for v in (o, t, u)):
         raise DiffradError("--lookat: coordinates beyond float32's range (3.4e38)")
     d = t - o

@@ -17,9 +17,12 @@ area at the start (``min_area``), so refinement ends.
 
 from __future__ import annotations
 
+import numbers
+
 import mitsuba as mi
 import numpy as np
 
+from .._core._errors import DiffradError
 from .._formfactors._analytic import shadow_rays_between
 from .._formfactors._tracing import TraceScene
 from .._patches._mesh import Patches
@@ -117,6 +120,9 @@ def refinement_marks(
     """(n,) bool: the patches to split (module docstring), larger than ``min_area``;
     ``shadow``: the shadow-boundary marks when already traced (``--area-lights sampled``'s
     shadow rays), else ``shadow_marks``."""
+    # |B_i - B_j| <= B_i + B_j (B >= 0): a jump of 2 or more of the mean is never exceeded.
+    if not (isinstance(gradient, numbers.Real) and 0 < gradient < 2):
+        raise DiffradError(f"gradient {gradient!r}: must be a number in (0, 2)")
     if shadow is None:
         shadow = shadow_marks(patches, seed=seed)
     marks = gradient_marks(patches, radiosity, gradient) | shadow

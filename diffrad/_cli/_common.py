@@ -9,6 +9,7 @@ import math
 import os
 import sys
 import time
+import warnings
 
 import drjit as dr
 
@@ -421,13 +422,13 @@ def apply_budget(args, patches) -> None:
         if rays is None:
             rays = quality(args.quality).rays_for(getattr(args, "final_gather", None) or 0)
         args.rays = min(rays, max(MIN_RAYS, RAY_BUDGET // n))
-    if getattr(args, "light_samples", 0) is None:
         if args.rays < rays:  # said, not silent: fewer rays are more noise
             warnings.warn(
                 f"--rays {args.rays} per patch, not the --quality preset's {rays}: the ray "
                 f"budget of {RAY_BUDGET:,} rays over {n:,} patches (give --rays to choose)",
                 stacklevel=1,
             )
+    if getattr(args, "light_samples", 0) is None:
         args.light_samples = min(DEFAULT_LIGHT_SAMPLES, max(MIN_RAYS, LIGHT_BUDGET // n))
 
 

@@ -12,8 +12,10 @@ import time
 import warnings
 
 import drjit as dr
+import numpy as np
 
 from .._core import _imageio as io
+from .._core._compare import write_error_png
 from .._core._errors import DiffradError
 from .._formfactors._cache import (
     cache_inputs,
@@ -355,6 +357,13 @@ def write_image(exr: str, png: str, image) -> None:
         os.makedirs(parent, exist_ok=True)
     io.write_exr(exr, image)
     io.write_png(png, image)
+
+
+def write_error(png: str, exr: str, error) -> None:
+    """An estimated per-pixel relative squared error: false colour (as ``compare
+    --error-image`` draws a measured one) and its values as a grey EXR."""
+    write_error_png(png, error)
+    io.write_exr(exr, np.repeat(np.asarray(error, np.float32)[..., None], 3, axis=-1))
 
 
 class Timer:

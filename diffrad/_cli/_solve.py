@@ -16,6 +16,7 @@ from .._formfactors._arealight import DEFAULT_AREA_SAMPLES, area_light_irradianc
 from .._patches._mesh import make_patches
 from .._patches._refine import split_with_parents
 from .._render._camera import seen_patches
+from .._render._error import SolutionTerms, image_error, shape_sigma, solution_terms
 from .._render._eyepass import check_eye_pass
 from .._render._view import render
 from .._scene._load import load_scene
@@ -44,6 +45,7 @@ from ._common import (
     positive_int,
     relative_jump,
     spp_count,
+    write_error,
     write_image,
 )
 from ._outputs import OutputSet
@@ -139,6 +141,13 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--no-render", action="store_true", help="solve only; write no image")
     p.add_argument(
+        "--no-error-estimate",
+        action="store_true",
+        help="skip the error estimate (report.json's estimated_error, error_estimate.png and "
+        ".exr: a replica at 1/4 of the rays, a solve at twice the patch edge and 6 renders at "
+        "1/32 of the samples)",
+    )
+    p.add_argument(
         "--refine",
         type=nonneg_int,
         default=0,
@@ -192,6 +201,8 @@ OUTPUTS = {
     "exr": "radiosity.exr",
     "png": "radiosity.png",
     "frames": "frames",
+    "error_png": "error_estimate.png",
+    "error_exr": "error_estimate.exr",
 }
 
 
@@ -199,6 +210,8 @@ def run(args) -> int:
     names = {k: OUTPUTS[k] for k in ("report", "patches", "solution")}
     if not args.no_render:
         names.update(exr=OUTPUTS["exr"], png=OUTPUTS["png"])
+        if not args.no_error_estimate:
+            names.update(error_png=OUTPUTS["error_png"], error_exr=OUTPUTS["error_exr"])
     if args.frames:
         names["frames"] = OUTPUTS["frames"]
     with OutputSet(args.out, names.values(), overwrite=args.overwrite,
@@ -355,15 +368,29 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
         )
         if args.max_iter is not None:
             warnings.warn(unconverged, stacklevel=1)
+    terms = None
+    if not args.no_error_estimate:
+        terms = timer.stage("error_estimate", _solution_terms, args, scene, patches, ff,
+                            solution, sampled)  # fmt: skip
+    estimate = None
     if not args.no_render:
         image = timer.stage(
             "render", render, patches, solution.radiosity, scene.mi_scene, **view,
             show_progress=show,
         )  # fmt: skip
         write_image(outputs.path(names["exr"]), outputs.path(names["png"]), image)
+        if terms is not None:
+            spp = args.spp or scene.sensors[args.sensor].sampler().sample_count()
+            estimate = timer.stage("error_estimate", image_error, patches, solution.radiosity,
+                                   terms, scene.mi_scene, view=view, spp=spp,
+                                   image=image)  # fmt: skip
+            write_error(outputs.path(names["error_png"]), outputs.path(names["error_exr"]),
+                        estimate.error_image)  # fmt: skip
     io.write_ply(outputs.path(names["patches"]), patches, solution.radiosity)
+    extras = {} if terms is None else {"noise": terms.noise, "coarse": terms.coarse}
     save_solution(outputs.path(names["solution"]), patches, solution.radiosity,
-                  scene_path=args.scene, approximate_bsdf=args.approximate_bsdf)  # fmt: skip
+                  scene_path=args.scene, approximate_bsdf=args.approximate_bsdf,
+                  extras=extras)  # fmt: skip
     report = solve_report(
         scene_path=args.scene,
         variant=variant,
@@ -395,6 +422,13 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
     if not args.no_render:
         report["render"] = {k: view[k] for k in ("spp", "smooth", "final_gather", "eye_pass",
                                                  "direct", "max_bounces")}  # fmt: skip
+    if terms is not None:
+        report["estimated_error"] = (
+            estimate.as_dict()
+            if estimate is not None
+            else {"image_rel_mse": None, "per_shape": shape_sigma(patches, terms.noise),
+                  "terms": {}, "notes": [*terms.notes, "image: not rendered"]}
+        )  # fmt: skip
     report["memory"] = {**args.run_estimate, "peak_bytes": peak_memory_bytes()}
     report = outputs.commit(report)
     if args.json:
@@ -416,3 +450,19 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
         )
         return EXIT_UNCONVERGED
     return 0
+
+
+def _solution_terms(args, scene, patches, ff, solution, sampled: bool) -> SolutionTerms:
+    """The replica and the coarse solution behind the error estimate (``_render._error``),
+    traced as this run traced its own."""
+    if args.solver == "progressive" or sampled:
+        why = "--solver progressive" if args.solver == "progressive" else "--area-lights sampled"
+        note = f"solution, discretisation: not estimated with {why}"
+        return SolutionTerms(noise=None, coarse=None, notes=(note,))
+    bounces = {} if args.max_bounces is None else {"max_bounces": args.max_bounces}
+    return solution_terms(
+        scene, patches, ff, solution.radiosity, max_edge=patches.max_edge,
+        budget=args.patches, light_samples=args.light_samples, seed=args.seed,
+        solve_options={"method": args.solver, "tol": args.tol, "precision": args.precision},
+        direct_options=bounces,
+    )  # fmt: skip

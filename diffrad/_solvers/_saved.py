@@ -27,6 +27,7 @@ _MITSUBA_FIELDS = ("specular", "lights", "glossy", "textures")
 
 
 _JSON_FIELDS = ("shape_ids", "skipped")
+_EXTRA = "extra_"
 
 
 def _tuples(value):
@@ -46,11 +47,16 @@ def save_solution(
     *,
     scene_path: str,
     approximate_bsdf: bool = False,
+    extras: dict | None = None,
 ) -> None:
     """Write ``solution.npz``; ``approximate_bsdf`` is how the scene was loaded, so that its
-    specular objects, split BSDFs and emitters are re-read the same way."""
+    specular objects, split BSDFs and emitters are re-read the same way; ``extras``, per-patch
+    arrays stored beside B under ``extra_<name>`` (``load_extras``)."""
     arrays = {f.name: getattr(patches, f.name) for f in _saved_fields()}
     arrays = {k: v for k, v in arrays.items() if v is not None}  # optional fields: absent
+    for name, value in (extras or {}).items():
+        if value is not None:
+            arrays[f"{_EXTRA}{name}"] = np.asarray(value)
     for name in _JSON_FIELDS:  # tuples of strings as JSON: no pickled objects
         arrays[name] = np.array(json.dumps(getattr(patches, name)))
     arrays["specular_ids"] = np.array(json.dumps([s.id for s in patches.specular]))
@@ -70,6 +76,14 @@ def _savez(path: str, radiosity: np.ndarray, scene_path: str, arrays: dict) -> N
         format=np.array(_FORMAT),
         **arrays,
     )
+
+
+def load_extras(directory: str) -> dict:
+    """The ``extras`` a solution was saved with ({} if none); call after ``load_solution``,
+    which checks the file."""
+    path = os.path.join(directory, SOLUTION_FILE) if os.path.isdir(directory) else directory
+    with np.load(path, allow_pickle=False) as data:
+        return {k[len(_EXTRA) :]: data[k] for k in data.files if k.startswith(_EXTRA)}
 
 
 def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:

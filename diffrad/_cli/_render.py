@@ -14,11 +14,12 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
 from .._patches._estimate import available_memory
+from .._render._error import SolutionTerms, image_error
 from .._render._passes import PASS_SPP
 from .._render._pixel_direct import DIRECT_CHOICES
 from .._render._view import render
 from .._scene._load import load_mitsuba
-from .._solvers._saved import SOLUTION_FILE, load_solution
+from .._solvers._saved import SOLUTION_FILE, load_extras, load_solution
 from ._common import (
     UINT32,
     add_eye_pass_options,
@@ -30,6 +31,7 @@ from ._common import (
     positive_int,
     spp_count,
     uint32_int,
+    write_error,
     write_image,
 )
 from ._outputs import check_free_space, check_member, check_writable_file
@@ -73,6 +75,12 @@ def add_parser(sub) -> None:
     add_max_bounces(p, "an eye ray")
     p.add_argument("--seed", type=uint32_int, default=0, metavar="S", help="random seed")
     p.add_argument("--overwrite", action="store_true", help="replace an existing FILE.exr")
+    p.add_argument(
+        "--no-error-estimate",
+        action="store_true",
+        help="write no FILE.error.png / .exr (the estimated error: 6 renders at 1/32 of the "
+        "samples, with the noise and coarse solution the solve saved)",
+    )
     add_run_options(p)
 
 
@@ -201,7 +209,10 @@ def run(args) -> int:
     if args.lookat and args.sensor_from:
         raise DiffradError("--lookat and --sensor-from exclude each other")
     png = args.out[:-4] + ".png"
-    confirm_overwrite([args.out, png], args.overwrite)
+    error_png, error_exr = args.out[:-4] + ".error.png", args.out[:-4] + ".error.exr"
+    estimate = not args.no_error_estimate
+    confirm_overwrite([args.out, png] + ([error_png, error_exr] if estimate else []),
+                      args.overwrite)  # fmt: skip
     check_writable_file(args.out, "--out")
     if os.path.isdir(args.solution):  # a solve's folder: its solution must be its report's
         check_member(args.solution, SOLUTION_FILE)
@@ -250,12 +261,21 @@ def run(args) -> int:
     # Room for the float32 EXR and the 8-bit PNG, uncompressed: 15 bytes per pixel.
     check_free_space(os.path.dirname(args.out) or ".", int(film[0]) * int(film[1]) * 15, "--out")
     t = time.perf_counter()
-    image = render(patches, radiosity, source, sensor=args.sensor, spp=args.spp,
-                   smooth=not args.flat, seed=args.seed, final_gather=args.final_gather,
-                   max_bounces=args.max_bounces, eye_pass=args.eye_pass, direct=args.direct,
+    view = {"sensor": args.sensor, "smooth": not args.flat, "final_gather": args.final_gather,
+            "max_bounces": args.max_bounces, "eye_pass": args.eye_pass,
+            "direct": args.direct}  # fmt: skip
+    image = render(patches, radiosity, source, spp=args.spp, seed=args.seed, **view,
                    show_progress=not args.quiet)  # fmt: skip
     seconds = time.perf_counter() - t
     write_image(args.out, png, image)
     gather = f" with final gather {args.final_gather}" if args.final_gather else ""
     print(f"rendered{gather} in {seconds:.2f} s: {args.out}, {png}")
+    if estimate:  # the solve's noise draw and coarse solution, seen from this view
+        extras = load_extras(args.solution)
+        terms = SolutionTerms(noise=extras.get("noise"), coarse=extras.get("coarse"))
+        spp = args.spp or sensors[args.sensor].sampler().sample_count()
+        err = image_error(patches, radiosity, terms, source, view=view, spp=spp, image=image)
+        write_error(error_png, error_exr, err.error_image)
+        shares = ", ".join(f"{k} {v:.2e}" for k, v in err.terms.items())
+        print(f"estimated relative MSE {err.image_rel_mse:.2e} ({shares}): {error_png}")
     return 0

@@ -144,7 +144,7 @@ def add_parser(sub) -> None:
         "--no-error-estimate",
         action="store_true",
         help="skip the error estimate (report.json's estimated_error, error_estimate.png and "
-        ".exr: a replica at 1/4 of the rays, a solve at twice the patch edge and 6 renders at "
+        ".exr: a replica with other seeds, a solve at twice the patch edge and 6 renders at "
         "1/32 of the samples)",
     )
     p.add_argument(

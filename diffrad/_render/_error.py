@@ -7,9 +7,11 @@ units of ``compare``'s relative squared error (a - b)^2 / (b^2 + eps) per pixel:
   pixel). Two renders of B at ``spp_low`` samples with independent seeds differ by noise of
   variance 2 v_low per pixel; the image at ``spp`` has v_low spp_low / spp.
 * ``solution``: the noise that form-factor rays and light samples leave in B. A replica b
-  traced with ``1/RATIO`` of the rays and light samples and other seeds has noise of
-  variance RATIO times B's, independent of it, so d = (B - b) / sqrt(1 + RATIO) is one
-  draw of B's noise at its own variance (``SolutionTerms.noise``). Its image term is
+  traced with as many rays and light samples but other seeds has noise of B's variance,
+  independent of it, so d = (B - b) / sqrt(2) is one draw of B's noise at its own variance
+  (``SolutionTerms.noise``). (A replica at fewer rays would need a convergence law to scale
+  by: the rays are quasi-random, and 4x the rays cut B's variance 5.7x on the Cornell box and
+  6.2x on the occlusion room, not 4x.) Its image term is
   (P d)^2 per pixel, P the linear map from B to the image; with the renders I_k of B and
   of B - d under the same seed k, (I_1(B) - I_1(B - d)) (I_2(B) - I_2(B - d)) is an
   unbiased estimate of it whatever the eye noise (independent seeds, same expectation).
@@ -41,13 +43,12 @@ from .._formfactors._compute import compute_form_factors
 from .._formfactors._direct import compute_direct_light
 from .._patches._mesh import Patches, make_patches
 from .._solvers._solve import solve
+from ._passes import sensor_of
 from ._view import render
 
-RATIO = 4  # the replica traces 1/RATIO of the rays and light samples
 COARSE_NOISE = 1.0  # the coarse solution's noise relative to B's (same rays per patch)
 SPP_FRACTION = 32  # the estimate's renders take 1/SPP_FRACTION of the image's samples each
 SEED_OFFSET = 0x5EED  # the replica's and the estimate renders' seeds: apart from the run's
-MIN_RAYS = 8
 
 
 @dataclass(frozen=True)
@@ -112,20 +113,14 @@ def solution_terms(
 
     noise = None
     if ff is not None and "rays" in options and "seed" in options:
-        rays = max(MIN_RAYS, int(options["rays"]) // RATIO)
-        ratio = options["rays"] / rays
-        replica_patches = lit(
-            patches,
-            None if light_samples is None else max(MIN_RAYS, light_samples // RATIO),
-            seed + SEED_OFFSET,
-        )
-        replica_ff = compute_form_factors(replica_patches, method=ff.method, **quiet,
-                                          **{**options, "rays": rays,
-                                             "seed": options["seed"] + SEED_OFFSET})  # fmt: skip
+        replica_patches = lit(patches, light_samples, seed + SEED_OFFSET)
+        replica_options = {**options, "seed": options["seed"] + SEED_OFFSET}
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the main solve warned already
+            warnings.simplefilter("ignore")  # the main run warned already
+            replica_ff = compute_form_factors(replica_patches, method=ff.method, **quiet,
+                                              **replica_options)  # fmt: skip
             replica = solve(replica_patches, replica_ff, **solve_options).radiosity
-        noise = (radiosity - replica) / math.sqrt(1.0 + ratio)
+        noise = (radiosity - replica) / math.sqrt(2.0)
     else:
         notes.append("solution: the form factors have no rays to draw again (not estimated)")
 
@@ -216,6 +211,10 @@ def image_error(
         e2 = i2 - draw(terms.coarse, 2)
         noise = (1.0 + COARSE_NOISE) * per_pixel.get("solution", 0.0)
         per_pixel["discretisation"] = e1 * e2 - noise
+    notes = list(terms.notes)
+    sampler = sensor_of(mi_scene, view.get("sensor", 0)).sampler().class_name()
+    if sampler != "IndependentSampler":  # stratified samplers converge faster than 1/spp
+        notes.append(f"eye: the sensor's {sampler} is taken as independent (an overestimate)")
     shares = {k: float(np.mean(v * weight)) for k, v in per_pixel.items()}
     # Each term's mean is unbiased; a negative one is noise around a small value: zero.
     shares = {k: max(v, 0.0) for k, v in shares.items()}
@@ -226,5 +225,5 @@ def image_error(
         error_image=error.astype(np.float32),
         terms=shares,
         per_shape=shape_sigma(patches, terms.noise),
-        notes=terms.notes,
+        notes=tuple(notes),
     )

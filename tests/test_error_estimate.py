@@ -1,0 +1,153 @@
+"""The error estimate (``_render._error``, issue 27): each noise term against the spread of
+independent runs, no error where there is none (the furnace), and the CLI's outputs."""
+
+from __future__ import annotations
+
+import json
+
+import howell
+import numpy as np
+import pytest
+
+import diffrad
+from diffrad._cli import main
+from diffrad._core._imageio import read_exr
+from diffrad._render._error import image_error, shape_sigma, solution_terms
+
+SENSOR = (
+    '<sensor type="perspective"><float name="fov" value="70"/><transform name="to_world">'
+    '<lookat origin="0, -0.9, 0.2" target="0, 1, -0.3" up="0, 0, 1"/></transform>'
+    '<sampler type="independent"><integer name="sample_count" value="8"/></sampler>'
+    '<film type="hdrfilm"><integer name="width" value="96"/><integer name="height" value="96"/>'
+    '<rfilter type="gaussian"/></film></sensor>'
+)
+
+
+def _scene(tmp_path, reflectance, emitting, name="box.xml") -> str:
+    xml = howell.box_xml(reflectance, emitting, 1.0).replace("</scene>", SENSOR + "</scene>")
+    path = tmp_path / name
+    path.write_text(xml)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def lit_box(tmp_path_factory):
+    """A closed box lit by its ceiling, walls of different reflectance: indirect light
+    everywhere, so every stage's noise shows."""
+    rho = {"bottom": 0.7, "top": 0.5, "left": 0.8, "right": 0.3, "front": 0.6, "back": 0.75}
+    path = _scene(tmp_path_factory.mktemp("lit"), rho, ("top",))
+    scene = diffrad.load_scene(path)
+    patches = diffrad.make_patches(scene, max_edge=0.5)
+    return scene, patches
+
+
+def _block_mean_se(values: np.ndarray, block: int = 8) -> tuple[float, float]:
+    """Mean of a per-pixel map and its standard error from block means: pixels share samples
+    through the reconstruction filter, blocks of ``block`` pixels hardly do."""
+    h, w = (s - s % block for s in values.shape[:2])
+    blocks = values[:h, :w].reshape(h // block, block, w // block, block, -1).mean(axis=(1, 3, 4))
+    return float(values.mean()), float(blocks.std(ddof=1) / np.sqrt(blocks.size))
+
+
+def test_the_eye_term_is_the_spread_of_independent_renders(lit_box):
+    scene, patches = lit_box
+    ff = diffrad.compute_form_factors(patches, rays=64, seed=0, show_progress=False)
+    b = diffrad.solve(patches, ff, show_progress=False).radiosity
+    spp, view = 32, {"final_gather": 4}
+    renders = np.array([diffrad.render(patches, b, scene.mi_scene, spp=spp, seed=k, **view,
+                                       show_progress=False)
+                        for k in range(8)], np.float64)  # fmt: skip
+    image = renders.mean(axis=0)
+    weight = 1.0 / (image**2 + 1e-2)
+    measured, se_m = _block_mean_se(renders.var(axis=0, ddof=1) * weight)
+    none = type("T", (), {"noise": None, "coarse": None, "notes": ()})
+    eye = []  # the estimate from several seeds of its own renders: its mean and spread
+    for seed in range(4):
+        est = image_error(patches, b, none, scene.mi_scene, view=view, spp=spp, image=image,
+                          seed=100 * seed)  # fmt: skip
+        eye.append(est.terms["eye"])
+    # The estimate's renders take spp / 32 = 1 sample: the variance of one render at 32 spp is
+    # theirs / 32 for independent samples. Both sides are means of noisy per-pixel values: 5
+    # standard errors of their difference (block means for the measured side, the spread of
+    # the four estimates for the other).
+    se_e = np.std(eye, ddof=1) / np.sqrt(len(eye))
+    assert abs(np.mean(eye) - measured) <= 5 * np.hypot(se_m, se_e), (eye, measured)
+    assert measured > 0
+
+
+def test_the_noise_draw_has_the_variance_of_independent_solves(lit_box):
+    scene, patches = lit_box
+    solutions = []
+    for seed in range(6):
+        ff = diffrad.compute_form_factors(patches, rays=64, seed=seed, show_progress=False)
+        solutions.append(diffrad.solve(patches, ff, show_progress=False).radiosity)
+    solutions = np.array(solutions)
+    spread = solutions.var(axis=0, ddof=1)  # per patch and channel, 5 degrees of freedom
+    draws = []
+    for seed in range(6):  # the draw of each run: (B - b) / sqrt(2), b another seed's replica
+        ff = diffrad.compute_form_factors(patches, rays=64, seed=seed, show_progress=False)
+        terms = solution_terms(scene, patches, ff, solutions[seed], max_edge=0.5, budget="off",
+                               light_samples=None, seed=seed, solve_options={})  # fmt: skip
+        draws.append(terms.noise**2)
+    draws = np.array(draws)  # 6 draws of 1 degree of freedom each
+    w = patches.area[:, None]
+    measured = float((spread * w).sum())
+    per_draw = (draws * w).sum(axis=(1, 2))  # independent across draws (seeds k, k + offset)
+    estimated = float(per_draw.mean())
+    # Standard errors that carry the patches' correlations (through the solve, across the
+    # channels of one ray): the draws' spread, and the jackknife over seeds of the measured
+    # variance. 5 standard errors of the difference.
+    se_est = per_draw.std(ddof=1) / np.sqrt(len(per_draw))
+    k = len(solutions)
+    loo = [float((np.delete(solutions, i, axis=0).var(axis=0, ddof=1) * w).sum()) for i in range(k)]
+    se_meas = np.sqrt((k - 1) / k * np.sum((np.array(loo) - np.mean(loo)) ** 2))
+    assert abs(estimated - measured) <= 5 * np.hypot(se_est, se_meas), (estimated, measured)
+
+
+def test_the_furnace_has_no_estimated_error(tmp_path):
+    """Closed box, uniform rho and E: B = E / (1 - rho) on every patch whatever the mesh and
+    the rays (every row of F sums to 1), and the patch view is flat: every term is zero. (A
+    final gather would not be: its light samples and gather rays vary even here.)"""
+    path = _scene(tmp_path, 0.5, tuple(howell.BOX_FACES))
+    scene = diffrad.load_scene(path)
+    patches = diffrad.make_patches(scene, max_edge=0.5)
+    ff = diffrad.compute_form_factors(patches, rays=64, seed=0, show_progress=False)
+    b = diffrad.solve(patches, ff, show_progress=False).radiosity
+    terms = solution_terms(scene, patches, ff, b, max_edge=0.5, budget="off",
+                           light_samples=None, seed=0, solve_options={})  # fmt: skip
+    view = {"final_gather": 0}
+    image = diffrad.render(patches, b, scene.mi_scene, spp=8, **view, show_progress=False)
+    est = image_error(patches, b, terms, scene.mi_scene, view=view, spp=8, image=image)
+    # B = 2E (E = pi): float32 solves and renders of exact values, relative 1e-6 per pixel;
+    # squared, 1e-12.
+    assert est.image_rel_mse <= 1e-10, est.terms
+    sigma = shape_sigma(patches, terms.noise)
+    assert max(max(s) for s in sigma.values()) <= 1e-5 * 2 * np.pi
+
+
+def test_solve_and_render_write_their_estimates(tmp_path, lit_box, capsys):
+    scene, _ = lit_box
+    out = tmp_path / "run"
+    path = _scene(tmp_path, 0.6, ("top",), "cli.xml")
+    args = ["solve", path, "--out", str(out), "--max-edge", "0.5", "--rays", "64", "--spp", "4",
+            "--quiet", "--no-cache"]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    est = report["estimated_error"]
+    assert set(est["terms"]) == {"eye", "solution", "discretisation"}
+    assert est["image_rel_mse"] == pytest.approx(sum(est["terms"].values()), rel=1e-12)
+    assert set(est["per_shape"]) == set(report["groups"])
+    assert all(len(s) == 3 and min(s) >= 0 for s in est["per_shape"].values())
+    assert (out / "error_estimate.png").is_file() and (out / "error_estimate.exr").is_file()
+    error = read_exr(str(out / "error_estimate.exr"))[..., 0]
+    # The map's mean is the estimate, less the negative per-pixel values clipped to zero.
+    assert error.mean() >= est["image_rel_mse"] - 1e-9
+    view = tmp_path / "view.exr"
+    assert main(["render", str(out), "--out", str(view), "--quiet"]) == 0
+    assert "estimated relative MSE" in capsys.readouterr().out
+    assert (tmp_path / "view.error.png").is_file()
+    # Without the estimate: nothing of it is written.
+    plain = tmp_path / "plain"
+    assert main([*args[:3], str(plain), *args[4:], "--no-error-estimate"]) == 0
+    report = json.loads((plain / "report.json").read_text())
+    assert "estimated_error" not in report and not (plain / "error_estimate.png").exists()

@@ -92,6 +92,7 @@ def test_report_names_its_set(tmp_path, capsys, clean):
     report = _consistent(out)
     assert set(report["output_set"]["files"]) == {
         "patches.ply", "solution.npz", "radiosity.exr", "radiosity.png",
+        "error_estimate.png", "error_estimate.exr",
     }  # fmt: skip
     _assert_same_solution(report, clean)
     # A file changed after its run is not taken for the run's.

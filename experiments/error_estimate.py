@@ -22,7 +22,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from diffrad._core._compare import compare_images  # noqa: E402
+import numpy as np  # noqa: E402
+
+from diffrad._core._compare import REL_EPSILON, compare_images  # noqa: E402
 from diffrad._core._imageio import read_exr  # noqa: E402
 
 CLI = [sys.executable, "-m", "diffrad._cli._main"]
@@ -38,13 +40,26 @@ def name_of(scene: str) -> str:
     return path.parent.name if path.name == "scene.xml" else path.stem
 
 
-def reference(scene: str, spp: int, refs: Path) -> Path:
-    out = refs / f"{name_of(scene)}_{spp}spp.exr"
-    if not out.exists():
-        refs.mkdir(parents=True, exist_ok=True)
-        subprocess.run([*CLI, "reference", scene, "--spp", str(spp), "--out", str(out),
-                        "--quiet"], check=True)  # fmt: skip
-    return out
+def reference(scene: str, spp: int, refs: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The path-traced reference at ``spp`` as two halves of independent seeds (cached):
+    their mean, and the per-pixel variance of that mean, ((r1 - r2) / 2)^2."""
+    halves = []
+    for k in range(2):
+        out = refs / f"{name_of(scene)}_{spp // 2}spp_seed{k}.exr"
+        if not out.exists():
+            refs.mkdir(parents=True, exist_ok=True)
+            subprocess.run([*CLI, "reference", scene, "--spp", str(spp // 2), "--out", str(out),
+                            "--seed", str((1 << 20) + k), "--quiet"], check=True)  # fmt: skip
+        halves.append(read_exr(str(out)).astype(np.float64))
+    return 0.5 * (halves[0] + halves[1]), (0.5 * (halves[0] - halves[1])) ** 2
+
+
+def measured_mse(image: np.ndarray, ref: np.ndarray, ref_var: np.ndarray) -> float:
+    """Relative MSE against the reference less the reference's own noise: E (a - r)^2 =
+    (a - truth)^2 + var(r) for a reference independent of the image."""
+    weight = 1.0 / (ref**2 + REL_EPSILON)
+    raw = compare_images(image, ref.astype(np.float32)).relative_mse
+    return raw - float(np.mean(ref_var * weight))
 
 
 def main() -> None:
@@ -56,12 +71,13 @@ def main() -> None:
     args = parser.parse_args()
     rows = [
         "| scene | measured | estimated | est./meas. | eye | solution | discretisation "
-        "| plain view | solve s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| plain view | reference noise | solve s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     print("\n".join(rows), flush=True)
     for scene in args.scenes:
-        ref = read_exr(str(reference(scene, args.ref_spp, args.refs)))
+        ref, ref_var = reference(scene, args.ref_spp, args.refs)
+        ref_noise = float(np.mean(ref_var / (ref**2 + REL_EPSILON)))
         with tempfile.TemporaryDirectory() as tmp:
             out, cache = Path(tmp) / "run", Path(tmp) / "cache"
             t = time.perf_counter()
@@ -69,19 +85,19 @@ def main() -> None:
                             "--quiet"], check=True, capture_output=True)  # fmt: skip
             seconds = time.perf_counter() - t
             report = json.loads((out / "report.json").read_text())
-            measured = compare_images(read_exr(str(out / "radiosity.exr")), ref).relative_mse
+            measured = measured_mse(read_exr(str(out / "radiosity.exr")), ref, ref_var)
             plain = Path(tmp) / "plain.exr"
             subprocess.run([*CLI, "render", str(out), "--out", str(plain), "--final-gather", "0",
                             "--no-error-estimate", "--quiet"], check=True,
                            capture_output=True)  # fmt: skip
-            plain_mse = compare_images(read_exr(str(plain)), ref).relative_mse
+            plain_mse = measured_mse(read_exr(str(plain)), ref, ref_var)
         est = report["estimated_error"]
         terms = est["terms"]
         row = (
             f"| {name_of(scene)} | {measured:.2e} | {est['image_rel_mse']:.2e} "
             f"| {est['image_rel_mse'] / measured:.2f} | {terms.get('eye', 0):.1e} "
             f"| {terms.get('solution', 0):.1e} | {terms.get('discretisation', 0):.1e} "
-            f"| {plain_mse:.2e} | {seconds:.1f} |"
+            f"| {plain_mse:.2e} | {ref_noise:.1e} | {seconds:.1f} |"
         )
         rows.append(row)
         print(row, flush=True)

@@ -27,7 +27,8 @@ from diffrad._formfactors import _cache
 
 ROOT = Path(__file__).resolve().parent.parent
 CORNELL = str(ROOT / "scenes" / "cornell_box.xml")
-COMMON = ["--max-edge", "0.5", "--quiet", "--no-render", "--json", "--overwrite"]
+COMMON = ["--max-edge", "0.5", "--quiet", "--no-render", "--json", "--overwrite",
+          "--no-error-estimate"]  # fmt: skip
 RAYS = 256
 
 

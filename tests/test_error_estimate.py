@@ -12,7 +12,7 @@ import pytest
 import diffrad
 from diffrad._cli import main
 from diffrad._core._imageio import read_exr
-from diffrad._render._error import image_error, shape_sigma, solution_terms
+from diffrad._render._error import SolutionTerms, image_error, shape_sigma, solution_terms
 
 SENSOR = (
     '<sensor type="perspective"><float name="fov" value="70"/><transform name="to_world">'
@@ -60,7 +60,7 @@ def test_the_eye_term_is_the_spread_of_independent_renders(lit_box):
     image = renders.mean(axis=0)
     weight = 1.0 / (image**2 + 1e-2)
     measured, se_m = _block_mean_se(renders.var(axis=0, ddof=1) * weight)
-    none = type("T", (), {"noise": None, "coarse": None, "notes": ()})
+    none = SolutionTerms()  # the eye term alone
     eye = []  # the estimate from several seeds of its own renders: its mean and spread
     for seed in range(4):
         est = image_error(patches, b, none, scene.mi_scene, view=view, spp=spp, image=image,

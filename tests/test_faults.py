@@ -26,7 +26,17 @@ from diffrad._cli._outputs import INCOMPLETE, STAGING_PREFIX
 ROOT = Path(__file__).resolve().parent.parent
 CORNELL = str(ROOT / "scenes" / "cornell_box.xml")
 CLI = [sys.executable, "-m", "diffrad._cli._main"]
-FAST = ["--max-edge", "0.5", "--rays", "64", "--spp", "4", "--quiet", "--no-cache"]
+FAST = [
+    "--max-edge",
+    "0.5",
+    "--rays",
+    "64",
+    "--spp",
+    "4",
+    "--quiet",
+    "--no-cache",
+    "--no-error-estimate",
+]  # (test_report_names_its_set keeps the estimate)
 
 
 def _run(capsys, *argv):
@@ -88,7 +98,8 @@ def _assert_same_solution(report: dict, clean: dict) -> None:
 
 def test_report_names_its_set(tmp_path, capsys, clean):
     out = tmp_path / "run"
-    assert _run(capsys, "solve", CORNELL, "--out", str(out), *FAST)[0] == 0
+    with_estimate = [a for a in FAST if a != "--no-error-estimate"]
+    assert _run(capsys, "solve", CORNELL, "--out", str(out), *with_estimate)[0] == 0
     report = _consistent(out)
     assert set(report["output_set"]["files"]) == {
         "patches.ply", "solution.npz", "radiosity.exr", "radiosity.png",
@@ -211,16 +222,18 @@ def test_a_full_disk_leaves_the_earlier_set(tmp_path, capsys, monkeypatch):
     out = tmp_path / "run"
     assert _run(capsys, "solve", CORNELL, "--out", str(out), *FAST)[0] == 0
     before = {p.name: _sha(p) for p in out.iterdir()}
-    import diffrad._core._imageio as io
+    import OpenEXR
 
-    def full(path, rgb):
-        with open(path, "wb") as fh:
-            fh.write(bytes(100))
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
+    class FullDisk(OpenEXR.File):  # OpenEXR's writer on a full disk: part written, then ENOSPC
+        def write(self, path):
+            with open(path, "wb") as fh:
+                fh.write(b"\x76\x2f\x31\x01" + bytes(100))
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
 
-    monkeypatch.setattr(io, "write_exr", full)
+    monkeypatch.setattr(OpenEXR, "File", FullDisk)
     code, _, err = _run(capsys, "solve", CORNELL, "--out", str(out), *FAST, "--overwrite")
-    _one_line_error(code, err, "No space left on device")
+    _one_line_error(code, err, "writing radiosity.exr failed", "No space left on device")
+    assert STAGING_PREFIX not in err  # the output is named, not the staging folder
     assert {p.name: _sha(p) for p in out.iterdir()} == before
 
 
@@ -257,14 +270,19 @@ def test_overwrite_removes_stale_outputs(tmp_path, capsys):
     assert _run(capsys, "solve", CORNELL, "--out", str(out), *FAST, "--frames", "2")[0] == 0
     assert (out / "frames").is_dir() and any((out / "frames").iterdir())
     assert (out / "radiosity.exr").is_file()
-    (out / "notes.txt").write_text("mine")  # a user's own file is not an output: it stays
+    (out / "notes.txt").write_text("mine")  # a user's own file is not an output: it stays,
+    (out / "frames" / "mine.txt").write_text("mine")  # in an output folder too
+    (out / "radiosity.png").write_bytes(b"edited")  # and an output changed since its run
     # --overwrite --no-render: the earlier images and frames are stale and go
     args = ["solve", CORNELL, "--out", str(out), *FAST, "--no-render", "--overwrite"]
     assert _run(capsys, *args)[0] == 0
     names = {p.name for p in out.iterdir()}
-    assert names == {"report.json", "patches.ply", "solution.npz", "notes.txt"}
+    assert names == {"report.json", "patches.ply", "solution.npz", "notes.txt", "frames",
+                     "radiosity.png"}  # fmt: skip
+    assert [p.name for p in (out / "frames").iterdir()] == ["mine.txt"]
+    assert (out / "radiosity.png").read_bytes() == b"edited"
     assert (out / "notes.txt").read_text() == "mine"
-    _consistent_but_staging(out)
+    assert _consistent_but_staging(out)
 
 
 def test_frames_are_not_replaced_without_overwrite(tmp_path, capsys):

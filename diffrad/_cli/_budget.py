@@ -9,6 +9,7 @@ import sys
 from .._core._errors import DiffradError
 from .._patches._estimate import available_memory, estimate_run
 from ._common import MIN_RAYS, RAY_BUDGET
+from ._outputs import image_bytes
 from ._presets import quality
 
 GB = 1 << 30
@@ -50,9 +51,10 @@ def check_run_size(args, scene) -> None:
 
 
 def output_bytes(patches, sensor) -> int:
-    """An upper bound of the bytes the solve's outputs take: the image as float32 EXR and
-    8-bit PNG (uncompressed), the patch mesh and the saved solution (their arrays
-    uncompressed, twice for the PLY's per-face attributes)."""
+    """An upper bound of the bytes the solve's outputs take: the image and its estimated
+    error as float32 EXR and 8-bit PNG (uncompressed), the patch mesh and the saved solution
+    (their arrays uncompressed, twice for the PLY's per-face attributes). Frames are not
+    counted (their number follows the solve)."""
     arrays = sum(
         getattr(patches, name).nbytes
         for name in (
@@ -69,10 +71,11 @@ def output_bytes(patches, sensor) -> int:
             "patch_side",
         )  # fmt: skip
     )
-    total = 3 * arrays + patches.n * 3 * 8 * 2  # solution and PLY, with B
-    if sensor is not None:
-        width, height = (int(x) for x in sensor.film().size())
-        total += width * height * (3 * 4 + 3)
+    lights = len(patches.lights)
+    # solution and PLY, with B and the error estimate's arrays (3 of B's size and 3 per light)
+    total = 3 * arrays + patches.n * 3 * 8 * (2 + 3 + 3 * lights)
+    if sensor is not None:  # the image and the error estimate's (as large again)
+        total += 2 * image_bytes(*sensor.film().size())
     return int(total)
 
 

@@ -18,7 +18,7 @@ from ._common import (
     uint32_int,
     write_image,
 )
-from ._outputs import check_free_space, check_writable_file
+from ._outputs import check_free_space, check_writable_file, image_bytes
 
 
 def add_parser(sub) -> None:
@@ -51,8 +51,7 @@ def run(args) -> int:
     mi_scene = load_mitsuba(args.scene)
     if 0 <= args.sensor < len(mi_scene.sensors()):  # (render_reference names a bad index)
         width, height = (int(x) for x in mi_scene.sensors()[args.sensor].film().size())
-        # Room for the float32 EXR and the 8-bit PNG, uncompressed: 15 bytes per pixel.
-        check_free_space(os.path.dirname(args.out) or ".", width * height * 15, "--out")
+        check_free_space(os.path.dirname(args.out) or ".", image_bytes(width, height), "--out")
     t = time.perf_counter()
     image = render_reference(
         mi_scene, spp=args.spp, max_depth=args.max_depth, sensor=args.sensor, seed=args.seed,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -34,7 +35,7 @@ from ._common import (
     write_error,
     write_image,
 )
-from ._outputs import check_free_space, check_member, check_writable_file
+from ._outputs import check_free_space, check_member, check_writable_file, image_bytes, reading
 from ._presets import QUALITY
 
 
@@ -214,11 +215,14 @@ def run(args) -> int:
     confirm_overwrite([args.out, png] + ([error_png, error_exr] if estimate else []),
                       args.overwrite)  # fmt: skip
     check_writable_file(args.out, "--out")
-    if os.path.isdir(args.solution):  # a solve's folder: its solution must be its report's
-        check_member(args.solution, SOLUTION_FILE)
+    folder = args.solution if os.path.isdir(args.solution) else os.path.dirname(args.solution)
     set_variant(args.variant)
-    patches, radiosity, scene_path = load_solution(args.solution)
-    follow_solve(args, patches, _solve_report(args.solution))
+    with reading(folder or "."):  # (a solve committing into it meanwhile waits)
+        check_member(folder or ".", SOLUTION_FILE)  # the solution must be its report's
+        patches, radiosity, scene_path = load_solution(args.solution)
+        terms = SolutionTerms.from_arrays(load_extras(args.solution))
+        report = _solve_report(args.solution)
+    follow_solve(args, patches, report)
     original = load_mitsuba(scene_path) if os.path.isfile(scene_path) else None
     if args.lookat:
         origin, target, up = (
@@ -258,8 +262,8 @@ def run(args) -> int:
         )
     sensors = [source] if isinstance(source, mi.Sensor) else source.sensors()
     film = sensors[args.sensor].film().size() if args.sensor < len(sensors) else (0, 0)
-    # Room for the float32 EXR and the 8-bit PNG, uncompressed: 15 bytes per pixel.
-    check_free_space(os.path.dirname(args.out) or ".", int(film[0]) * int(film[1]) * 15, "--out")
+    images = 3 if estimate else 1  # the image and its error estimate's two
+    check_free_space(os.path.dirname(args.out) or ".", images * image_bytes(*film), "--out")
     t = time.perf_counter()
     view = {"sensor": args.sensor, "smooth": not args.flat, "final_gather": args.final_gather,
             "max_bounces": args.max_bounces, "eye_pass": args.eye_pass,
@@ -270,12 +274,15 @@ def run(args) -> int:
     write_image(args.out, png, image)
     gather = f" with final gather {args.final_gather}" if args.final_gather else ""
     print(f"rendered{gather} in {seconds:.2f} s: {args.out}, {png}")
-    if estimate:  # the solve's noise draw and coarse solution, seen from this view
-        extras = load_extras(args.solution)
-        terms = SolutionTerms(noise=extras.get("noise"), coarse=extras.get("coarse"))
+    if estimate:  # the solve's noise draw and coarse solutions, seen from this view
         spp = args.spp or sensors[args.sensor].sampler().sample_count()
         err = image_error(patches, radiosity, terms, source, view=view, spp=spp, image=image)
         write_error(error_png, error_exr, err.error_image)
         shares = ", ".join(f"{k} {v:.2e}" for k, v in err.terms.items())
-        print(f"estimated relative MSE {err.image_rel_mse:.2e} ({shares}): {error_png}")
+        notes = "".join(f"; {n}" for n in err.notes)
+        print(f"estimated relative MSE {err.image_rel_mse:.2e} ({shares}{notes}): {error_png}")
+    elif args.overwrite:  # an earlier render's estimate of this file is stale now
+        for stale in (error_png, error_exr):
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(stale)
     return 0

@@ -387,7 +387,7 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
             write_error(outputs.path(names["error_png"]), outputs.path(names["error_exr"]),
                         estimate.error_image)  # fmt: skip
     io.write_ply(outputs.path(names["patches"]), patches, solution.radiosity)
-    extras = {} if terms is None else {"noise": terms.noise, "coarse": terms.coarse}
+    extras = {} if terms is None else terms.arrays()
     save_solution(outputs.path(names["solution"]), patches, solution.radiosity,
                   scene_path=args.scene, approximate_bsdf=args.approximate_bsdf,
                   extras=extras)  # fmt: skip
@@ -457,12 +457,12 @@ def _solution_terms(args, scene, patches, ff, solution, sampled: bool) -> Soluti
     traced as this run traced its own."""
     if args.solver == "progressive" or sampled:
         why = "--solver progressive" if args.solver == "progressive" else "--area-lights sampled"
-        note = f"solution, discretisation: not estimated with {why}"
-        return SolutionTerms(noise=None, coarse=None, notes=(note,))
+        return SolutionTerms(notes=(f"solution, discretisation: not estimated with {why}",))
     bounces = {} if args.max_bounces is None else {"max_bounces": args.max_bounces}
     return solution_terms(
         scene, patches, ff, solution.radiosity, max_edge=patches.max_edge,
         budget=args.patches, light_samples=args.light_samples, seed=args.seed,
-        solve_options={"method": args.solver, "tol": args.tol, "precision": args.precision},
+        solve_options={"method": args.solver, "tol": args.tol, "precision": args.precision,
+                       "max_iter": args.max_iter},  # fmt: skip
         direct_options=bounces,
     )  # fmt: skip

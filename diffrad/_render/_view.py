@@ -86,6 +86,7 @@ def render(
     eye_pass: str = "auto",
     direct: str = "auto",
     show_progress: bool = True,
+    drawn: list[int] | None = None,
 ) -> np.ndarray:
     """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``.
 
@@ -98,11 +99,13 @@ def render(
     direct light is drawn at each hit instead of per patch (``_pixel_direct.drawn_lights``):
     ``"auto"`` the point, spot and directional lights (and a guided sky from
     ``SKY_PIXEL_SPP`` spp on), ``"pixel"`` every emitter, ``"patch"`` none
-    (Mitsuba's pass shows it per patch).
+    (Mitsuba's pass shows it per patch); ``drawn`` overrides that choice with a list of
+    indices into ``patches.lights`` (an image's own, for renders that must match it at other
+    sample counts).
     """
     cam = sensor_of(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
-    drawn = drawn_lights(patches, direct, spp)
+    drawn = drawn_lights(patches, direct, spp) if drawn is None else list(drawn)
     bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
     eye_pass = choose_eye_pass(patches, eye_pass, final_gather)
     if eye_pass == "mitsuba":

@@ -6,8 +6,9 @@ not fit the machine's memory is refused in one line instead of running out after
 
 The memory model, peak resident bytes = BASE + patches x (PER_PATCH + PER_PATCH_RAY x rays),
 is fitted to whole ``diffrad solve --no-render`` processes of the Cornell box at 16,512 to
-264,192 patches with 32 and 256 rays (docs/benchmarks/memory_estimate.md); it covers the
-flat form-factor methods that store F by rays, and it overestimates the others.
+264,192 patches with 32 and 256 rays, error estimate included (docs/benchmarks/
+memory_estimate.md); it covers the flat form-factor methods that store F by rays, and it
+overestimates the others and runs without the estimate.
 """
 
 from __future__ import annotations
@@ -22,8 +23,11 @@ from .._scene._load import Scene
 from ._mesh import PATCH_BUDGET, _drop_degenerate, _total_area, check_budget
 
 BASE_BYTES = 256 << 20  # the interpreter, Mitsuba, Dr.Jit and the scene
-PER_PATCH_BYTES = 1200  # geometry, materials, the subdivision's temporaries
-PER_PATCH_RAY_BYTES = 48  # F's entries and the tracer's wavefront per ray
+# Geometry, materials, the subdivision's temporaries, the error estimate's coarse mesh and
+# per-patch terms; F's entries and the tracer's wavefront per ray, the error estimate's
+# replica F traced while F is kept.
+PER_PATCH_BYTES = 1700
+PER_PATCH_RAY_BYTES = 60
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,8 @@ import numpy as np
 import pytest
 
 from diffrad._cli import main
+from diffrad._core._atomic import _HOST as HOST
+from diffrad._core._atomic import TMP_MARK
 from diffrad._formfactors import _cache
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -298,9 +300,13 @@ def test_temporaries_of_dead_writers_are_swept(clean, tmp_path):
     live = subprocess.Popen(["sleep", "60"])
     key = clean["entry"].stem
     try:
-        swept = [f".{key}.{dead}.npz", f".{key}.{dead}.0a1b2c3d.npz"]  # old and new names
-        kept = [f".{key}.{live.pid}.npz", f".{key}.{live.pid}.0a1b2c3d.npz", ".notes",
-                f".{key}.notapid.npz"]  # fmt: skip
+
+        def tmp(host, pid):  # as _core._atomic names a temporary of the entry
+            return f".{key}.npz.{host}.{pid}.0a1b2c3d{TMP_MARK}.npz"
+
+        swept = [tmp(HOST, dead)]  # this host's dead writer's
+        kept = [tmp(HOST, live.pid), ".notes", f".{key}.notapid.npz",
+                tmp("other-host", dead)]  # (another host's process cannot be asked)  # fmt: skip
         for name in swept + kept:
             (cache / name).write_bytes(bytes(1024))
         code, report, lines, radiosity = _cli(cache, tmp_path / "out")

@@ -13,11 +13,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import secrets
 import warnings
 
 import numpy as np
 
+from .._core._atomic import WriteError, atomic_file, remove_dead_temporaries
 from .._patches._mesh import Patches
 from ._hierarchy import LinkedFormFactors
 from ._matrix import FormFactors
@@ -222,36 +222,13 @@ def load_cached(
     return result
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)  # signal 0: no signal, only whether the process exists
-    except ProcessLookupError:
-        return False
-    except OSError:  # PermissionError: another user's process, alive
-        return True
-    return True
-
-
 def sweep_temporaries(cache_dir: str) -> None:
-    """Remove the temporaries (``.KEY.PID[.TOKEN].npz``) of processes that died while writing
-    to ``cache_dir``: once per folder and process, one listdir."""
+    """Remove the temporaries of this host's processes that died while writing to
+    ``cache_dir`` (``_core._atomic``): once per folder and process, one listdir."""
     if cache_dir in _swept or os.name != "posix":  # os.kill(pid, 0) kills on Windows
         return
     _swept.add(cache_dir)
-    try:
-        names = os.listdir(cache_dir)
-    except OSError:
-        return  # no folder yet, or none to be had: store reports that
-    for name in names:
-        parts = name.split(".")
-        if not (name.startswith(".") and name.endswith(".npz") and len(parts) in (4, 5)):
-            continue
-        if not parts[2].isdigit() or _alive(int(parts[2])):
-            continue  # a live writer's (or a dead PID since reused: swept another time)
-        try:
-            os.remove(os.path.join(cache_dir, name))
-        except OSError:
-            pass  # removed by another sweeper, or not ours to remove
+    remove_dead_temporaries(cache_dir)
 
 
 def store_cached(
@@ -283,27 +260,18 @@ def store_cached(
         inputs=np.array(json.dumps(inputs, sort_keys=True)),
     )
     arrays["checksum"] = np.array(_checksum(arrays))
-    # A name of its own (PID: a dead writer's is swept; token: two writers in one process),
-    # renamed into place: readers see a whole entry, the old or the new, never a mix.
-    tmp = os.path.join(cache_dir, f".{key}.{os.getpid()}.{secrets.token_hex(4)}.npz")
+    # A temporary of its own (host, PID: a dead writer's is swept; token: two writers in one
+    # process), renamed into place: readers see a whole entry, the old or the new, never a mix.
     try:
         os.makedirs(cache_dir, exist_ok=True)
         sweep_temporaries(cache_dir)
-        try:
-            with open(tmp, "wb") as f:
-                np.savez(f, **arrays)
-            os.replace(tmp, entry_path(cache_dir, key))
-        except BaseException:
-            try:
-                os.remove(tmp)
-            except OSError:
-                pass
-            raise
-    except OSError as exc:  # read-only, permission denied, full disk, a file in the way
+        with atomic_file(entry_path(cache_dir, key)) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    except (OSError, WriteError) as exc:  # read-only, permission, full disk, a file in the way
         _unwritable.add(cache_dir)
+        why = exc.reason if isinstance(exc, WriteError) else _first_line(exc)
         warnings.warn(
-            f"form-factor cache {cache_dir} cannot be written ({_first_line(exc)}): "
-            "continuing without caching",
+            f"form-factor cache {cache_dir} cannot be written ({why}): continuing without caching",
             stacklevel=2,
         )
         return False

@@ -31,20 +31,24 @@ RTOL, ATOL = 1e-5, 1e-7
 # After load_solution, free everything it dropped and reuse the memory (as any allocation may)
 # before rendering 5 times in this one process: a dangling shape pointer then always crashes.
 ONE_PROCESS = """
-import gc, sys
+import gc, json, sys
 import numpy as np
 import diffrad
 from diffrad._core._imageio import write_exr
 from diffrad._render._view import render
+from diffrad._scene._load import load_mitsuba
 from diffrad._solvers._saved import load_solution
 diffrad.set_variant("llvm_ad_rgb")
 folder, out = sys.argv[1], sys.argv[2]
 patches, radiosity, scene_path = load_solution(folder)
+rendered = json.load(open(f"{folder}/report.json"))["render"]  # as the solve rendered it
+keys = ("spp", "smooth", "final_gather", "max_bounces", "eye_pass", "direct")
+view = {k: rendered[k] for k in keys if k in rendered}
 gc.collect()
 junk = [bytearray(b"\\x41" * n) for n in range(256, 4096, 8) for _ in range(4)]
-scene = diffrad.load_scene(scene_path).mi_scene
+scene = load_mitsuba(scene_path)
 for k in range(int(sys.argv[3])):
-    img = render(patches, radiosity, scene, show_progress=False)
+    img = render(patches, radiosity, scene, **view, show_progress=False)
     write_exr(f"{out}/one_{k}.exr", img)
 """
 
@@ -85,7 +89,8 @@ def _scene(tmp_path: Path, boxes: int = 6) -> str:
 
 def _diffrad(*args: str, timeout: float) -> subprocess.CompletedProcess:
     exe = str(Path(sys.executable).with_name("diffrad"))
-    return subprocess.run([exe, *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([exe, *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=os.path.dirname(exe), check=False)  # fmt: skip
 
 
 def _check(run: subprocess.CompletedProcess, what: str) -> None:
@@ -128,7 +133,7 @@ def test_saved_solution_renders_five_times_in_one_process(tmp_path):
                     "--no-error-estimate", timeout=900), "solve")  # fmt: skip
     run = subprocess.run(
         [sys.executable, "-c", ONE_PROCESS, str(folder), str(tmp_path), str(RENDERS)],
-        capture_output=True, text=True, timeout=1800, check=False,
+        capture_output=True, text=True, timeout=1800, check=False, cwd=tmp_path,
     )  # fmt: skip
     _check(run, "5 renders in one process")
     _renders_agree(folder, [tmp_path / f"one_{k}.exr" for k in range(RENDERS)])

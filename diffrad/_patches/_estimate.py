@@ -13,14 +13,13 @@ overestimates the others and runs without the estimate.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from .._scene._load import Scene
-from ._mesh import PATCH_BUDGET, _drop_degenerate, _total_area, check_budget
+from ._mesh import _drop_degenerate, _total_area, budget_edge, check_budget, merge_target
 
 BASE_BYTES = 256 << 20  # the interpreter, Mitsuba, Dr.Jit and the scene
 # Geometry, materials, the subdivision's temporaries, the error estimate's coarse mesh and
@@ -59,18 +58,13 @@ def estimate_run(scene: Scene, *, max_edge: float | None, budget, rays) -> RunEs
     peak memory of tracing ``rays`` per patch (``rays`` may be a function of the patch
     count, as ray budgets are)."""
     budget = check_budget(budget)
-    if isinstance(budget, int) and max_edge is None:
-        max_edge = math.sqrt(8.0 * _total_area(scene) / budget)  # as make_patches does
+    max_edge = budget_edge(scene, max_edge, budget)
     if max_edge is None:
         max_edge = scene.default_max_edge
     triangles = subdivided_triangles(scene, max_edge)
-    patches = triangles
-    if isinstance(budget, int):
-        patches = min(patches, budget)
-    elif budget == "auto":
-        given = sum(len(s.faces) * (2 if s.twosided else 1) for s in scene.shapes)
-        if min(patches, given) > PATCH_BUDGET:
-            patches = PATCH_BUDGET
+    target = merge_target(scene, budget, triangles)
+    # Merging makes clusters of at most the target area: about the budget's count.
+    patches = triangles if target is None else min(triangles, round(_total_area(scene) / target))
     per_patch = rays(patches) if callable(rays) else int(rays)
     peak = BASE_BYTES + triangles * PER_PATCH_BYTES + patches * per_patch * PER_PATCH_RAY_BYTES
     return RunEstimate(triangles, patches, per_patch, int(peak))

@@ -391,22 +391,34 @@ def make_patches(
     (toward ``PATCH_BUDGET`` patches when the scene's own triangles, and the patches, are
     more; else nothing) or "off"."""
     budget = check_budget(budget)
-    target = None
-    if isinstance(budget, int):
-        target = _total_area(scene) / budget
-        if max_edge is None:
-            # Subdivided right triangles of hypotenuse h have areas in (h^2/16, h^2/4]: a
-            # geometric mean of h^2/8 = target. None of them is below SMALL_FRACTION of it.
-            max_edge = math.sqrt(8.0 * target)
-    patches = _split_patches(scene, max_edge=max_edge)
-    # "auto" serves meshes that *come* with more triangles than the budget (an artist's);
-    # a mesh made fine by --max-edge is the resolution asked for and is not merged back.
-    given = sum(len(shape.faces) * (2 if shape.twosided else 1) for shape in scene.shapes)
-    if budget == "auto" and min(patches.n, given) > PATCH_BUDGET:
-        target = _total_area(scene) / PATCH_BUDGET
+    patches = _split_patches(scene, max_edge=budget_edge(scene, max_edge, budget))
+    target = merge_target(scene, budget, patches.n)
     if target is None:
         return patches
     return merge_patches(patches, target)
+
+
+def budget_edge(scene: Scene, max_edge: float | None, budget) -> float | None:
+    """The edge ``make_patches`` subdivides to: ``max_edge``, or for a patch count without
+    it, the edge whose triangles have about the budget's area."""
+    if isinstance(budget, int) and max_edge is None:
+        # Subdivided right triangles of hypotenuse h have areas in (h^2/16, h^2/4]: a
+        # geometric mean of h^2/8 = target. None of them is below SMALL_FRACTION of it.
+        return math.sqrt(8.0 * _total_area(scene) / budget)
+    return max_edge
+
+
+def merge_target(scene: Scene, budget, subdivided: int) -> float | None:
+    """The patch area ``make_patches`` merges toward, for ``subdivided`` patches before
+    merging (None: no merging)."""
+    if isinstance(budget, int):
+        return _total_area(scene) / budget
+    # "auto" serves meshes that *come* with more triangles than the budget (an artist's);
+    # a mesh made fine by --max-edge is the resolution asked for and is not merged back.
+    given = sum(len(shape.faces) * (2 if shape.twosided else 1) for shape in scene.shapes)
+    if budget == "auto" and min(subdivided, given) > PATCH_BUDGET:
+        return _total_area(scene) / PATCH_BUDGET
+    return None
 
 
 def merge_patches(patches: Patches, target: float) -> Patches:

@@ -1,13 +1,14 @@
 """How large a run will be, before it subdivides or traces anything: the patch count that
-``make_patches`` will make (exact for the subdivision, which is midpoint splitting: a
-triangle whose longest edge is L > h becomes 4^k triangles, k = ceil(log2(L / h)), each edge
-halved per level) and a peak-memory model of the stages that follow, so that a run that would
+``make_patches`` will make (the subdivision's count exactly, but where an edge is h 2^k to
+the last bits, which rounding may split once more: midpoint splitting makes a triangle whose
+longest edge is L > h into 4^k triangles, k = ceil(log2(L / h)), each edge halved per level;
+merging to a budget about) and a peak-memory model of the stages that follow, so that a run that would
 not fit the machine's memory is refused in one line instead of running out after minutes.
 
 The memory model, peak resident bytes = BASE + patches x (PER_PATCH + PER_PATCH_RAY x rays),
 is fitted to whole ``diffrad solve --no-render`` processes of the Cornell box at 16,512 to
-264,192 patches with 32 and 256 rays, error estimate included (docs/benchmarks/
-memory_estimate.md); it covers the flat form-factor methods that store F by rays, and it
+264,192 patches with 32 and 256 rays and of two other scenes, error estimate included
+(docs/benchmarks/memory_estimate.md); it covers the flat form-factor methods that store F by rays, and it
 overestimates the others and runs without the estimate.
 """
 
@@ -25,7 +26,7 @@ BASE_BYTES = 256 << 20  # the interpreter, Mitsuba, Dr.Jit and the scene
 # Geometry, materials, the subdivision's temporaries, the error estimate's coarse mesh and
 # per-patch terms; F's entries and the tracer's wavefront per ray, the error estimate's
 # replica F traced while F is kept.
-PER_PATCH_BYTES = 1700
+PER_PATCH_BYTES = 1900
 PER_PATCH_RAY_BYTES = 60
 
 
@@ -48,7 +49,7 @@ def subdivided_triangles(scene: Scene, max_edge: float) -> int:
         tri = shape.vertices[faces]
         longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
         ratio = np.maximum(longest / max_edge, 1.0)
-        levels = np.ceil(np.log2(ratio) - 1e-12)  # an edge of exactly h is not split
+        levels = np.ceil(np.log2(ratio))
         total += float(np.sum(4.0**levels)) * (2 if shape.twosided else 1)
     return int(min(total, 2**62))
 

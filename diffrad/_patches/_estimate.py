@@ -2,14 +2,15 @@
 ``make_patches`` will make (the subdivision's count exactly, but where an edge is h 2^k to
 the last bits, which rounding may split once more: midpoint splitting makes a triangle whose
 longest edge is L > h into 4^k triangles, k = ceil(log2(L / h)), each edge halved per level;
-merging to a budget about) and a peak-memory model of the stages that follow, so that a run that would
-not fit the machine's memory is refused in one line instead of running out after minutes.
+merging to a budget about) and a peak-memory model of the stages that follow, so that a run
+that would not fit the machine's memory is refused in one line instead of running out after
+minutes.
 
 The memory model, peak resident bytes = BASE + patches x (PER_PATCH + PER_PATCH_RAY x rays),
 is fitted to whole ``diffrad solve --no-render`` processes of the Cornell box at 16,512 to
 264,192 patches with 32 and 256 rays and of two other scenes, error estimate included
-(docs/benchmarks/memory_estimate.md); it covers the flat form-factor methods that store F by rays, and it
-overestimates the others and runs without the estimate.
+(docs/benchmarks/memory_estimate.md); it covers the flat form-factor methods that store F by
+rays, and it overestimates the others and runs without the estimate.
 """
 
 from __future__ import annotations

@@ -139,6 +139,11 @@ def test_solve_and_render_write_their_estimates(tmp_path, lit_box, capsys):
     assert set(est["per_shape"]) == set(report["groups"])
     assert all(len(s) == 3 and min(s) >= 0 for s in est["per_shape"].values())
     assert (out / "error_estimate.png").is_file() and (out / "error_estimate.exr").is_file()
+    # The preset's gather and the plain patch view, each estimated: the image is the lower.
+    by_view = report["render"]["estimated_by_view"]
+    best = min(by_view, key=by_view.get)
+    assert est["image_rel_mse"] == by_view[best]
+    assert (report["render"]["final_gather"] == 0) == (best == "plain")
     error = read_exr(str(out / "error_estimate.exr"))[..., 0]
     # The map's mean is the estimate, less the negative per-pixel values clipped to zero.
     assert error.mean() >= est["image_rel_mse"] - 1e-9

@@ -16,7 +16,13 @@ from .._formfactors._arealight import DEFAULT_AREA_SAMPLES, area_light_irradianc
 from .._patches._mesh import make_patches
 from .._patches._refine import split_with_parents
 from .._render._camera import seen_patches
-from .._render._error import SolutionTerms, image_error, shape_sigma, solution_terms
+from .._render._error import (
+    SolutionTerms,
+    cheap_plain_view,
+    image_error,
+    shape_sigma,
+    solution_terms,
+)
 from .._render._eyepass import check_eye_pass
 from .._render._view import render
 from .._scene._load import load_scene
@@ -137,7 +143,8 @@ def add_parser(sub) -> None:
     add_eye_pass_options(
         p,
         "the --quality preset's, where diffrad's eye pass renders: not with --eye-pass "
-        "mitsuba, nor for rough or glossy objects under --eye-pass auto",
+        "mitsuba, nor for rough or glossy objects under --eye-pass auto; without specular "
+        "objects and coatings, dropped where the error estimate finds the plain view better",
     )
     p.add_argument("--no-render", action="store_true", help="solve only; write no image")
     p.add_argument(
@@ -241,6 +248,8 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
             )
     patches = timer.stage("patches", make_patches, scene, max_edge=args.max_edge,
                           budget=args.patches)  # fmt: skip
+    chosen_gather = args.final_gather is None  # the preset's: the estimate may drop it
+    chosen_spp = args.spp is None
     apply_gather(args, patches, args.quality)  # before the rays: a gather hides their noise
     apply_budget(args, patches)
     if args.frames and args.no_render:
@@ -372,20 +381,32 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
     if not args.no_error_estimate:
         terms = timer.stage("error_estimate", _solution_terms, args, scene, patches, ff,
                             solution, sampled)  # fmt: skip
-    estimate = None
+    estimate = choice = None
     if not args.no_render:
         image = timer.stage(
             "render", render, patches, solution.radiosity, scene.mi_scene, **view,
             show_progress=show,
         )  # fmt: skip
-        write_image(outputs.path(names["exr"]), outputs.path(names["png"]), image)
         if terms is not None:
-            spp = args.spp or scene.sensors[args.sensor].sampler().sample_count()
+            film_spp = scene.sensors[args.sensor].sampler().sample_count()
             estimate = timer.stage("error_estimate", image_error, patches, solution.radiosity,
-                                   terms, scene.mi_scene, view=view, spp=spp,
-                                   image=image)  # fmt: skip
+                                   terms, scene.mi_scene, view=view,
+                                   spp=view["spp"] or film_spp, image=image)  # fmt: skip
+            plain = {**view, "final_gather": 0, "spp": None if chosen_spp else view["spp"]}
+            if chosen_gather and view["final_gather"] and cheap_plain_view(patches):
+                # The preset's gather against the plain patch view, by their estimates: where
+                # light arrives indirectly the gather's noise can exceed the patches' error.
+                shown = timer.stage("render", render, patches, solution.radiosity,
+                                    scene.mi_scene, **plain, show_progress=show)  # fmt: skip
+                other = timer.stage("error_estimate", image_error, patches,
+                                    solution.radiosity, terms, scene.mi_scene, view=plain,
+                                    spp=plain["spp"] or film_spp, image=shown)  # fmt: skip
+                choice = {"final_gather": estimate.image_rel_mse, "plain": other.image_rel_mse}
+                if other.image_rel_mse < estimate.image_rel_mse:
+                    image, estimate, view = shown, other, plain
             write_error(outputs.path(names["error_png"]), outputs.path(names["error_exr"]),
                         estimate.error_image)  # fmt: skip
+        write_image(outputs.path(names["exr"]), outputs.path(names["png"]), image)
     io.write_ply(outputs.path(names["patches"]), patches, solution.radiosity)
     extras = {} if terms is None else terms.arrays()
     save_solution(outputs.path(names["solution"]), patches, solution.radiosity,
@@ -422,6 +443,8 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
     if not args.no_render:
         report["render"] = {k: view[k] for k in ("spp", "smooth", "final_gather", "eye_pass",
                                                  "direct", "max_bounces")}  # fmt: skip
+        if choice is not None:  # the estimated relative MSE of each candidate image
+            report["render"]["estimated_by_view"] = choice
     if terms is not None:
         report["estimated_error"] = (
             estimate.as_dict()

@@ -264,3 +264,9 @@ def image_error(
         per_shape=shape_sigma(patches, terms.noise),
         notes=tuple(notes),
     )
+
+
+def cheap_plain_view(patches: Patches) -> bool:
+    """Whether the plain patch view is a cheap alternative to an eye pass's image: no
+    specular objects or coatings to trace (then the view is B / pi at the first hit)."""
+    return not (patches.specular or patches.glossy)

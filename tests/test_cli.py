@@ -412,8 +412,14 @@ def test_solve_uses_the_preset_table(tmp_path, capsys, cornell_path, name):
     assert report["max_edge"] == pytest.approx(extent / preset.edge_fraction, rel=1e-6)
     assert report["patches"] * preset.rays <= RAY_BUDGET  # no budget cap on the Cornell box
     assert report["form_factors"]["rays"] == preset.rays_for(preset.final_gather)
-    assert report["render"]["final_gather"] == preset.final_gather
-    assert report["render"]["spp"] == preset.spp
+    # The preset's gather and spp, unless the error estimate found the plain patch view (at
+    # the film's spp) better for this image: then it says so.
+    by_view = report["render"].get("estimated_by_view")
+    if by_view is not None and by_view["plain"] < by_view["final_gather"]:
+        assert report["render"]["final_gather"] == 0 and report["render"]["spp"] is None
+    else:
+        assert report["render"]["final_gather"] == preset.final_gather
+        assert report["render"]["spp"] == preset.spp
     if preset.final_gather:  # without its gather the patches are seen: the preset's plain rays
         plain = [*argv[:3], str(tmp_path / "plain"), *argv[4:], "--quality", name]
         code, stdout, err = _run(capsys, *plain, "--final-gather", "0", "--no-render")
@@ -423,7 +429,7 @@ def test_solve_uses_the_preset_table(tmp_path, capsys, cornell_path, name):
     again = tmp_path / "again.exr"
     code, stdout, err = _run(capsys, "render", str(out), "--out", str(again), "--quiet")
     assert code == 0, err
-    assert ("final gather" in stdout) == bool(preset.final_gather)
+    assert ("final gather" in stdout) == bool(report["render"]["final_gather"])
     np.testing.assert_allclose(read_exr(str(again)), read_exr(str(out / "radiosity.exr")),
                                rtol=1e-5, atol=1e-6)  # fmt: skip
 

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import os
 import sys
+import tempfile
 import warnings
+from io import StringIO
 
 import numpy as np
 
@@ -24,6 +28,7 @@ from .._render._error import (
     solution_terms,
 )
 from .._render._eyepass import check_eye_pass
+from .._render._target import plan_for_target
 from .._render._view import render
 from .._scene._load import load_scene
 from .._solvers._adaptive import DEFAULT_GRADIENT, min_area_for, refinement_marks
@@ -148,6 +153,14 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--no-render", action="store_true", help="solve only; write no image")
     p.add_argument(
+        "--target-error",
+        type=open_unit_float,
+        metavar="E",
+        help="choose --spp, --rays and --max-edge (those not given) for an estimated image "
+        "relative MSE of E at the least predicted time, from a pilot run at --quality draft "
+        "(report.json target_error)",
+    )
+    p.add_argument(
         "--no-error-estimate",
         action="store_true",
         help="skip the error estimate (report.json's estimated_error, error_estimate.png and "
@@ -230,6 +243,12 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
     out = args.out
     files = {k: outputs.final(n) for k, n in names.items() if k != "frames"}
     timer = Timer()
+    target = None
+    if args.target_error is not None:
+        if args.no_error_estimate or args.no_render:
+            raise DiffradError("--target-error: needs the error estimate of an image (drop "
+                               "--no-error-estimate and --no-render)")  # fmt: skip
+        target = timer.stage("target", _plan_target, args)
     variant = set_variant(args.variant)
     show = not args.quiet
     scene = timer.stage("load", load_scene, args.scene, max_edge=args.max_edge,
@@ -443,6 +462,7 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
     if not args.no_render:
         report["render"] = {k: view[k] for k in ("spp", "smooth", "final_gather", "eye_pass",
                                                  "direct", "max_bounces")}  # fmt: skip
+        report["render"]["film_spp"] = scene.sensors[args.sensor].sampler().sample_count()
         if choice is not None:  # the estimated relative MSE of each candidate image
             report["render"]["estimated_by_view"] = choice
     if terms is not None:
@@ -452,6 +472,15 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
             else {"image_rel_mse": None, "per_shape": shape_sigma(patches, terms.noise),
                   "terms": {}, "notes": [*terms.notes, "image: not rendered"]}
         )  # fmt: skip
+    if target is not None:
+        met = estimate is not None and estimate.image_rel_mse <= args.target_error
+        report["target_error"] = {**target, "met": met}
+        if not met:
+            warnings.warn(
+                f"--target-error {args.target_error:g}: estimated {estimate.image_rel_mse:.3g} "
+                f"(predicted {target['plan']['predicted_rel_mse']:.3g})",
+                stacklevel=1,
+            )
     report["memory"] = {**args.run_estimate, "peak_bytes": peak_memory_bytes()}
     report = outputs.commit(report)
     if args.json:
@@ -489,3 +518,60 @@ def _solution_terms(args, scene, patches, ff, solution, sampled: bool) -> Soluti
                        "max_iter": args.max_iter},  # fmt: skip
         direct_options=bounces,
     )  # fmt: skip
+
+
+# The pilot's options: the user's own of these are passed on (and kept by the plan).
+_PILOT_OPTIONS = ("--rays", "--spp", "--max-edge", "--patches", "--final-gather", "--variant",
+                  "--eye-pass", "--direct", "--max-bounces", "--light-samples", "--cache",
+                  "--solver", "--precision", "--form-factors", "--sensor")  # fmt: skip
+
+
+def _plan_target(args) -> dict:
+    """--target-error: a pilot run at --quality draft (in this process, outputs in a
+    temporary folder), then the plan (``_render._target``) applied to ``args``."""
+    from ._main import main  # (the command line runs the pilot: _main imports this module)
+
+    pilot = ["solve", args.scene, "--quality", "draft", "--json", "--quiet",
+             "--seed", str(args.seed + 1)]  # fmt: skip
+    for flag in _PILOT_OPTIONS:
+        value = getattr(args, flag[2:].replace("-", "_"), None)
+        if value is not None and not (flag == "--patches" and value == "auto"):
+            pilot += [flag, str(value)]
+    pilot += ["--no-cache"] if args.no_cache else []
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(StringIO()) as out:
+        code = main([*pilot, "--out", os.path.join(tmp, "pilot")])
+    if code not in (0, EXIT_UNCONVERGED):
+        raise DiffradError(f"--target-error: the pilot run ended with exit code {code}")
+    report = json.loads(out.getvalue())
+    timings, rendered = report["timings_s"], report["render"]
+    trace = sum(timings.get(k, 0.0) for k in ("direct_light", "form_factors", "solve",
+                                               "error_estimate"))  # fmt: skip
+    times = {"render": timings.get("render", 0.0), "trace": trace,
+             "other": timings["total"] - trace - timings.get("render", 0.0)}  # fmt: skip
+    fixed = tuple(knob for knob, given in (("spp", args.spp), ("rays", args.rays),
+                  ("patches", args.max_edge if args.patches == "auto" else args.patches))
+                  if given is not None)  # fmt: skip
+    terms = report["estimated_error"]["terms"]
+    plan = plan_for_target(
+        args.target_error, terms=terms, times=times,
+        spp=rendered["spp"] or rendered["film_spp"], rays=report["form_factors"]["rays"],
+        max_edge=report["max_edge"], fixed=fixed,
+    )  # fmt: skip
+    args.spp, args.rays = plan.spp, plan.rays
+    if "patches" not in fixed:
+        args.max_edge = plan.max_edge
+    args.final_gather = rendered["final_gather"]  # the pilot's view: gather or patches
+    return {
+        "target": args.target_error,
+        "pilot": {
+            "estimated_rel_mse": report["estimated_error"]["image_rel_mse"],
+            "terms": terms,
+            "times_s": times,
+            "spp": rendered["spp"],
+            "film_spp": rendered["film_spp"],
+            "rays": report["form_factors"]["rays"],
+            "max_edge": report["max_edge"],
+            "final_gather": rendered["final_gather"],
+        },  # fmt: skip
+        "plan": plan.as_dict(),
+    }

@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import drjit as dr
 import mitsuba as mi
@@ -120,6 +120,11 @@ class Patches:
     patch_tris: np.ndarray | None = None  # (m,)
     patch_start: np.ndarray | None = None  # (n + 1,)
     target_area: float | None = None  # the area merging aimed at (None: no merging asked)
+    # The Mitsuba scene that owns the Mitsuba objects above, where they were read from a
+    # scene the caller does not keep (``load_solution``): an area emitter holds its shape by a
+    # raw pointer, and Dr.Jit's calls over emitters trace every live one, so an emitter kept
+    # without its scene crashes later renders (docs/upstream/render-segfault.md).
+    mitsuba_owner: object | None = field(default=None, repr=False)
 
     @property
     def source(self) -> np.ndarray:

@@ -23,7 +23,7 @@ _FORMAT = 2
 # Mitsuba objects are not stored: specular objects (their BSDFs), non-area emitters and the
 # textured shapes' BSDFs and emitters are re-read from the scene file (``diffrad render``
 # loads it anyway).
-_MITSUBA_FIELDS = ("specular", "lights", "glossy", "textures")
+_MITSUBA_FIELDS = ("specular", "lights", "glossy", "textures", "mitsuba_owner")
 
 
 _JSON_FIELDS = ("shape_ids", "skipped")
@@ -130,4 +130,5 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
         fields["specular"], fields["lights"] = scene.specular, scene.lights
         fields["glossy"] = glossy_of(scene)
         fields["textures"] = textures_of(scene, textures)
+        fields["mitsuba_owner"] = scene.mi_scene  # the objects above die with it
     return Patches(**fields), radiosity, scene_path

@@ -244,8 +244,13 @@ def test_mitsuba_path_tracer_on_the_derived_scene_shows_the_radiosity(cornell_pa
             ours = diffrad.render(patches, b, scene.mi_scene, **kw)
             theirs = diffrad.render(patches, b, scene.mi_scene, eye_pass="mitsuba", **kw)
             # Same camera samples; the texture's bilinear weights equal the barycentric ones
-            # up to float32 rounding of uv (texel spacing ~1e-2, so ~1e-5 relative).
-            np.testing.assert_allclose(theirs, ours, rtol=1e-4, atol=1e-6)
+            # up to float32 rounding of uv (texel spacing ~1e-2, so ~1e-5 relative). A sample
+            # within float32 ulps of a triangle edge may hit the neighbour in one of the two
+            # meshes (Embree's rounding differs with the CPU's vector width): at ~3e3 patches
+            # of edge ~0.2 m, a band of 4 ulps (5e-7 m) is 2.5e-5 of the 20 m^2 seen, and a
+            # pixel gathers ~36 samples through its filter: at most 1e-3 of the pixels.
+            close = np.isclose(theirs, ours, rtol=1e-4, atol=1e-6).all(axis=-1)
+            assert close.mean() >= 1 - 1e-3, (1 - close.mean(), path, smooth)
 
 
 def test_both_eye_passes_see_the_furnace_through_glass_and_mirror(tmp_path):

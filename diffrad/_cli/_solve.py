@@ -38,6 +38,7 @@ from .._solvers._solution import DEFAULT_MAX_ITER
 from .._solvers._solve import SOLVERS, solve
 from ._budget import check_run_size, output_bytes, peak_memory_bytes
 from ._common import (
+    Parser,
     Timer,
     add_cache_options,
     add_eye_pass_options,
@@ -529,8 +530,6 @@ _PILOT_OPTIONS = ("--rays", "--spp", "--max-edge", "--patches", "--final-gather"
 def _plan_target(args) -> dict:
     """--target-error: a pilot run at --quality draft (in this process, outputs in a
     temporary folder), then the plan (``_render._target``) applied to ``args``."""
-    from ._main import main  # (the command line runs the pilot: _main imports this module)
-
     pilot = ["solve", args.scene, "--quality", "draft", "--json", "--quiet",
              "--seed", str(args.seed + 1)]  # fmt: skip
     for flag in _PILOT_OPTIONS:
@@ -538,8 +537,10 @@ def _plan_target(args) -> dict:
         if value is not None and not (flag == "--patches" and value == "auto"):
             pilot += [flag, str(value)]
     pilot += ["--no-cache"] if args.no_cache else []
+    parser = Parser(prog="diffrad")
+    add_parser(parser.add_subparsers(dest="command", parser_class=Parser))
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(StringIO()) as out:
-        code = main([*pilot, "--out", os.path.join(tmp, "pilot")])
+        code = run(parser.parse_args([*pilot, "--out", os.path.join(tmp, "pilot")]))
     if code not in (0, EXIT_UNCONVERGED):
         raise DiffradError(f"--target-error: the pilot run ended with exit code {code}")
     report = json.loads(out.getvalue())

@@ -79,9 +79,13 @@ def _padded(rows, cols, vals):
     return np.concatenate([rows, pad]), np.concatenate([cols, pad]), np.concatenate([vals, zeros])
 
 
-def iterate(step, x, measure, *, tol: float, max_iter: int, show_progress=False, callback=None):
+def iterate(step, x, measure, *, tol: float, max_iter: int, show_progress=False, callback=None,
+            resolution=None):  # fmt: skip
     """The one fixed-point loop: x <- step(x) until ``measure(|x_new - x|) <= tol`` or
-    ``max_iter`` steps. ``callback(k, x)`` sees every iterate. Returns (x, history, status)."""
+    ``max_iter`` steps. ``callback(k, x)`` sees every iterate. ``resolution(x)``, where
+    given, is the smallest update the working precision resolves at x (in ``measure``'s
+    units): an update at or below it also ends the loop, since rounding keeps it from
+    shrinking further. Returns (x, history, status)."""
     history: list[float] = []
     status = "max_iter"
     bar = progress(range(max_iter), desc="solve", unit="it", disable=not show_progress)
@@ -97,7 +101,7 @@ def iterate(step, x, measure, *, tol: float, max_iter: int, show_progress=False,
         bar.set_postfix_str(f"residual {delta:.1e}", refresh=False)
         if callback is not None:
             callback(len(history), x)
-        if delta <= tol:
+        if delta <= tol or (resolution is not None and delta <= resolution(x)):
             status = "converged"
             break
     bar.close()

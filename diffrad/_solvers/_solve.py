@@ -74,6 +74,7 @@ JACOBI_SAFETY = 1.1  # x the guaranteed sweep count, + JACOBI_SLACK for rounding
 JACOBI_SLACK = 10
 KRYLOV_SLACK = 50
 LIMIT_CAP = {"jacobi": 1_000_000, "gauss-seidel": 1_000_000, "cg": 100_000, "bicgstab": 100_000}
+RESOLUTION_ULPS = 2  # the smallest float32 Jacobi / Gauss-Seidel update resolved: 2 ulps
 CONTRACTION_STEPS = 32  # products of M on the host to bound its spectral radius below 1
 
 
@@ -190,9 +191,17 @@ def _iterative(patches, ff, method, tol, max_iter, precision, blocks, frames, ca
         if frames and callback is not None and k % frames == 0:
             callback(k, op.to_numpy(B))
 
+    # In float32 an update of RESOLUTION_ULPS ulps of max |B| is all rounding can resolve:
+    # below tol x max |S| / max |B| (tol 1e-6 at B = 10 S: one ulp is 1.2e-6) the iterates
+    # oscillate by an ulp and never meet tol. The residual then stays above tol, which the
+    # caller sees (Solution.residual).
+    resolution = None
+    if precision == "float32":
+        ulp = RESOLUTION_ULPS * 2.0**-23 / scale
+        resolution = lambda x: ulp * _device_max(x)  # noqa: E731
     B, history, status = iterate(
         step, op.Value(E), lambda change: _device_max(change) / scale, tol=tol,
-        max_iter=max_iter, show_progress=show, callback=each,
+        max_iter=max_iter, show_progress=show, callback=each, resolution=resolution,
     )  # fmt: skip
     return op.to_numpy(B), history, status
 

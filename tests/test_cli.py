@@ -452,8 +452,11 @@ def test_explicit_options_win_over_the_preset(tmp_path, capsys, cornell_path):
 
     assert render_block("--final-gather", "0")["final_gather"] == 0
     assert render_block("--final-gather", "0")["spp"] is None  # the film's, not the gather's
-    assert render_block("--spp", "3") == {**render_block("--spp", "3"), "spp": 3,
-                                          "final_gather": preset.final_gather}  # fmt: skip
+    block = render_block("--spp", "3")
+    assert block["spp"] == 3  # given: kept, for the gather or the plain view alike
+    by_view = block.get("estimated_by_view", {})
+    plain_better = by_view and by_view["plain"] < by_view["final_gather"]
+    assert block["final_gather"] == (0 if plain_better else preset.final_gather)
     assert render_block("--eye-pass", "mitsuba")["final_gather"] == 0
     # Rough coatings are Mitsuba's eye pass under auto: the preset's gather is not forced on.
     rough = _small_film(tmp_path / "rough", str(ROOT / "scenes" / "cornell_roughplastic.xml"))

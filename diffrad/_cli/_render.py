@@ -277,10 +277,13 @@ def run(args) -> int:
     if estimate:  # the solve's noise draw and coarse solutions, seen from this view
         spp = args.spp or sensors[args.sensor].sampler().sample_count()
         err = image_error(patches, radiosity, terms, source, view=view, spp=spp, image=image)
-        write_error(error_png, error_exr, err.error_image)
-        shares = ", ".join(f"{k} {v:.2e}" for k, v in err.terms.items())
         notes = "".join(f"; {n}" for n in err.notes)
-        print(f"estimated relative MSE {err.image_rel_mse:.2e} ({shares}{notes}): {error_png}")
+        if err.error_image is None:
+            print(f"no error estimate of the image{notes}")
+        else:
+            write_error(error_png, error_exr, err.error_image)
+            shares = ", ".join(f"{k} {v:.2e}" for k, v in err.terms.items())
+            print(f"estimated relative MSE {err.image_rel_mse:.2e} ({shares}{notes}): {error_png}")
     elif args.overwrite:  # an earlier render's estimate of this file is stale now
         for stale in (error_png, error_exr):
             with contextlib.suppress(FileNotFoundError):

@@ -424,8 +424,9 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
                 choice = {"final_gather": estimate.image_rel_mse, "plain": other.image_rel_mse}
                 if other.image_rel_mse < estimate.image_rel_mse:
                     image, estimate, view = shown, other, plain
-            write_error(outputs.path(names["error_png"]), outputs.path(names["error_exr"]),
-                        estimate.error_image)  # fmt: skip
+            if estimate.error_image is not None:
+                write_error(outputs.path(names["error_png"]), outputs.path(names["error_exr"]),
+                            estimate.error_image)  # fmt: skip
         write_image(outputs.path(names["exr"]), outputs.path(names["png"]), image)
     io.write_ply(outputs.path(names["patches"]), patches, solution.radiosity)
     extras = {} if terms is None else terms.arrays()
@@ -474,11 +475,12 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
                   "terms": {}, "notes": [*terms.notes, "image: not rendered"]}
         )  # fmt: skip
     if target is not None:
-        met = estimate is not None and estimate.image_rel_mse <= args.target_error
+        reached = None if estimate is None else estimate.image_rel_mse
+        met = reached is not None and reached <= args.target_error
         report["target_error"] = {**target, "met": met}
         if not met:
             warnings.warn(
-                f"--target-error {args.target_error:g}: estimated {estimate.image_rel_mse:.3g} "
+                f"--target-error {args.target_error:g}: estimated {reached} "
                 f"(predicted {target['plan']['predicted_rel_mse']:.3g})",
                 stacklevel=1,
             )
@@ -552,6 +554,9 @@ def _plan_target(args) -> dict:
     fixed = tuple(knob for knob, given in (("spp", args.spp), ("rays", args.rays),
                   ("patches", args.max_edge if args.patches == "auto" else args.patches))
                   if given is not None)  # fmt: skip
+    if report["estimated_error"]["image_rel_mse"] is None:
+        why = "; ".join(report["estimated_error"]["notes"])
+        raise DiffradError(f"--target-error: the pilot's image has no error estimate ({why})")
     terms = report["estimated_error"]["terms"]
     plan = plan_for_target(
         args.target_error, terms=terms, times=times,

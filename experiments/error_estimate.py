@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from diffrad._core._compare import REL_EPSILON, compare_images  # noqa: E402
 from diffrad._core._imageio import read_exr  # noqa: E402
 
-CLI = [sys.executable, "-m", "diffrad._cli._main"]
+CLI = [sys.executable, "-m", "diffrad"]
 REAL = ROOT.parent / "shared" / "real-scenes"
 SCENES = sorted(str(p) for p in (ROOT / "scenes").glob("*.xml")) + [
     str(REAL / "staircase" / "scene.xml"),

@@ -38,7 +38,7 @@ import diffrad
 
 ROOT = Path(__file__).resolve().parent.parent
 CORNELL = ROOT / "scenes" / "cornell_box.xml"
-EXE = [sys.executable, "-m", "diffrad._cli._main"]  # the diffrad on sys.path (PYTHONPATH)
+EXE = [sys.executable, "-m", "diffrad"]  # the diffrad on sys.path (PYTHONPATH)
 SOLVERS = ("jacobi", "gauss-seidel", "cg", "bicgstab", "auto")
 SLOW = ("jacobi", "gauss-seidel")
 

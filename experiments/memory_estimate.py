@@ -41,7 +41,7 @@ def main() -> None:
         scene, edge, rays = case.split(":")
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "run"
-            argv = [sys.executable, "-m", "diffrad._cli._main", "solve",
+            argv = [sys.executable, "-m", "diffrad", "solve",
                     str(ROOT / "scenes" / scene), "--out", str(out), "--max-edge", edge,
                     "--rays", rays, "--no-render", "--no-cache", "--quiet"]  # fmt: skip
             subprocess.run(argv, check=True, capture_output=True)

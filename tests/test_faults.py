@@ -25,7 +25,7 @@ from diffrad._cli._outputs import INCOMPLETE, STAGING_PREFIX
 
 ROOT = Path(__file__).resolve().parent.parent
 CORNELL = str(ROOT / "scenes" / "cornell_box.xml")
-CLI = [sys.executable, "-m", "diffrad._cli._main"]
+CLI = [sys.executable, "-m", "diffrad"]
 FAST = [
     "--max-edge",
     "0.5",

@@ -25,6 +25,9 @@ echo "radiosity image: $out/radiosity.png ($out/radiosity.exr)"
 echo "reference image: ${ref%.exr}.png ($ref)"
 echo "report:          $out/report.json"
 echo "error image:     $out/error.png"
+echo "estimated error: $out/error_estimate.png (diffrad's own estimate, without a reference)"
+echo -n "estimated relative MSE (report.json estimated_error): "
+.venv/bin/python -c "import json, sys; print(json.load(open(sys.argv[1]))['estimated_error']['image_rel_mse'])" "$out/report.json"
 echo -n "error against the ${spp}-spp path-traced reference: "
 $dr compare "$out/radiosity.exr" "$ref" --error-image "$out/error.png" --overwrite
 # The same solution without the final gather (the patches as solved, at the film's spp): a

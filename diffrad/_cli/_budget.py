@@ -3,11 +3,11 @@ subdividing (``_patches._estimate``), and the bytes its outputs will take on dis
 
 from __future__ import annotations
 
-import resource
 import sys
 
 from .._core._errors import DiffradError
-from .._patches._estimate import available_memory, estimate_run
+from .._core._memory import available_memory
+from .._patches._estimate import estimate_run
 from ._common import MIN_RAYS, RAY_BUDGET
 from ._outputs import image_bytes
 from ._presets import quality
@@ -77,16 +77,3 @@ def output_bytes(patches, sensor) -> int:
     if sensor is not None:  # the image and the error estimate's (as large again)
         total += 2 * image_bytes(*sensor.film().size())
     return int(total)
-
-
-def peak_memory_bytes() -> int:
-    """This process's peak resident memory so far: Linux's VmHWM (``ru_maxrss`` survives
-    execve, so a process started by a large one would report its parent's peak)."""
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024

@@ -13,8 +13,8 @@ import mitsuba as mi
 import numpy as np
 
 from .._core._errors import DiffradError
+from .._core._memory import available_memory
 from .._core._variant import set_variant
-from .._patches._estimate import available_memory
 from .._render._error import SolutionTerms, image_error
 from .._render._passes import PASS_SPP
 from .._render._pixel_direct import DIRECT_CHOICES

@@ -15,6 +15,7 @@ import numpy as np
 
 from .._core import _imageio as io
 from .._core._errors import DiffradError
+from .._core._memory import peak_memory_bytes
 from .._core._variant import set_variant
 from .._formfactors._arealight import DEFAULT_AREA_SAMPLES, area_light_irradiance
 from .._patches._mesh import make_patches
@@ -36,7 +37,7 @@ from .._solvers._progressive import progressive
 from .._solvers._saved import SOLUTION_FILE, save_solution
 from .._solvers._solution import DEFAULT_MAX_ITER
 from .._solvers._solve import SOLVERS, solve
-from ._budget import check_run_size, output_bytes, peak_memory_bytes
+from ._budget import check_run_size, output_bytes
 from ._common import (
     Parser,
     Timer,

@@ -15,7 +15,6 @@ rays, and it overestimates the others and runs without the estimate.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,18 +69,3 @@ def estimate_run(scene: Scene, *, max_edge: float | None, budget, rays) -> RunEs
     per_patch = rays(patches) if callable(rays) else int(rays)
     peak = BASE_BYTES + triangles * PER_PATCH_BYTES + patches * per_patch * PER_PATCH_RAY_BYTES
     return RunEstimate(triangles, patches, per_patch, int(peak))
-
-
-def available_memory() -> int | None:
-    """Bytes of memory available to a new allocation (Linux ``MemAvailable``), or None."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None

@@ -93,6 +93,11 @@ def main() -> None:
             plain_mse = measured_mse(read_exr(str(plain)), ref, ref_var)
         est = report["estimated_error"]
         terms = est["terms"]
+        if est["image_rel_mse"] is None:  # not estimated (notes say why)
+            row = f"| {name_of(scene)} | {measured:.2e} | - | - | {'; '.join(est['notes'])} |"
+            rows.append(row)
+            print(row, flush=True)
+            continue
         row = (
             f"| {name_of(scene)} | {measured:.2e} | {est['image_rel_mse']:.2e} "
             f"| {est['image_rel_mse'] / measured:.2f} | {terms.get('eye', 0):.1e} "

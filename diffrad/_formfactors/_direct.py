@@ -85,7 +85,10 @@ def emitter_light(scene, lights, o, n, u, shift=(0.0, 0.0, 0.0), active=True, *,
         start = o if plane is None else spawn_side(o, plane, ds.d)
         maxt = dr.select(dr.isfinite(ds.dist), ds.dist * (1.0 - _SHADOW_EPSILON), dr.inf)
         blocked = scene.ray_test(mi.Ray3f(start, ds.d, maxt), lit)
-        value = weight * cos if shape is None else weight * cos * shape(ds.d)
+        # An unlit lane's direction may be NaN (an inactive lane's sample is undefined):
+        # ``shape`` looks g(mu) up in a table, and a NaN mu's index (0x80000000 on AVX2)
+        # gathers 8 GiB before it (SIGSEGV). Unlit lanes are dropped below anyway.
+        value = weight * cos if shape is None else weight * cos * shape(dr.select(lit, ds.d, n))
         out.append(dr.select(lit & ~blocked, value, 0.0))
         if seen is not None:  # an inactive lane's sample is undefined: it reports n
             seen.append((dr.select(active, ds.d, n), dr.select(lit, value, 0.0)))

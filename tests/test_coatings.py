@@ -191,3 +191,24 @@ def test_a_plastic_lobe_sends_its_light_by_its_angular_shape(tmp_path):
     table_se = 0.5 / math.sqrt(TABLE_SAMPLES) * truth[0]
     bound = 5 * math.hypot(ours[1], truth[1]) + 3 * table_se
     assert abs(ours[0] - truth[0]) <= bound, (ours, truth)
+
+
+def test_the_lobe_shape_of_a_nan_cosine_reads_no_memory(cornell_path):
+    """A NaN cosine (the direction of an inactive sample) gathered g(mu) at index 0x80000000
+    on AVX2 CPUs, 8 GiB off the table: a segfault on the living room's direct light. It is
+    no lobe now (1), and finite cosines keep their values."""
+    from pathlib import Path
+
+    import mitsuba as mi
+
+    from diffrad._formfactors._lobes import LobeShapes
+
+    scene = diffrad.load_scene(str(Path(cornell_path).with_name("cornell_roughplastic.xml")))
+    patches = diffrad.make_patches(scene, max_edge=0.5)
+    lobes = LobeShapes(patches)
+    split = int(np.nonzero(np.asarray(lobes.patch_slot) >= 0)[0][0])
+    patch = mi.UInt32([split] * 4)
+    g = np.asarray(lobes.of_patch(patch, mi.Float([float("nan"), 0.5, 0.5, 1.0])))
+    assert g[0] == 1.0 and np.all(np.isfinite(g))
+    alone = np.asarray(lobes.of_patch(mi.UInt32([split, split]), mi.Float([0.5, 1.0])))
+    np.testing.assert_array_equal(g[2:], alone)  # the same table reads, the same values

@@ -89,8 +89,10 @@ class LobeShapes:
 
     def at(self, slot, mu, active=True):
         """g(mu) of glossy slot ``slot`` (Int32, -1: not split, 1)."""
-        on = active & (slot >= 0)
-        x = dr.clip(mu, 0.0, 1.0) * TABLE - 0.5
+        # A NaN mu (a direction of an inactive sample) is no lobe: dr.clip keeps it, and a
+        # NaN converts to UInt32 0x80000000 on AVX2, a gather 8 GiB off the table.
+        on = active & (slot >= 0) & ~dr.isnan(mu)
+        x = dr.clip(dr.select(on, mu, 0.0), 0.0, 1.0) * TABLE - 0.5
         i = mi.UInt32(dr.clip(dr.floor(x), 0, TABLE - 2))
         t = dr.clip(x - mi.Float(i), 0.0, 1.0)
         base = mi.UInt32(dr.maximum(slot, 0)) * TABLE + i

@@ -8,7 +8,7 @@ import sys
 from .._core._errors import DiffradError
 from .._core._memory import available_memory
 from .._patches._estimate import estimate_run
-from ._common import MIN_RAYS, RAY_BUDGET
+from ._common import budget_rays
 from ._outputs import image_bytes
 from ._presets import quality
 
@@ -27,7 +27,7 @@ def check_run_size(args, scene) -> None:
         if args.rays is not None:
             return args.rays
         wanted = max(preset.rays, preset.plain_rays or 0)
-        return min(wanted, max(MIN_RAYS, RAY_BUDGET // max(n, 1)))
+        return budget_rays(wanted, n)
 
     est = estimate_run(scene, max_edge=args.max_edge, budget=args.patches, rays=rays)
     args.run_estimate = {

@@ -421,6 +421,12 @@ def sky_at_pixel(args, patches) -> bool:
     return one and getattr(args, "direct", None) != "patch"
 
 
+def budget_rays(rays: int, patches: int) -> int:
+    """``rays`` per patch, capped so that ``patches`` patches trace at most ``RAY_BUDGET``
+    rays in all (never below ``MIN_RAYS``)."""
+    return min(rays, max(MIN_RAYS, RAY_BUDGET // max(patches, 1)))
+
+
 def apply_budget(args, patches) -> None:
     """Fill --rays (the --quality preset's, for the final gather in use: ``apply_gather``
     first) and --light-samples unless given explicitly, each capped so that the stage traces
@@ -430,7 +436,7 @@ def apply_budget(args, patches) -> None:
         rays = getattr(args, "sky_rays", None)  # the patches carry the indirect light only
         if rays is None:
             rays = quality(args.quality).rays_for(getattr(args, "final_gather", None) or 0)
-        args.rays = min(rays, max(MIN_RAYS, RAY_BUDGET // n))
+        args.rays = budget_rays(rays, n)
         if args.rays < rays:  # said, not silent: fewer rays are more noise
             warnings.warn(
                 f"--rays {args.rays} per patch, not the --quality preset's {rays}: the ray "

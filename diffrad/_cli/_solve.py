@@ -404,12 +404,12 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
                             solution, sampled)  # fmt: skip
     estimate = choice = None
     if not args.no_render:
+        film_spp = scene.sensors[args.sensor].sampler().sample_count()
         image = timer.stage(
             "render", render, patches, solution.radiosity, scene.mi_scene, **view,
             show_progress=show,
         )  # fmt: skip
         if terms is not None:
-            film_spp = scene.sensors[args.sensor].sampler().sample_count()
             estimate = timer.stage("error_estimate", image_error, patches, solution.radiosity,
                                    terms, scene.mi_scene, view=view,
                                    spp=view["spp"] or film_spp, image=image)  # fmt: skip
@@ -465,7 +465,7 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
     if not args.no_render:
         report["render"] = {k: view[k] for k in ("spp", "smooth", "final_gather", "eye_pass",
                                                  "direct", "max_bounces")}  # fmt: skip
-        report["render"]["film_spp"] = scene.sensors[args.sensor].sampler().sample_count()
+        report["render"]["film_spp"] = film_spp
         if choice is not None:  # the estimated relative MSE of each candidate image
             report["render"]["estimated_by_view"] = choice
     if terms is not None:

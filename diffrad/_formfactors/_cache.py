@@ -82,11 +82,6 @@ def inputs_key(inputs: dict) -> str:
     return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:32]
 
 
-def geometry_key(patches: Patches, method: str, options: dict) -> str:
-    """Hash of everything form factors depend on: geometry, sidedness and method settings."""
-    return inputs_key(cache_inputs(patches, method, options))
-
-
 def entry_path(cache_dir: str, key: str) -> str:
     return os.path.join(cache_dir, f"{key}.npz")
 

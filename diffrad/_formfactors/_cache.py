@@ -27,8 +27,9 @@ from ._specular import COATING_BOUNCES
 # split BSDFs' coatings, 4 since coatings shade with vertex normals and split patches'
 # rays weigh their lobe's g(mu), 6 since buried rays drop out (solids: exposed_share) and
 # rays that reach a split patch weigh its g(mu_o), 7 since entries record their inputs and
-# a checksum.
-_FORMAT = 7
+# a checksum, 8 since a mirror-world ray's random numbers no longer depend on the chunk it
+# is traced in (nor a row's colour channels on its chunk's): F is the same for any blocks.
+_FORMAT = 8
 
 # Folders whose temporaries were swept, and folders found unwritable, by this process: one
 # listdir and one warning per folder, however many entries a run stores.

@@ -52,10 +52,17 @@ def effective_options(method: str, options: dict) -> dict:
 
 
 def compute_form_factors(
-    patches: Patches, *, method: str = "raytrace", show_progress: bool = True, **options
+    patches: Patches,
+    *,
+    method: str = "raytrace",
+    show_progress: bool = True,
+    cluster=None,
+    **options,
 ) -> FormFactors | LinkedFormFactors:
     """Form factors of all patch pairs by ``method``; options are the method's own
-    (``raytrace``: ``rays`` (default 1024), ``seed``)."""
+    (``raytrace``: ``rays`` (default 1024), ``seed``). ``cluster`` (a
+    ``_distributed.ClusterRun``) traces ``raytrace``'s rows in blocks on a Dask cluster: the
+    same F bit for bit."""
     if method not in FORM_FACTOR_METHODS:
         names = ", ".join(FORM_FACTOR_METHODS)
         raise DiffradError(f"--form-factors {method!r}: choose one of {names}")
@@ -73,7 +80,14 @@ def compute_form_factors(
             "out)",
             stacklevel=2,
         )
-    result = FORM_FACTOR_METHODS[method](patches, show_progress=show_progress, **options)
+    if cluster is not None:
+        if method != "raytrace":
+            raise DiffradError(f"cluster: runs method 'raytrace' only, not {method!r}")
+        from ._distributed import raytrace_on_cluster
+
+        result = raytrace_on_cluster(patches, cluster, show_progress=show_progress, **options)
+    else:
+        result = FORM_FACTOR_METHODS[method](patches, show_progress=show_progress, **options)
     if isinstance(result, LinkedFormFactors):
         return result
     rows, cols, values, *share = result  # raytrace adds each row's exposure (solids)

@@ -17,9 +17,17 @@ that reaches a split patch weighs g of the angle it sees it at: what that lobe s
 A ray whose origin is buried inside a solid (``_patches._solids``: it first meets the
 solid's inside) is dropped, and F_ij is the fraction of the patch's other rays: the form
 factor of its exposed area.
+
+Every row of F depends on its own rays alone (their seeds are the row's index and ``seed``,
+their sums run over that row in ray order, and a row is stored per colour channel only
+where its own rays met a coloured weight), so F does not depend on how the rows are grouped:
+``RowTracer.trace`` computes any block of rows, in this process or on a Dask worker
+(``_distributed``), and ``assemble`` joins blocks into the same F bit for bit.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
@@ -74,18 +82,28 @@ def _csr_rows(hits: np.ndarray, weights: np.ndarray | None = None):
     return row[keep], col[keep], counts[keep]
 
 
-def raytrace(
-    patches: Patches,
-    *,
-    rays: int = DEFAULT_RAYS,
-    seed: int = 0,
-    mirror_world: bool = True,
-    max_bounces: int = DEFAULT_MAX_BOUNCES,
-    show_progress=True,
-):
-    """(rows, cols, values) of F from ``rays`` rays per patch, and the share of each patch's
-    rays that were not buried (None without solids); with ``mirror_world``, rays continue
-    through specular objects for up to ``max_bounces`` bounces."""
+@dataclass
+class RowBlock:
+    """Rows [first, stop) of F: (row, col, value) of each non-zero (values (m,) or (m, 3) per
+    colour channel), the share of each row's rays kept (None without solids), and how long
+    tracing them took (seconds; for cost models, never part of F)."""
+
+    first: int
+    stop: int
+    rows: np.ndarray  # (m,) int32, global row index
+    cols: np.ndarray  # (m,) int32
+    values: np.ndarray  # (m,) or (m, 3) float64
+    exposure: np.ndarray | None  # (stop - first,) float64
+    seconds: float = 0.0
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays (what a worker sends back, up to pickling's few hundred)."""
+        arrays = (self.rows, self.cols, self.values, self.exposure)
+        return sum(a.nbytes for a in arrays if a is not None)
+
+
+def check_options(rays, seed, mirror_world, max_bounces) -> None:
     if not (isinstance(rays, int) and not isinstance(rays, bool) and rays > 0):
         raise DiffradError(f"--rays {rays}: must be a positive integer")
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
@@ -93,26 +111,62 @@ def raytrace(
     if not isinstance(mirror_world, bool):
         raise DiffradError(f"mirror_world {mirror_world!r}: must be True or False")
     check_max_bounces(max_bounces)
-    tracer = Tracer(patches)
-    shapes = lobe_shapes(patches)
-    mirror = mirror_world and bool(patches.specular or patches.glossy)
-    n = patches.n
-    per_chunk = max(1, CHUNK_RAYS // rays)
-    rows, cols, counts = [], [], []
-    exposure = np.ones(n) if tracer.tri_solid is not None else None
-    starts = range(0, n, per_chunk)
-    for first in progress(starts, desc="form factors", unit="chunk", disable=not show_progress):
-        count = min(per_chunk, n - first)
+
+
+class RowTracer:
+    """The form-factor rays of one geometry and one setting: built once per process (a Dask
+    worker keeps its own), then ``trace`` gives any block of rows."""
+
+    def __init__(
+        self,
+        patches: Patches,
+        *,
+        rays: int = DEFAULT_RAYS,
+        seed: int = 0,
+        mirror_world: bool = True,
+        max_bounces: int = DEFAULT_MAX_BOUNCES,
+    ):
+        check_options(rays, seed, mirror_world, max_bounces)
+        self.n, self.rays, self.seed, self.max_bounces = patches.n, rays, seed, max_bounces
+        self.tracer = Tracer(patches)
+        self.shapes = lobe_shapes(patches)
+        self.mirror = mirror_world and bool(patches.specular or patches.glossy)
+        self.per_chunk = max(1, CHUNK_RAYS // rays)
+
+    def chunks(self, first: int = 0, stop: int | None = None) -> range:
+        """Starts of the kernels that trace rows [first, stop)."""
+        return range(first, self.n if stop is None else stop, self.per_chunk)
+
+    def trace(self, first: int, stop: int, *, show_progress: bool = False) -> RowBlock:
+        """Rows [first, stop) of F, traced in kernels of at most ``CHUNK_RAYS`` rays."""
+        import time
+
+        t0 = time.perf_counter()
+        parts = [self._chunk(c, min(c + self.per_chunk, stop))
+                 for c in progress(self.chunks(first, stop), desc="form factors", unit="chunk",
+                                   disable=not show_progress)]  # fmt: skip
+        rows, cols, values, exposure = _join(parts)
+        block = RowBlock(first, stop, rows, cols, values, exposure)
+        block.seconds = time.perf_counter() - t0
+        return block
+
+    def _chunk(self, first: int, stop: int):
+        tracer, shapes, rays, seed = self.tracer, self.shapes, self.rays, self.seed
+        count = stop - first
         # Generation and tracing fuse into one kernel; only the hit ids reach the host.
         ray, normal = tracer.rays(first, count, rays, seed, normals=True)
-        if mirror:
+        if self.mirror:
             # Each ray's random stream is its global index: independent of the chunking.
             stream = dr.arange(mi.UInt32, count * rays) + dr.opaque(
                 mi.UInt32, (first * rays) % 2**32
             )
-            hit, weight, _, buried = mirror_world_hits(
-                tracer, ray, stream, seed, max_bounces, (count, rays), coatings=True, lobes=shapes
-            )
+            hit, weight, coloured, buried = mirror_world_hits(
+                tracer, ray, stream, seed, self.max_bounces, (count, rays), coatings=True,
+                lobes=shapes, per_ray=True,
+            )  # fmt: skip
+            if weight.ndim == 3:  # per channel only the rows whose own rays met colour
+                grey = ~coloured.any(axis=1)
+                weight[grey, :, 1:] = weight[grey, :, :1]
         else:
             hit, tri, uv, buried = tracer.first_hit(ray, details=True)
             weight = None
@@ -129,14 +183,51 @@ def raytrace(
             g = np.tile(g, (1, hit.shape[1] // rays))  # one record per coating reflection
             weight = weight * (g if weight.ndim == 2 else g[..., None])
         kept = kept_rays(buried, count, rays)
+        exposure = None
         if buried is not None:  # a buried origin is no point of the patch: its rays drop out
-            exposure[first : first + count] = kept / rays
+            exposure = kept / rays
             hit[np.tile(buried, (1, hit.shape[1] // rays))] = -1  # every coating record
         r, c, k = _csr_rows(hit, weight)
-        rows.append(r + first)
-        cols.append(c)
         # F_ij is the fraction of the kept rays (its exposed area's); 0 for a buried patch.
-        counts.append(k / np.maximum(kept[r], 1).reshape(-1, *(1,) * (k.ndim - 1)))
-    if any(k.ndim == 2 for k in counts):  # a coloured mirror or glass: F per channel
-        counts = [k if k.ndim == 2 else np.repeat(k[:, None], 3, axis=1) for k in counts]
-    return np.concatenate(rows), np.concatenate(cols), np.concatenate(counts), exposure
+        k = k / np.maximum(kept[r], 1).reshape(-1, *(1,) * (k.ndim - 1))
+        return (r + first).astype(np.int32), c.astype(np.int32), k, exposure
+
+
+def _join(parts):
+    """(rows, cols, values, exposure) of consecutive pieces, in their order; grey values
+    become three equal channels where a piece is per channel."""
+    if any(p[2].ndim == 2 for p in parts):  # a coloured mirror or glass: F per channel
+        parts = [(r, c, k if k.ndim == 2 else np.repeat(k[:, None], 3, axis=1), e)
+                 for r, c, k, e in parts]  # fmt: skip
+    rows, cols, values, exposure = zip(*parts, strict=True)
+    exposure = None if exposure[0] is None else np.concatenate(exposure)
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(values), exposure
+
+
+def assemble(blocks: list[RowBlock], n: int):
+    """(rows, cols, values, exposure) of F from blocks that cover rows [0, n) once each, in
+    any order: the same arrays whatever the blocks were."""
+    blocks = sorted(blocks, key=lambda b: b.first)
+    edges = [b.first for b in blocks] + [n]
+    if edges[0] != 0 or any(b.stop != e for b, e in zip(blocks, edges[1:], strict=True)):
+        raise ValueError(f"blocks {[(b.first, b.stop) for b in blocks]} do not tile [0, {n})")
+    rows, cols, values, exposure = _join([(b.rows, b.cols, b.values, b.exposure) for b in blocks])
+    return rows.astype(np.int64), cols.astype(np.int64), values, exposure
+
+
+def raytrace(
+    patches: Patches,
+    *,
+    rays: int = DEFAULT_RAYS,
+    seed: int = 0,
+    mirror_world: bool = True,
+    max_bounces: int = DEFAULT_MAX_BOUNCES,
+    show_progress=True,
+):
+    """(rows, cols, values) of F from ``rays`` rays per patch, and the share of each patch's
+    rays that were not buried (None without solids); with ``mirror_world``, rays continue
+    through specular objects for up to ``max_bounces`` bounces."""
+    tracer = RowTracer(patches, rays=rays, seed=seed, mirror_world=mirror_world,
+                       max_bounces=max_bounces)  # fmt: skip
+    block = tracer.trace(0, patches.n, show_progress=show_progress)
+    return assemble([block], patches.n)

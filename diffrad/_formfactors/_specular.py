@@ -66,12 +66,17 @@ class Transported(NamedTuple):
 
 
 def ray_rng(stream, seed: int):
-    """One PCG32 sequence per ray, seeded by its global index ``stream`` and ``seed``."""
-    return mi.PCG32(
-        dr.width(stream),
-        initstate=mi.UInt64(stream) + (mi.UInt64(dr.opaque(mi.UInt32, seed)) << 32),
-        initseq=mi.UInt64(0x9E3779B97F4A7C15),
+    """One PCG32 sequence per ray, seeded by its global index ``stream`` and ``seed`` alone.
+    The constructor would add each lane's position in the launch to both seeds (so a ray's
+    numbers changed with the chunk it was traced in); the global index takes its place here,
+    which leaves a launch that starts at index 0 exactly as before."""
+    stream = mi.UInt64(stream)
+    rng = mi.PCG32(dr.width(stream))
+    rng.seed(
+        initstate=stream + stream + (mi.UInt64(dr.opaque(mi.UInt32, seed)) << 32),
+        initseq=stream + mi.UInt64(0x9E3779B97F4A7C15),
     )
+    return rng
 
 
 def check_max_bounces(max_bounces) -> None:
@@ -89,6 +94,7 @@ def mirror_world_hits(
     *,
     coatings: bool = False,
     lobes=None,
+    per_ray: bool = False,
 ):
     """Form-factor rays through the mirror world, on the host: (patch ids reshaped to
     ``shape``, weights, coloured, buried: which rays start inside a solid, ``shape``, or None
@@ -102,7 +108,10 @@ def mirror_world_hits(
     record per reflection, and the arrays are ``shape`` with the last axis that many times
     longer (each record's weight the product along the chain). With ``lobes`` (a
     ``_lobes.LobeShapes``), each record also weighs g of the angle its ray sees a split
-    patch at (``LobeShapes.seen``)."""
+    patch at (``LobeShapes.seen``).
+
+    With ``per_ray``, ``coloured`` is a bool mask of ``shape`` instead: which rays met a
+    coloured weight (on any record), so that a caller can decide per patch, not per chunk."""
     out = transport(tracer, ray, ray_rng(stream, seed), max_bounces)
     # One kernel for every output of the loop (each read would rerun it). A NamedTuple is no
     # PyTree to Dr.Jit (dr.eval(out) does nothing): pass its fields.
@@ -116,6 +125,7 @@ def mirror_world_hits(
         return lobes.seen(tracer, hit.tri, hit.uv, hit.patch >= 0)(hit.ray.d)
 
     records = [(out.patch, out.weight * seen(out))]
+    bads = []  # (lanes, bad) of each coating bounce
     coloured = bool(coloured_objects(tracer, out.bad))
     if coatings and tracer.glossy:
         n = dr.width(out.patch)
@@ -129,15 +139,31 @@ def mirror_world_hits(
             dr.eval(patch, full)
             coloured |= bool(coloured_objects(tracer, after.bad))
             records.append((patch, full))
+            bads.append((lanes, after.bad))
     if not coloured:  # coatings may tint (a plastic's specular_reflectance)
         coloured = any(bool(dr.any(_tinted(w))) for _, w in records[1:])
+    if per_ray:
+        coloured = _coloured_rays(out, records, bads, shape) if coloured else np.zeros(shape, bool)
     # float32 and int32 off the device, widened in one pass (np.array(w, np.float64) is slower).
     hit = np.concatenate([np.array(h).reshape(shape) for h, _ in records], -1, dtype=np.int64)
-    if not coloured:  # one grey channel (exactly as before coatings existed)
+    if not np.any(coloured):  # one grey channel (exactly as before coatings existed)
         weight = [np.array(w.x).reshape(shape) for _, w in records]
-        return hit, np.concatenate(weight, axis=-1, dtype=np.float64), False, buried
+        return hit, np.concatenate(weight, axis=-1, dtype=np.float64), coloured, buried
     rgb = [np.moveaxis(np.array(w).reshape((3, *shape)), 0, -1) for _, w in records]
-    return hit, np.concatenate(rgb, axis=-2, dtype=np.float64), True, buried
+    return hit, np.concatenate(rgb, axis=-2, dtype=np.float64), coloured, buried
+
+
+def _coloured_rays(out, records, bads, shape) -> np.ndarray:
+    """(shape) bool: the rays that met a coloured BSDF weight, on their first chain or a
+    coating's, or whose coating record is tinted (the lane-wise ``mirror_world_hits`` test)."""
+    mask = out.bad >= 0
+    for lanes, bad in bads:
+        met = dr.zeros(mi.Bool, dr.width(mask))
+        dr.scatter(met, bad >= 0, lanes)
+        mask |= met
+    for _, w in records[1:]:
+        mask |= _tinted(w)
+    return np.array(mask, dtype=bool).reshape(shape)
 
 
 def _tinted(w):

@@ -1,0 +1,204 @@
+"""Form factors (method ``raytrace``) in row blocks on a Dask cluster.
+
+The client sends each worker a recipe, not the patches: the scene file and the settings that
+made them (``SceneSource``), with the geometry hash of the client's patches. A worker builds
+the patches and the tracer once (kept per process, keyed by recipe, hash and settings; a
+geometry that hashes otherwise is refused) and traces the blocks of rows it is given
+(``RowTracer.trace``). A block's rows depend on their own rays alone, so the assembled F is
+the in-process F bit for bit, whichever worker traced which block, and a block the scheduler
+recomputes after its worker died is the same block. Patches hold Mitsuba objects (specular
+shapes, BSDFs, emitters) that do not pickle, which is why the workers rebuild them; what
+moves per block is the recipe (a few hundred bytes) out and the block's CSR entries
+(``RowBlock.nbytes``, 16 bytes per non-zero) back."""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from .._core._cluster import cluster_error
+from .._core._errors import DiffradError
+from .._core._progress import progress
+from .._core._variant import DEFAULT_VARIANT
+from .._patches._mesh import Patches, make_patches
+from .._scene._load import DEFAULT_EDGE_FRACTION, load_scene
+from ._cache import geometry_hash
+from ._raytrace import CHUNK_RAYS, RowBlock, RowTracer, assemble, check_options
+
+BLOCKS_PER_WORKER = 4  # at least: a slow or lost worker delays a quarter of its share
+
+
+@dataclass(frozen=True)
+class SceneSource:
+    """How a worker rebuilds the patches: ``load_scene(path, max_edge=load_max_edge,
+    edge_fraction=..., approximate_bsdf=...)``, then ``make_patches(scene,
+    max_edge=max_edge, budget=budget)``, in ``variant``. ``path`` must be readable on the
+    workers (a shared file system on a real cluster)."""
+
+    path: str
+    max_edge: float | None = None
+    budget: int | str = "auto"
+    load_max_edge: float | None = None
+    edge_fraction: float = DEFAULT_EDGE_FRACTION
+    approximate_bsdf: bool = False
+    variant: str = DEFAULT_VARIANT
+
+    def __post_init__(self):
+        object.__setattr__(self, "path", os.path.abspath(self.path))
+
+    def build(self) -> Patches:
+        from .._core._variant import set_variant
+
+        set_variant(self.variant)
+        with warnings.catch_warnings():  # the client has shown the scene's warnings
+            warnings.simplefilter("ignore")
+            scene = load_scene(self.path, max_edge=self.load_max_edge,
+                               edge_fraction=self.edge_fraction,
+                               approximate_bsdf=self.approximate_bsdf)  # fmt: skip
+            return make_patches(scene, max_edge=self.max_edge, budget=self.budget)
+
+
+@dataclass
+class ClusterRun:
+    """Where and how form factors run on a cluster: ``client`` (a ``distributed.Client``),
+    the ``source`` the workers rebuild the patches from, rows per block (None: at least
+    ``BLOCKS_PER_WORKER`` blocks per worker, each at most ``CHUNK_RAYS`` rays) and
+    ``on_block(done, total)``, called on the client as each block arrives. ``blocks`` holds
+    the blocks' timings and sizes afterwards (``BlockStat``)."""
+
+    client: object
+    source: SceneSource
+    block_rows: int | None = None
+    on_block: Callable[[int, int], None] | None = None
+    blocks: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class BlockStat:
+    first: int
+    stop: int
+    seconds: float  # tracing the block on its worker
+    nbytes: int  # its arrays, as sent back
+
+
+# Per worker process: the tracers built so far (the last two recipes) and how many times a
+# scene was loaded, which the tests read to check that each worker loads it once.
+_STATE: dict = {}
+_LOADS: list[int] = [0]
+_LOCK = threading.Lock()
+
+
+def _worker_address() -> str:
+    try:
+        from distributed import get_worker
+
+        return get_worker().address
+    except (ImportError, ValueError):  # not on a worker (called directly)
+        return "in-process"
+
+
+def _tracer(source: SceneSource, geometry: str, options: tuple) -> RowTracer:
+    key = (source, geometry, options)
+    with _LOCK:  # one build per process, however many task threads ask at once
+        if key in _STATE:
+            return _STATE[key]
+        try:
+            patches = source.build()
+        except Exception as exc:  # noqa: BLE001 - a missing file, a Mitsuba parse error, ...
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
+            raise DiffradError(
+                f"worker {_worker_address()} cannot load the scene {source.path}: {first}"
+            ) from None
+        _LOADS[0] += 1
+        if geometry_hash(patches) != geometry:
+            raise DiffradError(
+                f"worker {_worker_address()}: the patches it built from {source.path} differ "
+                "from the client's (the file differs there, or the patches were changed after "
+                "make_patches: those cannot run on a cluster)"
+            )
+        tracer = RowTracer(patches, **dict(options))
+        while len(_STATE) >= 2:
+            _STATE.pop(next(iter(_STATE)))
+        _STATE[key] = tracer
+        return tracer
+
+
+def trace_block(source: SceneSource, geometry: str, options: tuple, first: int, stop: int):
+    """A task: rows [first, stop) of F, traced on this worker."""
+    return _tracer(source, geometry, options).trace(first, stop)
+
+
+def block_edges(n: int, rays: int, workers: int, block_rows: int | None) -> list[int]:
+    """Row boundaries of the blocks: ``block_rows`` each, or at least ``BLOCKS_PER_WORKER``
+    per worker and each at most ``CHUNK_RAYS`` rays."""
+    if block_rows is None:
+        blocks = max(BLOCKS_PER_WORKER * max(workers, 1), math.ceil(n * rays / CHUNK_RAYS))
+        block_rows = max(1, math.ceil(n / blocks))
+    elif isinstance(block_rows, bool) or not isinstance(block_rows, int) or block_rows < 1:
+        raise DiffradError(f"block_rows={block_rows!r}: must be a positive integer")
+    return [*range(0, n, block_rows), n]
+
+
+def raytrace_on_cluster(
+    patches: Patches,
+    cluster: ClusterRun,
+    *,
+    rays: int,
+    seed: int,
+    mirror_world: bool,
+    max_bounces: int,
+    show_progress: bool = True,
+):
+    """``raytrace``'s (rows, cols, values, exposure) with the rows traced in blocks on the
+    cluster's workers: the same arrays bit for bit."""
+    from dask.base import tokenize
+    from distributed import as_completed
+
+    check_options(rays, seed, mirror_world, max_bounces)
+    if not isinstance(cluster.source, SceneSource):
+        raise DiffradError(f"cluster.source={cluster.source!r}: must be a SceneSource")
+    client = cluster.client
+    options = (("rays", rays), ("seed", seed), ("mirror_world", mirror_world),
+               ("max_bounces", max_bounces))  # fmt: skip
+    geometry = geometry_hash(patches)
+    workers = len(client.scheduler_info().get("workers", {}))
+    edges = block_edges(patches.n, rays, workers, cluster.block_rows)
+    token = tokenize(cluster.source, geometry, options)
+    spans = list(zip(edges[:-1], edges[1:], strict=True))
+    futures = [
+        client.submit(
+            trace_block,
+            cluster.source,
+            geometry,
+            options,
+            a,
+            b,
+            key=f"diffrad-form-factors-{token}-{a}",
+            pure=False,
+        )  # fmt: skip
+        for a, b in spans
+    ]
+    span = {f.key: s for f, s in zip(futures, spans, strict=True)}
+    blocks: list[RowBlock] = []
+    done = as_completed(futures)
+    try:
+        for future in progress(done, desc="form factors", unit="block", total=len(futures),
+                               disable=not show_progress):  # fmt: skip
+            try:
+                block = future.result()
+            except DiffradError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - KilledWorker, a lost connection, ...
+                a, b = span[future.key]
+                raise cluster_error(exc, f"form factors of rows [{a}, {b})") from None
+            blocks.append(block)
+            cluster.blocks.append(BlockStat(block.first, block.stop, block.seconds, block.nbytes))
+            if cluster.on_block is not None:
+                cluster.on_block(len(blocks), len(futures))
+    finally:
+        client.cancel(futures)  # nothing left to run once this returns or fails
+    return assemble(blocks, patches.n)

@@ -30,7 +30,7 @@ import diffrad  # noqa: E402
 def gradients(op, w, E, rho, **kw):
     import drjit as dr
 
-    from diffrad._inverse._adjoint import radiosity
+    from diffrad._inverse._model import radiosity
 
     def a3(a):
         return op.Array3(*np.asarray(a, dtype=np.float64).T)

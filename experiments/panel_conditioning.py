@@ -45,7 +45,7 @@ import diffrad  # noqa: E402
 from diffrad._core._variant import set_variant  # noqa: E402
 from diffrad._formfactors._exact import exact_columns  # noqa: E402
 from diffrad._inverse._fit import fit_problem  # noqa: E402
-from diffrad._inverse._mapfit import _Model  # noqa: E402
+from diffrad._inverse._model import ForwardModel as _Model  # noqa: E402
 from diffrad._inverse._shapes import shape_map  # noqa: E402
 from diffrad._inverse._unknowns import adjacency, make_block  # noqa: E402
 

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 import diffrad
-from diffrad._inverse._adjoint import radiosity
+from diffrad._inverse._model import radiosity
 from diffrad._inverse._shapes import expand, shape_map
 from diffrad._solvers._operator import RadiosityOperator
 

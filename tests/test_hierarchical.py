@@ -18,9 +18,9 @@ import pytest
 
 import diffrad
 from diffrad._formfactors._hierarchy import LinkedFormFactors, _hierarchy
-from diffrad._inverse._adjoint import radiosity
 from diffrad._inverse._fit import fit_problem
 from diffrad._inverse._mapfit import fit_maps
+from diffrad._inverse._model import radiosity
 from diffrad._solvers._hierarchical import HierarchicalOperator, operator_for
 
 U64 = 2.0**-53

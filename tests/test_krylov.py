@@ -27,7 +27,7 @@ import pytest
 import diffrad
 import diffrad._solvers._solve as solve_module
 from diffrad._cli import main
-from diffrad._inverse._adjoint import radiosity
+from diffrad._inverse._model import radiosity
 from diffrad._solvers._operator import PAD, RadiosityOperator
 from diffrad._solvers._solve import (
     choose_method,

@@ -16,9 +16,10 @@ from diffrad._cli import main
 from diffrad._cli._fitted_maps import write_maps
 from diffrad._cli._fitted_xml import FittedScene
 from diffrad._core._imageio import write_exr
-from diffrad._inverse import _mapfit as mapfit
+from diffrad._inverse import _model as mapfit
 from diffrad._inverse._fit import FitProblem, fit_problem
-from diffrad._inverse._mapfit import _Model, fit_maps, map_images
+from diffrad._inverse._mapfit import fit_maps, map_images
+from diffrad._inverse._model import ForwardModel as _Model
 from diffrad._inverse._unknowns import adjacency, make_block, prior_kind, smoothness_matrix
 from diffrad._solvers._operator import RadiosityOperator
 

@@ -1,10 +1,10 @@
 """Stage 6, inverse radiosity.
 
 In: a ``Scene``, its ``Patches``, ``FormFactors``, camera weights and target images. Out:
-``FitResult`` (``_fit``): fitted per-shape emission and reflectance with uncertainties and
-the optimiser's history; ``MapFitResult`` (``_mapfit``): emission and reflectance maps (one
-unknown per patch, ``_unknowns`` says which patches and their priors), per-shape values and
-exposures, fitted matrix-free by L-BFGS-B on adjoint gradients. ``_adjoint`` differentiates
-the solve in Dr.Jit (one ``dr.CustomOp``), ``_jax`` is the only module that converts between
-Dr.Jit and JAX, ``_shapes`` maps per-shape parameters onto patches.
+``FitResult``: fitted emission and reflectance (per shape, per patch, per texel) and exposures
+with uncertainties and the optimiser's history. ``_model`` is the one forward model (the
+batched solve, the Dr.Jit ``CustomOp``, the camera maps and views, the objective with its
+adjoint gradient); ``_unknowns`` says which patches each unknown moves; the optimisers are
+strategies over it: variable projection and optimistix (``_fit``), L-BFGS-B (``_mapfit``);
+``_jax`` is the only module that converts between Dr.Jit and JAX.
 """

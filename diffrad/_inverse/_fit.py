@@ -62,6 +62,7 @@ from .._render._camera import CameraWeights, camera_weights
 from .._render._gather_camera import GatherCamera, gather_camera
 from .._scene._load import Scene
 from .._solvers._hierarchical import operator_for
+from ._model import Solves, pixel_system
 from ._shapes import shape_map
 
 SOLVERS = ("variable-projection", "levenberg-marquardt", "gauss-newton", "bfgs")
@@ -658,90 +659,6 @@ def fit(
 # Variable projection (the default: no JAX)
 
 
-class PixelMap:
-    """P of one target over its selected pixels: one sparse matrix for all channels, or one
-    per channel where a coloured texture's detail weighs them apart (``pixel_tint``)."""
-
-    def __init__(self, mats):
-        self.mats = mats
-
-    def __matmul__(self, B):
-        if len(self.mats) == 1:
-            return self.mats[0] @ B
-        return np.stack([m @ B[:, c] for c, m in enumerate(self.mats)], axis=1)
-
-    def rmatmul(self, r):
-        """P^T r, r (pixels, 3) or (pixels, 3 k) for k probes (channels innermost)."""
-        if len(self.mats) == 1:
-            return self.mats[0].T @ r
-        out = np.empty((self.mats[0].shape[1], r.shape[1]))
-        for c, m in enumerate(self.mats):
-            out[:, c::3] = m.T @ r[:, c::3]
-        return out
-
-
-def pixel_system(cam: CameraWeights, target: np.ndarray, weight: np.ndarray, n: int):
-    """(P, background, target) over the pixels of weight > 0, each row times sqrt(weight):
-    the weighted least-squares rows of one sensor."""
-    import scipy.sparse as sp
-
-    w = weight.ravel()
-    sel = np.flatnonzero(w > 0)
-    pix, patch, wgt = cam.matrix_entries()
-    local = np.full(cam.height * cam.width, -1)
-    local[sel] = np.arange(len(sel))
-    keep = local[pix] >= 0
-    sw = np.sqrt(w[sel])
-    rows = local[pix[keep]]
-    wgt = wgt[keep] * (sw[rows] if wgt.ndim == 1 else sw[rows, None])
-    P = PixelMap(
-        [
-            sp.csr_matrix((wc, (rows, patch[keep])), shape=(len(sel), n))
-            for wc in (wgt.T if wgt.ndim == 2 else [wgt])
-        ]  # fmt: skip
-    )
-    bg = np.zeros((len(sel), 3))
-    if cam.background is not None:
-        bg = cam.background.reshape(-1, 3)[sel] * sw[:, None]
-    return P, bg, target.reshape(-1, 3)[sel] * sw[:, None]
-
-
-class _Solver:
-    """Batched float64 BiCGSTAB solves of (I - diag(rho) F) x = rhs, counted."""
-
-    def __init__(self, problem: FitProblem, tol: float):
-        self.op = operator_for(problem.form_factors, precision="float64")
-        self.tol = tol
-        self.solves = self.iterations = 0
-
-    def __call__(self, rhs: np.ndarray, rho: np.ndarray, x0: np.ndarray | None,
-                 tol: float | None = None) -> np.ndarray:  # fmt: skip
-        """rhs, x0: (k, n, 3); rho: (n, 3) shared by the k systems."""
-        op = self.op
-        k = rhs.shape[0]
-        tol = self.tol if tol is None else tol
-        x, stats = op.solve(
-            op.Value(*rhs.reshape(-1, 3).T),
-            op.Value(*rho.T),
-            tol=tol,
-            batch=k,
-            method="bicgstab",
-            x0=None if x0 is None else op.Value(*x0.reshape(-1, 3).T),
-        )
-        self.solves += 1
-        self.iterations += stats.iterations
-        if not stats.converged:
-            raise DiffradError(
-                f"a radiosity solve of the fit did not converge (residual {stats.delta:.1e} "
-                f"> {tol:g})"
-            )
-        return np.asarray(x.numpy(), dtype=np.float64).T.reshape(rhs.shape)
-
-    def reflected(self, B: np.ndarray) -> np.ndarray:
-        """F B, (n, 3)."""
-        return self.op.to_numpy(self.op.F(self.op.vector(B)))
-
-
 def _nnls_columns(Phi: np.ndarray, y: np.ndarray):
     """argmin_{e >= 0} ||Phi e - y|| for a tall Phi (m, J), through its QR factor (J x J):
     the same minimiser, at J^2 instead of m J cost per active-set step."""
@@ -787,7 +704,7 @@ def _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, *, rtol, atol,
         out[r_mask] = rho[r_idx]
         return out
 
-    solve = _Solver(problem, solve_tol)
+    solve = Solves(problem.form_factors, tol=solve_tol)
     fixed_source = bool(np.any(E_fixed) or np.any(H))
 
     def columns(rho, x0):
@@ -798,7 +715,7 @@ def _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, *, rtol, atol,
             rhs.append(E_fixed + rp * H)
         if not rhs:
             return np.zeros((0,) + y_all.shape), np.zeros_like(y_all), np.zeros((0, n, 3)), rp
-        X = solve(np.stack(rhs), rp, x0)
+        X = solve(np.stack(rhs), rp, x0=x0)
         Phi = np.stack([image(b) for b in X[:ne]]) if ne else np.zeros((0,) + y_all.shape)
         base = image(X[ne]) if fixed_source else np.zeros_like(y_all)
         return Phi, base, X, rp
@@ -831,9 +748,9 @@ def _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, *, rtol, atol,
     while not np.all(done) and iterations < max_steps:
         iterations += 1
         B = np.einsum("jnc,jc->nc", X[:ne], e) + (X[ne] if fixed_source else 0.0)
-        FBH = solve.reflected(B) + H
-        T = solve(np.stack([np.where(m[:, None], FBH, 0.0) for m in shape_of_r]), rp, T,
-                  tangent_tol)  # fmt: skip
+        FBH = solve.F(B) + H
+        T = solve(np.stack([np.where(m[:, None], FBH, 0.0) for m in shape_of_r]), rp, x0=T,
+                  tol=tangent_tol)  # fmt: skip
         Jr = np.stack([image(t) for t in T])  # (nr, pixels, 3): d image / d rho_i
         current = True
         step = np.zeros((nr, 3))
@@ -904,8 +821,8 @@ def _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, *, rtol, atol,
     # unless the last iteration moved them).
     if nr and not current:
         B = np.einsum("jnc,jc->nc", X[:ne], e) + (X[ne] if fixed_source else 0.0)
-        T = solve(np.stack([np.where(m[:, None], solve.reflected(B) + H, 0.0)
-                            for m in shape_of_r]), rp, T, tangent_tol)  # fmt: skip
+        T = solve(np.stack([np.where(m[:, None], solve.F(B) + H, 0.0)
+                            for m in shape_of_r]), rp, x0=T, tol=tangent_tol)  # fmt: skip
         Jr = np.stack([image(t) for t in T])
     m_res = r.size
     p = 3 * (ne + nr)
@@ -944,6 +861,10 @@ def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
                     method=method)  # fmt: skip
     radiosity = op.to_numpy(B)
     scales = np.ones(len(problem.cameras)) if exposure is None else exposure
+    if problem.gathers:  # the gathered view of the fit's own camera model
+        E, rho, H = patches.emission, patches.reflectance, patches.irradiance
+        return radiosity, [s * g.image(E, rho, radiosity, H)
+                           for g, s in zip(problem.gathers, scales, strict=True)]  # fmt: skip
     return radiosity, [
         s * cam.image(radiosity) for cam, s in zip(problem.cameras, scales, strict=True)
     ]

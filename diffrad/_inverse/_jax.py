@@ -30,7 +30,6 @@ and ``JaxModel`` the whole forward model from per-shape emission / reflectance t
 from __future__ import annotations
 
 import os
-import threading
 
 import equinox as eqx
 import jax
@@ -40,12 +39,8 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._formfactors._matrix import FormFactors
 from .._render._camera import CameraWeights
-from .._solvers._hierarchical import operator_for
-from .._solvers._operator import (
-    DEFAULT_MAX_ITER,
-    OPERATOR_METHODS,
-    SolveStats,
-)
+from .._solvers._operator import DEFAULT_MAX_ITER, SolveStats
+from ._model import Solves
 from ._shapes import ShapeMap
 
 JAX_CACHE_ENV = "DIFFRAD_JAX_CACHE"  # "0": no persistent compilation cache
@@ -100,68 +95,32 @@ def setup() -> None:
     _setup_compilation_cache()
 
 
-class HostSolver:
-    """The Dr.Jit side of the bridge: numpy in, batched Jacobi or BiCGSTAB (``method``) in
-    Dr.Jit, numpy out.
-
-    Hashed by identity (a static field of ``JaxRadiosity``); records every solve."""
-
-    def __init__(
-        self, ff: FormFactors, *, tol: float, max_iter: int, precision: str, method="jacobi"
-    ):
-        if method not in OPERATOR_METHODS:
-            raise DiffradError(f"solver {method!r}: choose one of {', '.join(OPERATOR_METHODS)}")
-        self.n = ff.n
-        self.tol, self.max_iter, self.method = tol, max_iter, method
-        self.operator = operator_for(ff, precision=precision)
-        self.lock = threading.Lock()  # XLA may run host callbacks on its own threads
-        self.solves: list[SolveStats] = []
-
-    def __call__(self, rho: np.ndarray, b: np.ndarray, *, transpose: bool) -> np.ndarray:
-        rho, b = np.asarray(rho, dtype=np.float64), np.asarray(b, dtype=np.float64)
-        shape = np.broadcast_shapes(rho.shape, b.shape)
-        n = self.n
-        if shape[-2:] != (n, 3):
-            raise DiffradError(f"radiosity solve: arrays of shape {shape}, expected (..., {n}, 3)")
-        if not (np.all(np.isfinite(rho)) and np.all(np.isfinite(b))):
-            # An optimiser's trial point overflowed: answer NaN (raising inside a JAX
-            # callback is undefined behaviour); line searches and trust regions back off.
-            return np.full(shape, np.nan)
-        batch = int(np.prod(shape[:-2], dtype=np.int64))
-        b = np.broadcast_to(b, shape).reshape(batch, n, 3)
-        shared = int(np.prod(rho.shape[:-2], dtype=np.int64)) == 1
-        if shared:
-            # The three channels are independent systems with one F: right-hand sides
-            # that use disjoint channels (a Jacobian's columns per RGB parameter) share
-            # one vector of the solve.
-            slot, packed = _pack_channels(np.any(b != 0, axis=1))
-            rhs = np.zeros((packed, n, 3))
-            v, c = np.nonzero(slot >= 0)
-            rhs[slot[v, c], :, c] = b[v, :, c]
-            rho_flat = rho.reshape(n, 3)
-        else:
-            packed, rhs = batch, b
-            rho_flat = np.broadcast_to(rho, shape).reshape(batch * n, 3)
-        A3 = self.operator.Array3
-        rhs = rhs.reshape(packed * n, 3)
-        with self.lock:
-            x, stats = self.operator.solve(
-                A3(*rhs.T),
-                A3(*rho_flat.T),
-                transpose=transpose,
-                tol=self.tol,
-                max_iter=self.max_iter,
-                batch=packed,
-                method=self.method,
-            )
-            x = np.asarray(x.numpy(), dtype=np.float64).T.reshape(packed, n, 3)
-            self.solves.append(stats)
-        if shared:
-            out = np.zeros((batch, n, 3))
-            out[v, :, c] = x[slot[v, c], :, c]
-        else:
-            out = x
-        return out.reshape(shape)
+def _host_solve(solves, rho: np.ndarray, b: np.ndarray, *, transpose: bool) -> np.ndarray:
+    """The Dr.Jit side of the bridge: numpy in, one batched ``Solves`` call, numpy out."""
+    rho, b = np.asarray(rho, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    shape = np.broadcast_shapes(rho.shape, b.shape)
+    n = solves.n
+    if shape[-2:] != (n, 3):
+        raise DiffradError(f"radiosity solve: arrays of shape {shape}, expected (..., {n}, 3)")
+    if not (np.all(np.isfinite(rho)) and np.all(np.isfinite(b))):
+        # An optimiser's trial point overflowed: answer NaN (raising inside a JAX
+        # callback is undefined behaviour); line searches and trust regions back off.
+        return np.full(shape, np.nan)
+    batch = int(np.prod(shape[:-2], dtype=np.int64))
+    b = np.broadcast_to(b, shape).reshape(batch, n, 3)
+    if int(np.prod(rho.shape[:-2], dtype=np.int64)) != 1:
+        rho = np.broadcast_to(rho, shape).reshape(batch, n, 3)
+        return solves(b, rho, transpose=transpose).reshape(shape)
+    # The three channels are independent systems with one F: right-hand sides that use
+    # disjoint channels (a Jacobian's columns per RGB parameter) share one vector.
+    slot, packed = _pack_channels(np.any(b != 0, axis=1))
+    rhs = np.zeros((packed, n, 3))
+    v, c = np.nonzero(slot >= 0)
+    rhs[slot[v, c], :, c] = b[v, :, c]
+    x = solves(rhs, rho.reshape(n, 3), transpose=transpose)
+    out = np.zeros((batch, n, 3))
+    out[v, :, c] = x[slot[v, c], :, c]
+    return out.reshape(shape)
 
 
 def _pack_channels(used: np.ndarray) -> tuple[np.ndarray, int]:
@@ -192,7 +151,7 @@ class JaxRadiosity(eqx.Module):
     rows: jax.Array
     cols: jax.Array
     vals: jax.Array
-    host: HostSolver = eqx.field(static=True)
+    host: Solves = eqx.field(static=True)  # hashed by identity
 
     def __init__(
         self,
@@ -213,7 +172,9 @@ class JaxRadiosity(eqx.Module):
         self.cols = jnp.asarray(ff.indices, dtype=jnp.int32)
         # (nnz, 1), or (nnz, 3) for a coloured F: broadcast against x's channels.
         self.vals = jnp.asarray(ff.values.reshape(ff.nnz, ff.channels), dtype=jnp.float64)
-        self.host = HostSolver(ff, tol=tol, max_iter=max_iter, precision=precision, method=solver)
+        if precision != "float64":
+            raise DiffradError(f"precision {precision!r}: the bridge solves in float64")
+        self.host = Solves(ff, tol=tol, method=solver, max_iter=max_iter, check=False)
 
     @property
     def n(self) -> int:
@@ -221,7 +182,7 @@ class JaxRadiosity(eqx.Module):
 
     @property
     def solves(self) -> list[SolveStats]:
-        return self.host.solves
+        return self.host.stats
 
     def F(self, x):
         """F x in JAX, x of shape (n, 3)."""
@@ -236,7 +197,7 @@ class JaxRadiosity(eqx.Module):
         host = self.host
 
         def callback(rho_, b_):
-            return host(rho_, b_, transpose=transpose)
+            return _host_solve(host, rho_, b_, transpose=transpose)
 
         out = jax.ShapeDtypeStruct(jnp.shape(b), jnp.float64)
         return jax.pure_callback(callback, out, rho, b, vmap_method="expand_dims")
@@ -357,8 +318,3 @@ class JaxModel(eqx.Module):
     def images(self, emission, reflectance):
         B = self.solution(emission, reflectance)
         return [cam(B) for cam in self.cameras]
-
-
-def to_numpy(x) -> np.ndarray:
-    """A JAX array on the host as float64 numpy."""
-    return np.asarray(jax.device_get(x), dtype=np.float64)

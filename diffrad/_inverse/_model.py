@@ -1,0 +1,650 @@
+"""The forward model of every fit: unknowns -> images, with derivatives.
+
+The unknowns are ``Block``s (``_unknowns``: per-shape values, per-patch maps, texel grids)
+plus an exposure per target. The model image of target k is s_k (P_k B + bg_k), B the
+solution of (I - diag(rho) F) B = E + rho H (H: the direct light of non-area emitters), P_k
+the camera map (``PixelMap``: scipy.sparse over the target's selected pixels, each row times
+sqrt of its weight), s_k the exposure; with gather cameras P_k B is the gathered view's
+W L, L_g = E_i(g) + rho_i(g) (G_g [B; E] + D_g E + H_i(g)) (``GatherView``), whose pullback
+adds direct parts to the derivatives by E and rho.
+
+Every solve is ``Solves``: one batched float64 primal or adjoint solve on
+``RadiosityOperator`` (the adjoint on F's sorted transpose), numpy in and out. To Dr.Jit's
+autodiff the solve is the one ``dr.CustomOp`` ``RadiositySolve`` (``radiosity``); to JAX it
+is ``_jax.JaxRadiosity`` (one ``pure_callback``). The fitting strategies use the model:
+variable projection (``_fit``) its camera maps and batched solves, L-BFGS-B (``_mapfit``)
+``ForwardModel.objective``, optimistix (``_fit``) the JAX bridge.
+
+``ForwardModel``'s objective is
+
+    f(z) = 1/2 sum_k ||sqrt(w_k) (s_k (P_k B + bg_k) - t_k)||^2 / sum_k ||sqrt(w_k) t_k||^2
+           + lambda * sum_(map blocks) R(z)
+
+(a relative squared error, so lambda has no units; R: ``_unknowns``), its gradient one
+adjoint solve (the VJP), never a Jacobian:
+
+    y = (I - diag(rho) F)^-T sum_k s_k P_k^T r_k,   df/dE = y,   df/drho = y (F B + H),
+    df/ds_k = r_k . (P_k B + bg_k).
+
+Linear problems: where every fitted quantity is an emission, the images are affine in the
+unknowns, image_k = s_k (c_k + J_k z). With at most EXPLICIT_MAX groups J_k is built once,
+from one batched solve of one right-hand side per group, and the objective and its gradient
+are then products with it: no solve per evaluation.
+
+Uncertainty: with that explicit Jacobian, marginal 1-sigma errors s sqrt((H^-1)_ii),
+H = J^T J + (prior Hessian); otherwise conditional 1-sigma errors s / sqrt(H_ii), H the
+Gauss-Newton Hessian of the objective, s^2 the residual variance (a lower bound on the
+marginal error). diag(J^T J) comes from PROBES random sign vectors u in pixel space,
+E[(J^T u)_i^2] = sum_p J_pi^2, in one batched adjoint solve (relative error sqrt(2 / PROBES)
+of the variance).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import drjit as dr
+import numpy as np
+import scipy.sparse as sp
+
+from .._core._errors import DiffradError
+from .._render._camera import CameraWeights
+from .._render._gather_camera import GatherCamera
+from .._solvers._hierarchical import operator_for
+from .._solvers._operator import DEFAULT_MAX_ITER, OPERATOR_METHODS, RadiosityOperator
+from ._unknowns import adjacency, apply_blocks, smoothness_matrix, total_variation
+
+RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for the solve
+EXPOSURE_MIN = 1e-9
+HOLDOUT = 8  # one pixel in HOLDOUT is held out to choose the prior weight
+PROBES = 32
+EXPLICIT_MAX = 256  # emission groups up to which J is explicit (objective, marginal sigma)
+EXPLICIT_BYTES = 2**30  # ... and whose explicit J takes at most this much memory
+TV_DELTA = 1e-3  # the total variation's smoothing, in the unknowns' units (E / e_ref, rho)
+
+
+# ---------------------------------------------------------------------------------------------
+# The solve: batched on the host, and as a Dr.Jit custom operation
+
+
+class Solves:
+    """Batched float64 solves of (I - diag(rho) F) x = rhs or its transpose, numpy in and
+    out: rhs and x0 (k, n, 3) or (n, 3), rho (n, 3) shared by the k systems or (k, n, 3).
+    Every solve's ``SolveStats`` is kept; one that misses ``tol`` raises (``check``)."""
+
+    def __init__(self, form_factors, *, tol: float, method: str = "bicgstab",
+                 max_iter: int = DEFAULT_MAX_ITER, check: bool = True):  # fmt: skip
+        if method not in OPERATOR_METHODS:
+            raise DiffradError(f"solver {method!r}: choose one of {', '.join(OPERATOR_METHODS)}")
+        self.op = operator_for(form_factors, precision="float64")
+        self.n = form_factors.n
+        self.tol, self.method, self.max_iter, self.check = tol, method, max_iter, check
+        self.stats: list = []
+        self.lock = threading.Lock()  # XLA may run host callbacks on its own threads
+
+    @property
+    def solves(self) -> int:
+        return len(self.stats)
+
+    @property
+    def iterations(self) -> int:
+        return int(sum(s.iterations for s in self.stats))
+
+    def __call__(self, rhs, rho, *, transpose=False, x0=None, tol=None) -> np.ndarray:
+        op, value = self.op, self.op.Value
+        tol = self.tol if tol is None else tol
+        with self.lock:
+            x, stats = op.solve(
+                value(*rhs.reshape(-1, 3).T),
+                value(*rho.reshape(-1, 3).T),
+                transpose=transpose,
+                tol=tol,
+                max_iter=self.max_iter,
+                batch=rhs.size // (3 * self.n),
+                method=self.method,
+                x0=None if x0 is None else value(*x0.reshape(-1, 3).T),
+            )
+            x = np.asarray(x.numpy(), dtype=np.float64).T.reshape(rhs.shape)
+            self.stats.append(stats)
+        if self.check and not stats.converged:
+            raise DiffradError(
+                f"a radiosity solve of the fit did not converge (residual {stats.delta:.1e} "
+                f"> {tol:g})"
+            )
+        return x
+
+    def F(self, B: np.ndarray) -> np.ndarray:  # noqa: N802 (the matrix)
+        """F B, (n, 3)."""
+        return self.op.to_numpy(self.op.F(self.op.vector(B)))
+
+
+class RadiositySolve(dr.CustomOp):
+    """B = (I - diag(rho) F)^-1 E in Dr.Jit, with implicit derivatives: the tangent system
+    (I - diag(rho) F) dB = dE + drho (F B), and the adjoint (I - diag(rho) F)^T lam = dL/dB
+    (on the transposed sparse structure), dL/dE = lam, dL/drho = lam (F B); all three by
+    ``RadiosityOperator.solve`` (``solver``: "jacobi" or "bicgstab")."""
+
+    def eval(self, E, rho, operator: RadiosityOperator, tol, max_iter, solver="jacobi"):
+        self.op, self.rho = operator, operator.Array3(rho)
+        self.kw = dict(tol=tol, max_iter=max_iter, method=solver)
+        B, self.stats = operator.solve(E, rho, **self.kw)
+        self.FB = operator.F(B)
+        dr.eval(self.FB)
+        self.tangent_stats = self.adjoint_stats = None
+        return B
+
+    def _grad(self, value):
+        return value if isinstance(value, self.op.Array3) else dr.zeros(self.op.Array3, self.op.n)
+
+    def forward(self):
+        rhs = self._grad(self.grad_in("E")) + self._grad(self.grad_in("rho")) * self.FB
+        dB, self.tangent_stats = self.op.solve(rhs, self.rho, **self.kw)
+        self.set_grad_out(dB)
+
+    def backward(self):
+        g = self._grad(self.grad_out())
+        lam, self.adjoint_stats = self.op.solve(g, self.rho, transpose=True, **self.kw)
+        self.set_grad_in("E", lam)
+        self.set_grad_in("rho", lam * self.FB)
+
+    def name(self):
+        return "RadiositySolve"
+
+
+def radiosity(E, rho, operator: RadiosityOperator, *, method: str = "implicit",
+              tol: float | None = None, max_iter: int = DEFAULT_MAX_ITER,
+              iterations: int | None = None, solver: str = "jacobi"):  # fmt: skip
+    """Differentiable B(E, rho) (Array3 per patch, in the operator's precision).
+
+    ``method="implicit"``: the ``RadiositySolve`` custom operation, to ``tol``.
+    ``method="unrolled"``: exactly ``iterations`` Jacobi steps B_{k+1} = E + rho F B_k from
+    B_0 = E, recorded by AD (a reference for the implicit derivative)."""
+    if method not in ("implicit", "unrolled"):
+        raise DiffradError(f"method {method!r}: choose one of implicit, unrolled")
+    if solver not in OPERATOR_METHODS:
+        raise DiffradError(f"solver {solver!r}: choose one of {', '.join(OPERATOR_METHODS)}")
+    E, rho = operator.Array3(E), operator.Array3(rho)
+    for name, v in (("E", E), ("rho", rho)):
+        if dr.width(v) != operator.n:
+            raise DiffradError(f"{name} has {dr.width(v)} entries: expected {operator.n}")
+    if method == "implicit":
+        if iterations is not None:
+            raise DiffradError("iterations= is for method='unrolled'; implicit uses tol=")
+        return dr.custom(RadiositySolve, E, rho, operator, tol, max_iter, solver)
+    if not (isinstance(iterations, int) and iterations > 0):
+        raise DiffradError(
+            f"method='unrolled' needs iterations= a positive integer, not {iterations!r}"
+        )
+    B = E
+    for _ in range(iterations):
+        B = E + rho * operator.F(B)
+        dr.eval(B)
+    return B
+
+
+# ---------------------------------------------------------------------------------------------
+# The camera map and the views
+
+
+class PixelMap:
+    """P over some pixels: one scipy.sparse matrix for all channels, or one per channel where
+    a coloured texture's detail weighs them apart. ``P @ X`` and ``P.rmatmul(R)`` take
+    (rows, 3) or (rows, 3 k) for k probes (channels innermost)."""
+
+    def __init__(self, mats):
+        self.mats = list(mats)
+
+    def __matmul__(self, X):
+        if len(self.mats) == 1:
+            return self.mats[0] @ X
+        return np.stack([m @ X[:, c] for c, m in enumerate(self.mats)], axis=1)
+
+    def rmatmul(self, r):
+        if len(self.mats) == 1:
+            return self.mats[0].T @ r
+        out = np.empty((self.mats[0].shape[1], r.shape[1]))
+        for c, m in enumerate(self.mats):
+            out[:, c::3] = m.T @ r[:, c::3]
+        return out
+
+
+def _rows(weight):
+    w = weight.ravel()
+    sel = np.flatnonzero(w > 0)
+    return sel, np.sqrt(w[sel])
+
+
+def pixel_system(cam: CameraWeights, target: np.ndarray, weight: np.ndarray, n: int):
+    """(P, background, target) over the pixels of weight > 0, each row times sqrt(weight):
+    the weighted least-squares rows of one sensor."""
+    sel, sw = _rows(weight)
+    local = np.full(cam.height * cam.width, -1)
+    local[sel] = np.arange(len(sel))
+    pix, patch, wgt = cam.matrix_entries()
+    keep = local[pix] >= 0
+    rows = local[pix[keep]]
+    wgt = wgt[keep] * (sw[rows] if wgt.ndim == 1 else sw[rows, None])
+    P = PixelMap(sp.csr_matrix((wc, (rows, patch[keep])), shape=(len(sel), n))
+                 for wc in (wgt.T if wgt.ndim == 2 else [wgt]))  # fmt: skip
+    return P, _selected(cam.background, sel, sw), target.reshape(-1, 3)[sel] * sw[:, None]
+
+
+def _selected(image, sel, sw):
+    if image is None:
+        return np.zeros((len(sel), 3))
+    return image.reshape(-1, 3)[sel] * sw[:, None]
+
+
+def _tile(a: np.ndarray, k: int) -> np.ndarray:
+    """(m, 3) -> (m, 3 k), channels innermost (k probes of the same values)."""
+    return a if k == 1 else np.tile(a, (1, k))
+
+
+class PlainView:
+    """image = P B + bg over a target's selected pixels; ``pull(r)`` gives (dE, drho, dB) of
+    r . image (None where the image does not depend on it)."""
+
+    def __init__(self, cam, target, weight, n: int):
+        self.P, self.bg, self.target = pixel_system(cam, target, weight, n)
+
+    def image(self, E, rho, B):
+        return self.P @ B + self.bg
+
+    def pull(self, r, rho):
+        return None, None, self.P.rmatmul(r)
+
+
+class GatherView:
+    """image = W L + bg over a target's selected pixels (module docstring)."""
+
+    def __init__(self, gc: GatherCamera, target, weight, n: int, H: np.ndarray | None):
+        sel, sw = _rows(weight)
+        self.W = PixelMap(sp.diags(sw) @ m[sel] for m in gc.weight)
+        self.gc, self.G = gc, PixelMap(gc.gather)  # G: its transpose, for the pullback
+        self.D, self.emitters, self.gp = gc.direct, gc.emitters, gc.group_patch
+        groups = len(self.gp)
+        self.S = sp.csr_matrix((np.ones(groups), (self.gp, np.arange(groups))), shape=(n, groups))
+        self.n, self.H = n, H
+        self.bg = _selected(gc.background, sel, sw)
+        self.target = target.reshape(-1, 3)[sel] * sw[:, None]
+        self._refl = None
+
+    def image(self, E, rho, B):
+        self._refl = refl = self.gc.reflected(B, E, self.H)  # (G, 3): G X + D E + H
+        return self.W @ (E[self.gp] + rho[self.gp] * refl) + self.bg
+
+    def pull(self, r, rho):
+        """(dE, drho, dB) of r . image at the last ``image``'s E and B."""
+        k = r.shape[1] // 3
+        u = self.W.rmatmul(r)  # (G, 3 k): d(r . image) / dL
+        v = u * _tile(rho[self.gp], k)  # ... / d(G X)
+        dX = self.G.rmatmul(v)  # (2 n, 3 k)
+        dE = self.S @ u + dX[self.n :]
+        if self.D is not None:
+            dE[self.emitters] += self.D.T @ v
+        drho = self.S @ (u * _tile(self._refl, k))
+        return dE, drho, dX[: self.n]
+
+
+def views(problem, targets, masks, H):
+    """One view per target: gathered where the problem has gather cameras, else plain."""
+    n = problem.patches.n
+    if problem.gathers:
+        return [GatherView(g, t, m, n, H)
+                for g, t, m in zip(problem.gathers, targets, masks, strict=True)]  # fmt: skip
+    return [PlainView(c, t, m, n) for c, t, m in zip(problem.cameras, targets, masks, strict=True)]
+
+
+# ---------------------------------------------------------------------------------------------
+# The model
+
+
+class ForwardModel:
+    """Images of the unknowns z (blocks' values, emission divided by ``e_ref``, then the free
+    exposures), the objective and its adjoint gradient (module docstring)."""
+
+    def __init__(self, problem, blocks, kinds, targets, masks, exposure_free, e_ref, solve_tol,
+                 rng):  # fmt: skip
+        patches = problem.patches
+        self.patches, self.blocks = patches, blocks
+        self.solve = Solves(problem.form_factors, tol=solve_tol)
+        self.solve_tol = solve_tol
+        self.H = patches.irradiance if patches.irradiance is not None else np.zeros((patches.n, 3))
+        self.data = []  # per target: (view, its selected target pixels, train mask)
+        norm = norm_train = 0.0
+        for view in views(problem, targets, masks, self.H):
+            tk = view.target
+            train = rng.integers(0, HOLDOUT, len(tk)) != 0
+            self.data.append((view, tk, train))
+            norm += float(np.sum(tk * tk))
+            norm_train += float(np.sum(tk[train] ** 2))
+        if not norm_train > 0 or norm_train == norm:
+            raise DiffradError(
+                "the targets are black where the mask selects pixels, or too few pixels are "
+                f"selected to hold one in {HOLDOUT} out"
+            )
+        self.norm = norm
+        # Each subset's data term is relative to its own targets, so that a prior weight
+        # chosen on the training pixels means the same on all of them.
+        self.norms = {"all": norm, "train": norm_train}
+        self.exposure_free = exposure_free
+        self.sizes = [3 * b.groups for b in blocks]
+        self.e_ref = e_ref  # emission's unit in the variables z
+        self.laplacians = [smoothness_matrix(patches, b) for b in blocks]
+        self.kinds = tuple(kinds)  # the prior on each block: smooth, sparse, tv or none
+        self.edges = [adjacency(patches, b)[:3] if k == "tv" else None
+                      for b, k in zip(blocks, self.kinds, strict=True)]  # fmt: skip
+        self.B = self.y = None  # the last solution and adjoint: the next solves' start
+        self.evaluations = 0
+        self.explicit = self._explicit_jacobian() if self._linear() else None
+
+    # -- explicit Jacobian of a linear problem ------------------------------------------
+
+    def _linear(self) -> bool:
+        groups = sum(b.groups for b in self.blocks)
+        pixels = sum(len(t) for (_, t, _) in self.data)
+        return (
+            all(b.quantity == "emission" for b in self.blocks)
+            and groups <= EXPLICIT_MAX
+            and pixels * groups * 3 * 8 <= EXPLICIT_BYTES
+        )
+
+    def _explicit_jacobian(self):
+        """(c_k, J_k) per target: the view of the emission the blocks do not fit (their
+        patches at 0) and, (pixels, groups, 3), of each group's unit emission in z's units
+        (less the view of none); the images are s_k (c_k + J_k z)."""
+        n = self.patches.n
+        rho = self.patches.reflectance
+        E0 = self.patches.emission
+        for b in self.blocks:
+            E0 = b.scatter(E0, np.zeros((b.groups, 3)))
+        unit = np.concatenate([b.matrix(n).toarray().T for b in self.blocks])  # (groups, n)
+        groups = len(unit)
+        rhs = np.concatenate([(E0 + rho * self.H)[None], np.repeat(unit[:, :, None], 3, 2)])
+        B = self.solve(rhs, rho)  # (1 + groups, n, 3)
+        zero = np.zeros((n, 3))
+        out = []
+        for view, _, _ in self.data:
+            none = view.image(zero, rho, zero)
+            columns = [view.image(unit[g][:, None] * np.ones(3), rho, B[1 + g]) - none
+                       for g in range(groups)]  # fmt: skip
+            out.append((view.image(E0, rho, B[0]), np.stack(columns, axis=1) * self.e_ref))
+        return out
+
+    def _explicit_images(self, z) -> list[np.ndarray]:
+        """Per target, c_k + J_k z: its image before the exposure, from the explicit J."""
+        x = z[: sum(self.sizes)].reshape(-1, 3)
+        return [c + np.einsum("pgc,gc->pc", J, x) for c, J in self.explicit]
+
+    def _explicit_objective(self, z, weight, subset):
+        """``objective`` through the explicit Jacobian: products, no solves."""
+        size = sum(self.sizes)
+        s = self.split(z)[1]
+        self.evaluations += 1
+        loss, grad = 0.0, np.zeros_like(z)
+        ds = np.zeros(len(self.data))
+        for k, ((_, t, train), sk, (_, J), base) in enumerate(
+            zip(self.data, s, self.explicit, self._explicit_images(z), strict=True)
+        ):
+            r = sk * base - t
+            if subset == "train":
+                r = r * train[:, None]
+            loss += 0.5 * float(np.sum(r * r))
+            grad[:size] += sk * np.einsum("pgc,pc->gc", J, r).ravel()
+            ds[k] = float(np.sum(r * base))
+        norm = self.norms[subset]
+        loss, grad = loss / norm, grad / norm
+        grad[size:] = ds[self.exposure_free] / norm
+        if weight > 0:
+            rv, rg = self.prior(z)
+            loss, grad = loss + weight * rv, grad + weight * rg
+        return loss, grad
+
+    # -- variables ----------------------------------------------------------------------
+
+    def split(self, z):
+        out, k = [], 0
+        for b, size in zip(self.blocks, self.sizes, strict=True):
+            x = z[k : k + size].reshape(-1, 3)
+            out.append(x * self.e_ref if b.quantity == "emission" else x)
+            k += size
+        s = np.ones(len(self.data))
+        s[self.exposure_free] = z[k:]
+        return out, s
+
+    def join(self, values, exposure):
+        parts = [
+            (x / self.e_ref if b.quantity == "emission" else x).ravel()
+            for b, x in zip(self.blocks, values, strict=True)
+        ]
+        return np.concatenate(parts + [exposure[self.exposure_free]])
+
+    def bounds(self):
+        lo, hi = [], []
+        for b, size in zip(self.blocks, self.sizes, strict=True):
+            lo.append(np.zeros(size))
+            hi.append(np.full(size, np.inf if b.quantity == "emission" else RHO_MAX))
+        ne = int(self.exposure_free.sum())
+        lo.append(np.full(ne, EXPOSURE_MIN))
+        hi.append(np.full(ne, np.inf))
+        import scipy.optimize  # here: ~0.2 s of import that a per-shape fit never needs
+
+        return scipy.optimize.Bounds(np.concatenate(lo), np.concatenate(hi))
+
+    # -- solves -------------------------------------------------------------------------
+
+    @property
+    def solves(self) -> int:
+        return self.solve.solves
+
+    def solution(self, values):
+        E, rho = apply_blocks(self.patches, self.blocks, values)
+        B = self.solve(E + rho * self.H, rho, x0=self.B)
+        return E, rho, B
+
+    def _reflected(self, B):
+        """F B + H, what d rho multiplies in the tangent source (None without a fitted
+        reflectance: one sparse product per evaluation saved)."""
+        if not any(b.quantity == "reflectance" for b in self.blocks):
+            return None
+        return self.solve.F(B) + self.H
+
+    # -- objective ----------------------------------------------------------------------
+
+    def images(self, E, rho, B, s):
+        return [sk * v.image(E, rho, B) for (v, _, _), sk in zip(self.data, s, strict=True)]
+
+    def errors(self, E, rho, B, s):
+        """(training, held-out, all) relative squared errors, and the held-out error's
+        standard error (over its pixels: sqrt(N) std(r_p^2) / sum t^2)."""
+        tr = ho = 0.0
+        tn = hn = 0.0
+        held = []
+        for img, (_, t, train) in zip(self.images(E, rho, B, s), self.data, strict=True):
+            r2, t2 = ((img - t) ** 2).sum(1), (t * t).sum(1)
+            tr, ho = tr + r2[train].sum(), ho + r2[~train].sum()
+            tn, hn = tn + t2[train].sum(), hn + t2[~train].sum()
+            held.append(r2[~train])
+        tiny = np.finfo(float).tiny
+        held = np.concatenate(held)
+        se = math.sqrt(len(held)) * float(np.std(held)) / max(hn, tiny) if len(held) else 0.0
+        return tr / max(tn, tiny), ho / max(hn, tiny), (tr + ho) / max(tn + hn, tiny), se
+
+    def prior(self, z):
+        """(R, dR/dz) over the map blocks, each with its own kind (``self.kinds``)."""
+        value, grad, k = 0.0, np.zeros_like(z), 0
+        for b, size, lap, kind, edges in zip(self.blocks, self.sizes, self.laplacians,
+                                             self.kinds, self.edges, strict=True):  # fmt: skip
+            if kind != "none":
+                x = z[k : k + size].reshape(-1, 3)
+                if kind == "tv":
+                    v, g = total_variation(x, edges, TV_DELTA)
+                    value += v
+                elif kind == "smooth":
+                    g = lap @ x
+                    value += 0.5 * float(np.sum(x * g))
+                else:  # sparse: area-weighted L1 of non-negative unknowns
+                    a = (b.group_area / b.group_area.sum())[:, None] / 3.0
+                    g = np.broadcast_to(a, x.shape)
+                    value += float(np.sum(a * x))
+                grad[k : k + size] = g.ravel()
+            k += size
+        return value, grad
+
+    def objective(self, z, weight, subset):
+        """f(z) and its gradient; ``subset``: "train" or "all" pixels."""
+        if self.explicit is not None:
+            return self._explicit_objective(z, weight, subset)
+        values, s = self.split(z)
+        E, rho, B = self.solution(values)
+        self.B = B
+        self.evaluations += 1
+        loss = 0.0
+        ds = np.zeros(len(self.data))
+        residuals = []
+        for k, ((view, t, train), sk) in enumerate(zip(self.data, s, strict=True)):
+            base = view.image(E, rho, B)
+            r = sk * base - t
+            if subset == "train":
+                r = r * train[:, None]
+            loss += 0.5 * float(np.sum(r * r))
+            residuals.append(sk * r)
+            ds[k] = float(np.sum(r * base))
+        norm = self.norms[subset]
+        loss, ds = loss / norm, ds / norm
+        dE, drho, g = self._pull([r / norm for r in residuals], rho)
+        y = self.solve(g, rho, transpose=True, x0=self.y)
+        self.y = y
+        dE, drho = y + dE, self._through_rho(y, B) + drho
+        parts = []
+        for b in self.blocks:
+            if b.quantity == "emission":
+                parts.append((b.gather(dE) * self.e_ref).ravel())
+            else:
+                parts.append(b.gather(drho).ravel())
+        grad = np.concatenate(parts + [ds[self.exposure_free]])
+        if weight > 0:
+            rv, rg = self.prior(z)
+            loss, grad = loss + weight * rv, grad + weight * rg
+        return loss, grad
+
+    def _pull(self, residuals, rho):
+        """Sum over the targets of each view's (dE, drho, dB) of r . image, (n, 3 k)."""
+        total = [0.0, 0.0, 0.0]
+        for (view, _, _), r in zip(self.data, residuals, strict=True):
+            for i, part in enumerate(view.pull(r, rho)):
+                if part is not None:
+                    total[i] = total[i] + part
+        shape = (self.patches.n, residuals[0].shape[1])
+        return [np.zeros(shape) if isinstance(t, float) else t for t in total]
+
+    def _through_rho(self, y, B):
+        """y (F B + H): the adjoint's part of d/d rho (0 without a fitted reflectance)."""
+        fb = self._reflected(B)
+        return (
+            0.0
+            if fb is None
+            else y * (fb if y.shape[1] == 3 else np.tile(fb, (1, y.shape[1] // 3)))
+        )
+
+    # -- curvature and uncertainty ------------------------------------------------------
+
+    def curvature(self, z, seed: int = 0) -> np.ndarray:
+        """Diagonal of the data term's Gauss-Newton Hessian J^T J / norm in the variables z,
+        by PROBES random sign vectors (module docstring), or exactly from an explicit
+        Jacobian; exposures exactly."""
+        values, s = self.split(z)
+        if self.explicit is not None:
+            diag = [sum(sk * sk * np.einsum("pgc,pgc->gc", J, J).ravel()
+                        for sk, (_, J) in zip(s, self.explicit, strict=True))]  # fmt: skip
+            for k, base in enumerate(self._explicit_images(z)):
+                if self.exposure_free[k]:
+                    diag.append([float(np.sum(base * base))])
+            return np.concatenate(diag) / self.norm
+        E, rho, B = self.solution(values)
+        rng = np.random.default_rng(seed)
+        probes = []
+        base = []
+        for (view, t, _), sk in zip(self.data, s, strict=True):
+            base.append(float(np.sum(view.image(E, rho, B) ** 2)))  # also sets the view's state
+            probes.append(sk * rng.choice([-1.0, 1.0], size=(len(t), PROBES * 3)))
+        dE, drho, g = self._pull(probes, rho)  # (n, probe x RGB)
+        g = g.reshape(-1, PROBES, 3).transpose(1, 0, 2)
+        y = self.solve(g, rho, transpose=True)  # (PROBES, n, 3)
+        y = y.transpose(1, 0, 2).reshape(self.patches.n, -1)
+        dE, drho = y + dE, self._through_rho(y, B) + drho
+        parts = []
+        for b in self.blocks:
+            v = dE * self.e_ref if b.quantity == "emission" else drho
+            jt = b.gather(v)  # (G, PROBES x 3)
+            parts.append((jt.reshape(b.groups, PROBES, 3) ** 2).mean(axis=1).ravel())
+        parts.append(np.asarray(base)[self.exposure_free])
+        return np.concatenate(parts) / self.norm
+
+    def prior_diagonal(self) -> np.ndarray:
+        """Diagonal of the prior's Hessian in z (the smoothness Laplacian's; L1 has none)."""
+        parts = []
+        for b, lap, kind in zip(self.blocks, self.laplacians, self.kinds, strict=True):
+            diag = lap.diagonal() if kind == "smooth" else np.zeros(b.groups)
+            parts.append(np.repeat(diag, 3))
+        parts.append(np.zeros(int(self.exposure_free.sum())))
+        return np.concatenate(parts)
+
+    def uncertainty(self, z, weight, seed):
+        """(kind, 1 sigma of every block's unknowns) in physical units (module docstring):
+        marginal, sigma^2 = s^2 (H^-1)_ii, where the images are linear in few unknowns;
+        else conditional, sigma^2 = s^2 / H_ii; H = J^T J + norm * weight * (prior
+        Hessian)."""
+        values, s = self.split(z)
+        E, rho, B = self.solution(values)
+        m = sum(3 * len(t) for (_, t, _) in self.data)
+        p = len(z)
+        r2 = sum(
+            float(np.sum((img - t) ** 2))
+            for img, (_, t, _) in zip(self.images(E, rho, B, s), self.data, strict=True)
+        )
+        s2 = r2 / max(m - p, 1)  # residual variance per weighted pixel value
+        if self.explicit is not None:
+            h = self.gauss_newton(z, s)
+            h = h + self.norm * weight * self.prior_hessian()
+            variance = np.diag(np.linalg.pinv(h, hermitian=True))
+            return "marginal", self.split(np.sqrt(s2 * np.maximum(variance, 0.0)))[0]
+        h = self.norm * (self.curvature(z, seed) + weight * self.prior_diagonal())
+        with np.errstate(divide="ignore"):
+            sigma_z = np.where(h > 0, np.sqrt(s2 / np.where(h > 0, h, 1.0)), np.inf)
+        return "conditional", self.split(sigma_z)[0]
+
+    def gauss_newton(self, z, s) -> np.ndarray:
+        """J^T J in the variables z, from the explicit Jacobian (``_explicit_jacobian``);
+        the exposures' columns are the unscaled images."""
+        groups = sum(b.groups for b in self.blocks)
+        p = len(z)
+        jtj = np.zeros((p, p))
+        k_exposure = groups * 3
+        free = np.flatnonzero(self.exposure_free)
+        for k, (sk, (_, J), base) in enumerate(
+            zip(s, self.explicit, self._explicit_images(z), strict=True)
+        ):
+            img = J * sk  # (pixels, groups, 3)
+            for c in range(3):  # channels are independent: J is block diagonal in them
+                idx = np.arange(groups) * 3 + c
+                jtj[np.ix_(idx, idx)] += img[:, :, c].T @ img[:, :, c]
+            if self.exposure_free[k]:
+                e = k_exposure + int(np.searchsorted(free, k))  # (base: d image_k / d s_k)
+                cross = np.einsum("pgc,pc->gc", img, base).ravel()
+                jtj[e, : groups * 3] += cross
+                jtj[: groups * 3, e] += cross
+                jtj[e, e] += float(np.sum(base * base))
+        return jtj
+
+    def prior_hessian(self) -> np.ndarray:
+        """The prior's Hessian in z, dense (smooth: the Laplacian in each channel; the L1
+        and smoothed TV priors are taken as flat)."""
+        p = sum(self.sizes) + int(self.exposure_free.sum())
+        out, k = np.zeros((p, p)), 0
+        for size, lap, kind in zip(self.sizes, self.laplacians, self.kinds, strict=True):
+            if kind == "smooth":
+                out[k : k + size, k : k + size] = np.kron(lap.toarray(), np.eye(3))
+            k += size
+        return out

@@ -66,6 +66,8 @@ def compute_form_factors(
     if method not in FORM_FACTOR_METHODS:
         names = ", ".join(FORM_FACTOR_METHODS)
         raise DiffradError(f"--form-factors {method!r}: choose one of {names}")
+    if cluster is not None and method != "raytrace":
+        raise DiffradError(f"cluster: runs method 'raytrace' only, not {method!r}")
     options = effective_options(method, options)
     if patches.specular and "mirror_world" not in options:
         warnings.warn(
@@ -81,8 +83,6 @@ def compute_form_factors(
             stacklevel=2,
         )
     if cluster is not None:
-        if method != "raytrace":
-            raise DiffradError(f"cluster: runs method 'raytrace' only, not {method!r}")
         from ._distributed import raytrace_on_cluster
 
         result = raytrace_on_cluster(patches, cluster, show_progress=show_progress, **options)

@@ -8,6 +8,7 @@ from .._core._variant import set_variant
 from .._formfactors._compute import compute_form_factors
 from .._patches._mesh import make_patches
 from .._scene._load import load_scene
+from ._cluster import add_cluster_options, cluster_client_from_args, cluster_run
 from ._common import (
     add_max_bounces,
     add_run_options,
@@ -30,19 +31,24 @@ def add_parser(sub) -> None:
     add_scene_options(p)
     add_max_bounces(p)
     add_run_options(p)
+    add_cluster_options(p)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
 
 def run(args) -> int:
     set_variant(args.variant)
-    scene = load_scene(args.scene, max_edge=args.max_edge,
-                       edge_fraction=quality(args.quality).edge_fraction,
+    load_max_edge, edge_fraction = args.max_edge, quality(args.quality).edge_fraction
+    scene = load_scene(args.scene, max_edge=load_max_edge, edge_fraction=edge_fraction,
                        approximate_bsdf=args.approximate_bsdf)  # fmt: skip
     apply_quality(args, scene)
     patches = make_patches(scene, max_edge=args.max_edge, budget=args.patches)
     apply_budget(args, patches)
     method, ff_options = form_factor_options(args)
-    ff = compute_form_factors(patches, method=method, show_progress=not args.quiet, **ff_options)
+    with cluster_client_from_args(args) as client:
+        cluster = cluster_run(client, args, method, load_max_edge=load_max_edge,
+                              edge_fraction=edge_fraction)  # fmt: skip
+        ff = compute_form_factors(patches, method=method, show_progress=not args.quiet,
+                                  cluster=cluster, **ff_options)  # fmt: skip
     matrix = ff.grouped(patches)
     ids = list(patches.shape_ids)
     if args.json:

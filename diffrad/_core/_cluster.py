@@ -47,12 +47,13 @@ def _drjit_threads(threads: int):
 
 
 @contextlib.contextmanager
-def cluster_client(workers: int | None = None, scheduler: str | None = None):
+def cluster_client(workers: int | None = None, scheduler: str | None = None, *, flags=False):
     """Yield a ``distributed.Client``, or None for the in-process path (neither given and no
     ``DASK_SCHEDULER_ADDRESS``). ``workers`` starts a ``LocalCluster`` of that many worker
     processes (one task thread each, the cores shared out among their Dr.Jit thread pools)
     and shuts it down on exit; ``scheduler`` connects to an existing cluster, which is left
-    running. An explicit ``workers`` wins over the environment variable."""
+    running. An explicit ``workers`` wins over the environment variable. With ``flags``,
+    errors name the command line's ``--scheduler`` instead of the parameter."""
     check_cluster_options(workers, scheduler)
     address = None if workers is not None else scheduler_address(scheduler)
     if workers is None and address is None:
@@ -63,7 +64,7 @@ def cluster_client(workers: int | None = None, scheduler: str | None = None):
     from distributed import Client, LocalCluster
 
     if address is not None:
-        which = "scheduler" if scheduler else SCHEDULER_ENV
+        which = ("--scheduler" if flags else "scheduler") if scheduler else SCHEDULER_ENV
         try:
             client = Client(address, timeout=CONNECT_TIMEOUT)
         except (OSError, TimeoutError, ValueError) as exc:

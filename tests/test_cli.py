@@ -16,8 +16,8 @@ from test_pixel_direct import SHADOWED_PLATE
 import diffrad
 from diffrad._cli import main
 from diffrad._cli._common import RAY_BUDGET
-from diffrad._cli._presets import DEFAULT_QUALITY, QUALITY
 from diffrad._core._imageio import read_exr, write_exr
+from diffrad._pipeline._presets import DEFAULT_QUALITY, QUALITY
 
 ROOT = Path(__file__).resolve().parent.parent
 

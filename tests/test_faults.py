@@ -115,7 +115,7 @@ def test_report_names_its_set(tmp_path, capsys, clean):
 _KILL_AT = {
     # Each snippet runs the CLI in a child that SIGKILLs itself in the middle of one stage.
     "form_factors": """
-        import diffrad._cli._common as c
+        import diffrad._pipeline._run as c
         real = c.compute_form_factors
         def killed(*a, **k):
             real(*a, **k)
@@ -369,15 +369,17 @@ def test_reference_and_compare_check_their_outputs_before_the_work(tmp_path, cap
 
 
 def test_the_ray_budget_says_when_it_cuts_the_rays():
+    """The command line's step (``apply_budget``) warns as the library does, naming the
+    setting (``rays``; the CLI's warning shows the flag: ``test_settings``)."""
     from types import SimpleNamespace
 
     from diffrad._cli._common import MIN_RAYS, RAY_BUDGET, apply_budget
-    from diffrad._cli._presets import quality
+    from diffrad._pipeline._presets import quality
 
     preset = quality("medium").rays_for(0)
     many = SimpleNamespace(n=RAY_BUDGET // MIN_RAYS)  # the budget leaves MIN_RAYS per patch
     args = SimpleNamespace(rays=None, quality="medium", final_gather=0, light_samples=0)
-    with pytest.warns(UserWarning, match=f"--rays {MIN_RAYS} per patch, not .* {preset}"):
+    with pytest.warns(UserWarning, match=f"rays: {MIN_RAYS} per patch, not .* {preset}"):
         apply_budget(args, many)
     assert args.rays == MIN_RAYS
     few = SimpleNamespace(n=RAY_BUDGET // preset)  # within the budget: nothing to say

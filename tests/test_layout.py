@@ -26,7 +26,8 @@ def test_stage_packages_name_what_flows_in_and_out():
     pkg = Path(diffrad.__file__).parent
     stages = sorted(p.name for p in pkg.iterdir() if p.is_dir() and (p / "__init__.py").exists())
     assert stages == [
-        "_cli", "_core", "_formfactors", "_inverse", "_patches", "_render", "_scene", "_solvers",
+        "_cli", "_core", "_formfactors", "_inverse", "_patches", "_pipeline", "_render",
+        "_scene", "_solvers",
     ]  # fmt: skip
     for name in stages:
         doc = __import__(f"diffrad.{name}", fromlist=["_"]).__doc__ or ""

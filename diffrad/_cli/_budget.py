@@ -1,53 +1,9 @@
-"""Checks of a run's size before the work: patches, rays and peak memory estimated before
-subdividing (``_patches._estimate``), and the bytes its outputs will take on disk."""
+"""The bytes a solve's outputs will take on disk, checked before the work (the run's size
+and memory: ``_pipeline._size``)."""
 
 from __future__ import annotations
 
-import sys
-
-from .._core._errors import DiffradError
-from .._core._memory import available_memory
-from .._patches._estimate import estimate_run
-from ._common import budget_rays
 from ._outputs import image_bytes
-from ._presets import quality
-
-GB = 1 << 30
-SHOW_ABOVE = 4 * GB  # the estimate is printed from this size on (smaller runs say nothing)
-
-
-def check_run_size(args, scene) -> None:
-    """Estimate the run at the options given (``args.run_estimate``, for the report) and
-    refuse it in one line, naming the options to change, where its modelled peak memory
-    exceeds the memory available. The rays are as ``apply_budget`` will choose them: the
-    preset's (at most its larger count), capped by the ray budget."""
-    preset = quality(args.quality)
-
-    def rays(n: int) -> int:
-        if args.rays is not None:
-            return args.rays
-        wanted = max(preset.rays, preset.plain_rays or 0)
-        return budget_rays(wanted, n)
-
-    est = estimate_run(scene, max_edge=args.max_edge, budget=args.patches, rays=rays)
-    args.run_estimate = {
-        "patches_estimated": est.patches,
-        "rays_estimated": est.rays,
-        "peak_bytes_estimated": est.peak_bytes,
-    }
-    available = available_memory()
-    text = (
-        f"about {est.patches:,} patches ({est.triangles:,} before merging) at {est.rays} rays "
-        f"each, an estimated {est.peak_bytes / GB:.1f} GB of peak memory"
-    )
-    if available is not None and est.peak_bytes > available:
-        edge = f"--max-edge {args.max_edge:g}" if args.max_edge is not None else "--patches"
-        raise DiffradError(
-            f"{edge}: {text}, more than the {available / GB:.1f} GB available; use a larger "
-            "--max-edge, --patches N or fewer --rays"
-        )
-    if est.peak_bytes > SHOW_ABOVE and not args.quiet:
-        print(f"diffrad: {text}", file=sys.stderr)
 
 
 def output_bytes(patches, sensor) -> int:

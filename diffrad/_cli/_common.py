@@ -1,44 +1,59 @@
-"""What every command shares: the one-line-error parser, typed arguments, the option groups
-(each declared once), the form-factor cache, timing, and never overwriting without asking."""
+"""What every command shares: the one-line-error parser, typed arguments (the library's
+checks, ``_pipeline._checks``, after the text is parsed), the option groups (each declared
+once), the ``Settings`` a command line makes, and never overwriting without asking."""
 
 from __future__ import annotations
 
 import argparse
-import inspect
-import math
 import os
 import sys
-import time
-import warnings
 
-import drjit as dr
 import numpy as np
 
 from .._core import _imageio as io
 from .._core._compare import write_error_png
-from .._core._errors import DiffradError
-from .._formfactors._cache import (
-    cache_inputs,
-    default_cache_dir,
-    inputs_key,
-    load_cached,
-    store_cached,
+from .._core._errors import DiffradError, OptionError, OptionWarning
+from .._core._timing import Timer
+from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors
+from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES
+from .._patches._mesh import PATCH_BUDGET
+from .._pipeline import _checks
+from .._pipeline._checks import MAX_SPP, UINT32
+from .._pipeline._policy import (
+    LIGHT_BUDGET,
+    MIN_RAYS,
+    RAY_BUDGET,
+    budget_rays,
+    light_samples_for,
+    max_edge_for,
+    rays_for,
+    view_for,
 )
-from .._formfactors._compute import FORM_FACTOR_METHODS, compute_form_factors, effective_options
-from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES, compute_direct_light
-from .._patches._mesh import PATCH_BUDGET, check_budget
-from .._render._eyepass import choose_eye_pass, lit_by_sky_only
-from .._render._passes import PASS_SPP
+from .._pipeline._presets import DEFAULT_QUALITY, QUALITY
+from .._pipeline._run import cached_form_factors, lit_patches
+from .._pipeline._settings import Settings
 from .._render._pixel_direct import DIRECT_CHOICES
-from ._presets import DEFAULT_QUALITY, QUALITY, quality
 
-# Rays traced per stage at the defaults, whatever the patch count: F holds at most one entry
-# per ray (12-28 bytes each with its indices, per colour channel), so this bounds memory at
-# about 1 GB and keeps an artist's scene of half a million patches to seconds per stage.
-# A Cornell box at any preset is far below it (13440 patches x 1024 rays = 1.4e7).
-RAY_BUDGET = 1 << 25
-LIGHT_BUDGET = 1 << 24  # shadow rays per emitter
-MIN_RAYS = 32  # the fewest form-factor rays or light samples per patch a budget leaves
+# Also what other commands and the tests take from here.
+__all__ = ["LIGHT_BUDGET", "MAX_SPP", "MIN_RAYS", "RAY_BUDGET", "UINT32", "Timer",
+           "budget_rays", "compute_form_factors"]  # fmt: skip
+
+# Settings whose flag is not "--" and the name with dashes (switches that turn them off).
+FLAGS = {
+    "mirror_world": "--no-mirror-world",
+    "render": "--no-render",
+    "smooth": "--flat",
+    "error_estimate": "--no-error-estimate",
+}
+
+
+def flag_of(parameter: str) -> str:
+    return FLAGS.get(parameter, "--" + parameter.replace("_", "-"))
+
+
+def in_flags(exc: OptionError | OptionWarning) -> str:
+    """A library error or warning about a setting, naming the command line's flag."""
+    return exc.with_flag(flag_of(exc.parameter))
 
 
 class Parser(argparse.ArgumentParser):
@@ -46,97 +61,36 @@ class Parser(argparse.ArgumentParser):
         raise DiffradError(f"{self.prog}: {message}")
 
 
+def _typed(convert, check):
+    """An argparse type: the text converted, then the library's check of the value."""
+
+    def parse(text: str):
+        try:
+            value = convert(text)
+        except ValueError:
+            kind = "an integer" if convert is int else "a number"
+            raise argparse.ArgumentTypeError(f"{text!r} is not {kind}") from None
+        try:
+            return check("value", value)
+        except OptionError as exc:  # the flag is argparse's to name
+            raise argparse.ArgumentTypeError(exc.unnamed()) from None
+
+    parse.__name__ = check.__name__
+    return parse
+
+
 def int_arg(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    return _typed(int, lambda _, v: v)(text)
 
 
-def positive_int(text: str) -> int:
-    value = int_arg(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{value} must be a positive integer")
-    return value
-
-
-def nonneg_int(text: str) -> int:
-    value = int_arg(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{value} must be >= 0")
-    return value
-
-
-def positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"{value} must be a positive finite number")
-    return value
-
-
-def _number(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-
-
-def open_unit_float(text: str) -> float:
-    """A relative tolerance: a number in (0, 1). At 1 or above the start already meets it
-    (``--tol 2`` stopped after one sweep as "converged", B 47-100% low)."""
-    value = _number(text)
-    if not 0 < value < 1:  # NaN too
-        raise argparse.ArgumentTypeError(f"{value} must be a number in (0, 1)")
-    return value
-
-
-def relative_jump(text: str) -> float:
-    """A jump |a - b| relative to the mean (a + b) / 2 of non-negative a, b: in (0, 2), since
-    |a - b| <= a + b; at 2 or above no jump could exceed it."""
-    value = _number(text)
-    if not 0 < value < 2:
-        raise argparse.ArgumentTypeError(
-            f"{value} must be a number in (0, 2): a jump between non-negative values is at "
-            "most twice their mean"
-        )
-    return value
-
-
-UINT32 = 1 << 32  # seeds and loop counters (bounces, gather rays) are 32-bit in Dr.Jit
-
-
-def uint32_int(text: str) -> int:
-    """A seed or a loop count: an integer in [0, 2^32), Dr.Jit's and Mitsuba's unsigned 32-bit
-    range (a larger --seed wrapped around silently, --max-bounces failed inside Dr.Jit)."""
-    value = int_arg(text)
-    if not 0 <= value < UINT32:
-        raise argparse.ArgumentTypeError(f"{value} must be an integer in [0, 2^32)")
-    return value
-
-
-# Render passes of PASS_SPP samples (``_render._passes``) have distinct seeds across renders
-# for up to 2^16 passes: beyond that more samples repeat another seed's, and the list of
-# passes alone ran out of memory at --spp 1e11.
-MAX_SPP = PASS_SPP << 16
-
-
-def spp_count(text: str) -> int:
-    value = positive_int(text)
-    if value > MAX_SPP:
-        raise argparse.ArgumentTypeError(
-            f"{value} must be at most {MAX_SPP} (2^16 render passes of {PASS_SPP})"
-        )
-    return value
-
-
-def patch_budget(text: str) -> int | str:
-    try:
-        return check_budget(text)
-    except DiffradError as exc:
-        raise argparse.ArgumentTypeError(str(exc).removeprefix("--patches ")) from None
+positive_int = _typed(int, _checks.positive_int)
+nonneg_int = _typed(int, _checks.nonneg_int)
+uint32_int = _typed(int, _checks.uint32_int)
+spp_count = _typed(int, _checks.spp_count)
+positive_float = _typed(float, _checks.positive_float)
+open_unit_float = _typed(float, _checks.open_unit_float)
+relative_jump = _typed(float, _checks.relative_jump)
+patch_budget = _typed(str, _checks.patch_budget)
 
 
 def depth(text: str) -> int:
@@ -150,31 +104,6 @@ def depth(text: str) -> int:
 
 def ff_methods() -> list[str]:
     return list(FORM_FACTOR_METHODS)
-
-
-def form_factor_options(args) -> tuple[str, dict]:
-    """The chosen form-factor method and the options it takes, from the command line."""
-    method = args.ff_method
-    if method not in FORM_FACTOR_METHODS:
-        raise DiffradError(f"--form-factors {method!r}: choose one of {', '.join(ff_methods())}")
-    accepted = inspect.signature(FORM_FACTOR_METHODS[method]).parameters
-    given = {"rays": args.rays, "seed": args.seed, "resolution": args.resolution,
-             "samples": args.samples, "shadow_rays": args.shadow_rays,
-             "tol": getattr(args, "link_tol", None),
-             "mirror_world": False if args.no_mirror_world else None,
-             "max_bounces": getattr(args, "max_bounces", None)}  # fmt: skip
-    for name, value in given.items():
-        # --rays and --seed have other uses; --max-bounces steers eye rays and direct light.
-        if (
-            value is not None
-            and name not in accepted
-            and name not in ("rays", "seed", "max_bounces")
-        ):
-            flag = {"mirror_world": "--no-mirror-world", "tol": "--link-tol"}.get(
-                name, "--" + name.replace("_", "-")
-            )
-            raise DiffradError(f"{flag} does not apply to --form-factors {method}")
-    return method, {k: v for k, v in given.items() if k in accepted and v is not None}
 
 
 def add_scene_options(p) -> None:
@@ -366,114 +295,77 @@ def write_error(png: str, exr: str, error) -> None:
     io.write_exr(exr, np.repeat(np.asarray(error, np.float32)[..., None], 3, axis=-1))
 
 
-class Timer:
-    def __init__(self):
-        self.times: dict[str, float] = {}
-        self._t0 = time.perf_counter()
+def settings_from_args(args, **changes) -> Settings:
+    """The library ``Settings`` of a command line (the options it has; the rest default)."""
+    names = {"ff_method": "form_factors"}
+    switches = {"no_mirror_world": "mirror_world", "no_render": "render", "flat": "smooth",
+                "no_error_estimate": "error_estimate"}  # fmt: skip
+    given = {}
+    for name in Settings.__dataclass_fields__:
+        if hasattr(args, name):
+            given[name] = getattr(args, name)
+    for arg, name in names.items():
+        if hasattr(args, arg):
+            given[name] = getattr(args, arg)
+    for arg, name in switches.items():
+        if hasattr(args, arg):
+            given[name] = not getattr(args, arg)
+    return Settings(**{**given, **changes})
 
-    def stage(self, name: str, fn, *args, **kwargs):
-        t = time.perf_counter()
-        out = fn(*args, **kwargs)
-        dr.sync_thread()  # Dr.Jit is asynchronous: finish the work before reading the clock
-        # A stage run again (adaptive refinement's rounds) adds to its time.
-        self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t
-        return out
 
-    def total(self) -> dict:
-        return {**self.times, "total": time.perf_counter() - self._t0}
+def cache_of(args):
+    """The ``cache`` argument of ``solve_scene``: off, a folder or the user cache."""
+    return False if args.no_cache else (args.cache or True)
 
 
+# Steps of the library's policy for commands that run the stages themselves (``fit``,
+# ``form-factors``, ``render``): each fills what the options left open.
 def apply_quality(args, scene) -> None:
     """Fill --max-edge from the --quality preset unless given explicitly or --patches N sets
     it (--rays waits for the patch count: ``apply_budget``)."""
-    preset = quality(args.quality)
-    if args.max_edge is None and not isinstance(getattr(args, "patches", None), int):
-        args.max_edge = scene.extent / preset.edge_fraction
+    args.max_edge = max_edge_for(
+        Settings(quality=args.quality, max_edge=args.max_edge,
+                 patches=getattr(args, "patches", "auto")), scene)  # fmt: skip
 
 
 def apply_gather(args, patches, preset: str) -> None:
-    """Fill --final-gather (and, with it, --spp) from the ``preset`` unless given explicitly:
-    the preset's gather where diffrad's eye pass renders, none where Mitsuba's does
-    (--eye-pass mitsuba, or auto with rough or glossy objects where next-event estimation
-    pays); where diffrad's pass samples split BSDFs' coatings, no gather and the preset's
-    coating spp, or, lit by one sky drawn at the pixel, its sky spp and sky gather."""
+    """Fill --final-gather (and with it --spp) from the ``preset`` unless given explicitly
+    (``_pipeline._policy.view_for``)."""
     if args.final_gather is not None:
         return
-    q = quality(preset)
-    args.final_gather = 0
-    if args.eye_pass != "mitsuba" and choose_eye_pass(patches, args.eye_pass, 0) == "diffrad":
-        if patches.glossy:  # coatings are sampled per eye sample: spp, not a gather
-            if args.spp is None:
-                args.spp = q.coating_spp
-                if q.sky_spp is not None and sky_at_pixel(args, patches):
-                    args.spp, args.sky_rays = q.sky_spp, q.sky_rays
-                    args.final_gather = q.sky_gather
-        elif q.final_gather:
-            args.final_gather = q.final_gather
-            if args.spp is None:
-                args.spp = q.spp
-
-
-def sky_at_pixel(args, patches) -> bool:
-    """Whether the image will draw the scene's one sky at the pixel (``_pixel_direct``): lit by
-    it alone, and --direct not patch."""
-    one = len(patches.environments) == 1 and lit_by_sky_only(patches)
-    return one and getattr(args, "direct", None) != "patch"
-
-
-def budget_rays(rays: int, patches: int) -> int:
-    """``rays`` per patch, capped so that ``patches`` patches trace at most ``RAY_BUDGET``
-    rays in all (never below ``MIN_RAYS``)."""
-    return min(rays, max(MIN_RAYS, RAY_BUDGET // max(patches, 1)))
+    chosen = Settings(quality=preset, spp=args.spp, eye_pass=args.eye_pass,
+                      direct=getattr(args, "direct", None))  # fmt: skip
+    args.final_gather, args.spp, sky_rays = view_for(chosen, patches)
+    if sky_rays is not None:
+        args.sky_rays = sky_rays
 
 
 def apply_budget(args, patches) -> None:
     """Fill --rays (the --quality preset's, for the final gather in use: ``apply_gather``
-    first) and --light-samples unless given explicitly, each capped so that the stage traces
-    at most its budget of rays over all patches."""
-    n = max(patches.n, 1)
-    if args.rays is None:
-        rays = getattr(args, "sky_rays", None)  # the patches carry the indirect light only
-        if rays is None:
-            rays = quality(args.quality).rays_for(getattr(args, "final_gather", None) or 0)
-        args.rays = budget_rays(rays, n)
-        if args.rays < rays:  # said, not silent: fewer rays are more noise
-            warnings.warn(
-                f"--rays {args.rays} per patch, not the --quality preset's {rays}: the ray "
-                f"budget of {RAY_BUDGET:,} rays over {n:,} patches (give --rays to choose)",
-                stacklevel=1,
-            )
+    first) and --light-samples unless given explicitly, each capped by its ray budget."""
+    chosen = Settings(quality=args.quality, rays=args.rays,
+                      final_gather=getattr(args, "final_gather", None))  # fmt: skip
+    args.rays = rays_for(chosen, patches, preset_rays=getattr(args, "sky_rays", None))
     if getattr(args, "light_samples", 0) is None:
-        args.light_samples = min(DEFAULT_LIGHT_SAMPLES, max(MIN_RAYS, LIGHT_BUDGET // n))
+        args.light_samples = light_samples_for(chosen, patches)
+
+
+def form_factor_options(args) -> tuple[str, dict]:
+    """The chosen form-factor method and the options it takes, from the command line."""
+    names = ("rays", "seed", "max_bounces", "resolution", "samples", "shadow_rays", "link_tol")
+    given = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
+    s = Settings(form_factors=args.ff_method, mirror_world=not args.no_mirror_world, **given)
+    return s.form_factors, s.form_factor_options()
 
 
 def direct_light(args, patches, timer, show):
     """Patches with the direct irradiance of the scene's non-area emitters (if it has any)."""
-    if not patches.lights:
-        return patches
-    bounces = (
-        {} if getattr(args, "max_bounces", None) is None else {"max_bounces": args.max_bounces}
-    )
-    return timer.stage(
-        "direct_light", compute_direct_light, patches, samples=args.light_samples,
-        seed=args.seed, show_progress=show, **bounces,
-    )  # fmt: skip
+    chosen = Settings(light_samples=args.light_samples, seed=args.seed,
+                      max_bounces=getattr(args, "max_bounces", None))  # fmt: skip
+    return lit_patches(patches, chosen, timer=timer, show_progress=show)
 
 
 def form_factors(args, patches, method, options, timer, show):
     """Form factors from the cache (keyed by geometry and settings) or computed; (ff, cached)."""
-    cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
-    # The key includes the method's defaults: a changed default must not reuse old results.
-    # The entry records these inputs: one copied under another key is recomputed.
-    inputs = cache_inputs(patches, method, effective_options(method, options))
-    key = inputs_key(inputs)
-    ff = load_cached(cache_dir, key, expect=inputs) if cache_dir else None
-    if ff is not None:
-        timer.times["form_factors"] = 0.0
-        return ff, True
-    ff = timer.stage(
-        "form_factors", compute_form_factors, patches, method=method, show_progress=show, **options
-    )
-    if cache_dir:
-        store_cached(cache_dir, key, ff, inputs=inputs)  # warns if it cannot
-    return ff, False
+    return cached_form_factors(patches, method, options, cache=cache_of(args), timer=timer,
+                               show_progress=show)  # fmt: skip

@@ -7,9 +7,9 @@ import os
 import sys
 import warnings
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError, OptionWarning
 from . import _compare, _fit, _form_factors, _reference, _render, _solve
-from ._common import Parser
+from ._common import Parser, in_flags
 
 EXIT_USAGE = 2
 
@@ -39,7 +39,8 @@ def build_parser() -> Parser:
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
-    print(f"diffrad: warning: {message}", file=sys.stderr)
+    text = in_flags(message) if isinstance(message, OptionWarning) else message
+    print(f"diffrad: warning: {text}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,8 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return _COMMANDS[args.command](args)
-    except DiffradError as exc:
-        msg = str(exc)
+    except DiffradError as exc:  # a library error about a setting names the flag here
+        msg = in_flags(exc) if isinstance(exc, OptionError) else str(exc)
         print(msg if msg.startswith("diffrad") else f"diffrad: {msg}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:  # output piped into e.g. head, which stopped reading

@@ -1,0 +1,385 @@
+"""``solve_scene``: a scene file solved and rendered with its ``Settings``, as ``diffrad
+solve`` runs it (the command line adds only the files and the report)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._core._errors import DiffradError, OptionError
+from .._core._timing import Timer
+from .._formfactors._arealight import area_light_irradiance
+from .._formfactors._cache import (
+    cache_inputs,
+    default_cache_dir,
+    inputs_key,
+    load_cached,
+    store_cached,
+)
+from .._formfactors._compute import compute_form_factors, effective_options
+from .._formfactors._direct import compute_direct_light
+from .._formfactors._matrix import FormFactors
+from .._patches._mesh import Patches, make_patches
+from .._patches._refine import split_with_parents
+from .._render._camera import seen_patches
+from .._render._error import (
+    ErrorEstimate,
+    SolutionTerms,
+    cheap_plain_view,
+    image_error,
+    solution_terms,
+)
+from .._render._target import plan_for_target
+from .._render._view import render
+from .._scene._load import Scene, load_scene
+from .._solvers._adaptive import min_area_for, refinement_marks
+from .._solvers._progressive import progressive
+from .._solvers._solution import DEFAULT_MAX_ITER
+from .._solvers._solve import Solution, solve
+from ._policy import for_patches, for_scene
+from ._presets import quality
+from ._settings import FORM_FACTOR_OPTIONS, Settings
+from ._size import check_run_size
+
+
+@dataclass(frozen=True)
+class SceneSolution:
+    """A whole run's results: the ``settings`` it ran with (every ``auto`` chosen; ``given``
+    as asked), its stages' objects, the image (``None`` without a render) with its error
+    estimate, and the wall time per stage."""
+
+    settings: Settings
+    given: Settings
+    scene: Scene
+    patches: Patches
+    form_factors: FormFactors | None  # None: progressive, traced per shot
+    solution: Solution
+    image: np.ndarray | None
+    error: ErrorEstimate | None  # None: no image, or no estimate
+    terms: SolutionTerms | None  # the solution's own error terms (None: no estimate)
+    view: dict  # the keywords ``render`` drew the image with
+    film_spp: int | None
+    view_estimates: dict | None  # the estimated error of each candidate view, where compared
+    refinement: tuple[dict, ...]
+    cached: bool  # the form factors came from the cache
+    timings: dict
+    run_estimate: dict  # patches, rays and peak memory estimated before the work
+    target: dict | None  # target_error: the pilot and the plan
+
+    @property
+    def radiosity(self) -> np.ndarray:
+        return self.solution.radiosity
+
+    @property
+    def met_tol(self) -> bool:
+        """Converged with its residual within ``tol``. Jacobi and Gauss-Seidel stop on their
+        update, which float32 rounding of B can shrink below tol (to 0 at a float32 fixed
+        point) while the residual of B stays above it."""
+        s = self.solution
+        if s.status != "converged":
+            return s.status == "no_emission"
+        return not (s.method in ("jacobi", "gauss-seidel") and s.residual > self.settings.tol)
+
+
+def _cache_dir(cache) -> str | None:
+    if cache is True:
+        return default_cache_dir()
+    return os.fspath(cache) if cache else None
+
+
+def cached_form_factors(patches: Patches, method: str, options: dict, *, cache=True,
+                        timer: Timer | None = None, show_progress: bool = True):  # fmt: skip
+    """Form factors by ``method`` with its ``options`` (``Settings.form_factor_options``)
+    from the cache (keyed by geometry and the method's settings, its defaults included: a
+    changed default must not reuse old results) or computed and stored; (form factors,
+    whether cached). The entry records its inputs: one copied under another key is
+    recomputed."""
+    timer = timer or Timer()
+    directory = _cache_dir(cache)
+    inputs = cache_inputs(patches, method, effective_options(method, options))
+    key = inputs_key(inputs)
+    ff = load_cached(directory, key, expect=inputs) if directory else None
+    if ff is not None:
+        timer.times["form_factors"] = timer.times.get("form_factors", 0.0)
+        return ff, True
+    ff = timer.stage("form_factors", compute_form_factors, patches, method=method,
+                     show_progress=show_progress, **options)  # fmt: skip
+    if directory:
+        store_cached(directory, key, ff, inputs=inputs)  # warns if it cannot
+    return ff, False
+
+
+def lit_patches(patches: Patches, settings: Settings, *, timer: Timer | None = None,
+                show_progress: bool = True) -> Patches:  # fmt: skip
+    """``patches`` with the direct irradiance of the scene's non-area emitters (if any)."""
+    if not patches.lights:
+        return patches
+    timer = timer or Timer()
+    bounces = {} if settings.max_bounces is None else {"max_bounces": settings.max_bounces}
+    return timer.stage("direct_light", compute_direct_light, patches,
+                       samples=settings.light_samples, seed=settings.seed,
+                       show_progress=show_progress, **bounces)  # fmt: skip
+
+
+def solve_scene(
+    scene: str | os.PathLike | Scene,
+    settings: Settings | None = None,
+    *,
+    cache: str | os.PathLike | bool = True,
+    show_progress: bool = True,
+    frames: int | None = None,
+    on_frame: Callable[[str, np.ndarray], None] | None = None,
+    on_patches: Callable[[Scene, Patches], None] | None = None,
+) -> SceneSolution:
+    """Load ``scene`` (a Mitsuba XML file, or a loaded ``Scene``), make its patches, light
+    them, compute (or read from ``cache``: ``True`` for the user cache, a folder, or
+    ``False``) the form factors, solve, refine, estimate the error and render from the
+    scene's sensor, as ``settings`` say. ``frames``: every so many iterations (progressive:
+    shots) an image is given to ``on_frame(name, image)``; ``on_patches(scene, patches)`` is
+    called before the expensive stages (to check room for outputs, say)."""
+    given = settings if settings is not None else Settings()
+    if not isinstance(given, Settings):
+        raise OptionError("settings", f"expected a diffrad Settings, not {type(given).__name__}")
+    if frames is not None and not given.render:
+        raise OptionError("render", "frames are images: not with render off", False)
+    if frames is not None and given.area_lights == "sampled":
+        raise OptionError("area_lights", "shows no reflected-only frames", "sampled")
+    timer = Timer()
+    s, target = given, None
+    if given.target_error is not None:
+        s, target = timer.stage("target", _plan_target, scene, given, cache=cache)
+    asked = s  # the user's settings with the target's plan: what was not chosen for the scene
+    if not isinstance(scene, Scene):
+        scene = timer.stage("load", load_scene, os.fspath(scene), max_edge=s.max_edge,
+                            edge_fraction=quality(s.quality).edge_fraction,
+                            approximate_bsdf=s.approximate_bsdf)  # fmt: skip
+    s = for_scene(s, scene)
+    run_estimate = check_run_size(s, scene, show=show_progress)
+    if s.render:  # the sensor, checked before the expensive stages
+        if not scene.sensors:
+            raise DiffradError(f"{scene.path}: the scene has no sensor (render off to solve it)")
+        if s.sensor >= len(scene.sensors):
+            raise OptionError("sensor", f"the scene has {len(scene.sensors)} sensor(s)",
+                              s.sensor)  # fmt: skip
+    patches = timer.stage("patches", make_patches, scene, max_edge=s.max_edge,
+                          budget=s.patches)  # fmt: skip
+    s = for_patches(s, patches)
+    sampled = s.area_lights == "sampled"
+    if sampled and (patches.specular or patches.glossy):
+        raise OptionError("area_lights", "not with specular objects or glossy coatings (light "
+                          "by mirrors, glass and coatings needs the form-factor rays)",
+                          "sampled")  # fmt: skip
+    if on_patches is not None:
+        on_patches(scene, patches)
+    patches = lit_patches(patches, s, timer=timer, show_progress=show_progress)
+    view = {"sensor": s.sensor, "spp": s.spp, "smooth": s.smooth, "seed": s.seed,
+            "final_gather": s.final_gather, "max_bounces": s.max_bounces,
+            "eye_pass": s.eye_pass, "direct": s.direct}  # fmt: skip
+    run = _Run(s, scene, timer, show_progress, cache)
+
+    def frame(name: str, patches, radiosity) -> None:
+        if on_frame is not None:
+            on_frame(name, render(patches, radiosity, scene.mi_scene, **view,
+                                  show_progress=False))  # fmt: skip
+
+    ff, cached, refinement = None, False, []
+    if s.solver == "progressive":
+
+        def shot_frame(f):
+            frame(f"shot_{f.shots:06d}", patches, f.radiosity)
+            frame(f"shot_{f.shots:06d}_ambient", patches, f.with_ambient)
+
+        ambient = {"cohen": True, "open": "open", "none": False}[s.ambient]
+        overshoot = {"none": False, "gather": "gather", "ambient": "ambient"}[s.overshoot]
+        solution = timer.stage(
+            "solve", progressive, patches, tol=s.tol,
+            max_shots=(s.max_iter or DEFAULT_MAX_ITER) * patches.n, rays=s.rays, seed=s.seed,
+            overshoot=overshoot, ambient=ambient, frames=frames,
+            callback=shot_frame if frames else None, mirror_world=s.mirror_world,
+            show_progress=show_progress,
+            **({} if s.max_bounces is None else {"max_bounces": s.max_bounces}),
+        )  # fmt: skip
+    else:
+        ff, cached = cached_form_factors(patches, s.form_factors, s.form_factor_options(),
+                                         cache=cache, timer=timer,
+                                         show_progress=show_progress)  # fmt: skip
+        solution = run.solve(
+            patches,
+            ff,
+            frames=frames,
+            callback=(lambda k, b: frame(f"iteration_{k:05d}", patches, b)) if frames else None,
+        )
+        patches, ff, solution, cached, refinement = run.refine(patches, ff, solution, cached)
+    terms = None
+    if s.error_estimate:
+        terms = timer.stage("error_estimate", run.terms, patches, ff, solution)
+    image = error = estimates = film_spp = None
+    if s.render:
+        film_spp = scene.sensors[s.sensor].sampler().sample_count()
+        image = timer.stage("render", render, patches, solution.radiosity, scene.mi_scene,
+                            **view, show_progress=show_progress)  # fmt: skip
+        if terms is not None:
+            error = timer.stage("error_estimate", image_error, patches, solution.radiosity,
+                                terms, scene.mi_scene, view=view,
+                                spp=view["spp"] or film_spp, image=image)  # fmt: skip
+            plain = {**view, "final_gather": 0, "spp": asked.spp}
+            if asked.final_gather is None and view["final_gather"] and cheap_plain_view(patches):
+                # The preset's gather against the plain patch view, by their estimates: where
+                # light arrives indirectly the gather's noise can exceed the patches' error.
+                shown = timer.stage(
+                    "render",
+                    render,
+                    patches,
+                    solution.radiosity,
+                    scene.mi_scene,
+                    **plain,
+                    show_progress=show_progress,
+                )
+                other = timer.stage("error_estimate", image_error, patches,
+                                    solution.radiosity, terms, scene.mi_scene, view=plain,
+                                    spp=plain["spp"] or film_spp, image=shown)  # fmt: skip
+                estimates = {"final_gather": error.image_rel_mse, "plain": other.image_rel_mse}
+                if other.image_rel_mse < error.image_rel_mse:
+                    image, error, view = shown, other, plain
+    if target is not None:
+        reached = None if error is None else error.image_rel_mse
+        target = {**target, "met": reached is not None and reached <= s.target_error}
+    return SceneSolution(
+        settings=s.replace(final_gather=view["final_gather"], spp=view["spp"]), given=given,
+        scene=scene, patches=patches, form_factors=ff, solution=solution, image=image,
+        error=error, terms=terms, view=view, film_spp=film_spp, view_estimates=estimates,
+        refinement=tuple(refinement), cached=cached, timings=timer.total(),
+        run_estimate=run_estimate, target=target,
+    )  # fmt: skip
+
+
+class _Run:
+    """The solve of one run's patches, as its settings say: sampled area lights, adaptive
+    refinement and the solution's error terms."""
+
+    def __init__(self, settings: Settings, scene: Scene, timer: Timer, show: bool, cache):
+        self.s, self.scene, self.timer, self.show, self.cache = settings, scene, timer, show, cache
+        self.partial = None  # patches whose area-light shadow rays are partly blocked
+
+    def solve(self, patches: Patches, ff, **options) -> Solution:
+        """The solve; with sampled area lights, B = E + R with R = rho H + rho F R and H the
+        area lights' direct irradiance by shadow and cosine rays (``_arealight``)."""
+        s = self.s
+        options = {"method": s.solver, "tol": s.tol, "max_iter": s.max_iter,
+                   "precision": s.precision, "show_progress": self.show, **options}  # fmt: skip
+        if s.area_lights != "sampled":
+            return self.timer.stage("solve", solve, patches, ff, **options)
+        H, self.partial = self.timer.stage(
+            "area_lights", area_light_irradiance, patches, samples=s.area_light_samples, seed=s.seed
+        )
+        if patches.irradiance is not None:
+            H = H + patches.irradiance
+        reflected = dataclasses.replace(patches, emission=np.zeros_like(patches.emission),
+                                        irradiance=H)  # fmt: skip
+        sol = self.timer.stage("solve", solve, reflected, ff, **options)
+        return dataclasses.replace(sol, radiosity=sol.radiosity + patches.emission)
+
+    def refine(self, patches, ff, solution, cached):
+        """``refine`` rounds of splitting the patches with a shadow edge or a jump of B to a
+        neighbour above ``refine_gradient`` (only those the sensor sees, with refine_where
+        'seen' and a render), each lit, traced and solved again."""
+        s, timer, rounds = self.s, self.timer, []
+        if not s.refine:
+            return patches, ff, solution, cached, rounds
+        min_area = min_area_for(patches)
+        seen = None  # traced once: a child of an unseen patch is unseen, of a seen one may be
+        if s.refine_where == "seen" and s.render:
+            seen = timer.stage("refine", seen_patches, patches, self.scene.mi_scene,
+                               sensor=s.sensor)  # fmt: skip
+        for k in range(s.refine):
+            marks = timer.stage("refine", refinement_marks, patches, solution.radiosity,
+                                min_area=min_area, gradient=s.refine_gradient, seed=s.seed + k,
+                                shadow=self.partial)  # fmt: skip
+            if seen is not None:
+                marks &= seen
+            rounds.append({"round": k + 1, "split": int(marks.sum())})
+            if not marks.any():
+                break
+            patches, parent = split_with_parents(patches, marks)
+            if seen is not None:
+                seen = seen[parent]
+            patches = lit_patches(patches, s, timer=timer, show_progress=self.show)
+            ff, cached = cached_form_factors(patches, s.form_factors, s.form_factor_options(),
+                                             cache=self.cache, timer=timer,
+                                             show_progress=self.show)  # fmt: skip
+            solution = self.solve(patches, ff)
+        return patches, ff, solution, cached, rounds
+
+    def terms(self, patches, ff, solution) -> SolutionTerms:
+        """The replica and the coarse solution behind the error estimate (``_render._error``),
+        traced as this run traced its own."""
+        s = self.s
+        if s.solver == "progressive" or s.area_lights == "sampled":
+            why = "the progressive solver" if s.solver == "progressive" else "sampled area lights"
+            return SolutionTerms(notes=(f"solution, discretisation: not estimated with {why}",))
+        return solution_terms(
+            self.scene, patches, ff, solution.radiosity, max_edge=patches.max_edge,
+            budget=s.patches, light_samples=s.light_samples, seed=s.seed,
+            solve_options={"method": s.solver, "tol": s.tol, "precision": s.precision,
+                           "max_iter": s.max_iter},
+            direct_options={} if s.max_bounces is None else {"max_bounces": s.max_bounces},
+        )  # fmt: skip
+
+
+# What the target's pilot keeps of the user's settings (the rest are the draft preset's).
+_PILOT = ("rays", "spp", "max_edge", "patches", "final_gather", "eye_pass", "direct",
+          "max_bounces", "light_samples", "solver", "precision", "tol", "max_iter",
+          "form_factors", "sensor", "approximate_bsdf", *FORM_FACTOR_OPTIONS)  # fmt: skip
+
+
+def _plan_target(scene, settings: Settings, *, cache) -> tuple[Settings, dict]:
+    """target_error: a pilot run at the draft preset (other seeds), then the plan
+    (``_render._target``): the settings with spp, rays and the patch edge chosen (those the
+    user did not give) and the pilot's view."""
+    pilot_settings = Settings(quality="draft", seed=(settings.seed + 1) % (1 << 32),
+                              **{k: getattr(settings, k) for k in _PILOT})  # fmt: skip
+    pilot = solve_scene(scene, pilot_settings, cache=cache, show_progress=False)
+    if pilot.error is None:
+        why = "; ".join(pilot.terms.notes if pilot.terms else ())
+        raise OptionError("target_error", f"the pilot's image has no error estimate ({why})")
+    timings = pilot.timings
+    trace = sum(timings.get(k, 0.0) for k in ("direct_light", "form_factors", "solve",
+                                               "error_estimate"))  # fmt: skip
+    times = {"render": timings.get("render", 0.0), "trace": trace,
+             "other": timings["total"] - trace - timings.get("render", 0.0)}  # fmt: skip
+    given_size = settings.max_edge if settings.patches == "auto" else settings.patches
+    fixed = tuple(
+        knob
+        for knob, given in (("spp", settings.spp), ("rays", settings.rays), ("patches", given_size))
+        if given is not None
+    )
+    ff = pilot.form_factors
+    rays = ff.options.get("rays", pilot.settings.rays) if ff is not None else pilot.settings.rays
+    pilot_spp = pilot.view["spp"]
+    plan = plan_for_target(
+        settings.target_error, terms=pilot.error.terms, times=times,
+        spp=pilot_spp or pilot.film_spp, rays=rays, max_edge=pilot.patches.max_edge,
+        fixed=fixed,
+    )  # fmt: skip
+    chosen = settings.replace(spp=plan.spp, rays=plan.rays,
+                              final_gather=pilot.view["final_gather"])  # fmt: skip
+    if "patches" not in fixed:
+        chosen = chosen.replace(max_edge=plan.max_edge)
+    return chosen, {
+        "target": settings.target_error,
+        "pilot": {
+            "estimated_rel_mse": pilot.error.image_rel_mse,
+            "terms": pilot.error.terms,
+            "times_s": times,
+            "spp": pilot_spp,
+            "film_spp": pilot.film_spp,
+            "rays": rays,
+            "max_edge": pilot.patches.max_edge,
+            "final_gather": pilot.view["final_gather"],
+        },
+        "plan": plan.as_dict(),
+    }

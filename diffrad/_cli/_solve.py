@@ -271,8 +271,12 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
         patches=patches,
         ff=run.form_factors,
         solution=solution,
-        options={"tol": s.tol, "max_iter": s.max_iter, "precision": s.precision,
-                 "patches": s.patches},  # fmt: skip
+        options={
+            "tol": s.tol,
+            "max_iter": s.max_iter,
+            "precision": s.precision,
+            "patches": s.patches,
+        },  # fmt: skip
         timings=run.timings,
         outputs=files,
     )
@@ -290,8 +294,10 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
         }
     report["quality"] = s.quality  # render's default final gather follows it
     if run.image is not None:
-        report["render"] = {k: run.view[k] for k in ("spp", "smooth", "final_gather",
-                                                     "eye_pass", "direct", "max_bounces")}
+        report["render"] = {
+            k: run.view[k]
+            for k in ("spp", "smooth", "final_gather", "eye_pass", "direct", "max_bounces")
+        }
         report["render"]["film_spp"] = run.film_spp
         if run.view_estimates is not None:  # the estimated relative MSE of each candidate
             report["render"]["estimated_by_view"] = run.view_estimates

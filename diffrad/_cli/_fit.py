@@ -29,9 +29,8 @@ from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
 from .._formfactors._exact import MAX_PAIRS, exact_columns, within_budget
-from .._inverse._fit import DEFAULT_SOLVER, SOLVERS, fit, fit_problem, model_images
-from .._inverse._mapfit import DEFAULT_MAX_ITER as MAP_MAX_ITER
-from .._inverse._mapfit import EXPOSURES, fit_maps, map_images
+from .._inverse._fit import SOLVERS, fit, fit_problem, model_images
+from .._inverse._mapfit import EXPOSURES
 from .._inverse._shapes import shape_map
 from .._inverse._unknowns import PRIORS
 from .._patches._mesh import make_patches
@@ -166,13 +165,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument(
         "--solver",
-        default=DEFAULT_SOLVER,
-        choices=(*SOLVERS, "l-bfgs-b"),
+        choices=SOLVERS,
         help="variable-projection: per-shape values without JAX (emission by non-negative "
         "least squares, Gauss-Newton in the reflectances, each colour channel on its own); "
         "levenberg-marquardt, gauss-newton or bfgs: optimistix on the JAX bridge; l-bfgs-b: "
-        "the matrix-free engine of map fits (adjoint gradients; chosen for maps, --exposure "
-        f"free and hierarchical form factors whatever this says) (default: {DEFAULT_SOLVER})",
+        "matrix-free on adjoint gradients, the one for maps, --exposure free, --final-gather "
+        "and hierarchical form factors (default: variable-projection where it applies, else "
+        "l-bfgs-b)",
     )
     p.add_argument(
         "--mask",
@@ -335,14 +334,6 @@ def _run(args, stack: contextlib.ExitStack) -> int:
         xml_check.set_reflectance(sid, texture=MAP_CHECK)
     for sid in dict.fromkeys(mapped):
         xml_check.check_textures(sid, MAP_CHECK)
-    maps = (
-        bool(wanted["emission-map"] or wanted["reflectance-map"])
-        or args.exposure == "free"
-        or args.solver == "l-bfgs-b"
-        # Hierarchical links are no matrix for JAX: the matrix-free engine fits over them.
-        or args.ff_method == "hierarchical"
-        or args.final_gather > 0  # only the map engine has the gathered camera model
-    )
     if args.final_gather and args.flat:
         raise DiffradError("--final-gather shows gathered light, not shading: drop --flat")
 
@@ -384,22 +375,14 @@ def _run(args, stack: contextlib.ExitStack) -> int:
         show_progress=show,
     )
     mask = (masks if len(masks) > 1 else masks[0]) if masks else None
-    if maps:
-        return _run_maps(args, wanted, grids, scene, patches, ff, problem, targets, mask, files,
-                         timer, variant, show, outputs)  # fmt: skip
     result = timer.stage(
-        "fit",
-        fit,
-        problem,
-        targets,
-        fit_emission=wanted["emission"],
-        fit_reflectance=wanted["reflectance"],
-        solver=args.solver,
-        mask=mask,
-        rtol=args.rtol,
-        atol=args.atol,
-        max_steps=args.max_steps or 100,
-    )
+        "fit", fit, problem, targets, fit_emission=wanted["emission"],
+        fit_reflectance=wanted["reflectance"], emission_maps=grids["emission-map"],
+        reflectance_maps=grids["reflectance-map"], solver=args.solver, mask=mask,
+        exposure=args.exposure, prior=args.prior, prior_weight=args.prior_weight,
+        rtol=args.rtol, atol=args.atol, max_steps=args.max_steps, seed=args.seed,
+        show_progress=show,
+    )  # fmt: skip
     radiosity, images = timer.stage("render", model_images, problem, result)
 
     os.makedirs(out, exist_ok=True)
@@ -410,32 +393,42 @@ def _run(args, stack: contextlib.ExitStack) -> int:
             fitted.set_emission(p.shape_id, np.array(p.value) / math.pi)
         else:
             fitted.set_reflectance(p.shape_id, p.value)
+    mapped = any(b.per_patch for b in result.blocks)
+    map_paths = write_maps(out, patches, result, fitted) if mapped else {}
     with atomic_file(files["scene"]) as tmp:
         fitted.write(tmp)
     with atomic_file(files["convergence"]) as tmp, open(tmp, "w") as fh:
         fh.write("step,loss,loss_accepted,solves\n")
         for h in result.history:
             fh.write(f"{h.step},{h.loss!r},{h.loss_accepted!r},{h.solves}\n")
-
     report = {
         **_report_head(args, variant, patches, ff, problem),
-        **result.as_dict(),
+        **result.report(patches),
         "image_error": errors,
         "timings_s": timer.total(),
-        "outputs": files,
+        "outputs": {**files, **map_paths},
     }
     for entry in report["parameters"]:
         if entry["quantity"] == "emission":  # the XML's area-light radiance L = E / pi
             entry["radiance"] = [v / math.pi for v in entry["value"]]
     if _write_report(outputs, report, args.json):
-        print(
-            f"{result.solver}: {result.status} after {result.iterations} steps, residual RMS "
-            f"{result.residual_rms:.3e}, {result.seconds:.2f} s"
-        )
+        print(f"{result.solver}: {result.status} after {result.iterations} iterations, "
+              f"{result.solves} solves, relative error {result.relative_error:.3e}, "
+              f"{result.seconds:.2f} s")  # fmt: skip
+        if mapped:
+            print(f"  prior {result.prior} weight {result.prior_weight:g}")
         for p in result.parameters:
             v = ", ".join(f"{a:.6g} ± {b:.2g}" for a, b in zip(p.value, p.uncertainty, strict=True))
             print(f"  {p.shape_id:16s} {p.quantity:11s} {v}")
-        for key, path in files.items():
+        for row in report["shapes"] if mapped else []:
+            key = "power" if "power" in row else "mean"
+            print(f"  {row['shape']:16s} {row['quantity']:16s} {key} "
+                  + ", ".join(f"{a:.6g}" for a in row[key]))  # fmt: skip
+        if result.exposure_fitted.any():
+            print("  exposure " + ", ".join(f"{e:.6g}" for e in result.exposure))
+        for note in result.notes:
+            print(f"  note: {note}")
+        for key, path in {**files, **map_paths}.items():
             print(f"  {key:14s} {path}")
     return 0
 
@@ -504,86 +497,3 @@ def _write_images(out: str, images, targets) -> list[dict]:
         write_error_png(names[f"residual_png{tag}"], error_image(img32, target))
         errors.append(compare_images(img32, target).as_dict())
     return errors
-
-
-def _run_maps(args, wanted, grids, scene, patches, ff, problem, targets, mask, files, timer,
-              variant, show, outputs) -> int:  # fmt: skip
-    """The map fit (``_inverse._mapfit``): per-patch and per-shape unknowns, exposures."""
-    out = args.out
-    result = timer.stage(
-        "fit",
-        fit_maps,
-        problem,
-        targets,
-        emission=wanted["emission"],
-        reflectance=wanted["reflectance"],
-        emission_maps=grids["emission-map"],
-        reflectance_maps=grids["reflectance-map"],
-        mask=mask,
-        exposure=args.exposure,
-        prior=args.prior,
-        prior_weight=args.prior_weight,
-        max_iter=args.max_steps or MAP_MAX_ITER,
-        seed=args.seed,
-        show_progress=show,
-    )
-    radiosity, images = timer.stage("render", map_images, problem, result)
-    os.makedirs(out, exist_ok=True)
-    errors = _write_images(out, images, targets)
-    fitted = FittedScene(args.scene)
-    for b, x in zip(result.blocks, result.values, strict=True):
-        if b.per_patch:
-            continue
-        for k, sid in enumerate(b.shape_ids):
-            if b.quantity == "emission":
-                fitted.set_emission(sid, x[k] / math.pi)
-            else:
-                fitted.set_reflectance(sid, x[k])
-    map_paths = write_maps(out, patches, result, fitted)
-    with atomic_file(files["scene"]) as tmp:
-        fitted.write(tmp)
-    with atomic_file(files["convergence"]) as tmp, open(tmp, "w") as fh:
-        fh.write("step,objective\n")
-        for k, f in enumerate(result.history, 1):
-            fh.write(f"{k},{f!r}\n")
-    body = result.as_dict(patches)
-    for b, x, sigma in zip(result.blocks, result.values, result.uncertainty, strict=True):
-        if not b.per_patch:
-            body.setdefault("parameters", []).extend(
-                {
-                    "shape": sid,
-                    "quantity": b.quantity,
-                    "value": list(map(float, x[k])),
-                    "uncertainty": list(map(float, sigma[k])),
-                }
-                | (
-                    {"radiance": [float(v) / math.pi for v in x[k]]}
-                    if b.quantity == "emission"
-                    else {}
-                )  # fmt: skip
-                for k, sid in enumerate(b.shape_ids)
-            )
-    report = {
-        **_report_head(args, variant, patches, ff, problem),
-        **body,
-        "image_error": errors,
-        "timings_s": timer.total(),
-        "outputs": {**files, **map_paths},
-    }
-    if _write_report(outputs, report, args.json):
-        print(
-            f"map fit (L-BFGS-B): {result.status} after {result.iterations} iterations, "
-            f"{result.solves} solves, relative error {result.relative_error:.3e}, prior "
-            f"{result.prior} weight {result.prior_weight:g}, {result.seconds:.1f} s"
-        )
-        for row in body["shapes"]:
-            key = "power" if "power" in row else "mean"
-            v = ", ".join(f"{a:.6g}" for a in row[key])
-            print(f"  {row['shape']:16s} {row['quantity']:16s} {key} {v}")
-        if result.exposure_fitted.any():
-            print("  exposure " + ", ".join(f"{e:.6g}" for e in result.exposure))
-        for note in result.notes:
-            print(f"  note: {note}")
-        for key, path in {**files, **map_paths}.items():
-            print(f"  {key:14s} {path}")
-    return 0

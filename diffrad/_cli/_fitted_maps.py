@@ -20,7 +20,7 @@ import numpy as np
 from scipy import ndimage
 
 from .._core import _imageio as io
-from .._inverse._mapfit import MapFitResult
+from .._inverse._problem import FitResult
 from .._patches._mesh import Patches
 from ._fitted_xml import FittedScene
 
@@ -129,7 +129,7 @@ def map_files(out: str, emission_maps, reflectance_maps) -> list[str]:
     return list(dict.fromkeys(paths))
 
 
-def write_maps(out: str, patches: Patches, result: MapFitResult, xml: FittedScene) -> dict:
+def write_maps(out: str, patches: Patches, result: FitResult, xml: FittedScene) -> dict:
     """Write every map's files and point ``xml``'s shapes at them; returns {name: path}."""
     folder = os.path.join(out, "maps")
     os.makedirs(folder, exist_ok=True)

@@ -1,54 +1,38 @@
-"""Inverse radiosity: per-shape emission and reflectance from images of the scene's sensors.
+"""Fitting strategies over the forward model, and ``fit``, which picks one from the problem.
 
-The model image of sensor k is P_k B(E, rho) (``diffrad._render._camera``: the exact linear
-map of ``diffrad.render``, plus the sky camera rays see), B the radiosity solution of the
-source E + rho H, H the direct light of non-area emitters (``diffrad._inverse._jax``: the
-Dr.Jit solver as a JAX
-function with implicit forward and reverse derivatives). ``fit`` minimises
+The model image of sensor k is P_k B(E, rho) (``_model``), B the radiosity solution of the
+source E + rho H (H: the direct light of non-area emitters); the loss is
+0.5 * sum_k sum_pixels w_k (P_k B - target_k)^2 (w_k: the mask, 1 by default).
 
-    0.5 * sum_k sum_pixels w_k (P_k B - target_k)^2      (w_k: the mask, 1 by default)
+* **variable-projection** (per-shape values; no JAX). Radiosity never mixes colour
+  channels, so each channel c is its own problem in (E_c, rho_c), and for fixed rho the
+  image is linear in the fitted emissions: P B = sum_j E_j P b_j + P b_0, b_j = A^-1 m_j
+  (m_j: the front patches of emitter j), b_0 = A^-1 (E_fixed + rho H), A = I - diag(rho) F.
+  Each iteration solves (one batched BiCGSTAB, warm-started) for b_0 and the b_j, takes E_c
+  from non-negative least squares on those columns (exact: the start of E plays no part),
+  then makes a Gauss-Newton step in rho_c on the projected problem (Kaufman: the rho columns
+  of the Jacobian, P A^-1 (n_i (F B + H)), one more batched solve, less their components
+  along the active emission columns), backtracked per channel, rho in [0, RHO_MAX] (a
+  reflectance on a bound that the step pushes outwards is held there). A channel stops when
+  its step is within atol + rtol |rho|, or STEP_SIGMAS of the Gauss-Newton standard errors,
+  or (a target in the model's range) below the solves' own precision.
+* **levenberg-marquardt**, **gauss-newton**, **bfgs**: optimistix on the JAX bridge
+  (``_jax``), constrained by reparameterisation: E = exp(u) and
+  rho = (1 + v / sqrt(1 + v^2)) / 2, an algebraic sigmoid whose slope decays like |v|^-3,
+  so an overshooting step cannot strand rho on a flat plateau (the logistic's did, at 1e-82).
+* **l-bfgs-b** (``_mapfit``): maps, texel grids, exposures, gathered views, hierarchical
+  links; matrix-free on adjoint gradients.
 
-over the emission E (radiant exitance, W/m^2, front side) and/or the reflectance rho of the
-chosen shapes.
-
-The default solver, "variable-projection", needs no JAX. Radiosity never mixes colour
-channels, so each channel c is its own problem in (E_c, rho_c), and for fixed rho the image
-is linear in the fitted emissions: P B = sum_j E_j P b_j + P b_0, with b_j = A^-1 m_j (m_j:
-the front patches of emitter j), b_0 = A^-1 (E_fixed + rho H), A = I - diag(rho) F. Each
-iteration solves (one batched Dr.Jit BiCGSTAB, warm-started from the last iteration's
-solutions) for b_0 and the b_j, takes E_c from non-negative least squares on those columns
-(exact: the start of E plays no part), and then makes a Gauss-Newton step in rho_c alone on
-the projected problem (Kaufman's variable projection: the rho columns of the Jacobian,
-P A^-1 (n_i (F B + H)), one more batched solve, with their components along the active
-emission columns removed), backtracked per channel until the loss falls, rho kept in
-[0, RHO_MAX] (a reflectance on a bound that the step pushes outwards is held there). A
-channel stops when its step is within atol + rtol |rho|, or within STEP_SIGMAS of the
-Gauss-Newton standard errors, or (a target in the model's range) below the solves' own
-precision. Two batched solves per iteration, no compilation.
-
-optimistix's Levenberg-Marquardt, Gauss-Newton (forward-mode Jacobians) and BFGS
-(reverse-mode gradients) run on the JAX bridge. Their constraints are by
-reparameterisation: E = exp(u) > 0 and
-rho = (1 + v / sqrt(1 + v^2)) / 2 in (0, 1), an algebraic sigmoid: its slope decays like
-|v|^-3, not exponentially as the logistic's, so a step that overshoots cannot strand rho on
-a flat plateau (measured: from rho = 0.9 towards 0.043 the logistic map stuck at 1e-82).
-
-Uncertainty: the Gauss-Newton covariance of the physical parameters theta at the optimum,
-Cov = s^2 (J^T J)^-1, J = d residual / d theta, s^2 = sum r^2 / (m - p) (m weighted residual
-entries, p parameters): the 1-sigma error if the residuals were independent noise of equal
-variance. Model error (radiosity vs the renderer that made the target) is not noise, so it
-is a lower bound there.
-
-Everything slow is built once in a ``FitProblem`` (patches, form factors, camera weights,
-the JAX bridge), so repeated fits trace no rays; repeated fits of the same problem with the
-same shapes also reuse the compiled optimiser.
+``default_solver`` is the policy: variable projection where it applies, else L-BFGS-B.
+Uncertainty of the per-shape strategies: Cov = s^2 (J^T J)^-1 at the optimum, J = d residual
+/ d theta, s^2 = sum r^2 / (m - p): the 1-sigma error if the residuals were independent noise
+of equal variance (a lower bound where they are model error).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -58,15 +42,27 @@ from .._formfactors._direct import compute_direct_light
 from .._formfactors._matrix import FormFactors
 from .._formfactors._raytrace import DEFAULT_RAYS
 from .._patches._mesh import Patches, make_patches
-from .._render._camera import CameraWeights, camera_weights
-from .._render._gather_camera import GatherCamera, gather_camera
+from .._render._camera import camera_weights
+from .._render._gather_camera import gather_camera
 from .._scene._load import Scene
-from .._solvers._hierarchical import operator_for
+from ._mapfit import DEFAULT_MAX_ITER as MAP_MAX_ITER
+from ._mapfit import DEFAULT_SOLVE_TOL as MAP_SOLVE_TOL
+from ._mapfit import fit_maps
 from ._model import Solves, pixel_system
+from ._problem import (
+    DEFAULT_SOLVE_TOL,
+    FitProblem,
+    FitResult,
+    FitStep,
+    check_masks,
+    check_targets,
+    patch_images,
+)
 from ._shapes import shape_map
+from ._unknowns import make_block
 
-SOLVERS = ("variable-projection", "levenberg-marquardt", "gauss-newton", "bfgs")
-DEFAULT_SOLVER = "variable-projection"
+PER_SHAPE = ("variable-projection", "levenberg-marquardt", "gauss-newton", "bfgs")
+SOLVERS = (*PER_SHAPE, "l-bfgs-b")
 RHO_MAX = 0.999  # a reflectance step stays in [0, RHO_MAX]: A stays invertible
 BACKTRACKS = 8  # step halvings per channel before a step counts as no longer descending
 # A channel has converged when its Gauss-Newton step is within this many of its parameters'
@@ -77,89 +73,14 @@ SOLVE_FLOOR = 100.0  # residuals and steps < this x solve_tol |target| are the s
 DEFAULT_RTOL = 1e-9
 DEFAULT_ATOL = 1e-9
 DEFAULT_MAX_STEPS = 100
-DEFAULT_SOLVE_TOL = 1e-10  # relative tolerance of every Dr.Jit solve (float64)
 RHO_CLIP = 1e-6  # an initial rho is clipped to [RHO_CLIP, 1 - RHO_CLIP]
 # Diagonal of the Gauss-Newton Hessian in the optimiser's scaled variables at the start.
-# Levenberg-Marquardt starts with damping lambda = 1 (optimistix's trust region, step size
-# 1) and lowers it only after steps whose actual reduction is >= 99 % of the predicted one,
-# which a problem with non-zero residuals rarely gives: at h = 1 every step is halved and
-# convergence is linear with rate ~1/2. At h = 1e4 it starts as Gauss-Newton and damps
-# itself when steps fail. BFGS starts from the identity as inverse Hessian: h = 1 makes its
-# first step (minus the gradient) a Newton step.
+# Levenberg-Marquardt starts with damping lambda = 1 and lowers it only after steps whose
+# actual reduction is >= 99 % of the predicted one, which a problem with non-zero residuals
+# rarely gives: at h = 1 every step is halved. At h = 1e4 it starts as Gauss-Newton and
+# damps itself when steps fail. BFGS starts from the identity as inverse Hessian: h = 1
+# makes its first step (minus the gradient) a Newton step.
 START_CURVATURE = {"levenberg-marquardt": 1e4, "gauss-newton": 1e4, "bfgs": 1.0}
-
-
-@dataclass(frozen=True, eq=False)
-class FitProblem:
-    """What a fit needs and never recomputes: patches, form factors and the pixel weights
-    of each sensor (``cameras[k]`` belongs to sensor k)."""
-
-    patches: Patches
-    form_factors: FormFactors
-    cameras: tuple[CameraWeights, ...]
-    # The gathered view of each sensor (``diffrad._render._gather_camera``), or () for the
-    # plain view: map fits take their images from it (``cameras`` then hold its flat view).
-    gathers: tuple[GatherCamera, ...] = ()
-    _cache: dict = field(default_factory=dict, repr=False)
-
-    def radiosity_fn(self, *, tol: float = DEFAULT_SOLVE_TOL):
-        """The JAX radiosity function of this problem (cached per tol)."""
-        key = ("radiosity", tol)
-        if key not in self._cache:
-            from ._jax import JaxRadiosity
-
-            self._cache[key] = JaxRadiosity(self.form_factors, tol=tol)
-        return self._cache[key]
-
-    def with_values(self, result: FitResult) -> FitProblem:
-        """The same problem (form factors, cameras, compiled bridge shared) with a fit's
-        values substituted into the patches: the start of a staged fit."""
-        return FitProblem(result.apply(self.patches), self.form_factors, self.cameras,
-                          gathers=self.gathers, _cache=self._cache)  # fmt: skip
-
-    def shape_pixels(self, shape_id: str, *, sensor: int = 0, fraction: float = 0.99):
-        """(H, W) bool: pixels of sensor ``sensor`` whose weights (P's row: filter footprint
-        and shading) lie at least ``fraction`` on the patches of shape ``shape_id``: a mask
-        for fitting that shape's reflectance on its own pixels."""
-        indicator = np.zeros((self.patches.n, 3))
-        indicator[shape_map(self.patches, [shape_id]).mask] = 1.0
-        cam = self.cameras[sensor]
-        # P includes the 1 / pi of radiance; the sky seen beside a shape is no part of it.
-        share = cam.image(indicator, background=False)[..., 0] * math.pi
-        total = cam.image(np.ones((self.patches.n, 3)), background=False)[..., 0] * math.pi
-        return share >= fraction * np.maximum(total, np.finfo(float).tiny)
-
-    def jax_cameras(self):
-        if "cameras" not in self._cache:
-            from ._jax import JaxCamera
-
-            self._cache["cameras"] = tuple(JaxCamera(c) for c in self.cameras)
-        return self._cache["cameras"]
-
-
-def _gauss_newton_sigma(JtJ: np.ndarray, s2: float) -> np.ndarray:
-    """Gauss-Newton standard errors sqrt(diag(s2 (J^T J)^+)) of the parameters the data
-    see (a non-zero diagonal of J^T J); inf for the others."""
-    sigma = np.full(len(JtJ), np.inf)
-    visible = np.diag(JtJ) > 0
-    if np.any(visible):
-        cov = s2 * np.linalg.pinv(JtJ[np.ix_(visible, visible)])
-        sigma[visible] = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    return sigma
-
-
-def _fitted(quantity: str, ids, value, sigma, start) -> list:
-    """``FittedValue``s of shapes ``ids`` from (k, 3) values, standard errors and starts."""
-    return [
-        FittedValue(
-            sid,
-            quantity,
-            tuple(map(float, value[k])),
-            tuple(map(float, sigma[k])),
-            tuple(map(float, start[k])),
-        )  # fmt: skip
-        for k, sid in enumerate(ids)
-    ]
 
 
 def fit_problem(
@@ -198,18 +119,10 @@ def fit_problem(
         fitted = tuple(emitters)
         emit = shape_map(patches, fitted, front_only=True).mask if fitted else None
         gathers = tuple(
-            gather_camera(
-                patches,
-                scene.mi_scene,
-                sensor=k,
-                spp=spp,
-                rays=final_gather,
-                seed=seed,
-                emitters=emit,
-                show_progress=show_progress,
-            )  # fmt: skip
+            gather_camera(patches, scene.mi_scene, sensor=k, spp=spp, rays=final_gather,
+                          seed=seed, emitters=emit, show_progress=show_progress)
             for k in range(len(sensors))
-        )
+        )  # fmt: skip
         return FitProblem(patches, form_factors, tuple(g.flat for g in gathers), gathers)
     cams = tuple(
         camera_weights(patches, scene.mi_scene, sensor=k, spp=spp, smooth=smooth, seed=seed)
@@ -218,281 +131,13 @@ def fit_problem(
     return FitProblem(patches, form_factors, cams)
 
 
-@dataclass(frozen=True)
-class FittedValue:
-    """One fitted RGB quantity of one shape: emission E (W/m^2, radiant exitance of the front
-    side; the XML radiance is E / pi) or reflectance rho."""
-
-    shape_id: str
-    quantity: str  # "emission" or "reflectance"
-    value: tuple[float, float, float]
-    uncertainty: tuple[float, float, float]  # 1 sigma, Gauss-Newton approximation
-    initial: tuple[float, float, float]
-
-
-@dataclass(frozen=True)
-class FitStep:
-    """One optimiser step: the loss 0.5 sum r^2 at the trial point and at the last accepted
-    point, and the number of Dr.Jit solves so far."""
-
-    step: int
-    loss: float
-    loss_accepted: float
-    solves: int
-
-
-@dataclass(frozen=True, eq=False)
-class FitResult:
-    """Fitted parameters (value), how the optimiser ended (status) and its statistics."""
-
-    parameters: tuple[FittedValue, ...]
-    status: str  # "converged", "max_steps" or optimistix's failure name
-    solver: str
-    iterations: int
-    loss: float  # 0.5 * sum of squared weighted residuals
-    residual_rms: float  # sqrt(sum r^2 / m)
-    residual_variance: float  # s^2 = sum r^2 / (m - p)
-    residuals: int  # m
-    seconds: float
-    solves: int  # Dr.Jit solves (each batched over a Jacobian's columns)
-    solve_iterations: int  # Jacobi iterations over all those solves
-    history: tuple[FitStep, ...]
-
-    @property
-    def converged(self) -> bool:
-        return self.status == "converged"
-
-    def _get(self, quantity: str, shape_id: str) -> np.ndarray:
-        for p in self.parameters:
-            if p.quantity == quantity and p.shape_id == shape_id:
-                return np.array(p.value)
-        raise DiffradError(f"shape {shape_id!r}: its {quantity} was not fitted")
-
-    def emission(self, shape_id: str) -> np.ndarray:
-        return self._get("emission", shape_id)
-
-    def reflectance(self, shape_id: str) -> np.ndarray:
-        return self._get("reflectance", shape_id)
-
-    def apply(self, patches: Patches) -> Patches:
-        """``patches`` with the fitted values substituted (emission on front sides only)."""
-        from dataclasses import replace
-
-        E, rho = patches.emission.copy(), patches.reflectance.copy()
-        for p in self.parameters:
-            if p.quantity == "emission":
-                m = shape_map(patches, [p.shape_id], front_only=True).mask
-                E[m] = p.value
-            else:
-                m = shape_map(patches, [p.shape_id]).mask
-                rho[m] = p.value
-        return replace(patches, emission=E, reflectance=rho)
-
-    def as_dict(self) -> dict:
-        return {
-            "status": self.status,
-            "solver": self.solver,
-            "iterations": self.iterations,
-            "loss": self.loss,
-            "residual_rms": self.residual_rms,
-            "residual_variance": self.residual_variance,
-            "residuals": self.residuals,
-            "seconds": self.seconds,
-            "solves": self.solves,
-            "solve_iterations": self.solve_iterations,
-            "parameters": [
-                {
-                    "shape": p.shape_id,
-                    "quantity": p.quantity,
-                    "value": list(p.value),
-                    "uncertainty": list(p.uncertainty),
-                    "initial": list(p.initial),
-                }
-                for p in self.parameters
-            ],
-            "history": [
-                {
-                    "step": h.step,
-                    "loss": h.loss,
-                    "loss_accepted": h.loss_accepted,
-                    "solves": h.solves,
-                }
-                for h in self.history
-            ],
-        }
-
-
-# ---------------------------------------------------------------------------------------------
-# Input checks
-
-
-def _check_targets(problem: FitProblem, targets) -> list[np.ndarray]:
-    if isinstance(targets, np.ndarray) and targets.ndim == 3:
-        targets = [targets]
-    targets = list(targets)
-    k = len(problem.cameras)
-    if len(targets) != k:
-        raise DiffradError(
-            f"{len(targets)} target image(s) for {k} sensor(s): give one target per sensor, "
-            "in the scene's sensor order"
-        )
-    out = []
-    for i, (t, cam) in enumerate(zip(targets, problem.cameras, strict=True)):
-        t = np.asarray(t, dtype=np.float64)
-        if t.ndim != 3 or t.shape[2] != 3:
-            raise DiffradError(f"target {i}: shape {t.shape}, expected (height, width, 3)")
-        if t.shape[:2] != cam.shape:
-            raise DiffradError(
-                f"target {i} is {t.shape[1]}x{t.shape[0]}, sensor {i} renders "
-                f"{cam.width}x{cam.height}"
-            )
-        bad = int(np.count_nonzero(~np.isfinite(t)))
-        if bad:
-            raise DiffradError(f"target {i}: {bad} NaN or inf pixel value(s)")
-        out.append(t)
-    return out
-
-
-def _check_masks(problem: FitProblem, mask) -> list[np.ndarray]:
-    cams = problem.cameras
-    if mask is None:
-        return [np.ones(c.shape) for c in cams]
-    if (
-        isinstance(mask, np.ndarray)
-        and mask.ndim in (2, 3)
-        and len(cams) > 1
-        and (mask.ndim == 2 or mask.shape[2] != 3)
-    ):
-        mask = [mask] * len(cams)  # one mask for all sensors
-    masks = [mask] if isinstance(mask, np.ndarray) else list(mask)
-    if len(masks) == 1 and len(cams) > 1:
-        masks = masks * len(cams)
-    if len(masks) != len(cams):
-        raise DiffradError(f"{len(masks)} masks for {len(cams)} sensor(s)")
-    out = []
-    for i, (m, cam) in enumerate(zip(masks, cams, strict=True)):
-        m = np.asarray(m, dtype=np.float64)
-        if m.ndim == 3:
-            m = m.mean(axis=2)
-        if m.shape != cam.shape:
-            raise DiffradError(
-                f"mask {i} is {m.shape[1] if m.ndim == 2 else '?'}x{m.shape[0]}, sensor {i} "
-                f"renders {cam.width}x{cam.height}"
-            )
-        if not np.all(np.isfinite(m)) or m.min() < 0:
-            raise DiffradError(f"mask {i}: weights must be finite and >= 0")
-        out.append(m)
-    if not any(np.any(m > 0) for m in out):
-        raise DiffradError("the mask excludes every pixel")
-    return out
-
-
-def _initial(problem, smap, quantity, given: dict | None) -> np.ndarray:
-    patches = problem.patches
-    values = patches.emission if quantity == "emission" else patches.reflectance
-    init = smap.mean(values, patches.area)
-    given = dict(given or {})
-    unknown = set(given) - set(smap.shape_ids)
-    if unknown:
-        raise DiffradError(
-            f"initial {quantity} given for shape(s) not fitted: {', '.join(sorted(unknown))}"
-        )
-    for k, sid in enumerate(smap.shape_ids):
-        if sid in given:
-            v = np.broadcast_to(np.asarray(given[sid], dtype=np.float64), (3,))
-            init[k] = v
-    if quantity == "emission":
-        if np.any(init < 0) or not np.all(np.isfinite(init)):
-            raise DiffradError("initial emission must be finite and >= 0")
-        top = float(patches.emission.max())
-        floor = 1e-3 * top if top > 0 else 1.0  # exp(u) cannot start at 0
-        init = np.maximum(init, floor)
-    else:
-        if np.any(init < 0) or np.any(init >= 1) or not np.all(np.isfinite(init)):
-            raise DiffradError("initial reflectance must lie in [0, 1)")
-        init = np.clip(init, RHO_CLIP, 1 - RHO_CLIP)
-    return init
-
-
-# ---------------------------------------------------------------------------------------------
-# The residual (module-level functions, so that repeated fits reuse the compiled optimiser)
-
-
-def _physical(z, scale):
-    """(E, rho) from the optimiser's variables z = (u, v) / scale: E = exp(u) and
-    rho = (1 + v / sqrt(1 + v^2)) / 2."""
-    import jax
-
-    v = z["v"] * scale["v"]
-    return jax.numpy.exp(z["u"] * scale["u"]), 0.5 + 0.5 * v / jax.numpy.sqrt(1.0 + v * v)
-
-
-def _weighted_residual(model, data, emission, reflectance):
-    import jax.numpy as jnp
-
-    images = model.images(emission, reflectance)
-    parts = []
-    for img, (sel, sqrt_w, target) in zip(images, data, strict=True):
-        parts.append((sqrt_w[:, None] * (img.reshape(-1, 3)[sel] - target)).ravel())
-    return jnp.concatenate(parts)
-
-
-def _residual(z, args):
-    model, data, scale = args
-    return _weighted_residual(model, data, *_physical(z, scale))
-
-
-def _loss(z, args):
-    import jax.numpy as jnp
-
-    r = _residual(z, args)
-    return 0.5 * jnp.sum(r * r)
-
-
-def _residual_jacobian(theta, model, data, ne: int):
-    """Weighted residual and its Jacobian with respect to the physical parameters."""
-    import jax
-
-    def residual_phys(th):
-        return _weighted_residual(model, data, th[:ne].reshape(-1, 3), th[ne:].reshape(-1, 3))
-
-    return residual_phys(theta), jax.jacfwd(residual_phys)(theta)
-
-
-_JITTED: dict = {}
-
-
-def _jitted(name: str, fn):
-    """``eqx.filter_jit(fn)``, made once (equinox imports JAX: not at diffrad import)."""
-    if name not in _JITTED:
-        import equinox as eqx
-
-        _JITTED[name] = eqx.filter_jit(fn)
-    return _JITTED[name]
-
-
-def _make_solver(name: str, rtol: float, atol: float, verbose):
-    import optimistix as optx
-
-    if name == "levenberg-marquardt":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
-    if name == "gauss-newton":
-        return optx.GaussNewton(rtol=rtol, atol=atol, verbose=verbose)
-    return optx.BFGS(rtol=rtol, atol=atol, verbose=verbose)
-
-
-def _status(result) -> str:
-    import optimistix as optx
-
-    for name, item in optx.RESULTS._name_to_item.items():
-        if bool(result == item):
-            return {"successful": "converged", "nonlinear_max_steps_reached": "max_steps"}.get(
-                name, name
-            )
-    return "unknown"
-
-
-# ---------------------------------------------------------------------------------------------
+def default_solver(problem: FitProblem, *, maps: bool = False, exposure: str = "fixed") -> str:
+    """The strategy for a problem: variable projection for per-shape values in the plain view
+    over F as a matrix (exact least squares in E, Gauss-Newton in rho: a handful of solves);
+    L-BFGS-B for maps, free exposures, gathered views and hierarchical links."""
+    simple = not (maps or exposure == "free" or problem.gathers)
+    return "variable-projection" if simple and isinstance(problem.form_factors, FormFactors) else (
+        "l-bfgs-b")  # fmt: skip
 
 
 def fit(
@@ -501,33 +146,56 @@ def fit(
     *,
     fit_emission=(),
     fit_reflectance=(),
-    solver: str = DEFAULT_SOLVER,
+    emission_maps=(),
+    reflectance_maps=(),
+    solver: str | None = None,
     mask=None,
     initial_emission: dict | None = None,
     initial_reflectance: dict | None = None,
+    exposure: str = "fixed",
+    prior: str = "auto",
+    prior_weight: float | None = None,
     rtol: float = DEFAULT_RTOL,
     atol: float = DEFAULT_ATOL,
-    max_steps: int = DEFAULT_MAX_STEPS,
-    solve_tol: float = DEFAULT_SOLVE_TOL,
+    max_steps: int | None = None,
+    solve_tol: float | None = None,
+    seed: int = 0,
+    show_progress: bool = False,
 ) -> FitResult:
     """Fit per-shape emission (``fit_emission``: shape ids) and reflectance
-    (``fit_reflectance``) so that the radiosity images match ``targets`` (one (H, W, 3)
-    linear image per sensor, in sensor order).
+    (``fit_reflectance``), emission / reflectance maps (``emission_maps``,
+    ``reflectance_maps``: ``fit_maps``) and exposures so that the model images match
+    ``targets`` (one (H, W, 3) linear image per sensor, in sensor order).
 
     ``problem``: a ``FitProblem`` (see ``fit_problem``) or a ``Scene`` (then built with the
     defaults). ``mask``: None, an (H, W) weight image for all sensors, or one per sensor
     (0 excludes a pixel). Initial values default to the scene's (per-shape area means);
     ``initial_emission`` / ``initial_reflectance`` map shape ids to RGB values.
-    ``solver``: "variable-projection" (no JAX; the emission's start plays no part, its
-    values come from least squares) or optimistix's "levenberg-marquardt", "gauss-newton",
-    "bfgs" (module docstring).
+    ``solver``: one of SOLVERS (module docstring), None for ``default_solver``'s choice.
     """
-    if solver not in SOLVERS:
+    if solver is not None and solver not in SOLVERS:
         raise DiffradError(f"--solver {solver!r}: choose one of {', '.join(SOLVERS)}")
     if isinstance(problem, Scene):
         problem = fit_problem(problem)
     if not isinstance(problem, FitProblem):
         raise DiffradError("fit: the first argument must be a FitProblem or a Scene")
+    maps = bool(len(tuple(emission_maps)) or len(tuple(reflectance_maps)))
+    choice = default_solver(problem, maps=maps, exposure=exposure)
+    solver = choice if solver is None else solver
+    if solver == "l-bfgs-b":
+        return fit_maps(problem, targets, emission=fit_emission, reflectance=fit_reflectance,
+                        emission_maps=emission_maps, reflectance_maps=reflectance_maps,
+                        mask=mask, exposure=exposure, prior=prior, prior_weight=prior_weight,
+                        initial_emission=initial_emission, initial_reflectance=initial_reflectance,
+                        max_iter=max_steps or MAP_MAX_ITER, solve_tol=solve_tol or MAP_SOLVE_TOL,
+                        seed=seed, show_progress=show_progress)  # fmt: skip
+    if choice == "l-bfgs-b":
+        raise DiffradError(
+            f"--solver {solver}: this fit (maps, free exposures, gathered views or "
+            "hierarchical form factors) is for l-bfgs-b"
+        )
+    max_steps = DEFAULT_MAX_STEPS if max_steps is None else max_steps
+    solve_tol = DEFAULT_SOLVE_TOL if solve_tol is None else solve_tol
     fit_emission, fit_reflectance = tuple(fit_emission), tuple(fit_reflectance)
     if not fit_emission and not fit_reflectance:
         raise DiffradError("nothing to fit: give fit_emission and/or fit_reflectance shape ids")
@@ -536,123 +204,61 @@ def fit(
             raise DiffradError(f"{name} {v}: must be a positive number")
     if not (isinstance(max_steps, int) and max_steps > 0):
         raise DiffradError(f"max_steps {max_steps}: must be a positive integer")
-
     patches = problem.patches
-    e_map = shape_map(patches, fit_emission, front_only=True)
-    r_map = shape_map(patches, fit_reflectance)
-    if len(fit_emission) and not np.any(e_map.mask):
+    e_block = make_block(patches, "emission", fit_emission, per_patch=False)
+    r_block = make_block(patches, "reflectance", fit_reflectance, per_patch=False)
+    if fit_emission and not len(e_block.entry_patch):
         raise DiffradError(f"shapes {', '.join(fit_emission)} have no front-side patches")
-    e0 = _initial(problem, e_map, "emission", initial_emission)
-    r0 = _initial(problem, r_map, "reflectance", initial_reflectance)
-    targets = _check_targets(problem, targets)
-    masks = _check_masks(problem, mask)
-    if solver == "variable-projection":
-        return _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, rtol=rtol,
-                              atol=atol, max_steps=max_steps, solve_tol=solve_tol)  # fmt: skip
+    e0 = _initial(patches, e_block, initial_emission)
+    r0 = _initial(patches, r_block, initial_reflectance)
+    targets, masks = check_targets(problem, targets), check_masks(problem, mask)
+    run = _fit_projected if solver == "variable-projection" else _fit_optimistix
+    return run(problem, targets, masks, e_block, r_block, e0, r0, solver=solver, rtol=rtol,
+               atol=atol, max_steps=max_steps, solve_tol=solve_tol)  # fmt: skip
 
-    import jax
-    import jax.numpy as jnp
-    import optimistix as optx
 
-    from ._jax import JaxModel, setup
-
-    setup()
-    radiosity = problem.radiosity_fn(tol=solve_tol)
-    model = JaxModel(
-        radiosity,
-        problem.jax_cameras(),
-        e_map,
-        r_map,
-        patches.emission,
-        patches.reflectance,
-        irradiance=patches.irradiance,
-    )
-    data = []
-    for t, m in zip(targets, masks, strict=True):
-        sel = np.flatnonzero(m.ravel() > 0)
-        data.append(
-            (
-                jnp.asarray(sel, dtype=jnp.int32),
-                jnp.asarray(np.sqrt(m.ravel()[sel])),
-                jnp.asarray(t.reshape(-1, 3)[sel]),
-            )
+def _initial(patches, block, given: dict | None) -> np.ndarray:
+    """A per-shape block's start: the scene's area means, or ``given`` (id: RGB), inside the
+    strategies' domain (E > 0 for exp(u), rho strictly inside (0, 1) for the sigmoid)."""
+    quantity = block.quantity
+    init = block.mean(patches.emission if quantity == "emission" else patches.reflectance,
+                      patches)  # fmt: skip
+    given = dict(given or {})
+    unknown = set(given) - set(block.shape_ids)
+    if unknown:
+        raise DiffradError(
+            f"initial {quantity} given for shape(s) not fitted: {', '.join(sorted(unknown))}"
         )
-    data = tuple(data)
-    m_res = 3 * sum(int(d[0].shape[0]) for d in data)
-    p = 3 * (len(fit_emission) + len(fit_reflectance))
+    for k, sid in enumerate(block.shape_ids):
+        if sid in given:
+            init[k] = np.broadcast_to(np.asarray(given[sid], dtype=np.float64), (3,))
+    if not np.all(np.isfinite(init)) or np.any(init < 0):
+        raise DiffradError(f"initial {quantity} must be finite and >= 0")
+    if quantity == "emission":
+        top = float(patches.emission.max())
+        return np.maximum(init, 1e-3 * top if top > 0 else 1.0)  # exp(u) cannot start at 0
+    if np.any(init >= 1):
+        raise DiffradError("initial reflectance must lie in [0, 1)")
+    return np.clip(init, RHO_CLIP, 1 - RHO_CLIP)
 
-    history: list[FitStep] = []
-    solves_before = len(radiosity.solves)
 
-    def record(loss, loss_accepted):
-        history.append(
-            FitStep(
-                len(history) + 1,
-                float(loss),
-                float(loss_accepted),
-                len(radiosity.solves) - solves_before,
-            )
-        )
+def _gauss_newton_sigma(JtJ: np.ndarray, s2: float) -> np.ndarray:
+    """Gauss-Newton standard errors sqrt(diag(s2 (J^T J)^+)) of the parameters the data
+    see (a non-zero diagonal of J^T J); inf for the others."""
+    sigma = np.full(len(JtJ), np.inf)
+    visible = np.diag(JtJ) > 0
+    if np.any(visible):
+        cov = s2 * np.linalg.pinv(JtJ[np.ix_(visible, visible)])
+        sigma[visible] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return sigma
 
-    def verbose(**kw):  # optimistix's per-step hook; logs through a host callback
-        jax.debug.callback(record, kw["loss_this_step"][1], kw["loss_last_accepted_step"][1])
 
-    t0 = time.perf_counter()
-    # Variables scaled by the Gauss-Newton curvature at the start: z = (u, v) / s with
-    # s_i = sqrt(h) / ||J_i|| (J_i: the residual's derivative along u_i or v_i) makes the
-    # Hessian's diagonal h (START_CURVATURE).
-    x = 2.0 * r0 - 1.0
-    u0, v0 = np.log(e0), x / np.sqrt(1.0 - x * x)
-    _, J0 = _jitted("residual_jacobian", _residual_jacobian)(
-        jnp.asarray(np.concatenate([e0.ravel(), r0.ravel()])), model, data, e0.size
-    )
-    chain = np.concatenate([e0.ravel(), (0.5 / (1 + v0 * v0) ** 1.5).ravel()])  # dtheta/d(u,v)
-    norm = np.linalg.norm(np.asarray(J0) * chain, axis=0)
-    root_h = math.sqrt(START_CURVATURE[solver])
-    s_all = np.where(norm > 0, root_h / np.where(norm > 0, norm, 1.0), 1.0)
-    scale = {
-        "u": jnp.asarray(s_all[: e0.size].reshape(-1, 3)),
-        "v": jnp.asarray(s_all[e0.size :].reshape(-1, 3)),
-    }
-    z0 = {"u": jnp.asarray(u0) / scale["u"], "v": jnp.asarray(v0) / scale["v"]}
-    args = (model, data, scale)
-    opt = _make_solver(solver, rtol, atol, verbose)
-    if solver == "bfgs":
-        sol = optx.minimise(_loss, opt, z0, args, max_steps=max_steps, throw=False)
-    else:
-        sol = optx.least_squares(_residual, opt, z0, args, max_steps=max_steps, throw=False)
-    z = jax.block_until_ready(sol.value)
-    status = _status(sol.result)
-    iterations = int(sol.stats["num_steps"])
-
-    # Gauss-Newton covariance in the physical parameters.
-    e_hat, r_hat = (np.asarray(a, dtype=np.float64) for a in _physical(z, scale))
-    theta = jnp.concatenate([jnp.asarray(e_hat).ravel(), jnp.asarray(r_hat).ravel()])
-    ne = e_hat.size
-    r, J = _jitted("residual_jacobian", _residual_jacobian)(theta, model, data, ne)
-    r, J = np.asarray(r), np.asarray(J)
-    seconds = time.perf_counter() - t0
-    rss = float(r @ r)
-    dof = max(m_res - p, 1)
-    s2 = rss / dof
-    sigma = _gauss_newton_sigma(J.T @ J, s2)
-    params = _fitted("emission", fit_emission, e_hat, sigma[:ne].reshape(-1, 3), e0)
-    params += _fitted("reflectance", fit_reflectance, r_hat, sigma[ne:].reshape(-1, 3), r0)
-    solves = radiosity.solves[solves_before:]
-    return FitResult(
-        parameters=tuple(params),
-        status=status,
-        solver=solver,
-        iterations=iterations,
-        loss=0.5 * rss,
-        residual_rms=math.sqrt(rss / max(m_res, 1)),
-        residual_variance=s2,
-        residuals=m_res,
-        seconds=seconds,
-        solves=len(solves),
-        solve_iterations=int(sum(s.iterations for s in solves)),
-        history=tuple(history),
-    )
+def _result(blocks, values, initial, sigma, targets, **kw) -> FitResult:
+    """A per-shape strategy's ``FitResult`` (blocks without shapes left out)."""
+    keep = [k for k, b in enumerate(blocks) if b.groups]
+    pick = lambda a: tuple(a[k] for k in keep)  # noqa: E731
+    return FitResult(pick(blocks), pick(values), pick(initial), pick(sigma),
+                     np.ones(len(targets)), np.zeros(len(targets), dtype=bool), **kw)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -675,8 +281,8 @@ def _nnls_columns(Phi: np.ndarray, y: np.ndarray):
     return e
 
 
-def _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, *, rtol, atol, max_steps,
-                   solve_tol) -> FitResult:  # fmt: skip
+def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver, rtol, atol,
+                   max_steps, solve_tol) -> FitResult:  # fmt: skip
     """The variable-projection fit (module docstring)."""
     t0 = time.perf_counter()
     patches = problem.patches
@@ -690,19 +296,14 @@ def _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, *, rtol, atol,
     def image(X):  # (n, 3) -> the stacked weighted model rows (pixels, 3), no background
         return np.concatenate([P @ X for P, _, _ in data])
 
-    ne, nr = len(e_map.shape_ids), len(r_map.shape_ids)
-    emitters = np.zeros((ne, n, 3))  # m_j: the front patches of emitter j, every channel
-    for j in range(ne):
-        emitters[j, e_map.patch_param == j] = 1.0
-    E_fixed = np.where(e_map.mask[:, None], 0.0, patches.emission)
-    r_mask = r_map.mask
-    r_idx = r_map.patch_param[r_mask]
-    shape_of_r = [r_map.patch_param == i for i in range(nr)]
+    ne, nr = e_block.groups, r_block.groups
+    # m_j: the front patches of emitter j, every channel
+    emitters = np.repeat(e_block.matrix(n).toarray().T[:, :, None], 3, axis=2)
+    E_fixed = e_block.scatter(patches.emission, np.zeros((ne, 3)))
+    shape_of_r = r_block.matrix(n).toarray().T > 0
 
     def rho_patches(rho):
-        out = patches.reflectance.copy()
-        out[r_mask] = rho[r_idx]
-        return out
+        return r_block.scatter(patches.reflectance, rho)
 
     solve = Solves(problem.form_factors, tol=solve_tol)
     fixed_source = bool(np.any(E_fixed) or np.any(H))
@@ -833,45 +434,190 @@ def _fit_projected(problem, targets, masks, e_map, r_map, e0, r0, *, rtol, atol,
         J = np.concatenate([Phi[:, :, c], Jr[:, :, c]]).T if ne + nr else np.zeros((0, 0))
         sig = _gauss_newton_sigma(J.T @ J, s2)
         sigma_e[:, c], sigma_r[:, c] = sig[:ne], sig[ne:]
-    seconds = time.perf_counter() - t0
-    params = _fitted("emission", e_map.shape_ids, e, sigma_e, e0)
-    params += _fitted("reflectance", r_map.shape_ids, rho, sigma_r, r0)
-    return FitResult(
-        parameters=tuple(params),
-        status=status,
-        solver="variable-projection",
-        iterations=iterations,
-        loss=0.5 * rss,
-        residual_rms=math.sqrt(rss / max(m_res, 1)),
-        residual_variance=s2,
-        residuals=m_res,
-        seconds=seconds,
-        solves=solve.solves,
-        solve_iterations=solve.iterations,
-        history=tuple(history),
+    return _result((e_block, r_block), (e, rho), (e0, r0), (sigma_e, sigma_r), targets,
+                   status=status, solver=solver, iterations=iterations, solves=solve.solves,
+                   seconds=time.perf_counter() - t0, loss=0.5 * rss, residuals=m_res,
+                   residual_variance=s2, history=tuple(history),
+                   relative_error=rss / max(sum(float(np.sum(t * t)) for *_, t in data),
+                                            np.finfo(float).tiny),
+                   solve_iterations=solve.iterations)  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# optimistix on the JAX bridge (module-level residuals: repeated fits reuse the compiled optimiser)
+
+
+def _physical(z, scale):
+    """(E, rho) from the optimiser's variables z = (u, v) / scale: E = exp(u) and
+    rho = (1 + v / sqrt(1 + v^2)) / 2."""
+    import jax
+
+    v = z["v"] * scale["v"]
+    return jax.numpy.exp(z["u"] * scale["u"]), 0.5 + 0.5 * v / jax.numpy.sqrt(1.0 + v * v)
+
+
+def _weighted_residual(model, data, emission, reflectance):
+    import jax.numpy as jnp
+
+    images = model.images(emission, reflectance)
+    parts = []
+    for img, (sel, sqrt_w, target) in zip(images, data, strict=True):
+        parts.append((sqrt_w[:, None] * (img.reshape(-1, 3)[sel] - target)).ravel())
+    return jnp.concatenate(parts)
+
+
+def _residual(z, args):
+    model, data, scale = args
+    return _weighted_residual(model, data, *_physical(z, scale))
+
+
+def _loss(z, args):
+    import jax.numpy as jnp
+
+    r = _residual(z, args)
+    return 0.5 * jnp.sum(r * r)
+
+
+def _residual_jacobian(theta, model, data, ne: int):
+    """Weighted residual and its Jacobian with respect to the physical parameters."""
+    import jax
+
+    def residual_phys(th):
+        return _weighted_residual(model, data, th[:ne].reshape(-1, 3), th[ne:].reshape(-1, 3))
+
+    return residual_phys(theta), jax.jacfwd(residual_phys)(theta)
+
+
+_JITTED: dict = {}
+
+
+def _jitted(name: str, fn):
+    """``eqx.filter_jit(fn)``, made once (equinox imports JAX: not at diffrad import)."""
+    if name not in _JITTED:
+        import equinox as eqx
+
+        _JITTED[name] = eqx.filter_jit(fn)
+    return _JITTED[name]
+
+
+def _make_solver(name: str, rtol: float, atol: float, verbose):
+    import optimistix as optx
+
+    if name == "levenberg-marquardt":
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
+    if name == "gauss-newton":
+        return optx.GaussNewton(rtol=rtol, atol=atol, verbose=verbose)
+    return optx.BFGS(rtol=rtol, atol=atol, verbose=verbose)
+
+
+def _status(result) -> str:
+    import optimistix as optx
+
+    for name, item in optx.RESULTS._name_to_item.items():
+        if bool(result == item):
+            return {"successful": "converged", "nonlinear_max_steps_reached": "max_steps"}.get(
+                name, name
+            )
+    return "unknown"
+
+
+def _fit_optimistix(problem, targets, masks, e_block, r_block, e0, r0, *, solver, rtol, atol,
+                    max_steps, solve_tol) -> FitResult:  # fmt: skip
+    """The optimistix fits on the JAX bridge (module docstring)."""
+    import jax
+    import jax.numpy as jnp
+    import optimistix as optx
+
+    from ._jax import JaxModel, setup
+
+    setup()
+    radiosity = problem.radiosity_fn(tol=solve_tol)
+    patches = problem.patches
+    e_map = shape_map(patches, e_block.shape_ids, front_only=True)
+    r_map = shape_map(patches, r_block.shape_ids)
+    model = JaxModel(radiosity, problem.jax_cameras(), e_map, r_map, patches.emission,
+                     patches.reflectance, irradiance=patches.irradiance)  # fmt: skip
+    data = []
+    for t, m in zip(targets, masks, strict=True):
+        sel = np.flatnonzero(m.ravel() > 0)
+        data.append(
+            (
+                jnp.asarray(sel, dtype=jnp.int32),
+                jnp.asarray(np.sqrt(m.ravel()[sel])),
+                jnp.asarray(t.reshape(-1, 3)[sel]),
+            )
+        )
+    data = tuple(data)
+    m_res = 3 * sum(int(d[0].shape[0]) for d in data)
+    p = 3 * (e_block.groups + r_block.groups)
+
+    history: list[FitStep] = []
+    solves_before = len(radiosity.solves)
+
+    def record(loss, loss_accepted):
+        history.append(
+            FitStep(
+                len(history) + 1,
+                float(loss),
+                float(loss_accepted),
+                len(radiosity.solves) - solves_before,
+            )
+        )
+
+    def verbose(**kw):  # optimistix's per-step hook; logs through a host callback
+        jax.debug.callback(record, kw["loss_this_step"][1], kw["loss_last_accepted_step"][1])
+
+    t0 = time.perf_counter()
+    # Variables scaled by the Gauss-Newton curvature at the start: z = (u, v) / s with
+    # s_i = sqrt(h) / ||J_i|| (J_i: the residual's derivative along u_i or v_i) makes the
+    # Hessian's diagonal h (START_CURVATURE).
+    x = 2.0 * r0 - 1.0
+    u0, v0 = np.log(e0), x / np.sqrt(1.0 - x * x)
+    _, J0 = _jitted("residual_jacobian", _residual_jacobian)(
+        jnp.asarray(np.concatenate([e0.ravel(), r0.ravel()])), model, data, e0.size
     )
+    chain = np.concatenate([e0.ravel(), (0.5 / (1 + v0 * v0) ** 1.5).ravel()])  # dtheta/d(u,v)
+    norm = np.linalg.norm(np.asarray(J0) * chain, axis=0)
+    root_h = math.sqrt(START_CURVATURE[solver])
+    s_all = np.where(norm > 0, root_h / np.where(norm > 0, norm, 1.0), 1.0)
+    scale = {
+        "u": jnp.asarray(s_all[: e0.size].reshape(-1, 3)),
+        "v": jnp.asarray(s_all[e0.size :].reshape(-1, 3)),
+    }
+    z0 = {"u": jnp.asarray(u0) / scale["u"], "v": jnp.asarray(v0) / scale["v"]}
+    args = (model, data, scale)
+    opt = _make_solver(solver, rtol, atol, verbose)
+    if solver == "bfgs":
+        sol = optx.minimise(_loss, opt, z0, args, max_steps=max_steps, throw=False)
+    else:
+        sol = optx.least_squares(_residual, opt, z0, args, max_steps=max_steps, throw=False)
+    z = jax.block_until_ready(sol.value)
+    status = _status(sol.result)
+    iterations = int(sol.stats["num_steps"])
 
-
-def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
-                 method: str = "jacobi", exposure=None):  # fmt: skip
-    """(radiosity (n, 3), [image per sensor, times its ``exposure``]) of ``patches``' values
-    on the problem's form factors and cameras, solved in float64."""
-    op = operator_for(problem.form_factors, precision="float64")
-    B, _ = op.solve(op.vector(patches.source), op.vector(patches.reflectance), tol=solve_tol,
-                    method=method)  # fmt: skip
-    radiosity = op.to_numpy(B)
-    scales = np.ones(len(problem.cameras)) if exposure is None else exposure
-    if problem.gathers:  # the gathered view of the fit's own camera model
-        E, rho, H = patches.emission, patches.reflectance, patches.irradiance
-        return radiosity, [s * g.image(E, rho, radiosity, H)
-                           for g, s in zip(problem.gathers, scales, strict=True)]  # fmt: skip
-    return radiosity, [
-        s * cam.image(radiosity) for cam, s in zip(problem.cameras, scales, strict=True)
-    ]
+    # Gauss-Newton covariance in the physical parameters.
+    e_hat, r_hat = (np.asarray(a, dtype=np.float64) for a in _physical(z, scale))
+    theta = jnp.concatenate([jnp.asarray(e_hat).ravel(), jnp.asarray(r_hat).ravel()])
+    ne = e_hat.size
+    r, J = _jitted("residual_jacobian", _residual_jacobian)(theta, model, data, ne)
+    r, J = np.asarray(r), np.asarray(J)
+    seconds = time.perf_counter() - t0
+    rss = float(r @ r)
+    dof = max(m_res - p, 1)
+    s2 = rss / dof
+    sigma = _gauss_newton_sigma(J.T @ J, s2)
+    solves = radiosity.solves[solves_before:]
+    norm = sum(float(np.sum(m[..., None] * t * t)) for t, m in zip(targets, masks, strict=True))
+    return _result((e_block, r_block), (e_hat, r_hat), (e0, r0),
+                   (sigma[:ne].reshape(-1, 3), sigma[ne:].reshape(-1, 3)), targets,
+                   status=status, solver=solver, iterations=iterations, solves=len(solves),
+                   seconds=seconds, loss=0.5 * rss, residuals=m_res, residual_variance=s2,
+                   relative_error=rss / max(norm, np.finfo(float).tiny), history=tuple(history),
+                   solve_iterations=int(sum(s.iterations for s in solves)))  # fmt: skip
 
 
 def model_images(problem: FitProblem, result: FitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
-    """(radiosity (n, 3), [image per sensor]) of the fitted parameters, in float64
-    (BiCGSTAB: ~5x fewer products than Jacobi at this tolerance on the Cornell box)."""
+    """(radiosity (n, 3), [image per sensor, exposure applied]) of the fitted values, in
+    float64 (BiCGSTAB: ~5x fewer products than Jacobi at this tolerance on the Cornell box)."""
     return patch_images(problem, result.apply(problem.patches), solve_tol=solve_tol,
-                        method="bicgstab")  # fmt: skip
+                        method="bicgstab", exposure=result.exposure)  # fmt: skip

@@ -22,16 +22,14 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .._core._errors import DiffradError
 from .._core._progress import progress
-from .._patches._mesh import Patches
-from ._fit import FitProblem, _check_masks, _check_targets, patch_images
 from ._model import RHO_MAX, ForwardModel
-from ._unknowns import PRIORS, Block, apply_blocks, make_block, prior_kind
+from ._problem import FitProblem, FitResult, FitStep, check_masks, check_targets, patch_images
+from ._unknowns import PRIORS, make_block, prior_kind
 
 DEFAULT_SOLVE_TOL = 1e-8  # relative residual of each BiCGSTAB solve (float64)
 DEFAULT_MAX_ITER = 500  # L-BFGS-B iterations of the final fit
@@ -40,91 +38,6 @@ PATH_STAGES = 9  # prior weights lambda_0 * 10^-k, k < PATH_STAGES
 SMOOTH_START = 1e3  # lambda_0 of a smooth prior, over the curvature-balance weight
 WINDOW, PLATEAU = 10, 1e-4  # stop when f fell by < 0.01% of itself over 10 iterations
 EXPOSURES = ("fixed", "free")
-
-
-@dataclass(frozen=True, eq=False)
-class MapFitResult:
-    """Fitted values per block (``values[b]``: (G_b, 3)), exposures, and how the fit went."""
-
-    blocks: tuple[Block, ...]
-    values: tuple[np.ndarray, ...]
-    initial: tuple[np.ndarray, ...]
-    uncertainty: tuple[np.ndarray, ...]  # 1 sigma (see module docstring)
-    exposure: np.ndarray  # (K,) per target
-    exposure_fitted: np.ndarray  # (K,) bool
-    prior: str
-    prior_weight: float
-    prior_chosen: bool  # by hold-out validation (else given)
-    prior_path: tuple[dict, ...]  # lambda, training and held-out relative error per stage
-    status: str  # "converged" or "max_iter" (or scipy's message)
-    iterations: int
-    evaluations: int
-    solves: int
-    seconds: float
-    relative_error: float  # sum w (model - t)^2 / sum w t^2 over all selected pixels
-    residuals: int  # selected pixels x 3
-    history: tuple[float, ...]  # objective per iteration of the final fit
-    notes: tuple[str, ...]
-    uncertainty_kind: str = "conditional"  # "marginal", "conditional" or "none"
-
-    @property
-    def converged(self) -> bool:
-        return self.status == "converged"
-
-    def apply(self, patches: Patches) -> Patches:
-        """``patches`` with the fitted emission and reflectance."""
-        E, rho = apply_blocks(patches, self.blocks, self.values)
-        return replace(patches, emission=E, reflectance=rho)
-
-    def shape_totals(self, patches: Patches) -> list[dict]:
-        """Per fitted shape: emitted power sum E A (W, RGB) or mean reflectance, fitted and
-        initial."""
-        out = []
-        for b, x, x0 in zip(self.blocks, self.values, self.initial, strict=True):
-            for k, sid in enumerate(b.shape_ids):
-                g = b.group_shape == k
-                a = b.group_area[g]
-                if b.quantity == "emission":
-                    row = {
-                        "power": (a[:, None] * x[g]).sum(0),
-                        "initial": (a[:, None] * x0[g]).sum(0),
-                    }
-                else:
-                    w = a[:, None] / a.sum()
-                    row = {"mean": (w * x[g]).sum(0), "initial": (w * x0[g]).sum(0)}
-                out.append(
-                    {
-                        "shape": sid,
-                        "quantity": b.label,
-                        "unknowns": int(3 * g.sum()),
-                        "area": float(a.sum()),
-                    }  # fmt: skip
-                    | {k2: [float(v) for v in val] for k2, val in row.items()}
-                )
-        return out
-
-    def as_dict(self, patches: Patches) -> dict:
-        return {
-            "engine": "l-bfgs-b (matrix-free, adjoint gradients)",
-            "status": self.status,
-            "iterations": self.iterations,
-            "evaluations": self.evaluations,
-            "solves": self.solves,
-            "seconds": self.seconds,
-            "relative_error": self.relative_error,
-            "residuals": self.residuals,
-            "unknowns": int(sum(3 * b.groups for b in self.blocks) + self.exposure_fitted.sum()),
-            "prior": self.prior,
-            "prior_weight": self.prior_weight,
-            "prior_weight_rule": "hold-out validation" if self.prior_chosen else "given",
-            "prior_path": list(self.prior_path),
-            "uncertainty": self.uncertainty_kind,
-            "exposure": [float(s) for s in self.exposure],
-            "exposure_fitted": [bool(f) for f in self.exposure_fitted],
-            "shapes": self.shape_totals(patches),
-            "history": list(self.history),
-            "notes": list(self.notes),
-        }
 
 
 def _plateau(history: list[float]) -> bool:
@@ -145,6 +58,7 @@ def minimise(model, z0, weight, subset, max_iter, desc, show_progress):
     d = np.sqrt(np.maximum(h, floor))
     bounds = model.bounds()
     history: list[float] = []
+    steps: list[FitStep] = []  # the objective is the loss, relative (module docstring)
     bar = progress(range(max_iter), desc=desc, unit="it", disable=not show_progress)
 
     def fun(w):
@@ -153,6 +67,7 @@ def minimise(model, z0, weight, subset, max_iter, desc, show_progress):
 
     def callback(intermediate_result):
         history.append(float(intermediate_result.fun))
+        steps.append(FitStep(len(history), history[-1], history[-1], model.solves))
         bar.update(1)
         bar.set_postfix_str(f"f {history[-1]:.3e}", refresh=False)
         if _plateau(history):
@@ -177,7 +92,7 @@ def minimise(model, z0, weight, subset, max_iter, desc, show_progress):
     status = "converged" if (res.success or plateau or precise) else (
         "max_iter" if res.nit >= max_iter else str(res.message)
     )  # fmt: skip
-    return res.x / d, status, int(res.nit), history
+    return res.x / d, status, int(res.nit), steps
 
 
 def path_weights(model, z) -> list[float]:
@@ -248,7 +163,7 @@ def fit_maps(
     uncertainty: bool = True,
     seed: int = 0,
     show_progress: bool = False,
-) -> MapFitResult:
+) -> FitResult:
     """Fit emission / reflectance per shape (``emission``, ``reflectance``: shape ids) and
     per patch (``emission_maps``, ``reflectance_maps``: shape ids, or a mapping of shape id
     to a texel grid (columns, rows) whose cells are the unknowns, or None for one per
@@ -288,8 +203,8 @@ def fit_maps(
         twice = sorted({s for s in seen if seen.count(s) > 1})
         if twice:
             raise DiffradError(f"{q} of shape(s) {', '.join(twice)} fitted twice (map and value)")
-    targets = _check_targets(problem, targets)
-    masks = _check_masks(problem, mask)
+    targets = check_targets(problem, targets)
+    masks = check_masks(problem, mask)
 
     notes = []
     k_targets = len(targets)
@@ -386,31 +301,20 @@ def fit_maps(
         if uncertainty
         else ("none", [np.full(x.shape, np.nan) for x in values])
     )
-    return MapFitResult(
-        blocks=blocks,
-        values=tuple(values),
-        initial=tuple(initial),
-        uncertainty=tuple(sigma),
-        uncertainty_kind=kind,
-        exposure=s,
-        exposure_fitted=exposure_free,
-        prior=",".join(sorted(set(model.kinds) - {"none"})) or "none",
-        prior_weight=weight,
-        prior_chosen=chosen,
-        prior_path=tuple(path),
-        status=str(status),
-        iterations=nit,
-        evaluations=model.evaluations,
-        solves=model.solves,
-        seconds=time.perf_counter() - t0,
-        relative_error=float(rel),
-        residuals=int(sum(3 * len(t) for (_, t, _) in model.data)),
-        history=tuple(history),
-        notes=tuple(notes),
-    )
+    loss = 0.5 * float(rel) * model.norm
+    residuals = int(sum(3 * len(t) for (_, t, _) in model.data))
+    return FitResult(blocks, tuple(values), tuple(initial), tuple(sigma), s, exposure_free,
+                     status=str(status), solver="l-bfgs-b", iterations=nit, solves=model.solves,
+                     seconds=time.perf_counter() - t0, loss=loss, residuals=residuals,
+                     residual_variance=2.0 * loss / max(residuals - len(z), 1),
+                     relative_error=float(rel), history=tuple(history), uncertainty_kind=kind,
+                     evaluations=model.evaluations,
+                     prior=",".join(sorted(set(model.kinds) - {"none"})) or "none",
+                     prior_weight=weight, prior_chosen=chosen, prior_path=tuple(path),
+                     notes=tuple(notes))  # fmt: skip
 
 
-def map_images(problem: FitProblem, result: MapFitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
+def map_images(problem: FitProblem, result: FitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
     """(radiosity (n, 3), [image per sensor, exposure applied]) of a map fit, in the fit's
     own camera model (gathered where the problem has gather cameras)."""
     return patch_images(problem, result.apply(problem.patches), solve_tol=solve_tol,

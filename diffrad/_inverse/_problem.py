@@ -1,0 +1,275 @@
+"""What every fit shares: the ``FitProblem`` (built once), the checks of targets and masks,
+the one ``FitResult`` of every strategy, and the images of a fit's values."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import numpy as np
+
+from .._core._errors import DiffradError
+from .._formfactors._matrix import FormFactors
+from .._patches._mesh import Patches
+from .._render._camera import CameraWeights
+from .._render._gather_camera import GatherCamera
+from .._solvers._hierarchical import operator_for
+from ._shapes import shape_map
+from ._unknowns import Block, apply_blocks
+
+DEFAULT_SOLVE_TOL = 1e-10  # relative tolerance of every Dr.Jit solve of a per-shape fit
+
+
+@dataclass(frozen=True, eq=False)
+class FitProblem:
+    """What a fit needs and never recomputes: patches, form factors and the pixel weights
+    of each sensor (``cameras[k]`` belongs to sensor k)."""
+
+    patches: Patches
+    form_factors: FormFactors
+    cameras: tuple[CameraWeights, ...]
+    # The gathered view of each sensor (``diffrad._render._gather_camera``), or () for the
+    # plain view: map fits take their images from it (``cameras`` then hold its flat view).
+    gathers: tuple[GatherCamera, ...] = ()
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def radiosity_fn(self, *, tol: float = DEFAULT_SOLVE_TOL):
+        """The JAX radiosity function of this problem (cached per tol)."""
+        key = ("radiosity", tol)
+        if key not in self._cache:
+            from ._jax import JaxRadiosity
+
+            self._cache[key] = JaxRadiosity(self.form_factors, tol=tol)
+        return self._cache[key]
+
+    def jax_cameras(self):
+        """The cameras as JAX functions of B (cached)."""
+        if "cameras" not in self._cache:
+            from ._jax import JaxCamera
+
+            self._cache["cameras"] = tuple(JaxCamera(c) for c in self.cameras)
+        return self._cache["cameras"]
+
+    def with_values(self, result: FitResult) -> FitProblem:
+        """The same problem (form factors, cameras, compiled bridge shared) with a fit's
+        values substituted into the patches: the start of a staged fit."""
+        return FitProblem(result.apply(self.patches), self.form_factors, self.cameras,
+                          gathers=self.gathers, _cache=self._cache)  # fmt: skip
+
+    def shape_pixels(self, shape_id: str, *, sensor: int = 0, fraction: float = 0.99):
+        """(H, W) bool: pixels of sensor ``sensor`` whose weights (P's row: filter footprint
+        and shading) lie at least ``fraction`` on the patches of shape ``shape_id``: a mask
+        for fitting that shape's reflectance on its own pixels."""
+        indicator = np.zeros((self.patches.n, 3))
+        indicator[shape_map(self.patches, [shape_id]).mask] = 1.0
+        cam = self.cameras[sensor]
+        # P includes the 1 / pi of radiance; the sky seen beside a shape is no part of it.
+        share = cam.image(indicator, background=False)[..., 0] * math.pi
+        total = cam.image(np.ones((self.patches.n, 3)), background=False)[..., 0] * math.pi
+        return share >= fraction * np.maximum(total, np.finfo(float).tiny)
+
+
+@dataclass(frozen=True)
+class FittedValue:
+    """One fitted RGB value of one shape: emission E (W/m^2, radiant exitance of the front
+    side; the XML radiance is E / pi) or reflectance rho."""
+
+    shape_id: str
+    quantity: str  # "emission" or "reflectance"
+    value: tuple[float, float, float]
+    uncertainty: tuple[float, float, float]  # 1 sigma
+    initial: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class FitStep:
+    """One optimiser step: the loss at the trial point and at the last accepted point, and
+    the number of Dr.Jit solves so far."""
+
+    step: int
+    loss: float
+    loss_accepted: float
+    solves: int
+
+
+# Fields of FitResult that are arrays per block or per target: fit.json gives them per shape.
+_ARRAYS = ("blocks", "values", "initial", "uncertainty", "exposure", "exposure_fitted")
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """What every strategy returns: the fitted values of each block of unknowns
+    (``values[b]``: (G_b, 3)) with their 1 sigma and starts, the exposures, how the
+    optimiser ended (``status``: "converged", "max_steps", "max_iter" or the optimiser's
+    reason) and its history."""
+
+    blocks: tuple[Block, ...]
+    values: tuple[np.ndarray, ...]
+    initial: tuple[np.ndarray, ...]
+    uncertainty: tuple[np.ndarray, ...]
+    exposure: np.ndarray  # (K,) per target
+    exposure_fitted: np.ndarray  # (K,) bool
+    status: str
+    solver: str
+    iterations: int
+    solves: int  # Dr.Jit solves (each batched over its right-hand sides)
+    seconds: float
+    loss: float  # 0.5 * sum of squared weighted residuals
+    residuals: int  # weighted residual entries m (selected pixels x 3)
+    residual_variance: float  # s^2 = sum r^2 / (m - p)
+    relative_error: float  # sum w (model - t)^2 / sum w t^2
+    history: tuple[FitStep, ...]
+    uncertainty_kind: str = "gauss-newton"  # or "marginal", "conditional", "none"
+    solve_iterations: int = 0
+    evaluations: int = 0
+    prior: str = "none"
+    prior_weight: float = 0.0
+    prior_chosen: bool = False  # by hold-out validation (else given)
+    prior_path: tuple[dict, ...] = ()  # lambda, training and held-out error per stage
+    notes: tuple[str, ...] = ()
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+    @property
+    def residual_rms(self) -> float:
+        return math.sqrt(2.0 * self.loss / max(self.residuals, 1))
+
+    @property
+    def parameters(self) -> tuple[FittedValue, ...]:
+        """The per-shape values (maps are in ``values``)."""
+        return tuple(
+            FittedValue(sid, b.quantity, *(tuple(map(float, a[k])) for a in (x, s, x0)))
+            for b, x, s, x0 in zip(self.blocks, self.values, self.uncertainty, self.initial,
+                                   strict=True) if not b.per_patch
+            for k, sid in enumerate(b.shape_ids)
+        )  # fmt: skip
+
+    def _get(self, quantity: str, shape_id: str) -> np.ndarray:
+        for p in self.parameters:
+            if p.quantity == quantity and p.shape_id == shape_id:
+                return np.array(p.value)
+        raise DiffradError(f"shape {shape_id!r}: its {quantity} was not fitted")
+
+    def emission(self, shape_id: str) -> np.ndarray:
+        return self._get("emission", shape_id)
+
+    def reflectance(self, shape_id: str) -> np.ndarray:
+        return self._get("reflectance", shape_id)
+
+    def apply(self, patches: Patches) -> Patches:
+        """``patches`` with the fitted emission and reflectance."""
+        E, rho = apply_blocks(patches, self.blocks, self.values)
+        return replace(patches, emission=E, reflectance=rho)
+
+    def shape_totals(self, patches: Patches) -> list[dict]:
+        """Per fitted shape: emitted power sum E A (W, RGB) or mean reflectance, fitted and
+        initial."""
+        out = []
+        for b, x, x0 in zip(self.blocks, self.values, self.initial, strict=True):
+            for k, sid in enumerate(b.shape_ids):
+                g = b.group_shape == k
+                a = b.group_area[g]
+                w = a[:, None] if b.quantity == "emission" else a[:, None] / a.sum()
+                key = "power" if b.quantity == "emission" else "mean"
+                out.append({"shape": sid, "quantity": b.label, "unknowns": int(3 * g.sum()),
+                            "area": float(a.sum()), key: [float(v) for v in (w * x[g]).sum(0)],
+                            "initial": [float(v) for v in (w * x0[g]).sum(0)]})  # fmt: skip
+        return out
+
+    def report(self, patches: Patches) -> dict:
+        """fit.json's account of the fit (``dataclasses.asdict`` of its scalars and history,
+        the per-shape values and totals)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _ARRAYS}
+        out["history"] = [asdict(h) for h in self.history]
+        out["prior_path"] = list(self.prior_path)
+        out["notes"] = list(self.notes)
+        out["residual_rms"] = self.residual_rms
+        out["unknowns"] = int(sum(3 * b.groups for b in self.blocks) + self.exposure_fitted.sum())
+        out["exposure"] = [float(s) for s in self.exposure]
+        out["exposure_fitted"] = [bool(f) for f in self.exposure_fitted]
+        out["parameters"] = [{"shape": p.shape_id} | asdict(p) for p in self.parameters]
+        for p in out["parameters"]:
+            del p["shape_id"]
+        out["shapes"] = self.shape_totals(patches)
+        return out
+
+
+def check_targets(problem: FitProblem, targets) -> list[np.ndarray]:
+    if isinstance(targets, np.ndarray) and targets.ndim == 3:
+        targets = [targets]
+    targets = list(targets)
+    k = len(problem.cameras)
+    if len(targets) != k:
+        raise DiffradError(
+            f"{len(targets)} target image(s) for {k} sensor(s): give one target per sensor, "
+            "in the scene's sensor order"
+        )
+    out = []
+    for i, (t, cam) in enumerate(zip(targets, problem.cameras, strict=True)):
+        t = np.asarray(t, dtype=np.float64)
+        if t.ndim != 3 or t.shape[2] != 3:
+            raise DiffradError(f"target {i}: shape {t.shape}, expected (height, width, 3)")
+        if t.shape[:2] != cam.shape:
+            raise DiffradError(
+                f"target {i} is {t.shape[1]}x{t.shape[0]}, sensor {i} renders "
+                f"{cam.width}x{cam.height}"
+            )
+        bad = int(np.count_nonzero(~np.isfinite(t)))
+        if bad:
+            raise DiffradError(f"target {i}: {bad} NaN or inf pixel value(s)")
+        out.append(t)
+    return out
+
+
+def check_masks(problem: FitProblem, mask) -> list[np.ndarray]:
+    cams = problem.cameras
+    if mask is None:
+        return [np.ones(c.shape) for c in cams]
+    if (
+        isinstance(mask, np.ndarray)
+        and mask.ndim in (2, 3)
+        and len(cams) > 1
+        and (mask.ndim == 2 or mask.shape[2] != 3)
+    ):
+        mask = [mask] * len(cams)  # one mask for all sensors
+    masks = [mask] if isinstance(mask, np.ndarray) else list(mask)
+    if len(masks) == 1 and len(cams) > 1:
+        masks = masks * len(cams)
+    if len(masks) != len(cams):
+        raise DiffradError(f"{len(masks)} masks for {len(cams)} sensor(s)")
+    out = []
+    for i, (m, cam) in enumerate(zip(masks, cams, strict=True)):
+        m = np.asarray(m, dtype=np.float64)
+        if m.ndim == 3:
+            m = m.mean(axis=2)
+        if m.shape != cam.shape:
+            raise DiffradError(
+                f"mask {i} is {m.shape[1] if m.ndim == 2 else '?'}x{m.shape[0]}, sensor {i} "
+                f"renders {cam.width}x{cam.height}"
+            )
+        if not np.all(np.isfinite(m)) or m.min() < 0:
+            raise DiffradError(f"mask {i}: weights must be finite and >= 0")
+        out.append(m)
+    if not any(np.any(m > 0) for m in out):
+        raise DiffradError("the mask excludes every pixel")
+    return out
+
+
+def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
+                 method: str = "jacobi", exposure=None):  # fmt: skip
+    """(radiosity (n, 3), [image per sensor, times its ``exposure``]) of ``patches``' values
+    on the problem's form factors and cameras, solved in float64."""
+    op = operator_for(problem.form_factors, precision="float64")
+    B, _ = op.solve(op.vector(patches.source), op.vector(patches.reflectance), tol=solve_tol,
+                    method=method)  # fmt: skip
+    radiosity = op.to_numpy(B)
+    scales = np.ones(len(problem.cameras)) if exposure is None else exposure
+    if problem.gathers:  # the gathered view of the fit's own camera model
+        E, rho, H = patches.emission, patches.reflectance, patches.irradiance
+        return radiosity, [s * g.image(E, rho, radiosity, H)
+                           for g, s in zip(problem.gathers, scales, strict=True)]  # fmt: skip
+    return radiosity, [
+        s * cam.image(radiosity) for cam, s in zip(problem.cameras, scales, strict=True)
+    ]

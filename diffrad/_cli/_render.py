@@ -9,8 +9,8 @@ import math
 import os
 import time
 
+import drjit as dr
 import mitsuba as mi
-import numpy as np
 
 from .._core._errors import DiffradError
 from .._core._memory import available_memory
@@ -18,7 +18,8 @@ from .._core._variant import set_variant
 from .._render._error import SolutionTerms, image_error
 from .._render._passes import PASS_SPP
 from .._render._pixel_direct import DIRECT_CHOICES
-from .._render._view import render
+from .._render._view import SolutionView, render
+from .._render._views import fov_problem, load_views, look_at_problem
 from .._scene._load import load_mitsuba
 from .._solvers._saved import SOLUTION_FILE, load_extras, load_solution
 from ._common import (
@@ -35,7 +36,14 @@ from ._common import (
     write_error,
     write_image,
 )
-from ._outputs import check_free_space, check_member, check_writable_file, image_bytes, reading
+from ._outputs import (
+    OutputSet,
+    check_free_space,
+    check_member,
+    check_writable_file,
+    image_bytes,
+    reading,
+)
 from ._presets import QUALITY
 
 
@@ -47,7 +55,17 @@ def add_parser(sub) -> None:
         "scene's sensor, from another scene file's sensor, or from a look-at camera.",
     )
     p.add_argument("solution", metavar="SOLUTION_DIR", help="output directory of diffrad solve")
-    p.add_argument("--out", required=True, metavar="FILE.exr", help="output EXR (PNG beside it)")
+    p.add_argument(
+        "--out", required=True, metavar="FILE.exr",
+        help="output EXR (PNG beside it); with --views a folder for one image per view",
+    )  # fmt: skip
+    p.add_argument(
+        "--views", metavar="FILE",
+        help="a walkthrough: render every view of FILE (a Mitsuba XML file of <sensor> "
+        "elements, or a JSON list of {origin, target, up, fov[, width, height, spp, name]}) "
+        "in one process, into --out DIR as view_NNN[_name].exr/.png with views.json (the time "
+        "per view); writes no error estimates",
+    )  # fmt: skip
     p.add_argument("--sensor-from", metavar="SCENE.xml", help="take the sensor from this file")
     p.add_argument("--sensor", type=nonneg_int, default=0, metavar="I", help="sensor index")
     p.add_argument(
@@ -90,12 +108,6 @@ def add_parser(sub) -> None:
 # at 4 spp): Mitsuba's film (RGBA and weight, float32), the passes' float64 sum and the
 # float32 image.
 FILM_BYTES = 128
-# Up at an angle theta to the view direction sets the roll through the float32 cross product
-# up x d, whose rounding (u32 = 6e-8 relative) turns the roll by about u32 / sin(theta): at
-# sin(theta) >= 1e-3 that is <= 6e-5 rad, under a pixel of a 10,000-pixel film at the
-# default 39 degree fov (6.9e-5 rad); nearer parallel the roll is rounding, at 0 undefined.
-MIN_UP_SINE = 1e-3
-FLOAT32 = np.finfo(np.float32)
 
 
 def fov_degrees(text: str) -> float:
@@ -106,57 +118,36 @@ def fov_degrees(text: str) -> float:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    stored = float(np.float32(value)) if math.isfinite(value) else math.nan
-    half = math.tan(math.radians(stored) / 2) if 0 < stored < 180 else math.nan
-    if not FLOAT32.tiny <= half <= FLOAT32.max:  # NaN too
-        raise argparse.ArgumentTypeError(f"{value} must be a field of view in (0, 180) degrees")
+    problem = fov_problem(value)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
     return value
 
 
-def _text(v) -> str:
-    return ",".join(f"{x:g}" for x in v)
-
-
 def _check_view(origin, target, up) -> None:
-    """Refuse a look-at that defines no view, as Mitsuba's float32 transform would see it:
-    origin = target (no direction), up of zero length or parallel to the view direction (no
-    roll: the image was all black, exit 0), or coordinates beyond float32."""
-    with np.errstate(over="ignore"):  # a coordinate beyond float32 becomes inf: refused below
-        o, t, u = (np.asarray(v, dtype=np.float32).astype(np.float64) for v in (origin, target, up))
-    if not all(np.all(np.isfinite(v)) for v in (o, t, u)):
-        raise DiffradError("--lookat: coordinates beyond float32's range (3.4e38)")
-    d = t - o
-    length, up_length = float(np.linalg.norm(d)), float(np.linalg.norm(u))
-    if not FLOAT32.tiny <= length <= FLOAT32.max:
-        raise DiffradError(
-            f"--lookat: ORIGIN {_text(origin)} and TARGET {_text(target)} must be distinct "
-            "points (no view direction)"
-        )
-    if not FLOAT32.tiny <= up_length <= FLOAT32.max:
-        raise DiffradError(f"--lookat: UP {_text(up)} must be a nonzero vector")
-    sine = float(np.linalg.norm(np.cross(d / length, u / up_length)))
-    if not sine >= MIN_UP_SINE:
-        raise DiffradError(
-            f"--lookat: UP {_text(up)} is parallel to the view direction TARGET - ORIGIN (sine of "
-            f"their angle {sine:.2g} < {MIN_UP_SINE:g}): it sets no roll"
-        )
+    """Refuse a look-at that defines no view (``_views.look_at_problem``): the image was all
+    black, exit 0, where up was parallel to the view direction."""
+    problem = look_at_problem(origin, target, up)
+    if problem:
+        raise DiffradError(f"--lookat: {problem}")
 
 
-def _check_film(width: int, height: int, spp: int) -> None:
+def _check_film(width: int, height: int, spp: int, where: str | None = None) -> None:
     """Refuse a film that cannot be rendered: one render pass holds width x height x
     min(spp, PASS_SPP) samples in one Dr.Jit array (at most 2^32 - 1 entries), and the film
-    takes FILM_BYTES per pixel of memory."""
+    takes FILM_BYTES per pixel of memory. ``where`` names it (default --resolution)."""
+    where = where or f"--resolution {width} {height}"
     pixels = width * height
     per_pass = min(spp, PASS_SPP)
     if pixels * per_pass >= UINT32:
         raise DiffradError(
-            f"--resolution {width} {height}: {pixels:,} pixels x {per_pass} samples in a "
-            "render pass exceed Dr.Jit's 2^32 entries per array; lower --resolution or --spp"
+            f"{where}: {pixels:,} pixels x {per_pass} samples in a "
+            "render pass exceed Dr.Jit's 2^32 entries per array; lower the film size or --spp"
         )
     available = available_memory()
     if available is not None and pixels * FILM_BYTES > available:
         raise DiffradError(
-            f"--resolution {width} {height}: the film needs about "
+            f"{where}: the film needs about "
             f"{pixels * FILM_BYTES / 2**30:.1f} GB, more than the {available / 2**30:.1f} GB "
             "of memory available"
         )
@@ -204,7 +195,29 @@ def follow_solve(args, patches, report: dict) -> None:
         args.final_gather = 0
 
 
+def _load(args):
+    """(patches, radiosity, terms, scene path, the solved scene or None, --spp as given) of
+    SOLUTION_DIR, with the options the solve sets filled in (``follow_solve``)."""
+    folder = args.solution if os.path.isdir(args.solution) else os.path.dirname(args.solution)
+    set_variant(args.variant)
+    with reading(folder or "."):  # (a solve committing into it meanwhile waits)
+        check_member(folder or ".", SOLUTION_FILE)  # the solution must be its report's
+        patches, radiosity, scene_path = load_solution(args.solution)
+        terms = SolutionTerms.from_arrays(load_extras(args.solution))
+        report = _solve_report(args.solution)
+    explicit_spp = args.spp
+    follow_solve(args, patches, report)
+    # The scene that load_solution loaded for its Mitsuba objects is the file's, sensors and
+    # all: loading it again cost the staircase seconds.
+    original = patches.mitsuba_owner
+    if original is None and os.path.isfile(scene_path):
+        original = load_mitsuba(scene_path)
+    return patches, radiosity, terms, scene_path, original, explicit_spp
+
+
 def run(args) -> int:
+    if args.views:
+        return run_views(args)
     if not args.out.lower().endswith(".exr"):
         raise DiffradError(f"--out {args.out}: must end in .exr")
     if args.lookat and args.sensor_from:
@@ -215,15 +228,7 @@ def run(args) -> int:
     confirm_overwrite([args.out, png] + ([error_png, error_exr] if estimate else []),
                       args.overwrite)  # fmt: skip
     check_writable_file(args.out, "--out")
-    folder = args.solution if os.path.isdir(args.solution) else os.path.dirname(args.solution)
-    set_variant(args.variant)
-    with reading(folder or "."):  # (a solve committing into it meanwhile waits)
-        check_member(folder or ".", SOLUTION_FILE)  # the solution must be its report's
-        patches, radiosity, scene_path = load_solution(args.solution)
-        terms = SolutionTerms.from_arrays(load_extras(args.solution))
-        report = _solve_report(args.solution)
-    follow_solve(args, patches, report)
-    original = load_mitsuba(scene_path) if os.path.isfile(scene_path) else None
+    patches, radiosity, terms, scene_path, original, _ = _load(args)
     if args.lookat:
         origin, target, up = (
             _vector(t, n) for t, n in zip(args.lookat, ("ORIGIN", "TARGET", "UP"), strict=True)
@@ -288,4 +293,72 @@ def run(args) -> int:
         for stale in (error_png, error_exr):
             with contextlib.suppress(FileNotFoundError):
                 os.remove(stale)
+    return 0
+
+
+VIEWS_REPORT = "views.json"
+
+
+def run_views(args) -> int:
+    """``--views FILE``: every view of FILE from one solution, in one process: the scene
+    traced and the integrators built once, each view rendered with its own sensor and the
+    same seed (so view k is the image a plain render of that camera gives), written into
+    --out DIR in place (each file atomically, views.json with the times last)."""
+    for flag, given in (("--lookat", args.lookat), ("--sensor-from", args.sensor_from),
+                        ("--resolution", args.resolution), ("--sensor", args.sensor)):  # fmt: skip
+        if given:
+            raise DiffradError(f"--views and {flag} exclude each other (a view file sets each "
+                               "camera)")  # fmt: skip
+    if args.out.lower().endswith((".exr", ".png")):
+        raise DiffradError(f"--out {args.out}: with --views, a folder for the images")
+    t0 = time.perf_counter()
+    patches, radiosity, _, scene_path, original, explicit_spp = _load(args)
+    base = original.sensors()[0] if original is not None and original.sensors() else None
+    views = load_views(args.views, base)
+    spps = [explicit_spp or v.spp or args.spp or int(v.sensor.sampler().sample_count())
+            for v in views]  # fmt: skip
+    for view, spp in zip(views, spps, strict=True):
+        _check_film(*(int(x) for x in view.sensor.film().size()), spp, where=view.label)
+    names = [n for v in views for n in (f"{v.name}.exr", f"{v.name}.png")]
+    pixels = sum(image_bytes(*(int(x) for x in v.sensor.film().size())) for v in views)
+    outputs = OutputSet(args.out, names, overwrite=args.overwrite, report=VIEWS_REPORT,
+                        staged=False)  # fmt: skip
+    with outputs:
+        outputs.check_free_space(pixels)
+        options = {"smooth": not args.flat, "final_gather": args.final_gather,
+                   "max_bounces": args.max_bounces, "eye_pass": args.eye_pass,
+                   "direct": args.direct}  # fmt: skip
+        t_setup = time.perf_counter()
+        solution_view = SolutionView(patches, radiosity, views[0].sensor, **options)
+        dr.sync_thread()
+        setup = time.perf_counter() - t_setup
+        load = t_setup - t0
+        print(f"{len(views)} views of {scene_path}: loaded in {load:.2f} s, scene built in "
+              f"{setup:.2f} s", flush=True)  # fmt: skip
+        rows = []
+        for k, (view, spp) in enumerate(zip(views, spps, strict=True)):
+            t = time.perf_counter()
+            image = solution_view.render(view.sensor, spp=spp, seed=args.seed,
+                                         show_progress=not args.quiet,
+                                         desc=f"view {k}")  # fmt: skip
+            seconds = time.perf_counter() - t
+            exr, png = outputs.path(f"{view.name}.exr"), outputs.path(f"{view.name}.png")
+            write_image(exr, png, image)
+            width, height = (int(x) for x in view.sensor.film().size())
+            rows.append({"view": k, "label": view.label, "exr": f"{view.name}.exr",
+                         "png": f"{view.name}.png", "width": width, "height": height,
+                         "spp": spp, "seconds": seconds})  # fmt: skip
+            print(f"view {k}: {width}x{height} at {spp} spp in {seconds:.2f} s: "
+                  f"{outputs.final(view.name + '.exr')}", flush=True)  # fmt: skip
+        total = time.perf_counter() - t0
+        report = {"solution": os.path.abspath(args.solution), "views_file": args.views,
+                  "seed": args.seed, **options, "eye_pass": solution_view.eye_pass,
+                  "seconds": {"load": load, "setup": setup,
+                              "views": sum(r["seconds"] for r in rows), "total": total},
+                  "views": rows}  # fmt: skip
+        outputs.commit(report)
+    print(
+        f"rendered {len(views)} views in {total:.2f} s (setup {setup:.2f} s, "
+        f"{report['seconds']['views'] / len(views):.2f} s per view): {args.out}/"
+    )
     return 0

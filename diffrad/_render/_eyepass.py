@@ -129,7 +129,7 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, norm
     uv[..., 1] = (by[:, None] + corners[None, :, 1] + 0.5) / height
     # Mitsuba's bitmap puts row 0 at v = 0 (no flip for a raw TensorXf).
     props = mi.Properties()
-    props["bsdf"] = bsdf or mi.load_dict({"type": "diffuse", "reflectance": 0.0})
+    props["bsdf"] = bsdf or mi.load_dict({"type": "diffuse", "reflectance": 0.0})  # black
     radiance = mi.load_dict(
         {
             "type": "bitmap",
@@ -156,6 +156,29 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, norm
     return mesh
 
 
+def _mesh_groups(patches: Patches) -> list[tuple]:
+    """(BSDF or None, g table or None, triangle mask) of each emitter mesh of the derived
+    scene: one for the unsplit patches, one per distinct split BSDF (the non-diffuse lobes it
+    keeps) and whether its shapes emit (an area light emits uniformly: flat g). Per distinct
+    BSDF, not per shape: Dr.Jit traces a virtual call for every registered instance of its
+    domain, so the staircase's 337 split shapes (6 BSDFs) as 674 emitter meshes, each with
+    its own textures and BSDF, made its kernel minutes to trace and compile."""
+    emits = np.bincount(patches.shape, patches.emission.sum(axis=1), len(patches.shape_ids)) > 0
+    split = [k for k, _ in patches.glossy]
+    groups = [(None, None, ~np.isin(patches.tri_shape, split))]
+    keys: dict[tuple, list[int]] = {}
+    bsdfs = {}
+    for k, b in patches.glossy:
+        key = (id(b), bool(emits[k]))
+        keys.setdefault(key, []).append(k)
+        bsdfs[key] = b
+    for key, shapes in keys.items():
+        b = bsdfs[key]
+        table = None if key[1] else diffuse_shape(b)
+        groups.append((non_diffuse(b), table, np.isin(patches.tri_shape, shapes)))
+    return groups
+
+
 def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bool = True):
     """The derived scene as a Mitsuba scene (world frame): every diffuse patch side emits its
     radiosity B / pi and reflects nothing; specular objects keep their BSDFs. Meshes holding
@@ -172,14 +195,7 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
         flat = radiosity / math.pi
         front_vals = np.repeat(flat[patches.tri_front][:, None], 3, axis=1)
         back_vals = np.repeat(flat[np.maximum(patches.tri_back, 0)][:, None], 3, axis=1)
-    # One mesh per shape whose BSDF was split (it keeps its non-diffuse lobes), one for the rest.
-    groups = [(None, None, ~np.isin(patches.tri_shape, [k for k, _ in patches.glossy]))]
-    # An area light emits uniformly: a split shape that emits keeps a flat angular shape.
-    emits = np.bincount(patches.shape, patches.emission.sum(axis=1), len(patches.shape_ids)) > 0
-    groups += [
-        (non_diffuse(b), None if emits[k] else diffuse_shape(b), patches.tri_shape == k)
-        for k, b in patches.glossy
-    ]
+    groups = _mesh_groups(patches)
     texture = TextureDetail(patches)
     textured = np.isin(patches.tri_shape, [k for k, _, _ in patches.textures])
 
@@ -195,12 +211,13 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
             return None
         return -corner_n[sel][:, ::-1] if back else corner_n[sel]
 
+    black = mi.load_dict({"type": "diffuse", "reflectance": 0.0})  # one, for every group
     entries = {}
     for g, (bsdf, table, tris) in enumerate(groups):
         if tris.any():
             name = f"patches_{g}"
             entries[name] = _emitter_mesh(name, patches.vertices, faces[tris], front_vals[tris],
-                                          bsdf, table, detail(tris, False),
+                                          bsdf or black, table, detail(tris, False),
                                           normals(tris, False))  # fmt: skip
     two = patches.tri_back >= 0
     if two.any():
@@ -220,7 +237,7 @@ def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bo
             if sel.any():
                 name = f"patches_back_{g}"
                 entries[name] = _emitter_mesh(name, back_v, faces[sel][:, ::-1],
-                                              back_vals[sel][:, ::-1], bsdf, table,
+                                              back_vals[sel][:, ::-1], bsdf or black, table,
                                               detail(sel, True), normals(sel, True))  # fmt: skip
     entries.update(specular_shapes(patches.specular, np.zeros(3)))
     # The other emitters light rough and glossy objects and are seen through them.

@@ -49,14 +49,18 @@ class TextureDetail:
         if not self.enabled:
             return
         count = len(patches.shape_ids)
-        bsdfs = [(k, b) for k, b, _ in patches.textures if b is not None]
-        emitters = [(k, e) for k, _, e in patches.textures if e is not None]
-        self.bsdfs = mi.BSDFPtr([b for _, b in bsdfs]) if bsdfs else None
+        # One slot per distinct BSDF and emitter, not per shape: the staircase's 324 textured
+        # shapes share 8 BSDFs, and each emitter below is a direct call traced per slot.
+        bsdfs, bsdf_slots = _distinct([(k, b) for k, b, _ in patches.textures if b is not None])
+        emitters, emitter_slots = _distinct(
+            [(k, e) for k, _, e in patches.textures if e is not None]
+        )
+        self.bsdfs = mi.BSDFPtr(bsdfs) if bsdfs else None
         # Emitters one by one (direct calls): an emitter's virtual call nested in the derived
         # scene's own (``DetailTexture`` is its emitters' radiance) would trace them again.
-        self.emitters = [e for _, e in emitters]
-        self.tri_bsdf = self._slots(patches, count, bsdfs)
-        self.tri_emitter = self._slots(patches, count, emitters)
+        self.emitters = emitters
+        self.tri_bsdf = self._slots(patches, count, bsdf_slots)
+        self.tri_emitter = self._slots(patches, count, emitter_slots)
         self.faces = mi.UInt32(patches.faces.astype(np.uint32).ravel())
         self.vertices = mi.Point3f(*patches.vertices.T.astype(np.float32))  # world frame
         self.uv = mi.Point2f(*patches.uv.T.astype(np.float32))
@@ -70,9 +74,10 @@ class TextureDetail:
         self.emits = mi.Bool(patches.emission.max(axis=1) > 0)
 
     @staticmethod
-    def _slots(patches: Patches, count: int, entries):
+    def _slots(patches: Patches, count: int, slots: dict):
+        """Per triangle, the slot of its shape (``slots``: shape index -> slot; -1 if none)."""
         slot = np.full(count, -1)
-        slot[[k for k, _ in entries]] = np.arange(len(entries))
+        slot[list(slots)] = list(slots.values())
         return mi.Int32(slot[patches.tri_shape].astype(np.int32))
 
     def _interaction(self, tri, b1, b2, i, active):
@@ -128,6 +133,22 @@ class TextureDetail:
         r, e = self.ratios(tri, b1, b2, patch, active)
         emits = dr.gather(mi.Bool, self.emits, mi.UInt32(dr.maximum(patch, 0)), active)
         return dr.select(emits, e, r)
+
+
+def _distinct(entries) -> tuple[list, dict]:
+    """(the distinct Mitsuba objects of ``entries`` (shape index, object), in order of first
+    appearance; shape index -> slot of its object). Objects are the same by identity: a
+    Mitsuba object shared by several shapes is one Python object (nanobind keeps one
+    wrapper per live instance)."""
+    objects: list = []
+    where: dict[int, int] = {}
+    slots = {}
+    for k, obj in entries:
+        if id(obj) not in where:
+            where[id(obj)] = len(objects)
+            objects.append(obj)
+        slots[k] = where[id(obj)]
+    return objects, slots
 
 
 def _define() -> None:

@@ -72,6 +72,75 @@ def _define_integrator() -> type:
     return RadiosityIntegrator
 
 
+class SolutionView:
+    """A solution ready to render from any sensor: the scene it traces (the patch mesh, or
+    Mitsuba's derived scene) is built once and each integrator once per choice of lights
+    drawn at the pixel, so that views after the first reuse them (and Dr.Jit its kernels:
+    nothing of a sensor is baked into them). ``sensor``: the first view's, which the scene
+    holds as its own. Options as ``render``'s."""
+
+    def __init__(
+        self,
+        patches: Patches,
+        radiosity: np.ndarray,
+        sensor,
+        *,
+        smooth: bool = True,
+        final_gather: int = 0,
+        max_bounces: int | None = None,
+        eye_pass: str = "auto",
+        direct: str = "auto",
+    ):
+        self.patches, self.radiosity = patches, radiosity
+        self.smooth, self.final_gather, self.direct = smooth, final_gather, direct
+        self.bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
+        self.eye_pass = choose_eye_pass(patches, eye_pass, final_gather)
+        self.trace = None
+        if self.eye_pass == "mitsuba":
+            self.scene = derived_scene(patches, radiosity, sensor, smooth=smooth)
+        elif patches.specular or patches.glossy or final_gather:  # chains, coatings, gathers
+            self.trace = TraceScene(patches, np.zeros(3), sensor=sensor)  # world frame
+            self.scene = self.trace.scene
+            # A literal pointer was placed in the kernel where its first pass first used it
+            # and elsewhere after, so the second pass (and view) compiled the kernel again.
+            dr.make_opaque(self.trace.patch_shape)
+        else:
+            self.scene = trace_mesh(patches, np.zeros(3), sensor=sensor)  # world frame
+        self._integrators: dict[tuple, object] = {}
+
+    def integrator(self, drawn: tuple):
+        """The integrator that draws the emitters ``drawn`` at the pixel (made once)."""
+        if drawn not in self._integrators:
+            self._integrators[drawn] = self._make_integrator(list(drawn))
+        return self._integrators[drawn]
+
+    def _make_integrator(self, drawn: list[int]):
+        if self.eye_pass == "mitsuba":
+            # Paths end at the first (black) diffuse hit, so their length is the specular
+            # chain's: bound it like diffrad's eye pass and skip Russian roulette (its 1/q
+            # weights would add noise where every weight is exactly known).
+            depth = self.bounces + 1
+            return mi.load_dict({"type": "path", "max_depth": depth, "rr_depth": depth + 1})
+        if self.trace is not None:
+            return eye_pass_integrator(
+                self.trace, self.patches, self.radiosity, smooth=self.smooth,
+                final_gather=self.final_gather, max_bounces=self.bounces, drawn=drawn,
+            )  # fmt: skip
+        return radiosity_integrator(self.patches, self.radiosity, self.scene,
+                                    smooth=self.smooth, drawn=drawn)  # fmt: skip
+
+    def render(self, sensor, *, spp: int | None = None, seed: int = 0,
+               show_progress: bool = True, drawn: list[int] | None = None,
+               desc: str = "render") -> np.ndarray:  # fmt: skip
+        """Image (H, W, 3) float32 from ``sensor`` (a Mitsuba sensor; its film and filter),
+        at ``spp`` samples per pixel (None: its sampler's)."""
+        spp = spp or sensor.sampler().sample_count()
+        drawn = drawn_lights(self.patches, self.direct, spp) if drawn is None else list(drawn)
+        integrator = self.integrator(tuple(drawn))
+        return render_passes(self.scene, integrator, sensor, spp, seed=seed, desc=desc,
+                             show_progress=show_progress)  # fmt: skip
+
+
 def render(
     patches: Patches,
     radiosity: np.ndarray,
@@ -101,39 +170,12 @@ def render(
     ``SKY_PIXEL_SPP`` spp on), ``"pixel"`` every emitter, ``"patch"`` none
     (Mitsuba's pass shows it per patch); ``drawn`` overrides that choice with a list of
     indices into ``patches.lights`` (an image's own, for renders that must match it at other
-    sample counts).
+    sample counts). Many views of one solution: ``SolutionView``.
     """
     cam = sensor_of(mi_scene, sensor)
-    spp = spp or cam.sampler().sample_count()
-    drawn = drawn_lights(patches, direct, spp) if drawn is None else list(drawn)
-    bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
-    eye_pass = choose_eye_pass(patches, eye_pass, final_gather)
-    if eye_pass == "mitsuba":
-        scene = derived_scene(patches, radiosity, cam, smooth=smooth)
-        # Paths end at the first (black) diffuse hit, so their length is the specular chain's:
-        # bound it like diffrad's eye pass and skip Russian roulette (its 1/q weights would
-        # add noise where every weight is exactly known).
-        depth = bounces + 1
-        integrator = mi.load_dict({"type": "path", "max_depth": depth, "rr_depth": depth + 1})
-    elif patches.specular or patches.glossy or final_gather:  # chains, coatings, gathers
-        trace = TraceScene(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
-        scene = trace.scene
-        integrator = eye_pass_integrator(
-            trace, patches, radiosity, smooth=smooth, final_gather=final_gather,
-            max_bounces=bounces, drawn=drawn,
-        )  # fmt: skip
-    else:
-        scene = trace_mesh(patches, np.zeros(3), sensor=cam)  # the sensor's world frame
-        integrator = radiosity_integrator(patches, radiosity, scene, smooth=smooth, drawn=drawn)
-    return render_passes(
-        scene,
-        integrator,
-        scene.sensors()[0],
-        spp,
-        seed=seed,
-        desc="render",
-        show_progress=show_progress,
-    )
+    view = SolutionView(patches, radiosity, cam, smooth=smooth, final_gather=final_gather,
+                        max_bounces=max_bounces, eye_pass=eye_pass, direct=direct)  # fmt: skip
+    return view.render(cam, spp=spp, seed=seed, show_progress=show_progress, drawn=drawn)
 
 
 def render_reference(

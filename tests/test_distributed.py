@@ -109,8 +109,10 @@ def test_no_workers_and_no_scheduler_is_in_process(monkeypatch):
 
 
 def test_two_workers_give_the_in_process_form_factors(two_workers, cornell_path):
-    """Bit-identical F on 2 workers, each loading the scene once; B equal to 1e-9 relative
-    (it is then equal exactly: the same F and the same solver)."""
+    """Bit-identical F on 2 workers, each loading the scene once; B within 1e-9 relative.
+    B is solved in float64: the solver's parallel reductions are not bit-reproducible from
+    run to run (two in-process float32 solves of one F differ by up to 1e-7 relative, float64
+    ones by 3e-16), so 1e-9 bounds that and would catch any change of F."""
     patches = _patches(cornell_path)
     alone = diffrad.compute_form_factors(patches, rays=RAYS, show_progress=False)
     run = ClusterRun(two_workers, SceneSource(cornell_path))
@@ -120,8 +122,8 @@ def test_two_workers_give_the_in_process_form_factors(two_workers, cornell_path)
     assert spread.options == alone.options  # the cache key does not see the cluster
     loads = two_workers.run(lambda: _distributed._LOADS[0])
     assert sorted(loads.values()) == [1, 1], loads  # one load per worker, however many blocks
-    b0 = diffrad.solve(patches, alone).radiosity
-    b1 = diffrad.solve(patches, spread).radiosity
+    b0 = diffrad.solve(patches, alone, precision="float64").radiosity
+    b1 = diffrad.solve(patches, spread, precision="float64").radiosity
     np.testing.assert_allclose(b1, b0, rtol=1e-9, atol=0)
 
 
@@ -187,10 +189,12 @@ def test_a_killed_worker_leaves_the_form_factors_unchanged(cornell_path):
 
 
 @pytest.mark.slow
-def test_one_worker_gives_the_in_process_form_factors(cornell_path):
+@pytest.mark.parametrize("workers", [1, 4])
+def test_one_and_four_workers_give_the_in_process_form_factors(cornell_path, workers):
     patches = _patches(cornell_path)
     alone = diffrad.compute_form_factors(patches, rays=RAYS, show_progress=False)
-    with cluster_client(workers=1) as client:
+    with cluster_client(workers=workers) as client:
+        client.wait_for_workers(workers, timeout=60)
         run = ClusterRun(client, SceneSource(cornell_path))
         spread = diffrad.compute_form_factors(patches, rays=RAYS, show_progress=False,
                                               cluster=run)  # fmt: skip

@@ -8,7 +8,7 @@ import sys
 import warnings
 
 from .._core._errors import DiffradError, OptionError, OptionWarning
-from . import _compare, _fit, _form_factors, _reference, _render, _solve
+from . import _compare, _fit, _form_factors, _reference, _render, _solve, _sweep
 from ._common import Parser, in_flags
 
 EXIT_USAGE = 2
@@ -21,6 +21,7 @@ _MODULES = {
     "render": _render,
     "fit": _fit,
     "compare": _compare,
+    "sweep": _sweep,
 }
 _COMMANDS = {name: module.run for name, module in _MODULES.items()}
 

@@ -281,11 +281,11 @@ def test_patch_count_splits_large_triangles(cornell_path):
 
 def test_bad_budget_and_closed_forms_refuse(pair):
     for bad in (0, -3, "many", 2.5, True):
-        with pytest.raises(DiffradError, match="--patches"):
+        with pytest.raises(DiffradError, match="^patches"):  # the library names the parameter
             _mesh.check_budget(bad)
     _, merged = pair
     for method in ("analytic", "disk"):
-        with pytest.raises(DiffradError, match="--patches off"):
+        with pytest.raises(DiffradError, match="^patches: .*use patches 'off'"):
             diffrad.compute_form_factors(merged, method=method, show_progress=False)
 
 

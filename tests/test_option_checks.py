@@ -211,7 +211,7 @@ def small(tmp_path_factory, cornell_path):
 @pytest.mark.parametrize("solver", ["solve", "southwell", "progressive"])
 def test_library_tol_is_in_the_open_unit_interval(small, solver, tol):
     patches, ff = small
-    with pytest.raises(DiffradError, match=r"^tol .*\(0, 1\)"):
+    with pytest.raises(DiffradError, match=r"^tol\b.*\(0, 1\)"):
         if solver == "solve":
             diffrad.solve(patches, ff, tol=tol)
         elif solver == "southwell":

@@ -443,8 +443,8 @@ def test_progressive_no_emission(tmp_path):
     [
         ({"tol": 0.0}, "tol"),
         ({"tol": float("nan")}, "tol"),
-        ({"max_shots": -1}, "max-shots"),
-        ({"max_shots": 2.0}, "max-shots"),
+        ({"max_shots": -1}, "max_shots"),
+        ({"max_shots": 2.0}, "max_shots"),
         ({"rays": 0}, "rays"),
         ({"seed": -1}, "seed"),
         ({"batch": 0}, "batch"),
@@ -464,7 +464,7 @@ def test_progressive_bad_options(furnace, options, match):
     ("options", "match"),
     [
         ({"tol": -1.0}, "tol"),
-        ({"max_iter": 0}, "max-iter"),
+        ({"max_iter": 0}, "max_iter"),
         ({"block": 0}, "block"),
         ({"columns": "rows"}, "columns"),
     ],

@@ -70,7 +70,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from .._core._progress import progress
 from .._patches._mesh import Patches
 from ._tracing import Tracer
@@ -139,11 +139,11 @@ def patch_corners(patches: Patches) -> np.ndarray:
     patch of a two-sided shape reverses its triangle). The closed forms of the analytic and
     disk methods integrate over one triangle per patch: merged patches are refused."""
     if patches.merged:
-        raise DiffradError(
-            "--form-factors analytic and disk integrate over one triangle per patch, and "
-            f"{patches.merged_triangles} triangles are merged into patches of several: "
-            "pass --patches off, or use raytrace"
-        )
+        raise OptionError(
+            "patches", "the analytic and disk form factors integrate over one triangle per "
+            f"patch, and {patches.merged_triangles} triangles are merged into patches of "
+            "several: use patches 'off', or raytrace",
+        )  # fmt: skip
     corners = patches.vertices[patches.faces[patches.patch_tri]].astype(np.float64)
     back = patches.patch_side < 0
     corners[back] = corners[back][:, ::-1]
@@ -546,7 +546,7 @@ def analytic_entries(
     _check_int("shadow_rays", shadow_rays, 0)
     _check_int("max_depth", max_depth, 0)
     if not (isinstance(tol, float | int) and 0.0 < tol < 1.0):
-        raise DiffradError(f"--tol {tol}: must be a number in (0, 1)")
+        raise OptionError("tol", "must be a number in (0, 1)", tol)
     corners = patch_corners(patches)
     normal = patches.normal.astype(np.float64)
     area = patches.area.astype(np.float64)

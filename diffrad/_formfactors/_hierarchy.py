@@ -60,7 +60,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from .._core._progress import progress
 from .._patches._mesh import Patches
 from ._analytic import shadow_rays_between
@@ -435,15 +435,15 @@ def hierarchical(
 ) -> LinkedFormFactors:
     """Links of a hierarchy over the patches and their form factors (module docstring)."""
     if not (isinstance(tol, float | int) and not isinstance(tol, bool) and 0 < tol < 1):
-        raise DiffradError(f"--link-tol {tol}: must be a number in (0, 1)")
+        raise OptionError("link_tol", "must be a number in (0, 1)", tol)
     if not (isinstance(samples, int) and not isinstance(samples, bool) and samples > 0):
-        raise DiffradError(f"--samples {samples}: must be a positive integer")
+        raise OptionError("samples", "must be a positive integer", samples)
     if not (isinstance(rays, int) and not isinstance(rays, bool) and rays > 0):
-        raise DiffradError(f"--rays {rays}: must be a positive integer")
+        raise OptionError("rays", "must be a positive integer", rays)
     if not (isinstance(passes, int) and not isinstance(passes, bool) and passes > 0):
         raise DiffradError(f"passes {passes}: must be a positive integer")
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
-        raise DiffradError(f"--seed {seed}: must be an integer in [0, 2^32)")
+        raise OptionError("seed", "must be an integer in [0, 2^32)", seed)
     source = patches.source
     # First radiosity estimate of the oracle: the source plus Cohen et al.'s ambient term,
     # with the reflected part taken to vary across a node by up to that ambient term.

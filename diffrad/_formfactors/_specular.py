@@ -19,7 +19,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from ._tracing import surface_offset
 
 DEFAULT_MAX_BOUNCES = 32  # specular bounces a ray may take before it is dropped
@@ -81,7 +81,7 @@ def ray_rng(stream, seed: int):
 
 def check_max_bounces(max_bounces) -> None:
     if not (isinstance(max_bounces, int) and not isinstance(max_bounces, bool)) or max_bounces < 0:
-        raise DiffradError(f"--max-bounces {max_bounces}: must be a non-negative integer")
+        raise OptionError("max_bounces", "must be a non-negative integer", max_bounces)
 
 
 def mirror_world_hits(

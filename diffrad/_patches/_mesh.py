@@ -34,7 +34,7 @@ import mitsuba as mi
 import numpy as np
 import trimesh.remesh
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from .._scene._load import Scene, Shape, degenerate
 from .._scene._materials import albedo
 from ._clusters import cluster_triangles
@@ -373,7 +373,7 @@ def check_budget(budget) -> int | str:
         except ValueError:
             budget = None
     if isinstance(budget, bool) or not isinstance(budget, int) or budget <= 0:
-        raise DiffradError(f"--patches {budget}: use auto, off or a positive patch count")
+        raise OptionError("patches", "use auto, off or a positive patch count", budget)
     return budget
 
 
@@ -432,7 +432,7 @@ def merge_patches(patches: Patches, target: float) -> Patches:
     cluster and side. Area is summed; rho, E and the texture means are area-weighted means
     (so area-weighted totals are kept exactly); the normal is the area-weighted mean."""
     if not (target > 0 and math.isfinite(target)):
-        raise DiffradError(f"--patches: target patch area {target} must be a positive number")
+        raise OptionError("patches", f"target patch area {target} must be a positive number")
     if patches.merged:
         raise DiffradError("patches are merged already")
     tri_area = triangle_areas(patches.vertices, patches.faces)
@@ -507,7 +507,7 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
     if max_edge is None:
         max_edge = scene.default_max_edge
     if not (max_edge > 0 and math.isfinite(max_edge)):
-        raise DiffradError(f"--max-edge {max_edge}: must be a positive number")
+        raise OptionError("max_edge", "must be a positive number", max_edge)
     verts, faces, tri_shape, fronts, backs = [], [], [], [], []
     rhos, emissions, tris, sides, normals, areas = [], [], [], [], [], []
     uvs, texture_means, radiance_means, kinds, any_uv = [], [], [], [], False

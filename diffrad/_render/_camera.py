@@ -49,7 +49,7 @@ import mitsuba as mi
 import numpy as np
 import scipy.sparse as sp
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from .._core._progress import progress
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES, check_grey, transport
 from .._formfactors._tracing import TraceScene
@@ -537,7 +537,7 @@ def replay(
     cam = sensor_of(mi_scene, sensor)
     spp = spp or cam.sampler().sample_count()
     if not (isinstance(spp, int) and spp > 0):
-        raise DiffradError(f"--spp {spp}: must be a positive integer")
+        raise OptionError("spp", "must be a positive integer", spp)
     trace = TraceScene(patches, np.zeros(3), sensor=cam)  # as diffrad.render does
     scene = trace.scene
     trace_sensor = scene.sensors()[0]

@@ -46,7 +46,7 @@ import mitsuba as mi
 import numpy as np
 import scipy.sparse as sp
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from .._formfactors._analytic import (
     _lambert_jit,
     clip_triangles,
@@ -318,7 +318,7 @@ def gather_camera(
     rays from each. ``emitters`` (n,) bool: the patches whose E may be non-zero (default:
     those that emit; a fit adds the patches whose emission it fits)."""
     if not (isinstance(rays, int) and not isinstance(rays, bool) and rays > 0):
-        raise DiffradError(f"--final-gather {rays}: must be a positive integer")
+        raise OptionError("final_gather", "must be a positive integer", rays)
     t0 = time.perf_counter()
     n = patches.n
     cam = sensor_of(mi_scene, sensor)

@@ -10,7 +10,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionWarning
 
 _DIFFUSE_CLASSES = ("SmoothDiffuse", "TwoSidedBRDF")
 
@@ -73,11 +73,10 @@ def classify_bsdf(sid: str, bsdf, approximate: bool) -> Material:
     if has_diffuse:
         if _splits(bsdf):
             return Material(twosided, False, False, True)
-        warnings.warn(
-            f"shape {sid!r}: BSDF {bsdf.class_name()} ignores lobe masks, so its diffuse lobe "
-            "cannot be split off; it is traced as a specular object (or use --approximate-bsdf)",
-            stacklevel=3,
-        )
+        warnings.warn(OptionWarning(
+            "approximate_bsdf", f"shape {sid!r}: BSDF {bsdf.class_name()} ignores lobe masks, "
+            "so its diffuse lobe cannot be split off; it is traced as a specular object (or "
+            "approximate its BSDF by its diffuse albedo)"), stacklevel=3)  # fmt: skip
     return Material(twosided, False, True, False)
 
 

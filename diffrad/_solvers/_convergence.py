@@ -82,8 +82,8 @@ def check_convergent(patches: Patches, ff: FormFactors) -> Patches:
         return patches
     if isinstance(ff, LinkedFormFactors):  # links between clusters: no patch graph to search
         warnings.warn(
-            f"{_shapes(patches, one.any(axis=1))}: reflectance 1 with --form-factors "
-            "hierarchical, whose links cannot tell a closed enclosure (no finite solution) "
+            f"{_shapes(patches, one.any(axis=1))}: reflectance 1 with hierarchical "
+            "form factors, whose links cannot tell a closed enclosure (no finite solution) "
             "from an open one; a solve that does not converge says so",
             stacklevel=2,
         )

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._core._errors import DiffradError
+from .._core._errors import OptionError
 from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
 
@@ -15,10 +15,10 @@ DIRECT_MAX_PATCHES = 6000  # dense n x n float64 LU: 288 MB and ~1e11 flops per 
 def direct(patches: Patches, ff: FormFactors) -> np.ndarray:
     """B of (I - diag(rho) F) B = E, (n, 3)."""
     if ff.n > DIRECT_MAX_PATCHES:
-        raise DiffradError(
-            f"--solver direct: {ff.n} patches exceed the dense limit of {DIRECT_MAX_PATCHES}; "
-            "use jacobi or gauss-seidel, or a larger --max-edge"
-        )
+        raise OptionError(
+            "solver", f"{ff.n} patches exceed the dense limit of {DIRECT_MAX_PATCHES}; use "
+            "jacobi or gauss-seidel, or a larger patch edge", "direct",
+        )  # fmt: skip
     F = ff.to_dense()
     eye = np.eye(ff.n)
     out = np.empty((ff.n, 3))

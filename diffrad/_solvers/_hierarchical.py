@@ -15,7 +15,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from .._formfactors._hierarchy import LinkedFormFactors
 from ._operator import RadiosityOperator, _padded, array_types
 
@@ -152,7 +152,7 @@ def operator_for(ff, *, precision: str = "float64", channels: int = 3, area=None
     ``HierarchicalOperator`` of hierarchical links (no symmetrised form: ``area`` refused)."""
     if isinstance(ff, LinkedFormFactors):
         if area is not None:
-            raise DiffradError("--solver cg does not apply to --form-factors hierarchical")
+            raise OptionError("solver", "does not apply to hierarchical form factors", "cg")
         return HierarchicalOperator(ff, precision=precision, channels=channels)
     return RadiosityOperator(ff, precision=precision, channels=channels, area=area)
 
@@ -160,7 +160,7 @@ def operator_for(ff, *, precision: str = "float64", channels: int = 3, area=None
 def check_solver(ff, method: str) -> None:
     """Refuse a solver that needs F as a matrix when ``ff`` is hierarchical links."""
     if isinstance(ff, LinkedFormFactors) and method in MATRIX_SOLVERS:
-        raise DiffradError(
-            f"--solver {method} does not apply to --form-factors hierarchical (its links are "
-            "no matrix over the patches): use auto, jacobi or bicgstab"
-        )
+        raise OptionError(
+            "solver", "does not apply to hierarchical form factors (their links are no matrix "
+            "over the patches): use auto, jacobi or bicgstab", method,
+        )  # fmt: skip

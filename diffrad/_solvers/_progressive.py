@@ -75,7 +75,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from .._core._progress import progress
 from .._formfactors._matrix import MIN_RAYS_SHARE
 from .._formfactors._raytrace import CHUNK_RAYS, DEFAULT_RAYS
@@ -148,7 +148,7 @@ def _positive_int(value, name: str, *, zero: bool = False) -> None:
     low = 0 if zero else 1
     if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):
         what = "a non-negative" if zero else "a positive"
-        raise DiffradError(f"{name} {value}: must be {what} integer")
+        raise OptionError(name, f"must be {what} integer", value)
 
 
 def shooter_rays(tracer: Tracer, ids: np.ndarray, rays: int, seed: int):
@@ -184,19 +184,19 @@ def _exposure(tracer: Tracer, n: int, rays: int, seed: int) -> np.ndarray | floa
 def _check(patches, tol, max_shots, rays, seed, batch, overshoot, ambient, frames, callback):
     check_tol(tol)
     if max_shots is not None:
-        _positive_int(max_shots, "--max-shots", zero=True)
-    _positive_int(rays, "--rays")
+        _positive_int(max_shots, "max_shots", zero=True)
+    _positive_int(rays, "rays")
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
-        raise DiffradError(f"--seed {seed}: must be an integer in [0, 2^32)")
-    _positive_int(batch, "--batch")
+        raise OptionError("seed", "must be an integer in [0, 2^32)", seed)
+    _positive_int(batch, "batch")
     if not any(overshoot is o or (isinstance(o, str) and overshoot == o) for o in OVERSHOOT):
-        raise DiffradError(f"--overshoot {overshoot!r}: choose False, True, 'gather' or 'ambient'")
+        raise OptionError("overshoot", "choose False, True, 'gather' or 'ambient'", overshoot)
     if not any(ambient is a or (isinstance(a, str) and ambient == a) for a in AMBIENT):
-        raise DiffradError(f"--ambient {ambient!r}: choose False, True, 'cohen' or 'open'")
+        raise OptionError("ambient", "choose False, True, 'cohen' or 'open'", ambient)
     if frames is not None:
-        _positive_int(frames, "--frames")
+        _positive_int(frames, "frames")
         if callback is None:
-            raise DiffradError("--frames needs a callback to receive the frames")
+            raise OptionError("frames", "needs a callback to receive the frames")
     if callback is not None and not callable(callback):
         raise DiffradError("callback must be callable")
     if patches.n >= 2**31:

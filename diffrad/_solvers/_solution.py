@@ -10,7 +10,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
 
@@ -44,7 +44,7 @@ def check_tol(tol) -> None:
     """tol is a relative residual (or unshot power) to stop at: in (0, 1). At 1 or above the
     starting guess B = S already meets it (one sweep reported "converged", B far too low)."""
     if not (isinstance(tol, numbers.Real) and not isinstance(tol, bool) and 0 < tol < 1):
-        raise DiffradError(f"tol {tol!r}: must be a number in (0, 1), a relative residual")
+        raise OptionError("tol", "must be a number in (0, 1), a relative residual", tol)
 
 
 def check_direct_light(patches: Patches) -> None:

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import drjit as dr
 import numpy as np
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
 from ._convergence import check_convergent
@@ -259,14 +259,14 @@ def solve(
     ambient term). Progressive refinement traces its own rays, the same ones as ``ff`` (rays
     and seed)."""
     if method not in SOLVERS:
-        raise DiffradError(f"--solver {method!r}: choose one of {', '.join(SOLVERS)}")
+        raise OptionError("solver", f"choose one of {', '.join(SOLVERS)}", method)
     check_tol(tol)
     if precision not in ("float32", "float64"):
-        raise DiffradError(f"--precision {precision!r}: choose float32 or float64")
+        raise OptionError("precision", "choose float32 or float64", precision)
     if max_iter is not None and not (
         isinstance(max_iter, int) and not isinstance(max_iter, bool) and max_iter > 0
     ):
-        raise DiffradError(f"--max-iter {max_iter}: must be a positive integer")
+        raise OptionError("max_iter", "must be a positive integer", max_iter)
     if ff.n != patches.n:
         raise DiffradError(f"form factors are for {ff.n} patches, the scene has {patches.n}")
     check_direct_light(patches)
@@ -303,7 +303,7 @@ def _dispatch(patches, ff, method, tol, max_iter, precision, blocks, frames, cal
         chosen = method
     check_solver(ff, chosen)
     if frames is not None and chosen not in FRAME_METHODS:  # auto picks only frame methods
-        raise DiffradError(f"--frames: applies to {', '.join(FRAME_METHODS)}, not {method}")
+        raise OptionError("frames", f"applies to {', '.join(FRAME_METHODS)}, not {method}")
     label = f"auto: {chosen}" if method == "auto" else chosen
     if chosen == "southwell":
         limit = DEFAULT_MAX_ITER if max_iter is None else max_iter
@@ -332,8 +332,8 @@ def _dispatch(patches, ff, method, tol, max_iter, precision, blocks, frames, cal
         need = jacobi_sweeps(q, tol)
         warnings.warn(
             f"max reflectance {rho_max:.6g} > {SLOW_REFLECTANCE}: {chosen} needs about "
-            f"{need:.0f} iterations to --tol {tol:g} (--max-iter is {limit}); bicgstab needs "
-            "far fewer",
+            f"{need:.0f} iterations to tol {tol:g} (the iteration limit is {limit}); "
+            "bicgstab needs far fewer",
             stacklevel=3,  # solve's caller: _dispatch is called by solve
         )
     if chosen == "direct":

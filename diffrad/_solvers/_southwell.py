@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError
 from .._core._progress import progress
 from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
@@ -105,9 +105,9 @@ def reciprocal_form_factors(patches: Patches, ff: FormFactors) -> FormFactors:
 def _check(patches: Patches, ff: FormFactors, tol, max_iter, block, columns, record_every):
     check_tol(tol)
     if not (isinstance(max_iter, int) and not isinstance(max_iter, bool) and max_iter > 0):
-        raise DiffradError(f"--max-iter {max_iter}: must be a positive integer")
+        raise OptionError("max_iter", "must be a positive integer", max_iter)
     if not (isinstance(block, int) and not isinstance(block, bool) and block > 0):
-        raise DiffradError(f"--block {block}: must be a positive integer")
+        raise OptionError("block", "must be a positive integer", block)
     if columns not in COLUMNS:
         raise DiffradError(f"columns {columns!r}: choose one of {', '.join(COLUMNS)}")
     if record_every is not None and not (isinstance(record_every, int) and record_every > 0):

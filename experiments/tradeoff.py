@@ -2,7 +2,7 @@
 tracer's own error-against-time curve measured in the same run.
 
   .venv/bin/python experiments/tradeoff.py SCENE [--ref-spp 8192] [--out DIR] [--scaling]
-                                                [--duel 3] [--docs]
+                                                [--duel 3] [--docs] [--workers N]
 
 Every configuration runs as its own ``diffrad solve`` process (no form-factor cache), so its
 wall time is what a user waits and its peak memory is that process's maximum resident set;
@@ -10,7 +10,9 @@ its error is that of the image ``solve`` wrote (with ``--final-gather N --spp S`
 gathered image), scored as ``diffrad compare`` scores it. The sweep covers patch size, rays,
 tolerance and solver (auto, jacobi) for the plain patch view, the other form-factor methods,
 and final-gather configurations (gather rays x spp on coarser meshes with fewer form-factor
-rays: a gather hides a coarse solution). The path tracer's time at each configuration's
+rays: a gather hides a coarse solution); ``--workers N`` (or ``--scheduler ADDRESS``) runs
+these processes as independent tasks on a Dask cluster (``diffrad sweep``'s ``run_cases``),
+N at a time on a local one. The path tracer's time at each configuration's
 error is interpolated on its curve (log-log, between the spp that bracket it).
 
 Writes DIR/tradeoff.csv (a ``pareto`` column marks the radiosity configurations no other
@@ -128,17 +130,54 @@ def solve_once(scene: str, extent: float, ref: np.ndarray, c: dict, tmp: str) ->
     }
 
 
-def sweep(scene: str, ref: np.ndarray, out: Path, configs) -> list[dict]:
-    rows = []
+def sweep(scene: str, ref_path: Path, out: Path, configs, client=None) -> list[dict]:
+    """Every configuration as its own ``diffrad solve`` process, through ``diffrad sweep``'s
+    ``run_cases``: one after another without a ``client``, else as independent tasks on its
+    Dask cluster (``--workers``/``--scheduler``), each in its own folder."""
+    from diffrad._cli._sweep import Case, run_cases
+
     extent = scene_extent(scene)
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for c in configs:
-            row = solve_once(scene, extent, ref, c, tmp)
+        cases = []
+        for k, c in enumerate(configs):
+            folder = os.path.join(tmp, f"case{k:03d}")
+            argv = solve_argv(scene, extent, c, folder)[1:]  # without the program
+            cases.append(Case(f"case{k:03d}", tuple(argv), folder, {}, str(ref_path)))
+        before = load()
+        results = run_cases(cases, client, show_progress=False)
+        for c, case, res in zip(configs, cases, results, strict=True):
+            if res["exit_code"] != 0:
+                raise RuntimeError(f"{' '.join(case.argv)} failed: {res.get('error')}")
+            row = solve_row(c, case.folder, res, before)
             rows.append(row)
             print(f"  {row['config']:58s} n={row['patches']:<6d} {row['seconds']:6.2f} s "
                   f"{row['peak_mb']:6.0f} MB relMSE {row['rel_mse']:.2e} "
-                  f"(load {row['load_before']:.1f})", flush=True)  # fmt: skip
+                  f"(load {row['load_after']:.1f})", flush=True)  # fmt: skip
     return rows
+
+
+def solve_row(c: dict, folder: str, res: dict, before: float) -> dict:
+    """A sweep case's row in the table's terms (``run_case``'s result and its report)."""
+    report = json.loads((Path(folder) / "report.json").read_text())
+    rendered = report.get("render", {})
+    return {
+        "kind": "radiosity",
+        **c,
+        "config": label(c),
+        "patches": report["patches"],
+        "rays_used": report["form_factors"].get("rays"),
+        "solver_used": report["solver"]["method"],
+        "final_gather_used": rendered.get("final_gather"),
+        "spp_used": rendered.get("spp"),
+        "iterations": report["solver"]["iterations"],
+        "seconds": res["seconds"],
+        "peak_mb": res["peak_mb"],
+        "rel_mse": res["rel_mse"],
+        "load_before": before,
+        "load_after": res["load"],
+        **{f"t_{k}": v for k, v in report["timings_s"].items()},
+    }
 
 
 def path_tracer_once(scene: str, ref: np.ndarray, spp: int, tmp: str) -> dict:
@@ -484,6 +523,9 @@ def main() -> None:
     ap.add_argument("--scaling", action="store_true", help="also time n = 1e3 .. 5e4 patches")
     ap.add_argument("--scaling-fractions", default="8,16,32,64,128")
     ap.add_argument("--scaling-rays", type=int, default=256)
+    ap.add_argument("--workers", type=int, default=None,
+                    help="run the sweep's cases on a local Dask cluster of N workers")  # fmt: skip
+    ap.add_argument("--scheduler", default=None, help="or on the Dask cluster at ADDRESS")
     args = ap.parse_args()
     name = Path(args.scene).stem
     out = Path(args.out or ROOT / "out" / "tradeoff" / name)
@@ -491,6 +533,7 @@ def main() -> None:
 
     print(f"reference: {args.ref_spp} spp (cached in {out}); load {load():.2f}", flush=True)
     ref = reference(args.scene, args.ref_spp, out)
+    ref_path = out / f"reference_{args.ref_spp}spp.exr"
     md = out / "tradeoff.md"
     if args.duel_only or args.report_only:  # the sweep of an earlier run, as it was measured
         rows = read_csv(out / "tradeoff.csv")
@@ -502,7 +545,10 @@ def main() -> None:
     else:
         configs = configs_from(args)
         print(f"{len(configs)} radiosity configurations:", flush=True)
-        rad = sweep(args.scene, ref, out, configs)
+        from diffrad._core._cluster import cluster_client
+
+        with cluster_client(args.workers, args.scheduler) as client:
+            rad = sweep(args.scene, ref_path, out, configs, client)
         print("path tracer:", flush=True)
         pt = path_tracer_curve(args.scene, ref, out, [int(x) for x in args.pt_spp.split(",")])
         mark_pareto(rad, pt)

@@ -15,6 +15,7 @@ import pytest
 from conftest import SCENES
 
 import diffrad
+from diffrad._cli import _sweep
 from diffrad._core._cluster import check_cluster_options, cluster_client
 from diffrad._core._errors import DiffradError
 from diffrad._formfactors import _distributed, _raytrace
@@ -199,3 +200,37 @@ def test_one_and_four_workers_give_the_in_process_form_factors(cornell_path, wor
         spread = diffrad.compute_form_factors(patches, rays=RAYS, show_progress=False,
                                               cluster=run)  # fmt: skip
     _identical(alone, spread)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sweeps: each case a whole ``diffrad solve`` process, as tasks on the cluster
+
+
+def test_sweep_cases_cross_scenes_and_grid(tmp_path):
+    grid = _sweep.parse_grid(["rays=16,32", "solver=jacobi"])
+    fixed = {"no-render": []}
+    cases = _sweep.solve_cases(["a/box.xml", "b/room.xml"], str(tmp_path), grid, fixed)
+    assert [c.name for c in cases] == ["box-000", "box-001", "room-000", "room-001"]
+    assert cases[1].settings == {"scene": "box", "rays": "32", "solver": "jacobi"}
+    argv = cases[1].argv
+    assert argv[0] == "solve" and argv[argv.index("--out") + 1] == cases[1].folder
+    assert argv[-5:] == ("--no-render", "--rays", "32", "--solver", "jacobi")
+    assert len({c.folder for c in cases}) == 4  # a folder each: cases run at once
+    for bad in (["rays"], ["rays="], ["=1"], ["rays=1", "rays=2"]):
+        with pytest.raises(DiffradError, match="--grid"):
+            _sweep.parse_grid(bad)
+
+
+def test_sweep_runs_cases_on_the_cluster_and_keeps_failures_as_rows(two_workers, tmp_path):
+    """Two cases on two workers: one solves (its row has the report's patch count and
+    timings), one is refused by solve (--rays 0: exit code 2, the error line in its row)."""
+    grid = {"rays": ["16", "0"]}
+    fixed = {"no-render": [], "no-cache": [], "max-edge": "1.0"}
+    cases = _sweep.solve_cases([str(SCENES / "cornell_box.xml")], str(tmp_path), grid, fixed)
+    rows = _sweep.run_cases(cases, two_workers, show_progress=False)
+    ok, bad = rows
+    assert ok["exit_code"] == 0 and ok["patches"] > 0 and ok["t_form_factors"] > 0
+    assert ok["seconds"] > 0 and ok["peak_mb"] > 50  # a whole Python process with Mitsuba
+    assert bad["exit_code"] == 2 and "--rays" in bad["error"]
+    _sweep.write_table(tmp_path, rows)
+    assert (tmp_path / "sweep.csv").read_text().count("\n") == 3

@@ -137,3 +137,31 @@ def test_library_errors_of_a_run_name_the_parameter(cornell_path):
     assert info.value.parameter == "sensor" and "1 sensor" in str(info.value)
     with pytest.raises(OptionError, match="^settings"):
         solve_scene(cornell_path, {"rays": 8}, cache=False, show_progress=False)
+
+
+def test_a_second_run_on_the_same_geometry_traces_no_form_factors(tmp_path, monkeypatch):
+    """F and the error estimate's replica and coarse F are geometry alone: all go through
+    the cache, so a run again (new lights, say) computes none of them, and its B is the
+    first run's to float32 solve rounding (the same F read back)."""
+    import diffrad._pipeline._run as run_module
+
+    calls = []
+    real = run_module.compute_form_factors
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs.get("seed"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(run_module, "compute_form_factors", counted)
+    settings = Settings(quality="draft", render=False)
+    first = solve_scene("scenes/cornell_box.xml", settings, cache=tmp_path, show_progress=False)
+    assert len(calls) == 4  # F, the replica and the two coarse meshes, each its own seed
+    assert len(set(calls)) == 4
+    assert len(list(tmp_path.glob("*.npz"))) == 4
+    calls.clear()
+    again = solve_scene("scenes/cornell_box.xml", settings, cache=tmp_path, show_progress=False)
+    assert calls == [] and again.cached
+    # The same F: B differs only by the solve's float32 rounding (relative 1e-6 bounds a few
+    # ulps of 2^-24 per BiCGSTAB step over its handful of steps).
+    np.testing.assert_allclose(again.radiosity, first.radiosity, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(again.terms.noise, first.terms.noise, rtol=1e-5, atol=1e-7)

@@ -327,6 +327,8 @@ class _Run:
             solve_options={"method": s.solver, "tol": s.tol, "precision": s.precision,
                            "max_iter": s.max_iter},
             direct_options={} if s.max_bounces is None else {"max_bounces": s.max_bounces},
+            form_factors=lambda p, method, options: cached_form_factors(
+                p, method, options, cache=self.cache, show_progress=False)[0],
         )  # fmt: skip
 
 

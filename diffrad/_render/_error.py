@@ -137,9 +137,12 @@ def solution_terms(
     seed: int,
     solve_options: dict,
     direct_options: dict | None = None,
+    form_factors=None,
 ) -> SolutionTerms:
     """The replica and the two coarse solutions of ``patches`` (traced with ``ff``'s method
-    and options, lit with ``light_samples``): see the module's docstring."""
+    and options, lit with ``light_samples``): see the module's docstring. ``form_factors(p,
+    method, options)`` computes (or reads from a cache) the form factors of ``p``; by
+    default ``compute_form_factors``."""
     notes = []
     options = dict(getattr(ff, "options", {}) or {})
     quiet = {"show_progress": False}
@@ -155,7 +158,10 @@ def solution_terms(
         traced = {**options, "seed": options["seed"] + k * SEED_OFFSET} if seeded else options
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the main run warned already
-            f = compute_form_factors(p, method=method, **quiet, **traced)
+            if form_factors is None:
+                f = compute_form_factors(p, method=method, **quiet, **traced)
+            else:
+                f = form_factors(p, method, traced)
             return solve(p, f, **solve_options).radiosity, _reflected_light(p), p
 
     terms = {}

@@ -58,7 +58,7 @@ from ._fitted_xml import FittedScene
 from ._outputs import OutputSet
 from ._presets import quality
 
-QUANTITIES = ("emission", "reflectance", "emission-map", "reflectance-map")
+QUANTITIES = ("emission", "reflectance", "emission-map", "reflectance-map", "emitter")
 EMITTER_COLUMNS = ("exact", "rays")
 MAP_CHECK = "diffrad-map-check.exr"  # the texture a map puts in place, in the early XML check
 
@@ -79,7 +79,7 @@ def _fit_spec(text: str) -> tuple[str, tuple[str, ...], dict]:
     if not sep or quantity not in QUANTITIES:
         raise argparse.ArgumentTypeError(
             f"{text!r}: expected emission:ID[,ID...], reflectance:ID[,ID...], "
-            "emission-map:ID[@WxH][,ID...] or reflectance-map:ID[@WxH][,ID...]"
+            "emission-map:ID[@WxH][,ID...], reflectance-map:ID[@WxH][,ID...] or emitter:ID[,ID...]"
         )
     names, grids = [], {}
     for item in (i.strip() for i in ids.split(",")):
@@ -136,7 +136,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "emission-map:ID[,ID...] or reflectance-map:ID[,ID...] (one per patch: a map fit, "
         "matrix-free L-BFGS-B; written to fitted.xml as bitmap textures); ID@WxH: one per "
         "cell of a W x H texel grid on the shape's uv instead (e.g. a ceiling of 4 x 4 "
-        "panels: ceiling@4x4) (repeatable)",
+        "panels: ceiling@4x4); emitter:ID[,ID...]: the RGB strength of a point, spot, "
+        "directional, constant or envmap emitter, by its id (repeatable)",
     )
     p.add_argument(
         "--exposure",
@@ -307,7 +308,7 @@ def _run(args, stack: contextlib.ExitStack) -> int:
             raise DiffradError(f"{args.mask[k]} is {m.shape[1]}x{m.shape[0]}, the film is {w}x{h}")
     ids = [s.id for s in scene.shapes]
     for quantity, names in wanted.items():
-        for sid in names:
+        for sid in names if quantity != "emitter" else ():
             if sid not in ids:
                 raise DiffradError(
                     f"--fit {quantity}:{sid}: unknown shape id; the scene has {', '.join(ids)}"
@@ -318,6 +319,8 @@ def _run(args, stack: contextlib.ExitStack) -> int:
         xml_check.set_emission(sid, (1.0, 1.0, 1.0))
     for sid in wanted["reflectance"]:
         xml_check.set_reflectance(sid, (0.5, 0.5, 0.5))
+    envmaps = {eid: os.path.join("maps", f"{eid}.envmap.exr") for eid in wanted["emitter"]
+               if xml_check.emitter_type(eid) == "envmap"}  # fmt: skip
     for quantity in ("emission", "reflectance"):
         twice = sorted(set(wanted[quantity]) & set(wanted[f"{quantity}-map"]))
         if twice:
@@ -344,6 +347,7 @@ def _run(args, stack: contextlib.ExitStack) -> int:
     }
     for k in range(len(sensors)):
         files.update(_image_names(out, k, len(sensors)))
+    files.update({f"{eid}.envmap": os.path.join(out, rel) for eid, rel in envmaps.items()})
     written = list(files.values()) + map_files(out, wanted["emission-map"],
                                                wanted["reflectance-map"])  # fmt: skip
     # Written in place (fitted.xml refers to the maps and the scene's files by relative
@@ -377,7 +381,8 @@ def _run(args, stack: contextlib.ExitStack) -> int:
     mask = (masks if len(masks) > 1 else masks[0]) if masks else None
     result = timer.stage(
         "fit", fit, problem, targets, fit_emission=wanted["emission"],
-        fit_reflectance=wanted["reflectance"], emission_maps=grids["emission-map"],
+        fit_reflectance=wanted["reflectance"], fit_emitters=wanted["emitter"],
+        emission_maps=grids["emission-map"],
         reflectance_maps=grids["reflectance-map"], solver=args.solver, mask=mask,
         exposure=args.exposure, prior=args.prior, prior_weight=args.prior_weight,
         rtol=args.rtol, atol=args.atol, max_steps=args.max_steps, seed=args.seed,
@@ -391,6 +396,8 @@ def _run(args, stack: contextlib.ExitStack) -> int:
     for p in result.parameters:
         if p.quantity == "emission":
             fitted.set_emission(p.shape_id, np.array(p.value) / math.pi)
+        elif p.quantity == "emitter":
+            fitted.scale_emitter(p.shape_id, p.value, bitmap=envmaps.get(p.shape_id), out=out)
         else:
             fitted.set_reflectance(p.shape_id, p.value)
     mapped = any(b.per_patch for b in result.blocks)

@@ -6,7 +6,13 @@ import copy
 import os
 import xml.etree.ElementTree as ET
 
+import numpy as np
+
 from .._core._errors import DiffradError
+
+# The property that holds an emitter's strength, by type (an envmap's is its bitmap).
+STRENGTH = {"point": "intensity", "spot": "intensity", "directional": "irradiance",
+            "constant": "radiance"}  # fmt: skip
 
 
 def _fmt(values) -> str:
@@ -157,6 +163,51 @@ class FittedScene:
             raise DiffradError(f"shape {sid!r} has no BSDF in {self.path}")
         self._written(_set_property(_diffuse_of(bsdf, sid, by_id), "reflectance", rho,
                                     texture=texture))  # fmt: skip
+
+    def emitter_type(self, eid: str) -> str:
+        """The type of emitter ``eid``, one whose strength fitted.xml can scale."""
+        found = [e for e in self.root.iter("emitter") if e.get("id") == eid]
+        if not found:
+            raise DiffradError(
+                f'emitter {eid!r} is not in {self.path} as <emitter id="{eid}">; give it an '
+                "id in the XML"
+            )
+        kind = found[0].get("type")
+        if kind not in (*STRENGTH, "envmap"):
+            raise DiffradError(f"emitter {eid!r}: fitted.xml cannot scale a {kind!r} emitter")
+        self._emitters = getattr(self, "_emitters", {}) | {eid: found[0]}
+        return kind
+
+    def scale_emitter(self, eid: str, scale, *, bitmap: str | None = None, out: str = "") -> None:
+        """Multiply emitter ``eid``'s strength by the RGB ``scale``: its intensity,
+        irradiance or radiance (rgb or one value); an envmap's bitmap, written scaled to
+        ``out``/``bitmap`` (``bitmap`` relative to the fitted XML, as it names it)."""
+        kind = self.emitter_type(eid)
+        emitter, scale = self._emitters[eid], np.asarray(scale, dtype=np.float64)
+        if kind == "envmap":
+            import mitsuba as mi
+
+            from .._core._imageio import write_exr
+
+            name = emitter.find("string[@name='filename']")
+            src = os.path.join(os.path.dirname(os.path.abspath(self.path)), name.get("value"))
+            rgb = mi.Bitmap(src).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32,
+                                         srgb_gamma=False)  # fmt: skip
+            os.makedirs(os.path.dirname(os.path.join(out, bitmap)), exist_ok=True)
+            write_exr(os.path.join(out, bitmap), (np.array(rgb) * scale).astype(np.float32))
+            name.set("value", bitmap)
+            self.generated.append(name)
+            return
+        prop = STRENGTH[kind]
+        old = [c for c in emitter if c.get("name") == prop]
+        text = old[0].get("value", "") if old else "1"
+        try:
+            value = np.array([float(v) for v in text.replace(",", " ").split()])
+        except ValueError:
+            value = np.zeros(0)
+        if value.size not in (1, 3):
+            raise DiffradError(f"emitter {eid!r}: its {prop} {text!r} is not an RGB or one value")
+        _set_property(emitter, prop, value * scale)
 
     def _written(self, prop: ET.Element) -> None:
         name = prop.find("string[@name='filename']")

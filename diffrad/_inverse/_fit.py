@@ -59,7 +59,7 @@ from ._problem import (
     patch_images,
 )
 from ._shapes import shape_map
-from ._unknowns import make_block
+from ._unknowns import emitter_block, light_parts, make_block
 
 PER_SHAPE = ("variable-projection", "levenberg-marquardt", "gauss-newton", "bfgs")
 SOLVERS = (*PER_SHAPE, "l-bfgs-b")
@@ -146,6 +146,7 @@ def fit(
     *,
     fit_emission=(),
     fit_reflectance=(),
+    fit_emitters=(),
     emission_maps=(),
     reflectance_maps=(),
     solver: str | None = None,
@@ -164,7 +165,9 @@ def fit(
 ) -> FitResult:
     """Fit per-shape emission (``fit_emission``: shape ids) and reflectance
     (``fit_reflectance``), emission / reflectance maps (``emission_maps``,
-    ``reflectance_maps``: ``fit_maps``) and exposures so that the model images match
+    ``reflectance_maps``: ``fit_maps``), the RGB strengths of non-area emitters
+    (``fit_emitters``: emitter ids; a factor on the scene's radiance, fitted by variable
+    projection) and exposures so that the model images match
     ``targets`` (one (H, W, 3) linear image per sensor, in sensor order).
 
     ``problem``: a ``FitProblem`` (see ``fit_problem``) or a ``Scene`` (then built with the
@@ -182,6 +185,12 @@ def fit(
     maps = bool(len(tuple(emission_maps)) or len(tuple(reflectance_maps)))
     choice = default_solver(problem, maps=maps, exposure=exposure)
     solver = choice if solver is None else solver
+    fit_emitters = tuple(fit_emitters)
+    if fit_emitters and solver != "variable-projection":
+        raise DiffradError(
+            f"--fit emitter:{fit_emitters[0]}: emitters' strengths are fitted by "
+            "variable-projection, over per-shape values in the plain view"
+        )
     if solver == "l-bfgs-b":
         return fit_maps(problem, targets, emission=fit_emission, reflectance=fit_reflectance,
                         emission_maps=emission_maps, reflectance_maps=reflectance_maps,
@@ -197,7 +206,7 @@ def fit(
     max_steps = DEFAULT_MAX_STEPS if max_steps is None else max_steps
     solve_tol = DEFAULT_SOLVE_TOL if solve_tol is None else solve_tol
     fit_emission, fit_reflectance = tuple(fit_emission), tuple(fit_reflectance)
-    if not fit_emission and not fit_reflectance:
+    if not fit_emission and not fit_reflectance and not fit_emitters:
         raise DiffradError("nothing to fit: give fit_emission and/or fit_reflectance shape ids")
     for name, v in (("rtol", rtol), ("atol", atol), ("solve_tol", solve_tol)):
         if not (v > 0 and math.isfinite(v)):
@@ -212,9 +221,12 @@ def fit(
     e0 = _initial(patches, e_block, initial_emission)
     r0 = _initial(patches, r_block, initial_reflectance)
     targets, masks = check_targets(problem, targets), check_masks(problem, mask)
-    run = _fit_projected if solver == "variable-projection" else _fit_optimistix
-    return run(problem, targets, masks, e_block, r_block, e0, r0, solver=solver, rtol=rtol,
-               atol=atol, max_steps=max_steps, solve_tol=solve_tol)  # fmt: skip
+    kw = dict(solver=solver, rtol=rtol, atol=atol, max_steps=max_steps, solve_tol=solve_tol)
+    if solver == "variable-projection":
+        l_block = emitter_block(patches, fit_emitters)
+        return _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, **kw,
+                              l_block=l_block, l0=np.ones((l_block.groups, 3)))  # fmt: skip
+    return _fit_optimistix(problem, targets, masks, e_block, r_block, e0, r0, **kw)
 
 
 def _initial(patches, block, given: dict | None) -> np.ndarray:
@@ -282,24 +294,27 @@ def _nnls_columns(Phi: np.ndarray, y: np.ndarray):
 
 
 def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver, rtol, atol,
-                   max_steps, solve_tol) -> FitResult:  # fmt: skip
-    """The variable-projection fit (module docstring)."""
+                   max_steps, solve_tol, l_block, l0) -> FitResult:  # fmt: skip
+    """The variable-projection fit (module docstring). The emitters' strengths (``l_block``)
+    are linear unknowns beside the emissions: their columns are the images of rho H_l, plus
+    the sky the cameras see for an environment."""
     t0 = time.perf_counter()
     patches = problem.patches
     n = patches.n
-    H = patches.irradiance if patches.irradiance is not None else np.zeros((n, 3))
+    lights, H, sky = light_parts(patches, l_block)
     data = [pixel_system(c, t, m, n) for c, t, m in zip(problem.cameras, targets, masks,
                                                          strict=True)]  # fmt: skip
     # All sensors' weighted rows stacked: y = t - bg, and P's product stacks likewise.
-    y_all = np.concatenate([t - bg for _, bg, t in data])
+    bg = np.concatenate([b for _, b, _ in data])
+    y_all = np.concatenate([t for *_, t in data]) - (0.0 if sky.any() else bg)
 
     def image(X):  # (n, 3) -> the stacked weighted model rows (pixels, 3), no background
         return np.concatenate([P @ X for P, _, _ in data])
 
-    ne, nr = e_block.groups, r_block.groups
+    ne, nr, nl = e_block.groups + l_block.groups, r_block.groups, l_block.groups
     # m_j: the front patches of emitter j, every channel
     emitters = np.repeat(e_block.matrix(n).toarray().T[:, :, None], 3, axis=2)
-    E_fixed = e_block.scatter(patches.emission, np.zeros((ne, 3)))
+    E_fixed = e_block.scatter(patches.emission, np.zeros((e_block.groups, 3)))
     shape_of_r = r_block.matrix(n).toarray().T > 0
 
     def rho_patches(rho):
@@ -310,14 +325,15 @@ def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver,
 
     def columns(rho, x0):
         """Emission columns (ne, pixels, 3), the fixed part's rows, and the solutions."""
-        rhs = list(emitters)
         rp = rho_patches(rho)
+        rhs = list(emitters) + list(rp * lights)
         if fixed_source:
             rhs.append(E_fixed + rp * H)
         if not rhs:
             return np.zeros((0,) + y_all.shape), np.zeros_like(y_all), np.zeros((0, n, 3)), rp
         X = solve(np.stack(rhs), rp, x0=x0)
         Phi = np.stack([image(b) for b in X[:ne]]) if ne else np.zeros((0,) + y_all.shape)
+        Phi[ne - nl :][sky] += bg  # the sky the cameras see scales with its emitter
         base = image(X[ne]) if fixed_source else np.zeros_like(y_all)
         return Phi, base, X, rp
 
@@ -349,7 +365,7 @@ def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver,
     while not np.all(done) and iterations < max_steps:
         iterations += 1
         B = np.einsum("jnc,jc->nc", X[:ne], e) + (X[ne] if fixed_source else 0.0)
-        FBH = solve.F(B) + H
+        FBH = solve.F(B) + H + np.einsum("knc,kc->nc", lights, e[ne - nl :])
         T = solve(np.stack([np.where(m[:, None], FBH, 0.0) for m in shape_of_r]), rp, x0=T,
                   tol=tangent_tol)  # fmt: skip
         Jr = np.stack([image(t) for t in T])  # (nr, pixels, 3): d image / d rho_i
@@ -422,8 +438,9 @@ def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver,
     # unless the last iteration moved them).
     if nr and not current:
         B = np.einsum("jnc,jc->nc", X[:ne], e) + (X[ne] if fixed_source else 0.0)
-        T = solve(np.stack([np.where(m[:, None], solve.F(B) + H, 0.0)
-                            for m in shape_of_r]), rp, x0=T, tol=tangent_tol)  # fmt: skip
+        FBH = solve.F(B) + H + np.einsum("knc,kc->nc", lights, e[ne - nl :])
+        T = solve(np.stack([np.where(m[:, None], FBH, 0.0) for m in shape_of_r]), rp, x0=T,
+                  tol=tangent_tol)  # fmt: skip
         Jr = np.stack([image(t) for t in T])
     m_res = r.size
     p = 3 * (ne + nr)
@@ -434,7 +451,9 @@ def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver,
         J = np.concatenate([Phi[:, :, c], Jr[:, :, c]]).T if ne + nr else np.zeros((0, 0))
         sig = _gauss_newton_sigma(J.T @ J, s2)
         sigma_e[:, c], sigma_r[:, c] = sig[:ne], sig[ne:]
-    return _result((e_block, r_block), (e, rho), (e0, r0), (sigma_e, sigma_r), targets,
+    k = ne - nl
+    return _result((e_block, r_block, l_block), (e[:k], rho, e[k:]), (e0, r0, l0),
+                   (sigma_e[:k], sigma_r, sigma_e[k:]), targets,
                    status=status, solver=solver, iterations=iterations, solves=solve.solves,
                    seconds=time.perf_counter() - t0, loss=0.5 * rss, residuals=m_res,
                    residual_variance=s2, history=tuple(history),
@@ -620,4 +639,5 @@ def model_images(problem: FitProblem, result: FitResult, *, solve_tol: float = D
     """(radiosity (n, 3), [image per sensor, exposure applied]) of the fitted values, in
     float64 (BiCGSTAB: ~5x fewer products than Jacobi at this tolerance on the Cornell box)."""
     return patch_images(problem, result.apply(problem.patches), solve_tol=solve_tol,
-                        method="bicgstab", exposure=result.exposure)  # fmt: skip
+                        method="bicgstab", exposure=result.exposure,
+                        sky=result.sky(problem.patches))  # fmt: skip

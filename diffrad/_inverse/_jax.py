@@ -6,9 +6,9 @@
   segment sum over the CSR entries of F), so JAX differentiates the matrix with respect to
   rho itself (tangent right-hand side dE + drho * (F B)); and
 * ``solve`` / ``transpose_solve`` calling the Dr.Jit Jacobi solver of
-  ``diffrad._solvers._operator.RadiosityOperator`` (primal and transposed CSR) through
-  ``jax.pure_callback``, batched: under ``vmap`` (a Jacobian's columns) all right-hand sides
-  go to Dr.Jit as one stacked solve.
+  ``diffrad._solvers._operator.RadiosityOperator`` (``_model.Solves``: primal and transposed
+  CSR) through ``jax.pure_callback``, batched: under ``vmap`` (a Jacobian's columns) all
+  right-hand sides go to Dr.Jit as one stacked solve.
 
 Forward mode (``jvp``, ``linearize``, ``jacfwd``) and reverse mode (``vjp``, ``grad``)
 both work, so optimistix's Gauss-Newton and Levenberg-Marquardt (forward-mode Jacobians)
@@ -23,8 +23,9 @@ contain the Dr.Jit callback, which JAX does not persist);
 (``JAX_COMPILATION_CACHE_DIR``) is kept. It is called when a bridge is built, never when
 diffrad is imported.
 
-``JaxCamera`` is the pixel map ``image = P B`` of ``diffrad._render._camera.CameraWeights`` in JAX,
-and ``JaxModel`` the whole forward model from per-shape emission / reflectance to images.
+``JaxCamera`` is the camera map ``image = P B`` (``CameraWeights.matrix_entries``, the entries
+of ``_model.pixel_system``'s P) in JAX, and ``JaxModel`` the whole forward model from per-shape
+emission / reflectance to images.
 """
 
 from __future__ import annotations
@@ -219,47 +220,30 @@ class JaxRadiosity(eqx.Module):
 
 
 class JaxCamera(eqx.Module):
-    """image (H, W, 3) = P B + background in JAX, from ``CameraWeights`` (P = P_slot W, both
-    sparse; the background is the sky camera rays see, constant in B)."""
+    """image (H, W, 3) = P B + background in JAX: P the camera map's entries
+    (``CameraWeights.matrix_entries``, one weight per channel where a texture tints them),
+    the background the sky camera rays see (constant in B)."""
 
-    pixel_rows: jax.Array
-    pixel_slot: jax.Array
-    pixel_weight: jax.Array
-    slot_index: jax.Array
-    slot_patch: jax.Array
-    slot_weight: jax.Array
+    pixel: jax.Array
+    patch: jax.Array
+    weight: jax.Array
     background: jax.Array
     shape: tuple[int, int, int] = eqx.field(static=True)
-    n_slots: int = eqx.field(static=True)
 
     def __init__(self, weights: CameraWeights):
         setup()
         self.shape = (weights.height, weights.width, 3)
-        self.n_slots = weights.n_slots
-        self.pixel_rows = jnp.asarray(weights.pixel_rows, dtype=jnp.int32)
-        self.pixel_slot = jnp.asarray(weights.pixel_slot, dtype=jnp.int32)
-        # (nnz, 3): a coloured texture's detail weighs the channels apart (pixel_tint)
-        w = np.asarray(weights.pixel_weight, dtype=np.float64)[:, None]
-        tint = weights.pixel_tint
-        self.pixel_weight = jnp.asarray(w * tint if tint is not None else np.repeat(w, 3, 1))
-        self.slot_index = jnp.asarray(weights.slot_index, dtype=jnp.int32)
-        self.slot_patch = jnp.asarray(weights.slot_patch, dtype=jnp.int32)
-        self.slot_weight = jnp.asarray(weights.slot_weight, dtype=jnp.float64)
+        pixel, patch, weight = weights.matrix_entries()  # sorted by pixel
+        self.pixel = jnp.asarray(pixel, dtype=jnp.int32)
+        self.patch = jnp.asarray(patch, dtype=jnp.int32)
+        self.weight = jnp.asarray(weight.reshape(len(pixel), -1), dtype=jnp.float64)
         sky = weights.background if weights.background is not None else np.zeros(self.shape)
         self.background = jnp.asarray(sky, dtype=jnp.float64)
 
     def __call__(self, B):
-        s = jax.ops.segment_sum(
-            self.slot_weight[:, None] * B[self.slot_patch],
-            self.slot_index,
-            num_segments=self.n_slots,
-        )
-        img = jax.ops.segment_sum(
-            self.pixel_weight * s[self.pixel_slot],
-            self.pixel_rows,
-            num_segments=self.shape[0] * self.shape[1],
-            indices_are_sorted=True,
-        )
+        img = jax.ops.segment_sum(self.weight * B[self.patch], self.pixel,
+                                  num_segments=self.shape[0] * self.shape[1],
+                                  indices_are_sorted=True)  # fmt: skip
         return img.reshape(self.shape) + self.background
 
 

@@ -15,7 +15,7 @@ from .._render._camera import CameraWeights
 from .._render._gather_camera import GatherCamera
 from .._solvers._hierarchical import operator_for
 from ._shapes import shape_map
-from ._unknowns import Block, apply_blocks
+from ._unknowns import Block, apply_blocks, light_parts, scale_lights
 
 DEFAULT_SOLVE_TOL = 1e-10  # relative tolerance of every Dr.Jit solve of a per-shape fit
 
@@ -158,17 +158,33 @@ class FitResult:
     def reflectance(self, shape_id: str) -> np.ndarray:
         return self._get("reflectance", shape_id)
 
+    def emitter(self, emitter_id: str) -> np.ndarray:
+        return self._get("emitter", emitter_id)
+
     def apply(self, patches: Patches) -> Patches:
-        """``patches`` with the fitted emission and reflectance."""
+        """``patches`` with the fitted emission, reflectance and emitters' direct light."""
         E, rho = apply_blocks(patches, self.blocks, self.values)
-        return replace(patches, emission=E, reflectance=rho)
+        out = replace(patches, emission=E, reflectance=rho)
+        for b, x in zip(self.blocks, self.values, strict=True):
+            if b.quantity == "emitter":
+                out = scale_lights(out, b, x)
+        return out
+
+    def sky(self, patches: Patches) -> np.ndarray | None:
+        """The fitted strength (3,) of the scene's one environment, or None if not fitted:
+        the factor on the sky the cameras see."""
+        for b, x in zip(self.blocks, self.values, strict=True):
+            sky = light_parts(patches, b)[2] if b.quantity == "emitter" else np.zeros(0, bool)
+            if sky.any():
+                return x[sky][0]
+        return None
 
     def shape_totals(self, patches: Patches) -> list[dict]:
         """Per fitted shape: emitted power sum E A (W, RGB) or mean reflectance, fitted and
         initial."""
         out = []
         for b, x, x0 in zip(self.blocks, self.values, self.initial, strict=True):
-            for k, sid in enumerate(b.shape_ids):
+            for k, sid in enumerate(b.shape_ids if b.quantity != "emitter" else ()):
                 g = b.group_shape == k
                 a = b.group_area[g]
                 w = a[:, None] if b.quantity == "emission" else a[:, None] / a.sum()
@@ -258,7 +274,7 @@ def check_masks(problem: FitProblem, mask) -> list[np.ndarray]:
 
 
 def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
-                 method: str = "jacobi", exposure=None):  # fmt: skip
+                 method: str = "jacobi", exposure=None, sky=None):  # fmt: skip
     """(radiosity (n, 3), [image per sensor, times its ``exposure``]) of ``patches``' values
     on the problem's form factors and cameras, solved in float64."""
     op = operator_for(problem.form_factors, precision="float64")
@@ -270,6 +286,12 @@ def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
         E, rho, H = patches.emission, patches.reflectance, patches.irradiance
         return radiosity, [s * g.image(E, rho, radiosity, H)
                            for g, s in zip(problem.gathers, scales, strict=True)]  # fmt: skip
-    return radiosity, [
-        s * cam.image(radiosity) for cam, s in zip(problem.cameras, scales, strict=True)
-    ]
+    if sky is None:
+        return radiosity, [
+            s * cam.image(radiosity) for cam, s in zip(problem.cameras, scales, strict=True)
+        ]
+    return radiosity, [  # the sky the cameras see, scaled as its emitter's strength
+        s * (cam.image(radiosity, background=False)
+             + (0.0 if cam.background is None else sky * cam.background))
+        for cam, s in zip(problem.cameras, scales, strict=True)
+    ]  # fmt: skip

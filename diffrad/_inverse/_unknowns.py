@@ -24,7 +24,7 @@ the perimeter-weighted jump, the discrete int |grad x| dA: it keeps a map piecew
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -108,7 +108,7 @@ def apply_blocks(patches: Patches, blocks, values) -> tuple[np.ndarray, np.ndarr
     for b, x in zip(blocks, values, strict=True):
         if b.quantity == "emission":
             E = b.scatter(E, x)
-        else:
+        elif b.quantity == "reflectance":
             rho = b.scatter(rho, x)
     return E, rho
 
@@ -298,3 +298,57 @@ def adjacency(patches: Patches, block: Block):
     )
     dist = np.linalg.norm(c[i] - c[j], axis=1)
     return i.astype(np.int64), j.astype(np.int64), length, dist
+
+
+def emitter_block(patches: Patches, ids) -> Block:
+    """The RGB strengths of non-area emitters (``patches.lights``: point, spot, directional,
+    constant, envmap) by id, one group each: a factor on the emitter's radiance as the scene
+    gives it (1 = as given). No patch takes the value: the emitter's direct light does
+    (``light_parts``)."""
+    ids = tuple(ids)
+    known = [e.id() for e in patches.lights]
+    for eid in ids:
+        if eid not in known:
+            raise DiffradError(
+                f"--fit emitter:{eid}: no such emitter (area lights are fitted as emission:SHAPE); "
+                f"the scene's other emitters: {', '.join(known) or 'none'}"
+            )
+    if len(set(ids)) != len(ids):
+        raise DiffradError(f"emitter ids repeated: {', '.join(ids)}")
+    k, none = len(ids), np.zeros(0, dtype=np.int64)
+    return Block("emitter", ids, False, none, none, np.arange(k), np.full(k, -1), np.zeros(k),
+                 none, none)  # fmt: skip
+
+
+def light_parts(patches: Patches, block: Block) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(H_l (k, n, 3) the direct irradiance of each of the block's emitters, the rest of H,
+    (k,) bool: the emitter is the scene's one environment, whose light is also the sky the
+    cameras see). H_l is the shadow-ray part traced for emitter l; the light that reached the
+    patches through specular objects is the environment's, where there is one."""
+    n, index = patches.n, [[e.id() for e in patches.lights].index(i) for i in block.shape_ids]
+    H = np.zeros((n, 3)) if patches.irradiance is None else patches.irradiance
+    shadow = patches.light_irradiance
+    parts = np.zeros((len(index), n, 3)) if shadow is None else shadow[index].copy()
+    envs = [k for k, e in enumerate(patches.lights) if e.is_environment()]
+    sky = np.array([len(envs) == 1 and i == envs[0] for i in index], dtype=bool)
+    if sky.any() and shadow is not None:  # the light through specular objects is the sky's
+        parts[sky] += H - shadow.sum(axis=0)
+    fitted_env = [i for i in index if i in envs]
+    if fitted_env and len(envs) > 1:
+        raise DiffradError(
+            f"--fit emitter:{patches.lights[fitted_env[0]].id()}: the scene has "
+            f"{len(envs)} environment emitters, whose sky the cameras see summed: fit one "
+            "environment's strength where it is the only one"
+        )
+    return parts, H - parts.sum(axis=0), sky
+
+
+def scale_lights(patches: Patches, block: Block, x: np.ndarray) -> Patches:
+    """``patches`` with the block's emitters' direct light scaled by their strengths x (k, 3)."""
+    parts, rest, _ = light_parts(patches, block)
+    index = [[e.id() for e in patches.lights].index(i) for i in block.shape_ids]
+    shadow = None if patches.light_irradiance is None else patches.light_irradiance.copy()
+    if shadow is not None:
+        shadow[index] *= x[:, None, :]
+    return replace(patches, irradiance=rest + np.einsum("knc,kc->nc", parts, x),
+                   light_irradiance=shadow)  # fmt: skip

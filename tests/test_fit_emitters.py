@@ -1,0 +1,121 @@
+"""Emitters' strengths as unknowns (``--fit emitter:ID``): a point light's and an environment
+map's RGB scale, linear unknowns of the variable projection, written back by fitted.xml.
+
+Scene: a plate and a box under a point light and a non-uniform environment map, one 24 x 18
+camera that sees the sky beside them; coarse patches and few rays (the fit is checked against
+its own model, not the model's accuracy).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+import diffrad
+from diffrad._cli import main
+from diffrad._core._imageio import read_exr, write_exr
+from diffrad._inverse._fit import model_images
+from diffrad._inverse._unknowns import emitter_block, scale_lights
+
+LAMP, SKY = np.array([2.0, 1.5, 0.5]), np.array([0.6, 0.9, 1.3])  # the true strengths
+
+
+@pytest.fixture(scope="module")
+def scene_path(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("emitters")
+    v = np.linspace(0.2, 1.0, 8)[:, None] * np.ones((8, 16))  # brighter towards one pole
+    sky = np.stack([np.full((8, 16), 0.8), v, 1.2 - v], axis=2)
+    write_exr(str(tmp / "sky.exr"), sky.astype(np.float32))
+    body = (
+        '<shape type="rectangle" id="plate"><bsdf type="diffuse">'
+        '<rgb name="reflectance" value="0.5, 0.4, 0.3"/></bsdf></shape>'
+        '<shape type="cube" id="box"><transform name="to_world"><scale value="0.25"/>'
+        '<translate z="0.25"/></transform><bsdf type="diffuse">'
+        '<rgb name="reflectance" value="0.7"/></bsdf></shape>'
+        '<emitter type="point" id="lamp"><point name="position" x="0.4" y="0.3" z="0.9"/>'
+        '<rgb name="intensity" value="3, 3, 3"/></emitter>'
+        '<emitter type="envmap" id="sky"><string name="filename" value="sky.exr"/></emitter>'
+        '<sensor type="perspective"><float name="fov" value="70"/>'
+        '<transform name="to_world"><lookat origin="0.6, -1.4, 1.2" target="0, 0, 0.1" '
+        'up="0, 0, 1"/></transform><film type="hdrfilm"><integer name="width" value="24"/>'
+        '<integer name="height" value="18"/></film><sampler type="independent">'
+        '<integer name="sample_count" value="4"/></sampler></sensor>'
+    )
+    path = tmp / "scene.xml"
+    path.write_text(f'<scene version="3.0.0">{body}</scene>')
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def problem(scene_path):
+    return diffrad.fit_problem(diffrad.load_scene(scene_path), max_edge=0.25, rays=64)
+
+
+def _target(problem):
+    """The model image with the lamp and the sky at their true strengths (``scale_lights``:
+    the same traced light, scaled; the sky the camera sees scaled as the sky's)."""
+    patches = problem.patches
+    block = emitter_block(patches, ["lamp", "sky"])
+    lit = scale_lights(patches, block, np.stack([LAMP, SKY]))
+    exact = diffrad.solve(lit, problem.form_factors, tol=1e-13, precision="float64")
+    cam = problem.cameras[0]
+    return cam.image(exact.radiosity, background=False) + SKY * cam.background
+
+
+def test_point_light_and_sky_strengths_are_recovered(problem):
+    """A target in the model's range: the strengths are linear unknowns (least squares on
+    their columns, one batched solve), so they come back to the solves' precision (1e-10
+    relative, amplified by the columns' conditioning: 1e-6 is ample), from the scene's own
+    strengths as start; the reflectance fitted beside them too (Gauss-Newton on the
+    projected problem)."""
+    target = _target(problem)
+    assert problem.cameras[0].background.max() > 0.1  # the camera sees the sky
+    res = diffrad.fit(problem, [target], fit_emitters=["lamp", "sky"])
+    assert res.converged and res.solver == "variable-projection" and res.solves == 1
+    np.testing.assert_allclose(res.emitter("lamp"), LAMP, rtol=1e-6)
+    np.testing.assert_allclose(res.emitter("sky"), SKY, rtol=1e-6)
+    _, images = model_images(problem, res)
+    np.testing.assert_allclose(images[0], target, rtol=1e-6, atol=1e-9 * target.max())
+    res = diffrad.fit(problem, [target], fit_emitters=["lamp", "sky"], fit_reflectance=["box"],
+                      initial_reflectance={"box": [0.3, 0.3, 0.3]})  # fmt: skip
+    assert res.converged
+    np.testing.assert_allclose(res.reflectance("box"), 0.7, rtol=1e-6)
+    np.testing.assert_allclose(res.emitter("lamp"), LAMP, rtol=1e-6)
+    np.testing.assert_allclose(res.emitter("sky"), SKY, rtol=1e-6)
+
+
+def test_bad_emitter_ids(problem):
+    target = _target(problem)
+    with pytest.raises(diffrad.DiffradError, match="no such emitter"):
+        diffrad.fit(problem, [target], fit_emitters=["sun"])
+    with pytest.raises(diffrad.DiffradError, match="variable-projection"):
+        diffrad.fit(problem, [target], fit_emitters=["lamp"], solver="l-bfgs-b")
+
+
+def test_cli_writes_the_strengths_back(problem, scene_path, tmp_path):
+    """fitted.xml holds the fitted strengths: the point light's intensity times its scale,
+    the envmap a bitmap scaled per channel (float32 EXR: 1e-6 relative)."""
+    target = tmp_path / "target.exr"
+    write_exr(str(target), _target(problem).astype(np.float32))
+    out = tmp_path / "fit"
+    code = main(["fit", scene_path, "--target", str(target), "--fit", "emitter:lamp,sky",
+                 "--max-edge", "0.25", "--rays", "64", "--out", str(out), "--quiet"])  # fmt: skip
+    assert code == 0
+    report = json.loads((out / "fit.json").read_text())
+    got = {p["shape"]: np.array(p["value"]) for p in report["parameters"]}
+    # The target was stored as float32: 1e-7 relative per pixel, a least-squares mean of it.
+    np.testing.assert_allclose(got["lamp"], LAMP, rtol=1e-5)
+    np.testing.assert_allclose(got["sky"], SKY, rtol=1e-5)
+    root = ET.parse(out / "fitted.xml").getroot()
+    lamp = next(e for e in root.iter("emitter") if e.get("id") == "lamp")
+    intensity = [float(v) for v in lamp.find("rgb[@name='intensity']").get("value").split(",")]
+    np.testing.assert_allclose(intensity, 3 * got["lamp"], rtol=1e-8)
+    sky = next(e for e in root.iter("emitter") if e.get("id") == "sky")
+    bitmap = sky.find("string[@name='filename']").get("value")
+    original = read_exr(os.path.join(os.path.dirname(scene_path), "sky.exr"))
+    np.testing.assert_allclose(read_exr(str(out / bitmap)), original * got["sky"], rtol=1e-6)
+    diffrad.load_scene(str(out / "fitted.xml"))  # and Mitsuba loads it

@@ -109,20 +109,26 @@ def test_no_workers_and_no_scheduler_is_in_process(monkeypatch):
 # On a cluster
 
 
-def test_two_workers_give_the_in_process_form_factors(two_workers, cornell_path):
-    """Bit-identical F on 2 workers, each loading the scene once; B within 1e-9 relative.
+@pytest.mark.parametrize(("ship", "rays"), [(True, RAYS), (False, RAYS + 1)])
+def test_two_workers_give_the_in_process_form_factors(two_workers, cornell_path, ship, rays):
+    """Bit-identical F on 2 workers, with the patches shipped or rebuilt on the workers
+    (another ray count: a new tracer), each worker loading the scene once; B within 1e-9
+    relative.
     B is solved in float64: the solver's parallel reductions are not bit-reproducible from
     run to run (two in-process float32 solves of one F differ by up to 1e-7 relative, float64
     ones by 3e-16), so 1e-9 bounds that and would catch any change of F."""
     patches = _patches(cornell_path)
-    alone = diffrad.compute_form_factors(patches, rays=RAYS, show_progress=False)
-    run = ClusterRun(two_workers, SceneSource(cornell_path))
-    spread = diffrad.compute_form_factors(patches, rays=RAYS, show_progress=False, cluster=run)
+    alone = diffrad.compute_form_factors(patches, rays=rays, show_progress=False)
+    before = two_workers.run(lambda: _distributed._LOADS[0])
+    run = ClusterRun(two_workers, SceneSource(cornell_path), ship=ship)
+    spread = diffrad.compute_form_factors(patches, rays=rays, show_progress=False, cluster=run)
     _identical(alone, spread)
+    assert (run.shipped_bytes > 0) == ship
     assert len(run.blocks) >= 8  # several blocks per worker: the grouping was exercised
     assert spread.options == alone.options  # the cache key does not see the cluster
-    loads = two_workers.run(lambda: _distributed._LOADS[0])
-    assert sorted(loads.values()) == [1, 1], loads  # one load per worker, however many blocks
+    after = two_workers.run(lambda: _distributed._LOADS[0])
+    loads = [after[w] - before[w] for w in after]
+    assert loads == [1, 1], loads  # one load per worker, however many blocks
     b0 = diffrad.solve(patches, alone, precision="float64").radiosity
     b1 = diffrad.solve(patches, spread, precision="float64").radiosity
     np.testing.assert_allclose(b1, b0, rtol=1e-9, atol=0)
@@ -145,12 +151,25 @@ def test_a_worker_that_cannot_load_the_scene_fails_in_one_line(two_workers, tmp_
 
 
 def test_patches_the_workers_cannot_rebuild_are_refused(two_workers, cornell_path):
-    """Patches built with other settings than the source says: the workers' geometry hash
-    differs, and the run says so instead of returning another geometry's F."""
+    """Patches built with other settings than the source says, rebuilt on the workers: their
+    geometry hash differs, and the run says so instead of returning another geometry's F."""
     patches = diffrad.make_patches(diffrad.load_scene(cornell_path), max_edge=2.0)
-    run = ClusterRun(two_workers, SceneSource(cornell_path))
+    run = ClusterRun(two_workers, SceneSource(cornell_path), ship=False)
     with pytest.raises(DiffradError, match="differ from the client's"):
         diffrad.compute_form_factors(patches, rays=16, show_progress=False, cluster=run)
+
+
+def test_shipped_patches_need_only_the_scene_file(two_workers, cornell_path):
+    """Shipped, patches made with other settings (here a coarser --max-edge) give the
+    in-process F; shipped with another scene file (its specular objects differ), refused."""
+    patches = diffrad.make_patches(diffrad.load_scene(cornell_path), max_edge=2.0)
+    alone = diffrad.compute_form_factors(patches, rays=64, show_progress=False)
+    run = ClusterRun(two_workers, SceneSource(cornell_path))
+    _identical(alone, diffrad.compute_form_factors(patches, rays=64, show_progress=False,
+                                                   cluster=run))  # fmt: skip
+    other = ClusterRun(two_workers, SceneSource(str(SCENES / "cornell_specular.xml")))
+    with pytest.raises(DiffradError, match="the scene file differs there"):
+        diffrad.compute_form_factors(patches, rays=64, show_progress=False, cluster=other)
 
 
 def test_only_raytrace_runs_on_a_cluster(two_workers, cornell_path):
@@ -179,7 +198,8 @@ def test_a_killed_worker_leaves_the_form_factors_unchanged(cornell_path):
             os.kill(pid, signal.SIGKILL)
             killed.append((pid, done, total))
 
-        run = ClusterRun(client, SceneSource(cornell_path), block_rows=100, on_block=kill_one)
+        run = ClusterRun(client, SceneSource(cornell_path), block_rows=100, on_block=kill_one,
+                         ship=False)  # fmt: skip
         spread = diffrad.compute_form_factors(patches, rays=1024, show_progress=False,
                                               cluster=run)  # fmt: skip
     ((pid, done, total),) = killed

@@ -1,20 +1,25 @@
 """Form factors (method ``raytrace``) in row blocks on a Dask cluster.
 
-The client sends each worker a recipe, not the patches: the scene file and the settings that
-made them (``SceneSource``), with the geometry hash of the client's patches. A worker builds
-the patches and the tracer once (kept per process, keyed by recipe, hash and settings; a
-geometry that hashes otherwise is refused) and traces the blocks of rows it is given
-(``RowTracer.trace``). A block's rows depend on their own rays alone, so the assembled F is
-the in-process F bit for bit, whichever worker traced which block, and a block the scheduler
-recomputes after its worker died is the same block. Patches hold Mitsuba objects (specular
-shapes, BSDFs, emitters) that do not pickle, which is why the workers rebuild them; what
-moves per block is the recipe (a few hundred bytes) out and the block's CSR entries
-(``RowBlock.nbytes``, 16 bytes per non-zero) back."""
+A worker needs the patches and the Mitsuba objects they carry (specular shapes, split BSDFs,
+emitters), which do not pickle. By default (``ClusterRun.ship``) the client scatters the
+patches' arrays to every worker once, and each worker loads the scene file for the Mitsuba
+objects alone (``load_scene``: seconds, where ``make_patches``'s merging of a real scene
+takes tens of seconds); with ``ship=False`` each worker rebuilds the patches from the file
+and the settings (``SceneSource``), which moves nothing but cannot follow patches changed
+after ``make_patches``. Either way the worker checks the geometry hash against the client's,
+keeps the tracer per process (keyed by source, hash and settings) and traces the blocks of
+rows it is given (``RowTracer.trace``). A block's rows depend on their own rays alone, so
+the assembled F is the in-process F bit for bit, whichever worker traced which block, and a
+block the scheduler recomputes after its worker died is the same block. What moves per
+block is the task (a few hundred bytes) out and the block's CSR entries back
+(``RowBlock.nbytes``, 16 bytes per non-zero)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
+import pickle
 import threading
 import warnings
 from collections.abc import Callable
@@ -24,7 +29,7 @@ from .._core._cluster import cluster_error
 from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._core._variant import DEFAULT_VARIANT
-from .._patches._mesh import Patches, make_patches
+from .._patches._mesh import Patches, glossy_of, make_patches
 from .._scene._load import DEFAULT_EDGE_FRACTION, load_scene
 from ._cache import geometry_hash
 from ._raytrace import CHUNK_RAYS, RowBlock, RowTracer, assemble, check_options
@@ -50,7 +55,9 @@ class SceneSource:
     def __post_init__(self):
         object.__setattr__(self, "path", os.path.abspath(self.path))
 
-    def build(self) -> Patches:
+    def build(self, shipped: Patches | None = None) -> Patches:
+        """The patches: ``shipped`` (``portable`` arrays) with the Mitsuba objects of the
+        loaded scene attached, or without it rebuilt by ``make_patches``."""
         from .._core._variant import set_variant
 
         set_variant(self.variant)
@@ -59,7 +66,17 @@ class SceneSource:
             scene = load_scene(self.path, max_edge=self.load_max_edge,
                                edge_fraction=self.edge_fraction,
                                approximate_bsdf=self.approximate_bsdf)  # fmt: skip
+            if shipped is not None:
+                return dataclasses.replace(shipped, specular=scene.specular, lights=scene.lights,
+                                           glossy=glossy_of(scene))  # fmt: skip
             return make_patches(scene, max_edge=self.max_edge, budget=self.budget)
+
+
+def portable(patches: Patches) -> Patches:
+    """The patches without their Mitsuba objects (what pickles): the arrays a worker needs
+    for the form factors (textures do not enter them)."""
+    return dataclasses.replace(patches, specular=(), lights=(), glossy=(), textures=(),
+                               mitsuba_owner=None)  # fmt: skip
 
 
 @dataclass
@@ -67,14 +84,18 @@ class ClusterRun:
     """Where and how form factors run on a cluster: ``client`` (a ``distributed.Client``),
     the ``source`` the workers rebuild the patches from, rows per block (None: at least
     ``BLOCKS_PER_WORKER`` blocks per worker, each at most ``CHUNK_RAYS`` rays) and
-    ``on_block(done, total)``, called on the client as each block arrives. ``blocks`` holds
-    the blocks' timings and sizes afterwards (``BlockStat``)."""
+    ``on_block(done, total)``, called on the client as each block arrives; ``ship``: scatter
+    the patches' arrays to the workers (else they rebuild them from the source). Afterwards
+    ``blocks`` holds the blocks' timings and sizes (``BlockStat``) and ``shipped_bytes`` the
+    pickled size of the patches sent to each worker (0 when rebuilt)."""
 
     client: object
     source: SceneSource
     block_rows: int | None = None
     on_block: Callable[[int, int], None] | None = None
+    ship: bool = True
     blocks: list = field(default_factory=list)
+    shipped_bytes: int = 0
 
 
 @dataclass(frozen=True)
@@ -101,13 +122,13 @@ def _worker_address() -> str:
         return "in-process"
 
 
-def _tracer(source: SceneSource, geometry: str, options: tuple) -> RowTracer:
+def _tracer(source: SceneSource, geometry: str, options: tuple, shipped) -> RowTracer:
     key = (source, geometry, options)
     with _LOCK:  # one build per process, however many task threads ask at once
         if key in _STATE:
             return _STATE[key]
         try:
-            patches = source.build()
+            patches = source.build(shipped)
         except Exception as exc:  # noqa: BLE001 - a missing file, a Mitsuba parse error, ...
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
             raise DiffradError(
@@ -115,10 +136,12 @@ def _tracer(source: SceneSource, geometry: str, options: tuple) -> RowTracer:
             ) from None
         _LOADS[0] += 1
         if geometry_hash(patches) != geometry:
+            why = ("the scene file differs there" if shipped is not None else
+                   "the file differs there, or the patches were changed after make_patches: "
+                   "ship them")  # fmt: skip
             raise DiffradError(
                 f"worker {_worker_address()}: the patches it built from {source.path} differ "
-                "from the client's (the file differs there, or the patches were changed after "
-                "make_patches: those cannot run on a cluster)"
+                f"from the client's ({why})"
             )
         tracer = RowTracer(patches, **dict(options))
         while len(_STATE) >= 2:
@@ -127,9 +150,10 @@ def _tracer(source: SceneSource, geometry: str, options: tuple) -> RowTracer:
         return tracer
 
 
-def trace_block(source: SceneSource, geometry: str, options: tuple, first: int, stop: int):
-    """A task: rows [first, stop) of F, traced on this worker."""
-    return _tracer(source, geometry, options).trace(first, stop)
+def trace_block(source: SceneSource, geometry: str, options: tuple, shipped, first, stop):
+    """A task: rows [first, stop) of F, traced on this worker (``shipped``: the ``portable``
+    patches, or None to rebuild them)."""
+    return _tracer(source, geometry, options, shipped).trace(first, stop)
 
 
 def block_edges(n: int, rays: int, workers: int, block_rows: int | None) -> list[int]:
@@ -168,6 +192,11 @@ def raytrace_on_cluster(
     workers = len(client.scheduler_info().get("workers", {}))
     edges = block_edges(patches.n, rays, workers, cluster.block_rows)
     token = tokenize(cluster.source, geometry, options)
+    shipped = None
+    if cluster.ship:  # once per worker, before any block: the tasks refer to it by key
+        arrays = portable(patches)
+        cluster.shipped_bytes = len(pickle.dumps(arrays, protocol=5))
+        shipped = client.scatter(arrays, broadcast=True, hash=False)
     spans = list(zip(edges[:-1], edges[1:], strict=True))
     futures = [
         client.submit(
@@ -175,6 +204,7 @@ def raytrace_on_cluster(
             cluster.source,
             geometry,
             options,
+            shipped,
             a,
             b,
             key=f"diffrad-form-factors-{token}-{a}",
@@ -201,4 +231,6 @@ def raytrace_on_cluster(
                 cluster.on_block(len(blocks), len(futures))
     finally:
         client.cancel(futures)  # nothing left to run once this returns or fails
+        if shipped is not None:
+            client.cancel(shipped)
     return assemble(blocks, patches.n)

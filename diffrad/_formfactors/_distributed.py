@@ -21,6 +21,7 @@ import math
 import os
 import pickle
 import threading
+import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -86,8 +87,9 @@ class ClusterRun:
     ``BLOCKS_PER_WORKER`` blocks per worker, each at most ``CHUNK_RAYS`` rays) and
     ``on_block(done, total)``, called on the client as each block arrives; ``ship``: scatter
     the patches' arrays to the workers (else they rebuild them from the source). Afterwards
-    ``blocks`` holds the blocks' timings and sizes (``BlockStat``) and ``shipped_bytes`` the
-    pickled size of the patches sent to each worker (0 when rebuilt)."""
+    ``blocks`` holds the blocks' timings and sizes (``BlockStat``), ``shipped_bytes`` the
+    pickled size of the patches sent to each worker (0 when rebuilt) and ``seconds`` the
+    client's wall time to ship, to receive the last block and to assemble F."""
 
     client: object
     source: SceneSource
@@ -96,6 +98,7 @@ class ClusterRun:
     ship: bool = True
     blocks: list = field(default_factory=list)
     shipped_bytes: int = 0
+    seconds: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -106,10 +109,12 @@ class BlockStat:
     nbytes: int  # its arrays, as sent back
 
 
-# Per worker process: the tracers built so far (the last two recipes) and how many times a
-# scene was loaded, which the tests read to check that each worker loads it once.
+# Per worker process: the tracers built so far (the last two recipes), how many times a
+# scene was loaded (the tests check that each worker loads it once) and how long each
+# load and tracer build took (the benchmark's cost model reads them).
 _STATE: dict = {}
 _LOADS: list[int] = [0]
+_SETUP_SECONDS: list[tuple[float, float]] = []  # (patches built or attached, tracer built)
 _LOCK = threading.Lock()
 
 
@@ -127,6 +132,7 @@ def _tracer(source: SceneSource, geometry: str, options: tuple, shipped) -> RowT
     with _LOCK:  # one build per process, however many task threads ask at once
         if key in _STATE:
             return _STATE[key]
+        t0 = time.perf_counter()
         try:
             patches = source.build(shipped)
         except Exception as exc:  # noqa: BLE001 - a missing file, a Mitsuba parse error, ...
@@ -143,7 +149,9 @@ def _tracer(source: SceneSource, geometry: str, options: tuple, shipped) -> RowT
                 f"worker {_worker_address()}: the patches it built from {source.path} differ "
                 f"from the client's ({why})"
             )
+        t1 = time.perf_counter()
         tracer = RowTracer(patches, **dict(options))
+        _SETUP_SECONDS.append((t1 - t0, time.perf_counter() - t1))
         while len(_STATE) >= 2:
             _STATE.pop(next(iter(_STATE)))
         _STATE[key] = tracer
@@ -192,11 +200,13 @@ def raytrace_on_cluster(
     workers = len(client.scheduler_info().get("workers", {}))
     edges = block_edges(patches.n, rays, workers, cluster.block_rows)
     token = tokenize(cluster.source, geometry, options)
+    t0 = time.perf_counter()
     shipped = None
     if cluster.ship:  # once per worker, before any block: the tasks refer to it by key
         arrays = portable(patches)
         cluster.shipped_bytes = len(pickle.dumps(arrays, protocol=5))
         shipped = client.scatter(arrays, broadcast=True, hash=False)
+    t1 = time.perf_counter()
     spans = list(zip(edges[:-1], edges[1:], strict=True))
     futures = [
         client.submit(
@@ -233,4 +243,7 @@ def raytrace_on_cluster(
         client.cancel(futures)  # nothing left to run once this returns or fails
         if shipped is not None:
             client.cancel(shipped)
-    return assemble(blocks, patches.n)
+    t2 = time.perf_counter()
+    result = assemble(blocks, patches.n)
+    cluster.seconds = {"ship": t1 - t0, "blocks": t2 - t1, "assemble": time.perf_counter() - t2}
+    return result

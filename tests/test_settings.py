@@ -165,3 +165,19 @@ def test_a_second_run_on_the_same_geometry_traces_no_form_factors(tmp_path, monk
     # ulps of 2^-24 per BiCGSTAB step over its handful of steps).
     np.testing.assert_allclose(again.radiosity, first.radiosity, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(again.terms.noise, first.terms.noise, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.slow
+def test_solve_on_two_local_workers_gives_the_in_process_solution(tmp_path, capsys):
+    """``diffrad solve --workers 2``: the form factors (F, the replica and the coarse
+    meshes' F) traced in row blocks on a local Dask cluster are the in-process ones bit for
+    bit, so a dense float64 solve (no float32 Krylov rounding) gives the same B exactly."""
+    argv = ["solve", "scenes/cornell_box.xml", "--quality", "draft", "--solver", "direct",
+            "--quiet", "--no-cache"]  # fmt: skip
+    assert _run(capsys, *argv, "--out", str(tmp_path / "here"))[0] == 0
+    assert _run(capsys, *argv, "--out", str(tmp_path / "two"), "--workers", "2")[0] == 0
+    here = np.load(tmp_path / "here" / "solution.npz")
+    two = np.load(tmp_path / "two" / "solution.npz")
+    np.testing.assert_array_equal(two["radiosity"], here["radiosity"])
+    for name in ("extra_noise", "extra_coarse"):  # the error estimate's solutions
+        np.testing.assert_array_equal(two[name], here[name])

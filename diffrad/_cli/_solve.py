@@ -19,6 +19,7 @@ from .._solvers._adaptive import DEFAULT_GRADIENT
 from .._solvers._saved import SOLUTION_FILE, save_solution
 from .._solvers._solve import SOLVERS
 from ._budget import output_bytes
+from ._cluster import add_cluster_options, cluster_client_from_args
 from ._common import (
     add_cache_options,
     add_eye_pass_options,
@@ -184,6 +185,7 @@ def add_parser(sub) -> None:
         help=f"--area-lights sampled: shadow rays per patch (default: {DEFAULT_AREA_SAMPLES})",
     )
     add_cache_options(p)
+    add_cluster_options(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
 
@@ -230,9 +232,11 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
         frame = outputs.path(f"{OUTPUTS['frames']}/{name}")
         write_image(frame + ".exr", frame + ".png", image)
 
-    run = solve_scene(args.scene, settings, cache=cache_of(args), show_progress=not args.quiet,
-                      frames=args.frames, on_frame=write_frame if args.frames else None,
-                      on_patches=before_work)  # fmt: skip
+    with cluster_client_from_args(args) as client:
+        run = solve_scene(args.scene, settings, cache=cache_of(args),
+                          show_progress=not args.quiet, frames=args.frames,
+                          on_frame=write_frame if args.frames else None,
+                          on_patches=before_work, cluster=client)  # fmt: skip
     s, patches, solution = run.settings, run.patches, run.solution
     unconverged = None
     if solution.status == "no_emission":

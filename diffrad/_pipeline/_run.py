@@ -92,12 +92,13 @@ def _cache_dir(cache) -> str | None:
 
 
 def cached_form_factors(patches: Patches, method: str, options: dict, *, cache=True,
-                        timer: Timer | None = None, show_progress: bool = True):  # fmt: skip
+                        timer: Timer | None = None, show_progress: bool = True,
+                        cluster=None):  # fmt: skip
     """Form factors by ``method`` with its ``options`` (``Settings.form_factor_options``)
     from the cache (keyed by geometry and the method's settings, its defaults included: a
     changed default must not reuse old results) or computed and stored; (form factors,
     whether cached). The entry records its inputs: one copied under another key is
-    recomputed."""
+    recomputed. ``cluster``: a ``ClusterRun`` that traces raytrace's rows on Dask workers."""
     timer = timer or Timer()
     directory = _cache_dir(cache)
     inputs = cache_inputs(patches, method, effective_options(method, options))
@@ -106,8 +107,9 @@ def cached_form_factors(patches: Patches, method: str, options: dict, *, cache=T
     if ff is not None:
         timer.times["form_factors"] = timer.times.get("form_factors", 0.0)
         return ff, True
+    on = {} if cluster is None else {"cluster": cluster}  # rows in blocks: the same F
     ff = timer.stage("form_factors", compute_form_factors, patches, method=method,
-                     show_progress=show_progress, **options)  # fmt: skip
+                     show_progress=show_progress, **on, **options)  # fmt: skip
     if directory:
         store_cached(directory, key, ff, inputs=inputs)  # warns if it cannot
     return ff, False
@@ -134,13 +136,16 @@ def solve_scene(
     frames: int | None = None,
     on_frame: Callable[[str, np.ndarray], None] | None = None,
     on_patches: Callable[[Scene, Patches], None] | None = None,
+    cluster=None,
 ) -> SceneSolution:
     """Load ``scene`` (a Mitsuba XML file, or a loaded ``Scene``), make its patches, light
     them, compute (or read from ``cache``: ``True`` for the user cache, a folder, or
     ``False``) the form factors, solve, refine, estimate the error and render from the
     scene's sensor, as ``settings`` say. ``frames``: every so many iterations (progressive:
     shots) an image is given to ``on_frame(name, image)``; ``on_patches(scene, patches)`` is
-    called before the expensive stages (to check room for outputs, say)."""
+    called before the expensive stages (to check room for outputs, say). ``cluster``: a
+    ``distributed.Client`` whose workers trace the form factors in row blocks (raytrace
+    only; the same F bit for bit as in this process, ``_formfactors._distributed``)."""
     given = settings if settings is not None else Settings()
     if not isinstance(given, Settings):
         raise OptionError("settings", f"expected a diffrad Settings, not {type(given).__name__}")
@@ -179,7 +184,7 @@ def solve_scene(
     view = {"sensor": s.sensor, "spp": s.spp, "smooth": s.smooth, "seed": s.seed,
             "final_gather": s.final_gather, "max_bounces": s.max_bounces,
             "eye_pass": s.eye_pass, "direct": s.direct}  # fmt: skip
-    run = _Run(s, scene, timer, show_progress, cache)
+    run = _Run(s, scene, timer, show_progress, cache, _cluster_run(cluster, s, asked, scene))
 
     def frame(name: str, patches, radiosity) -> None:
         if on_frame is not None:
@@ -205,8 +210,8 @@ def solve_scene(
         )  # fmt: skip
     else:
         ff, cached = cached_form_factors(patches, s.form_factors, s.form_factor_options(),
-                                         cache=cache, timer=timer,
-                                         show_progress=show_progress)  # fmt: skip
+                                         cache=cache, timer=timer, show_progress=show_progress,
+                                         cluster=run.cluster)  # fmt: skip
         solution = run.solve(
             patches,
             ff,
@@ -261,8 +266,10 @@ class _Run:
     """The solve of one run's patches, as its settings say: sampled area lights, adaptive
     refinement and the solution's error terms."""
 
-    def __init__(self, settings: Settings, scene: Scene, timer: Timer, show: bool, cache):
+    def __init__(self, settings: Settings, scene: Scene, timer: Timer, show: bool, cache,
+                 cluster=None):  # fmt: skip
         self.s, self.scene, self.timer, self.show, self.cache = settings, scene, timer, show, cache
+        self.cluster = cluster  # a ClusterRun, or None: in this process
         self.partial = None  # patches whose area-light shadow rays are partly blocked
 
     def solve(self, patches: Patches, ff, **options) -> Solution:
@@ -310,7 +317,8 @@ class _Run:
             patches = lit_patches(patches, s, timer=timer, show_progress=self.show)
             ff, cached = cached_form_factors(patches, s.form_factors, s.form_factor_options(),
                                              cache=self.cache, timer=timer,
-                                             show_progress=self.show)  # fmt: skip
+                                             show_progress=self.show,
+                                             cluster=self.cluster)  # fmt: skip
             solution = self.solve(patches, ff)
         return patches, ff, solution, cached, rounds
 
@@ -328,8 +336,30 @@ class _Run:
                            "max_iter": s.max_iter},
             direct_options={} if s.max_bounces is None else {"max_bounces": s.max_bounces},
             form_factors=lambda p, method, options: cached_form_factors(
-                p, method, options, cache=self.cache, show_progress=False)[0],
+                p, method, options, cache=self.cache, show_progress=False,
+                cluster=self.cluster)[0],
         )  # fmt: skip
+
+
+def _cluster_run(client, settings: Settings, asked: Settings, scene: Scene):
+    """The form factors' ``ClusterRun`` on ``client`` (None: in this process). The workers
+    load the scene file as this run did and receive the patches' arrays (refined and coarse
+    meshes too)."""
+    if client is None:
+        return None
+    if settings.form_factors != "raytrace":
+        raise OptionError("form_factors", "a cluster traces raytrace form factors only",
+                          settings.form_factors)  # fmt: skip
+    import mitsuba as mi
+
+    from .._formfactors._distributed import ClusterRun, SceneSource
+
+    source = SceneSource(scene.path, max_edge=settings.max_edge, budget=settings.patches,
+                         load_max_edge=asked.max_edge,
+                         edge_fraction=quality(settings.quality).edge_fraction,
+                         approximate_bsdf=settings.approximate_bsdf,
+                         variant=mi.variant())  # fmt: skip
+    return ClusterRun(client, source)
 
 
 # What the target's pilot keeps of the user's settings (the rest are the draft preset's).

@@ -72,3 +72,20 @@ def test_solve_to_a_target_error(tmp_path, capsys):
     code = main(["solve", str(path), "--out", str(tmp_path / "x"), "--target-error", "2",
                  "--quiet"])  # fmt: skip
     assert code == 2 and "--target-error" in capsys.readouterr().err
+
+
+def test_the_run_after_the_pilot_reads_its_form_factors(cornell_path):
+    """The pilot traces with the run's seed: where the plan keeps its rays and patch edge,
+    the run reads the pilot's F (and the estimate's replica and coarse F) from the cache,
+    here a temporary one since the caller gave none; where the plan changes them, it traces.
+    The plan counts that reuse: doubling spp alone costs no tracing."""
+    from diffrad import Settings, solve_scene
+
+    run = solve_scene(cornell_path, Settings(target_error=2e-3), cache=False,
+                      show_progress=False)  # fmt: skip
+    steps = set(run.target["plan"]["steps"])
+    assert run.cached == (not steps & {"rays", "patches"}), steps
+    cheap = plan_for_target(1e-3, terms={"eye": 4e-3, "solution": 1e-5, "discretisation": 0},
+                            times=TIMES, reused=True, **PILOT)  # fmt: skip
+    assert cheap.seconds == pytest.approx(TIMES["render"] * cheap.spp / PILOT["spp"]
+                                          + TIMES["other"])  # fmt: skip

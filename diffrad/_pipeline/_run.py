@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -153,10 +154,18 @@ def solve_scene(
         raise OptionError("render", "frames are images: not with render off", False)
     if frames is not None and given.area_lights == "sampled":
         raise OptionError("area_lights", "shows no reflected-only frames", "sampled")
+    if given.target_error is not None and not _cache_dir(cache):
+        # The pilot's traced work is the final run's where the plan keeps rays and patches:
+        # without a cache of the user's, it is kept for this run alone.
+        with tempfile.TemporaryDirectory(prefix="diffrad-target-") as folder:
+            return solve_scene(scene, given, cache=folder, show_progress=show_progress,
+                               frames=frames, on_frame=on_frame, on_patches=on_patches,
+                               cluster=cluster)  # fmt: skip
     timer = Timer()
     s, target = given, None
     if given.target_error is not None:
-        s, target = timer.stage("target", _plan_target, scene, given, cache=cache)
+        s, target = timer.stage("target", _plan_target, scene, given, cache=cache,
+                                cluster=cluster)  # fmt: skip
     asked = s  # the user's settings with the target's plan: what was not chosen for the scene
     if not isinstance(scene, Scene):
         scene = timer.stage("load", load_scene, os.fspath(scene), max_edge=s.max_edge,
@@ -368,13 +377,15 @@ _PILOT = ("rays", "spp", "max_edge", "patches", "final_gather", "eye_pass", "dir
           "form_factors", "sensor", "approximate_bsdf", *FORM_FACTOR_OPTIONS)  # fmt: skip
 
 
-def _plan_target(scene, settings: Settings, *, cache) -> tuple[Settings, dict]:
-    """target_error: a pilot run at the draft preset (other seeds), then the plan
-    (``_render._target``): the settings with spp, rays and the patch edge chosen (those the
-    user did not give) and the pilot's view."""
-    pilot_settings = Settings(quality="draft", seed=(settings.seed + 1) % (1 << 32),
+def _plan_target(scene, settings: Settings, *, cache, cluster=None) -> tuple[Settings, dict]:
+    """target_error: a pilot run at the draft preset (the run's seed: where the plan keeps
+    its rays and patch edge, the run reads the pilot's form factors from ``cache``), then the
+    plan (``_render._target``): the settings with spp, rays and the patch edge chosen (those
+    the user did not give) and the pilot's view."""
+    pilot_settings = Settings(quality="draft", seed=settings.seed,
                               **{k: getattr(settings, k) for k in _PILOT})  # fmt: skip
-    pilot = solve_scene(scene, pilot_settings, cache=cache, show_progress=False)
+    pilot = solve_scene(scene, pilot_settings, cache=cache, show_progress=False,
+                        cluster=cluster)  # fmt: skip
     if pilot.error is None:
         why = "; ".join(pilot.terms.notes if pilot.terms else ())
         raise OptionError("target_error", f"the pilot's image has no error estimate ({why})")
@@ -395,7 +406,7 @@ def _plan_target(scene, settings: Settings, *, cache) -> tuple[Settings, dict]:
     plan = plan_for_target(
         settings.target_error, terms=pilot.error.terms, times=times,
         spp=pilot_spp or pilot.film_spp, rays=rays, max_edge=pilot.patches.max_edge,
-        fixed=fixed,
+        fixed=fixed, reused=True,
     )  # fmt: skip
     chosen = settings.replace(spp=plan.spp, rays=plan.rays,
                               final_gather=pilot.view["final_gather"])  # fmt: skip

@@ -14,7 +14,9 @@ Each term is modelled by how its stage's work changes it, the work by how its ti
 
 Starting from the pilot's settings, the knob whose doubling buys the most predicted error
 per predicted second is doubled until the prediction meets the target (``max_steps`` at
-most). Knobs the user fixed stay as they are.
+most). Knobs the user fixed stay as they are. With ``reused``, the run after the pilot
+reads the pilot's traced work (form factors, the replica's and the coarse meshes') from the
+cache where neither rays nor patches change: that plan's tracing costs nothing.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ def plan_for_target(
     max_edge: float,
     fixed: tuple[str, ...] = (),
     max_steps: int = 24,
+    reused: bool = False,
 ) -> Plan:
     """The plan (module docstring) from a pilot's estimate ``terms`` (eye, solution,
     discretisation) and ``times`` (render, trace: seconds; other: the rest) at ``spp``,
@@ -73,7 +76,9 @@ def plan_for_target(
         return eye / m["spp"] + sol * m["rays"] ** -RAY_EXPONENT + disc / m["patches"]
 
     def seconds(m):
-        return t_render * m["spp"] + t_trace * m["rays"] * m["patches"] + t_other
+        traced = m["rays"] * m["patches"]
+        trace = 0.0 if reused and traced == 1 else t_trace * traced
+        return t_render * m["spp"] + trace + t_other
 
     m = dict.fromkeys(KNOBS, 1)
     steps = []

@@ -50,7 +50,7 @@ from .._solvers._solve import solve
 from ._eyepass import choose_eye_pass
 from ._passes import sensor_of
 from ._pixel_direct import drawn_lights
-from ._view import render
+from ._view import SolutionView
 
 SPP_FRACTION = 64  # the estimate's renders take 1/SPP_FRACTION of the image's samples each
 # Mitsuba's eye pass builds the derived scene anew for every B it shows, and on a large
@@ -250,10 +250,14 @@ def image_error(
     low = max(1, spp // SPP_FRACTION)
     # The image's choice of lights drawn at the pixel, whatever the estimate's spp.
     drawn = drawn_lights(patches, view.get("direct", "auto"), spp)
-    options = {**view, "spp": low, "show_progress": False, "drawn": drawn}
+    cam = sensor_of(mi_scene, view.get("sensor", 0))
+    keys = ("smooth", "final_gather", "max_bounces", "eye_pass", "direct")
+    solved = SolutionView(patches, radiosity, cam, **{k: view[k] for k in keys if k in view})
 
-    def draw(b, k):
-        return render(patches, b, mi_scene, **{**options, "seed": seed + SEED_OFFSET + k})
+    def draw(b, k):  # (the scene it traces built once for all the draws)
+        of_b = solved if b is radiosity else solved.with_radiosity(b)
+        return of_b.render(cam, spp=low, seed=seed + SEED_OFFSET + k, show_progress=False,
+                           drawn=drawn)  # fmt: skip
 
     i1, i2 = (draw(radiosity, k).astype(np.float64) for k in (1, 2))
     base = 0.5 * (i1 + i2) if image is None else np.asarray(image, dtype=np.float64)

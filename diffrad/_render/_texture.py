@@ -56,6 +56,10 @@ class TextureDetail:
             [(k, e) for k, _, e in patches.textures if e is not None]
         )
         self.bsdfs = mi.BSDFPtr(bsdfs) if bsdfs else None
+        # A switch over these BSDFs, not a virtual call through ``bsdfs``: Dr.Jit traces a
+        # virtual call for every registered BSDF of the process (the scene's, its nested
+        # ones, the derived scene's), a switch only for its own targets.
+        self.reflectances = [_reflectance_of(b) for b in bsdfs]
         # Emitters one by one (direct calls): an emitter's virtual call nested in the derived
         # scene's own (``DetailTexture`` is its emitters' radiance) would trace them again.
         self.emitters = emitters
@@ -107,8 +111,7 @@ class TextureDetail:
         r = e = one
         if self.bsdfs is not None:
             on = active & (slot_b >= 0)
-            bsdf = dr.gather(mi.BSDFPtr, self.bsdfs, mi.UInt32(dr.maximum(slot_b, 0)), on)
-            value = bsdf.eval_diffuse_reflectance(si, on)
+            value = dr.switch(mi.UInt32(dr.maximum(slot_b, 0)), self.reflectances, si, on)
             mean = dr.gather(mi.Color3f, self.texture_mean, i, on)
             r = dr.select(on & (mean > 0), value / mean, one)
         if self.emitters:
@@ -133,6 +136,10 @@ class TextureDetail:
         r, e = self.ratios(tri, b1, b2, patch, active)
         emits = dr.gather(mi.Bool, self.emits, mi.UInt32(dr.maximum(patch, 0)), active)
         return dr.select(emits, e, r)
+
+
+def _reflectance_of(bsdf):
+    return lambda si, active: bsdf.eval_diffuse_reflectance(si, active)
 
 
 def _distinct(entries) -> tuple[list, dict]:

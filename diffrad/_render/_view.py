@@ -10,6 +10,8 @@ shape times the texture's detail at the hit (``_texture``).
 
 from __future__ import annotations
 
+import copy
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -91,8 +93,9 @@ class SolutionView:
         eye_pass: str = "auto",
         direct: str = "auto",
     ):
-        self.patches, self.radiosity = patches, radiosity
+        self.patches, self.radiosity, self.sensor = patches, radiosity, sensor
         self.smooth, self.final_gather, self.direct = smooth, final_gather, direct
+        self.max_bounces = max_bounces
         self.bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
         self.eye_pass = choose_eye_pass(patches, eye_pass, final_gather)
         self.trace = None
@@ -107,6 +110,18 @@ class SolutionView:
         else:
             self.scene = trace_mesh(patches, np.zeros(3), sensor=sensor)  # world frame
         self._integrators: dict[tuple, object] = {}
+
+    def with_radiosity(self, radiosity: np.ndarray) -> SolutionView:
+        """The same view of another B (an error estimate's draws): the patch mesh or trace
+        scene is shared, since it does not depend on B; Mitsuba's derived scene, whose
+        radiance textures are B, is built anew."""
+        if self.eye_pass == "mitsuba":
+            return SolutionView(self.patches, radiosity, self.sensor, smooth=self.smooth,
+                                final_gather=self.final_gather, max_bounces=self.max_bounces,
+                                eye_pass=self.eye_pass, direct=self.direct)  # fmt: skip
+        other = copy.copy(self)
+        other.radiosity, other._integrators = radiosity, {}
+        return other
 
     def integrator(self, drawn: tuple):
         """The integrator that draws the emitters ``drawn`` at the pixel (made once)."""

@@ -1,7 +1,9 @@
-"""Emitters' strengths as unknowns (``--fit emitter:ID``): a point light's and an environment
-map's RGB scale, linear unknowns of the variable projection, written back by fitted.xml.
+"""Emitters' strengths as unknowns (``--fit emitter:ID``): a point light's, an environment
+map's and an area light's RGB scale, linear unknowns of the variable projection, written back
+by fitted.xml.
 
-Scene: a plate and a box under a point light and a non-uniform environment map, one 24 x 18
+Scene: a plate and a box under a point light, an area light and a non-uniform environment
+map, one 24 x 18
 camera that sees the sky beside them; coarse patches and few rays (the fit is checked against
 its own model, not the model's accuracy).
 """
@@ -21,7 +23,9 @@ from diffrad._core._imageio import read_exr, write_exr
 from diffrad._inverse._fit import model_images
 from diffrad._inverse._unknowns import emitter_block, scale_lights
 
-LAMP, SKY = np.array([2.0, 1.5, 0.5]), np.array([0.6, 0.9, 1.3])  # the true strengths
+# The true strengths (factors on the scene's own radiances)
+LAMP, SKY, GLOW = np.array([2.0, 1.5, 0.5]), np.array([0.6, 0.9, 1.3]), np.array([0.7, 1.1, 1.6])
+IDS = ["lamp", "sky", "glow"]
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +43,10 @@ def scene_path(tmp_path_factory):
         '<emitter type="point" id="lamp"><point name="position" x="0.4" y="0.3" z="0.9"/>'
         '<rgb name="intensity" value="3, 3, 3"/></emitter>'
         '<emitter type="envmap" id="sky"><string name="filename" value="sky.exr"/></emitter>'
+        '<shape type="rectangle" id="panel"><boolean name="flip_normals" value="true"/>'
+        '<transform name="to_world"><scale value="0.2"/><translate x="-0.4" z="1.0"/>'
+        '</transform><bsdf type="diffuse"><rgb name="reflectance" value="0.2"/></bsdf>'
+        '<emitter type="area" id="glow"><rgb name="radiance" value="4, 3, 2"/></emitter></shape>'
         '<sensor type="perspective"><float name="fov" value="70"/>'
         '<transform name="to_world"><lookat origin="0.6, -1.4, 1.2" target="0, 0, 0.1" '
         'up="0, 0, 1"/></transform><film type="hdrfilm"><integer name="width" value="24"/>'
@@ -59,8 +67,8 @@ def _target(problem):
     """The model image with the lamp and the sky at their true strengths (``scale_lights``:
     the same traced light, scaled; the sky the camera sees scaled as the sky's)."""
     patches = problem.patches
-    block = emitter_block(patches, ["lamp", "sky"])
-    lit = scale_lights(patches, block, np.stack([LAMP, SKY]))
+    block = emitter_block(patches, IDS, problem.area_emitters)
+    lit = scale_lights(patches, block, np.stack([LAMP, SKY, GLOW]))
     exact = diffrad.solve(lit, problem.form_factors, tol=1e-13, precision="float64")
     cam = problem.cameras[0]
     return cam.image(exact.radiosity, background=False) + SKY * cam.background
@@ -74,18 +82,18 @@ def test_point_light_and_sky_strengths_are_recovered(problem):
     projected problem)."""
     target = _target(problem)
     assert problem.cameras[0].background.max() > 0.1  # the camera sees the sky
-    res = diffrad.fit(problem, [target], fit_emitters=["lamp", "sky"])
+    res = diffrad.fit(problem, [target], fit_emitters=IDS)
     assert res.converged and res.solver == "variable-projection" and res.solves == 1
-    np.testing.assert_allclose(res.emitter("lamp"), LAMP, rtol=1e-6)
-    np.testing.assert_allclose(res.emitter("sky"), SKY, rtol=1e-6)
+    for eid, truth in zip(IDS, (LAMP, SKY, GLOW), strict=True):
+        np.testing.assert_allclose(res.emitter(eid), truth, rtol=1e-6)
     _, images = model_images(problem, res)
     np.testing.assert_allclose(images[0], target, rtol=1e-6, atol=1e-9 * target.max())
-    res = diffrad.fit(problem, [target], fit_emitters=["lamp", "sky"], fit_reflectance=["box"],
+    res = diffrad.fit(problem, [target], fit_emitters=IDS, fit_reflectance=["box"],
                       initial_reflectance={"box": [0.3, 0.3, 0.3]})  # fmt: skip
     assert res.converged
     np.testing.assert_allclose(res.reflectance("box"), 0.7, rtol=1e-6)
-    np.testing.assert_allclose(res.emitter("lamp"), LAMP, rtol=1e-6)
-    np.testing.assert_allclose(res.emitter("sky"), SKY, rtol=1e-6)
+    for eid, truth in zip(IDS, (LAMP, SKY, GLOW), strict=True):
+        np.testing.assert_allclose(res.emitter(eid), truth, rtol=1e-6)
 
 
 def test_bad_emitter_ids(problem):
@@ -94,15 +102,18 @@ def test_bad_emitter_ids(problem):
         diffrad.fit(problem, [target], fit_emitters=["sun"])
     with pytest.raises(diffrad.DiffradError, match="variable-projection"):
         diffrad.fit(problem, [target], fit_emitters=["lamp"], solver="l-bfgs-b")
+    with pytest.raises(diffrad.DiffradError, match="fitted twice"):
+        diffrad.fit(problem, [target], fit_emitters=["glow"], fit_emission=["panel"])
 
 
 def test_cli_writes_the_strengths_back(problem, scene_path, tmp_path):
-    """fitted.xml holds the fitted strengths: the point light's intensity times its scale,
-    the envmap a bitmap scaled per channel (float32 EXR: 1e-6 relative)."""
+    """fitted.xml holds the fitted strengths: the point light's intensity and the area
+    light's radiance times their scales, the envmap a bitmap scaled per channel (float32
+    EXR: 1e-6 relative)."""
     target = tmp_path / "target.exr"
     write_exr(str(target), _target(problem).astype(np.float32))
     out = tmp_path / "fit"
-    code = main(["fit", scene_path, "--target", str(target), "--fit", "emitter:lamp,sky",
+    code = main(["fit", scene_path, "--target", str(target), "--fit", "emitter:lamp,sky,glow",
                  "--max-edge", "0.25", "--rays", "64", "--out", str(out), "--quiet"])  # fmt: skip
     assert code == 0
     report = json.loads((out / "fit.json").read_text())
@@ -110,10 +121,14 @@ def test_cli_writes_the_strengths_back(problem, scene_path, tmp_path):
     # The target was stored as float32: 1e-7 relative per pixel, a least-squares mean of it.
     np.testing.assert_allclose(got["lamp"], LAMP, rtol=1e-5)
     np.testing.assert_allclose(got["sky"], SKY, rtol=1e-5)
+    np.testing.assert_allclose(got["glow"], GLOW, rtol=1e-5)
     root = ET.parse(out / "fitted.xml").getroot()
     lamp = next(e for e in root.iter("emitter") if e.get("id") == "lamp")
     intensity = [float(v) for v in lamp.find("rgb[@name='intensity']").get("value").split(",")]
-    np.testing.assert_allclose(intensity, 3 * got["lamp"], rtol=1e-8)
+    np.testing.assert_allclose(intensity, 3 * got["lamp"], rtol=1e-8)  # (9 digits written)
+    glow = next(e for e in root.iter("emitter") if e.get("id") == "glow")
+    radiance = [float(v) for v in glow.find("rgb[@name='radiance']").get("value").split(",")]
+    np.testing.assert_allclose(radiance, [4, 3, 2] * got["glow"], rtol=1e-8)
     sky = next(e for e in root.iter("emitter") if e.get("id") == "sky")
     bitmap = sky.find("string[@name='filename']").get("value")
     original = read_exr(os.path.join(os.path.dirname(scene_path), "sky.exr"))

@@ -136,8 +136,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "emission-map:ID[,ID...] or reflectance-map:ID[,ID...] (one per patch: a map fit, "
         "matrix-free L-BFGS-B; written to fitted.xml as bitmap textures); ID@WxH: one per "
         "cell of a W x H texel grid on the shape's uv instead (e.g. a ceiling of 4 x 4 "
-        "panels: ceiling@4x4); emitter:ID[,ID...]: the RGB strength of a point, spot, "
-        "directional, constant or envmap emitter, by its id (repeatable)",
+        "panels: ceiling@4x4); emitter:ID[,ID...]: the RGB strength of an area, point, "
+        "spot, directional, constant or envmap emitter, by its id (repeatable)",
     )
     p.add_argument(
         "--exposure",

@@ -11,8 +11,8 @@ import numpy as np
 from .._core._errors import DiffradError
 
 # The property that holds an emitter's strength, by type (an envmap's is its bitmap).
-STRENGTH = {"point": "intensity", "spot": "intensity", "directional": "irradiance",
-            "constant": "radiance"}  # fmt: skip
+STRENGTH = {"area": "radiance", "point": "intensity", "spot": "intensity",
+            "directional": "irradiance", "constant": "radiance"}  # fmt: skip
 
 
 def _fmt(values) -> str:

@@ -115,6 +115,7 @@ def fit_problem(
         raise DiffradError(
             f"form factors are for {form_factors.n} patches, the scene has {patches.n}"
         )
+    area = {s.emitter.id(): s.id for s in scene.shapes if s.emitter is not None and s.emitter.id()}
     if final_gather:
         fitted = tuple(emitters)
         emit = shape_map(patches, fitted, front_only=True).mask if fitted else None
@@ -123,21 +124,21 @@ def fit_problem(
                           seed=seed, emitters=emit, show_progress=show_progress)
             for k in range(len(sensors))
         )  # fmt: skip
-        return FitProblem(patches, form_factors, tuple(g.flat for g in gathers), gathers)
+        return FitProblem(patches, form_factors, tuple(g.flat for g in gathers), gathers, area)
     cams = tuple(
         camera_weights(patches, scene.mi_scene, sensor=k, spp=spp, smooth=smooth, seed=seed)
         for k in range(len(sensors))
     )
-    return FitProblem(patches, form_factors, cams)
+    return FitProblem(patches, form_factors, cams, (), area)
 
 
 def default_solver(problem: FitProblem, *, maps: bool = False, exposure: str = "fixed") -> str:
     """The strategy for a problem: variable projection for per-shape values in the plain view
     over F as a matrix (exact least squares in E, Gauss-Newton in rho: a handful of solves);
     L-BFGS-B for maps, free exposures, gathered views and hierarchical links."""
-    simple = not (maps or exposure == "free" or problem.gathers)
-    return "variable-projection" if simple and isinstance(problem.form_factors, FormFactors) else (
-        "l-bfgs-b")  # fmt: skip
+    if maps or exposure == "free" or problem.gathers:
+        return "l-bfgs-b"
+    return "variable-projection" if isinstance(problem.form_factors, FormFactors) else "l-bfgs-b"
 
 
 def fit(
@@ -223,7 +224,11 @@ def fit(
     targets, masks = check_targets(problem, targets), check_masks(problem, mask)
     kw = dict(solver=solver, rtol=rtol, atol=atol, max_steps=max_steps, solve_tol=solve_tol)
     if solver == "variable-projection":
-        l_block = emitter_block(patches, fit_emitters)
+        l_block = emitter_block(patches, fit_emitters, problem.area_emitters)
+        twice = sorted(set(fit_emission) & {problem.area_emitters.get(i) for i in fit_emitters})
+        if twice:
+            raise DiffradError(f"the emission of {', '.join(twice)} is fitted twice (as the "
+                               "shape's and its emitter's)")  # fmt: skip
         return _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, **kw,
                               l_block=l_block, l0=np.ones((l_block.groups, 3)))  # fmt: skip
     return _fit_optimistix(problem, targets, masks, e_block, r_block, e0, r0, **kw)
@@ -315,6 +320,9 @@ def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver,
     # m_j: the front patches of emitter j, every channel
     emitters = np.repeat(e_block.matrix(n).toarray().T[:, :, None], 3, axis=2)
     E_fixed = e_block.scatter(patches.emission, np.zeros((e_block.groups, 3)))
+    area = np.zeros((nl, n, 3))  # an area emitter's column source: its emission as given
+    area[l_block.entry_group, l_block.entry_patch] = patches.emission[l_block.entry_patch]
+    E_fixed[l_block.entry_patch] = 0.0
     shape_of_r = r_block.matrix(n).toarray().T > 0
 
     def rho_patches(rho):
@@ -326,7 +334,7 @@ def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver,
     def columns(rho, x0):
         """Emission columns (ne, pixels, 3), the fixed part's rows, and the solutions."""
         rp = rho_patches(rho)
-        rhs = list(emitters) + list(rp * lights)
+        rhs = list(emitters) + list(area + rp * lights)
         if fixed_source:
             rhs.append(E_fixed + rp * H)
         if not rhs:

@@ -31,6 +31,7 @@ class FitProblem:
     # The gathered view of each sensor (``diffrad._render._gather_camera``), or () for the
     # plain view: map fits take their images from it (``cameras`` then hold its flat view).
     gathers: tuple[GatherCamera, ...] = ()
+    area_emitters: dict = field(default_factory=dict)  # an area emitter's id -> its shape's
     _cache: dict = field(default_factory=dict, repr=False)
 
     def radiosity_fn(self, *, tol: float = DEFAULT_SOLVE_TOL):
@@ -53,8 +54,14 @@ class FitProblem:
     def with_values(self, result: FitResult) -> FitProblem:
         """The same problem (form factors, cameras, compiled bridge shared) with a fit's
         values substituted into the patches: the start of a staged fit."""
-        return FitProblem(result.apply(self.patches), self.form_factors, self.cameras,
-                          gathers=self.gathers, _cache=self._cache)  # fmt: skip
+        return FitProblem(
+            result.apply(self.patches),
+            self.form_factors,
+            self.cameras,
+            self.gathers,
+            self.area_emitters,
+            self._cache,
+        )
 
     def shape_pixels(self, shape_id: str, *, sensor: int = 0, fraction: float = 0.99):
         """(H, W) bool: pixels of sensor ``sensor`` whose weights (P's row: filter footprint

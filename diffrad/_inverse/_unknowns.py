@@ -300,35 +300,47 @@ def adjacency(patches: Patches, block: Block):
     return i.astype(np.int64), j.astype(np.int64), length, dist
 
 
-def emitter_block(patches: Patches, ids) -> Block:
-    """The RGB strengths of non-area emitters (``patches.lights``: point, spot, directional,
-    constant, envmap) by id, one group each: a factor on the emitter's radiance as the scene
-    gives it (1 = as given). No patch takes the value: the emitter's direct light does
+def emitter_block(patches: Patches, ids, area: Mapping[str, str] | None = None) -> Block:
+    """The RGB strengths of emitters by id, one group each: a factor on the emitter's radiance
+    as the scene gives it (1 = as given). An area emitter (``area``: its id -> its shape's)
+    scales the emission of its shape's front patches, its group's entries; the others
+    (``patches.lights``: point, spot, directional, constant, envmap) their direct light
     (``light_parts``)."""
-    ids = tuple(ids)
-    known = [e.id() for e in patches.lights]
+    ids, area = tuple(ids), dict(area or {})
+    known = [e.id() for e in patches.lights] + list(area)
     for eid in ids:
         if eid not in known:
             raise DiffradError(
-                f"--fit emitter:{eid}: no such emitter (area lights are fitted as emission:SHAPE); "
-                f"the scene's other emitters: {', '.join(known) or 'none'}"
+                f"--fit emitter:{eid}: no such emitter; the scene's emitters with an id: "
+                f"{', '.join(known) or 'none'}"
             )
     if len(set(ids)) != len(ids):
         raise DiffradError(f"emitter ids repeated: {', '.join(ids)}")
-    k, none = len(ids), np.zeros(0, dtype=np.int64)
-    return Block("emitter", ids, False, none, none, np.arange(k), np.full(k, -1), np.zeros(k),
-                 none, none)  # fmt: skip
+    k = len(ids)
+    shapes = [area.get(eid) for eid in ids]
+    lookup = shape_lookup(patches, [s for s in shapes if s is not None])
+    of_shape = lookup[patches.shape]
+    front = (patches.patch_side > 0) & (of_shape >= 0)
+    group = np.array([g for g, s in enumerate(shapes) if s is not None], dtype=np.int64)
+    entry, none = np.flatnonzero(front), np.zeros(0, np.int64)
+    return Block("emitter", ids, False, entry, group[of_shape[entry]], np.arange(k),
+                 np.full(k, -1), np.zeros(k), none, none)  # fmt: skip
 
 
 def light_parts(patches: Patches, block: Block) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(H_l (k, n, 3) the direct irradiance of each of the block's emitters, the rest of H,
-    (k,) bool: the emitter is the scene's one environment, whose light is also the sky the
-    cameras see). H_l is the shadow-ray part traced for emitter l; the light that reached the
-    patches through specular objects is the environment's, where there is one."""
-    n, index = patches.n, [[e.id() for e in patches.lights].index(i) for i in block.shape_ids]
+    """(H_l (k, n, 3) the direct irradiance of each of the block's non-area emitters (0 for an
+    area one), the rest of H, (k,) bool: the emitter is the scene's one environment, whose
+    light is also the sky the cameras see). H_l is the shadow-ray part traced for emitter l;
+    the light that reached the patches through specular objects is the environment's, where
+    there is one."""
+    n, ids = patches.n, [e.id() for e in patches.lights]
+    index = [ids.index(i) if i in ids else -1 for i in block.shape_ids]
     H = np.zeros((n, 3)) if patches.irradiance is None else patches.irradiance
     shadow = patches.light_irradiance
-    parts = np.zeros((len(index), n, 3)) if shadow is None else shadow[index].copy()
+    parts = np.zeros((len(index), n, 3))
+    for k, i in enumerate(index):
+        if i >= 0 and shadow is not None:
+            parts[k] = shadow[i]
     envs = [k for k, e in enumerate(patches.lights) if e.is_environment()]
     sky = np.array([len(envs) == 1 and i == envs[0] for i in index], dtype=bool)
     if sky.any() and shadow is not None:  # the light through specular objects is the sky's
@@ -344,11 +356,16 @@ def light_parts(patches: Patches, block: Block) -> tuple[np.ndarray, np.ndarray,
 
 
 def scale_lights(patches: Patches, block: Block, x: np.ndarray) -> Patches:
-    """``patches`` with the block's emitters' direct light scaled by their strengths x (k, 3)."""
+    """``patches`` with the block's emitters scaled by their strengths x (k, 3): an area
+    emitter's emission, the others' direct light."""
     parts, rest, _ = light_parts(patches, block)
-    index = [[e.id() for e in patches.lights].index(i) for i in block.shape_ids]
+    ids = [e.id() for e in patches.lights]
+    index = [ids.index(i) for i in block.shape_ids if i in ids]
     shadow = None if patches.light_irradiance is None else patches.light_irradiance.copy()
     if shadow is not None:
-        shadow[index] *= x[:, None, :]
-    return replace(patches, irradiance=rest + np.einsum("knc,kc->nc", parts, x),
+        shadow[index] *= x[[k for k, i in enumerate(block.shape_ids) if i in ids]][:, None, :]
+    E = patches.emission.copy()
+    E[block.entry_patch] *= x[block.entry_group]
+    H = rest + np.einsum("knc,kc->nc", parts, x)
+    return replace(patches, emission=E, irradiance=None if patches.irradiance is None else H,
                    light_irradiance=shadow)  # fmt: skip

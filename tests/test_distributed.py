@@ -121,6 +121,8 @@ def test_two_workers_give_the_in_process_form_factors(two_workers, cornell_path,
     alone = diffrad.compute_form_factors(patches, rays=rays, show_progress=False)
     before = two_workers.run(lambda: _distributed._LOADS[0])
     run = ClusterRun(two_workers, SceneSource(cornell_path), ship=ship)
+    if ship:  # as the command line does: the workers load the scene while this goes on
+        run.prepare()
     spread = diffrad.compute_form_factors(patches, rays=rays, show_progress=False, cluster=run)
     _identical(alone, spread)
     assert (run.shipped_bytes > 0) == ship

@@ -4,8 +4,8 @@ Neither (and no ``DASK_SCHEDULER_ADDRESS``): in this process, as without a clust
 ``--workers N`` starts a local Dask cluster of N worker processes for the run and stops it
 afterwards; ``--scheduler`` (or the variable) uses a running cluster (docs/distributed.md).
 A command adds the flags with ``add_cluster_options``, opens the client with
-``cluster_client_from_args`` and passes ``cluster_run(...)`` as ``compute_form_factors``'s
-``cluster``."""
+``cluster_client_from_args``, makes ``cluster_run(...)`` before loading the scene (the
+workers load it meanwhile) and passes it as ``compute_form_factors``'s ``cluster``."""
 
 from __future__ import annotations
 
@@ -52,25 +52,26 @@ def cluster_client_from_args(args):
     return cluster_client(workers, scheduler, flags=True)
 
 
-def cluster_run(
-    client, args, method: str, *, load_max_edge, edge_fraction: float
-) -> ClusterRun | None:
+def cluster_run(client, args, *, load_max_edge, edge_fraction: float) -> ClusterRun | None:
     """``compute_form_factors``'s ``cluster`` for the parsed ``args`` (None without a
-    client): the workers rebuild the patches from ``args.scene`` with the run's settings.
-    ``load_max_edge`` and ``edge_fraction`` are what ``load_scene`` was given (``--max-edge``
-    as on the command line, before the preset filled it in)."""
+    client), its workers already loading ``args.scene`` (``ClusterRun.prepare``): call it
+    before this process loads the scene, so that they load it meanwhile. ``load_max_edge``
+    and ``edge_fraction`` are what ``load_scene`` is given (``--max-edge`` as on the command
+    line, before the preset fills it in). The patches are shipped to the workers."""
     if client is None:
         return None
-    if method != "raytrace":
-        flag = "--workers" if getattr(args, "workers", None) else "--scheduler"
-        raise DiffradError(f"{flag}: runs --form-factors raytrace only, not {method}")
     source = SceneSource(
         args.scene,
-        max_edge=args.max_edge,
-        budget=args.patches,
         load_max_edge=load_max_edge,
         edge_fraction=edge_fraction,
         approximate_bsdf=args.approximate_bsdf,
         variant=args.variant,
     )
-    return ClusterRun(client, source)
+    return ClusterRun(client, source).prepare()
+
+
+def check_cluster_method(cluster: ClusterRun | None, args, method: str) -> None:
+    """Only ``--form-factors raytrace`` runs on a cluster: say so, naming the flag."""
+    if cluster is not None and method != "raytrace":
+        flag = "--workers" if getattr(args, "workers", None) else "--scheduler"
+        raise DiffradError(f"{flag}: runs --form-factors raytrace only, not {method}")

@@ -8,7 +8,12 @@ from .._core._variant import set_variant
 from .._formfactors._compute import compute_form_factors
 from .._patches._mesh import make_patches
 from .._scene._load import load_scene
-from ._cluster import add_cluster_options, cluster_client_from_args, cluster_run
+from ._cluster import (
+    add_cluster_options,
+    check_cluster_method,
+    cluster_client_from_args,
+    cluster_run,
+)
 from ._common import (
     add_max_bounces,
     add_run_options,
@@ -38,15 +43,16 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     set_variant(args.variant)
     load_max_edge, edge_fraction = args.max_edge, quality(args.quality).edge_fraction
-    scene = load_scene(args.scene, max_edge=load_max_edge, edge_fraction=edge_fraction,
-                       approximate_bsdf=args.approximate_bsdf)  # fmt: skip
-    apply_quality(args, scene)
-    patches = make_patches(scene, max_edge=args.max_edge, budget=args.patches)
-    apply_budget(args, patches)
-    method, ff_options = form_factor_options(args)
     with cluster_client_from_args(args) as client:
-        cluster = cluster_run(client, args, method, load_max_edge=load_max_edge,
+        cluster = cluster_run(client, args, load_max_edge=load_max_edge,
                               edge_fraction=edge_fraction)  # fmt: skip
+        scene = load_scene(args.scene, max_edge=load_max_edge, edge_fraction=edge_fraction,
+                           approximate_bsdf=args.approximate_bsdf)  # fmt: skip
+        apply_quality(args, scene)
+        patches = make_patches(scene, max_edge=args.max_edge, budget=args.patches)
+        apply_budget(args, patches)
+        method, ff_options = form_factor_options(args)
+        check_cluster_method(cluster, args, method)
         ff = compute_form_factors(patches, method=method, show_progress=not args.quiet,
                                   cluster=cluster, **ff_options)  # fmt: skip
     matrix = ff.grouped(patches)

@@ -59,18 +59,33 @@ class SceneSource:
     def build(self, shipped: Patches | None = None) -> Patches:
         """The patches: ``shipped`` (``portable`` arrays) with the Mitsuba objects of the
         loaded scene attached, or without it rebuilt by ``make_patches``."""
-        from .._core._variant import set_variant
-
-        set_variant(self.variant)
+        scene = self.scene()
+        if shipped is not None:
+            return dataclasses.replace(shipped, specular=scene.specular, lights=scene.lights,
+                                       glossy=glossy_of(scene))  # fmt: skip
         with warnings.catch_warnings():  # the client has shown the scene's warnings
             warnings.simplefilter("ignore")
-            scene = load_scene(self.path, max_edge=self.load_max_edge,
-                               edge_fraction=self.edge_fraction,
-                               approximate_bsdf=self.approximate_bsdf)  # fmt: skip
-            if shipped is not None:
-                return dataclasses.replace(shipped, specular=scene.specular, lights=scene.lights,
-                                           glossy=glossy_of(scene))  # fmt: skip
             return make_patches(scene, max_edge=self.max_edge, budget=self.budget)
+
+    def scene(self):
+        """The loaded scene, once per process (the last two kept): ``prepare`` loads it on
+        the workers while the client builds its patches."""
+        from .._core._variant import set_variant
+
+        key = (self.path, self.load_max_edge, self.edge_fraction, self.approximate_bsdf,
+               self.variant)  # fmt: skip
+        with _SCENE_LOCK:
+            if key not in _SCENES:
+                set_variant(self.variant)
+                with warnings.catch_warnings():  # the client has shown the scene's warnings
+                    warnings.simplefilter("ignore")
+                    scene = load_scene(self.path, max_edge=self.load_max_edge,
+                                       edge_fraction=self.edge_fraction,
+                                       approximate_bsdf=self.approximate_bsdf)  # fmt: skip
+                while len(_SCENES) >= 2:
+                    _SCENES.pop(next(iter(_SCENES)))
+                _SCENES[key] = scene
+            return _SCENES[key]
 
 
 def portable(patches: Patches) -> Patches:
@@ -99,6 +114,20 @@ class ClusterRun:
     blocks: list = field(default_factory=list)
     shipped_bytes: int = 0
     seconds: dict = field(default_factory=dict)
+    prepared: list = field(default_factory=list)
+
+    def prepare(self) -> ClusterRun:
+        """Have every worker load the scene now, as a task of its own, while this process
+        goes on (builds its patches): the blocks then find it loaded. A worker that cannot
+        load it fails the blocks it is given, in one line."""
+        workers = list(self.client.scheduler_info().get("workers", {}))
+        self.prepared = [
+            self.client.submit(
+                prepare, self.source, workers=[w], pure=False, allow_other_workers=False
+            )  # fmt: skip
+            for w in workers
+        ]
+        return self
 
 
 @dataclass(frozen=True)
@@ -116,6 +145,8 @@ _STATE: dict = {}
 _LOADS: list[int] = [0]
 _SETUP_SECONDS: list[tuple[float, float]] = []  # (patches built or attached, tracer built)
 _LOCK = threading.Lock()
+_SCENES: dict = {}  # loaded scenes, by SceneSource's load settings
+_SCENE_LOCK = threading.Lock()
 
 
 def _worker_address() -> str:
@@ -158,6 +189,16 @@ def _tracer(source: SceneSource, geometry: str, options: tuple, shipped) -> RowT
         return tracer
 
 
+def prepare(source: SceneSource) -> float | None:
+    """A task: load the scene on this worker (the seconds it took; None if it failed)."""
+    t0 = time.perf_counter()
+    try:
+        source.scene()
+    except Exception:  # noqa: BLE001 - the blocks load it again and say why, in one line
+        return None
+    return time.perf_counter() - t0
+
+
 def trace_block(source: SceneSource, geometry: str, options: tuple, shipped, first, stop):
     """A task: rows [first, stop) of F, traced on this worker (``shipped``: the ``portable``
     patches, or None to rebuild them)."""
@@ -173,6 +214,18 @@ def block_edges(n: int, rays: int, workers: int, block_rows: int | None) -> list
     elif isinstance(block_rows, bool) or not isinstance(block_rows, int) or block_rows < 1:
         raise DiffradError(f"block_rows={block_rows!r}: must be a positive integer")
     return [*range(0, n, block_rows), n]
+
+
+def _scatter(client, data, tries: int = 3):
+    """``data`` on every worker: a connection closed on the way (a worker restarting) is
+    tried again, up to ``tries`` times in all, then reported in one line."""
+    for attempt in range(tries):
+        try:
+            return client.scatter(data, broadcast=True, hash=False)
+        except OSError as exc:  # distributed's CommClosedError is one
+            if attempt == tries - 1:
+                raise cluster_error(exc, "shipping the patches to the workers") from None
+            time.sleep(1.0)
 
 
 def raytrace_on_cluster(
@@ -205,7 +258,7 @@ def raytrace_on_cluster(
     if cluster.ship:  # once per worker, before any block: the tasks refer to it by key
         arrays = portable(patches)
         cluster.shipped_bytes = len(pickle.dumps(arrays, protocol=5))
-        shipped = client.scatter(arrays, broadcast=True, hash=False)
+        shipped = _scatter(client, arrays)
     t1 = time.perf_counter()
     spans = list(zip(edges[:-1], edges[1:], strict=True))
     futures = [
@@ -240,7 +293,7 @@ def raytrace_on_cluster(
             if cluster.on_block is not None:
                 cluster.on_block(len(blocks), len(futures))
     finally:
-        client.cancel(futures)  # nothing left to run once this returns or fails
+        client.cancel(futures + cluster.prepared)  # nothing left to run once this returns
         if shipped is not None:
             client.cancel(shipped)
     t2 = time.perf_counter()

@@ -279,6 +279,67 @@ def markdown(procs: list[dict], m: dict, predictions: list[dict], args) -> str:
     return "\n".join(lines) + "\n"
 
 
+def sweep_benchmark(out: Path) -> dict:
+    """Part 4: a 12-case sweep of ``experiments/tradeoff.py`` (the Cornell box: diag/8 and
+    /16, 128, 512 and 2048 rays, solvers auto and jacobi, tol 1e-3), serial and on 2 local
+    workers (the cluster's start included), one after the other in this run."""
+    import importlib.util
+    from types import SimpleNamespace
+
+    from diffrad._core._cluster import cluster_client
+
+    spec = importlib.util.spec_from_file_location("tradeoff", ROOT / "experiments" / "tradeoff.py")
+    tradeoff = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tradeoff)
+    scene = str(ROOT / "scenes" / "cornell_box.xml")
+    grid = SimpleNamespace(edge_fractions="8,16", rays="128,512,2048", tols="1e-3",
+                           solvers="auto,jacobi", methods="", gathers="",
+                           gather_edge_fractions="", gather_rays="")  # fmt: skip
+    configs = tradeoff.configs_from(grid)
+    tradeoff.reference(scene, 64, out)
+    ref = out / "reference_64spp.exr"
+    result = {"cases": len(configs), "load_start": load()}
+    t = time.perf_counter()
+    serial = tradeoff.sweep(scene, ref, out, configs, None)
+    result["serial_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    with cluster_client(workers=2) as client:
+        spread = tradeoff.sweep(scene, ref, out, configs, client)
+    result["two_workers_s"] = time.perf_counter() - t
+    result["load_end"] = load()
+    result["ratio"] = result["two_workers_s"] / result["serial_s"]
+    pairs = list(zip(serial, spread, strict=True))
+    result["same_errors"] = [a["rel_mse"] == b["rel_mse"] for a, b in pairs]
+    result["case_seconds"] = [(a["seconds"], b["seconds"]) for a, b in pairs]
+    print(f"  sweep of {len(configs)}: serial {result['serial_s']:.1f} s, 2 workers "
+          f"{result['two_workers_s']:.1f} s ({result['ratio']:.2f}x)", flush=True)  # fmt: skip
+    return result
+
+
+def sweep_markdown(r: dict) -> str:
+    same = sum(r["same_errors"])
+    return "\n".join(
+        [
+            "## A 12-case sweep of `experiments/tradeoff.py` on 2 local workers",
+            "",
+            f"The Cornell box, {r['cases']} configurations (diag/8 and /16; 128, 512 and 2048 "
+            "rays; solvers auto and jacobi; tol 1e-3), each a whole `diffrad solve` process "
+            "scored against a 64-spp reference, run through `diffrad sweep`'s `run_cases`: "
+            f"one after another, then on 2 local workers (the cluster's start included). 1-minute "
+            f"load {r['load_start']:.1f} before, {r['load_end']:.1f} after.",
+            "",
+            "| serial s | 2 workers s | ratio |",
+            "|---|---|---|",
+            f"| {r['serial_s']:.1f} | {r['two_workers_s']:.1f} | {r['ratio']:.2f} |",
+            "",
+            f"The issue's target: at most 0.6. Cases whose image error is the same in both runs: "
+            f"{same} of {r['cases']} (the float32 solve is not bit-reproducible, the form factors "
+            "are).",
+            "",
+        ]
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene", nargs="?", default=str(LIVING_ROOM))
@@ -288,9 +349,16 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "out" / "distributed"))
     ap.add_argument("--docs", action="store_true")
     ap.add_argument("--skip-processes", action="store_true")
+    ap.add_argument("--sweep", action="store_true", help="only the 12-case sweep (part 4)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.sweep:
+        r = sweep_benchmark(out)
+        (out / "sweep.json").write_text(json.dumps(r, indent=2))
+        (out / "sweep.md").write_text(sweep_markdown(r))
+        print(sweep_markdown(r))
+        return
     print(f"whole processes (load {load():.1f}):", flush=True)
     procs = [] if args.skip_processes else processes(args.scene, args.patches, args.rays,
                                                      args.repeats)  # fmt: skip

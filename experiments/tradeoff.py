@@ -348,7 +348,7 @@ def table(rad: list[dict], pt: list[dict], name: str, ref_spp: int) -> str:
 def duel(scene: str, ref: np.ndarray, pt: list[dict], presets: list[str], repeats: int):
     """Each preset and the path tracer at the spp that reaches that preset's error (from the
     curve), as whole processes interleaved ``repeats`` times."""
-    from diffrad._cli._presets import quality
+    from diffrad._pipeline._presets import quality
 
     extent = scene_extent(scene)
     rows = []
@@ -377,7 +377,7 @@ def duel(scene: str, ref: np.ndarray, pt: list[dict], presets: list[str], repeat
 
 def duel_table(rows: list[dict]) -> str:
     """The duel's markdown: medians over the rounds, and each preset's spread."""
-    from diffrad._cli._presets import quality
+    from diffrad._pipeline._presets import quality
 
     presets = list(dict.fromkeys(r["preset"] for r in rows))
     repeats = len({r["repeat"] for r in rows})

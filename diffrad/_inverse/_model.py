@@ -20,8 +20,10 @@ variable projection (``_fit``) its camera maps and batched solves, L-BFGS-B (``_
     f(z) = 1/2 sum_k ||sqrt(w_k) (s_k (P_k B + bg_k) - t_k)||^2 / sum_k ||sqrt(w_k) t_k||^2
            + lambda * sum_(map blocks) R(z)
 
-(a relative squared error, so lambda has no units; R: ``_unknowns``), its gradient one
-adjoint solve (the VJP), never a Jacobian:
+(a relative squared error, so lambda has no units; R: ``_unknowns``). ``jvp`` is the
+Jacobian's product with a direction (one tangent solve, (I - diag(rho) F) dB = dE +
+drho (F B + H)); the objective's gradient is its transpose's (the VJP), one adjoint solve,
+never a Jacobian:
 
     y = (I - diag(rho) F)^-T sum_k s_k P_k^T r_k,   df/dE = y,   df/drho = y (F B + H),
     df/ds_k = r_k . (P_k B + bg_k).
@@ -242,14 +244,18 @@ def _tile(a: np.ndarray, k: int) -> np.ndarray:
 
 
 class PlainView:
-    """image = P B + bg over a target's selected pixels; ``pull(r)`` gives (dE, drho, dB) of
-    r . image (None where the image does not depend on it)."""
+    """image = P B + bg over a target's selected pixels; ``push`` is d image along (dE,
+    drho, dB), ``pull(r)`` gives (dE, drho, dB) of r . image (None where the image does not
+    depend on it)."""
 
     def __init__(self, cam, target, weight, n: int):
         self.P, self.bg, self.target = pixel_system(cam, target, weight, n)
 
     def image(self, E, rho, B):
         return self.P @ B + self.bg
+
+    def push(self, dE, drho, dB):
+        return self.P @ dB
 
     def pull(self, r, rho):
         return None, None, self.P.rmatmul(r)
@@ -272,7 +278,13 @@ class GatherView:
 
     def image(self, E, rho, B):
         self._refl = refl = self.gc.reflected(B, E, self.H)  # (G, 3): G X + D E + H
+        self._rho = rho
         return self.W @ (E[self.gp] + rho[self.gp] * refl) + self.bg
+
+    def push(self, dE, drho, dB):
+        """d image along (dE, drho, dB) at the last ``image``'s E, rho and B."""
+        gp, d_refl = self.gp, self.gc.reflected(dB, dE, None)  # G [dB; dE] + D dE
+        return self.W @ (dE[gp] + drho[gp] * self._refl + self._rho[gp] * d_refl)
 
     def pull(self, r, rho):
         """(dE, drho, dB) of r . image at the last ``image``'s E and B."""
@@ -437,6 +449,25 @@ class ForwardModel:
     @property
     def solves(self) -> int:
         return self.solve.solves
+
+    def jvp(self, z, dz) -> list[np.ndarray]:
+        """The Jacobian's product: per target, d image_k along dz (one tangent solve,
+        (I - diag(rho) F) dB = dE + drho (F B + H))."""
+        values, s = self.split(z)
+        size, n = sum(self.sizes), self.patches.n
+        ds = np.zeros(len(self.data))
+        ds[self.exposure_free] = dz[size:]
+        dE, drho = np.zeros((n, 3)), np.zeros((n, 3))
+        for b, dx in zip(self.blocks, self.split(dz)[0], strict=True):  # (values' part only)
+            part = b.matrix(n) @ dx  # the block's patches take M x: M dx along dx
+            dE, drho = (dE + part, drho) if b.quantity == "emission" else (dE, drho + part)
+        E, rho, B = self.solution(values)
+        dB = self.solve(dE + drho * (self.solve.F(B) + self.H), rho)
+        out = []
+        for (view, _, _), sk, dsk in zip(self.data, s, ds, strict=True):
+            base = view.image(E, rho, B)  # (also the state a gathered view's push reads)
+            out.append(sk * view.push(dE, drho, dB) + dsk * base)
+        return out
 
     def solution(self, values):
         E, rho = apply_blocks(self.patches, self.blocks, values)

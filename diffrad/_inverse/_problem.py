@@ -209,6 +209,7 @@ class FitResult:
         out["prior_path"] = list(self.prior_path)
         out["notes"] = list(self.notes)
         out["residual_rms"] = self.residual_rms
+        out["prior_weight_rule"] = "hold-out validation" if self.prior_chosen else "given"
         out["unknowns"] = int(sum(3 * b.groups for b in self.blocks) + self.exposure_fitted.sum())
         out["exposure"] = [float(s) for s in self.exposure]
         out["exposure_fitted"] = [bool(f) for f in self.exposure_fitted]

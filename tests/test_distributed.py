@@ -136,6 +136,17 @@ def test_two_workers_give_the_in_process_form_factors(two_workers, cornell_path,
     np.testing.assert_allclose(b1, b0, rtol=1e-9, atol=0)
 
 
+def test_workers_load_a_scene_with_an_exr_texture(two_workers):
+    """An EXR texture loads on the workers (in a Dr.Jit pool of one thread, Mitsuba's EXR
+    reader hangs: the embedded cluster gives each worker two threads at least)."""
+    path = SCENES / "pane_wall.xml"
+    patches = _patches(path)
+    alone = diffrad.compute_form_factors(patches, rays=16, show_progress=False)
+    run = ClusterRun(two_workers, SceneSource(str(path)))
+    _identical(alone, diffrad.compute_form_factors(patches, rays=16, show_progress=False,
+                                                   cluster=run))  # fmt: skip
+
+
 def test_a_worker_that_cannot_load_the_scene_fails_in_one_line(two_workers, tmp_path):
     """The client has its patches; the workers find no file: one DiffradError line naming a
     worker (its address) and the file."""

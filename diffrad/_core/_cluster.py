@@ -50,7 +50,8 @@ def _drjit_threads(threads: int):
 def cluster_client(workers: int | None = None, scheduler: str | None = None, *, flags=False):
     """Yield a ``distributed.Client``, or None for the in-process path (neither given and no
     ``DASK_SCHEDULER_ADDRESS``). ``workers`` starts a ``LocalCluster`` of that many worker
-    processes (one task thread each, the cores shared out among their Dr.Jit thread pools)
+    processes (one task thread each, the cores shared out among their Dr.Jit thread pools,
+    two threads at least)
     and shuts it down on exit; ``scheduler`` connects to an existing cluster, which is left
     running. An explicit ``workers`` wins over the environment variable. With ``flags``,
     errors name the command line's ``--scheduler`` instead of the parameter."""
@@ -75,7 +76,9 @@ def cluster_client(workers: int | None = None, scheduler: str | None = None, *, 
         finally:
             client.close()
         return
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    # At least 2: in a Dr.Jit pool of one thread, Mitsuba's EXR reader waits forever (the
+    # living room's sky, in a worker whose pool was set to 1 thread, never loaded).
+    threads = max(2, (os.cpu_count() or 1) // workers)
     cluster = LocalCluster(
         n_workers=workers,
         threads_per_worker=1,

@@ -21,7 +21,8 @@ import diffrad
 from diffrad._cli import main
 from diffrad._core._imageio import read_exr, write_exr
 from diffrad._inverse._fit import model_images
-from diffrad._inverse._unknowns import emitter_block, scale_lights
+from diffrad._inverse._model import ForwardModel
+from diffrad._inverse._unknowns import emitter_block, make_block, scale_lights
 
 # The true strengths (factors on the scene's own radiances)
 LAMP, SKY, GLOW = np.array([2.0, 1.5, 0.5]), np.array([0.6, 0.9, 1.3]), np.array([0.7, 1.1, 1.6])
@@ -100,8 +101,8 @@ def test_bad_emitter_ids(problem):
     target = _target(problem)
     with pytest.raises(diffrad.DiffradError, match="no such emitter"):
         diffrad.fit(problem, [target], fit_emitters=["sun"])
-    with pytest.raises(diffrad.DiffradError, match="variable-projection"):
-        diffrad.fit(problem, [target], fit_emitters=["lamp"], solver="l-bfgs-b")
+    with pytest.raises(diffrad.DiffradError, match="variable-projection or l-bfgs-b"):
+        diffrad.fit(problem, [target], fit_emitters=["lamp"], solver="gauss-newton")
     with pytest.raises(diffrad.DiffradError, match="fitted twice"):
         diffrad.fit(problem, [target], fit_emitters=["glow"], fit_emission=["panel"])
 
@@ -134,3 +135,51 @@ def test_cli_writes_the_strengths_back(problem, scene_path, tmp_path):
     original = read_exr(os.path.join(os.path.dirname(scene_path), "sky.exr"))
     np.testing.assert_allclose(read_exr(str(out / bitmap)), original * got["sky"], rtol=1e-6)
     diffrad.load_scene(str(out / "fitted.xml"))  # and Mitsuba loads it
+
+
+def test_the_map_model_differentiates_the_strengths(problem):
+    """``ForwardModel`` with an emitter block beside a reflectance map and a free exposure:
+    its adjoint gradient against central differences (error O(h^2) ~ 1e-10 relative, plus
+    the solves' 1e-13 residual over h: 1e-8; 1e-6 leaves a margin of 100), and its JVP as the
+    gradient's transpose (both exact up to the solves: 1e-9)."""
+    p = problem.patches
+    blocks = (emitter_block(p, IDS, problem.area_emitters),
+              make_block(p, "reflectance", ["plate"], per_patch=True))  # fmt: skip
+    masks = [np.ones(c.shape) for c in problem.cameras]
+    model = ForwardModel(problem, blocks, ("none", "none"), [_target(problem)], masks,
+                         np.ones(1, bool), 1.0, 1e-13, np.random.default_rng(0))  # fmt: skip
+    z = model.join([np.full((3, 3), 0.8), blocks[1].mean(p.reflectance, p)], np.array([1.2]))
+    f, g = model.objective(z, 0.0, "all")
+    values, s = model.split(z)
+    r = model.images(*model.solution(values), s)[0] - model.data[0][1]
+    rng, h = np.random.default_rng(3), 1e-5
+    for _ in range(2):
+        v = rng.normal(size=z.shape)
+        fd = (model.objective(z + h * v, 0.0, "all")[0]
+              - model.objective(z - h * v, 0.0, "all")[0]) / (2 * h)  # fmt: skip
+        assert abs(fd - g @ v) <= 1e-6 * max(abs(fd), abs(g @ v))
+        lhs = float(np.sum(r * model.jvp(z, v)[0])) / model.norm
+        assert abs(lhs - g @ v) <= 1e-9 * max(abs(lhs), abs(g @ v))
+
+
+def test_l_bfgs_b_recovers_the_strengths(problem):
+    """The images are linear in the strengths, so the L-BFGS-B fit's error is exactly
+    J^+ r (J the images' Jacobian in the strengths, by nine JVPs; r the fit's residual
+    image): |x - x*| <= |r| / sigma_min(J), whatever made the optimiser stop."""
+    target = _target(problem)
+    res = diffrad.fit(problem, [target], fit_emitters=IDS, solver="l-bfgs-b")
+    assert res.solver == "l-bfgs-b" and res.converged, res.status
+    got = np.stack([res.emitter(i) for i in IDS])
+    _, images = model_images(problem, res)
+    masks = [np.ones(c.shape) for c in problem.cameras]
+    block = emitter_block(problem.patches, IDS, problem.area_emitters)
+    model = ForwardModel(problem, (block,), ("none",), [target], masks, np.zeros(1, bool), 1.0,
+                         1e-13, np.random.default_rng(0))  # fmt: skip
+    z = got.ravel()
+    J = np.stack([model.jvp(z, e)[0].ravel() for e in np.eye(z.size)], axis=1)
+    bound = np.linalg.norm(images[0] - target) / np.linalg.svd(J, compute_uv=False).min()
+    truth = np.stack([LAMP, SKY, GLOW])
+    assert np.linalg.norm(got - truth) <= 1.01 * bound + 1e-9 * np.linalg.norm(truth)
+    # ... and the fit went to the solves' precision: on a target in the model's range it
+    # stops once sqrt(relative error) <= 100 x the solves' 1e-8 (``minimise``'s precise stop)
+    assert res.relative_error <= (100 * 1e-8) ** 2

@@ -187,15 +187,16 @@ def fit(
     choice = default_solver(problem, maps=maps, exposure=exposure)
     solver = choice if solver is None else solver
     fit_emitters = tuple(fit_emitters)
-    if fit_emitters and solver != "variable-projection":
+    if fit_emitters and solver not in ("variable-projection", "l-bfgs-b"):
         raise DiffradError(
             f"--fit emitter:{fit_emitters[0]}: emitters' strengths are fitted by "
-            "variable-projection, over per-shape values in the plain view"
+            "variable-projection or l-bfgs-b"
         )
     if solver == "l-bfgs-b":
         return fit_maps(problem, targets, emission=fit_emission, reflectance=fit_reflectance,
                         emission_maps=emission_maps, reflectance_maps=reflectance_maps,
-                        mask=mask, exposure=exposure, prior=prior, prior_weight=prior_weight,
+                        emitters=fit_emitters, mask=mask, exposure=exposure, prior=prior,
+                        prior_weight=prior_weight,
                         initial_emission=initial_emission, initial_reflectance=initial_reflectance,
                         max_iter=max_steps or MAP_MAX_ITER, solve_tol=solve_tol or MAP_SOLVE_TOL,
                         seed=seed, show_progress=show_progress)  # fmt: skip

@@ -29,7 +29,7 @@ from .._core._errors import DiffradError
 from .._core._progress import progress
 from ._model import RHO_MAX, ForwardModel
 from ._problem import FitProblem, FitResult, FitStep, check_masks, check_targets, patch_images
-from ._unknowns import PRIORS, make_block, prior_kind
+from ._unknowns import PRIORS, emitter_block, make_block, prior_kind
 
 DEFAULT_SOLVE_TOL = 1e-8  # relative residual of each BiCGSTAB solve (float64)
 DEFAULT_MAX_ITER = 500  # L-BFGS-B iterations of the final fit
@@ -152,6 +152,7 @@ def fit_maps(
     reflectance=(),
     emission_maps=(),
     reflectance_maps=(),
+    emitters=(),
     mask=None,
     exposure: str = "fixed",
     prior: str = "auto",
@@ -167,8 +168,9 @@ def fit_maps(
     """Fit emission / reflectance per shape (``emission``, ``reflectance``: shape ids) and
     per patch (``emission_maps``, ``reflectance_maps``: shape ids, or a mapping of shape id
     to a texel grid (columns, rows) whose cells are the unknowns, or None for one per
-    triangle), and with ``exposure="free"`` one exposure scale per target, to ``targets``
-    (one (H, W, 3) linear image per sensor).
+    triangle), emitters' RGB strengths (``emitters``: ids, ``_unknowns.emitter_block``) and
+    with ``exposure="free"`` one exposure scale per target, to ``targets`` (one (H, W, 3)
+    linear image per sensor).
 
     ``prior``: "auto" (sparse emission maps, smooth reflectance maps), "smooth", "sparse"
     or "none"; ``prior_weight`` None chooses it by hold-out validation. Initial values: the
@@ -195,11 +197,13 @@ def fit_maps(
         make_block(patches, q, ids, per_patch=pp, grids=ids if isinstance(ids, Mapping) else None)
         for q, ids, pp in specs
         if len(tuple(ids))
-    )
+    ) + ((emitter_block(patches, emitters, problem.area_emitters),) if len(emitters) else ())
     if not blocks:
         raise DiffradError("nothing to fit: give emission / reflectance shape ids or maps")
     for q in ("emission", "reflectance"):
         seen = [s for b in blocks if b.quantity == q for s in b.shape_ids]
+        seen += [problem.area_emitters[i] for i in emitters if q == "emission"
+                 and i in problem.area_emitters]  # fmt: skip
         twice = sorted({s for s in seen if seen.count(s) > 1})
         if twice:
             raise DiffradError(f"{q} of shape(s) {', '.join(twice)} fitted twice (map and value)")
@@ -230,6 +234,9 @@ def fit_maps(
     rng = np.random.default_rng(seed)
     initial = []
     for b in blocks:
+        if b.quantity == "emitter":  # strengths start as the scene gives them
+            initial.append(np.ones((b.groups, 3)))
+            continue
         values = patches.emission if b.quantity == "emission" else patches.reflectance
         x = b.mean(values, patches)
         given = initial_emission if b.quantity == "emission" else initial_reflectance

@@ -55,7 +55,7 @@ from .._render._camera import CameraWeights
 from .._render._gather_camera import GatherCamera
 from .._solvers._hierarchical import operator_for
 from .._solvers._operator import DEFAULT_MAX_ITER, OPERATOR_METHODS, RadiosityOperator
-from ._unknowns import adjacency, apply_blocks, smoothness_matrix, total_variation
+from ._unknowns import adjacency, apply_blocks, light_parts, smoothness_matrix, total_variation
 
 RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for the solve
 EXPOSURE_MIN = 1e-9
@@ -248,11 +248,13 @@ class PlainView:
     drho, dB), ``pull(r)`` gives (dE, drho, dB) of r . image (None where the image does not
     depend on it)."""
 
+    sky = 1.0  # the strength of the sky in bg, where an emitter block fits it
+
     def __init__(self, cam, target, weight, n: int):
         self.P, self.bg, self.target = pixel_system(cam, target, weight, n)
 
     def image(self, E, rho, B):
-        return self.P @ B + self.bg
+        return self.P @ B + self.bg * self.sky
 
     def push(self, dE, drho, dB):
         return self.P @ dB
@@ -348,6 +350,15 @@ class ForwardModel:
         self.edges = [adjacency(patches, b)[:3] if k == "tv" else None
                       for b, k in zip(blocks, self.kinds, strict=True)]  # fmt: skip
         self.B = self.y = None  # the last solution and adjoint: the next solves' start
+        # An emitter block (at most one): its index, the H_l of its lights, H without them,
+        # which is the sky; H_now: the direct light at the last solution's strengths.
+        self.light, self.H_now = None, self.H
+        for i, b in enumerate(blocks):
+            if b.quantity == "emitter":
+                if problem.gathers:
+                    raise DiffradError("emitters' strengths are fitted in the plain view: "
+                                       "final_gather 0")  # fmt: skip
+                self.light = (i, *light_parts(patches, b))
         self.evaluations = 0
         self.explicit = self._explicit_jacobian() if self._linear() else None
 
@@ -436,7 +447,7 @@ class ForwardModel:
         lo, hi = [], []
         for b, size in zip(self.blocks, self.sizes, strict=True):
             lo.append(np.zeros(size))
-            hi.append(np.full(size, np.inf if b.quantity == "emission" else RHO_MAX))
+            hi.append(np.full(size, RHO_MAX if b.quantity == "reflectance" else np.inf))
         ne = int(self.exposure_free.sum())
         lo.append(np.full(ne, EXPOSURE_MIN))
         hi.append(np.full(ne, np.inf))
@@ -458,20 +469,34 @@ class ForwardModel:
         ds = np.zeros(len(self.data))
         ds[self.exposure_free] = dz[size:]
         dE, drho = np.zeros((n, 3)), np.zeros((n, 3))
+        dH, dsky = np.zeros((n, 3)), 0.0
         for b, dx in zip(self.blocks, self.split(dz)[0], strict=True):  # (values' part only)
+            if b.quantity == "emitter":  # strengths: an area emitter's E, the others' H
+                _, parts, _, sky = self.light
+                dE[b.entry_patch] += dx[b.entry_group] * self.patches.emission[b.entry_patch]
+                dH, dsky = np.einsum("knc,kc->nc", parts, dx), dx[sky].sum(axis=0)
+                continue
             part = b.matrix(n) @ dx  # the block's patches take M x: M dx along dx
             dE, drho = (dE + part, drho) if b.quantity == "emission" else (dE, drho + part)
         E, rho, B = self.solution(values)
-        dB = self.solve(dE + drho * (self.solve.F(B) + self.H), rho)
+        dB = self.solve(dE + drho * (self.solve.F(B) + self.H_now) + rho * dH, rho)
         out = []
         for (view, _, _), sk, dsk in zip(self.data, s, ds, strict=True):
             base = view.image(E, rho, B)  # (also the state a gathered view's push reads)
-            out.append(sk * view.push(dE, drho, dB) + dsk * base)
+            out.append(sk * (view.push(dE, drho, dB) + dsky * view.bg) + dsk * base)
         return out
 
     def solution(self, values):
         E, rho = apply_blocks(self.patches, self.blocks, values)
-        B = self.solve(E + rho * self.H, rho, x0=self.B)
+        if self.light is not None:  # the emitters at their strengths x
+            i, parts, rest, sky = self.light
+            b, x = self.blocks[i], values[i]
+            E = E.copy()
+            E[b.entry_patch] *= x[b.entry_group]
+            self.H_now = rest + np.einsum("knc,kc->nc", parts, x)
+            for view, _, _ in self.data:
+                view.sky = x[sky][0] if sky.any() else 1.0
+        B = self.solve(E + rho * self.H_now, rho, x0=self.B)
         return E, rho, B
 
     def _reflected(self, B):
@@ -479,7 +504,7 @@ class ForwardModel:
         reflectance: one sparse product per evaluation saved)."""
         if not any(b.quantity == "reflectance" for b in self.blocks):
             return None
-        return self.solve.F(B) + self.H
+        return self.solve.F(B) + self.H_now
 
     # -- objective ----------------------------------------------------------------------
 
@@ -552,6 +577,8 @@ class ForwardModel:
         for b in self.blocks:
             if b.quantity == "emission":
                 parts.append((b.gather(dE) * self.e_ref).ravel())
+            elif b.quantity == "emitter":
+                parts.append(self._strengths(b, dE, y, rho, [r / norm for r in residuals]).ravel())
             else:
                 parts.append(b.gather(drho).ravel())
         grad = np.concatenate(parts + [ds[self.exposure_free]])
@@ -569,6 +596,18 @@ class ForwardModel:
                     total[i] = total[i] + part
         shape = (self.patches.n, residuals[0].shape[1])
         return [np.zeros(shape) if isinstance(t, float) else t for t in total]
+
+    def _strengths(self, b, dE, y, rho, residuals):
+        """(G, 3 k) d(r . image) / d(the emitters' strengths) for k probes (channels
+        innermost): through an area emitter's E, the others' rho H_l, the sky's bg."""
+        n, k = self.patches.n, y.shape[1] // 3
+        _, parts, _, sky = self.light
+        out = b.gather(dE * _tile(self.patches.emission, k))
+        ry = (y * _tile(rho, k)).reshape(n, k, 3)
+        out = out + np.einsum("gnc,npc->gpc", parts, ry).reshape(len(parts), 3 * k)
+        for (view, _, _), r in zip(self.data, residuals, strict=True):
+            out[sky] += np.sum(r * _tile(view.bg, k), axis=0)
+        return out
 
     def _through_rho(self, y, B):
         """y (F B + H): the adjoint's part of d/d rho (0 without a fitted reflectance)."""
@@ -607,8 +646,10 @@ class ForwardModel:
         dE, drho = y + dE, self._through_rho(y, B) + drho
         parts = []
         for b in self.blocks:
-            v = dE * self.e_ref if b.quantity == "emission" else drho
-            jt = b.gather(v)  # (G, PROBES x 3)
+            if b.quantity == "emitter":
+                jt = self._strengths(b, dE, y, rho, probes)  # (G, PROBES x 3)
+            else:
+                jt = b.gather(dE * self.e_ref if b.quantity == "emission" else drho)
             parts.append((jt.reshape(b.groups, PROBES, 3) ** 2).mean(axis=1).ravel())
         parts.append(np.asarray(base)[self.exposure_free])
         return np.concatenate(parts) / self.norm

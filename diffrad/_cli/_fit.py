@@ -34,6 +34,7 @@ from .._inverse._mapfit import EXPOSURES
 from .._inverse._shapes import shape_map
 from .._inverse._unknowns import PRIORS
 from .._patches._mesh import make_patches
+from .._pipeline._presets import quality
 from .._scene._load import load_scene
 from ._common import (
     Timer,
@@ -56,7 +57,6 @@ from ._common import (
 from ._fitted_maps import map_files, write_maps
 from ._fitted_xml import FittedScene
 from ._outputs import OutputSet
-from ._presets import quality
 
 QUANTITIES = ("emission", "reflectance", "emission-map", "reflectance-map", "emitter")
 EMITTER_COLUMNS = ("exact", "rays")

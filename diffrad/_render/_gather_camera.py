@@ -33,7 +33,7 @@ footprint stretched along a grazing surface shows it; ``tests/test_gather_camera
 
 Given E, rho and B the image is linear in each; a fit's gradient is W^T r pulled back to
 E (directly, through D and through G's E columns), to rho (times G X + D E + H) and to B
-(through G), then through the adjoint solve (``diffrad._inverse._views``).
+(through G), then through the adjoint solve (``diffrad._inverse._model``).
 """
 
 from __future__ import annotations

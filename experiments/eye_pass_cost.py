@@ -105,24 +105,28 @@ def main() -> None:
                 print(f"| {name} | {stage} | {seconds:.2f} |", flush=True)
         return
     cli = [sys.executable, "-m", "diffrad"]
-    rows = ["| scene | path tracer s | diffrad render s | before s | render - path tracer s |",
-            "|---|---|---|---|---|"]  # fmt: skip
+    rows = ["| scene | path tracer s | diffrad render s | before s | render - path tracer s "
+            "| load (1 min) |", "|---|---|---|---|---|---|"]  # fmt: skip
     print("\n".join(rows), flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name, solution in solutions.items():
             scene = str(SCENES[name])
+            loads = [os.getloadavg()[0]]
             pt = timed([*cli, "reference", scene, "--spp", str(args.spp), "--out",
                         str(tmp / f"{name}_pt.exr"), "--quiet"], cold_env(tmp, "pt"))  # fmt: skip
             render = [*cli, "render", solution, "--spp", str(args.spp), "--no-error-estimate",
                       "--quiet", "--overwrite"]  # fmt: skip
+            loads.append(os.getloadavg()[0])
             ours = timed([*render, "--out", str(tmp / f"{name}.exr")], cold_env(tmp, "now"))
             before = "-"
             if args.before:
+                loads.append(os.getloadavg()[0])
                 before = timed([*render, "--out", str(tmp / f"{name}_before.exr")],
                                cold_env(tmp, "before"), cwd=args.before)  # fmt: skip
                 before = f"{before:.1f}"
-            row = f"| {name} | {pt:.1f} | {ours:.1f} | {before} | {ours - pt:+.1f} |"
+            load = "/".join(f"{x:.1f}" for x in loads)
+            row = f"| {name} | {pt:.1f} | {ours:.1f} | {before} | {ours - pt:+.1f} | {load} |"
             rows.append(row)
             print(row, flush=True)
         print("\n| scene | stage | s |\n|---|---|---|", flush=True)

@@ -20,7 +20,9 @@ reference --sensor K`` for references, and as the path tracer's cameras.
    relative MSE is its variance). The timed path-traced images of those two views check it.
 3. The path tracer, one whole process (cold kernel cache) rendering all N views at that spp
    (``_render._passes.render_passes`` with Mitsuba's ``path``, unbounded depth, as
-   ``diffrad reference``).
+   ``diffrad reference``); with ``--pt-views checked`` only the two checked views, the
+   other N - 2 counted at their mean time (an extrapolation, for when N views at equal
+   error take too long for the machine).
 
 Prints a markdown table: the wall times, the errors and the ratio.
 """
@@ -162,6 +164,11 @@ def main() -> None:
     parser.add_argument("--refs", type=Path, default=ROOT / "out" / "references")
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "walkthrough")
     parser.add_argument("--table", type=Path)
+    parser.add_argument(
+        "--pt-views", choices=("all", "checked"), default="all",
+        help="path-trace all N views, or the two checked ones and take the others at their "
+        "mean time (where N views at equal error take too long)",
+    )  # fmt: skip
     parser.add_argument("--path-trace", nargs=4, metavar=("SCENE", "SPP", "OUT", "SENSORS"),
                         help=argparse.SUPPRESS)  # fmt: skip
     args = parser.parse_args()
@@ -200,12 +207,15 @@ def main() -> None:
         equal = max(math.ceil(args.calib_spp * pt_calib[k] / ours[k]) for k in checked)
         print(f"path tracer at {args.calib_spp} spp: {pt_calib}; diffrad: {ours}; equal error "
               f"at {equal} spp", flush=True)  # fmt: skip
-        # 3. The path tracer's walkthrough at that spp, cold kernel cache.
+        # 3. The path tracer's walkthrough at that spp, cold kernel cache: all N views, or
+        # (--pt-views checked) the two checked ones, the other N - 2 at their mean time.
         pt = tmp / "pt"
         pt.mkdir()
+        traced = range(n) if args.pt_views == "all" else checked
         t_pt = timed([sys.executable, __file__, "--path-trace", str(scene), str(equal), str(pt),
-                      ",".join(str(k) for k in range(n))], cold_env(tmp, "pt"))  # fmt: skip
+                      ",".join(str(k) for k in traced)], cold_env(tmp, "pt"))  # fmt: skip
         pt_times = json.loads((pt / "times.json").read_text())
+        t_pt += (n - len(pt_times)) * float(np.mean(pt_times))
         pt_err = {k: measured_mse(read_exr(str(pt / f"view_{k:03d}.exr")), *refs[k])
                   for k in checked}  # fmt: skip
     total = t_solve + t_views
@@ -223,7 +233,8 @@ def main() -> None:
         f"| diffrad total | {total:.1f} | | | |",
         f"| path tracer, {args.calib_spp} spp (calibration) | | "
         f"| {pt_calib[0]:.2e} | {pt_calib[n - 1]:.2e} |",
-        f"| path tracer, {equal} spp | {t_pt:.1f} | {np.mean(pt_times):.2f} "
+        f"| path tracer, {equal} spp{' (2 views timed)' if len(pt_times) < n else ''} "
+        f"| {t_pt:.1f} | {np.mean(pt_times):.2f} "
         f"| {pt_err[0]:.2e} | {pt_err[n - 1]:.2e} |",
         "",
         f"Ratio diffrad / path tracer: {total / t_pt:.2f} (whole walkthrough, solve included), "

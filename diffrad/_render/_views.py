@@ -10,8 +10,9 @@ ignored, so a scene file's own sensors serve too), or a JSON list of look-at cam
 ``origin``, ``target``, ``up`` and ``fov`` (degrees, in (0, 180)) are required. What a JSON
 view leaves out comes from the solved scene's sensor (``base``): its film size, filter and
 clip distances (``fov_axis`` defaults to Mitsuba's ``x``); without one a 256 x 256 film with
-Mitsuba's default (Gaussian) filter. A JSON view's ``spp`` is its own; an XML sensor's
-sampler counts as a scene sensor's does for a plain render.
+Mitsuba's default (Gaussian) filter. A JSON view's ``spp`` is its own (``render --spp``
+overrides it); an XML sensor's sampler counts as a scene sensor's does for a plain render
+(``--spp``, else the solve's, else the sampler's).
 Every problem is one ``DiffradError`` naming the file and the entry.
 """
 

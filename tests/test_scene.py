@@ -187,7 +187,7 @@ def test_bad_files(tmp_path):
     bad.write_text("<scene version='3.0.0'><shape type='rectangle'>")
     with pytest.raises(DiffradError, match="cannot load scene"):
         diffrad.load_scene(str(bad))
-    with pytest.raises(DiffradError, match="max-edge"):
+    with pytest.raises(DiffradError, match="^max_edge"):
         diffrad.make_patches(
             diffrad.load_scene(_write(tmp_path, '<shape type="rectangle"/>')), max_edge=-1.0
         )

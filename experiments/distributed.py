@@ -262,8 +262,9 @@ def markdown(procs: list[dict], m: dict, predictions: list[dict], args) -> str:
         "setup the staircase's scene load plus the tracer build scaled by patches, the "
         "assembly scaled by non-zeros, the "
         "non-zeros per row of the sampled rows above. For the staircase, the per-ray time "
-        "and non-zeros of the living room stand in for its own (not measured at 10^6 "
-        "patches here: its F alone would need about 16 GB on the client).",
+        "and non-zeros of this scene stand in for its own (not measured at 10^6 patches "
+        f"here: its F would hold about {10**6 * m['nnz_per_row_1024']:.2g} non-zeros, "
+        f"{10**6 * m['nnz_per_row_1024'] * 12 / 1e9:.0f} GB as CSR on the client).",
         "",
         "| workers | blocks | trace s | ship s (GB) | results s (GB) | setup s | tasks s | "
         "assemble s | total s |",
@@ -286,11 +287,15 @@ def sweep_benchmark(out: Path) -> dict:
     import importlib.util
     from types import SimpleNamespace
 
+    import distributed  # noqa: F401 - the package, before tradeoff.py puts experiments/ first
+
     from diffrad._core._cluster import cluster_client
 
     spec = importlib.util.spec_from_file_location("tradeoff", ROOT / "experiments" / "tradeoff.py")
     tradeoff = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tradeoff)
+    here = Path(__file__).resolve().parent
+    sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != here]
     scene = str(ROOT / "scenes" / "cornell_box.xml")
     grid = SimpleNamespace(edge_fractions="8,16", rays="128,512,2048", tols="1e-3",
                            solvers="auto,jacobi", methods="", gathers="",
@@ -350,9 +355,21 @@ def main() -> None:
     ap.add_argument("--docs", action="store_true")
     ap.add_argument("--skip-processes", action="store_true")
     ap.add_argument("--sweep", action="store_true", help="only the 12-case sweep (part 4)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="no runs: DIR/distributed.md from DIR/*.json")  # fmt: skip
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.report_only:
+        d = json.loads((out / "distributed.json").read_text())
+        text = markdown(d["processes"], d["measured"], d["predicted"], args)
+        if (out / "sweep.json").exists():
+            text += "\n" + sweep_markdown(json.loads((out / "sweep.json").read_text()))
+        (out / "distributed.md").write_text(text)
+        print(text)
+        if args.docs:
+            shutil.copy(out / "distributed.md", ROOT / "docs" / "benchmarks" / "distributed.md")
+        return
     if args.sweep:
         r = sweep_benchmark(out)
         (out / "sweep.json").write_text(json.dumps(r, indent=2))

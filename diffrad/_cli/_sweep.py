@@ -48,6 +48,22 @@ def _last_line(text: str) -> str:
     return lines[-1][:300] if lines else ""
 
 
+def _case_environment() -> dict:
+    """This process's environment without what a Dask nanny set for its worker (one BLAS
+    thread, an eager malloc trim): a case runs as ``diffrad solve`` from a shell would."""
+    env = dict(os.environ)
+    try:
+        import dask
+
+        spawned = dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {}
+    except ImportError:
+        return env
+    for key, value in spawned.items():
+        if env.get(key) == str(value):
+            del env[key]
+    return env
+
+
 def run_case(case: Case) -> dict:
     """Run one case as its own process (``python -m diffrad``) and return its row: settings,
     exit code, wall seconds, peak resident MB, and from ``report.json`` the patch count,
@@ -57,7 +73,7 @@ def run_case(case: Case) -> dict:
     t0 = time.perf_counter()
     with open(log, "w") as out:
         child = subprocess.Popen([sys.executable, "-m", "diffrad", *case.argv], stdout=out,
-                                 stderr=subprocess.STDOUT)  # fmt: skip
+                                 stderr=subprocess.STDOUT, env=_case_environment())  # fmt: skip
         _, status, usage = os.wait4(child.pid, 0)
     child.returncode = os.waitstatus_to_exitcode(status)
     row = {"case": case.name, **case.settings, "exit_code": child.returncode,

@@ -47,16 +47,11 @@ from .._formfactors._compute import compute_form_factors
 from .._formfactors._direct import compute_direct_light
 from .._patches._mesh import Patches, make_patches
 from .._solvers._solve import solve
-from ._eyepass import choose_eye_pass
 from ._passes import sensor_of
 from ._pixel_direct import drawn_lights
 from ._view import SolutionView
 
 SPP_FRACTION = 64  # the estimate's renders take 1/SPP_FRACTION of the image's samples each
-# Mitsuba's eye pass builds the derived scene anew for every B it shows, and on a large
-# scene that is most of a render (the 262,663-triangle staircase: 13-26 minutes a render,
-# mostly compiling its kernel): the estimate's seven renders are left out above this size.
-MITSUBA_PASS_TRIANGLES = 100_000
 SEED_OFFSET = 0x5EED  # the replicas' and the estimate renders' seeds: apart from the run's
 
 
@@ -239,14 +234,6 @@ def image_error(
     """The error estimate of the image ``render(patches, radiosity, mi_scene, **view)`` at
     ``spp`` samples per pixel (module docstring); ``image``, that image where it was rendered
     (its pixels stand for the reference's in the relative error's weights)."""
-    mitsuba = choose_eye_pass(patches, view.get("eye_pass", "auto"),
-                              view.get("final_gather", 0)) == "mitsuba"  # fmt: skip
-    if mitsuba and len(patches.faces) > MITSUBA_PASS_TRIANGLES:
-        note = (f"image: not estimated (Mitsuba's eye pass rebuilds its derived scene of "
-                f"{len(patches.faces):,} triangles for each render)")  # fmt: skip
-        return ErrorEstimate(image_rel_mse=None, error_image=None, terms={},
-                             per_shape=shape_sigma(patches, terms.noise),
-                             notes=(*terms.notes, note))  # fmt: skip
     low = max(1, spp // SPP_FRACTION)
     # The image's choice of lights drawn at the pixel, whatever the estimate's spp.
     drawn = drawn_lights(patches, view.get("direct", "auto"), spp)

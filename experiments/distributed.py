@@ -203,7 +203,8 @@ def markdown(procs: list[dict], m: dict, predictions: list[dict], args) -> str:
         "Cold (the command keeps no form-factor cache), interleaved in one run. Both load the "
         "scene and build the patches in the client; `--workers 2` also starts a LocalCluster, "
         "ships the patches' arrays to each worker, which loads the scene file for its Mitsuba "
-        "objects, and traces the rows in blocks with one Dr.Jit thread per worker.",
+        "objects, and traces the rows in blocks, the two workers sharing the two cores (two "
+        "Dr.Jit threads each, the minimum: docs/distributed.md).",
         "",
         "| run | in-process s | --workers 2 s | ratio | same output |",
         "|---|---|---|---|---|",

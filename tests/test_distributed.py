@@ -193,9 +193,11 @@ def test_only_raytrace_runs_on_a_cluster(two_workers, cornell_path):
 
 
 @pytest.mark.slow
-def test_a_killed_worker_leaves_the_form_factors_unchanged(cornell_path):
+@pytest.mark.parametrize("ship", [False, True])
+def test_a_killed_worker_leaves_the_form_factors_unchanged(cornell_path, ship):
     """A worker killed (SIGKILL) while it holds blocks: the scheduler gives them to the other
-    worker (and the nanny restarts it), and F is the in-process F bit for bit."""
+    worker (and the nanny restarts it), and F is the in-process F bit for bit; shipped
+    patches live on on the other worker (a broadcast: every worker holds them)."""
     patches = _patches(cornell_path)
     alone = diffrad.compute_form_factors(patches, rays=1024, show_progress=False)
     killed = []
@@ -212,7 +214,7 @@ def test_a_killed_worker_leaves_the_form_factors_unchanged(cornell_path):
             killed.append((pid, done, total))
 
         run = ClusterRun(client, SceneSource(cornell_path), block_rows=100, on_block=kill_one,
-                         ship=False)  # fmt: skip
+                         ship=ship)  # fmt: skip
         spread = diffrad.compute_form_factors(patches, rays=1024, show_progress=False,
                                               cluster=run)  # fmt: skip
     ((pid, done, total),) = killed

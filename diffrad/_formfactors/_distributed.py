@@ -40,10 +40,11 @@ BLOCKS_PER_WORKER = 4  # at least: a slow or lost worker delays a quarter of its
 
 @dataclass(frozen=True)
 class SceneSource:
-    """How a worker rebuilds the patches: ``load_scene(path, max_edge=load_max_edge,
-    edge_fraction=..., approximate_bsdf=...)``, then ``make_patches(scene,
-    max_edge=max_edge, budget=budget)``, in ``variant``. ``path`` must be readable on the
-    workers (a shared file system on a real cluster)."""
+    """What a worker loads: ``load_scene(path, max_edge=load_max_edge, edge_fraction=...,
+    approximate_bsdf=...)`` in ``variant``, for the Mitsuba objects of shipped patches, and
+    without them (``ClusterRun.ship`` False) ``make_patches(scene, max_edge=max_edge,
+    budget=budget)``. ``path`` must be readable on the workers (a shared file system on a
+    real cluster)."""
 
     path: str
     max_edge: float | None = None
@@ -98,7 +99,7 @@ def portable(patches: Patches) -> Patches:
 @dataclass
 class ClusterRun:
     """Where and how form factors run on a cluster: ``client`` (a ``distributed.Client``),
-    the ``source`` the workers rebuild the patches from, rows per block (None: at least
+    the ``source`` the workers load the scene from, rows per block (None: at least
     ``BLOCKS_PER_WORKER`` blocks per worker, each at most ``CHUNK_RAYS`` rays) and
     ``on_block(done, total)``, called on the client as each block arrives; ``ship``: scatter
     the patches' arrays to the workers (else they rebuild them from the source). Afterwards

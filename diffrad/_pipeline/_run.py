@@ -179,6 +179,8 @@ def solve_scene(
         if s.sensor >= len(scene.sensors):
             raise OptionError("sensor", f"the scene has {len(scene.sensors)} sensor(s)",
                               s.sensor)  # fmt: skip
+    # The workers load the scene while this process makes its patches.
+    on_cluster = _cluster_run(cluster, s, asked, scene)
     patches = timer.stage("patches", make_patches, scene, max_edge=s.max_edge,
                           budget=s.patches)  # fmt: skip
     s = for_patches(s, patches)
@@ -193,7 +195,7 @@ def solve_scene(
     view = {"sensor": s.sensor, "spp": s.spp, "smooth": s.smooth, "seed": s.seed,
             "final_gather": s.final_gather, "max_bounces": s.max_bounces,
             "eye_pass": s.eye_pass, "direct": s.direct}  # fmt: skip
-    run = _Run(s, scene, timer, show_progress, cache, _cluster_run(cluster, s, asked, scene))
+    run = _Run(s, scene, timer, show_progress, cache, on_cluster)
 
     def frame(name: str, patches, radiosity) -> None:
         if on_frame is not None:
@@ -351,9 +353,9 @@ class _Run:
 
 
 def _cluster_run(client, settings: Settings, asked: Settings, scene: Scene):
-    """The form factors' ``ClusterRun`` on ``client`` (None: in this process). The workers
-    load the scene file as this run did and receive the patches' arrays (refined and coarse
-    meshes too)."""
+    """The form factors' ``ClusterRun`` on ``client`` (None: in this process), its workers
+    loading the scene file as this run did (from now on, a task each); they receive the
+    patches' arrays (refined and coarse meshes too)."""
     if client is None:
         return None
     if settings.form_factors != "raytrace":
@@ -368,7 +370,7 @@ def _cluster_run(client, settings: Settings, asked: Settings, scene: Scene):
                          edge_fraction=quality(settings.quality).edge_fraction,
                          approximate_bsdf=settings.approximate_bsdf,
                          variant=mi.variant())  # fmt: skip
-    return ClusterRun(client, source)
+    return ClusterRun(client, source).prepare()
 
 
 # What the target's pilot keeps of the user's settings (the rest are the draft preset's).

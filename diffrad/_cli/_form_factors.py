@@ -7,6 +7,7 @@ import json
 from .._core._variant import set_variant
 from .._formfactors._compute import compute_form_factors
 from .._patches._mesh import make_patches
+from .._pipeline._presets import quality
 from .._scene._load import load_scene
 from ._cluster import (
     add_cluster_options,
@@ -22,7 +23,6 @@ from ._common import (
     apply_quality,
     form_factor_options,
 )
-from ._presets import quality
 
 
 def add_parser(sub) -> None:

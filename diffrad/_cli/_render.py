@@ -15,6 +15,7 @@ import mitsuba as mi
 from .._core._errors import DiffradError
 from .._core._memory import available_memory
 from .._core._variant import set_variant
+from .._pipeline._presets import QUALITY
 from .._render._error import SolutionTerms, image_error
 from .._render._passes import PASS_SPP
 from .._render._pixel_direct import DIRECT_CHOICES
@@ -44,7 +45,6 @@ from ._outputs import (
     image_bytes,
     reading,
 )
-from ._presets import QUALITY
 
 
 def add_parser(sub) -> None:

@@ -108,26 +108,9 @@ def solve_once(scene: str, extent: float, ref: np.ndarray, c: dict, tmp: str) ->
     """One configuration as its own process: time, peak memory, error of the image it wrote."""
     before = load()
     seconds, peak = run(solve_argv(scene, extent, c, tmp))
-    report = json.loads((Path(tmp) / "report.json").read_text())
     err = compare_images(read_exr(str(Path(tmp) / "radiosity.exr")), ref).relative_mse
-    rendered = report.get("render", {})
-    return {
-        "kind": "radiosity",
-        **c,
-        "config": label(c),
-        "patches": report["patches"],
-        "rays_used": report["form_factors"].get("rays"),
-        "solver_used": report["solver"]["method"],
-        "final_gather_used": rendered.get("final_gather"),
-        "spp_used": rendered.get("spp"),
-        "iterations": report["solver"]["iterations"],
-        "seconds": seconds,
-        "peak_mb": peak,
-        "rel_mse": err,
-        "load_before": before,
-        "load_after": load(),
-        **{f"t_{k}": v for k, v in report["timings_s"].items()},
-    }
+    res = {"seconds": seconds, "peak_mb": peak, "rel_mse": err, "load": load()}
+    return solve_row(c, tmp, res, before)
 
 
 def sweep(scene: str, ref_path: Path, out: Path, configs, client=None) -> list[dict]:

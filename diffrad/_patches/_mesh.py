@@ -367,13 +367,14 @@ def check_budget(budget) -> int | str:
     """``budget`` as ``make_patches`` takes it: "auto", "off" or a positive patch count."""
     if budget in ("auto", "off"):
         return budget
+    given = budget
     if isinstance(budget, str):
         try:
             budget = int(budget)
         except ValueError:
             budget = None
     if isinstance(budget, bool) or not isinstance(budget, int) or budget <= 0:
-        raise OptionError("patches", "use auto, off or a positive patch count", budget)
+        raise OptionError("patches", "use auto, off or a positive patch count", given)
     return budget
 
 

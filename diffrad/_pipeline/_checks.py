@@ -8,6 +8,7 @@ import math
 import numbers
 
 from .._core._errors import OptionError
+from .._patches._mesh import check_budget
 from .._render._passes import PASS_SPP
 
 UINT32 = 1 << 32  # seeds and loop counters (bounces, gather rays) are 32-bit in Dr.Jit
@@ -88,17 +89,9 @@ def relative_jump(name: str, value) -> float:
 
 
 def patch_budget(name: str, value) -> int | str:
-    """A patch budget as ``make_patches`` takes it: "auto", "off" or a positive count."""
-    if value in ("auto", "off"):
-        return value
-    if isinstance(value, str):
-        try:
-            value = int(value)
-        except ValueError:
-            pass
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value <= 0:
-        raise OptionError(name, "use auto, off or a positive patch count", value)
-    return int(value)
+    """A patch budget as ``make_patches`` takes it: "auto", "off" or a positive count (its
+    own check, which names the parameter ``patches``)."""
+    return check_budget(value)
 
 
 def choice(name: str, value, choices) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import warnings
 
-from .._core._errors import DiffradError
+from .._core._errors import DiffradError, OptionError, OptionWarning
 from .._patches._mesh import Patches
 from ._analytic import analytic
 from ._disk import disk
@@ -65,23 +65,19 @@ def compute_form_factors(
     same F bit for bit."""
     if method not in FORM_FACTOR_METHODS:
         names = ", ".join(FORM_FACTOR_METHODS)
-        raise DiffradError(f"--form-factors {method!r}: choose one of {names}")
+        raise OptionError("form_factors", f"choose one of {names}", method)
     if cluster is not None and method != "raytrace":
-        raise DiffradError(f"cluster: runs method 'raytrace' only, not {method!r}")
+        raise OptionError("cluster", f"runs method 'raytrace' only, not {method!r}")
     options = effective_options(method, options)
     if patches.specular and "mirror_world" not in options:
-        warnings.warn(
-            f"--form-factors {method}: specular objects only block light "
-            "(mirror-world transport needs --form-factors raytrace)",
-            stacklevel=2,
-        )
+        warnings.warn(OptionWarning(
+            "form_factors", f"{method}: specular objects only block light (mirror-world "
+            "transport needs raytrace form factors)"), stacklevel=2)  # fmt: skip
     if patches.solid is not None and method != "raytrace":
-        warnings.warn(
-            f"--form-factors {method}: patches partly inside solids are taken whole (the "
+        warnings.warn(OptionWarning(
+            "form_factors", f"{method}: patches partly inside solids are taken whole (the "
             "points inside, which no light reaches, darken their means; raytrace leaves them "
-            "out)",
-            stacklevel=2,
-        )
+            "out)"), stacklevel=2)  # fmt: skip
     if cluster is not None:
         from ._distributed import raytrace_on_cluster
 

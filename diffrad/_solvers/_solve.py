@@ -331,9 +331,9 @@ def _dispatch(patches, ff, method, tol, max_iter, precision, blocks, frames, cal
         # The error of an iterate shrinks like q^k: ln(tol) / ln(q) iterations.
         need = jacobi_sweeps(q, tol)
         warnings.warn(
-            f"max reflectance {rho_max:.6g} > {SLOW_REFLECTANCE}: {chosen} needs about "
-            f"{need:.0f} iterations to tol {tol:g} (the iteration limit is {limit}); "
-            "bicgstab needs far fewer",
+            f"max reflectance {_above(rho_max, SLOW_REFLECTANCE)} > {SLOW_REFLECTANCE}: "
+            f"{chosen} needs about {need:.0f} iterations to tol {tol:g} (the iteration limit "
+            f"is {limit}); bicgstab needs far fewer",
             stacklevel=3,  # solve's caller: _dispatch is called by solve
         )
     if chosen == "direct":
@@ -375,3 +375,13 @@ def _dispatch(patches, ff, method, tol, max_iter, precision, blocks, frames, cal
         B, label, iterations, residual, tuple(history), status, time.perf_counter() - t0,
         channels,
     )  # fmt: skip
+
+
+def _above(value: float, bound: float) -> str:
+    """``value`` to the digits that show it above ``bound`` (0.999 at 6 digits read as 0.999
+    > 0.999)."""
+    for digits in (6, 9, 17):
+        text = f"{value:.{digits}g}"
+        if float(text) > bound:
+            return text
+    return repr(value)

@@ -183,6 +183,7 @@ def load_scene(
     tess_edge = max_edge if max_edge is not None else extent / edge_fraction
     shapes, specular, skipped = [], [], []
     taken = {sh.id() for sh in mi_shapes if sh.id()}
+    splits: dict = {}  # the split test's answer per BSDF (shapes share BSDFs)
     for index, sh in enumerate(mi_shapes):
         kind = sh.class_name()
         sid = sh.id() or unique_id(f"{kind.lower()}_{index}", taken)
@@ -233,7 +234,9 @@ def load_scene(
             warnings.warn(f"shape {sid!r}: skipped, {why}", stacklevel=2)
             skipped.append((sid, why))
             continue
-        twosided, approximated, is_specular, split = classify_bsdf(sid, sh.bsdf(), approximate_bsdf)
+        twosided, approximated, is_specular, split = classify_bsdf(
+            sid, sh.bsdf(), approximate_bsdf, splits
+        )
         emitter = sh.emitter() if sh.is_emitter() else None
         if is_specular and emitter is not None:
             raise DiffradError(

@@ -48,11 +48,13 @@ def _splits(bsdf) -> bool:
     return abs(parts[1] + parts[2] - parts[0]) <= _SPLIT_SLACK
 
 
-def classify_bsdf(sid: str, bsdf, approximate: bool) -> Material:
+def classify_bsdf(sid: str, bsdf, approximate: bool, splits: dict | None = None) -> Material:
     """A diffuse BSDF makes patches; one with a diffuse lobe and others (plastic, rough
     plastic, a blend of diffuse and metal, ...) is split: its diffuse lobe makes
     patches and the eye pass traces the rest; one without a diffuse lobe makes a specular
-    object. ``approximate`` replaces every non-diffuse BSDF by its albedo instead."""
+    object. ``approximate`` replaces every non-diffuse BSDF by its albedo instead.
+    ``splits``: the split test's answers by BSDF, kept across the shapes of one scene (many
+    shapes share a BSDF: the staircase's 337 split shapes hold 6)."""
     if bsdf is None:
         raise DiffradError(f"shape {sid!r}: has no BSDF")
     flags = int(bsdf.flags())
@@ -71,7 +73,11 @@ def classify_bsdf(sid: str, bsdf, approximate: bool) -> Material:
         )
         return Material(twosided, True, False, False)
     if has_diffuse:
-        if _splits(bsdf):
+        if splits is None:
+            splits = {}
+        if id(bsdf) not in splits:  # the BSDF is kept beside its answer: its id stays its own
+            splits[id(bsdf)] = (bsdf, _splits(bsdf))
+        if splits[id(bsdf)][1]:
             return Material(twosided, False, False, True)
         warnings.warn(OptionWarning(
             "approximate_bsdf", f"shape {sid!r}: BSDF {bsdf.class_name()} ignores lobe masks, "

@@ -31,7 +31,7 @@ from .._pipeline._policy import (
 )
 from .._pipeline._presets import DEFAULT_QUALITY, QUALITY
 from .._pipeline._run import cached_form_factors, lit_patches
-from .._pipeline._settings import Settings
+from .._pipeline._settings import FORM_FACTOR_OPTIONS, Settings
 from .._render._pixel_direct import DIRECT_CHOICES
 
 # Also what other commands and the tests take from here.
@@ -79,10 +79,7 @@ def _typed(convert, check):
     return parse
 
 
-def int_arg(text: str) -> int:
-    return _typed(int, lambda _, v: v)(text)
-
-
+int_arg = _typed(int, lambda _, value: value)
 positive_int = _typed(int, _checks.positive_int)
 nonneg_int = _typed(int, _checks.nonneg_int)
 uint32_int = _typed(int, _checks.uint32_int)
@@ -295,8 +292,9 @@ def write_error(png: str, exr: str, error) -> None:
     io.write_exr(exr, np.repeat(np.asarray(error, np.float32)[..., None], 3, axis=-1))
 
 
-def settings_from_args(args, **changes) -> Settings:
-    """The library ``Settings`` of a command line (the options it has; the rest default)."""
+def settings_from_args(args, fields=None) -> Settings:
+    """The library ``Settings`` of a command line: the options it has (of ``fields`` only,
+    where a command's option of the same name means something else); the rest default."""
     names = {"ff_method": "form_factors"}
     switches = {"no_mirror_world": "mirror_world", "no_render": "render", "flat": "smooth",
                 "no_error_estimate": "error_estimate"}  # fmt: skip
@@ -310,7 +308,9 @@ def settings_from_args(args, **changes) -> Settings:
     for arg, name in switches.items():
         if hasattr(args, arg):
             given[name] = not getattr(args, arg)
-    return Settings(**{**given, **changes})
+    if fields is not None:
+        given = {k: v for k, v in given.items() if k in fields}
+    return Settings(**given)
 
 
 def cache_of(args):
@@ -352,9 +352,8 @@ def apply_budget(args, patches) -> None:
 
 def form_factor_options(args) -> tuple[str, dict]:
     """The chosen form-factor method and the options it takes, from the command line."""
-    names = ("rays", "seed", "max_bounces", "resolution", "samples", "shadow_rays", "link_tol")
-    given = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
-    s = Settings(form_factors=args.ff_method, mirror_world=not args.no_mirror_world, **given)
+    s = settings_from_args(args, fields=("form_factors", "rays", "seed", "max_bounces",
+                                         *FORM_FACTOR_OPTIONS))  # fmt: skip
     return s.form_factors, s.form_factor_options()
 
 

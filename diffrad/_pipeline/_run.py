@@ -122,10 +122,9 @@ def lit_patches(patches: Patches, settings: Settings, *, timer: Timer | None = N
     if not patches.lights:
         return patches
     timer = timer or Timer()
-    bounces = {} if settings.max_bounces is None else {"max_bounces": settings.max_bounces}
     return timer.stage("direct_light", compute_direct_light, patches,
                        samples=settings.light_samples, seed=settings.seed,
-                       show_progress=show_progress, **bounces)  # fmt: skip
+                       show_progress=show_progress, **settings.bounces())  # fmt: skip
 
 
 def solve_scene(
@@ -217,7 +216,7 @@ def solve_scene(
             overshoot=overshoot, ambient=ambient, frames=frames,
             callback=shot_frame if frames else None, mirror_world=s.mirror_world,
             show_progress=show_progress,
-            **({} if s.max_bounces is None else {"max_bounces": s.max_bounces}),
+            **s.bounces(),
         )  # fmt: skip
     else:
         ff, cached = cached_form_factors(patches, s.form_factors, s.form_factor_options(),
@@ -345,7 +344,7 @@ class _Run:
             budget=s.patches, light_samples=s.light_samples, seed=s.seed,
             solve_options={"method": s.solver, "tol": s.tol, "precision": s.precision,
                            "max_iter": s.max_iter},
-            direct_options={} if s.max_bounces is None else {"max_bounces": s.max_bounces},
+            direct_options=s.bounces(),
             form_factors=lambda p, method, options: cached_form_factors(
                 p, method, options, cache=self.cache, show_progress=False,
                 cluster=self.cluster)[0],

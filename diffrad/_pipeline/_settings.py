@@ -120,5 +120,9 @@ class Settings:
                                         f"{self.form_factors!r}")  # fmt: skip
         return options
 
+    def bounces(self) -> dict:
+        """``max_bounces`` as the tracing stages' keyword, where given (else their default)."""
+        return {} if self.max_bounces is None else {"max_bounces": self.max_bounces}
+
     def replace(self, **changes) -> Settings:
         return dataclasses.replace(self, **changes)

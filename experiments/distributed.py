@@ -26,6 +26,7 @@ import hashlib
 import json
 import math
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -305,9 +306,16 @@ def sweep_benchmark(out: Path) -> dict:
     tradeoff.reference(scene, 64, out)
     ref = out / "reference_64spp.exr"
     result = {"cases": len(configs), "load_start": load()}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     serial = tradeoff.sweep(scene, ref, out, configs, None)
     result["serial_s"] = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # The serial cases' CPU time (their processes, waited for): on c cores no schedule of
+    # the same work can take less than cpu / c, so cpu / (c * serial) bounds the ratio.
+    result["serial_cpu_s"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    result["cores"] = os.cpu_count()
+    result["bound"] = result["serial_cpu_s"] / (result["cores"] * result["serial_s"])
     t = time.perf_counter()
     with cluster_client(workers=2) as client:
         spread = tradeoff.sweep(scene, ref, out, configs, client)
@@ -334,11 +342,16 @@ def sweep_markdown(r: dict) -> str:
             f"one after another, then on 2 local workers (the cluster's start included). 1-minute "
             f"load {r['load_start']:.1f} before, {r['load_end']:.1f} after.",
             "",
-            "| serial s | 2 workers s | ratio |",
-            "|---|---|---|",
-            f"| {r['serial_s']:.1f} | {r['two_workers_s']:.1f} | {r['ratio']:.2f} |",
+            "| serial s | serial CPU s | 2 workers s | ratio | bound |",
+            "|---|---|---|---|---|",
+            f"| {r['serial_s']:.1f} | {r['serial_cpu_s']:.1f} | {r['two_workers_s']:.1f} "
+            f"| {r['ratio']:.2f} | {r['bound']:.2f} |",
             "",
-            f"The issue's target: at most 0.6. Cases whose image error is the same in both runs: "
+            f"The bound is the least ratio any schedule of the serial run's work can reach on "
+            f"{r['cores']} cores: its cases' CPU time over {r['cores']} times its wall time (the "
+            "serial cases already run Dr.Jit's kernels on every core; only their single-threaded "
+            "parts, Python start-up, scene loading and numpy, can overlap). The issue's target: "
+            "at most 0.6. Cases whose image error is the same in both runs: "
             f"{same} of {r['cases']} (the float32 solve is not bit-reproducible, the form factors "
             "are).",
             "",

@@ -116,6 +116,20 @@ def test_zero_area_shapes_are_skipped_and_listed(tmp_path):
     assert report["shapes"] == [{"id": s, "reason": r} for s, r in scene.skipped]
 
 
+def test_many_skipped_shapes_warn_in_few_lines():
+    """An artist's scene with hundreds of degenerate shapes (the staircase has 20): a few
+    warnings and a count, not one line per shape."""
+    from diffrad._scene._load import WARN_EACH, _warn_skipped
+
+    many = [(f"Mesh{k}", "zero area: all 8 triangles are degenerate") for k in range(20)]
+    with pytest.warns(UserWarning) as record:
+        _warn_skipped(many)
+    messages = [str(w.message) for w in record]
+    assert len(messages) == WARN_EACH
+    assert messages[0] == "shape 'Mesh0': skipped, zero area: all 8 triangles are degenerate"
+    assert messages[-1].startswith(f"{20 - WARN_EACH + 1} more shapes skipped (zero area): ")
+
+
 def test_solve_report_lists_skipped_shapes(tmp_path, capsys):
     out = tmp_path / "run"
     argv = ["solve", _zero_area_scene(tmp_path), "--out", str(out), "--max-edge", "0.5",

@@ -231,7 +231,6 @@ def load_scene(
         elif degenerate(v, f).all():
             why = f"zero area: all {len(f)} triangles are degenerate"
         if why is not None:
-            warnings.warn(f"shape {sid!r}: skipped, {why}", stacklevel=2)
             skipped.append((sid, why))
             continue
         twosided, approximated, is_specular, split = classify_bsdf(
@@ -250,6 +249,7 @@ def load_scene(
                       flip_normals=bool(sh.has_flipped_normals()),
                       normals=normals, split=split)  # fmt: skip
         (specular if is_specular else shapes).append(shape)
+    _warn_skipped(skipped)
     if not shapes:
         names = ", ".join(repr(s) for s, _ in skipped)
         also = f" ({len(skipped)} of zero area skipped: {names})" if skipped else ""
@@ -258,3 +258,21 @@ def load_scene(
         path=path, shapes=tuple(shapes), mi_scene=mi_scene, specular=tuple(specular), lights=lights,
         skipped=tuple(skipped),
     )  # fmt: skip
+
+
+# Skipped shapes warned one by one up to this many; an artist's scene can hold hundreds.
+WARN_EACH = 5
+
+
+def _warn_skipped(skipped: list[tuple[str, str]]) -> None:
+    """One warning per skipped shape, or, past ``WARN_EACH``, the first few and a count (every
+    one is in ``Scene.skipped`` and the report's ``skipped``)."""
+    shown = skipped if len(skipped) <= WARN_EACH else skipped[: WARN_EACH - 1]
+    for sid, why in shown:
+        warnings.warn(f"shape {sid!r}: skipped, {why}", stacklevel=3)
+    if len(shown) < len(skipped):
+        rest = skipped[len(shown) :]
+        reasons = ", ".join(sorted({why.split(":")[0] for _, why in rest}))
+        names = ", ".join(repr(sid) for sid, _ in rest[:8]) + (", ..." if len(rest) > 8 else "")
+        warnings.warn(f"{len(rest)} more shapes skipped ({reasons}): {names} (the report lists "
+                      "every one under 'skipped')", stacklevel=3)  # fmt: skip

@@ -9,10 +9,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from .._core._errors import DiffradError
-
-# The property that holds an emitter's strength, by type (an envmap's is its bitmap).
-STRENGTH = {"area": "radiance", "point": "intensity", "spot": "intensity",
-            "directional": "irradiance", "constant": "radiance"}  # fmt: skip
+from .._scene._emitters import BITMAP, kind_of
 
 
 def _fmt(values) -> str:
@@ -165,7 +162,8 @@ class FittedScene:
                                     texture=texture))  # fmt: skip
 
     def emitter_type(self, eid: str) -> str:
-        """The type of emitter ``eid``, one whose strength fitted.xml can scale."""
+        """The type (plugin) of emitter ``eid``, one whose strength fitted.xml can scale
+        (``_scene._emitters.KINDS``)."""
         found = [e for e in self.root.iter("emitter") if e.get("id") == eid]
         if not found:
             raise DiffradError(
@@ -173,7 +171,7 @@ class FittedScene:
                 "id in the XML"
             )
         kind = found[0].get("type")
-        if kind not in (*STRENGTH, "envmap"):
+        if kind_of(kind).strength is None:
             raise DiffradError(f"emitter {eid!r}: fitted.xml cannot scale a {kind!r} emitter")
         self._emitters = getattr(self, "_emitters", {}) | {eid: found[0]}
         return kind
@@ -182,9 +180,9 @@ class FittedScene:
         """Multiply emitter ``eid``'s strength by the RGB ``scale``: its intensity,
         irradiance or radiance (rgb or one value); an envmap's bitmap, written scaled to
         ``out``/``bitmap`` (``bitmap`` relative to the fitted XML, as it names it)."""
-        kind = self.emitter_type(eid)
+        prop = kind_of(self.emitter_type(eid)).strength
         emitter, scale = self._emitters[eid], np.asarray(scale, dtype=np.float64)
-        if kind == "envmap":
+        if prop == BITMAP:
             import mitsuba as mi
 
             from .._core._imageio import write_exr
@@ -198,7 +196,6 @@ class FittedScene:
             name.set("value", bitmap)
             self.generated.append(name)
             return
-        prop = STRENGTH[kind]
         old = [c for c in emitter if c.get("name") == prop]
         text = old[0].get("value", "") if old else "1"
         try:

@@ -26,6 +26,7 @@ import numpy as np
 import trimesh
 import trimesh.graph
 
+from .._scene._emitters import classify
 from ._points import hammersley
 
 SHARE_POINTS = 256  # fixed points per patch of ``exposed_share``
@@ -86,7 +87,7 @@ def light_points(lights, emitting: list[np.ndarray]) -> list[np.ndarray]:
     everything), and ``emitting``, the points just in front of each area light's patches."""
     groups = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in emitting]
     for emitter in lights:
-        if int(emitter.flags()) & int(mi.EmitterFlags.Infinite):
+        if classify(emitter).infinite:
             continue
         ps, _ = emitter.sample_position(0.0, mi.Point2f(0.5, 0.5))
         groups.append(np.array(ps.p, dtype=np.float64).reshape(3, -1).T[:1])

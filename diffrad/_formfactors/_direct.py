@@ -28,7 +28,6 @@ the solid's inside) are left out, and H is the mean over the rest, the patch's e
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import drjit as dr
@@ -38,6 +37,7 @@ import numpy as np
 from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._patches._mesh import Patches
+from .._scene._emitters import environments
 from ._lobes import lobe_shapes
 from ._raytrace import CHUNK_RAYS
 from ._skyguide import BINS, visibility
@@ -162,18 +162,18 @@ def _traced(
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
         raise DiffradError(f"--seed {seed}: must be an integer in [0, 2^32)")
     check_max_bounces(max_bounces)
-    n = patches.n
-    if not patches.lights:
+    n, lights = patches.n, patches.sources.lights
+    if not lights:
         return np.zeros((n, 3)), np.zeros((0, n, 3)), None
     tracer = Tracer(patches)
     shapes = lobe_shapes(patches)
-    environments = patches.environments
-    caustic = bool(patches.specular or patches.glossy) and bool(environments)
+    sky = environments(lights)
+    envs = [lights[k] for k in sky]
+    caustic = bool(patches.specular or patches.glossy) and bool(envs)
     per_chunk = max(1, CHUNK_RAYS // samples)
     seed_v = dr.opaque(mi.UInt32, seed)
     out = np.zeros((n, 3))
-    shadow = np.zeros((len(patches.lights), n, 3))
-    sky = [k for k, e in enumerate(patches.lights) if e.is_environment()]
+    shadow = np.zeros((len(lights), n, 3))
     guide = np.zeros((n, BINS), dtype=np.float32) if len(sky) == 1 else None
     starts = range(0, n, per_chunk)
     for first in progress(starts, desc="direct light", unit="chunk", disable=not show_progress):
@@ -190,13 +190,12 @@ def _traced(
         through = buried = None
         if caustic:
             stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
-            through, buried = _through_specular(tracer, environments, ray, stream, seed,
-                                                max_bounces)  # fmt: skip
+            through, buried = _through_specular(tracer, envs, ray, stream, seed, max_bounces)
         elif tracer.tri_solid is not None:
             buried = tracer.first_hit(ray, details=True)[3]
         kept = np.maximum(kept_rays(buried, count, samples), 1)[:, None]
         seen = []
-        hs = _direct(tracer, patches.lights, ray, normal, patch, k, samples, seed_v, seen,
+        hs = _direct(tracer, lights, ray, normal, patch, k, samples, seed_v, seen,
                      shapes, True if buried is None else ~buried)  # fmt: skip
         dr.eval(*hs, *(x for pair in seen for x in pair))  # one kernel: the guide reads them too
         for index, h in enumerate(hs):
@@ -217,11 +216,11 @@ def _traced(
 
 
 def compute_direct_light(patches: Patches, **options) -> Patches:
-    """``patches`` with ``irradiance`` traced from their non-area emitters (``direct_irradiance``
-    options), and its shadow-ray part per emitter ``light_irradiance`` (what the eye pass can
-    draw anew at each pixel); unchanged when the scene has none."""
-    if not patches.lights:
+    """``patches`` with their sources' ``irradiance`` traced from the non-area emitters
+    (``direct_irradiance`` options), its shadow-ray part per emitter ``light_irradiance``
+    (what the eye pass can draw anew at each pixel) and the sky guide; the mesh is the same
+    objects, and ``patches`` are returned unchanged when the scene has no such emitter."""
+    if not patches.sources.lights:
         return patches
     total, shadow, guide = _traced(patches, **options)
-    return dataclasses.replace(patches, irradiance=total, light_irradiance=shadow,
-                               sky_guide=guide)  # fmt: skip
+    return patches.with_sources(irradiance=total, light_irradiance=shadow, sky_guide=guide)

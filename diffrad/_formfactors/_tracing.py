@@ -200,7 +200,7 @@ class TraceScene:
         solid = patches.solid
         self.tri_solid = None if solid is None else mi.Bool(solid[patches.tri_shape])
         # What rays that leave the scene see (envmap, constant, sky emitters).
-        self.environments = patches.environments
+        self.environments = patches.sources.environments
         # Split BSDFs' coatings (their non-diffuse lobes) reflect what reaches their patches.
         self.glossy = bool(patches.glossy)
         if self.glossy:

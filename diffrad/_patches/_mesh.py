@@ -25,6 +25,7 @@ texture's detail inside the patch, B(x) = E(x) + (rho(x) / rho_patch) (B - E).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ from .._scene._materials import albedo
 from ._clusters import cluster_triangles
 from ._points import hammersley
 from ._solids import emitting_points, light_points, solid_shapes
+from ._sources import Sources
 
 # Points per patch at which textured reflectance and emission are averaged.
 TEXTURE_SAMPLES = 16
@@ -60,7 +62,12 @@ PATCH_BUDGET = 65536
 
 @dataclass(frozen=True, eq=False)
 class Patches:
-    """All patches of a scene. Triangles index ``vertices``; vertices are shared within a shape."""
+    """All patches of a scene: the mesh with its materials, and the light on it (``sources``).
+    Triangles index ``vertices``; vertices are shared within a shape.
+
+    ``Patches(...)`` and ``dataclasses.replace(patches, ...)`` still take the ``Sources``
+    fields (``emission``, ``lights``, ``irradiance``, ``light_irradiance``, ``sky_guide``) as
+    keywords: they replace those of ``sources`` (``_taking_source_fields``)."""
 
     shape_ids: tuple[str, ...]
     vertices: np.ndarray  # (V, 3) float64
@@ -75,22 +82,13 @@ class Patches:
     area: np.ndarray  # (n,)
     normal: np.ndarray  # (n, 3) unit normal of the side the patch faces
     reflectance: np.ndarray  # (n, 3) RGB rho in [0, 1]
-    emission: np.ndarray  # (n, 3) RGB radiant exitance E = pi L, W/m^2
+    # What lighting determines: E, the other emitters, their traced direct light and the sky
+    # guide (``_sources``). Relighting replaces it alone (``with_sources``).
+    sources: Sources
     max_edge: float
     dropped_degenerate: int  # zero-area input triangles removed
     # Specular objects of the scene (no patches): occluders, or mirror-world transport.
     specular: tuple[Shape, ...] = ()
-    # Emitters other than area lights (point, spot, directional, environment): they reach
-    # the patches as direct irradiance, traced by shadow rays before the solve.
-    lights: tuple = ()
-    irradiance: np.ndarray | None = None  # (n, 3) W/m^2 from ``lights``, once traced
-    # (L, n, 3) the part of ``irradiance`` that shadow rays to each of ``lights`` found,
-    # which the eye pass can draw anew at each pixel (``_render._pixel_direct``).
-    light_irradiance: np.ndarray | None = None
-    # (n, BINS) the share of each patch's sky light its shadow rays found unblocked, per
-    # direction bin, if one environment lights the scene (``_formfactors._skyguide``): how
-    # the eye pass samples the sky at the pixel.
-    sky_guide: np.ndarray | None = None
     # Shapes whose BSDF was split: (shape index, BSDF). Their diffuse lobe is the patches'
     # reflectance; the eye pass traces the rest (coating, gloss) with Mitsuba's path tracer.
     glossy: tuple = ()
@@ -126,19 +124,38 @@ class Patches:
     # without its scene crashes later renders (docs/upstream/render-segfault.md).
     mitsuba_owner: object | None = field(default=None, repr=False)
 
+    def with_sources(self, **changes) -> Patches:
+        """These patches under other light: ``sources`` with ``changes`` (``Sources`` fields),
+        the mesh and materials the same objects (form factors, keyed by geometry, still hold)."""
+        return dataclasses.replace(self, sources=self.sources.replace(**changes))
+
     @property
     def source(self) -> np.ndarray:
         """(n, 3) the radiosity system's right-hand side: E + rho * (direct irradiance from
         the non-area emitters). Equal to E in a scene lit by area lights only."""
-        if self.irradiance is None:
-            return self.emission
-        return self.emission + self.reflectance * self.irradiance
+        return self.sources.rhs(self.reflectance)
+
+    # The fields that moved to ``sources``, read through (the fits, the solvers and the tests
+    # read E and H of the patches in well over a hundred places).
+    @property
+    def emission(self) -> np.ndarray:
+        return self.sources.emission
 
     @property
-    def environments(self) -> list:
-        """The environment emitters among ``lights`` (envmap, constant, sky): what rays that
-        leave the scene see."""
-        return [e for e in self.lights if e.is_environment()]
+    def lights(self) -> tuple:
+        return self.sources.lights
+
+    @property
+    def irradiance(self) -> np.ndarray | None:
+        return self.sources.irradiance
+
+    @property
+    def light_irradiance(self) -> np.ndarray | None:
+        return self.sources.light_irradiance
+
+    @property
+    def sky_guide(self) -> np.ndarray | None:
+        return self.sources.sky_guide
 
     @property
     def n(self) -> int:
@@ -207,6 +224,28 @@ class Patches:
         return (
             b0[:, None] * corners[:, 0] + b1[:, None] * corners[:, 1] + b2[:, None] * corners[:, 2]
         )
+
+
+_SOURCE_FIELDS = tuple(f.name for f in dataclasses.fields(Sources))
+
+
+def _taking_source_fields(init):
+    """``Patches.__init__`` that also takes the ``Sources`` fields as keywords (where E or H
+    of patches is set: the fits, shipped patches given their emitters, tests), applied over
+    ``sources``."""
+
+    @functools.wraps(init)
+    def __init__(self, *args, **kwargs):
+        moved = {name: kwargs.pop(name) for name in _SOURCE_FIELDS if name in kwargs}
+        if moved:
+            given = kwargs.get("sources")
+            kwargs["sources"] = Sources(**moved) if given is None else given.replace(**moved)
+        init(self, *args, **kwargs)
+
+    return __init__
+
+
+Patches.__init__ = _taking_source_fields(Patches.__init__)
 
 
 def triangle_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -478,7 +517,7 @@ def merge_patches(patches: Patches, target: float) -> Patches:
     head = np.ones(len(nearest), dtype=bool)
     head[1:] = member_patch[nearest][1:] != member_patch[nearest][:-1]
     centre = members[nearest[head]]
-    back = patches.tri_back
+    back, lit = patches.tri_back, patches.sources
     return dataclasses.replace(
         patches,
         tri_front=new[patches.tri_front],
@@ -489,12 +528,14 @@ def merge_patches(patches: Patches, target: float) -> Patches:
         normal=normal,
         # A mean of values <= 1 rounds to at most 1 ulp above 1.
         reflectance=np.minimum(mean(patches.reflectance), 1.0),
-        emission=mean(patches.emission),
-        irradiance=mean(patches.irradiance),
-        light_irradiance=None
-        if patches.light_irradiance is None
-        else np.stack([mean(h) for h in patches.light_irradiance]),
-        sky_guide=None,  # a sampling aid only: without it the sky is sampled by luminance
+        sources=lit.replace(
+            emission=mean(lit.emission),
+            irradiance=mean(lit.irradiance),
+            light_irradiance=None
+            if lit.light_irradiance is None
+            else np.stack([mean(h) for h in lit.light_irradiance]),
+            sky_guide=None,  # a sampling aid only: without it the sky is sampled by luminance
+        ),
         texture_mean=mean(patches.texture_mean),
         radiance_mean=mean(patches.radiance_mean),
         patch_tris=members.astype(np.int64),
@@ -575,11 +616,10 @@ def _split_patches(scene: Scene, *, max_edge: float | None = None) -> Patches:
         area=np.concatenate(areas),
         normal=normal,
         reflectance=np.concatenate(rhos),
-        emission=emission,
+        sources=Sources(emission=emission, lights=scene.lights),
         max_edge=float(max_edge),
         dropped_degenerate=dropped,
         specular=scene.specular,
-        lights=scene.lights,
         skipped=scene.skipped,
         glossy=glossy_of(scene),
         # The texture fields are kept only where a shape is textured (the other scenes'

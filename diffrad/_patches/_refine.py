@@ -117,10 +117,10 @@ def split_with_parents(patches: Patches, chosen: np.ndarray) -> tuple[Patches, n
         area=area,
         normal=grow(patches.normal),
         reflectance=grow(patches.reflectance),
-        emission=grow(patches.emission),
-        irradiance=None,
-        light_irradiance=None,
-        sky_guide=None,
+        # The traced light was of the unsplit patches: it is left to be traced again.
+        sources=patches.sources.replace(
+            emission=grow(patches.emission), irradiance=None, light_irradiance=None, sky_guide=None
+        ),
         uv=uv,
         vertex_normals=vn,
         texture_mean=grow(patches.texture_mean),

@@ -37,7 +37,7 @@ def max_edge_for(settings: Settings, scene) -> float | None:
 def sky_at_pixel(patches, direct: str | None) -> bool:
     """Whether the image will draw the scene's one sky at the pixel (``_pixel_direct``): lit by
     it alone, and the direct light not left to the patches."""
-    one = len(patches.environments) == 1 and lit_by_sky_only(patches)
+    one = len(patches.sources.environments) == 1 and lit_by_sky_only(patches)
     return one and direct != "patch"
 
 

@@ -295,8 +295,7 @@ class _Run:
         )
         if patches.irradiance is not None:
             H = H + patches.irradiance
-        reflected = dataclasses.replace(patches, emission=np.zeros_like(patches.emission),
-                                        irradiance=H)  # fmt: skip
+        reflected = patches.with_sources(emission=np.zeros_like(patches.emission), irradiance=H)
         sol = self.timer.stage("solve", solve, reflected, ff, **options)
         return dataclasses.replace(sol, radiosity=sol.radiosity + patches.emission)
 

@@ -257,7 +257,7 @@ def lit_by_sky_only(patches: Patches) -> bool:
     rays that leave the scene see, which next-event estimation by the sky's luminance mostly
     misses behind windows (its samples end on the walls)."""
     no_area = not bool(np.any(patches.emission > 0))
-    return no_area and len(patches.environments) == len(patches.lights)
+    return no_area and len(patches.sources.environments) == len(patches.lights)
 
 
 def choose_eye_pass(patches: Patches, eye_pass: str, final_gather: int) -> str:
@@ -329,7 +329,7 @@ def _define_integrator() -> type:
             if lights:
                 self.direct_light = PixelDirect(patches, trace.scene, self.shading.detail,
                                                 lights, trace.origin)  # fmt: skip
-            self.environments = patches.environments
+            self.environments = patches.sources.environments
             radiosity = np.asarray(radiosity, dtype=np.float64)
             # What coatings reflect: the full B per patch (the drawn emitters' light not drawn
             # again at each coating hit, which cost a quarter of the living room's render for

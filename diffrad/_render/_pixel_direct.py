@@ -36,6 +36,7 @@ from .._formfactors._direct import emitter_light
 from .._formfactors._skyguide import BINS, bin_of
 from .._formfactors._tracing import spawn_side
 from .._patches._mesh import Patches
+from .._scene._emitters import classify
 from ._shading import SurfacePoints
 
 DIRECT_CHOICES = ("auto", "pixel", "patch")
@@ -61,16 +62,19 @@ def drawn_lights(patches: Patches, direct: str, spp: int | None = None) -> list[
     among those with traced light on some patch, for an eye pass of ``spp`` samples per
     pixel (None: many)."""
     check_direct(direct)
-    h = patches.light_irradiance
-    if direct == "patch" or h is None or len(h) != len(patches.lights):
+    sources = patches.sources
+    h = sources.light_irradiance
+    if direct == "patch" or h is None or len(h) != len(sources.lights):
         return []
-    delta = int(mi.EmitterFlags.Delta)
-    guided = patches.sky_guide is not None and (spp is None or spp >= SKY_PIXEL_SPP)
+    guided = sources.sky_guide is not None and (spp is None or spp >= SKY_PIXEL_SPP)
 
-    def drawn(e) -> bool:
-        return direct == "pixel" or bool(int(e.flags()) & delta) or (e.is_environment() and guided)
+    def drawn(light) -> bool:
+        if direct == "pixel":
+            return light.traced
+        return light.exact_at_pixel or (light.sky and guided)
 
-    return [k for k, e in enumerate(patches.lights) if np.any(h[k] > 0) and drawn(e)]
+    lights = [classify(e) for e in sources.lights]
+    return [k for k, light in enumerate(lights) if np.any(h[k] > 0) and drawn(light)]
 
 
 def shown_radiosity(patches: Patches, radiosity: np.ndarray, lights: list[int]) -> np.ndarray:
@@ -78,7 +82,7 @@ def shown_radiosity(patches: Patches, radiosity: np.ndarray, lights: list[int]) 
     radiosity = np.asarray(radiosity, dtype=np.float64)
     if not lights:
         return radiosity
-    return radiosity - patches.reflectance * patches.light_irradiance[lights].sum(axis=0)
+    return radiosity - patches.reflectance * patches.sources.light_irradiance[lights].sum(axis=0)
 
 
 class PixelDirect:
@@ -89,21 +93,22 @@ class PixelDirect:
 
     def __init__(self, patches: Patches, scene, detail, lights: list[int], origin=(0, 0, 0)):
         origin = np.asarray(origin, dtype=np.float64)
+        sources = patches.sources
         self.scene = scene
         self.detail = detail
-        self.lights = [patches.lights[k] for k in lights]
+        self.lights = [sources.lights[k] for k in lights]
         self.shift = origin
         # The environment drawn through each patch's sky guide (``_skyguide``), if any.
         self.sky = None
-        guide = patches.sky_guide
+        guide = sources.sky_guide
         if guide is not None and guide.shape == (patches.n, BINS):
-            sky = [j for j, k in enumerate(lights) if patches.lights[k].is_environment()]
+            sky = [j for j, e in enumerate(self.lights) if classify(e).sky]
             if len(sky) == 1:
                 self._setup_guide(guide.astype(np.float64))
                 self.sky = self.lights.pop(sky[0])
         self.rho = mi.Color3f(*patches.reflectance.T.astype(np.float32))
         # H_i of the drawn emitters, which the patch view no longer shows (``shown_radiosity``).
-        drawn = patches.light_irradiance[lights].sum(axis=0)
+        drawn = sources.light_irradiance[lights].sum(axis=0)
         self.h = mi.Color3f(*drawn.T.astype(np.float32))
         self.points = SurfacePoints(patches, origin)
 

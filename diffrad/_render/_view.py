@@ -51,7 +51,7 @@ def _define_integrator() -> type:
             lights = list(drawn)
             shown = shown_radiosity(patches, radiosity, lights)
             self.shading = PatchShading(patches, shown, smooth=smooth)
-            self.environments = patches.environments
+            self.environments = patches.sources.environments
             self.direct = None
             if lights:
                 self.direct = PixelDirect(patches, scene, self.shading.detail, lights)

@@ -9,7 +9,6 @@ texture or new reflectances need ``solve`` again (form factors still unchanged).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,9 +73,7 @@ def light_basis(patches: Patches, ff: FormFactors, *, render=None, **solve_optio
         )
     solutions, images = [], []
     for unit, irradiance, shadow in cases:
-        case = dataclasses.replace(
-            patches, emission=unit, irradiance=irradiance, light_irradiance=shadow
-        )
+        case = patches.with_sources(emission=unit, irradiance=irradiance, light_irradiance=shadow)
         b = solve(case, ff, **solve_options).radiosity
         solutions.append(b)
         if render is not None:

@@ -14,6 +14,7 @@ import numpy as np
 from .._core._atomic import atomic_file
 from .._core._errors import DiffradError
 from .._patches._mesh import Patches, glossy_of, texture_kinds, textures_of
+from .._patches._sources import Sources
 from .._scene._load import load_scene
 
 SOLUTION_FILE = "solution.npz"
@@ -23,7 +24,10 @@ _FORMAT = 2
 # Mitsuba objects are not stored: specular objects (their BSDFs), non-area emitters and the
 # textured shapes' BSDFs and emitters are re-read from the scene file (``diffrad render``
 # loads it anyway).
-_MITSUBA_FIELDS = ("specular", "lights", "glossy", "textures", "mitsuba_owner")
+_MITSUBA_FIELDS = ("specular", "glossy", "textures", "mitsuba_owner")
+# The arrays of ``Patches.sources``, stored under their own names beside the mesh's (its
+# ``lights`` are Mitsuba objects, re-read as above).
+_SOURCE_ARRAYS = ("emission", "irradiance", "light_irradiance", "sky_guide")
 
 
 _JSON_FIELDS = ("shape_ids", "skipped")
@@ -36,8 +40,9 @@ def _tuples(value):
 
 
 def _saved_fields():
-    """Patches fields stored in a solution: all but the Mitsuba objects."""
-    return [f for f in dataclasses.fields(Patches) if f.name not in _MITSUBA_FIELDS]
+    """Patches fields stored in a solution: all but the Mitsuba objects and the sources."""
+    skip = (*_MITSUBA_FIELDS, "sources")
+    return [f for f in dataclasses.fields(Patches) if f.name not in skip]
 
 
 def save_solution(
@@ -53,6 +58,7 @@ def save_solution(
     specular objects, split BSDFs and emitters are re-read the same way; ``extras``, per-patch
     arrays stored beside B under ``extra_<name>`` (``load_extras``)."""
     arrays = {f.name: getattr(patches, f.name) for f in _saved_fields()}
+    arrays |= {name: getattr(patches.sources, name) for name in _SOURCE_ARRAYS}
     arrays = {k: v for k, v in arrays.items() if v is not None}  # optional fields: absent
     for name, value in (extras or {}).items():
         if value is not None:
@@ -104,6 +110,8 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
                     fields[f.name] = _tuples(json.loads(str(value)))
                 else:
                     fields[f.name] = value.item() if value.ndim == 0 else value
+            # E is required, the traced light optional.
+            sources = {k: data[k] for k in _SOURCE_ARRAYS if k == "emission" or k in data}
             specular_ids = json.loads(str(data["specular_ids"]))
             lights = int(data["lights"]) if "lights" in data else 0
             glossy = json.loads(str(data["glossy"])) if "glossy" in data else []
@@ -127,8 +135,8 @@ def load_solution(directory: str) -> tuple[Patches, np.ndarray, str]:
             raise DiffradError(
                 f"{scene_path}: its specular objects or emitters changed since the solve"
             )
-        fields["specular"], fields["lights"] = scene.specular, scene.lights
+        fields["specular"], sources["lights"] = scene.specular, scene.lights
         fields["glossy"] = glossy_of(scene)
         fields["textures"] = textures_of(scene, textures)
         fields["mitsuba_owner"] = scene.mi_scene  # the objects above die with it
-    return Patches(**fields), radiosity, scene_path
+    return Patches(**fields, sources=Sources(**sources)), radiosity, scene_path

@@ -96,9 +96,9 @@ def normalised(patches: Patches, exponent: int) -> Patches:
     down = {
         name: np.ldexp(value, -exponent)
         for name in ("emission", "irradiance", "light_irradiance")
-        if (value := getattr(patches, name)) is not None
+        if (value := getattr(patches.sources, name)) is not None
     }
-    return dataclasses.replace(patches, **down)
+    return patches.with_sources(**down)
 
 
 def rescaled(result, exponent: int):

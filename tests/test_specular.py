@@ -253,6 +253,32 @@ def test_mitsuba_path_tracer_on_the_derived_scene_shows_the_radiosity(cornell_pa
             assert close.mean() >= 1 - 1e-3, (1 - close.mean(), path, smooth)
 
 
+def test_derived_scene_shows_another_radiosity_in_place(cornell_path):
+    """An error estimate's draws render other B's through the same derived scene (its bitmaps
+    rewritten, ``DerivedScene.show``): each image equals that of a derived scene built for
+    that B, and switching back gives the first image again."""
+    from diffrad._render._view import SolutionView
+
+    scene = diffrad.load_scene(str(Path(cornell_path).with_name("colour_bleeding.xml")))
+    patches = diffrad.make_patches(scene)
+    rng = np.random.default_rng(3)
+    b1, b2 = (rng.uniform(0.1, 1.0, size=(patches.n, 3)) for _ in range(2))
+    sensor = scene.mi_scene.sensors()[0]
+    view = SolutionView(patches, b1, sensor, eye_pass="mitsuba")
+    first = view.render(sensor, spp=4, seed=7, show_progress=False)
+    other = view.with_radiosity(b2)
+    assert other.scene is view.scene  # the same scene and kernels, not a new one
+    shown = other.render(sensor, spp=4, seed=7, show_progress=False)
+    fresh = SolutionView(patches, b2, sensor, eye_pass="mitsuba")
+    built = fresh.render(sensor, spp=4, seed=7, show_progress=False)
+    # The same rays through the same geometry, the same texel values: the same float32
+    # operations (a different kernel compile may fuse them differently: 1 ulp, 1e-6).
+    np.testing.assert_allclose(shown, built, rtol=1e-6, atol=1e-9)
+    assert np.abs(shown - first).max() > 1e-2  # B changed the image (b1, b2 independent)
+    again = view.render(sensor, spp=4, seed=7, show_progress=False)
+    np.testing.assert_allclose(again, first, rtol=1e-6, atol=1e-9)
+
+
 def test_both_eye_passes_see_the_furnace_through_glass_and_mirror(tmp_path):
     scene = diffrad.load_scene(_furnace(tmp_path, camera=True))
     patches = diffrad.make_patches(scene, max_edge=0.3)

@@ -104,18 +104,13 @@ def _corner_normals(patches: Patches, faces: np.ndarray) -> np.ndarray | None:
     return np.where(missing[..., None], own[:, None, :], corner)
 
 
-def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, normals=None):
-    """A mesh emitting the per-vertex radiance ``texels_v`` (T, 3, 3) of its triangles through
-    a bitmap texture of 2 x 2 texel blocks (module docstring); black diffuse unless ``bsdf``
-    (the non-diffuse part of a split BSDF) is given, with ``table`` the angular shape of its
-    diffuse lobe (``_gloss.directional_radiance``). ``detail`` = (TextureDetail, patches,
-    patch triangle of each triangle, back side) multiplies in the texture detail. ``normals``
-    (T, 3, 3): the corners' shading normals, which Mitsuba then shades the BSDF with."""
-    t = len(f)
+def _texel_image(texels_v: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """The bitmap (H, W, 3) of per-vertex radiance ``texels_v`` (T, 3, 3): triangle k owns the
+    2 x 2 block at column k % cols, row k // cols (module docstring); and (cols, rows)."""
+    t = len(texels_v)
     cols = max(1, math.ceil(math.sqrt(t)))
     rows = math.ceil(t / cols)
-    width, height = 2 * cols, 2 * rows
-    img = np.zeros((height, width, 3), dtype=np.float32)
+    img = np.zeros((2 * rows, 2 * cols, 3), dtype=np.float32)
     k = np.arange(t)
     bx, by = 2 * (k % cols), 2 * (k // cols)
     v00, v10, v01 = texels_v[:, 0], texels_v[:, 1], texels_v[:, 2]
@@ -123,6 +118,22 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, norm
     img[by, bx + 1] = v10
     img[by + 1, bx] = v01
     img[by + 1, bx + 1] = v10 + v01 - v00  # makes the bilinear patch the linear one
+    return img, cols, rows
+
+
+def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, normals=None):
+    """A mesh emitting the per-vertex radiance ``texels_v`` (T, 3, 3) of its triangles through
+    a bitmap texture of 2 x 2 texel blocks (module docstring), and that bitmap; black diffuse
+    unless ``bsdf`` (the non-diffuse part of a split BSDF) is given, with ``table`` the
+    angular shape of its diffuse lobe (``_gloss.directional_radiance``). ``detail`` =
+    (TextureDetail, patches, patch triangle of each triangle, back side) multiplies in the
+    texture detail. ``normals`` (T, 3, 3): the corners' shading normals, which Mitsuba then
+    shades the BSDF with."""
+    t = len(f)
+    img, cols, rows = _texel_image(texels_v)
+    width, height = 2 * cols, 2 * rows
+    k = np.arange(t)
+    bx, by = 2 * (k % cols), 2 * (k // cols)
     corners = np.array([[0, 0], [1, 0], [0, 1]], dtype=np.float64)
     uv = np.empty((t, 3, 2))
     uv[..., 0] = (bx[:, None] + corners[None, :, 0] + 0.5) / width
@@ -130,7 +141,7 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, norm
     # Mitsuba's bitmap puts row 0 at v = 0 (no flip for a raw TensorXf).
     props = mi.Properties()
     props["bsdf"] = bsdf or mi.load_dict({"type": "diffuse", "reflectance": 0.0})  # black
-    radiance = mi.load_dict(
+    bitmap = mi.load_dict(
         {
             "type": "bitmap",
             "data": mi.TensorXf(img),
@@ -139,6 +150,7 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, norm
             "wrap_mode": "clamp",
         }
     )
+    radiance = bitmap
     if detail is not None:
         radiance = detail_radiance(radiance, *detail[:3], cols=cols, rows=rows, back=detail[3])
     if table is not None:
@@ -153,7 +165,7 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, norm
     params["faces"] = mi.UInt32(np.arange(3 * t, dtype=np.uint32))
     params["vertex_texcoords"] = mi.Float(uv.reshape(-1, 2).astype(np.float32).ravel())
     params.update()
-    return mesh
+    return mesh, bitmap
 
 
 def _mesh_groups(patches: Patches) -> list[tuple]:
@@ -179,70 +191,106 @@ def _mesh_groups(patches: Patches) -> list[tuple]:
     return groups
 
 
-def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bool = True):
-    """The derived scene as a Mitsuba scene (world frame): every diffuse patch side emits its
-    radiosity B / pi and reflects nothing; specular objects keep their BSDFs. Meshes holding
-    textured shapes emit B(x) / pi with the texture detail at x (``_texture``), exactly: their
-    radiance texture recovers the patch triangle and barycentrics from the hit's uv."""
+def _corner_values(patches: Patches, radiosity: np.ndarray, smooth: bool):
+    """(T, 3, 3) the radiance B / pi at the corners of every triangle's front and back."""
     radiosity = np.asarray(radiosity, dtype=np.float64)
     faces = patches.faces
-    nv = len(patches.vertices)
     if smooth:
         vert = vertex_radiosity(patches, radiosity) / math.pi  # (2V, 3): front, then back
-        front_vals = vert[faces]
-        back_vals = vert[faces + nv]
-    else:
-        flat = radiosity / math.pi
-        front_vals = np.repeat(flat[patches.tri_front][:, None], 3, axis=1)
-        back_vals = np.repeat(flat[np.maximum(patches.tri_back, 0)][:, None], 3, axis=1)
-    groups = _mesh_groups(patches)
-    texture = TextureDetail(patches)
-    textured = np.isin(patches.tri_shape, [k for k, _, _ in patches.textures])
+        return vert[faces], vert[faces + len(patches.vertices)]
+    flat = radiosity / math.pi
+    front = np.repeat(flat[patches.tri_front][:, None], 3, axis=1)
+    back = np.repeat(flat[np.maximum(patches.tri_back, 0)][:, None], 3, axis=1)
+    return front, back
 
-    def detail(sel, back):
-        if not textured[sel].any():
-            return None
-        return texture, patches, np.flatnonzero(sel), back
 
-    corner_n = _corner_normals(patches, faces)
+class DerivedScene:
+    """The derived scene as a Mitsuba scene (``scene``, world frame): every diffuse patch side
+    emits its radiosity B / pi and reflects nothing; specular objects keep their BSDFs.
+    Meshes holding textured shapes emit B(x) / pi with the texture detail at x
+    (``_texture``), exactly: their radiance texture recovers the patch triangle and
+    barycentrics from the hit's uv.
 
-    def normals(sel, back):
-        if corner_n is None:
-            return None
-        return -corner_n[sel][:, ::-1] if back else corner_n[sel]
+    ``show(B)`` writes another B into the emitter meshes' bitmaps in place: the same scene,
+    and so the same Dr.Jit kernels, serve every B of an error estimate's draws (a scene built
+    per B compiled its kernels again, and traced the old scenes' instances beside its own)."""
 
-    black = mi.load_dict({"type": "diffuse", "reflectance": 0.0})  # one, for every group
-    entries = {}
-    for g, (bsdf, table, tris) in enumerate(groups):
-        if tris.any():
-            name = f"patches_{g}"
-            entries[name] = _emitter_mesh(name, patches.vertices, faces[tris], front_vals[tris],
-                                          bsdf or black, table, detail(tris, False),
-                                          normals(tris, False))  # fmt: skip
-    two = patches.tri_back >= 0
-    if two.any():
-        tri = patches.vertices[faces]
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        normal_v = np.zeros_like(patches.vertices)
-        for c in range(3):  # vertex normals of the two-sided triangles
-            np.add.at(normal_v, faces[two, c], n[two])
-        normal_v /= np.maximum(np.linalg.norm(normal_v, axis=1, keepdims=True), 1e-300)
-        extent = float(np.abs(patches.vertices).max())
-        shift = BACK_OFFSET_ULPS * float(np.spacing(np.float32(extent)))
-        back_v = patches.vertices - shift * normal_v
-        # Reversed winding: the back side's front, so the area light emits from it.
+    def __init__(self, patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bool = True):
+        self.patches, self.smooth = patches, smooth
+        faces = patches.faces
+        front_vals, back_vals = _corner_values(patches, radiosity, smooth)
+        groups = _mesh_groups(patches)
+        texture = TextureDetail(patches)
+        textured = np.isin(patches.tri_shape, [k for k, _, _ in patches.textures])
+
+        def detail(sel, back):
+            if not textured[sel].any():
+                return None
+            return texture, patches, np.flatnonzero(sel), back
+
+        corner_n = _corner_normals(patches, faces)
+
+        def normals(sel, back):
+            if corner_n is None:
+                return None
+            return -corner_n[sel][:, ::-1] if back else corner_n[sel]
+
+        black = mi.load_dict({"type": "diffuse", "reflectance": 0.0})  # one, for every group
+        entries = {}
+        # (bitmap, triangle mask, back side) of each emitter mesh: what ``show`` rewrites.
+        self._bitmaps: list[tuple] = []
         for g, (bsdf, table, tris) in enumerate(groups):
-            sel = two & tris
-            if sel.any():
-                name = f"patches_back_{g}"
-                entries[name] = _emitter_mesh(name, back_v, faces[sel][:, ::-1],
-                                              back_vals[sel][:, ::-1], bsdf or black, table,
-                                              detail(sel, True), normals(sel, True))  # fmt: skip
-    entries.update(specular_shapes(patches.specular, np.zeros(3)))
-    # The other emitters light rough and glossy objects and are seen through them.
-    entries.update({f"light_{k}": e for k, e in enumerate(patches.lights)})
-    return mi.load_dict({"type": "scene", **entries, "sensor": sensor})
+            if tris.any():
+                name = f"patches_{g}"
+                entries[name], bitmap = _emitter_mesh(
+                    name, patches.vertices, faces[tris], front_vals[tris], bsdf or black, table,
+                    detail(tris, False), normals(tris, False),
+                )  # fmt: skip
+                self._bitmaps.append((bitmap, tris, False))
+        two = patches.tri_back >= 0
+        if two.any():
+            tri = patches.vertices[faces]
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            n /= np.linalg.norm(n, axis=1, keepdims=True)
+            normal_v = np.zeros_like(patches.vertices)
+            for c in range(3):  # vertex normals of the two-sided triangles
+                np.add.at(normal_v, faces[two, c], n[two])
+            normal_v /= np.maximum(np.linalg.norm(normal_v, axis=1, keepdims=True), 1e-300)
+            extent = float(np.abs(patches.vertices).max())
+            shift = BACK_OFFSET_ULPS * float(np.spacing(np.float32(extent)))
+            back_v = patches.vertices - shift * normal_v
+            # Reversed winding: the back side's front, so the area light emits from it.
+            for g, (bsdf, table, tris) in enumerate(groups):
+                sel = two & tris
+                if sel.any():
+                    name = f"patches_back_{g}"
+                    entries[name], bitmap = _emitter_mesh(
+                        name, back_v, faces[sel][:, ::-1], back_vals[sel][:, ::-1],
+                        bsdf or black, table, detail(sel, True), normals(sel, True),
+                    )  # fmt: skip
+                    self._bitmaps.append((bitmap, sel, True))
+        entries.update(specular_shapes(patches.specular, np.zeros(3)))
+        # The other emitters light rough and glossy objects and are seen through them.
+        entries.update({f"light_{k}": e for k, e in enumerate(patches.lights)})
+        self.scene = mi.load_dict({"type": "scene", **entries, "sensor": sensor})
+        self.shown = radiosity
+
+    def show(self, radiosity: np.ndarray) -> None:
+        """Make the scene emit ``radiosity`` (nothing to do where it already does)."""
+        if radiosity is self.shown:
+            return
+        front, back = _corner_values(self.patches, radiosity, self.smooth)
+        for bitmap, sel, is_back in self._bitmaps:
+            img, _, _ = _texel_image(back[sel][:, ::-1] if is_back else front[sel])
+            params = mi.traverse(bitmap)
+            params["data"] = mi.TensorXf(img)
+            params.update()
+        self.shown = radiosity
+
+
+def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bool = True):
+    """The derived scene of ``radiosity`` as a Mitsuba scene (``DerivedScene``)."""
+    return DerivedScene(patches, radiosity, sensor, smooth=smooth).scene
 
 
 def check_eye_pass(eye_pass: str, final_gather: int) -> None:

@@ -20,7 +20,7 @@ from .._core._errors import DiffradError
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES
 from .._formfactors._tracing import PatchSides, TraceScene, trace_mesh
 from .._patches._mesh import Patches
-from ._eyepass import choose_eye_pass, derived_scene, eye_pass_integrator, eye_rng
+from ._eyepass import DerivedScene, choose_eye_pass, eye_pass_integrator, eye_rng
 from ._passes import render_passes, sensor_of
 from ._pixel_direct import PixelDirect, drawn_lights, shown_radiosity
 from ._shading import PatchShading, environment_radiance
@@ -98,9 +98,10 @@ class SolutionView:
         self.max_bounces = max_bounces
         self.bounces = DEFAULT_MAX_BOUNCES if max_bounces is None else max_bounces
         self.eye_pass = choose_eye_pass(patches, eye_pass, final_gather)
-        self.trace = None
+        self.trace = self.derived = None
         if self.eye_pass == "mitsuba":
-            self.scene = derived_scene(patches, radiosity, sensor, smooth=smooth)
+            self.derived = DerivedScene(patches, radiosity, sensor, smooth=smooth)
+            self.scene = self.derived.scene
         elif patches.specular or patches.glossy or final_gather:  # chains, coatings, gathers
             self.trace = TraceScene(patches, np.zeros(3), sensor=sensor)  # world frame
             self.scene = self.trace.scene
@@ -113,14 +114,13 @@ class SolutionView:
 
     def with_radiosity(self, radiosity: np.ndarray) -> SolutionView:
         """The same view of another B (an error estimate's draws): the patch mesh or trace
-        scene is shared, since it does not depend on B; Mitsuba's derived scene, whose
-        radiance textures are B, is built anew."""
-        if self.eye_pass == "mitsuba":
-            return SolutionView(self.patches, radiosity, self.sensor, smooth=self.smooth,
-                                final_gather=self.final_gather, max_bounces=self.max_bounces,
-                                eye_pass=self.eye_pass, direct=self.direct)  # fmt: skip
+        scene is shared, since it does not depend on B; so is Mitsuba's derived scene, whose
+        radiance textures each render sets to its view's B (``DerivedScene.show``), and its
+        integrator (Mitsuba's ``path``, which B does not enter)."""
         other = copy.copy(self)
-        other.radiosity, other._integrators = radiosity, {}
+        other.radiosity = radiosity
+        if self.eye_pass != "mitsuba":
+            other._integrators = {}
         return other
 
     def integrator(self, drawn: tuple):
@@ -152,6 +152,8 @@ class SolutionView:
         spp = spp or sensor.sampler().sample_count()
         drawn = drawn_lights(self.patches, self.direct, spp) if drawn is None else list(drawn)
         integrator = self.integrator(tuple(drawn))
+        if self.derived is not None:
+            self.derived.show(self.radiosity)
         return render_passes(self.scene, integrator, sensor, spp, seed=seed, desc=desc,
                              show_progress=show_progress)  # fmt: skip
 

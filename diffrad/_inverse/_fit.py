@@ -48,7 +48,7 @@ from .._scene._load import Scene
 from ._mapfit import DEFAULT_MAX_ITER as MAP_MAX_ITER
 from ._mapfit import DEFAULT_SOLVE_TOL as MAP_SOLVE_TOL
 from ._mapfit import fit_maps
-from ._model import Solves, pixel_system
+from ._model import ForwardModel
 from ._problem import (
     DEFAULT_SOLVE_TOL,
     FitProblem,
@@ -56,10 +56,12 @@ from ._problem import (
     FitStep,
     check_masks,
     check_targets,
-    patch_images,
+    unknowns,
 )
+from ._problem import model_images as model_images  # (re-exported: the images of a fit)
+from ._problem import patch_images as patch_images
 from ._shapes import shape_map
-from ._unknowns import emitter_block, light_parts, make_block
+from ._unknowns import QUANTITIES
 
 PER_SHAPE = ("variable-projection", "levenberg-marquardt", "gauss-newton", "bfgs")
 SOLVERS = (*PER_SHAPE, "l-bfgs-b")
@@ -166,10 +168,9 @@ def fit(
 ) -> FitResult:
     """Fit per-shape emission (``fit_emission``: shape ids) and reflectance
     (``fit_reflectance``), emission / reflectance maps (``emission_maps``,
-    ``reflectance_maps``: ``fit_maps``), the RGB strengths of non-area emitters
-    (``fit_emitters``: emitter ids; a factor on the scene's radiance, fitted by variable
-    projection) and exposures so that the model images match
-    ``targets`` (one (H, W, 3) linear image per sensor, in sensor order).
+    ``reflectance_maps``: ``fit_maps``), the RGB strengths of emitters (``fit_emitters``:
+    emitter ids; a factor on the scene's radiance) and exposures so that the model images
+    match ``targets`` (one (H, W, 3) linear image per sensor, in sensor order).
 
     ``problem``: a ``FitProblem`` (see ``fit_problem``) or a ``Scene`` (then built with the
     defaults). ``mask``: None, an (H, W) weight image for all sensors, or one per sensor
@@ -186,12 +187,6 @@ def fit(
     maps = bool(len(tuple(emission_maps)) or len(tuple(reflectance_maps)))
     choice = default_solver(problem, maps=maps, exposure=exposure)
     solver = choice if solver is None else solver
-    fit_emitters = tuple(fit_emitters)
-    if fit_emitters and solver not in ("variable-projection", "l-bfgs-b"):
-        raise DiffradError(
-            f"--fit emitter:{fit_emitters[0]}: emitters' strengths are fitted by "
-            "variable-projection or l-bfgs-b"
-        )
     if solver == "l-bfgs-b":
         return fit_maps(problem, targets, emission=fit_emission, reflectance=fit_reflectance,
                         emission_maps=emission_maps, reflectance_maps=reflectance_maps,
@@ -205,56 +200,42 @@ def fit(
             f"--solver {solver}: this fit (maps, free exposures, gathered views or "
             "hierarchical form factors) is for l-bfgs-b"
         )
+    blocks, initial = unknowns(
+        problem,
+        emission=fit_emission,
+        reflectance=fit_reflectance,
+        emitters=fit_emitters,
+        initial_emission=initial_emission,
+        initial_reflectance=initial_reflectance,
+    )
+    targets, masks = check_targets(problem, targets), check_masks(problem, mask)
+    emitters = [b.shape_ids[0] for b in blocks if b.quantity == "emitter"]
+    if emitters and solver != "variable-projection":
+        raise DiffradError(
+            f"--fit emitter:{emitters[0]}: emitters' strengths are fitted by "
+            "variable-projection or l-bfgs-b"
+        )
     max_steps = DEFAULT_MAX_STEPS if max_steps is None else max_steps
     solve_tol = DEFAULT_SOLVE_TOL if solve_tol is None else solve_tol
-    fit_emission, fit_reflectance = tuple(fit_emission), tuple(fit_reflectance)
-    if not fit_emission and not fit_reflectance and not fit_emitters:
-        raise DiffradError("nothing to fit: give fit_emission and/or fit_reflectance shape ids")
     for name, v in (("rtol", rtol), ("atol", atol), ("solve_tol", solve_tol)):
         if not (v > 0 and math.isfinite(v)):
             raise DiffradError(f"{name} {v}: must be a positive number")
     if not (isinstance(max_steps, int) and max_steps > 0):
         raise DiffradError(f"max_steps {max_steps}: must be a positive integer")
-    patches = problem.patches
-    e_block = make_block(patches, "emission", fit_emission, per_patch=False)
-    r_block = make_block(patches, "reflectance", fit_reflectance, per_patch=False)
-    if fit_emission and not len(e_block.entry_patch):
-        raise DiffradError(f"shapes {', '.join(fit_emission)} have no front-side patches")
-    e0 = _initial(patches, e_block, initial_emission)
-    r0 = _initial(patches, r_block, initial_reflectance)
-    targets, masks = check_targets(problem, targets), check_masks(problem, mask)
-    kw = dict(solver=solver, rtol=rtol, atol=atol, max_steps=max_steps, solve_tol=solve_tol)
-    if solver == "variable-projection":
-        l_block = emitter_block(patches, fit_emitters, problem.area_emitters)
-        twice = sorted(set(fit_emission) & {problem.area_emitters.get(i) for i in fit_emitters})
-        if twice:
-            raise DiffradError(f"the emission of {', '.join(twice)} is fitted twice (as the "
-                               "shape's and its emitter's)")  # fmt: skip
-        return _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, **kw,
-                              l_block=l_block, l0=np.ones((l_block.groups, 3)))  # fmt: skip
-    return _fit_optimistix(problem, targets, masks, e_block, r_block, e0, r0, **kw)
+    initial = [_start(problem.patches, b, x) for b, x in zip(blocks, initial, strict=True)]
+    strategy = _fit_projected if solver == "variable-projection" else _fit_optimistix
+    return strategy(problem, targets, masks, blocks, initial, solver=solver, rtol=rtol,
+                    atol=atol, max_steps=max_steps, solve_tol=solve_tol)  # fmt: skip
 
 
-def _initial(patches, block, given: dict | None) -> np.ndarray:
-    """A per-shape block's start: the scene's area means, or ``given`` (id: RGB), inside the
-    strategies' domain (E > 0 for exp(u), rho strictly inside (0, 1) for the sigmoid)."""
-    quantity = block.quantity
-    init = block.mean(patches.emission if quantity == "emission" else patches.reflectance,
-                      patches)  # fmt: skip
-    given = dict(given or {})
-    unknown = set(given) - set(block.shape_ids)
-    if unknown:
-        raise DiffradError(
-            f"initial {quantity} given for shape(s) not fitted: {', '.join(sorted(unknown))}"
-        )
-    for k, sid in enumerate(block.shape_ids):
-        if sid in given:
-            init[k] = np.broadcast_to(np.asarray(given[sid], dtype=np.float64), (3,))
-    if not np.all(np.isfinite(init)) or np.any(init < 0):
-        raise DiffradError(f"initial {quantity} must be finite and >= 0")
-    if quantity == "emission":
+def _start(patches, block, init: np.ndarray) -> np.ndarray:
+    """A per-shape block's start inside the strategies' domain (E > 0 for exp(u), rho
+    strictly inside (0, 1) for the sigmoid)."""
+    if block.quantity == "emission":
         top = float(patches.emission.max())
         return np.maximum(init, 1e-3 * top if top > 0 else 1.0)  # exp(u) cannot start at 0
+    if block.quantity == "emitter":
+        return init
     if np.any(init >= 1):
         raise DiffradError("initial reflectance must lie in [0, 1)")
     return np.clip(init, RHO_CLIP, 1 - RHO_CLIP)
@@ -269,14 +250,6 @@ def _gauss_newton_sigma(JtJ: np.ndarray, s2: float) -> np.ndarray:
         cov = s2 * np.linalg.pinv(JtJ[np.ix_(visible, visible)])
         sigma[visible] = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return sigma
-
-
-def _result(blocks, values, initial, sigma, targets, **kw) -> FitResult:
-    """A per-shape strategy's ``FitResult`` (blocks without shapes left out)."""
-    keep = [k for k, b in enumerate(blocks) if b.groups]
-    pick = lambda a: tuple(a[k] for k in keep)  # noqa: E731
-    return FitResult(pick(blocks), pick(values), pick(initial), pick(sigma),
-                     np.ones(len(targets)), np.zeros(len(targets), dtype=bool), **kw)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -299,90 +272,79 @@ def _nnls_columns(Phi: np.ndarray, y: np.ndarray):
     return e
 
 
-def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver, rtol, atol,
-                   max_steps, solve_tol, l_block, l0) -> FitResult:  # fmt: skip
-    """The variable-projection fit (module docstring). The emitters' strengths (``l_block``)
-    are linear unknowns beside the emissions: their columns are the images of rho H_l, plus
-    the sky the cameras see for an environment."""
+def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, atol,
+                   max_steps, solve_tol) -> FitResult:  # fmt: skip
+    """The variable-projection fit (module docstring) over the forward model: its columns
+    in the linear unknowns (``ForwardModel.columns``: emissions, and emitters' strengths,
+    whose columns are the images of rho H_l, plus the sky the cameras see for an
+    environment) and its tangents in the reflectances (``ForwardModel.jvp``)."""
     t0 = time.perf_counter()
-    patches = problem.patches
-    n = patches.n
-    lights, H, sky = light_parts(patches, l_block)
-    data = [pixel_system(c, t, m, n) for c, t, m in zip(problem.cameras, targets, masks,
-                                                         strict=True)]  # fmt: skip
-    # All sensors' weighted rows stacked: y = t - bg, and P's product stacks likewise.
-    bg = np.concatenate([b for _, b, _ in data])
-    y_all = np.concatenate([t for *_, t in data]) - (0.0 if sky.any() else bg)
+    free = np.zeros(len(targets), bool)  # (exposures: fixed)
+    model = ForwardModel(problem, blocks, ("none",) * len(blocks), targets, masks, free, 1.0,
+                         solve_tol, np.random.default_rng(0))  # fmt: skip
+    y_all = np.concatenate([t for _, t, _ in model.data])  # all sensors' weighted rows
+    linear = [b.quantity != "reflectance" for b in blocks]
+    ne = sum(b.groups for b, lin in zip(blocks, linear, strict=True) if lin)
+    nr = sum(b.groups for b in blocks) - ne  # (at most one per-shape reflectance block)
+    r0 = next((x for x, lin in zip(initial, linear, strict=True) if not lin), np.zeros((0, 3)))
+    solve = model.solve
 
-    def image(X):  # (n, 3) -> the stacked weighted model rows (pixels, 3), no background
-        return np.concatenate([P @ X for P, _, _ in data])
+    def values(e, rho):  # the blocks' values of the linear ones' e and the reflectances
+        cut = np.cumsum([0] + [b.groups for b, lin in zip(blocks, linear, strict=True) if lin])
+        parts = iter(np.split(e, cut[1:-1]))
+        return [next(parts) if lin else rho for lin in linear]
 
-    ne, nr, nl = e_block.groups + l_block.groups, r_block.groups, l_block.groups
-    # m_j: the front patches of emitter j, every channel
-    emitters = np.repeat(e_block.matrix(n).toarray().T[:, :, None], 3, axis=2)
-    E_fixed = e_block.scatter(patches.emission, np.zeros((e_block.groups, 3)))
-    area = np.zeros((nl, n, 3))  # an area emitter's column source: its emission as given
-    area[l_block.entry_group, l_block.entry_patch] = patches.emission[l_block.entry_patch]
-    E_fixed[l_block.entry_patch] = 0.0
-    shape_of_r = r_block.matrix(n).toarray().T > 0
-
-    def rho_patches(rho):
-        return r_block.scatter(patches.reflectance, rho)
-
-    solve = Solves(problem.form_factors, tol=solve_tol)
-    fixed_source = bool(np.any(E_fixed) or np.any(H))
-
-    def columns(rho, x0):
-        """Emission columns (ne, pixels, 3), the fixed part's rows, and the solutions."""
-        rp = rho_patches(rho)
-        rhs = list(emitters) + list(area + rp * lights)
-        if fixed_source:
-            rhs.append(E_fixed + rp * H)
-        if not rhs:
-            return np.zeros((0,) + y_all.shape), np.zeros_like(y_all), np.zeros((0, n, 3)), rp
-        X = solve(np.stack(rhs), rp, x0=x0)
-        Phi = np.stack([image(b) for b in X[:ne]]) if ne else np.zeros((0,) + y_all.shape)
-        Phi[ne - nl :][sky] += bg  # the sky the cameras see scales with its emitter
-        base = image(X[ne]) if fixed_source else np.zeros_like(y_all)
-        return Phi, base, X, rp
+    def columns(rho):
+        """Emission columns (pixels, ne, 3) and the fixed part's rows (pixels, 3) at rho."""
+        cols = model.columns(values(np.zeros((ne, 3)), rho))
+        return np.concatenate([J for _, J in cols]), np.concatenate([c for c, _ in cols])
 
     def project(Phi, base):
         """Per channel: optimal emission (ne, 3) and residual rows (pixels, 3)."""
         e = np.zeros((ne, 3))
         r = base - y_all
         for c in range(3):
-            e[:, c] = _nnls_columns(Phi[:, :, c].T, y_all[:, c] - base[:, c])
-            r[:, c] += Phi[:, :, c].T @ e[:, c]
+            e[:, c] = _nnls_columns(Phi[:, :, c], y_all[:, c] - base[:, c])
+            r[:, c] += Phi[:, :, c] @ e[:, c]
         return e, r
 
+    def tangents(e, rho):
+        """d image / d rho_i (pixels, nr, 3) at the last columns' solutions: every channel in
+        one tangent (the channels are independent systems)."""
+        x = values(e, rho)
+        E, rho_patches = model.sources(x)
+        B = model.X[0] + np.einsum("jnc,jc->nc", model.X[1:], e)
+        z = np.concatenate([v.ravel() for v in x])
+        start = 3 * sum(b.groups for b in blocks[: linear.index(False)])  # rho's place in z
+        dz = np.zeros((nr, z.size))
+        for i in range(nr):
+            dz[i, start + 3 * i : start + 3 * i + 3] = 1.0
+        Jr = model.jvp(z, dz, state=(E, rho_patches, B), tol=tangent_tol)
+        return np.concatenate(Jr, axis=1).transpose(1, 0, 2)
+
     rho = r0.copy()
-    Phi, base, X, rp = columns(rho, None)
+    Phi, base = columns(rho)
     e, r = project(Phi, base)
     loss = 0.5 * np.sum(r * r, axis=0)  # per channel
     history = [FitStep(1, float(loss.sum()), float(loss.sum()), solve.solves)]
-    T = None  # the rho tangents' solutions, warm starts of the next ones
     # The tangents only steer: an error eps in J moves the point where the steps vanish by
     # ~eps |r| / |J|, i.e. by eps sqrt(dof) sigma: 5e-6 sigma at eps = 1e-8 and 2e5 pixel
     # values, far below STEP_SIGMAS. The residual itself comes from the primal solves (solve_tol).
     tangent_tol = max(solve_tol, TANGENT_TOL)
     status, iterations = "max_steps", 0
-    Jr = np.zeros((nr,) + y_all.shape)
+    Jr = np.zeros((len(y_all), nr, 3))
     current = False  # Jr belongs to the current parameters
     done = np.full(3, nr == 0)  # emission only: the least squares above is the whole fit
     dof = max(r[:, 0].size - ne - nr, 1)
     y_norm = np.linalg.norm(y_all, axis=0)
     while not np.all(done) and iterations < max_steps:
         iterations += 1
-        B = np.einsum("jnc,jc->nc", X[:ne], e) + (X[ne] if fixed_source else 0.0)
-        FBH = solve.F(B) + H + np.einsum("knc,kc->nc", lights, e[ne - nl :])
-        T = solve(np.stack([np.where(m[:, None], FBH, 0.0) for m in shape_of_r]), rp, x0=T,
-                  tol=tangent_tol)  # fmt: skip
-        Jr = np.stack([image(t) for t in T])  # (nr, pixels, 3): d image / d rho_i
+        Jr = tangents(e, rho)  # (pixels, nr, 3): d image / d rho_i
         current = True
         step = np.zeros((nr, 3))
         for c in np.flatnonzero(~done):
-            J = Jr[:, :, c].T
-            active = Phi[:, :, c].T[:, e[:, c] > 0]
+            J = Jr[:, :, c]
+            active = Phi[:, :, c][:, e[:, c] > 0]
             if active.shape[1]:  # Kaufman: the rho columns' part outside the emission ones
                 Q, _ = np.linalg.qr(active)
                 J = J - Q @ (Q.T @ J)
@@ -417,7 +379,7 @@ def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver,
         accepted = np.zeros(3, dtype=bool)
         for _ in range(BACKTRACKS):
             trial = np.clip(rho + alpha * step, 0.0, RHO_MAX)
-            Phi_t, base_t, X_t, rp_t = columns(trial, X)
+            Phi_t, base_t = columns(trial)
             e_t, r_t = project(Phi_t, base_t)
             loss_t = 0.5 * np.sum(r_t * r_t, axis=0)
             accepted = moving & (loss_t < loss)
@@ -432,11 +394,11 @@ def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver,
         keep = np.where(accepted, 1.0, 0.0)[None, :]
         rho = keep * trial + (1 - keep) * rho
         if np.all(accepted | ~moving):
-            Phi, base, X, rp, e, r, loss = Phi_t, base_t, X_t, rp_t, e_t, r_t, loss_t
+            Phi, base, e, r, loss = Phi_t, base_t, e_t, r_t, loss_t
         else:
             # A channel found no descent: it keeps its old values, solved once more so
             # that every column belongs to the accepted parameters.
-            Phi, base, X, rp = columns(rho, X_t)
+            Phi, base = columns(rho)
             e, r = project(Phi, base)
             loss = 0.5 * np.sum(r * r, axis=0)
     if np.all(done):
@@ -446,29 +408,23 @@ def _fit_projected(problem, targets, masks, e_block, r_block, e0, r0, *, solver,
     # J = [Phi_c, Jr_c] at the optimum (Jr from the last iteration: at these parameters
     # unless the last iteration moved them).
     if nr and not current:
-        B = np.einsum("jnc,jc->nc", X[:ne], e) + (X[ne] if fixed_source else 0.0)
-        FBH = solve.F(B) + H + np.einsum("knc,kc->nc", lights, e[ne - nl :])
-        T = solve(np.stack([np.where(m[:, None], FBH, 0.0) for m in shape_of_r]), rp, x0=T,
-                  tol=tangent_tol)  # fmt: skip
-        Jr = np.stack([image(t) for t in T])
+        Jr = tangents(e, rho)
     m_res = r.size
     p = 3 * (ne + nr)
     rss = float(np.sum(r * r))
     s2 = rss / max(m_res - p, 1)
     sigma_e, sigma_r = np.full((ne, 3), np.inf), np.full((nr, 3), np.inf)
     for c in range(3):
-        J = np.concatenate([Phi[:, :, c], Jr[:, :, c]]).T if ne + nr else np.zeros((0, 0))
+        J = np.concatenate([Phi[:, :, c], Jr[:, :, c]], axis=1)
         sig = _gauss_newton_sigma(J.T @ J, s2)
         sigma_e[:, c], sigma_r[:, c] = sig[:ne], sig[ne:]
-    k = ne - nl
-    return _result((e_block, r_block, l_block), (e[:k], rho, e[k:]), (e0, r0, l0),
-                   (sigma_e[:k], sigma_r, sigma_e[k:]), targets,
-                   status=status, solver=solver, iterations=iterations, solves=solve.solves,
-                   seconds=time.perf_counter() - t0, loss=0.5 * rss, residuals=m_res,
-                   residual_variance=s2, history=tuple(history),
-                   relative_error=rss / max(sum(float(np.sum(t * t)) for *_, t in data),
-                                            np.finfo(float).tiny),
-                   solve_iterations=solve.iterations)  # fmt: skip
+    return FitResult(blocks, tuple(values(e, rho)), tuple(initial),
+                     tuple(values(sigma_e, sigma_r)), np.ones(len(targets)), free,
+                     status=status, solver=solver, iterations=iterations, solves=solve.solves,
+                     seconds=time.perf_counter() - t0, loss=0.5 * rss, residuals=m_res,
+                     residual_variance=s2, history=tuple(history),
+                     relative_error=rss / max(float(np.sum(y_all**2)), np.finfo(float).tiny),
+                     solve_iterations=solve.iterations)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -528,28 +484,7 @@ def _jitted(name: str, fn):
     return _JITTED[name]
 
 
-def _make_solver(name: str, rtol: float, atol: float, verbose):
-    import optimistix as optx
-
-    if name == "levenberg-marquardt":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
-    if name == "gauss-newton":
-        return optx.GaussNewton(rtol=rtol, atol=atol, verbose=verbose)
-    return optx.BFGS(rtol=rtol, atol=atol, verbose=verbose)
-
-
-def _status(result) -> str:
-    import optimistix as optx
-
-    for name, item in optx.RESULTS._name_to_item.items():
-        if bool(result == item):
-            return {"successful": "converged", "nonlinear_max_steps_reached": "max_steps"}.get(
-                name, name
-            )
-    return "unknown"
-
-
-def _fit_optimistix(problem, targets, masks, e_block, r_block, e0, r0, *, solver, rtol, atol,
+def _fit_optimistix(problem, targets, masks, blocks, initial, *, solver, rtol, atol,
                     max_steps, solve_tol) -> FitResult:  # fmt: skip
     """The optimistix fits on the JAX bridge (module docstring)."""
     import jax
@@ -561,36 +496,24 @@ def _fit_optimistix(problem, targets, masks, e_block, r_block, e0, r0, *, solver
     setup()
     radiosity = problem.radiosity_fn(tol=solve_tol)
     patches = problem.patches
-    e_map = shape_map(patches, e_block.shape_ids, front_only=True)
-    r_map = shape_map(patches, r_block.shape_ids)
-    model = JaxModel(radiosity, problem.jax_cameras(), e_map, r_map, patches.emission,
-                     patches.reflectance, irradiance=patches.irradiance)  # fmt: skip
+    start = {b.quantity: (b.shape_ids, x) for b, x in zip(blocks, initial, strict=True)}
+    (e_ids, e0), (r_ids, r0) = (start.get(q, ((), np.zeros((0, 3)))) for q in QUANTITIES)
+    model = JaxModel(radiosity, problem.jax_cameras(), shape_map(patches, e_ids, front_only=True),
+                     shape_map(patches, r_ids), patches.emission, patches.reflectance,
+                     irradiance=patches.irradiance)  # fmt: skip
     data = []
     for t, m in zip(targets, masks, strict=True):
         sel = np.flatnonzero(m.ravel() > 0)
-        data.append(
-            (
-                jnp.asarray(sel, dtype=jnp.int32),
-                jnp.asarray(np.sqrt(m.ravel()[sel])),
-                jnp.asarray(t.reshape(-1, 3)[sel]),
-            )
-        )
+        rows = (sel.astype(np.int32), np.sqrt(m.ravel()[sel]), t.reshape(-1, 3)[sel])
+        data.append(tuple(jnp.asarray(a) for a in rows))
     data = tuple(data)
     m_res = 3 * sum(int(d[0].shape[0]) for d in data)
-    p = 3 * (e_block.groups + r_block.groups)
-
     history: list[FitStep] = []
     solves_before = len(radiosity.solves)
 
     def record(loss, loss_accepted):
-        history.append(
-            FitStep(
-                len(history) + 1,
-                float(loss),
-                float(loss_accepted),
-                len(radiosity.solves) - solves_before,
-            )
-        )
+        solves = len(radiosity.solves) - solves_before
+        history.append(FitStep(len(history) + 1, float(loss), float(loss_accepted), solves))
 
     def verbose(**kw):  # optimistix's per-step hook; logs through a host callback
         jax.debug.callback(record, kw["loss_this_step"][1], kw["loss_last_accepted_step"][1])
@@ -608,45 +531,34 @@ def _fit_optimistix(problem, targets, masks, e_block, r_block, e0, r0, *, solver
     norm = np.linalg.norm(np.asarray(J0) * chain, axis=0)
     root_h = math.sqrt(START_CURVATURE[solver])
     s_all = np.where(norm > 0, root_h / np.where(norm > 0, norm, 1.0), 1.0)
-    scale = {
-        "u": jnp.asarray(s_all[: e0.size].reshape(-1, 3)),
-        "v": jnp.asarray(s_all[e0.size :].reshape(-1, 3)),
-    }
+    scale = {"u": jnp.asarray(s_all[: e0.size].reshape(-1, 3)),
+             "v": jnp.asarray(s_all[e0.size :].reshape(-1, 3))}  # fmt: skip
     z0 = {"u": jnp.asarray(u0) / scale["u"], "v": jnp.asarray(v0) / scale["v"]}
-    args = (model, data, scale)
-    opt = _make_solver(solver, rtol, atol, verbose)
-    if solver == "bfgs":
-        sol = optx.minimise(_loss, opt, z0, args, max_steps=max_steps, throw=False)
-    else:
-        sol = optx.least_squares(_residual, opt, z0, args, max_steps=max_steps, throw=False)
+    kind = {"levenberg-marquardt": optx.LevenbergMarquardt, "gauss-newton": optx.GaussNewton}
+    opt = kind.get(solver, optx.BFGS)(rtol=rtol, atol=atol, verbose=verbose)
+    run = (optx.minimise, _loss) if solver == "bfgs" else (optx.least_squares, _residual)
+    sol = run[0](run[1], opt, z0, (model, data, scale), max_steps=max_steps, throw=False)
     z = jax.block_until_ready(sol.value)
-    status = _status(sol.result)
-    iterations = int(sol.stats["num_steps"])
+    ends = ((optx.RESULTS.successful, "converged"),
+            (optx.RESULTS.nonlinear_max_steps_reached, "max_steps"))  # fmt: skip
+    status = next((v for k, v in ends if bool(sol.result == k)), optx.RESULTS[sol.result])
 
     # Gauss-Newton covariance in the physical parameters.
     e_hat, r_hat = (np.asarray(a, dtype=np.float64) for a in _physical(z, scale))
     theta = jnp.concatenate([jnp.asarray(e_hat).ravel(), jnp.asarray(r_hat).ravel()])
-    ne = e_hat.size
-    r, J = _jitted("residual_jacobian", _residual_jacobian)(theta, model, data, ne)
-    r, J = np.asarray(r), np.asarray(J)
-    seconds = time.perf_counter() - t0
+    r, J = (np.asarray(a) for a in _jitted("residual_jacobian", _residual_jacobian)(
+        theta, model, data, e_hat.size))  # fmt: skip
     rss = float(r @ r)
-    dof = max(m_res - p, 1)
-    s2 = rss / dof
-    sigma = _gauss_newton_sigma(J.T @ J, s2)
+    s2 = rss / max(m_res - 3 * len(e_hat) - 3 * len(r_hat), 1)
+    sigma = np.split(_gauss_newton_sigma(J.T @ J, s2).reshape(-1, 3), [len(e_hat)])
     solves = radiosity.solves[solves_before:]
     norm = sum(float(np.sum(m[..., None] * t * t)) for t, m in zip(targets, masks, strict=True))
-    return _result((e_block, r_block), (e_hat, r_hat), (e0, r0),
-                   (sigma[:ne].reshape(-1, 3), sigma[ne:].reshape(-1, 3)), targets,
-                   status=status, solver=solver, iterations=iterations, solves=len(solves),
-                   seconds=seconds, loss=0.5 * rss, residuals=m_res, residual_variance=s2,
-                   relative_error=rss / max(norm, np.finfo(float).tiny), history=tuple(history),
-                   solve_iterations=int(sum(s.iterations for s in solves)))  # fmt: skip
-
-
-def model_images(problem: FitProblem, result: FitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
-    """(radiosity (n, 3), [image per sensor, exposure applied]) of the fitted values, in
-    float64 (BiCGSTAB: ~5x fewer products than Jacobi at this tolerance on the Cornell box)."""
-    return patch_images(problem, result.apply(problem.patches), solve_tol=solve_tol,
-                        method="bicgstab", exposure=result.exposure,
-                        sky=result.sky(problem.patches))  # fmt: skip
+    pick = [QUANTITIES.index(b.quantity) for b in blocks]
+    return FitResult(blocks, tuple((e_hat, r_hat)[k] for k in pick), tuple(initial),
+                     tuple(sigma[k] for k in pick), np.ones(len(targets)),
+                     np.zeros(len(targets), dtype=bool), status=status, solver=solver,
+                     iterations=int(sol.stats["num_steps"]), solves=len(solves),
+                     seconds=time.perf_counter() - t0, loss=0.5 * rss, residuals=m_res,
+                     residual_variance=s2, relative_error=rss / max(norm, np.finfo(float).tiny),
+                     history=tuple(history),
+                     solve_iterations=int(sum(s.iterations for s in solves)))  # fmt: skip

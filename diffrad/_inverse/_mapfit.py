@@ -21,15 +21,22 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
 
 import numpy as np
 
 from .._core._errors import DiffradError
 from .._core._progress import progress
 from ._model import RHO_MAX, ForwardModel
-from ._problem import FitProblem, FitResult, FitStep, check_masks, check_targets, patch_images
-from ._unknowns import PRIORS, emitter_block, make_block, prior_kind
+from ._problem import (
+    FitProblem,
+    FitResult,
+    FitStep,
+    check_masks,
+    check_targets,
+    model_images,
+    unknowns,
+)
+from ._unknowns import PRIORS, prior_kind
 
 DEFAULT_SOLVE_TOL = 1e-8  # relative residual of each BiCGSTAB solve (float64)
 DEFAULT_MAX_ITER = 500  # L-BFGS-B iterations of the final fit
@@ -186,30 +193,18 @@ def fit_maps(
         raise DiffradError(f"prior_weight {prior_weight}: must be a finite number >= 0")
     if not (isinstance(max_iter, int) and max_iter > 0):
         raise DiffradError(f"max_iter {max_iter}: must be a positive integer")
+    blocks, initial = unknowns(
+        problem,
+        emission=emission,
+        reflectance=reflectance,
+        emission_maps=emission_maps,
+        reflectance_maps=reflectance_maps,
+        emitters=emitters,
+        initial_emission=initial_emission,
+        initial_reflectance=initial_reflectance,
+    )
+    targets, masks = check_targets(problem, targets), check_masks(problem, mask)
     patches = problem.patches
-    specs = [
-        ("emission", emission, False),
-        ("emission", emission_maps, True),
-        ("reflectance", reflectance, False),
-        ("reflectance", reflectance_maps, True),
-    ]
-    blocks = tuple(
-        make_block(patches, q, ids, per_patch=pp, grids=ids if isinstance(ids, Mapping) else None)
-        for q, ids, pp in specs
-        if len(tuple(ids))
-    ) + ((emitter_block(patches, emitters, problem.area_emitters),) if len(emitters) else ())
-    if not blocks:
-        raise DiffradError("nothing to fit: give emission / reflectance shape ids or maps")
-    for q in ("emission", "reflectance"):
-        seen = [s for b in blocks if b.quantity == q for s in b.shape_ids]
-        seen += [problem.area_emitters[i] for i in emitters if q == "emission"
-                 and i in problem.area_emitters]  # fmt: skip
-        twice = sorted({s for s in seen if seen.count(s) > 1})
-        if twice:
-            raise DiffradError(f"{q} of shape(s) {', '.join(twice)} fitted twice (map and value)")
-    targets = check_targets(problem, targets)
-    masks = check_masks(problem, mask)
-
     notes = []
     k_targets = len(targets)
     exposure_free = np.full(k_targets, exposure == "free")
@@ -232,24 +227,10 @@ def fit_maps(
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    initial = []
-    for b in blocks:
-        if b.quantity == "emitter":  # strengths start as the scene gives them
-            initial.append(np.ones((b.groups, 3)))
-            continue
-        values = patches.emission if b.quantity == "emission" else patches.reflectance
-        x = b.mean(values, patches)
-        given = initial_emission if b.quantity == "emission" else initial_reflectance
-        for sid, v in (given or {}).items():
-            if sid in b.shape_ids:
-                x[b.group_shape == b.shape_ids.index(sid)] = np.broadcast_to(
-                    np.asarray(v, dtype=np.float64), (3,)
-                )
-        if b.quantity == "reflectance":
-            x = np.clip(x, 0.0, RHO_MAX)
-        elif np.any(x < 0):
-            raise DiffradError("initial emission must be >= 0")
-        initial.append(x)
+    initial = [
+        np.clip(x, 0.0, RHO_MAX) if b.quantity == "reflectance" else x
+        for b, x in zip(blocks, initial, strict=True)
+    ]
     e_ref = _emission_scale(
         problem, [x for b, x in zip(blocks, initial, strict=True) if b.quantity == "emission"]
     )
@@ -321,8 +302,4 @@ def fit_maps(
                      notes=tuple(notes))  # fmt: skip
 
 
-def map_images(problem: FitProblem, result: FitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
-    """(radiosity (n, 3), [image per sensor, exposure applied]) of a map fit, in the fit's
-    own camera model (gathered where the problem has gather cameras)."""
-    return patch_images(problem, result.apply(problem.patches), solve_tol=solve_tol,
-                        method="bicgstab", exposure=result.exposure)  # fmt: skip
+map_images = model_images  # (the images of any fit: ``_problem``)

@@ -360,69 +360,73 @@ class ForwardModel:
                                        "final_gather 0")  # fmt: skip
                 self.light = (i, *light_parts(patches, b))
         self.evaluations = 0
-        self.explicit = self._explicit_jacobian() if self._linear() else None
+        self.X = self.dB = None  # the last columns' and tangents' solutions: their next start
+        self._explicit = self._linear() or None  # (built at its first use)
 
-    # -- explicit Jacobian of a linear problem ------------------------------------------
+    # -- the linear unknowns' columns; the explicit Jacobian of a linear problem --------
 
     def _linear(self) -> bool:
         groups = sum(b.groups for b in self.blocks)
         pixels = sum(len(t) for (_, t, _) in self.data)
         return (
-            all(b.quantity == "emission" for b in self.blocks)
+            all(b.quantity != "reflectance" for b in self.blocks)
             and groups <= EXPLICIT_MAX
             and pixels * groups * 3 * 8 <= EXPLICIT_BYTES
         )
 
-    def _explicit_jacobian(self):
-        """(c_k, J_k) per target: the view of the emission the blocks do not fit (their
-        patches at 0) and, (pixels, groups, 3), of each group's unit emission in z's units
-        (less the view of none); the images are s_k (c_k + J_k z)."""
+    def columns(self, values):
+        """The images' affine part in the linear unknowns (emission and emitter blocks, in
+        physical units) at the reflectance blocks' ``values``: per target (c_k, J_k (pixels,
+        groups, 3)) with image_k = s_k (c_k + J_k x), x the linear blocks' values in order
+        (an emitter's column: the image of its area emission and rho H_l, plus the sky for
+        the environment); one batched solve of a right-hand side per group, warm-started
+        from the last call's (``self.X``: the solutions, c's first)."""
         n = self.patches.n
-        rho = self.patches.reflectance
-        E0 = self.patches.emission
+        pairs = zip(self.blocks, values, strict=True)
+        E, rho = self.sources([x if b.quantity == "reflectance" else 0 * x for b, x in pairs])
+        units, sky = [], []  # sky: the column of the environment's strength, if fitted
         for b in self.blocks:
-            E0 = b.scatter(E0, np.zeros((b.groups, 3)))
-        unit = np.concatenate([b.matrix(n).toarray().T for b in self.blocks])  # (groups, n)
-        groups = len(unit)
-        rhs = np.concatenate([(E0 + rho * self.H)[None], np.repeat(unit[:, :, None], 3, 2)])
-        B = self.solve(rhs, rho)  # (1 + groups, n, 3)
-        zero = np.zeros((n, 3))
-        out = []
+            if b.quantity == "emission":
+                units.append(np.repeat(b.matrix(n).toarray().T[:, :, None], 3, axis=2))
+            elif b.quantity == "emitter":
+                _, parts, _, env = self.light
+                sky = sum(len(u) for u in units) + np.flatnonzero(env)
+                area = np.zeros((b.groups, n, 3))
+                area[b.entry_group, b.entry_patch] = self.patches.emission[b.entry_patch]
+                units.append(area + rho * parts)
+        units = np.concatenate(units) if units else np.zeros((0, n, 3))
+        rhs = np.concatenate([(E + rho * self.H_now)[None], units])
+        lit = rhs.any(axis=(1, 2))  # (a source of zero, c's where nothing else emits: B = 0)
+        X = np.zeros_like(rhs)
+        x0 = None if self.X is None else self.X[lit]
+        X[lit] = self.solve(rhs[lit], rho, x0=x0) if lit.any() else X[lit]
+        self.X = X
+        zero, out = np.zeros((n, 3)), []
         for view, _, _ in self.data:
             none = view.image(zero, rho, zero)
-            columns = [view.image(unit[g][:, None] * np.ones(3), rho, B[1 + g]) - none
-                       for g in range(groups)]  # fmt: skip
-            out.append((view.image(E0, rho, B[0]), np.stack(columns, axis=1) * self.e_ref))
+            J = np.zeros((len(none), len(units), 3))
+            for g, (u, x) in enumerate(zip(units, self.X[1:], strict=True)):
+                J[:, g] = view.image(u, rho, x) - none
+            J[:, sky] += view.bg[:, None]
+            out.append((view.image(E, rho, self.X[0]), J))
         return out
+
+    @property
+    def explicit(self):
+        """Per target (c_k, J_k) of ``columns`` in z's units where the images are linear in
+        few unknowns (emission and emitters' strengths only, at most EXPLICIT_MAX groups),
+        else None."""
+        if self._explicit is True:
+            e = [self.e_ref if b.quantity == "emission" else 1.0 for b in self.blocks]
+            unit = np.repeat(e, [b.groups for b in self.blocks])
+            zero = [np.zeros((b.groups, 3)) for b in self.blocks]
+            self._explicit = [(c, J * unit[:, None]) for c, J in self.columns(zero)]
+        return self._explicit
 
     def _explicit_images(self, z) -> list[np.ndarray]:
         """Per target, c_k + J_k z: its image before the exposure, from the explicit J."""
         x = z[: sum(self.sizes)].reshape(-1, 3)
         return [c + np.einsum("pgc,gc->pc", J, x) for c, J in self.explicit]
-
-    def _explicit_objective(self, z, weight, subset):
-        """``objective`` through the explicit Jacobian: products, no solves."""
-        size = sum(self.sizes)
-        s = self.split(z)[1]
-        self.evaluations += 1
-        loss, grad = 0.0, np.zeros_like(z)
-        ds = np.zeros(len(self.data))
-        for k, ((_, t, train), sk, (_, J), base) in enumerate(
-            zip(self.data, s, self.explicit, self._explicit_images(z), strict=True)
-        ):
-            r = sk * base - t
-            if subset == "train":
-                r = r * train[:, None]
-            loss += 0.5 * float(np.sum(r * r))
-            grad[:size] += sk * np.einsum("pgc,pc->gc", J, r).ravel()
-            ds[k] = float(np.sum(r * base))
-        norm = self.norms[subset]
-        loss, grad = loss / norm, grad / norm
-        grad[size:] = ds[self.exposure_free] / norm
-        if weight > 0:
-            rv, rg = self.prior(z)
-            loss, grad = loss + weight * rv, grad + weight * rg
-        return loss, grad
 
     # -- variables ----------------------------------------------------------------------
 
@@ -461,15 +465,32 @@ class ForwardModel:
     def solves(self) -> int:
         return self.solve.solves
 
-    def jvp(self, z, dz) -> list[np.ndarray]:
-        """The Jacobian's product: per target, d image_k along dz (one tangent solve,
-        (I - diag(rho) F) dB = dE + drho (F B + H))."""
+    def jvp(self, z, dz, *, state=None, tol=None) -> list[np.ndarray]:
+        """The Jacobian's product: per target, d image_k along dz (pixels, 3), or along each
+        row of dz (k, p) (k, pixels, 3), by one batched tangent solve (I - diag(rho) F) dB =
+        dE + drho (F B + H) + rho dH, warm-started from the last; ``state``: z's (E, rho, B)
+        where it is known (no primal solve)."""
         values, s = self.split(z)
-        size, n = sum(self.sizes), self.patches.n
+        E, rho, B = self.solution(values) if state is None else state
+        reflected = self.solve.F(B) + self.H_now
+        dirs = [self._direction(d) for d in np.atleast_2d(dz)]
+        rhs = np.stack([dE + drho * reflected + rho * dH for dE, drho, dH, _, _ in dirs])
+        x0 = self.dB if self.dB is not None and self.dB.shape == rhs.shape else None
+        self.dB = self.solve(rhs, rho, x0=x0, tol=tol)
+        out = []
+        for k, ((view, _, _), sk) in enumerate(zip(self.data, s, strict=True)):
+            base = view.image(E, rho, B)  # (also the state a gathered view's push reads)
+            along = zip(dirs, self.dB, strict=True)
+            out.append(np.stack([sk * (view.push(dE, drho, db) + dsky * view.bg) + ds[k] * base
+                                 for (dE, drho, _, dsky, ds), db in along]))  # fmt: skip
+        return out if np.ndim(dz) == 2 else [o[0] for o in out]
+
+    def _direction(self, dz):
+        """(dE, drho, dH, dsky, ds) of a direction dz in z."""
+        n = self.patches.n
         ds = np.zeros(len(self.data))
-        ds[self.exposure_free] = dz[size:]
-        dE, drho = np.zeros((n, 3)), np.zeros((n, 3))
-        dH, dsky = np.zeros((n, 3)), 0.0
+        ds[self.exposure_free] = dz[sum(self.sizes) :]
+        dE, drho, dH, dsky = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), 0.0
         for b, dx in zip(self.blocks, self.split(dz)[0], strict=True):  # (values' part only)
             if b.quantity == "emitter":  # strengths: an area emitter's E, the others' H
                 _, parts, _, sky = self.light
@@ -478,15 +499,11 @@ class ForwardModel:
                 continue
             part = b.matrix(n) @ dx  # the block's patches take M x: M dx along dx
             dE, drho = (dE + part, drho) if b.quantity == "emission" else (dE, drho + part)
-        E, rho, B = self.solution(values)
-        dB = self.solve(dE + drho * (self.solve.F(B) + self.H_now) + rho * dH, rho)
-        out = []
-        for (view, _, _), sk, dsk in zip(self.data, s, ds, strict=True):
-            base = view.image(E, rho, B)  # (also the state a gathered view's push reads)
-            out.append(sk * (view.push(dE, drho, dB) + dsky * view.bg) + dsk * base)
-        return out
+        return dE, drho, dH, dsky, ds
 
-    def solution(self, values):
+    def sources(self, values):
+        """(E, rho) of the blocks' values, the emitters at their strengths (which also set
+        H_now and the views' sky)."""
         E, rho = apply_blocks(self.patches, self.blocks, values)
         if self.light is not None:  # the emitters at their strengths x
             i, parts, rest, sky = self.light
@@ -496,8 +513,11 @@ class ForwardModel:
             self.H_now = rest + np.einsum("knc,kc->nc", parts, x)
             for view, _, _ in self.data:
                 view.sky = x[sky][0] if sky.any() else 1.0
-        B = self.solve(E + rho * self.H_now, rho, x0=self.B)
-        return E, rho, B
+        return E, rho
+
+    def solution(self, values):
+        E, rho = self.sources(values)
+        return E, rho, self.solve(E + rho * self.H_now, rho, x0=self.B)
 
     def _reflected(self, B):
         """F B + H, what d rho multiplies in the tangent source (None without a fitted
@@ -549,43 +569,55 @@ class ForwardModel:
         return value, grad
 
     def objective(self, z, weight, subset):
-        """f(z) and its gradient; ``subset``: "train" or "all" pixels."""
-        if self.explicit is not None:
-            return self._explicit_objective(z, weight, subset)
+        """f(z) and its gradient; ``subset``: "train" or "all" pixels. Through the explicit
+        Jacobian where there is one (products, no solve), else one solve and one adjoint."""
         values, s = self.split(z)
-        E, rho, B = self.solution(values)
-        self.B = B
         self.evaluations += 1
-        loss = 0.0
-        ds = np.zeros(len(self.data))
-        residuals = []
-        for k, ((view, t, train), sk) in enumerate(zip(self.data, s, strict=True)):
-            base = view.image(E, rho, B)
+        if self.explicit is not None:
+            bases = self._explicit_images(z)
+        else:
+            E, rho, B = self.solution(values)
+            self.B = B
+            bases = [view.image(E, rho, B) for view, _, _ in self.data]
+        norm, loss, ds, residuals = self.norms[subset], 0.0, np.zeros(len(self.data)), []
+        for k, ((_, t, train), sk, base) in enumerate(zip(self.data, s, bases, strict=True)):
             r = sk * base - t
             if subset == "train":
                 r = r * train[:, None]
             loss += 0.5 * float(np.sum(r * r))
-            residuals.append(sk * r)
+            residuals.append(sk * r / norm)
             ds[k] = float(np.sum(r * base))
-        norm = self.norms[subset]
-        loss, ds = loss / norm, ds / norm
-        dE, drho, g = self._pull([r / norm for r in residuals], rho)
-        y = self.solve(g, rho, transpose=True, x0=self.y)
-        self.y = y
-        dE, drho = y + dE, self._through_rho(y, B) + drho
-        parts = []
-        for b in self.blocks:
-            if b.quantity == "emission":
-                parts.append((b.gather(dE) * self.e_ref).ravel())
-            elif b.quantity == "emitter":
-                parts.append(self._strengths(b, dE, y, rho, [r / norm for r in residuals]).ravel())
-            else:
-                parts.append(b.gather(drho).ravel())
-        grad = np.concatenate(parts + [ds[self.exposure_free]])
+        if self.explicit is not None:
+            pairs = zip(self.explicit, residuals, strict=True)
+            grad = sum(np.einsum("pgc,pc->gc", J, r).ravel() for (_, J), r in pairs)
+        else:
+            grad = np.concatenate([g.ravel() for g in self.vjp(E, rho, B, residuals)])
+        loss, grad = loss / norm, np.concatenate([grad, ds[self.exposure_free] / norm])
         if weight > 0:
             rv, rg = self.prior(z)
             loss, grad = loss + weight * rv, grad + weight * rg
         return loss, grad
+
+    def vjp(self, E, rho, B, residuals) -> list[np.ndarray]:
+        """Per block, (G, 3 m) d(sum_k r_k . image_k) / d(its values in z) at (E, rho, B) for
+        residuals r_k (pixels, 3 m) of m probes (channels innermost), after each view's
+        ``image`` at them: one batched adjoint solve (module docstring), warm-started."""
+        m = residuals[0].shape[1] // 3
+        dE, drho, g = self._pull(residuals, rho)
+        x0 = self.y if m == 1 else None
+        y = self.solve(g.reshape(-1, m, 3).transpose(1, 0, 2), rho, transpose=True, x0=x0)
+        self.y = y if m == 1 else self.y
+        y = y.transpose(1, 0, 2).reshape(self.patches.n, -1)
+        dE, drho = y + dE, self._through_rho(y, B) + drho
+        out = []
+        for b in self.blocks:
+            if b.quantity == "emitter":
+                out.append(self._strengths(b, dE, y, rho, residuals))
+            else:
+                out.append(
+                    b.gather(dE) * self.e_ref if b.quantity == "emission" else b.gather(drho)
+                )
+        return out
 
     def _pull(self, residuals, rho):
         """Sum over the targets of each view's (dE, drho, dB) of r . image, (n, 3 k)."""
@@ -639,19 +671,9 @@ class ForwardModel:
         for (view, t, _), sk in zip(self.data, s, strict=True):
             base.append(float(np.sum(view.image(E, rho, B) ** 2)))  # also sets the view's state
             probes.append(sk * rng.choice([-1.0, 1.0], size=(len(t), PROBES * 3)))
-        dE, drho, g = self._pull(probes, rho)  # (n, probe x RGB)
-        g = g.reshape(-1, PROBES, 3).transpose(1, 0, 2)
-        y = self.solve(g, rho, transpose=True)  # (PROBES, n, 3)
-        y = y.transpose(1, 0, 2).reshape(self.patches.n, -1)
-        dE, drho = y + dE, self._through_rho(y, B) + drho
-        parts = []
-        for b in self.blocks:
-            if b.quantity == "emitter":
-                jt = self._strengths(b, dE, y, rho, probes)  # (G, PROBES x 3)
-            else:
-                jt = b.gather(dE * self.e_ref if b.quantity == "emission" else drho)
-            parts.append((jt.reshape(b.groups, PROBES, 3) ** 2).mean(axis=1).ravel())
-        parts.append(np.asarray(base)[self.exposure_free])
+        parts = [np.asarray(base)[self.exposure_free]]
+        for b, jt in zip(self.blocks, self.vjp(E, rho, B, probes), strict=True):
+            parts.insert(-1, (jt.reshape(b.groups, PROBES, 3) ** 2).mean(axis=1).ravel())
         return np.concatenate(parts) / self.norm
 
     def prior_diagonal(self) -> np.ndarray:
@@ -688,7 +710,7 @@ class ForwardModel:
         return "conditional", self.split(sigma_z)[0]
 
     def gauss_newton(self, z, s) -> np.ndarray:
-        """J^T J in the variables z, from the explicit Jacobian (``_explicit_jacobian``);
+        """J^T J in the variables z, from the explicit Jacobian (``explicit``);
         the exposures' columns are the unscaled images."""
         groups = sum(b.groups for b in self.blocks)
         p = len(z)

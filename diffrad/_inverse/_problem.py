@@ -1,9 +1,11 @@
-"""What every fit shares: the ``FitProblem`` (built once), the checks of targets and masks,
-the one ``FitResult`` of every strategy, and the images of a fit's values."""
+"""What every fit shares: the ``FitProblem`` (built once), its unknowns and their starts, the
+checks of targets and masks, the one ``FitResult`` of every strategy, and the images of a
+fit's values."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
@@ -15,7 +17,7 @@ from .._render._camera import CameraWeights
 from .._render._gather_camera import GatherCamera
 from .._solvers._hierarchical import operator_for
 from ._shapes import shape_map
-from ._unknowns import Block, apply_blocks, light_parts, scale_lights
+from ._unknowns import Block, apply_blocks, emitter_block, light_parts, make_block, scale_lights
 
 DEFAULT_SOLVE_TOL = 1e-10  # relative tolerance of every Dr.Jit solve of a per-shape fit
 
@@ -220,6 +222,67 @@ class FitResult:
         return out
 
 
+def unknowns(
+    problem: FitProblem,
+    *,
+    emission=(),
+    reflectance=(),
+    emission_maps=(),
+    reflectance_maps=(),
+    emitters=(),
+    initial_emission=None,
+    initial_reflectance=None,
+):
+    """(blocks, their starts (G, 3)) of a fit: per-shape values, maps (shape ids, or a mapping
+    of shape id to a texel grid (columns, rows) or None) and emitters' strengths, in that
+    order by quantity. Starts: the scene's values (area means per group; strengths 1), or
+    ``initial_*`` (shape id: RGB) for the shapes given."""
+    patches, area = problem.patches, problem.area_emitters
+    specs = [
+        ("emission", emission, False),
+        ("emission", emission_maps, True),
+        ("reflectance", reflectance, False),
+        ("reflectance", reflectance_maps, True),
+    ]
+    blocks = tuple(
+        make_block(patches, q, ids, per_patch=pp, grids=ids if isinstance(ids, Mapping) else None)
+        for q, ids, pp in specs
+        if len(tuple(ids))
+    ) + ((emitter_block(patches, emitters, area),) if len(tuple(emitters)) else ())
+    if not blocks:
+        raise DiffradError(
+            "nothing to fit: give emission / reflectance shape ids, maps or emitters"
+        )
+    initial = []
+    for q, given in (("emission", initial_emission), ("reflectance", initial_reflectance)):
+        seen = [s for b in blocks if b.quantity == q for s in b.shape_ids]
+        seen += [area[i] for i in emitters if q == "emission" and i in area]
+        twice = sorted({s for s in seen if seen.count(s) > 1})
+        if twice:
+            raise DiffradError(
+                f"the {q} of {', '.join(twice)} is fitted twice (as a value, a "
+                "map or its emitter's)"
+            )
+        unknown = sorted(set(given or {}) - set(seen))
+        if unknown:
+            raise DiffradError(f"initial {q} given for shape(s) not fitted: {', '.join(unknown)}")
+    for b in blocks:
+        if b.quantity == "emitter":  # strengths start as the scene gives them
+            initial.append(np.ones((b.groups, 3)))
+            continue
+        emission = b.quantity == "emission"
+        if emission and not len(b.entry_patch):
+            raise DiffradError(f"shapes {', '.join(b.shape_ids)} have no front-side patches")
+        x = b.mean(patches.emission if emission else patches.reflectance, patches)
+        for sid, v in ((initial_emission if emission else initial_reflectance) or {}).items():
+            if sid in b.shape_ids:
+                x[b.group_shape == b.shape_ids.index(sid)] = np.asarray(v, dtype=np.float64)
+        if not np.all(np.isfinite(x)) or np.any(x < 0):
+            raise DiffradError(f"initial {b.quantity} must be finite and >= 0")
+        initial.append(x)
+    return blocks, initial
+
+
 def check_targets(problem: FitProblem, targets) -> list[np.ndarray]:
     if isinstance(targets, np.ndarray) and targets.ndim == 3:
         targets = [targets]
@@ -303,3 +366,17 @@ def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
              + (0.0 if cam.background is None else sky * cam.background))
         for cam, s in zip(problem.cameras, scales, strict=True)
     ]  # fmt: skip
+
+
+def model_images(problem: FitProblem, result: FitResult, *, solve_tol: float = DEFAULT_SOLVE_TOL):
+    """(radiosity (n, 3), [image per sensor, exposure applied]) of a fit's values in its own
+    camera model (gathered where the problem has gather cameras), in float64 (BiCGSTAB: ~5x
+    fewer products than Jacobi at this tolerance on the Cornell box)."""
+    return patch_images(
+        problem,
+        result.apply(problem.patches),
+        solve_tol=solve_tol,
+        method="bicgstab",
+        exposure=result.exposure,
+        sky=result.sky(problem.patches),
+    )

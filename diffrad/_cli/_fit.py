@@ -31,6 +31,7 @@ from .._core._variant import set_variant
 from .._formfactors._exact import MAX_PAIRS, exact_columns, within_budget
 from .._inverse._fit import SOLVERS, fit, fit_problem, model_images
 from .._inverse._mapfit import EXPOSURES
+from .._inverse._problem import check_masks, check_targets
 from .._inverse._shapes import shape_map
 from .._inverse._unknowns import PRIORS
 from .._patches._mesh import make_patches
@@ -274,12 +275,7 @@ def _run(args, stack: contextlib.ExitStack) -> int:
                 wanted[quantity].append(sid)
             if grids[quantity].setdefault(sid, grid.get(sid)) != grid.get(sid):
                 raise DiffradError(f"--fit {quantity}:{sid}: given twice, with different grids")
-    # Targets and masks are checked before anything expensive.
     targets = [io.read_exr(p) for p in args.target]
-    for path, t in zip(args.target, targets, strict=True):
-        bad = int(np.count_nonzero(~np.isfinite(t)))
-        if bad:
-            raise DiffradError(f"{path}: {bad} NaN or inf pixel value(s)")
     masks = [_read_mask(p) for p in (args.mask or [])]
 
     timer = Timer()
@@ -296,16 +292,10 @@ def _run(args, stack: contextlib.ExitStack) -> int:
             f"{len(targets)} --target image(s) for {len(sensors)} sensor(s) in {args.scene}: "
             "give one per sensor, in the scene's order"
         )
-    for k, (path, t, s) in enumerate(zip(args.target, targets, sensors, strict=True)):
-        w, h = (int(c) for c in s.film().crop_size())
-        if t.shape[:2] != (h, w):
-            raise DiffradError(f"{path} is {t.shape[1]}x{t.shape[0]}, sensor {k} renders {w}x{h}")
-    if masks and len(masks) not in (1, len(sensors)):
-        raise DiffradError(f"{len(masks)} --mask images for {len(sensors)} sensor(s)")
-    for k, m in enumerate(masks):
-        w, h = (int(c) for c in sensors[min(k, len(sensors) - 1)].film().crop_size())
-        if m.shape != (h, w):
-            raise DiffradError(f"{args.mask[k]} is {m.shape[1]}x{m.shape[0]}, the film is {w}x{h}")
+    # Targets and masks are checked before anything expensive.
+    films = [tuple(int(c) for c in s.film().crop_size())[::-1] for s in sensors]
+    targets = check_targets(films, targets, names=args.target)
+    masks = check_masks(films, masks or None, names=args.mask)
     ids = [s.id for s in scene.shapes]
     for quantity, names in wanted.items():
         for sid in names if quantity != "emitter" else ():
@@ -378,12 +368,11 @@ def _run(args, stack: contextlib.ExitStack) -> int:
         emitters=wanted["emission"] + wanted["emission-map"],
         show_progress=show,
     )
-    mask = (masks if len(masks) > 1 else masks[0]) if masks else None
     result = timer.stage(
         "fit", fit, problem, targets, fit_emission=wanted["emission"],
         fit_reflectance=wanted["reflectance"], fit_emitters=wanted["emitter"],
         emission_maps=grids["emission-map"],
-        reflectance_maps=grids["reflectance-map"], solver=args.solver, mask=mask,
+        reflectance_maps=grids["reflectance-map"], solver=args.solver, mask=masks,
         exposure=args.exposure, prior=args.prior, prior_weight=args.prior_weight,
         rtol=args.rtol, atol=args.atol, max_steps=args.max_steps, seed=args.seed,
         show_progress=show,

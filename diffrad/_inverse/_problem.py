@@ -15,7 +15,7 @@ from .._formfactors._matrix import FormFactors
 from .._patches._mesh import Patches
 from .._render._camera import CameraWeights
 from .._render._gather_camera import GatherCamera
-from .._solvers._hierarchical import operator_for
+from ._model import Solves
 from ._shapes import shape_map
 from ._unknowns import Block, apply_blocks, emitter_block, light_parts, make_block, scale_lights
 
@@ -283,61 +283,64 @@ def unknowns(
     return blocks, initial
 
 
-def check_targets(problem: FitProblem, targets) -> list[np.ndarray]:
+def _films(problem) -> list[tuple[int, int]]:
+    """(height, width) per sensor: of a ``FitProblem``'s cameras, or as given."""
+    return [c.shape for c in problem.cameras] if isinstance(problem, FitProblem) else problem
+
+
+def check_targets(problem, targets, *, names=None) -> list[np.ndarray]:
+    """The targets, one (H, W, 3) float64 image per sensor of ``problem`` (a ``FitProblem``,
+    or the sensors' (height, width)); ``names`` label them in errors (default: target k)."""
     if isinstance(targets, np.ndarray) and targets.ndim == 3:
         targets = [targets]
-    targets = list(targets)
-    k = len(problem.cameras)
-    if len(targets) != k:
+    targets, films = list(targets), _films(problem)
+    if len(targets) != len(films):
         raise DiffradError(
-            f"{len(targets)} target image(s) for {k} sensor(s): give one target per sensor, "
-            "in the scene's sensor order"
+            f"{len(targets)} target image(s) for {len(films)} sensor(s): give one target per "
+            "sensor, in the scene's sensor order"
         )
     out = []
-    for i, (t, cam) in enumerate(zip(targets, problem.cameras, strict=True)):
-        t = np.asarray(t, dtype=np.float64)
+    for i, (t, (h, w)) in enumerate(zip(targets, films, strict=True)):
+        t, name = np.asarray(t, dtype=np.float64), names[i] if names else f"target {i}"
         if t.ndim != 3 or t.shape[2] != 3:
-            raise DiffradError(f"target {i}: shape {t.shape}, expected (height, width, 3)")
-        if t.shape[:2] != cam.shape:
-            raise DiffradError(
-                f"target {i} is {t.shape[1]}x{t.shape[0]}, sensor {i} renders "
-                f"{cam.width}x{cam.height}"
-            )
+            raise DiffradError(f"{name}: shape {t.shape}, expected (height, width, 3)")
+        if t.shape[:2] != (h, w):
+            raise DiffradError(f"{name} is {t.shape[1]}x{t.shape[0]}, sensor {i} renders {w}x{h}")
         bad = int(np.count_nonzero(~np.isfinite(t)))
         if bad:
-            raise DiffradError(f"target {i}: {bad} NaN or inf pixel value(s)")
+            raise DiffradError(f"{name}: {bad} NaN or inf pixel value(s)")
         out.append(t)
     return out
 
 
-def check_masks(problem: FitProblem, mask) -> list[np.ndarray]:
-    cams = problem.cameras
+def check_masks(problem, mask, *, names=None) -> list[np.ndarray]:
+    """The pixel weights, one (H, W) image per sensor (``check_targets``' ``problem`` and
+    ``names``): None (all 1), one mask for all sensors, or one per sensor."""
+    films = _films(problem)
     if mask is None:
-        return [np.ones(c.shape) for c in cams]
+        return [np.ones(f) for f in films]
     if (
         isinstance(mask, np.ndarray)
         and mask.ndim in (2, 3)
-        and len(cams) > 1
+        and len(films) > 1
         and (mask.ndim == 2 or mask.shape[2] != 3)
     ):
-        mask = [mask] * len(cams)  # one mask for all sensors
+        mask = [mask] * len(films)  # one mask for all sensors
     masks = [mask] if isinstance(mask, np.ndarray) else list(mask)
-    if len(masks) == 1 and len(cams) > 1:
-        masks = masks * len(cams)
-    if len(masks) != len(cams):
-        raise DiffradError(f"{len(masks)} masks for {len(cams)} sensor(s)")
+    if len(masks) == 1 and len(films) > 1:
+        masks, names = masks * len(films), (names or [None])[:1] * len(films)
+    if len(masks) != len(films):
+        raise DiffradError(f"{len(masks)} masks for {len(films)} sensor(s)")
     out = []
-    for i, (m, cam) in enumerate(zip(masks, cams, strict=True)):
-        m = np.asarray(m, dtype=np.float64)
+    for i, (m, (h, w)) in enumerate(zip(masks, films, strict=True)):
+        m, name = np.asarray(m, dtype=np.float64), names[i] if names else f"mask {i}"
         if m.ndim == 3:
             m = m.mean(axis=2)
-        if m.shape != cam.shape:
-            raise DiffradError(
-                f"mask {i} is {m.shape[1] if m.ndim == 2 else '?'}x{m.shape[0]}, sensor {i} "
-                f"renders {cam.width}x{cam.height}"
-            )
+        if m.shape != (h, w):
+            size = f"{m.shape[1]}x{m.shape[0]}" if m.ndim == 2 else str(m.shape)
+            raise DiffradError(f"{name} is {size}: the film is {w}x{h} (sensor {i})")
         if not np.all(np.isfinite(m)) or m.min() < 0:
-            raise DiffradError(f"mask {i}: weights must be finite and >= 0")
+            raise DiffradError(f"{name}: weights must be finite and >= 0")
         out.append(m)
     if not any(np.any(m > 0) for m in out):
         raise DiffradError("the mask excludes every pixel")
@@ -348,22 +351,17 @@ def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
                  method: str = "jacobi", exposure=None, sky=None):  # fmt: skip
     """(radiosity (n, 3), [image per sensor, times its ``exposure``]) of ``patches``' values
     on the problem's form factors and cameras, solved in float64."""
-    op = operator_for(problem.form_factors, precision="float64")
-    B, _ = op.solve(op.vector(patches.source), op.vector(patches.reflectance), tol=solve_tol,
-                    method=method)  # fmt: skip
-    radiosity = op.to_numpy(B)
+    solve = Solves(problem.form_factors, tol=solve_tol, method=method, check=False)
+    radiosity = solve(patches.source, patches.reflectance)
     scales = np.ones(len(problem.cameras)) if exposure is None else exposure
     if problem.gathers:  # the gathered view of the fit's own camera model
         E, rho, H = patches.emission, patches.reflectance, patches.irradiance
         return radiosity, [s * g.image(E, rho, radiosity, H)
                            for g, s in zip(problem.gathers, scales, strict=True)]  # fmt: skip
-    if sky is None:
-        return radiosity, [
-            s * cam.image(radiosity) for cam, s in zip(problem.cameras, scales, strict=True)
-        ]
-    return radiosity, [  # the sky the cameras see, scaled as its emitter's strength
-        s * (cam.image(radiosity, background=False)
-             + (0.0 if cam.background is None else sky * cam.background))
+    sky = 1.0 if sky is None else sky  # the sky the cameras see, as its emitter's strength
+    return radiosity, [
+        s * (cam.image(radiosity, background=False) + (0.0 if cam.background is None
+                                                       else sky * cam.background))
         for cam, s in zip(problem.cameras, scales, strict=True)
     ]  # fmt: skip
 

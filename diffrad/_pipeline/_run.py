@@ -34,8 +34,9 @@ from .._render._error import (
     image_error,
     solution_terms,
 )
+from .._render._passes import sensor_of
 from .._render._target import plan_for_target
-from .._render._view import render
+from .._render._view import SolutionView, render
 from .._scene._load import Scene, load_scene
 from .._solvers._adaptive import min_area_for, refinement_marks
 from .._solvers._progressive import progressive
@@ -235,12 +236,16 @@ def solve_scene(
     image = error = estimates = film_spp = None
     if s.render:
         film_spp = scene.sensors[s.sensor].sampler().sample_count()
-        image = timer.stage("render", render, patches, solution.radiosity, scene.mi_scene,
-                            **view, show_progress=show_progress)  # fmt: skip
+        # One solution view for the image and its estimate's renders: one scene to trace
+        # (Mitsuba's derived scene, where it is the eye pass) and one set of kernels.
+        shown_by = timer.stage("render", _solution_view, patches, solution.radiosity,
+                               scene.mi_scene, view)  # fmt: skip
+        image = timer.stage("render", shown_by.render, shown_by.sensor, spp=view["spp"],
+                            seed=view["seed"], show_progress=show_progress)  # fmt: skip
         if terms is not None:
             error = timer.stage("error_estimate", image_error, patches, solution.radiosity,
-                                terms, scene.mi_scene, view=view,
-                                spp=view["spp"] or film_spp, image=image)  # fmt: skip
+                                terms, scene.mi_scene, view=view, spp=view["spp"] or film_spp,
+                                image=image, solution_view=shown_by)  # fmt: skip
             plain = {**view, "final_gather": 0, "spp": asked.spp}
             if asked.final_gather is None and view["final_gather"] and cheap_plain_view(patches):
                 # The preset's gather against the plain patch view, by their estimates: where
@@ -270,6 +275,14 @@ def solve_scene(
         refinement=tuple(refinement), cached=cached, timings=timer.total(),
         run_estimate=run_estimate, target=target,
     )  # fmt: skip
+
+
+def _solution_view(patches: Patches, radiosity, mi_scene, view: dict) -> SolutionView:
+    """The ``SolutionView`` that ``render(patches, radiosity, mi_scene, **view)`` renders
+    through, from ``view``'s sensor."""
+    keys = ("smooth", "final_gather", "max_bounces", "eye_pass", "direct")
+    return SolutionView(patches, radiosity, sensor_of(mi_scene, view["sensor"]),
+                        **{k: view[k] for k in keys})  # fmt: skip
 
 
 class _Run:

@@ -230,16 +230,20 @@ def image_error(
     spp: int,
     image: np.ndarray | None = None,
     seed: int = 0,
+    solution_view: SolutionView | None = None,
 ) -> ErrorEstimate:
     """The error estimate of the image ``render(patches, radiosity, mi_scene, **view)`` at
     ``spp`` samples per pixel (module docstring); ``image``, that image where it was rendered
-    (its pixels stand for the reference's in the relative error's weights)."""
+    (its pixels stand for the reference's in the relative error's weights), and
+    ``solution_view``, the ``SolutionView`` that rendered it (its scene and kernels serve the
+    estimate's renders too)."""
     low = max(1, spp // SPP_FRACTION)
     # The image's choice of lights drawn at the pixel, whatever the estimate's spp.
     drawn = drawn_lights(patches, view.get("direct", "auto"), spp)
     cam = sensor_of(mi_scene, view.get("sensor", 0))
     keys = ("smooth", "final_gather", "max_bounces", "eye_pass", "direct")
-    solved = SolutionView(patches, radiosity, cam, **{k: view[k] for k in keys if k in view})
+    solved = solution_view or SolutionView(patches, radiosity, cam,
+                                           **{k: view[k] for k in keys if k in view})  # fmt: skip
 
     def draw(b, k):  # (the scene it traces built once for all the draws)
         of_b = solved if b is radiosity else solved.with_radiosity(b)

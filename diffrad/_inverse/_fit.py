@@ -48,7 +48,7 @@ from .._scene._load import Scene
 from ._mapfit import DEFAULT_MAX_ITER as MAP_MAX_ITER
 from ._mapfit import DEFAULT_SOLVE_TOL as MAP_SOLVE_TOL
 from ._mapfit import fit_maps
-from ._model import ForwardModel
+from ._model import RHO_MAX, ForwardModel  # (a reflectance stays in [0, RHO_MAX])
 from ._problem import (
     DEFAULT_SOLVE_TOL,
     FitProblem,
@@ -65,7 +65,6 @@ from ._unknowns import QUANTITIES
 
 PER_SHAPE = ("variable-projection", "levenberg-marquardt", "gauss-newton", "bfgs")
 SOLVERS = (*PER_SHAPE, "l-bfgs-b")
-RHO_MAX = 0.999  # a reflectance step stays in [0, RHO_MAX]: A stays invertible
 BACKTRACKS = 8  # step halvings per channel before a step counts as no longer descending
 # A channel has converged when its Gauss-Newton step is within this many of its parameters'
 # 1 sigma (Mahalanobis norm): further steps move the fit by much less than its uncertainty.

@@ -658,12 +658,7 @@ class ForwardModel:
         Jacobian; exposures exactly."""
         values, s = self.split(z)
         if self.explicit is not None:
-            diag = [sum(sk * sk * np.einsum("pgc,pgc->gc", J, J).ravel()
-                        for sk, (_, J) in zip(s, self.explicit, strict=True))]  # fmt: skip
-            for k, base in enumerate(self._explicit_images(z)):
-                if self.exposure_free[k]:
-                    diag.append([float(np.sum(base * base))])
-            return np.concatenate(diag) / self.norm
+            return np.diag(self.gauss_newton(z, s)) / self.norm
         E, rho, B = self.solution(values)
         rng = np.random.default_rng(seed)
         probes = []
@@ -693,12 +688,8 @@ class ForwardModel:
         values, s = self.split(z)
         E, rho, B = self.solution(values)
         m = sum(3 * len(t) for (_, t, _) in self.data)
-        p = len(z)
-        r2 = sum(
-            float(np.sum((img - t) ** 2))
-            for img, (_, t, _) in zip(self.images(E, rho, B, s), self.data, strict=True)
-        )
-        s2 = r2 / max(m - p, 1)  # residual variance per weighted pixel value
+        r2 = self.errors(E, rho, B, s)[2] * self.norm
+        s2 = r2 / max(m - len(z), 1)  # residual variance per weighted pixel value
         if self.explicit is not None:
             h = self.gauss_newton(z, s)
             h = h + self.norm * weight * self.prior_hessian()

@@ -35,6 +35,7 @@ import json
 import math
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -211,30 +212,42 @@ def main() -> None:
     subprocess.run([python, "-P", "-c", code, args.scene, str(wrong), LIGHT, WALL, str(L0),
                     str(RHO0)], check=True, cwd=ROOT)  # fmt: skip
 
-    # -- diffrad, per source and solver: cold JAX cache, then warm
+    # -- diffrad, per solver: cold JAX cache, then warm; with --before-src the two sources
+    # interleaved (before, after; then after, before; ...), so that both see the same load
     sources = [("after", None)]
     if args.before_src:
         sources.insert(0, ("before", os.path.abspath(args.before_src)))
     runs = []
+    prefix = [python, "-P", "-c", "import sys; from diffrad._cli import main; sys.exit(main())"]
+    envs = {}
     for label, src in sources:
         env = dict(os.environ)
         if src:
             env["PYTHONPATH"] = src
-        prefix = [python, "-P", "-c", "import sys; from diffrad._cli import main; sys.exit(main())"]
-        for solver in args.solvers.split(","):
-            cache = tempfile.mkdtemp(prefix="fit_speed_cache_")
-            env_s = {**env, "XDG_CACHE_HOME": cache}
-            for k in range(1 + args.repeats):
-                state = "cold" if k == 0 else "warm"
+        where = subprocess.run([python, "-P", "-c", "import diffrad; print(diffrad.__file__)"],
+                               env=env, capture_output=True, text=True, check=True)  # fmt: skip
+        print(f"{label}: diffrad from {where.stdout.strip()}", flush=True)
+        if src and not where.stdout.strip().startswith(src):
+            raise SystemExit(f"--before-src {src}: the child imports another diffrad")
+        envs[label] = env
+    for solver in args.solvers.split(","):
+        caches = {label: tempfile.mkdtemp(prefix="fit_speed_cache_") for label, _ in sources}
+        for k in range(1 + args.repeats):
+            state = "cold" if k == 0 else "warm"
+            for label, _ in sources if k % 2 == 0 else sources[::-1]:
+                env_s = {**envs[label], "XDG_CACHE_HOME": caches[label]}
                 d = str(out / f"fit_{label}_{solver}_{k}")
-                row = run_fit(prefix, str(wrong), str(target), d, solver, env_s)
-                row.update(source=label, solver_arg=solver, jax_cache=state, load=load())
+                row = {"load": load()}
+                row.update(run_fit(prefix, str(wrong), str(target), d, solver, env_s))
+                row.update(source=label, solver_arg=solver, jax_cache=state, round=k)
                 row["error_radiance"] = rel_err(row["radiance"], truth["radiance"])
                 row["error_reflectance"] = rel_err(row["reflectance"], truth["reflectance"])
                 row["error"] = max(row["error_radiance"], row["error_reflectance"])
                 runs.append(row)
-                print(f"{label:6s} {solver:10s} {state}: {row['wall_s']:.2f} s, error "
-                      f"{row['error']:.3%} (load {row['load']})", flush=True)  # fmt: skip
+                print(f"{label:6s} {solver:10s} {state}: {row['wall_s']:.2f} s, fit "
+                      f"{row['timings_s'].get('fit', 0.0):.2f} s, error {row['error']:.3%} "
+                      f"(load {row['load']})", flush=True)  # fmt: skip
+        for cache in caches.values():
             shutil.rmtree(cache, ignore_errors=True)
 
     level = max(r["error"] for r in runs if r["source"] == "after")
@@ -269,30 +282,58 @@ def main() -> None:
     print(md)
 
 
+def compare(runs) -> list[str]:
+    """Per solver and JAX cache state: the medians of before's and after's rows (fit stage
+    and whole process) and their ratio."""
+    lines = [
+        "| solver | JAX cache | rows each | fit s before | after | after / before "
+        "| whole s before | after | after / before |",
+        "|" + "---|" * 9,
+    ]
+    for solver, cache in dict.fromkeys((r["solver_arg"], r["jax_cache"]) for r in runs):
+        rows = [r for r in runs if (r["solver_arg"], r["jax_cache"]) == (solver, cache)]
+        cells = [solver, cache, str(len(rows) // 2)]
+        for what in ("fit", "whole"):
+            med = [
+                statistics.median(
+                    r["timings_s"].get("fit", 0.0) if what == "fit" else r["wall_s"]
+                    for r in rows
+                    if r["source"] == src
+                )
+                for src in ("before", "after")
+            ]
+            cells += [f"{med[0]:.2f}", f"{med[1]:.2f}", f"{med[1] / med[0]:.3f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def table(results) -> str:
     base = results.get("mitsuba")
     ref = base["seconds"] if base else math.nan
-    head = "| code | solver | JAX cache | whole process s | " + " | ".join(STAGES) + (
+    head = "| code | solver | JAX cache | load avg | whole process s | " + " | ".join(STAGES) + (
         " | other s | error | / prb+Adam |"
     )  # fmt: skip
-    lines = [head, "|" + "---|" * (len(STAGES) + 7)]
+    lines = [head, "|" + "---|" * (len(STAGES) + 8)]
     for r in results["runs"]:
         t = r["timings_s"]
         stages = [f"{t.get(s, 0.0):.2f}" for s in STAGES]
         other = r["wall_s"] - sum(t.get(s, 0.0) for s in STAGES)
         lines.append(
             f"| {r['source']} | {r['solver_arg']} ({r['solver']}) | {r['jax_cache']} | "
-            f"{r['wall_s']:.2f} | " + " | ".join(stages) + f" | {other:.2f} | "
+            f"{r['load']} | {r['wall_s']:.2f} | " + " | ".join(stages) + f" | {other:.2f} | "
             f"{r['error']:.3%} | {r['wall_s'] / ref:.3f}x |"
         )
     if base:
         mark = "" if base["reached"] else " (not reached: a lower bound)"
         lines.append(
             f"| Mitsuba prb + Adam | {base['iterations']} iterations, "
-            f"{results['config']['mitsuba_spp']} spp | - | {base['seconds']:.2f}{mark} | "
+            f"{results['config']['mitsuba_spp']} spp | - | {base['load']} | "
+            f"{base['seconds']:.2f}{mark} | "
             + " | ".join("-" for _ in STAGES)
             + f" | setup {base['setup_s']:.2f} | {base['final']['error']:.3%} | 1x |"
         )
+    if any(r["source"] == "before" for r in results["runs"]):
+        lines += ["", *compare(results["runs"])]
     lines.append("")
     lines.append(
         f"Accuracy level: {results['level']:.3%} (max over RGB of |value / truth - 1|, light "

@@ -417,11 +417,14 @@ class ForwardModel:
         few unknowns (emission and emitters' strengths only, at most EXPLICIT_MAX groups),
         else None."""
         if self._explicit is True:
-            e = [self.e_ref if b.quantity == "emission" else 1.0 for b in self.blocks]
-            unit = np.repeat(e, [b.groups for b in self.blocks])
-            zero = [np.zeros((b.groups, 3)) for b in self.blocks]
-            self._explicit = [(c, J * unit[:, None]) for c, J in self.columns(zero)]
+            self._explicit = self._explicit_jacobian()
         return self._explicit
+
+    def _explicit_jacobian(self):
+        e = [self.e_ref if b.quantity == "emission" else 1.0 for b in self.blocks]
+        unit = np.repeat(e, [b.groups for b in self.blocks])
+        zero = [np.zeros((b.groups, 3)) for b in self.blocks]
+        return [(c, J * unit[:, None]) for c, J in self.columns(zero)]
 
     def _explicit_images(self, z) -> list[np.ndarray]:
         """Per target, c_k + J_k z: its image before the exposure, from the explicit J."""

@@ -9,21 +9,25 @@ pixels standing for the reference's b:
   variance 2 v_low per pixel; the image at ``spp`` has v_low spp_low / spp (the sensor's
   samples are independent).
 * ``solution``: the noise that form-factor rays and light samples leave in what the image
-  shows of B. A replica b traced with as many rays and light samples but other seeds has
-  noise of B's variance, independent of it, so d = (B - b) / sqrt(2) is one draw of B's
-  noise at its own variance (``SolutionTerms.noise``). (A replica at fewer rays would need a
-  convergence law to scale by: the rays are quasi-random, and 4x the rays cut B's variance
-  5.7x on the Cornell box and 6.2x on the occlusion room, not 4x.) Its image term is (P d)^2
-  per pixel, P the linear map from B to the image; with the renders I_k of B and of B - d
-  under the same seed k, (I_1(B) - I_1(B - d)) (I_2(B) - I_2(B - d)) is an unbiased estimate
-  of it (independent seeds, same expectation). Where lights are drawn at the pixel, the image
-  shows B less their rho H, so d is taken of that (``light_noise``).
+  shows of B. A replica b traced with 1/REPLICA_FRACTION of the rays and light samples (f
+  times fewer) and other seeds has noise of f^RAY_EXPONENT times B's variance, independent
+  of it (the rays are quasi-random: 4x the rays cut B's variance 5.7x on the Cornell box and
+  6.2x on the occlusion room, 4^1.25 = 5.7), so d = (B - b) / sqrt(1 + f^RAY_EXPONENT) is one
+  draw of B's noise at its own variance (``SolutionTerms.noise``). At f = 2 an exponent
+  anywhere in [1, 1.5] gives that variance within 12%, for half the replica's tracing. Its
+  image term is (P d)^2 per pixel, P the linear map from B to the image; with the renders
+  I_k of B and of B - d under the same seed k, (I_1(B) - I_1(B - d)) (I_2(B) - I_2(B - d))
+  is an unbiased estimate of it (independent seeds, same expectation). Where lights are
+  drawn at the pixel, the image shows B less their rho H, so d is taken of that
+  (``light_noise``).
 * ``discretisation``: the patch mesh's bias. Two solutions on patches of twice the edge, C and
   C' (other seeds again), carried onto these patches (each takes the coarse patch of its shape
-  nearest its centroid): B - C and b - C' have the same mean, the difference of the two
-  meshes' biases, and independent noise, so (I_1(B) - I_1(C)) (I_2(b) - I_2(C')) estimates
-  its square without bias. Taken as the bias at h itself: first order, piecewise-constant
-  radiosity's error halves with the edge (where the image converges faster, an overestimate).
+  nearest its centroid): B - C and B - C' have the same mean, the difference of the two
+  meshes' biases, and noise that shares B's, so (I_1(B) - I_1(C)) (I_2(B) - I_2(C')) has the
+  square of that difference plus the solution term as its expectation: less the solution
+  term's estimate, an unbiased estimate of the square. Taken as the bias at h itself: first
+  order, piecewise-constant radiosity's error halves with the edge (where the image
+  converges faster, an overestimate).
 
 Per shape, sqrt(pi / 2) |area mean of d| is the standard error of the shape's B (one draw: its
 expectation is sigma for Gaussian noise, each value itself uncertain by a factor of a few).
@@ -49,10 +53,12 @@ from .._patches._mesh import Patches, make_patches
 from .._solvers._solve import solve
 from ._passes import sensor_of
 from ._pixel_direct import drawn_lights
+from ._target import RAY_EXPONENT
 from ._view import SolutionView
 
 SPP_FRACTION = 64  # the estimate's renders take 1/SPP_FRACTION of the image's samples each
 SEED_OFFSET = 0x5EED  # the replicas' and the estimate renders' seeds: apart from the run's
+REPLICA_FRACTION = 2  # the replica's rays and light samples: the run's / this
 
 
 @dataclass(frozen=True)
@@ -147,10 +153,17 @@ def solution_terms(
     seeded = ff is not None and "rays" in options and "seed" in options
     light = _reflected_light(patches)
 
-    def solved(p: Patches, k: int):
-        """p lit and solved with the k-th other seeds: (B, rho H per light)."""
-        p = _lit(p, light_samples, seed + k * SEED_OFFSET, direct_options)
-        traced = {**options, "seed": options["seed"] + k * SEED_OFFSET} if seeded else options
+    def fewer(count: int | None, fraction: int) -> int | None:
+        return None if count is None else max(1, count // fraction)
+
+    def solved(p: Patches, k: int, fraction: int = 1):
+        """p lit and solved with the k-th other seeds and 1/``fraction`` of the rays and
+        light samples: (B, rho H per light)."""
+        p = _lit(p, fewer(light_samples, fraction), seed + k * SEED_OFFSET, direct_options)
+        traced = options
+        if seeded:
+            traced = {**options, "seed": options["seed"] + k * SEED_OFFSET,
+                      "rays": fewer(options["rays"], fraction)}  # fmt: skip
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the main run warned already
             if form_factors is None:
@@ -161,10 +174,12 @@ def solution_terms(
 
     terms = {}
     if seeded:
-        replica, replica_light, _ = solved(patches, 1)
-        terms["noise"] = (radiosity - replica) / math.sqrt(2.0)
+        replica, replica_light, _ = solved(patches, 1, REPLICA_FRACTION)
+        f = options["rays"] / fewer(options["rays"], REPLICA_FRACTION)
+        terms["noise"] = (radiosity - replica) / math.sqrt(1.0 + f**RAY_EXPONENT)
         if light is not None:
-            terms["light_noise"] = (light - replica_light) / math.sqrt(2.0)
+            f = light_samples / fewer(light_samples, REPLICA_FRACTION) if light_samples else 1.0
+            terms["light_noise"] = (light - replica_light) / math.sqrt(1.0 + f**RAY_EXPONENT)
     else:
         notes.append("solution, discretisation: the form factors have no rays to draw again")
     coarse_budget = budget
@@ -262,8 +277,9 @@ def image_error(
         if terms.coarse is not None and terms.coarse2 is not None:
             c1 = terms.coarse - _drawn_part(terms.coarse_light, drawn)
             c2 = terms.coarse2 - _drawn_part(terms.coarse2_light, drawn)
-            replica = radiosity - math.sqrt(2.0) * shown
-            per_pixel["discretisation"] = (i1 - draw(c1, 1)) * (draw(replica, 2) - draw(c2, 2))
+            per_pixel["discretisation"] = (i1 - draw(c1, 1)) * (i2 - draw(c2, 2)) - per_pixel[
+                "solution"
+            ]
     # Each term's mean is unbiased; a negative one is noise around a small value: zero.
     shares = {k: max(float(np.mean(v * weight)), 0.0) for k, v in per_pixel.items()}
     error = np.clip(sum(per_pixel.values()) * weight, 0.0, None).mean(axis=-1)

@@ -68,6 +68,7 @@ def main() -> None:
     parser.add_argument("--ref-spp", type=int, default=4096)
     parser.add_argument("--refs", type=Path, default=ROOT / "out" / "references")
     parser.add_argument("--table", type=Path)
+    parser.add_argument("--reports", type=Path, help="keep each solve's report.json here")
     args = parser.parse_args()
     rows = [
         "| scene | measured | estimated | est./meas. | eye | solution | discretisation "
@@ -85,6 +86,9 @@ def main() -> None:
                             "--quiet"], check=True, capture_output=True)  # fmt: skip
             seconds = time.perf_counter() - t
             report = json.loads((out / "report.json").read_text())
+            if args.reports:
+                args.reports.mkdir(parents=True, exist_ok=True)
+                (args.reports / f"{name_of(scene)}.json").write_text(json.dumps(report, indent=1))
             measured = measured_mse(read_exr(str(out / "radiosity.exr")), ref, ref_var)
             plain = Path(tmp) / "plain.exr"
             subprocess.run([*CLI, "render", str(out), "--out", str(plain), "--final-gather", "0",

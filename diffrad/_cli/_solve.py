@@ -321,7 +321,8 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
                 f"(predicted {run.target['plan']['predicted_rel_mse']:.3g})",
                 stacklevel=1,
             )
-    report["memory"] = {**run.run_estimate, "peak_bytes": peak_memory_bytes()}
+    report["memory"] = {**run.run_estimate, "peak_bytes": peak_memory_bytes(),
+                        "peak_bytes_by_stage": run.stage_peaks}  # fmt: skip
     report = outputs.commit(report)
     if args.json:
         print(json.dumps(report, indent=2))

@@ -69,6 +69,10 @@ class SceneSolution:
     refinement: tuple[dict, ...]
     cached: bool  # the form factors came from the cache
     timings: dict
+    # Per stage the peak resident memory during it (bytes; empty where the system cannot
+    # reset a process's peak), and the whole process's peak at the run's end.
+    stage_peaks: dict
+    peak_bytes: int
     run_estimate: dict  # patches, rays and peak memory estimated before the work
     target: dict | None  # target_error: the pilot and the plan
 
@@ -273,6 +277,7 @@ def solve_scene(
         scene=scene, patches=patches, form_factors=ff, solution=solution, image=image,
         error=error, terms=terms, view=view, film_spp=film_spp, view_estimates=estimates,
         refinement=tuple(refinement), cached=cached, timings=timer.total(),
+        stage_peaks=dict(timer.peaks), peak_bytes=timer.peak(),
         run_estimate=run_estimate, target=target,
     )  # fmt: skip
 

@@ -403,12 +403,14 @@ class ForwardModel:
         self.X = X
         zero, out = np.zeros((n, 3)), []
         for view, _, _ in self.data:
-            none = view.image(zero, rho, zero)
-            J = np.zeros((len(none), len(units), 3))
+            # c (also the state a gathered view's push reads; P 0 of a plain view skipped)
+            gather = isinstance(view, GatherView)
+            c = view.image(E, rho, self.X[0]) if lit[0] or gather else view.bg * view.sky
+            J = np.zeros((len(c), len(units), 3))
             for g, (u, x) in enumerate(zip(units, self.X[1:], strict=True)):
-                J[:, g] = view.image(u, rho, x) - none
+                J[:, g] = view.push(u, zero, x)  # the image is affine in (E, B)
             J[:, sky] += view.bg[:, None]
-            out.append((view.image(E, rho, self.X[0]), J))
+            out.append((c, J))
         return out
 
     @property
@@ -482,7 +484,9 @@ class ForwardModel:
         self.dB = self.solve(rhs, rho, x0=x0, tol=tol)
         out = []
         for k, ((view, _, _), sk) in enumerate(zip(self.data, s, strict=True)):
-            base = view.image(E, rho, B)  # (also the state a gathered view's push reads)
+            # The image: d image / d s_k, and the state a gathered view's push reads.
+            gather = isinstance(view, GatherView)
+            base = view.image(E, rho, B) if gather or self.exposure_free[k] else 0.0
             along = zip(dirs, self.dB, strict=True)
             out.append(np.stack([sk * (view.push(dE, drho, db) + dsky * view.bg) + ds[k] * base
                                  for (dE, drho, _, dsky, ds), db in along]))  # fmt: skip

@@ -24,7 +24,7 @@ the perimeter-weighted jump, the discrete int |grad x| dA: it keeps a map piecew
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -69,6 +69,7 @@ class Block:
     grids: tuple[tuple[int, int] | None, ...] = ()
     group_cell: np.ndarray | None = None
     entry_weight: np.ndarray | None = None  # (m,) the group's share of the patch (None: 1)
+    _matrix: dict = field(default_factory=dict, init=False, repr=False)  # ``matrix`` per n
 
     @property
     def groups(self) -> int:
@@ -81,8 +82,11 @@ class Block:
     def matrix(self, n: int) -> sp.csr_matrix:
         """(n, G) M: the block's patches take M x of the group values x (rows of the other
         patches are 0); a 0/1 partition but for grid maps, whose patches mix texels."""
-        w = np.ones(len(self.entry_patch)) if self.entry_weight is None else self.entry_weight
-        return sp.csr_matrix((w, (self.entry_patch, self.entry_group)), shape=(n, self.groups))
+        if n not in self._matrix:
+            w = np.ones(len(self.entry_patch)) if self.entry_weight is None else self.entry_weight
+            m = (w, (self.entry_patch, self.entry_group))
+            self._matrix[n] = sp.csr_matrix(m, shape=(n, self.groups))
+        return self._matrix[n]
 
     def scatter(self, base: np.ndarray, x: np.ndarray) -> np.ndarray:
         """(n, 3) ``base`` with the group values x (G, 3) put on their patches."""

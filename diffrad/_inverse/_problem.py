@@ -237,7 +237,7 @@ def unknowns(
     of shape id to a texel grid (columns, rows) or None) and emitters' strengths, in that
     order by quantity. Starts: the scene's values (area means per group; strengths 1), or
     ``initial_*`` (shape id: RGB) for the shapes given."""
-    patches, area = problem.patches, problem.area_emitters
+    patches, area, emitters = problem.patches, problem.area_emitters, tuple(emitters)
     specs = [
         ("emission", emission, False),
         ("emission", emission_maps, True),
@@ -248,21 +248,17 @@ def unknowns(
         make_block(patches, q, ids, per_patch=pp, grids=ids if isinstance(ids, Mapping) else None)
         for q, ids, pp in specs
         if len(tuple(ids))
-    ) + ((emitter_block(patches, emitters, area),) if len(tuple(emitters)) else ())
+    ) + ((emitter_block(patches, emitters, area),) if emitters else ())
     if not blocks:
-        raise DiffradError(
-            "nothing to fit: give emission / reflectance shape ids, maps or emitters"
-        )
+        raise DiffradError("nothing to fit: give shape ids (values or maps) or emitter ids")
     initial = []
     for q, given in (("emission", initial_emission), ("reflectance", initial_reflectance)):
         seen = [s for b in blocks if b.quantity == q for s in b.shape_ids]
         seen += [area[i] for i in emitters if q == "emission" and i in area]
         twice = sorted({s for s in seen if seen.count(s) > 1})
         if twice:
-            raise DiffradError(
-                f"the {q} of {', '.join(twice)} is fitted twice (as a value, a "
-                "map or its emitter's)"
-            )
+            what = "a value, a map or its emitter's"
+            raise DiffradError(f"the {q} of {', '.join(twice)} is fitted twice ({what})")
         unknown = sorted(set(given or {}) - set(seen))
         if unknown:
             raise DiffradError(f"initial {q} given for shape(s) not fitted: {', '.join(unknown)}")

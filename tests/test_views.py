@@ -209,3 +209,31 @@ def test_bad_views_on_the_command_line(tmp_path, capsys, solution):
                           "--lookat", "1,2,3", "0,0,0", "0,1,0")[::2], "--lookat")  # fmt: skip
     _one_line_error(*_run(capsys, "render", solution, "--views", good, "--out",
                           tmp_path / "a.exr")[::2], "a folder")  # fmt: skip
+
+
+@pytest.mark.slow
+def test_views_on_two_local_workers_are_the_in_process_images(tmp_path, capsys, solution):
+    """``--views FILE --workers 2``: one task per view, each worker rendering and writing its
+    views; every image is the in-process one (same sensor, spp and seed) and views.json
+    names the workers."""
+    js = tmp_path / "views.json"
+    js.write_text(json.dumps([OWN, OTHER, {**OTHER, "origin": [-0.5, 0.2, 3]}]))
+    here, there = tmp_path / "here", tmp_path / "there"
+    code, _, err = _run(capsys, "render", solution, "--views", js, "--out", here, "--quiet")
+    assert code == 0, err
+    code, stdout, err = _run(capsys, "render", solution, "--views", js, "--out", there,
+                             "--workers", "2", "--quiet")  # fmt: skip
+    assert code == 0, err
+    assert "worker(s)" in stdout
+    report = json.loads((there / "views.json").read_text())
+    assert len(report["views"]) == 3 and 1 <= len(report["workers"]) <= 2
+    for row in report["views"]:
+        assert row["worker"] in report["workers"] and row["seconds"] > 0
+        np.testing.assert_allclose(read_exr(str(there / row["exr"])),
+                                   read_exr(str(here / row["exr"])), **ULPS)  # fmt: skip
+
+
+def test_workers_without_views_name_the_flag(tmp_path, capsys, solution):
+    code, _, err = _run(capsys, "render", solution, "--out", tmp_path / "a.exr", "--workers",
+                        "2")  # fmt: skip
+    _one_line_error(code, err, "--workers", "--views")

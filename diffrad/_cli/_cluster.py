@@ -26,14 +26,15 @@ def _workers(text: str) -> int:
     return value
 
 
-def add_cluster_options(p) -> None:
+def add_cluster_options(p, what: str = "trace the form factors on") -> None:
     g = p.add_argument_group("cluster (Dask)")
     g.add_argument(
         "--workers",
         type=_workers,
         metavar="N",
-        help="trace the form factors on a local Dask cluster of N worker processes, started "
-        "for this run (default: in this process); the result is the same bit for bit",
+        help=f"{what} a local Dask cluster of N worker processes, started for this run "
+        "(default: in this process)"
+        + ("; the result is the same bit for bit" if what.startswith("trace") else ""),
     )
     g.add_argument(
         "--scheduler",

@@ -16,6 +16,7 @@ from .._core._errors import DiffradError
 from .._core._memory import available_memory
 from .._core._variant import set_variant
 from .._pipeline._presets import QUALITY
+from .._render._distributed import ViewTask, render_views_on
 from .._render._error import SolutionTerms, image_error
 from .._render._passes import PASS_SPP
 from .._render._pixel_direct import DIRECT_CHOICES
@@ -23,6 +24,7 @@ from .._render._view import SolutionView, render
 from .._render._views import fov_problem, load_views, look_at_problem
 from .._scene._load import load_mitsuba
 from .._solvers._saved import SOLUTION_FILE, load_extras, load_solution
+from ._cluster import add_cluster_options, cluster_client_from_args
 from ._common import (
     UINT32,
     add_eye_pass_options,
@@ -97,10 +99,11 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--no-error-estimate",
         action="store_true",
-        help="write no FILE.error.png / .exr (the estimated error: 6 renders at 1/32 of the "
+        help="write no FILE.error.png / .exr (the estimated error: 6 renders at 1/64 of the "
         "samples, with the noise and coarse solution the solve saved)",
     )
     add_run_options(p)
+    add_cluster_options(p, what="render the --views on")
 
 
 # The film's peak memory per pixel: the growth of a render's peak RSS, measured 95-110 bytes
@@ -218,6 +221,10 @@ def _load(args):
 def run(args) -> int:
     if args.views:
         return run_views(args)
+    for flag, given in (("--workers", args.workers), ("--scheduler", args.scheduler)):
+        if given:
+            raise DiffradError(f"{flag}: renders the views of --views FILE on a cluster; one "
+                               "image renders in this process")  # fmt: skip
     if not args.out.lower().endswith(".exr"):
         raise DiffradError(f"--out {args.out}: must end in .exr")
     if args.lookat and args.sensor_from:
@@ -328,6 +335,9 @@ def run_views(args) -> int:
         options = {"smooth": not args.flat, "final_gather": args.final_gather,
                    "max_bounces": args.max_bounces, "eye_pass": args.eye_pass,
                    "direct": args.direct}  # fmt: skip
+        with cluster_client_from_args(args) as client:
+            if client is not None:
+                return _views_on(client, args, views, spps, options, outputs, scene_path, t0)
         t_setup = time.perf_counter()
         solution_view = SolutionView(patches, radiosity, views[0].sensor, **options)
         dr.sync_thread()
@@ -361,4 +371,46 @@ def run_views(args) -> int:
         f"rendered {len(views)} views in {total:.2f} s (setup {setup:.2f} s, "
         f"{report['seconds']['views'] / len(views):.2f} s per view): {args.out}/"
     )
+    return 0
+
+
+def _views_on(client, args, views, spps, options, outputs, scene_path, t0) -> int:
+    """``--views`` with ``--workers``/``--scheduler``: one task per view on the cluster, each
+    worker writing its images (``_render._distributed``); views.json as in this process, with
+    each view's worker and the workers' set-up beside its seconds."""
+    tasks = [
+        ViewTask(
+            solution=os.path.abspath(args.solution),
+            views_file=os.path.abspath(args.views),
+            index=k,
+            spp=spp,
+            seed=args.seed,
+            exr=outputs.path(f"{view.name}.exr"),
+            png=outputs.path(f"{view.name}.png"),
+            variant=args.variant,
+            options=options,
+        )  # fmt: skip
+        for k, (view, spp) in enumerate(zip(views, spps, strict=True))
+    ]
+    load = time.perf_counter() - t0
+    print(f"{len(views)} views of {scene_path} on the cluster", flush=True)
+    done = render_views_on(client, tasks, show_progress=not args.quiet)
+    rows = []
+    for k, (view, spp, row) in enumerate(zip(views, spps, done, strict=True)):
+        width, height = (int(x) for x in view.sensor.film().size())
+        rows.append({"view": k, "label": view.label, "exr": f"{view.name}.exr",
+                     "png": f"{view.name}.png", "width": width, "height": height, "spp": spp,
+                     **row})  # fmt: skip
+        print(f"view {k}: {width}x{height} at {spp} spp in {row['seconds']:.2f} s on "
+              f"{row['worker']}: {outputs.final(view.name + '.exr')}", flush=True)  # fmt: skip
+    total = time.perf_counter() - t0
+    setup = sum(r["setup_s"] for r in done)
+    report = {"solution": os.path.abspath(args.solution), "views_file": args.views,
+              "seed": args.seed, **options,
+              "seconds": {"load": load, "setup": setup,
+                          "views": sum(r["seconds"] for r in rows), "total": total},
+              "views": rows, "workers": sorted({r["worker"] for r in rows})}  # fmt: skip
+    outputs.commit(report)
+    print(f"rendered {len(views)} views in {total:.2f} s on {len(report['workers'])} "
+          f"worker(s): {args.out}/")  # fmt: skip
     return 0

@@ -322,7 +322,6 @@ class ForwardModel:
                  rng):  # fmt: skip
         patches = problem.patches
         self.patches, self.blocks = patches, blocks
-        self.solve = Solves(problem.form_factors, tol=solve_tol)
         self.solve_tol = solve_tol
         self.H = patches.irradiance if patches.irradiance is not None else np.zeros((patches.n, 3))
         self.data = []  # per target: (view, its selected target pixels, train mask)
@@ -339,6 +338,7 @@ class ForwardModel:
                 f"selected to hold one in {HOLDOUT} out"
             )
         self.norm = norm
+        self.solve = Solves(problem.form_factors, tol=solve_tol)  # (after the camera maps)
         # Each subset's data term is relative to its own targets, so that a prior weight
         # chosen on the training pixels means the same on all of them.
         self.norms = {"all": norm, "train": norm_train}

@@ -208,21 +208,7 @@ def solve_scene(
 
     ff, cached, refinement = None, False, []
     if s.solver == "progressive":
-
-        def shot_frame(f):
-            frame(f"shot_{f.shots:06d}", patches, f.radiosity)
-            frame(f"shot_{f.shots:06d}_ambient", patches, f.with_ambient)
-
-        ambient = {"cohen": True, "open": "open", "none": False}[s.ambient]
-        overshoot = {"none": False, "gather": "gather", "ambient": "ambient"}[s.overshoot]
-        solution = timer.stage(
-            "solve", progressive, patches, tol=s.tol,
-            max_shots=(s.max_iter or DEFAULT_MAX_ITER) * patches.n, rays=s.rays, seed=s.seed,
-            overshoot=overshoot, ambient=ambient, frames=frames,
-            callback=shot_frame if frames else None, mirror_world=s.mirror_world,
-            show_progress=show_progress,
-            **s.bounces(),
-        )  # fmt: skip
+        solution = run.progressive(patches, frames, frame)
     else:
         ff, cached = cached_form_factors(patches, s.form_factors, s.form_factor_options(),
                                          cache=cache, timer=timer, show_progress=show_progress,
@@ -239,36 +225,8 @@ def solve_scene(
         terms = timer.stage("error_estimate", run.terms, patches, ff, solution)
     image = error = estimates = film_spp = None
     if s.render:
-        film_spp = scene.sensors[s.sensor].sampler().sample_count()
-        # One solution view for the image and its estimate's renders: one scene to trace
-        # (Mitsuba's derived scene, where it is the eye pass) and one set of kernels.
-        shown_by = timer.stage("render", _solution_view, patches, solution.radiosity,
-                               scene.mi_scene, view)  # fmt: skip
-        image = timer.stage("render", shown_by.render, shown_by.sensor, spp=view["spp"],
-                            seed=view["seed"], show_progress=show_progress)  # fmt: skip
-        if terms is not None:
-            error = timer.stage("error_estimate", image_error, patches, solution.radiosity,
-                                terms, scene.mi_scene, view=view, spp=view["spp"] or film_spp,
-                                image=image, solution_view=shown_by)  # fmt: skip
-            plain = {**view, "final_gather": 0, "spp": asked.spp}
-            if asked.final_gather is None and view["final_gather"] and cheap_plain_view(patches):
-                # The preset's gather against the plain patch view, by their estimates: where
-                # light arrives indirectly the gather's noise can exceed the patches' error.
-                shown = timer.stage(
-                    "render",
-                    render,
-                    patches,
-                    solution.radiosity,
-                    scene.mi_scene,
-                    **plain,
-                    show_progress=show_progress,
-                )
-                other = timer.stage("error_estimate", image_error, patches,
-                                    solution.radiosity, terms, scene.mi_scene, view=plain,
-                                    spp=plain["spp"] or film_spp, image=shown)  # fmt: skip
-                estimates = {"final_gather": error.image_rel_mse, "plain": other.image_rel_mse}
-                if other.image_rel_mse < error.image_rel_mse:
-                    image, error, view = shown, other, plain
+        image, error, view, estimates, film_spp = run.image(patches, solution, terms, view,
+                                                             asked)  # fmt: skip
     if target is not None:
         reached = None if error is None else error.image_rel_mse
         target = {**target, "met": reached is not None and reached <= s.target_error}
@@ -299,6 +257,58 @@ class _Run:
         self.s, self.scene, self.timer, self.show, self.cache = settings, scene, timer, show, cache
         self.cluster = cluster  # a ClusterRun, or None: in this process
         self.partial = None  # patches whose area-light shadow rays are partly blocked
+
+    def progressive(self, patches: Patches, frames, frame) -> Solution:
+        """Progressive refinement (shooting, form factors traced per shot); ``frame(name,
+        patches, B)`` every ``frames`` shots."""
+        s = self.s
+
+        def shot_frame(f):
+            frame(f"shot_{f.shots:06d}", patches, f.radiosity)
+            frame(f"shot_{f.shots:06d}_ambient", patches, f.with_ambient)
+
+        ambient = {"cohen": True, "open": "open", "none": False}[s.ambient]
+        overshoot = {"none": False, "gather": "gather", "ambient": "ambient"}[s.overshoot]
+        return self.timer.stage(
+            "solve", progressive, patches, tol=s.tol,
+            max_shots=(s.max_iter or DEFAULT_MAX_ITER) * patches.n, rays=s.rays, seed=s.seed,
+            overshoot=overshoot, ambient=ambient, frames=frames,
+            callback=shot_frame if frames else None, mirror_world=s.mirror_world,
+            show_progress=self.show,
+            **s.bounces(),
+        )  # fmt: skip
+
+    def image(self, patches: Patches, solution: Solution, terms, view: dict, asked: Settings):
+        """(image, its error estimate, the view that drew it, the estimates of the candidate
+        views where compared, the film's spp). ``asked``: the settings as given (with a
+        target's plan), whose final gather and spp the scene's choice did not set."""
+        timer, mi_scene = self.timer, self.scene.mi_scene
+        film_spp = self.scene.sensors[self.s.sensor].sampler().sample_count()
+        # One solution view for the image and its estimate's renders: one scene to trace
+        # (Mitsuba's derived scene, where it is the eye pass) and one set of kernels.
+        shown_by = timer.stage("render", _solution_view, patches, solution.radiosity,
+                               mi_scene, view)  # fmt: skip
+        image = timer.stage("render", shown_by.render, shown_by.sensor, spp=view["spp"],
+                            seed=view["seed"], show_progress=self.show)  # fmt: skip
+        if terms is None:
+            return image, None, view, None, film_spp
+        error = timer.stage("error_estimate", image_error, patches, solution.radiosity, terms,
+                            mi_scene, view=view, spp=view["spp"] or film_spp, image=image,
+                            solution_view=shown_by)  # fmt: skip
+        if not (asked.final_gather is None and view["final_gather"] and cheap_plain_view(patches)):
+            return image, error, view, None, film_spp
+        # The preset's gather against the plain patch view, by their estimates: where light
+        # arrives indirectly the gather's noise can exceed the patches' error.
+        plain = {**view, "final_gather": 0, "spp": asked.spp}
+        shown = timer.stage("render", render, patches, solution.radiosity, mi_scene, **plain,
+                            show_progress=self.show)  # fmt: skip
+        other = timer.stage("error_estimate", image_error, patches, solution.radiosity, terms,
+                            mi_scene, view=plain, spp=plain["spp"] or film_spp,
+                            image=shown)  # fmt: skip
+        estimates = {"final_gather": error.image_rel_mse, "plain": other.image_rel_mse}
+        if other.image_rel_mse < error.image_rel_mse:
+            return shown, other, plain, estimates, film_spp
+        return image, error, view, estimates, film_spp
 
     def solve(self, patches: Patches, ff, **options) -> Solution:
         """The solve; with sampled area lights, B = E + R with R = rho H + rho F R and H the

@@ -29,6 +29,7 @@ import mitsuba as mi
 import numpy as np
 
 from .._core._errors import DiffradError
+from ._emitters import classify
 from ._materials import classify_bsdf
 from ._tessellate import TESSELLATED, apply, matrix, tessellate
 
@@ -171,7 +172,7 @@ def load_scene(
 
     # Area lights are patches; every other emitter (point, spot, directional, environment)
     # reaches the patches as direct irradiance, by shadow rays (diffrad.compute_direct_light).
-    lights = tuple(e for e in mi_scene.emitters() if e.class_name() != "AreaLight")
+    lights = tuple(e for e in mi_scene.emitters() if classify(e).traced)
 
     mi_shapes = list(mi_scene.shapes())
     if not mi_shapes:

@@ -13,8 +13,9 @@ In one run:
     reflectance:red-wall --no-cache`` as separate processes (wall clock around the
     subprocess), per solver; with a fresh XDG_CACHE_HOME (cold: no JAX compilation cache,
     no matplotlib font list) and then again with that cache warm. ``--before-src DIR`` (a
-    checkout's root, e.g. ``git archive HEAD diffrad | tar -x -C DIR``) times the same
-    commands on that source too;
+    checkout's root, e.g. ``git worktree add DIR COMMIT``) times the same commands on that
+    source too, interleaved with this tree's round by round (the order alternating), and
+    adds the medians and their ratios per solver;
   * accuracy: the max over RGB of |fit / truth - 1| over the light's radiance and the red
     wall's reflectance, truth the scene's own values; the level the baseline must reach is
     the worst such error of the diffrad runs (so no diffrad run is more accurate than the

@@ -25,9 +25,10 @@ pixels standing for the reference's b:
   nearest its centroid): B - C and B - C' have the same mean, the difference of the two
   meshes' biases, and noise that shares B's, so (I_1(B) - I_1(C)) (I_2(B) - I_2(C')) has the
   square of that difference plus the solution term as its expectation: less the solution
-  term's estimate, an unbiased estimate of the square. Taken as the bias at h itself: first
-  order, piecewise-constant radiosity's error halves with the edge (where the image
-  converges faster, an overestimate).
+  term's estimate, an unbiased estimate of the square (which so carries the solution term's
+  own uncertainty, the exponent's 12%, where that term is the larger). Taken as the bias at
+  h itself: first order, piecewise-constant radiosity's error halves with the edge (where
+  the image converges faster, an overestimate).
 
 Per shape, sqrt(pi / 2) |area mean of d| is the standard error of the shape's B (one draw: its
 expectation is sigma for Gaussian noise, each value itself uncertain by a factor of a few).
@@ -64,8 +65,9 @@ REPLICA_FRACTION = 2  # the replica's rays and light samples: the run's / this
 @dataclass(frozen=True)
 class SolutionTerms:
     """Per patch, what the image estimate needs of a solution B (module docstring), all
-    (n, 3) or per light (L, n, 3), None where not estimated: ``noise`` d = (B - b) / sqrt(2);
-    ``light_noise`` rho (H_k - H'_k) / sqrt(2), light k's part of it; ``coarse`` and
+    (n, 3) or per light (L, n, 3), None where not estimated: ``noise`` d, one draw of B's
+    noise at its variance ((B - b) scaled as the module docstring says); ``light_noise`` the
+    same of rho H_k, light k's part of it; ``coarse`` and
     ``coarse2``, C and C' on these patches; ``coarse_light`` and ``coarse2_light``, their
     rho H_k less this mesh's; ``notes``, what was not estimated and why."""
 
@@ -174,12 +176,19 @@ def solution_terms(
 
     terms = {}
     if seeded:
-        replica, replica_light, _ = solved(patches, 1, REPLICA_FRACTION)
-        f = options["rays"] / fewer(options["rays"], REPLICA_FRACTION)
-        terms["noise"] = (radiosity - replica) / math.sqrt(1.0 + f**RAY_EXPONENT)
+        # Fewer rays and light samples alike (one scale for both, so that the drawn lights'
+        # part of d is exactly light_noise's), and only where each count halves and the rays
+        # are all of the method's sampling (hierarchical F draws its far links by samples).
+        counts = [options["rays"]] + ([light_samples] if light_samples else [])
+        fraction = REPLICA_FRACTION
+        if method != "raytrace" or min(counts) < REPLICA_FRACTION:
+            fraction = 1
+        replica, replica_light, _ = solved(patches, 1, fraction)
+        f = options["rays"] / fewer(options["rays"], fraction)
+        scale = math.sqrt(1.0 + f**RAY_EXPONENT)
+        terms["noise"] = (radiosity - replica) / scale
         if light is not None:
-            f = light_samples / fewer(light_samples, REPLICA_FRACTION) if light_samples else 1.0
-            terms["light_noise"] = (light - replica_light) / math.sqrt(1.0 + f**RAY_EXPONENT)
+            terms["light_noise"] = (light - replica_light) / scale
     else:
         notes.append("solution, discretisation: the form factors have no rays to draw again")
     coarse_budget = budget
@@ -192,11 +201,15 @@ def solution_terms(
         nearest = _nearest(coarse_patches, patches)
         for name, k in (("coarse", 2), ("coarse2", 3)):
             b, b_light, _ = solved(coarse_patches, k)
-            found = nearest >= 0  # (a shape the coarse mesh lost: no probe there)
-            terms[name] = np.where(found[:, None], b[np.maximum(nearest, 0)], radiosity)
+            # A shape the coarse mesh lost has no probe: there C is B less its noise draw, so
+            # that the product there is the solution term's and the difference is 0.
+            found = nearest >= 0
+            lost = radiosity - terms["noise"]
+            terms[name] = np.where(found[:, None], b[np.maximum(nearest, 0)], lost)
             if light is not None:
+                lost_light = light - terms["light_noise"]
                 carried = np.where(found[None, :, None], b_light[:, np.maximum(nearest, 0)],
-                                   light)  # fmt: skip
+                                   lost_light)  # fmt: skip
                 terms[f"{name}_light"] = carried - light
     elif seeded:
         notes.append("discretisation: no coarser mesh than the solved one")
@@ -259,6 +272,8 @@ def image_error(
     keys = ("smooth", "final_gather", "max_bounces", "eye_pass", "direct")
     solved = solution_view or SolutionView(patches, radiosity, cam,
                                            **{k: view[k] for k in keys if k in view})  # fmt: skip
+    if solved.eye_pass == "mitsuba":
+        drawn = []  # Mitsuba's pass shows every patch's full B: no light drawn at the pixel
 
     def draw(b, k):  # (the scene it traces built once for all the draws)
         of_b = solved if b is radiosity else solved.with_radiosity(b)

@@ -30,34 +30,15 @@ def available_memory() -> int | None:
         return None
 
 
-def peak_since_reset() -> int:
-    """This process's peak resident memory since ``reset_peak_memory`` (or its start):
-    Linux's VmHWM (``ru_maxrss`` survives execve, so a process started by a large one would
-    report its parent's peak)."""
+def peak_memory_bytes() -> int:
+    """This process's peak resident memory so far: Linux's VmHWM (``ru_maxrss`` survives
+    execve, so a process started by a large one would report its parent's peak)."""
     peak = _proc_kib("/proc/self/status", "VmHWM")
     if peak is not None:
         return peak
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
-_before_resets = 0  # the process's peak as it stood at the last reset
-
-
-def peak_memory_bytes() -> int:
-    """This process's peak resident memory so far, across ``reset_peak_memory``'s resets."""
-    return max(_before_resets, peak_since_reset())
-
-
-def reset_peak_memory() -> bool:
-    """Reset this process's peak resident memory to its current one (Linux: writing 5 to
-    /proc/self/clear_refs), so that the next ``peak_memory_bytes`` is a stage's own peak;
-    False where the system does not allow it."""
-    global _before_resets
-    peak = peak_since_reset()
-    try:
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-    except OSError:
-        return False
-    _before_resets = max(_before_resets, peak)
-    return True
+def resident_bytes() -> int | None:
+    """This process's resident memory now (Linux VmRSS), or None."""
+    return _proc_kib("/proc/self/status", "VmRSS")

@@ -16,8 +16,9 @@ from .._core._errors import DiffradError
 from .._core._memory import available_memory
 from .._core._variant import set_variant
 from .._pipeline._presets import QUALITY
-from .._render._distributed import ViewTask, render_views_on
+from .._render._distributed import ViewTask, file_stamp, render_views_on
 from .._render._error import SolutionTerms, image_error
+from .._render._eyepass import choose_eye_pass
 from .._render._passes import PASS_SPP
 from .._render._pixel_direct import DIRECT_CHOICES
 from .._render._view import SolutionView, render
@@ -337,7 +338,9 @@ def run_views(args) -> int:
                    "direct": args.direct}  # fmt: skip
         with cluster_client_from_args(args) as client:
             if client is not None:
-                return _views_on(client, args, views, spps, options, outputs, scene_path, t0)
+                return _views_on(
+                    client, args, patches, views, spps, options, outputs, scene_path, t0
+                )
         t_setup = time.perf_counter()
         solution_view = SolutionView(patches, radiosity, views[0].sensor, **options)
         dr.sync_thread()
@@ -374,10 +377,13 @@ def run_views(args) -> int:
     return 0
 
 
-def _views_on(client, args, views, spps, options, outputs, scene_path, t0) -> int:
+def _views_on(client, args, patches, views, spps, options, outputs, scene_path, t0) -> int:
     """``--views`` with ``--workers``/``--scheduler``: one task per view on the cluster, each
     worker writing its images (``_render._distributed``); views.json as in this process, with
     each view's worker and the workers' set-up beside its seconds."""
+    solution_file = (os.path.join(args.solution, SOLUTION_FILE) if os.path.isdir(args.solution)
+                     else args.solution)  # fmt: skip
+    stamps = (file_stamp(solution_file), file_stamp(args.views))
     tasks = [
         ViewTask(
             solution=os.path.abspath(args.solution),
@@ -385,16 +391,22 @@ def _views_on(client, args, views, spps, options, outputs, scene_path, t0) -> in
             index=k,
             spp=spp,
             seed=args.seed,
-            exr=outputs.path(f"{view.name}.exr"),
-            png=outputs.path(f"{view.name}.png"),
+            exr=os.path.abspath(outputs.path(f"{view.name}.exr")),
+            png=os.path.abspath(outputs.path(f"{view.name}.png")),
             variant=args.variant,
             options=options,
+            stamps=stamps,
         )  # fmt: skip
         for k, (view, spp) in enumerate(zip(views, spps, strict=True))
     ]
     load = time.perf_counter() - t0
     print(f"{len(views)} views of {scene_path} on the cluster", flush=True)
     done = render_views_on(client, tasks, show_progress=not args.quiet)
+    missing = [t.exr for t in tasks if not (os.path.isfile(t.exr) and os.path.isfile(t.png))]
+    if missing:  # (workers that do not share this file system wrote elsewhere)
+        raise DiffradError(f"--out {args.out}: the workers' images are not there ({missing[0]}"
+                           f"{' and more' if len(missing) > 1 else ''}): the workers must "
+                           "share this file system")  # fmt: skip
     rows = []
     for k, (view, spp, row) in enumerate(zip(views, spps, done, strict=True)):
         width, height = (int(x) for x in view.sensor.film().size())
@@ -405,8 +417,9 @@ def _views_on(client, args, views, spps, options, outputs, scene_path, t0) -> in
               f"{row['worker']}: {outputs.final(view.name + '.exr')}", flush=True)  # fmt: skip
     total = time.perf_counter() - t0
     setup = sum(r["setup_s"] for r in done)
+    eye_pass = choose_eye_pass(patches, options["eye_pass"], options["final_gather"])
     report = {"solution": os.path.abspath(args.solution), "views_file": args.views,
-              "seed": args.seed, **options,
+              "seed": args.seed, **options, "eye_pass": eye_pass,
               "seconds": {"load": load, "setup": setup,
                           "views": sum(r["seconds"] for r in rows), "total": total},
               "views": rows, "workers": sorted({r["worker"] for r in rows})}  # fmt: skip

@@ -39,10 +39,13 @@ class ViewTask:
     png: str
     variant: str
     options: dict = field(default_factory=dict)
+    # (mtime_ns, size) of the solution file and the view file as the client read them: a
+    # worker of a long-lived cluster loads them again when either changed since.
+    stamps: tuple = ()
 
     def key(self) -> tuple:
         return (os.path.abspath(self.solution), os.path.abspath(self.views_file), self.variant,
-                tuple(sorted(self.options.items())))  # fmt: skip
+                tuple(sorted(self.options.items())), self.stamps)  # fmt: skip
 
 
 def _view_of(task: ViewTask):
@@ -87,6 +90,12 @@ def render_view(task: ViewTask) -> dict:
     write_exr(task.exr, image)
     write_png(task.png, image)
     return {"seconds": seconds, "setup_s": setup, "worker": f"{os.uname().nodename}:{os.getpid()}"}
+
+
+def file_stamp(path: str) -> tuple[int, int]:
+    """(mtime_ns, size) of ``path``: what ``ViewTask.stamps`` holds."""
+    st = os.stat(path)
+    return st.st_mtime_ns, st.st_size
 
 
 def render_views_on(client, tasks: list[ViewTask], *, show_progress: bool = True) -> list[dict]:

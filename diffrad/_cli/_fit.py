@@ -36,6 +36,7 @@ from .._inverse._shapes import shape_map
 from .._inverse._unknowns import PRIORS
 from .._patches._mesh import make_patches
 from .._pipeline._presets import quality
+from .._scene._emitters import BITMAP, kind_of
 from .._scene._load import load_scene
 from ._common import (
     Timer,
@@ -309,8 +310,9 @@ def _run(args, stack: contextlib.ExitStack) -> int:
         xml_check.set_emission(sid, (1.0, 1.0, 1.0))
     for sid in wanted["reflectance"]:
         xml_check.set_reflectance(sid, (0.5, 0.5, 0.5))
+    # Emitters whose strength is a bitmap (an envmap): fitted.xml writes it scaled, to a file.
     envmaps = {eid: os.path.join("maps", f"{eid}.envmap.exr") for eid in wanted["emitter"]
-               if xml_check.emitter_type(eid) == "envmap"}  # fmt: skip
+               if kind_of(xml_check.emitter_type(eid)).strength == BITMAP}  # fmt: skip
     for quantity in ("emission", "reflectance"):
         twice = sorted(set(wanted[quantity]) & set(wanted[f"{quantity}-map"]))
         if twice:

@@ -32,6 +32,7 @@ import trimesh.graph
 
 from .._core._errors import DiffradError
 from .._patches._mesh import TEXTURE_SAMPLES, Patches, triangle_points
+from .._scene._emitters import environments
 from ._shapes import shape_lookup
 
 QUANTITIES = ("emission", "reflectance")
@@ -345,7 +346,7 @@ def light_parts(patches: Patches, block: Block) -> tuple[np.ndarray, np.ndarray,
     for k, i in enumerate(index):
         if i >= 0 and shadow is not None:
             parts[k] = shadow[i]
-    envs = [k for k, e in enumerate(patches.lights) if e.is_environment()]
+    envs = environments(patches.lights)
     sky = np.array([len(envs) == 1 and i == envs[0] for i in index], dtype=bool)
     if sky.any() and shadow is not None:  # the light through specular objects is the sky's
         parts[sky] += H - shadow.sum(axis=0)

@@ -7,7 +7,7 @@ until it reaches a diffuse patch, so paths through glass and mirrors end on radi
 
 Two integrators trace it. ``eye_pass_integrator`` (the default) follows the chain by BSDF
 sampling alone: at smooth mirrors and glass that is what Mitsuba's path tracer does too, and
-the derived scene never has to be built. ``derived_scene`` builds it for Mitsuba's own
+the derived scene never has to be built. ``DerivedScene`` builds it for Mitsuba's own
 ``path`` integrator (``eye_pass="mitsuba"``), which adds next-event estimation and MIS at
 rough and glossy objects. Its patches emit through a ``bitmap`` radiance texture: each
 triangle owns a 2 x 2 texel block whose bilinear interpolation is exactly the barycentric
@@ -104,21 +104,24 @@ def _corner_normals(patches: Patches, faces: np.ndarray) -> np.ndarray | None:
     return np.where(missing[..., None], own[:, None, :], corner)
 
 
-def _texel_image(texels_v: np.ndarray) -> tuple[np.ndarray, int, int]:
-    """The bitmap (H, W, 3) of per-vertex radiance ``texels_v`` (T, 3, 3): triangle k owns the
-    2 x 2 block at column k % cols, row k // cols (module docstring); and (cols, rows)."""
-    t = len(texels_v)
+def _blocks(t: int):
+    """The texel layout of ``t`` triangles: triangle k owns the 2 x 2 block at column
+    k % cols, row k // cols (module docstring); (cols, rows, its blocks' x, y)."""
     cols = max(1, math.ceil(math.sqrt(t)))
-    rows = math.ceil(t / cols)
-    img = np.zeros((2 * rows, 2 * cols, 3), dtype=np.float32)
     k = np.arange(t)
-    bx, by = 2 * (k % cols), 2 * (k // cols)
+    return cols, math.ceil(t / cols), 2 * (k % cols), 2 * (k // cols)
+
+
+def _texel_image(texels_v: np.ndarray) -> np.ndarray:
+    """The bitmap (H, W, 3) of per-vertex radiance ``texels_v`` (T, 3, 3) (``_blocks``)."""
+    cols, rows, bx, by = _blocks(len(texels_v))
+    img = np.zeros((2 * rows, 2 * cols, 3), dtype=np.float32)
     v00, v10, v01 = texels_v[:, 0], texels_v[:, 1], texels_v[:, 2]
     img[by, bx] = v00
     img[by, bx + 1] = v10
     img[by + 1, bx] = v01
     img[by + 1, bx + 1] = v10 + v01 - v00  # makes the bilinear patch the linear one
-    return img, cols, rows
+    return img
 
 
 def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, normals=None):
@@ -130,10 +133,8 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, norm
     texture detail. ``normals`` (T, 3, 3): the corners' shading normals, which Mitsuba then
     shades the BSDF with."""
     t = len(f)
-    img, cols, rows = _texel_image(texels_v)
+    cols, rows, bx, by = _blocks(t)
     width, height = 2 * cols, 2 * rows
-    k = np.arange(t)
-    bx, by = 2 * (k % cols), 2 * (k // cols)
     corners = np.array([[0, 0], [1, 0], [0, 1]], dtype=np.float64)
     uv = np.empty((t, 3, 2))
     uv[..., 0] = (bx[:, None] + corners[None, :, 0] + 0.5) / width
@@ -144,7 +145,7 @@ def _emitter_mesh(name, v, f, texels_v, bsdf=None, table=None, detail=None, norm
     bitmap = mi.load_dict(
         {
             "type": "bitmap",
-            "data": mi.TensorXf(img),
+            "data": mi.TensorXf(_texel_image(texels_v)),
             "raw": True,
             "filter_type": "bilinear",
             "wrap_mode": "clamp",
@@ -281,16 +282,11 @@ class DerivedScene:
             return
         front, back = _corner_values(self.patches, radiosity, self.smooth)
         for bitmap, sel, is_back in self._bitmaps:
-            img, _, _ = _texel_image(back[sel][:, ::-1] if is_back else front[sel])
+            img = _texel_image(back[sel][:, ::-1] if is_back else front[sel])
             params = mi.traverse(bitmap)
             params["data"] = mi.TensorXf(img)
             params.update()
         self.shown = radiosity
-
-
-def derived_scene(patches: Patches, radiosity: np.ndarray, sensor, *, smooth: bool = True):
-    """The derived scene of ``radiosity`` as a Mitsuba scene (``DerivedScene``)."""
-    return DerivedScene(patches, radiosity, sensor, smooth=smooth).scene
 
 
 def check_eye_pass(eye_pass: str, final_gather: int) -> None:

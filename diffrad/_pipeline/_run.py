@@ -34,9 +34,8 @@ from .._render._error import (
     image_error,
     solution_terms,
 )
-from .._render._passes import sensor_of
 from .._render._target import plan_for_target
-from .._render._view import SolutionView, render
+from .._render._view import render, view_of
 from .._scene._load import Scene, load_scene
 from .._solvers._adaptive import min_area_for, refinement_marks
 from .._solvers._progressive import progressive
@@ -240,14 +239,6 @@ def solve_scene(
     )  # fmt: skip
 
 
-def _solution_view(patches: Patches, radiosity, mi_scene, view: dict) -> SolutionView:
-    """The ``SolutionView`` that ``render(patches, radiosity, mi_scene, **view)`` renders
-    through, from ``view``'s sensor."""
-    keys = ("smooth", "final_gather", "max_bounces", "eye_pass", "direct")
-    return SolutionView(patches, radiosity, sensor_of(mi_scene, view["sensor"]),
-                        **{k: view[k] for k in keys})  # fmt: skip
-
-
 class _Run:
     """The solve of one run's patches, as its settings say: sampled area lights, adaptive
     refinement and the solution's error terms."""
@@ -286,7 +277,7 @@ class _Run:
         film_spp = self.scene.sensors[self.s.sensor].sampler().sample_count()
         # One solution view for the image and its estimate's renders: one scene to trace
         # (Mitsuba's derived scene, where it is the eye pass) and one set of kernels.
-        shown_by = timer.stage("render", _solution_view, patches, solution.radiosity,
+        shown_by = timer.stage("render", view_of, patches, solution.radiosity,
                                mi_scene, view)  # fmt: skip
         image = timer.stage("render", shown_by.render, shown_by.sensor, spp=view["spp"],
                             seed=view["seed"], show_progress=self.show)  # fmt: skip

@@ -55,7 +55,7 @@ from .._solvers._solve import solve
 from ._passes import sensor_of
 from ._pixel_direct import drawn_lights
 from ._target import RAY_EXPONENT
-from ._view import SolutionView
+from ._view import SolutionView, view_of
 
 SPP_FRACTION = 64  # the estimate's renders take 1/SPP_FRACTION of the image's samples each
 SEED_OFFSET = 0x5EED  # the replicas' and the estimate renders' seeds: apart from the run's
@@ -269,9 +269,7 @@ def image_error(
     # The image's choice of lights drawn at the pixel, whatever the estimate's spp.
     drawn = drawn_lights(patches, view.get("direct", "auto"), spp)
     cam = sensor_of(mi_scene, view.get("sensor", 0))
-    keys = ("smooth", "final_gather", "max_bounces", "eye_pass", "direct")
-    solved = solution_view or SolutionView(patches, radiosity, cam,
-                                           **{k: view[k] for k in keys if k in view})  # fmt: skip
+    solved = solution_view or view_of(patches, radiosity, mi_scene, view)
     if solved.eye_pass == "mitsuba":
         drawn = []  # Mitsuba's pass shows every patch's full B: no light drawn at the pixel
 
@@ -299,7 +297,7 @@ def image_error(
     shares = {k: max(float(np.mean(v * weight)), 0.0) for k, v in per_pixel.items()}
     error = np.clip(sum(per_pixel.values()) * weight, 0.0, None).mean(axis=-1)
     notes = list(terms.notes)
-    sampler = sensor_of(mi_scene, view.get("sensor", 0)).sampler().class_name()
+    sampler = cam.sampler().class_name()
     if sampler != "IndependentSampler":  # stratified samplers converge faster than 1/spp
         notes.append(f"eye: the sensor's {sampler} is taken as independent (an overestimate)")
     return ErrorEstimate(

@@ -158,6 +158,14 @@ class SolutionView:
                              show_progress=show_progress)  # fmt: skip
 
 
+def view_of(patches: Patches, radiosity: np.ndarray, mi_scene, view: dict) -> SolutionView:
+    """The ``SolutionView`` that ``render(patches, radiosity, mi_scene, **view)`` renders
+    through, from ``view``'s sensor (``render``'s keywords; those left out take its defaults)."""
+    keys = ("smooth", "final_gather", "max_bounces", "eye_pass", "direct")
+    return SolutionView(patches, radiosity, sensor_of(mi_scene, view.get("sensor", 0)),
+                        **{k: view[k] for k in keys if k in view})  # fmt: skip
+
+
 def render(
     patches: Patches,
     radiosity: np.ndarray,

@@ -357,21 +357,11 @@ def run_views(args) -> int:
             seconds = time.perf_counter() - t
             exr, png = outputs.path(f"{view.name}.exr"), outputs.path(f"{view.name}.png")
             write_image(exr, png, image)
-            width, height = (int(x) for x in view.sensor.film().size())
-            rows.append({"view": k, "label": view.label, "exr": f"{view.name}.exr",
-                         "png": f"{view.name}.png", "width": width, "height": height,
-                         "spp": spp, "seconds": seconds})  # fmt: skip
-            print(f"view {k}: {width}x{height} at {spp} spp in {seconds:.2f} s: "
-                  f"{outputs.final(view.name + '.exr')}", flush=True)  # fmt: skip
-        total = time.perf_counter() - t0
-        report = {"solution": os.path.abspath(args.solution), "views_file": args.views,
-                  "seed": args.seed, **options, "eye_pass": solution_view.eye_pass,
-                  "seconds": {"load": load, "setup": setup,
-                              "views": sum(r["seconds"] for r in rows), "total": total},
-                  "views": rows}  # fmt: skip
+            rows.append(_view_row(k, view, spp, outputs, {"seconds": seconds}))
+        report = _views_report(args, options, solution_view.eye_pass, rows, load, setup, t0)
         outputs.commit(report)
     print(
-        f"rendered {len(views)} views in {total:.2f} s (setup {setup:.2f} s, "
+        f"rendered {len(views)} views in {report['seconds']['total']:.2f} s (setup {setup:.2f} s, "
         f"{report['seconds']['views'] / len(views):.2f} s per view): {args.out}/"
     )
     return 0
@@ -407,23 +397,37 @@ def _views_on(client, args, patches, views, spps, options, outputs, scene_path, 
         raise DiffradError(f"--out {args.out}: the workers' images are not there ({missing[0]}"
                            f"{' and more' if len(missing) > 1 else ''}): the workers must "
                            "share this file system")  # fmt: skip
-    rows = []
-    for k, (view, spp, row) in enumerate(zip(views, spps, done, strict=True)):
-        width, height = (int(x) for x in view.sensor.film().size())
-        rows.append({"view": k, "label": view.label, "exr": f"{view.name}.exr",
-                     "png": f"{view.name}.png", "width": width, "height": height, "spp": spp,
-                     **row})  # fmt: skip
-        print(f"view {k}: {width}x{height} at {spp} spp in {row['seconds']:.2f} s on "
-              f"{row['worker']}: {outputs.final(view.name + '.exr')}", flush=True)  # fmt: skip
-    total = time.perf_counter() - t0
-    setup = sum(r["setup_s"] for r in done)
+    rows = [
+        _view_row(k, view, spp, outputs, row)
+        for k, (view, spp, row) in enumerate(zip(views, spps, done, strict=True))
+    ]
     eye_pass = choose_eye_pass(patches, options["eye_pass"], options["final_gather"])
-    report = {"solution": os.path.abspath(args.solution), "views_file": args.views,
-              "seed": args.seed, **options, "eye_pass": eye_pass,
-              "seconds": {"load": load, "setup": setup,
-                          "views": sum(r["seconds"] for r in rows), "total": total},
-              "views": rows, "workers": sorted({r["worker"] for r in rows})}  # fmt: skip
+    report = _views_report(args, options, eye_pass, rows, load,
+                           sum(r["setup_s"] for r in done), t0)  # fmt: skip
+    report["workers"] = sorted({r["worker"] for r in rows})
     outputs.commit(report)
-    print(f"rendered {len(views)} views in {total:.2f} s on {len(report['workers'])} "
-          f"worker(s): {args.out}/")  # fmt: skip
+    print(f"rendered {len(views)} views in {report['seconds']['total']:.2f} s on "
+          f"{len(report['workers'])} worker(s): {args.out}/")  # fmt: skip
     return 0
+
+
+def _view_row(k: int, view, spp: int, outputs, measured: dict) -> dict:
+    """views.json's row of view ``k`` (``measured``: its seconds, and on a cluster its
+    worker and set-up), printed as it comes."""
+    width, height = (int(x) for x in view.sensor.film().size())
+    where = f" on {measured['worker']}" if "worker" in measured else ""
+    print(f"view {k}: {width}x{height} at {spp} spp in {measured['seconds']:.2f} s{where}: "
+          f"{outputs.final(view.name + '.exr')}", flush=True)  # fmt: skip
+    return {"view": k, "label": view.label, "exr": f"{view.name}.exr", "png": f"{view.name}.png",
+            "width": width, "height": height, "spp": spp, **measured}  # fmt: skip
+
+
+def _views_report(args, options: dict, eye_pass: str, rows: list, load: float, setup: float,
+                  t0: float) -> dict:  # fmt: skip
+    """views.json: the solution, the options, the seconds per part and the views' rows."""
+    return {"solution": os.path.abspath(args.solution), "views_file": args.views,
+            "seed": args.seed, **options, "eye_pass": eye_pass,
+            "seconds": {"load": load, "setup": setup,
+                        "views": sum(r["seconds"] for r in rows),
+                        "total": time.perf_counter() - t0},
+            "views": rows}  # fmt: skip

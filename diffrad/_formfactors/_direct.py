@@ -29,6 +29,7 @@ the solid's inside) are left out, and H is the mean over the rest, the patch's e
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
@@ -147,37 +148,81 @@ def direct_irradiance(
                    show_progress=show_progress)[0]  # fmt: skip
 
 
-def _traced(
-    patches: Patches,
-    *,
-    samples: int = DEFAULT_LIGHT_SAMPLES,
-    seed: int = 0,
-    max_bounces: int = DEFAULT_MAX_BOUNCES,
-    show_progress: bool = True,
-):
-    """(H (n, 3), the part of H the shadow rays to each emitter found (L, n, 3), the sky
-    guide (n, BINS) of the one environment emitter, or None: ``_skyguide``)."""
+def check_light_options(samples, seed, max_bounces) -> None:
     if not (isinstance(samples, int) and not isinstance(samples, bool) and samples > 0):
         raise DiffradError(f"--light-samples {samples}: must be a positive integer")
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
         raise DiffradError(f"--seed {seed}: must be an integer in [0, 2^32)")
     check_max_bounces(max_bounces)
-    n, lights = patches.n, patches.sources.lights
-    if not lights:
-        return np.zeros((n, 3)), np.zeros((0, n, 3)), None
-    tracer = Tracer(patches)
-    shapes = lobe_shapes(patches)
-    sky = environments(lights)
-    envs = [lights[k] for k in sky]
-    caustic = bool(patches.specular or patches.glossy) and bool(envs)
-    per_chunk = max(1, CHUNK_RAYS // samples)
-    seed_v = dr.opaque(mi.UInt32, seed)
-    out = np.zeros((n, 3))
-    shadow = np.zeros((len(lights), n, 3))
-    guide = np.zeros((n, BINS), dtype=np.float32) if len(sky) == 1 else None
-    starts = range(0, n, per_chunk)
-    for first in progress(starts, desc="direct light", unit="chunk", disable=not show_progress):
-        count = min(per_chunk, n - first)
+
+
+@dataclass
+class LightBlock:
+    """Patches [first, stop) of the direct light: ``through`` (count, 3) the specular and
+    coating paths' part of H, ``shadow`` (L, count, 3) the shadow rays' per emitter, ``guide``
+    (count, BINS) the sky guide or None."""
+
+    first: int
+    stop: int
+    through: np.ndarray
+    shadow: np.ndarray
+    guide: np.ndarray | None
+    seconds: float = 0.0  # tracing the block
+
+    @property
+    def nbytes(self) -> int:
+        return sum(x.nbytes for x in (self.through, self.shadow, self.guide) if x is not None)
+
+
+class LightTracer:
+    """The direct light of one geometry, its emitters and one setting: built once per
+    process (a Dask worker keeps its own), then ``trace`` gives any block of patches. A
+    patch's samples are seeded by its index and the seed alone and summed over that patch,
+    so a block holds the rows of one pass over all patches bit for bit."""
+
+    def __init__(
+        self,
+        patches: Patches,
+        *,
+        samples: int = DEFAULT_LIGHT_SAMPLES,
+        seed: int = 0,
+        max_bounces: int = DEFAULT_MAX_BOUNCES,
+    ):
+        check_light_options(samples, seed, max_bounces)
+        self.n, self.lights = patches.n, patches.sources.lights
+        self.samples, self.seed, self.max_bounces = samples, seed, max_bounces
+        self.sky = environments(self.lights)
+        self.per_chunk = max(1, CHUNK_RAYS // samples)
+        if not self.lights:
+            return
+        self.tracer = Tracer(patches)
+        self.shapes = lobe_shapes(patches)
+        self.envs = [self.lights[k] for k in self.sky]
+        self.caustic = bool(patches.specular or patches.glossy) and bool(self.envs)
+        self.seed_v = dr.opaque(mi.UInt32, seed)
+
+    def trace(self, first: int, stop: int, *, show_progress: bool = False) -> LightBlock:
+        """Patches [first, stop), traced in kernels of at most ``CHUNK_RAYS`` samples."""
+        import time
+
+        t0 = time.perf_counter()
+        count = stop - first
+        block = LightBlock(first, stop, np.zeros((count, 3)),
+                           np.zeros((len(self.lights), count, 3)),
+                           np.zeros((count, BINS), dtype=np.float32)
+                           if len(self.sky) == 1 else None)  # fmt: skip
+        if self.lights:
+            starts = range(first, stop, self.per_chunk)
+            for c in progress(starts, desc="direct light", unit="chunk",
+                              disable=not show_progress):  # fmt: skip
+                self._chunk(block, c, min(c + self.per_chunk, stop))
+        block.seconds = time.perf_counter() - t0
+        return block
+
+    def _chunk(self, block: LightBlock, first: int, stop: int) -> None:
+        tracer, lights, samples, seed = self.tracer, self.lights, self.samples, self.seed
+        shapes, sky, guide = self.shapes, self.sky, block.guide
+        count, rows = stop - first, slice(first - block.first, stop - block.first)
         # Seeded apart from the form factors: a patch's light samples are then independent
         # of its form-factor rays.
         ray, normal = tracer.rays(first, count, samples, (seed + 0x5BD1E995) % 2**32, normals=True)
@@ -188,22 +233,23 @@ def _traced(
         # means are over the others, the patch's exposed area. The cosine rays tell which (the
         # caustic pass traces them anyway).
         through = buried = None
-        if caustic:
+        if self.caustic:
             stream = idx + dr.opaque(mi.UInt32, (first * samples) % 2**32)
-            through, buried = _through_specular(tracer, envs, ray, stream, seed, max_bounces)
+            through, buried = _through_specular(tracer, self.envs, ray, stream, seed,
+                                                self.max_bounces)  # fmt: skip
         elif tracer.tri_solid is not None:
             buried = tracer.first_hit(ray, details=True)[3]
         kept = np.maximum(kept_rays(buried, count, samples), 1)[:, None]
         seen = []
-        hs = _direct(tracer, lights, ray, normal, patch, k, samples, seed_v, seen,
+        hs = _direct(tracer, lights, ray, normal, patch, k, samples, self.seed_v, seen,
                      shapes, True if buried is None else ~buried)  # fmt: skip
         dr.eval(*hs, *(x for pair in seen for x in pair))  # one kernel: the guide reads them too
         for index, h in enumerate(hs):
             values = np.array(h, dtype=np.float64).reshape(3, count, samples)
-            shadow[index, first : first + count] = values.sum(axis=2).T / kept
+            block.shadow[index, rows] = values.sum(axis=2).T / kept
             if guide is not None and index == sky[0]:
                 d, unblocked = seen[index]
-                guide[first : first + count] = visibility(h, unblocked, d, count, samples)
+                guide[rows] = visibility(h, unblocked, d, count, samples)
         if through is not None:
             h = through
             if shapes is not None:  # the cosine rays' directions, as ``_direct``'s
@@ -211,8 +257,37 @@ def _traced(
             if buried is not None:
                 h = dr.select(buried, 0.0, h)
             values = np.array(h, dtype=np.float64).reshape(3, count, samples)
-            out[first : first + count] = values.sum(axis=2).T / kept
-    return out + shadow.sum(axis=0), shadow, guide
+            block.through[rows] = values.sum(axis=2).T / kept
+
+
+def assemble_light(blocks: list[LightBlock], n: int):
+    """(H (n, 3), its shadow-ray part per emitter (L, n, 3), the sky guide or None) of
+    blocks that tile [0, n), in any order: H summed per patch as one pass sums it."""
+    blocks = sorted(blocks, key=lambda b: b.first)
+    if [b.first for b in blocks] != [0, *(b.stop for b in blocks[:-1])] or (
+        blocks and blocks[-1].stop != n
+    ):
+        raise DiffradError(f"direct-light blocks do not tile the {n} patches")
+    through = np.concatenate([b.through for b in blocks])
+    shadow = np.concatenate([b.shadow for b in blocks], axis=1)
+    guide = None if blocks[0].guide is None else np.concatenate([b.guide for b in blocks])
+    return through + shadow.sum(axis=0), shadow, guide
+
+
+def _traced(
+    patches: Patches,
+    *,
+    samples: int = DEFAULT_LIGHT_SAMPLES,
+    seed: int = 0,
+    max_bounces: int = DEFAULT_MAX_BOUNCES,
+    show_progress: bool = True,
+):
+    """(H (n, 3), the part of H the shadow rays to each emitter found (L, n, 3), the sky
+    guide (n, BINS) of the one environment emitter, or None: ``_skyguide``)."""
+    tracer = LightTracer(patches, samples=samples, seed=seed, max_bounces=max_bounces)
+    if not tracer.lights:
+        return np.zeros((patches.n, 3)), np.zeros((0, patches.n, 3)), None
+    return assemble_light([tracer.trace(0, patches.n, show_progress=show_progress)], patches.n)
 
 
 def compute_direct_light(patches: Patches, **options) -> Patches:

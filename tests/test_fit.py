@@ -209,16 +209,8 @@ def test_recovery_from_the_float32_render_is_first_order_exact(problem, small, t
         ),
     )
     from diffrad._inverse._jax import JaxModel
-    from diffrad._inverse._shapes import shape_map
 
-    model = JaxModel(
-        problem.radiosity_fn(),
-        problem.jax_cameras(),
-        shape_map(problem.patches, ["light"], front_only=True),
-        shape_map(problem.patches, ["red-wall"]),
-        problem.patches.emission,
-        problem.patches.reflectance,
-    )
+    model = JaxModel(problem, ["light"], ["red-wall"], [target])
     r0, J = (np.asarray(a) for a in _residual_jacobian(jax.numpy.asarray(theta), model, data, 3))
     predicted = -np.linalg.lstsq(J, r0, rcond=None)[0]
     # Second order: |Delta|^2 relative, Delta ~ 1e-6 here, plus the optimiser's stopping
@@ -239,7 +231,6 @@ def test_recovery_from_a_path_traced_target(problem, small, truth):
 
     from diffrad._inverse._fit import _residual_jacobian
     from diffrad._inverse._jax import JaxModel
-    from diffrad._inverse._shapes import shape_map
 
     scene = diffrad.load_scene(small)
     target = diffrad.render_reference(scene.mi_scene, spp=1024, show_progress=False)
@@ -256,14 +247,7 @@ def test_recovery_from_a_path_traced_target(problem, small, truth):
             jax.numpy.asarray(target.reshape(-1, 3), dtype=jax.numpy.float64),
         ),
     )
-    model = JaxModel(
-        problem.radiosity_fn(),
-        problem.jax_cameras(),
-        shape_map(problem.patches, ["light"], front_only=True),
-        shape_map(problem.patches, ["red-wall"]),
-        problem.patches.emission,
-        problem.patches.reflectance,
-    )
+    model = JaxModel(problem, ["light"], ["red-wall"], [target])
     r0, J = (np.asarray(a) for a in _residual_jacobian(jax.numpy.asarray(theta), model, data, 3))
     pinv = np.linalg.pinv(J)
     d = -r0  # target - model at theta*

@@ -471,18 +471,6 @@ def _residual_jacobian(theta, model, data, ne: int):
     return residual_phys(theta), jax.jacfwd(residual_phys)(theta)
 
 
-_JITTED: dict = {}
-
-
-def _jitted(name: str, fn):
-    """``eqx.filter_jit(fn)``, made once (equinox imports JAX: not at diffrad import)."""
-    if name not in _JITTED:
-        import equinox as eqx
-
-        _JITTED[name] = eqx.filter_jit(fn)
-    return _JITTED[name]
-
-
 def _fit_optimistix(problem, targets, masks, blocks, initial, *, solver, rtol, atol,
                     max_steps, solve_tol) -> FitResult:  # fmt: skip
     """The optimistix fits on the JAX bridge (module docstring)."""
@@ -490,16 +478,12 @@ def _fit_optimistix(problem, targets, masks, blocks, initial, *, solver, rtol, a
     import jax.numpy as jnp
     import optimistix as optx
 
-    from ._jax import JaxModel, setup
+    from ._jax import JaxModel
 
-    setup()
-    radiosity = problem.radiosity_fn(tol=solve_tol)
-    patches = problem.patches
     start = {b.quantity: (b.shape_ids, x) for b, x in zip(blocks, initial, strict=True)}
     (e_ids, e0), (r_ids, r0) = (start.get(q, ((), np.zeros((0, 3)))) for q in QUANTITIES)
-    model = JaxModel(radiosity, problem.jax_cameras(), shape_map(patches, e_ids, front_only=True),
-                     shape_map(patches, r_ids), patches.emission, patches.reflectance,
-                     irradiance=patches.irradiance)  # fmt: skip
+    model = JaxModel(problem, e_ids, r_ids, targets, tol=solve_tol)
+    solve = model.model.solve
     data = []
     for t, m in zip(targets, masks, strict=True):
         sel = np.flatnonzero(m.ravel() > 0)
@@ -508,11 +492,9 @@ def _fit_optimistix(problem, targets, masks, blocks, initial, *, solver, rtol, a
     data = tuple(data)
     m_res = 3 * sum(int(d[0].shape[0]) for d in data)
     history: list[FitStep] = []
-    solves_before = len(radiosity.solves)
 
     def record(loss, loss_accepted):
-        solves = len(radiosity.solves) - solves_before
-        history.append(FitStep(len(history) + 1, float(loss), float(loss_accepted), solves))
+        history.append(FitStep(len(history) + 1, float(loss), float(loss_accepted), solve.solves))
 
     def verbose(**kw):  # optimistix's per-step hook; logs through a host callback
         jax.debug.callback(record, kw["loss_this_step"][1], kw["loss_last_accepted_step"][1])
@@ -523,9 +505,8 @@ def _fit_optimistix(problem, targets, masks, blocks, initial, *, solver, rtol, a
     # Hessian's diagonal h (START_CURVATURE).
     x = 2.0 * r0 - 1.0
     u0, v0 = np.log(e0), x / np.sqrt(1.0 - x * x)
-    _, J0 = _jitted("residual_jacobian", _residual_jacobian)(
-        jnp.asarray(np.concatenate([e0.ravel(), r0.ravel()])), model, data, e0.size
-    )
+    _, J0 = _residual_jacobian(jnp.asarray(np.concatenate([e0.ravel(), r0.ravel()])), model,
+                               data, e0.size)  # fmt: skip
     chain = np.concatenate([e0.ravel(), (0.5 / (1 + v0 * v0) ** 1.5).ravel()])  # dtheta/d(u,v)
     norm = np.linalg.norm(np.asarray(J0) * chain, axis=0)
     root_h = math.sqrt(START_CURVATURE[solver])
@@ -545,19 +526,17 @@ def _fit_optimistix(problem, targets, masks, blocks, initial, *, solver, rtol, a
     # Gauss-Newton covariance in the physical parameters.
     e_hat, r_hat = (np.asarray(a, dtype=np.float64) for a in _physical(z, scale))
     theta = jnp.concatenate([jnp.asarray(e_hat).ravel(), jnp.asarray(r_hat).ravel()])
-    r, J = (np.asarray(a) for a in _jitted("residual_jacobian", _residual_jacobian)(
-        theta, model, data, e_hat.size))  # fmt: skip
+    r, J = (np.asarray(a) for a in _residual_jacobian(theta, model, data, e_hat.size))
     rss = float(r @ r)
     s2 = rss / max(m_res - 3 * len(e_hat) - 3 * len(r_hat), 1)
     sigma = np.split(_gauss_newton_sigma(J.T @ J, s2).reshape(-1, 3), [len(e_hat)])
-    solves = radiosity.solves[solves_before:]
     norm = sum(float(np.sum(m[..., None] * t * t)) for t, m in zip(targets, masks, strict=True))
     pick = [QUANTITIES.index(b.quantity) for b in blocks]
     return FitResult(blocks, tuple((e_hat, r_hat)[k] for k in pick), tuple(initial),
                      tuple(sigma[k] for k in pick), np.ones(len(targets)),
                      np.zeros(len(targets), dtype=bool), status=status, solver=solver,
-                     iterations=int(sol.stats["num_steps"]), solves=len(solves),
+                     iterations=int(sol.stats["num_steps"]), solves=solve.solves,
                      seconds=time.perf_counter() - t0, loss=0.5 * rss, residuals=m_res,
                      residual_variance=s2, relative_error=rss / max(norm, np.finfo(float).tiny),
                      history=tuple(history),
-                     solve_iterations=int(sum(s.iterations for s in solves)))  # fmt: skip
+                     solve_iterations=solve.iterations)  # fmt: skip

@@ -23,14 +23,15 @@ contain the Dr.Jit callback, which JAX does not persist);
 (``JAX_COMPILATION_CACHE_DIR``) is kept. It is called when a bridge is built, never when
 diffrad is imported.
 
-``JaxCamera`` is the camera map ``image = P B`` (``CameraWeights.matrix_entries``, the entries
-of ``_model.pixel_system``'s P) in JAX, and ``JaxModel`` the whole forward model from per-shape
-emission / reflectance to images.
+``JaxModel`` is the forward model of a fit (``_model.ForwardModel``) from per-shape emission /
+reflectance to images, for the optimistix strategies.
 """
 
 from __future__ import annotations
 
+import math
 import os
+from functools import partial
 
 import equinox as eqx
 import jax
@@ -39,10 +40,9 @@ import numpy as np
 
 from .._core._errors import DiffradError
 from .._formfactors._matrix import FormFactors
-from .._render._camera import CameraWeights
 from .._solvers._operator import DEFAULT_MAX_ITER, SolveStats
-from ._model import Solves
-from ._shapes import ShapeMap
+from ._model import ForwardModel, Solves
+from ._problem import unknowns
 
 JAX_CACHE_ENV = "DIFFRAD_JAX_CACHE"  # "0": no persistent compilation cache
 # Every program is cached whatever its compile time (JAX's default, 1 s, keeps none of the
@@ -219,86 +219,70 @@ class JaxRadiosity(eqx.Module):
         return jax.lax.custom_linear_solve(matvec, E, solve, transpose_solve)
 
 
-class JaxCamera(eqx.Module):
-    """image (H, W, 3) = P B + background in JAX: P the camera map's entries
-    (``CameraWeights.matrix_entries``, one weight per channel where a texture tints them),
-    the background the sky camera rays see (constant in B)."""
-
-    pixel: jax.Array
-    patch: jax.Array
-    weight: jax.Array
-    background: jax.Array
-    shape: tuple[int, int, int] = eqx.field(static=True)
-
-    def __init__(self, weights: CameraWeights):
-        setup()
-        self.shape = (weights.height, weights.width, 3)
-        pixel, patch, weight = weights.matrix_entries()  # sorted by pixel
-        self.pixel = jnp.asarray(pixel, dtype=jnp.int32)
-        self.patch = jnp.asarray(patch, dtype=jnp.int32)
-        self.weight = jnp.asarray(weight.reshape(len(pixel), -1), dtype=jnp.float64)
-        sky = weights.background if weights.background is not None else np.zeros(self.shape)
-        self.background = jnp.asarray(sky, dtype=jnp.float64)
-
-    def __call__(self, B):
-        img = jax.ops.segment_sum(self.weight * B[self.patch], self.pixel,
-                                  num_segments=self.shape[0] * self.shape[1],
-                                  indices_are_sorted=True)  # fmt: skip
-        return img.reshape(self.shape) + self.background
-
-
 class JaxModel(eqx.Module):
-    """Per-shape emission and reflectance (G_e, 3), (G_r, 3) -> images, one per camera.
+    """A fit's images (H, W, 3), one per target, as a JAX function of per-shape emission and
+    reflectance (G_e, 3), (G_r, 3): ``_model.ForwardModel``'s over every pixel, through one
+    ``pure_callback``. Under differentiation the same callback also returns the Jacobian J
+    (one batched tangent solve), and the tangent is J dtheta in JAX: linear, so reverse mode
+    (BFGS's gradients) transposes it, as no host callback could be."""
 
-    Patches of a fitted shape take its value (emission: front sides only, as an area light
-    emits); all other patches keep ``base_emission`` / ``base_reflectance``. The source of the
-    solve is E + rho * ``irradiance`` (the direct light of non-area emitters), so a fitted
-    reflectance also scales the light it reflects from the sun or the sky."""
+    model: ForwardModel = eqx.field(static=True)  # hashed by identity
+    films: tuple[tuple[int, ...], ...] = eqx.field(static=True)
 
-    radiosity: JaxRadiosity
-    cameras: tuple[JaxCamera, ...]
-    e_idx: jax.Array
-    e_mask: jax.Array
-    r_idx: jax.Array
-    r_mask: jax.Array
-    base_emission: jax.Array
-    base_reflectance: jax.Array
-    irradiance: jax.Array
-
-    def __init__(
-        self,
-        radiosity: JaxRadiosity,
-        cameras,
-        emission_map: ShapeMap,
-        reflectance_map: ShapeMap,
-        base_emission: np.ndarray,
-        base_reflectance: np.ndarray,
-        irradiance: np.ndarray | None = None,
-    ):
+    def __init__(self, problem, emission, reflectance, targets, *, tol: float = 1e-12):
+        # tol: of every solve (the fits pass their own; 1e-12 as JaxRadiosity's for direct use)
         setup()
-        self.radiosity = radiosity
-        self.cameras = tuple(c if isinstance(c, JaxCamera) else JaxCamera(c) for c in cameras)
-        self.e_idx = jnp.asarray(np.maximum(emission_map.patch_param, 0))
-        self.e_mask = jnp.asarray(emission_map.mask)[:, None]
-        self.r_idx = jnp.asarray(np.maximum(reflectance_map.patch_param, 0))
-        self.r_mask = jnp.asarray(reflectance_map.mask)[:, None]
-        self.base_emission = jnp.asarray(base_emission, dtype=jnp.float64)
-        self.base_reflectance = jnp.asarray(base_reflectance, dtype=jnp.float64)
-        h = np.zeros_like(base_emission) if irradiance is None else irradiance
-        self.irradiance = jnp.asarray(h, dtype=jnp.float64)
-
-    def patch_values(self, emission, reflectance):
-        E = self.base_emission
-        if emission.shape[0]:
-            E = jnp.where(self.e_mask, emission[self.e_idx], E)
-        rho = self.base_reflectance
-        if reflectance.shape[0]:
-            rho = jnp.where(self.r_mask, reflectance[self.r_idx], rho)
-        return E + rho * self.irradiance, rho
-
-    def solution(self, emission, reflectance):
-        return self.radiosity(*self.patch_values(emission, reflectance))
+        blocks, _ = unknowns(problem, emission=emission, reflectance=reflectance)
+        targets = [np.asarray(t, dtype=np.float64) for t in targets]
+        free = np.zeros(len(targets), dtype=bool)
+        ones = [np.ones(t.shape[:2]) for t in targets]
+        self.model = ForwardModel(problem, blocks, ("none",) * len(blocks), targets, ones,
+                                  free, 1.0, tol, np.random.default_rng(0))  # fmt: skip
+        self.films = tuple(t.shape for t in targets)
 
     def images(self, emission, reflectance):
-        B = self.solution(emission, reflectance)
-        return [cam(B) for cam in self.cameras]
+        theta = jnp.concatenate([jnp.ravel(emission), jnp.ravel(reflectance)])
+        flat = _images(self.model, theta.astype(jnp.float64))
+        cut = np.cumsum([math.prod(f) for f in self.films])[:-1]
+        return [x.reshape(f) for x, f in zip(jnp.split(flat, cut), self.films, strict=True)]
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _images(model, theta):
+    return _callback(model, theta, jacobian=False)
+
+
+@_images.defjvp
+def _images_jvp(model, primals, tangents):
+    images, J = _callback(model, primals[0], jacobian=True)
+    return images, J @ tangents[0]
+
+
+def _callback(model, theta, *, jacobian: bool):
+    m = 3 * sum(len(t) for _, t, _ in model.data)
+    out = jax.ShapeDtypeStruct((m,), jnp.float64)
+    if jacobian:
+        out = (out, jax.ShapeDtypeStruct((m, theta.shape[0]), jnp.float64))
+    host = partial(_host_images, model, jacobian=jacobian)
+    return jax.pure_callback(host, out, theta, vmap_method="sequential")
+
+
+def _host_images(model, theta, *, jacobian: bool):
+    """The images, flat, and with ``jacobian`` their Jacobian in theta (pixels x 3, p)."""
+    theta = np.asarray(theta, dtype=np.float64)
+    m = 3 * sum(len(t) for _, t, _ in model.data)
+    try:
+        if not np.all(np.isfinite(theta)):
+            raise DiffradError("a non-finite trial point")
+        values, s = model.split(theta)
+        state = model.solution(values)
+        images = np.concatenate(model.images(*state, s)).ravel()
+        if not jacobian:
+            return images
+        J = model.jvp(theta, np.eye(len(theta)), state=state)  # per target (p, pixels, 3)
+        return images, np.concatenate([j.reshape(len(theta), -1) for j in J], axis=1).T
+    except DiffradError:
+        # An optimiser's trial point overflowed or a solve missed its tolerance: answer NaN
+        # (raising inside a JAX callback is undefined behaviour); searches back off.
+        nan = np.full(m, np.nan)
+        return (nan, np.full((m, len(theta)), np.nan)) if jacobian else nan

@@ -34,36 +34,11 @@ class FitProblem:
     # plain view: map fits take their images from it (``cameras`` then hold its flat view).
     gathers: tuple[GatherCamera, ...] = ()
     area_emitters: dict = field(default_factory=dict)  # an area emitter's id -> its shape's
-    _cache: dict = field(default_factory=dict, repr=False)
-
-    def radiosity_fn(self, *, tol: float = DEFAULT_SOLVE_TOL):
-        """The JAX radiosity function of this problem (cached per tol)."""
-        key = ("radiosity", tol)
-        if key not in self._cache:
-            from ._jax import JaxRadiosity
-
-            self._cache[key] = JaxRadiosity(self.form_factors, tol=tol)
-        return self._cache[key]
-
-    def jax_cameras(self):
-        """The cameras as JAX functions of B (cached)."""
-        if "cameras" not in self._cache:
-            from ._jax import JaxCamera
-
-            self._cache["cameras"] = tuple(JaxCamera(c) for c in self.cameras)
-        return self._cache["cameras"]
 
     def with_values(self, result: FitResult) -> FitProblem:
-        """The same problem (form factors, cameras, compiled bridge shared) with a fit's
+        """The same problem (form factors and cameras shared) with a fit's
         values substituted into the patches: the start of a staged fit."""
-        return FitProblem(
-            result.apply(self.patches),
-            self.form_factors,
-            self.cameras,
-            self.gathers,
-            self.area_emitters,
-            self._cache,
-        )
+        return replace(self, patches=result.apply(self.patches))
 
     def shape_pixels(self, shape_id: str, *, sensor: int = 0, fraction: float = 0.99):
         """(H, W) bool: pixels of sensor ``sensor`` whose weights (P's row: filter footprint

@@ -121,14 +121,20 @@ def cached_form_factors(patches: Patches, method: str, options: dict, *, cache=T
 
 
 def lit_patches(patches: Patches, settings: Settings, *, timer: Timer | None = None,
-                show_progress: bool = True) -> Patches:  # fmt: skip
-    """``patches`` with the direct irradiance of the scene's non-area emitters (if any)."""
+                show_progress: bool = True, cluster=None) -> Patches:  # fmt: skip
+    """``patches`` with the direct irradiance of the scene's non-area emitters (if any);
+    ``cluster``: a ``ClusterRun`` whose workers trace it in blocks of patches (the same
+    irradiance bit for bit, ``_formfactors._distributed``)."""
     if not patches.lights:
         return patches
     timer = timer or Timer()
-    return timer.stage("direct_light", compute_direct_light, patches,
-                       samples=settings.light_samples, seed=settings.seed,
-                       show_progress=show_progress, **settings.bounces())  # fmt: skip
+    options = {"samples": settings.light_samples, "seed": settings.seed,
+               "show_progress": show_progress, **settings.bounces()}  # fmt: skip
+    if cluster is None:
+        return timer.stage("direct_light", compute_direct_light, patches, **options)
+    from .._formfactors._distributed import direct_light_on_cluster
+
+    return timer.stage("direct_light", direct_light_on_cluster, patches, cluster, **options)
 
 
 def solve_scene(
@@ -194,7 +200,8 @@ def solve_scene(
                           "sampled")  # fmt: skip
     if on_patches is not None:
         on_patches(scene, patches)
-    patches = lit_patches(patches, s, timer=timer, show_progress=show_progress)
+    patches = lit_patches(patches, s, timer=timer, show_progress=show_progress,
+                          cluster=on_cluster)  # fmt: skip
     view = {"sensor": s.sensor, "spp": s.spp, "smooth": s.smooth, "seed": s.seed,
             "final_gather": s.final_gather, "max_bounces": s.max_bounces,
             "eye_pass": s.eye_pass, "direct": s.direct}  # fmt: skip
@@ -342,7 +349,8 @@ class _Run:
             patches, parent = split_with_parents(patches, marks)
             if seen is not None:
                 seen = seen[parent]
-            patches = lit_patches(patches, s, timer=timer, show_progress=self.show)
+            patches = lit_patches(patches, s, timer=timer, show_progress=self.show,
+                                  cluster=self.cluster)  # fmt: skip
             ff, cached = cached_form_factors(patches, s.form_factors, s.form_factor_options(),
                                              cache=self.cache, timer=timer,
                                              show_progress=self.show,

@@ -459,8 +459,13 @@ def test_explicit_options_win_over_the_preset(tmp_path, capsys, cornell_path):
     assert block["final_gather"] == (0 if plain_better else preset.final_gather)
     assert render_block("--eye-pass", "mitsuba")["final_gather"] == 0
     # Rough coatings are Mitsuba's eye pass under auto: the preset's gather is not forced on.
+    # Its plain view is compared with a one-ray gather by diffrad's pass, by their estimates.
     rough = _small_film(tmp_path / "rough", str(ROOT / "scenes" / "cornell_roughplastic.xml"))
-    assert render_block(scene=rough)["final_gather"] == 0
+    block = render_block(scene=rough)
+    by_view = block["estimated_by_view"]
+    gathered = by_view["final_gather"] < by_view["plain"]
+    assert block["final_gather"] == (1 if gathered else 0)
+    assert block["eye_pass"] == ("diffrad" if gathered else "auto")
     # render: an explicit --final-gather 0 wins over the solve's gather.
     render_block()
     plain = tmp_path / "plain.exr"

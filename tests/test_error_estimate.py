@@ -12,7 +12,14 @@ import pytest
 import diffrad
 from diffrad._cli import main
 from diffrad._core._imageio import read_exr
-from diffrad._render._error import SolutionTerms, image_error, shape_sigma, solution_terms
+from diffrad._render._error import (
+    SolutionTerms,
+    _estimate,
+    against_gather,
+    image_error,
+    shape_sigma,
+    solution_terms,
+)
 
 SENSOR = (
     '<sensor type="perspective"><float name="fov" value="70"/><transform name="to_world">'
@@ -104,6 +111,46 @@ def test_the_noise_draw_has_the_variance_of_independent_solves(lit_box):
     assert abs(estimated - measured) <= 5 * np.hypot(se_est, se_meas), (estimated, measured)
 
 
+def test_the_plain_views_bias_against_a_gather_is_unbiased():
+    """``against_gather`` on synthetic images of known bias b: a plain view T + b + s_I + n_I,
+    a gather T + s_G + n_G (solution noises s correlated, as one B seen two ways; eye noises n
+    of known variance), with unbiased per-pixel eye variances and solution draws as
+    ``image_error`` makes them: its term's mean is the weighted mean of b^2."""
+    rng = np.random.default_rng(20261225)
+    shape = (128, 128, 3)
+    truth = rng.uniform(0.2, 1.0, shape)
+    y, x = np.mgrid[0:128, 0:128] / 128.0
+    bias = (0.04 * np.sin(6 * x) * np.cos(4 * y))[..., None] * np.ones(3)
+    s_i = rng.normal(0.0, 0.02, shape)
+    s_g = 0.5 * s_i + rng.normal(0.0, 0.01, shape)
+    eye_i, eye_g = 0.01, 0.05  # the gather's eye noise swamps the bias, as it does on pane_wall
+
+    def spread(sigma):  # an unbiased one-degree-of-freedom estimate of sigma^2 per pixel
+        return 0.5 * (rng.normal(0, sigma, shape) - rng.normal(0, sigma, shape)) ** 2
+
+    def draws(s):  # the two seeds' images of the noise draw: s and their own render noise
+        return (s + rng.normal(0, 0.01, shape), s + rng.normal(0, 0.01, shape))
+
+    plain = truth + bias + s_i + rng.normal(0, eye_i, shape)
+    gather = truth + s_g + rng.normal(0, eye_g, shape)
+    weight = 1.0 / (plain**2 + 1e-2)
+
+    def estimate(image, eye, s):
+        d = draws(s)
+        terms = {"eye": spread(eye), "solution": d[0] * d[1], "discretisation": 0 * image}
+        pixels = {"image": image, "weight": weight, "terms": terms, "draws": d}
+        return _estimate(pixels, {}, ())
+
+    got = against_gather(estimate(plain, eye_i, s_i), estimate(gather, eye_g, s_g))
+    assert set(got.terms) == {"eye", "solution", "discretisation_by_gather"}
+    term = got.pixels["terms"]["discretisation_by_gather"] * weight
+    expected = float(np.mean(bias**2 * weight))
+    # Pixels are independent here: 5 standard errors of the per-pixel mean.
+    se = term.std(ddof=1) / np.sqrt(term.size)
+    assert abs(term.mean() - expected) <= 5 * se, (term.mean(), expected, se)
+    assert se < 0.2 * expected  # the test can tell the bias from zero
+
+
 def test_the_furnace_has_no_estimated_error(tmp_path):
     """Closed box, uniform rho and E: B = E / (1 - rho) on every patch whatever the mesh and
     the rays (every row of F sums to 1), and the patch view is flat: every term is zero. (A
@@ -134,7 +181,11 @@ def test_solve_and_render_write_their_estimates(tmp_path, lit_box, capsys):
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())
     est = report["estimated_error"]
-    assert set(est["terms"]) == {"eye", "solution", "discretisation"}
+    # The plain patch view, where chosen over the gather, has its discretisation measured
+    # against the gather (``against_gather``); the gather has the coarse meshes' term.
+    plain = report["render"]["final_gather"] == 0
+    disc = "discretisation_by_gather" if plain else "discretisation"
+    assert set(est["terms"]) == {"eye", "solution", disc}
     assert est["image_rel_mse"] == pytest.approx(sum(est["terms"].values()), rel=1e-12)
     assert set(est["per_shape"]) == set(report["groups"])
     assert all(len(s) == 3 and min(s) >= 0 for s in est["per_shape"].values())

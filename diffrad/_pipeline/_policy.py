@@ -8,6 +8,7 @@ import warnings
 
 from .._core._errors import OptionWarning
 from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES
+from .._render._error import cheap_plain_view
 from .._render._eyepass import choose_eye_pass, lit_by_sky_only
 from ._presets import quality
 from ._settings import Settings
@@ -102,3 +103,22 @@ def for_patches(settings: Settings, patches) -> Settings:
     chosen = settings.replace(final_gather=gather, spp=spp, direct=settings.direct or "auto")
     return chosen.replace(rays=rays_for(chosen, patches, preset_rays=sky_rays),
                           light_samples=light_samples_for(chosen, patches))  # fmt: skip
+
+
+def candidate_views(asked: Settings, patches, view: dict) -> list[dict]:
+    """The views (``render``'s keywords) whose images the run compares by their error
+    estimates, ``view`` (the preset's) first, where the user left the final gather to the
+    preset: with the preset's gather, the plain patch view where it is cheap (no specular
+    objects or coatings to trace): where light arrives indirectly the gather's noise can
+    exceed the patches' error; under Mitsuba's eye pass (rough objects, coatings) with the
+    eye pass left to auto, a one-ray gather by diffrad's pass at the same samples, which
+    trades the patches' discretisation error for gather noise and BSDF-sampled highlights
+    (better or worse by scene: docs/benchmarks/error_estimate.md)."""
+    if asked.final_gather is not None or not asked.error_estimate:
+        return [view]
+    if view["final_gather"]:
+        plain = {**view, "final_gather": 0, "spp": asked.spp}
+        return [view, plain] if cheap_plain_view(patches) else [view]
+    if asked.eye_pass == "auto" and choose_eye_pass(patches, "auto", 0) == "mitsuba":
+        return [view, {**view, "eye_pass": "diffrad", "final_gather": 1}]
+    return [view]

@@ -30,7 +30,7 @@ from .._render._camera import seen_patches
 from .._render._error import (
     ErrorEstimate,
     SolutionTerms,
-    cheap_plain_view,
+    against_gather,
     image_error,
     solution_terms,
 )
@@ -41,7 +41,7 @@ from .._solvers._adaptive import min_area_for, refinement_marks
 from .._solvers._progressive import progressive
 from .._solvers._solution import DEFAULT_MAX_ITER
 from .._solvers._solve import Solution, solve
-from ._policy import for_patches, for_scene
+from ._policy import candidate_views, for_patches, for_scene
 from ._presets import quality
 from ._settings import FORM_FACTOR_OPTIONS, Settings
 from ._size import check_run_size
@@ -237,7 +237,9 @@ def solve_scene(
         reached = None if error is None else error.image_rel_mse
         target = {**target, "met": reached is not None and reached <= s.target_error}
     return SceneSolution(
-        settings=s.replace(final_gather=view["final_gather"], spp=view["spp"]), given=given,
+        settings=s.replace(final_gather=view["final_gather"], spp=view["spp"],
+                           eye_pass=view["eye_pass"]),
+        given=given,
         scene=scene, patches=patches, form_factors=ff, solution=solution, image=image,
         error=error, terms=terms, view=view, film_spp=film_spp, view_estimates=estimates,
         refinement=tuple(refinement), cached=cached, timings=timer.total(),
@@ -279,34 +281,36 @@ class _Run:
     def image(self, patches: Patches, solution: Solution, terms, view: dict, asked: Settings):
         """(image, its error estimate, the view that drew it, the estimates of the candidate
         views where compared, the film's spp). ``asked``: the settings as given (with a
-        target's plan), whose final gather and spp the scene's choice did not set."""
+        target's plan), whose final gather and spp the scene's choice did not set. Each
+        candidate view (``_policy.candidate_views``) is rendered and estimated; the image is
+        the one of the lowest estimate."""
         timer, mi_scene = self.timer, self.scene.mi_scene
         film_spp = self.scene.sensors[self.s.sensor].sampler().sample_count()
-        # One solution view for the image and its estimate's renders: one scene to trace
-        # (Mitsuba's derived scene, where it is the eye pass) and one set of kernels.
-        shown_by = timer.stage("render", view_of, patches, solution.radiosity,
-                               mi_scene, view)  # fmt: skip
-        image = timer.stage("render", shown_by.render, shown_by.sensor, spp=view["spp"],
-                            seed=view["seed"], show_progress=self.show)  # fmt: skip
-        if terms is None:
-            return image, None, view, None, film_spp
-        error = timer.stage("error_estimate", image_error, patches, solution.radiosity, terms,
-                            mi_scene, view=view, spp=view["spp"] or film_spp, image=image,
-                            solution_view=shown_by)  # fmt: skip
-        if not (asked.final_gather is None and view["final_gather"] and cheap_plain_view(patches)):
-            return image, error, view, None, film_spp
-        # The preset's gather against the plain patch view, by their estimates: where light
-        # arrives indirectly the gather's noise can exceed the patches' error.
-        plain = {**view, "final_gather": 0, "spp": asked.spp}
-        shown = timer.stage("render", render, patches, solution.radiosity, mi_scene, **plain,
-                            show_progress=self.show)  # fmt: skip
-        other = timer.stage("error_estimate", image_error, patches, solution.radiosity, terms,
-                            mi_scene, view=plain, spp=plain["spp"] or film_spp,
-                            image=shown)  # fmt: skip
-        estimates = {"final_gather": error.image_rel_mse, "plain": other.image_rel_mse}
-        if other.image_rel_mse < error.image_rel_mse:
-            return shown, other, plain, estimates, film_spp
-        return image, error, view, estimates, film_spp
+        candidates = candidate_views(asked, patches, view) if terms is not None else [view]
+        shown = []  # (view, image, estimate, eye pass)
+        for v in candidates:
+            # One solution view for the image and its estimate's renders: one scene to trace
+            # (Mitsuba's derived scene, where it is the eye pass) and one set of kernels.
+            by = timer.stage("render", view_of, patches, solution.radiosity, mi_scene, v)
+            image = timer.stage("render", by.render, by.sensor, spp=v["spp"], seed=v["seed"],
+                                show_progress=self.show)  # fmt: skip
+            error = None
+            if terms is not None:
+                error = timer.stage("error_estimate", image_error, patches, solution.radiosity,
+                                    terms, mi_scene, view=v, spp=v["spp"] or film_spp,
+                                    image=image, solution_view=by)  # fmt: skip
+            shown.append((v, image, error, by.eye_pass))
+            del by  # its scene and kernels: one view's at a time
+        if len(shown) == 1:
+            return shown[0][1], shown[0][2], view, None, film_spp
+        gathered = next((c for c in shown if c[0]["final_gather"]), None)
+        for k, (v, image, error, eye) in enumerate(shown):
+            if not v["final_gather"] and gathered is not None and gathered[3] == eye:
+                shown[k] = (v, image, against_gather(error, gathered[2]), eye)
+        estimates = {("final_gather" if v["final_gather"] else "plain"): e.image_rel_mse
+                     for v, _, e, _ in shown}  # fmt: skip
+        v, image, error, _ = min(shown, key=lambda c: c[2].image_rel_mse)
+        return image, error, v, estimates, film_spp
 
     def solve(self, patches: Patches, ff, **options) -> Solution:
         """The solve; with sampled area lights, B = E + R with R = rho H + rho F R and H the

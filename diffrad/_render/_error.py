@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -103,6 +103,9 @@ class ErrorEstimate:
     terms: dict
     per_shape: dict
     notes: tuple[str, ...] = ()
+    # Per pixel (RGB, unweighted): the image, the weights, each term and the solution draws'
+    # factors, for ``against_gather`` (not part of the report).
+    pixels: dict | None = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict:
         return {
@@ -282,31 +285,60 @@ def image_error(
     base = 0.5 * (i1 + i2) if image is None else np.asarray(image, dtype=np.float64)
     weight = 1.0 / (base**2 + REL_EPSILON)  # ~ the reference's 1 / (b^2 + eps)
     per_pixel = {"eye": 0.5 * (i1 - i2) ** 2 * (low / spp)}
+    draws = None
     if terms.noise is not None:
         shown = terms.noise - _drawn_part(terms.light_noise, drawn)
-        per_pixel["solution"] = (i1 - draw(radiosity - shown, 1)) * (
-            i2 - draw(radiosity - shown, 2)
-        )
+        draws = (i1 - draw(radiosity - shown, 1), i2 - draw(radiosity - shown, 2))
+        per_pixel["solution"] = draws[0] * draws[1]
         if terms.coarse is not None and terms.coarse2 is not None:
             c1 = terms.coarse - _drawn_part(terms.coarse_light, drawn)
             c2 = terms.coarse2 - _drawn_part(terms.coarse2_light, drawn)
             per_pixel["discretisation"] = (i1 - draw(c1, 1)) * (i2 - draw(c2, 2)) - per_pixel[
                 "solution"
             ]
-    # Each term's mean is unbiased; a negative one is noise around a small value: zero.
-    shares = {k: max(float(np.mean(v * weight)), 0.0) for k, v in per_pixel.items()}
-    error = np.clip(sum(per_pixel.values()) * weight, 0.0, None).mean(axis=-1)
     notes = list(terms.notes)
     sampler = cam.sampler().class_name()
     if sampler != "IndependentSampler":  # stratified samplers converge faster than 1/spp
         notes.append(f"eye: the sensor's {sampler} is taken as independent (an overestimate)")
+    pixels = {"image": base, "weight": weight, "terms": per_pixel, "draws": draws}
+    return _estimate(pixels, shape_sigma(patches, terms.noise), tuple(notes))
+
+
+def _estimate(pixels: dict, per_shape: dict, notes: tuple) -> ErrorEstimate:
+    per_pixel, weight = pixels["terms"], pixels["weight"]
+    # Each term's mean is unbiased; a negative one is noise around a small value: zero.
+    shares = {k: max(float(np.mean(v * weight)), 0.0) for k, v in per_pixel.items()}
+    error = np.clip(sum(per_pixel.values()) * weight, 0.0, None).mean(axis=-1)
     return ErrorEstimate(
         image_rel_mse=float(sum(shares.values())),
         error_image=error.astype(np.float32),
         terms=shares,
-        per_shape=shape_sigma(patches, terms.noise),
-        notes=tuple(notes),
+        per_shape=per_shape,
+        notes=notes,
+        pixels=pixels,
     )
+
+
+def against_gather(plain: ErrorEstimate, gathered: ErrorEstimate) -> ErrorEstimate:
+    """``plain``'s estimate (the patch view of a solution) with its discretisation term
+    measured against ``gathered``, the final gather of the same solution by the same eye
+    pass, in place of the coarse meshes' first-order product. The gather's own bias is second
+    order in the patch size (it averages the patches' errors over its hemisphere), so the
+    plain image I less the gathered G has the plain view's bias as its mean, and
+    (I - G)^2 less both images' eye variances and the square of their solution noises'
+    difference (from the draws' factors: (a_1 - g_1)(a_2 - g_2), unbiased as the solution
+    term is) is an unbiased estimate of that bias squared, per pixel. Both images are at
+    their full samples, so the eye variances subtracted are those of the images themselves
+    (at the estimate renders' samples the gather's would swamp the bias). Reported as the
+    term ``discretisation_by_gather``."""
+    p, g = plain.pixels, gathered.pixels
+    bias = (p["image"] - g["image"]) ** 2 - p["terms"]["eye"] - g["terms"]["eye"]
+    if p["draws"] is not None and g["draws"] is not None:
+        bias = bias - (p["draws"][0] - g["draws"][0]) * (p["draws"][1] - g["draws"][1])
+    per_pixel = {k: v for k, v in p["terms"].items() if k != "discretisation"}
+    per_pixel["discretisation_by_gather"] = bias
+    notes = (*plain.notes, "discretisation: measured against the final gather of the solution")
+    return _estimate({**p, "terms": per_pixel}, plain.per_shape, notes)
 
 
 def cheap_plain_view(patches: Patches) -> bool:

@@ -17,6 +17,11 @@ about 10^5 patches, a measured cost model, and its predicted wall time on 10 and
 
 Writes DIR/distributed.json and DIR/distributed.md; --docs copies the latter to
 docs/benchmarks/distributed.md.
+
+--direct: only the direct-light stage of whole ``diffrad solve`` processes (cold: --no-cache,
+--no-render, --no-error-estimate), in-process against --workers 2, interleaved, each
+process's ``timings_s`` from its report.json and whether the saved H, its part per emitter
+and the sky guide are the same bit for bit (DIR/direct.json, DIR/direct.md).
 """
 
 from __future__ import annotations
@@ -282,6 +287,70 @@ def markdown(procs: list[dict], m: dict, predictions: list[dict], args) -> str:
     return "\n".join(lines) + "\n"
 
 
+def direct_benchmark(scene: str, out: Path, repeats: int) -> dict:
+    """The direct light of whole ``diffrad solve`` processes, in-process and on 2 workers."""
+    base = [sys.executable, "-m", "diffrad", "solve", scene, "--no-cache", "--no-render",
+            "--no-error-estimate", "--quiet", "--overwrite"]  # fmt: skip
+    rows = []
+    for k in range(repeats):
+        for mode, extra in (("in-process", []), ("2 workers", ["--workers", "2"])):
+            folder = out / f"direct-{k}-{mode.replace(' ', '-')}"
+            row = {"mode": mode, "repeat": k,
+                   **whole_process([*base, "--out", str(folder), *extra])}  # fmt: skip
+            report = json.loads((folder / "report.json").read_text())
+            row["timings_s"] = report["timings_s"]
+            row["patches"] = report.get("patches")
+            with np.load(folder / "solution.npz") as data:
+                row["light_md5"] = hashlib.md5(b"".join(
+                    np.ascontiguousarray(data[name]).tobytes()
+                    for name in ("irradiance", "light_irradiance", "sky_guide") if name in data
+                )).hexdigest()  # fmt: skip
+            rows.append(row)
+            t = row["timings_s"]
+            print(f"  [{k}] {mode:10s} direct light {t.get('direct_light', float('nan')):7.1f} s, "
+                  f"whole {row['seconds']:7.1f} s (load {row['load_before']:.1f}-"
+                  f"{row['load_after']:.1f})", flush=True)  # fmt: skip
+    return {"scene": scene, "cores": os.cpu_count(), "processes": rows}
+
+
+def direct_markdown(r: dict) -> str:
+    rows = r["processes"]
+    name = Path(r["scene"]).parent.name if Path(r["scene"]).name == "scene.xml" else \
+        Path(r["scene"]).stem  # fmt: skip
+    loads = [x for row in rows for x in (row["load_before"], row["load_after"])]
+    same = len({row["light_md5"] for row in rows}) == 1
+    lines = [
+        "## The direct light on 2 local workers (`solve --workers 2`)",
+        "",
+        f"The {name}, whole `diffrad solve SCENE --no-cache --no-render --no-error-estimate` "
+        "processes at the defaults, in-process and with `--workers 2` interleaved in one run "
+        "(cold: no form-factor cache). The direct-light stage (`timings_s.direct_light` of "
+        "each report.json) traces the sky and the sky seen through the coatings onto every "
+        "patch; on the cluster its patches go in blocks to the workers, which load the scene "
+        "file while the client builds its patches. The machine: "
+        f"{r['cores']} CPU cores, 1-minute load {min(loads):.1f}-{max(loads):.1f} during the "
+        "runs; the two workers share the two cores (two Dr.Jit threads each).",
+        "",
+        "| run | patches | in-process direct light s | --workers 2 s | ratio | "
+        "in-process whole s | --workers 2 whole s | ratio |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for k in sorted({row["repeat"] for row in rows}):
+        a = next(x for x in rows if x["repeat"] == k and x["mode"] == "in-process")
+        b = next(x for x in rows if x["repeat"] == k and x["mode"] == "2 workers")
+        da, db = a["timings_s"]["direct_light"], b["timings_s"]["direct_light"]
+        lines.append(f"| {k} | {a['patches']:,} | {da:.1f} | {db:.1f} | {db / da:.2f} | "
+                     f"{a['seconds']:.1f} | {b['seconds']:.1f} | "
+                     f"{b['seconds'] / a['seconds']:.2f} |")  # fmt: skip
+    lines += [
+        "",
+        "H, its part per emitter and the sky guide saved in solution.npz: "
+        + ("the same bit for bit in every run." if same else "NOT the same in every run."),
+        "",
+    ]
+    return "\n".join(lines)
+
+
 def sweep_benchmark(out: Path) -> dict:
     """Part 4: a 12-case sweep of ``experiments/tradeoff.py`` (the Cornell box: diag/8 and
     /16, 128, 512 and 2048 rays, solvers auto and jacobi, tol 1e-3), serial and on 2 local
@@ -369,6 +438,8 @@ def main() -> None:
     ap.add_argument("--docs", action="store_true")
     ap.add_argument("--skip-processes", action="store_true")
     ap.add_argument("--sweep", action="store_true", help="only the 12-case sweep (part 4)")
+    ap.add_argument("--direct", action="store_true",
+                    help="only the direct light of whole solve processes")  # fmt: skip
     ap.add_argument("--report-only", action="store_true",
                     help="no runs: DIR/distributed.md from DIR/*.json")  # fmt: skip
     args = ap.parse_args()
@@ -383,6 +454,12 @@ def main() -> None:
         print(text)
         if args.docs:
             shutil.copy(out / "distributed.md", ROOT / "docs" / "benchmarks" / "distributed.md")
+        return
+    if args.direct:
+        r = direct_benchmark(args.scene, out, args.repeats)
+        (out / "direct.json").write_text(json.dumps(r, indent=2))
+        (out / "direct.md").write_text(direct_markdown(r))
+        print(direct_markdown(r))
         return
     if args.sweep:
         r = sweep_benchmark(out)

@@ -409,35 +409,29 @@ def _run(args, stack: contextlib.ExitStack) -> int:
     for entry in report["parameters"]:
         if entry["quantity"] == "emission":  # the XML's area-light radiance L = E / pi
             entry["radiance"] = [v / math.pi for v in entry["value"]]
-    if _write_report(outputs, report, args.json):
-        print(f"{result.solver}: {result.status} after {result.iterations} iterations, "
-              f"{result.solves} solves, relative error {result.relative_error:.3e}, "
-              f"{result.seconds:.2f} s")  # fmt: skip
-        if mapped:
-            print(f"  prior {result.prior} weight {result.prior_weight:g}")
-        for p in result.parameters:
-            v = ", ".join(f"{a:.6g} ± {b:.2g}" for a, b in zip(p.value, p.uncertainty, strict=True))
-            print(f"  {p.shape_id:16s} {p.quantity:11s} {v}")
-        for row in report["shapes"] if mapped else []:
-            key = "power" if "power" in row else "mean"
-            print(f"  {row['shape']:16s} {row['quantity']:16s} {key} "
-                  + ", ".join(f"{a:.6g}" for a in row[key]))  # fmt: skip
-        if result.exposure_fitted.any():
-            print("  exposure " + ", ".join(f"{e:.6g}" for e in result.exposure))
-        for note in result.notes:
-            print(f"  note: {note}")
-        for key, path in {**files, **map_paths}.items():
-            print(f"  {key:14s} {path}")
-    return 0
-
-
-def _write_report(outputs: OutputSet, report: dict, as_json: bool) -> bool:
-    """Write fit.json, last of the set (and print it with --json); True when a summary is
-    to be printed."""
-    report = outputs.commit(report)
-    if as_json:
+    report = outputs.commit(report)  # fit.json, last of the set
+    if args.json:
         print(json.dumps(report, indent=2))
-    return not as_json
+        return 0
+    print(f"{result.solver}: {result.status} after {result.iterations} iterations, "
+          f"{result.solves} solves, relative error {result.relative_error:.3e}, "
+          f"{result.seconds:.2f} s")  # fmt: skip
+    if mapped:
+        print(f"  prior {result.prior} weight {result.prior_weight:g}")
+    for p in result.parameters:
+        v = ", ".join(f"{a:.6g} ± {b:.2g}" for a, b in zip(p.value, p.uncertainty, strict=True))
+        print(f"  {p.shape_id:16s} {p.quantity:11s} {v}")
+    for row in report["shapes"] if mapped else []:
+        key = "power" if "power" in row else "mean"
+        print(f"  {row['shape']:16s} {row['quantity']:16s} {key} "
+              + ", ".join(f"{a:.6g}" for a in row[key]))  # fmt: skip
+    if result.exposure_fitted.any():
+        print("  exposure " + ", ".join(f"{e:.6g}" for e in result.exposure))
+    for note in result.notes:
+        print(f"  note: {note}")
+    for key, path in {**files, **map_paths}.items():
+        print(f"  {key:14s} {path}")
+    return 0
 
 
 def _exact_emitters(args, patches, ff, ids, timer, show):

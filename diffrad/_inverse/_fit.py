@@ -316,8 +316,7 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
         z = np.concatenate([v.ravel() for v in x])
         start = 3 * sum(b.groups for b in blocks[: linear.index(False)])  # rho's place in z
         dz = np.zeros((nr, z.size))
-        for i in range(nr):
-            dz[i, start + 3 * i : start + 3 * i + 3] = 1.0
+        dz[:, start : start + 3 * nr] = np.kron(np.eye(nr), np.ones(3))  # rho_i's 3 channels
         Jr = model.jvp(z, dz, state=(E, rho_patches, B), tol=tangent_tol)
         return np.concatenate(Jr, axis=1).transpose(1, 0, 2)
 

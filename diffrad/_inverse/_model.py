@@ -651,11 +651,7 @@ class ForwardModel:
     def _through_rho(self, y, B):
         """y (F B + H): the adjoint's part of d/d rho (0 without a fitted reflectance)."""
         fb = self._reflected(B)
-        return (
-            0.0
-            if fb is None
-            else y * (fb if y.shape[1] == 3 else np.tile(fb, (1, y.shape[1] // 3)))
-        )
+        return 0.0 if fb is None else y * _tile(fb, y.shape[1] // 3)
 
     # -- curvature and uncertainty ------------------------------------------------------
 

@@ -290,21 +290,14 @@ def check_masks(problem, mask, *, names=None) -> list[np.ndarray]:
     films = _films(problem)
     if mask is None:
         return [np.ones(f) for f in films]
-    if (
-        isinstance(mask, np.ndarray)
-        and mask.ndim in (2, 3)
-        and len(films) > 1
-        and (mask.ndim == 2 or mask.shape[2] != 3)
-    ):
-        mask = [mask] * len(films)  # one mask for all sensors
     masks = [mask] if isinstance(mask, np.ndarray) else list(mask)
-    if len(masks) == 1 and len(films) > 1:
+    if len(masks) == 1:  # one mask for all sensors
         masks, names = masks * len(films), (names or [None])[:1] * len(films)
     if len(masks) != len(films):
         raise DiffradError(f"{len(masks)} masks for {len(films)} sensor(s)")
     out = []
     for i, (m, (h, w)) in enumerate(zip(masks, films, strict=True)):
-        m, name = np.asarray(m, dtype=np.float64), names[i] if names else f"mask {i}"
+        m, name = np.asarray(m, dtype=np.float64), (names and names[i]) or f"mask {i}"
         if m.ndim == 3:
             m = m.mean(axis=2)
         if m.shape != (h, w):

@@ -504,8 +504,8 @@ def _fit_optimistix(problem, targets, masks, blocks, initial, *, solver, rtol, a
     # Hessian's diagonal h (START_CURVATURE).
     x = 2.0 * r0 - 1.0
     u0, v0 = np.log(e0), x / np.sqrt(1.0 - x * x)
-    _, J0 = _residual_jacobian(jnp.asarray(np.concatenate([e0.ravel(), r0.ravel()])), model,
-                               data, e0.size)  # fmt: skip
+    theta0 = jnp.asarray(np.concatenate([e0.ravel(), r0.ravel()]))
+    _, J0 = _residual_jacobian(theta0, model, data, e0.size)
     chain = np.concatenate([e0.ravel(), (0.5 / (1 + v0 * v0) ** 1.5).ravel()])  # dtheta/d(u,v)
     norm = np.linalg.norm(np.asarray(J0) * chain, axis=0)
     root_h = math.sqrt(START_CURVATURE[solver])

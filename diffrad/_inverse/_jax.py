@@ -236,8 +236,17 @@ class JaxModel(eqx.Module):
         targets = [np.asarray(t, dtype=np.float64) for t in targets]
         free = np.zeros(len(targets), dtype=bool)
         ones = [np.ones(t.shape[:2]) for t in targets]
-        self.model = ForwardModel(problem, blocks, ("none",) * len(blocks), targets, ones,
-                                  free, 1.0, tol, np.random.default_rng(0))  # fmt: skip
+        self.model = ForwardModel(
+            problem,
+            blocks,
+            ("none",) * len(blocks),
+            targets,
+            ones,
+            free,
+            1.0,
+            tol,
+            np.random.default_rng(0),
+        )
         self.films = tuple(t.shape for t in targets)
 
     def images(self, emission, reflectance):

@@ -45,11 +45,9 @@ from ._model import ForwardModel, Solves
 from ._problem import unknowns
 
 JAX_CACHE_ENV = "DIFFRAD_JAX_CACHE"  # "0": no persistent compilation cache
-# Every program is cached whatever its compile time (JAX's default, 1 s, keeps none of the
-# fit's: 30 programs of 5 ms to 1.4 s) and size. JAX never writes programs that hold a host
-# callback, which the two largest do (the optimiser's loop and the residual Jacobian call the
-# Dr.Jit solve through pure_callback): measured on a small fit, the cache saves 0.6 s of 2.4 s
-# of XLA compilation in a second process (docs/benchmarks/krylov.md).
+# Every program is cached whatever its compile time (JAX's default, 1 s, keeps almost none of
+# a fit's) and size; JAX never writes those that hold a host callback, as the optimiser's
+# loop does (docs/benchmarks/krylov.md).
 JAX_CACHE_MIN_COMPILE_SECONDS = 0.0
 _cache_dir_set: str | None = None  # the directory setup() gave JAX, if any
 

@@ -71,9 +71,9 @@ def main() -> None:
     parser.add_argument("--reports", type=Path, help="keep each solve's report.json here")
     args = parser.parse_args()
     rows = [
-        "| scene | measured | estimated | est./meas. | eye | solution | discretisation "
+        "| scene | view | measured | estimated | est./meas. | eye | solution | discretisation "
         "| plain view | reference noise | solve s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     print("\n".join(rows), flush=True)
     for scene in args.scenes:
@@ -98,14 +98,20 @@ def main() -> None:
         est = report["estimated_error"]
         terms = est["terms"]
         if est["image_rel_mse"] is None:  # not estimated (notes say why)
-            row = f"| {name_of(scene)} | {measured:.2e} | - | - | {'; '.join(est['notes'])} |"
+            row = f"| {name_of(scene)} | - | {measured:.2e} | - | - | {'; '.join(est['notes'])} |"
             rows.append(row)
             print(row, flush=True)
             continue
+        # The plain view chosen over a gather has its discretisation measured against the
+        # gather (marked *); otherwise the coarse meshes' term.
+        by_gather = "discretisation_by_gather" in terms
+        disc = terms.get("discretisation_by_gather" if by_gather else "discretisation", 0)
+        r = report["render"]
+        view = f"{r['eye_pass']} {r['final_gather']}@{r['spp'] or r['film_spp']}"
         row = (
-            f"| {name_of(scene)} | {measured:.2e} | {est['image_rel_mse']:.2e} "
+            f"| {name_of(scene)} | {view} | {measured:.2e} | {est['image_rel_mse']:.2e} "
             f"| {est['image_rel_mse'] / measured:.2f} | {terms.get('eye', 0):.1e} "
-            f"| {terms.get('solution', 0):.1e} | {terms.get('discretisation', 0):.1e} "
+            f"| {terms.get('solution', 0):.1e} | {disc:.1e}{'*' if by_gather else ''} "
             f"| {plain_mse:.2e} | {ref_noise:.1e} | {seconds:.1f} |"
         )
         rows.append(row)

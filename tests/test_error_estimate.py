@@ -16,6 +16,7 @@ from diffrad._render._error import (
     SolutionTerms,
     _estimate,
     against_gather,
+    for_image,
     image_error,
     shape_sigma,
     solution_terms,
@@ -149,6 +150,29 @@ def test_the_plain_views_bias_against_a_gather_is_unbiased():
     se = term.std(ddof=1) / np.sqrt(term.size)
     assert abs(term.mean() - expected) <= 5 * se, (term.mean(), expected, se)
     assert se < 0.2 * expected  # the test can tell the bias from zero
+
+
+def test_an_estimate_reweighted_for_its_image_is_the_estimate_made_with_it(lit_box):
+    """``for_image``: an estimate whose weights came from another image (a candidate view not
+    rendered yet), given its own image, equals the estimate made with that image (the draws
+    are the same seeds' renders)."""
+    scene, patches = lit_box
+    ff = diffrad.compute_form_factors(patches, rays=64, seed=0, show_progress=False)
+    b = diffrad.solve(patches, ff, show_progress=False).radiosity
+    terms = solution_terms(scene, patches, ff, b, max_edge=0.5, budget="off",
+                           light_samples=None, seed=0, solve_options={})  # fmt: skip
+    view = {"final_gather": 0}
+    image = diffrad.render(patches, b, scene.mi_scene, spp=64, show_progress=False)
+    other = 0.5 * image + 0.1  # another image of the scene, as weights only
+    direct = image_error(patches, b, terms, scene.mi_scene, view=view, spp=64, image=image)
+    guessed = image_error(patches, b, terms, scene.mi_scene, view=view, spp=64, image=other)
+    assert guessed.image_rel_mse != pytest.approx(direct.image_rel_mse, rel=1e-3)
+    again = for_image(guessed, image)
+    # The two calls render the same samples, but the film adds them with float32 atomics in
+    # the threads' order: pixels agree to float32 rounding of a few hundred additions, the
+    # terms (differences of nearby renders) to about 1e-5 relative.
+    assert again.image_rel_mse == pytest.approx(direct.image_rel_mse, rel=1e-5)
+    assert again.terms == pytest.approx(direct.terms, rel=1e-4)
 
 
 def test_the_furnace_has_no_estimated_error(tmp_path):

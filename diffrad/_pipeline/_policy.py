@@ -107,7 +107,7 @@ def for_patches(settings: Settings, patches) -> Settings:
 
 def candidate_views(asked: Settings, patches, view: dict) -> list[dict]:
     """The views (``render``'s keywords) whose images the run compares by their error
-    estimates, ``view`` (the preset's) first, where the user left the final gather to the
+    estimates, the first rendered in full, where the user left the final gather to the
     preset: with the preset's gather, the plain patch view where it is cheap (no specular
     objects or coatings to trace): where light arrives indirectly the gather's noise can
     exceed the patches' error; under Mitsuba's eye pass (rough objects, coatings) with the
@@ -120,5 +120,7 @@ def candidate_views(asked: Settings, patches, view: dict) -> list[dict]:
         plain = {**view, "final_gather": 0, "spp": asked.spp}
         return [view, plain] if cheap_plain_view(patches) else [view]
     if asked.eye_pass == "auto" and choose_eye_pass(patches, "auto", 0) == "mitsuba":
-        return [view, {**view, "eye_pass": "diffrad", "final_gather": 1}]
+        # The gather first: Mitsuba's view, the dearer render, is estimated from its draws
+        # alone and rendered only if it wins (``_Run.image``).
+        return [{**view, "eye_pass": "diffrad", "final_gather": 1}, view]
     return [view]

@@ -31,6 +31,7 @@ from .._render._error import (
     ErrorEstimate,
     SolutionTerms,
     against_gather,
+    for_image,
     image_error,
     solution_terms,
 )
@@ -287,29 +288,39 @@ class _Run:
         timer, mi_scene = self.timer, self.scene.mi_scene
         film_spp = self.scene.sensors[self.s.sensor].sampler().sample_count()
         candidates = candidate_views(asked, patches, view) if terms is not None else [view]
-        shown = []  # (view, image, estimate, eye pass)
+        shown = []  # [view, image (None: not rendered yet), estimate, eye pass, its renderer]
         for v in candidates:
             # One solution view for the image and its estimate's renders: one scene to trace
             # (Mitsuba's derived scene, where it is the eye pass) and one set of kernels.
             by = timer.stage("render", view_of, patches, solution.radiosity, mi_scene, v)
-            image = timer.stage("render", by.render, by.sensor, spp=v["spp"], seed=v["seed"],
-                                show_progress=self.show)  # fmt: skip
+            # Mitsuba's pass, the dearest per sample, after the first candidate: estimated
+            # from its draws with the first image's pixels as weights, rendered if it wins.
+            full = not shown or by.eye_pass != "mitsuba"
+            image = None
+            if full:
+                image = timer.stage("render", by.render, by.sensor, spp=v["spp"],
+                                    seed=v["seed"], show_progress=self.show)  # fmt: skip
             error = None
             if terms is not None:
                 error = timer.stage("error_estimate", image_error, patches, solution.radiosity,
                                     terms, mi_scene, view=v, spp=v["spp"] or film_spp,
-                                    image=image, solution_view=by)  # fmt: skip
-            shown.append((v, image, error, by.eye_pass))
-            del by  # its scene and kernels: one view's at a time
+                                    image=image if full else shown[0][1],
+                                    solution_view=by)  # fmt: skip
+            shown.append([v, image, error, by.eye_pass, None if full else by])
+            del by  # a rendered view's scene and kernels: one view's at a time
         if len(shown) == 1:
             return shown[0][1], shown[0][2], view, None, film_spp
         gathered = next((c for c in shown if c[0]["final_gather"]), None)
-        for k, (v, image, error, eye) in enumerate(shown):
-            if not v["final_gather"] and gathered is not None and gathered[3] == eye:
-                shown[k] = (v, image, against_gather(error, gathered[2]), eye)
-        estimates = {("final_gather" if v["final_gather"] else "plain"): e.image_rel_mse
-                     for v, _, e, _ in shown}  # fmt: skip
-        v, image, error, _ = min(shown, key=lambda c: c[2].image_rel_mse)
+        for c in shown:
+            if not c[0]["final_gather"] and gathered is not None and gathered[3] == c[3]:
+                c[2] = against_gather(c[2], gathered[2])
+        estimates = {("final_gather" if c[0]["final_gather"] else "plain"): c[2].image_rel_mse
+                     for c in shown}  # fmt: skip
+        v, image, error, _, by = min(shown, key=lambda c: c[2].image_rel_mse)
+        if image is None:
+            image = timer.stage("render", by.render, by.sensor, spp=v["spp"], seed=v["seed"],
+                                show_progress=self.show)  # fmt: skip
+            error = for_image(error, image)
         return image, error, v, estimates, film_spp
 
     def solve(self, patches: Patches, ff, **options) -> Solution:

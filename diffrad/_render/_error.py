@@ -319,6 +319,14 @@ def _estimate(pixels: dict, per_shape: dict, notes: tuple) -> ErrorEstimate:
     )
 
 
+def for_image(estimate: ErrorEstimate, image: np.ndarray) -> ErrorEstimate:
+    """``estimate`` (made with another image's pixels as the relative error's weights) with
+    ``image``'s, the image it estimates: the same draws, no render."""
+    base = np.asarray(image, dtype=np.float64)
+    pixels = {**estimate.pixels, "image": base, "weight": 1.0 / (base**2 + REL_EPSILON)}
+    return _estimate(pixels, estimate.per_shape, estimate.notes)
+
+
 def against_gather(plain: ErrorEstimate, gathered: ErrorEstimate) -> ErrorEstimate:
     """``plain``'s estimate (the patch view of a solution) with its discretisation term
     measured against ``gathered``, the final gather of the same solution by the same eye

@@ -342,13 +342,23 @@ def direct_markdown(r: dict) -> str:
         lines.append(f"| {k} | {a['patches']:,} | {da:.1f} | {db:.1f} | {db / da:.2f} | "
                      f"{a['seconds']:.1f} | {b['seconds']:.1f} | "
                      f"{b['seconds'] / a['seconds']:.2f} |")  # fmt: skip
+    stages = [k for k in rows[0]["timings_s"] if k != "total"]
     lines += [
         "",
         "H, its part per emitter and the sky guide saved in solution.npz: "
         + ("the same bit for bit in every run." if same else "NOT the same in every run."),
         "",
+        "Each process's stages (report.json `timings_s`, seconds):",
+        "",
+        "| run | mode | " + " | ".join(stages) + " | total |",
+        "|---|---|" + "---|" * (len(stages) + 1),
     ]
-    return "\n".join(lines)
+    for row in rows:
+        t = row["timings_s"]
+        lines.append(f"| {row['repeat']} | {row['mode']} | "
+                     + " | ".join(f"{t.get(k, 0.0):.1f}" for k in stages)
+                     + f" | {t['total']:.1f} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 def sweep_benchmark(out: Path) -> dict:

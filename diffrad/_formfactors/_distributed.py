@@ -320,10 +320,10 @@ def release(cluster: ClusterRun) -> None:
 
 def _gather_blocks(cluster: ClusterRun, task, args: tuple, spans: list, *, name: str,
                    what: str, show_progress: bool, on_block=None) -> list:  # fmt: skip
-    """Run ``task(*args, shipped, first, stop)`` for each span on the workers and return the
-    blocks in the order they arrive (``on_block(block, done, total)`` on each); a task that
-    fails for the cluster's sake fails in one line naming ``what`` it computed and its span.
-    ``args`` name the work (its tasks' keys), ``shipped`` is ``_ship``'s."""
+    """Run ``task(*args, first, stop)`` for each (first, stop) span on the workers and return
+    the blocks in the order they arrive (``on_block(block, done, total)`` on each); a task
+    that fails for the cluster's sake fails in one line naming ``what`` it computed and its
+    span. The last of ``args`` is ``_ship``'s future, the others name the work in the keys."""
     from dask.base import tokenize
     from distributed import as_completed
 

@@ -158,21 +158,15 @@ class JaxRadiosity(eqx.Module):
         *,
         tol: float = 1e-12,
         max_iter: int = DEFAULT_MAX_ITER,
-        precision: str = "float64",
         solver: str = "jacobi",
     ):
         setup()
-        if not isinstance(ff, FormFactors):
-            raise DiffradError(
-                "the optimistix fit needs F as a matrix: fits over --form-factors "
-                "hierarchical run on --solver l-bfgs-b"
-            )
+        if not isinstance(ff, FormFactors):  # (its product F x is written in JAX)
+            raise DiffradError("JaxRadiosity needs F as a matrix, not hierarchical links")
         self.rows = jnp.asarray(ff.rows, dtype=jnp.int32)
         self.cols = jnp.asarray(ff.indices, dtype=jnp.int32)
         # (nnz, 1), or (nnz, 3) for a coloured F: broadcast against x's channels.
         self.vals = jnp.asarray(ff.values.reshape(ff.nnz, ff.channels), dtype=jnp.float64)
-        if precision != "float64":
-            raise DiffradError(f"precision {precision!r}: the bridge solves in float64")
         self.host = Solves(ff, tol=tol, method=solver, max_iter=max_iter, check=False)
 
     @property

@@ -389,6 +389,7 @@ class _Run:
             form_factors=lambda p, method, options: cached_form_factors(
                 p, method, options, cache=self.cache, show_progress=False,
                 cluster=self.cluster)[0],
+            show_progress=self.show,
         )  # fmt: skip
 
 

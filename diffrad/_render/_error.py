@@ -48,6 +48,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .._core._compare import REL_EPSILON
+from .._core._progress import progress
 from .._formfactors._compute import compute_form_factors
 from .._formfactors._direct import compute_direct_light
 from .._patches._mesh import Patches, make_patches
@@ -144,11 +145,12 @@ def solution_terms(
     solve_options: dict,
     direct_options: dict | None = None,
     form_factors=None,
+    show_progress: bool = False,
 ) -> SolutionTerms:
     """The replica and the two coarse solutions of ``patches`` (traced with ``ff``'s method
     and options, lit with ``light_samples``): see the module's docstring. ``form_factors(p,
     method, options)`` computes (or reads from a cache) the form factors of ``p``; by
-    default ``compute_form_factors``."""
+    default ``compute_form_factors``. ``show_progress``: a bar over the three solves."""
     notes = []
     options = dict(getattr(ff, "options", {}) or {})
     quiet = {"show_progress": False}
@@ -160,6 +162,9 @@ def solution_terms(
 
     def fewer(count: int | None, fraction: int) -> int | None:
         return None if count is None else max(1, count // fraction)
+
+    # The replica and two coarse solves: each as dear as the run's own light, rays and solve.
+    bar = progress(None, desc="error estimate", unit="solve", total=3, disable=not show_progress)
 
     def solved(p: Patches, k: int, fraction: int = 1):
         """p lit and solved with the k-th other seeds and 1/``fraction`` of the rays and
@@ -175,7 +180,9 @@ def solution_terms(
                 f = compute_form_factors(p, method=method, **quiet, **traced)
             else:
                 f = form_factors(p, method, traced)
-            return solve(p, f, **solve_options).radiosity, _reflected_light(p), p
+            b = solve(p, f, **solve_options).radiosity
+            bar.update()
+            return b, _reflected_light(p), p
 
     terms = {}
     if seeded:
@@ -216,6 +223,7 @@ def solution_terms(
                 terms[f"{name}_light"] = carried - light
     elif seeded:
         notes.append("discretisation: no coarser mesh than the solved one")
+    bar.close()
     return SolutionTerms(**terms, notes=tuple(notes))
 
 

@@ -185,7 +185,7 @@ def add_parser(sub) -> None:
         help=f"--area-lights sampled: shadow rays per patch (default: {DEFAULT_AREA_SAMPLES})",
     )
     add_cache_options(p)
-    add_cluster_options(p)
+    add_cluster_options(p, what="trace the form factors and the direct light on")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
 

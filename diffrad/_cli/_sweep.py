@@ -227,7 +227,7 @@ def add_parser(sub) -> None:
     p.add_argument("--reference", action="append", default=None, metavar="REF.exr",
                    help="a reference image per scene (in their order): each case's "
                    "radiosity.exr is scored against it")  # fmt: skip
-    add_cluster_options(p)
+    add_cluster_options(p, what="run the cases as tasks on")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

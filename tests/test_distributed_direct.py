@@ -149,3 +149,22 @@ def test_one_worker_gives_the_in_process_light(specular_lit):
         client.wait_for_workers(1, timeout=60)
         run = ClusterRun(client, SceneSource(specular_lit))
         _identical(alone, direct_light_on_cluster(patches, run, show_progress=False, **OPTIONS))
+
+
+def test_the_error_estimate_lights_its_meshes_on_the_cluster(two_workers, specular_lit,
+                                                              monkeypatch):  # fmt: skip
+    """The estimate's replica and coarse meshes are lit (and traced) on the workers too: their
+    terms are the in-process run's bit for bit."""
+    settings = Settings(quality="draft", render=False, light_samples=16, rays=32)
+    here = diffrad.solve_scene(specular_lit, settings, cache=False, show_progress=False)
+    calls = []
+    on_cluster = _distributed.direct_light_on_cluster
+    monkeypatch.setattr(_distributed, "direct_light_on_cluster",
+                        lambda p, *a, **o: calls.append(p.n) or on_cluster(p, *a, **o))  # fmt: skip
+    there = diffrad.solve_scene(specular_lit, settings, cache=False, show_progress=False,
+                                cluster=two_workers)  # fmt: skip
+    # The run's own patches, the replica's (the same mesh) and the two coarse solves' mesh.
+    assert len(calls) == 4 and calls[0] == calls[1] > calls[2] == calls[3], calls
+    assert here.terms.light_noise is not None and here.terms.coarse_light is not None
+    for name, array in here.terms.arrays().items():
+        np.testing.assert_array_equal(getattr(there.terms, name), array, err_msg=name)

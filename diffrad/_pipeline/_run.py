@@ -389,8 +389,14 @@ class _Run:
             form_factors=lambda p, method, options: cached_form_factors(
                 p, method, options, cache=self.cache, show_progress=False,
                 cluster=self.cluster)[0],
+            lighting=None if self.cluster is None else self._light_on_cluster,
             show_progress=self.show,
         )  # fmt: skip
+
+    def _light_on_cluster(self, patches: Patches, **options) -> Patches:
+        from .._formfactors._distributed import direct_light_on_cluster
+
+        return direct_light_on_cluster(patches, self.cluster, **options)
 
 
 def _cluster_run(client, settings: Settings, asked: Settings, scene: Scene):

@@ -117,11 +117,11 @@ class ErrorEstimate:
         }
 
 
-def _lit(patches: Patches, samples, seed, direct_options) -> Patches:
+def _lit(patches: Patches, samples, seed, direct_options, lighting=None) -> Patches:
     if not patches.lights or samples is None:
         return patches
-    return compute_direct_light(patches, samples=samples, seed=seed, show_progress=False,
-                                **direct_options)  # fmt: skip
+    lighting = lighting or compute_direct_light
+    return lighting(patches, samples=samples, seed=seed, show_progress=False, **direct_options)
 
 
 def _reflected_light(patches: Patches) -> np.ndarray | None:
@@ -145,12 +145,14 @@ def solution_terms(
     solve_options: dict,
     direct_options: dict | None = None,
     form_factors=None,
+    lighting=None,
     show_progress: bool = False,
 ) -> SolutionTerms:
     """The replica and the two coarse solutions of ``patches`` (traced with ``ff``'s method
     and options, lit with ``light_samples``): see the module's docstring. ``form_factors(p,
     method, options)`` computes (or reads from a cache) the form factors of ``p``; by
-    default ``compute_form_factors``. ``show_progress``: a bar over the three solves."""
+    default ``compute_form_factors``; ``lighting(p, samples=, seed=, show_progress=, ...)`` lights
+    ``p`` (by default ``compute_direct_light``). ``show_progress``: a bar over the solves."""
     notes = []
     options = dict(getattr(ff, "options", {}) or {})
     quiet = {"show_progress": False}
@@ -169,7 +171,8 @@ def solution_terms(
     def solved(p: Patches, k: int, fraction: int = 1):
         """p lit and solved with the k-th other seeds and 1/``fraction`` of the rays and
         light samples: (B, rho H per light)."""
-        p = _lit(p, fewer(light_samples, fraction), seed + k * SEED_OFFSET, direct_options)
+        p = _lit(p, fewer(light_samples, fraction), seed + k * SEED_OFFSET, direct_options,
+                 lighting)  # fmt: skip
         traced = options
         if seeded:
             traced = {**options, "seed": options["seed"] + k * SEED_OFFSET,

@@ -5,9 +5,10 @@ measured relative MSE against the reference of ``experiments/error_estimate.py``
 halves, their noise subtracted), and the path tracer's wall time for the same error,
 extrapolated from one whole ``diffrad reference`` process at ``--pt-spp`` (the path tracer
 is unbiased: its error falls as 1/spp, its time grows as spp after its start-up, which is
-timed at 1 spp). Prints a markdown table.
+timed at 1 spp). Prints a markdown table. ``--defaults`` solves at the defaults instead.
 
-    python experiments/target_error.py [SCENE.xml ...] [--target 1e-3] [--ref-spp 1024]
+    python experiments/target_error.py [SCENE.xml ...] [--target 1e-3 | --defaults]
+                                       [--ref-spp 1024] [--pt-spp 64]
 """
 
 from __future__ import annotations
@@ -42,6 +43,9 @@ def main() -> None:
     parser.add_argument("scenes", nargs="*",
                         default=[str(ROOT / "scenes" / f"{n}.xml") for n in DIFFUSE])  # fmt: skip
     parser.add_argument("--target", type=float, default=1e-3)
+    parser.add_argument("--defaults", action="store_true",
+                        help="solve at the defaults (no --target-error): issue 27's third "
+                        "target, the defaults against the path tracer at equal error")  # fmt: skip
     parser.add_argument("--ref-spp", type=int, default=1024)
     parser.add_argument("--pt-spp", type=int, default=64)
     parser.add_argument("--refs", type=Path, default=ROOT / "out" / "references")
@@ -53,9 +57,9 @@ def main() -> None:
         ref, ref_var = reference(scene, args.ref_spp, args.refs)
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
+            target = [] if args.defaults else ["--target-error", str(args.target)]
             seconds = timed([*CLI, "solve", scene, "--out", str(tmp / "run"), "--cache",
-                             str(tmp / "cache"), "--target-error", str(args.target),
-                             "--quiet"])  # fmt: skip
+                             str(tmp / "cache"), *target, "--quiet"])  # fmt: skip
             report = json.loads((tmp / "run" / "report.json").read_text())
             measured = measured_mse(read_exr(str(tmp / "run" / "radiosity.exr")), ref, ref_var)
             pt = {}
@@ -67,7 +71,7 @@ def main() -> None:
         spp_needed = args.pt_spp * pt_error / measured
         per_spp = (pt[args.pt_spp] - pt[1]) / (args.pt_spp - 1)
         pt_seconds = pt[1] + per_spp * (spp_needed - 1)
-        print(f"| {name_of(scene)} | {args.target:g} "
+        print(f"| {name_of(scene)} | {'defaults' if args.defaults else f'{args.target:g}'} "
               f"| {report['estimated_error']['image_rel_mse']:.2e} | {measured:.2e} "
               f"| {seconds:.1f} | {spp_needed:.0f} | {pt_seconds:.1f} "
               f"| {seconds / pt_seconds:.2f} |", flush=True)  # fmt: skip

@@ -42,6 +42,17 @@ def test_the_plan_buys_the_largest_term_down(terms, knob):
     assert short > 1e-3
 
 
+def test_a_plain_views_discretisation_against_its_gather_is_planned_as_discretisation():
+    """A pilot's plain view estimated against its gather (``discretisation_by_gather``): the
+    plan buys that term down by patches, as it does the coarse meshes' term."""
+    noise = {"eye": 1e-5, "solution": 1e-5}
+    plan = plan_for_target(1e-3, terms={**noise, "discretisation_by_gather": 4e-3},
+                           times=TIMES, **PILOT)  # fmt: skip
+    assert plan == plan_for_target(1e-3, terms={**noise, "discretisation": 4e-3}, times=TIMES,
+                                   **PILOT)  # fmt: skip
+    assert set(plan.steps) == {"patches"}
+
+
 def test_the_plan_keeps_fixed_knobs_and_stops_where_nothing_helps():
     terms = {"eye": 4e-3, "solution": 1e-5, "discretisation": 1e-5}
     plan = plan_for_target(1e-3, terms=terms, times=TIMES, fixed=("spp",), **PILOT)

@@ -457,8 +457,10 @@ def _plan_target(scene, settings: Settings, *, cache, cluster=None) -> tuple[Set
         spp=pilot_spp or pilot.film_spp, rays=rays, max_edge=pilot.patches.max_edge,
         fixed=fixed, reused=True,
     )  # fmt: skip
-    chosen = settings.replace(spp=plan.spp, rays=plan.rays,
-                              final_gather=pilot.view["final_gather"])  # fmt: skip
+    # The pilot's view; where the pilot chose it by the views' estimates, the run compares
+    # them again (a plain view's estimate is measured against the gather).
+    gather = settings.final_gather if pilot.view_estimates else pilot.view["final_gather"]
+    chosen = settings.replace(spp=plan.spp, rays=plan.rays, final_gather=gather)
     if "patches" not in fixed:
         chosen = chosen.replace(max_edge=plan.max_edge)
     return chosen, {

@@ -238,6 +238,10 @@ class JaxModel(eqx.Module):
             1.0,
             tol,
             np.random.default_rng(0),
+            # Jacobi: a fixed iteration is a smooth function of theta, where BiCGSTAB's
+            # answer moves by its tolerance from point to point, and Levenberg-Marquardt's
+            # trust region compares predicted and actual reductions down to that level.
+            solver="jacobi",
         )
         self.films = tuple(t.shape for t in targets)
 
@@ -276,12 +280,18 @@ def _host_images(model, theta, *, jacobian: bool):
         if not np.all(np.isfinite(theta)):
             raise DiffradError("a non-finite trial point")
         values, s = model.split(theta)
+        # No warm start from the last call's tangents: a pure function of theta, since the
+        # optimisers compare the values of nearby points to their last digits.
+        model.dB = None
         state = model.solution(values)
         images = np.concatenate(model.images(*state, s)).ravel()
         if not jacobian:
             return images
-        J = model.jvp(theta, np.eye(len(theta)), state=state)  # per target (p, pixels, 3)
-        return images, np.concatenate([j.reshape(len(theta), -1) for j in J], axis=1).T
+        # The channels never mix: one tangent per RGB value gives its three columns.
+        groups = len(theta) // 3
+        T = np.concatenate(model.jvp(theta, np.kron(np.eye(groups), np.ones(3)), state=state), 1)
+        J = np.einsum("gpc,cd->pcgd", T, np.eye(3)).reshape(m, len(theta))
+        return images, J
     except DiffradError:
         # An optimiser's trial point overflowed or a solve missed its tolerance: answer NaN
         # (raising inside a JAX callback is undefined behaviour); searches back off.

@@ -319,7 +319,7 @@ class ForwardModel:
     exposures), the objective and its adjoint gradient (module docstring)."""
 
     def __init__(self, problem, blocks, kinds, targets, masks, exposure_free, e_ref, solve_tol,
-                 rng):  # fmt: skip
+                 rng, solver="bicgstab"):  # fmt: skip
         patches = problem.patches
         self.patches, self.blocks = patches, blocks
         self.solve_tol = solve_tol
@@ -338,7 +338,8 @@ class ForwardModel:
                 f"selected to hold one in {HOLDOUT} out"
             )
         self.norm = norm
-        self.solve = Solves(problem.form_factors, tol=solve_tol)  # (after the camera maps)
+        # (after the camera maps)
+        self.solve = Solves(problem.form_factors, tol=solve_tol, method=solver)
         # Each subset's data term is relative to its own targets, so that a prior weight
         # chosen on the training pixels means the same on all of them.
         self.norms = {"all": norm, "train": norm_train}

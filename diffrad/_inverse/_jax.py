@@ -11,9 +11,8 @@
   right-hand sides go to Dr.Jit as one stacked solve.
 
 Forward mode (``jvp``, ``linearize``, ``jacfwd``) and reverse mode (``vjp``, ``grad``)
-both work, so optimistix's Gauss-Newton and Levenberg-Marquardt (forward-mode Jacobians)
-and BFGS (reverse-mode gradients) run unchanged. The Dr.Jit solver is Jacobi by default or
-BiCGSTAB (``solver="bicgstab"``), on the primal and the transposed system alike.
+both work. The Dr.Jit solver is Jacobi by default or BiCGSTAB (``solver="bicgstab"``), on
+the primal and the transposed system alike.
 
 ``setup()`` turns on float64 in JAX and JAX's persistent compilation cache in
 ``jax_cache_dir()`` ($XDG_CACHE_HOME/diffrad/jax, else ~/.cache/diffrad/jax), so a second
@@ -23,8 +22,10 @@ contain the Dr.Jit callback, which JAX does not persist);
 (``JAX_COMPILATION_CACHE_DIR``) is kept. It is called when a bridge is built, never when
 diffrad is imported.
 
-``JaxModel`` is the forward model of a fit (``_model.ForwardModel``) from per-shape emission /
-reflectance to images, for the optimistix strategies.
+``JaxModel`` is a fit's forward model (``_model.ForwardModel``) from per-shape emission /
+reflectance to images, for the optimistix strategies (Gauss-Newton and Levenberg-Marquardt
+take forward-mode Jacobians, BFGS reverse-mode gradients): its callback returns the
+Jacobian too, for small per-shape fits, so no Jacobian is traced through JAX.
 """
 
 from __future__ import annotations
@@ -222,7 +223,9 @@ class JaxModel(eqx.Module):
     films: tuple[tuple[int, ...], ...] = eqx.field(static=True)
 
     def __init__(self, problem, emission, reflectance, targets, *, tol: float = 1e-12):
-        # tol: of every solve (the fits pass their own; 1e-12 as JaxRadiosity's for direct use)
+        # emission, reflectance: shape ids; targets: one image per sensor (they set the films
+        # and the model's checks, not the images); tol: of every solve (the fits pass their
+        # own; 1e-12 as JaxRadiosity's for direct use).
         setup()
         blocks, _ = unknowns(problem, emission=emission, reflectance=reflectance)
         targets = [np.asarray(t, dtype=np.float64) for t in targets]

@@ -28,3 +28,13 @@ def variant() -> str:
 @pytest.fixture(scope="session")
 def cornell_path() -> str:
     return str(SCENES / "cornell_box.xml")
+
+
+@pytest.fixture(scope="module")
+def two_workers():
+    """A local Dask cluster of two worker processes, for one test module (stopped after it)."""
+    from diffrad._core._cluster import cluster_client
+
+    with cluster_client(workers=2) as client:
+        client.wait_for_workers(2, timeout=60)
+        yield client

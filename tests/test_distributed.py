@@ -41,13 +41,6 @@ def _identical(a, b):
         np.testing.assert_array_equal(a.exposed_share, b.exposed_share)
 
 
-@pytest.fixture(scope="module")
-def two_workers():
-    with cluster_client(workers=2) as client:
-        client.wait_for_workers(2, timeout=60)
-        yield client
-
-
 # ---------------------------------------------------------------------------------------------
 # Rows do not depend on their block (in-process, no cluster)
 

@@ -56,13 +56,6 @@ def specular_lit(tmp_path_factory):
     return _lit_scene(tmp_path_factory.mktemp("scenes"), "cornell_specular")
 
 
-@pytest.fixture(scope="module")
-def two_workers():
-    with cluster_client(workers=2) as client:
-        client.wait_for_workers(2, timeout=60)
-        yield client
-
-
 @pytest.mark.parametrize("scene", ["cornell_box", "cornell_specular", "cornell_roughplastic"])
 def test_blocks_of_any_size_assemble_to_the_in_process_light(scene, tmp_path):
     """Blocks of 1 to 777 patches in kernels of 37 patches, assembled in reverse order: one

@@ -175,6 +175,38 @@ def test_an_estimate_reweighted_for_its_image_is_the_estimate_made_with_it(lit_b
     assert again.terms == pytest.approx(direct.terms, rel=1e-4)
 
 
+def test_the_views_compared_are_independent_images(tmp_path, lit_box, monkeypatch):
+    """The gather and the plain view, at equal spp with one seed, would share their pixel
+    samples and so their eye noise, which ``against_gather`` takes as independent: the plain
+    view is rendered for the comparison with other seeds, and again with the view's seed
+    where it wins (so that ``diffrad render`` of the solution gives the same image)."""
+    from diffrad._pipeline._settings import Settings
+    from diffrad._render._view import SolutionView
+
+    rendered = []  # (final gather, seed, spp) of each full render (not the estimate's draws)
+    full = SolutionView.render
+
+    def spy(self, sensor, *, spp=None, seed=0, show_progress=True, drawn=None, desc="render"):
+        if drawn is None:  # the estimate's draws pass the image's drawn lights
+            rendered.append((self.final_gather, seed, spp))
+        return full(self, sensor, spp=spp, seed=seed, show_progress=show_progress, drawn=drawn,
+                    desc=desc)  # fmt: skip
+
+    monkeypatch.setattr(SolutionView, "render", spy)
+    path = _scene(tmp_path, 0.6, ("top",), "seeds.xml")
+    settings = Settings(max_edge=0.5, rays=64, spp=4, seed=3)  # the gather's spp = the plain's
+    run = diffrad.solve_scene(path, settings, cache=False, show_progress=False)
+    assert set(run.view_estimates) == {"final_gather", "plain"}
+    (gather, g_seed, g_spp), (plain, p_seed, p_spp) = rendered[:2]
+    assert gather > 0 and plain == 0 and g_spp == p_spp == 4
+    assert g_seed == 3 and p_seed != 3
+    if run.view["final_gather"] == 0:
+        assert rendered[2:] == [(0, 3, 4)]
+        assert set(run.error.terms) == {"eye", "solution", "discretisation_by_gather"}
+    else:
+        assert rendered[2:] == []
+
+
 def test_the_furnace_has_no_estimated_error(tmp_path):
     """Closed box, uniform rho and E: B = E / (1 - rho) on every patch whatever the mesh and
     the rays (every row of F sums to 1), and the patch view is flat: every term is zero. (A
@@ -217,8 +249,11 @@ def test_solve_and_render_write_their_estimates(tmp_path, lit_box, capsys):
     # The preset's gather and the plain patch view, each estimated: the image is the lower.
     by_view = report["render"]["estimated_by_view"]
     best = min(by_view, key=by_view.get)
-    assert est["image_rel_mse"] == by_view[best]
     assert (report["render"]["final_gather"] == 0) == (best == "plain")
+    if best == "final_gather":  # the image compared is the image kept
+        assert est["image_rel_mse"] == by_view[best]
+    # (A plain view that wins is rendered again with the run's seed, and its estimate takes
+    # that image's pixels as weights: the same draws, other weights.)
     error = read_exr(str(out / "error_estimate.exr"))[..., 0]
     # The map's mean is the estimate, less the negative per-pixel values clipped to zero.
     assert error.mean() >= est["image_rel_mse"] - 1e-9

@@ -28,6 +28,7 @@ from .._patches._mesh import Patches, make_patches
 from .._patches._refine import split_with_parents
 from .._render._camera import seen_patches
 from .._render._error import (
+    SEED_OFFSET,
     ErrorEstimate,
     SolutionTerms,
     against_gather,
@@ -35,6 +36,7 @@ from .._render._error import (
     image_error,
     solution_terms,
 )
+from .._render._pixel_direct import drawn_lights
 from .._render._target import plan_for_target
 from .._render._view import render, view_of
 from .._scene._load import Scene, load_scene
@@ -295,33 +297,45 @@ class _Run:
             by = timer.stage("render", view_of, patches, solution.radiosity, mi_scene, v)
             # Mitsuba's pass, the dearest per sample, after the first candidate: estimated
             # from its draws with the first image's pixels as weights, rendered if it wins.
+            # A later candidate rendered for the comparison takes other seeds, so that its
+            # eye noise is independent of the first image's (``against_gather``); if it
+            # wins it is rendered again with the view's seed.
             full = not shown or by.eye_pass != "mitsuba"
             image = None
             if full:
-                image = timer.stage("render", by.render, by.sensor, spp=v["spp"],
-                                    seed=v["seed"], show_progress=self.show)  # fmt: skip
+                seed = v["seed"] + (SEED_OFFSET if shown else 0)
+                image = timer.stage("render", by.render, by.sensor, spp=v["spp"], seed=seed,
+                                    show_progress=self.show)  # fmt: skip
             error = None
             if terms is not None:
                 error = timer.stage("error_estimate", image_error, patches, solution.radiosity,
                                     terms, mi_scene, view=v, spp=v["spp"] or film_spp,
                                     image=image if full else shown[0][1],
                                     solution_view=by)  # fmt: skip
-            shown.append([v, image, error, by.eye_pass, None if full else by])
-            del by  # a rendered view's scene and kernels: one view's at a time
+            shown.append([v, image, error, by.eye_pass, by if shown else None])
+            del by  # the first's scene and kernels: one view's at a time
         if len(shown) == 1:
             return shown[0][1], shown[0][2], view, None, film_spp
-        gathered = next((c for c in shown if c[0]["final_gather"]), None)
-        for c in shown:
-            if not c[0]["final_gather"] and gathered is not None and gathered[3] == c[3]:
+        gathered = shown[0] if shown[0][0]["final_gather"] else None
+        for c in shown[1:]:
+            # The gather's own bias is second order only where both views draw the same
+            # lights at the pixel (a sky is drawn there from some spp on).
+            plain = gathered is not None and not c[0]["final_gather"] and gathered[3] == c[3]
+            if plain and self._drawn(patches, gathered[0]) == self._drawn(patches, c[0]):
                 c[2] = against_gather(c[2], gathered[2])
         estimates = {("final_gather" if c[0]["final_gather"] else "plain"): c[2].image_rel_mse
                      for c in shown}  # fmt: skip
-        v, image, error, _, by = min(shown, key=lambda c: c[2].image_rel_mse)
-        if image is None:
+        best = min(shown, key=lambda c: c[2].image_rel_mse)
+        v, image, error, _, by = best
+        if best is not shown[0]:  # its image with the view's own seed
             image = timer.stage("render", by.render, by.sensor, spp=v["spp"], seed=v["seed"],
                                 show_progress=self.show)  # fmt: skip
             error = for_image(error, image)
         return image, error, v, estimates, film_spp
+
+    def _drawn(self, patches: Patches, v: dict) -> list[int]:
+        spp = v["spp"] or self.scene.sensors[self.s.sensor].sampler().sample_count()
+        return drawn_lights(patches, v.get("direct", "auto"), spp)
 
     def solve(self, patches: Patches, ff, **options) -> Solution:
         """The solve; with sampled area lights, B = E + R with R = rho H + rho F R and H the

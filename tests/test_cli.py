@@ -463,7 +463,7 @@ def test_explicit_options_win_over_the_preset(tmp_path, capsys, cornell_path):
     rough = _small_film(tmp_path / "rough", str(ROOT / "scenes" / "cornell_roughplastic.xml"))
     block = render_block(scene=rough)
     by_view = block["estimated_by_view"]
-    gathered = by_view["final_gather"] < by_view["plain"]
+    gathered = by_view["final_gather"] <= by_view["plain"]  # a tie keeps the first, the gather
     assert block["final_gather"] == (1 if gathered else 0)
     assert block["eye_pass"] == ("diffrad" if gathered else "auto")
     # render: an explicit --final-gather 0 wins over the solve's gather.

@@ -312,16 +312,21 @@ class _Run:
                                     terms, mi_scene, view=v, spp=v["spp"] or film_spp,
                                     image=image if full else shown[0][1],
                                     solution_view=by)  # fmt: skip
+            # A later candidate keeps its renderer, to render it again should it win.
             shown.append([v, image, error, by.eye_pass, by if shown else None])
-            del by  # the first's scene and kernels: one view's at a time
+            del by
         if len(shown) == 1:
             return shown[0][1], shown[0][2], view, None, film_spp
+
+        def drawn(v: dict) -> list[int]:  # the lights a view draws at the pixel
+            return drawn_lights(patches, v.get("direct", "auto"), v["spp"] or film_spp)
+
         gathered = shown[0] if shown[0][0]["final_gather"] else None
         for c in shown[1:]:
             # The gather's own bias is second order only where both views draw the same
             # lights at the pixel (a sky is drawn there from some spp on).
             plain = gathered is not None and not c[0]["final_gather"] and gathered[3] == c[3]
-            if plain and self._drawn(patches, gathered[0]) == self._drawn(patches, c[0]):
+            if plain and drawn(gathered[0]) == drawn(c[0]):
                 c[2] = against_gather(c[2], gathered[2])
         estimates = {("final_gather" if c[0]["final_gather"] else "plain"): c[2].image_rel_mse
                      for c in shown}  # fmt: skip
@@ -332,10 +337,6 @@ class _Run:
                                 show_progress=self.show)  # fmt: skip
             error = for_image(error, image)
         return image, error, v, estimates, film_spp
-
-    def _drawn(self, patches: Patches, v: dict) -> list[int]:
-        spp = v["spp"] or self.scene.sensors[self.s.sensor].sampler().sample_count()
-        return drawn_lights(patches, v.get("direct", "auto"), spp)
 
     def solve(self, patches: Patches, ff, **options) -> Solution:
         """The solve; with sampled area lights, B = E + R with R = rho H + rho F R and H the

@@ -346,10 +346,11 @@ def against_gather(plain: ErrorEstimate, gathered: ErrorEstimate) -> ErrorEstima
     plain image I less the gathered G has the plain view's bias as its mean, and
     (I - G)^2 less both images' eye variances and the square of their solution noises'
     difference (from the draws' factors: (a_1 - g_1)(a_2 - g_2), unbiased as the solution
-    term is) is an unbiased estimate of that bias squared, per pixel. Both images are at
-    their full samples, so the eye variances subtracted are those of the images themselves
-    (at the estimate renders' samples the gather's would swamp the bias). Reported as the
-    term ``discretisation_by_gather``."""
+    term is) is an unbiased estimate of that bias squared, per pixel, where the two images'
+    eye noises are independent (other seeds: at one seed and spp they share their pixel
+    samples). Both images are at their full samples, so the eye variances subtracted are
+    those of the images themselves (at the estimate renders' samples the gather's would swamp
+    the bias). Reported as the term ``discretisation_by_gather``."""
     p, g = plain.pixels, gathered.pixels
     bias = (p["image"] - g["image"]) ** 2 - p["terms"]["eye"] - g["terms"]["eye"]
     if p["draws"] is not None and g["draws"] is not None:

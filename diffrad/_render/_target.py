@@ -65,10 +65,9 @@ def plan_for_target(
     ``rays`` and ``max_edge``; ``fixed``, knobs not to change."""
     if not (target > 0 and math.isfinite(target)):
         raise DiffradError(f"target {target}: must be a positive number")
+    eye, sol = (max(float(terms.get(k, 0.0)), 0.0) for k in ("eye", "solution"))
     # A plain view's discretisation measured against its gather is that view's term too.
-    disc = terms.get("discretisation", terms.get("discretisation_by_gather", 0.0))
-    eye, sol, disc = (max(float(v), 0.0) for v in (terms.get("eye", 0.0),
-                                                    terms.get("solution", 0.0), disc))  # fmt: skip
+    disc = max(float(terms.get("discretisation", terms.get("discretisation_by_gather", 0.0))), 0.0)
     t_render = max(float(times.get("render", 0.0)), 1e-3)
     t_trace = max(float(times.get("trace", 0.0)), 1e-3)
     t_other = max(float(times.get("other", 0.0)), 0.0)

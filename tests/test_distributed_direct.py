@@ -146,18 +146,32 @@ def test_one_worker_gives_the_in_process_light(specular_lit):
 
 def test_the_error_estimate_lights_its_meshes_on_the_cluster(two_workers, specular_lit,
                                                               monkeypatch):  # fmt: skip
-    """The estimate's replica and coarse meshes are lit (and traced) on the workers too: their
-    terms are the in-process run's bit for bit."""
+    """The estimate's replica and coarse meshes are lit on the workers too: each lighting
+    the cluster did is the in-process one bit for bit, and the terms solved from it are the
+    in-process run's."""
     settings = Settings(quality="draft", render=False, light_samples=16, rays=32)
     here = diffrad.solve_scene(specular_lit, settings, cache=False, show_progress=False)
-    calls = []
+    calls = []  # (patches given, their options, patches lit on the cluster)
     on_cluster = _distributed.direct_light_on_cluster
-    monkeypatch.setattr(_distributed, "direct_light_on_cluster",
-                        lambda p, *a, **o: calls.append(p.n) or on_cluster(p, *a, **o))  # fmt: skip
+
+    def spy(p, cluster, **options):
+        lit = on_cluster(p, cluster, **options)
+        calls.append((p, options, lit))
+        return lit
+
+    monkeypatch.setattr(_distributed, "direct_light_on_cluster", spy)
     there = diffrad.solve_scene(specular_lit, settings, cache=False, show_progress=False,
                                 cluster=two_workers)  # fmt: skip
     # The run's own patches, the replica's (the same mesh) and the two coarse solves' mesh.
-    assert len(calls) == 4 and calls[0] == calls[1] > calls[2] == calls[3], calls
+    sizes = [p.n for p, _, _ in calls]
+    assert len(sizes) == 4 and sizes[0] == sizes[1] > sizes[2] == sizes[3], sizes
+    for p, options, lit in calls:
+        _identical(compute_direct_light(p, **options), lit)
     assert here.terms.light_noise is not None and here.terms.coarse_light is not None
+    # The solves are float32 with parallel scatter-adds, whose order varies between runs: B
+    # agrees to float32 rounding (eps 6e-8) carried through the iterations, here bounded by
+    # 1e-5 of B's largest value, and the terms (differences of B's) to that absolute scale.
+    scale = 1e-5 * float(np.abs(here.radiosity).max())
     for name, array in here.terms.arrays().items():
-        np.testing.assert_array_equal(getattr(there.terms, name), array, err_msg=name)
+        np.testing.assert_allclose(getattr(there.terms, name), array, rtol=0, atol=scale,
+                                   err_msg=name)  # fmt: skip

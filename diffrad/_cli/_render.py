@@ -11,6 +11,7 @@ import time
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from .._core._errors import DiffradError
 from .._core._memory import available_memory
@@ -89,6 +90,12 @@ def add_parser(sub) -> None:
         help="samples per pixel (default: the solve's with its final gather, else the film's)",
     )
     p.add_argument("--flat", action="store_true", help="flat-shaded patches")
+    p.add_argument(
+        "--adaptive",
+        action="store_true",
+        help="spread the same spp x pixels samples over the pixels by a uniform pilot's "
+        "per-pixel variance (1/16 of the samples), towards the lowest relative MSE",
+    )
     add_eye_pass_options(
         p,
         "the solve's: its final gather and spp, or its --quality preset's when it rendered "
@@ -281,16 +288,23 @@ def run(args) -> int:
     view = {"sensor": args.sensor, "smooth": not args.flat, "final_gather": args.final_gather,
             "max_bounces": args.max_bounces, "eye_pass": args.eye_pass,
             "direct": args.direct}  # fmt: skip
-    image = render(patches, radiosity, source, spp=args.spp, seed=args.seed, **view,
-                   show_progress=not args.quiet)  # fmt: skip
+    image, samples = render(patches, radiosity, source, spp=args.spp, seed=args.seed, **view,
+                            show_progress=not args.quiet, adaptive=args.adaptive or None,
+                            return_samples=True)  # fmt: skip
     seconds = time.perf_counter() - t
     write_image(args.out, png, image)
     gather = f" with final gather {args.final_gather}" if args.final_gather else ""
-    print(f"rendered{gather} in {seconds:.2f} s: {args.out}, {png}")
+    spread = ""
+    if args.adaptive:
+        spread = (f", adaptive: {int(samples.min())}-{int(samples.max())} samples per pixel "
+                  f"(median {int(np.median(samples))})")  # fmt: skip
+    print(f"rendered{gather} in {seconds:.2f} s{spread}: {args.out}, {png}")
     if estimate:  # the solve's noise draw and coarse solutions, seen from this view
         spp = args.spp or sensors[args.sensor].sampler().sample_count()
         err = image_error(patches, radiosity, terms, source, view=view, spp=spp, image=image)
         notes = "".join(f"; {n}" for n in err.notes)
+        if args.adaptive:  # (image_error takes one spp for every pixel)
+            notes += "; eye: as for a uniform render at this spp"
         if err.error_image is None:
             print(f"no error estimate of the image{notes}")
         else:
@@ -337,6 +351,8 @@ def run_views(args) -> int:
                    "max_bounces": args.max_bounces, "eye_pass": args.eye_pass,
                    "direct": args.direct}  # fmt: skip
         with cluster_client_from_args(args) as client:
+            if client is not None and args.adaptive:
+                raise DiffradError("--adaptive: renders in this process (not on --workers)")
             if client is not None:
                 return _views_on(
                     client, args, patches, views, spps, options, outputs, scene_path, t0
@@ -352,8 +368,8 @@ def run_views(args) -> int:
         for k, (view, spp) in enumerate(zip(views, spps, strict=True)):
             t = time.perf_counter()
             image = solution_view.render(view.sensor, spp=spp, seed=args.seed,
-                                         show_progress=not args.quiet,
-                                         desc=f"view {k}")  # fmt: skip
+                                         show_progress=not args.quiet, desc=f"view {k}",
+                                         adaptive=args.adaptive or None)  # fmt: skip
             seconds = time.perf_counter() - t
             exr, png = outputs.path(f"{view.name}.exr"), outputs.path(f"{view.name}.png")
             write_image(exr, png, image)

@@ -20,12 +20,15 @@ from .._core._errors import DiffradError
 from .._formfactors._specular import DEFAULT_MAX_BOUNCES
 from .._formfactors._tracing import PatchSides, TraceScene, trace_mesh
 from .._patches._mesh import Patches
+from ._adaptive import render_adaptive
 from ._eyepass import DerivedScene, choose_eye_pass, eye_pass_integrator, eye_rng
 from ._passes import render_passes, sensor_of
 from ._pixel_direct import PixelDirect, drawn_lights, shown_radiosity
 from ._shading import PatchShading, environment_radiance
 
 _INTEGRATORS: dict[str, type] = {}
+# What ``adaptive=None`` means (``_adaptive``: per-pixel counts from a pilot's variance).
+ADAPTIVE_DEFAULT = False
 
 
 def radiosity_integrator(
@@ -111,6 +114,7 @@ class SolutionView:
         else:
             self.scene = trace_mesh(patches, np.zeros(3), sensor=sensor)  # world frame
         self._integrators: dict[tuple, object] = {}
+        self.last_samples: np.ndarray | None = None  # (H, W) samples per pixel (``render``)
 
     def with_radiosity(self, radiosity: np.ndarray) -> SolutionView:
         """The same view of another B (an error estimate's draws): the patch mesh or trace
@@ -146,16 +150,31 @@ class SolutionView:
 
     def render(self, sensor, *, spp: int | None = None, seed: int = 0,
                show_progress: bool = True, drawn: list[int] | None = None,
-               desc: str = "render") -> np.ndarray:  # fmt: skip
+               desc: str = "render", adaptive: bool | None = None,
+               return_samples: bool = False):  # fmt: skip
         """Image (H, W, 3) float32 from ``sensor`` (a Mitsuba sensor; its film and filter),
-        at ``spp`` samples per pixel (None: its sampler's)."""
+        at ``spp`` samples per pixel (None: its sampler's). ``adaptive``: spread the same
+        spp x pixels samples by a pilot's per-pixel variance (``_adaptive``; None:
+        ADAPTIVE_DEFAULT). ``return_samples``: return (image, samples), samples the (H, W)
+        int64 count of samples in each pixel of the image (uniform: spp everywhere; adaptive:
+        the pilot's samples are not in the image, so samples.sum() is spp x pixels less the
+        pilot's). ``self.last_samples`` holds the same map of the last render."""
         spp = spp or sensor.sampler().sample_count()
         drawn = drawn_lights(self.patches, self.direct, spp) if drawn is None else list(drawn)
         integrator = self.integrator(tuple(drawn))
         if self.derived is not None:
             self.derived.show(self.radiosity)
-        return render_passes(self.scene, integrator, sensor, spp, seed=seed, desc=desc,
-                             show_progress=show_progress)  # fmt: skip
+        adaptive = ADAPTIVE_DEFAULT if adaptive is None else adaptive
+        if adaptive:
+            done = render_adaptive(self.scene, integrator, sensor, spp, seed=seed, desc=desc,
+                                   show_progress=show_progress)  # fmt: skip
+            image, samples = done.image, done.samples
+        else:
+            image = render_passes(self.scene, integrator, sensor, spp, seed=seed, desc=desc,
+                                  show_progress=show_progress)  # fmt: skip
+            samples = np.full(image.shape[:2], spp, dtype=np.int64)
+        self.last_samples = samples
+        return (image, samples) if return_samples else image
 
 
 def view_of(patches: Patches, radiosity: np.ndarray, mi_scene, view: dict) -> SolutionView:
@@ -181,7 +200,9 @@ def render(
     direct: str = "auto",
     show_progress: bool = True,
     drawn: list[int] | None = None,
-) -> np.ndarray:
+    adaptive: bool | None = None,
+    return_samples: bool = False,
+):
     """Image (H, W, 3) float32 of the solution from the scene's sensor ``sensor``.
 
     A scene of diffuse patches only is shown directly (B / pi of the first patch hit). With
@@ -195,12 +216,15 @@ def render(
     ``SKY_PIXEL_SPP`` spp on), ``"pixel"`` every emitter, ``"patch"`` none
     (Mitsuba's pass shows it per patch); ``drawn`` overrides that choice with a list of
     indices into ``patches.lights`` (an image's own, for renders that must match it at other
-    sample counts). Many views of one solution: ``SolutionView``.
+    sample counts). ``adaptive`` and ``return_samples``: as ``SolutionView.render``'s (the
+    samples map for the error estimate's eye term). Many views of one solution:
+    ``SolutionView``.
     """
     cam = sensor_of(mi_scene, sensor)
     view = SolutionView(patches, radiosity, cam, smooth=smooth, final_gather=final_gather,
                         max_bounces=max_bounces, eye_pass=eye_pass, direct=direct)  # fmt: skip
-    return view.render(cam, spp=spp, seed=seed, show_progress=show_progress, drawn=drawn)
+    return view.render(cam, spp=spp, seed=seed, show_progress=show_progress, drawn=drawn,
+                       adaptive=adaptive, return_samples=return_samples)  # fmt: skip
 
 
 def render_reference(

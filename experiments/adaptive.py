@@ -11,9 +11,10 @@ solution, in one process:
 * the reference: the same solution rendered uniformly at ref-factor x SPP (the eye pass's own
   noise is what adaptivity changes, so the reference is of the same solution, not the path
   tracer's);
-* per seed, the uniform render at SPP and the adaptive one at SPP (same total samples), each
-  timed (the first render of each kind compiles its kernels: the table takes the last seed's
-  time), and the relative MSE of each against the reference (``compare``).
+* per seed, the uniform render at SPP and the adaptive one at SPP (same total samples) for
+  each of ``--configs`` (pilot fraction, floor fraction, smoothing window), each timed (the
+  first render of each kind compiles its kernels: the table takes the last seed's time),
+  and the relative MSE of each against the reference (``compare``).
 
 The reference's own noise adds to both errors: at ref-factor f it is about the uniform
 render's error / f, so the uniform's own error is measured x f / (f + 1) and the reference's
@@ -36,7 +37,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def measure(name: str, solution: str, spp: int, ref_factor: int, seeds: int, out: Path) -> dict:
+def measure(name: str, solution: str, spp: int, ref_factor: int, seeds: int, out: Path,
+            configs: list[tuple[int, int, int]]) -> dict:  # fmt: skip
     import drjit as dr
     import numpy as np
 
@@ -44,6 +46,7 @@ def measure(name: str, solution: str, spp: int, ref_factor: int, seeds: int, out
     from diffrad._cli._render import _load
     from diffrad._core._compare import compare_images
     from diffrad._core._imageio import write_exr
+    from diffrad._render import _adaptive
     from diffrad._render._passes import sensor_of
     from diffrad._render._pixel_direct import drawn_lights
     from diffrad._render._view import SolutionView
@@ -68,34 +71,37 @@ def measure(name: str, solution: str, spp: int, ref_factor: int, seeds: int, out
     rows = []
     for k in range(seeds):
         row = {"seed": k}
-        for mode in ("uniform", "adaptive"):
-            (image, samples), seconds = timed(spp=spp, seed=k, adaptive=mode == "adaptive")
+        for mode in ["uniform"] + [f"adaptive {p},{f},{m}" for p, f, m in configs]:
+            if mode != "uniform":  # the pilot fraction, floor fraction and smoothing window
+                knobs = (int(x) for x in mode.split()[1].split(","))
+                _adaptive.PILOT_FRACTION, _adaptive.FLOOR_FRACTION, _adaptive.SMOOTH = knobs
+            (image, samples), seconds = timed(spp=spp, seed=k, adaptive=mode != "uniform")
             row[mode] = {"rel_mse": compare_images(image, reference).relative_mse,
                          "seconds": seconds, "samples_min": int(samples.min()),
                          "samples_max": int(samples.max()),
                          "samples_median": float(np.median(samples)),
                          "image_samples": int(samples.sum())}  # fmt: skip
             if k == 0:
-                write_exr(str(out / f"{name}_{mode}.exr"), image)
-                if mode == "adaptive":
+                tag = mode.replace(" ", "_").replace(",", "-")
+                write_exr(str(out / f"{name}_{tag}.exr"), image)
+                if mode != "uniform":
                     counts = np.repeat(samples[..., None], 3, axis=2).astype(np.float32)
-                    write_exr(str(out / f"{name}_samples.exr"), counts)
+                    write_exr(str(out / f"{name}_{tag}_samples.exr"), counts)
         rows.append(row)
         print(name, row, flush=True)
-    uniform = float(np.mean([r["uniform"]["rel_mse"] for r in rows]))
-    adaptive = float(np.mean([r["adaptive"]["rel_mse"] for r in rows]))
-    ref_share = uniform / (ref_factor + 1)
-    u_own, a_own = uniform - ref_share, adaptive - ref_share
+    modes = [m for m in rows[0] if m != "seed"]
+    error = {m: float(np.mean([r[m]["rel_mse"] for r in rows])) for m in modes}
+    ref_share = error["uniform"] / (ref_factor + 1)
+    own = {m: e - ref_share for m, e in error.items()}
     w, h = (int(x) for x in cam.film().crop_size())
     return {
         "name": name, "solution": solution, "spp": spp, "pixels": w * h,
         "eye_pass": view.eye_pass, "final_gather": args.final_gather, "drawn": drawn,
         "ref_spp": ref_factor * spp, "ref_seconds": ref_seconds, "rows": rows,
-        "uniform_rel_mse": uniform, "adaptive_rel_mse": adaptive,
-        "ratio": adaptive / uniform, "ratio_corrected": a_own / u_own,
-        "equal_error_spp": spp * u_own / a_own,
-        "uniform_seconds": rows[-1]["uniform"]["seconds"],
-        "adaptive_seconds": rows[-1]["adaptive"]["seconds"],
+        "rel_mse": error, "ratio": {m: error[m] / error["uniform"] for m in modes},
+        "ratio_corrected": {m: own[m] / own["uniform"] for m in modes},
+        "equal_error_spp": {m: spp * own["uniform"] / own[m] for m in modes},
+        "seconds": {m: rows[-1][m]["seconds"] for m in modes},
         "load": os.getloadavg(),
     }  # fmt: skip
 
@@ -106,6 +112,13 @@ def main() -> int:
     p.add_argument("--ref-factor", type=int, default=16)
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--variant", default="llvm_ad_rgb")
+    p.add_argument(
+        "--configs",
+        nargs="+",
+        default=["16,8,5"],
+        metavar="P,F,S",
+        help="adaptive settings to compare: PILOT_FRACTION,FLOOR_FRACTION,SMOOTH",
+    )
     p.add_argument("--out", default=str(ROOT / "out" / "adaptive"))
     args = p.parse_args()
     import diffrad
@@ -117,17 +130,19 @@ def main() -> int:
     for item in args.solutions:
         name, rest = item.split("=", 1)
         folder, _, spp = rest.partition(":")
-        results.append(measure(name, folder, int(spp or 256), args.ref_factor, args.seeds, out))
+        configs = [tuple(int(x) for x in c.split(",")) for c in args.configs]
+        results.append(measure(name, folder, int(spp or 256), args.ref_factor, args.seeds, out,
+                               configs))  # fmt: skip
         (out / "adaptive.json").write_text(json.dumps(results, indent=1))
-    print("| scene | spp | uniform rel MSE | adaptive | ratio (corrected) | uniform spp for "
-          "equal error | uniform s | adaptive s | time / sample |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| scene | spp | mode | rel MSE | ratio (corrected) | uniform spp for equal error | "
+          "render s | time / uniform's |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
     for r in results:
-        print(f"| {r['name']} | {r['spp']} | {r['uniform_rel_mse']:.3e} | "
-              f"{r['adaptive_rel_mse']:.3e} | {r['ratio']:.3f} ({r['ratio_corrected']:.3f}) | "
-              f"{r['equal_error_spp']:.0f} | {r['uniform_seconds']:.2f} | "
-              f"{r['adaptive_seconds']:.2f} | "
-              f"{r['adaptive_seconds'] / r['uniform_seconds']:.2f}x |")  # fmt: skip
+        for m in r["rel_mse"]:
+            print(f"| {r['name']} | {r['spp']} | {m} | {r['rel_mse'][m]:.3e} | "
+                  f"{r['ratio'][m]:.3f} ({r['ratio_corrected'][m]:.3f}) | "
+                  f"{r['equal_error_spp'][m]:.0f} | {r['seconds'][m]:.2f} | "
+                  f"{r['seconds'][m] / r['seconds']['uniform']:.2f}x |")  # fmt: skip
     return 0
 
 

@@ -133,14 +133,17 @@ def render_counts(scene, integrator, sensor, counts: np.ndarray, *, seed: int, b
         raise DiffradError("adaptive sampling: one count >= 1 per pixel of the film's crop")
     # Pixel-major order: a pixel's samples are neighbours in the wavefront (coalesced splats),
     # and equal counts give Mitsuba's own wavefront.
-    pixel = np.repeat(np.arange(w * h, dtype=np.uint32), counts)
     inv = mi.Float((1.0 / counts).astype(np.float32))
     limit = PASS_SPP * w * h
     sampler = mi.load_dict({"type": "independent"})
+    end = np.cumsum(counts)  # samples up to and including pixel i
     acc = None
-    chunks = range(0, len(pixel), limit)
+    chunks = range(0, int(end[-1]), limit)
     for k, start in enumerate(chunks):
-        part = _pass(scene, integrator, sensor, film, sampler, pixel[start:start + limit], inv,
+        # This pass's samples in pixels up to i (pixel ids are found on the device: a
+        # per-sample id array would take 4 bytes a sample of memory).
+        upto = np.clip(end - start, 0, limit).astype(np.uint32)
+        part = _pass(scene, integrator, sensor, film, sampler, upto, inv,
                      pass_seed(seed, first_pass + k), w)  # fmt: skip
         acc = part if acc is None else acc + part
         if bar is not None:
@@ -150,11 +153,15 @@ def render_counts(scene, integrator, sensor, counts: np.ndarray, *, seed: int, b
     return image, len(chunks)
 
 
-def _pass(scene, integrator, sensor, film, sampler, pixel, inv, seed, w):
-    """One wavefront: (H, W, 7) float64 film sums of the values, squares and weights."""
-    width = len(pixel)
+def _pass(scene, integrator, sensor, film, sampler, upto, inv, seed, w):
+    """One wavefront of ``upto[-1]`` samples, ``upto[i]`` of them in pixels up to i: (H, W, 7)
+    float64 film sums of the values, squares and weights."""
+    width = int(upto[-1])
     sampler.seed(dr.opaque(mi.UInt32, seed), width)  # opaque: one kernel for every pass
-    idx = mi.UInt32(pixel)
+    upto = mi.UInt32(upto)
+    j = dr.arange(mi.UInt32, width)
+    # Sample j's pixel: the first i with upto[i] > j (the bounds are the film's: one kernel).
+    idx = dr.binary_search(0, len(upto) - 1, lambda i: dr.gather(mi.UInt32, upto, i) <= j)
     offset = mi.ScalarVector2f(film.crop_offset())
     y = idx // w
     pos = mi.Vector2f(mi.Float(idx - y * w), mi.Float(y)) + offset

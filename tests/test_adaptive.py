@@ -156,3 +156,18 @@ def test_view_returns_the_sample_map(plain):
     assert view.last_samples is samples
     uniform = view.render(cam, show_progress=False)
     assert np.all(view.last_samples == 32) and uniform.shape == image.shape
+
+
+def test_cli_render_adaptive(tmp_path, capsys, cornell_path):
+    from diffrad._cli import main
+
+    sol = tmp_path / "sol"
+    fast = ["--max-edge", "0.5", "--rays", "64", "--final-gather", "0", "--quiet"]
+    assert main(["solve", cornell_path, "--out", str(sol), *fast, "--no-render"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "a.exr"
+    argv = ["render", str(sol), "--out", str(out), "--adaptive", "--no-error-estimate"]
+    assert main([*argv, "--spp", "32", "--quiet"]) == 0
+    assert "adaptive: 4-" in capsys.readouterr().out and out.is_file()  # floor_spp(32) = 4
+    assert main([*argv, "--spp", "8", "--quiet", "--overwrite"]) == 0
+    assert "uniform (adaptive from 16 spp)" in capsys.readouterr().out

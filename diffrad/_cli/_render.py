@@ -17,6 +17,7 @@ from .._core._errors import DiffradError
 from .._core._memory import available_memory
 from .._core._variant import set_variant
 from .._pipeline._presets import QUALITY
+from .._render._adaptive import MIN_ADAPTIVE_SPP
 from .._render._distributed import ViewTask, file_stamp, render_views_on
 from .._render._error import SolutionTerms, image_error
 from .._render._eyepass import choose_eye_pass
@@ -119,6 +120,11 @@ def add_parser(sub) -> None:
 # at 4 spp): Mitsuba's film (RGBA and weight, float32), the passes' float64 sum and the
 # float32 image.
 FILM_BYTES = 128
+
+
+def image_spp(args, sensors) -> int:
+    """The image's samples per pixel: --spp, else its sensor's."""
+    return args.spp or sensors[args.sensor].sampler().sample_count()
 
 
 def fov_degrees(text: str) -> float:
@@ -295,12 +301,14 @@ def run(args) -> int:
     write_image(args.out, png, image)
     gather = f" with final gather {args.final_gather}" if args.final_gather else ""
     spread = ""
-    if args.adaptive:
+    if args.adaptive and samples.sum() == image_spp(args, sensors) * samples.size:
+        spread = f", uniform (adaptive from {MIN_ADAPTIVE_SPP} spp)"
+    elif args.adaptive:  # (the pilot's samples, the rest of the budget, are not in the image)
         spread = (f", adaptive: {int(samples.min())}-{int(samples.max())} samples per pixel "
                   f"(median {int(np.median(samples))})")  # fmt: skip
     print(f"rendered{gather} in {seconds:.2f} s{spread}: {args.out}, {png}")
     if estimate:  # the solve's noise draw and coarse solutions, seen from this view
-        spp = args.spp or sensors[args.sensor].sampler().sample_count()
+        spp = image_spp(args, sensors)
         err = image_error(patches, radiosity, terms, source, view=view, spp=spp, image=image)
         notes = "".join(f"; {n}" for n in err.notes)
         if args.adaptive:  # (image_error takes one spp for every pixel)

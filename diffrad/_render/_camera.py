@@ -31,7 +31,8 @@ offset; its entries take e(x) = L_e(x) / L_e,i instead, exact where the patch re
 (B = E_i) or r = e, and otherwise the approximation that remains: the reflected part B - E_i
 of a textured emitter shows its emission texture instead of its reflectance texture (and an
 untextured light that reflects through a textured reflectance shows that part flat). A
-coloured texture makes the factors differ between channels: ``pixel_tint`` holds them.
+coloured texture makes the factors differ between channels: ``pixel_tint`` holds them, as
+it holds the per-channel weights of a coloured specular chain (a conductor's Fresnel).
 
 P is stored factored as P = P_slot W: P_slot maps pixels to "slots" (patches for flat
 shading; vertex sides for smooth shading) and W maps slots to patches (identity for flat,
@@ -51,7 +52,7 @@ import scipy.sparse as sp
 
 from .._core._errors import DiffradError, OptionError
 from .._core._progress import progress
-from .._formfactors._specular import DEFAULT_MAX_BOUNCES, check_grey, transport
+from .._formfactors._specular import DEFAULT_MAX_BOUNCES, coloured_objects, transport
 from .._formfactors._tracing import TraceScene
 from .._patches._mesh import Patches
 from ._eyepass import eye_rng
@@ -281,14 +282,21 @@ def _replay_pass(
         wavelength = sampler.next_1d()
     ray, _ = sensor.sample_ray_differential(shutter, wavelength, adjusted, aperture)
 
+    chain = None  # (3, wavefront) per-channel weights of coloured specular chains
     if trace.specular:
         # -- what EyePassIntegrator.sample sees: its random stream, then the specular chain
         eye = transport(trace, ray, eye_rng(sampler, wavefront), DEFAULT_MAX_BOUNCES)
-        if grey:  # seen_patches wants the patches reached, not the chains' weights
-            check_grey(trace, eye.bad, "the camera weights of diffrad fit")
         tri, front, patch, uv = eye.tri, eye.front, eye.patch, eye.uv
         shown = patch >= 0
-        throughput = eye.weight.x if grey else dr.max(eye.weight)
+        # A coloured chain (a conductor's Fresnel, tinted glass) weighs each channel on its
+        # own: its weights go per channel into ``tint``, as a coloured texture's do.
+        # (seen_patches, grey=False, wants the patches reached, not the chains' weights.)
+        if grey and coloured_objects(trace, eye.bad):
+            dr.eval(eye.weight)
+            chain = np.array(eye.weight, dtype=np.float64)  # (3, wavefront)
+            throughput = dr.full(mi.Float, 1.0, wavefront)
+        else:
+            throughput = eye.weight.x if grey else dr.max(eye.weight)
         sky = eye.throughput * environment_radiance(trace.environments, eye.ray.d, eye.escaped)
     else:
         # -- what RadiosityIntegrator.sample sees
@@ -301,15 +309,15 @@ def _replay_pass(
         throughput = dr.full(mi.Float, 1.0, wavefront)
         sky = environment_radiance(trace.environments, ray.d, ~valid)
     # -- a textured shape's detail at the sample: a factor per channel (``_texture``)
-    tint = None
+    tint = None if chain is None else chain.T
     if detail.enabled:
         factor = detail.camera_factor(tri, uv.x, uv.y, patch, shown)
         dr.eval(factor)
         f = np.array(factor, dtype=np.float64)  # (3, wavefront)
-        if np.array_equal(f[0], f[1]) and np.array_equal(f[0], f[2]):
+        if chain is None and np.array_equal(f[0], f[1]) and np.array_equal(f[0], f[2]):
             throughput = throughput * factor.x  # grey detail: still one weight per sample
         else:
-            tint = f.T
+            tint = f.T if chain is None else (chain * f).T
     slots, bary = [], []
     if smooth:
         side = dr.select(front, 0, nv)

@@ -112,6 +112,42 @@ def test_the_noise_draw_has_the_variance_of_independent_solves(lit_box):
     assert abs(estimated - measured) <= 5 * np.hypot(se_est, se_meas), (estimated, measured)
 
 
+def test_fewer_coarse_rays_leave_the_discretisation_product_unbiased(lit_box, monkeypatch):
+    """Given B, (B - C)(B - C') has the expectation (B - E C)^2 whatever C's and C''s own
+    noise, as long as the two are independent: the coarse solves at half the rays give the
+    product at full rays, in the mean over seeds (a shared draw, C' = C, would add C's
+    variance: 0.38 against 0.23 here at half the rays, some 20 standard errors)."""
+    from diffrad._render import _error
+
+    scene, patches = lit_box
+    ff = diffrad.compute_form_factors(patches, rays=64, seed=0, show_progress=False)
+    b = diffrad.solve(patches, ff, show_progress=False).radiosity
+    w = patches.area[:, None]
+    means, rays_seen = {}, {}
+    for fraction in (1, 2):
+        monkeypatch.setattr(_error, "COARSE_FRACTION", fraction)
+        products, seen = [], []
+        for s in range(12):
+
+            def traced(p, method, options, s=s, seen=seen):
+                seen.append((p.n, options["rays"]))  # each run's own seeds: 7919 s apart
+                options = {**options, "seed": options["seed"] + 7919 * s}
+                return diffrad.compute_form_factors(p, method=method, show_progress=False,
+                                                    **options)  # fmt: skip
+
+            t = solution_terms(scene, patches, ff, b, max_edge=0.5, budget="off",
+                               light_samples=None, seed=s, solve_options={},
+                               form_factors=traced)  # fmt: skip
+            products.append(float(((b - t.coarse) * (b - t.coarse2) * w).sum()))
+        products = np.array(products)
+        means[fraction] = (products.mean(), products.std(ddof=1) / np.sqrt(len(products)))
+        rays_seen[fraction] = {r for n, r in seen if n < patches.n}  # the coarse solves'
+    assert rays_seen == {1: {64}, 2: {32}}, rays_seen
+    (m1, se1), (m2, se2) = means[1], means[2]
+    # 12 independent seeds per side: 5 standard errors of the difference.
+    assert abs(m2 - m1) <= 5 * np.hypot(se1, se2), means
+
+
 def test_the_plain_views_bias_against_a_gather_is_unbiased():
     """``against_gather`` on synthetic images of known bias b: a plain view T + b + s_I + n_I,
     a gather T + s_G + n_G (solution noises s correlated, as one B seen two ways; eye noises n

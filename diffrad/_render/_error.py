@@ -21,14 +21,16 @@ pixels standing for the reference's b:
   drawn at the pixel, the image shows B less their rho H, so d is taken of that
   (``light_noise``).
 * ``discretisation``: the patch mesh's bias. Two solutions on patches of twice the edge, C and
-  C' (other seeds again), carried onto these patches (each takes the coarse patch of its shape
-  nearest its centroid): B - C and B - C' have the same mean, the difference of the two
-  meshes' biases, and noise that shares B's, so (I_1(B) - I_1(C)) (I_2(B) - I_2(C')) has the
-  square of that difference plus the solution term as its expectation: less the solution
-  term's estimate, an unbiased estimate of the square (which so carries the solution term's
-  own uncertainty, the exponent's 12%, where that term is the larger). Taken as the bias at
-  h itself: first order, piecewise-constant radiosity's error halves with the edge (where
-  the image converges faster, an overestimate).
+  C' (other seeds again, 1/COARSE_FRACTION of the rays and light samples), carried onto these
+  patches (each takes the coarse patch of its shape nearest its centroid): B - C and B - C'
+  have the same mean, the difference of the two meshes' biases, and noise that shares B's,
+  so (I_1(B) - I_1(C)) (I_2(B) - I_2(C')) has the square of that difference plus the solution
+  term as its expectation: less the solution term's estimate, an unbiased estimate of the
+  square (which so carries the solution term's own uncertainty, the exponent's 12%, where
+  that term is the larger). C's and C''s own noise, independent of B's and of each other's,
+  leaves that expectation as it is: their fewer rays only spread the estimate. Taken as the
+  bias at h itself: first order, piecewise-constant radiosity's error halves with the edge
+  (where the image converges faster, an overestimate).
 
 Per shape, sqrt(pi / 2) |area mean of d| is the standard error of the shape's B (one draw: its
 expectation is sigma for Gaussian noise, each value itself uncertain by a factor of a few).
@@ -61,6 +63,7 @@ from ._view import SolutionView, view_of
 SPP_FRACTION = 64  # the estimate's renders take 1/SPP_FRACTION of the image's samples each
 SEED_OFFSET = 0x5EED  # the replicas' and the estimate renders' seeds: apart from the run's
 REPLICA_FRACTION = 2  # the replica's rays and light samples: the run's / this
+COARSE_FRACTION = 2  # the coarse solutions' rays and light samples: the run's / this
 
 
 @dataclass(frozen=True)
@@ -212,8 +215,14 @@ def solution_terms(
         coarse_patches = make_patches(scene, max_edge=2.0 * max_edge, budget=coarse_budget)
     if seeded and coarse_patches.n < patches.n:
         nearest = _nearest(coarse_patches, patches)
+        # C's and C''s own noise is independent of B's and of each other's, so it leaves
+        # the product's expectation as it is (module docstring) and only adds to its spread:
+        # fewer rays, where every count divides.
+        coarse_fraction = COARSE_FRACTION
+        if method != "raytrace" or min(counts) < COARSE_FRACTION:
+            coarse_fraction = 1
         for name, k in (("coarse", 2), ("coarse2", 3)):
-            b, b_light, _ = solved(coarse_patches, k)
+            b, b_light, _ = solved(coarse_patches, k, coarse_fraction)
             # A shape the coarse mesh lost has no probe: there C is B less its noise draw, so
             # that the product there is the solution term's and the difference is 0.
             found = nearest >= 0

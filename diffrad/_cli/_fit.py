@@ -31,7 +31,7 @@ from .._core._variant import set_variant
 from .._formfactors._exact import MAX_PAIRS, exact_columns, within_budget
 from .._inverse._fit import SOLVERS, fit, fit_problem, model_images
 from .._inverse._mapfit import EXPOSURES
-from .._inverse._problem import check_masks, check_targets
+from .._inverse._problem import check_masks, check_targets, glossy_free_masks
 from .._inverse._shapes import shape_map
 from .._inverse._unknowns import PRIORS
 from .._patches._mesh import make_patches
@@ -231,6 +231,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         metavar="T",
         help="optimiser absolute tolerance (default: 1e-9)",
     )
+    p.add_argument(
+        "--skip-glossy",
+        action="store_true",
+        help="leave out the pixels that show a glossy (split) surface, directly or through "
+        "mirrors and glass: the model shows its diffuse lobe only, not what its coating "
+        "reflects (on top of any --mask)",
+    )
     p.add_argument("--json", action="store_true", help="print fit.json on stdout")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
     add_run_options(p)
@@ -370,6 +377,10 @@ def _run(args, stack: contextlib.ExitStack) -> int:
         emitters=wanted["emission"] + wanted["emission-map"],
         show_progress=show,
     )
+    if args.skip_glossy:
+        masks = [m * g for m, g in zip(masks, glossy_free_masks(problem), strict=True)]
+        if not any(np.any(m > 0) for m in masks):
+            raise DiffradError("--skip-glossy: every pixel shows a glossy surface")
     result = timer.stage(
         "fit", fit, problem, targets, fit_emission=wanted["emission"],
         fit_reflectance=wanted["reflectance"], fit_emitters=wanted["emitter"],
@@ -402,6 +413,7 @@ def _run(args, stack: contextlib.ExitStack) -> int:
     report = {
         **_report_head(args, variant, patches, ff, problem),
         **result.report(patches),
+        "pixels_fitted": [int(np.count_nonzero(m > 0)) for m in masks],
         "image_error": errors,
         "timings_s": timer.total(),
         "outputs": {**files, **map_paths},
@@ -459,6 +471,7 @@ def _report_head(args, variant, patches, ff, problem) -> dict:
         "variant": variant,
         "targets": list(args.target),
         "masks": list(args.mask or []),
+        "skip_glossy": bool(args.skip_glossy),
         "patches": patches.n,
         "form_factors": {
             "method": ff.method,

@@ -311,6 +311,19 @@ def check_masks(problem, mask, *, names=None) -> list[np.ndarray]:
     return out
 
 
+def glossy_free_masks(problem: FitProblem) -> list[np.ndarray]:
+    """Per sensor, (H, W): 1 where no camera sample of the pixel shows a patch of a split
+    (glossy) shape, directly or through specular objects, else 0. The fit's camera models
+    show a split patch's diffuse lobe only, not what its coating reflects (on the living
+    room's floor, most of what the path tracer shows there), so a fit to path-traced or
+    real images leaves those pixels out (``diffrad fit --skip-glossy``)."""
+    patches = problem.patches
+    split = np.isin(patches.shape, [k for k, _ in patches.glossy]).astype(np.float64)
+    s = np.repeat(split[:, None], 3, axis=1)
+    return [(cam.image(s, background=False).max(axis=2) <= 0).astype(np.float64)
+            for cam in problem.cameras]  # fmt: skip
+
+
 def patch_images(problem: FitProblem, patches: Patches, *, solve_tol: float,
                  method: str = "jacobi", exposure=None, sky=None):  # fmt: skip
     """(radiosity (n, 3), [image per sensor, times its ``exposure``]) of ``patches``' values

@@ -14,7 +14,9 @@ solution, in one process:
 * per seed, the uniform render at SPP and the adaptive one at SPP (same total samples) for
   each of ``--configs`` (pilot fraction, floor fraction, smoothing window), each timed (the
   first render of each kind compiles its kernels: the table takes the last seed's time),
-  and the relative MSE of each against the reference (``compare``).
+  and the relative MSE of each against the reference (``compare``); "own loop": uniform
+  counts through the adaptive passes' own wavefront (no pilot), the loop's cost against
+  ``mi.render``'s.
 
 The reference's own noise adds to both errors: at ref-factor f it is about the uniform
 render's error / f, so the uniform's own error is measured x f / (f + 1) and the reference's
@@ -38,14 +40,14 @@ sys.path.insert(0, str(ROOT))
 
 
 def measure(name: str, solution: str, spp: int, ref_factor: int, seeds: int, out: Path,
-            configs: list[tuple[int, int, int]]) -> dict:  # fmt: skip
+            configs: list[tuple[int, int, int]], reference_file=None) -> dict:  # fmt: skip
     import drjit as dr
     import numpy as np
 
     from diffrad._cli import build_parser
     from diffrad._cli._render import _load
     from diffrad._core._compare import compare_images
-    from diffrad._core._imageio import write_exr
+    from diffrad._core._imageio import read_exr, write_exr
     from diffrad._render import _adaptive
     from diffrad._render._passes import sensor_of
     from diffrad._render._pixel_direct import drawn_lights
@@ -66,25 +68,33 @@ def measure(name: str, solution: str, spp: int, ref_factor: int, seeds: int, out
         dr.sync_thread()
         return image, time.perf_counter() - t
 
-    (reference, _), ref_seconds = timed(spp=ref_factor * spp, seed=1 << 15)
-    write_exr(str(out / f"{name}_reference.exr"), reference)
+    if reference_file:  # an earlier run's reference of this solution, at ref_factor x spp
+        reference, ref_seconds = read_exr(reference_file), 0.0
+    else:
+        (reference, _), ref_seconds = timed(spp=ref_factor * spp, seed=1 << 15)
+        write_exr(str(out / f"{name}_reference.exr"), reference)
     rows = []
     for k in range(seeds):
         row = {"seed": k}
-        for mode in ["uniform"] + [f"adaptive {p},{f},{m}" for p, f, m in configs]:
-            if mode != "uniform":  # the pilot fraction, floor fraction and smoothing window
+        adaptive = [f"adaptive {p},{f},{m}" for p, f, m in configs]
+        for mode in ["uniform", "own loop", *adaptive]:
+            if mode == "own loop":  # uniform counts through the adaptive passes' wavefront
+                _adaptive.PILOT_FRACTION, _adaptive.MIN_ADAPTIVE_SPP = 1, 1 << 30
+            elif mode != "uniform":  # the pilot fraction, floor fraction and smoothing window
                 knobs = (int(x) for x in mode.split()[1].split(","))
                 _adaptive.PILOT_FRACTION, _adaptive.FLOOR_FRACTION, _adaptive.SMOOTH = knobs
+                _adaptive.MIN_ADAPTIVE_SPP = 16
             (image, samples), seconds = timed(spp=spp, seed=k, adaptive=mode != "uniform")
             row[mode] = {"rel_mse": compare_images(image, reference).relative_mse,
+                         "mean_ratio": float(image.mean() / reference.mean()),
                          "seconds": seconds, "samples_min": int(samples.min()),
                          "samples_max": int(samples.max()),
                          "samples_median": float(np.median(samples)),
                          "image_samples": int(samples.sum())}  # fmt: skip
-            if k == 0:
+            if k == 0 and mode != "own loop":
                 tag = mode.replace(" ", "_").replace(",", "-")
                 write_exr(str(out / f"{name}_{tag}.exr"), image)
-                if mode != "uniform":
+                if mode.startswith("adaptive"):
                     counts = np.repeat(samples[..., None], 3, axis=2).astype(np.float32)
                     write_exr(str(out / f"{name}_{tag}_samples.exr"), counts)
         rows.append(row)
@@ -102,6 +112,7 @@ def measure(name: str, solution: str, spp: int, ref_factor: int, seeds: int, out
         "ratio_corrected": {m: own[m] / own["uniform"] for m in modes},
         "equal_error_spp": {m: spp * own["uniform"] / own[m] for m in modes},
         "seconds": {m: rows[-1][m]["seconds"] for m in modes},
+        "mean_ratio": {m: float(np.mean([r[m]["mean_ratio"] for r in rows])) for m in modes},
         "load": os.getloadavg(),
     }  # fmt: skip
 
@@ -110,6 +121,11 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("solutions", nargs="+", metavar="NAME=DIR[:SPP]")
     p.add_argument("--ref-factor", type=int, default=16)
+    p.add_argument(
+        "--reference",
+        metavar="EXR",
+        help="reuse this reference (of the one solution, at --ref-factor x SPP)",
+    )
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--variant", default="llvm_ad_rgb")
     p.add_argument(
@@ -132,17 +148,18 @@ def main() -> int:
         folder, _, spp = rest.partition(":")
         configs = [tuple(int(x) for x in c.split(",")) for c in args.configs]
         results.append(measure(name, folder, int(spp or 256), args.ref_factor, args.seeds, out,
-                               configs))  # fmt: skip
+                               configs, args.reference))  # fmt: skip
         (out / "adaptive.json").write_text(json.dumps(results, indent=1))
     print("| scene | spp | mode | rel MSE | ratio (corrected) | uniform spp for equal error | "
-          "render s | time / uniform's |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+          "render s | time / uniform's | mean / reference's |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in results:
         for m in r["rel_mse"]:
             print(f"| {r['name']} | {r['spp']} | {m} | {r['rel_mse'][m]:.3e} | "
                   f"{r['ratio'][m]:.3f} ({r['ratio_corrected'][m]:.3f}) | "
                   f"{r['equal_error_spp'][m]:.0f} | {r['seconds'][m]:.2f} | "
-                  f"{r['seconds'][m] / r['seconds']['uniform']:.2f}x |")  # fmt: skip
+                  f"{r['seconds'][m] / r['seconds']['uniform']:.2f}x | "
+                  f"{r['mean_ratio'][m]:.4f} |")  # fmt: skip
     return 0
 
 

@@ -413,13 +413,17 @@ def test_solve_uses_the_preset_table(tmp_path, capsys, cornell_path, name):
     assert report["patches"] * preset.rays <= RAY_BUDGET  # no budget cap on the Cornell box
     assert report["form_factors"]["rays"] == preset.rays_for(preset.final_gather)
     # The preset's gather and spp, unless the error estimate found the plain patch view (at
-    # the film's spp) better for this image: then it says so.
+    # the film's spp) better for this image: then it says so; and the spp the plan of the
+    # preset's target chose where the preset's run missed the target.
+    target = report["target_error"]
+    assert target["target"] == preset.target and target["from"] == f"quality {name}"
+    planned = target["plan"]["spp"] if target["escalated"] else None
     by_view = report["render"].get("estimated_by_view")
     if by_view is not None and by_view["plain"] < by_view["final_gather"]:
-        assert report["render"]["final_gather"] == 0 and report["render"]["spp"] is None
+        assert report["render"]["final_gather"] == 0 and report["render"]["spp"] == planned
     else:
         assert report["render"]["final_gather"] == preset.final_gather
-        assert report["render"]["spp"] == preset.spp
+        assert report["render"]["spp"] == (planned or preset.spp)
     if preset.final_gather:  # without its gather the patches are seen: the preset's plain rays
         plain = [*argv[:3], str(tmp_path / "plain"), *argv[4:], "--quality", name]
         code, stdout, err = _run(capsys, *plain, "--final-gather", "0", "--no-render")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import howell
+import numpy as np
 import pytest
 from test_error_estimate import SENSOR
 
@@ -100,3 +101,99 @@ def test_the_run_after_the_pilot_reads_its_form_factors(cornell_path):
                             times=TIMES, reused=True, **PILOT)  # fmt: skip
     assert cheap.seconds == pytest.approx(TIMES["render"] * cheap.spp / PILOT["spp"]
                                           + TIMES["other"])  # fmt: skip
+
+
+def _box(tmp_path) -> str:
+    path = tmp_path / "box.xml"
+    rho = {"bottom": 0.7, "top": 0.5, "left": 0.8, "right": 0.3, "front": 0.6, "back": 0.75}
+    path.write_text(howell.box_xml(rho, ("top",), 1.0).replace("</scene>", SENSOR + "</scene>"))
+    return str(path)
+
+
+def _with_target(monkeypatch, goal: float) -> None:
+    import dataclasses
+
+    from diffrad._pipeline import _presets
+
+    medium = dataclasses.replace(_presets.QUALITY["medium"], target=goal)
+    monkeypatch.setitem(_presets.QUALITY, "medium", medium)
+
+
+# The view (a 4-ray gather at the film's 8 spp, whose noise dominates this box's estimate);
+# samples, rays and patches are the preset's to choose.
+_FIXED = {"final_gather": 4}
+
+
+def test_a_preset_run_that_meets_its_target_is_the_result(tmp_path, monkeypatch):
+    from diffrad import Settings, solve_scene
+
+    path = _box(tmp_path)
+    plain = solve_scene(path, Settings(target_error=None, **_FIXED), cache=False,
+                        show_progress=False)  # fmt: skip
+    assert plain.target is None
+    _with_target(monkeypatch, 0.5)  # far above any estimate of this box
+    run = solve_scene(path, Settings(**_FIXED), cache=False, show_progress=False)
+    assert run.target == {"target": 0.5, "from": "quality medium", "met": True,
+                          "escalated": False}  # fmt: skip
+    # The preset's own run, nothing added: the same samples and image (the film's threads
+    # may add splats in another order: a few float32 ulps, 8 * 2^-24).
+    assert run.settings.spp == plain.settings.spp and run.view == plain.view
+    np.testing.assert_allclose(run.image, plain.image, rtol=5e-7, atol=1e-6)
+
+
+def test_a_preset_run_that_misses_its_target_renders_its_solution_at_the_planned_samples(
+    tmp_path, monkeypatch
+):
+    """The preset's run is the pilot: its estimate above the target, the plan (samples
+    alone: the eye's noise dominates) renders the same solution again at the planned spp,
+    with the view's seed, so that ``render`` of the solution reproduces the image."""
+    from diffrad import Settings, render, solve_scene
+
+    path = _box(tmp_path)
+    first = solve_scene(path, Settings(target_error=None, **_FIXED), cache=False,
+                        show_progress=False)  # fmt: skip
+    assert first.error.terms["eye"] > 0.9 * first.error.image_rel_mse, first.error.terms
+    goal = first.error.image_rel_mse / 3
+    _with_target(monkeypatch, goal)
+    run = solve_scene(path, Settings(**_FIXED), cache=False, show_progress=False)
+    t = run.target
+    assert t["escalated"] and set(t["plan"]["steps"]) == {"spp"}
+    assert t["pilot"]["estimated_rel_mse"] == pytest.approx(first.error.image_rel_mse)
+    assert run.settings.spp == t["plan"]["spp"] > (first.view["spp"] or first.film_spp)
+    # The same solution (float32 F and solve: their parallel sums' order varies between
+    # runs, some ulps of B), rendered again.
+    np.testing.assert_allclose(run.radiosity, first.radiosity, rtol=1e-5, atol=1e-7)
+    again = render(run.patches, run.radiosity, run.scene.mi_scene, spp=run.settings.spp,
+                   seed=run.settings.seed, final_gather=4, show_progress=False)  # fmt: skip
+    # The film's threads may add splats in another order: a few float32 ulps (8 * 2^-24).
+    np.testing.assert_allclose(again, run.image, rtol=5e-7, atol=1e-6)
+    assert t["met"] == (run.error.image_rel_mse <= goal)
+    # The eye term falls as 1/spp: the new estimate is the plan's prediction, within the
+    # eye term's own noise (two 1-spp draws: a relative spread of some 10% here; 3x allowed
+    # either way would still catch an estimate made at the old samples).
+    assert t["plan"]["predicted_rel_mse"] / 3 < run.error.image_rel_mse
+    assert run.error.image_rel_mse < 3 * t["plan"]["predicted_rel_mse"]
+
+
+def test_a_preset_target_does_not_plan_around_settings_given_by_hand(tmp_path, monkeypatch):
+    from diffrad import Settings, solve_scene
+
+    _with_target(monkeypatch, 1e-9)  # missed by any run
+    run = solve_scene(_box(tmp_path), Settings(rays=64, **_FIXED), cache=False,
+                      show_progress=False)  # fmt: skip
+    assert run.target["met"] is False and run.target["escalated"] is False
+    assert "rays given" in run.target["why"] and "plan" not in run.target
+    assert run.settings.rays == 64
+
+
+def test_the_target_setting_takes_numbers_quality_and_off():
+    from diffrad import OptionError, Settings
+
+    assert Settings().target_error == "quality"
+    assert Settings(target_error="off").target_error is None
+    assert Settings(target_error=1e-3).explicit_target == 1e-3
+    assert Settings(target_error="quality").explicit_target is None
+    with pytest.raises(OptionError, match="target_error"):
+        Settings(target_error="best")
+    with pytest.raises(OptionError, match="target_error"):
+        Settings(target_error=1.5)

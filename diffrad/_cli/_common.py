@@ -88,6 +88,7 @@ positive_float = _typed(float, _checks.positive_float)
 open_unit_float = _typed(float, _checks.open_unit_float)
 relative_jump = _typed(float, _checks.relative_jump)
 patch_budget = _typed(str, _checks.patch_budget)
+error_target = _typed(lambda t: t if t in ("quality", "off") else float(t), _checks.target)
 
 
 def depth(text: str) -> int:

@@ -28,6 +28,7 @@ from ._common import (
     add_run_options,
     add_scene_options,
     cache_of,
+    error_target,
     nonneg_int,
     open_unit_float,
     positive_int,
@@ -131,10 +132,13 @@ def add_parser(sub) -> None:
     p.add_argument("--no-render", action="store_true", help="solve only; write no image")
     p.add_argument(
         "--target-error",
-        type=open_unit_float,
-        metavar="E",
+        type=error_target,
+        default="quality",
+        metavar="E|quality|off",
         help="choose --spp, --rays and --max-edge (those not given) for an estimated image "
-        "relative MSE of E at the least predicted time, from a pilot run at --quality draft "
+        "relative MSE of E at the least predicted time, from a pilot run at --quality draft; "
+        "quality (the default): the --quality preset's target, planned from the preset's own "
+        "run where that misses it; off: the preset's settings as they are "
         "(report.json target_error)",
     )
     p.add_argument(
@@ -314,10 +318,13 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
         )  # fmt: skip
     if run.target is not None:
         report["target_error"] = run.target
-        if not run.target["met"]:
+        if not run.target["met"] and "plan" in run.target:
             reached = None if run.error is None else run.error.image_rel_mse
+            asked = f"--target-error {run.target['target']:g}"
+            if "from" in run.target:
+                asked = f"--quality {run.settings.quality}'s target {run.target['target']:g}"
             warnings.warn(
-                f"--target-error {args.target_error:g}: estimated {reached} "
+                f"{asked}: estimated {reached} "
                 f"(predicted {run.target['plan']['predicted_rel_mse']:.3g})",
                 stacklevel=1,
             )

@@ -69,6 +69,13 @@ def positive_float(name: str, value) -> float:
     return value
 
 
+def target(name: str, value) -> float | str | None:
+    """An error target: a relative MSE in (0, 1), "quality" (the preset's) or "off" (None)."""
+    if isinstance(value, str):
+        return None if choice(name, value, ("quality", "off")) == "off" else "quality"
+    return open_unit_float(name, value)
+
+
 def open_unit_float(name: str, value) -> float:
     """A relative tolerance: a number in (0, 1). At 1 or above the start already meets it
     (``tol=2`` stopped after one sweep as "converged", B 47-100% low)."""

@@ -11,6 +11,9 @@ from ._checks import choice
 
 @dataclass(frozen=True)
 class Quality:
+    # The estimated image relative MSE (compare's definition) the preset promises: where the
+    # preset's settings miss it on a scene, the run is planned again from them (``_run``).
+    target: float
     edge_fraction: float  # max edge = scene diagonal / edge_fraction
     rays: int  # form-factor rays per patch under the preset's final gather (it hides noise)
     final_gather: int = 0  # gather rays at each eye ray's first diffuse hit (0: the patches)
@@ -29,7 +32,7 @@ class Quality:
         return self.rays if final_gather or self.plain_rays is None else self.plain_rays
 
     def describe(self) -> str:
-        text = f"diag/{self.edge_fraction:g}, {self.rays} rays"
+        text = f"target {self.target:g}; diag/{self.edge_fraction:g}, {self.rays} rays"
         if self.final_gather:
             text += f", final gather {self.final_gather} at {self.spp or 'the film'} spp"
             if self.plain_rays is not None:
@@ -50,13 +53,16 @@ class Quality:
 #   (a gather there only re-samples indirect light): their noise falls as 1 / spp.
 # * Coatings lit by one sky alone: the sky is drawn at the pixel from 512 spp on, the patches
 #   then carry only indirect light (few rays), and a 1-ray gather computes its first bounce.
+# * The targets: round values that the presets' settings meet on most scenes of scenes/
+#   (docs/benchmarks/error_estimate.md); a scene that they miss gets more of the stage whose
+#   term dominates (the eye pass's samples on the mirror, glass and sky-lit scenes).
 QUALITY = {
-    "draft": Quality(edge_fraction=8.0, rays=256, final_gather=8, spp=4, plain_rays=512,
-                     coating_spp=64),
-    "medium": Quality(edge_fraction=16.0, rays=256, final_gather=8, spp=8, plain_rays=1024,
-                      coating_spp=256, sky_spp=1024, sky_rays=128, sky_gather=1),
-    "high": Quality(edge_fraction=32.0, rays=256, final_gather=16, spp=16, plain_rays=1024,
-                    coating_spp=1024, sky_spp=2048, sky_rays=256, sky_gather=1),
+    "draft": Quality(target=1e-2, edge_fraction=8.0, rays=256, final_gather=8, spp=4,
+                     plain_rays=512, coating_spp=64),
+    "medium": Quality(target=3e-3, edge_fraction=16.0, rays=256, final_gather=8, spp=8,
+                      plain_rays=1024, coating_spp=256, sky_spp=1024, sky_rays=128, sky_gather=1),
+    "high": Quality(target=1e-3, edge_fraction=32.0, rays=256, final_gather=16, spp=16,
+                    plain_rays=1024, coating_spp=1024, sky_spp=2048, sky_rays=256, sky_gather=1),
 }  # fmt: skip
 DEFAULT_QUALITY = "medium"
 

@@ -32,6 +32,7 @@ from .._render._error import (
     ErrorEstimate,
     SolutionTerms,
     against_gather,
+    at_spp,
     for_image,
     image_error,
     solution_terms,
@@ -166,7 +167,7 @@ def solve_scene(
         raise OptionError("render", "frames are images: not with render off", False)
     if frames is not None and given.area_lights == "sampled":
         raise OptionError("area_lights", "shows no reflected-only frames", "sampled")
-    if given.target_error is not None and not _cache_dir(cache):
+    if given.explicit_target is not None and not _cache_dir(cache):
         # The pilot's traced work is the final run's where the plan keeps rays and patches:
         # without a cache of the user's, it is kept for this run alone.
         with tempfile.TemporaryDirectory(prefix="diffrad-target-") as folder:
@@ -175,7 +176,7 @@ def solve_scene(
                                cluster=cluster)  # fmt: skip
     timer = Timer()
     s, target = given, None
-    if given.target_error is not None:
+    if given.explicit_target is not None:
         s, target = timer.stage("target", _plan_target, scene, given, cache=cache,
                                 cluster=cluster)  # fmt: skip
     asked = s  # the user's settings with the target's plan: what was not chosen for the scene
@@ -238,17 +239,62 @@ def solve_scene(
                                                              asked)  # fmt: skip
     if target is not None:
         reached = None if error is None else error.image_rel_mse
-        target = {**target, "met": reached is not None and reached <= s.target_error}
-    return SceneSolution(
-        settings=s.replace(final_gather=view["final_gather"], spp=view["spp"],
-                           eye_pass=view["eye_pass"]),
-        given=given,
-        scene=scene, patches=patches, form_factors=ff, solution=solution, image=image,
-        error=error, terms=terms, view=view, film_spp=film_spp, view_estimates=estimates,
-        refinement=tuple(refinement), cached=cached, timings=timer.total(),
-        stage_peaks=dict(timer.peaks), peak_bytes=timer.peak(),
-        run_estimate=run_estimate, target=target,
-    )  # fmt: skip
+        target = {**target, "met": reached is not None and reached <= s.explicit_target}
+
+    def result() -> SceneSolution:
+        return SceneSolution(
+            settings=s.replace(final_gather=view["final_gather"], spp=view["spp"],
+                               eye_pass=view["eye_pass"]),
+            given=given,
+            scene=scene, patches=patches, form_factors=ff, solution=solution, image=image,
+            error=error, terms=terms, view=view, film_spp=film_spp, view_estimates=estimates,
+            refinement=tuple(refinement), cached=cached, timings=timer.total(),
+            stage_peaks=dict(timer.peaks), peak_bytes=timer.peak(),
+            run_estimate=run_estimate, target=target,
+        )  # fmt: skip
+
+    if given.target_error != "quality" or error is None:
+        return result()
+    # The preset's target: its run is the pilot. Where its estimate misses, the plan from it
+    # (``_render._target``); where the plan changes the samples alone, the same solution is
+    # rendered again, else the run is made again with the plan (its traced work from the
+    # cache where the plan keeps rays and patches).
+    goal = quality(s.quality).target
+    target = {"target": goal, "from": f"quality {s.quality}"}
+    if error.image_rel_mse <= goal:
+        target = {**target, "met": True, "escalated": False}
+        return result()
+    given_knobs = [k for k in _KNOBS if getattr(given, k) is not None]
+    if given_knobs:
+        # Settings given by hand are the user's choice of cost: the preset's target does
+        # not overrule them (a number given as target_error plans around them).
+        why = f"{', '.join(given_knobs)} given: the preset's target is not planned"
+        target = {**target, "met": False, "escalated": False, "why": why}
+        return result()
+    pilot = result()
+    chosen, info = _plan_from(pilot, given, goal,
+                              max_seconds=PRESET_TIME_FACTOR * pilot.timings["total"])  # fmt: skip
+    target = {**target, **info}
+    steps = info["plan"]["steps"]
+    if set(steps) <= {"spp"}:
+        if steps:
+            image, error, view = run.more_samples(patches, solution, terms, view, error,
+                                                  chosen.spp, asked, film_spp)  # fmt: skip
+        target = {**target, "escalated": bool(steps), "met": error.image_rel_mse <= goal}
+        return result()
+    try:
+        again = solve_scene(scene, chosen.replace(target_error=None), cache=cache,
+                            show_progress=show_progress, on_patches=on_patches,
+                            cluster=cluster)  # fmt: skip
+    except OptionError as exc:  # the plan does not fit the machine: the preset's run stands
+        target = {**target, "met": False, "escalated": False, "why": str(exc)}
+        return dataclasses.replace(pilot, target=target)
+    timings = dict(again.timings)
+    timings["target"] = timings.get("target", 0.0) + pilot.timings["total"]
+    timings["total"] += pilot.timings["total"]
+    target = {**target, "escalated": True, "met": again.error.image_rel_mse <= goal}
+    return dataclasses.replace(again, given=given, timings=timings, target=target,
+                               peak_bytes=max(again.peak_bytes, pilot.peak_bytes))  # fmt: skip
 
 
 class _Run:
@@ -337,6 +383,26 @@ class _Run:
                                 show_progress=self.show)  # fmt: skip
             error = for_image(error, image)
         return image, error, v, estimates, film_spp
+
+    def more_samples(self, patches, solution, terms, view, error, spp, asked, film_spp):
+        """The image of ``view`` (estimated as ``error``) rendered again at ``spp`` samples,
+        with its estimate: the same draws with the eye term at those samples
+        (``_render._error.at_spp``), where the view draws the same lights at the pixel at
+        both sample counts (a sky is drawn there from some spp on), else estimated anew.
+        (image, estimate, view)."""
+        before = view["spp"] or film_spp
+        v = {**view, "spp": spp}
+        if drawn_lights(patches, view.get("direct", "auto"), before) != drawn_lights(
+            patches, view.get("direct", "auto"), spp
+        ):
+            asked = asked.replace(spp=spp, final_gather=view["final_gather"],
+                                  eye_pass=view["eye_pass"])  # fmt: skip
+            return self.image(patches, solution, terms, v, asked)[:3]
+        by = self.timer.stage("render", view_of, patches, solution.radiosity,
+                              self.scene.mi_scene, v)  # fmt: skip
+        image = self.timer.stage("render", by.render, by.sensor, spp=spp, seed=v["seed"],
+                                 show_progress=self.show)  # fmt: skip
+        return image, at_spp(error, before, spp, image), v
 
     def solve(self, patches: Patches, ff, **options) -> Solution:
         """The solve; with sampled area lights, B = E + R with R = rho H + rho F R and H the
@@ -435,6 +501,13 @@ def _cluster_run(client, settings: Settings, asked: Settings, scene: Scene):
     return ClusterRun(client, source).prepare()
 
 
+# The knobs a plan chooses (spp, rays, patch size), as settings.
+_KNOBS = ("spp", "rays", "max_edge")
+# A preset's target plans at most this many times the preset run's own time (a scene the
+# preset misses by far gets what that buys, and the report says it missed).
+PRESET_TIME_FACTOR = 4.0
+
+
 # What the target's pilot keeps of the user's settings (the rest are the draft preset's).
 _PILOT = ("rays", "spp", "max_edge", "patches", "final_gather", "eye_pass", "direct",
           "max_bounces", "light_samples", "solver", "precision", "tol", "max_iter",
@@ -444,15 +517,24 @@ _PILOT = ("rays", "spp", "max_edge", "patches", "final_gather", "eye_pass", "dir
 def _plan_target(scene, settings: Settings, *, cache, cluster=None) -> tuple[Settings, dict]:
     """target_error: a pilot run at the draft preset (the run's seed: where the plan keeps
     its rays and patch edge, the run reads the pilot's form factors from ``cache``), then the
-    plan (``_render._target``): the settings with spp, rays and the patch edge chosen (those
-    the user did not give) and the pilot's view."""
-    pilot_settings = Settings(quality="draft", seed=settings.seed,
+    plan (``_plan_from``)."""
+    pilot_settings = Settings(quality="draft", seed=settings.seed, target_error=None,
                               **{k: getattr(settings, k) for k in _PILOT})  # fmt: skip
     pilot = solve_scene(scene, pilot_settings, cache=cache, show_progress=False,
                         cluster=cluster)  # fmt: skip
     if pilot.error is None:
         why = "; ".join(pilot.terms.notes if pilot.terms else ())
         raise OptionError("target_error", f"the pilot's image has no error estimate ({why})")
+    chosen, info = _plan_from(pilot, settings, settings.explicit_target)
+    return chosen, {"target": settings.explicit_target, **info}
+
+
+def _plan_from(pilot: SceneSolution, settings: Settings, goal: float,
+               max_seconds: float | None = None) -> tuple[Settings, dict]:  # fmt: skip
+    """The plan (``_render._target``) from the run ``pilot`` for the error ``goal``:
+    ``settings`` (as the user gave them) with spp, rays and the patch edge chosen (those the
+    user did not give) and the pilot's view; and the pilot and the plan, for the report.
+    ``max_seconds``: the plan's predicted time at most."""
     timings = pilot.timings
     trace = sum(timings.get(k, 0.0) for k in ("direct_light", "form_factors", "solve",
                                                "error_estimate"))  # fmt: skip
@@ -468,9 +550,9 @@ def _plan_target(scene, settings: Settings, *, cache, cluster=None) -> tuple[Set
     rays = ff.options.get("rays", pilot.settings.rays) if ff is not None else pilot.settings.rays
     pilot_spp = pilot.view["spp"]
     plan = plan_for_target(
-        settings.target_error, terms=pilot.error.terms, times=times,
+        goal, terms=pilot.error.terms, times=times,
         spp=pilot_spp or pilot.film_spp, rays=rays, max_edge=pilot.patches.max_edge,
-        fixed=fixed, reused=True,
+        fixed=fixed, reused=True, max_seconds=max_seconds,
     )  # fmt: skip
     # The pilot's view; where the pilot chose it by the views' estimates, the run compares
     # them again (a plain view's estimate is measured against the gather).
@@ -479,7 +561,6 @@ def _plan_target(scene, settings: Settings, *, cache, cluster=None) -> tuple[Set
     if "patches" not in fixed:
         chosen = chosen.replace(max_edge=plan.max_edge)
     return chosen, {
-        "target": settings.target_error,
         "pilot": {
             "estimated_rel_mse": pilot.error.image_rel_mse,
             "terms": pilot.error.terms,

@@ -72,7 +72,9 @@ class Settings:
     eye_pass: str = _option("auto", None, "auto", "diffrad", "mitsuba")
     direct: str | None = _option(None, None, *DIRECT_CHOICES)
     error_estimate: bool = _option(True, c.flag)
-    target_error: float | None = _option(None, c.open_unit_float)
+    # A relative MSE (planned from a draft pilot), "quality" (the preset's target: its run is
+    # the pilot, planned again where it misses) or None / "off" (the preset's settings).
+    target_error: float | str | None = _option("quality", c.target)
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -95,10 +97,15 @@ class Settings:
         if progressive and self.area_lights == "sampled":
             raise OptionError("area_lights", "not with the progressive solver (it traces its "
                                              "own rays)", "sampled")  # fmt: skip
-        if self.target_error is not None and not (self.render and self.error_estimate):
+        if self.explicit_target is not None and not (self.render and self.error_estimate):
             raise OptionError("target_error", "needs the error estimate of an image (render "
                                               "and error_estimate on)")  # fmt: skip
         self.form_factor_options()
+
+    @property
+    def explicit_target(self) -> float | None:
+        """The target_error given as a number (None: the preset's, or none)."""
+        return None if isinstance(self.target_error, str) else self.target_error
 
     def form_factor_options(self) -> dict:
         """The options the form-factor method takes, as its keywords (rays and seed, which

@@ -347,6 +347,15 @@ def for_image(estimate: ErrorEstimate, image: np.ndarray) -> ErrorEstimate:
     return _estimate(pixels, estimate.per_shape, estimate.notes)
 
 
+def at_spp(estimate: ErrorEstimate, spp: int, more: int, image: np.ndarray) -> ErrorEstimate:
+    """``estimate`` of an image at ``spp`` samples for ``image``, the same view at ``more``:
+    the eye term falls as 1/spp (independent samples), the terms of B and of the patch mesh
+    are the image's whatever its samples, so the same draws serve (no render)."""
+    pixels = dict(estimate.pixels)
+    pixels["terms"] = {**pixels["terms"], "eye": pixels["terms"]["eye"] * (spp / more)}
+    return for_image(_estimate(pixels, estimate.per_shape, estimate.notes), image)
+
+
 def against_gather(plain: ErrorEstimate, gathered: ErrorEstimate) -> ErrorEstimate:
     """``plain``'s estimate (the patch view of a solution) with its discretisation term
     measured against ``gathered``, the final gather of the same solution by the same eye

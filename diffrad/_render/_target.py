@@ -59,10 +59,12 @@ def plan_for_target(
     fixed: tuple[str, ...] = (),
     max_steps: int = 24,
     reused: bool = False,
+    max_seconds: float | None = None,
 ) -> Plan:
     """The plan (module docstring) from a pilot's estimate ``terms`` (eye, solution,
     discretisation) and ``times`` (render, trace: seconds; other: the rest) at ``spp``,
-    ``rays`` and ``max_edge``; ``fixed``, knobs not to change."""
+    ``rays`` and ``max_edge``; ``fixed``, knobs not to change; ``max_seconds``, no doubling
+    past that predicted time (the plan then misses the target)."""
     if not (target > 0 and math.isfinite(target)):
         raise DiffradError(f"target {target}: must be a positive number")
     eye, sol = (max(float(terms.get(k, 0.0)), 0.0) for k in ("eye", "solution"))
@@ -92,6 +94,8 @@ def plan_for_target(
         best = max(free, key=gain)
         if gain(best) <= 0:
             break  # nothing left to buy: the remaining error is in no knob's term
+        if max_seconds is not None and seconds({**m, best: m[best] * 2}) > max_seconds:
+            break
         m[best] *= 2
         steps.append(best)
     return Plan(

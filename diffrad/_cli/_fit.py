@@ -139,7 +139,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "matrix-free L-BFGS-B; written to fitted.xml as bitmap textures); ID@WxH: one per "
         "cell of a W x H texel grid on the shape's uv instead (e.g. a ceiling of 4 x 4 "
         "panels: ceiling@4x4); emitter:ID[,ID...]: the RGB strength of an area, point, "
-        "spot, directional, constant or envmap emitter, by its id (repeatable)",
+        "spot, directional, constant or envmap emitter, by its id, or by its type where it is "
+        "the scene's one emitter of that type without an id (emitter:envmap) (repeatable)",
     )
     p.add_argument(
         "--exposure",

@@ -162,13 +162,18 @@ class FittedScene:
                                     texture=texture))  # fmt: skip
 
     def emitter_type(self, eid: str) -> str:
-        """The type (plugin) of emitter ``eid``, one whose strength fitted.xml can scale
-        (``_scene._emitters.KINDS``)."""
+        """The type (plugin) of emitter ``eid`` (its id, or the type of the scene's one
+        top-level emitter of that type without an id, as ``_inverse._unknowns.emitter_ids``
+        names it), one whose strength fitted.xml can scale (``_scene._emitters.KINDS``)."""
         found = [e for e in self.root.iter("emitter") if e.get("id") == eid]
+        if not found and eid != "area":  # the one emitter of type eid without an id
+            found = [e for e in self.root if e.tag == "emitter" and e.get("type") == eid
+                     and e.get("id") is None]  # fmt: skip
+            found = found if len(found) == 1 else []
         if not found:
             raise DiffradError(
-                f'emitter {eid!r} is not in {self.path} as <emitter id="{eid}">; give it an '
-                "id in the XML"
+                f'emitter {eid!r} is not in {self.path} as <emitter id="{eid}">, nor is it the '
+                "type of its one emitter without an id; give it an id in the XML"
             )
         kind = found[0].get("type")
         if kind_of(kind).strength is None:

@@ -32,7 +32,7 @@ import trimesh.graph
 
 from .._core._errors import DiffradError
 from .._patches._mesh import TEXTURE_SAMPLES, Patches, triangle_points
-from .._scene._emitters import environments
+from .._scene._emitters import classify, environments
 from ._shapes import shape_lookup
 
 QUANTITIES = ("emission", "reflectance")
@@ -305,6 +305,17 @@ def adjacency(patches: Patches, block: Block):
     return i.astype(np.int64), j.astype(np.int64), length, dist
 
 
+def emitter_ids(lights) -> list[str]:
+    """The names by which a fit knows the non-area emitters ``lights``: each one's id, or for
+    one without an id (Mitsuba's ''), its XML type (``envmap``) where it is the scene's only
+    emitter of that type without an id and no emitter has that id ('' otherwise: it cannot
+    be named). Scenes as users bring them (the living room's envmap) often name none."""
+    own = [e.id() for e in lights]
+    kinds = [None if i else classify(e).kind.plugin for e, i in zip(lights, own, strict=True)]
+    return [i or (k if k and kinds.count(k) == 1 and k not in own else "")
+            for i, k in zip(own, kinds, strict=True)]  # fmt: skip
+
+
 def emitter_block(patches: Patches, ids, area: Mapping[str, str] | None = None) -> Block:
     """The RGB strengths of emitters by id, one group each: a factor on the emitter's radiance
     as the scene gives it (1 = as given). An area emitter (``area``: its id -> its shape's)
@@ -312,7 +323,7 @@ def emitter_block(patches: Patches, ids, area: Mapping[str, str] | None = None) 
     (``patches.lights``: point, spot, directional, constant, envmap) their direct light
     (``light_parts``)."""
     ids, area = tuple(ids), dict(area or {})
-    known = [e.id() for e in patches.lights] + list(area)
+    known = [i for i in emitter_ids(patches.lights) if i] + list(area)
     for eid in ids:
         if eid not in known:
             raise DiffradError(
@@ -338,7 +349,7 @@ def light_parts(patches: Patches, block: Block) -> tuple[np.ndarray, np.ndarray,
     light is also the sky the cameras see). H_l is the shadow-ray part traced for emitter l;
     the light that reached the patches through specular objects is the environment's, where
     there is one."""
-    n, ids = patches.n, [e.id() for e in patches.lights]
+    n, ids = patches.n, emitter_ids(patches.lights)
     index = [ids.index(i) if i in ids else -1 for i in block.shape_ids]
     H = np.zeros((n, 3)) if patches.irradiance is None else patches.irradiance
     shadow = patches.light_irradiance
@@ -353,7 +364,7 @@ def light_parts(patches: Patches, block: Block) -> tuple[np.ndarray, np.ndarray,
     fitted_env = [i for i in index if i in envs]
     if fitted_env and len(envs) > 1:
         raise DiffradError(
-            f"--fit emitter:{patches.lights[fitted_env[0]].id()}: the scene has "
+            f"--fit emitter:{ids[fitted_env[0]]}: the scene has "
             f"{len(envs)} environment emitters, whose sky the cameras see summed: fit one "
             "environment's strength where it is the only one"
         )
@@ -364,7 +375,7 @@ def scale_lights(patches: Patches, block: Block, x: np.ndarray) -> Patches:
     """``patches`` with the block's emitters scaled by their strengths x (k, 3): an area
     emitter's emission, the others' direct light."""
     parts, rest, _ = light_parts(patches, block)
-    ids = [e.id() for e in patches.lights]
+    ids = emitter_ids(patches.lights)
     index = [ids.index(i) for i in block.shape_ids if i in ids]
     shadow = None if patches.light_irradiance is None else patches.light_irradiance.copy()
     if shadow is not None:

@@ -8,8 +8,9 @@ unknown RGB factor, fitted with ``diffrad fit --fit emitter:ID`` from two path-t
 1. Scene copies under ``--work`` (links to the living room's models and textures; the shared
    folder is read-only): ``start/scene.xml``, the scene as given with two sensors (its own
    camera and one turned by ``--yaw`` degrees and moved forward by ``--dolly`` metres, as
-   ``experiments/walkthrough.py`` makes them) and an id on its envmap (``--fit emitter:ID``
-   names emitters by id; the file gives it none); ``true/scene.xml``, the same with the
+   ``experiments/walkthrough.py`` makes them) and the id ``sky`` on its envmap (written
+   before ``--fit emitter:envmap`` named the file's unnamed envmap by its type; the same
+   values either way); ``true/scene.xml``, the same with the
    envmap's bitmap multiplied per channel by ``--factor`` (written as an EXR: Mitsuba's
    envmap takes one scalar ``scale``, not an RGB one); ``*/view3.xml``, the same scenes
    seen from a third camera (turned the other way, ``--yaw3``, ``--dolly3``).

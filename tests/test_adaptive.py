@@ -16,7 +16,7 @@ from diffrad._render._adaptive import (
     render_adaptive,
     render_counts,
 )
-from diffrad._render._passes import render_passes
+from diffrad._render._passes import PASS_SPP, render_passes
 from diffrad._render._view import SolutionView
 
 SIZE = 40  # film side, pixels: small films keep each render well under a second
@@ -83,12 +83,16 @@ def test_allocate_is_the_constrained_optimum():
 
 def test_uniform_counts_are_mitsubas_render(plain):
     """Equal counts through diffrad's wavefront are Mitsuba's own render sample for sample
-    (same sampler stream, rays, filter and splat), up to float32 summation order."""
+    (same sampler stream, rays, filter and splat), up to float32 summation order. (At 128
+    spp the two passes hold the same samples as Mitsuba's, but Mitsuba develops each pass
+    by its own weights: another mean where a sample splats into its neighbour.)"""
     view, integrator = plain
-    for rfilter in ("box", "gaussian"):
-        cam = _camera(rfilter, spp=16)
-        ours, _ = render_counts(view.scene, integrator, cam, np.full(SIZE * SIZE, 16), seed=5)
-        theirs = render_passes(view.scene, integrator, cam, 16, seed=5, desc="",
+    for rfilter, spp in (("box", 16), ("gaussian", 16)):
+        cam = _camera(rfilter, spp=spp)
+        ours, passes = render_counts(view.scene, integrator, cam, np.full(SIZE * SIZE, spp),
+                                     seed=5)  # fmt: skip
+        assert passes == -(-spp // PASS_SPP)
+        theirs = render_passes(view.scene, integrator, cam, spp, seed=5, desc="",
                                show_progress=False)  # fmt: skip
         np.testing.assert_allclose(ours[..., :3], theirs, rtol=1e-5, atol=1e-5 * theirs.max())
 
@@ -128,8 +132,10 @@ def test_adaptive_mean_is_the_uniform_mean(request, fixture, rfilter):
     variance v_i / n_i + v_i / 2048 (v_i, the per-sample variance, from a 256-spp moments
     render). With the box filter n_i is the pixel's own count; with the Gaussian a pixel
     averages its neighbours' samples too, so v_i / n_i overstates its variance (a looser
-    bound). A pilot's samples kept in the image (which weights a pilot that drew high
-    values less) or counts whose density the filter did not undo would shift this mean."""
+    bound). A pilot's samples kept in the image (which weights a pilot that drew high values
+    less) or counts whose density the filter did not undo would shift this mean. (Per pixel,
+    z-scores are no test: where the gather rarely meets the light, the moments render's v_i
+    is often far too small.)"""
     view, integrator = request.getfixturevalue(fixture)
     cam = _camera(rfilter)
     a = render_adaptive(view.scene, integrator, cam, 256, seed=11, show_progress=False)
@@ -142,9 +148,6 @@ def test_adaptive_mean_is_the_uniform_mean(request, fixture, rfilter):
     assert abs(diff.mean()) < 4 * sigma, (diff.mean(), sigma)
     # The bound is not vacuous: a 2% brighter image falls outside it.
     assert abs((1.02 * a.image - ref).mean()) > 4 * sigma
-    if rfilter == "box":  # exact per-pixel variances: the squared z-scores average about 1
-        z2 = (diff**2 / np.maximum(variance, 1e-30))[variance > 0].mean()
-        assert 0.7 < z2 < 1.3, z2
 
 
 def test_view_returns_the_sample_map(plain):

@@ -125,24 +125,24 @@ def render_counts(scene, integrator, sensor, counts: np.ndarray, *, seed: int, b
     """The film's image of ``counts[i]`` samples in pixel i (row-major, the film's crop), each
     sample weighted 1 / counts (module docstring): (H, W, 6) float64, the film means of the
     values and of their squares (the pilot's moments; the image's too, so that both run one
-    kernel). Passes of at most PASS_SPP x pixels samples, pass k seeded
-    ``pass_seed(seed, first_pass + k)``. Returns (image, passes used)."""
+    kernel). Passes of about PASS_SPP x pixels samples (at most one more per pixel), pass k
+    seeded ``pass_seed(seed, first_pass + k)``. Returns (image, passes used)."""
     film, w, h = _film(sensor)
     counts = np.asarray(counts, dtype=np.int64).ravel()
     if counts.size != w * h or counts.min() < 1:
         raise DiffradError("adaptive sampling: one count >= 1 per pixel of the film's crop")
-    # Pixel-major order: a pixel's samples are neighbours in the wavefront (coalesced splats),
-    # and equal counts give Mitsuba's own wavefront.
     inv = mi.Float((1.0 / counts).astype(np.float32))
-    limit = PASS_SPP * w * h
     sampler = mi.load_dict({"type": "independent"})
-    end = np.cumsum(counts)  # samples up to and including pixel i
+    # Each pass takes its share of every pixel's samples (equal counts in 64-spp passes:
+    # Mitsuba's passes), in pixel-major order (a pixel's samples neighbours in the wavefront,
+    # as Mitsuba's; coalesced splats).
+    passes = -(-int(counts.sum()) // (PASS_SPP * w * h))
     acc = None
-    chunks = range(0, int(end[-1]), limit)
-    for k, start in enumerate(chunks):
+    for k in range(passes):
+        share = (k + 1) * counts // passes - k * counts // passes
         # This pass's samples in pixels up to i (pixel ids are found on the device: a
         # per-sample id array would take 4 bytes a sample of memory).
-        upto = np.clip(end - start, 0, limit).astype(np.uint32)
+        upto = np.cumsum(share).astype(np.uint32)
         part = _pass(scene, integrator, sensor, film, sampler, upto, inv,
                      pass_seed(seed, first_pass + k), w)  # fmt: skip
         acc = part if acc is None else acc + part
@@ -150,7 +150,7 @@ def render_counts(scene, integrator, sensor, counts: np.ndarray, *, seed: int, b
             bar.update()
     weight = acc[..., -1:]
     image = acc[..., :-1] / np.where(weight > 0, weight, 1.0)
-    return image, len(chunks)
+    return image, passes
 
 
 def _pass(scene, integrator, sensor, film, sampler, upto, inv, seed, w):

@@ -70,8 +70,10 @@ def _padded(rows, cols, vals):
     """F's entries with zero entries at (0, 0) appended to a multiple of ``PAD``: no kernel
     over them has a partial last vector. With a partial one (37,087,229 float64 entries:
     the Cornell box at 13,440 patches x 8192 rays) the LLVM backend crashed in the first
-    product, the size-dependent masked-tail failure of Dr.Jit's issue #468."""
-    extra = -len(vals) % PAD
+    product, the size-dependent masked-tail failure of Dr.Jit's issue #468. An F without
+    entries (a scene whose patches see no other: one flat plate) gets one block of zeros,
+    so its products are kernels of width > 0 (F x = 0) like any other's."""
+    extra = -len(vals) % PAD or (PAD if len(vals) == 0 else 0)
     if extra == 0:
         return rows, cols, vals
     zeros = np.zeros((extra, *vals.shape[1:]))

@@ -197,3 +197,30 @@ def test_the_target_setting_takes_numbers_quality_and_off():
         Settings(target_error="best")
     with pytest.raises(OptionError, match="target_error"):
         Settings(target_error=1.5)
+
+
+def test_a_render_continued_past_its_passes_is_the_render_at_the_total(tmp_path):
+    """More samples of an image whose passes are full (``skip_passes``): the first render's
+    passes are the first passes of the larger one (the same pass seeds), so the two, weighted
+    by their samples, are the render at the total (what the preset's plan of more samples
+    adds without rendering the first samples again)."""
+    import diffrad
+    from diffrad._render._passes import PASS_SPP
+    from diffrad._render._view import SolutionView
+
+    scene = diffrad.load_scene(_box(tmp_path))
+    patches = diffrad.make_patches(scene, max_edge=0.5)
+    ff = diffrad.compute_form_factors(patches, rays=32, seed=0, show_progress=False)
+    b = diffrad.solve(patches, ff, show_progress=False).radiosity
+    sensor = scene.mi_scene.sensors()[0]
+    view = SolutionView(patches, b, sensor, final_gather=1)
+    first = view.render(sensor, spp=PASS_SPP, seed=3, show_progress=False)
+    rest, samples = view.render(sensor, spp=3 * PASS_SPP, seed=3, show_progress=False,
+                                skip_passes=1, return_samples=True)  # fmt: skip
+    whole = view.render(sensor, spp=3 * PASS_SPP, seed=3, show_progress=False)
+    assert (samples == 2 * PASS_SPP).all()
+    joined = (first.astype(np.float64) + 2 * rest) / 3
+    # float32 images: each rounded once (2^-24 relative), the film's splats in any order.
+    np.testing.assert_allclose(joined, whole, rtol=5e-7, atol=1e-6)
+    other = view.render(sensor, spp=2 * PASS_SPP, seed=4, show_progress=False)
+    assert np.abs((first + 2 * other) / 3 - whole).max() > 1e-3  # other seeds: not the same

@@ -37,6 +37,7 @@ from .._render._error import (
     image_error,
     solution_terms,
 )
+from .._render._passes import PASS_SPP
 from .._render._pixel_direct import drawn_lights
 from .._render._target import plan_for_target
 from .._render._view import render, view_of
@@ -279,7 +280,7 @@ def solve_scene(
     if set(steps) <= {"spp"}:
         if steps:
             image, error, view = run.more_samples(patches, solution, terms, view, error,
-                                                  chosen.spp, asked, film_spp)  # fmt: skip
+                                                  chosen.spp, asked, film_spp, image)  # fmt: skip
         target = {**target, "escalated": bool(steps), "met": error.image_rel_mse <= goal}
         return result()
     try:
@@ -384,8 +385,9 @@ class _Run:
             error = for_image(error, image)
         return image, error, v, estimates, film_spp
 
-    def more_samples(self, patches, solution, terms, view, error, spp, asked, film_spp):
-        """The image of ``view`` (estimated as ``error``) rendered again at ``spp`` samples,
+    def more_samples(self, patches, solution, terms, view, error, spp, asked, film_spp,
+                     image=None):  # fmt: skip
+        """The image of ``view`` (``image``, estimated as ``error``) at ``spp`` samples,
         with its estimate: the same draws with the eye term at those samples
         (``_render._error.at_spp``), where the view draws the same lights at the pixel at
         both sample counts (a sky is drawn there from some spp on), else estimated anew.
@@ -400,9 +402,15 @@ class _Run:
             return self.image(patches, solution, terms, v, asked)[:3]
         by = self.timer.stage("render", view_of, patches, solution.radiosity,
                               self.scene.mi_scene, v)  # fmt: skip
-        image = self.timer.stage("render", by.render, by.sensor, spp=spp, seed=v["seed"],
-                                 show_progress=self.show)  # fmt: skip
-        return image, at_spp(error, before, spp, image), v
+        # The render at ``before`` samples is the first passes of one at ``spp`` where its
+        # passes are all full (the same pass seeds): only the rest is rendered.
+        skip = before // PASS_SPP if before % PASS_SPP == 0 and image is not None else 0
+        rest = self.timer.stage("render", by.render, by.sensor, spp=spp, seed=v["seed"],
+                                show_progress=self.show, skip_passes=skip)  # fmt: skip
+        if skip:
+            rest = (before * image.astype(np.float64) + (spp - before) * rest) / spp
+            rest = rest.astype(np.float32)
+        return rest, at_spp(error, before, spp, rest), v
 
     def solve(self, patches: Patches, ff, **options) -> Solution:
         """The solve; with sampled area lights, B = E + R with R = rho H + rho F R and H the

@@ -37,12 +37,18 @@ def sensor_of(scene, index: int):
 
 
 def render_passes(
-    scene, integrator, sensor, spp: int, *, seed: int = 0, desc: str, show_progress=True
-):
-    """Render ``spp`` samples per pixel in passes of at most ``PASS_SPP``; mean of the passes."""
+    scene, integrator, sensor, spp: int, *, seed: int = 0, desc: str, show_progress=True,
+    skip: int = 0,
+):  # fmt: skip
+    """Render ``spp`` samples per pixel in passes of at most ``PASS_SPP``; mean of the passes.
+    ``skip``: leave out the first ``skip`` passes (those of a render already made at their
+    samples): the mean of the rest, which with that render's image, weighted by the samples,
+    makes this one's."""
     if not (isinstance(spp, int) and spp > 0):
         raise DiffradError(f"--spp {spp}: must be a positive integer")
-    passes = pass_counts(spp)
+    passes = pass_counts(spp)[skip:]
+    if not passes:
+        raise DiffradError(f"--spp {spp}: no passes left after the first {skip}")
     acc = None
     bar = progress(passes, desc=desc, unit="pass", disable=not show_progress or len(passes) < 2)
     # mi.render(spp=...) sets the sensor's sample count: restore it for the next caller.
@@ -51,11 +57,11 @@ def render_passes(
     )
     original = sampler.sample_count()
     try:
-        for k, count in enumerate(bar):
+        for k, count in enumerate(bar, start=skip):
             img = mi.render(scene, sensor=sensor, integrator=integrator, spp=count,
                             seed=pass_seed(seed, k))  # fmt: skip
             img = np.array(img, dtype=np.float64) * count
             acc = img if acc is None else acc + img
     finally:
         sampler.set_sample_count(original)
-    return (acc / spp)[..., :3].astype(np.float32)
+    return (acc / sum(passes))[..., :3].astype(np.float32)

@@ -22,7 +22,7 @@ from .._formfactors._tracing import PatchSides, TraceScene, trace_mesh
 from .._patches._mesh import Patches
 from ._adaptive import render_adaptive
 from ._eyepass import DerivedScene, choose_eye_pass, eye_pass_integrator, eye_rng
-from ._passes import render_passes, sensor_of
+from ._passes import pass_counts, render_passes, sensor_of
 from ._pixel_direct import PixelDirect, drawn_lights, shown_radiosity
 from ._shading import PatchShading, environment_radiance
 
@@ -151,28 +151,33 @@ class SolutionView:
     def render(self, sensor, *, spp: int | None = None, seed: int = 0,
                show_progress: bool = True, drawn: list[int] | None = None,
                desc: str = "render", adaptive: bool | None = None,
-               return_samples: bool = False):  # fmt: skip
+               return_samples: bool = False, skip_passes: int = 0):  # fmt: skip
         """Image (H, W, 3) float32 from ``sensor`` (a Mitsuba sensor; its film and filter),
         at ``spp`` samples per pixel (None: its sampler's). ``adaptive``: spread the same
         spp x pixels samples by a pilot's per-pixel variance (``_adaptive``; None:
         ADAPTIVE_DEFAULT). ``return_samples``: return (image, samples), samples the (H, W)
         int64 count of samples in each pixel of the image (uniform: spp everywhere; adaptive:
         the pilot's samples are not in the image, so samples.sum() is spp x pixels less the
-        pilot's). ``self.last_samples`` holds the same map of the last render."""
+        pilot's). ``self.last_samples`` holds the same map of the last render.
+        ``skip_passes`` (uniform only): the image of the passes after the first so many
+        (``_passes.render_passes``), to add to a render at those passes' samples."""
         spp = spp or sensor.sampler().sample_count()
         drawn = drawn_lights(self.patches, self.direct, spp) if drawn is None else list(drawn)
         integrator = self.integrator(tuple(drawn))
         if self.derived is not None:
             self.derived.show(self.radiosity)
         adaptive = ADAPTIVE_DEFAULT if adaptive is None else adaptive
+        if adaptive and skip_passes:
+            raise DiffradError("skip_passes: uniform renders only (not adaptive)")
         if adaptive:
             done = render_adaptive(self.scene, integrator, sensor, spp, seed=seed, desc=desc,
                                    show_progress=show_progress)  # fmt: skip
             image, samples = done.image, done.samples
         else:
             image = render_passes(self.scene, integrator, sensor, spp, seed=seed, desc=desc,
-                                  show_progress=show_progress)  # fmt: skip
-            samples = np.full(image.shape[:2], spp, dtype=np.int64)
+                                  show_progress=show_progress, skip=skip_passes)  # fmt: skip
+            done = sum(pass_counts(spp)[skip_passes:])
+            samples = np.full(image.shape[:2], done, dtype=np.int64)
         self.last_samples = samples
         return (image, samples) if return_samples else image
 

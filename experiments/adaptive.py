@@ -124,7 +124,8 @@ def main() -> int:
     p.add_argument(
         "--reference",
         metavar="EXR",
-        help="reuse this reference (of the one solution, at --ref-factor x SPP)",
+        help="reuse this reference (of the one solution, at --ref-factor x SPP, from a run "
+        "whose SPP draws the same lights at the pixel: SKY_PIXEL_SPP)",
     )
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--variant", default="llvm_ad_rgb")

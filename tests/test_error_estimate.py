@@ -222,11 +222,12 @@ def test_the_views_compared_are_independent_images(tmp_path, lit_box, monkeypatc
     rendered = []  # (final gather, seed, spp) of each full render (not the estimate's draws)
     full = SolutionView.render
 
-    def spy(self, sensor, *, spp=None, seed=0, show_progress=True, drawn=None, desc="render"):
+    def spy(self, sensor, *, spp=None, seed=0, show_progress=True, drawn=None, desc="render",
+            **more):  # fmt: skip
         if drawn is None:  # the estimate's draws pass the image's drawn lights
             rendered.append((self.final_gather, seed, spp))
         return full(self, sensor, spp=spp, seed=seed, show_progress=show_progress, drawn=drawn,
-                    desc=desc)  # fmt: skip
+                    desc=desc, **more)  # fmt: skip
 
     monkeypatch.setattr(SolutionView, "render", spy)
     path = _scene(tmp_path, 0.6, ("top",), "seeds.xml")
@@ -302,3 +303,26 @@ def test_solve_and_render_write_their_estimates(tmp_path, lit_box, capsys):
     assert main([*args[:3], str(plain), *args[4:], "--no-error-estimate"]) == 0
     report = json.loads((plain / "report.json").read_text())
     assert "estimated_error" not in report and not (plain / "error_estimate.png").exists()
+
+
+def test_the_eye_term_takes_each_pixels_own_samples(lit_box):
+    """An adaptive image's samples differ per pixel: the eye variance of a pixel falls as its
+    own count (the estimate's renders stay uniform, so the same draws serve any map)."""
+    scene, patches = lit_box
+    ff = diffrad.compute_form_factors(patches, rays=32, seed=0, show_progress=False)
+    b = diffrad.solve(patches, ff, show_progress=False).radiosity
+    view, spp = {"final_gather": 2}, 64
+    uniform = image_error(patches, b, SolutionTerms(), scene.mi_scene, view=view, spp=spp)
+    h, w = uniform.error_image.shape
+    counts = np.full((h, w), spp)
+    counts[:, : w // 2] = 4 * spp  # the left half at four times the samples
+    mapped = image_error(patches, b, SolutionTerms(), scene.mi_scene, view=view, spp=spp,
+                         samples=counts)  # fmt: skip
+    # The same draws (same seeds): the right half as it was, the left's / 4. The draws are
+    # float32 films whose splats add in any order (a few ulps of each pixel, which the
+    # squared difference of two close draws magnifies per pixel): compared as half means.
+    right, left = slice(w // 2, None), slice(None, w // 2)
+    r_u, l_u = (float(uniform.error_image[:, h_].mean()) for h_ in (right, left))
+    r_m, l_m = (float(mapped.error_image[:, h_].mean()) for h_ in (right, left))
+    assert r_m == pytest.approx(r_u, rel=1e-4)
+    assert l_m == pytest.approx(l_u / 4, rel=1e-4)

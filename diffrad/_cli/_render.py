@@ -309,10 +309,9 @@ def run(args) -> int:
     print(f"rendered{gather} in {seconds:.2f} s{spread}: {args.out}, {png}")
     if estimate:  # the solve's noise draw and coarse solutions, seen from this view
         spp = image_spp(args, sensors)
-        err = image_error(patches, radiosity, terms, source, view=view, spp=spp, image=image)
+        err = image_error(patches, radiosity, terms, source, view=view, spp=spp, image=image,
+                          samples=samples)  # fmt: skip
         notes = "".join(f"; {n}" for n in err.notes)
-        if args.adaptive:  # (image_error takes one spp for every pixel)
-            notes += "; eye: as for a uniform render at this spp"
         if err.error_image is None:
             print(f"no error estimate of the image{notes}")
         else:

@@ -282,12 +282,16 @@ def image_error(
     image: np.ndarray | None = None,
     seed: int = 0,
     solution_view: SolutionView | None = None,
+    samples: np.ndarray | None = None,
 ) -> ErrorEstimate:
     """The error estimate of the image ``render(patches, radiosity, mi_scene, **view)`` at
     ``spp`` samples per pixel (module docstring); ``image``, that image where it was rendered
     (its pixels stand for the reference's in the relative error's weights), and
     ``solution_view``, the ``SolutionView`` that rendered it (its scene and kernels serve the
-    estimate's renders too)."""
+    estimate's renders too). ``samples``: the image's (H, W) samples per pixel where they
+    differ (an adaptive render's ``samples`` map): the eye variance is per pixel then (the
+    estimate's own renders stay uniform; a wide filter mixes neighbours' counts, which this
+    takes as the pixel's own)."""
     low = max(1, spp // SPP_FRACTION)
     # The image's choice of lights drawn at the pixel, whatever the estimate's spp.
     drawn = drawn_lights(patches, view.get("direct", "auto"), spp)
@@ -299,12 +303,13 @@ def image_error(
     def draw(b, k):  # (the scene it traces built once for all the draws)
         of_b = solved if b is radiosity else solved.with_radiosity(b)
         return of_b.render(cam, spp=low, seed=seed + SEED_OFFSET + k, show_progress=False,
-                           drawn=drawn)  # fmt: skip
+                           drawn=drawn, adaptive=False)  # fmt: skip
 
     i1, i2 = (draw(radiosity, k).astype(np.float64) for k in (1, 2))
     base = 0.5 * (i1 + i2) if image is None else np.asarray(image, dtype=np.float64)
     weight = 1.0 / (base**2 + REL_EPSILON)  # ~ the reference's 1 / (b^2 + eps)
-    per_pixel = {"eye": 0.5 * (i1 - i2) ** 2 * (low / spp)}
+    count = spp if samples is None else np.asarray(samples, dtype=np.float64)[..., None]
+    per_pixel = {"eye": 0.5 * (i1 - i2) ** 2 * (low / count)}
     draws = None
     if terms.noise is not None:
         shown = terms.noise - _drawn_part(terms.light_noise, drawn)

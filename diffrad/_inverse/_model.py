@@ -361,6 +361,8 @@ class ForwardModel:
                                        "final_gather 0")  # fmt: skip
                 self.light = (i, *light_parts(patches, b))
         self.evaluations = 0
+        # curvature's estimates by seed, where they do not depend on z (``curvature``)
+        self._curvatures: dict[int, np.ndarray] = {}
         self.X = self.dB = None  # the last columns' and tangents' solutions: their next start
         self._explicit = self._linear() or None  # (built at its first use)
 
@@ -663,6 +665,15 @@ class ForwardModel:
         values, s = self.split(z)
         if self.explicit is not None:
             return np.diag(self.gauss_newton(z, s)) / self.norm
+        # Without a fitted reflectance or a free exposure the images are linear in z, so J
+        # and its probes' estimate are the same at every z: the estimate of a seed is made
+        # once (the path's stages, the final fit and the 1 sigma share it): what each call
+        # would make (the same probes, the same solve from no start) up to rounding.
+        fixed = not self.exposure_free.any() and not any(
+            b.quantity == "reflectance" for b in self.blocks
+        )
+        if fixed and seed in self._curvatures:
+            return self._curvatures[seed].copy()
         E, rho, B = self.solution(values)
         rng = np.random.default_rng(seed)
         probes = []
@@ -673,7 +684,10 @@ class ForwardModel:
         parts = [np.asarray(base)[self.exposure_free]]
         for b, jt in zip(self.blocks, self.vjp(E, rho, B, probes), strict=True):
             parts.insert(-1, (jt.reshape(b.groups, PROBES, 3) ** 2).mean(axis=1).ravel())
-        return np.concatenate(parts) / self.norm
+        out = np.concatenate(parts) / self.norm
+        if fixed:
+            self._curvatures[seed] = out.copy()
+        return out
 
     def prior_diagonal(self) -> np.ndarray:
         """Diagonal of the prior's Hessian in z (the smoothness Laplacian's; L1 has none)."""

@@ -2,7 +2,8 @@
 
 C's and C''s own noise leaves the discretisation term's expectation unchanged and only
 spreads it, so fewer rays in the coarse solves trade the estimate's own spread for its cost.
-For each scene and fraction, ``diffrad.solve_scene`` at the defaults with seeds 0..S-1 (one
+For each scene and fraction, ``diffrad.solve_scene`` at the defaults (the preset's
+settings as they are: no target's plan) with seeds 0..S-1 (one
 process, kernels warm after the first run): the mean and spread over seeds of the estimated
 image relative MSE and of its discretisation term, and the estimate stage's seconds.
 Prints a markdown table.
@@ -49,8 +50,8 @@ def main() -> None:
             _error.COARSE_FRACTION = fraction
             est, dis, secs = [], [], []
             for seed in range(args.seeds):
-                run = diffrad.solve_scene(scene, diffrad.Settings(seed=seed), cache=False,
-                                          show_progress=False)  # fmt: skip
+                settings = diffrad.Settings(seed=seed, target_error=None)
+                run = diffrad.solve_scene(scene, settings, cache=False, show_progress=False)
                 est.append(run.error.image_rel_mse)
                 dis.append(disc(run.error.terms))
                 secs.append(run.timings.get("error_estimate", float("nan")))

@@ -44,7 +44,7 @@ def main() -> None:
                         default=[str(ROOT / "scenes" / f"{n}.xml") for n in DIFFUSE])  # fmt: skip
     parser.add_argument("--target", type=float, default=1e-3)
     parser.add_argument("--defaults", action="store_true",
-                        help="solve at the defaults (no --target-error): issue 27's third "
+                        help="solve at the defaults (the preset's own target): issue 27's third "
                         "target, the defaults against the path tracer at equal error")  # fmt: skip
     parser.add_argument("--ref-spp", type=int, default=1024)
     parser.add_argument("--pt-spp", type=int, default=64)

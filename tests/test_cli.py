@@ -402,7 +402,8 @@ def test_solve_uses_the_preset_table(tmp_path, capsys, cornell_path, name):
     preset = QUALITY[name]
     scene = _small_film(tmp_path, cornell_path)
     out = tmp_path / name
-    argv = ["solve", scene, "--out", str(out), "--quiet", "--json"]
+    # The preset's settings as they are (its target's plan: tests/test_target.py).
+    argv = ["solve", scene, "--out", str(out), "--quiet", "--json", "--target-error", "off"]
     code, stdout, err = _run(capsys, *argv, *([] if name == DEFAULT_QUALITY else
                                               ["--quality", name]))  # fmt: skip
     assert code == 0, err
@@ -413,17 +414,13 @@ def test_solve_uses_the_preset_table(tmp_path, capsys, cornell_path, name):
     assert report["patches"] * preset.rays <= RAY_BUDGET  # no budget cap on the Cornell box
     assert report["form_factors"]["rays"] == preset.rays_for(preset.final_gather)
     # The preset's gather and spp, unless the error estimate found the plain patch view (at
-    # the film's spp) better for this image: then it says so; and the spp the plan of the
-    # preset's target chose where the preset's run missed the target.
-    target = report["target_error"]
-    assert target["target"] == preset.target and target["from"] == f"quality {name}"
-    planned = target["plan"]["spp"] if target["escalated"] else None
+    # the film's spp) better for this image: then it says so.
     by_view = report["render"].get("estimated_by_view")
     if by_view is not None and by_view["plain"] < by_view["final_gather"]:
-        assert report["render"]["final_gather"] == 0 and report["render"]["spp"] == planned
+        assert report["render"]["final_gather"] == 0 and report["render"]["spp"] is None
     else:
         assert report["render"]["final_gather"] == preset.final_gather
-        assert report["render"]["spp"] == (planned or preset.spp)
+        assert report["render"]["spp"] == preset.spp
     if preset.final_gather:  # without its gather the patches are seen: the preset's plain rays
         plain = [*argv[:3], str(tmp_path / "plain"), *argv[4:], "--quality", name]
         code, stdout, err = _run(capsys, *plain, "--final-gather", "0", "--no-render")

@@ -11,6 +11,7 @@ from test_error_estimate import SENSOR
 
 from diffrad._cli import main
 from diffrad._core._errors import DiffradError
+from diffrad._render._error import at_spp, for_image
 from diffrad._render._target import RAY_EXPONENT, plan_for_target
 
 PILOT = {"spp": 4, "rays": 256, "max_edge": 0.4}
@@ -167,12 +168,18 @@ def test_a_preset_run_that_misses_its_target_renders_its_solution_at_the_planned
                    seed=run.settings.seed, final_gather=4, show_progress=False)  # fmt: skip
     # The film's threads may add splats in another order: a few float32 ulps (8 * 2^-24).
     np.testing.assert_allclose(again, run.image, rtol=5e-7, atol=1e-6)
-    assert t["met"] == (run.error.image_rel_mse <= goal)
-    # The eye term falls as 1/spp: the new estimate is the plan's prediction, within the
-    # eye term's own noise (two 1-spp draws: a relative spread of some 10% here; 3x allowed
-    # either way would still catch an estimate made at the old samples).
-    assert t["plan"]["predicted_rel_mse"] / 3 < run.error.image_rel_mse
-    assert run.error.image_rel_mse < 3 * t["plan"]["predicted_rel_mse"]
+    # The estimate's draws are the preset run's: the eye term at the new samples is theirs
+    # scaled by the samples (independent eye samples), the others as they were, each mean
+    # weighted by the new image's pixels. ``first`` made the same draws (same seeds) of a B
+    # that differs from this run's in float32 ulps (F's parallel sums): 1e-3 relative.
+    before = first.view["spp"] or first.film_spp
+    expected = at_spp(first.error, before, run.settings.spp, run.image)
+    assert set(run.error.terms) == set(expected.terms)
+    for name, value in expected.terms.items():
+        assert run.error.terms[name] == pytest.approx(value, rel=1e-3, abs=1e-12), name
+    unscaled = for_image(first.error, run.image).terms["eye"]
+    assert run.error.terms["eye"] < 0.6 * unscaled  # the samples at least doubled
+    assert any("scaled" in n for n in run.error.notes)
 
 
 def test_a_preset_target_does_not_plan_around_settings_given_by_hand(tmp_path, monkeypatch):
@@ -224,3 +231,30 @@ def test_a_render_continued_past_its_passes_is_the_render_at_the_total(tmp_path)
     np.testing.assert_allclose(joined, whole, rtol=5e-7, atol=1e-6)
     other = view.render(sensor, spp=2 * PASS_SPP, seed=4, show_progress=False)
     assert np.abs((first + 2 * other) / 3 - whole).max() > 1e-3  # other seeds: not the same
+
+
+def test_a_preset_plan_of_more_rays_or_patches_makes_the_run_again(tmp_path, monkeypatch):
+    """The plain patch view's error is the solution's noise and the mesh's bias, not eye
+    noise: the plan buys rays or patches, and the run is made again with them (the preset
+    run's view kept, its time counted as the target's, the settings as the user gave them)."""
+    from diffrad import Settings, solve_scene
+
+    path = _box(tmp_path)
+    given = Settings(final_gather=0)
+    first = solve_scene(path, given.replace(target_error=None), cache=False,
+                        show_progress=False)  # fmt: skip
+    _with_target(monkeypatch, first.error.image_rel_mse / 3)
+    run = solve_scene(path, given, cache=False, show_progress=False)
+    t = run.target
+    assert t["escalated"] and set(t["plan"]["steps"]) & {"rays", "patches"}, t["plan"]
+    assert run.given == given and run.view["final_gather"] == 0
+    assert run.form_factors.options["rays"] == t["plan"]["rays"]
+    assert run.patches.max_edge == pytest.approx(t["plan"]["max_edge"], rel=1e-9)
+    # The preset's run (the pilot) is counted: its total is the target stage's.
+    assert t["pilot"]["estimated_rel_mse"] == pytest.approx(first.error.image_rel_mse, rel=0.05)
+    assert run.timings["target"] > 0
+    assert run.timings["total"] >= run.timings["target"] + run.timings["form_factors"]
+    # What the plan bought shows in the run's own estimate (its terms fall with rays as
+    # rays^-1.25 and with patches as 1/patches: at least one doubling is well past the
+    # estimates' own spread of ~10-20%).
+    assert run.error.image_rel_mse < 0.8 * first.error.image_rel_mse

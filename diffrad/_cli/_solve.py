@@ -318,7 +318,11 @@ def _run(args, outputs: OutputSet, names: dict) -> int:
         )  # fmt: skip
     if run.target is not None:
         report["target_error"] = run.target
-        if not run.target["met"] and "plan" in run.target:
+        if not run.target["met"] and "plan" in run.target and "why" in run.target:
+            warnings.warn(f"--quality {run.settings.quality}'s target "
+                          f"{run.target['target']:g}: {run.target['why']}",
+                          stacklevel=1)  # fmt: skip
+        elif not run.target["met"] and "plan" in run.target:
             reached = None if run.error is None else run.error.image_rel_mse
             asked = f"--target-error {run.target['target']:g}"
             if "from" in run.target:

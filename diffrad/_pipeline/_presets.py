@@ -53,13 +53,17 @@ class Quality:
 #   (a gather there only re-samples indirect light): their noise falls as 1 / spp.
 # * Coatings lit by one sky alone: the sky is drawn at the pixel from 512 spp on, the patches
 #   then carry only indirect light (few rays), and a 1-ray gather computes its first bounce.
-# * The targets: round values that the presets' settings meet on most scenes of scenes/
-#   (docs/benchmarks/error_estimate.md); a scene that they miss gets more of the stage whose
-#   term dominates (the eye pass's samples on the mirror, glass and sky-lit scenes).
+# * The targets: round values that the presets' settings meet; a scene they miss gets more
+#   of the stage whose term dominates. medium's 1e-2 is met by its settings on every scene of
+#   scenes/ and both real scenes (3e-4 to 6e-3); at 3e-3 four of them took more samples for
+#   less than their cost (the estimate does not see the model's own error, which more
+#   samples leave: the living room 6.4e-3 -> 4.3e-3 measured for twice the render), so the
+#   plan pays only where a scene is far from what the preset gives elsewhere
+#   (docs/benchmarks/target_error.md).
 QUALITY = {
-    "draft": Quality(target=1e-2, edge_fraction=8.0, rays=256, final_gather=8, spp=4,
+    "draft": Quality(target=3e-2, edge_fraction=8.0, rays=256, final_gather=8, spp=4,
                      plain_rays=512, coating_spp=64),
-    "medium": Quality(target=3e-3, edge_fraction=16.0, rays=256, final_gather=8, spp=8,
+    "medium": Quality(target=1e-2, edge_fraction=16.0, rays=256, final_gather=8, spp=8,
                       plain_rays=1024, coating_spp=256, sky_spp=1024, sky_rays=128, sky_gather=1),
     "high": Quality(target=1e-3, edge_fraction=32.0, rays=256, final_gather=16, spp=16,
                     plain_rays=1024, coating_spp=1024, sky_spp=2048, sky_rays=256, sky_gather=1),

@@ -181,6 +181,7 @@ def solve_scene(
         s, target = timer.stage("target", _plan_target, scene, given, cache=cache,
                                 cluster=cluster)  # fmt: skip
     asked = s  # the user's settings with the target's plan: what was not chosen for the scene
+    source = scene  # as given: a run made again loads the file at its own patch edge
     if not isinstance(scene, Scene):
         scene = timer.stage("load", load_scene, os.fspath(scene), max_edge=s.max_edge,
                             edge_fraction=quality(s.quality).edge_fraction,
@@ -258,14 +259,18 @@ def solve_scene(
         return result()
     # The preset's target: its run is the pilot. Where its estimate misses, the plan from it
     # (``_render._target``); where the plan changes the samples alone, the same solution is
-    # rendered again, else the run is made again with the plan (its traced work from the
-    # cache where the plan keeps rays and patches).
+    # rendered at them (its estimate's draws with the eye term at those samples), else the
+    # run is made again with the plan and the pilot's view.
     goal = quality(s.quality).target
     target = {"target": goal, "from": f"quality {s.quality}"}
     if error.image_rel_mse <= goal:
         target = {**target, "met": True, "escalated": False}
         return result()
     given_knobs = [k for k in _KNOBS if getattr(given, k) is not None]
+    if given.patches != "auto":
+        given_knobs.append("patches")
+    if frames is not None:
+        given_knobs.append("frames")  # (the frames shown are of the preset's solution)
     if given_knobs:
         # Settings given by hand are the user's choice of cost: the preset's target does
         # not overrule them (a number given as target_error plans around them).
@@ -281,21 +286,28 @@ def solve_scene(
         if steps:
             image, error, view = run.more_samples(patches, solution, terms, view, error,
                                                   chosen.spp, asked, film_spp, image)  # fmt: skip
+        # ``met`` by the draws at the preset's samples, the eye term scaled (no new draws).
         target = {**target, "escalated": bool(steps), "met": error.image_rel_mse <= goal}
         return result()
+    # The pilot's view (compared again, each candidate would take the plan's spp).
+    chosen = chosen.replace(final_gather=view["final_gather"], eye_pass=view["eye_pass"],
+                            target_error=None)  # fmt: skip
     try:
-        again = solve_scene(scene, chosen.replace(target_error=None), cache=cache,
-                            show_progress=show_progress, on_patches=on_patches,
-                            cluster=cluster)  # fmt: skip
+        check_run_size(for_scene(chosen, scene), scene, show=False)
     except OptionError as exc:  # the plan does not fit the machine: the preset's run stands
         target = {**target, "met": False, "escalated": False, "why": str(exc)}
         return dataclasses.replace(pilot, target=target)
+    spent, peak = pilot.timings["total"], pilot.peak_bytes
+    # Nothing of the pilot is kept while the run is made again (its peak memory is its own).
+    pilot = patches = ff = solution = terms = image = error = estimates = run = scene = None
+    again = solve_scene(source, chosen, cache=cache, show_progress=show_progress,
+                        on_patches=on_patches, cluster=cluster)  # fmt: skip
     timings = dict(again.timings)
-    timings["target"] = timings.get("target", 0.0) + pilot.timings["total"]
-    timings["total"] += pilot.timings["total"]
+    timings["target"] = timings.get("target", 0.0) + spent
+    timings["total"] += spent
     target = {**target, "escalated": True, "met": again.error.image_rel_mse <= goal}
     return dataclasses.replace(again, given=given, timings=timings, target=target,
-                               peak_bytes=max(again.peak_bytes, pilot.peak_bytes))  # fmt: skip
+                               peak_bytes=max(again.peak_bytes, peak))  # fmt: skip
 
 
 class _Run:

@@ -358,7 +358,8 @@ def at_spp(estimate: ErrorEstimate, spp: int, more: int, image: np.ndarray) -> E
     are the image's whatever its samples, so the same draws serve (no render)."""
     pixels = dict(estimate.pixels)
     pixels["terms"] = {**pixels["terms"], "eye": pixels["terms"]["eye"] * (spp / more)}
-    return for_image(_estimate(pixels, estimate.per_shape, estimate.notes), image)
+    notes = (*estimate.notes, f"eye: the draws made for {spp} spp, scaled to {more}")
+    return for_image(_estimate(pixels, estimate.per_shape, notes), image)
 
 
 def against_gather(plain: ErrorEstimate, gathered: ErrorEstimate) -> ErrorEstimate:

@@ -95,7 +95,8 @@ def plan_for_target(
         if gain(best) <= 0:
             break  # nothing left to buy: the remaining error is in no knob's term
         if max_seconds is not None and seconds({**m, best: m[best] * 2}) > max_seconds:
-            break
+            free = [k for k in free if k != best]  # past the time: a cheaper knob may still fit
+            continue
         m[best] *= 2
         steps.append(best)
     return Plan(

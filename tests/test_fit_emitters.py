@@ -29,6 +29,22 @@ LAMP, SKY, GLOW = np.array([2.0, 1.5, 0.5]), np.array([0.6, 0.9, 1.3]), np.array
 IDS = ["lamp", "sky", "glow"]
 
 
+# One 24 x 18 camera that sees the plate, the box and the sky beside them.
+CAMERA = (
+    '<sensor type="perspective"><float name="fov" value="70"/>'
+    '<transform name="to_world"><lookat origin="0.6, -1.4, 1.2" target="0, 0, 0.1" '
+    'up="0, 0, 1"/></transform><film type="hdrfilm"><integer name="width" value="24"/>'
+    '<integer name="height" value="18"/></film><sampler type="independent">'
+    '<integer name="sample_count" value="4"/></sampler></sensor>'
+)
+
+
+def write_scene(tmp, body: str) -> str:
+    path = tmp / "scene.xml"
+    path.write_text(f'<scene version="3.0.0">{body}</scene>')
+    return str(path)
+
+
 @pytest.fixture(scope="module")
 def scene_path(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("emitters")
@@ -48,15 +64,9 @@ def scene_path(tmp_path_factory):
         '<transform name="to_world"><scale value="0.2"/><translate x="-0.4" z="1.0"/>'
         '</transform><bsdf type="diffuse"><rgb name="reflectance" value="0.2"/></bsdf>'
         '<emitter type="area" id="glow"><rgb name="radiance" value="4, 3, 2"/></emitter></shape>'
-        '<sensor type="perspective"><float name="fov" value="70"/>'
-        '<transform name="to_world"><lookat origin="0.6, -1.4, 1.2" target="0, 0, 0.1" '
-        'up="0, 0, 1"/></transform><film type="hdrfilm"><integer name="width" value="24"/>'
-        '<integer name="height" value="18"/></film><sampler type="independent">'
-        '<integer name="sample_count" value="4"/></sampler></sensor>'
+        + CAMERA
     )
-    path = tmp / "scene.xml"
-    path.write_text(f'<scene version="3.0.0">{body}</scene>')
-    return str(path)
+    return write_scene(tmp, body)
 
 
 @pytest.fixture(scope="module")

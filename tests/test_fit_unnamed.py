@@ -13,6 +13,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from test_fit_emitters import CAMERA, write_scene
 
 import diffrad
 from diffrad._cli import main
@@ -38,16 +39,9 @@ def scene_path(tmp_path_factory):
         '<rgb name="intensity" value="1"/></emitter>'
         '<emitter type="point"><point name="position" x="-0.4" y="0.3" z="0.9"/>'
         '<rgb name="intensity" value="1"/></emitter>'
-        '<emitter type="envmap"><string name="filename" value="sky.exr"/></emitter>'
-        '<sensor type="perspective"><float name="fov" value="70"/>'
-        '<transform name="to_world"><lookat origin="0.6, -1.4, 1.2" target="0, 0, 0.1" '
-        'up="0, 0, 1"/></transform><film type="hdrfilm"><integer name="width" value="24"/>'
-        '<integer name="height" value="18"/></film><sampler type="independent">'
-        '<integer name="sample_count" value="4"/></sampler></sensor>'
+        '<emitter type="envmap"><string name="filename" value="sky.exr"/></emitter>' + CAMERA
     )
-    path = tmp / "scene.xml"
-    path.write_text(f'<scene version="3.0.0">{body}</scene>')
-    return str(path)
+    return write_scene(tmp, body)
 
 
 def test_an_unnamed_envmap_is_fitted_by_its_type(scene_path, tmp_path):

@@ -258,3 +258,39 @@ def test_a_preset_plan_of_more_rays_or_patches_makes_the_run_again(tmp_path, mon
     # rays^-1.25 and with patches as 1/patches: at least one doubling is well past the
     # estimates' own spread of ~10-20%).
     assert run.error.image_rel_mse < 0.8 * first.error.image_rel_mse
+
+
+def test_more_samples_of_a_preset_run_continue_its_passes(tmp_path, monkeypatch):
+    """The preset's image at a multiple of PASS_SPP (its passes full): the plan's samples
+    add only the passes after them, and the joined image is the render of the solution at
+    the planned samples with the view's seed."""
+    from diffrad import Settings, render, solve_scene
+    from diffrad._render._passes import PASS_SPP
+    from diffrad._render._view import SolutionView
+
+    path = tmp_path / "box.xml"
+    rho = {"bottom": 0.7, "top": 0.5, "left": 0.8, "right": 0.3, "front": 0.6, "back": 0.75}
+    sensor = SENSOR.replace('name="sample_count" value="8"', f'name="sample_count" '
+                            f'value="{PASS_SPP}"').replace('value="96"', 'value="32"')  # fmt: skip
+    path.write_text(howell.box_xml(rho, ("top",), 1.0).replace("</scene>", sensor + "</scene>"))
+    given = Settings(final_gather=1)  # the film's spp: a one-ray gather's noise dominates
+    first = solve_scene(str(path), given.replace(target_error=None), cache=False,
+                        show_progress=False)  # fmt: skip
+    assert (first.view["spp"] or first.film_spp) == PASS_SPP
+    skipped = []
+    full = SolutionView.render
+
+    def spy(self, *args, skip_passes=0, **kwargs):
+        skipped.append(skip_passes)
+        return full(self, *args, skip_passes=skip_passes, **kwargs)
+
+    monkeypatch.setattr(SolutionView, "render", spy)
+    _with_target(monkeypatch, first.error.image_rel_mse / 3)
+    run = solve_scene(str(path), given, cache=False, show_progress=False)
+    assert set(run.target["plan"]["steps"]) == {"spp"} and run.settings.spp > PASS_SPP
+    assert 1 in skipped  # the plan's render left out the first render's pass
+    again = render(run.patches, run.radiosity, run.scene.mi_scene, spp=run.settings.spp,
+                   seed=run.settings.seed, final_gather=1, show_progress=False)  # fmt: skip
+    # float32 images, the first rounded once more before joining; the film's splats in any
+    # order: a few float32 ulps.
+    np.testing.assert_allclose(run.image, again, rtol=1e-6, atol=2e-6)

@@ -266,9 +266,7 @@ def solve_scene(
     if error.image_rel_mse <= goal:
         target = {**target, "met": True, "escalated": False}
         return result()
-    given_knobs = [k for k in _KNOBS if getattr(given, k) is not None]
-    if given.patches != "auto":
-        given_knobs.append("patches")
+    given_knobs = _given_knobs(given)
     if frames is not None:
         given_knobs.append("frames")  # (the frames shown are of the preset's solution)
     if given_knobs:
@@ -521,8 +519,6 @@ def _cluster_run(client, settings: Settings, asked: Settings, scene: Scene):
     return ClusterRun(client, source).prepare()
 
 
-# The knobs a plan chooses (spp, rays, patch size), as settings.
-_KNOBS = ("spp", "rays", "max_edge")
 # A preset's target plans at most this many times the preset run's own time (a scene the
 # preset misses by far gets what that buys, and the report says it missed).
 PRESET_TIME_FACTOR = 4.0
@@ -549,6 +545,17 @@ def _plan_target(scene, settings: Settings, *, cache, cluster=None) -> tuple[Set
     return chosen, {"target": settings.explicit_target, **info}
 
 
+# The plan's knob (``_render._target.KNOBS``) that each of these settings fixes.
+_KNOB_OF = {"spp": "spp", "rays": "rays", "max_edge": "patches", "patches": "patches"}
+
+
+def _given_knobs(settings: Settings) -> list[str]:
+    """The settings of the plan's knobs that ``settings`` give (spp, rays, and the patch size
+    as max_edge or a patch count), by name."""
+    given = [k for k in ("spp", "rays", "max_edge") if getattr(settings, k) is not None]
+    return given + (["patches"] if settings.patches != "auto" else [])
+
+
 def _plan_from(pilot: SceneSolution, settings: Settings, goal: float,
                max_seconds: float | None = None) -> tuple[Settings, dict]:  # fmt: skip
     """The plan (``_render._target``) from the run ``pilot`` for the error ``goal``:
@@ -560,12 +567,7 @@ def _plan_from(pilot: SceneSolution, settings: Settings, goal: float,
                                                "error_estimate"))  # fmt: skip
     times = {"render": timings.get("render", 0.0), "trace": trace,
              "other": timings["total"] - trace - timings.get("render", 0.0)}  # fmt: skip
-    given_size = settings.max_edge if settings.patches == "auto" else settings.patches
-    fixed = tuple(
-        knob
-        for knob, given in (("spp", settings.spp), ("rays", settings.rays), ("patches", given_size))
-        if given is not None
-    )
+    fixed = tuple(dict.fromkeys(_KNOB_OF[k] for k in _given_knobs(settings)))
     ff = pilot.form_factors
     rays = ff.options.get("rays", pilot.settings.rays) if ff is not None else pilot.settings.rays
     pilot_spp = pilot.view["spp"]

@@ -39,6 +39,23 @@ CAMERA = (
 )
 
 
+# A plate and a box under them: what the scenes of these tests light.
+PLATE_AND_BOX = (
+    '<shape type="rectangle" id="plate"><bsdf type="diffuse">'
+    '<rgb name="reflectance" value="0.5, 0.4, 0.3"/></bsdf></shape>'
+    '<shape type="cube" id="box"><transform name="to_world"><scale value="0.25"/>'
+    '<translate z="0.25"/></transform><bsdf type="diffuse">'
+    '<rgb name="reflectance" value="0.7"/></bsdf></shape>'
+)
+
+
+def write_sky(tmp) -> None:
+    """``tmp``/sky.exr: an 8 x 16 environment map, coloured and brighter towards one pole."""
+    v = np.linspace(0.2, 1.0, 8)[:, None] * np.ones((8, 16))
+    sky = np.stack([np.full((8, 16), 0.8), v, 1.2 - v], axis=2)
+    write_exr(str(tmp / "sky.exr"), sky.astype(np.float32))
+
+
 def write_scene(tmp, body: str) -> str:
     path = tmp / "scene.xml"
     path.write_text(f'<scene version="3.0.0">{body}</scene>')
@@ -48,16 +65,10 @@ def write_scene(tmp, body: str) -> str:
 @pytest.fixture(scope="module")
 def scene_path(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("emitters")
-    v = np.linspace(0.2, 1.0, 8)[:, None] * np.ones((8, 16))  # brighter towards one pole
-    sky = np.stack([np.full((8, 16), 0.8), v, 1.2 - v], axis=2)
-    write_exr(str(tmp / "sky.exr"), sky.astype(np.float32))
+    write_sky(tmp)
     body = (
-        '<shape type="rectangle" id="plate"><bsdf type="diffuse">'
-        '<rgb name="reflectance" value="0.5, 0.4, 0.3"/></bsdf></shape>'
-        '<shape type="cube" id="box"><transform name="to_world"><scale value="0.25"/>'
-        '<translate z="0.25"/></transform><bsdf type="diffuse">'
-        '<rgb name="reflectance" value="0.7"/></bsdf></shape>'
-        '<emitter type="point" id="lamp"><point name="position" x="0.4" y="0.3" z="0.9"/>'
+        PLATE_AND_BOX
+        + '<emitter type="point" id="lamp"><point name="position" x="0.4" y="0.3" z="0.9"/>'
         '<rgb name="intensity" value="3, 3, 3"/></emitter>'
         '<emitter type="envmap" id="sky"><string name="filename" value="sky.exr"/></emitter>'
         '<shape type="rectangle" id="panel"><boolean name="flip_normals" value="true"/>'

@@ -13,7 +13,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
-from test_fit_emitters import CAMERA, write_scene
+from test_fit_emitters import CAMERA, PLATE_AND_BOX, write_scene, write_sky
 
 import diffrad
 from diffrad._cli import main
@@ -26,16 +26,9 @@ SKY = np.array([0.6, 0.9, 1.3])  # the envmap's true strength
 @pytest.fixture(scope="module")
 def scene_path(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("unnamed")
-    v = np.linspace(0.2, 1.0, 8)[:, None] * np.ones((8, 16))
-    sky = np.stack([np.full((8, 16), 0.8), v, 1.2 - v], axis=2)
-    write_exr(str(tmp / "sky.exr"), sky.astype(np.float32))
+    write_sky(tmp)
     body = (
-        '<shape type="rectangle" id="plate"><bsdf type="diffuse">'
-        '<rgb name="reflectance" value="0.5, 0.4, 0.3"/></bsdf></shape>'
-        '<shape type="cube" id="box"><transform name="to_world"><scale value="0.25"/>'
-        '<translate z="0.25"/></transform><bsdf type="diffuse">'
-        '<rgb name="reflectance" value="0.7"/></bsdf></shape>'
-        '<emitter type="point"><point name="position" x="0.4" y="0.3" z="0.9"/>'
+        PLATE_AND_BOX + '<emitter type="point"><point name="position" x="0.4" y="0.3" z="0.9"/>'
         '<rgb name="intensity" value="1"/></emitter>'
         '<emitter type="point"><point name="position" x="-0.4" y="0.3" z="0.9"/>'
         '<rgb name="intensity" value="1"/></emitter>'

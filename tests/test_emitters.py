@@ -139,8 +139,16 @@ def test_fitted_xml_writes_strengths_as_the_kinds_say(tmp_path):
     spot = ET.parse(tmp_path / "fitted.xml").getroot().find("emitter[@id='s']")
     assert [c.get("name") for c in spot] == ["intensity"]
     assert [float(v) for v in spot[0].get("value").split(",")] == [2.0, 4.0, 6.0]
-    with pytest.raises(diffrad.DiffradError, match="cannot scale a 'sunsky'"):
-        fitted.emitter_type("sky")
+    # A sunsky is scaled by its parts, one float each (issue 29): not by an RGB factor.
+    assert fitted.emitter_type("sky") == "sunsky"
+    with pytest.raises(diffrad.DiffradError, match="scale sky.sun, sky.sky"):
+        fitted.scale_emitter("sky", [1.0, 2.0, 3.0])
+    with pytest.raises(diffrad.DiffradError, match="sun_scale is one number"):
+        fitted.scale_emitter("sky.sun", [1.0, 2.0, 3.0])
+    fitted.scale_emitter("sky.sun", [0.5, 0.5, 0.5])
+    fitted.write(str(tmp_path / "fitted.xml"))
+    sky = ET.parse(tmp_path / "fitted.xml").getroot().find("emitter[@id='sky']")
+    assert [(c.tag, c.get("name"), c.get("value")) for c in sky] == [("float", "sun_scale", "0.5")]
 
 
 # Sources and the mesh -------------------------------------------------------------------

@@ -165,28 +165,57 @@ class FittedScene:
         """The type (plugin) of emitter ``eid`` (its id, or the type of the scene's one
         top-level emitter of that type without an id, as ``_inverse._unknowns.emitter_ids``
         names it), one whose strength fitted.xml can scale (``_scene._emitters.KINDS``)."""
-        found = [e for e in self.root.iter("emitter") if e.get("id") == eid]
-        if not found and eid != "area":  # the one emitter of type eid without an id
-            found = [e for e in self.root if e.tag == "emitter" and e.get("type") == eid
-                     and e.get("id") is None]  # fmt: skip
-            found = found if len(found) == 1 else []
+        found, part = self._find_emitter(eid), None
+        base, dot, name = eid.rpartition(".")
+        if not found and dot:  # a part of an emitter (a sunsky's ID.sun, ID.sky)
+            found = self._find_emitter(base)
+            parts = {p: prop for p, prop, _ in kind_of(found[0].get("type")).parts} if found else {}
+            found, part = (found, parts[name]) if name in parts else ([], None)
         if not found:
             raise DiffradError(
                 f'emitter {eid!r} is not in {self.path} as <emitter id="{eid}">, nor is it the '
                 "type of its one emitter without an id; give it an id in the XML"
             )
         kind = found[0].get("type")
-        if kind_of(kind).strength is None:
+        if kind_of(kind).strength is None and not kind_of(kind).parts:
             raise DiffradError(f"emitter {eid!r}: fitted.xml cannot scale a {kind!r} emitter")
-        self._emitters = getattr(self, "_emitters", {}) | {eid: found[0]}
+        self._emitters = getattr(self, "_emitters", {}) | {eid: (found[0], part)}
         return kind
+
+    def _find_emitter(self, eid: str) -> list:
+        found = [e for e in self.root.iter("emitter") if e.get("id") == eid]
+        if not found and eid != "area":  # the one emitter of type eid without an id
+            found = [e for e in self.root if e.tag == "emitter" and e.get("type") == eid
+                     and e.get("id") is None]  # fmt: skip
+            found = found if len(found) == 1 else []
+        return found
 
     def scale_emitter(self, eid: str, scale, *, bitmap: str | None = None, out: str = "") -> None:
         """Multiply emitter ``eid``'s strength by the RGB ``scale``: its intensity,
         irradiance or radiance (rgb or one value); an envmap's bitmap, written scaled to
-        ``out``/``bitmap`` (``bitmap`` relative to the fitted XML, as it names it)."""
-        prop = kind_of(self.emitter_type(eid)).strength
-        emitter, scale = self._emitters[eid], np.asarray(scale, dtype=np.float64)
+        ``out``/``bitmap`` (``bitmap`` relative to the fitted XML, as it names it); a part's
+        float scale (a sunsky's ``ID.sun``: its sun_scale) by the one value of ``scale``."""
+        kind = kind_of(self.emitter_type(eid))
+        (emitter, part), scale = self._emitters[eid], np.asarray(scale, dtype=np.float64)
+        if kind.parts:
+            names = ", ".join(f"{eid}.{p}" for p, _, _ in kind.parts)
+            if part is None:
+                raise DiffradError(f"emitter {eid!r}: a {kind.plugin}'s strength is the scales "
+                                   f"of its parts: scale {names}")  # fmt: skip
+            if not np.all(scale == scale.ravel()[0]):
+                raise DiffradError(f"emitter {eid!r}: its {part} is one number, not the RGB "
+                                   f"{_fmt(scale.ravel())}")  # fmt: skip
+            old = [c for c in emitter if c.get("name") == part]
+            try:
+                value = float(old[0].get("value", "")) if old else 1.0
+            except ValueError:
+                raise DiffradError(f"emitter {eid!r}: its {part} is not one number") from None
+            for child in old:
+                emitter.remove(child)
+            scaled = _fmt([value * scale.ravel()[0]])
+            emitter.append(ET.Element("float", {"name": part, "value": scaled}))
+            return
+        prop = kind.strength
         if prop == BITMAP:
             import mitsuba as mi
 

@@ -206,6 +206,7 @@ def fit(
         emitters=fit_emitters,
         initial_emission=initial_emission,
         initial_reflectance=initial_reflectance,
+        scalars=True,  # (variable projection fits them; the others take no emitters)
     )
     targets, masks = check_targets(problem, targets), check_masks(problem, mask)
     emitters = [b.shape_ids[0] for b in blocks if b.quantity == "emitter"]
@@ -271,6 +272,28 @@ def _nnls_columns(Phi: np.ndarray, y: np.ndarray):
     return e
 
 
+def _tied_columns(Phi: np.ndarray, tied: np.ndarray) -> np.ndarray:
+    """(3 m, 3 u + t) the columns of (m, J, 3) ``Phi`` over the rows of all channels
+    (channel-major): an untied group's three, one per channel (zero on the others' rows),
+    then a tied group's one, its channels' columns stacked (channel c of it is value x)."""
+    m, u = Phi.shape[0], int((~tied).sum())
+    free = np.zeros((3, m, u, 3))
+    free[np.arange(3), :, :, np.arange(3)] = Phi[:, ~tied].transpose(2, 0, 1)
+    return np.concatenate([free.reshape(3 * m, 3 * u),
+                           Phi[:, tied].transpose(2, 0, 1).reshape(3 * m, -1)], axis=1)  # fmt: skip
+
+
+def _nnls_tied(Phi: np.ndarray, y: np.ndarray, tied: np.ndarray) -> np.ndarray:
+    """(J, 3) argmin_{e >= 0} sum_c ||Phi_c e_c - y_c|| with e_c the same in every channel
+    for the ``tied`` groups (J,): one least squares over the channels' rows."""
+    x = _nnls_columns(_tied_columns(Phi, tied), y.T.ravel())
+    u = int((~tied).sum())
+    e = np.zeros((len(tied), 3))
+    e[~tied] = x[: 3 * u].reshape(u, 3)
+    e[tied] = x[3 * u :, None]
+    return e
+
+
 def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, atol,
                    max_steps, solve_tol) -> FitResult:  # fmt: skip
     """The variable-projection fit (module docstring) over the forward model: its columns
@@ -287,6 +310,11 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
     nr = sum(b.groups for b in blocks) - ne  # (at most one per-shape reflectance block)
     r0 = next((x for x, lin in zip(initial, linear, strict=True) if not lin), np.zeros((0, 3)))
     solve = model.solve
+    # Linear groups of one value for all channels (a sunsky's parts): they join the channels'
+    # least squares into one, and stay out of the per-channel projections of the rho steps.
+    tied = np.concatenate([np.zeros(b.groups, bool) if b.scalar is None else b.scalar
+                           for b, lin in zip(blocks, linear, strict=True) if lin] or [[]])
+    tied = tied.astype(bool)
 
     def values(e, rho):  # the blocks' values of the linear ones' e and the reflectances
         cut = np.cumsum([0] + [b.groups for b, lin in zip(blocks, linear, strict=True) if lin])
@@ -302,8 +330,11 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
         """Per channel: optimal emission (ne, 3) and residual rows (pixels, 3)."""
         e = np.zeros((ne, 3))
         r = base - y_all
+        if tied.any():
+            e[:] = _nnls_tied(Phi, y_all - base, tied)
         for c in range(3):
-            e[:, c] = _nnls_columns(Phi[:, :, c], y_all[:, c] - base[:, c])
+            if not tied.any():
+                e[:, c] = _nnls_columns(Phi[:, :, c], y_all[:, c] - base[:, c])
             r[:, c] += Phi[:, :, c] @ e[:, c]
         return e, r
 
@@ -342,7 +373,7 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
         step = np.zeros((nr, 3))
         for c in np.flatnonzero(~done):
             J = Jr[:, :, c]
-            active = Phi[:, :, c][:, e[:, c] > 0]
+            active = Phi[:, :, c][:, (e[:, c] > 0) & ~tied]
             if active.shape[1]:  # Kaufman: the rho columns' part outside the emission ones
                 Q, _ = np.linalg.qr(active)
                 J = J - Q @ (Q.T @ J)
@@ -408,11 +439,18 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
     if nr and not current:
         Jr = tangents(e, rho)
     m_res = r.size
-    p = 3 * (ne + nr)
+    p = 3 * (ne + nr) - 2 * int(tied.sum())
     rss = float(np.sum(r * r))
     s2 = rss / max(m_res - p, 1)
     sigma_e, sigma_r = np.full((ne, 3), np.inf), np.full((nr, 3), np.inf)
-    for c in range(3):
+    if tied.any():  # one system over the channels, the tied columns summed over them
+        J = _tied_columns(np.concatenate([Phi, Jr], axis=1), np.r_[tied, np.zeros(nr, bool)])
+        sig = _gauss_newton_sigma(J.T @ J, s2)
+        u = 3 * int((~tied).sum())  # (the untied emissions', the reflectances', the tied)
+        sigma_e[~tied] = sig[:u].reshape(-1, 3)
+        sigma_r[:] = sig[u : u + 3 * nr].reshape(-1, 3)
+        sigma_e[tied] = sig[u + 3 * nr :, None]
+    for c in range(3 if not tied.any() else 0):
         J = np.concatenate([Phi[:, :, c], Jr[:, :, c]], axis=1)
         sig = _gauss_newton_sigma(J.T @ J, s2)
         sigma_e[:, c], sigma_r[:, c] = sig[:ne], sig[ne:]

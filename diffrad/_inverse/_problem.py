@@ -207,11 +207,13 @@ def unknowns(
     emitters=(),
     initial_emission=None,
     initial_reflectance=None,
+    scalars: bool = False,
 ):
     """(blocks, their starts (G, 3)) of a fit: per-shape values, maps (shape ids, or a mapping
     of shape id to a texel grid (columns, rows) or None) and emitters' strengths, in that
     order by quantity. Starts: the scene's values (area means per group; strengths 1), or
-    ``initial_*`` (shape id: RGB) for the shapes given."""
+    ``initial_*`` (shape id: RGB) for the shapes given. ``scalars``: the strategy fits
+    groups of one value for all channels (a sunsky's parts), else they are refused."""
     patches, area, emitters = problem.patches, problem.area_emitters, tuple(emitters)
     specs = [
         ("emission", emission, False),
@@ -223,7 +225,14 @@ def unknowns(
         make_block(patches, q, ids, per_patch=pp, grids=ids if isinstance(ids, Mapping) else None)
         for q, ids, pp in specs
         if len(tuple(ids))
-    ) + ((emitter_block(patches, emitters, area),) if emitters else ())
+    ) + ((emitter_block(patches, emitters, area, cameras=problem.cameras),) if emitters else ())
+    one = [b.shape_ids[g] for b in blocks if b.scalar is not None for g in np.flatnonzero(b.scalar)]
+    if one and not scalars:
+        raise DiffradError(
+            f"--fit emitter:{one[0]}: a sunsky's sun and sky are one number each (the XML's "
+            "sun_scale, sky_scale), which variable projection fits: per-shape values beside "
+            "them, exposures fixed, no final gather"
+        )
     if not blocks:
         raise DiffradError("nothing to fit: give shape ids (values or maps) or emitter ids")
     initial = []

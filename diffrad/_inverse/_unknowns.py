@@ -31,6 +31,7 @@ import scipy.sparse as sp
 import trimesh.graph
 
 from .._core._errors import DiffradError
+from .._formfactors._direct import DEFAULT_LIGHT_SAMPLES, compute_direct_light
 from .._patches._mesh import TEXTURE_SAMPLES, Patches, triangle_points
 from .._scene._emitters import classify, environments
 from ._shapes import shape_lookup
@@ -70,6 +71,13 @@ class Block:
     grids: tuple[tuple[int, int] | None, ...] = ()
     group_cell: np.ndarray | None = None
     entry_weight: np.ndarray | None = None  # (m,) the group's share of the patch (None: 1)
+    # (G,) bool: the group is one value for all three channels (a sunsky's part, whose XML
+    # scale is a float), or None: every group RGB.
+    scalar: np.ndarray | None = None
+    # An emitter block's light of each group that is a part of an emitter (``PartLight``,
+    # else None), and of the parts of those emitters that are not fitted (held at 1).
+    part_lights: tuple = ()
+    fixed_parts: tuple = ()
     _matrix: dict = field(default_factory=dict, init=False, repr=False)  # ``matrix`` per n
 
     @property
@@ -305,6 +313,35 @@ def adjacency(patches: Patches, block: Block):
     return i.astype(np.int64), j.astype(np.int64), length, dist
 
 
+# A part's light is traced at the default points per patch, within the pipeline's budget of
+# shadow rays per emitter (``_pipeline._policy.light_samples_for``, a layer above).
+_PART_RAY_BUDGET = 2**24
+_PART_MIN_SAMPLES = 32
+# A camera pixel brighter than this many times the brightest radiance of the parts the cameras
+# are taken to see (a sunsky's sky) shows another part (the sun's disc, ~5e4 x the sky): a
+# sliver of it in one sample of 1024 trips it, and a filter's overshoot (a few %) does not.
+SEEN_MAX_FACTOR = 2.0
+_SKY_GRID = 512  # directions per half-turn at which that brightest radiance is looked for
+
+
+@dataclass(frozen=True, eq=False)
+class PartLight:
+    """One separately scaled part of an emitter's light (a sunsky's sun or sky): the emitter
+    (its index in ``patches.lights``), the part's name ``ID.part`` and XML property, its scale
+    in the scene, whether the cameras see it, its direct irradiance (n, 3) traced with the
+    other parts' scales at 0 (shadow rays and light through specular objects), the shadow
+    rays' part of that, and its brightest radiance over all directions."""
+
+    light: int
+    name: str
+    prop: str
+    scale: float
+    seen: bool
+    irradiance: np.ndarray
+    shadow: np.ndarray
+    peak: float
+
+
 def emitter_ids(lights) -> list[str]:
     """The names by which a fit knows the non-area emitters ``lights``: each one's id, or for
     one without an id (Mitsuba's ''), its XML type (``envmap``) where it is the scene's only
@@ -316,51 +353,160 @@ def emitter_ids(lights) -> list[str]:
             for i, k in zip(own, kinds, strict=True)]  # fmt: skip
 
 
-def emitter_block(patches: Patches, ids, area: Mapping[str, str] | None = None) -> Block:
-    """The RGB strengths of emitters by id, one group each: a factor on the emitter's radiance
+def part_names(lights) -> dict[str, tuple[int, int]]:
+    """``ID.part`` -> (index in ``lights``, index in its kind's ``parts``) for the named
+    emitters whose light has separately scaled parts (a sunsky: ``ID.sun``, ``ID.sky``)."""
+    names = emitter_ids(lights)
+    return {f"{eid}.{part[0]}": (i, k) for i, (e, eid) in enumerate(zip(lights, names, strict=True))
+            if eid for k, part in enumerate(classify(e).kind.parts)}  # fmt: skip
+
+
+def emitter_block(patches: Patches, ids, area: Mapping[str, str] | None = None, *,
+                  cameras=()) -> Block:  # fmt: skip
+    """The strengths of emitters by id, one group each: a factor on the emitter's radiance
     as the scene gives it (1 = as given). An area emitter (``area``: its id -> its shape's)
     scales the emission of its shape's front patches, its group's entries; the others
     (``patches.lights``: point, spot, directional, constant, envmap) their direct light
-    (``light_parts``)."""
+    (``light_parts``), RGB. An emitter whose light has parts (a sunsky) is fitted by them,
+    ``ID.sun`` and ``ID.sky``, one scalar each (its id alone: all of them), each part's light
+    traced with the others off; ``cameras`` (``CameraWeights``) must not show a part the
+    cameras are not taken to see (the sun's disc)."""
     ids, area = tuple(ids), dict(area or {})
-    known = [i for i in emitter_ids(patches.lights) if i] + list(area)
+    names = emitter_ids(patches.lights)
+    parts = part_names(patches.lights)
+    known = [i for i in names if i] + list(area)
+    wanted = []
     for eid in ids:
-        if eid not in known:
+        if eid in known and eid in names:  # a sunsky by its id: all its parts
+            own = [p for p, (i, _) in parts.items() if i == names.index(eid)]
+            wanted += own or [eid]
+        elif eid in known or eid in parts:
+            wanted.append(eid)
+        else:
             raise DiffradError(
                 f"--fit emitter:{eid}: no such emitter; the scene's emitters with an id: "
-                f"{', '.join(known) or 'none'}"
+                f"{', '.join(known + list(parts)) or 'none'}"
             )
-    if len(set(ids)) != len(ids):
+    if len(set(wanted)) != len(wanted):
         raise DiffradError(f"emitter ids repeated: {', '.join(ids)}")
-    k = len(ids)
+    ids, k = tuple(wanted), len(wanted)
     shapes = [area.get(eid) for eid in ids]
     lookup = shape_lookup(patches, [s for s in shapes if s is not None])
     of_shape = lookup[patches.shape]
     front = (patches.patch_side > 0) & (of_shape >= 0)
     group = np.array([g for g, s in enumerate(shapes) if s is not None], dtype=np.int64)
     entry, none = np.flatnonzero(front), np.zeros(0, np.int64)
-    return Block("emitter", ids, False, entry, group[of_shape[entry]], np.arange(k),
-                 np.full(k, -1), np.zeros(k), none, none)  # fmt: skip
+    is_part = [eid in parts and eid not in known for eid in ids]
+    touched = sorted({parts[e][0] for e, p in zip(ids, is_part, strict=True) if p})
+    traced = {i: _trace_parts(patches, i, names[i]) for i in touched}
+    lit = tuple(traced[parts[e][0]][parts[e][1]] if p else None
+                for e, p in zip(ids, is_part, strict=True))  # fmt: skip
+    for p in lit:
+        if p is not None and p.scale == 0:
+            raise DiffradError(f"--fit emitter:{p.name}: its {p.prop} is 0 in the scene, so a "
+                               "factor on it changes nothing")  # fmt: skip
+    fixed = tuple(p for ps in traced.values() for p in ps if all(p is not q for q in lit))
+    block = Block("emitter", ids, False, entry, group[of_shape[entry]], np.arange(k),
+                  np.full(k, -1), np.zeros(k), none, none,
+                  scalar=np.array(is_part, dtype=bool) if any(is_part) else None,
+                  part_lights=lit, fixed_parts=fixed)  # fmt: skip
+    light_parts(patches, block)  # (its checks: one environment where one is fitted)
+    for i, ps in traced.items():
+        _check_unseen(ps, cameras, names[i])
+    return block
+
+
+def _trace_parts(patches: Patches, i: int, name: str) -> list[PartLight]:
+    """Each part of ``patches.lights[i]``'s light alone: its scale kept, the others' set to 0
+    (Mitsuba's own parameters, restored after), traced as the solve traces any emitter."""
+    import mitsuba as mi
+
+    emitter = patches.lights[i]
+    kind = classify(emitter).kind
+    params = mi.traverse(emitter)
+    scales = {prop: float(params[prop]) for _, prop, _ in kind.parts}
+    samples = max(_PART_MIN_SAMPLES, min(DEFAULT_LIGHT_SAMPLES, _PART_RAY_BUDGET // patches.n))
+    alone = patches.with_sources(lights=(emitter,), irradiance=None, light_irradiance=None,
+                                 sky_guide=None)  # fmt: skip
+    out = []
+    try:
+        for part, prop, seen in kind.parts:
+            for _, other, _ in kind.parts:
+                params[other] = scales[other] if other == prop else 0.0
+            params.update()
+            traced = compute_direct_light(alone, samples=samples, show_progress=False)
+            out.append(PartLight(i, f"{name}.{part}", prop, scales[prop], seen,
+                                 traced.irradiance, traced.light_irradiance[0],
+                                 _peak_radiance(emitter)))  # fmt: skip
+    finally:
+        for prop, value in scales.items():
+            params[prop] = value
+        params.update()
+    return out
+
+
+def _peak_radiance(emitter) -> float:
+    """The largest channel of the emitter's radiance over a 2 _SKY_GRID x _SKY_GRID grid of
+    directions (cell centres)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    u, v = np.meshgrid((np.arange(2 * _SKY_GRID) + 0.5) / (2 * _SKY_GRID),
+                       (np.arange(_SKY_GRID) + 0.5) / _SKY_GRID)  # fmt: skip
+    phi, theta = 2 * np.pi * u.ravel(), np.pi * v.ravel()
+    d = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+    si = dr.zeros(mi.SurfaceInteraction3f, d.shape[1])
+    si.wi = -mi.Vector3f(d.astype(np.float32))
+    return float(np.max(np.array(emitter.eval(si))))
+
+
+def _check_unseen(parts: list[PartLight], cameras, name: str) -> None:
+    """Refuse cameras whose view of the environment shows a part they are not taken to see:
+    a pixel brighter than SEEN_MAX_FACTOR x the seen parts' brightest radiance."""
+    if all(p.seen for p in parts):
+        return
+    limit = SEEN_MAX_FACTOR * sum(p.peak for p in parts if p.seen)  # (peaks at scene scales)
+    for k, cam in enumerate(cameras):
+        bg = getattr(cam, "background", None)
+        if bg is not None and np.max(bg) > limit:
+            row, col = np.unravel_index(int(np.argmax(bg.max(axis=-1))), bg.shape[:2])
+            hidden = ", ".join(p.name for p in parts if not p.seen)
+            raise DiffradError(
+                f"--fit emitter:{name}: sensor {k} sees {hidden} (pixel row {row}, column "
+                f"{col}: brighter than {SEEN_MAX_FACTOR:g} x the brightest sky), whose view "
+                "the fit cannot scale apart from the sky's: fit views that do not show it"
+            )
 
 
 def light_parts(patches: Patches, block: Block) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(H_l (k, n, 3) the direct irradiance of each of the block's non-area emitters (0 for an
-    area one), the rest of H, (k,) bool: the emitter is the scene's one environment, whose
-    light is also the sky the cameras see). H_l is the shadow-ray part traced for emitter l;
-    the light that reached the patches through specular objects is the environment's, where
-    there is one."""
+    area one), the rest of H, (k,) bool: the group scales the sky the cameras see: the
+    scene's one environment, or the part of it they see). H_l is the shadow-ray part traced
+    for emitter l (the light that reached the patches through specular objects is the
+    environment's, where there is one), or a part's own light traced alone; an emitter fitted
+    by parts leaves its own light out of the rest, and its parts not fitted in it."""
     n, ids = patches.n, emitter_ids(patches.lights)
-    index = [ids.index(i) if i in ids else -1 for i in block.shape_ids]
+    lit = block.part_lights or (None,) * block.groups
+    index = [p.light if p is not None else (ids.index(i) if i in ids else -1)
+             for i, p in zip(block.shape_ids, lit, strict=True)]  # fmt: skip
     H = np.zeros((n, 3)) if patches.irradiance is None else patches.irradiance
     shadow = patches.light_irradiance
+    if shadow is None:
+        shadow = np.zeros((len(patches.lights), n, 3))
     parts = np.zeros((len(index), n, 3))
-    for k, i in enumerate(index):
-        if i >= 0 and shadow is not None:
+    for k, (i, p) in enumerate(zip(index, lit, strict=True)):
+        if p is not None:
+            parts[k] = p.irradiance
+        elif i >= 0:
             parts[k] = shadow[i]
     envs = environments(patches.lights)
-    sky = np.array([len(envs) == 1 and i == envs[0] for i in index], dtype=bool)
-    if sky.any() and shadow is not None:  # the light through specular objects is the sky's
-        parts[sky] += H - shadow.sum(axis=0)
+    one = len(envs) == 1
+    whole = np.array([p is None and one and i == envs[0] for i, p in zip(index, lit, strict=True)],
+                     dtype=bool)  # fmt: skip
+    sky = whole | np.array([p is not None and p.seen and one and i == envs[0]
+                            for i, p in zip(index, lit, strict=True)], dtype=bool)  # fmt: skip
+    through = H - shadow.sum(axis=0)  # the light through specular objects: the sky's
+    parts[whole] += through
     fitted_env = [i for i in index if i in envs]
     if fitted_env and len(envs) > 1:
         raise DiffradError(
@@ -368,18 +514,31 @@ def light_parts(patches: Patches, block: Block) -> tuple[np.ndarray, np.ndarray,
             f"{len(envs)} environment emitters, whose sky the cameras see summed: fit one "
             "environment's strength where it is the only one"
         )
-    return parts, H - parts.sum(axis=0), sky
+    own = np.array([p is None for p in lit], dtype=bool)  # (a part's light is not in H)
+    rest = H - parts[own].sum(axis=0)
+    for i in {p.light for p in lit if p is not None}:
+        rest = rest - shadow[i] - (through if one and i == envs[0] else 0.0)
+    for p in block.fixed_parts:
+        rest = rest + p.irradiance
+    return parts, rest, sky
 
 
 def scale_lights(patches: Patches, block: Block, x: np.ndarray) -> Patches:
     """``patches`` with the block's emitters scaled by their strengths x (k, 3): an area
-    emitter's emission, the others' direct light."""
+    emitter's emission, the others' direct light (an emitter fitted by parts: the sum of
+    its parts' at their strengths, those not fitted at 1)."""
     parts, rest, _ = light_parts(patches, block)
     ids = emitter_ids(patches.lights)
-    index = [ids.index(i) for i in block.shape_ids if i in ids]
+    lit = block.part_lights or (None,) * block.groups
+    whole = [k for k, (i, p) in enumerate(zip(block.shape_ids, lit, strict=True))
+             if p is None and i in ids]  # fmt: skip
     shadow = None if patches.light_irradiance is None else patches.light_irradiance.copy()
     if shadow is not None:
-        shadow[index] *= x[[k for k, i in enumerate(block.shape_ids) if i in ids]][:, None, :]
+        shadow[[ids.index(block.shape_ids[k]) for k in whole]] *= x[whole][:, None, :]
+        for i in {p.light for p in lit if p is not None}:
+            shadow[i] = sum(x[k] * p.shadow for k, p in enumerate(lit)
+                            if p is not None and p.light == i)  # fmt: skip
+            shadow[i] += sum((p.shadow for p in block.fixed_parts if p.light == i), 0.0)
     E = patches.emission.copy()
     E[block.entry_patch] *= x[block.entry_group]
     H = rest + np.einsum("knc,kc->nc", parts, x)

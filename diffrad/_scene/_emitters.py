@@ -14,6 +14,11 @@ Every answer but the last comes from Mitsuba's own flags (``mi.EmitterFlags``) a
 which the flags cannot tell (point and spot, envmap and sunsky share theirs); an emitter of
 a plugin missing from ``KINDS`` is still classified by its flags, and cannot be fitted. A new
 emitter kind is a row of ``KINDS``.
+
+A ``sunsky`` has no RGB strength: its light is the sum of two parts, the sun and the sky, each
+with a scalar scale in the XML (``sun_scale``, ``sky_scale``), so it is fitted by ``parts``: a
+part's light is the emitter's with the other parts' scales set to 0, and its strength is one
+number for all three channels (what the XML can hold).
 """
 
 from __future__ import annotations
@@ -35,6 +40,9 @@ class EmitterKind:
     plugin: str
     mitsuba_class: str
     strength: str | None = None
+    # Separately scaled parts of its light, (name, the XML float property of its scale,
+    # whether it is what rays that leave the scene show where the cameras see the emitter).
+    parts: tuple[tuple[str, str, bool], ...] = ()
 
 
 KINDS = (
@@ -44,8 +52,12 @@ KINDS = (
     EmitterKind("directional", "DirectionalEmitter", "irradiance"),
     EmitterKind("constant", "ConstantBackgroundEmitter", "radiance"),
     EmitterKind("envmap", "EnvironmentMapEmitter", BITMAP),
-    # Its strength is the sun and sky model's (turbidity, albedo, the sun's position), not a scale.
-    EmitterKind("sunsky", "SunskyEmitter"),
+    # No RGB strength (the sun and sky model's colours come from turbidity, albedo and the
+    # sun's position); the sun and the sky each have a scalar scale. The cameras are taken to
+    # see its sky, not the sun's disc (``_inverse._unknowns`` refuses a view that shows it).
+    EmitterKind(
+        "sunsky", "SunskyEmitter", None, (("sun", "sun_scale", False), ("sky", "sky_scale", True))
+    ),
 )
 _BY_PLUGIN = {k.plugin: k for k in KINDS}
 _BY_CLASS = {k.mitsuba_class: k for k in KINDS}
@@ -93,8 +105,9 @@ class Light:
 
     @property
     def fittable(self) -> bool:
-        """Whether its strength can be a linear unknown of a fit: light is linear in it, and
-        fitted.xml can write it back (``kind.strength``)."""
+        """Whether its RGB strength can be a linear unknown of a fit: light is linear in it,
+        and fitted.xml can write it back (``kind.strength``). A kind with ``parts`` is fitted
+        by them instead, one scalar each."""
         return self.kind.strength is not None
 
 

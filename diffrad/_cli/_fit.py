@@ -140,7 +140,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "cell of a W x H texel grid on the shape's uv instead (e.g. a ceiling of 4 x 4 "
         "panels: ceiling@4x4); emitter:ID[,ID...]: the RGB strength of an area, point, "
         "spot, directional, constant or envmap emitter, by its id, or by its type where it is "
-        "the scene's one emitter of that type without an id (emitter:envmap) (repeatable)",
+        "the scene's one emitter of that type without an id (emitter:envmap); a sunsky's "
+        "sun and sky, one scalar each (its sun_scale and sky_scale): emitter:ID both, "
+        "emitter:ID.sun or emitter:ID.sky one (repeatable)",
     )
     p.add_argument(
         "--exposure",

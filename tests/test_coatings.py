@@ -212,3 +212,32 @@ def test_the_lobe_shape_of_a_nan_cosine_reads_no_memory(cornell_path):
     assert g[0] == 1.0 and np.all(np.isfinite(g))
     alone = np.asarray(lobes.of_patch(mi.UInt32([split, split]), mi.Float([0.5, 1.0])))
     np.testing.assert_array_equal(g[2:], alone)  # the same table reads, the same values
+
+
+def test_split_shapes_that_share_a_bsdf_share_its_lobe_table(tmp_path):
+    """LobeShapes makes one table per distinct BSDF (a real scene's split shapes share a
+    few); every shape must still read its own BSDF's table: three plates, two sharing one
+    rough plastic by reference and one of another roughness, each against its own table."""
+    from diffrad._formfactors._lobes import TABLE, LobeShapes, diffuse_shape
+
+    plate = ('<shape type="rectangle" id="{id}"><transform name="to_world">'
+             '<translate x="{x}"/></transform>{bsdf}</shape>')  # fmt: skip
+    body = (
+        '<bsdf type="roughplastic" id="shared"><float name="alpha" value="0.05"/></bsdf>'
+        + plate.format(id="a", x=0, bsdf='<ref id="shared"/>')
+        + plate.format(id="b", x=3, bsdf='<bsdf type="roughplastic">'
+                       '<float name="alpha" value="0.6"/></bsdf>')
+        + plate.format(id="c", x=6, bsdf='<ref id="shared"/>')
+        + SKY
+    )  # fmt: skip
+    scene = diffrad.load_scene(_scene(tmp_path, "plates.xml", body))
+    patches = diffrad.make_patches(scene, max_edge=1.0)
+    assert len(patches.glossy) == 3 and len({id(b) for _, b in patches.glossy}) == 2
+    lobes = LobeShapes(patches)
+    table = np.asarray(lobes.table).reshape(-1, TABLE)
+    slot = np.asarray(lobes.patch_slot)
+    for k, b in patches.glossy:
+        own = table[slot[np.flatnonzero(patches.shape == k)[0]]]
+        # The same kernel on the same BSDF and seed: the same table to float32 rounding.
+        np.testing.assert_allclose(own, diffuse_shape(b), rtol=1e-6)
+    assert not np.allclose(table[0], table[1], rtol=1e-2)  # the two roughnesses differ

@@ -61,10 +61,10 @@ class LobeShapes:
         # One table per distinct BSDF: a real scene's split shapes share a few (the
         # staircase's 337 share 6), and each table is a kernel of its own.
         flat = [flat_emitters and emitted[k] > 0 for k, _ in patches.glossy]
-        shaped = {id(b): b for (_, b), f in zip(patches.glossy, flat) if not f}
+        shaped = {id(b): b for (_, b), f in zip(patches.glossy, flat, strict=True) if not f}
         of_bsdf = {key: diffuse_shape(b) for key, b in shaped.items()}
         tables = [np.ones(TABLE) if f else of_bsdf[id(b)]
-                  for (_, b), f in zip(patches.glossy, flat)]  # fmt: skip
+                  for (_, b), f in zip(patches.glossy, flat, strict=True)]  # fmt: skip
         slot = np.full(len(patches.shape_ids), -1)
         slot[[k for k, _ in patches.glossy]] = np.arange(len(patches.glossy))
         self.table = mi.Float(np.concatenate(tables).astype(np.float32))

@@ -126,7 +126,6 @@ def _path_traced(path: str, spp: int, seed: int) -> np.ndarray:
     return np.array(img, dtype=np.float64)[..., :3]
 
 
-@pytest.mark.slow
 def test_the_scales_come_back_from_path_traced_images(problem, tmp_path):
     """Targets path-traced by Mitsuba at the true scales. The images are linear in the
     scales, so the fitted x is x* + A (t - m(x*)) with A = J^+ (J: the model's columns, the

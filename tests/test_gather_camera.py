@@ -154,3 +154,28 @@ def test_gathered_image_of_a_lamp_over_a_floor_matches_the_path_tracer(tmp_path)
     assert bias2 <= 4 * se, (bias2, se)
     plain_bias2, plain_se = squared_bias(plain, plain, a1, a2)
     assert plain_bias2 > 10 * plain_se  # the test can fail: the patch view's bias shows
+
+
+def test_camera_weights_of_a_view_of_the_sky_alone(tmp_path):
+    """A view in which no sample reaches a patch (the camera looks away from the one plate,
+    into a constant sky) has an empty P, and its image is the sky: it raised IndexError
+    while reducing zero entries."""
+    xml = (
+        '<scene version="3.0.0"><integrator type="path"/>'
+        '<emitter type="constant"><rgb name="radiance" value="0.7"/></emitter>'
+        '<shape type="rectangle" id="floor"><bsdf type="diffuse"/></shape>'
+        '<sensor type="perspective"><transform name="to_world">'
+        '<lookat origin="0,0,1" target="0,0,5" up="0,1,0"/></transform>'
+        '<film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="6"/>'
+        '</film><sampler type="independent"><integer name="sample_count" value="4"/></sampler>'
+        "</sensor></scene>"
+    )
+    path = tmp_path / "sky.xml"
+    path.write_text(xml)
+    scene = diffrad.load_scene(str(path))
+    patches = make_patches(scene, max_edge=1.0)
+    weights = camera_weights(patches, scene.mi_scene, spp=4)
+    assert weights.pixel_indptr[-1] == 0  # no entry: no sample met the plate
+    image = weights.image(np.ones((patches.n, 3)))
+    # Every sample sees the sky's 0.7 exactly (a constant emitter): float32 rounding only.
+    np.testing.assert_allclose(image, 0.7, rtol=1e-6)

@@ -223,6 +223,8 @@ def _reduce_sorted_runs(keys: list[np.ndarray], vals: list[np.ndarray]):
         return np.zeros(0, np.int64), np.zeros(0)
     key = np.concatenate(keys)
     val = np.concatenate(vals)
+    if not len(key):  # no sample reached a patch (a view of the sky alone)
+        return key.astype(np.int64), val
     order = np.argsort(key, kind="stable")
     key, val = key[order], val[order]
     start = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))

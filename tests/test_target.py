@@ -85,6 +85,10 @@ def test_solve_to_a_target_error(tmp_path, capsys):
     code = main(["solve", str(path), "--out", str(tmp_path / "x"), "--target-error", "2",
                  "--quiet"])  # fmt: skip
     assert code == 2 and "--target-error" in capsys.readouterr().err
+    code = main(["solve", str(path), "--out", str(tmp_path / "x"), "--target-error", "bogus",
+                 "--quiet"])  # fmt: skip
+    err = capsys.readouterr().err  # the words it takes, not only "a number"
+    assert code == 2 and "'bogus' is not a number, quality or off" in err
 
 
 def test_the_run_after_the_pilot_reads_its_form_factors(cornell_path):

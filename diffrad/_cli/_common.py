@@ -61,15 +61,16 @@ class Parser(argparse.ArgumentParser):
         raise DiffradError(f"{self.prog}: {message}")
 
 
-def _typed(convert, check):
-    """An argparse type: the text converted, then the library's check of the value."""
+def _typed(convert, check, kind: str | None = None):
+    """An argparse type: the text converted, then the library's check of the value;
+    ``kind`` names what the text should have been where it does not convert."""
 
     def parse(text: str):
         try:
             value = convert(text)
         except ValueError:
-            kind = "an integer" if convert is int else "a number"
-            raise argparse.ArgumentTypeError(f"{text!r} is not {kind}") from None
+            what = kind or ("an integer" if convert is int else "a number")
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
         try:
             return check("value", value)
         except OptionError as exc:  # the flag is argparse's to name
@@ -88,7 +89,9 @@ positive_float = _typed(float, _checks.positive_float)
 open_unit_float = _typed(float, _checks.open_unit_float)
 relative_jump = _typed(float, _checks.relative_jump)
 patch_budget = _typed(str, _checks.patch_budget)
-error_target = _typed(lambda t: t if t in ("quality", "off") else float(t), _checks.target)
+error_target = _typed(
+    lambda t: t if t in ("quality", "off") else float(t), _checks.target, "a number, quality or off"
+)
 
 
 def depth(text: str) -> int:

@@ -55,6 +55,7 @@ from .._render._camera import CameraWeights
 from .._render._gather_camera import GatherCamera
 from .._solvers._hierarchical import operator_for
 from .._solvers._operator import DEFAULT_MAX_ITER, OPERATOR_METHODS, RadiosityOperator
+from . import _distributed
 from ._unknowns import adjacency, apply_blocks, light_parts, smoothness_matrix, total_variation
 
 RHO_MAX = 0.999  # upper bound of a fitted reflectance: [0, 1) with margin for the solve
@@ -73,13 +74,16 @@ TV_DELTA = 1e-3  # the total variation's smoothing, in the unknowns' units (E / 
 class Solves:
     """Batched float64 solves of (I - diag(rho) F) x = rhs or its transpose, numpy in and
     out: rhs and x0 (k, n, 3) or (n, 3), rho (n, 3) shared by the k systems or (k, n, 3).
-    Every solve's ``SolveStats`` is kept; one that misses ``tol`` raises (``check``)."""
+    Every solve's ``SolveStats`` is kept; one that misses ``tol`` raises (``check``). Inside
+    ``_distributed.solves_on_cluster`` a call of many right-hand sides is solved in blocks of
+    columns on the cluster's workers, with the same solver, tolerance and start."""
 
     def __init__(self, form_factors, *, tol: float, method: str = "bicgstab",
                  max_iter: int = DEFAULT_MAX_ITER, check: bool = True):  # fmt: skip
         if method not in OPERATOR_METHODS:
             raise DiffradError(f"solver {method!r}: choose one of {', '.join(OPERATOR_METHODS)}")
         self.op = operator_for(form_factors, precision="float64")
+        self.form_factors = form_factors  # (what a cluster's workers are sent)
         self.n = form_factors.n
         self.tol, self.method, self.max_iter, self.check = tol, method, max_iter, check
         self.stats: list = []
@@ -94,20 +98,16 @@ class Solves:
         return int(sum(s.iterations for s in self.stats))
 
     def __call__(self, rhs, rho, *, transpose=False, x0=None, tol=None) -> np.ndarray:
-        op, value = self.op, self.op.Value
         tol = self.tol if tol is None else tol
+        options = dict(transpose=transpose, tol=tol, max_iter=self.max_iter, method=self.method)
+        cluster = _distributed.active()
         with self.lock:
-            x, stats = op.solve(
-                value(*rhs.reshape(-1, 3).T),
-                value(*rho.reshape(-1, 3).T),
-                transpose=transpose,
-                tol=tol,
-                max_iter=self.max_iter,
-                batch=rhs.size // (3 * self.n),
-                method=self.method,
-                x0=None if x0 is None else value(*x0.reshape(-1, 3).T),
-            )
-            x = np.asarray(x.numpy(), dtype=np.float64).T.reshape(rhs.shape)
+            if (cluster is not None and rhs.ndim == 3
+                    and cluster.takes(rhs.shape[0], self.form_factors)):  # fmt: skip
+                x, stats = _distributed.solve_on_cluster(cluster, self.form_factors, rhs, rho,
+                                                         x0=x0, **options)  # fmt: skip
+            else:
+                x, stats = _distributed.batched_solve(self.op, rhs, rho, x0=x0, **options)
             self.stats.append(stats)
         if self.check and not stats.converged:
             raise DiffradError(

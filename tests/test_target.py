@@ -298,3 +298,18 @@ def test_more_samples_of_a_preset_run_continue_its_passes(tmp_path, monkeypatch)
     # float32 images, the first rounded once more before joining; the film's splats in any
     # order: a few float32 ulps.
     np.testing.assert_allclose(run.image, again, rtol=1e-6, atol=2e-6)
+
+
+def test_a_preset_plan_scales_the_render_of_the_image_view_alone(tmp_path, monkeypatch):
+    """Where the preset's run compared candidate views (the gather against the plain view),
+    its render stage holds every candidate's render; the plan keeps the image's view, so
+    what its samples cost is that view's render alone (it over-predicted before, and so
+    bought too little within its time cap)."""
+    from diffrad import Settings, solve_scene
+
+    path = _box(tmp_path)
+    alone = solve_scene(path, Settings(target_error=None), cache=False, show_progress=False)
+    assert alone.view_estimates is not None and len(alone.view_estimates) == 2  # compared
+    _with_target(monkeypatch, 1e-9)  # missed by any run: a plan is made from the same run
+    pilot = solve_scene(path, Settings(), cache=False, show_progress=False).target["pilot"]
+    assert 0 < pilot["view_render_s"] < pilot["times_s"]["render"]

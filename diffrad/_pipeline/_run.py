@@ -276,8 +276,11 @@ def solve_scene(
         target = {**target, "met": False, "escalated": False, "why": why}
         return result()
     pilot = result()
+    # The plan keeps the pilot's view: its samples cost what that view's render did, not
+    # the candidates' it was compared with.
     chosen, info = _plan_from(pilot, given, goal,
-                              max_seconds=PRESET_TIME_FACTOR * pilot.timings["total"])  # fmt: skip
+                              max_seconds=PRESET_TIME_FACTOR * pilot.timings["total"],
+                              render_seconds=run.view_seconds)  # fmt: skip
     target = {**target, **info}
     steps = info["plan"]["steps"]
     if set(steps) <= {"spp"}:
@@ -317,6 +320,9 @@ class _Run:
         self.s, self.scene, self.timer, self.show, self.cache = settings, scene, timer, show, cache
         self.cluster = cluster  # a ClusterRun, or None: in this process
         self.partial = None  # patches whose area-light shadow rays are partly blocked
+        # Seconds of the image's own view (its scene built and its image rendered), apart
+        # from the candidates' it was compared with: what more samples of it cost.
+        self.view_seconds: float | None = None
 
     def progressive(self, patches: Patches, frames, frame) -> Solution:
         """Progressive refinement (shooting, form factors traced per shot); ``frame(name,
@@ -351,6 +357,7 @@ class _Run:
         for v in candidates:
             # One solution view for the image and its estimate's renders: one scene to trace
             # (Mitsuba's derived scene, where it is the eye pass) and one set of kernels.
+            start = timer.times.get("render", 0.0)
             by = timer.stage("render", view_of, patches, solution.radiosity, mi_scene, v)
             # Mitsuba's pass, the dearest per sample, after the first candidate: estimated
             # from its draws with the first image's pixels as weights, rendered if it wins.
@@ -369,9 +376,11 @@ class _Run:
                                     terms, mi_scene, view=v, spp=v["spp"] or film_spp,
                                     image=image if full else shown[0][1],
                                     solution_view=by)  # fmt: skip
+            seconds = timer.times["render"] - start  # (only its renders: the estimate apart)
             # A later candidate keeps its renderer, to render it again should it win.
-            shown.append([v, image, error, by.eye_pass, by if shown else None])
+            shown.append([v, image, error, by.eye_pass, by if shown else None, seconds])
             del by
+        self.view_seconds = shown[0][5]
         if len(shown) == 1:
             return shown[0][1], shown[0][2], view, None, film_spp
 
@@ -388,11 +397,14 @@ class _Run:
         estimates = {("final_gather" if c[0]["final_gather"] else "plain"): c[2].image_rel_mse
                      for c in shown}  # fmt: skip
         best = min(shown, key=lambda c: c[2].image_rel_mse)
-        v, image, error, _, by = best
+        v, image, error, _, by, self.view_seconds = best
         if best is not shown[0]:  # its image with the view's own seed
+            start = timer.times["render"]
             image = timer.stage("render", by.render, by.sensor, spp=v["spp"], seed=v["seed"],
                                 show_progress=self.show)  # fmt: skip
             error = for_image(error, image)
+            if by.eye_pass == "mitsuba":  # estimated from its draws only: this is its render
+                self.view_seconds += timer.times["render"] - start
         return image, error, v, estimates, film_spp
 
     def more_samples(self, patches, solution, terms, view, error, spp, asked, film_spp,
@@ -557,22 +569,28 @@ def _given_knobs(settings: Settings) -> list[str]:
 
 
 def _plan_from(pilot: SceneSolution, settings: Settings, goal: float,
-               max_seconds: float | None = None) -> tuple[Settings, dict]:  # fmt: skip
+               max_seconds: float | None = None,
+               render_seconds: float | None = None) -> tuple[Settings, dict]:  # fmt: skip
     """The plan (``_render._target``) from the run ``pilot`` for the error ``goal``:
     ``settings`` (as the user gave them) with spp, rays and the patch edge chosen (those the
     user did not give) and the pilot's view; and the pilot and the plan, for the report.
-    ``max_seconds``: the plan's predicted time at most."""
+    ``max_seconds``: the plan's predicted time at most. ``render_seconds``: what the render
+    the plan scales cost, where not the pilot's whole render stage (a plan that keeps the
+    pilot's view renders that view alone, not every candidate it was compared with)."""
     timings = pilot.timings
     trace = sum(timings.get(k, 0.0) for k in ("direct_light", "form_factors", "solve",
                                                "error_estimate"))  # fmt: skip
-    times = {"render": timings.get("render", 0.0), "trace": trace,
-             "other": timings["total"] - trace - timings.get("render", 0.0)}  # fmt: skip
+    rendered = timings.get("render", 0.0)
+    times = {"render": rendered, "trace": trace, "other": timings["total"] - trace - rendered}
+    scaled = dict(times)  # what the plan scales
+    if render_seconds is not None:
+        scaled["render"] = min(render_seconds, rendered)
     fixed = tuple(dict.fromkeys(_KNOB_OF[k] for k in _given_knobs(settings)))
     ff = pilot.form_factors
     rays = ff.options.get("rays", pilot.settings.rays) if ff is not None else pilot.settings.rays
     pilot_spp = pilot.view["spp"]
     plan = plan_for_target(
-        goal, terms=pilot.error.terms, times=times,
+        goal, terms=pilot.error.terms, times=scaled,
         spp=pilot_spp or pilot.film_spp, rays=rays, max_edge=pilot.patches.max_edge,
         fixed=fixed, reused=True, max_seconds=max_seconds,
     )  # fmt: skip
@@ -587,6 +605,7 @@ def _plan_from(pilot: SceneSolution, settings: Settings, goal: float,
             "estimated_rel_mse": pilot.error.image_rel_mse,
             "terms": pilot.error.terms,
             "times_s": times,
+            "view_render_s": scaled["render"],
             "spp": pilot_spp,
             "film_spp": pilot.film_spp,
             "rays": rays,

@@ -26,7 +26,8 @@ def _workers(text: str) -> int:
     return value
 
 
-def add_cluster_options(p, what: str = "trace the form factors on") -> None:
+def add_cluster_options(p, what: str = "trace the form factors on", *,
+                        reads_scene: bool = True) -> None:  # fmt: skip
     g = p.add_argument_group("cluster (Dask)")
     g.add_argument(
         "--workers",
@@ -40,7 +41,8 @@ def add_cluster_options(p, what: str = "trace the form factors on") -> None:
         "--scheduler",
         metavar="ADDRESS",
         help=f"use a running Dask cluster at ADDRESS (e.g. tcp://host:8786; default: "
-        f"${SCHEDULER_ENV} if set); its workers must read the scene file at the same path",
+        f"${SCHEDULER_ENV} if set)"
+        + ("; its workers must read the scene file at the same path" if reads_scene else ""),
     )
 
 

@@ -29,6 +29,7 @@ from .._core._compare import compare_images, error_image, write_error_png
 from .._core._errors import DiffradError
 from .._core._variant import set_variant
 from .._formfactors._exact import MAX_PAIRS, exact_columns, within_budget
+from .._inverse._distributed import MIN_COLUMNS, SolveCluster, solves_on_cluster
 from .._inverse._fit import SOLVERS, fit, fit_problem, model_images
 from .._inverse._mapfit import EXPOSURES
 from .._inverse._problem import check_masks, check_targets, glossy_free_masks
@@ -38,6 +39,7 @@ from .._patches._mesh import make_patches
 from .._pipeline._presets import quality
 from .._scene._emitters import BITMAP, kind_of
 from .._scene._load import load_scene
+from ._cluster import add_cluster_options, cluster_client_from_args
 from ._common import (
     Timer,
     add_cache_options,
@@ -244,6 +246,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print fit.json on stdout")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR")
     add_run_options(p)
+    add_cluster_options(p, what=f"solve the fit's batched solves of at least {MIN_COLUMNS} "
+                        "right-hand sides (emitter columns, Hessian probes) in blocks of "
+                        "columns on", reads_scene=False)  # fmt: skip
     return p
 
 
@@ -286,6 +291,7 @@ def _run(args, stack: contextlib.ExitStack) -> int:
                 wanted[quantity].append(sid)
             if grids[quantity].setdefault(sid, grid.get(sid)) != grid.get(sid):
                 raise DiffradError(f"--fit {quantity}:{sid}: given twice, with different grids")
+    client = stack.enter_context(cluster_client_from_args(args))
     targets = [io.read_exr(p) for p in args.target]
     masks = [_read_mask(p) for p in (args.mask or [])]
 
@@ -365,6 +371,10 @@ def _run(args, stack: contextlib.ExitStack) -> int:
     apply_budget(args, patches)
     patches = direct_light(args, patches, timer, show)
     method, ff_options = form_factor_options(args)
+    if client is not None and method == "hierarchical":
+        flag = "--workers" if args.workers else "--scheduler"
+        raise DiffradError(f"{flag}: the fit's solves run on a cluster with F as a matrix, "
+                           "not --form-factors hierarchical")  # fmt: skip
     ff, _ = form_factors(args, patches, method, ff_options, timer, show)
     ff = _exact_emitters(args, patches, ff, wanted["emission-map"], timer, show)
     problem = timer.stage(
@@ -384,6 +394,8 @@ def _run(args, stack: contextlib.ExitStack) -> int:
         masks = [m * g for m, g in zip(masks, glossy_free_masks(problem), strict=True)]
         if not any(np.any(m > 0) for m in masks):
             raise DiffradError("--skip-glossy: every pixel shows a glossy surface")
+    cluster = SolveCluster(client) if client is not None else None
+    stack.enter_context(solves_on_cluster(cluster))  # (None: every solve in this process)
     result = timer.stage(
         "fit", fit, problem, targets, fit_emission=wanted["emission"],
         fit_reflectance=wanted["reflectance"], fit_emitters=wanted["emitter"],
@@ -421,6 +433,8 @@ def _run(args, stack: contextlib.ExitStack) -> int:
         "timings_s": timer.total(),
         "outputs": {**files, **map_paths},
     }
+    if cluster is not None:  # (a fit in this process has no such entry)
+        report["cluster"] = cluster.report()
     for entry in report["parameters"]:
         if entry["quantity"] == "emission":  # the XML's area-light radiance L = E / pi
             entry["radiance"] = [v / math.pi for v in entry["value"]]

@@ -14,7 +14,12 @@ until the held-out error has risen twice; the largest lambda whose held-out erro
 one standard error of the least (the one-standard-error rule of cross-validation) is
 refitted on all pixels. Unlike the discrepancy principle this needs no noise level, and it
 is not fooled by model error (radiosity against the path tracer that made the targets),
-which no lambda can fit away (docs/benchmarks/inverse_maps.md).
+which no lambda can fit away (docs/benchmarks/inverse_maps.md). The path's fits only rank
+held-out errors, which differ meaningfully by their standard error (a few % of themselves):
+an image solved to a relative residual tol moves a relative squared error e by about
+2 tol / sqrt(e) of itself (1e-4 at tol 1e-6, e 1e-3), so the path's solves stop at
+PATH_SOLVE_TOL, fewer BiCGSTAB iterations than the final fit's solve_tol
+(docs/benchmarks/map_10k.md).
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ DEFAULT_SOLVE_TOL = 1e-8  # relative residual of each BiCGSTAB solve (float64)
 DEFAULT_MAX_ITER = 500  # L-BFGS-B iterations of the final fit
 PATH_MAX_ITER = 30  # ... of each fit along the prior-weight path
 PATH_STAGES = 9  # prior weights lambda_0 * 10^-k, k < PATH_STAGES
+PATH_SOLVE_TOL = 1e-6  # the path's solves (module docstring); never tighter than solve_tol
 SMOOTH_START = 1e3  # lambda_0 of a smooth prior, over the curvature-balance weight
 WINDOW, PLATEAU = 10, 1e-4  # stop when f fell by < 0.01% of itself over 10 iterations
 EXPOSURES = ("fixed", "free")
@@ -253,6 +259,8 @@ def fit_maps(
     elif prior_weight is not None:
         weight = float(prior_weight)
     else:  # hold-out validation along a continuation path, warm-started
+        if model.explicit is None:  # (an explicit J is made once, at solve_tol: no solves)
+            model.solve.tol = max(solve_tol, PATH_SOLVE_TOL)
         fits, rises, best = [], 0, math.inf
         for lam in path_weights(model, z):
             z, stage, nit, _ = minimise(
@@ -274,6 +282,7 @@ def fit_maps(
         limit = path[k_best]["holdout_error"] + path[k_best]["holdout_se"]
         k = next(i for i, p in enumerate(path) if p["holdout_error"] <= limit)
         weight, z = path[k]["weight"], fits[k]
+        model.solve.tol = solve_tol
         if any(p["status"] != "converged" for p in path[: k + 1]):
             notes.append(
                 f"fits along the prior-weight path stop after {PATH_MAX_ITER} iterations; "

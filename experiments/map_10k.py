@@ -4,14 +4,18 @@ rest of the room at --max-edge 0.6, fitted from a uniform start with ``diffrad f
 emission-map:ceiling`` as a whole process, and the table of its times.
 
   .venv/bin/python experiments/map_10k.py [--out DIR] [--quads 41] [--spp 256]
-      [--targets path|diffrad] [--extra "--emitter-columns rays ..."] [--label NAME]
+      [--extra "--emitter-columns rays ..."] [--label NAME]
 
 Targets: Mitsuba ``path`` renders of the true scene (the ceiling's panel texture on the
-mesh's uv), or with ``--targets diffrad`` diffrad's own model images (``diffrad solve``'s
-radiosity rendered from each sensor through the fit's camera map). The start: the same
-ceiling glowing uniformly at the true mean radiance. Prints one table row per run: unknowns,
-patches, the fit's iterations, solves, evaluations, its stage times from fit.json and the
-whole process's wall time, the relative image error, and the uptime load before and after.
+mesh's uv). The start: the same ceiling glowing uniformly at the true mean radiance. Prints
+one table row per run: unknowns, patches, the fit's iterations, solves, evaluations, its
+stage times from fit.json and the whole process's wall time, the relative image error, and
+the uptime load before and after; then (untimed) the held-back view: a third camera that
+looks up at the ceiling and took no part in the fit, where Mitsuba path-traces the fitted
+scene (fitted.xml) and the true scene at --spp against a reference of the true scene at
+4 x --spp, and their relative MSEs (``diffrad compare``'s) and ratio.
+
+  .venv/bin/python experiments/map_10k.py --held-back out/map_10k/fit_NAME   (only that)
 """
 
 from __future__ import annotations
@@ -106,6 +110,46 @@ def path_targets(true_xml: Path, out: Path, spp: int) -> list[str]:
     return paths
 
 
+HELD_BACK = {
+    "type": "perspective", "fov": 75.0,
+    "film": {"type": "hdrfilm", "width": 160, "height": 120, "rfilter": {"type": "gaussian"}},
+    "sampler": {"type": "independent"},
+}  # fmt: skip
+
+
+def held_back(fit_dir: Path, out: Path, spp: int) -> str:
+    """The held-back view's row (module docstring): relative MSE of the fitted and of the
+    true scene at ``spp`` against the true scene at 4 ``spp`` (cached in ``out``)."""
+    import mitsuba as mi
+
+    from diffrad._core._compare import compare_images
+    from diffrad._core._imageio import read_exr, write_exr
+    from diffrad._core._variant import set_variant
+
+    set_variant("llvm_ad_rgb")
+    sensor = mi.load_dict({**HELD_BACK, "to_world": mi.ScalarTransform4f().look_at(
+        origin=[0.6, 1.1, 1.6], target=[-0.4, 3.0, -1.0], up=[0, 1, 0])})  # fmt: skip
+
+    def render(xml: Path, n: int, seed: int) -> np.ndarray:
+        scene = mi.load_file(str(xml), optimize=False)
+        return np.asarray(mi.render(scene, sensor=sensor, spp=n, seed=seed), dtype=np.float64)
+
+    ref_path = out / f"held_back_reference_{4 * spp}.exr"
+    if not ref_path.exists():
+        write_exr(str(ref_path), render(out / "room_true.xml", 4 * spp, 1000).astype(np.float32))
+    ref = read_exr(str(ref_path)).astype(np.float64)
+    fitted = compare_images(render(fit_dir / "fitted.xml", spp, 7), ref).relative_mse
+    true = compare_images(render(out / "room_true.xml", spp, 7), ref).relative_mse
+    return (f"| {fit_dir.name} | {spp} | {fitted:.3e} | {true:.3e} | {fitted / true:.2f} "
+            f"| {os.getloadavg()[0]:.1f} |")  # fmt: skip
+
+
+HELD_BACK_HEADER = (
+    "| fit | spp | held-back view: fitted scene rel. MSE | true scene rel. MSE | ratio "
+    "| load (1 min) |\n|---|---|---|---|---|---|"
+)
+
+
 def breakdown(start_xml: Path, targets: list[str], exact: bool, stage_iter: int) -> list[str]:
     """In process: what the fit's time goes to. The problem (patches, ray-traced F, camera
     weights), the exact map columns (``exact``), one objective evaluation (a primal and an
@@ -193,9 +237,14 @@ def main() -> int:
     )
     ap.add_argument("--exact", action="store_true", help="--breakdown with exact columns")
     ap.add_argument("--stage-iter", type=int, default=30)
+    ap.add_argument("--held-back", metavar="FIT_DIR", help="only score FIT_DIR's held-back view")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.held_back:
+        print(HELD_BACK_HEADER)
+        print(held_back(Path(args.held_back), out, args.spp))
+        return 0
     true_xml, start_xml, tris = scenes(out, args.quads)
     targets = sorted(str(p) for p in out.glob("target_*.exr"))
     stamp = out / f"targets_{args.quads}_{args.spp}.json"
@@ -230,7 +279,9 @@ def main() -> int:
     print(f"| {args.label or 'default'} {args.extra} | {tris} | {r['unknowns']} | {r['patches']} "
           f"| {r['iterations']} | {r['solves']} | {r.get('evaluations')} | {r['seconds']:.1f} "
           f"| {wall:.1f} | {r['relative_error']:.3e} | {r['status']} "
-          f"| {before[0]:.1f} / {after[0]:.1f} |")  # fmt: skip
+          f"| {before[0]:.1f} / {after[0]:.1f} |", flush=True)  # fmt: skip
+    print(HELD_BACK_HEADER)
+    print(held_back(fit_dir, out, args.spp))
     return 0
 
 

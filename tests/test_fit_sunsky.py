@@ -119,6 +119,24 @@ def test_the_scales_come_back_from_the_models_own_images(problem):
     np.testing.assert_allclose(res.emitter("sky.sun"), [SUN] * 3, rtol=1e-6)
 
 
+def test_the_scales_and_reflectances_coupled_through_the_channels_converge(problem):
+    """The tied scales couple the channels' reflectance steps: the ground's reflectance and
+    the sun and sky trade off strongly (the ground is most of the lit area), and a step per
+    channel with the scales held (coordinate descent) stopped after 100 steps with the sun
+    2% off; the joint Gauss-Newton step over all channels converges from 0.3 to the model's
+    own truth at the solves' precision (1e-6, as above), with the box beside it."""
+    target = _model_image(problem, SUN, SKY)
+    for shapes in (["ground"], ["box", "ground"]):
+        res = diffrad.fit(problem, [target], fit_emitters=["sky"], fit_reflectance=shapes,
+                          initial_reflectance={k: [0.3] * 3 for k in shapes})  # fmt: skip
+        assert res.converged and res.iterations < 30, (shapes, res.status, res.iterations)
+        np.testing.assert_allclose(res.reflectance("ground"), [0.5, 0.4, 0.3], rtol=1e-6)
+        np.testing.assert_allclose(res.emitter("sky.sun"), [SUN] * 3, rtol=1e-6)
+        np.testing.assert_allclose(res.emitter("sky.sky"), [SKY] * 3, rtol=1e-6)
+        if "box" in shapes:
+            np.testing.assert_allclose(res.reflectance("box"), 0.7, rtol=1e-6)
+
+
 def _path_traced(path: str, spp: int, seed: int) -> np.ndarray:
     scene = mi.load_file(path, optimize=False)
     path_tracer = mi.load_dict({"type": "path"})  # (every bounce: what radiosity solves)

@@ -294,6 +294,35 @@ def _nnls_tied(Phi: np.ndarray, y: np.ndarray, tied: np.ndarray) -> np.ndarray:
     return e
 
 
+def _joint_step(
+    Phi: np.ndarray, e: np.ndarray, Jr: np.ndarray, r: np.ndarray, tied: np.ndarray, rho: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The Gauss-Newton step (nr, 3) of every channel's reflectances at once, where ``tied``
+    groups couple the channels (one value for all three): the reflectance tangents
+    ``Jr`` (pixels, nr, 3), block-diagonal over the channels, with the active linear columns
+    of all channels (``_tied_columns``) projected out (Kaufman), against the residual rows
+    of all channels. A reflectance on a bound that the step pushes outwards is held there,
+    as in the per-channel step. Also returns the projected J (3 pixels, 3 nr)."""
+    m, nr = Jr.shape[0], Jr.shape[1]
+    J = np.zeros((3, m, nr, 3))  # rows channel-major; columns (i, c) as rho.ravel()
+    J[np.arange(3), :, :, np.arange(3)] = Jr.transpose(2, 0, 1)
+    J = J.reshape(3 * m, 3 * nr)
+    on = np.concatenate([(e[~tied] > 0).ravel(), e[tied, 0] > 0])  # _tied_columns' order
+    active = _tied_columns(Phi, tied)[:, on]
+    if active.shape[1]:
+        Q, _ = np.linalg.qr(active)
+        J = J - Q @ (Q.T @ J)
+    rows = r.T.ravel()
+    step = -np.linalg.lstsq(J, rows, rcond=None)[0]
+    flat = rho.ravel()
+    held = ((flat <= 0) & (step < 0)) | ((flat >= RHO_MAX) & (step > 0))
+    if np.any(held):
+        step[:] = 0.0
+        if not np.all(held):
+            step[~held] = -np.linalg.lstsq(J[:, ~held], rows, rcond=None)[0]
+    return step.reshape(nr, 3), J
+
+
 def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, atol,
                    max_steps, solve_tol) -> FitResult:  # fmt: skip
     """The variable-projection fit (module docstring) over the forward model: its columns
@@ -312,8 +341,14 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
     solve = model.solve
     # Linear groups of one value for all channels (a sunsky's parts): they join the channels'
     # least squares into one, and stay out of the per-channel projections of the rho steps.
-    tied = np.concatenate([np.zeros(b.groups, bool) if b.scalar is None else b.scalar
-                           for b, lin in zip(blocks, linear, strict=True) if lin] or [[]])
+    tied = np.concatenate(
+        [
+            np.zeros(b.groups, bool) if b.scalar is None else b.scalar
+            for b, lin in zip(blocks, linear, strict=True)
+            if lin
+        ]
+        or [[]]
+    )
     tied = tied.astype(bool)
 
     def values(e, rho):  # the blocks' values of the linear ones' e and the reflectances
@@ -365,13 +400,23 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
     current = False  # Jr belongs to the current parameters
     done = np.full(3, nr == 0)  # emission only: the least squares above is the whole fit
     dof = max(r[:, 0].size - ne - nr, 1)
+    dof_all = max(r.size - 3 * (ne + nr) + 2 * int(tied.sum()), 1)  # all channels' rows
     y_norm = np.linalg.norm(y_all, axis=0)
     while not np.all(done) and iterations < max_steps:
         iterations += 1
         Jr = tangents(e, rho)  # (pixels, nr, 3): d image / d rho_i
         current = True
         step = np.zeros((nr, 3))
-        for c in np.flatnonzero(~done):
+        if tied.any():  # channels coupled by the tied groups: one step and one test for all
+            step, J = _joint_step(Phi, e, Jr, r, tied, rho)
+            Js = float(np.linalg.norm(J @ step.ravel()))
+            total = float(loss.sum())
+            steps_in_sigma2 = dof_all * Js**2 / max(2.0 * total, np.finfo(float).tiny)
+            tiny = np.all(np.abs(step) <= atol + rtol * np.abs(rho))
+            level = SOLVE_FLOOR * solve_tol * float(np.linalg.norm(y_norm))
+            floor = Js <= level and math.sqrt(2.0 * total) <= level
+            done[:] = tiny or floor or steps_in_sigma2 <= STEP_SIGMAS**2
+        for c in np.flatnonzero(~done) if not tied.any() else ():
             J = Jr[:, :, c]
             active = Phi[:, :, c][:, (e[:, c] > 0) & ~tied]
             if active.shape[1]:  # Kaufman: the rho columns' part outside the emission ones
@@ -412,6 +457,8 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
             e_t, r_t = project(Phi_t, base_t)
             loss_t = 0.5 * np.sum(r_t * r_t, axis=0)
             accepted = moving & (loss_t < loss)
+            if tied.any():  # the channels' losses are one loss: accepted all or none
+                accepted = moving & (loss_t.sum() < loss.sum())
             history.append(FitStep(len(history) + 1, float(loss_t.sum()),
                                    float(np.where(accepted, loss_t, loss).sum()),
                                    solve.solves))  # fmt: skip

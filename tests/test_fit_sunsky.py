@@ -108,6 +108,7 @@ def test_the_scales_come_back_from_the_models_own_images(problem):
     np.testing.assert_allclose(res.emitter("sky.sun"), [SUN] * 3, rtol=1e-6)
     np.testing.assert_allclose(res.emitter("sky.sky"), [SKY] * 3, rtol=1e-6)
     assert np.all(np.isfinite(res.uncertainty[0]))
+    assert res.report(problem.patches)["unknowns"] == 2  # two scalars (it said 6)
     res = diffrad.fit(problem, [target], fit_emitters=["sky"], fit_reflectance=["box"],
                       initial_reflectance={"box": [0.3, 0.3, 0.3]})  # fmt: skip
     assert res.converged

@@ -187,7 +187,10 @@ class FitResult:
         out["notes"] = list(self.notes)
         out["residual_rms"] = self.residual_rms
         out["prior_weight_rule"] = "hold-out validation" if self.prior_chosen else "given"
-        out["unknowns"] = int(sum(3 * b.groups for b in self.blocks) + self.exposure_fitted.sum())
+        # A tied group (a sunsky's part: one value for all channels) is one unknown, not 3.
+        tied = sum(int(b.scalar.sum()) for b in self.blocks if b.scalar is not None)
+        channels = sum(3 * b.groups for b in self.blocks) - 2 * tied
+        out["unknowns"] = int(channels + self.exposure_fitted.sum())
         out["exposure"] = [float(s) for s in self.exposure]
         out["exposure_fitted"] = [bool(f) for f in self.exposure_fitted]
         out["parameters"] = [{"shape": p.shape_id} | asdict(p) for p in self.parameters]

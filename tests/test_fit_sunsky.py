@@ -227,3 +227,15 @@ def test_sunsky_refusals(problem, tmp_path):
     # The scene's emitter is as it was: its scales restored after the parts were traced.
     params = mi.traverse(problem.patches.lights[0])
     assert (params["sun_scale"], params["sky_scale"]) == (1.0, 1.0)
+
+
+def test_a_part_that_the_sunsky_lacks_is_named_with_the_parts_it_has(scene_path, tmp_path, capsys):
+    """--fit emitter:sky.moon: the emitter is there, so the one line names its parts (it
+    said 'give it an id in the XML', which it has)."""
+    target = tmp_path / "target.exr"
+    write_exr(str(target), np.zeros((24, 32, 3), np.float32))
+    code = main(["fit", scene_path, "--target", str(target), "--fit", "emitter:sky.moon",
+                 "--out", str(tmp_path / "out"), "--quiet"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1, err
+    assert "no part 'moon'" in err and "sky.sun, sky.sky" in err, err

@@ -170,6 +170,9 @@ class FittedScene:
         if not found and dot:  # a part of an emitter (a sunsky's ID.sun, ID.sky)
             found = self._find_emitter(base)
             parts = {p: prop for p, prop, _ in kind_of(found[0].get("type")).parts} if found else {}
+            if found and name not in parts:  # the emitter is there: the part's name is wrong
+                named = ", ".join(f"{base}.{p}" for p in parts) or "none: it has no parts"
+                raise DiffradError(f"emitter {base!r} has no part {name!r} (its parts: {named})")
             found, part = (found, parts[name]) if name in parts else ([], None)
         if not found:
             raise DiffradError(

@@ -81,8 +81,8 @@ def test_two_workers_give_the_in_process_light(two_workers, specular_lit, monkey
     alone = compute_direct_light(patches, **OPTIONS)
     before = two_workers.run(lambda: _distributed._LOADS[0])
     scatters = []
-    scatter = _distributed._scatter
-    monkeypatch.setattr(_distributed, "_scatter", lambda *a: scatters.append(1) or scatter(*a))
+    scatter = _distributed.broadcast
+    monkeypatch.setattr(_distributed, "broadcast", lambda *a: scatters.append(1) or scatter(*a))
     run = ClusterRun(two_workers, SceneSource(specular_lit)).prepare()
     spread = direct_light_on_cluster(patches, run, show_progress=False, **OPTIONS)
     _identical(alone, spread)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import time
 
 from ._errors import DiffradError
 
@@ -102,3 +103,16 @@ def cluster_error(exc: BaseException, what: str) -> DiffradError:
     worker killed too often, a lost connection): what failed and the first line of why."""
     first = (str(exc).strip().splitlines() or [""])[0][:300]
     return DiffradError(f"{what} failed on the cluster: {type(exc).__name__}: {first}")
+
+
+def broadcast(client, data, what: str, tries: int = 3):
+    """``data`` scattered to every worker (a future of it): a connection closed on the way (a
+    worker restarting) is tried again, up to ``tries`` times in all, then reported in one
+    line naming ``what`` was shipped."""
+    for attempt in range(tries):
+        try:
+            return client.scatter(data, broadcast=True, hash=False)
+        except OSError as exc:  # distributed's CommClosedError is one
+            if attempt == tries - 1:
+                raise cluster_error(exc, f"shipping {what} to the workers") from None
+            time.sleep(1.0)

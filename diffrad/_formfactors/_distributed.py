@@ -35,7 +35,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from .._core._cluster import cluster_error
+from .._core._cluster import broadcast, cluster_error
 from .._core._errors import DiffradError
 from .._core._progress import progress
 from .._core._variant import DEFAULT_VARIANT
@@ -279,18 +279,6 @@ def block_edges(n: int, rays: int, workers: int, block_rows: int | None) -> list
     return [*range(0, n, block_rows), n]
 
 
-def _scatter(client, data, tries: int = 3):
-    """``data`` on every worker: a connection closed on the way (a worker restarting) is
-    tried again, up to ``tries`` times in all, then reported in one line."""
-    for attempt in range(tries):
-        try:
-            return client.scatter(data, broadcast=True, hash=False)
-        except OSError as exc:  # distributed's CommClosedError is one
-            if attempt == tries - 1:
-                raise cluster_error(exc, "shipping the patches to the workers") from None
-            time.sleep(1.0)
-
-
 def _same_mesh(a: Patches, b: Patches) -> bool:
     """Whether ``b`` is ``a`` under other sources at most: every other field the same object."""
     return all(getattr(a, f.name) is getattr(b, f.name)
@@ -307,7 +295,7 @@ def _ship(cluster: ClusterRun, patches: Patches):
     release(cluster)
     arrays = portable(patches)
     cluster.shipped_bytes = len(pickle.dumps(arrays, protocol=5))
-    cluster.held = (patches, _scatter(cluster.client, arrays))
+    cluster.held = (patches, broadcast(cluster.client, arrays, "the patches"))
     return cluster.held[1]
 
 

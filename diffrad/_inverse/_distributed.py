@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .._core._cluster import cluster_error
+from .._core._cluster import broadcast, cluster_error
 from .._core._errors import DiffradError
 from .._formfactors._matrix import FormFactors
 from .._solvers._hierarchical import operator_for
@@ -198,14 +198,7 @@ def _ship(cluster: SolveCluster, ff: FormFactors):
 
     arrays = FormFactors(ff.n, ff.indptr, ff.indices, ff.values, method=ff.method)
     cluster.shipped_bytes += len(pickle.dumps(arrays, protocol=5))
-    for attempt in range(3):  # a connection closed on the way (a worker restarting)
-        try:
-            future = cluster.client.scatter(arrays, broadcast=True, hash=False)
-            break
-        except OSError as exc:  # distributed's CommClosedError is one
-            if attempt == 2:
-                raise cluster_error(exc, "shipping F to the workers") from None
-            time.sleep(1.0)
+    future = broadcast(cluster.client, arrays, "F")
     key = uuid.uuid4().hex
     cluster._held[id(ff)] = (ff, future, key)
     return future, key

@@ -303,10 +303,8 @@ def _joint_step(
     of all channels (``_tied_columns``) projected out (Kaufman), against the residual rows
     of all channels. A reflectance on a bound that the step pushes outwards is held there,
     as in the per-channel step. Also returns the projected J (3 pixels, 3 nr)."""
-    m, nr = Jr.shape[0], Jr.shape[1]
-    J = np.zeros((3, m, nr, 3))  # rows channel-major; columns (i, c) as rho.ravel()
-    J[np.arange(3), :, :, np.arange(3)] = Jr.transpose(2, 0, 1)
-    J = J.reshape(3 * m, 3 * nr)
+    nr = Jr.shape[1]
+    J = _tied_columns(Jr, np.zeros(nr, bool))  # block-diagonal: columns (i, c) as rho.ravel()
     on = np.concatenate([(e[~tied] > 0).ravel(), e[tied, 0] > 0])  # _tied_columns' order
     active = _tied_columns(Phi, tied)[:, on]
     if active.shape[1]:
@@ -402,6 +400,20 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
     dof = max(r[:, 0].size - ne - nr, 1)
     dof_all = max(r.size - 3 * (ne + nr) + 2 * int(tied.sum()), 1)  # all channels' rows
     y_norm = np.linalg.norm(y_all, axis=0)
+
+    def settled(Js: float, loss_c: float, dof_c: int, step_c, rho_c, y_c: float) -> bool:
+        """Converged once the step is within atol + rtol |rho|; or within STEP_SIGMAS of
+        the parameters' own 1 sigma: with s^2 = 2 loss / dof, step^T J^T J step / s^2 =
+        dof |J step|^2 / (2 loss) (J: the projected columns, Js = |J step|); or, where the
+        target lies in the model's range to the solves' precision (|r| and |J step| within
+        SOLVE_FLOOR x solve_tol |target|), once losses compare only rounding. Per channel,
+        or over all channels at once (their losses, rows and norms summed)."""
+        steps_in_sigma2 = dof_c * Js**2 / max(2.0 * loss_c, np.finfo(float).tiny)
+        tiny = np.all(np.abs(step_c) <= atol + rtol * np.abs(rho_c))
+        level = SOLVE_FLOOR * solve_tol * y_c
+        floor = Js <= level and math.sqrt(2.0 * loss_c) <= level
+        return bool(tiny or floor or steps_in_sigma2 <= STEP_SIGMAS**2)
+
     while not np.all(done) and iterations < max_steps:
         iterations += 1
         Jr = tangents(e, rho)  # (pixels, nr, 3): d image / d rho_i
@@ -409,13 +421,8 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
         step = np.zeros((nr, 3))
         if tied.any():  # channels coupled by the tied groups: one step and one test for all
             step, J = _joint_step(Phi, e, Jr, r, tied, rho)
-            Js = float(np.linalg.norm(J @ step.ravel()))
-            total = float(loss.sum())
-            steps_in_sigma2 = dof_all * Js**2 / max(2.0 * total, np.finfo(float).tiny)
-            tiny = np.all(np.abs(step) <= atol + rtol * np.abs(rho))
-            level = SOLVE_FLOOR * solve_tol * float(np.linalg.norm(y_norm))
-            floor = Js <= level and math.sqrt(2.0 * total) <= level
-            done[:] = tiny or floor or steps_in_sigma2 <= STEP_SIGMAS**2
+            done[:] = settled(float(np.linalg.norm(J @ step.ravel())), float(loss.sum()),
+                              dof_all, step, rho, float(np.linalg.norm(y_norm)))  # fmt: skip
         for c in np.flatnonzero(~done) if not tied.any() else ():
             J = Jr[:, :, c]
             active = Phi[:, :, c][:, (e[:, c] > 0) & ~tied]
@@ -433,17 +440,8 @@ def _fit_projected(problem, targets, masks, blocks, initial, *, solver, rtol, at
                 if not np.all(held):
                     free = ~held
                     step[free, c] = -np.linalg.lstsq(J[:, free], r[:, c], rcond=None)[0]
-            # Converged once the step is within atol + rtol |rho|; or within STEP_SIGMAS of
-            # the parameters' own 1 sigma: with s^2 = 2 loss / dof, step^T J^T J step / s^2
-            # = dof |J step|^2 / (2 loss) (J: the projected columns); or, where the target
-            # lies in the model's range to the solves' precision (|r| and |J step| within
-            # SOLVE_FLOOR x solve_tol |target|), once losses compare only rounding.
-            Js = float(np.linalg.norm(J @ step[:, c]))
-            steps_in_sigma2 = dof * Js**2 / max(2.0 * loss[c], np.finfo(float).tiny)
-            tiny = np.all(np.abs(step[:, c]) <= atol + rtol * np.abs(rho[:, c]))
-            level = SOLVE_FLOOR * solve_tol * y_norm[c]
-            floor = Js <= level and math.sqrt(2.0 * loss[c]) <= level
-            done[c] = tiny or floor or steps_in_sigma2 <= STEP_SIGMAS**2
+            done[c] = settled(float(np.linalg.norm(J @ step[:, c])), loss[c], dof,
+                              step[:, c], rho[:, c], y_norm[c])  # fmt: skip
         moving = ~done
         if not np.any(moving):
             break
